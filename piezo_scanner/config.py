@@ -1,0 +1,124 @@
+"""Read piezo_scanner's ROS 2 parameter YAML files without ROS.
+
+The files are in the ROS 2 params format (``node: {ros__parameters: {...}}``,
+``/**`` for every node); nested maps flatten to dotted parameter names, as
+rclpy does (``plant.G_vv.k1``).
+"""
+from __future__ import annotations
+
+import math
+import os
+import re
+from typing import Any, Mapping
+
+import yaml
+
+from .errors import ConfigError
+
+class _Loader(yaml.SafeLoader):
+    """YAML as ROS 2 reads a params file: '1e7' and '2.5e-3' are floats (YAML 1.1 needs '1.0e+7')."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+PACKAGE_CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config")
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested maps to dotted keys: {'a': {'b': 1}} -> {'a.b': 1}."""
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def read_yaml(path: str) -> Any:
+    """A YAML file read as ROS 2 reads a params file; a ConfigError when missing or malformed."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return yaml.load(fh, Loader=_Loader)  # noqa: S506 (a SafeLoader)
+    except FileNotFoundError:
+        raise ConfigError("config", f"file not found: {path}", "a ROS 2 params YAML file") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError("config", f"{path} is not valid YAML: {exc}") from None
+
+
+def load_params(path: str, node: str = "/**") -> dict[str, Any]:
+    """The flattened ``ros__parameters`` of ``node`` in a params file.
+
+    The ``/**`` section applies to every node; a section named after the node
+    (with or without a leading slash) overrides it key by key.
+    """
+    doc = read_yaml(path)
+    if not isinstance(doc, Mapping):
+        raise ConfigError("config", f"{path} holds no parameter sections", "node_name: {ros__parameters: {...}}")
+    params: dict[str, Any] = {}
+    names = ["/**", node.lstrip("/"), "/" + node.lstrip("/")] if node != "/**" else ["/**"]
+    found = False
+    for name in names:
+        section = doc.get(name)
+        if section is None:
+            continue
+        if not isinstance(section, Mapping) or "ros__parameters" not in section:
+            raise ConfigError(f"{name}.ros__parameters", f"missing in {path}", "a map of parameters")
+        params.update(flatten(section["ros__parameters"] or {}))
+        found = True
+    if not found:
+        raise ConfigError("config", f"{path} has no '/**' or '{node}' section", "node_name: {ros__parameters: {...}}")
+    return params
+
+
+def resolve_config(name_or_path: str) -> str:
+    """A path as given, or a bare name ('voltage') looked up in the package's config/."""
+    if os.path.exists(name_or_path):
+        return name_or_path
+    candidate = os.path.join(PACKAGE_CONFIG_DIR, name_or_path if name_or_path.endswith(".yaml") else name_or_path + ".yaml")
+    if os.path.exists(candidate):
+        return candidate
+    return name_or_path
+
+
+def get_float(params: Mapping[str, Any], name: str, *, low: float = -math.inf, high: float = math.inf,
+              low_open: bool = False, high_open: bool = False, unit: str = "") -> float:
+    """A finite float parameter within [low, high] (open ends where asked), or a ConfigError naming it."""
+    accepted = _range_text(low, high, low_open, high_open, unit)
+    if name not in params:
+        raise ConfigError(name, "missing", accepted)
+    value = params[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(name, f"not a number: {value!r}", accepted)
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(name, f"not finite: {value}", accepted)
+    if value < low or value > high or (low_open and value == low) or (high_open and value == high):
+        raise ConfigError(name, f"out of range: {value:g}", accepted)
+    return value
+
+
+def get_choice(params: Mapping[str, Any], name: str, choices: tuple[str, ...], default: str | None = None) -> str:
+    """A string parameter that must be one of ``choices``."""
+    value = params.get(name, default)
+    if value is None:
+        raise ConfigError(name, "missing", " | ".join(choices))
+    if value not in choices:
+        raise ConfigError(name, f"unknown value {value!r}", " | ".join(choices))
+    return value
+
+
+def _range_text(low: float, high: float, low_open: bool, high_open: bool, unit: str) -> str:
+    u = f" {unit}" if unit else ""
+    if math.isinf(low) and math.isinf(high):
+        return f"a finite number{u}"
+    if math.isinf(high):
+        return f"a finite number {'>' if low_open else '>='} {low:g}{u}"
+    if math.isinf(low):
+        return f"a finite number {'<' if high_open else '<='} {high:g}{u}"
+    return f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}{u}"

@@ -1,0 +1,69 @@
+"""Table I / Table II models: values, poles, and the state space of eqs. (10)-(11) against the transfer functions."""
+import numpy as np
+import pytest
+
+from piezo_scanner.plant import load_axis_model
+
+
+@pytest.fixture(params=["voltage", "charge"])
+def plant(request):
+    return load_axis_model(request.param)
+
+
+def test_table_values_are_loaded_from_config():
+    v = load_axis_model("voltage")
+    assert (v.k1, v.two_zeta_omega, v.omega_sq, v.d1) == (1.6711e7, 60.2, 2.8488e7, -0.2723)
+    assert (v.c1, v.c2, v.c3) == (0.0055, -112.3, 1.807e6)
+    q = load_axis_model("charge")
+    assert (q.k1, q.two_zeta_omega, q.omega_sq, q.d1) == (4.8753e6, 78.9826, 2.9426e7, -0.078)
+    assert (q.c1, q.c2, q.c3) == (0.0015, 0.1185, 5.874e5)
+
+
+def test_open_loop_poles_match_eqs_51_and_65():
+    # (51): -30.1 +- j5337.3;  (65): -39.5 +- j5424.4 (printed to 0.1 rad/s)
+    for drive, (re, im) in {"voltage": (-30.1, 5337.3), "charge": (-39.5, 5424.4)}.items():
+        p = load_axis_model(drive).poles()
+        up = p[np.argmax(p.imag)]
+        assert round(up.real, 1) == re and round(up.imag, 1) == im
+        assert np.isclose(p[np.argmin(p.imag)], np.conj(up))
+
+
+def test_state_space_equals_transfer_functions(plant):
+    ss = plant.state_space()
+    w = np.geomspace(10.0, 2e5, 400)
+    H = ss.freqresp(w)
+    num_y, den = plant.tf_y()
+    num_d, _ = plant.tf_d()
+    s = 1j * w
+    assert np.allclose(H[:, 0, 0], np.polyval(num_y, s) / np.polyval(den, s), rtol=1e-9)
+    assert np.allclose(H[:, 1, 0], np.polyval(num_d, s) / np.polyval(den, s), rtol=1e-9)
+    assert np.allclose(np.sort_complex(ss.poles()), np.sort_complex(np.roots(den)))
+
+
+def test_dc_gains_and_feedthrough(plant):
+    H0 = plant.state_space().freqresp(np.array([0.0]))[0]
+    assert np.isclose(H0[0, 0].real, plant.k1 / plant.omega_sq + plant.d1)
+    assert np.isclose(H0[1, 0].real, plant.c3 / plant.omega_sq)
+    # far above the resonance G_y tends to its feed-through d1 and G_d to c1 (eqs. 5, 6)
+    Hinf = plant.state_space().freqresp(np.array([1e9]))[0]
+    assert np.isclose(Hinf[0, 0].real, plant.d1, atol=1e-3)
+    assert np.isclose(Hinf[1, 0].real, plant.c1, atol=1e-4)
+
+
+def test_charge_drive_relation_eq_58_holds_roughly():
+    """Eq. (58): G_qq = G_vv / (Cp (1 + G_vv)). Tables I and II were fitted separately, so the
+    implied 1/Cp from the DC values of G_qq and G_dq agree only roughly (within 15 %)."""
+    v, q = load_axis_model("voltage"), load_axis_model("charge")
+    inv_cp_from_qq = q.dc_gain_y() * (1 + v.dc_gain_y()) / v.dc_gain_y()
+    inv_cp_from_dq = q.dc_gain_d() * (1 + v.dc_gain_y()) / v.dc_gain_d()
+    assert abs(inv_cp_from_qq / inv_cp_from_dq - 1) < 0.15
+    # and the charge-driven tube is stiffer: higher resonance (Section VI-B)
+    assert q.omega > v.omega
+
+
+def test_resonance_scaling_keeps_dc_gains(plant):
+    p2 = plant.with_resonance_scaled(0.95)
+    assert np.isclose(p2.omega, 0.95 * plant.omega)
+    assert np.isclose(p2.zeta, plant.zeta)
+    assert np.isclose(p2.dc_gain_y(), plant.dc_gain_y())
+    assert np.isclose(p2.dc_gain_d(), plant.dc_gain_d())
