@@ -1,1 +1,7 @@
-"""piezo_scanner: 2-axis piezo tube scanner simulation on ROS 2 Jazzy (placeholder; replaced by the package author)."""
+"""piezo_scanner: an emulated piezoelectric tube scanner (Bhikkaji, Ratnam, Fleming, Moheimani, IEEE TCST 2007).
+
+The pure core (plant models, PVPF design, closed-loop analysis, discretization, and later the
+instrument and signal generation) never imports rclpy; the ROS 2 nodes are thin wrappers.
+"""
+
+__version__ = "0.1.0"
