@@ -19,3 +19,34 @@
     controller:
       type: pvpf                   # off | pvpf | ppf
       shift_rad_s: 2000.0          # rad/s, eq. (66)
+    coupling:
+      # Cross-coupling of the two axes (our assumption: the paper shows the cross terms, Figs. 4-5
+      # and 22-23, but gives no fits). Eccentric tube: mode axes turned from the electrode axes,
+      # mode frequencies split, electrode forces skewed unequally (so G_yx != G_xy).
+      enabled: true
+      principal_axis_rad: 0.4      # rad, mode axes against the electrode axes
+      mode_split: 0.005            # omega_{1,2}^2 = omega^2 (1 +- mode_split)
+      skew_x_rad: 0.01             # rad, force direction of the x+ electrode off the x axis
+      skew_y_rad: -0.005           # rad, force direction of the y+ electrode off the y axis
+    sensor:
+      # Capacitive sensors (ADE 4810): read the displacement (um, the unit of G_dv) and report m.
+      gain: 1.0                    # calibration factor
+      bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
+      noise_m_per_rtHz: 0.0        # m/sqrt(Hz); 0 = noise-free and deterministic
+      seed: 0                      # noise seed (x uses seed, y uses seed + 1)
+    charge_amplifier:
+      # DC-accurate grounded-load charge amplifier (Fig. 20), R_p C_p = R_s C_s (eq. 55).
+      C_p_uF: 2.42                 # uC/V: electrode capacitance in Table II's charge unit, from eq. (59):
+                                   # G_dv(0) / (G_dq(0) (1 + G_vv(0))) of Tables I and II
+      C_s_uF: 2.42                 # uC/V: the gain
+      f_c_hz: 2.0                  # Hz, 1/(2 pi R_p C_p): charge-dominant above, voltage-dominant below
+      rail_V: 200.0                # V, compliance-voltage limits
+    voltage_amplifier:             # not used under charge drive; kept so one file drives every node
+      gain: 1.0
+      rail_V: 200.0
+      bandwidth_hz: 0.0
+    hysteresis:
+      # The same tube material as config/voltage.yaml, in terms of the electrode voltage v_L.
+      enabled: true
+      thresholds_V: [30.0, 30.5, 31.0, 31.5, 34.0, 34.5, 35.0, 35.5]
+      weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]

@@ -23,3 +23,29 @@
       # by shift_rad_s, as a double pair (eq. 52).
       type: pvpf                   # off | pvpf | ppf
       shift_rad_s: 2000.0          # rad/s
+    coupling:
+      # Cross-coupling of the two axes (our assumption: the paper shows the cross terms, Figs. 4-5
+      # and 22-23, but gives no fits). Eccentric tube: mode axes turned from the electrode axes,
+      # mode frequencies split, electrode forces skewed unequally (so G_yx != G_xy).
+      enabled: true
+      principal_axis_rad: 0.4      # rad, mode axes against the electrode axes
+      mode_split: 0.005            # omega_{1,2}^2 = omega^2 (1 +- mode_split)
+      skew_x_rad: 0.01             # rad, force direction of the x+ electrode off the x axis
+      skew_y_rad: -0.005           # rad, force direction of the y+ electrode off the y axis
+    sensor:
+      # Capacitive sensors (ADE 4810): read the displacement (um, the unit of G_dv) and report m.
+      gain: 1.0                    # calibration factor
+      bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
+      noise_m_per_rtHz: 0.0        # m/sqrt(Hz); 0 = noise-free and deterministic
+      seed: 0                      # noise seed (x uses seed, y uses seed + 1)
+    voltage_amplifier:
+      gain: 1.0                    # V/V: the command is the electrode voltage wanted
+      rail_V: 200.0                # V, output limits +-rail_V
+      bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
+    hysteresis:
+      # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v].
+      # Linear below 30 V; a loop of about 9 % of the range at 32 V (Fig. 18); the negative
+      # weights bring the incremental gain back to 1 above 36 V.
+      enabled: true
+      thresholds_V: [30.0, 30.5, 31.0, 31.5, 34.0, 34.5, 35.0, 35.5]
+      weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]

@@ -14,23 +14,28 @@ from scipy.optimize import minimize_scalar
 from .plant import AxisModel, StateSpace
 
 
-def interconnect(plant: StateSpace, ctrl: StateSpace, delay: bool = False) -> StateSpace:
-    """Positive feedback u = z + r around the plant's first output y; the controller sees v = y.
+def interconnect(plant: StateSpace, ctrl: StateSpace, delay: bool = False,
+                 feedback: tuple[int, ...] = (0,)) -> StateSpace:
+    """Positive feedback u = z + r, eqs. (12)-(13): the controller sees the plant outputs ``feedback``.
 
-    ``plant``: input u, outputs [y, d, ...]; ``ctrl``: input v, output z.
-    Returns the system from r to [y, d, ..., u]. With ``delay`` (discrete only) the
-    controller's output reaches the plant one sample late, ``u[k] = z[k-1] + r[k]``:
-    a one-sample computation delay.
+    ``plant``: inputs u (m), outputs [y, d, ...] (p); ``ctrl``: inputs v = plant outputs ``feedback``,
+    outputs z (m). Returns the system from r (m) to [plant outputs..., u]. With ``delay`` (discrete
+    only) the controller's output reaches the plant one sample late, ``u[k] = z[k-1] + r[k]``: a
+    one-sample computation delay.
     """
     A, B, C, D = plant.A, plant.B, plant.C, plant.D
     Ac, Bc, Cc, Dc = ctrl.A, ctrl.B, ctrl.C, ctrl.D
-    n, nc, ny = A.shape[0], Ac.shape[0], C.shape[0]
-    Cy, Dy = C[:1], D[:1]
+    n, nc, p = A.shape[0], Ac.shape[0], C.shape[0]
+    m = B.shape[1]
+    fb = list(feedback)
+    Cy, Dy = C[fb], D[fb]
+    I = np.eye(m)
     if delay:
         if plant.dt is None:
             raise ValueError("a one-sample delay needs a discrete plant and controller")
         # states [x, xc, w], w[k] = z[k-1]; u = w + r.
-        Acl = np.zeros((n + nc + 1, n + nc + 1))
+        N = n + nc + m
+        Acl = np.zeros((N, N))
         Acl[:n, :n] = A
         Acl[:n, n + nc:] = B
         Acl[n:n + nc, :n] = Bc @ Cy
@@ -40,11 +45,10 @@ def interconnect(plant: StateSpace, ctrl: StateSpace, delay: bool = False) -> St
         Acl[n + nc:, n:n + nc] = Cc
         Acl[n + nc:, n + nc:] = Dc @ Dy
         Bcl = np.vstack([B, Bc @ Dy, Dc @ Dy])
-        Ccl = np.vstack([np.hstack([C, np.zeros((ny, nc)), D]),
-                         np.hstack([np.zeros((1, n + nc)), np.ones((1, 1))])])
-        Dcl = np.vstack([D, np.ones((1, 1))])
+        Ccl = np.vstack([np.hstack([C, np.zeros((p, nc)), D]), np.hstack([np.zeros((m, n + nc)), I])])
+        Dcl = np.vstack([D, I])
         return StateSpace(Acl, Bcl, Ccl, Dcl, plant.dt)
-    E = np.linalg.inv(np.eye(1) - Dc @ Dy)  # u = E (Dc Cy x + Cc xc + r)
+    E = np.linalg.inv(I - Dc @ Dy)  # u = E (Dc Cy x + Cc xc + r)
     Ku_x, Ku_c, Ku_r = E @ Dc @ Cy, E @ Cc, E
     Acl = np.block([[A + B @ Ku_x, B @ Ku_c],
                     [Bc @ (Cy + Dy @ Ku_x), Ac + Bc @ Dy @ Ku_c]])
@@ -52,6 +56,24 @@ def interconnect(plant: StateSpace, ctrl: StateSpace, delay: bool = False) -> St
     Ccl = np.vstack([np.hstack([C + D @ Ku_x, D @ Ku_c]), np.hstack([Ku_x, Ku_c])])
     Dcl = np.vstack([D @ Ku_r, Ku_r])
     return StateSpace(Acl, Bcl, Ccl, Dcl, plant.dt)
+
+
+def series(first: StateSpace, second: StateSpace) -> StateSpace:
+    """``second`` driven by the outputs of ``first``: the outputs of ``second``."""
+    n1, n2 = first.A.shape[0], second.A.shape[0]
+    A = np.block([[first.A, np.zeros((n1, n2))], [second.B @ first.C, second.A]])
+    B = np.vstack([first.B, second.B @ first.D])
+    C = np.hstack([second.D @ first.C, second.C])
+    D = second.D @ first.D
+    return StateSpace(A, B, C, D, first.dt)
+
+
+def block_diag_ss(*systems: StateSpace) -> StateSpace:
+    """Systems side by side: stacked inputs, stacked outputs."""
+    from scipy.linalg import block_diag
+
+    return StateSpace(block_diag(*[s.A for s in systems]), block_diag(*[s.B for s in systems]),
+                      block_diag(*[s.C for s in systems]), block_diag(*[s.D for s in systems]), systems[0].dt)
 
 
 @dataclass(frozen=True)

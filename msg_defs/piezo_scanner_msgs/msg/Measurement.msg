@@ -1,0 +1,14 @@
+# Measurement from the piezo tube scanner, one message per sample.
+
+# Sample index (count of samples since start, dimensionless; matches DriveCommand.sample).
+uint64 sample
+# Simulated time of this sample (s, ns; simulation clock, not wall clock).
+builtin_interfaces/Time stamp
+# Voltage sensed on the x- electrode (V).
+float64 v_x_minus
+# Voltage sensed on the y- electrode (V).
+float64 v_y_minus
+# Displacement of the tube tip along x (m).
+float64 d_x
+# Displacement of the tube tip along y (m).
+float64 d_y

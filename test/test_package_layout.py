@@ -1,0 +1,186 @@
+"""Installation layout of the piezo_scanner packages.
+
+* `colcon build --packages-select piezo_scanner` (the venv's colcon) of a copy of
+  the checkout, into tmp_path, gives the layout `ros2 run` needs: the ament
+  index marker, share/piezo_scanner/package.xml, the config files and an
+  executable lib/piezo_scanner/<exe> for every entry of setup.NODE_EXECUTABLES.
+* The console scripts of setup.py point at importable callables.
+* The generated messages piezo_scanner_msgs (built by scripts/setup.sh into the
+  venv) have the specified fields and round-trip through CDR serialization.
+
+Run with the venv's Python (`.venv/bin/python -m pytest test`), after
+`bash scripts/setup.sh`.
+"""
+from __future__ import annotations
+
+import ast
+import configparser
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+# rosidl_parser's lark-parser 0.12 (imported with every message type support)
+# warns about sre_parse on Python 3.11.
+pytestmark = pytest.mark.filterwarnings('ignore::DeprecationWarning:lark.*')
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = 'piezo_scanner'
+VENV_BIN = Path(sys.executable).parent
+
+
+def _node_executables() -> list[str]:
+    """setup.NODE_EXECUTABLES, read from setup.py without running setup()."""
+    tree = ast.parse((ROOT / 'setup.py').read_text(), filename='setup.py')
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == 'NODE_EXECUTABLES' for t in node.targets):
+            value = ast.literal_eval(node.value)
+            assert isinstance(value, list) and all(isinstance(v, str) for v in value), \
+                'NODE_EXECUTABLES in setup.py must be a literal list of strings'
+            return value
+    raise AssertionError('setup.py has no NODE_EXECUTABLES = [...] assignment')
+
+
+def _entry_name(entry: str) -> str:
+    name, sep, target = entry.partition('=')
+    assert sep and name.strip() and ':' in target, f'bad console_scripts entry: {entry!r}'
+    return name.strip()
+
+
+NODE_EXECUTABLES = _node_executables()
+IGNORE_IN_COPY = shutil.ignore_patterns(
+    '.git', '.venv', 'build', 'install', 'log', 'bags', '__pycache__',
+    '*.egg-info', '.pytest_cache', '*.pyc')
+
+
+@pytest.fixture(scope='module')
+def colcon_install(tmp_path_factory) -> Path:
+    """colcon build of a copy of the checkout; returns install/piezo_scanner."""
+    colcon = VENV_BIN / 'colcon'
+    if not colcon.is_file():
+        pytest.fail(f'{colcon} is missing: run `bash scripts/setup.sh` and run the '
+                    f'tests with .venv/bin/python')
+    work = tmp_path_factory.mktemp('colcon')
+    src = work / 'src' / PKG
+    shutil.copytree(ROOT, src, ignore=IGNORE_IN_COPY)
+    # Only the ament_python package: the interface package is built by setup.sh.
+    shutil.rmtree(src / 'msg_defs', ignore_errors=True)
+
+    env = dict(os.environ)
+    venv = str(VENV_BIN.parent)
+    env['PATH'] = str(VENV_BIN) + os.pathsep + env.get('PATH', '')
+    env['VIRTUAL_ENV'] = venv
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        p for p in [venv, env.get('AMENT_PREFIX_PATH', '')] if p)
+    env['COLCON_HOME'] = str(work / 'colcon_home')   # no user defaults
+    env.pop('COLCON_DEFAULTS_FILE', None)
+    cmd = [str(colcon), '--log-base', str(work / 'log'), 'build',
+           '--base-paths', str(work / 'src'),
+           '--build-base', str(work / 'build'),
+           '--install-base', str(work / 'install'),
+           '--packages-select', PKG,
+           '--event-handlers', 'console_direct-', 'console_stderr+']
+    proc = subprocess.run(cmd, cwd=work, env=env, stdin=subprocess.DEVNULL,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, (
+        f'colcon build failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}')
+    install = work / 'install' / PKG
+    assert install.is_dir(), f'no {install}:\n{proc.stdout}\n{proc.stderr}'
+    return install
+
+
+def test_setup_cfg_puts_scripts_in_lib_pkg():
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / 'setup.cfg')
+    assert cfg.get('develop', 'script_dir') == f'$base/lib/{PKG}'
+    assert cfg.get('install', 'install_scripts') == f'$base/lib/{PKG}'
+
+
+def test_ament_index_marker_installed(colcon_install):
+    marker = colcon_install / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG
+    assert marker.is_file()
+
+
+def test_package_xml_installed(colcon_install):
+    installed = colcon_install / 'share' / PKG / 'package.xml'
+    assert installed.is_file()
+    assert installed.read_bytes() == (ROOT / 'package.xml').read_bytes()
+
+
+def test_config_files_installed(colcon_install):
+    sources = sorted(p.name for p in (ROOT / 'config').glob('*.yaml'))
+    assert sources, 'config/ has no *.yaml file'
+    installed = sorted(p.name for p in (colcon_install / 'share' / PKG / 'config').glob('*.yaml'))
+    assert installed == sources
+
+
+def test_executables_installed_for_ros2_run(colcon_install):
+    lib = colcon_install / 'lib' / PKG
+    expected = ['piezo-scanner'] + [_entry_name(e) for e in NODE_EXECUTABLES]
+    for name in expected:
+        exe = lib / name
+        assert exe.is_file(), f'{exe} missing (have: {sorted(os.listdir(lib)) if lib.is_dir() else "no dir"})'
+        assert os.access(exe, os.X_OK), f'{exe} is not executable'
+
+
+def test_console_scripts_resolve(colcon_install):
+    """Every installed console script names a module:function that exists."""
+    eps = list(colcon_install.glob(f'lib/python3*/site-packages/{PKG}-*.egg-info/entry_points.txt'))
+    assert len(eps) == 1, eps
+    parser = configparser.ConfigParser(delimiters=('=',))
+    parser.optionxform = str
+    parser.read(eps[0])
+    scripts = dict(parser.items('console_scripts'))
+    wanted = {'piezo-scanner'} | {_entry_name(e) for e in NODE_EXECUTABLES}
+    assert wanted <= set(scripts), (wanted, scripts)
+    for name, target in scripts.items():
+        module, _, func = target.strip().partition(':')
+        obj = importlib.import_module(module.strip())
+        for part in func.strip().split('.'):
+            obj = getattr(obj, part)
+        assert callable(obj), f'{name} = {target}: not callable'
+
+
+@pytest.mark.skipif(sys.prefix == sys.base_prefix, reason='not run from a venv')
+def test_editable_install_puts_cli_into_venv_bin():
+    exe = VENV_BIN / 'piezo-scanner'
+    assert exe.is_file() and os.access(exe, os.X_OK), f'{exe} missing: run scripts/setup.sh'
+    assert not (VENV_BIN.parent / 'lib' / PKG / 'piezo-scanner').exists(), \
+        'a legacy `setup.py develop` install put piezo-scanner into .venv/lib/piezo_scanner'
+
+
+# --- generated messages -----------------------------------------------------
+
+def test_message_fields():
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    assert DriveCommand.get_fields_and_field_types() == {
+        'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
+        'x_plus': 'double', 'y_plus': 'double'}
+    assert Measurement.get_fields_and_field_types() == {
+        'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
+        'v_x_minus': 'double', 'v_y_minus': 'double', 'd_x': 'double', 'd_y': 'double'}
+
+
+def test_messages_round_trip_cdr():
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message, serialize_message
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+
+    cmd = DriveCommand(sample=2**64 - 1, stamp=Time(sec=12, nanosec=345_678_901),
+                       x_plus=123.456, y_plus=-1e-12)
+    meas = Measurement(sample=20_000, stamp=Time(sec=1, nanosec=50_000),
+                       v_x_minus=-0.125, v_y_minus=3.5, d_x=1.5e-6, d_y=-2.25e-9)
+    for msg in (cmd, meas):
+        data = serialize_message(msg)
+        assert isinstance(data, bytes) and data[:2] == b'\x00\x01'  # CDR little endian
+        back = deserialize_message(data, type(msg))
+        assert back == msg
+        assert serialize_message(back) == data
+    # 4 bytes encapsulation + uint64 + Time (2 x 4) + 2 x float64
+    assert len(serialize_message(cmd)) == 4 + 8 + 8 + 16
+    assert len(serialize_message(meas)) == 4 + 8 + 8 + 32
