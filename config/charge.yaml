@@ -48,5 +48,5 @@
     hysteresis:
       # The same tube material as config/voltage.yaml, in terms of the electrode voltage v_L.
       enabled: true
-      thresholds_V: [30.0, 30.5, 31.0, 31.5, 34.0, 34.5, 35.0, 35.5]
+      thresholds_V: [37.0, 37.5, 38.0, 38.5, 41.0, 41.5, 42.0, 42.5]
       weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]

@@ -43,9 +43,11 @@
       rail_V: 200.0                # V, output limits +-rail_V
       bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
     hysteresis:
-      # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v].
-      # Linear below 30 V; a loop of about 9 % of the range at 32 V (Fig. 18); the negative
-      # weights bring the incremental gain back to 1 above 36 V.
+      # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v],
+      # v the electrode voltage. Under PVPF the electrode sees about 1.22 x the reference at
+      # 40 Hz (the loop's DC gain), so a 30 V reference (Figs. 14-17) keeps it below 37 V: linear;
+      # a 32 V reference (Fig. 18) takes it to 39 V: a loop of about 8 % of the range. The
+      # negative weights bring the incremental gain back to 1 above 42.5 V.
       enabled: true
-      thresholds_V: [30.0, 30.5, 31.0, 31.5, 34.0, 34.5, 35.0, 35.5]
+      thresholds_V: [37.0, 37.5, 38.0, 38.5, 41.0, 41.5, 42.0, 42.5]
       weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]
