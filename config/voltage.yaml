@@ -26,12 +26,13 @@
     coupling:
       # Cross-coupling of the two axes (our assumption: the paper shows the cross terms, Figs. 4-5
       # and 22-23, but gives no fits). Eccentric tube: mode axes turned from the electrode axes,
-      # mode frequencies split, electrode forces skewed unequally (so G_yx != G_xy).
+      # mode frequencies split, actuation not collocated with sensing (so G_yx != G_xy).
       enabled: true
       principal_axis_rad: 0.4      # rad, mode axes against the electrode axes
       mode_split: 0.005            # omega_{1,2}^2 = omega^2 (1 +- mode_split)
       skew_x_rad: 0.01             # rad, force direction of the x+ electrode off the x axis
       skew_y_rad: -0.005           # rad, force direction of the y+ electrode off the y axis
+      actuation_skew: 0.1          # modes driven along m1 + eta m2, seen along m2 - eta m1: G_yx != G_xy
     sensor:
       # Capacitive sensors (ADE 4810): read the displacement (um, the unit of G_dv) and report m.
       gain: 1.0                    # calibration factor

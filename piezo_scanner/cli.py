@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 
 from .errors import PiezoScannerError
@@ -25,11 +26,11 @@ class _Parser(argparse.ArgumentParser):
 def parse_poles(text: str) -> list[complex]:
     """'-2030.1+5337.3j, -2030.1-5337.3j, ...' -> complex poles (rad/s); 'i' is read as 'j'."""
     poles = []
-    for item in text.replace(" ", "").replace("i", "j").split(","):
+    for item in text.replace(" ", "").split(","):
         if not item:
             continue
         try:
-            poles.append(complex(item))
+            poles.append(complex(re.sub(r"(?<=[0-9.])i$", "j", item)))
         except ValueError:
             raise PiezoScannerError(
                 f"parameter '--poles': cannot read {item!r} (accepted: comma-separated complex numbers "
@@ -54,8 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     d = sub.add_parser("design", help="PVPF/PPF pole placement with closed-loop analysis (eqs. 29-50)")
-    d.add_argument("--drive", choices=("voltage", "charge"), default="voltage",
-                   help="voltage drive (Table I) or charge drive (Table II); default voltage")
+    d.add_argument("--drive", choices=("voltage", "charge"), default=None,
+                   help="voltage drive (Table I) or charge drive (Table II); default: the config's drive, else voltage")
     d.add_argument("--config", help="ROS 2 params YAML with the plant (default: config/<drive>.yaml)")
     d.add_argument("--controller", choices=("pvpf", "ppf"), default="pvpf", help="default pvpf")
     g = d.add_mutually_exclusive_group()
@@ -68,6 +69,37 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--method", choices=("zoh", "tustin"), default="zoh", help="controller discretization")
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.set_defaults(func=cmd_design)
+
+    s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
+    s.add_argument("--config", default="voltage", help="ROS 2 params YAML (a path, or voltage | charge); default voltage")
+    s.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC under charge drive); default 30")
+    s.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
+    s.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
+    s.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
+    s.add_argument("--y-amplitude", type=float, default=0.0, help="slow y ramp from -A to +A per frame; default 0")
+    s.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
+    s.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default="none")
+    s.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
+                   help="model of the shaping: the ZOH-sampled model (exact for the emulator) or the paper's G(jw)")
+    s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
+    s.add_argument("--perturb", type=float, default=1.0,
+                   help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
+    s.add_argument("--method", choices=("auto", "stepped", "block"), default="auto",
+                   help="auto: block-LTI when the run stays linear, else stepped per sample")
+    s.add_argument("--out", help="write the samples (.npz)")
+    s.add_argument("--plot", help="write a PNG of d_x against the desired path")
+    s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    s.set_defaults(func=cmd_simulate)
+
+    h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
+    h.add_argument("--voltage-config", default="voltage")
+    h.add_argument("--charge-config", default="charge")
+    h.add_argument("--amplitude", type=float, default=32.0, help="voltage-drive sine amplitude, V; default 32")
+    h.add_argument("--frequency", type=float, default=40.0, help="Hz; default 40")
+    h.add_argument("--low-frequency", type=float, default=0.5, help="the charge run below f_c, Hz; default 0.5")
+    h.add_argument("--out", default="hysteresis", help="output directory; default ./hysteresis")
+    h.add_argument("--json", action="store_true")
+    h.set_defaults(func=cmd_plot_hysteresis)
     return p
 
 
@@ -77,8 +109,12 @@ def cmd_design(args) -> int:
     from .plant import axis_model_from_params
     from .pvpf import shifted_poles
 
-    params = load_params(resolve_config(args.config or args.drive))
-    plant = axis_model_from_params(params, args.drive)
+    params = load_params(resolve_config(args.config or args.drive or "voltage"))
+    drive = args.drive or params.get("drive", "voltage")
+    if args.config and args.drive and params.get("drive", args.drive) != args.drive:
+        raise PiezoScannerError(f"parameter '--drive': {args.drive} does not match drive: {params.get('drive')} "
+                                f"of {args.config} (accepted: leave --drive out, or give the config's drive)")
+    plant = axis_model_from_params(params, drive)
     if args.poles is not None:
         poles = parse_poles(args.poles)
     else:
@@ -94,6 +130,71 @@ def cmd_design(args) -> int:
     summary = design_summary(plant, args.controller, poles, rate, args.method,
                              rate_name="--rate" if args.rate is not None else "loop_rate_hz")
     print(json.dumps(summary) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from .instrument import InstrumentConfig
+    from .recording import save_run
+    from .simulator import ScanSpec, simulate
+
+    cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
+    spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
+                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
+                    feedforward=args.feedforward, ff_model=args.ff_model, shift_rad_s=args.shift, perturb=args.perturb)
+    res, metrics = simulate(cfg, spec, args.method)
+    if args.out:
+        save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params})
+    if args.plot:
+        from .plots import plot_scan
+
+        plot_scan(args.plot, res.t, res.d[:, 0], res.desired_dx_m,
+                  f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
+                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz")
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        tr, h = metrics["tracking"], metrics["harmonics_db"]
+        fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
+        print(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
+              f"{metrics['samples']} samples ({metrics['method']})")
+        print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 %), peak {tr['peak_pct']:.4f} % of range")
+        print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
+        print(f"  hysteresis width {metrics['hysteresis_width_pct']:.2f} %, saturated samples "
+              f"{metrics['saturated_samples']}, steady-state window from {metrics['window']['start_s']:.3f} s "
+              f"({metrics['window']['periods']} periods{'' if metrics['window']['steady_state'] else ', NOT settled'})")
+        if args.out:
+            print(f"  samples: {args.out}")
+    return 0
+
+
+def cmd_plot_hysteresis(args) -> int:
+    import os
+
+    from .experiments import hysteresis_comparison, last_period
+    from .instrument import InstrumentConfig
+    from .plots import plot_loops
+
+    vc, qc = InstrumentConfig.load(args.voltage_config), InstrumentConfig.load(args.charge_config)
+    if vc.drive != "voltage" or qc.drive != "charge":
+        raise PiezoScannerError("parameter '--voltage-config'/'--charge-config': need a voltage and a charge config")
+    out = hysteresis_comparison(vc, qc, args.amplitude, args.frequency, args.low_frequency)
+    loops = []
+    for key, unit in (("voltage", "V"), ("charge", "uC"), ("charge_below_fc", "uC")):
+        e = out[key]
+        u, d = last_period(e["run"], e["frequency_hz"], vc.rate_hz)
+        loops.append((f"{key.replace('_', ' ')}: {e['amplitude']:.1f} {unit} @ {e['frequency_hz']:g} Hz, "
+                      f"width {e['width_pct']:.1f} %", u, d, unit))
+    path = plot_loops(os.path.join(args.out, "hysteresis.png"), loops, "PVPF closed loop, sine drive")
+    summary = {k: {kk: vv for kk, vv in v.items() if kk != "run"} for k, v in out.items()}
+    summary["plot"] = path
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for k, v in summary.items():
+            if k != "plot":
+                print(f"{k:16s} amplitude {v['amplitude']:8.2f}  {v['frequency_hz']:5g} Hz  width {v['width_pct']:.2f} %")
+        print(f"plot: {path}")
     return 0
 
 
@@ -115,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     try:
         return args.func(args)
-    except PiezoScannerError as exc:
+    except (PiezoScannerError, ValueError) as exc:
         print(f"piezo-scanner {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -47,8 +47,17 @@ def read_yaml(path: str) -> Any:
             return yaml.load(fh, Loader=_Loader)  # noqa: S506 (a SafeLoader)
     except FileNotFoundError:
         raise ConfigError("config", f"file not found: {path}", "a ROS 2 params YAML file") from None
+    except IsADirectoryError:
+        raise ConfigError("config", f"{path} is a directory", "a ROS 2 params YAML file") from None
+    except OSError as exc:
+        raise ConfigError("config", f"cannot read {path}: {exc.strerror}", "a readable ROS 2 params YAML file") from None
+    except UnicodeDecodeError:
+        raise ConfigError("config", f"{path} is not UTF-8 text", "a ROS 2 params YAML file") from None
     except yaml.YAMLError as exc:
-        raise ConfigError("config", f"{path} is not valid YAML: {exc}") from None
+        where = getattr(exc, "problem_mark", None)
+        at = f" at line {where.line + 1}, column {where.column + 1}" if where else ""
+        what = getattr(exc, "problem", None) or "malformed"
+        raise ConfigError("config", f"{path} is not valid YAML{at}: {what}") from None
 
 
 def load_params(path: str, node: str = "/**") -> dict[str, Any]:
@@ -69,10 +78,14 @@ def load_params(path: str, node: str = "/**") -> dict[str, Any]:
             continue
         if not isinstance(section, Mapping) or "ros__parameters" not in section:
             raise ConfigError(f"{name}.ros__parameters", f"missing in {path}", "a map of parameters")
-        params.update(flatten(section["ros__parameters"] or {}))
+        body = section["ros__parameters"] or {}
+        if not isinstance(body, Mapping):
+            raise ConfigError(f"{name}.ros__parameters", f"is {body!r} in {path}", "a map of parameters")
+        params.update(flatten(body))
         found = True
     if not found:
-        raise ConfigError("config", f"{path} has no '/**' or '{node}' section", "node_name: {ros__parameters: {...}}")
+        sections = "'/**'" if node == "/**" else f"'/**' or '{node}'"
+        raise ConfigError("config", f"{path} has no {sections} section", "node_name: {ros__parameters: {...}}")
     return params
 
 

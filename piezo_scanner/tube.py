@@ -9,8 +9,12 @@ resonance, significant near it, and not symmetric (``G_yx != G_xy``). Our assump
   axes, and frequencies split by ``mode_split``: ``omega_{1,2}^2 = omega^2 (1 +- mode_split)``,
   each with Table I's damping ratio and DC gains. Off resonance the two modes add up to the
   single-mode model and their cross terms cancel; near the resonance they do not;
-* the force of each electrode is skewed from its axis (``skew_x_rad``, ``skew_y_rad``): unequal
-  skews make the cross terms unequal, as Figs. 4, 5, 22, 23 show.
+* the electrodes excite the modes along directions a little off the mode axes the sensors see
+  (non-collocated actuation and sensing, ``actuation_skew`` = eta): mode 1 is driven along
+  ``m1 + eta m2`` and mode 2 is seen along ``m2 - eta m1``. The modes still add up to the
+  identity off resonance, but near it ``G_yx`` and ``G_xy`` differ, as Figs. 4, 5, 22, 23 show;
+* the force of each electrode is skewed from its axis (``skew_x_rad``, ``skew_y_rad``): a small
+  cross term at every frequency (below -30 dB).
 
 With ``coupling.enabled: false`` both axes are exactly Table I (or II).
 
@@ -37,6 +41,7 @@ class Coupling:
     mode_split: float = 0.0
     skew_x_rad: float = 0.0
     skew_y_rad: float = 0.0
+    actuation_skew: float = 0.0
 
     @staticmethod
     def from_params(params) -> "Coupling":
@@ -48,6 +53,7 @@ class Coupling:
             mode_split=get_float(params, "coupling.mode_split", low=0.0, high=0.2),
             skew_x_rad=get_float(params, "coupling.skew_x_rad", low=-0.2, high=0.2, unit="rad"),
             skew_y_rad=get_float(params, "coupling.skew_y_rad", low=-0.2, high=0.2, unit="rad"),
+            actuation_skew=get_float(params, "coupling.actuation_skew", low=-0.5, high=0.5),
         )
 
 
@@ -64,10 +70,14 @@ class TwoAxisTube:
     def state_space(self) -> StateSpace:
         c = self.coupling
         phi = c.principal_axis_rad
-        m = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])  # columns: mode axes
+        m1 = np.array([math.cos(phi), math.sin(phi)])
+        m2 = np.array([-math.sin(phi), math.cos(phi)])
+        eta = c.actuation_skew
         f = np.array([[math.cos(c.skew_x_rad), -math.sin(c.skew_y_rad)],
                       [math.sin(c.skew_x_rad), math.cos(c.skew_y_rad)]])  # columns: electrode force directions
-        modal_in = m.T @ f  # [mode i, input j]
+        # sensed mode directions (columns) and actuated ones (rows), with sense @ act = I
+        m = np.column_stack([m1, m2 - eta * m1])
+        modal_in = np.vstack([m1 + eta * m2, m2]) @ f  # [mode i, input j]
         A = np.zeros((4, 4))
         B = np.zeros((4, 2))
         C = np.zeros((4, 4))

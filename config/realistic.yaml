@@ -1,0 +1,55 @@
+# piezo_scanner: the tube under voltage drive with realistic capacitive sensors (noise, bandwidth).
+# Everything else as config/voltage.yaml.
+# ROS 2 parameter file: load with `--ros-args --params-file config/voltage.yaml`.
+# "/**" gives every node of the graph the same values; nested keys become
+# dotted parameter names (plant.G_vv.k1, ...).
+/**:
+  ros__parameters:
+    drive: voltage                 # voltage | charge
+    loop_rate_hz: 20000.0          # sampled loop rate, Hz (paper: dSPACE DS1103 at 20 kHz)
+    plant:
+      # G_vv(s) = k1 / (s^2 + two_zeta_omega s + omega_sq) + d1      eq. (5), V/V
+      G_vv:
+        k1: 1.6711e7               # V/V rad^2/s^2
+        two_zeta_omega: 60.2       # rad/s
+        omega_sq: 2.8488e7         # rad^2/s^2
+        d1: -0.2723                # V/V, feed-through
+      # G_dv(s) = (c1 s^2 + c2 s + c3) / (s^2 + two_zeta_omega s + omega_sq)   eq. (6), um/V
+      G_dv:
+        c1: 0.0055                 # um/V
+        c2: -112.3                 # um/V rad/s
+        c3: 1.807e6                # um/V rad^2/s^2
+    controller:
+      # PVPF pole placement, eqs. (29)-(50): the open-loop pole pair shifted left
+      # by shift_rad_s, as a double pair (eq. 52).
+      type: pvpf                   # off | pvpf | ppf
+      shift_rad_s: 2000.0          # rad/s
+    coupling:
+      # Cross-coupling of the two axes (our assumption: the paper shows the cross terms, Figs. 4-5
+      # and 22-23, but gives no fits). Eccentric tube: mode axes turned from the electrode axes,
+      # mode frequencies split, actuation not collocated with sensing (so G_yx != G_xy).
+      enabled: true
+      principal_axis_rad: 0.4      # rad, mode axes against the electrode axes
+      mode_split: 0.005            # omega_{1,2}^2 = omega^2 (1 +- mode_split)
+      skew_x_rad: 0.01             # rad, force direction of the x+ electrode off the x axis
+      skew_y_rad: -0.005           # rad, force direction of the y+ electrode off the y axis
+      actuation_skew: 0.1          # modes driven along m1 + eta m2, seen along m2 - eta m1: G_yx != G_xy
+    sensor:
+      # Capacitive sensors (ADE 4810): read the displacement (um, the unit of G_dv) and report m.
+      gain: 1.0                    # calibration factor
+      bandwidth_hz: 10000.0        # Hz, first-order
+      noise_m_per_rtHz: 2.0e-11    # m/sqrt(Hz): 2 nm RMS per sample at 20 kHz
+      seed: 0                      # noise seed (x uses seed, y uses seed + 1)
+    voltage_amplifier:
+      gain: 1.0                    # V/V: the command is the electrode voltage wanted
+      rail_V: 200.0                # V, output limits +-rail_V
+      bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
+    hysteresis:
+      # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v],
+      # v the electrode voltage. Under PVPF the electrode sees about 1.22 x the reference at
+      # 40 Hz (the loop's DC gain), so a 30 V reference (Figs. 14-17) keeps it below 37 V: linear;
+      # a 32 V reference (Fig. 18) takes it to 39 V: a loop of about 8 % of the range. The
+      # negative weights bring the incremental gain back to 1 above 42.5 V.
+      enabled: true
+      thresholds_V: [37.0, 37.5, 38.0, 38.5, 41.0, 41.5, 42.0, 42.5]
+      weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]
