@@ -238,14 +238,15 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
 
 
 def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
-    """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms)."""
+    """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
+    drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
     poles = _linear_loop(cfg, spec).poles()
     poles = poles[np.abs(poles) > 0]
     rate = -np.log(np.abs(poles)) * cfg.rate_hz  # decay rates, 1/s
     extra = 0.0
     if cfg.drive == "charge":
         extra = 5.0 / (2 * math.pi * cfg.charge_f_c_hz) if cfg.hysteresis is not None else 0.0
-    return float(5.0 / rate.min()) + min(extra, 0.0)
+    return max(float(5.0 / rate.min()), extra)
 
 
 def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tuple[RunResult, dict]:

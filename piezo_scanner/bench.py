@@ -1,0 +1,101 @@
+"""Benchmarks that print figures (not timed tests): ``python -m piezo_scanner.bench sim``.
+
+Each figure is the median of several runs; the machine is named first. These machines are shared
+and noisy: compare ratios and medians, not single runs.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+
+def machine() -> str:
+    cpu = "?"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_sim(repeats: int = 5) -> dict:
+    from .controller import LoopController, design_for
+    from .instrument import Instrument, InstrumentConfig
+    from .simulator import ScanSpec, make_references, run_block, run_stepped
+
+    cfg = InstrumentConfig.load("voltage")
+    lin = replace(cfg, hysteresis=None)
+    n = 20000
+    cmds = (np.random.default_rng(0).standard_normal((n, 2)) * 10).tolist()
+
+    def plant_steps(c):
+        ins = Instrument(c)
+        step = ins.step
+        return lambda: [step(a, b) for a, b in cmds]
+
+    ctrl = LoopController(design_for(cfg.axis, "pvpf"), cfg.dt)
+
+    def ctrl_steps():
+        out, upd = ctrl.outputs, ctrl.update
+        for a, b in cmds:
+            out()
+            upd(a, b)
+
+    res = {
+        "plant_step_us_linear": median_time(plant_steps(lin), repeats) / n * 1e6,
+        "plant_step_us_hysteresis": median_time(plant_steps(cfg), repeats) / n * 1e6,
+        "controller_step_us_two_axes": median_time(ctrl_steps, repeats) / n * 1e6,
+    }
+    spec = ScanSpec(duration_s=60.0, controller="pvpf", feedforward="none", y_amplitude=10.0)
+    refs = make_references(lin, spec)
+    N = len(refs.t)
+    res["offline_block_samples_per_s"] = N / median_time(lambda: run_block(lin, spec, refs), repeats)
+    spec_s = ScanSpec(duration_s=1.0, amplitude=32.0, controller="pvpf")
+    refs_s = make_references(cfg, spec_s)
+    res["offline_stepped_hysteresis_samples_per_s"] = len(refs_s.t) / median_time(
+        lambda: run_stepped(cfg, spec_s, refs_s), max(3, repeats // 2))
+    res["offline_stepped_linear_samples_per_s"] = len(refs_s.t) / median_time(
+        lambda: run_stepped(lin, spec_s, refs_s), max(3, repeats // 2))
+    return res
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m piezo_scanner.bench")
+    p.add_argument("what", choices=["sim"])
+    p.add_argument("--repeats", type=int, default=5)
+    a = p.parse_args(argv)
+    print(f"machine: {machine()}")
+    if a.what == "sim":
+        r = bench_sim(a.repeats)
+        print(f"median of {a.repeats} runs")
+        print(f"  plant step (2 axes, linear)        {r['plant_step_us_linear']:7.2f} us/sample   (target <= 10)")
+        print(f"  plant step (2 axes, hysteresis on) {r['plant_step_us_hysteresis']:7.2f} us/sample")
+        print(f"  PVPF controller step (2 axes)      {r['controller_step_us_two_axes']:7.2f} us/sample   (target <= 10)")
+        print(f"  offline, block LTI (closed loop)   {r['offline_block_samples_per_s'] / 1e6:7.2f} M samples/s (target >= 5)")
+        print(f"  offline, stepped, linear           {r['offline_stepped_linear_samples_per_s'] / 1e3:7.1f} k samples/s")
+        print(f"  offline, stepped, hysteresis on    {r['offline_stepped_hysteresis_samples_per_s'] / 1e3:7.1f} k samples/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
