@@ -59,5 +59,7 @@ def shaped_triangle(t: np.ndarray, amplitude: float, frequency_hz: float, respon
     step = max(1, 2_000_000 // max(1, len(k)))  # keep the (samples x harmonics) block near 16 MB
     for s in range(0, len(t), step):
         tt = t[s:s + step]
-        out[s:s + step] = np.sin(np.outer(tt, w) - phi) @ coef
+        # a row-wise sum (not a matrix product): each sample's value is the same whatever the block,
+        # so the generator's blocks and a whole-run array agree bit for bit
+        out[s:s + step] = (np.sin(np.outer(tt, w) - phi) * coef).sum(axis=1)
     return out

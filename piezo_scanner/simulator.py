@@ -133,21 +133,41 @@ def path_models(cfg: InstrumentConfig, controller: str, shift_rad_s: float):
     return resp(cont), resp(samp), dc
 
 
+class ReferenceGenerator:
+    """The reference of a scan, sample by absolute index: any block [start, start + n) on demand.
+
+    Values depend only on the sample index, so blocks and whole-run arrays agree bit for bit.
+    """
+
+    def __init__(self, cfg: InstrumentConfig, spec: ScanSpec):
+        self.cfg, self.spec = cfg, spec
+        self.wave = triangle if spec.waveform == "triangle" else sine
+        ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
+        cont, samp, dc = path_models(cfg, ff_ctrl, spec.shift_rad_s)
+        if spec.feedforward == "none":
+            _, _, dc = path_models(cfg, spec.controller, spec.shift_rad_s)
+        self.model = samp if spec.ff_model == "sampled" else cont
+        self.dc = dc
+        self.frame_s = spec.frame_s or spec.duration_s
+
+    def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(r_x, r_y, raw x waveform, desired d_x in m) of samples start .. start + n - 1."""
+        spec, cfg = self.spec, self.cfg
+        t = np.arange(start, start + n) / cfg.rate_hz
+        raw = self.wave(t, spec.amplitude, spec.frequency_hz)
+        if spec.feedforward == "none":
+            rx = raw
+        else:
+            rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0)
+        ry = ramp(t, spec.y_amplitude, self.frame_s)
+        return rx, ry, raw, self.dc * raw * UM
+
+
 def make_references(cfg: InstrumentConfig, spec: ScanSpec) -> References:
     n = int(round(spec.duration_s * cfg.rate_hz))
-    t = np.arange(n) / cfg.rate_hz
-    wave = triangle if spec.waveform == "triangle" else sine
-    raw = wave(t, spec.amplitude, spec.frequency_hz)
-    ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
-    cont, samp, dc = path_models(cfg, ff_ctrl, spec.shift_rad_s)
-    if spec.feedforward == "none":
-        _, _, dc = path_models(cfg, spec.controller, spec.shift_rad_s)
-        rx = raw
-    else:
-        model = samp if spec.ff_model == "sampled" else cont
-        rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, model, dc, cfg.rate_hz / 2.0)
-    ry = ramp(t, spec.y_amplitude, spec.frame_s or spec.duration_s)
-    return References(t, np.column_stack([rx, ry]), raw, dc * raw * UM, dc)
+    gen = ReferenceGenerator(cfg, spec)
+    rx, ry, raw, desired = gen.block(0, n)
+    return References(np.arange(n) / cfg.rate_hz, np.column_stack([rx, ry]), raw, desired, gen.dc)
 
 
 @dataclass

@@ -11,6 +11,8 @@ find_package(builtin_interfaces REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DriveCommand.msg"
   "msg/Measurement.msg"
+  "msg/ReferenceBlock.msg"
+  "msg/ScannerStatus.msg"
   DEPENDENCIES builtin_interfaces
 )
 

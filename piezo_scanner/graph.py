@@ -1,0 +1,80 @@
+"""Spinning nodes of the graph: the raw wait-set loop for the per-sample topics, an executor for the rest.
+
+Every node of piezo_scanner offers ``fast_subs()`` (subscriptions handled from raw bytes) and
+``poll(now)`` (timeouts, retransmission, status). :func:`spin_nodes` runs any set of them in one
+thread: one node per process (``ros2 run``), or all composed in one (``piezo-scanner run``).
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+from .ros_io import RawLoop
+
+SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services, other callbacks)
+
+
+def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
+               on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02) -> None:
+    executor = SingleThreadedExecutor(context=context)
+    for n in nodes:
+        executor.add_node(n)
+    loop = RawLoop(context, [pair for n in nodes for pair in n.fast_subs()])
+    last_service = 0.0
+    it = 0
+    try:
+        while context.ok() and not should_stop():
+            got = loop.spin_once(wait_s)
+            it += 1
+            if got == 0 or it & 63 == 0:
+                now = time.monotonic()
+                for n in nodes:
+                    n.poll(now)
+                if now - last_service > SERVICE_PERIOD_S:
+                    for _ in range(4):
+                        executor.spin_once(timeout_sec=0)
+                    last_service = now
+                if on_tick is not None:
+                    on_tick(now)
+    finally:
+        for n in nodes:
+            executor.remove_node(n)
+        executor.shutdown(timeout_sec=0)
+
+
+def node_main(node_cls, argv=None) -> int:
+    """main() of one node in its own process: exit 0 on SIGINT or SIGTERM, a clear line on bad parameters."""
+    from .errors import PiezoScannerError
+    from .ros_io import init_context
+
+    argv = sys.argv if argv is None else argv
+    ctx = init_context(argv)
+    # SIGTERM too ends the node cleanly (ros2 run does not forward it, but process managers send it)
+    signal.signal(signal.SIGTERM, lambda *_: ctx.try_shutdown())
+    node = None
+    code = 0
+    try:
+        node = node_cls(context=ctx, cli_args=None)
+        spin_nodes([node], ctx, should_stop=lambda: getattr(node, "done", False))
+    except PiezoScannerError as exc:
+        print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.finish()
+            except (Exception, KeyboardInterrupt):  # noqa: BLE001 - a second Ctrl-C while finishing
+                pass
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        ctx.try_shutdown()
+    return code

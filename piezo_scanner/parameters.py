@@ -1,0 +1,79 @@
+"""The ROS 2 parameters of each node: names, defaults, descriptions and accepted ranges (pure, no rclpy).
+
+The physics defaults come from the package's own ``config/voltage.yaml`` and ``config/charge.yaml``,
+so a node started without a params file is the paper's voltage-driven tube. Ranges are enforced by
+ROS 2 (parameter descriptors) and again by the core's checks.
+"""
+from __future__ import annotations
+
+import os
+
+from .config import PACKAGE_CONFIG_DIR, load_params
+
+# name: (description with unit, low, high, read_only). Numbers without an entry get no range.
+SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
+    "drive": ("voltage | charge: Table I or Table II", None, None, True),
+    "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
+    "perturb": ("added mass: resonance frequency times this factor (Figs. 9, 17)", 0.5, 1.5, True),
+    "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault, s", 0.001, 3600.0,
+                  False),
+    "retransmit_s": ("wall time after which an unanswered message is sent again, s", 0.001, 60.0, False),
+    "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2 ** 62, False),
+    "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
+    "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
+    "min_subscribers": ("the loop starts once this many subscribers hear the node's per-sample topic "
+                        "(2 with a recorder)", 1, 100, True),
+    "controller.type": ("off | pvpf | ppf: the controller designed at start", None, None, True),
+    "controller.shift_rad_s": ("PVPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
+                               1.0, 1.0e5, True),
+    "controller.enabled": ("controller in the loop (switchable at run time, at a sample boundary)", None, None, False),
+    "scan.amplitude": ("x triangle amplitude, V (uC under charge drive)", 0.0, 2000.0, False),
+    "scan.frequency_hz": ("x scan frequency, Hz; must divide the loop rate", 0.01, 5000.0, True),
+    "scan.y_amplitude": ("slow y ramp from -A to +A per frame, V (uC)", 0.0, 2000.0, False),
+    "scan.frame_s": ("y ramp period, s (0: the duration)", 0.0, 1.0e6, True),
+    "scan.duration_s": ("scan length, s (0: scan until stopped)", 0.0, 1.0e6, True),
+    "scan.waveform": ("triangle | sine", None, None, True),
+    "scan.feedforward": ("none | open-loop | closed-loop: input shaping (eqs. 7, 54); switchable at run time",
+                         None, None, False),
+    "scan.ff_model": ("sampled | continuous: the model the shaping inverts", None, None, True),
+    "scan.block_size": ("samples per reference block", 16, 100000, True),
+    "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
+}
+
+NODE_DEFAULTS = {
+    "timeout_s": 1.0, "retransmit_s": 0.1, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
+    "perturb": 1.0, "min_subscribers": 1, "controller.type": "pvpf", "controller.enabled": True,
+    "scan.amplitude": 30.0, "scan.frequency_hz": 40.0, "scan.y_amplitude": 0.0, "scan.frame_s": 0.0,
+    "scan.duration_s": 0.0, "scan.waveform": "triangle", "scan.feedforward": "none", "scan.ff_model": "sampled",
+    "scan.block_size": 1000, "scan.lead_blocks": 4,
+}
+
+# which parameters each node declares (prefixes end with a dot)
+PHYSICS = ("drive", "loop_rate_hz", "plant.", "coupling.", "sensor.", "voltage_amplifier.", "charge_amplifier.",
+           "hysteresis.")
+NODE_PARAMS = {
+    "plant_emulator": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
+                                 "status_period_s", "min_subscribers"),
+    "pvpf_controller": PHYSICS + ("controller.", "retransmit_s", "status_period_s", "min_subscribers"),
+    "raster_generator": PHYSICS + ("controller.", "scan.", "status_period_s"),
+}
+
+
+def package_defaults() -> dict:
+    """Every parameter with its default: the voltage config, the charge-only keys, and the node settings."""
+    v = load_params(os.path.join(PACKAGE_CONFIG_DIR, "voltage.yaml"))
+    q = load_params(os.path.join(PACKAGE_CONFIG_DIR, "charge.yaml"))
+    out = dict(v)
+    for k, val in q.items():
+        out.setdefault(k, val)
+    out.pop("controller.shift_rad_s", None)
+    out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", 2000.0)
+    out.update(NODE_DEFAULTS)
+    out["controller.type"] = v.get("controller.type", "pvpf")
+    return out
+
+
+def node_defaults(node: str) -> dict:
+    prefixes = NODE_PARAMS[node]
+    return {k: v for k, v in package_defaults().items()
+            if any(k == p or (p.endswith(".") and k.startswith(p)) for p in prefixes)}

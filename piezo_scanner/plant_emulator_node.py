@@ -1,0 +1,154 @@
+"""plant_emulator: the emulated tube, amplifiers and sensors (pure core: :mod:`piezo_scanner.instrument`).
+
+Subscribes ``drive`` (DriveCommand), publishes ``measurement`` (Measurement) one sample per drive,
+``/clock`` every ``clock_every`` samples (simulated time), and ``status`` (ScannerStatus).
+"""
+from __future__ import annotations
+
+import time
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
+
+from . import wire
+from .graph import node_main
+from .instrument import Instrument, InstrumentConfig
+from .lockstep import PlantSide
+from .parameters import node_defaults
+from .ros_io import (CLOCK_QOS, LEAN_PUB, LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
+                     refuse_read_only)
+
+
+class PlantEmulator(Node):
+    NODE_NAME = "plant_emulator"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, node_defaults("plant_emulator"))
+        self.params = p
+        self.cfg = InstrumentConfig.from_params(p, perturb=p["perturb"])
+        self.rate = self.cfg.rate_hz
+        self.side = PlantSide(Instrument(self.cfg), max_samples=int(p["max_samples"]))
+        self.timeout_s, self.retransmit_s = p["timeout_s"], p["retransmit_s"]
+        self.clock_every, self.status_period = int(p["clock_every"]), p["status_period_s"]
+        self.min_subscribers = int(p["min_subscribers"])
+        self.pub = self.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
+        self.sub = self.create_subscription(DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True,
+                                            **LEAN_SUB)
+        self.pub_clock = self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
+        self.last_progress = time.monotonic()
+        self.last_resend = self.last_progress
+        self.last_status = 0.0
+        self.meter = RateMeter(self.rate)
+        self.malformed = 0
+        self._fault_logged = False
+        self._last_u = (0.0, 0.0)
+        self.get_logger().info(
+            f"{self.cfg.drive} drive at {self.rate:g} Hz; waiting for 'drive' (timeout {self.timeout_s:g} s)")
+
+    def _on_set(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        bad = refuse_read_only(params, set(self.params) - {"timeout_s", "retransmit_s", "status_period_s",
+                                                           "clock_every"})
+        if bad:
+            return bad
+        for q in params:
+            if q.name == "timeout_s":
+                self.timeout_s = q.value
+            elif q.name == "retransmit_s":
+                self.retransmit_s = q.value
+            elif q.name == "status_period_s":
+                self.status_period = q.value
+            elif q.name == "clock_every":
+                self.clock_every = int(q.value)
+        return SetParametersResult(successful=True)
+
+    @property
+    def done(self) -> bool:
+        return self.side.finished
+
+    def fast_subs(self):
+        return [(self.sub, self.on_drive_bytes)]
+
+    def on_drive_bytes(self, data: bytes) -> None:
+        try:
+            sample, _, _, x, y = wire.unpack_drive(data)
+        except ValueError:
+            self.malformed += 1
+            return
+        if not self.side.started and self.pub.get_subscription_count() < self.min_subscribers:
+            return  # not everyone hears us yet: the controller will send it again
+        new = sample == self.side.next_sample
+        m = self.side.on_drive(sample, x, y)
+        if m is not None:
+            self._publish(m, (x, y) if new else None)
+
+    def _publish(self, m, u) -> None:
+        sample = m[0]
+        sec, ns = wire.stamp_of(sample, self.rate)
+        self.pub.publish(wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4]))
+        now = time.monotonic()
+        self.last_resend = now
+        if u is None:  # a retransmission
+            return
+        self.last_progress = now
+        if self._fault_logged and not self.side.faults:
+            self.get_logger().info(f"drive is back at sample {sample}: loop resumed")
+            self._fault_logged = False
+        if sample % self.clock_every == 0:
+            c = Clock()
+            c.clock.sec, c.clock.nanosec = sec, ns
+            self.pub_clock.publish(c)
+        if self.on_sample is not None:
+            self.on_sample(sample, u[0], u[1], m[1], m[2], m[3], m[4])
+
+    def poll(self, now: float) -> None:
+        side = self.side
+        if side.started and not side.finished:
+            if now - self.last_progress > self.timeout_s:
+                m = side.on_timeout()
+                if m is not None:
+                    if not self._fault_logged:
+                        self.get_logger().error(
+                            f"no drive for sample {m[0]} within {self.timeout_s:g} s: driving zero (fault)")
+                        self._fault_logged = True
+                    self._publish(m, (0.0, 0.0))
+                    self.publish_status(now)
+            elif now - self.last_resend > self.retransmit_s and side.last_measurement is not None:
+                side.counters.retransmissions += 1
+                self._publish(side.last_measurement, None)
+        if now - self.last_status > self.status_period:
+            self.publish_status(now)
+
+    def publish_status(self, now: float) -> None:
+        self.last_status = now
+        side = self.side
+        mode = "finished" if side.finished else ("fault" if side.faults else
+                                                 ("running" if side.started else "waiting"))
+        msg = fill_status(ScannerStatus(), self.get_name(), mode, max(side.next_sample - 1, 0), self.rate,
+                          side.counters, side.faults, self.meter.update(side.next_sample),
+                          saturated=side.instrument.saturated_samples)
+        msg.rejected_index += self.malformed
+        self.pub_status.publish(msg)
+
+    def finish(self) -> None:
+        """Last status; wait (up to 2 s) until every subscriber has acknowledged what was sent."""
+        from rclpy.duration import Duration
+
+        self.publish_status(time.monotonic())
+        self.pub.wait_for_all_acked(Duration(seconds=2))
+        self.pub_status.wait_for_all_acked(Duration(seconds=1))
+
+
+def main(args=None):
+    raise SystemExit(node_main(PlantEmulator, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,140 @@
+"""pvpf_controller: the PVPF (or PPF) damping controller in the sampled loop (core: :mod:`piezo_scanner.lockstep`).
+
+Subscribes ``measurement`` (uses V_x-, V_y-: eq. 13) and ``reference`` (ReferenceBlock), publishes
+``drive`` = controller output + reference (eq. 12) one sample ahead, and ``status``. The
+controller is designed at start by pole placement (eqs. 29-50) from the plant model of the
+parameters; ``controller.enabled`` switches it in or out at run time, at a sample boundary.
+"""
+from __future__ import annotations
+
+import time
+
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
+
+from . import wire
+from .controller import LoopController, design_for
+from .graph import node_main
+from .instrument import InstrumentConfig
+from .lockstep import ControllerSide
+from .parameters import node_defaults
+from .ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
+                     refuse_read_only)
+
+
+class PVPFController(Node):
+    NODE_NAME = "pvpf_controller"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, node_defaults("pvpf_controller"))
+        self.params = p
+        self.cfg = InstrumentConfig.from_params(p)
+        self.rate = self.cfg.rate_hz
+        self.design = design_for(self.cfg.axis, p["controller.type"], p["controller.shift_rad_s"])
+        loop = LoopController(self.design, self.cfg.dt, enabled=bool(p["controller.enabled"]))
+        self.side = ControllerSide(loop)
+        self.retransmit_s, self.status_period = p["retransmit_s"], p["status_period_s"]
+        self.min_subscribers = int(p["min_subscribers"])
+        self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
+        self.sub = self.create_subscription(Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS,
+                                            raw=True, **LEAN_SUB)
+        self.sub_ref = self.create_subscription(ReferenceBlock, "reference", self.on_reference_bytes, REFERENCE_QOS,
+                                                raw=True, **LEAN_SUB)
+        self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.last_send = time.monotonic()
+        self.last_status = 0.0
+        self.meter = RateMeter(self.rate)
+        self.malformed = 0
+        if self.design is not None:
+            d = self.design
+            self.get_logger().info(
+                f"{d.kind.upper()} K(s) = ({d.gamma1:.5g} s + {d.gamma2:.5g}) / (s^2 + {d.two_xi_omega_c:.5g} s + "
+                f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}")
+
+    def _on_set(self, params):
+        bad = refuse_read_only(params, set(self.params) - {"controller.enabled", "retransmit_s", "status_period_s"})
+        if bad:
+            return bad
+        for q in params:
+            if q.name == "controller.enabled":
+                if q.value and self.design is None:
+                    return SetParametersResult(successful=False,
+                                               reason="controller.type is 'off': there is no controller to switch on")
+                self.side.request_enabled(bool(q.value))
+            elif q.name == "retransmit_s":
+                self.retransmit_s = q.value
+            elif q.name == "status_period_s":
+                self.status_period = q.value
+        return SetParametersResult(successful=True)
+
+    def fast_subs(self):
+        return [(self.sub, self.on_measurement_bytes), (self.sub_ref, self.on_reference_bytes)]
+
+    @property
+    def done(self) -> bool:
+        return self.side.finished
+
+    def on_measurement_bytes(self, data: bytes) -> None:
+        try:
+            sample, _, _, vx, vy, _, _ = wire.unpack_measurement(data)
+        except ValueError:
+            self.malformed += 1
+            return
+        self._send(self.side.on_measurement(sample, vx, vy))
+
+    def on_reference_bytes(self, data: bytes) -> None:
+        msg = deserialize_message(data, ReferenceBlock)
+        if msg.rate_hz != self.rate:
+            self.get_logger().error(f"reference block at {msg.rate_hz:g} Hz ignored: the loop runs at {self.rate:g} Hz")
+            return
+        self.side.refs.add(msg.start_sample, msg.x, msg.y, last=msg.last)
+        self._send(self.side.resume())
+
+    def _send(self, d) -> None:
+        if d is None:
+            return
+        sec, ns = wire.stamp_of(d[0], self.rate)
+        self.pub.publish(wire.pack_drive(d[0], sec, ns, d[1], d[2]))
+        self.last_send = time.monotonic()
+
+    def poll(self, now: float) -> None:
+        side = self.side
+        if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
+            self._send(side.start())
+        elif side.last_drive is not None and not side.waiting_for_reference and now - self.last_send > self.retransmit_s:
+            side.counters.retransmissions += 1
+            self._send(side.last_drive)
+        if now - self.last_status > self.status_period:
+            self.publish_status(now)
+
+    def publish_status(self, now: float) -> None:
+        self.last_status = now
+        side = self.side
+        mode = "finished" if side.finished else ("waiting" if side.waiting_for_reference or side.next_drive == 0
+                                                 else "running")
+        msg = fill_status(ScannerStatus(), self.get_name(), mode, max(side.next_drive - 1, 0), self.rate,
+                          side.counters, [], self.meter.update(side.next_drive),
+                          controller_enabled=side.controller.enabled, switch_sample=side.switch_sample)
+        msg.rejected_index += self.malformed
+        self.pub_status.publish(msg)
+
+    def finish(self) -> None:
+        """Last status; wait (up to 2 s) until every subscriber has acknowledged what was sent."""
+        from rclpy.duration import Duration
+
+        self.publish_status(time.monotonic())
+        self.pub.wait_for_all_acked(Duration(seconds=2))
+        self.pub_status.wait_for_all_acked(Duration(seconds=1))
+
+
+def main(args=None):
+    raise SystemExit(node_main(PVPFController, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""raster_generator: the raster reference, triangle in x and slow ramp in y, with input shaping (eqs. 7, 54, 68).
+
+Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the plant's ``/clock``;
+``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
+"""
+from __future__ import annotations
+
+import time
+
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
+
+from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
+
+from .errors import PiezoScannerError
+from .graph import node_main
+from .instrument import InstrumentConfig
+from .parameters import node_defaults
+from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
+from .simulator import ReferenceGenerator, ScanSpec
+
+
+def spec_from_params(p: dict) -> ScanSpec:
+    return ScanSpec(amplitude=p["scan.amplitude"], frequency_hz=p["scan.frequency_hz"],
+                    duration_s=p["scan.duration_s"] or 3600.0, waveform=p["scan.waveform"],
+                    y_amplitude=p["scan.y_amplitude"], frame_s=p["scan.frame_s"] or None,
+                    controller=p["controller.type"] if p.get("controller.enabled", True) else p["controller.type"],
+                    feedforward=p["scan.feedforward"], ff_model=p["scan.ff_model"],
+                    shift_rad_s=p["controller.shift_rad_s"])
+
+
+class RasterGenerator(Node):
+    NODE_NAME = "raster_generator"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, node_defaults("raster_generator"))
+        self.params = p
+        self.cfg = InstrumentConfig.from_params(p)
+        self.rate = self.cfg.rate_hz
+        self.spec = spec_from_params(p)
+        self.spec.check(self.rate, self.cfg.amp_rail_V if self.cfg.drive == "voltage" else self.cfg.charge_rail_V)
+        if self.spec.frame_s is None and not p["scan.duration_s"]:
+            self.spec.frame_s = 1.0  # endless scan: one frame a second
+        self.gen = ReferenceGenerator(self.cfg, self.spec)
+        self.total = int(round(p["scan.duration_s"] * self.rate))  # 0: endless
+        self.block, self.lead = int(p["scan.block_size"]), int(p["scan.lead_blocks"])
+        self.published = 0  # samples published
+        self.clock_sample = 0
+        self.pub = self.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
+        self.sub_clock = self.create_subscription(Clock, "/clock", self.on_clock_bytes, CLOCK_QOS, raw=True,
+                                                  **LEAN_SUB)
+        self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.switches: list[tuple[int, str]] = []
+        self.last_status = 0.0
+        self.status_period = p["status_period_s"]
+        self.get_logger().info(
+            f"{self.spec.waveform} {self.spec.amplitude:g} @ {self.spec.frequency_hz:g} Hz, feed-forward "
+            f"{self.spec.feedforward}, {'endless' if not self.total else f'{self.total} samples'}")
+
+    def _on_set(self, params):
+        bad = refuse_read_only(params, set(self.params) - {"scan.feedforward", "scan.amplitude", "scan.y_amplitude",
+                                                           "status_period_s", "controller.enabled"})
+        if bad:
+            return bad
+        new = dict(self.params)
+        for q in params:
+            new[q.name] = q.value
+        try:
+            spec = spec_from_params(new)
+            spec.frame_s = self.spec.frame_s
+            spec.check(self.rate, self.cfg.amp_rail_V if self.cfg.drive == "voltage" else self.cfg.charge_rail_V)
+            gen = ReferenceGenerator(self.cfg, spec)
+        except PiezoScannerError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.params, self.spec, self.gen = new, spec, gen
+        self.status_period = new["status_period_s"]
+        self.switches.append((self.published, spec.feedforward))
+        self.get_logger().info(f"scan changed from sample {self.published} on (feed-forward {spec.feedforward})")
+        return SetParametersResult(successful=True)
+
+    def fast_subs(self):
+        return [(self.sub_clock, self.on_clock_bytes)]
+
+    @property
+    def done(self) -> bool:
+        return False  # it serves late joiners until stopped
+
+    def on_clock_bytes(self, data: bytes) -> None:
+        c = deserialize_message(data, Clock)
+        self.clock_sample = int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate))
+        self.fill()
+
+    def fill(self) -> None:
+        """Publish blocks until the reference is ``lead`` blocks ahead of the loop, or the scan is complete."""
+        while self.published < self.clock_sample + self.lead * self.block:
+            if self.total and self.published >= self.total:
+                return
+            n = self.block if not self.total else min(self.block, self.total - self.published)
+            rx, ry, _, desired = self.gen.block(self.published, n)
+            msg = ReferenceBlock(start_sample=self.published, rate_hz=self.rate, feedforward=self.spec.feedforward,
+                                 last=bool(self.total) and self.published + n >= self.total)
+            msg.x, msg.y, msg.desired_dx = rx.tolist(), ry.tolist(), desired.tolist()
+            self.pub.publish(msg)
+            self.published += n
+
+    def poll(self, now: float) -> None:
+        self.fill()
+        if now - self.last_status > self.status_period:
+            self.last_status = now
+            mode = "finished" if self.total and self.published >= self.total else "running"
+            self.pub_status.publish(fill_status(ScannerStatus(), self.get_name(), mode,
+                                                max(self.published - 1, 0), self.rate))
+
+    def finish(self) -> None:
+        pass
+
+
+def main(args=None):
+    raise SystemExit(node_main(RasterGenerator, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,160 @@
+"""The thin ROS 2 layer shared by the nodes: QoS, parameters with descriptors, the raw wait-set loop, status.
+
+The wait-set loop uses rclpy's internal ``_rclpy.WaitSet`` and ``take_message(..., raw=True)``:
+the executors cost several times more per message (shared/notes). It is internal API, so it is
+kept to :class:`RawLoop` and tested.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidParameterValueException, ParameterException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .errors import ConfigError
+from .parameters import SPECS
+
+# per-sample topics: reliable, a deep queue so a slow subscriber (recorder) loses nothing
+SAMPLE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# reference blocks: late joiners get what is buffered
+REFERENCE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+
+TOPICS = {"drive": "drive", "measurement": "measurement", "reference": "reference", "status": "status",
+          "clock": "/clock"}
+
+
+def descriptor(name: str, value) -> ParameterDescriptor:
+    desc, lo, hi, ro = SPECS.get(name, ("", None, None, name.split(".")[0] in (
+        "plant", "coupling", "sensor", "voltage_amplifier", "charge_amplifier", "hysteresis")))
+    d = ParameterDescriptor(description=desc or f"see config/voltage.yaml: {name}", read_only=ro)
+    if lo is not None and isinstance(value, float) and not isinstance(value, bool):
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    elif lo is not None and isinstance(value, int) and not isinstance(value, bool):
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return d
+
+
+def declare_all(node: Node, defaults: dict) -> dict:
+    """Declare every parameter (params-file values override the defaults); their values as a dict.
+
+    A value of the wrong type or out of its range becomes a ConfigError naming it.
+    """
+    out = {}
+    overrides = getattr(node, "_parameter_overrides", {})
+    for name, value in defaults.items():
+        ov = overrides.get(name)
+        if ov is not None and isinstance(value, float) and isinstance(ov.value, int) and not isinstance(ov.value, bool):
+            overrides[name] = Parameter(name, value=float(ov.value))  # '30' where 30.0 is meant
+        try:
+            p = node.declare_parameter(name, value, descriptor(name, value))
+        except (InvalidParameterValueException, ParameterException, TypeError) as exc:
+            lo_hi = SPECS.get(name, ("", None, None, False))
+            accepted = f"[{lo_hi[1]:g}, {lo_hi[2]:g}]" if lo_hi[1] is not None else f"a {type(value).__name__}"
+            raise ConfigError(name, f"refused: {exc}", accepted) from None
+        out[name] = p.value
+        if isinstance(value, float) and isinstance(out[name], int):
+            out[name] = float(out[name])
+    return out
+
+
+def refuse_read_only(params, read_only: set[str]) -> SetParametersResult | None:
+    for p in params:
+        if p.name in read_only:
+            return SetParametersResult(successful=False, reason=f"{p.name} is fixed while the node runs")
+    return None
+
+
+class RawLoop:
+    """Wait on a few subscriptions and hand their serialized messages to handlers; nothing else."""
+
+    def __init__(self, context, subscriptions: list[tuple[object, Callable[[bytes], None]]]):
+        self.context = context
+        self.subs = subscriptions
+        self.wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
+
+    def spin_once(self, timeout_s: float) -> int:
+        """Wait up to timeout_s for messages; handle all that are there. Returns how many were handled."""
+        ws = self.wait_set
+        ws.clear_entities()
+        for sub, _ in self.subs:
+            ws.add_subscription(sub.handle)
+        ws.wait(int(timeout_s * 1e9))
+        ready = ws.get_ready_entities("subscription")
+        n = 0
+        if not ready:
+            return 0
+        for sub, handler in self.subs:
+            if sub.handle.pointer in ready:
+                while True:
+                    got = sub.handle.take_message(sub.msg_type, True)
+                    if got is None:
+                        break
+                    handler(got[0])
+                    n += 1
+        return n
+
+
+class RateMeter:
+    """Real-time factor: simulated time advanced over wall time, between calls."""
+
+    def __init__(self, rate_hz: float):
+        self.rate_hz = rate_hz
+        self.t0 = time.monotonic()
+        self.s0 = 0
+        self.start_wall = self.t0
+        self.last = 0.0
+
+    def update(self, sample: int) -> float:
+        now = time.monotonic()
+        dt = now - self.t0
+        if dt > 0:
+            self.last = (sample - self.s0) / self.rate_hz / dt
+        self.t0, self.s0 = now, sample
+        return self.last
+
+    def overall(self, sample: int) -> float:
+        dt = time.monotonic() - self.start_wall
+        return sample / self.rate_hz / dt if dt > 0 else 0.0
+
+
+def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters=None, faults=(), rtf=0.0,
+                saturated=0, controller_enabled=False, switch_sample=0):
+    from .wire import stamp_of
+
+    msg.stamp.sec, msg.stamp.nanosec = stamp_of(sample, rate_hz)
+    msg.node, msg.mode, msg.sample = node, mode, int(sample)
+    msg.controller_enabled = bool(controller_enabled)
+    msg.controller_switch_sample = int(switch_sample)
+    msg.saturated_samples = int(saturated)
+    if counters is not None:
+        msg.rejected_nonfinite = counters.rejected_nonfinite
+        msg.rejected_duplicate = counters.rejected_duplicate
+        msg.rejected_index = counters.rejected_index
+        msg.timeouts = counters.timeouts
+    msg.faults = list(faults)
+    msg.real_time_factor = float(rtf) if math.isfinite(rtf) else 0.0
+    return msg
+
+
+def init_context(args=None):
+    """A fresh rclpy context (the tests make their own; the nodes' main() uses this one)."""
+    ctx = rclpy.Context()
+    rclpy.init(args=args, context=ctx)
+    return ctx

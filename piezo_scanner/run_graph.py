@@ -1,0 +1,271 @@
+"""`piezo-scanner run`: the graph doing a scan, composed in one process or one process per node.
+
+The samples are collected from the graph itself (in-process from the plant node when composed; by
+a subscriber of ``drive`` and ``measurement`` with one process per node), then measured with
+:mod:`piezo_scanner.metrics`, as the offline simulator's are.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import PiezoScannerError
+from .instrument import InstrumentConfig
+from .simulator import ReferenceGenerator, RunResult, ScanSpec, settle_time_s
+from .metrics import scan_metrics
+
+
+@dataclass
+class GraphRun:
+    result: RunResult
+    metrics: dict
+    wall_s: float
+    real_time_factor: float
+    interrupted: bool
+    statuses: dict
+
+
+def overrides(spec: ScanSpec, n: int) -> dict:
+    """Node parameters that make the graph run ``spec`` for n samples."""
+    return {
+        "max_samples": n, "perturb": float(spec.perturb),
+        "controller.type": spec.controller if spec.controller != "off" else "pvpf",
+        "controller.enabled": spec.controller != "off",
+        "controller.shift_rad_s": float(spec.shift_rad_s),
+        "scan.amplitude": float(spec.amplitude), "scan.frequency_hz": float(spec.frequency_hz),
+        "scan.y_amplitude": float(spec.y_amplitude), "scan.frame_s": float(spec.frame_s or 0.0),
+        "scan.duration_s": n / 1.0,  # replaced by the caller with seconds
+        "scan.waveform": spec.waveform, "scan.feedforward": spec.feedforward, "scan.ff_model": spec.ff_model,
+    }
+
+
+class Collector:
+    """Samples by index: u (drive), V, d."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.u = np.full((n, 2), np.nan)
+        self.V = np.full((n, 2), np.nan)
+        self.d = np.full((n, 2), np.nan)
+        self.count = 0
+
+    def on_sample(self, k, ux, uy, vx, vy, dx, dy):
+        if 0 <= k < self.n:
+            if np.isnan(self.V[k, 0]):
+                self.count += 1
+            self.u[k] = ux, uy
+            self.V[k] = vx, vy
+            self.d[k] = dx, dy
+
+    def on_drive(self, k, ux, uy):
+        if 0 <= k < self.n:
+            self.u[k] = ux, uy
+
+    def on_measurement(self, k, vx, vy, dx, dy):
+        if 0 <= k < self.n:
+            if np.isnan(self.V[k, 0]):
+                self.count += 1
+            self.V[k] = vx, vy
+            self.d[k] = dx, dy
+
+    def complete(self) -> bool:
+        return self.count >= self.n and not np.isnan(self.u).any()
+
+
+class Progress:
+    def __init__(self, n: int, rate_hz: float, stream=sys.stderr, period_s: float = 0.5):
+        self.n, self.rate, self.stream, self.period = n, rate_hz, stream, period_s
+        self.t0 = time.monotonic()
+        self.last = 0.0
+
+    def __call__(self, count: int, force: bool = False):
+        now = time.monotonic()
+        if self.stream is None or (not force and now - self.last < self.period):
+            return
+        self.last = now
+        wall = now - self.t0
+        rtf = count / self.rate / wall if wall > 0 else 0.0
+        print(f"[run] t_sim {count / self.rate:7.3f} s  samples {count}/{self.n}  RTF {rtf:5.2f}  "
+              f"wall {wall:6.1f} s", file=self.stream, flush=True)
+
+
+def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, interrupted: bool, statuses: dict,
+            saturated: int) -> GraphRun:
+    gen = ReferenceGenerator(cfg, spec)
+    n_done = int(np.argmin(~np.isnan(col.V[:, 0]))) if np.isnan(col.V[:, 0]).any() else col.n
+    rx, ry, raw, desired = gen.block(0, n_done)
+    t = np.arange(n_done) / cfg.rate_hz
+    res = RunResult(t, np.column_stack([rx, ry]), col.u[:n_done], col.V[:n_done], col.d[:n_done], desired, raw,
+                    saturated, 0, "graph")
+    metrics = {}
+    if n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
+        metrics = scan_metrics(res.d[:, 0], desired, res.u[:, 0], cfg.rate_hz, spec.frequency_hz,
+                               settle_time_s(cfg, spec), saturated, spec.waveform)
+    rtf = n_done / cfg.rate_hz / wall if wall > 0 else 0.0
+    metrics.update({"samples": n_done, "real_time_factor": rtf, "interrupted": interrupted})
+    return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
+
+
+def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
+    """All three nodes in this process, stepped by one raw wait-set loop."""
+    from rclpy.parameter import Parameter
+
+    from .graph import spin_nodes
+    from .plant_emulator_node import PlantEmulator
+    from .pvpf_controller_node import PVPFController
+    from .raster_generator_node import RasterGenerator
+    from .ros_io import init_context
+
+    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
+    spec.check(cfg.rate_hz, cfg.amp_rail_V if cfg.drive == "voltage" else cfg.charge_rail_V)
+    n = int(round(spec.duration_s * cfg.rate_hz))
+    ov = overrides(spec, n)
+    ov["scan.duration_s"] = n / cfg.rate_hz
+    ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))])
+    col = Collector(n)
+    prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
+    nodes = []
+    interrupted = False
+    t0 = time.monotonic()
+    try:
+        params = [Parameter(k, value=v) for k, v in ov.items()]
+        plant = PlantEmulator(context=ctx, parameter_overrides=[p for p in params if p.name in (
+            "max_samples", "perturb")])
+        ctrl = PVPFController(context=ctx, parameter_overrides=[p for p in params if p.name.startswith("controller.")])
+        gen = RasterGenerator(context=ctx, parameter_overrides=[p for p in params if p.name.startswith(
+            ("controller.", "scan."))])
+        nodes = [plant, ctrl, gen]
+        plant.on_sample = col.on_sample
+        spin_nodes(nodes, ctx, should_stop=lambda: plant.done, on_tick=lambda now: prog(col.count))
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        wall = time.monotonic() - t0
+        statuses = {}
+        saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
+        for node in nodes:
+            statuses[node.get_name()] = _status_dict(node)
+            node.destroy_node()
+        ctx.try_shutdown()
+    prog(col.count, force=True)
+    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated)
+
+
+def _status_dict(node) -> dict:
+    side = getattr(node, "side", None)
+    if side is None:
+        return {}
+    c = side.counters
+    return {"rejected_nonfinite": c.rejected_nonfinite, "rejected_duplicate": c.rejected_duplicate,
+            "rejected_index": c.rejected_index, "timeouts": c.timeouts, "retransmissions": c.retransmissions}
+
+
+def cfg_path(config: str) -> str:
+    from .config import resolve_config
+
+    path = resolve_config(config)
+    if not os.path.exists(path):
+        raise PiezoScannerError(f"parameter '--config': file not found: {config} (accepted: a ROS 2 params YAML file)")
+    return path
+
+
+NODE_MODULES = {"plant_emulator": "piezo_scanner.plant_emulator_node",
+                "pvpf_controller": "piezo_scanner.pvpf_controller_node",
+                "raster_generator": "piezo_scanner.raster_generator_node"}
+
+
+def _param_args(ov: dict, names) -> list[str]:
+    out = []
+    for k, v in ov.items():
+        if k in names or any(k.startswith(p) for p in names if p.endswith(".")):
+            val = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+            out += ["-p", f"{k}:={val}"]
+    return out
+
+
+def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0) -> GraphRun:
+    """One process per node (as `ros2 run` starts them); this process only collects the samples."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor  # noqa: F401
+    from rclpy.node import Node
+
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+
+    from . import wire
+    from .ros_io import LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
+
+    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
+    spec.check(cfg.rate_hz, cfg.amp_rail_V if cfg.drive == "voltage" else cfg.charge_rail_V)
+    n = int(round(spec.duration_s * cfg.rate_hz))
+    ov = overrides(spec, n)
+    ov["scan.duration_s"] = n / cfg.rate_hz
+    path = os.path.abspath(cfg_path(config))
+    ctx = init_context([])
+    col = Collector(n)
+    node = Node("scan_collector", context=ctx)
+    subs = [node.create_subscription(DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB),
+            node.create_subscription(Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)]
+
+    def on_drive(b):
+        k, _, _, x, y = wire.unpack_drive(b)
+        col.on_drive(k, x, y)
+
+    def on_meas(b):
+        k, _, _, vx, vy, dx, dy = wire.unpack_measurement(b)
+        col.on_measurement(k, vx, vy, dx, dy)
+
+    loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas)])
+    # the collector must hear everything: wait until it is matched before the nodes start
+    ov["min_subscribers"] = 2  # the other node and this collector
+    names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
+             "pvpf_controller": ("controller.", "min_subscribers"),
+             "raster_generator": ("controller.", "scan.")}
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    cores = sorted(cores)
+    procs = {}
+    prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
+    interrupted = False
+    t0 = time.monotonic()
+    try:
+        order = ["raster_generator", "pvpf_controller", "plant_emulator"]
+        for i, name in enumerate(order):
+            cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", path,
+                   *_param_args(ov, names[name])]
+            pre = None
+            if pin and len(cores) >= 2 and name != "raster_generator":
+                core = cores[0] if name == "plant_emulator" else cores[1]
+                pre = (lambda c=core: os.sched_setaffinity(0, {c}))
+            procs[name] = subprocess.Popen(cmd, preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True)
+        while not col.complete():
+            loop.spin_once(0.05)
+            prog(col.count)
+            for name, p in procs.items():
+                if p.poll() is not None and p.returncode != 0:
+                    raise PiezoScannerError(f"node {name} exited with code {p.returncode} (see its output above)")
+            if time.monotonic() - t0 > timeout_s:
+                raise PiezoScannerError(f"parameter 'timeout': the graph did not finish in {timeout_s:g} s")
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        wall = time.monotonic() - t0
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGINT)
+        for name, p in procs.items():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        node.destroy_node()
+        ctx.try_shutdown()
+    prog(col.count, force=True)
+    codes = {name: p.returncode for name, p in procs.items()}
+    run = _finish(cfg, spec, col, wall, interrupted, {"exit_codes": codes}, 0)
+    return run

@@ -1,0 +1,123 @@
+"""The lock-step protocol as pure logic (no ROS): same samples as the offline loop, and the fault rules."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from piezo_scanner import wire
+from piezo_scanner.controller import LoopController, design_for
+from piezo_scanner.instrument import Instrument, InstrumentConfig
+from piezo_scanner.lockstep import ControllerSide, PlantSide
+from piezo_scanner.simulator import ScanSpec, make_references, run_stepped
+
+
+@pytest.fixture
+def cfg():
+    return InstrumentConfig.load("voltage")
+
+
+def sides(cfg):
+    plant = PlantSide(Instrument(cfg))
+    ctrl = ControllerSide(LoopController(design_for(cfg.axis, "pvpf"), cfg.dt))
+    return plant, ctrl
+
+
+def test_message_exchange_gives_the_offline_samples_bit_for_bit(cfg):
+    spec = ScanSpec(duration_s=0.05, feedforward="closed-loop", y_amplitude=5.0)
+    refs = make_references(cfg, spec)
+    plant, ctrl = sides(cfg)
+    for start in range(0, len(refs.t), 256):  # the generator's blocks
+        ctrl.refs.add(start, refs.r[start:start + 256, 0], refs.r[start:start + 256, 1],
+                      last=start + 256 >= len(refs.t))
+    drives, meas = [], []
+    d = ctrl.start()
+    while d is not None:
+        drives.append(d)
+        # through the wire format, as the nodes do
+        d = wire.unpack_drive(wire.pack_drive(d[0], *wire.stamp_of(d[0], cfg.rate_hz), d[1], d[2]))
+        m = plant.on_drive(d[0], d[3], d[4])
+        meas.append(m)
+        d = ctrl.on_measurement(m[0], m[1], m[2])
+    off = run_stepped(cfg, spec, refs)
+    assert len(meas) == len(refs.t)
+    assert np.array_equal(np.array(drives)[:, 1:], off.u)
+    assert np.array_equal(np.array(meas)[:, 1:3], off.V)
+    assert np.array_equal(np.array(meas)[:, 3:5], off.d)
+
+
+def test_bad_messages_never_reach_the_physics(cfg):
+    plant, _ = sides(cfg)
+    assert plant.on_drive(0, 1.0, 0.0)[0] == 0
+    state = list(plant.instrument.x)
+    assert plant.on_drive(1, math.nan, 0.0) is None
+    assert plant.on_drive(1, 0.0, math.inf) is None
+    assert plant.on_drive(5, 1.0, 0.0) is None  # ahead
+    again = plant.on_drive(0, 1.0, 0.0)  # duplicate: the last measurement again, state untouched
+    assert again[0] == 0
+    assert plant.instrument.x == state and plant.next_sample == 1
+    c = plant.counters
+    assert (c.rejected_nonfinite, c.rejected_index, c.rejected_duplicate) == (2, 1, 1)
+
+
+def test_timeout_drives_zero_and_the_loop_resumes(cfg):
+    plant, ctrl = sides(cfg)
+    assert plant.on_timeout() is None  # not started: wait for the first drive without a fault
+    ctrl.refs.add(0, np.ones(100), np.zeros(100))
+    m = plant.on_drive(*ctrl.start())
+    d = ctrl.on_measurement(*m[:3])
+    # the controller goes quiet: the plant drives zero for sample 1 and flags it
+    m1 = plant.on_timeout()
+    assert m1[0] == 1 and plant.counters.timeouts == 1 and plant.faults
+    ref = Instrument(cfg)
+    ref.step(1.0, 0.0)
+    assert m1[1:] == ref.step(0.0, 0.0)
+    # the drive for sample 1 arrives late: a duplicate now; the new measurement 1 gets drive 2
+    assert plant.on_drive(*d) == m1
+    d2 = ctrl.on_measurement(*m1[:3])
+    assert d2[0] == 2
+    m2 = plant.on_drive(*d2)
+    assert m2[0] == 2 and not plant.faults  # resumed: the fault clears
+
+
+def test_retransmission_rules(cfg):
+    plant, ctrl = sides(cfg)
+    ctrl.refs.add(0, np.ones(100), np.zeros(100))
+    d0 = ctrl.start()
+    m0 = plant.on_drive(*d0)
+    d1 = ctrl.on_measurement(*m0[:3])
+    # the plant did not get d1 and sends m0 again: the controller sends d1 again, state unchanged
+    assert ctrl.on_measurement(*m0[:3]) == d1
+    assert ctrl.counters.retransmissions == 1
+    # the controller did not get m0 and sends d0 again: the plant sends m0 again
+    assert plant.on_drive(*d0) == m0
+
+
+def test_controller_switch_takes_effect_at_a_sample_boundary(cfg):
+    plant, ctrl = sides(cfg)
+    ctrl.controller.set_enabled(False)
+    ctrl.refs.add(0, np.ones(200), np.zeros(200), last=True)
+    d = ctrl.start()
+    out = []
+    while d is not None:
+        m = plant.on_drive(*d)
+        out.append(d)
+        if m[0] == 99:
+            ctrl.request_enabled(True)
+        d = ctrl.on_measurement(*m[:3])
+    assert ctrl.switch_sample == 100 and len(out) == 200
+    u = np.array(out)[:, 1]
+    assert np.all(u[:101] == 1.0)  # off: u = r; on from sample 100 with a zero state: z[100] = 0
+    assert np.any(u[101:] != 1.0)
+
+
+def test_cdr_layout_matches_rclpy():
+    rclpy_ser = pytest.importorskip("rclpy.serialization")
+    msgs = pytest.importorskip("piezo_scanner_msgs.msg")
+    d = msgs.DriveCommand(sample=123456789, x_plus=1.25, y_plus=-3.5)
+    d.stamp.sec, d.stamp.nanosec = 6172, 339450000
+    assert rclpy_ser.serialize_message(d) == wire.pack_drive(123456789, 6172, 339450000, 1.25, -3.5)
+    m = msgs.Measurement(sample=7, v_x_minus=0.1, v_y_minus=-0.2, d_x=1e-6, d_y=-2e-9)
+    assert rclpy_ser.serialize_message(m) == wire.pack_measurement(7, 0, 0, 0.1, -0.2, 1e-6, -2e-9)
+    assert wire.unpack_measurement(rclpy_ser.serialize_message(m)) == (7, 0, 0, 0.1, -0.2, 1e-6, -2e-9)
+    assert wire.stamp_of(20001, 20000.0) == (1, 50000)
