@@ -24,6 +24,9 @@ package_name = 'piezo_scanner'
 # After a change, `bash scripts/setup.sh` reinstalls (setup.py is in its stamp)
 # and .venv/bin/<name> appears.
 NODE_EXECUTABLES = [
+    'plant_emulator = piezo_scanner.plant_emulator_node:main',
+    'pvpf_controller = piezo_scanner.pvpf_controller_node:main',
+    'raster_generator = piezo_scanner.raster_generator_node:main',
 ]
 # ---------------------------------------------------------------------------
 

@@ -91,6 +91,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
 
+    r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
+    r.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
+    r.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
+    r.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC); default 30")
+    r.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; default 40")
+    r.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
+    r.add_argument("--y-amplitude", type=float, default=10.0, help="slow y ramp from -A to +A; default 10")
+    r.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
+    r.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default="closed-loop")
+    r.add_argument("--perturb", type=float, default=1.0, help="added mass: resonance factor, e.g. 0.95")
+    r.add_argument("--processes", action="store_true",
+                   help="one process per node (as ros2 run starts them) instead of all composed in this one")
+    r.add_argument("--out", help="write the samples (.npz)")
+    r.add_argument("--plot", help="write a PNG of d_x against the desired path (default: next to --out)")
+    r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
+    r.set_defaults(func=cmd_run)
+
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
     h.add_argument("--charge-config", default="charge")
@@ -166,6 +185,58 @@ def cmd_simulate(args) -> int:
         if args.out:
             print(f"  samples: {args.out}")
     return 0
+
+
+def _print_metrics(head: str, metrics: dict) -> None:
+    tr, h = metrics["tracking"], metrics["harmonics_db"]
+    fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
+    print(head)
+    print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of each line), peak {tr['peak_pct']:.4f} %"
+          " of range")
+    print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
+    w = metrics["window"]
+    print(f"  hysteresis width {metrics['hysteresis_width_pct']:.2f} %, saturated samples "
+          f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
+          f"({w['periods']} periods{'' if w['steady_state'] else ', NOT settled: run longer'})")
+
+
+def cmd_run(args) -> int:
+    import os
+
+    from .recording import save_run
+    from .run_graph import run_composed, run_processes
+    from .simulator import ScanSpec
+
+    if args.out and os.path.exists(args.out) and not args.force:
+        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+    spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
+                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
+                    feedforward=args.feedforward, perturb=args.perturb)
+    run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet)
+    m = run.metrics
+    mode = "one process per node" if args.processes else "composed in one process"
+    if args.out:
+        meta = {"spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__}, "config": args.config,
+                "mode": mode, "metrics": m}
+        save_run(args.out, run.result, meta)
+    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out else None)
+    if plot and m.get("samples", 0) > 0:
+        from .plots import plot_scan
+
+        plot_scan(plot, run.result.t, run.result.d[:, 0], run.result.desired_dx_m,
+                  f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}")
+    head = (f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
+            f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
+            + (" - INTERRUPTED, partial results kept" if run.interrupted else ""))
+    if "tracking" in m:
+        _print_metrics(head, m)
+    else:
+        print(head + " (less than one period: no metrics)")
+    if args.out:
+        print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
+    if args.json:
+        print(json.dumps(m))
+    return 130 if run.interrupted else 0
 
 
 def cmd_plot_hysteresis(args) -> int:

@@ -25,7 +25,21 @@ _Loader.add_implicit_resolver(
     list("-+0123456789"),
 )
 
-PACKAGE_CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config")
+def _package_config_dir() -> str:
+    """config/ of the checkout (editable install), else share/piezo_scanner/config of a colcon install."""
+    here = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config")
+    if os.path.isdir(here):
+        return here
+    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        cand = os.path.join(prefix, "share", "piezo_scanner", "config")
+        if prefix and os.path.isdir(cand):
+            return cand
+    # an install tree next to the package: <prefix>/lib/python3.X/site-packages/piezo_scanner
+    prefix = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..", ".."))
+    return os.path.join(prefix, "share", "piezo_scanner", "config")
+
+
+PACKAGE_CONFIG_DIR = _package_config_dir()
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

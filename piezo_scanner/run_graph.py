@@ -54,11 +54,25 @@ class Collector:
         self.V = np.full((n, 2), np.nan)
         self.d = np.full((n, 2), np.nan)
         self.count = 0
+        self.t_first = self.t_last = None  # wall time of the first and the newest new sample
+
+    def _new(self):
+        self.count += 1
+        now = time.monotonic()
+        if self.t_first is None:
+            self.t_first = now
+        self.t_last = now
+
+    def loop_rtf(self, rate_hz: float) -> float:
+        """Real-time factor of the loop itself: from its first sample to its last (start-up left out)."""
+        if self.t_first is None or self.t_last <= self.t_first:
+            return 0.0
+        return (self.count - 1) / rate_hz / (self.t_last - self.t_first)
 
     def on_sample(self, k, ux, uy, vx, vy, dx, dy):
         if 0 <= k < self.n:
             if np.isnan(self.V[k, 0]):
-                self.count += 1
+                self._new()
             self.u[k] = ux, uy
             self.V[k] = vx, vy
             self.d[k] = dx, dy
@@ -70,7 +84,7 @@ class Collector:
     def on_measurement(self, k, vx, vy, dx, dy):
         if 0 <= k < self.n:
             if np.isnan(self.V[k, 0]):
-                self.count += 1
+                self._new()
             self.V[k] = vx, vy
             self.d[k] = dx, dy
 
@@ -107,8 +121,10 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
     if n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
         metrics = scan_metrics(res.d[:, 0], desired, res.u[:, 0], cfg.rate_hz, spec.frequency_hz,
                                settle_time_s(cfg, spec), saturated, spec.waveform)
-    rtf = n_done / cfg.rate_hz / wall if wall > 0 else 0.0
-    metrics.update({"samples": n_done, "real_time_factor": rtf, "interrupted": interrupted})
+    rtf = col.loop_rtf(cfg.rate_hz)
+    metrics.update({"samples": n_done, "real_time_factor": rtf, "wall_s": wall,
+                    "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
+                    "interrupted": interrupted})
     return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
 
 

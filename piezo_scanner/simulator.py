@@ -52,7 +52,7 @@ class ScanSpec:
     shift_rad_s: float = 2000.0
     perturb: float = 1.0
 
-    def check(self, rate_hz: float, rail: float) -> None:
+    def check(self, rate_hz: float, rail: float, max_duration_s: float = 600.0) -> None:
         def bad(name, value, accepted):
             raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
 
@@ -65,8 +65,8 @@ class ScanSpec:
         if abs(per - round(per)) > 1e-9 * per:
             bad("frequency", self.frequency_hz, f"a frequency that divides the loop rate {rate_hz:g} Hz "
                 "(an integer number of samples per period)")
-        if not (math.isfinite(self.duration_s) and 1.0 / self.frequency_hz <= self.duration_s <= 600.0):
-            bad("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, 600] s: at least one period")
+        if not (math.isfinite(self.duration_s) and 1.0 / self.frequency_hz <= self.duration_s <= max_duration_s):
+            bad("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period")
         if self.frame_s is not None and not (math.isfinite(self.frame_s) and self.frame_s > 0):
             bad("frame", self.frame_s, "a duration > 0 s")
         if self.waveform not in WAVEFORMS:

@@ -9,3 +9,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(autouse=True)
 def _at_checkout_top(monkeypatch):
     monkeypatch.chdir(ROOT)
+
+
+# Each test session talks on its own ROS domain, on this host only, so that parallel runs
+# (another checkout's CI, a developer's graph) never hear each other.
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

@@ -184,3 +184,56 @@ def test_messages_round_trip_cdr():
     # 4 bytes encapsulation + uint64 + Time (2 x 4) + 2 x float64
     assert len(serialize_message(cmd)) == 4 + 8 + 8 + 16
     assert len(serialize_message(meas)) == 4 + 8 + 8 + 32
+
+
+# --- the installed executables, as `ros2 run piezo_scanner <exe>` starts them ----------------
+
+def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install):
+    """Start lib/piezo_scanner/<exe> of the colcon install for the three nodes, see measurements flow, then
+    SIGINT each: exit 0, no traceback."""
+    import signal
+    import time
+
+    import rclpy
+    from piezo_scanner_msgs.msg import Measurement
+    from piezo_scanner.ros_io import SAMPLE_QOS
+
+    env = dict(os.environ)
+    site = next(colcon_install.glob('lib/python3*/site-packages'))
+    env['PYTHONPATH'] = str(site)
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(colcon_install), str(VENV_BIN.parent)])
+    procs = {}
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node('layout_tester', context=ctx)
+    got = []
+    node.create_subscription(Measurement, 'measurement', lambda m: got.append(m.sample), SAMPLE_QOS)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        for name in ('raster_generator', 'pvpf_controller', 'plant_emulator'):
+            procs[name] = subprocess.Popen(
+                [str(colcon_install / 'lib' / PKG / name), '--ros-args', '-p', 'status_period_s:=0.2'],
+                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                text=True, start_new_session=True)
+        t0 = time.monotonic()
+        while len(got) < 200:
+            ex.spin_once(timeout_sec=0.05)
+            for name, p in procs.items():
+                assert p.poll() is None, f'{name} exited early: {p.communicate()}'
+            assert time.monotonic() - t0 < 60, f'no measurements after 60 s (got {len(got)})'
+        for p in procs.values():
+            os.killpg(p.pid, signal.SIGINT)
+        for name, p in procs.items():
+            out, err = p.communicate(timeout=20)
+            assert p.returncode == 0, f'{name}: exit {p.returncode}\n{err}'
+            assert 'Traceback' not in out + err, f'{name}:\n{err}'
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        node.destroy_node()
+        ex.shutdown()
+        ctx.try_shutdown()
+    assert got[:50] == list(range(50))

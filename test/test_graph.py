@@ -1,0 +1,197 @@
+"""The ROS 2 graph, launch-free: the tests start the nodes themselves, each with its own rclpy Context."""
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
+
+from piezo_scanner import wire  # noqa: E402
+from piezo_scanner.graph import spin_nodes  # noqa: E402
+from piezo_scanner.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.plant_emulator_node import PlantEmulator  # noqa: E402
+from piezo_scanner.pvpf_controller_node import PVPFController  # noqa: E402
+from piezo_scanner.raster_generator_node import RasterGenerator  # noqa: E402
+from piezo_scanner.ros_io import init_context  # noqa: E402
+from piezo_scanner.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.simulator import ClosedLoop, ScanSpec, make_references, simulate  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def wait_for(pred, timeout=20.0, what="condition"):
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.01)
+
+
+@pytest.fixture(scope="module")
+def voltage():
+    return InstrumentConfig.load("voltage")
+
+
+def test_composed_graph_gives_the_offline_samples(voltage):
+    spec = ScanSpec(duration_s=0.06, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    run = run_composed("config/voltage.yaml", spec, progress=False)
+    off, _ = simulate(voltage, spec, "stepped")
+    assert run.metrics["samples"] == len(off.t)
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+    # and the block-LTI offline run to round-off
+    blk, m = simulate(replace(voltage, hysteresis=None), spec, "block")
+    assert np.max(np.abs(run.result.d - blk.d)) < 1e-9 * np.max(np.abs(blk.d))
+
+
+def test_pvpf_in_the_graph_cuts_the_corrugations(voltage):
+    """The open loop decays with a 33 ms time constant: its run is long enough (0.25 s) for the metrics to be
+    taken in periodic steady state (after 166 ms); the closed loop settles in a few ms."""
+    ol = run_composed("config/voltage.yaml", ScanSpec(duration_s=0.25, controller="off", y_amplitude=0.0),
+                      progress=False).metrics
+    cl = run_composed("config/voltage.yaml", ScanSpec(duration_s=0.1, controller="pvpf", y_amplitude=0.0),
+                      progress=False).metrics
+    assert ol["window"]["steady_state"] and cl["window"]["steady_state"]
+    assert ol["harmonics_db"]["h21"] - cl["harmonics_db"]["h21"] >= 15.0
+    assert cl["harmonics_db"]["h21"] < 10.0 and cl["harmonics_db"]["h23"] < 10.0
+
+
+def test_graph_closed_loop_feedforward_tracks_within_0_1_pct():
+    m = run_composed("config/voltage.yaml", ScanSpec(duration_s=0.1, controller="pvpf", feedforward="closed-loop",
+                                                     y_amplitude=0.0), progress=False).metrics
+    assert m["tracking"]["rms_central80_pct"] < 0.1
+    assert m["real_time_factor"] > 0
+
+
+class Graph:
+    """The three nodes composed in one thread, with a context of its own; a tester node beside them."""
+
+    def __init__(self, n, plant_params=(), ctrl_params=(), gen_params=(), with_controller=True):
+        self.ctx = init_context([])
+        self.plant = PlantEmulator(context=self.ctx, parameter_overrides=[Parameter("max_samples", value=n),
+                                                                          *plant_params])
+        self.nodes = [self.plant]
+        if with_controller:
+            self.ctrl = PVPFController(context=self.ctx, parameter_overrides=list(ctrl_params))
+            self.gen = RasterGenerator(context=self.ctx, parameter_overrides=[
+                Parameter("scan.duration_s", value=n / 20000.0), *gen_params])
+            self.nodes += [self.ctrl, self.gen]
+        self.samples = []
+        self.plant.on_sample = lambda *a: self.samples.append(a)
+        self.stop = False
+        self.thread = threading.Thread(target=spin_nodes, args=(self.nodes, self.ctx),
+                                       kwargs=dict(should_stop=lambda: self.stop or self.plant.done), daemon=True)
+        self.tester = rclpy.create_node("tester", context=self.ctx)
+        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.tester)
+
+    def start(self):
+        self.thread.start()
+        return self
+
+    def call(self, future, timeout=10.0):
+        self.ex.spin_until_future_complete(future, timeout_sec=timeout)
+        assert future.done(), "no answer from the parameter service"
+        return future.result()
+
+    def close(self):
+        self.stop = True
+        self.thread.join(10)
+        for n in self.nodes + [self.tester]:
+            n.destroy_node()
+        self.ex.shutdown()
+        self.ctx.try_shutdown()
+
+
+def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(voltage):
+    n = 6000
+    g = Graph(n, ctrl_params=[Parameter("controller.enabled", value=False),
+                              Parameter("retransmit_s", value=5.0)],
+              plant_params=[Parameter("timeout_s", value=30.0), Parameter("retransmit_s", value=5.0)]).start()
+    try:
+        wait_for(lambda: len(g.samples) > 1000, what="1000 samples")
+        cli = AsyncParameterClient(g.tester, "pvpf_controller")
+        assert cli.wait_for_services(timeout_sec=10)
+        res = g.call(cli.set_parameters([Parameter("controller.enabled", value=True)]))
+        assert res.results[0].successful
+        # out of range and read-only requests are refused, with a reason
+        bad = g.call(cli.set_parameters([Parameter("status_period_s", value=-1.0)])).results[0]
+        assert not bad.successful and bad.reason
+        ro = g.call(cli.set_parameters([Parameter("loop_rate_hz", value=10000.0)])).results[0]
+        assert not ro.successful and "loop_rate_hz" in ro.reason
+        wait_for(lambda: g.plant.done, what="the end of the scan")
+        switch = g.ctrl.side.switch_sample
+    finally:
+        g.close()
+    assert 1000 < switch < n
+    # offline: the same loop, off until the switch sample and on from there
+    spec = ScanSpec(duration_s=n / 20000.0, controller="pvpf")
+    refs = make_references(voltage, spec)
+    loop = ClosedLoop(voltage, "pvpf")
+    loop.controller.set_enabled(False)
+    want = []
+    for k, (rx, ry) in enumerate(refs.r.tolist()):
+        if k == switch:
+            loop.controller.set_enabled(True)
+        want.append(loop.step(rx, ry))
+    got = np.array([s[1:] for s in g.samples])
+    assert np.array_equal(got, np.array(want))
+
+
+def test_plant_times_out_drives_zero_and_resumes():
+    """The controller stops answering: the plant waits timeout_s, drives zero, flags a fault; it resumes."""
+    g = Graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0)],
+              with_controller=False)
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
+    from piezo_scanner.ros_io import SAMPLE_QOS, STATUS_QOS
+
+    pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
+    got, status = [], []
+    g.tester.create_subscription(Measurement, "measurement", lambda m: got.append(m), SAMPLE_QOS)
+    g.tester.create_subscription(ScannerStatus, "status", lambda m: status.append(m), STATUS_QOS)
+    g.start()
+    try:
+        def spin_until(pred, what):
+            t0 = time.monotonic()
+            while not pred():
+                g.ex.spin_once(timeout_sec=0.01)
+                assert time.monotonic() - t0 < 20, what
+
+        spin_until(lambda: pub.get_subscription_count() > 0, "plant discovery")
+        for k in range(3):
+            pub.publish(DriveCommand(sample=k, x_plus=1.0, y_plus=0.0))
+            spin_until(lambda: len(got) > k, f"measurement {k}")
+        spin_until(lambda: len(got) >= 6, "zero-drive samples after the timeout")
+        assert g.plant.side.counters.timeouts >= 3
+        spin_until(lambda: any(s.mode == "fault" and s.faults for s in status), "a fault status")
+        # NaN and out-of-order drives are rejected and counted, never stepped
+        before = g.plant.side.next_sample
+        pub.publish(DriveCommand(sample=before, x_plus=float("nan"), y_plus=0.0))
+        pub.publish(DriveCommand(sample=before + 7, x_plus=0.0, y_plus=0.0))
+        spin_until(lambda: g.plant.side.counters.rejected_nonfinite == 1 and g.plant.side.counters.rejected_index == 1,
+                   "rejections")
+        # the controller answers again: the loop resumes and the fault clears
+        g.plant.timeout_s = 5.0
+        time.sleep(0.1)
+        k = g.plant.side.next_sample
+        pub.publish(DriveCommand(sample=k, x_plus=2.0, y_plus=0.0))
+        spin_until(lambda: any(m.sample == k for m in got) and not g.plant.side.faults, "resume")
+    finally:
+        g.close()
+    samples = [m.sample for m in got]
+    assert samples == sorted(set(samples))  # every sample once, in order
+
+
+@pytest.mark.slow
+def test_one_process_per_node_gives_the_offline_samples(voltage):
+    spec = ScanSpec(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=120)
+    off, _ = simulate(voltage, spec, "stepped")
+    assert not run.interrupted and run.metrics["samples"] == len(off.t)
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+    assert set(run.statuses["exit_codes"].values()) <= {0}
