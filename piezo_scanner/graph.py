@@ -47,6 +47,29 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
         executor.shutdown(timeout_sec=0)
 
 
+class StopFlag:
+    """SIGINT and SIGTERM end the run: the flag is set, and the loop ends at its next turn (within its wait
+    timeout); no exception is thrown into whatever code runs at that moment, and the context stays valid
+    until the nodes are finished. Installed after rclpy.init (it replaces rclpy's handler); it also undoes
+    a SIG_IGN inherited from a shell that started the node in the background."""
+
+    def __init__(self, context):
+        self.context = context
+        self.stopped = False
+        self.signal = None
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.stopped and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: the user insists
+        self.stopped = True
+        self.signal = signum
+
+    def restore(self):
+        for s, h in self._old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
 def node_main(node_cls, argv=None) -> int:
     """main() of one node in its own process: exit 0 on SIGINT or SIGTERM, a clear line on bad parameters."""
     from .errors import PiezoScannerError
@@ -54,13 +77,12 @@ def node_main(node_cls, argv=None) -> int:
 
     argv = sys.argv if argv is None else argv
     ctx = init_context(argv)
-    # SIGTERM too ends the node cleanly (ros2 run does not forward it, but process managers send it)
-    signal.signal(signal.SIGTERM, lambda *_: ctx.try_shutdown())
+    stop = StopFlag(ctx)  # SIGINT and SIGTERM end the node cleanly
     node = None
     code = 0
     try:
         node = node_cls(context=ctx, cli_args=None)
-        spin_nodes([node], ctx, should_stop=lambda: getattr(node, "done", False))
+        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or getattr(node, "done", False))
     except PiezoScannerError as exc:
         print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
         code = 2

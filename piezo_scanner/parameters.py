@@ -41,7 +41,7 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
 }
 
 NODE_DEFAULTS = {
-    "timeout_s": 1.0, "retransmit_s": 0.1, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
+    "timeout_s": 1.0, "retransmit_s": 0.25, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
     "perturb": 1.0, "min_subscribers": 1, "controller.type": "pvpf", "controller.enabled": True,
     "scan.amplitude": 30.0, "scan.frequency_hz": 40.0, "scan.y_amplitude": 0.0, "scan.frame_s": 0.0,
     "scan.duration_s": 0.0, "scan.waveform": "triangle", "scan.feedforward": "none", "scan.ff_model": "sampled",

@@ -22,8 +22,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from .errors import ConfigError
 from .parameters import SPECS
 
-# per-sample topics: reliable, a deep queue so a slow subscriber (recorder) loses nothing
-SAMPLE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+# per-sample topics: reliable, and a queue of one second of samples at 20 kHz on both sides, so that a
+# subscriber starved of CPU for a while (a recorder, a collector) loses nothing: reliable KEEP_LAST only
+# overwrites what is older than the depth
+SAMPLE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.VOLATILE)
 # reference blocks: late joiners get what is buffered
 REFERENCE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,

@@ -132,7 +132,7 @@ def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
     """All three nodes in this process, stepped by one raw wait-set loop."""
     from rclpy.parameter import Parameter
 
-    from .graph import spin_nodes
+    from .graph import StopFlag, spin_nodes
     from .plant_emulator_node import PlantEmulator
     from .pvpf_controller_node import PVPFController
     from .raster_generator_node import RasterGenerator
@@ -144,6 +144,7 @@ def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
     ov = overrides(spec, n)
     ov["scan.duration_s"] = n / cfg.rate_hz
     ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))])
+    stop = StopFlag(ctx)
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
@@ -158,10 +159,12 @@ def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
             ("controller.", "scan."))])
         nodes = [plant, ctrl, gen]
         plant.on_sample = col.on_sample
-        spin_nodes(nodes, ctx, should_stop=lambda: plant.done, on_tick=lambda now: prog(col.count))
+        spin_nodes(nodes, ctx, should_stop=lambda: plant.done or stop.stopped, on_tick=lambda now: prog(col.count))
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        interrupted = interrupted or stop.stopped
+        stop.restore()
         wall = time.monotonic() - t0
         statuses = {}
         saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
@@ -237,6 +240,9 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         col.on_measurement(k, vx, vy, dx, dy)
 
     loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas)])
+    from .graph import StopFlag
+
+    stop = StopFlag(ctx)
     # the collector must hear everything: wait until it is matched before the nodes start
     ov["min_subscribers"] = 2  # the other node and this collector
     names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
@@ -258,17 +264,23 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                 core = cores[0] if name == "plant_emulator" else cores[1]
                 pre = (lambda c=core: os.sched_setaffinity(0, {c}))
             procs[name] = subprocess.Popen(cmd, preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True)
-        while not col.complete():
+        while not col.complete() and not stop.stopped:
             loop.spin_once(0.05)
             prog(col.count)
             for name, p in procs.items():
                 if p.poll() is not None and p.returncode != 0:
                     raise PiezoScannerError(f"node {name} exited with code {p.returncode} (see its output above)")
             if time.monotonic() - t0 > timeout_s:
-                raise PiezoScannerError(f"parameter 'timeout': the graph did not finish in {timeout_s:g} s")
+                miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
+                miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
+                raise PiezoScannerError(
+                    f"parameter 'timeout': the graph did not finish in {timeout_s:g} s ({col.count}/{n} measurements; "
+                    f"missing drives {miss_u[:5].tolist()}, measurements {miss_v[:5].tolist()})")
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        interrupted = interrupted or stop.stopped
+        stop.restore()
         wall = time.monotonic() - t0
         for p in procs.values():
             if p.poll() is None:

@@ -189,9 +189,41 @@ def test_plant_times_out_drives_zero_and_resumes():
 @pytest.mark.slow
 def test_one_process_per_node_gives_the_offline_samples(voltage):
     spec = ScanSpec(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
-    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=120)
+    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=30)
     off, _ = simulate(voltage, spec, "stepped")
     assert not run.interrupted and run.metrics["samples"] == len(off.t)
     for name in ("u", "V", "d"):
         assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
     assert set(run.statuses["exit_codes"].values()) <= {0}
+
+
+def test_ctrl_c_on_run_stops_cleanly_and_keeps_the_samples(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from piezo_scanner.recording import load_run
+
+    out = tmp_path / "partial.npz"
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.cli", "run", "--duration", "60", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                         start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        buf = ""
+        while "samples" not in buf or "t_sim   0.000" in buf.splitlines()[-1]:
+            buf += p.stderr.readline()
+            assert time.monotonic() - t0 < 60 and p.poll() is None, buf
+        time.sleep(0.5)
+        os.killpg(p.pid, signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stdout + stderr
+    assert "INTERRUPTED" in stdout
+    arrays, meta = load_run(str(out))
+    n = meta["metrics"]["samples"]
+    assert 0 < n < 60 * 20000 and arrays["d"].shape == (n, 2) and not np.isnan(arrays["d"]).any()
