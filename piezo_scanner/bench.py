@@ -79,9 +79,28 @@ def bench_sim(repeats: int = 5) -> dict:
     return res
 
 
+def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
+    """Lock-step samples/s of the graph: (a) composed in one process, (b) one process per node (plus the
+    collector that gathers the samples). The figure is the loop's own rate, start-up left out."""
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from .run_graph import run_composed, run_processes
+    from .simulator import ScanSpec
+
+    spec = dict(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
+    out = {}
+    for name, fn in (("composed", run_composed), ("processes", run_processes)):
+        rates = []
+        for _ in range(repeats):
+            run = fn("config/voltage.yaml", ScanSpec(**spec), progress=False)
+            rates.append(run.metrics["real_time_factor"] * 20000.0)
+        out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m piezo_scanner.bench")
-    p.add_argument("what", choices=["sim"])
+    p.add_argument("what", choices=["sim", "loop"])
     p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
@@ -94,6 +113,14 @@ def main(argv=None) -> int:
         print(f"  offline, block LTI (closed loop)   {r['offline_block_samples_per_s'] / 1e6:7.2f} M samples/s (target >= 5)")
         print(f"  offline, stepped, linear           {r['offline_stepped_linear_samples_per_s'] / 1e3:7.1f} k samples/s")
         print(f"  offline, stepped, hysteresis on    {r['offline_stepped_hysteresis_samples_per_s'] / 1e3:7.1f} k samples/s")
+    if a.what == "loop":
+        r = bench_loop(max(1, a.repeats))
+        print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward")
+        for name, target in (("composed", 20000), ("processes", 5000)):
+            v = r[name]["samples_per_s"]
+            runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
+            print(f"  {name:10s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
+                  f"runs: {runs})")
     return 0
 
 
