@@ -50,6 +50,20 @@ def _positive_float(name: str):
     return conv
 
 
+def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None:
+    """The options of a scan, shared by `simulate` and `run` (their defaults differ)."""
+    p.add_argument("--config", default=config, help=f"ROS 2 params YAML (a path, or voltage | charge | realistic); "
+                                                    f"default {config}")
+    p.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC under charge drive); default 30")
+    p.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
+    p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
+    p.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
+    p.add_argument("--y-amplitude", type=float, default=y_amplitude,
+                   help=f"slow y ramp from -A to +A per frame; default {y_amplitude:g}")
+    p.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
+    p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=feedforward)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="piezo-scanner", description="Emulated piezoelectric tube scanner (Bhikkaji et al., 2007).")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -71,14 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_design)
 
     s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
-    s.add_argument("--config", default="voltage", help="ROS 2 params YAML (a path, or voltage | charge); default voltage")
-    s.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC under charge drive); default 30")
-    s.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
-    s.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
-    s.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
-    s.add_argument("--y-amplitude", type=float, default=0.0, help="slow y ramp from -A to +A per frame; default 0")
-    s.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
-    s.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default="none")
+    _add_scan_args(s, config="voltage", y_amplitude=0.0, feedforward="none")
     s.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
                    help="model of the shaping: the ZOH-sampled model (exact for the emulator) or the paper's G(jw)")
     s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
@@ -92,14 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
-    r.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
-    r.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
-    r.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC); default 30")
-    r.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; default 40")
-    r.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
-    r.add_argument("--y-amplitude", type=float, default=10.0, help="slow y ramp from -A to +A; default 10")
-    r.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
-    r.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default="closed-loop")
+    _add_scan_args(r, config="config/voltage.yaml", y_amplitude=10.0, feedforward="closed-loop")
     r.add_argument("--perturb", type=float, default=1.0, help="added mass: resonance factor, e.g. 0.95")
     r.add_argument("--processes", action="store_true",
                    help="one process per node (as ros2 run starts them) instead of all composed in this one")

@@ -22,7 +22,7 @@ from .instrument import InstrumentConfig
 from .lockstep import ControllerSide
 from .parameters import node_defaults
 from .ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     refuse_read_only)
+                     flush, refuse_read_only)
 
 
 class PVPFController(Node):
@@ -124,12 +124,9 @@ class PVPFController(Node):
         self.pub_status.publish(msg)
 
     def finish(self) -> None:
-        """Last status; wait (up to 2 s) until every subscriber has acknowledged what was sent."""
-        from rclpy.duration import Duration
-
+        """Last status, and everything sent acknowledged before the node goes."""
         self.publish_status(time.monotonic())
-        self.pub.wait_for_all_acked(Duration(seconds=2))
-        self.pub_status.wait_for_all_acked(Duration(seconds=1))
+        flush(self.pub, self.pub_status)
 
 
 def main(args=None):

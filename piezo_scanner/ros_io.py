@@ -155,6 +155,14 @@ def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters
     return msg
 
 
+def flush(*publishers, timeout_s: float = 2.0) -> None:
+    """Wait (up to timeout_s each) until every subscriber has acknowledged what the publishers sent."""
+    from rclpy.duration import Duration
+
+    for pub in publishers:
+        pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
+
 def init_context(args=None):
     """A fresh rclpy context (the tests make their own; the nodes' main() uses this one)."""
     ctx = rclpy.Context()
