@@ -209,16 +209,28 @@ def cmd_run(args) -> int:
 
     if args.out and os.path.exists(args.out) and not args.force:
         raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+    ext = os.path.splitext(args.out or "")[1].lower()
+    if args.out and ext not in (".mcap", ".npz"):
+        raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
+    record = args.out if ext == ".mcap" else None
     spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
                     waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
                     feedforward=args.feedforward, perturb=args.perturb)
-    run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet)
+    run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
+                                                              record=record, force=args.force)
     m = run.metrics
     mode = "one process per node" if args.processes else "composed in one process"
-    if args.out:
+    if args.out and not record:
         meta = {"spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__}, "config": args.config,
                 "mode": mode, "metrics": m}
         save_run(args.out, run.result, meta)
+    if record:
+        rec = run.statuses.get("recorder") or {}
+        from .bag import load
+
+        got = load(record)
+        m["messages"] = got.counts
+        m["gaps"] = {t: len(g) for t, g in (got.metadata.get("piezo_scanner.recording", {}).get("gaps", {})).items()}
     plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out else None)
     if plot and m.get("samples", 0) > 0:
         from .plots import plot_scan

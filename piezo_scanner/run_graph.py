@@ -6,6 +6,7 @@ a subscriber of ``drive`` and ``measurement`` with one process per node), then m
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -128,8 +129,9 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
     return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
 
 
-def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
-    """All three nodes in this process, stepped by one raw wait-set loop."""
+def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None = None, force: bool = False,
+                 compression: str = "zstd") -> GraphRun:
+    """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the recorder too."""
     from rclpy.parameter import Parameter
 
     from .graph import StopFlag, spin_nodes
@@ -148,16 +150,28 @@ def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
+    recorder = None
     interrupted = False
     t0 = time.monotonic()
     try:
+        if record:
+            from .recorder_node import Recorder
+
+            ov["min_subscribers"] = 2  # the peer and the recorder
+            rec = Recorder(context=ctx, parameter_overrides=[
+                Parameter("output", value=record), Parameter("force", value=force),
+                Parameter("compression", value=compression), Parameter("loop_rate_hz", value=cfg.rate_hz),
+                Parameter("config_file", value=os.path.abspath(cfg_path(config))),
+                Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov}))])
+            recorder = rec
         params = [Parameter(k, value=v) for k, v in ov.items()]
         plant = PlantEmulator(context=ctx, parameter_overrides=[p for p in params if p.name in (
-            "max_samples", "perturb")])
-        ctrl = PVPFController(context=ctx, parameter_overrides=[p for p in params if p.name.startswith("controller.")])
+            "max_samples", "perturb", "min_subscribers")])
+        ctrl = PVPFController(context=ctx, parameter_overrides=[p for p in params if p.name.startswith("controller.")
+                                                                or p.name == "min_subscribers"])
         gen = RasterGenerator(context=ctx, parameter_overrides=[p for p in params if p.name.startswith(
             ("controller.", "scan."))])
-        nodes = [plant, ctrl, gen]
+        nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
         plant.on_sample = col.on_sample
         spin_nodes(nodes, ctx, should_stop=lambda: plant.done or stop.stopped, on_tick=lambda now: prog(col.count))
     except KeyboardInterrupt:
@@ -169,7 +183,12 @@ def run_composed(config: str, spec: ScanSpec, progress=True) -> GraphRun:
         statuses = {}
         saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
         for node in nodes:
-            statuses[node.get_name()] = _status_dict(node)
+            if node is not recorder:
+                statuses[node.get_name()] = _status_dict(node)
+        if recorder is not None:
+            params = {n.get_name(): {k: v for k, v in n.params.items()} for n in nodes if n is not recorder}
+            statuses["recorder"] = recorder.finish({"node_parameters": params})
+        for node in nodes:
             node.destroy_node()
         ctx.try_shutdown()
     prog(col.count, force=True)
@@ -208,7 +227,8 @@ def _param_args(ov: dict, names) -> list[str]:
     return out
 
 
-def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0) -> GraphRun:
+def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
+                  record: str | None = None, force: bool = False, compression: str = "zstd") -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor  # noqa: F401
@@ -244,7 +264,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
 
     stop = StopFlag(ctx)
     # the collector must hear everything: wait until it is matched before the nodes start
-    ov["min_subscribers"] = 2  # the other node and this collector
+    ov["min_subscribers"] = 3 if record else 2  # the other node, this collector, and the recorder
     names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
              "pvpf_controller": ("controller.", "min_subscribers"),
              "raster_generator": ("controller.", "scan.")}
@@ -255,6 +275,12 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     interrupted = False
     t0 = time.monotonic()
     try:
+        if record:
+            rec_args = ["-p", f"output:={os.path.abspath(record)}", "-p", f"force:={'true' if force else 'false'}",
+                        "-p", f"compression:={compression}", "-p", f"loop_rate_hz:={cfg.rate_hz!r}",
+                        "-p", f"config_file:={path}"]
+            procs["recorder"] = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
+                                                  *rec_args], stdin=subprocess.DEVNULL, start_new_session=True)
         order = ["raster_generator", "pvpf_controller", "plant_emulator"]
         for i, name in enumerate(order):
             cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", path,
@@ -282,9 +308,16 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         interrupted = interrupted or stop.stopped
         stop.restore()
         wall = time.monotonic() - t0
-        for p in procs.values():
+        # the nodes first (they wait until the recorder has acknowledged everything), the recorder last
+        for name in sorted(procs, key=lambda k: k == "recorder"):
+            p = procs[name]
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGINT)
+            if name != "recorder":
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    pass
         for name, p in procs.items():
             try:
                 p.wait(timeout=10)

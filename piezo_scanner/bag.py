@@ -1,0 +1,96 @@
+"""Recordings read back into numpy: ``piezo_scanner.bag.load(path)`` (the analysis and the tests use it)."""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import wire
+from .mcap_io import iter_raw, read_metadata
+
+
+@dataclass
+class Recording:
+    """Per-sample arrays by topic (sorted by sample, duplicates dropped) and the file's metadata."""
+
+    drive: np.ndarray  # (N, 3): sample, x_plus, y_plus
+    measurement: np.ndarray  # (N, 5): sample, V_x-, V_y-, d_x (m), d_y (m)
+    reference: dict  # start_sample -> (x, y, desired_dx) arrays
+    status: list  # decoded ScannerStatus as dicts (needs the generated messages) or []
+    counts: dict  # messages per topic, as recorded (duplicates included)
+    metadata: dict = field(default_factory=dict)
+    recovered: bool = False
+
+    def desired_dx(self) -> np.ndarray:
+        if not self.reference:
+            return np.zeros(0)
+        parts = [self.reference[k][2] for k in sorted(self.reference)]
+        return np.concatenate(parts)
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
+
+
+def _topic_kind(topic: str, schema: str) -> str:
+    return schema.rsplit("/", 1)[-1]
+
+
+def load(path: str, recover: bool | None = None) -> Recording:
+    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file."""
+    meta = {}
+    recovered = False
+    if recover is None:
+        try:
+            meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
+            recover = False
+        except Exception:  # noqa: BLE001 - no summary: the writer did not finish
+            recover = True
+    recovered = bool(recover)
+    drives, meas, refs, status, counts = {}, {}, {}, [], {}
+    for topic, schema, data, _log, _pub in iter_raw(path, recover=recover):
+        counts[topic] = counts.get(topic, 0) + 1
+        kind = _topic_kind(topic, schema)
+        if kind == "DriveCommand":
+            k, _, _, x, y = wire.unpack_drive(data)
+            drives[k] = (k, x, y)
+        elif kind == "Measurement":
+            k, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
+            meas[k] = (k, vx, vy, dx, dy)
+        elif kind == "ReferenceBlock":
+            msg = _decode(data, "ReferenceBlock")
+            if msg is not None:
+                refs[msg.start_sample] = (np.asarray(msg.x), np.asarray(msg.y), np.asarray(msg.desired_dx))
+        elif kind == "ScannerStatus":
+            msg = _decode(data, "ScannerStatus")
+            if msg is not None:
+                status.append({f: getattr(msg, f) for f in ("node", "mode", "sample", "saturated_samples",
+                                                            "rejected_nonfinite", "rejected_duplicate",
+                                                            "rejected_index", "timeouts", "real_time_factor")})
+    arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
+    return Recording(arr(drives, 3), arr(meas, 5), refs, status, counts, meta, recovered)
+
+
+def _decode(data: bytes, name: str):
+    try:
+        from rclpy.serialization import deserialize_message
+
+        import piezo_scanner_msgs.msg as m
+    except ImportError:
+        return None
+    return deserialize_message(data, getattr(m, name))
+
+
+def _maybe_json(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        try:
+            out[k] = json.loads(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    return out
+
+
+SAMPLE_OF = struct.Struct("<Q")

@@ -1,0 +1,158 @@
+"""recorder: every topic of the graph to MCAP (ROS 2 profile), readable by Foxglove, the mcap CLI and rosbag2.
+
+Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS. It counts the
+messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
+and gaps go into the file's metadata (``piezo_scanner.recording``) and are printed at the end.
+SIGINT or SIGTERM finish the file (summary, indexes). After a SIGKILL the file reads up to its last
+complete chunk: ``piezo_scanner.bag.load(path, recover=True)``. It never overwrites a file unless
+``force`` is set.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
+
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
+
+from . import __version__
+from .graph import node_main
+from .mcap_io import McapWriter, qos_yaml
+from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all
+
+# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None)
+KNOWN = {
+    "drive": (DriveCommand, SAMPLE_QOS, 12),
+    "measurement": (Measurement, SAMPLE_QOS, 12),
+    "reference": (ReferenceBlock, REFERENCE_QOS, None),
+    "status": (ScannerStatus, STATUS_QOS, 4),
+    "/clock": (Clock, CLOCK_QOS, 4),
+}
+SAMPLE_TOPICS = ("drive", "measurement")
+TIME = struct.Struct("<iI")
+SAMPLE = struct.Struct("<Q")
+
+
+class SampleCheck:
+    """Continuity of a per-sample topic: new samples, duplicates (retransmissions), gaps."""
+
+    def __init__(self):
+        self.next = 0
+        self.duplicates = 0
+        self.gaps: list[tuple[int, int]] = []
+
+    def see(self, k: int) -> None:
+        if k == self.next:
+            self.next += 1
+        elif k < self.next:
+            self.duplicates += 1
+        else:
+            self.gaps.append((self.next, k - 1))
+            self.next = k + 1
+
+
+class Recorder(Node):
+    NODE_NAME = "recorder"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, {"output": "bags/recording.mcap", "force": False,
+                               "topics": ["drive", "measurement", "reference", "status", "/clock"],
+                               "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
+                               "config_file": "", "run_info": ""})
+        self.params = p
+        unknown = [t for t in p["topics"] if t not in KNOWN]
+        if unknown:
+            from .errors import ConfigError
+            raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
+        self.writer = McapWriter(p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"]))
+        self.rate = p["loop_rate_hz"]
+        self.counts = {t: 0 for t in p["topics"]}
+        self.checks = {t: SampleCheck() for t in p["topics"] if t in SAMPLE_TOPICS}
+        self.subs = []
+        for topic in p["topics"]:
+            msg_type, qos, off = KNOWN[topic]
+            full = self.resolve_topic_name(topic)
+            tname = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+            cid = self.writer.add_topic(full, tname, qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL",
+                                                                qos.depth))
+            handler = self._handler(topic, cid, off)
+            sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
+            self.subs.append((sub, handler))
+        self.t_start = time.time()
+        self.get_logger().info(f"recording {', '.join(p['topics'])} to {p['output']}")
+
+    def _handler(self, topic, cid, off):
+        counts, writer, check = self.counts, self.writer, self.checks.get(topic)
+
+        def on_bytes(data: bytes) -> None:
+            now = time.time_ns()
+            if off is not None:
+                sec, ns = TIME.unpack_from(data, off)
+                pub = sec * 1_000_000_000 + ns
+            else:  # a reference block: its first sample's time
+                m = deserialize_message(data, ReferenceBlock)
+                pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else now
+            writer.write(cid, data, now, pub, counts[topic] & 0xFFFFFFFF)
+            counts[topic] += 1
+            if check is not None:
+                check.see(SAMPLE.unpack_from(data, 4)[0])
+        return on_bytes
+
+    def fast_subs(self):
+        return list(self.subs)
+
+    def poll(self, now: float) -> None:
+        pass
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def summary(self) -> dict:
+        return {"messages": dict(self.counts),
+                "gaps": {t: c.gaps for t, c in self.checks.items()},
+                "duplicates": {t: c.duplicates for t, c in self.checks.items()},
+                "samples": {t: c.next for t, c in self.checks.items()},
+                "rate_hz": self.rate, "package_version": __version__,
+                "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
+                "publish_time": "simulated time of the sample (its stamp), ns"}
+
+    def finish(self, extra_metadata: dict | None = None) -> dict:
+        """Take what is still queued, then write counts, gaps and parameters and close the file."""
+        if self.writer.closed:
+            return self.summary()
+        for sub, handler in self.subs:
+            while True:
+                got = sub.handle.take_message(sub.msg_type, True)
+                if got is None:
+                    break
+                handler(got[0])
+        s = self.summary()
+        self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
+        cfg = self.params["config_file"]
+        info = {"config_file": cfg, "run_info": self.params["run_info"]}
+        if cfg and os.path.exists(cfg):
+            with open(cfg, encoding="utf-8") as fh:
+                info["config_text"] = fh.read()
+        for k, v in (extra_metadata or {}).items():
+            info[k] = v if isinstance(v, str) else json.dumps(v)
+        self.writer.metadata("piezo_scanner.parameters", info)
+        self.writer.finish()
+        gaps = sum(len(g) for g in s["gaps"].values())
+        line = ", ".join(f"{t}: {n}" for t, n in s["messages"].items())
+        self.get_logger().info(f"{self.params['output']}: {line}; gaps: {gaps}")
+        return s
+
+
+def main(args=None):
+    raise SystemExit(node_main(Recorder, args))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,150 @@
+"""The recorder: MCAP in the ROS 2 profile, nothing lost, valid after SIGINT/SIGTERM, readable after SIGKILL."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from mcap.reader import make_reader  # noqa: E402
+from mcap_ros2.decoder import DecoderFactory  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+
+import piezo_scanner_msgs.msg as msgs  # noqa: E402
+from piezo_scanner import wire  # noqa: E402
+from piezo_scanner.bag import load  # noqa: E402
+from piezo_scanner.errors import PiezoScannerError  # noqa: E402
+from piezo_scanner.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.mcap_io import SEPARATOR, McapWriter  # noqa: E402
+from piezo_scanner.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.simulator import ScanSpec, simulate  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+
+
+def check_recording(path, n):
+    """Profile, schemas, QoS metadata, every message decoded two ways, stamps, counts and gaps."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and reader.get_header().profile == "ros2"
+        for schema in summary.schemas.values():
+            assert schema.encoding == "ros2msg"
+        drive = summary.schemas[next(c.schema_id for c in summary.channels.values() if c.topic.endswith("/drive"))]
+        assert f"{SEPARATOR}\nMSG: builtin_interfaces/Time\n" in drive.data.decode()
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "cdr" and "reliability" in ch.metadata["offered_qos_profiles"]
+        seen = {}
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            cls = getattr(msgs, schema.name.split("/")[-1], None)
+            if cls is not None:  # rclpy's deserializer agrees with mcap_ros2's decoder
+                ours = deserialize_message(message.data, cls)
+                if hasattr(ours, "sample"):
+                    assert ours.sample == decoded.sample
+            if channel.topic.endswith(("/drive", "/measurement")):
+                k = decoded.sample
+                assert message.publish_time == k * 1_000_000_000 // 20000  # the simulated stamp
+                seen.setdefault(channel.topic, set()).add(k)
+        for topic in ("/drive", "/measurement"):
+            assert seen[topic] == set(range(n)), topic
+    rec = load(path)
+    meta = rec.metadata["piezo_scanner.recording"]
+    assert meta["gaps"] == {"drive": [], "measurement": []}
+    assert meta["samples"] == {"drive": n, "measurement": n}
+    assert "config_text" in rec.metadata["piezo_scanner.parameters"]
+    return rec
+
+
+def test_composed_run_records_everything(tmp_path):
+    path = str(tmp_path / "scan.mcap")
+    run = run_composed("config/voltage.yaml", ScanSpec(**SPEC), progress=False, record=path)
+    n = run.metrics["samples"]
+    rec = check_recording(path, n)
+    off, _ = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
+    assert np.array_equal(rec.measurement[:, 3:5], off.d) and np.array_equal(rec.drive[:, 1:], off.u)
+    assert np.array_equal(rec.desired_dx()[:n], off.desired_dx_m)
+    assert "node_parameters" in rec.metadata["piezo_scanner.parameters"]
+
+
+@pytest.mark.slow
+def test_recorder_in_its_own_process_records_everything(tmp_path):
+    path = str(tmp_path / "scan.mcap")
+    run = run_processes("config/voltage.yaml", ScanSpec(**SPEC), progress=False, record=path, timeout_s=120)
+    assert run.statuses["exit_codes"]["recorder"] == 0
+    rec = check_recording(path, run.metrics["samples"])
+    off, _ = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
+    assert np.array_equal(rec.measurement[:, 3:5], off.d)
+
+
+def test_never_overwrites_without_force(tmp_path):
+    path = tmp_path / "x.mcap"
+    path.write_bytes(b"keep me")
+    with pytest.raises(PiezoScannerError, match="exists"):
+        McapWriter(str(path))
+    assert path.read_bytes() == b"keep me"
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "run", "--duration", "0.05", "--out", str(path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--force" in r.stderr and path.read_bytes() == b"keep me"
+
+
+def _recorder_with_publisher(tmp_path, n, sig):
+    """A recorder process, n measurements published at it, then signal ``sig``; returns the file path."""
+    from piezo_scanner.ros_io import SAMPLE_QOS
+
+    path = str(tmp_path / "rec.mcap")
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args", "-p", f"output:={path}",
+                          "-p", "chunk_size:=65536", "-p", "topics:=[measurement]"],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("feeder", context=ctx)
+    pub = node.create_publisher(msgs.Measurement, "measurement", SAMPLE_QOS)
+    try:
+        t0 = time.monotonic()
+        while pub.get_subscription_count() == 0:
+            time.sleep(0.05)
+            assert time.monotonic() - t0 < 30 and p.poll() is None, p.stderr.read() if p.poll() is not None else ""
+        for k in range(n):
+            pub.publish(wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0))
+        from rclpy.duration import Duration
+
+        assert pub.wait_for_all_acked(Duration(seconds=20))
+        time.sleep(0.5)  # let the recorder take and write what it has received
+        os.killpg(p.pid, sig)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        node.destroy_node()
+        ctx.try_shutdown()
+    return path, p.returncode, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_and_sigterm_finish_a_valid_file(tmp_path, sig):
+    path, code, err = _recorder_with_publisher(tmp_path, 20000, sig)
+    assert code == 0 and "Traceback" not in err, err
+    rec = load(path)
+    assert not rec.recovered
+    assert np.array_equal(rec.measurement[:, 0], np.arange(20000))
+    assert rec.metadata["piezo_scanner.recording"]["gaps"] == {"measurement": []}
+
+
+def test_sigkill_leaves_the_completed_chunks_readable(tmp_path):
+    path, code, _ = _recorder_with_publisher(tmp_path, 30000, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    with pytest.raises(Exception):
+        with open(path, "rb") as fh:
+            make_reader(fh).get_summary().statistics  # no summary: the writer never finished
+    rec = load(path)  # recovers by reading linearly
+    assert rec.recovered
+    k = rec.measurement[:, 0]
+    assert len(k) > 5000  # several 64 KiB chunks were complete
+    assert np.array_equal(k, np.arange(len(k)))  # a clean prefix, every message decodable
+    assert np.allclose(rec.measurement[:, 3], k * 1e-9)
