@@ -59,7 +59,8 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
     p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
     p.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
     p.add_argument("--y-amplitude", type=float, default=y_amplitude,
-                   help=f"slow y ramp from -A to +A per frame; default {y_amplitude:g}")
+                   help=f"slow y axis: ramps 0 -> +A -> -A -> 0 over the run (one frame up, one down); "
+                        f"default {y_amplitude:g}")
     p.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
     p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=feedforward)
 
@@ -109,6 +110,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
     r.set_defaults(func=cmd_run)
+
+    a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
+    a.add_argument("file", metavar="FILE.mcap")
+    a.add_argument("--frequency", type=float, default=None, help="scan frequency, Hz (default: from the recording)")
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=cmd_analyze)
+
+    pl = sub.add_parser("plot", help="PNGs of a recording: d_x against the desired path, the error, the x-y path")
+    pl.add_argument("file", metavar="FILE.mcap")
+    pl.add_argument("--out", default="plots", help="output directory; default ./plots")
+    pl.set_defaults(func=cmd_plot)
 
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
@@ -249,6 +261,38 @@ def cmd_run(args) -> int:
     if args.json:
         print(json.dumps(m))
     return 130 if run.interrupted else 0
+
+
+def _existing_file(path: str) -> str:
+    import os
+
+    if not os.path.isfile(path):
+        raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording)")
+    return path
+
+
+def cmd_analyze(args) -> int:
+    from .analysis import analyze
+
+    m = analyze(_existing_file(args.file), args.frequency)
+    if args.json:
+        print(json.dumps(m))
+        return 0
+    if "tracking" in m:
+        _print_metrics(f"{args.file}: {m['samples']} samples, real-time factor {m['real_time_factor']:.2f}", m)
+    else:
+        print(f"{args.file}: {m['samples']} samples (less than one period: no metrics)")
+    print(f"  messages: {m['messages']}")
+    print(f"  gaps: {m['gaps']}" + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else ""))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .analysis import plot_recording
+
+    for f in plot_recording(_existing_file(args.file), args.out):
+        print(f)
+    return 0
 
 
 def cmd_plot_hysteresis(args) -> int:

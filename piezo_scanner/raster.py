@@ -30,10 +30,11 @@ def sine(t: np.ndarray, amplitude: float, frequency_hz: float) -> np.ndarray:
 
 
 def ramp(t: np.ndarray, amplitude: float, frame_s: float) -> np.ndarray:
-    """The slow y ramp: from -amplitude to +amplitude over each frame of ``frame_s`` seconds."""
+    """The slow y axis: ramps between -amplitude and +amplitude, up then down, one frame each way per
+    ``frame_s`` seconds. It starts at 0 (where the tube rests) and never jumps, so it excites no ringing."""
     if amplitude == 0.0:
         return np.zeros_like(t)
-    return amplitude * (2.0 * np.mod(t, frame_s) / frame_s - 1.0)
+    return triangle(t, amplitude, 1.0 / frame_s)
 
 
 def triangle_harmonics(amplitude: float, frequency_hz: float, max_hz: float) -> tuple[np.ndarray, np.ndarray]:

@@ -69,10 +69,23 @@ def declare_all(node: Node, defaults: dict) -> dict:
         except (InvalidParameterValueException, ParameterException, TypeError) as exc:
             lo_hi = SPECS.get(name, ("", None, None, False))
             accepted = f"[{lo_hi[1]:g}, {lo_hi[2]:g}]" if lo_hi[1] is not None else f"a {type(value).__name__}"
-            raise ConfigError(name, f"refused: {exc}", accepted) from None
+            got = overrides.get(name)
+            problem = f"{got.value!r} refused" if got is not None else "refused"
+            if not isinstance(exc, InvalidParameterValueException):
+                problem += f" ({type(exc).__name__})"
+            raise ConfigError(name, problem, accepted) from None
         out[name] = p.value
         if isinstance(value, float) and isinstance(out[name], int):
             out[name] = float(out[name])
+    from .parameters import package_defaults
+
+    # a params file with '/**' gives every node every key: warn only of names no node of the package has
+    known = set(package_defaults()) | set(defaults) | {"use_sim_time", "output", "force", "topics", "compression",
+                                                       "chunk_size", "config_file", "run_info", "rate", "loop"}
+    unknown = sorted(k for k in overrides if k not in known)
+    if unknown:
+        node.get_logger().warning(f"ignoring parameters this node does not have: {', '.join(unknown)} "
+                                  "(a typo? `ros2 param list` shows the known ones)")
     return out
 
 

@@ -106,7 +106,7 @@ class Progress:
         self.last = now
         wall = now - self.t0
         rtf = count / self.rate / wall if wall > 0 else 0.0
-        print(f"[run] t_sim {count / self.rate:7.3f} s  samples {count}/{self.n}  RTF {rtf:5.2f}  "
+        print(f"[run] t_sim {count / self.rate:7.3f} s  samples {count}/{self.n}  RTF {rtf:5.2f} (with start-up)  "
               f"wall {wall:6.1f} s", file=self.stream, flush=True)
 
 
