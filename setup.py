@@ -27,6 +27,8 @@ NODE_EXECUTABLES = [
     'plant_emulator = piezo_scanner.plant_emulator_node:main',
     'pvpf_controller = piezo_scanner.pvpf_controller_node:main',
     'raster_generator = piezo_scanner.raster_generator_node:main',
+    'recorder = piezo_scanner.recorder_node:main',
+    'replay = piezo_scanner.replay_node:main',
 ]
 # ---------------------------------------------------------------------------
 

@@ -122,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default="plots", help="output directory; default ./plots")
     pl.set_defaults(func=cmd_plot)
 
+    rp = sub.add_parser("replay", help="publish a recording again, with its timing in simulated time")
+    rp.add_argument("file", metavar="FILE.mcap")
+    rp.add_argument("--rate", type=float, default=1.0, help="timing scale (2: twice as fast; 0: as fast as possible)")
+    rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    rp.add_argument("--topics", nargs="*", default=[], help="only these recorded topics")
+    rp.set_defaults(func=cmd_replay)
+
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
     h.add_argument("--charge-config", default="charge")
@@ -285,6 +292,32 @@ def cmd_analyze(args) -> int:
     print(f"  messages: {m['messages']}")
     print(f"  gaps: {m['gaps']}" + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else ""))
     return 0
+
+
+def cmd_replay(args) -> int:
+    from rclpy.parameter import Parameter
+
+    from .graph import StopFlag, spin_nodes
+    from .replay_node import Replay
+    from .ros_io import init_context
+
+    _existing_file(args.file)
+    if not (args.rate >= 0 and math.isfinite(args.rate)):
+        raise PiezoScannerError(f"parameter '--rate': {args.rate} (accepted: a number >= 0; 0 = as fast as possible)")
+    ctx = init_context([])
+    stop = StopFlag(ctx)
+    node = Replay(context=ctx, parameter_overrides=[
+        Parameter("file", value=args.file), Parameter("rate", value=float(args.rate)),
+        Parameter("loop", value=bool(args.loop)), Parameter("topics", value=list(args.topics) or [""])])
+    try:
+        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or node.done)
+        node.finish()
+    finally:
+        stop.restore()
+        node.destroy_node()
+        ctx.try_shutdown()
+    print(f"replayed {node.published} messages" + (" (interrupted)" if stop.stopped else ""))
+    return 130 if stop.stopped else 0
 
 
 def cmd_plot(args) -> int:

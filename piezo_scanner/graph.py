@@ -29,7 +29,7 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
     it = 0
     try:
         while context.ok() and not should_stop():
-            got = loop.spin_once(wait_s)
+            got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
             it += 1
             if got == 0 or it & 63 == 0:
                 now = time.monotonic()

@@ -102,7 +102,7 @@ class RawLoop:
     def __init__(self, context, subscriptions: list[tuple[object, Callable[[bytes], None]]]):
         self.context = context
         self.subs = subscriptions
-        self.wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
+        self.wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle) if subscriptions else None
 
     def spin_once(self, timeout_s: float) -> int:
         """Wait up to timeout_s for messages; handle all that are there. Returns how many were handled."""

@@ -148,3 +148,46 @@ def test_sigkill_leaves_the_completed_chunks_readable(tmp_path):
     assert len(k) > 5000  # several 64 KiB chunks were complete
     assert np.array_equal(k, np.arange(len(k)))  # a clean prefix, every message decodable
     assert np.allclose(rec.measurement[:, 3], k * 1e-9)
+
+
+def _per_topic(path):
+    from piezo_scanner.mcap_io import iter_raw
+
+    out = {}
+    for topic, _schema, data, _log, pub in iter_raw(path):
+        out.setdefault(topic, []).append((data, pub))
+    return out
+
+
+@pytest.mark.parametrize("rate", [0.0, 4.0])
+def test_recording_a_replay_gives_the_same_messages(tmp_path, rate):
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.graph import spin_nodes
+    from piezo_scanner.recorder_node import Recorder
+    from piezo_scanner.replay_node import Replay
+    from piezo_scanner.ros_io import init_context
+
+    a, b = "bags/pvpf_feedforward.mcap", str(tmp_path / "b.mcap")  # an example recording of bags/
+    ctx = init_context([])
+    rec = Recorder(context=ctx, parameter_overrides=[Parameter("output", value=b),
+                                                     Parameter("topics", value=["drive", "measurement"])])
+    rep = Replay(context=ctx, parameter_overrides=[Parameter("file", value=a), Parameter("rate", value=rate),
+                                                   Parameter("topics", value=["/drive", "/measurement"]),
+                                                   Parameter("wait_for_subscribers", value=1)])
+    t0 = time.monotonic()
+    try:
+        spin_nodes([rec, rep], ctx, should_stop=lambda: rep.done)
+        spin_nodes([rec], ctx, should_stop=lambda: rec.counts["measurement"] >= 5000 or time.monotonic() - t0 > 30)
+        wall = time.monotonic() - t0
+        rec.finish()
+    finally:
+        rec.destroy_node()
+        rep.destroy_node()
+        ctx.try_shutdown()
+    A, B = _per_topic(a), _per_topic(b)
+    for topic in ("/drive", "/measurement"):
+        assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], topic  # same payloads, same order
+        assert [p for _, p in B[topic]] == [p for _, p in A[topic]]  # the simulated stamps travel with them
+    if rate:
+        assert wall >= 0.8 * 0.25 / rate  # the recorded timing (0.25 s simulated), scaled

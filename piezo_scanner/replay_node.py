@@ -1,0 +1,105 @@
+"""replay: a recording's messages published again as raw bytes, with their recorded timing in simulated time.
+
+``rate`` scales the timing (2.0: twice as fast; 0: as fast as possible). ``/clock`` is published from the
+recording's simulated time when the recording has none. ``loop`` starts again at the end; ``topics``
+picks some of the recorded topics (all when empty).
+"""
+from __future__ import annotations
+
+import importlib
+import time
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from .errors import ConfigError
+from .graph import node_main
+from .mcap_io import iter_raw
+from .recorder_node import KNOWN
+from .ros_io import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, declare_all
+
+
+def _msg_class(schema_name: str):
+    pkg, _, name = schema_name.replace("/msg/", "/").partition("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+class Replay(Node):
+    NODE_NAME = "replay"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, {"file": "", "rate": 1.0, "loop": False, "topics": [""], "wait_for_subscribers": 0})
+        self.params = p
+        if not p["file"]:
+            raise ConfigError("file", "missing", "the .mcap recording to replay")
+        if not (0.0 <= p["rate"] <= 1e6):
+            raise ConfigError("rate", f"{p['rate']}", "[0, 1e6]; 0 = as fast as possible")
+        wanted = {t for t in p["topics"] if t}
+        self.messages = []
+        topics = {}
+        for topic, schema, data, _log, pub in iter_raw(p["file"], recover=True):
+            if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
+                continue
+            topics.setdefault(topic, schema)
+            self.messages.append((topic, data, pub))
+        if not self.messages:
+            raise ConfigError("file", f"{p['file']} holds no messages on {sorted(wanted) or 'any topic'}",
+                              "a recording of this package's topics")
+        self.pubs = {}
+        for topic, schema in topics.items():
+            qos = KNOWN.get(topic.rsplit("/", 1)[-1] if topic != "/clock" else "/clock", (None, SAMPLE_QOS))[1]
+            self.pubs[topic] = self.create_publisher(_msg_class(schema), topic, qos)
+        self.clock = None if "/clock" in topics else self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self.index = 0
+        self.t0_wall = None
+        self.t0_sim = self.messages[0][2]
+        self.done = False
+        self.published = 0
+        self.get_logger().info(f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}")
+
+    def fast_subs(self):
+        return []
+
+    def poll(self, now: float) -> None:
+        """Publish every message whose time has come (all of them at rate 0)."""
+        if self.done:
+            return
+        if self.t0_wall is None:
+            need = int(self.params["wait_for_subscribers"])
+            if need and min(pub.get_subscription_count() for pub in self.pubs.values()) < need:
+                return
+            self.t0_wall = now
+        rate = self.params["rate"]
+        msgs = self.messages
+        while self.index < len(msgs):
+            topic, data, pub = msgs[self.index]
+            if rate > 0 and (pub - self.t0_sim) / 1e9 / rate > now - self.t0_wall:
+                break
+            self.pubs[topic].publish(data)
+            self.published += 1
+            if self.clock is not None and topic.endswith("measurement") and self.index % 200 == 0:
+                c = Clock()
+                c.clock.sec, c.clock.nanosec = divmod(pub, 1_000_000_000)
+                self.clock.publish(c)
+            self.index += 1
+            if rate > 0 and self.index % 256 == 0:
+                break  # let the loop breathe
+        if self.index >= len(msgs):
+            if self.params["loop"]:
+                self.index, self.t0_wall = 0, time.monotonic()
+            else:
+                self.done = True
+
+    def finish(self) -> None:
+        from .ros_io import flush
+
+        flush(*self.pubs.values())
+
+
+def main(args=None):
+    raise SystemExit(node_main(Replay, args))
+
+
+if __name__ == "__main__":
+    main()

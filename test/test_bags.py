@@ -1,0 +1,53 @@
+"""The example recordings in bags/: they decode, analyse to what the paper describes, and replay."""
+import os
+
+import pytest
+
+pytest.importorskip("rclpy")
+from piezo_scanner.analysis import analyze  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+BAGS = {"open_loop": "bags/open_loop.mcap", "pvpf": "bags/pvpf.mcap", "pvpf_feedforward": "bags/pvpf_feedforward.mcap"}
+
+
+@pytest.mark.parametrize("name", sorted(BAGS))
+def test_examples_are_small_complete_and_decode(name):
+    from test_recorder import check_recording
+
+    path = BAGS[name]
+    assert os.path.getsize(path) < 2 * 1024 * 1024
+    check_recording(path, 5000)
+
+
+def test_examples_analyse_as_the_paper_says():
+    ol, cl, ff = (analyze(BAGS[k]) for k in ("open_loop", "pvpf", "pvpf_feedforward"))
+    for m in (ol, cl, ff):
+        assert m["gaps"] == {"drive": [], "measurement": []} and m["samples"] == 5000
+        assert m["window"]["steady_state"]
+    assert ol["harmonics_db"]["h21"] > 25.0  # Fig. 6
+    assert ol["harmonics_db"]["h21"] - cl["harmonics_db"]["h21"] >= 15.0  # Fig. 14
+    assert max(cl["harmonics_db"].values()) < 10.0
+    assert ff["tracking"]["rms_central80_pct"] < 0.1  # Fig. 16
+
+
+def test_analyze_and_plot_commands(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", BAGS["pvpf"], "--json"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    for key in ("tracking", "harmonics_db", "hysteresis_width_pct", "saturated_samples", "messages", "gaps",
+                "real_time_factor"):
+        assert key in m
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "plot", BAGS["pvpf"], "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["pvpf_dx.png", "pvpf_xy.png"]
+    assert all((tmp_path / p).stat().st_size > 10000 for p in pngs)
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", "nope.mcap"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "FILE" in r.stderr and "Traceback" not in r.stderr
