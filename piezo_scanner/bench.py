@@ -98,9 +98,86 @@ def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
     return out
 
 
+def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
+    """Publish n small Measurement messages (at rate_msgs/s, or as fast as possible) to a recorder process."""
+    import signal
+    import subprocess
+
+    import rclpy
+    from rclpy.duration import Duration
+
+    from piezo_scanner_msgs.msg import Measurement
+
+    from . import wire
+    from .bag import load
+    from .ros_io import SAMPLE_QOS
+
+    path = os.path.join(tmp, f"flood_{n}_{int(rate_msgs or 0)}.mcap")
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args", "-p", f"output:={path}",
+                          "-p", "force:=true", "-p", "topics:=[measurement]"], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("flood", context=ctx)
+    pub = node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
+    while pub.get_subscription_count() == 0:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    payloads = [wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, 3.0, 4.0) for k in range(n)]
+    t0 = time.perf_counter()
+    for k, data in enumerate(payloads):
+        if rate_msgs and k % 100 == 0:
+            lag = k / rate_msgs - (time.perf_counter() - t0)
+            if lag > 0:
+                time.sleep(lag)
+        pub.publish(data)
+    pub.wait_for_all_acked(Duration(seconds=30))
+    sent_s = time.perf_counter() - t0
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGINT)
+    p.wait(timeout=60)
+    node.destroy_node()
+    ctx.try_shutdown()
+    rec = load(path)
+    meta = rec.metadata["piezo_scanner.recording"]
+    got = len(rec.measurement)
+    span = 0.0
+    from .mcap_io import iter_raw
+
+    logs = [log for _, _, _, log, _ in iter_raw(path)]
+    span = (max(logs) - min(logs)) / 1e9 if logs else 0.0
+    return {"sent": n, "recorded": got, "lost": n - got, "gaps": len(meta["gaps"]["measurement"]),
+            "publish_s": sent_s, "recorder_span_s": span, "msgs_per_s": got / max(span, sent_s, 1e-9),
+            "mb_per_s": got * len(payloads[0]) / 1e6 / max(span, sent_s, 1e-9), "file_mb": os.path.getsize(path) / 1e6}
+
+
+def bench_recorder(repeats: int = 3) -> dict:
+    import tempfile
+
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, rate in (("flood", None), ("paced 35k/s", 35000.0), ("paced 20k/s", 20000.0)):
+            runs = [_flood(100_000, rate, tmp) for _ in range(repeats)]
+            out[label] = runs
+        from .run_graph import run_processes
+        from .simulator import ScanSpec
+
+        path = os.path.join(tmp, "graph.mcap")
+        run = run_processes("config/voltage.yaml", ScanSpec(duration_s=1.0, y_amplitude=10.0,
+                                                            feedforward="closed-loop"), progress=False, record=path)
+        from .bag import load
+
+        meta = load(path).metadata["piezo_scanner.recording"]
+        out["graph"] = {"samples": run.metrics["samples"], "gaps": meta["gaps"], "messages": meta["messages"],
+                        "samples_per_s": run.metrics["real_time_factor"] * 20000}
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m piezo_scanner.bench")
-    p.add_argument("what", choices=["sim", "loop"])
+    p.add_argument("what", choices=["sim", "loop", "recorder"])
     p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
@@ -113,6 +190,20 @@ def main(argv=None) -> int:
         print(f"  offline, block LTI (closed loop)   {r['offline_block_samples_per_s'] / 1e6:7.2f} M samples/s (target >= 5)")
         print(f"  offline, stepped, linear           {r['offline_stepped_linear_samples_per_s'] / 1e3:7.1f} k samples/s")
         print(f"  offline, stepped, hysteresis on    {r['offline_stepped_hysteresis_samples_per_s'] / 1e3:7.1f} k samples/s")
+    if a.what == "recorder":
+        r = bench_recorder(max(1, a.repeats))
+        print(f"recorder in its own process, reliable QoS (keep-last 20,000); median of {max(1, a.repeats)} runs "
+              "of 100,000 Measurement messages (52 bytes)")
+        for label in ("flood", "paced 35k/s", "paced 20k/s"):
+            runs = r[label]
+            med = statistics.median(x["msgs_per_s"] for x in runs)
+            mb = statistics.median(x["mb_per_s"] for x in runs)
+            lost = [x["lost"] for x in runs]
+            print(f"  {label:12s} {med:9,.0f} msgs/s recorded  {mb:5.2f} MB/s  lost per run {lost}")
+        g = r["graph"]
+        gaps = sum(len(v) for v in g["gaps"].values())
+        print(f"  graph, one process per node, 1 s simulated: {g['samples']} samples at {g['samples_per_s']:,.0f}/s, "
+              f"recorded {g['messages']}, gaps {gaps}")
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
         print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward")
