@@ -61,7 +61,7 @@ class Recorder(Node):
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
-        p = declare_all(self, {"output": "bags/recording.mcap", "force": False,
+        p = declare_all(self, {"output": "bags/recording.mcap", "force": False, "discover": False,
                                "topics": ["drive", "measurement", "reference", "status", "/clock"],
                                "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
                                "config_file": "", "run_info": ""})
@@ -75,17 +75,40 @@ class Recorder(Node):
         self.counts = {t: 0 for t in p["topics"]}
         self.checks = {t: SampleCheck() for t in p["topics"] if t in SAMPLE_TOPICS}
         self.subs = []
+        self.subscribed: set[str] = set()
         for topic in p["topics"]:
-            msg_type, qos, off = KNOWN[topic]
-            full = self.resolve_topic_name(topic)
-            tname = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
-            cid = self.writer.add_topic(full, tname, qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL",
-                                                                qos.depth))
-            handler = self._handler(topic, cid, off)
-            sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
-            self.subs.append((sub, handler))
+            self._subscribe(topic, *KNOWN[topic])
+        self.discover = bool(p["discover"])
+        self.last_discovery = 0.0
         self.t_start = time.time()
         self.get_logger().info(f"recording {', '.join(p['topics'])} to {p['output']}")
+
+    def _subscribe(self, topic, msg_type, qos, off) -> None:
+        full = self.resolve_topic_name(topic)
+        if full in self.subscribed:
+            return
+        tname = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+        cid = self.writer.add_topic(full, tname, qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth))
+        self.counts.setdefault(topic, 0)
+        if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
+            self.checks.setdefault(topic, SampleCheck())
+        handler = self._handler(topic, cid, off)
+        sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
+        self.subs.append((sub, handler))
+        self.subscribed.add(full)
+        self.new_subscriptions = True
+
+    def discover_topics(self) -> None:
+        """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs too)."""
+        by_type = {f"{t.__module__.split('.')[0]}/msg/{t.__name__}": (t, q, o) for t, q, o in KNOWN.values()}
+        for name, types in self.get_topic_names_and_types():
+            for t in types:
+                if t in by_type and name not in self.subscribed:
+                    base = name.rsplit("/", 1)[-1]
+                    known = KNOWN.get(base) or KNOWN.get(name)
+                    self._subscribe(name, *(known if known and known[0] is by_type[t][0] else by_type[t]))
+
+    new_subscriptions = False
 
     def _handler(self, topic, cid, off):
         counts, writer, check = self.counts, self.writer, self.checks.get(topic)
@@ -108,7 +131,9 @@ class Recorder(Node):
         return list(self.subs)
 
     def poll(self, now: float) -> None:
-        pass
+        if self.discover and now - self.last_discovery > 0.5:
+            self.last_discovery = now
+            self.discover_topics()
 
     @property
     def done(self) -> bool:

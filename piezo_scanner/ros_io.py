@@ -103,9 +103,13 @@ class RawLoop:
         self.context = context
         self.subs = subscriptions
         self.wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle) if subscriptions else None
+        self._n = len(subscriptions)
 
     def spin_once(self, timeout_s: float) -> int:
         """Wait up to timeout_s for messages; handle all that are there. Returns how many were handled."""
+        if len(self.subs) != self._n:
+            self.wait_set = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, self.context.handle)
+            self._n = len(self.subs)
         ws = self.wait_set
         ws.clear_entities()
         for sub, _ in self.subs:

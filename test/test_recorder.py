@@ -191,3 +191,35 @@ def test_recording_a_replay_gives_the_same_messages(tmp_path, rate):
         assert [p for _, p in B[topic]] == [p for _, p in A[topic]]  # the simulated stamps travel with them
     if rate:
         assert wall >= 0.8 * 0.25 / rate  # the recorded timing (0.25 s simulated), scaled
+
+
+def test_discovery_finds_the_graphs_topics(tmp_path):
+    """With discover, the recorder also subscribes to topics of our types it finds (e.g. a namespaced graph)."""
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.graph import spin_nodes
+    from piezo_scanner.plant_emulator_node import PlantEmulator
+    from piezo_scanner.pvpf_controller_node import PVPFController
+    from piezo_scanner.raster_generator_node import RasterGenerator
+    from piezo_scanner.recorder_node import Recorder
+    from piezo_scanner.ros_io import init_context
+
+    path = str(tmp_path / "d.mcap")
+    ctx = init_context([])
+    ns = ["--ros-args", "-r", "__ns:=/scanner2"]
+    rec = Recorder(context=ctx, parameter_overrides=[Parameter("output", value=path),
+                                                     Parameter("topics", value=["/clock"]),
+                                                     Parameter("discover", value=True)])
+    plant = PlantEmulator(context=ctx, cli_args=ns, parameter_overrides=[Parameter("max_samples", value=20000)])
+    nodes = [rec, plant, PVPFController(context=ctx, cli_args=ns),
+             RasterGenerator(context=ctx, cli_args=ns, parameter_overrides=[Parameter("scan.duration_s", value=1.0)])]
+    try:
+        spin_nodes(nodes, ctx, should_stop=lambda: plant.done)
+        rec.finish()
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        ctx.try_shutdown()
+    counts = load(path).counts
+    assert counts.get("/scanner2/measurement", 0) > 1000 and counts.get("/scanner2/drive", 0) > 1000
+    assert counts.get("/scanner2/status", 0) >= 1 and counts.get("/clock", 0) > 10
