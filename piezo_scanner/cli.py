@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
     s.add_argument("--method", choices=("auto", "stepped", "block"), default="auto",
                    help="auto: block-LTI when the run stays linear, else stepped per sample")
-    s.add_argument("--out", help="write the samples (.npz)")
+    s.add_argument("--out", help="write the samples: a .mcap recording (as the graph's) or .npz")
+    s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     s.add_argument("--plot", help="write a PNG of d_x against the desired path")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s.set_defaults(func=cmd_simulate)
@@ -176,13 +177,18 @@ def cmd_simulate(args) -> int:
     from .recording import save_run
     from .simulator import ScanSpec, simulate
 
+    import os
+
+    if args.out and os.path.exists(args.out) and not args.force:
+        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
     spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
                     waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
                     feedforward=args.feedforward, ff_model=args.ff_model, shift_rad_s=args.shift, perturb=args.perturb)
     res, metrics = simulate(cfg, spec, args.method)
     if args.out:
-        save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params})
+        save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
+                 rate_hz=cfg.rate_hz)
     if args.plot:
         from .plots import plot_scan
 

@@ -51,3 +51,31 @@ def test_analyze_and_plot_commands(tmp_path):
     r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", "nope.mcap"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "FILE" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_offline_simulator_writes_the_same_kind_of_recording(tmp_path):
+    """One writer for both: `simulate --out x.mcap` gives a file that decodes two ways and analyses to the
+    simulator's own metrics."""
+    import json
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path = str(tmp_path / "sim.mcap")
+    args = [sys.executable, "-m", "piezo_scanner.cli", "simulate", "--controller", "pvpf", "--feedforward",
+            "closed-loop", "--duration", "0.1", "--json"]
+    r = subprocess.run(args + ["--out", path], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    sim = json.loads(r.stdout)
+    again = subprocess.run(args + ["--out", path], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "--force" in again.stderr
+    m = analyze(path)
+    assert m["tracking"] == pytest.approx(sim["tracking"], rel=1e-9)
+    assert m["harmonics_db"] == pytest.approx(sim["harmonics_db"], rel=1e-9)
+    n = 0
+    with open(path, "rb") as fh:
+        for _s, _c, _m, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            n += 1
+    assert n == 2 * 2000 + 2
