@@ -64,7 +64,7 @@ class Recorder(Node):
         p = declare_all(self, {"output": "bags/recording.mcap", "force": False, "discover": False,
                                "topics": ["drive", "measurement", "reference", "status", "/clock"],
                                "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
-                               "config_file": "", "run_info": ""})
+                               "config_file": "", "run_info": "", "run_info_file": ""})
         self.params = p
         unknown = [t for t in p["topics"] if t not in KNOWN]
         if unknown:
@@ -162,6 +162,10 @@ class Recorder(Node):
         self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
         cfg = self.params["config_file"]
         info = {"config_file": cfg, "run_info": self.params["run_info"]}
+        if self.params["run_info_file"] and os.path.exists(self.params["run_info_file"]):
+            with open(self.params["run_info_file"], encoding="utf-8") as fh:
+                info["run_info"] = fh.read()
+            os.unlink(self.params["run_info_file"])
         if cfg and os.path.exists(cfg):
             with open(cfg, encoding="utf-8") as fh:
                 info["config_text"] = fh.read()

@@ -81,7 +81,8 @@ def declare_all(node: Node, defaults: dict) -> dict:
 
     # a params file with '/**' gives every node every key: warn only of names no node of the package has
     known = set(package_defaults()) | set(defaults) | {"use_sim_time", "output", "force", "topics", "compression",
-                                                       "chunk_size", "config_file", "run_info", "rate", "loop"}
+                                                       "chunk_size", "config_file", "run_info", "run_info_file", "rate", "loop",
+                                                       "discover", "file", "wait_for_subscribers"}
     unknown = sorted(k for k in overrides if k not in known)
     if unknown:
         node.get_logger().warning(f"ignoring parameters this node does not have: {', '.join(unknown)} "

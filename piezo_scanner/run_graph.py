@@ -276,9 +276,25 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     t0 = time.monotonic()
     try:
         if record:
+            import tempfile
+
+            from .config import load_params
+            from .parameters import node_defaults
+
+            # every node's parameters: its defaults, the params file, then this run's overrides
+            file_params = load_params(path)
+            node_params = {}
+            for name, keys in names.items():
+                d = node_defaults(name)
+                d.update({k: v for k, v in file_params.items() if k in d})
+                d.update({k: v for k, v in ov.items() if k in d})
+                node_params[name] = d
+            info = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
+            json.dump({"mode": "processes", "overrides": ov, "node_parameters": node_params}, info, default=str)
+            info.close()
             rec_args = ["-p", f"output:={os.path.abspath(record)}", "-p", f"force:={'true' if force else 'false'}",
                         "-p", f"compression:={compression}", "-p", f"loop_rate_hz:={cfg.rate_hz!r}",
-                        "-p", f"config_file:={path}"]
+                        "-p", f"config_file:={path}", "-p", f"run_info_file:={info.name}"]
             procs["recorder"] = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
                                                   *rec_args], stdin=subprocess.DEVNULL, start_new_session=True)
         order = ["raster_generator", "pvpf_controller", "plant_emulator"]

@@ -76,6 +76,13 @@ def test_recorder_in_its_own_process_records_everything(tmp_path):
     run = run_processes("config/voltage.yaml", ScanSpec(**SPEC), progress=False, record=path, timeout_s=120)
     assert run.statuses["exit_codes"]["recorder"] == 0
     rec = check_recording(path, run.metrics["samples"])
+    import json
+
+    info = json.loads(rec.metadata["piezo_scanner.parameters"]["run_info"]) \
+        if isinstance(rec.metadata["piezo_scanner.parameters"]["run_info"], str) \
+        else rec.metadata["piezo_scanner.parameters"]["run_info"]
+    assert set(info["node_parameters"]) == {"plant_emulator", "pvpf_controller", "raster_generator"}
+    assert info["node_parameters"]["plant_emulator"]["plant.G_vv.k1"] == 1.6711e7
     off, _ = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
     assert np.array_equal(rec.measurement[:, 3:5], off.d)
 
