@@ -105,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--perturb", type=float, default=1.0, help="added mass: resonance factor, e.g. 0.95")
     r.add_argument("--processes", action="store_true",
                    help="one process per node (as ros2 run starts them) instead of all composed in this one")
-    r.add_argument("--out", help="write the samples (.npz)")
+    r.add_argument("--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)")
     r.add_argument("--plot", help="write a PNG of d_x against the desired path (default: next to --out)")
     r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -198,15 +198,8 @@ def cmd_simulate(args) -> int:
     if args.json:
         print(json.dumps(metrics))
     else:
-        tr, h = metrics["tracking"], metrics["harmonics_db"]
-        fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
-        print(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
-              f"{metrics['samples']} samples ({metrics['method']})")
-        print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 %), peak {tr['peak_pct']:.4f} % of range")
-        print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
-        print(f"  hysteresis width {metrics['hysteresis_width_pct']:.2f} %, saturated samples "
-              f"{metrics['saturated_samples']}, steady-state window from {metrics['window']['start_s']:.3f} s "
-              f"({metrics['window']['periods']} periods{'' if metrics['window']['steady_state'] else ', NOT settled'})")
+        _print_metrics(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
+                       f"{metrics['samples']} samples ({metrics['method']})", metrics)
         if args.out:
             print(f"  samples: {args.out}")
     return 0
@@ -222,7 +215,8 @@ def _print_metrics(head: str, metrics: dict) -> None:
     w = metrics["window"]
     print(f"  hysteresis width {metrics['hysteresis_width_pct']:.2f} %, saturated samples "
           f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
-          f"({w['periods']} periods{'' if w['steady_state'] else ', NOT settled: run longer'})")
+          f"({w['periods']} period{'s' if w['periods'] != 1 else ''}"
+          f"{'' if w['steady_state'] else ', NOT settled: run longer'})")
 
 
 def cmd_run(args) -> int:
