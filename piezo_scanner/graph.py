@@ -104,4 +104,7 @@ def node_main(node_cls, argv=None) -> int:
             except Exception:  # noqa: BLE001
                 pass
         ctx.try_shutdown()
+        # done: a signal that arrives while the process exits changes nothing
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return code

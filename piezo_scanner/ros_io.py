@@ -182,7 +182,14 @@ def flush(*publishers, timeout_s: float = 2.0) -> None:
 
 
 def init_context(args=None):
-    """A fresh rclpy context (the tests make their own; the nodes' main() uses this one)."""
+    """A fresh rclpy context (the tests make their own; the nodes' main() uses this one).
+
+    rclpy installs no signal handlers here: SIGINT and SIGTERM are ours (``graph.StopFlag``). Its own
+    handlers would be uninstalled at shutdown, putting Python's KeyboardInterrupt back while the
+    process is still exiting, so a late SIGINT would end it with a traceback.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
     ctx = rclpy.Context()
-    rclpy.init(args=args, context=ctx)
+    rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     return ctx

@@ -324,7 +324,16 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         interrupted = interrupted or stop.stopped
         stop.restore()
         wall = time.monotonic() - t0
-        # the nodes first (they wait until the recorder has acknowledged everything), the recorder last
+        # plant and controller end by themselves once the scan is done (after everyone has acknowledged
+        # their last messages): give them that time, as a SIGINT while a process exits ends it by signal.
+        # Then the generator (it serves late joiners until stopped), the recorder last.
+        if not interrupted:
+            for name in ("plant_emulator", "pvpf_controller"):
+                if name in procs:
+                    try:
+                        procs[name].wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        pass
         for name in sorted(procs, key=lambda k: k == "recorder"):
             p = procs[name]
             if p.poll() is None:
