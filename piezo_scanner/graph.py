@@ -95,6 +95,8 @@ def node_main(node_cls, argv=None) -> int:
         pass
     finally:
         if node is not None:
+            if stop.stopped:
+                node.get_logger().info("stopping on signal: last messages, then exit")
             try:
                 node.finish()
             except (Exception, KeyboardInterrupt):  # noqa: BLE001 - a second Ctrl-C while finishing

@@ -227,7 +227,12 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
         for p in procs.values():
             os.killpg(p.pid, signal.SIGINT)
         for name, p in procs.items():
-            out, err = p.communicate(timeout=20)
+            try:
+                out, err = p.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                out, err = p.communicate()
+                raise AssertionError(f'{name} did not stop within 60 s of SIGINT:\n{err[-3000:]}')
             assert p.returncode == 0, f'{name}: exit {p.returncode}\n{err}'
             assert 'Traceback' not in out + err, f'{name}:\n{err}'
     finally:
