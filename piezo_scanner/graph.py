@@ -76,7 +76,15 @@ class StopFlag:
 
 
 def node_main(node_cls, argv=None) -> int:
-    """main() of one node in its own process: exit 0 on SIGINT or SIGTERM, a clear line on bad parameters."""
+    """main() of one node in its own process: exit 0 on SIGINT or SIGTERM, a clear line on bad parameters.
+
+    The process ends with ``os._exit`` once the node is finished, and a watchdog ends it ``SHUTDOWN_S``
+    (10 s; the recorder 120 s, to write its summary) after the shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block in
+    the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
+    """
+    import os
+    import threading
+
     from .errors import PiezoScannerError
     from .ros_io import init_context
 
@@ -94,11 +102,14 @@ def node_main(node_cls, argv=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        watchdog = threading.Timer(getattr(node_cls, "SHUTDOWN_S", 10.0), _hard_exit, args=(code,))
+        watchdog.daemon = True
+        watchdog.start()
         if node is not None:
             if stop.stopped:
                 node.get_logger().info("stopping on signal: last messages, then exit")
             try:
-                node.finish()
+                node.finish(wait_for_acks=not stop.stopped)
             except (Exception, KeyboardInterrupt):  # noqa: BLE001 - a second Ctrl-C while finishing
                 pass
             try:
@@ -110,3 +121,18 @@ def node_main(node_cls, argv=None) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return code
+
+
+def _hard_exit(code: int) -> None:
+    import os
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
+
+
+def run_node(node_cls, argv=None) -> None:
+    """The console-script entry of a node: run it, then leave at once (no interpreter teardown to hang in)."""
+    _hard_exit(node_main(node_cls, argv))

@@ -13,7 +13,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
 
 from . import wire
-from .graph import node_main
+from .graph import run_node
 from .instrument import Instrument, InstrumentConfig
 from .lockstep import PlantSide
 from .parameters import node_defaults
@@ -137,14 +137,15 @@ class PlantEmulator(Node):
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
 
-    def finish(self) -> None:
-        """Last status, and everything sent acknowledged before the node goes."""
+    def finish(self, wait_for_acks: bool = True) -> None:
+        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
         self.publish_status(time.monotonic())
-        flush(self.pub, self.pub_status)
+        if wait_for_acks:
+            flush(self.pub, self.pub_status)
 
 
 def main(args=None):
-    raise SystemExit(node_main(PlantEmulator, args))
+    run_node(PlantEmulator, args)
 
 
 if __name__ == "__main__":

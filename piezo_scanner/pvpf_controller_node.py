@@ -17,7 +17,7 @@ from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, Sc
 
 from . import wire
 from .controller import LoopController, design_for
-from .graph import node_main
+from .graph import run_node
 from .instrument import InstrumentConfig
 from .lockstep import ControllerSide
 from .parameters import node_defaults
@@ -123,14 +123,15 @@ class PVPFController(Node):
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
 
-    def finish(self) -> None:
-        """Last status, and everything sent acknowledged before the node goes."""
+    def finish(self, wait_for_acks: bool = True) -> None:
+        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
         self.publish_status(time.monotonic())
-        flush(self.pub, self.pub_status)
+        if wait_for_acks:
+            flush(self.pub, self.pub_status)
 
 
 def main(args=None):
-    raise SystemExit(node_main(PVPFController, args))
+    run_node(PVPFController, args)
 
 
 if __name__ == "__main__":

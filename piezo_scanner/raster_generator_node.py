@@ -15,7 +15,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 
 from .errors import PiezoScannerError
-from .graph import node_main
+from .graph import run_node
 from .instrument import InstrumentConfig
 from .parameters import node_defaults
 from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
@@ -118,12 +118,12 @@ class RasterGenerator(Node):
             self.pub_status.publish(fill_status(ScannerStatus(), self.get_name(), mode,
                                                 max(self.published - 1, 0), self.rate))
 
-    def finish(self) -> None:
+    def finish(self, wait_for_acks: bool = True) -> None:
         pass
 
 
 def main(args=None):
-    raise SystemExit(node_main(RasterGenerator, args))
+    run_node(RasterGenerator, args)
 
 
 if __name__ == "__main__":

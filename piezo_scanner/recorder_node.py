@@ -21,7 +21,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from . import __version__
-from .graph import node_main
+from .graph import run_node
 from .mcap_io import McapWriter, qos_yaml
 from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all
 
@@ -58,6 +58,7 @@ class SampleCheck:
 
 class Recorder(Node):
     NODE_NAME = "recorder"
+    SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
@@ -148,7 +149,7 @@ class Recorder(Node):
                 "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
                 "publish_time": "simulated time of the sample (its stamp), ns"}
 
-    def finish(self, extra_metadata: dict | None = None) -> dict:
+    def finish(self, extra_metadata: dict | None = None, wait_for_acks: bool = True) -> dict:
         """Take what is still queued, then write counts, gaps and parameters and close the file."""
         if self.writer.closed:
             return self.summary()
@@ -180,7 +181,7 @@ class Recorder(Node):
 
 
 def main(args=None):
-    raise SystemExit(node_main(Recorder, args))
+    run_node(Recorder, args)
 
 
 if __name__ == "__main__":

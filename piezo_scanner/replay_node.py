@@ -13,7 +13,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from .errors import ConfigError
-from .graph import node_main
+from .graph import run_node
 from .mcap_io import iter_raw
 from .recorder_node import KNOWN
 from .ros_io import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, declare_all
@@ -91,14 +91,15 @@ class Replay(Node):
             else:
                 self.done = True
 
-    def finish(self) -> None:
+    def finish(self, wait_for_acks: bool = True) -> None:
         from .ros_io import flush
 
-        flush(*self.pubs.values())
+        if wait_for_acks:
+            flush(*self.pubs.values())
 
 
 def main(args=None):
-    raise SystemExit(node_main(Replay, args))
+    run_node(Replay, args)
 
 
 if __name__ == "__main__":
