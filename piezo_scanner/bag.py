@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,14 +33,9 @@ class Recording:
         return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
 
 
-def _topic_kind(topic: str, schema: str) -> str:
-    return schema.rsplit("/", 1)[-1]
-
-
 def load(path: str, recover: bool | None = None) -> Recording:
     """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file."""
     meta = {}
-    recovered = False
     if recover is None:
         try:
             meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
@@ -52,7 +46,7 @@ def load(path: str, recover: bool | None = None) -> Recording:
     drives, meas, refs, status, counts = {}, {}, {}, [], {}
     for topic, schema, data, _log, _pub in iter_raw(path, recover=recover):
         counts[topic] = counts.get(topic, 0) + 1
-        kind = _topic_kind(topic, schema)
+        kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
             k, _, _, x, y = wire.unpack_drive(data)
             drives[k] = (k, x, y)
@@ -92,5 +86,3 @@ def _maybe_json(d: dict) -> dict:
             out[k] = v
     return out
 
-
-SAMPLE_OF = struct.Struct("<Q")

@@ -175,16 +175,11 @@ def cmd_design(args) -> int:
 def cmd_simulate(args) -> int:
     from .instrument import InstrumentConfig
     from .recording import save_run
-    from .simulator import ScanSpec, simulate
+    from .simulator import simulate
 
-    import os
-
-    if args.out and os.path.exists(args.out) and not args.force:
-        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+    _refuse_overwrite(args)
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
-    spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
-                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
-                    feedforward=args.feedforward, ff_model=args.ff_model, shift_rad_s=args.shift, perturb=args.perturb)
+    spec = _scan_spec(args, ff_model=args.ff_model, shift_rad_s=args.shift)
     res, metrics = simulate(cfg, spec, args.method)
     if args.out:
         save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
@@ -203,6 +198,22 @@ def cmd_simulate(args) -> int:
         if args.out:
             print(f"  samples: {args.out}")
     return 0
+
+
+def _refuse_overwrite(args) -> None:
+    import os
+
+    if args.out and os.path.exists(args.out) and not args.force:
+        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+
+
+def _scan_spec(args, **extra):
+    """The ScanSpec of the options added by :func:`_add_scan_args` (and --perturb)."""
+    from .simulator import ScanSpec
+
+    return ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
+                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
+                    feedforward=args.feedforward, perturb=args.perturb, **extra)
 
 
 def _print_metrics(head: str, metrics: dict) -> None:
@@ -224,17 +235,13 @@ def cmd_run(args) -> int:
 
     from .recording import save_run
     from .run_graph import run_composed, run_processes
-    from .simulator import ScanSpec
 
-    if args.out and os.path.exists(args.out) and not args.force:
-        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+    _refuse_overwrite(args)
     ext = os.path.splitext(args.out or "")[1].lower()
     if args.out and ext not in (".mcap", ".npz"):
         raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
     record = args.out if ext == ".mcap" else None
-    spec = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
-                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
-                    feedforward=args.feedforward, perturb=args.perturb)
+    spec = _scan_spec(args)
     run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
                                                               record=record, force=args.force)
     m = run.metrics
@@ -244,7 +251,6 @@ def cmd_run(args) -> int:
                 "mode": mode, "metrics": m}
         save_run(args.out, run.result, meta)
     if record:
-        rec = run.statuses.get("recorder") or {}
         from .bag import load
 
         got = load(record)

@@ -1,8 +1,6 @@
 """Experiments built on the simulator: voltage against charge drive for hysteresis (Figs. 18-19)."""
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from .instrument import InstrumentConfig

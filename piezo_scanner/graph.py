@@ -11,7 +11,6 @@ import sys
 import time
 from typing import Callable
 
-import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from .ros_io import RawLoop
@@ -82,7 +81,6 @@ def node_main(node_cls, argv=None) -> int:
     (10 s; the recorder 120 s, to write its summary) after the shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block in
     the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
     """
-    import os
     import threading
 
     from .errors import PiezoScannerError

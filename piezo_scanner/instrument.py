@@ -60,6 +60,11 @@ class InstrumentConfig:
     def dt(self) -> float:
         return 1.0 / self.rate_hz
 
+    @property
+    def rail_V(self) -> float:
+        """The rails of the amplifier in use: the voltage amplifier's output, or the charge amplifier's compliance."""
+        return self.amp_rail_V if self.drive == "voltage" else self.charge_rail_V
+
     def tube(self) -> TwoAxisTube:
         axis = self.axis if self.perturb == 1.0 else self.axis.with_resonance_scaled(self.perturb)
         return TwoAxisTube(axis, self.coupling)

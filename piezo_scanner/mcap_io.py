@@ -164,8 +164,7 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
     """
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
-    from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
 
     if not recover:
         with open(path, "rb") as fh:
@@ -185,10 +184,7 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
                     ch = channels[rec.channel_id]
                     sc = schemas.get(ch.schema_id)
                     yield ch.topic, sc.name if sc else "", rec.data, rec.log_time, rec.publish_time
-        except (McapError, EOFError, ValueError, Exception) as exc:  # noqa: BLE001 - the torn end of a killed file
-            if not recover:
-                raise
-            _ = exc
+        except Exception:  # noqa: BLE001 - the torn end of a killed file: stop at the last whole record
             return
 
 

@@ -5,8 +5,6 @@ Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the
 """
 from __future__ import annotations
 
-import time
-
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -26,7 +24,7 @@ def spec_from_params(p: dict) -> ScanSpec:
     return ScanSpec(amplitude=p["scan.amplitude"], frequency_hz=p["scan.frequency_hz"],
                     duration_s=p["scan.duration_s"] or 1.0e6, waveform=p["scan.waveform"],
                     y_amplitude=p["scan.y_amplitude"], frame_s=p["scan.frame_s"] or None,
-                    controller=p["controller.type"] if p.get("controller.enabled", True) else p["controller.type"],
+                    controller=p["controller.type"],
                     feedforward=p["scan.feedforward"], ff_model=p["scan.ff_model"],
                     shift_rad_s=p["controller.shift_rad_s"])
 
@@ -41,7 +39,7 @@ class RasterGenerator(Node):
         self.cfg = InstrumentConfig.from_params(p)
         self.rate = self.cfg.rate_hz
         self.spec = spec_from_params(p)
-        self.spec.check(self.rate, self._rail(), max_duration_s=1.0e6)
+        self.spec.check(self.rate, self.cfg.rail_V, max_duration_s=1.0e6)
         if self.spec.frame_s is None and not p["scan.duration_s"]:
             self.spec.frame_s = 1.0  # endless scan: one frame a second
         self.gen = ReferenceGenerator(self.cfg, self.spec)
@@ -72,7 +70,7 @@ class RasterGenerator(Node):
         try:
             spec = spec_from_params(new)
             spec.frame_s = self.spec.frame_s
-            spec.check(self.rate, self._rail(), max_duration_s=1.0e6)
+            spec.check(self.rate, self.cfg.rail_V, max_duration_s=1.0e6)
             gen = ReferenceGenerator(self.cfg, spec)
         except PiezoScannerError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -81,9 +79,6 @@ class RasterGenerator(Node):
         self.switches.append((self.published, spec.feedforward))
         self.get_logger().info(f"scan changed from sample {self.published} on (feed-forward {spec.feedforward})")
         return SetParametersResult(successful=True)
-
-    def _rail(self) -> float:
-        return self.cfg.amp_rail_V if self.cfg.drive == "voltage" else self.cfg.charge_rail_V
 
     def fast_subs(self):
         return [(self.sub_clock, self.on_clock_bytes)]

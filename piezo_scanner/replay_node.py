@@ -16,7 +16,7 @@ from .errors import ConfigError
 from .graph import run_node
 from .mcap_io import iter_raw
 from .recorder_node import KNOWN
-from .ros_io import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, declare_all
+from .ros_io import CLOCK_QOS, SAMPLE_QOS, declare_all
 
 
 def _msg_class(schema_name: str):

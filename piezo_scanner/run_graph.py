@@ -32,8 +32,16 @@ class GraphRun:
     statuses: dict
 
 
-def overrides(spec: ScanSpec, n: int) -> dict:
-    """Node parameters that make the graph run ``spec`` for n samples."""
+def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
+    """The checked config, the number of samples, and the node parameters that make the graph run ``spec``."""
+    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
+    spec.check(cfg.rate_hz, cfg.rail_V)
+    n = int(round(spec.duration_s * cfg.rate_hz))
+    return cfg, n, overrides(spec, n, cfg.rate_hz)
+
+
+def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
+    """Node parameters that make the graph run ``spec`` for n samples at rate_hz."""
     return {
         "max_samples": n, "perturb": float(spec.perturb),
         "controller.type": spec.controller if spec.controller != "off" else "pvpf",
@@ -41,7 +49,7 @@ def overrides(spec: ScanSpec, n: int) -> dict:
         "controller.shift_rad_s": float(spec.shift_rad_s),
         "scan.amplitude": float(spec.amplitude), "scan.frequency_hz": float(spec.frequency_hz),
         "scan.y_amplitude": float(spec.y_amplitude), "scan.frame_s": float(spec.frame_s or 0.0),
-        "scan.duration_s": n / 1.0,  # replaced by the caller with seconds
+        "scan.duration_s": n / rate_hz,
         "scan.waveform": spec.waveform, "scan.feedforward": spec.feedforward, "scan.ff_model": spec.ff_model,
     }
 
@@ -140,11 +148,7 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
     from .raster_generator_node import RasterGenerator
     from .ros_io import init_context
 
-    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
-    spec.check(cfg.rate_hz, cfg.amp_rail_V if cfg.drive == "voltage" else cfg.charge_rail_V)
-    n = int(round(spec.duration_s * cfg.rate_hz))
-    ov = overrides(spec, n)
-    ov["scan.duration_s"] = n / cfg.rate_hz
+    cfg, n, ov = prepare(config, spec)
     ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))])
     stop = StopFlag(ctx)
     col = Collector(n)
@@ -230,8 +234,6 @@ def _param_args(ov: dict, names) -> list[str]:
 def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
                   record: str | None = None, force: bool = False, compression: str = "zstd") -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor  # noqa: F401
     from rclpy.node import Node
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
@@ -239,11 +241,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     from . import wire
     from .ros_io import LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
 
-    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
-    spec.check(cfg.rate_hz, cfg.amp_rail_V if cfg.drive == "voltage" else cfg.charge_rail_V)
-    n = int(round(spec.duration_s * cfg.rate_hz))
-    ov = overrides(spec, n)
-    ov["scan.duration_s"] = n / cfg.rate_hz
+    cfg, n, ov = prepare(config, spec)
     path = os.path.abspath(cfg_path(config))
     ctx = init_context([])
     col = Collector(n)

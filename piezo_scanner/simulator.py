@@ -242,13 +242,10 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
     u_eff, u = y[:, 4:6], y[:, 6:8]
     if not (np.all(np.isfinite(refs.r))):
         return None
-    if cfg.drive == "voltage":
-        level = np.max(np.abs(u_eff)) if u_eff.size else 0.0
-        rail = cfg.amp_rail_V
-    else:
-        level = np.max(np.abs(u_eff)) / cfg.charge_C_p  # the compliance voltage q / C_p
-        rail = cfg.charge_rail_V
-    if level >= rail:
+    level = np.max(np.abs(u_eff)) if u_eff.size else 0.0
+    if cfg.drive == "charge":
+        level /= cfg.charge_C_p  # the compliance voltage q / C_p
+    if level >= cfg.rail_V:
         return None
     # a play operator that starts at 0 stays at 0 while |v| <= its threshold
     if cfg.hysteresis is not None and level > min(cfg.hysteresis.thresholds_V):
@@ -271,8 +268,7 @@ def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
 
 def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tuple[RunResult, dict]:
     """Run the scan; return the samples and the metrics of :mod:`piezo_scanner.metrics`."""
-    rail = cfg.amp_rail_V if cfg.drive == "voltage" else cfg.charge_rail_V
-    spec.check(cfg.rate_hz, rail)
+    spec.check(cfg.rate_hz, cfg.rail_V)
     if method not in ("auto", "stepped", "block"):
         raise PiezoScannerError(f"parameter 'method': {method!r} (accepted: auto | stepped | block)")
     refs = make_references(cfg, spec)

@@ -10,7 +10,6 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
-from piezo_scanner import wire  # noqa: E402
 from piezo_scanner.graph import spin_nodes  # noqa: E402
 from piezo_scanner.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.plant_emulator_node import PlantEmulator  # noqa: E402

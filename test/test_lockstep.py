@@ -1,6 +1,5 @@
 """The lock-step protocol as pure logic (no ROS): same samples as the offline loop, and the fault rules."""
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
