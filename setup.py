@@ -45,7 +45,8 @@ setup(
             ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config',
-            sorted(glob(os.path.join('config', '*.yaml')))),
+            sorted(glob(os.path.join('config', '*.yaml'))
+                   + glob(os.path.join('config', '*.xml')))),
     ],
     # Runtime dependencies are declared in package.xml (ROS) and pinned in
     # requirements.txt (venv); rclpy and the messages are not pip-installable

@@ -7,10 +7,19 @@ kept to :class:`RawLoop` and tested.
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable
 
-import rclpy
+from .config import PACKAGE_CONFIG_DIR
+
+# Fast DDS reads its default profile when the first participant is made: set it before rclpy.init
+# (children inherit it). A user's own profile file wins.
+FASTDDS_PROFILE = os.path.join(PACKAGE_CONFIG_DIR, "fastdds_profile.xml")
+if os.path.exists(FASTDDS_PROFILE):
+    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", FASTDDS_PROFILE)
+
+import rclpy  # noqa: E402
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
@@ -173,7 +182,7 @@ def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters
     return msg
 
 
-def flush(*publishers, timeout_s: float = 2.0) -> None:
+def flush(*publishers, timeout_s: float = 5.0) -> None:
     """Wait (up to timeout_s each) until every subscriber has acknowledged what the publishers sent."""
     from rclpy.duration import Duration
 
