@@ -52,17 +52,34 @@ def _positive_float(name: str):
 
 def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None:
     """The options of a scan, shared by `simulate` and `run` (their defaults differ)."""
-    p.add_argument("--config", default=config, help=f"ROS 2 params YAML (a path, or voltage | charge | realistic); "
+    p.add_argument("--config", default=config, help=f"ROS 2 params YAML (a path, or voltage | charge | realistic | charge_realistic); "
                                                     f"default {config}")
-    p.add_argument("--amplitude", type=float, default=30.0, help="x amplitude, V (or uC under charge drive); default 30")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="x amplitude, V (or uC under charge drive); default 30, or 10 for a sweep/multisine (peak)")
     p.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
     p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
-    p.add_argument("--waveform", choices=("triangle", "sine"), default="triangle")
-    p.add_argument("--y-amplitude", type=float, default=y_amplitude,
+    p.add_argument("--waveform", choices=("triangle", "sine", "sweep", "multisine"), default="triangle",
+                   help="triangle | sine: a scan; sweep | multisine: an FRF experiment (identify it afterwards)")
+    p.add_argument("--y-amplitude", type=float, default=None,
                    help=f"slow y axis: ramps 0 -> +A -> -A -> 0 over the run (one frame up, one down); "
-                        f"default {y_amplitude:g}")
+                        f"default {y_amplitude:g} (0 with a sweep/multisine)")
+    p.set_defaults(y_amplitude_default=y_amplitude)
+    p.add_argument("--band", type=float, nargs=2, metavar=("LOW_HZ", "HIGH_HZ"), default=(100.0, 5000.0),
+                   help="sweep/multisine band, Hz; default 100 5000 (as the paper's analyser)")
+    p.add_argument("--excite", choices=("x", "y", "xy"), default="x",
+                   help="sweep/multisine: electrodes driven (xy: multisine on alternate lines); default x")
+    p.add_argument("--period-samples", type=int, default=8192,
+                   help="sweep/multisine period, samples: FRF lines every rate/period Hz; default 8192 (2.44 Hz)")
     p.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
-    p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=feedforward)
+    p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=None,
+                   help=f"input shaping (eqs. 7, 54); default {feedforward} (none with a sweep/multisine)")
+    p.set_defaults(feedforward_default=feedforward)
+    p.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
+                   help="model the shaping inverts: the ZOH-sampled model (exact for the emulator) or the paper's "
+                        "G(jw)")
+    p.add_argument("--ff-fit", metavar="JSON",
+                   help="shape with the closed-loop G_dx fitted to data instead (eq. 54): the JSON of "
+                        "`piezo-scanner identify --json` on a closed-loop sweep")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,8 +104,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
     _add_scan_args(s, config="voltage", y_amplitude=0.0, feedforward="none")
-    s.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
-                   help="model of the shaping: the ZOH-sampled model (exact for the emulator) or the paper's G(jw)")
     s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
     s.add_argument("--perturb", type=float, default=1.0,
                    help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
@@ -129,6 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     rp.add_argument("--topics", nargs="*", default=[], help="only these recorded topics")
     rp.set_defaults(func=cmd_replay)
+
+    i = sub.add_parser("identify", help="FRFs (H1, coherence) and Table I/II fits from a sweep or multisine recording")
+    i.add_argument("file", metavar="FILE.mcap", help="a recording of `run --waveform sweep|multisine --out ...`")
+    i.add_argument("--modes", type=int, choices=(1, 2), default=2,
+                   help="2: the direct FRF as two close modes (the x/y mode split of the tube), Table I's "
+                        "parameters for their mean; 1: one second-order mode, as the paper fits; default 2 "
+                        "(both are printed)")
+    i.add_argument("--settle", type=float, help="s of start transient to skip (default: 5 time constants of the "
+                                                "slowest pole, at least one excitation period)")
+    i.add_argument("--order", type=int, default=4, help="closed loop: order of the fitted G_dx (default 4: plant "
+                                                        "and controller)")
+    i.add_argument("--plot", help="PNG of the FRFs with the fits (Figs. 4-5, 22-23)")
+    i.add_argument("--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)")
+    i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
+    i.set_defaults(func=cmd_identify)
 
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
@@ -179,7 +209,7 @@ def cmd_simulate(args) -> int:
 
     _refuse_overwrite(args)
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
-    spec = _scan_spec(args, ff_model=args.ff_model, shift_rad_s=args.shift)
+    spec = _scan_spec(args, shift_rad_s=args.shift)
     res, metrics = simulate(cfg, spec, args.method)
     if args.out:
         save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
@@ -192,6 +222,9 @@ def cmd_simulate(args) -> int:
                   f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz")
     if args.json:
         print(json.dumps(metrics))
+    elif spec.is_excitation:
+        _print_excitation(f"{cfg.drive} drive, controller {spec.controller}: {metrics['samples']} samples", metrics,
+                          args.out)
     else:
         _print_metrics(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
                        f"{metrics['samples']} samples ({metrics['method']})", metrics)
@@ -211,9 +244,25 @@ def _scan_spec(args, **extra):
     """The ScanSpec of the options added by :func:`_add_scan_args` (and --perturb)."""
     from .simulator import ScanSpec
 
-    return ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency, duration_s=args.duration,
-                    waveform=args.waveform, y_amplitude=args.y_amplitude, controller=args.controller,
-                    feedforward=args.feedforward, perturb=args.perturb, **extra)
+    excitation = args.waveform in ("sweep", "multisine")
+    amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
+    y_amp = args.y_amplitude if args.y_amplitude is not None else (0.0 if excitation else args.y_amplitude_default)
+    feedforward = args.feedforward or ("none" if excitation else args.feedforward_default)
+    ff = {"ff_model": args.ff_model}
+    if args.ff_fit:
+        ff["ff_model"], ff["ff_fit_file"] = "fitted", args.ff_fit
+    ff.update(extra)
+    return ScanSpec(amplitude=amplitude, frequency_hz=args.frequency, duration_s=args.duration,
+                    waveform=args.waveform, y_amplitude=y_amp, controller=args.controller,
+                    feedforward=feedforward, perturb=args.perturb, band_low_hz=args.band[0],
+                    band_high_hz=args.band[1], excite=args.excite, period_samples=args.period_samples, **ff)
+
+
+def _print_excitation(head: str, metrics: dict, out: str | None) -> None:
+    ex = metrics["excitation"]
+    print(f"{head}: {ex['waveform']} on {ex['excite']}, {ex['amplitude']:g} peak, {ex['band_hz'][0]:g}-"
+          f"{ex['band_hz'][1]:g} Hz, {ex['lines']} lines every {ex['line_spacing_hz']:.3g} Hz")
+    print(f"  FRFs and fits: piezo-scanner identify {out or 'FILE.mcap (record it with --out)'}")
 
 
 def _print_metrics(head: str, metrics: dict) -> None:
@@ -256,7 +305,7 @@ def cmd_run(args) -> int:
         got = load(record)
         m["messages"] = got.counts
         m["gaps"] = {t: len(g) for t, g in (got.metadata.get("piezo_scanner.recording", {}).get("gaps", {})).items()}
-    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out else None)
+    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
     if plot and m.get("samples", 0) > 0:
         from .plots import plot_scan
 
@@ -265,7 +314,9 @@ def cmd_run(args) -> int:
     head = (f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
             f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
             + (" - INTERRUPTED, partial results kept" if run.interrupted else ""))
-    if "tracking" in m:
+    if spec.is_excitation:
+        _print_excitation(head, m, record)
+    elif "tracking" in m:
         _print_metrics(head, m)
     else:
         print(head + " (less than one period: no metrics)")
@@ -324,6 +375,33 @@ def cmd_replay(args) -> int:
         ctx.try_shutdown()
     print(f"replayed {node.published} messages" + (" (interrupted)" if stop.stopped else ""))
     return 130 if stop.stopped else 0
+
+
+def cmd_identify(args) -> int:
+    from .identify import format_identification, identify, load_experiment, plot_frf
+
+    if not 1 <= args.order <= 12:
+        raise PiezoScannerError(f"parameter '--order': {args.order} (accepted: [1, 12])")
+    exp = load_experiment(args.file)
+    ident = identify(exp, modes=args.modes, settle_s=args.settle, order=args.order)
+    doc = ident.as_dict()
+    doc["file"] = args.file
+    if args.save:
+        with open(args.save, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1)
+    if args.plot:
+        plot_frf(ident, args.plot, f"{args.file}: H1 FRFs and fits")
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"{args.file}:")
+    print(format_identification(ident, exp.cfg.axis if not exp.closed_loop else None))
+    if not exp.closed_loop:
+        print("  (errors against the parameters the emulator ran with, from the recording)")
+    for what, path in (("plot", args.plot), ("JSON", args.save)):
+        if path:
+            print(f"  {what}: {path}")
+    return 0
 
 
 def cmd_plot(args) -> int:

@@ -64,9 +64,9 @@ def _save_mcap(path: str, result, meta: dict, force: bool, rate_hz: float, block
         t = sec * 1_000_000_000 + ns
         w.write(drive, wire.pack_drive(k, sec, ns, u[k][0], u[k][1]), t, t, k)
         w.write(meas, wire.pack_measurement(k, sec, ns, V[k][0], V[k][1], d[k][0], d[k][1]), t, t, k)
-    overrides = {f"scan.{k}": v for k, v in (("frequency_hz", spec.get("frequency_hz")),
-                                            ("waveform", spec.get("waveform")),
-                                            ("feedforward", spec.get("feedforward"))) if v is not None}
+    overrides = {f"scan.{k}": spec.get(k) for k in ("amplitude", "frequency_hz", "waveform", "feedforward",
+                                                   "band_low_hz", "band_high_hz", "excite", "period_samples")
+                 if spec.get(k) is not None}
     overrides["controller.enabled"] = spec.get("controller", "pvpf") != "off"
     w.metadata("piezo_scanner.recording", {
         "messages": json.dumps({"drive": n, "measurement": n}), "gaps": json.dumps({"drive": [], "measurement": []}),

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import PiezoScannerError
 from .instrument import InstrumentConfig
-from .simulator import ReferenceGenerator, RunResult, ScanSpec, settle_time_s
+from .simulator import excitation_summary, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
 from .metrics import scan_metrics
 
 
@@ -51,6 +51,9 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
         "scan.y_amplitude": float(spec.y_amplitude), "scan.frame_s": float(spec.frame_s or 0.0),
         "scan.duration_s": n / rate_hz,
         "scan.waveform": spec.waveform, "scan.feedforward": spec.feedforward, "scan.ff_model": spec.ff_model,
+        "scan.ff_fit_file": spec.ff_fit_file, "scan.band_low_hz": float(spec.band_low_hz),
+        "scan.band_high_hz": float(spec.band_high_hz), "scan.excite": spec.excite,
+        "scan.period_samples": int(spec.period_samples),
     }
 
 
@@ -127,7 +130,9 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
     res = RunResult(t, np.column_stack([rx, ry]), col.u[:n_done], col.V[:n_done], col.d[:n_done], desired, raw,
                     saturated, 0, "graph")
     metrics = {}
-    if n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
+    if spec.is_excitation:
+        metrics = {"excitation": excitation_summary(spec, cfg.rate_hz)}
+    elif n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
         metrics = scan_metrics(res.d[:, 0], desired, res.u[:, 0], cfg.rate_hz, spec.frequency_hz,
                                settle_time_s(cfg, spec), saturated, spec.waveform)
     rtf = col.loop_rtf(cfg.rate_hz)

@@ -32,8 +32,9 @@ from .raster import ramp, shaped_triangle, sine, triangle
 from .sensors import UM
 
 FEEDFORWARDS = ("none", "open-loop", "closed-loop")
-WAVEFORMS = ("triangle", "sine")
-FF_MODELS = ("sampled", "continuous")
+WAVEFORMS = ("triangle", "sine", "sweep", "multisine")
+EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`piezo_scanner.excitation`)
+FF_MODELS = ("sampled", "continuous", "fitted")
 
 
 @dataclass
@@ -51,6 +52,22 @@ class ScanSpec:
     ff_model: str = "sampled"
     shift_rad_s: float = 2000.0
     perturb: float = 1.0
+    # frequency-response experiments (waveform sweep | multisine): amplitude is then the peak drive
+    band_low_hz: float = 100.0
+    band_high_hz: float = 5000.0
+    excite: str = "x"  # x | y | xy (xy: the multisine only, on alternate lines)
+    period_samples: int = 8192  # the excitation's period; FRF lines every rate / period_samples Hz
+    ff_fit_file: str = ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
+
+    @property
+    def is_excitation(self) -> bool:
+        return self.waveform in EXCITATIONS
+
+    def excitation(self, rate_hz: float):
+        from .excitation import Excitation
+
+        return Excitation(self.waveform, float(self.amplitude), float(self.band_low_hz), float(self.band_high_hz),
+                          int(self.period_samples), self.excite, rate_hz)
 
     def check(self, rate_hz: float, rail: float, max_duration_s: float = 600.0) -> None:
         def bad(name, value, accepted):
@@ -80,7 +97,14 @@ class ScanSpec:
         if self.feedforward == "closed-loop" and self.controller == "off":
             bad("feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)")
         if self.feedforward != "none" and self.waveform != "triangle":
-            bad("feedforward", self.feedforward, "'none' with a sine; shaping is for the triangle")
+            bad("feedforward", self.feedforward, f"'none' with a {self.waveform}; shaping is for the triangle")
+        if self.ff_model == "fitted" and self.feedforward != "none" and not self.ff_fit_file:
+            bad("ff_fit_file", self.ff_fit_file, "the JSON written by `piezo-scanner identify --json` of a "
+                "closed-loop recording, with ff_model 'fitted'")
+        if self.is_excitation:
+            if self.y_amplitude:
+                bad("y_amplitude", self.y_amplitude, f"0 with a {self.waveform}: the excitation drives both axes")
+            self.excitation(rate_hz).check()
 
 
 class ClosedLoop:
@@ -141,19 +165,28 @@ class ReferenceGenerator:
 
     def __init__(self, cfg: InstrumentConfig, spec: ScanSpec):
         self.cfg, self.spec = cfg, spec
-        self.wave = triangle if spec.waveform == "triangle" else sine
+        self.wave = sine if spec.waveform == "sine" else triangle
         ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
         cont, samp, dc = path_models(cfg, ff_ctrl, spec.shift_rad_s)
         if spec.feedforward == "none":
             _, _, dc = path_models(cfg, spec.controller, spec.shift_rad_s)
         self.model = samp if spec.ff_model == "sampled" else cont
+        if spec.ff_model == "fitted" and spec.feedforward != "none":
+            fitted = load_fitted_model(spec.ff_fit_file, cfg.dt)
+            self.model, dc = fitted.response, fitted.dc_gain
         self.dc = dc
         self.frame_s = spec.frame_s or spec.duration_s
+        self.excitation = spec.excitation(cfg.rate_hz) if spec.is_excitation else None
+        self._period = self.excitation.period() if self.excitation else None
 
     def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(r_x, r_y, raw x waveform, desired d_x in m) of samples start .. start + n - 1."""
         spec, cfg = self.spec, self.cfg
         t = np.arange(start, start + n) / cfg.rate_hz
+        if self.excitation is not None:
+            idx = np.arange(start, start + n) % self.excitation.period_samples
+            rx, ry = self._period[idx, 0], self._period[idx, 1]
+            return rx, ry, rx, np.zeros(n)
         raw = self.wave(t, spec.amplitude, spec.frequency_hz)
         if spec.feedforward == "none":
             rx = raw
@@ -161,6 +194,28 @@ class ReferenceGenerator:
             rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0)
         ry = ramp(t, spec.y_amplitude, self.frame_s)
         return rx, ry, raw, self.dc * raw * UM
+
+
+def load_fitted_model(path: str, dt: float):
+    """The closed-loop G_dx fitted by `piezo-scanner identify` (a JSON file), for the shaping of eq. (54)."""
+    import json
+    import os
+
+    from .fit import RationalZ
+
+    if not path or not os.path.isfile(path):
+        raise PiezoScannerError(f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
+                                "`piezo-scanner identify --json` of a closed-loop recording)")
+    with open(path, encoding="utf-8") as fh:
+        try:
+            doc = json.load(fh)
+        except ValueError as exc:
+            raise PiezoScannerError(f"parameter 'ff_fit_file': {path} is not JSON ({exc})") from None
+    model = RationalZ.from_dict(doc.get("closed_loop_G_dx", doc) if isinstance(doc, dict) else {})
+    if abs(model.dt - dt) > 1e-12 * dt:
+        raise PiezoScannerError(f"parameter 'ff_fit_file': fitted at {1 / model.dt:g} Hz (accepted: a model "
+                                f"fitted at the loop rate {1 / dt:g} Hz)")
+    return model
 
 
 def make_references(cfg: InstrumentConfig, spec: ScanSpec) -> References:
@@ -254,6 +309,13 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
     return RunResult(refs.t, refs.r, u, y[:, 0:2], d, refs.desired_dx_m, refs.raw_x, 0, 0, "block")
 
 
+def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
+    ex = spec.excitation(rate_hz)
+    return {"waveform": ex.kind, "excite": ex.excite, "amplitude": ex.amplitude, "band_hz": [ex.band_low_hz,
+            ex.band_high_hz], "period_samples": ex.period_samples, "line_spacing_hz": ex.line_spacing_hz,
+            "lines": int(len(ex.lines()))}
+
+
 def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
     """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
     drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
@@ -281,8 +343,11 @@ def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tup
     if res is None:
         res = run_stepped(cfg, spec, refs)
     settle = settle_time_s(cfg, spec)
-    metrics = scan_metrics(res.d[:, 0], res.desired_dx_m, res.u[:, 0], cfg.rate_hz, spec.frequency_hz, settle,
-                           res.saturated_samples, spec.waveform)
+    if spec.is_excitation:
+        metrics = {"excitation": excitation_summary(spec, cfg.rate_hz), "saturated_samples": res.saturated_samples}
+    else:
+        metrics = scan_metrics(res.d[:, 0], res.desired_dx_m, res.u[:, 0], cfg.rate_hz, spec.frequency_hz, settle,
+                               res.saturated_samples, spec.waveform)
     metrics["rejected_inputs"] = res.rejected_inputs
     metrics["method"] = res.method
     metrics["samples"] = int(len(res.t))

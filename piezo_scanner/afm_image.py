@@ -1,0 +1,627 @@
+"""The image an AFM would record with the emulated scanner: corrugations and hysteresis seen in a picture.
+
+An instrument samples the height under the tip along the path the scanner really takes, but files each
+sample under the position it asked for: the raster grid of the ideal path (the desired triangle in x,
+the slow ramp in y, both at the DC gain of the path driven). Any tracking error of the tube therefore
+moves the features of the picture. In open loop the 21st harmonic of a 40 Hz triangle (840 Hz) excites
+the lightly damped 849 Hz resonance (Fig. 6): the tip ripples along every trace line and a straight
+edge crossed by the lines comes out wavy, the waviness at ``corrugation_hz / line speed`` cycles per m
+along x. PVPF damping with the closed-loop feed-forward (Figs. 14-16) takes it away.
+
+* Surfaces (heights in m of (x_m, y_m) arrays; add them): :class:`Flat`, :class:`Step`, :class:`Grating`,
+  :class:`Particles`; :func:`calibration_sample`.
+* :func:`emulate`: samples -> :class:`AfmImage`; :func:`images_for_cases`: simulate and image several cases.
+* :func:`edge_shift_m`, :func:`ripple`: the apparent edge of a :class:`Step` per row, and its ripple.
+* :func:`plot_images`: PNG; :func:`add_cli`, :func:`cmd_image`: the `piezo-scanner image` subcommand.
+
+Pure numpy (and matplotlib, Agg, for the PNG): no ROS.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .errors import PiezoScannerError
+from .sensors import UM
+
+DEFAULT_CASES = (("open loop", "off", "none"), ("PVPF", "pvpf", "none"),
+                 ("PVPF + feed-forward", "pvpf", "closed-loop"))
+LINES_RANGE = (8, 512)
+MAX_DURATION_S = 600.0  # ScanSpec.check's limit
+
+
+def _bad(name: str, value, accepted: str):
+    raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
+
+
+# ---------------------------------------------------------------------------------------------- surfaces
+
+class Surface:
+    """A sample: ``surface(x_m, y_m)`` gives the height (m) at those points (arrays broadcast). Add surfaces
+    with ``+``."""
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        raise NotImplementedError
+
+    def __add__(self, other: "Surface") -> "Surface":
+        if not isinstance(other, Surface):
+            return NotImplemented
+        return Sum(_parts(self) + _parts(other))
+
+    def __radd__(self, other):  # sum([...]) starts from 0
+        if isinstance(other, (int, float)) and other == 0:
+            return self
+        return NotImplemented
+
+
+def _parts(s: Surface) -> tuple:
+    return s.parts if isinstance(s, Sum) else (s,)
+
+
+@dataclass(frozen=True)
+class Sum(Surface):
+    """The sum of surfaces."""
+
+    parts: tuple = ()
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
+        out = np.zeros(x.shape)
+        for p in self.parts:
+            out = out + p(x, y)
+        return out
+
+
+@dataclass(frozen=True)
+class Flat(Surface):
+    """A flat sample at ``height_m``."""
+
+    height_m: float = 0.0
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        x, _ = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
+        return np.full(x.shape, float(self.height_m))
+
+
+@dataclass(frozen=True)
+class Step(Surface):
+    """A single sharp step of ``height_m``; its edge is the straight line through ``point_m`` at ``angle_rad``
+    from the x axis (default pi/4, a diagonal: every scan line crosses it at a different x). The high side is
+    on the right of the edge's direction, i.e. at larger x when 0 < angle < pi."""
+
+    height_m: float = 20e-9
+    point_m: tuple[float, float] = (0.0, 0.0)
+    angle_rad: float = math.pi / 4
+
+    def _side(self, x, y):
+        x0, y0 = self.point_m
+        return (x - x0) * math.sin(self.angle_rad) - (y - y0) * math.cos(self.angle_rad)
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
+        return np.where(self._side(x, y) > 0, float(self.height_m), 0.0)
+
+    def edge_x_m(self, y_m) -> np.ndarray:
+        """The x of the edge at ``y_m``; needs an edge that scan lines cross (sin(angle) != 0)."""
+        s = math.sin(self.angle_rad)
+        if abs(s) < 1e-9:
+            _bad("angle_rad", self.angle_rad, "an edge that the x scan lines cross: sin(angle) != 0")
+        x0, y0 = self.point_m
+        return x0 + (np.asarray(y_m, float) - y0) * math.cos(self.angle_rad) / s
+
+
+@dataclass(frozen=True)
+class Grating(Surface):
+    """A calibration grating: square ridges of ``height_m``, ``period_m`` and ``duty`` (ridge width / period),
+    ridges along y (each scan line crosses them); ``two_d``: square pillars on a square lattice instead.
+    The lattice is turned by ``angle_rad`` about ``origin_m`` (a sample is rarely mounted square)."""
+
+    period_m: float = 1e-6
+    height_m: float = 20e-9
+    duty: float = 0.5
+    two_d: bool = False
+    origin_m: tuple[float, float] = (0.0, 0.0)
+    angle_rad: float = 0.0
+
+    def __post_init__(self):
+        if not (self.period_m > 0 and math.isfinite(self.period_m)):
+            _bad("period_m", self.period_m, "a period > 0 m")
+        if not (0.0 < self.duty < 1.0):
+            _bad("duty", self.duty, "(0, 1)")
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
+        c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
+        u = (x - self.origin_m[0]) * c + (y - self.origin_m[1]) * s
+        on = np.mod(u / self.period_m, 1.0) < self.duty
+        if self.two_d:
+            v = -(x - self.origin_m[0]) * s + (y - self.origin_m[1]) * c
+            on &= np.mod(v / self.period_m, 1.0) < self.duty
+        return np.where(on, float(self.height_m), 0.0)
+
+
+@dataclass(frozen=True)
+class Particles(Surface):
+    """Round bumps of ``height_m`` at ``centres_m`` [(x, y), ...]: ``shape`` 'gaussian' (``radius_m`` is the
+    standard deviation) or 'cap', a spherical cap of base radius ``radius_m``. Overlaps take the highest."""
+
+    centres_m: tuple = ((0.0, 0.0),)
+    radius_m: float = 100e-9
+    height_m: float = 20e-9
+    shape: str = "gaussian"
+
+    def __post_init__(self):
+        if self.shape not in ("gaussian", "cap"):
+            _bad("shape", self.shape, "gaussian | cap")
+        if not (self.radius_m > 0 and math.isfinite(self.radius_m)):
+            _bad("radius_m", self.radius_m, "a radius > 0 m")
+
+    def __call__(self, x_m, y_m) -> np.ndarray:
+        x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
+        out = np.zeros(x.shape)
+        h, r = float(self.height_m), float(self.radius_m)
+        for cx, cy in self.centres_m:
+            rho2 = (x - cx) ** 2 + (y - cy) ** 2
+            if self.shape == "gaussian":
+                z = h * np.exp(-rho2 / (2.0 * r * r))
+            else:
+                R = (r * r + h * h) / (2.0 * abs(h)) if h else np.inf  # the sphere through the rim and the top
+                z = np.where(rho2 < r * r, np.sign(h) * (np.sqrt(np.maximum(R * R - rho2, 0.0)) - (R - abs(h))),
+                             0.0) if h else np.zeros(x.shape)
+            out = np.maximum(out, z) if h >= 0 else np.minimum(out, z)
+        return out
+
+
+def calibration_sample(range_m: float, height_m: float = 20e-9) -> Surface:
+    """A sample for a scan of ``range_m`` (full width, centred on 0): a 2-D pillar grating of four periods
+    across the range, turned by 10 degrees so that its edges run across the rows, and three particles."""
+    if not (range_m > 0 and math.isfinite(range_m)):
+        _bad("range_m", range_m, "a scan range > 0 m")
+    L = float(range_m)
+    grating = Grating(period_m=L / 4, height_m=height_m, duty=0.5, two_d=True, origin_m=(-L / 2, -L / 2),
+                      angle_rad=math.radians(10.0))
+    dots = Particles(centres_m=((-0.22 * L, 0.27 * L), (0.18 * L, -0.2 * L), (0.31 * L, 0.33 * L)),
+                     radius_m=L / 30, height_m=1.5 * height_m, shape="gaussian")
+    return Flat(0.0) + grating + dots
+
+
+# ---------------------------------------------------------------------------------------------- the image
+
+@dataclass
+class AfmImage:
+    """An emulated image. Pixel (i, j) is at (``x_m[j]``, ``y_m[i]``); NaN where no sample fell.
+
+    ``height_m``: what the instrument records; ``truth_m``: the surface at the pixel centres;
+    ``error_m`` = height - truth; ``ideal_m``: what a perfect scanner would record (the same samples taken
+    at the ideal positions), so that ``height_m - ideal_m`` is the scanner's part of the error alone.
+    """
+
+    height_m: np.ndarray
+    truth_m: np.ndarray
+    error_m: np.ndarray
+    ideal_m: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    counts: np.ndarray
+    line_speed_m_s: float  # ideal x speed along a trace line
+    label: str = ""
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def pixel_m(self) -> tuple[float, float]:
+        """(pixel height in y, pixel width in x), m."""
+        dy = float(self.y_m[1] - self.y_m[0]) if self.y_m.size > 1 else float("nan")
+        dx = float(self.x_m[1] - self.x_m[0]) if self.x_m.size > 1 else float("nan")
+        return dy, dx
+
+    @property
+    def rms_error_m(self) -> float:
+        e = self.error_m[np.isfinite(self.error_m)]
+        return float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
+
+
+def scan_lines(ideal_x_m: np.ndarray, x_velocity=None, direction: int = 1, complete: float = 0.9) -> list[tuple]:
+    """The scan lines of the ideal x: [(start, stop), ...] sample slices of monotonic runs of ``direction``
+    (+1 trace, rising x; -1 retrace). By default a run is read from the increments of x and includes both
+    turning samples; with ``x_velocity`` (N,), the samples of that sign. Runs that cover less than
+    ``complete`` of the longest run's x span (cut by the ends of the record) are left out."""
+    x = np.asarray(ideal_x_m, float)
+    if x_velocity is None:
+        sgn = np.sign(np.diff(x))
+        extra = 1  # increments k..m-1 cover samples k..m
+    else:
+        sgn = np.sign(np.asarray(x_velocity, float))
+        extra = 0
+    on = np.concatenate([[False], sgn == direction, [False]])
+    edges = np.flatnonzero(np.diff(on.astype(np.int8)))
+    runs = [(int(a), int(b) + extra) for a, b in zip(edges[::2], edges[1::2])]
+    if not runs:
+        return []
+    spans = np.array([np.ptp(x[a:b]) for a, b in runs])
+    return [r for r, s in zip(runs, spans) if s >= complete * spans.max() and s > 0]
+
+
+def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace_only: bool = True,
+            x_velocity=None, extent_m=None, oversample: int = 8, label: str = "") -> AfmImage:
+    """The image of ``surface`` recorded along the tip path ``actual_xy_m`` (N, 2), each sample filed at its
+    ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it was told to be.
+
+    Lines are the monotonic runs of the ideal x (:func:`scan_lines`): trace (rising x) only by default, or
+    trace and retrace. A line goes to the row of its mean ideal y, a sample to the column of its ideal x; a
+    pixel is the mean of its samples. The grid spans the lines' ideal x and, in y, one row per line pitch
+    centred on the first and last line (``pixels[0]`` lines give one line per row); or ``extent_m`` =
+    (x0, x1, y0, y1), the outer edges of the grid.
+
+    A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40 Hz the
+    tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half way to each
+    neighbour; ``oversample=1``: the height at the sample point. Point samples locate a sharp edge only to
+    the sample spacing, a ripple of spacing / sqrt(12) in the edge that the scanner has nothing to do with.
+    """
+    t = np.asarray(t, float)
+    act = np.asarray(actual_xy_m, float)
+    ide = np.asarray(ideal_xy_m, float)
+    n = t.size
+    if t.ndim != 1 or n < 2:
+        _bad("t", f"shape {t.shape}", "a 1-D array of at least 2 sample times")
+    for name, a in (("actual_xy_m", act), ("ideal_xy_m", ide)):
+        if a.shape != (n, 2):
+            _bad(name, f"shape {a.shape}", f"({n}, 2): x and y of each sample time, m")
+        if not np.all(np.isfinite(a)):
+            _bad(name, "non-finite values", "finite positions, m")
+    try:
+        rows, cols = (int(p) for p in pixels)
+        ok = rows >= 1 and cols >= 1 and (rows, cols) == tuple(pixels)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        _bad("pixels", pixels, "(rows, cols), integers >= 1")
+    if not (isinstance(oversample, (int, np.integer)) and 1 <= oversample <= 64):
+        _bad("oversample", oversample, "an integer in [1, 64]")
+    if x_velocity is not None and np.shape(x_velocity) != (n,):
+        _bad("x_velocity", f"shape {np.shape(x_velocity)}", f"({n},): the ideal x velocity of each sample")
+
+    lines = [(a, b, 1) for a, b in scan_lines(ide[:, 0], x_velocity, 1)]
+    if not trace_only:
+        lines += [(a, b, -1) for a, b in scan_lines(ide[:, 0], x_velocity, -1)]
+    if not lines:
+        _bad("ideal_xy_m", "no complete scan line", "an ideal x that rises over at least one trace line")
+    idx = np.concatenate([np.arange(a, b) for a, b, _ in lines])
+    line_of = np.concatenate([np.full(b - a, k) for k, (a, b, _) in enumerate(lines)])
+    xi, yi = ide[idx, 0], ide[idx, 1]
+    mean_y = np.array([ide[a:b, 1].mean() for a, b, _ in lines])
+
+    if extent_m is not None:
+        x0, x1, y0, y1 = (float(v) for v in extent_m)
+        if not (x1 > x0 and y1 > y0):
+            _bad("extent_m", extent_m, "(x0, x1, y0, y1) with x1 > x0 and y1 > y0, m")
+        dx, dy = (x1 - x0) / cols, (y1 - y0) / rows
+    else:
+        x0, x1 = float(xi.min()), float(xi.max())
+        if not x1 > x0:
+            _bad("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
+        dx = (x1 - x0) / cols
+        lo, hi = float(mean_y.min()), float(mean_y.max())
+        if rows > 1:
+            dy = (hi - lo) / (rows - 1)
+            if not dy > 0:
+                _bad("pixels", pixels, "1 row for lines that all lie at one y (or give extent_m)")
+        else:
+            dy = max(hi - lo, float(np.ptp(yi)), dx)
+        y0 = lo - dy / 2
+    col = np.floor((xi - x0) / dx).astype(int)
+    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1  # the last edge is inside
+    row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)
+    row = row_of_line[line_of]
+    keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+
+    flat = (row * cols + col)[keep]
+    k = idx[keep]
+    z_act = _interval_mean(surface, act, k, oversample)
+    z_ide = _interval_mean(surface, ide, k, oversample)
+    cnt = np.bincount(flat, minlength=rows * cols)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        height = (np.bincount(flat, z_act, rows * cols) / cnt).reshape(rows, cols)
+        ideal = (np.bincount(flat, z_ide, rows * cols) / cnt).reshape(rows, cols)
+    xc = x0 + (np.arange(cols) + 0.5) * dx
+    yc = y0 + (np.arange(rows) + 0.5) * dy
+    truth = surface(xc[None, :], yc[:, None])
+
+    speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b, _ in lines if t[b - 1] > t[a]]
+    return AfmImage(height, truth, height - truth, ideal, xc, yc, cnt.reshape(rows, cols),
+                    float(np.median(speeds)) if speeds else float("nan"), label,
+                    {"lines": len(lines), "trace_only": bool(trace_only)})
+
+
+def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> np.ndarray:
+    """The mean height of ``surface`` over the sample intervals of samples ``k`` of the path ``xy`` (N, 2):
+    ``m`` points, each half interval on the straight line to the neighbouring sample."""
+    if m == 1:
+        return surface(xy[k, 0], xy[k, 1])
+    prev, nxt = xy[np.maximum(k - 1, 0)], xy[np.minimum(k + 1, len(xy) - 1)]
+    z = np.zeros(k.size)
+    for u in (np.arange(m) + 0.5) / m - 0.5:
+        p = xy[k] + u * (nxt - xy[k]) if u > 0 else xy[k] + u * (xy[k] - prev)
+        z += surface(p[:, 0], p[:, 1])
+    return z / m
+
+
+# ---------------------------------------------------------------------------------------------- edge metrics
+
+def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.ndarray:
+    """The apparent x of the edge of ``step`` in each row of the image, minus the true edge x at the row's y
+    (m; NaN where the edge is not inside the row).
+
+    Robust to a tip that crosses the edge several times: the high part of the row is measured by its area,
+    sum over the row of (height - rest) / h times the length of line the pixel stands for, where ``rest`` =
+    truth - step is the rest of the surface at the pixel centres; the edge is that far from the high end of
+    the row. Each sample stands for the same length of line, so a pixel's length is its share of the row's
+    samples (pixels of 3 and of 4 samples differ by a third); a row with empty pixels falls back to the
+    pixel width, the empty ones filled from their neighbours.
+    """
+    if not isinstance(step, Step) or step.height_m == 0:
+        _bad("step", step, "a Step of height != 0")
+    x_e = step.edge_x_m(img.y_m)
+    X, Y = np.meshgrid(img.x_m, img.y_m)
+    rest = img.truth_m - step(X, Y)
+    f = (getattr(img, field_name) - rest) / step.height_m
+    dx = img.pixel_m[1]
+    left, right = img.x_m[0] - dx / 2, img.x_m[-1] + dx / 2
+    high_right = math.sin(step.angle_rad) > 0
+    out = np.full(img.y_m.size, np.nan)
+    j = np.arange(img.x_m.size)
+    for i in range(img.y_m.size):
+        ok = np.isfinite(f[i])
+        if ok.sum() < 2 or not (left < x_e[i] < right):
+            continue
+        if ok.all():
+            w = img.counts[i] * ((right - left) / img.counts[i].sum())
+            area = float(np.dot(f[i], w))
+        else:
+            area = float(np.interp(j, j[ok], f[i, ok]).sum() * dx)  # fill empty pixels from their neighbours
+        out[i] = (right - area if high_right else left + area) - x_e[i]
+    return out
+
+
+@dataclass
+class Ripple:
+    """The row-to-row ripple of an edge's apparent shift (see :func:`ripple`)."""
+
+    rms_m: float  # detrended RMS of the edge shift
+    peak_cycles_per_m: float  # spatial frequency of its spectral peak, along x
+    expected_cycles_per_m: float  # corrugation_hz / line speed
+    resolution_cycles_per_m: float  # one bin: 1 / (x span of the edge over the rows used)
+    nyquist_cycles_per_m: float  # half the rows' sampling of the edge x
+    rows_used: int
+    edge_x_m: np.ndarray  # true edge x of the rows used
+    shift_m: np.ndarray  # detrended shift of the rows used
+
+
+def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.8, detrend_degree: int = 2,
+           field_name: str = "height_m") -> Ripple:
+    """The ripple of :func:`edge_shift_m` over the rows whose edge lies in the ``central`` part of the x range
+    (the line's turnarounds left out, as in the metrics' central 80 %): the RMS after removing a polynomial
+    of ``detrend_degree`` in the edge x (image skew and bow: the lag at the scan frequency, cross-coupling,
+    the tilt of the lines), and the spectral peak against edge x (Hann window, zero-padded 16 x).
+
+    A trace line maps time to x at the line speed v, so the corrugation of the tip at ``corrugation_hz``
+    shows at ``corrugation_hz / v`` cycles per m: the expected frequency.
+    """
+    if not (0 < central <= 1):
+        _bad("central", central, "(0, 1]")
+    if not (math.isfinite(corrugation_hz) and corrugation_hz > 0):
+        _bad("corrugation_hz", corrugation_hz, "a frequency > 0 Hz")
+    shift = edge_shift_m(img, step, field_name)
+    x_e = step.edge_x_m(img.y_m)
+    dx = img.pixel_m[1]
+    left, right = img.x_m[0] - dx / 2, img.x_m[-1] + dx / 2
+    mid, half = (left + right) / 2, central * (right - left) / 2
+    use = np.isfinite(shift) & (np.abs(x_e - mid) <= half)
+    n = int(use.sum())
+    if n < 2 * (detrend_degree + 2):
+        _bad("step", step, f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
+             f"{central:g} of the x range (it crosses {n})")
+    xe, s = x_e[use], shift[use]
+    s = s - np.polyval(np.polyfit(xe, s, detrend_degree), xe)
+    rms = float(np.sqrt(np.mean(s ** 2)))
+    order = np.argsort(xe)
+    xe, s = xe[order], s[order]
+    step_x = float(np.median(np.abs(np.diff(xe))))
+    span = n * step_x
+    nfft = 16 * int(2 ** math.ceil(math.log2(n)))
+    S = np.abs(np.fft.rfft(s * np.hanning(n), nfft))
+    k = np.fft.rfftfreq(nfft, step_x)
+    search = k >= 1.0 / span  # above the detrended band
+    peak = float(k[search][np.argmax(S[search])]) if search.any() else float("nan")
+    return Ripple(rms, peak, float(corrugation_hz / img.line_speed_m_s), 1.0 / span, 0.5 / step_x, n, xe, s)
+
+
+def corrugation_hz(cfg, frequency_hz: float) -> float:
+    """The odd harmonic of the triangle nearest the tube's resonance (21 x 40 Hz = 840 Hz by 849 Hz, Fig. 6)."""
+    f_r = cfg.axis.omega * cfg.perturb / (2 * math.pi)
+    k = max(1, 2 * int(round((f_r / frequency_hz - 1) / 2)) + 1)
+    return k * frequency_hz
+
+
+# ---------------------------------------------------------------------------------------------- runs
+
+def image_spec(base_spec, rows: int, transient_s: float = 0.1):
+    """(spec, (t0, t1)) of a scan that images ``rows`` trace lines on one upward sweep of the y ramp.
+
+    :func:`piezo_scanner.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way per half frame; its
+    upward sweeps run over [(m + 3/4) F, (m + 5/4) F]. The frame F = 2 (rows + 1) / f gives each sweep
+    rows + 1 periods, so rows whole trace lines fit in it; the first upward sweep that starts after
+    ``transient_s`` is used (the open-loop resonance decays with tau = 33 ms). Unless ``base_spec`` sets a
+    y amplitude, it is the x amplitude times (rows + 1) / rows: the rows span the x range (square pixels).
+    """
+    f = base_spec.frequency_hz
+    F = 2.0 * (rows + 1) / f
+    m = max(0, math.ceil(transient_s / F - 0.75))
+    t0, t1 = (m + 0.75) * F, (m + 1.25) * F
+    y_amp = base_spec.y_amplitude or base_spec.amplitude * (rows + 1) / rows
+    spec = replace(base_spec, duration_s=t1 + 1.0 / f / 4, frame_s=F, y_amplitude=y_amp)
+    return spec, (t0, t1)
+
+
+def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
+                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8) -> list[AfmImage]:
+    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
+    ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`image_spec`).
+
+    Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped ramp) at the DC gain of the
+    y path. Each image's ``meta`` has the case, the spec and the simulator's metrics.
+    """
+    from .simulator import path_models, simulate
+
+    rows = int(pixels[0])
+    out = []
+    for label, controller, feedforward in cases:
+        spec, (t0, t1) = image_spec(replace(base_spec, controller=controller, feedforward=feedforward), rows,
+                                    transient_s)
+        res, metrics = simulate(cfg, spec, method)
+        dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
+        ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
+        win = np.flatnonzero((res.t >= t0) & (res.t <= t1))
+        lines = scan_lines(ideal[win, 0])
+        if len(lines) < rows:
+            _bad("pixels", pixels, f"at most {len(lines)} rows for this sweep")  # not reached: F fits rows
+        k0 = (len(lines) - rows) // 2
+        sl = slice(win[lines[k0][0]], win[lines[k0 + rows - 1][1] - 1] + 1)
+        img = emulate(res.t[sl], res.d[sl], ideal[sl], surface, pixels, oversample=oversample, label=label)
+        img.meta.update({"controller": controller, "feedforward": feedforward, "spec": spec, "metrics": metrics,
+                         "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])), "method": res.method,
+                         "saturated_samples": res.saturated_samples})
+        out.append(img)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- plot
+
+def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
+    """One PNG: per case, the image and its error map side by side (a shared height scale for the images,
+    one symmetric scale for the errors; axes in um; the RMS error in nm in the titles)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not images:
+        _bad("images", images, "at least one AfmImage")
+    h = np.concatenate([np.ravel(a) for im in images for a in (im.height_m, im.truth_m)])
+    h = h[np.isfinite(h)]
+    vmin, vmax = (float(h.min()) * 1e9, float(h.max()) * 1e9) if h.size else (0.0, 1.0)
+    if vmax <= vmin:
+        vmax = vmin + 1.0
+    e = np.concatenate([np.ravel(im.error_m) for im in images])
+    e = e[np.isfinite(e)]
+    emax = float(np.abs(e).max()) * 1e9 if e.size and np.abs(e).max() > 0 else 1.0
+    fig, axes = plt.subplots(len(images), 2, figsize=(9.5, 4.0 * len(images)), squeeze=False)
+    for (a1, a2), im in zip(axes, images):
+        dy, dx = im.pixel_m
+        dy = dy if math.isfinite(dy) else dx
+        ext = [(im.x_m[0] - dx / 2) * 1e6, (im.x_m[-1] + dx / 2) * 1e6,
+               (im.y_m[0] - dy / 2) * 1e6, (im.y_m[-1] + dy / 2) * 1e6]
+        p1 = a1.imshow(im.height_m * 1e9, origin="lower", extent=ext, vmin=vmin, vmax=vmax, cmap="afmhot",
+                       interpolation="nearest", aspect="equal")
+        a1.set_title(f"{im.label or 'image'}: height", fontsize=9)
+        fig.colorbar(p1, ax=a1, label="height (nm)", shrink=0.85)
+        p2 = a2.imshow(im.error_m * 1e9, origin="lower", extent=ext, vmin=-emax, vmax=emax, cmap="RdBu_r",
+                       interpolation="nearest", aspect="equal")
+        a2.set_title(f"{im.label or 'image'}: error, RMS {im.rms_error_m * 1e9:.2f} nm", fontsize=9)
+        fig.colorbar(p2, ax=a2, label="error (nm)", shrink=0.85)
+        for a in (a1, a2):
+            a.set_xlabel("x (um)")
+            a.set_ylabel("y (um)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+def add_cli(subparsers):
+    """Add the `image` subcommand to the subparsers of `piezo-scanner`; returns its parser."""
+    p = subparsers.add_parser("image", help="the AFM image of a synthetic sample as the emulated scanner records it "
+                                            "(open loop, PVPF, PVPF + feed-forward)")
+    p.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
+    p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
+                   help="calibration: pillar grating and particles; step: one diagonal step (gives the edge "
+                        "ripple); default calibration")
+    p.add_argument("--amplitude", type=float, default=30.0, help="x (and y) amplitude, V (uC under charge drive); "
+                                                                 "default 30")
+    p.add_argument("--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40")
+    p.add_argument("--lines", type=int, default=64, help=f"rows (trace lines), in [{LINES_RANGE[0]}, "
+                                                         f"{LINES_RANGE[1]}]; default 64")
+    p.add_argument("--out", default="bags/afm_image.png", help="PNG path; default bags/afm_image.png")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(func=cmd_image)
+    return p
+
+
+def _check_args(args, cfg) -> tuple[int, int]:
+    """(rows, cols) after checking the options; each error names its option and the accepted range."""
+    lo, hi = LINES_RANGE
+    if not (isinstance(args.lines, int) and lo <= args.lines <= hi):
+        _bad("--lines", args.lines, f"[{lo}, {hi}]")
+    amp_hi = 10 * cfg.rail_V
+    if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
+        _bad("--amplitude", args.amplitude, f"(0, {amp_hi:g}] in the drive's unit")
+    f = args.frequency
+    if not (math.isfinite(f) and 0 < f <= cfg.rate_hz / 4):
+        _bad("--frequency", f, f"(0, {cfg.rate_hz / 4:g}] Hz")
+    per = cfg.rate_hz / f
+    if abs(per - round(per)) > 1e-9 * per:
+        _bad("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
+    from .simulator import ScanSpec
+
+    spec, _ = image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), args.lines)
+    if spec.duration_s > MAX_DURATION_S:
+        most = max(0, int(math.floor(MAX_DURATION_S * f / 2.5 - 1)))
+        _bad("--lines", args.lines, f"[{lo}, {min(hi, most)}] at --frequency {f:g} Hz: the scan takes "
+             f"{spec.duration_s:.0f} s, at most {MAX_DURATION_S:g} s")
+    samples_per_line = int(round(per / 2))
+    cols = min(args.lines, samples_per_line // 2)  # at least 2 samples per pixel
+    if cols < LINES_RANGE[0]:
+        _bad("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
+             "samples per trace line")
+    if os.path.exists(args.out) and not args.force:
+        _bad("--out", args.out, "a new file, or --force")
+    return args.lines, cols
+
+
+def cmd_image(args) -> int:
+    """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge ripple), a PNG."""
+    from .instrument import InstrumentConfig
+    from .simulator import ScanSpec, path_models
+
+    cfg = InstrumentConfig.load(args.config)
+    rows, cols = _check_args(args, cfg)
+    base = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency)
+    # size the sample to the smallest range of the cases (the DC gains of the paths differ)
+    dcs = [path_models(cfg, c, base.shift_rad_s)[2] for _, c, _ in DEFAULT_CASES]
+    range_m = 2 * args.amplitude * min(abs(d) for d in dcs) * UM
+    step = Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)
+    surface = Flat(0.0) + step if args.sample == "step" else calibration_sample(range_m)
+    images = images_for_cases(cfg, surface, base, pixels=(rows, cols))
+    f_c = corrugation_hz(cfg, args.frequency)
+    print(f"{args.sample} sample, {cfg.drive} drive, {args.amplitude:g} @ {args.frequency:g} Hz, {rows} x {cols} "
+          f"pixels (corrugation {f_c:g} Hz)")
+    print(f"  {'case':22s} {'RMS error (nm)':>15s} {'edge ripple (nm)':>17s}")
+    for im in images:
+        rip = "n/a"
+        if args.sample == "step":
+            try:
+                rip = f"{ripple(im, step, f_c).rms_m * 1e9:.2f}"
+            except PiezoScannerError:
+                rip = "n/a"  # too few rows across the edge
+        print(f"  {im.label:22s} {im.rms_error_m * 1e9:15.2f} {rip:>17s}")
+    path = plot_images(images, args.out, f"{args.sample} sample, {args.amplitude:g} @ {args.frequency:g} Hz "
+                                         f"({cfg.drive} drive)")
+    print(f"  image: {path}")
+    return 0

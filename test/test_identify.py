@@ -1,0 +1,198 @@
+"""System identification: excitation, H1 FRFs, fits (Tables I and II), closed-loop G_dx for the shaping (eq. 54).
+
+The references are computed independently of the estimator: the exact ZOH frequency response of
+the emulator's tube state space, and the closed-loop poles of the sampled interconnection.
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from piezo_scanner.closed_loop import interconnect
+from piezo_scanner.config import load_params
+from piezo_scanner.controller import design_for
+from piezo_scanner.discretize import zoh
+from piezo_scanner.errors import PiezoScannerError
+from piezo_scanner.excitation import Excitation
+from piezo_scanner.fit import fit_rational_z
+from piezo_scanner.frf import h1_periodic
+from piezo_scanner.identify import estimate, experiment_from_arrays, identify, load_experiment
+from piezo_scanner.instrument import InstrumentConfig, tube_zoh
+from piezo_scanner.simulator import ScanSpec, simulate
+
+SWEEP_BAG = "bags/open_loop_sweep.mcap"
+KEYS = ("k1", "two_zeta_omega", "omega_sq", "d1", "c1", "c2", "c3")
+
+
+def _errors_pct(model, truth):
+    return {k: 100 * (getattr(model, k) / getattr(truth, k) - 1) for k in KEYS}
+
+
+def _cfg(name, **extra):
+    p = load_params(f"config/{name}.yaml")
+    p.update(extra)
+    return InstrumentConfig.from_params(p)
+
+
+def _sweep_run(cfg, periods, P=8192, controller="off", waveform="sweep", excite="x", amplitude=10.0):
+    spec = ScanSpec(waveform=waveform, amplitude=amplitude, controller=controller, excite=excite,
+                    duration_s=P * periods / cfg.rate_hz, period_samples=P)
+    res, _ = simulate(cfg, spec)
+    return experiment_from_arrays(res.r, res.V, res.d, cfg, spec)
+
+
+def test_excitations_are_periodic_and_cover_the_band():
+    for kind in ("sweep", "multisine"):
+        ex = Excitation(kind, 2.0, 100.0, 5000.0, 4096, "x", 20000.0)
+        ex.check()
+        x, y = ex.block(0, 3 * 4096)
+        assert np.array_equal(x[:4096], x[4096:8192]) and not y.any()
+        assert 0.999 * 2.0 < np.max(np.abs(x)) <= 2.0 * (1 + 1e-12)  # the peak drive asked for
+        X = np.abs(np.fft.rfft(x[:4096]))
+        k = ex.lines()
+        assert ex.line_spacing_hz * k[0] >= 100.0 and ex.line_spacing_hz * k[-1] <= 5000.0
+        assert X[k].min() > 0.01 * X[k].max()  # every line of the band carries power
+    zipped = Excitation("multisine", 1.0, 100.0, 5000.0, 4096, "xy", 20000.0).period()
+    Z = np.fft.rfft(zipped, axis=0)
+    lx = Excitation("multisine", 1.0, 100.0, 5000.0, 4096, "xy", 20000.0).lines_of(0)
+    assert np.abs(Z[lx, 1]).max() < 1e-9 * np.abs(Z[lx, 0]).min()  # x lines carry no y
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(band_high_hz=12000.0), "band_high_hz"),
+    (dict(kind="sweep", excite="xy"), "excite"),
+    (dict(period_samples=10), "period_samples"),
+    (dict(band_low_hz=0.5), "band_low_hz"),
+])
+def test_bad_excitation_names_the_parameter(kw, name):
+    base = dict(kind="multisine", amplitude=1.0, band_low_hz=100.0, band_high_hz=5000.0, period_samples=4096,
+                excite="x", rate_hz=20000.0)
+    base.update(kw)
+    with pytest.raises(PiezoScannerError, match=f"parameter '{name}'"):
+        Excitation(**base).check()
+
+
+def test_sweep_spec_refuses_a_ramp_and_shaping():
+    with pytest.raises(PiezoScannerError, match="y_amplitude"):
+        ScanSpec(waveform="sweep", y_amplitude=5.0, amplitude=1.0).check(20000.0, 200.0)
+    with pytest.raises(PiezoScannerError, match="feedforward"):
+        ScanSpec(waveform="sweep", feedforward="closed-loop", amplitude=1.0).check(20000.0, 200.0)
+
+
+def test_h1_of_zippered_multisine_is_the_exact_sampled_tube():
+    """All four terms (x/y in, x/y out) from one run, against the ZOH tube's own frequency response."""
+    cfg = _cfg("voltage")
+    exp = _sweep_run(cfg, 3, P=4096, waveform="multisine", excite="xy", amplitude=2.0)
+    frf = estimate(exp)
+    ref = tube_zoh(cfg).freqresp(frf.w)  # outputs V_x-, V_y-, d_x (um), d_y (um); inputs x+, y+
+    for i in (0, 1):
+        for o in range(4):
+            f, h, coh = frf.term(o, i)
+            on = np.isin(frf.f_hz, f)
+            exact = ref[on, o, i]
+            direct = ref[on, 2 * (o // 2) + i, i]  # the direct term of the same subsystem (V or d)
+            # what is left of the start transient, against the direct response of the line
+            assert np.max(np.abs(h - exact) / np.abs(direct)) < 1e-3, (o, i)
+            # coherence: 1 but for the transient's remains, which count more on the small cross terms
+            assert coh.min() > (0.9999 if o % 2 == i else 0.99), (o, i)
+    # each input is measured on its own lines only
+    assert np.isfinite(frf.H[:, 0, 0]).sum() == pytest.approx(len(frf.f_hz) / 2, abs=1)
+
+
+def test_identify_from_the_sweep_bag_recovers_table_I_within_2pct():
+    exp = load_experiment(SWEEP_BAG)
+    assert not exp.closed_loop and exp.scan["scan.waveform"] == "sweep"
+    truth = InstrumentConfig.load("config/voltage.yaml").axis  # what the bag was recorded with
+    ident = identify(exp)
+    fit = ident.fits["x"]
+    for k, e in _errors_pct(fit.model, truth).items():
+        assert abs(e) < 2.0, (k, e)
+    assert fit.split == pytest.approx(load_params("config/voltage.yaml")["coupling.mode_split"], rel=0.02)
+    # one second-order mode (the paper's fit) reads the x/y mode split as extra damping
+    paper = ident.paper_fits["x"]
+    assert paper.model.two_zeta_omega > truth.two_zeta_omega
+    for k in ("k1", "omega_sq", "d1", "c1", "c3"):
+        assert abs(_errors_pct(paper.model, truth)[k]) < 2.0, k
+    # cross-coupling: negligible off resonance (>= 30 dB below), significant near it
+    c = ident.cross["x"]
+    assert c["d"]["max_below_500Hz_db"] < -30 and c["V"]["max_below_500Hz_db"] < -30
+    assert c["d"]["at_resonance_db"] > -20
+
+
+def test_the_sweep_bag_holds_what_the_offline_simulator_gives():
+    exp = load_experiment(SWEEP_BAG)
+    spec = ScanSpec(waveform="sweep", amplitude=float(exp.scan["scan.amplitude"]), controller="off",
+                    duration_s=len(exp.r) / exp.cfg.rate_hz, period_samples=int(exp.scan["scan.period_samples"]))
+    off, _ = simulate(InstrumentConfig.load("config/voltage.yaml"), spec, "stepped")
+    assert np.array_equal(exp.r, off.r) and np.array_equal(exp.V, off.V) and np.array_equal(exp.d_m, off.d)
+
+
+@pytest.mark.parametrize("config", ["realistic", "charge_realistic"])
+def test_identification_with_sensor_noise_stays_within_5pct(config):
+    cfg = _cfg(config)
+    assert cfg.sensor_noise_m_per_rtHz > 0 and cfg.sensor_bandwidth_hz > 0
+    ident = identify(_sweep_run(cfg, 4))
+    fit = ident.fits["x"]
+    assert fit.quality["G_d"]["mean_coherence"] < 0.9999  # the noise is there
+    for k, e in _errors_pct(fit.model, cfg.axis).items():
+        assert abs(e) < 5.0, (k, e)
+
+
+def test_charge_drive_identifies_table_II_on_both_axes_and_the_asymmetric_coupling():
+    cfg = _cfg("charge")
+    ident = identify(_sweep_run(cfg, 3, P=8192, waveform="multisine", excite="xy"))
+    for axis in ("x", "y"):
+        for k, e in _errors_pct(ident.fits[axis].model, cfg.axis).items():
+            assert abs(e) < 2.0, (axis, k, e)
+    # G_yx != G_xy near the resonance (Figs. 22-23), both small below 500 Hz
+    assert abs(ident.cross["x"]["d"]["at_resonance_db"] - ident.cross["y"]["d"]["at_resonance_db"]) > 1.0
+    assert max(ident.cross[a]["d"]["max_below_500Hz_db"] for a in ("x", "y")) < -30
+
+
+def test_closed_loop_fit_has_the_poles_of_the_sampled_interconnection():
+    """Uncoupled tube: r -> d_x is exactly fourth order; its poles come from plant (ZOH) and PVPF (ZOH)."""
+    cfg = _cfg("voltage", **{"coupling.enabled": False})
+    exp = _sweep_run(cfg, 3, P=4096, controller="pvpf")
+    frf = estimate(exp)
+    f, h, coh = frf.term(2, 0)
+    model = fit_rational_z(2 * np.pi * f, h, cfg.dt, 4, coh)
+    des = design_for(cfg.axis, "pvpf", 2000.0)
+    loop = interconnect(zoh(cfg.axis.state_space(), cfg.dt), zoh(des.state_space(), cfg.dt))
+    expected = np.sort_complex(loop.poles())
+    got = np.sort_complex(model.poles())
+    assert np.max(np.abs(got - expected)) < 1e-6
+    assert model.quality["stable"]
+
+
+def test_feedforward_with_the_fitted_closed_loop_model_tracks(tmp_path):
+    """Eq. (54) with G_dx fitted to closed-loop data (coupled tube): RMS error below 0.1 % of the range."""
+    cfg = _cfg("voltage")
+    ident = identify(_sweep_run(cfg, 3, P=8192, controller="pvpf"))
+    path = tmp_path / "cl.json"
+    path.write_text(json.dumps(ident.as_dict()))
+    spec = ScanSpec(duration_s=0.25, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
+                    ff_fit_file=str(path))
+    _, m = simulate(cfg, spec)
+    assert m["tracking"]["rms_central80_pct"] < 0.1
+    spec_bad = ScanSpec(duration_s=0.25, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
+                        ff_fit_file=str(tmp_path / "missing.json"))
+    with pytest.raises(PiezoScannerError, match="ff_fit_file"):
+        simulate(cfg, spec_bad)
+
+
+def test_h1_needs_a_whole_period_after_settling():
+    with pytest.raises(PiezoScannerError, match="settle"):
+        h1_periodic(np.zeros((100, 1)), np.zeros((100, 1)), 20000.0, 64, 90)
+
+
+def test_identify_cli_json(tmp_path, capsys):
+    from piezo_scanner.cli import main
+
+    out = tmp_path / "fit.json"
+    assert main(["identify", SWEEP_BAG, "--json", "--save", str(out), "--plot", str(tmp_path / "frf.png")]) == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(doc["G_vv"]) == {"k1", "two_zeta_omega", "omega_sq", "d1"} and set(doc["G_dv"]) == {"c1", "c2", "c3"}
+    assert doc["fit_quality"]["G_v"]["nrmse_pct"] < 1.0
+    assert json.loads(out.read_text())["G_vv"] == doc["G_vv"]
+    assert os.path.getsize(tmp_path / "frf.png") > 10000
