@@ -219,8 +219,18 @@ class AfmImage:
 
     @property
     def rms_error_m(self) -> float:
-        e = self.error_m[np.isfinite(self.error_m)]
-        return float(np.sqrt(np.mean(e ** 2))) if e.size else float("nan")
+        """RMS of ``error_m``: the scanner's error and the pixels' own (an edge pixel is neither level)."""
+        return _rms(self.error_m)
+
+    @property
+    def rms_scanner_error_m(self) -> float:
+        """RMS of ``height_m - ideal_m``: the scanner's part of the error alone."""
+        return _rms(self.height_m - self.ideal_m)
+
+
+def _rms(a: np.ndarray) -> float:
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
 
 
 def scan_lines(ideal_x_m: np.ndarray, x_velocity=None, direction: int = 1, complete: float = 0.9) -> list[tuple]:
@@ -466,20 +476,31 @@ def image_spec(base_spec, rows: int, transient_s: float = 0.1):
 
 
 def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
-                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8) -> list[AfmImage]:
+                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8,
+                     range_m: float | None = None) -> list[AfmImage]:
     """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
     ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`image_spec`).
 
-    Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped ramp) at the DC gain of the
-    y path. Each image's ``meta`` has the case, the spec and the simulator's metrics.
+    ``range_m``: the x range (peak to peak) of every case, the drive amplitude of each set from the DC gain
+    of its path (PVPF's differs from the open loop's), so that all image the same area, at the same
+    electrode voltage; None: ``base_spec.amplitude`` for all. Ideal x: the run's desired d_x; ideal y: the
+    y reference (the unshaped ramp) at the DC gain of the y path. Each image's ``meta`` has the case, the
+    spec and the simulator's metrics.
     """
-    from .simulator import path_models, simulate
+    from .simulator import ReferenceGenerator, path_models, simulate
 
     rows = int(pixels[0])
+    if range_m is not None and not (math.isfinite(range_m) and range_m > 0):
+        _bad("range_m", range_m, "a scan range > 0 m")
     out = []
     for label, controller, feedforward in cases:
-        spec, (t0, t1) = image_spec(replace(base_spec, controller=controller, feedforward=feedforward), rows,
-                                    transient_s)
+        spec = replace(base_spec, controller=controller, feedforward=feedforward)
+        if range_m is not None:
+            dc = abs(ReferenceGenerator(cfg, spec).dc)  # um per drive unit
+            amp = range_m / 2 / (dc * UM)
+            spec = replace(spec, amplitude=amp, y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
+                           if base_spec.y_amplitude and base_spec.amplitude else 0.0)
+        spec, (t0, t1) = image_spec(spec, rows, transient_s)
         res, metrics = simulate(cfg, spec, method)
         dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
         ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
@@ -553,8 +574,9 @@ def add_cli(subparsers):
     p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
                    help="calibration: pillar grating and particles; step: one diagonal step (gives the edge "
                         "ripple); default calibration")
-    p.add_argument("--amplitude", type=float, default=30.0, help="x (and y) amplitude, V (uC under charge drive); "
-                                                                 "default 30")
+    p.add_argument("--amplitude", type=float, default=30.0,
+                   help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under charge "
+                        "drive); each case is driven to that range, so all image the same area; default 30")
     p.add_argument("--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40")
     p.add_argument("--lines", type=int, default=64, help=f"rows (trace lines), in [{LINES_RANGE[0]}, "
                                                          f"{LINES_RANGE[1]}]; default 64")
@@ -580,11 +602,14 @@ def _check_args(args, cfg) -> tuple[int, int]:
         _bad("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
     from .simulator import ScanSpec
 
-    spec, _ = image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), args.lines)
-    if spec.duration_s > MAX_DURATION_S:
-        most = max(0, int(math.floor(MAX_DURATION_S * f / 2.5 - 1)))
-        _bad("--lines", args.lines, f"[{lo}, {min(hi, most)}] at --frequency {f:g} Hz: the scan takes "
-             f"{spec.duration_s:.0f} s, at most {MAX_DURATION_S:g} s")
+    def duration(rows):
+        return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s
+
+    if duration(args.lines) > MAX_DURATION_S:
+        fits = [r for r in range(lo, hi + 1) if duration(r) <= MAX_DURATION_S]
+        accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
+        _bad("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
+             f"{MAX_DURATION_S:g} s")
     samples_per_line = int(round(per / 2))
     cols = min(args.lines, samples_per_line // 2)  # at least 2 samples per pixel
     if cols < LINES_RANGE[0]:
@@ -603,16 +628,17 @@ def cmd_image(args) -> int:
     cfg = InstrumentConfig.load(args.config)
     rows, cols = _check_args(args, cfg)
     base = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency)
-    # size the sample to the smallest range of the cases (the DC gains of the paths differ)
-    dcs = [path_models(cfg, c, base.shift_rad_s)[2] for _, c, _ in DEFAULT_CASES]
-    range_m = 2 * args.amplitude * min(abs(d) for d in dcs) * UM
+    # the scan range of the amplitude in open loop; every case is driven to scan that same area
+    range_m = 2 * args.amplitude * abs(path_models(cfg, "off", base.shift_rad_s)[2]) * UM
     step = Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)
     surface = Flat(0.0) + step if args.sample == "step" else calibration_sample(range_m)
-    images = images_for_cases(cfg, surface, base, pixels=(rows, cols))
+    images = images_for_cases(cfg, surface, base, pixels=(rows, cols), range_m=range_m)
     f_c = corrugation_hz(cfg, args.frequency)
-    print(f"{args.sample} sample, {cfg.drive} drive, {args.amplitude:g} @ {args.frequency:g} Hz, {rows} x {cols} "
-          f"pixels (corrugation {f_c:g} Hz)")
-    print(f"  {'case':22s} {'RMS error (nm)':>15s} {'edge ripple (nm)':>17s}")
+    unit = "V" if cfg.drive == "voltage" else "uC"
+    print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
+          f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
+    print(f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
+          f"{'edge ripple (nm)':>17s}")
     for im in images:
         rip = "n/a"
         if args.sample == "step":
@@ -620,8 +646,12 @@ def cmd_image(args) -> int:
                 rip = f"{ripple(im, step, f_c).rms_m * 1e9:.2f}"
             except PiezoScannerError:
                 rip = "n/a"  # too few rows across the edge
-        print(f"  {im.label:22s} {im.rms_error_m * 1e9:15.2f} {rip:>17s}")
-    path = plot_images(images, args.out, f"{args.sample} sample, {args.amplitude:g} @ {args.frequency:g} Hz "
+        amp = f"{im.meta['spec'].amplitude:.2f} {unit}"
+        print(f"  {im.label:22s} {amp:>9s} {im.rms_error_m * 1e9:15.2f} {im.rms_scanner_error_m * 1e9:18.2f} "
+              f"{rip:>17s}")
+    if any(im.meta["saturated_samples"] for im in images):
+        print("  (some samples reached the amplifier rails)")
+    path = plot_images(images, args.out, f"{args.sample} sample, {range_m * 1e6:.2f} um at {args.frequency:g} Hz "
                                          f"({cfg.drive} drive)")
     print(f"  image: {path}")
     return 0

@@ -83,8 +83,8 @@ def test_sweep_spec_refuses_a_ramp_and_shaping():
 def test_h1_of_zippered_multisine_is_the_exact_sampled_tube():
     """All four terms (x/y in, x/y out) from one run, against the ZOH tube's own frequency response."""
     cfg = _cfg("voltage")
-    exp = _sweep_run(cfg, 3, P=4096, waveform="multisine", excite="xy", amplitude=2.0)
-    frf = estimate(exp)
+    exp = _sweep_run(cfg, 5, P=4096, waveform="multisine", excite="xy", amplitude=2.0)
+    frf = estimate(exp, settle_s=0.4)  # 12 time constants of the open-loop resonance: 3 records left
     ref = tube_zoh(cfg).freqresp(frf.w)  # outputs V_x-, V_y-, d_x (um), d_y (um); inputs x+, y+
     for i in (0, 1):
         for o in range(4):
@@ -93,9 +93,8 @@ def test_h1_of_zippered_multisine_is_the_exact_sampled_tube():
             exact = ref[on, o, i]
             direct = ref[on, 2 * (o // 2) + i, i]  # the direct term of the same subsystem (V or d)
             # what is left of the start transient, against the direct response of the line
-            assert np.max(np.abs(h - exact) / np.abs(direct)) < 1e-3, (o, i)
-            # coherence: 1 but for the transient's remains, which count more on the small cross terms
-            assert coh.min() > (0.9999 if o % 2 == i else 0.99), (o, i)
+            assert np.max(np.abs(h - exact) / np.abs(direct)) < 1e-4, (o, i)
+            assert coh.min() > 0.9999, (o, i)
     # each input is measured on its own lines only
     assert np.isfinite(frf.H[:, 0, 0]).sum() == pytest.approx(len(frf.f_hz) / 2, abs=1)
 
