@@ -160,6 +160,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
     i.set_defaults(func=cmd_identify)
 
+    rp2 = sub.add_parser("report", help="run the paper's experiments on the emulator: PNG figures and report.md")
+    rp2.add_argument("--out", default="report", help="output directory (default: report/)")
+    rp2.add_argument("--short", action="store_true", help="short sweeps and scans (CI): every figure, coarse")
+    rp2.add_argument("--offline", action="store_true",
+                     help="the offline simulator instead of the ROS 2 graph (the same samples, faster)")
+    rp2.add_argument("--voltage-config", default="config/voltage.yaml", help="params YAML of the voltage drive")
+    rp2.add_argument("--charge-config", default="config/charge.yaml", help="params YAML of the charge drive")
+    rp2.add_argument("--force", action="store_true", help="write into --out even if it holds a report")
+    rp2.set_defaults(func=cmd_report)
+
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
     h.add_argument("--charge-config", default="charge")
@@ -401,6 +411,24 @@ def cmd_identify(args) -> int:
     for what, path in (("plot", args.plot), ("JSON", args.save)):
         if path:
             print(f"  {what}: {path}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    import os
+
+    from .report import Settings, make_report
+
+    if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
+        raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
+    for name, path in (("--voltage-config", args.voltage_config), ("--charge-config", args.charge_config)):
+        if not os.path.isfile(path):
+            raise PiezoScannerError(f"parameter '{name}': {path} not found (accepted: a ROS 2 params YAML file)")
+    rep = make_report(args.out, Settings(short=args.short, offline=args.offline), args.voltage_config,
+                      args.charge_config)
+    for figs, paper, ours in rep.rows:
+        print(f"  Figs. {figs}: {ours}")
+    print(f"report: {os.path.join(args.out, 'report.md')} ({rep.runs} runs, {rep.samples} samples)")
     return 0
 
 

@@ -232,6 +232,7 @@ def _param_args(ov: dict, names) -> list[str]:
     for k, v in ov.items():
         if k in names or any(k.startswith(p) for p in names if p.endswith(".")):
             val = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+            val = val or "''"  # an empty string, in YAML (rcl refuses an empty value)
             out += ["-p", f"{k}:={val}"]
     return out
 
