@@ -10,9 +10,14 @@ along x. PVPF damping with the closed-loop feed-forward (Figs. 14-16) takes it a
 
 * Surfaces (heights in m of (x_m, y_m) arrays; add them): :class:`Flat`, :class:`Step`, :class:`Grating`,
   :class:`Particles`; :func:`calibration_sample`.
-* :func:`emulate`: samples -> :class:`AfmImage`; :func:`images_for_cases`: simulate and image several cases.
+* :func:`emulate`: samples -> :class:`AfmImage`. :func:`run_cases` scans the cases (open loop, PVPF,
+  PVPF + feed-forward) framed for an image, :func:`images_from_runs` images a surface on those scans,
+  :func:`images_for_cases` does both; :func:`report_images`: the figure and numbers of the report.
 * :func:`edge_shift_m`, :func:`ripple`: the apparent edge of a :class:`Step` per row, and its ripple.
 * :func:`plot_images`: PNG; :func:`add_cli`, :func:`cmd_image`: the `piezo-scanner image` subcommand.
+
+Every case scans the same area (its drive set from the DC gain of its path), so at the same electrode
+voltage: above 37 V the hysteresis of ``config/voltage.yaml`` distorts all of them alike.
 
 Pure numpy (and matplotlib, Agg, for the PNG): no ROS.
 """
@@ -162,17 +167,21 @@ class Particles(Surface):
     def __call__(self, x_m, y_m) -> np.ndarray:
         x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
         out = np.zeros(x.shape)
-        h, r = float(self.height_m), float(self.radius_m)
+        h, r = abs(float(self.height_m)), float(self.radius_m)
+        if h == 0:
+            return out
+        R = (r * r + h * h) / (2.0 * h)  # the cap's sphere: through the rim and the top
         for cx, cy in self.centres_m:
             rho2 = (x - cx) ** 2 + (y - cy) ** 2
             if self.shape == "gaussian":
                 z = h * np.exp(-rho2 / (2.0 * r * r))
             else:
-                R = (r * r + h * h) / (2.0 * abs(h)) if h else np.inf  # the sphere through the rim and the top
-                z = np.where(rho2 < r * r, np.sign(h) * (np.sqrt(np.maximum(R * R - rho2, 0.0)) - (R - abs(h))),
-                             0.0) if h else np.zeros(x.shape)
-            out = np.maximum(out, z) if h >= 0 else np.minimum(out, z)
-        return out
+                z = np.where(rho2 < r * r, np.sqrt(np.maximum(R * R - rho2, 0.0)) - (R - h), 0.0)
+            out = np.maximum(out, z)
+        return out if self.height_m > 0 else -out  # a negative height: pits
+
+
+DIAGONAL_STEP = Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)  # the edge-ripple probe
 
 
 def calibration_sample(range_m: float, height_m: float = 20e-9) -> Surface:
@@ -260,10 +269,11 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it was told to be.
 
     Lines are the monotonic runs of the ideal x (:func:`scan_lines`): trace (rising x) only by default, or
-    trace and retrace. A line goes to the row of its mean ideal y, a sample to the column of its ideal x; a
-    pixel is the mean of its samples. The grid spans the lines' ideal x and, in y, one row per line pitch
-    centred on the first and last line (``pixels[0]`` lines give one line per row); or ``extent_m`` =
-    (x0, x1, y0, y1), the outer edges of the grid.
+    trace and retrace. A trace line goes to the row of its mean ideal y, a retrace line to the row of the trace
+    line before it, a sample to the column of its ideal x; a pixel is the mean of its samples. The grid spans
+    the lines' ideal x and, in y, one row per line pitch centred on the first and last trace line
+    (``pixels[0]`` trace lines give one per row); or ``extent_m`` = (x0, x1, y0, y1), the outer edges of the
+    grid, every line in the row of its mean ideal y.
 
     A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40 Hz the
     tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half way to each
@@ -293,15 +303,19 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     if x_velocity is not None and np.shape(x_velocity) != (n,):
         _bad("x_velocity", f"shape {np.shape(x_velocity)}", f"({n},): the ideal x velocity of each sample")
 
-    lines = [(a, b, 1) for a, b in scan_lines(ide[:, 0], x_velocity, 1)]
+    lines = scan_lines(ide[:, 0], x_velocity, 1)
+    n_trace = len(lines)
+    if not n_trace:
+        _bad("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
     if not trace_only:
-        lines += [(a, b, -1) for a, b in scan_lines(ide[:, 0], x_velocity, -1)]
-    if not lines:
-        _bad("ideal_xy_m", "no complete scan line", "an ideal x that rises over at least one trace line")
-    idx = np.concatenate([np.arange(a, b) for a, b, _ in lines])
-    line_of = np.concatenate([np.full(b - a, k) for k, (a, b, _) in enumerate(lines)])
+        lines += scan_lines(ide[:, 0], x_velocity, -1)
+    idx = np.concatenate([np.arange(a, b) for a, b in lines])
+    line_of = np.concatenate([np.full(b - a, k) for k, (a, b) in enumerate(lines)])
     xi, yi = ide[idx, 0], ide[idx, 1]
-    mean_y = np.array([ide[a:b, 1].mean() for a, b, _ in lines])
+    mean_y = np.array([ide[a:b, 1].mean() for a, b in lines])
+    # a retrace line shares the row of the trace line before it (the first one: the one after it)
+    starts = np.array([a for a, _ in lines[:n_trace]])
+    pair = [k if k < n_trace else max(int(np.searchsorted(starts, lines[k][0])) - 1, 0) for k in range(len(lines))]
 
     if extent_m is not None:
         x0, x1, y0, y1 = (float(v) for v in extent_m)
@@ -313,7 +327,7 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
         if not x1 > x0:
             _bad("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
         dx = (x1 - x0) / cols
-        lo, hi = float(mean_y.min()), float(mean_y.max())
+        lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
         if rows > 1:
             dy = (hi - lo) / (rows - 1)
             if not dy > 0:
@@ -324,6 +338,8 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     col = np.floor((xi - x0) / dx).astype(int)
     col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1  # the last edge is inside
     row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)
+    if extent_m is None:
+        row_of_line = row_of_line[pair]
     row = row_of_line[line_of]
     keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
 
@@ -339,7 +355,7 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     yc = y0 + (np.arange(rows) + 0.5) * dy
     truth = surface(xc[None, :], yc[:, None])
 
-    speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b, _ in lines if t[b - 1] > t[a]]
+    speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]]
     return AfmImage(height, truth, height - truth, ideal, xc, yc, cnt.reshape(rows, cols),
                     float(np.median(speeds)) if speeds else float("nan"), label,
                     {"lines": len(lines), "trace_only": bool(trace_only)})
@@ -475,23 +491,41 @@ def image_spec(base_spec, rows: int, transient_s: float = 0.1):
     return spec, (t0, t1)
 
 
-def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
-                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8,
-                     range_m: float | None = None) -> list[AfmImage]:
-    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
-    ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`image_spec`).
+@dataclass
+class CaseRun:
+    """One scan of :func:`run_cases`, cut to the trace lines of its image: the samples :func:`emulate` needs."""
+
+    label: str
+    spec: object  # the ScanSpec run
+    t: np.ndarray
+    actual_xy_m: np.ndarray  # (N, 2) d_x, d_y
+    ideal_xy_m: np.ndarray  # (N, 2) desired d_x, y reference at the DC gain of the y path
+    rows: int
+    metrics: dict
+    meta: dict = field(default_factory=dict)
+
+
+def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: float = 0.1,
+              range_m: float | None = None, runner=None, method: str = "auto") -> list[CaseRun]:
+    """Scan ``base_spec`` for each case (label, controller, feedforward), framed for ``rows`` trace lines on one
+    upward y sweep after the start transient (:func:`image_spec`), and keep those lines.
 
     ``range_m``: the x range (peak to peak) of every case, the drive amplitude of each set from the DC gain
     of its path (PVPF's differs from the open loop's), so that all image the same area, at the same
-    electrode voltage; None: ``base_spec.amplitude`` for all. Ideal x: the run's desired d_x; ideal y: the
-    y reference (the unshaped ramp) at the DC gain of the y path. Each image's ``meta`` has the case, the
-    spec and the simulator's metrics.
+    electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) -> (RunResult, metrics)``
+    runs a scan (e.g. through the ROS graph); default the offline :func:`piezo_scanner.simulator.simulate`.
+    Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped ramp) at the DC gain of the y path.
     """
     from .simulator import ReferenceGenerator, path_models, simulate
 
-    rows = int(pixels[0])
+    rows = int(rows)
+    if rows < 1:
+        _bad("rows", rows, "an integer >= 1")
     if range_m is not None and not (math.isfinite(range_m) and range_m > 0):
         _bad("range_m", range_m, "a scan range > 0 m")
+    if runner is None:
+        def runner(spec, label):
+            return simulate(cfg, spec, method)
     out = []
     for label, controller, feedforward in cases:
         spec = replace(base_spec, controller=controller, feedforward=feedforward)
@@ -501,21 +535,93 @@ def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixe
             spec = replace(spec, amplitude=amp, y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
                            if base_spec.y_amplitude and base_spec.amplitude else 0.0)
         spec, (t0, t1) = image_spec(spec, rows, transient_s)
-        res, metrics = simulate(cfg, spec, method)
+        res, metrics = runner(spec, label)
         dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
         ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
         win = np.flatnonzero((res.t >= t0) & (res.t <= t1))
-        lines = scan_lines(ideal[win, 0])
-        if len(lines) < rows:
-            _bad("pixels", pixels, f"at most {len(lines)} rows for this sweep")  # not reached: F fits rows
+        lines = scan_lines(ideal[win, 0]) if win.size > 1 else []
+        if len(lines) < rows:  # a run cut short (the graph interrupted); image_spec's frame fits the rows
+            _bad("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
         k0 = (len(lines) - rows) // 2
         sl = slice(win[lines[k0][0]], win[lines[k0 + rows - 1][1] - 1] + 1)
-        img = emulate(res.t[sl], res.d[sl], ideal[sl], surface, pixels, oversample=oversample, label=label)
-        img.meta.update({"controller": controller, "feedforward": feedforward, "spec": spec, "metrics": metrics,
-                         "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])), "method": res.method,
-                         "saturated_samples": res.saturated_samples})
+        out.append(CaseRun(label, spec, res.t[sl], res.d[sl], ideal[sl], rows, metrics,
+                           {"controller": controller, "feedforward": feedforward,
+                            "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])),
+                            "method": getattr(res, "method", ""),
+                            "saturated_samples": int(getattr(res, "saturated_samples", 0))}))
+    return out
+
+
+def images_from_runs(runs: list[CaseRun], surface: Surface, cols: int | None = None,
+                     oversample: int = 8) -> list[AfmImage]:
+    """The image of ``surface`` on each run of :func:`run_cases` (rows x cols; cols default: rows). The scans
+    are the expensive part: image several samples on the same runs."""
+    out = []
+    for run in runs:
+        img = emulate(run.t, run.actual_xy_m, run.ideal_xy_m, surface, (run.rows, cols or run.rows),
+                      oversample=oversample, label=run.label)
+        img.meta.update({**run.meta, "spec": run.spec, "metrics": run.metrics})
         out.append(img)
     return out
+
+
+def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
+                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8,
+                     range_m: float | None = None, runner=None) -> list[AfmImage]:
+    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
+    ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`run_cases`,
+    :func:`images_from_runs`). Each image's ``meta`` has the case, the spec and the scan's metrics.
+    """
+    try:
+        rows, cols = (int(p) for p in pixels)
+    except (TypeError, ValueError):
+        _bad("pixels", pixels, "(rows, cols), integers >= 1")
+    runs = run_cases(cfg, base_spec, cases, rows, transient_s, range_m, runner, method)
+    return images_from_runs(runs, surface, cols, oversample)
+
+
+def columns_for(rows: int, rate_hz: float, frequency_hz: float) -> int:
+    """Pixels per line: as many as rows (square pixels), but at least 2 samples per pixel."""
+    return max(1, min(int(rows), int(round(rate_hz / frequency_hz / 2)) // 2))
+
+
+def case_summary(images: list[AfmImage], step_images: list[AfmImage] | None = None,
+                 corrugation: float | None = None) -> dict:
+    """{label: numbers} of the images: drive amplitude, RMS errors (nm), and with the images of
+    :data:`DIAGONAL_STEP` on the same runs, the edge ripple (nm) and its spectral peak (cycles per um)."""
+    out = {}
+    for k, im in enumerate(images):
+        d = {"drive": float(im.meta["spec"].amplitude) if "spec" in im.meta else None,
+             "rms_error_nm": im.rms_error_m * 1e9, "scanner_error_nm": im.rms_scanner_error_m * 1e9,
+             "edge_ripple_nm": None, "ripple_peak_per_um": None, "corrugation_per_um": None,
+             "tracking_rms_pct": im.meta.get("metrics", {}).get("tracking", {}).get("rms_central80_pct")}
+        if step_images is not None and corrugation:
+            try:
+                r = ripple(step_images[k], DIAGONAL_STEP, corrugation)
+                d.update(edge_ripple_nm=r.rms_m * 1e9, ripple_peak_per_um=r.peak_cycles_per_m * 1e-6,
+                         corrugation_per_um=r.expected_cycles_per_m * 1e-6)
+            except PiezoScannerError:
+                pass  # too few rows across the edge
+        out[im.label] = d
+    return out
+
+
+def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, frequency_hz: float = 40.0,
+                  runner=None) -> dict:
+    """The images of the report: the calibration sample scanned over the range of ``amplitude_V`` in open loop,
+    in each case of :data:`DEFAULT_CASES` (PNG at ``path``); the numbers of :func:`case_summary`, the edge
+    ripple from a diagonal step imaged on the same scans. ``runner``: as in :func:`run_cases`."""
+    from .simulator import ScanSpec, path_models
+
+    base = ScanSpec(amplitude=amplitude_V, frequency_hz=frequency_hz)
+    range_m = 2 * amplitude_V * abs(path_models(cfg, "off", base.shift_rad_s)[2]) * UM
+    runs = run_cases(cfg, base, rows=lines, range_m=range_m, runner=runner)
+    cols = columns_for(lines, cfg.rate_hz, frequency_hz)
+    images = images_from_runs(runs, calibration_sample(range_m), cols)
+    steps = images_from_runs(runs, Flat(0.0) + DIAGONAL_STEP, cols)
+    plot_images(images, path, f"calibration sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz "
+                              f"({cfg.drive} drive)")
+    return case_summary(images, steps, corrugation_hz(cfg, frequency_hz))
 
 
 # ---------------------------------------------------------------------------------------------- plot
@@ -572,8 +678,8 @@ def add_cli(subparsers):
                                             "(open loop, PVPF, PVPF + feed-forward)")
     p.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
     p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
-                   help="calibration: pillar grating and particles; step: one diagonal step (gives the edge "
-                        "ripple); default calibration")
+                   help="calibration: pillar grating and particles; step: one diagonal step; the edge ripple "
+                        "is always that of the step on the same scans; default calibration")
     p.add_argument("--amplitude", type=float, default=30.0,
                    help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under charge "
                         "drive); each case is driven to that range, so all image the same area; default 30")
@@ -610,8 +716,7 @@ def _check_args(args, cfg) -> tuple[int, int]:
         accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
         _bad("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
              f"{MAX_DURATION_S:g} s")
-    samples_per_line = int(round(per / 2))
-    cols = min(args.lines, samples_per_line // 2)  # at least 2 samples per pixel
+    cols = columns_for(args.lines, cfg.rate_hz, f)
     if cols < LINES_RANGE[0]:
         _bad("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
              "samples per trace line")
@@ -630,25 +735,21 @@ def cmd_image(args) -> int:
     base = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency)
     # the scan range of the amplitude in open loop; every case is driven to scan that same area
     range_m = 2 * args.amplitude * abs(path_models(cfg, "off", base.shift_rad_s)[2]) * UM
-    step = Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)
-    surface = Flat(0.0) + step if args.sample == "step" else calibration_sample(range_m)
-    images = images_for_cases(cfg, surface, base, pixels=(rows, cols), range_m=range_m)
+    runs = run_cases(cfg, base, rows=rows, range_m=range_m)
+    steps = images_from_runs(runs, Flat(0.0) + DIAGONAL_STEP, cols)
+    images = steps if args.sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
     f_c = corrugation_hz(cfg, args.frequency)
+    summary = case_summary(images, steps, f_c)
     unit = "V" if cfg.drive == "voltage" else "uC"
     print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
           f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
     print(f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
           f"{'edge ripple (nm)':>17s}")
-    for im in images:
-        rip = "n/a"
-        if args.sample == "step":
-            try:
-                rip = f"{ripple(im, step, f_c).rms_m * 1e9:.2f}"
-            except PiezoScannerError:
-                rip = "n/a"  # too few rows across the edge
-        amp = f"{im.meta['spec'].amplitude:.2f} {unit}"
-        print(f"  {im.label:22s} {amp:>9s} {im.rms_error_m * 1e9:15.2f} {im.rms_scanner_error_m * 1e9:18.2f} "
-              f"{rip:>17s}")
+    for label, d in summary.items():
+        rip = "n/a" if d["edge_ripple_nm"] is None else f"{d['edge_ripple_nm']:.2f}"
+        amp = f"{d['drive']:.2f} {unit}"
+        print(f"  {label:22s} {amp:>9s} {d['rms_error_nm']:15.2f} {d['scanner_error_nm']:18.2f} {rip:>17s}")
+    print("  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a perfect scanner)")
     if any(im.meta["saturated_samples"] for im in images):
         print("  (some samples reached the amplifier rails)")
     path = plot_images(images, args.out, f"{args.sample} sample, {range_m * 1e6:.2f} um at {args.frequency:g} Hz "

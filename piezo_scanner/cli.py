@@ -170,6 +170,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument("--force", action="store_true", help="write into --out even if it holds a report")
     rp2.set_defaults(func=cmd_report)
 
+    from .afm_image import add_cli as add_image_cli
+
+    add_image_cli(sub)
+
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
     h.add_argument("--charge-config", default="charge")

@@ -104,12 +104,16 @@ def load_params(path: str, node: str = "/**") -> dict[str, Any]:
 
 
 def resolve_config(name_or_path: str) -> str:
-    """A path as given, or a bare name ('voltage') looked up in the package's config/."""
+    """A path as given, or a bare name ('voltage'), or config/<name>.yaml, looked up in the package's config/."""
     if os.path.exists(name_or_path):
         return name_or_path
-    candidate = os.path.join(PACKAGE_CONFIG_DIR, name_or_path if name_or_path.endswith(".yaml") else name_or_path + ".yaml")
-    if os.path.exists(candidate):
-        return candidate
+    name = name_or_path if name_or_path.endswith(".yaml") else name_or_path + ".yaml"
+    # a bare name, or the package's own relative path (config/voltage.yaml) run from elsewhere
+    for candidate in (os.path.join(PACKAGE_CONFIG_DIR, name),
+                      os.path.join(PACKAGE_CONFIG_DIR, os.path.basename(name))
+                      if os.path.dirname(name) == "config" else ""):
+        if candidate and os.path.exists(candidate):
+            return candidate
     return name_or_path
 
 

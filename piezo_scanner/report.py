@@ -103,7 +103,7 @@ class Runner:
         if rep.settings.offline:
             res, m = simulate(cfg, spec)
         else:
-            run = run_composed(self.configs[drive], spec, progress=False)
+            run = run_composed(self.configs[drive], spec, progress=False, log_level="warn")
             if run.interrupted:
                 raise KeyboardInterrupt
             res, m = run.result, run.metrics
@@ -353,7 +353,12 @@ def _images(rep: Report, run: Runner) -> None:
                                   runner=(None if s.offline else lambda spec, label: run("voltage", spec, label)[:2]))
     rep.numbers["afm_images"] = out
     rep.claim("(beyond the paper)", "what the corrugations do to an AFM image",
-              "; ".join(f"{k}: RMS height error {v['rms_error_nm']:.2f} nm" for k, v in out.items()))
+              "; ".join(f"{k}: edge ripple {_nm(v['edge_ripple_nm'])}, RMS height error {_nm(v['rms_error_nm'])}"
+                        for k, v in out.items()) + " (a diagonal 20 nm step; the error includes the pixel size)")
+
+
+def _nm(v) -> str:
+    return "n/a" if v is None else f"{v:.1f} nm"
 
 
 def write_markdown(rep: Report) -> str:

@@ -143,7 +143,7 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
 
 
 def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None = None, force: bool = False,
-                 compression: str = "zstd") -> GraphRun:
+                 compression: str = "zstd", log_level: str | None = None) -> GraphRun:
     """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the recorder too."""
     from rclpy.parameter import Parameter
 
@@ -154,7 +154,8 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
     from .ros_io import init_context
 
     cfg, n, ov = prepare(config, spec)
-    ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))])
+    ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))]
+                       + (["--log-level", log_level] if log_level else []))
     stop = StopFlag(ctx)
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
