@@ -340,7 +340,9 @@ def _charge(rep: Report, run: Runner) -> None:
     _tracking_figure(rep.path(f[3]), panels, "charge drive, closed loop with the shaping (Fig. 28)")
     c = rep.numbers["charge_scans"]
     rep.claim("28", "charge drive + PVPF + shaping: a smooth triangle at large amplitude, free of hysteresis",
-              f"RMS {c['cl_ff']['rms_pct']:.3f} % at {q:g} uC, {c['cl_ff_p']['rms_pct']:.3f} % perturbed")
+              f"RMS {c['cl_ff']['rms_pct']:.3f} % at {q:g} uC, {c['cl_ff_p']['rms_pct']:.3f} % perturbed: smooth, "
+              "but 100x the voltage-drive figure at 30 V; at 95 uC the electrode passes the hysteresis thresholds "
+              "and the emulator's compliance voltage leaves out the tube's strain voltage (README)")
 
 
 def _images(rep: Report, run: Runner) -> None:

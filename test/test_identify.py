@@ -195,3 +195,18 @@ def test_identify_cli_json(tmp_path, capsys):
     assert doc["fit_quality"]["G_v"]["nrmse_pct"] < 1.0
     assert json.loads(out.read_text())["G_vv"] == doc["G_vv"]
     assert os.path.getsize(tmp_path / "frf.png") > 10000
+
+
+def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
+    """The raster generator node takes scan.ff_model 'fitted': the graph gives the offline samples."""
+    from piezo_scanner.run_graph import run_composed
+
+    cfg = _cfg("voltage")
+    ident = identify(_sweep_run(cfg, 2, P=4096, controller="pvpf"))
+    path = tmp_path / "cl.json"
+    path.write_text(json.dumps(ident.as_dict()))
+    spec = ScanSpec(duration_s=0.05, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
+                    ff_fit_file=str(path))
+    run = run_composed("config/voltage.yaml", spec, progress=False, log_level="warn")
+    off, _ = simulate(cfg, spec, "stepped")
+    assert np.array_equal(run.result.u, off.u) and np.array_equal(run.result.d, off.d)
