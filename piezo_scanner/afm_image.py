@@ -663,11 +663,9 @@ def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
             a.set_ylabel("y (um)")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    from .plots import save_figure
+
+    return save_figure(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------- CLI

@@ -38,7 +38,9 @@ def analyze(path: str, frequency_hz: float | None = None) -> dict:
     plant_status = [s for s in rec.status if s["node"].endswith("plant_emulator")]
     saturated = max((s["saturated_samples"] for s in plant_status), default=0)
     metrics = {}
-    if n >= int(round(rate / f)):
+    if ov.get("scan.waveform") in ("sweep", "multisine"):
+        metrics["excitation"] = {k[5:]: v for k, v in ov.items() if k.startswith("scan.")}
+    elif n >= int(round(rate / f)):
         metrics = scan_metrics(rec.measurement[:n, 3], desired, rec.drive[:n, 1], rate, f, settle, saturated,
                                ov.get("scan.waveform", "triangle"))
     meta = rec.metadata.get("piezo_scanner.recording", {})

@@ -264,7 +264,10 @@ def _scan_spec(args, **extra):
     feedforward = args.feedforward or ("none" if excitation else args.feedforward_default)
     ff = {"ff_model": args.ff_model}
     if args.ff_fit:
-        ff["ff_model"], ff["ff_fit_file"] = "fitted", args.ff_fit
+        import os
+
+        # absolute: node processes of `run --processes` read it too
+        ff["ff_model"], ff["ff_fit_file"] = "fitted", os.path.abspath(args.ff_fit)
     ff.update(extra)
     return ScanSpec(amplitude=amplitude, frequency_hz=args.frequency, duration_s=args.duration,
                     waveform=args.waveform, y_amplitude=y_amp, controller=args.controller,
@@ -358,6 +361,9 @@ def cmd_analyze(args) -> int:
         return 0
     if "tracking" in m:
         _print_metrics(f"{args.file}: {m['samples']} samples, real-time factor {m['real_time_factor']:.2f}", m)
+    elif "excitation" in m:
+        print(f"{args.file}: {m['samples']} samples of a {m['excitation'].get('waveform')}: no scan metrics; "
+              f"FRFs and fits: piezo-scanner identify {args.file}")
     else:
         print(f"{args.file}: {m['samples']} samples (less than one period: no metrics)")
     print(f"  messages: {m['messages']}")

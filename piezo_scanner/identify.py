@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PiezoScannerError
-from .fit import AxisFit, fit_axis, fit_rational_z
+from .fit import fit_axis, fit_rational_z
 from .frf import FRF, h1_periodic, h1_welch
 from .instrument import InstrumentConfig
 from .sensors import UM

@@ -10,6 +10,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save_figure(fig, path: str, dpi: int = 110) -> str:
+    """Lay out, write the PNG (making its directory) and close the figure."""
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def plot_scan(path: str, t, d_x_m, desired_m, title: str) -> str:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     a1.plot(t * 1e3, desired_m * 1e6, "k--", lw=1, label="desired")
@@ -20,11 +29,7 @@ def plot_scan(path: str, t, d_x_m, desired_m, title: str) -> str:
     a2.plot(t * 1e3, (d_x_m - desired_m) * 1e9, lw=1)
     a2.set_ylabel("error (nm)")
     a2.set_xlabel("time (ms)")
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_loops(path: str, loops: list[tuple[str, np.ndarray, np.ndarray, str]], title: str) -> str:
@@ -37,8 +42,4 @@ def plot_loops(path: str, loops: list[tuple[str, np.ndarray, np.ndarray, str]], 
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle(title)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -57,9 +57,12 @@ class RasterGenerator(Node):
         self.switches: list[tuple[int, str]] = []
         self.last_status = 0.0
         self.status_period = p["status_period_s"]
-        self.get_logger().info(
-            f"{self.spec.waveform} {self.spec.amplitude:g} @ {self.spec.frequency_hz:g} Hz, feed-forward "
-            f"{self.spec.feedforward}, {'endless' if not self.total else f'{self.total} samples'}")
+        what = (f"{self.spec.waveform} on {self.spec.excite}, {self.spec.amplitude:g} peak, "
+                f"{self.spec.band_low_hz:g}-{self.spec.band_high_hz:g} Hz, period {self.spec.period_samples} samples"
+                if self.spec.is_excitation else
+                f"{self.spec.waveform} {self.spec.amplitude:g} @ {self.spec.frequency_hz:g} Hz, feed-forward "
+                f"{self.spec.feedforward}")
+        self.get_logger().info(f"{what}, {'endless' if not self.total else f'{self.total} samples'}")
 
     def _on_set(self, params):
         bad = refuse_read_only(params, set(self.params) - {"scan.feedforward", "scan.amplitude", "scan.y_amplitude",

@@ -122,10 +122,9 @@ def _fig(rows=1, cols=1, size=(10, 4)):
 
 
 def _save(fig, path: str) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    from .plots import save_figure
+
+    return save_figure(fig, path, dpi=100)
 
 
 def _last_periods(res, rate_hz: float, f_hz: float, k: int = 2):
@@ -240,12 +239,29 @@ def _fit_row(rep: Report, ident, cfg, figs: str, table: str) -> dict:
     return {"errors_pct": errs, "fit": fit.as_dict(), "second_order": paper.as_dict()}
 
 
+def _identify_open_loop(rep: Report, run: Runner, drive: str, figs: str, table: str, png: str):
+    """The open-loop swept sine, its FRFs and fits (Figs. 4-5 / 22-23)."""
+    ol, cfg = _sweep(run, drive, "off", rep.settings, f"{drive}: open-loop swept sine (Figs. {figs})")
+    plot_frf(ol, rep.path(png), f"{drive} drive: FRFs of the swept sine and the fits (Figs. {figs})")
+    rep.numbers[f"{drive}_fit"] = _fit_row(rep, ol, cfg, figs, table)
+    return ol, cfg
+
+
+def _damping_step(rep: Report, run: Runner, drive: str, ol, cfg, png: str, figs: str, sweep_figs: str, paper: str,
+                  names: tuple[str, str]) -> None:
+    """The closed-loop swept sine and the damping against the open loop, model and measured."""
+    cl, _ = _sweep(run, drive, "pvpf", rep.settings, f"{drive}: closed-loop swept sine (Figs. {sweep_figs})")
+    dmp = _damping_figure(rep.path(png), cfg, ol, cl, f"{drive} drive: damping by PVPF (Figs. {figs})")
+    rep.numbers[f"{drive}_damping_db"] = dmp
+    rep.claim(figs, paper, f"model {dmp['V']['model_peak_db']:.1f} dB; measured ({run_mode(rep)}) "
+              f"{dmp['V']['measured_at_resonance_db']:.1f} dB ({names[0]}), {dmp['d']['measured_at_resonance_db']:.1f} "
+              f"dB ({names[1]}) at the resonance")
+
+
 def _voltage(rep: Report, run: Runner) -> None:
     s = rep.settings
     f = FIGURES["voltage"]
-    ol, cfg = _sweep(run, "voltage", "off", s, "voltage: open-loop swept sine (Figs. 4-5)")
-    plot_frf(ol, rep.path(f[0]), "voltage drive: FRFs of the swept sine and the fits (Figs. 4-5)")
-    rep.numbers["voltage_fit"] = _fit_row(rep, ol, cfg, "4-5", "Table I")
+    ol, cfg = _identify_open_loop(rep, run, "voltage", "4-5", "Table I", f[0])
 
     runs = {}
     for key, label, spec in (
@@ -274,12 +290,8 @@ def _voltage(rep: Report, run: Runner) -> None:
     rep.claim("11", "the PVPF controller (53) from the pole placement (29)-(50)",
               f"K(s) = ({k['gamma1']:.4g} s + {k['gamma2']:.4g}) / (s² + {k['two_xi_omega_c']:.5g} s + "
               f"{k['omega_c_sq']:.5g})")
-    cl, _ = _sweep(run, "voltage", "pvpf", s, "voltage: closed-loop swept sine (Figs. 13, 15)")
-    dmp = _damping_figure(rep.path(f[4]), cfg, ol, cl, "voltage drive: damping by PVPF (Figs. 12, 13, 15)")
-    rep.numbers["voltage_damping_db"] = dmp
-    rep.claim("12-13, 15", "about 30 dB damping of the resonance, model and experiment, in G_vv and G_dv",
-              f"model {dmp['V']['model_peak_db']:.1f} dB; measured ({run_mode(rep)}) {dmp['V']['measured_at_resonance_db']:.1f}"
-              f" dB (G_vv), {dmp['d']['measured_at_resonance_db']:.1f} dB (G_dv) at the resonance")
+    _damping_step(rep, run, "voltage", ol, cfg, f[4], "12-13, 15", "13, 15",
+                  "about 30 dB damping of the resonance, model and experiment, in G_vv and G_dv", ("G_vv", "G_dv"))
     _tracking_figure(rep.path(f[5]), [runs["cl"], runs["cl_ff"], runs["cl_ff_p"]],
                      "closed loop: PVPF, with the shaping (54), and with the added mass (Figs. 14, 16-17)")
     rep.claim("14", "PVPF removes the corrugations; the triangle is still not smooth at the peaks",
@@ -315,16 +327,10 @@ def _hysteresis(rep: Report, run: Runner) -> None:
 def _charge(rep: Report, run: Runner) -> None:
     s = rep.settings
     f = FIGURES["charge"]
-    ol, cfg = _sweep(run, "charge", "off", s, "charge: open-loop swept sine (Figs. 22-23)")
-    plot_frf(ol, rep.path(f[0]), "charge drive: FRFs of the swept sine and the fits (Figs. 22-23)")
-    rep.numbers["charge_fit"] = _fit_row(rep, ol, cfg, "22-23", "Table II")
+    ol, cfg = _identify_open_loop(rep, run, "charge", "22-23", "Table II", f[0])
     rep.numbers["charge_controller"] = _controller_bode(rep.path(f[1]), cfg, "charge drive: PVPF controller (Fig. 24)")
-    cl, _ = _sweep(run, "charge", "pvpf", s, "charge: closed-loop swept sine (Figs. 26-27)")
-    dmp = _damping_figure(rep.path(f[2]), cfg, ol, cl, "charge drive: damping by PVPF (Figs. 25-27)")
-    rep.numbers["charge_damping_db"] = dmp
-    rep.claim("25-27", "about 30 dB damping under charge drive too",
-              f"model {dmp['V']['model_peak_db']:.1f} dB; measured ({run_mode(rep)}) {dmp['V']['measured_at_resonance_db']:.1f} dB "
-              f"(G_qq), {dmp['d']['measured_at_resonance_db']:.1f} dB (G_dq) at the resonance")
+    _damping_step(rep, run, "charge", ol, cfg, f[2], "25-27", "26-27", "about 30 dB damping under charge drive too",
+                  ("G_qq", "G_dq"))
     q = s.charge_amplitude_uC
     panels = []
     for key, label, spec in (("cl_ff", f"PVPF + feed-forward (54), {q:g} uC",

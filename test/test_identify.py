@@ -164,14 +164,19 @@ def test_closed_loop_fit_has_the_poles_of_the_sampled_interconnection():
     assert model.quality["stable"]
 
 
+def _fitted_scan(tmp_path, cfg, periods, P, duration_s):
+    """A closed-loop sweep identified, its G_dx saved as JSON, and a scan shaped with it (eq. 54)."""
+    ident = identify(_sweep_run(cfg, periods, P=P, controller="pvpf"))
+    path = tmp_path / "cl.json"
+    path.write_text(json.dumps(ident.as_dict()))
+    return ScanSpec(duration_s=duration_s, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
+                    ff_fit_file=str(path))
+
+
 def test_feedforward_with_the_fitted_closed_loop_model_tracks(tmp_path):
     """Eq. (54) with G_dx fitted to closed-loop data (coupled tube): RMS error below 0.1 % of the range."""
     cfg = _cfg("voltage")
-    ident = identify(_sweep_run(cfg, 3, P=8192, controller="pvpf"))
-    path = tmp_path / "cl.json"
-    path.write_text(json.dumps(ident.as_dict()))
-    spec = ScanSpec(duration_s=0.25, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
-                    ff_fit_file=str(path))
+    spec = _fitted_scan(tmp_path, cfg, 3, 8192, 0.25)
     _, m = simulate(cfg, spec)
     assert m["tracking"]["rms_central80_pct"] < 0.1
     spec_bad = ScanSpec(duration_s=0.25, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
@@ -202,11 +207,7 @@ def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
     from piezo_scanner.run_graph import run_composed
 
     cfg = _cfg("voltage")
-    ident = identify(_sweep_run(cfg, 2, P=4096, controller="pvpf"))
-    path = tmp_path / "cl.json"
-    path.write_text(json.dumps(ident.as_dict()))
-    spec = ScanSpec(duration_s=0.05, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
-                    ff_fit_file=str(path))
+    spec = _fitted_scan(tmp_path, cfg, 2, 4096, 0.05)
     run = run_composed("config/voltage.yaml", spec, progress=False, log_level="warn")
     off, _ = simulate(cfg, spec, "stepped")
     assert np.array_equal(run.result.u, off.u) and np.array_equal(run.result.d, off.d)
