@@ -6,6 +6,7 @@ and noisy: compare ratios and medians, not single runs.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -175,9 +176,94 @@ def bench_recorder(repeats: int = 3) -> dict:
     return out
 
 
+def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
+    """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to both."""
+    from rclpy.node import Node
+
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+
+    from . import wire
+    from .ros_io import LEAN_PUB, LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
+
+    ctx = init_context([])
+    node = Node(f"pingpong_{role}", context=ctx)
+    t0 = time.monotonic()
+    if role == "a":
+        pub = node.create_publisher(DriveCommand, "ping", SAMPLE_QOS, **LEAN_PUB)
+        sub = node.create_subscription(Measurement, "pong", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+        got = [0]
+
+        def on_pong(_b):
+            got[0] += 1
+            if got[0] < n:
+                pub.publish(wire.pack_drive(got[0], 0, 0, 1.0, 2.0))
+
+        loop = RawLoop(ctx, [(sub, on_pong)])
+        while (pub.get_subscription_count() < readers or sub.get_publisher_count() < 1) and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        t = time.perf_counter()
+        pub.publish(wire.pack_drive(0, 0, 0, 1.0, 2.0))
+        while got[0] < n and time.perf_counter() - t < seconds:
+            loop.spin_once(1.0)
+        print(json.dumps({"round_trips_per_s": got[0] / (time.perf_counter() - t)}), flush=True)
+    elif role == "b":
+        pub = node.create_publisher(Measurement, "pong", SAMPLE_QOS, **LEAN_PUB)
+        sub = node.create_subscription(DriveCommand, "ping", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+        loop = RawLoop(ctx, [(sub, lambda b: pub.publish(wire.pack_measurement(wire.unpack_drive(b)[0], 0, 0, 1.0,
+                                                                                2.0, 3.0, 4.0)))])
+        while time.monotonic() - t0 < seconds:
+            loop.spin_once(0.1)
+    else:
+        subs = [node.create_subscription(t, name, lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+                for t, name in ((DriveCommand, "ping"), (Measurement, "pong"))]
+        loop = RawLoop(ctx, [(x, lambda b: None) for x in subs])
+        while time.monotonic() - t0 < seconds:
+            loop.spin_once(0.05)
+    os._exit(0)
+
+
+def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
+    """The transport's ceiling for (b): bare lock-step ping-pong of our raw messages between two processes pinned to
+    different cores (the loop's two hops per sample, no physics), without and with a third process listening
+    to both topics (as the collector does)."""
+    import subprocess
+
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+    def child(role, core=None, readers=1):
+        pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
+        return subprocess.Popen([sys.executable, "-m", "piezo_scanner.bench", "pingpong-child", role, str(n), "30",
+                                 str(readers)], stdout=subprocess.PIPE, text=True, preexec_fn=pre,
+                                stdin=subprocess.DEVNULL)
+
+    out = {}
+    for label, readers in (("two processes", 1), ("plus a listener", 2)):
+        rates = []
+        for _ in range(repeats):
+            two = len(cores) >= 2
+            procs = [child("b", cores[1] if two else None)]
+            if readers == 2:
+                procs.append(child("c"))
+            a = child("a", cores[0] if two else None, readers)
+            line = a.communicate(timeout=120)[0].strip().splitlines()[-1]
+            rates.append(json.loads(line)["round_trips_per_s"])
+            for p in procs:
+                p.kill()
+                p.wait()
+        out[label] = {"round_trips_per_s": statistics.median(rates), "runs": rates}
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m piezo_scanner.bench")
-    p.add_argument("what", choices=["sim", "loop", "recorder"])
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "pingpong-child":
+        _pingpong_child(argv[1], int(argv[2]), float(argv[3]), int(argv[4]))
+        return 0
+    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong"])
     p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
@@ -204,6 +290,13 @@ def main(argv=None) -> int:
         gaps = sum(len(v) for v in g["gaps"].values())
         print(f"  graph, one process per node, 1 s simulated: {g['samples']} samples at {g['samples_per_s']:,.0f}/s, "
               f"recorded {g['messages']}, gaps {gaps}")
+    if a.what == "pingpong":
+        r = bench_pingpong(max(1, a.repeats))
+        print(f"bare ping-pong of raw DriveCommand/Measurement between two pinned processes, 10,000 round trips; "
+              f"median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b))")
+        for label, v in r.items():
+            runs = ", ".join(f"{x:,.0f}" for x in v["runs"])
+            print(f"  {label:16s} {v['round_trips_per_s']:9,.0f} round trips/s  (runs: {runs})")
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
         print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward")
