@@ -224,6 +224,28 @@ def _tracking_figure(path: str, panels: list, title: str) -> None:
     _save(fig, path)
 
 
+def _open_loop_figure(path: str, panel) -> float:
+    """Figs. 6-7: d_x (corrugated) and d_y (the cross-coupling) for the x triangle; returns ptp(d_y)/ptp(d_x) in %."""
+    label, res, cfg, m, f_hz = panel
+    t, d, desired = _last_periods(res, cfg.rate_hz, f_hz)
+    dy = res.d[-len(t):, 1] * 1e6
+    fig, ax = _fig(2, 1, (9, 5.2))
+    ax[0, 0].plot(t, desired, "k--", lw=1, label="desired")
+    ax[0, 0].plot(t, d, lw=1, label="d_x")
+    ax[0, 0].set_title(f"Fig. 6: d_x, {label}: RMS error {_rms(m):.2f} % of range, h21 "
+                       f"{m['harmonics_db']['h21']:+.1f} dB", fontsize=9)
+    ax[0, 0].legend(fontsize=7, loc="upper right")
+    ax[1, 0].plot(t, dy * 1e3, lw=1, color="C2")
+    pct = float(100 * np.ptp(dy) / np.ptp(d))
+    ax[1, 0].set_title(f"Fig. 7: d_y (y+ earthed): peak-to-peak {pct:.2f} % of d_x's", fontsize=9)
+    ax[0, 0].set_ylabel("d_x (um)")
+    ax[1, 0].set_ylabel("d_y (nm)")
+    ax[1, 0].set_xlabel("time (ms, last two periods)")
+    fig.suptitle("open loop: corrugations from the resonance (Figs. 6-7)")
+    _save(fig, path)
+    return pct
+
+
 def _fit_row(rep: Report, ident, cfg, figs: str, table: str) -> dict:
     fit = ident.fits["x"]
     errs = {k: 100 * (getattr(fit.model, k) / getattr(cfg.axis, k) - 1)
@@ -276,12 +298,16 @@ def _voltage(rep: Report, run: Runner) -> None:
         runs[key] = (label, res, c, m, s.frequency_hz)
         rep.numbers.setdefault("voltage_scans", {})[key] = {"rms_pct": _rms(m), "h21_db": m["harmonics_db"]["h21"],
                                                             "h23_db": m["harmonics_db"]["h23"]}
-    _tracking_figure(rep.path(f[1]), [runs["ol"]], "open loop: corrugations from the resonance (Figs. 6-7)")
+    dy_pct = _open_loop_figure(rep.path(f[1]), runs["ol"])
     _tracking_figure(rep.path(f[2]), [runs["ol_ff"], runs["ol_ff_p"]],
                      "open-loop feed-forward (7): nominal and with the added mass (Figs. 8-9)")
     v = rep.numbers["voltage_scans"]
-    rep.claim("6-7", "open-loop triangle (30 V, 40 Hz): corrugations, the harmonics near the resonance amplified",
-              f"h21 {v['ol']['h21_db']:+.1f} dB against DC, RMS error {v['ol']['rms_pct']:.2f} % of range")
+    v["ol"]["d_y_ptp_pct_of_d_x"] = dy_pct
+    rep.claim("6-7", "open-loop triangle (30 V, 40 Hz, y+ earthed): d_x corrugated, the harmonics near the "
+              "resonance amplified; d_y a triangle of negligible amplitude (weak coupling)",
+              f"h21 {v['ol']['h21_db']:+.1f} dB against DC, RMS error {v['ol']['rms_pct']:.2f} % of range; d_y "
+              f"peak-to-peak {dy_pct:.2f} % of d_x's, but mostly the 840 Hz ripple on a small triangle: the "
+              "coupling we assume at the resonance (-11 dB) is likely stronger than the paper's tube had")
     rep.claim("8-9", "feed-forward (7) gives a smooth triangle, but the corrugations return when the resonance "
               "moves (added mass)", f"RMS {v['ol_ff']['rms_pct']:.3f} % nominal, {v['ol_ff_p']['rms_pct']:.2f} % "
               f"with the resonance x {PERTURB}")
