@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "and controller)")
     i.add_argument("--plot", help="PNG of the FRFs with the fits (Figs. 4-5, 22-23)")
     i.add_argument("--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)")
+    i.add_argument("--frf", metavar="NPZ", help="write the FRF data: f_hz, H[f, out, in] (outputs V_x-, V_y-, d_x um, "
+                                                "d_y um; inputs x+, y+; NaN where not excited), coherence")
     i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
     i.set_defaults(func=cmd_identify)
 
@@ -411,6 +413,11 @@ def cmd_identify(args) -> int:
             json.dump(doc, fh, indent=1)
     if args.plot:
         plot_frf(ident, args.plot, f"{args.file}: H1 FRFs and fits")
+    if args.frf:
+        import numpy as np
+
+        np.savez(args.frf, f_hz=ident.frf.f_hz, H=ident.frf.H, coherence=ident.frf.coherence,
+                 outputs=np.array(ident.frf.outputs), inputs=np.array(ident.frf.inputs), records=ident.frf.records)
     if args.json:
         print(json.dumps(doc))
         return 0
@@ -418,7 +425,7 @@ def cmd_identify(args) -> int:
     print(format_identification(ident, exp.cfg.axis if not exp.closed_loop else None))
     if not exp.closed_loop:
         print("  (errors against the parameters the emulator ran with, from the recording)")
-    for what, path in (("plot", args.plot), ("JSON", args.save)):
+    for what, path in (("plot", args.plot), ("JSON", args.save), ("FRF data", args.frf)):
         if path:
             print(f"  {what}: {path}")
     return 0

@@ -194,12 +194,15 @@ def test_identify_cli_json(tmp_path, capsys):
     from piezo_scanner.cli import main
 
     out = tmp_path / "fit.json"
-    assert main(["identify", SWEEP_BAG, "--json", "--save", str(out), "--plot", str(tmp_path / "frf.png")]) == 0
+    assert main(["identify", SWEEP_BAG, "--json", "--save", str(out), "--plot", str(tmp_path / "frf.png"),
+                 "--frf", str(tmp_path / "frf.npz")]) == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(doc["G_vv"]) == {"k1", "two_zeta_omega", "omega_sq", "d1"} and set(doc["G_dv"]) == {"c1", "c2", "c3"}
     assert doc["fit_quality"]["G_v"]["nrmse_pct"] < 1.0
     assert json.loads(out.read_text())["G_vv"] == doc["G_vv"]
     assert os.path.getsize(tmp_path / "frf.png") > 10000
+    data = np.load(tmp_path / "frf.npz")
+    assert data["H"].shape == (len(data["f_hz"]), 4, 2) and np.isnan(data["H"][:, :, 1]).all()  # only x excited
 
 
 def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
