@@ -15,7 +15,7 @@ MIMO ``H = S_yu S_uu^-1``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,6 +32,7 @@ class FRF:
     records: int
     inputs: tuple[str, ...] = ("x", "y")
     outputs: tuple[str, ...] = ("V_x-", "V_y-", "d_x", "d_y")
+    warnings: list = field(default_factory=list)
 
     @property
     def w(self) -> np.ndarray:

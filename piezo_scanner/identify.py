@@ -130,9 +130,15 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
                         scan.get("scan.excite", "x"), cfg.rate_hz)
         P = ex.period_samples
         settle = max(P, int(math.ceil(settle_s * cfg.rate_hz / P)) * P)
+        warnings = []
         if len(y) < settle + P:
+            want = settle + P
             settle = P if len(y) >= 2 * P else 0
+            warnings.append(f"the record ({len(y)} samples) is shorter than the settling time plus one period "
+                            f"({want} samples): the start transient is not over where the FRF is taken, so the "
+                            "fits are biased; record longer")
         frf = h1_periodic(exp.r, y, cfg.rate_hz, P, settle, ex.lines())
+        frf.warnings = warnings
     else:
         start = int(settle_s * cfg.rate_hz)
         frf = h1_welch(exp.r[start:], y[start:], cfg.rate_hz)
@@ -159,7 +165,7 @@ class Identification:
     def as_dict(self) -> dict:
         out: dict = {"loop": "closed" if self.closed_loop else "open", "drive": self.drive,
                      "lines": int(len(self.frf.f_hz)), "records_averaged": int(self.frf.records),
-                     "band_hz": [float(self.frf.f_hz[0]), float(self.frf.f_hz[-1])]}
+                     "band_hz": [float(self.frf.f_hz[0]), float(self.frf.f_hz[-1])], "warnings": self.frf.warnings}
         if self.fits:
             first = next(iter(self.fits))
             out.update(self.fits[first].as_dict())  # the top-level keys: the first axis excited
@@ -220,6 +226,7 @@ def format_identification(ident: Identification, truth=None) -> str:
     """A readable summary; with ``truth`` (an AxisModel), the error of each parameter in %."""
     lines = [f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: {len(ident.frf.f_hz)} lines "
              f"{ident.frf.f_hz[0]:.1f}-{ident.frf.f_hz[-1]:.1f} Hz, {ident.frf.records} record(s) averaged"]
+    lines += [f"  WARNING: {w}" for w in ident.frf.warnings]
     vv, dv = ("G_vv", "G_dv") if ident.drive == "voltage" else ("G_qq", "G_dq")
     for axis, fit in ident.fits.items():
         for label, f in (("fit", fit), ("one second-order mode (the paper's fit)", ident.paper_fits[axis])):

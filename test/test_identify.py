@@ -104,6 +104,7 @@ def test_identify_from_the_sweep_bag_recovers_table_I_within_2pct():
     assert not exp.closed_loop and exp.scan["scan.waveform"] == "sweep"
     truth = InstrumentConfig.load("config/voltage.yaml").axis  # what the bag was recorded with
     ident = identify(exp)
+    assert ident.frf.warnings == []
     fit = ident.fits["x"]
     for k, e in _errors_pct(fit.model, truth).items():
         assert abs(e) < 2.0, (k, e)
@@ -183,6 +184,13 @@ def test_feedforward_with_the_fitted_closed_loop_model_tracks(tmp_path):
                         ff_fit_file=str(tmp_path / "missing.json"))
     with pytest.raises(PiezoScannerError, match="ff_fit_file"):
         simulate(cfg, spec_bad)
+
+
+def test_a_record_shorter_than_the_settling_time_is_flagged():
+    """Open loop settles in 5 x 33 ms: three periods of 1024 samples (154 ms) cannot hold it and a record."""
+    ident = identify(_sweep_run(_cfg("voltage"), 3, P=1024))
+    assert ident.frf.warnings and "transient" in ident.frf.warnings[0]
+    assert ident.as_dict()["warnings"] == ident.frf.warnings
 
 
 def test_h1_needs_a_whole_period_after_settling():
