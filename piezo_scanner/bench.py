@@ -96,7 +96,64 @@ def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
             run = fn("config/voltage.yaml", ScanSpec(**spec), progress=False)
             rates.append(run.metrics["real_time_factor"] * 20000.0)
         out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
+    rates = [_processes_clock_rate(seconds) for _ in range(repeats)]
+    out["processes, no collector"] = {"samples_per_s": statistics.median(rates), "runs": rates}
     return out
+
+
+def _processes_clock_rate(seconds: float = 1.0) -> float:
+    """One process per node and nothing else on the per-sample topics: the loop's samples/s from the plant's
+    /clock (every 200 samples), start-up left out. The nodes' own processes, as `ros2 run` starts them."""
+    import subprocess
+
+    from rosgraph_msgs.msg import Clock
+
+    from .ros_io import CLOCK_QOS, init_context
+    from .run_graph import NODE_MODULES, _param_args, cfg_path, prepare
+    from .simulator import ScanSpec
+
+    spec = ScanSpec(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
+    cfg, n, ov = prepare("config/voltage.yaml", spec)
+    ov["min_subscribers"] = 1
+    path = os.path.abspath(cfg_path("config/voltage.yaml"))
+    ctx = init_context([])
+    import rclpy
+
+    node = rclpy.create_node("bench_clock", context=ctx)
+    marks = []
+    node.create_subscription(Clock, "/clock", lambda m: marks.append(
+        (time.perf_counter(), round((m.clock.sec + m.clock.nanosec * 1e-9) * cfg.rate_hz))), CLOCK_QOS)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    cores = sorted(os.sched_getaffinity(0))
+    names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
+             "pvpf_controller": ("controller.", "min_subscribers"),
+             "raster_generator": ("controller.", "scan.")}
+    procs = []
+    try:
+        for name in ("raster_generator", "pvpf_controller", "plant_emulator"):
+            core = {"plant_emulator": cores[0], "pvpf_controller": cores[-1]}.get(name)
+            pre = (lambda c=core: os.sched_setaffinity(0, {c})) if core is not None and len(cores) > 1 else None
+            procs.append(subprocess.Popen([sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file",
+                                           path, "--log-level", "warn", *_param_args(ov, names[name])],
+                                          preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True))
+        t0 = time.monotonic()
+        while (not marks or marks[-1][1] < n - 200) and time.monotonic() - t0 < 120:
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, 2)
+            except ProcessLookupError:
+                pass
+        for p in procs:
+            p.wait(timeout=30)
+        ex.shutdown()
+        rclpy.shutdown(context=ctx)
+    if len(marks) < 10:
+        raise RuntimeError(f"only {len(marks)} /clock messages heard")
+    (t1, s1), (t2, s2) = marks[len(marks) // 10], marks[-1]
+    return (s2 - s1) / (t2 - t1)
 
 
 def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
@@ -300,10 +357,10 @@ def main(argv=None) -> int:
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
         print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward")
-        for name, target in (("composed", 20000), ("processes", 5000)):
+        for name, target in (("composed", 20000), ("processes", 5000), ("processes, no collector", 5000)):
             v = r[name]["samples_per_s"]
             runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
-            print(f"  {name:10s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
+            print(f"  {name:24s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
                   f"runs: {runs})")
     return 0
 

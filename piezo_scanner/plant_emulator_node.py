@@ -34,6 +34,8 @@ class PlantEmulator(Node):
         self.timeout_s, self.retransmit_s = p["timeout_s"], p["retransmit_s"]
         self.clock_every, self.status_period = int(p["clock_every"]), p["status_period_s"]
         self.min_subscribers = int(p["min_subscribers"])
+        self.min_clock_subscribers = int(p["min_clock_subscribers"])
+        self._clock_wait_logged = False
         self.pub = self.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True,
                                             **LEAN_SUB)
@@ -82,8 +84,11 @@ class PlantEmulator(Node):
         except ValueError:
             self.malformed += 1
             return
-        if not self.side.started and self.pub.get_subscription_count() < self.min_subscribers:
-            return  # not everyone hears us yet: the controller will send it again
+        if not self.side.started and (self.pub.get_subscription_count() < self.min_subscribers
+                                      or self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
+            # not everyone hears us yet (the controller will send it again); the generator must hear /clock,
+            # or it stops 4 blocks ahead and the loop stalls there
+            return
         new = sample == self.side.next_sample
         m = self.side.on_drive(sample, x, y)
         if m is not None:
@@ -110,6 +115,11 @@ class PlantEmulator(Node):
 
     def poll(self, now: float) -> None:
         side = self.side
+        if (not side.started and not self._clock_wait_logged and now - self.last_progress > 2.0
+                and self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
+            self._clock_wait_logged = True
+            self.get_logger().info(f"waiting for {self.min_clock_subscribers} subscriber(s) of /clock (the raster "
+                                   "generator); min_clock_subscribers: 0 starts without")
         if side.started and not side.finished:
             if now - self.last_progress > self.timeout_s:
                 m = side.on_timeout()

@@ -143,8 +143,8 @@ def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(
 
 def test_plant_times_out_drives_zero_and_resumes():
     """The controller stops answering: the plant waits timeout_s, drives zero, flags a fault; it resumes."""
-    g = Graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0)],
-              with_controller=False)
+    g = Graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0),
+                               Parameter("min_clock_subscribers", value=0)], with_controller=False)
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
     from piezo_scanner.ros_io import SAMPLE_QOS, STATUS_QOS
 
@@ -183,6 +183,35 @@ def test_plant_times_out_drives_zero_and_resumes():
         g.close()
     samples = [m.sample for m in got]
     assert samples == sorted(set(samples))  # every sample once, in order
+
+
+def test_plant_starts_only_once_the_generator_can_hear_clock():
+    """The generator paces its reference blocks by /clock: a loop started before it hears /clock would stall
+    four blocks in (the plant would then time out and drive zero). The plant waits for a /clock subscriber."""
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rosgraph_msgs.msg import Clock
+    from piezo_scanner.ros_io import CLOCK_QOS, SAMPLE_QOS
+
+    g = Graph(0, with_controller=False)
+    pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
+    got = []
+    g.tester.create_subscription(Measurement, "measurement", lambda m: got.append(m.sample), SAMPLE_QOS)
+    g.start()
+    try:
+        def spin_for(seconds, pred=lambda: False):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < seconds and not pred():
+                pub.publish(DriveCommand(sample=0, x_plus=1.0, y_plus=0.0))  # as the controller retransmits
+                g.ex.spin_once(timeout_sec=0.05)
+
+        wait_for(lambda: pub.get_subscription_count() > 0, what="plant discovery")
+        spin_for(1.0)
+        assert got == [] and not g.plant.side.started
+        g.tester.create_subscription(Clock, "/clock", lambda m: None, CLOCK_QOS)
+        spin_for(20.0, lambda: bool(got))
+        assert got and got[0] == 0
+    finally:
+        g.close()
 
 
 @pytest.mark.slow
