@@ -307,7 +307,8 @@ def _voltage(rep: Report, run: Runner) -> None:
               "resonance amplified; d_y a triangle of negligible amplitude (weak coupling)",
               f"h21 {v['ol']['h21_db']:+.1f} dB against DC, RMS error {v['ol']['rms_pct']:.2f} % of range; d_y "
               f"peak-to-peak {dy_pct:.2f} % of d_x's, but mostly the 840 Hz ripple on a small triangle: the "
-              "coupling we assume at the resonance (-11 dB) is likely stronger than the paper's tube had")
+              f"coupling we assume at the resonance ({ol.cross['x']['d']['at_resonance_db']:+.0f} dB) is likely "
+              "stronger than the paper's tube had")
     rep.claim("8-9", "feed-forward (7) gives a smooth triangle, but the corrugations return when the resonance "
               "moves (added mass)", f"RMS {v['ol_ff']['rms_pct']:.3f} % nominal, {v['ol_ff_p']['rms_pct']:.2f} % "
               f"with the resonance x {PERTURB}")
@@ -373,8 +374,9 @@ def _charge(rep: Report, run: Runner) -> None:
     c = rep.numbers["charge_scans"]
     rep.claim("28", "charge drive + PVPF + shaping: a smooth triangle at large amplitude, free of hysteresis",
               f"RMS {c['cl_ff']['rms_pct']:.3f} % at {q:g} uC, {c['cl_ff_p']['rms_pct']:.3f} % perturbed: smooth, "
-              "but 100x the voltage-drive figure at 30 V; at 95 uC the electrode passes the hysteresis thresholds "
-              "and the emulator's compliance voltage leaves out the tube's strain voltage (README)")
+              f"but {c['cl_ff']['rms_pct'] / rep.numbers['voltage_scans']['cl_ff']['rms_pct']:.0f} times the "
+              f"voltage-drive figure at {s.amplitude_V:g} V; at {q:g} uC the electrode passes the hysteresis "
+              "thresholds and the emulator's compliance voltage leaves out the tube's strain voltage (README)")
 
 
 def _images(rep: Report, run: Runner) -> None:
