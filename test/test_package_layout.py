@@ -117,6 +117,8 @@ def test_config_files_installed(colcon_install):
     assert sources, 'config/ has no *.yaml file'
     installed = sorted(p.name for p in (colcon_install / 'share' / PKG / 'config').glob('*.yaml'))
     assert installed == sources
+    # the Fast DDS profile the nodes point FASTRTPS_DEFAULT_PROFILES_FILE at
+    assert (colcon_install / 'share' / PKG / 'config' / 'fastdds_profile.xml').is_file()
 
 
 def test_executables_installed_for_ros2_run(colcon_install):
@@ -245,3 +247,22 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
         ctx.try_shutdown()
     # every sample from the first on (a stalled start may repeat one: the retransmission rule)
     assert sorted(set(got))[:50] == list(range(50))
+
+
+def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path):
+    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat) before rclpy starts."""
+    import xml.etree.ElementTree as ET
+
+    ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(ROOT / 'config' / 'fastdds_profile.xml').getroot()
+    hb = root.find('p:data_writer/p:times/p:heartbeatPeriod', ns)
+    assert root.find('p:data_writer', ns).get('is_default_profile') == 'true'
+    assert int(hb.find('p:sec', ns).text) + int(hb.find('p:nanosec', ns).text) * 1e-9 == 0.05
+    code = 'import os, piezo_scanner.ros_io; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
+    env = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().endswith('config/fastdds_profile.xml')
+    own = str(tmp_path / 'mine.xml')
+    out = subprocess.run([sys.executable, '-c', code], env={**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': own},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == own
