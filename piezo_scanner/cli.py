@@ -438,11 +438,14 @@ def cmd_report(args) -> int:
 
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
         raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
+    from .config import resolve_config
+
+    paths = []
     for name, path in (("--voltage-config", args.voltage_config), ("--charge-config", args.charge_config)):
-        if not os.path.isfile(path):
+        paths.append(resolve_config(path))
+        if not os.path.isfile(paths[-1]):
             raise PiezoScannerError(f"parameter '{name}': {path} not found (accepted: a ROS 2 params YAML file)")
-    rep = make_report(args.out, Settings(short=args.short, offline=args.offline), args.voltage_config,
-                      args.charge_config)
+    rep = make_report(args.out, Settings(short=args.short, offline=args.offline), *paths)
     for figs, paper, ours in rep.rows:
         print(f"  Figs. {figs}: {ours}")
     print(f"report: {os.path.join(args.out, 'report.md')} ({rep.runs} runs, {rep.samples} samples)")

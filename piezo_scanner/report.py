@@ -75,6 +75,7 @@ class Report:
     numbers: dict = field(default_factory=dict)
     runs: int = 0
     samples: int = 0
+    interrupted: bool = False
     t0: float = field(default_factory=time.monotonic)
 
     def path(self, name: str) -> str:
@@ -404,7 +405,8 @@ def write_markdown(rep: Report) -> str:
              "IEEE TCST 15(5), 2007, reproduced on the emulated instrument.", "",
              f"- runs: {rep.runs} ({'offline simulator' if s.offline else 'ROS 2 graph, nodes composed, lock-step'}), "
              f"{rep.samples} samples in all, {time.monotonic() - rep.t0:.0f} s wall"
-             + (" - SHORT setting (CI): short sweeps and scans, coarse figures" if s.short else ""),
+             + (" - SHORT setting (CI): short sweeps and scans, coarse figures" if s.short else "")
+             + (" - **INTERRUPTED**: only the experiments above the break are in" if rep.interrupted else ""),
              "- figures: the PNG files next to this file, named after the paper's figure numbers", "",
              "| Figs. | the paper | the emulator |", "|---|---|---|"]
     for figs, paper, ours in rep.rows:
@@ -430,9 +432,15 @@ def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "
     os.makedirs(out_dir, exist_ok=True)
     rep = Report(out_dir, settings)
     run = Runner(rep, {"voltage": voltage, "charge": charge}, progress)
-    for step in (_voltage, _hysteresis, _charge, _images):
-        step(rep, run)
-    with open(rep.path("report.json"), "w", encoding="utf-8") as fh:
-        json.dump(rep.numbers, fh, indent=1, default=float)
-    write_markdown(rep)
+    try:
+        for step in (_voltage, _hysteresis, _charge, _images):
+            step(rep, run)
+    except KeyboardInterrupt:
+        # Ctrl-C: keep what is done (figures, numbers), say so, and let the caller exit 130
+        rep.interrupted = True
+        raise
+    finally:
+        with open(rep.path("report.json"), "w", encoding="utf-8") as fh:
+            json.dump(rep.numbers, fh, indent=1, default=float)
+        write_markdown(rep)
     return rep
