@@ -69,10 +69,10 @@ def test_graph_closed_loop_feedforward_tracks_within_0_1_pct():
 class Graph:
     """The three nodes composed in one thread, with a context of its own; a tester node beside them."""
 
-    def __init__(self, n, plant_params=(), ctrl_params=(), gen_params=(), with_controller=True):
+    def __init__(self, n, plant_params=(), ctrl_params=(), gen_params=(), with_controller=True, plant_args=None):
         self.ctx = init_context([])
         self.plant = PlantEmulator(context=self.ctx, parameter_overrides=[Parameter("max_samples", value=n),
-                                                                          *plant_params])
+                                                                          *plant_params], cli_args=plant_args)
         self.nodes = [self.plant]
         if with_controller:
             self.ctrl = PVPFController(context=self.ctx, parameter_overrides=list(ctrl_params))
@@ -192,7 +192,9 @@ def test_plant_starts_only_once_the_generator_can_hear_clock():
     from rosgraph_msgs.msg import Clock
     from piezo_scanner.ros_io import CLOCK_QOS, SAMPLE_QOS
 
-    g = Graph(0, with_controller=False)
+    # a /clock of its own: no reader left over from another test in this domain can start the loop
+    clock = "/clock_wait_test"
+    g = Graph(0, with_controller=False, plant_args=["--ros-args", "-r", f"/clock:={clock}"])
     pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
     got = []
     g.tester.create_subscription(Measurement, "measurement", lambda m: got.append(m.sample), SAMPLE_QOS)
@@ -207,7 +209,7 @@ def test_plant_starts_only_once_the_generator_can_hear_clock():
         wait_for(lambda: pub.get_subscription_count() > 0, what="plant discovery")
         spin_for(1.0)
         assert got == [] and not g.plant.side.started
-        g.tester.create_subscription(Clock, "/clock", lambda m: None, CLOCK_QOS)
+        g.tester.create_subscription(Clock, clock, lambda m: None, CLOCK_QOS)
         spin_for(20.0, lambda: bool(got))
         assert got and got[0] == 0
     finally:
