@@ -109,12 +109,13 @@ def _processes_clock_rate(seconds: float = 1.0) -> float:
     from rosgraph_msgs.msg import Clock
 
     from .ros_io import CLOCK_QOS, init_context
-    from .run_graph import NODE_MODULES, _param_args, cfg_path, prepare
+    from .run_graph import cfg_path, prepare, start_node_processes
     from .simulator import ScanSpec
 
     spec = ScanSpec(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
     cfg, n, ov = prepare("config/voltage.yaml", spec)
     ov["min_subscribers"] = 1
+    ov["min_clock_subscribers"] = 2  # the generator and this listener: a short loop could end before it hears
     path = os.path.abspath(cfg_path("config/voltage.yaml"))
     ctx = init_context([])
     import rclpy
@@ -125,18 +126,9 @@ def _processes_clock_rate(seconds: float = 1.0) -> float:
         (time.perf_counter(), round((m.clock.sec + m.clock.nanosec * 1e-9) * cfg.rate_hz))), CLOCK_QOS)
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    cores = sorted(os.sched_getaffinity(0))
-    names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
-             "pvpf_controller": ("controller.", "min_subscribers"),
-             "raster_generator": ("controller.", "scan.")}
     procs = []
     try:
-        for name in ("raster_generator", "pvpf_controller", "plant_emulator"):
-            core = {"plant_emulator": cores[0], "pvpf_controller": cores[-1]}.get(name)
-            pre = (lambda c=core: os.sched_setaffinity(0, {c})) if core is not None and len(cores) > 1 else None
-            procs.append(subprocess.Popen([sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file",
-                                           path, "--log-level", "warn", *_param_args(ov, names[name])],
-                                          preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True))
+        procs = list(start_node_processes(path, ov, extra_args=("--log-level", "warn")).values())
         t0 = time.monotonic()
         while (not marks or marks[-1][1] < n - 200) and time.monotonic() - t0 < 120:
             ex.spin_once(timeout_sec=0.05)
@@ -147,7 +139,11 @@ def _processes_clock_rate(seconds: float = 1.0) -> float:
             except ProcessLookupError:
                 pass
         for p in procs:
-            p.wait(timeout=30)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:  # never leave a node behind in the domain
+                p.kill()
+                p.wait()
         ex.shutdown()
         rclpy.shutdown(context=ctx)
     if len(marks) < 10:

@@ -17,6 +17,7 @@ Amplitudes are peak values, in the drive's unit (V, or uC under charge drive).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -79,7 +80,10 @@ class Excitation:
         return k if self.excite == "xy"[axis] else k[:0]
 
     def period(self) -> np.ndarray:
-        """One period, (period_samples, 2): x and y drives."""
+        """One period, (period_samples, 2): x and y drives (computed once per excitation; do not modify)."""
+        return _period(self)
+
+    def _compute_period(self) -> np.ndarray:
         P = self.period_samples
         out = np.zeros((P, 2))
         for axis in (0, 1):
@@ -93,6 +97,11 @@ class Excitation:
         per = self.period()
         idx = np.arange(start, start + n) % self.period_samples
         return per[idx, 0], per[idx, 1]
+
+
+@functools.lru_cache(maxsize=8)
+def _period(ex: Excitation) -> np.ndarray:
+    return ex._compute_period()
 
 
 def multisine(ex: Excitation, lines: np.ndarray) -> np.ndarray:

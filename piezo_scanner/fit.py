@@ -185,14 +185,13 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
     w, G_v, G_d = w[ok], G_v[ok], G_d[ok]
     coh_v = np.ones_like(w) if coh_v is None else np.nan_to_num(coh_v[ok])
     coh_d = np.ones_like(w) if coh_d is None else np.nan_to_num(coh_d[ok])
-    cv, cd = snr_weight(coh_v), snr_weight(coh_d)
-    bs, a = _sk(w, dt, [G_v, G_d], [cv / np.abs(G_v), cd / np.abs(G_d)], 2, 2)
+    wv, wd = snr_weight(coh_v) / np.abs(G_v), snr_weight(coh_d) / np.abs(G_d)  # relative error, by SNR
+    bs, a = _sk(w, dt, [G_v, G_d], [wv, wd], 2, 2)
     start = axis_from_discrete(bs, a, dt, drive)
     p0 = _params(start)
     scale = np.where(np.abs(p0) > 0, np.abs(p0), 1.0)
     # c2 is small against sqrt(omega^2) c1 and c3 / sqrt(omega^2): give it the scale of those
     scale[5] = max(scale[5], 1e-3 * (abs(p0[4]) * math.sqrt(abs(p0[2])) + abs(p0[6]) / math.sqrt(abs(p0[2]))))
-    wv, wd = cv / np.abs(G_v), cd / np.abs(G_d)
 
     def resid(x, extra=None):
         m = _model(p0 + x[:7] * scale, drive)

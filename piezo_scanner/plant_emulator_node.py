@@ -18,10 +18,10 @@ from .instrument import Instrument, InstrumentConfig
 from .lockstep import PlantSide
 from .parameters import node_defaults
 from .ros_io import (CLOCK_QOS, LEAN_PUB, LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     flush, refuse_read_only)
+                     LoopNodeMixin, refuse_read_only)
 
 
-class PlantEmulator(Node):
+class PlantEmulator(LoopNodeMixin, Node):
     NODE_NAME = "plant_emulator"
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
@@ -146,12 +146,6 @@ class PlantEmulator(Node):
                           saturated=side.instrument.saturated_samples)
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
-
-    def finish(self, wait_for_acks: bool = True) -> None:
-        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
-        self.publish_status(time.monotonic())
-        if wait_for_acks:
-            flush(self.pub, self.pub_status)
 
 
 def main(args=None):

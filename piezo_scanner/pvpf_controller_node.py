@@ -22,10 +22,10 @@ from .instrument import InstrumentConfig
 from .lockstep import ControllerSide
 from .parameters import node_defaults
 from .ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     flush, refuse_read_only)
+                     LoopNodeMixin, refuse_read_only)
 
 
-class PVPFController(Node):
+class PVPFController(LoopNodeMixin, Node):
     NODE_NAME = "pvpf_controller"
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
@@ -122,12 +122,6 @@ class PVPFController(Node):
                           controller_enabled=side.controller.enabled, switch_sample=side.switch_sample)
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
-
-    def finish(self, wait_for_acks: bool = True) -> None:
-        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
-        self.publish_status(time.monotonic())
-        if wait_for_acks:
-            flush(self.pub, self.pub_status)
 
 
 def main(args=None):

@@ -135,10 +135,8 @@ def _last_periods(res, rate_hz: float, f_hz: float, k: int = 2):
 
 
 def _sweep(run: Runner, drive: str, controller: str, s: Settings, label: str):
-    spec = ScanSpec(waveform="sweep", amplitude=10.0, controller=controller, duration_s=0.0,
-                    period_samples=s.period_samples)
-    rate = run.cfgs[drive].rate_hz
-    spec.duration_s = s.period_samples * s.sweep_periods / rate
+    spec = ScanSpec(waveform="sweep", amplitude=10.0, controller=controller, period_samples=s.period_samples,
+                    duration_s=s.period_samples * s.sweep_periods / run.cfgs[drive].rate_hz)
     res, _, cfg = run(drive, spec, label)
     return identify(experiment_from_arrays(res.r, res.V, res.d, cfg, spec, label)), cfg
 

@@ -190,6 +190,17 @@ def flush(*publishers, timeout_s: float = 5.0) -> None:
         pub.wait_for_all_acked(Duration(seconds=timeout_s))
 
 
+class LoopNodeMixin:
+    """What the plant and the controller share: ``pub`` (their per-sample topic), ``pub_status`` and
+    ``publish_status(now)``."""
+
+    def finish(self, wait_for_acks: bool = True) -> None:
+        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
+        self.publish_status(time.monotonic())
+        if wait_for_acks:
+            flush(self.pub, self.pub_status)
+
+
 def init_context(args=None):
     """A fresh rclpy context (the tests make their own; the nodes' main() uses this one).
 

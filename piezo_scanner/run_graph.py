@@ -238,6 +238,28 @@ def _param_args(ov: dict, names) -> list[str]:
     return out
 
 
+# the run's overrides each node process takes (prefixes end with a dot)
+NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers", "min_clock_subscribers"),
+                  "pvpf_controller": ("controller.", "min_subscribers"),
+                  "raster_generator": ("controller.", "scan.")}
+
+
+def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
+    """The generator, the controller and the plant, each in a process of its own (as `ros2 run` starts them),
+    in that order; with ``pin``, plant and controller on different cores."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    procs = {}
+    for name in ("raster_generator", "pvpf_controller", "plant_emulator"):
+        cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
+               *_param_args(ov, NODE_OVERRIDES[name])]
+        pre = None
+        if pin and len(cores) >= 2 and name != "raster_generator":
+            core = cores[0] if name == "plant_emulator" else cores[1]
+            pre = (lambda c=core: os.sched_setaffinity(0, {c}))
+        procs[name] = subprocess.Popen(cmd, preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True)
+    return procs
+
+
 def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
                   record: str | None = None, force: bool = False, compression: str = "zstd") -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples."""
@@ -270,11 +292,6 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     stop = StopFlag(ctx)
     # the collector must hear everything: wait until it is matched before the nodes start
     ov["min_subscribers"] = 3 if record else 2  # the other node, this collector, and the recorder
-    names = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"),
-             "pvpf_controller": ("controller.", "min_subscribers"),
-             "raster_generator": ("controller.", "scan.")}
-    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-    cores = sorted(cores)
     procs = {}
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = False
@@ -289,7 +306,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
             # every node's parameters: its defaults, the params file, then this run's overrides
             file_params = load_params(path)
             node_params = {}
-            for name, keys in names.items():
+            for name in NODE_OVERRIDES:
                 d = node_defaults(name)
                 d.update({k: v for k, v in file_params.items() if k in d})
                 d.update({k: v for k, v in ov.items() if k in d})
@@ -302,15 +319,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                         "-p", f"config_file:={path}", "-p", f"run_info_file:={info.name}"]
             procs["recorder"] = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
                                                   *rec_args], stdin=subprocess.DEVNULL, start_new_session=True)
-        order = ["raster_generator", "pvpf_controller", "plant_emulator"]
-        for i, name in enumerate(order):
-            cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", path,
-                   *_param_args(ov, names[name])]
-            pre = None
-            if pin and len(cores) >= 2 and name != "raster_generator":
-                core = cores[0] if name == "plant_emulator" else cores[1]
-                pre = (lambda c=core: os.sched_setaffinity(0, {c}))
-            procs[name] = subprocess.Popen(cmd, preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True)
+        procs.update(start_node_processes(path, ov, pin))
         while not col.complete() and not stop.stopped:
             loop.spin_once(0.05)
             prog(col.count)

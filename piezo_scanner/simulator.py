@@ -177,15 +177,13 @@ class ReferenceGenerator:
         self.dc = dc
         self.frame_s = spec.frame_s or spec.duration_s
         self.excitation = spec.excitation(cfg.rate_hz) if spec.is_excitation else None
-        self._period = self.excitation.period() if self.excitation else None
 
     def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(r_x, r_y, raw x waveform, desired d_x in m) of samples start .. start + n - 1."""
         spec, cfg = self.spec, self.cfg
         t = np.arange(start, start + n) / cfg.rate_hz
         if self.excitation is not None:
-            idx = np.arange(start, start + n) % self.excitation.period_samples
-            rx, ry = self._period[idx, 0], self._period[idx, 1]
+            rx, ry = self.excitation.block(start, n)
             return rx, ry, rx, np.zeros(n)
         raw = self.wave(t, spec.amplitude, spec.frequency_hz)
         if spec.feedforward == "none":
