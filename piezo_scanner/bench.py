@@ -96,14 +96,16 @@ def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
             run = fn("config/voltage.yaml", ScanSpec(**spec), progress=False)
             rates.append(run.metrics["real_time_factor"] * 20000.0)
         out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
-    rates = [_processes_clock_rate(seconds) for _ in range(repeats)]
-    out["processes, no collector"] = {"samples_per_s": statistics.median(rates), "runs": rates}
+    for name, latency_us in (("nodes alone", 0), ("nodes alone, idle cores halt", -1)):
+        rates = [_processes_clock_rate(seconds, latency_us) for _ in range(repeats)]
+        out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
     return out
 
 
-def _processes_clock_rate(seconds: float = 1.0) -> float:
+def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) -> float:
     """One process per node and nothing else on the per-sample topics: the loop's samples/s from the plant's
-    /clock (every 200 samples), start-up left out. The nodes' own processes, as `ros2 run` starts them."""
+    /clock (every 200 samples), start-up left out. The nodes' own processes, as `ros2 run` starts them, with
+    their CPU wake-up latency request (-1: none)."""
     import subprocess
 
     from rosgraph_msgs.msg import Clock
@@ -116,6 +118,7 @@ def _processes_clock_rate(seconds: float = 1.0) -> float:
     cfg, n, ov = prepare("config/voltage.yaml", spec)
     ov["min_subscribers"] = 1
     ov["min_clock_subscribers"] = 2  # the generator and this listener: a short loop could end before it hears
+    ov["cpu_wake_latency_us"] = cpu_wake_latency_us
     path = os.path.abspath(cfg_path("config/voltage.yaml"))
     ctx = init_context([])
     import rclpy
@@ -292,9 +295,16 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
                                  str(readers)], stdout=subprocess.PIPE, text=True, preexec_fn=pre,
                                 stdin=subprocess.DEVNULL)
 
+    from .cpu_latency import CpuLatencyRequest
+
     out = {}
-    for label, readers in (("two processes", 1), ("plus a listener", 2)):
+    cases = [(f"{label}{', idle cores halt' if off else ''}", readers, off)
+             for off in (False, True) for label, readers in (("two processes", 1), ("plus a listener", 2))]
+    for label, readers, off in cases:
         rates = []
+        request = CpuLatencyRequest(-1 if off else 0)
+        if request.acquire():
+            label += f" (request refused: {request.failure})"
         for _ in range(repeats):
             two = len(cores) >= 2
             procs = [child("b", cores[1] if two else None)]
@@ -306,6 +316,7 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
             for p in procs:
                 p.kill()
                 p.wait()
+        request.release()
         out[label] = {"round_trips_per_s": statistics.median(rates), "runs": rates}
     return out
 
@@ -346,18 +357,27 @@ def main(argv=None) -> int:
     if a.what == "pingpong":
         r = bench_pingpong(max(1, a.repeats))
         print(f"bare ping-pong of raw DriveCommand/Measurement between two pinned processes, 10,000 round trips; "
-              f"median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b))")
+              f"median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b)); a CPU wake-up latency request "
+              "of 0 us held, then none ('idle cores halt')")
         for label, v in r.items():
             runs = ", ".join(f"{x:,.0f}" for x in v["runs"])
-            print(f"  {label:16s} {v['round_trips_per_s']:9,.0f} round trips/s  (runs: {runs})")
+            print(f"  {label:34s} {v['round_trips_per_s']:9,.0f} round trips/s  (runs: {runs})")
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
-        print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward")
-        for name, target in (("composed", 20000), ("processes", 5000), ("processes, no collector", 5000)):
+        print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward; "
+              "(b) one process per node: 'processes' with the run's collector taking every sample, 'nodes alone' "
+              "as ros2 run starts them (with their CPU wake-up latency request of 0 us, then without)")
+        for name, target in (("composed", 20000), ("processes", 5000), ("nodes alone", 5000),
+                             ("nodes alone, idle cores halt", 5000)):
             v = r[name]["samples_per_s"]
             runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
-            print(f"  {name:24s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
+            print(f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
                   f"runs: {runs})")
+        from .cpu_latency import in_force
+
+        now = in_force()
+        print(f"  CPU wake-up latency in force after the runs: {now if now is not None else 'unknown'} us "
+              "(2000000000: no request)")
     return 0
 
 

@@ -36,6 +36,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.min_subscribers = int(p["min_subscribers"])
         self.min_clock_subscribers = int(p["min_clock_subscribers"])
         self._clock_wait_logged = False
+        self.init_cpu_latency(p["cpu_wake_latency_us"])
         self.pub = self.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True,
                                             **LEAN_SUB)
@@ -115,6 +116,7 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
+        self.hold_cpu_latency(side.started and not side.finished)
         if (not side.started and not self._clock_wait_logged and now - self.last_progress > 2.0
                 and self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
             self._clock_wait_logged = True

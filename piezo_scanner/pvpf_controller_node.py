@@ -39,6 +39,7 @@ class PVPFController(LoopNodeMixin, Node):
         self.side = ControllerSide(loop)
         self.retransmit_s, self.status_period = p["retransmit_s"], p["status_period_s"]
         self.min_subscribers = int(p["min_subscribers"])
+        self.init_cpu_latency(p["cpu_wake_latency_us"])
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS,
                                             raw=True, **LEAN_SUB)
@@ -104,6 +105,7 @@ class PVPFController(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
+        self.hold_cpu_latency(side.next_drive > 1 and not side.finished)
         if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
             self._send(side.start())
         elif side.last_drive is not None and not side.waiting_for_reference and now - self.last_send > self.retransmit_s:

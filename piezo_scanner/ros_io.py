@@ -77,7 +77,8 @@ def declare_all(node: Node, defaults: dict) -> dict:
             p = node.declare_parameter(name, value, descriptor(name, value))
         except (InvalidParameterValueException, ParameterException, TypeError) as exc:
             lo_hi = SPECS.get(name, ("", None, None, False))
-            accepted = f"[{lo_hi[1]:g}, {lo_hi[2]:g}]" if lo_hi[1] is not None else f"a {type(value).__name__}"
+            accepted = (f"[{lo_hi[1]:g}, {lo_hi[2]:g}]" if isinstance(lo_hi[1], float) else f"[{lo_hi[1]}, {lo_hi[2]}]"
+                        ) if lo_hi[1] is not None else f"a {type(value).__name__}"
             got = overrides.get(name)
             problem = f"{got.value!r} refused" if got is not None else "refused"
             if not isinstance(exc, InvalidParameterValueException):
@@ -192,10 +193,41 @@ def flush(*publishers, timeout_s: float = 5.0) -> None:
 
 class LoopNodeMixin:
     """What the plant and the controller share: ``pub`` (their per-sample topic), ``pub_status`` and
-    ``publish_status(now)``."""
+    ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.cpu_latency`) held while
+    their loop runs."""
+
+    cpu_latency = None
+
+    def init_cpu_latency(self, latency_us: int) -> None:
+        from .cpu_latency import CpuLatencyRequest
+
+        self.cpu_latency = CpuLatencyRequest(int(latency_us))
+
+    def hold_cpu_latency(self, running: bool) -> None:
+        """Ask for the short wake-up latency while ``running`` (first sample to the end), and drop it after."""
+        req = self.cpu_latency
+        if req is None or not req.enabled:
+            return
+        if running and not req.active and req.failure is None:
+            why = req.acquire()
+            if why:
+                self.get_logger().warning(
+                    f"cpu_wake_latency_us: {why}: the loop runs at the machine's own wake-up latency (on a VM, "
+                    "about 100 us a hop between processes); run as root or grant write access to the device, "
+                    "or set cpu_wake_latency_us to -1 to silence this")
+            else:
+                self.get_logger().info(f"holding a CPU wake-up latency of {req.latency_us} us while the loop runs "
+                                       f"({req.device}; cpu_wake_latency_us: -1 turns it off)")
+        elif not running and req.active:
+            req.release()
+
+    def destroy_node(self):
+        self.hold_cpu_latency(False)
+        return super().destroy_node()
 
     def finish(self, wait_for_acks: bool = True) -> None:
         """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
+        self.hold_cpu_latency(False)
         self.publish_status(time.monotonic())
         if wait_for_acks:
             flush(self.pub, self.pub_status)

@@ -239,8 +239,9 @@ def _param_args(ov: dict, names) -> list[str]:
 
 
 # the run's overrides each node process takes (prefixes end with a dot)
-NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers", "min_clock_subscribers"),
-                  "pvpf_controller": ("controller.", "min_subscribers"),
+NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers", "min_clock_subscribers",
+                                     "cpu_wake_latency_us"),
+                  "pvpf_controller": ("controller.", "min_subscribers", "cpu_wake_latency_us"),
                   "raster_generator": ("controller.", "scan.")}
 
 

@@ -1,4 +1,5 @@
 """The ROS 2 graph, launch-free: the tests start the nodes themselves, each with its own rclpy Context."""
+import os
 import threading
 import time
 from dataclasses import replace
@@ -139,6 +140,38 @@ def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(
         want.append(loop.step(rx, ry))
     got = np.array([s[1:] for s in g.samples])
     assert np.array_equal(got, np.array(want))
+
+
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
+def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
+    from piezo_scanner.cpu_latency import in_force
+
+    before = in_force()
+    n = 40000
+    g = Graph(n)
+    assert not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active  # not before the loop starts
+    g.start()
+    try:
+        wait_for(lambda: len(g.samples) > 2000, what="2000 samples")
+        wait_for(lambda: g.plant.cpu_latency.active and g.ctrl.cpu_latency.active, what="the request held")
+        assert in_force() == 0
+        assert g.plant.cpu_latency.latency_us == 0  # the default
+    finally:
+        g.close()
+    assert not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active
+    assert in_force() == before
+
+
+def test_a_bad_cpu_latency_is_refused_by_name():
+    from piezo_scanner.errors import ConfigError
+
+    ctx = init_context([])
+    try:
+        with pytest.raises(ConfigError) as e:
+            PlantEmulator(context=ctx, parameter_overrides=[Parameter("cpu_wake_latency_us", value=-5)])
+        assert "cpu_wake_latency_us" in str(e.value) and "[-1, 1000000]" in str(e.value)
+    finally:
+        ctx.try_shutdown()
 
 
 def test_plant_times_out_drives_zero_and_resumes():

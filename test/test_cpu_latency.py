@@ -1,0 +1,84 @@
+"""The CPU wake-up latency request (Linux PM QoS, /dev/cpu_dma_latency) that the loop nodes hold while they run.
+
+The request's own logic is tested on a stand-in file; the kernel's side (the value in force, the idle
+states it keeps the CPUs out of) where this machine lets us write the device.
+"""
+import glob
+import os
+import struct
+import time
+
+import pytest
+
+from piezo_scanner.cpu_latency import DEVICE, CpuLatencyRequest, in_force
+from piezo_scanner.errors import ConfigError
+
+WRITABLE = os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)
+needs_device = pytest.mark.skipif(not WRITABLE, reason=f"{DEVICE} is not writable here")
+
+
+@pytest.mark.parametrize("bad", [-2, 1_000_001, 1.5, True, "0"])
+def test_bad_latency_is_refused_naming_the_parameter_and_range(bad):
+    with pytest.raises(ConfigError) as e:
+        CpuLatencyRequest(bad)
+    assert "cpu_wake_latency_us" in str(e.value) and "-1 (off) or an integer 0..1,000,000 us" in str(e.value)
+
+
+def test_request_writes_the_latency_and_holds_the_file_until_released(tmp_path):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    req = CpuLatencyRequest(7, device=str(dev))
+    assert req.acquire() is None and req.active
+    assert struct.unpack("=i", dev.read_bytes()) == (7,)  # a native 32-bit integer, as the kernel reads it
+    fd = req._fd
+    os.fstat(fd)  # open while held
+    req.acquire()  # a second acquire does not open it again
+    assert req._fd == fd
+    req.release()
+    assert not req.active
+    with pytest.raises(OSError):
+        os.fstat(fd)
+
+
+def test_off_opens_nothing_and_a_refusal_is_reported_not_raised(tmp_path):
+    off = CpuLatencyRequest(-1, device=str(tmp_path / "absent"))
+    assert off.acquire() is None and not off.active and not off.enabled
+    req = CpuLatencyRequest(0, device=str(tmp_path / "absent"))
+    why = req.acquire()
+    assert why is not None and str(tmp_path / "absent") in why and not req.active
+    assert req.failure == why
+
+
+@needs_device
+def test_the_kernel_grants_the_request_while_it_is_held_and_drops_it_after():
+    before = in_force()
+    with CpuLatencyRequest(0) as req:
+        assert req.active
+        assert in_force() == 0
+    assert in_force() == before
+
+
+def _halting_usage():
+    """Entries into the idle states that take time to leave (exit latency > 0 us), summed over the CPUs."""
+    total = 0
+    for state in glob.glob("/sys/devices/system/cpu/cpu[0-9]*/cpuidle/state[0-9]*"):
+        with open(os.path.join(state, "latency")) as fh:
+            if int(fh.read()) == 0:
+                continue
+        with open(os.path.join(state, "usage")) as fh:
+            total += int(fh.read())
+    return total
+
+
+@needs_device
+@pytest.mark.skipif(not glob.glob("/sys/devices/system/cpu/cpu0/cpuidle/state1"), reason="no cpuidle states here")
+def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
+    with CpuLatencyRequest(0):
+        time.sleep(0.05)  # a CPU that was halted when the request came leaves that state on its next wake
+        n0 = _halting_usage()
+        time.sleep(0.3)  # mostly idle: without the request the CPUs would halt hundreds of times
+        n1 = _halting_usage()
+    assert n1 == n0
+    if in_force() == 2_000_000_000:  # nobody else asks: now they halt again
+        time.sleep(0.3)
+        assert _halting_usage() > n1
