@@ -19,7 +19,9 @@ SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services,
 
 
 def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
-               on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02) -> None:
+               on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02, batch_s: float = 0.0) -> None:
+    """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn that took
+    messages (a listener in a process of its own, so that it wakes per batch, not per message)."""
     executor = SingleThreadedExecutor(context=context)
     for n in nodes:
         executor.add_node(n)
@@ -30,6 +32,8 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
     try:
         while context.ok() and not should_stop():
             got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
+            if got and batch_s:
+                time.sleep(batch_s)
             it += 1
             if got == 0 or it & 63 == 0:
                 now = time.monotonic()
@@ -93,7 +97,8 @@ def node_main(node_cls, argv=None) -> int:
     code = 0
     try:
         node = node_cls(context=ctx, cli_args=None)
-        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or getattr(node, "done", False))
+        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or getattr(node, "done", False),
+                   batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0))
     except PiezoScannerError as exc:
         print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
         code = 2

@@ -59,6 +59,9 @@ class SampleCheck:
 class Recorder(Node):
     NODE_NAME = "recorder"
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
+    # in its own process, take messages in batches (run_graph.TAKE_BATCH_S): a wake-up per message costs
+    # the loop's cores as much as a hop
+    TAKE_BATCH_S = 0.01
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
