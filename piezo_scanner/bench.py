@@ -295,7 +295,7 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
                                  str(readers)], stdout=subprocess.PIPE, text=True, preexec_fn=pre,
                                 stdin=subprocess.DEVNULL)
 
-    from .cpu_latency import CpuLatencyRequest
+    from .cpu import CpuLatencyRequest
 
     out = {}
     cases = [(f"{label}{', idle cores halt' if off else ''}", readers, off)
@@ -373,7 +373,7 @@ def main(argv=None) -> int:
             runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
             print(f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
                   f"runs: {runs})")
-        from .cpu_latency import in_force
+        from .cpu import in_force
 
         now = in_force()
         print(f"  CPU wake-up latency in force after the runs: {now if now is not None else 'unknown'} us "

@@ -29,6 +29,9 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
                             "longer than this to wake, us; 0: idle cores poll, which cuts a hop between processes "
                             "from ~100 us to ~22 us on a VM that halts idle cores; -1: leave the machine as it is",
                             -1, 1_000_000, True),
+    "cpu_core": ("pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave it to "
+                 "the scheduler (one process per node: 13,500 samples/s with plant and controller on different "
+                 "cores, 7,200 unpinned)", -1, 4095, True),
     "controller.type": ("off | pvpf | ppf: the controller designed at start", None, None, True),
     "controller.shift_rad_s": ("PVPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
                                1.0, 1.0e5, True),
@@ -59,7 +62,7 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
 NODE_DEFAULTS = {
     "timeout_s": 1.0, "retransmit_s": 0.25, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
     "perturb": 1.0, "min_subscribers": 1, "min_clock_subscribers": 1,
-    "cpu_wake_latency_us": 0, "controller.type": "pvpf", "controller.enabled": True,
+    "cpu_wake_latency_us": 0, "cpu_core": -1, "controller.type": "pvpf", "controller.enabled": True,
     "scan.amplitude": 30.0, "scan.frequency_hz": 40.0, "scan.y_amplitude": 0.0, "scan.frame_s": 0.0,
     "scan.duration_s": 0.0, "scan.waveform": "triangle", "scan.feedforward": "none", "scan.ff_model": "sampled",
     "scan.ff_fit_file": "", "scan.band_low_hz": 100.0, "scan.band_high_hz": 5000.0, "scan.excite": "x",
@@ -72,9 +75,9 @@ PHYSICS = ("drive", "loop_rate_hz", "plant.", "coupling.", "sensor.", "voltage_a
            "hysteresis.")
 NODE_PARAMS = {
     "plant_emulator": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
-                                 "status_period_s", "min_subscribers", "min_clock_subscribers", "cpu_wake_latency_us"),
+                                 "status_period_s", "min_subscribers", "min_clock_subscribers", "cpu_wake_latency_us", "cpu_core"),
     "pvpf_controller": PHYSICS + ("controller.", "retransmit_s", "status_period_s", "min_subscribers",
-                                  "cpu_wake_latency_us"),
+                                  "cpu_wake_latency_us", "cpu_core"),
     "raster_generator": PHYSICS + ("controller.", "scan.", "status_period_s"),
 }
 

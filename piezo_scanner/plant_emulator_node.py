@@ -36,7 +36,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.min_subscribers = int(p["min_subscribers"])
         self.min_clock_subscribers = int(p["min_clock_subscribers"])
         self._clock_wait_logged = False
-        self.init_cpu_latency(p["cpu_wake_latency_us"])
+        self.init_cpu(p)
         self.pub = self.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True,
                                             **LEAN_SUB)

@@ -39,7 +39,7 @@ class PVPFController(LoopNodeMixin, Node):
         self.side = ControllerSide(loop)
         self.retransmit_s, self.status_period = p["retransmit_s"], p["status_period_s"]
         self.min_subscribers = int(p["min_subscribers"])
-        self.init_cpu_latency(p["cpu_wake_latency_us"])
+        self.init_cpu(p)
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS,
                                             raw=True, **LEAN_SUB)

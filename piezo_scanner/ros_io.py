@@ -193,15 +193,18 @@ def flush(*publishers, timeout_s: float = 5.0) -> None:
 
 class LoopNodeMixin:
     """What the plant and the controller share: ``pub`` (their per-sample topic), ``pub_status`` and
-    ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.cpu_latency`) held while
+    ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.cpu`) held while
     their loop runs."""
 
     cpu_latency = None
 
-    def init_cpu_latency(self, latency_us: int) -> None:
-        from .cpu_latency import CpuLatencyRequest
+    def init_cpu(self, params: dict) -> None:
+        """``cpu_core`` (pin the process now) and ``cpu_wake_latency_us`` (held while the loop runs)."""
+        from .cpu import CpuLatencyRequest, pin_process
 
-        self.cpu_latency = CpuLatencyRequest(int(latency_us))
+        self.cpu_latency = CpuLatencyRequest(int(params["cpu_wake_latency_us"]))
+        if pin_process(int(params["cpu_core"])):
+            self.get_logger().info(f"pinned to CPU core {params['cpu_core']}")
 
     def hold_cpu_latency(self, running: bool) -> None:
         """Ask for the short wake-up latency while ``running`` (first sample to the end), and drop it after."""

@@ -240,8 +240,8 @@ def _param_args(ov: dict, names) -> list[str]:
 
 # the run's overrides each node process takes (prefixes end with a dot)
 NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers", "min_clock_subscribers",
-                                     "cpu_wake_latency_us"),
-                  "pvpf_controller": ("controller.", "min_subscribers", "cpu_wake_latency_us"),
+                                     "cpu_wake_latency_us", "cpu_core"),
+                  "pvpf_controller": ("controller.", "min_subscribers", "cpu_wake_latency_us", "cpu_core"),
                   "raster_generator": ("controller.", "scan.")}
 
 
@@ -256,16 +256,17 @@ TAKE_BATCH_S = 0.01
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
     """The generator, the controller and the plant, each in a process of its own (as `ros2 run` starts them),
     in that order; with ``pin``, plant and controller on different cores."""
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    from .cpu import allowed_cores
+
+    cores = allowed_cores()
     procs = {}
     for name in ("raster_generator", "pvpf_controller", "plant_emulator"):
-        cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
-               *_param_args(ov, NODE_OVERRIDES[name])]
-        pre = None
+        node_ov = dict(ov)
         if pin and len(cores) >= 2 and name != "raster_generator":
-            core = cores[0] if name == "plant_emulator" else cores[1]
-            pre = (lambda c=core: os.sched_setaffinity(0, {c}))
-        procs[name] = subprocess.Popen(cmd, preexec_fn=pre, stdin=subprocess.DEVNULL, start_new_session=True)
+            node_ov.setdefault("cpu_core", cores[0] if name == "plant_emulator" else cores[1])
+        cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
+               *_param_args(node_ov, NODE_OVERRIDES[name])]
+        procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
     return procs
 
 

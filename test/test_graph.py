@@ -144,7 +144,7 @@ def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
 def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
-    from piezo_scanner.cpu_latency import in_force
+    from piezo_scanner.cpu import in_force
 
     before = in_force()
     n = 40000

@@ -1,4 +1,5 @@
-"""A short CPU wake-up latency while the lock-step loop runs: a Linux PM QoS request (pure, no rclpy).
+"""CPU settings for the lock-step loop between processes (pure, no rclpy): a short CPU wake-up latency
+while the loop runs (a Linux PM QoS request), and pinning a node's process to a core.
 
 With one process per node, every sample is two hops (measurement to the controller, drive back), and
 the loop is serial: while one process computes, the other's core is idle. Each hop therefore costs
@@ -95,3 +96,32 @@ class CpuLatencyRequest:
 
     def __del__(self):
         self.release()
+
+
+def allowed_cores() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
+
+
+def pin_process(core: int, name: str = "cpu_core") -> bool:
+    """Pin every thread of this process to ``core``, as ``taskset -c`` does at start (-1: leave it alone).
+
+    The middleware's threads exist before a node is made, so each of them is pinned, not only the caller;
+    threads made later inherit the setting. With one process per node, plant and controller on
+    different cores ran 13,500 samples/s against 7,200 unpinned (README, Benchmarks).
+    """
+    if isinstance(core, bool) or not isinstance(core, int) or core < -1:
+        raise ConfigError(name, f"{core!r} refused", "-1 (no pinning) or a core of " + _cores_text())
+    if core == -1:
+        return False
+    if core not in allowed_cores():
+        raise ConfigError(name, f"core {core} is not available to this process", "-1 or one of " + _cores_text())
+    for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            os.sched_setaffinity(tid, {core})
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass
+    return True
+
+
+def _cores_text() -> str:
+    return ", ".join(str(c) for c in allowed_cores())

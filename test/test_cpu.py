@@ -1,16 +1,20 @@
-"""The CPU wake-up latency request (Linux PM QoS, /dev/cpu_dma_latency) that the loop nodes hold while they run.
+"""The CPU settings of the loop nodes: the wake-up latency request (Linux PM QoS, /dev/cpu_dma_latency) they
+hold while their loop runs, and pinning a node's process to a core.
 
 The request's own logic is tested on a stand-in file; the kernel's side (the value in force, the idle
 states it keeps the CPUs out of) where this machine lets us write the device.
 """
 import glob
 import os
+import signal
 import struct
+import subprocess
+import sys
 import time
 
 import pytest
 
-from piezo_scanner.cpu_latency import DEVICE, CpuLatencyRequest, in_force
+from piezo_scanner.cpu import DEVICE, CpuLatencyRequest, allowed_cores, in_force, pin_process
 from piezo_scanner.errors import ConfigError
 
 WRITABLE = os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)
@@ -82,3 +86,62 @@ def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
     if in_force() == 2_000_000_000:  # nobody else asks: now they halt again
         time.sleep(0.3)
         assert _halting_usage() > n1
+
+
+@pytest.mark.parametrize("bad", [-2, 1.5, True])
+def test_bad_core_is_refused_naming_the_parameter(bad):
+    with pytest.raises(ConfigError) as e:
+        pin_process(bad)
+    assert "cpu_core" in str(e.value) and "-1 (no pinning)" in str(e.value)
+
+
+def test_a_core_this_process_may_not_use_is_refused_with_the_ones_it_may():
+    cores = allowed_cores()
+    with pytest.raises(ConfigError) as e:
+        pin_process(max(cores) + 1)
+    assert f"core {max(cores) + 1} is not available" in str(e.value)
+    assert ", ".join(map(str, cores)) in str(e.value)
+
+
+PIN_CHILD = """
+import os, sys, threading, time
+from piezo_scanner.cpu import pin_process
+ev = threading.Event()
+t = threading.Thread(target=ev.wait, daemon=True); t.start()   # a thread made before pinning
+assert pin_process(int(sys.argv[1]))
+t2 = threading.Thread(target=ev.wait, daemon=True); t2.start()  # and one after
+time.sleep(0.05)
+print(sorted({tuple(sorted(os.sched_getaffinity(int(tid)))) for tid in os.listdir('/proc/self/task')}))
+"""
+
+
+def test_pinning_covers_every_thread_of_the_process_and_later_ones():
+    cores = allowed_cores()
+    core = cores[-1]
+    out = subprocess.run([sys.executable, "-c", PIN_CHILD, str(core)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str([(core,)])  # all threads (main, before, after) on that core alone
+
+
+def test_plant_process_pins_itself_with_the_cpu_core_parameter():
+    core = allowed_cores()[-1]
+    env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.plant_emulator_node", "--ros-args", "-p",
+                          f"cpu_core:={core}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                         start_new_session=True)
+    try:
+        lines = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            line = p.stdout.readline()
+            lines.append(line)
+            if "waiting for 'drive'" in line or not line:
+                break
+        assert any(f"pinned to CPU core {core}" in x for x in lines), lines
+        tids = os.listdir(f"/proc/{p.pid}/task")
+        assert len(tids) > 1  # the middleware's threads too
+        assert {tuple(sorted(os.sched_getaffinity(int(t)))) for t in tids} == {(core,)}
+    finally:
+        os.killpg(p.pid, signal.SIGINT)
+        assert p.wait(timeout=30) == 0
