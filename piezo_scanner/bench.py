@@ -279,10 +279,35 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
     os._exit(0)
 
 
+def _udp_child(role: str, n: int, port: int) -> None:
+    """Plain UDP ping-pong on the loopback, no middleware: the machine's floor for a hop between processes.
+    'b' echoes (and prints its port first), 'a' sends, times and prints the rate."""
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.settimeout(30.0)
+    if role == "b":
+        s.bind(("127.0.0.1", 0))
+        print(s.getsockname()[1], flush=True)
+        for _ in range(n):
+            data, peer = s.recvfrom(256)
+            s.sendto(data, peer)
+    else:
+        data = bytes(60)
+        to = ("127.0.0.1", port)
+        t = time.perf_counter()
+        for _ in range(n):
+            s.sendto(data, to)
+            s.recvfrom(256)
+        print(json.dumps({"round_trips_per_s": n / (time.perf_counter() - t)}), flush=True)
+    os._exit(0)
+
+
 def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
     """The transport's ceiling for (b): bare lock-step ping-pong of our raw messages between two processes pinned to
     different cores (the loop's two hops per sample, no physics), without and with a third process listening
-    to both topics (as the collector does)."""
+    to both topics (as the collector does), and plain UDP sockets (the machine's floor); each with the CPU
+    wake-up latency request held, then without."""
     import subprocess
 
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -297,9 +322,15 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
 
     from .cpu import CpuLatencyRequest
 
+    def udp(role, core, port=0):
+        pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
+        return subprocess.Popen([sys.executable, "-m", "piezo_scanner.bench", "udp-child", role, str(n), str(port)],
+                                stdout=subprocess.PIPE, text=True, preexec_fn=pre, stdin=subprocess.DEVNULL)
+
     out = {}
     cases = [(f"{label}{', idle cores halt' if off else ''}", readers, off)
-             for off in (False, True) for label, readers in (("two processes", 1), ("plus a listener", 2))]
+             for off in (False, True) for label, readers in (("two processes", 1), ("plus a listener", 2),
+                                                             ("plain UDP sockets", 0))]
     for label, readers, off in cases:
         rates = []
         request = CpuLatencyRequest(-1 if off else 0)
@@ -307,10 +338,15 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
             label += f" (request refused: {request.failure})"
         for _ in range(repeats):
             two = len(cores) >= 2
-            procs = [child("b", cores[1] if two else None)]
-            if readers == 2:
-                procs.append(child("c"))
-            a = child("a", cores[0] if two else None, readers)
+            if readers == 0:
+                b = udp("b", cores[1] if two else None)
+                procs = [b]
+                a = udp("a", cores[0] if two else None, int(b.stdout.readline()))
+            else:
+                procs = [child("b", cores[1] if two else None)]
+                if readers == 2:
+                    procs.append(child("c"))
+                a = child("a", cores[0] if two else None, readers)
             line = a.communicate(timeout=120)[0].strip().splitlines()[-1]
             rates.append(json.loads(line)["round_trips_per_s"])
             for p in procs:
@@ -326,6 +362,9 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "pingpong-child":
         _pingpong_child(argv[1], int(argv[2]), float(argv[3]), int(argv[4]))
+        return 0
+    if argv and argv[0] == "udp-child":
+        _udp_child(argv[1], int(argv[2]), int(argv[3]))
         return 0
     p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong"])
     p.add_argument("--repeats", type=int, default=5)
@@ -358,10 +397,11 @@ def main(argv=None) -> int:
         r = bench_pingpong(max(1, a.repeats))
         print(f"bare ping-pong of raw DriveCommand/Measurement between two pinned processes, 10,000 round trips; "
               f"median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b)); a CPU wake-up latency request "
-              "of 0 us held, then none ('idle cores halt')")
+              "of 0 us held, then none ('idle cores halt'); a hop is half a round trip")
         for label, v in r.items():
             runs = ", ".join(f"{x:,.0f}" for x in v["runs"])
-            print(f"  {label:34s} {v['round_trips_per_s']:9,.0f} round trips/s  (runs: {runs})")
+            rt = v["round_trips_per_s"]
+            print(f"  {label:40s} {rt:9,.0f} round trips/s  {0.5e6 / rt:6.1f} us a hop  (runs: {runs})")
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
         print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward; "
