@@ -15,7 +15,9 @@ so a node that crashes or is killed cannot leave it behind. Reading the device g
 force (2,000,000,000 us when nobody asks).
 
 The cost: while a request of 0 is held, idle CPUs spin instead of sleeping. The nodes hold it only
-from the first sample of a scan to its end; ``cpu_wake_latency_us: -1`` turns it off.
+while their loop moves: from its first sample to its end, and not while it waits for a peer that
+stopped answering (a plant in fault, a controller without measurements for ``IDLE_RELEASE_S``);
+``cpu_wake_latency_us: -1`` turns it off.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ import struct
 from .errors import ConfigError
 
 DEVICE = "/dev/cpu_dma_latency"
+IDLE_RELEASE_S = 1.0  # a loop that has made no progress for this long gives its request up until it moves again
 OFF = -1
 MAX_US = 1_000_000
 NO_REQUEST_US = 2_000_000_000  # what the device reads when nobody asks (PM_QOS_CPU_LATENCY_DEFAULT_VALUE)

@@ -116,7 +116,7 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
-        self.hold_cpu_latency(side.started and not side.finished)
+        self.hold_cpu_latency(side.started and not side.finished and not side.faults)
         if (not side.started and not self._clock_wait_logged and now - self.last_progress > 2.0
                 and self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
             self._clock_wait_logged = True

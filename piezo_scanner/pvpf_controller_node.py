@@ -17,6 +17,7 @@ from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, Sc
 
 from . import wire
 from .controller import LoopController, design_for
+from .cpu import IDLE_RELEASE_S
 from .graph import run_node
 from .instrument import InstrumentConfig
 from .lockstep import ControllerSide
@@ -40,6 +41,7 @@ class PVPFController(LoopNodeMixin, Node):
         self.retransmit_s, self.status_period = p["retransmit_s"], p["status_period_s"]
         self.min_subscribers = int(p["min_subscribers"])
         self.init_cpu(p)
+        self._progress = (0, 0.0)  # (next drive, when it last moved): the CPU latency request follows the loop
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
         self.sub = self.create_subscription(Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS,
                                             raw=True, **LEAN_SUB)
@@ -105,7 +107,9 @@ class PVPFController(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
-        self.hold_cpu_latency(side.next_drive > 1 and not side.finished)
+        if side.next_drive != self._progress[0]:
+            self._progress = (side.next_drive, now)
+        self.hold_cpu_latency(side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S)
         if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
             self._send(side.start())
         elif side.last_drive is not None and not side.waiting_for_reference and now - self.last_send > self.retransmit_s:

@@ -162,6 +162,25 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
     assert in_force() == before
 
 
+@pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
+def test_a_controller_whose_plant_went_away_gives_the_request_up():
+    from piezo_scanner.cpu import IDLE_RELEASE_S
+
+    g = Graph(40000, plant_params=[Parameter("timeout_s", value=30.0)])
+    g.start()
+    try:
+        wait_for(lambda: g.ctrl.cpu_latency.active, what="the controller's request held")
+        g.stop = True  # the plant (and the whole composed loop) stops answering
+        g.thread.join(10)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < IDLE_RELEASE_S + 0.5:
+            g.ctrl.poll(time.monotonic())
+            time.sleep(0.05)
+        assert not g.ctrl.cpu_latency.active
+    finally:
+        g.close()
+
+
 def test_a_bad_cpu_latency_is_refused_by_name():
     from piezo_scanner.errors import ConfigError
 
@@ -200,6 +219,8 @@ def test_plant_times_out_drives_zero_and_resumes():
         spin_until(lambda: len(got) >= 6, "zero-drive samples after the timeout")
         assert g.plant.side.counters.timeouts >= 3
         spin_until(lambda: any(s.mode == "fault" and s.faults for s in status), "a fault status")
+        # a plant in fault gives its CPU wake-up latency request up (idle cores would spin for nothing)
+        spin_until(lambda: not g.plant.cpu_latency.active, "the request given up in the fault")
         # NaN and out-of-order drives are rejected and counted, never stepped
         before = g.plant.side.next_sample
         pub.publish(DriveCommand(sample=before, x_plus=float("nan"), y_plus=0.0))
@@ -212,6 +233,8 @@ def test_plant_times_out_drives_zero_and_resumes():
         k = g.plant.side.next_sample
         pub.publish(DriveCommand(sample=k, x_plus=2.0, y_plus=0.0))
         spin_until(lambda: any(m.sample == k for m in got) and not g.plant.side.faults, "resume")
+        if os.access("/dev/cpu_dma_latency", os.W_OK):
+            spin_until(lambda: g.plant.cpu_latency.active, "the request held again once the loop moves")
     finally:
         g.close()
     samples = [m.sample for m in got]
