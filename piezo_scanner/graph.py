@@ -17,6 +17,13 @@ from .ros_io import RawLoop
 
 SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services, other callbacks)
 
+# A listener of the per-sample topics in a process of its own (the collector of `run --processes`, the
+# recorder) takes its messages in batches: it sleeps this long after each turn that took some, so it wakes
+# ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop for as long as a hop; the queues
+# (20,000 samples) hold the batch many times over. Measured with `run --processes` (1 s simulated,
+# medians of 3): 5,400 samples/s taking each message as it came, 8,200 with 2 ms, 9,600 with 10 ms.
+TAKE_BATCH_S = 0.01
+
 
 def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
                on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02, batch_s: float = 0.0) -> None:

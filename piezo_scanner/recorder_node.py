@@ -21,7 +21,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from . import __version__
-from .graph import run_node
+from .graph import TAKE_BATCH_S, run_node
 from .mcap_io import McapWriter, qos_yaml
 from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all
 
@@ -59,9 +59,7 @@ class SampleCheck:
 class Recorder(Node):
     NODE_NAME = "recorder"
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
-    # in its own process, take messages in batches (run_graph.TAKE_BATCH_S): a wake-up per message costs
-    # the loop's cores as much as a hop
-    TAKE_BATCH_S = 0.01
+    TAKE_BATCH_S = TAKE_BATCH_S  # in its own process, take messages in batches (graph.TAKE_BATCH_S)
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)

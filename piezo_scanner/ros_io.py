@@ -207,7 +207,7 @@ class LoopNodeMixin:
             self.get_logger().info(f"pinned to CPU core {params['cpu_core']}")
 
     def hold_cpu_latency(self, running: bool) -> None:
-        """Ask for the short wake-up latency while ``running`` (first sample to the end), and drop it after."""
+        """Hold the short wake-up latency request while ``running``, and give it up when not."""
         req = self.cpu_latency
         if req is None or not req.enabled:
             return

@@ -245,14 +245,6 @@ NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"
                   "raster_generator": ("controller.", "scan.")}
 
 
-# A listener of the per-sample topics in a process of its own (this collector, the recorder) takes its
-# messages in batches: it sleeps this long after each turn that took some, so it wakes ~100 times a second
-# instead of twice a sample. Each wake-up takes a core from the loop for as long as a hop; the queues
-# (20,000 samples) hold the batch many times over. Measured with `run --processes` (1 s simulated,
-# medians of 3): 5,400 samples/s taking each message as it came, 8,200 with 2 ms, 9,600 with 10 ms.
-TAKE_BATCH_S = 0.01
-
-
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
     """The generator, the controller and the plant, each in a process of its own (as `ros2 run` starts them),
     in that order; with ``pin``, plant and controller on different cores."""
@@ -297,7 +289,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         col.on_measurement(k, vx, vy, dx, dy)
 
     loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas)])
-    from .graph import StopFlag
+    from .graph import TAKE_BATCH_S, StopFlag
 
     stop = StopFlag(ctx)
     # the collector must hear everything: wait until it is matched before the nodes start
@@ -332,7 +324,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         procs.update(start_node_processes(path, ov, pin))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
-                time.sleep(TAKE_BATCH_S)
+                time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
             prog(col.count)
             for name, p in procs.items():
                 if p.poll() is not None and p.returncode != 0:
