@@ -175,10 +175,13 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
                 Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov}))])
             recorder = rec
         params = [Parameter(k, value=v) for k, v in ov.items()]
+        # one thread, no hop between processes: the CPU wake-up latency request would only keep the idle core
+        # spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without; noise)
+        no_request = Parameter("cpu_wake_latency_us", value=-1)
         plant = PlantEmulator(context=ctx, parameter_overrides=[p for p in params if p.name in (
-            "max_samples", "perturb", "min_subscribers")])
+            "max_samples", "perturb", "min_subscribers")] + [no_request])
         ctrl = PVPFController(context=ctx, parameter_overrides=[p for p in params if p.name.startswith("controller.")
-                                                                or p.name == "min_subscribers"])
+                                                                or p.name == "min_subscribers"] + [no_request])
         gen = RasterGenerator(context=ctx, parameter_overrides=[p for p in params if p.name.startswith(
             ("controller.", "scan."))])
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
