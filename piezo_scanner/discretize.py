@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.signal import cont2discrete
 
 from .errors import PiezoScannerError
 from .plant import StateSpace
@@ -37,6 +36,8 @@ def zoh(sys: StateSpace, dt: float) -> StateSpace:
 
 
 def tustin(sys: StateSpace, dt: float) -> StateSpace:
+    from scipy.signal import cont2discrete  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+
     Ad, Bd, Cd, Dd, _ = cont2discrete((sys.A, sys.B, sys.C, sys.D), dt, method="bilinear")
     return StateSpace(Ad, Bd, Cd, Dd, dt)
 

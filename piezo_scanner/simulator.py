@@ -18,7 +18,6 @@ import math
 from dataclasses import dataclass, field, asdict
 
 import numpy as np
-from scipy.signal import lfilter
 
 from .closed_loop import block_diag_ss, interconnect, series
 from .controller import MODES, LoopController, design_for
@@ -274,6 +273,8 @@ def _linear_loop(cfg: InstrumentConfig, spec: ScanSpec) -> StateSpace:
 
 def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int) -> np.ndarray:
     """The capacitive sensor of :mod:`piezo_scanner.sensors` over a whole array (same samples as stepping)."""
+    from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+
     from .sensors import CapacitiveSensor
 
     s = CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz, cfg.sensor_seed + axis,

@@ -250,7 +250,8 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
 
 
 def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path):
-    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat) before rclpy starts."""
+    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat, participant announcements every
+    0.5 s) before rclpy starts."""
     import xml.etree.ElementTree as ET
 
     ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
@@ -258,10 +259,21 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
     hb = root.find('p:data_writer/p:times/p:heartbeatPeriod', ns)
     assert root.find('p:data_writer', ns).get('is_default_profile') == 'true'
     assert int(hb.find('p:sec', ns).text) + int(hb.find('p:nanosec', ns).text) * 1e-9 == 0.05
+    # participant announcements every 0.5 s (one process per node waited 3 s for discovery at the first
+    # periodic announcement)
+    part = root.find('p:participant', ns)
+    la = part.find('p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement', ns)
+    assert part.get('is_default_profile') == 'true'
+    assert int(la.find('p:sec', ns).text) + int(la.find('p:nanosec', ns).text) * 1e-9 == 0.5
     code = 'import os, piezo_scanner.ros_io; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
     env = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
     out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip().endswith('config/fastdds_profile.xml')
+    # and Fast DDS itself takes it: no XMLPARSER error when a node is made (it rejects unknown elements)
+    make = ('import piezo_scanner.ros_io as r, rclpy; ctx = r.init_context([]); '
+            'rclpy.create_node("profile_check", context=ctx); print("made")')
+    out = subprocess.run([sys.executable, '-c', make], env=env, capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == 'made' and 'XMLPARSER' not in out.stderr, out.stderr
     own = str(tmp_path / 'mine.xml')
     out = subprocess.run([sys.executable, '-c', code], env={**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': own},
                          capture_output=True, text=True, check=True)
