@@ -4,7 +4,7 @@ while the loop runs (a Linux PM QoS request), and pinning a node's process to a 
 With one process per node, every sample is two hops (measurement to the controller, drive back), and
 the loop is serial: while one process computes, the other's core is idle. Each hop therefore costs
 the time an idle core takes to wake. On a virtual machine whose idle vCPUs halt, that is most of it:
-on the 2-core KVM VM of the README, a hop took about 100 us with idle cores halting and about 22 us
+on the 2-core KVM VM of the README, a hop took about 100 us with idle cores halting and about 25 us
 with a request of 0 us (idle cores poll instead of halting); see ``python -m piezo_scanner.bench
 pingpong``.
 

@@ -27,7 +27,7 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
                               "its reference blocks by it; 0: do not wait)", 0, 100, True),
     "cpu_wake_latency_us": ("Linux PM QoS request held while the loop runs (/dev/cpu_dma_latency): no CPU takes "
                             "longer than this to wake, us; 0: idle cores poll, which cuts a hop between processes "
-                            "from ~100 us to ~22 us on a VM that halts idle cores; -1: leave the machine as it is",
+                            "from ~100 us to ~25 us on a VM that halts idle cores; -1: leave the machine as it is",
                             -1, 1_000_000, True),
     "cpu_core": ("pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave it to "
                  "the scheduler (one process per node: 13,500 samples/s with plant and controller on different "
