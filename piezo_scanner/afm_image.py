@@ -24,7 +24,6 @@ Pure numpy (and matplotlib, Agg, for the PNG): no ROS.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,16 +31,11 @@ import numpy as np
 from .errors import PiezoScannerError
 from .sensors import UM
 from .surfaces import (DIAGONAL_STEP, Flat, Grating, Particles, Step, Sum, Surface,  # noqa: F401 (the API)
-                       calibration_sample)
+                       _bad, calibration_sample)
 
 DEFAULT_CASES = (("open loop", "off", "none"), ("PVPF", "pvpf", "none"),
                  ("PVPF + feed-forward", "pvpf", "closed-loop"))
 LINES_RANGE = (8, 512)
-MAX_DURATION_S = 600.0  # ScanSpec.check's limit
-
-
-def _bad(name: str, value, accepted: str):
-    raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
 
 
 # ---------------------------------------------------------------------------------------------- the image
@@ -57,7 +51,6 @@ class AfmImage:
 
     height_m: np.ndarray
     truth_m: np.ndarray
-    error_m: np.ndarray
     ideal_m: np.ndarray
     x_m: np.ndarray
     y_m: np.ndarray
@@ -72,6 +65,16 @@ class AfmImage:
         dy = float(self.y_m[1] - self.y_m[0]) if self.y_m.size > 1 else float("nan")
         dx = float(self.x_m[1] - self.x_m[0]) if self.x_m.size > 1 else float("nan")
         return dy, dx
+
+    @property
+    def error_m(self) -> np.ndarray:
+        return self.height_m - self.truth_m
+
+    @property
+    def x_edges_m(self) -> tuple[float, float]:
+        """The outer edges of the grid in x (left of the first column, right of the last), m."""
+        dx = self.pixel_m[1]
+        return float(self.x_m[0] - dx / 2), float(self.x_m[-1] + dx / 2)
 
     @property
     def rms_error_m(self) -> float:
@@ -89,21 +92,16 @@ def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
 
 
-def scan_lines(ideal_x_m: np.ndarray, x_velocity=None, direction: int = 1, complete: float = 0.9) -> list[tuple]:
+def scan_lines(ideal_x_m: np.ndarray, direction: int = 1, complete: float = 0.9) -> list[tuple]:
     """The scan lines of the ideal x: [(start, stop), ...] sample slices of monotonic runs of ``direction``
-    (+1 trace, rising x; -1 retrace). By default a run is read from the increments of x and includes both
-    turning samples; with ``x_velocity`` (N,), the samples of that sign. Runs that cover less than
-    ``complete`` of the longest run's x span (cut by the ends of the record) are left out."""
+    (+1 trace, rising x; -1 retrace), read from the increments of x, both turning samples included. Runs
+    that cover less than ``complete`` of the longest run's x span (cut by the ends of the record) are left
+    out."""
     x = np.asarray(ideal_x_m, float)
-    if x_velocity is None:
-        sgn = np.sign(np.diff(x))
-        extra = 1  # increments k..m-1 cover samples k..m
-    else:
-        sgn = np.sign(np.asarray(x_velocity, float))
-        extra = 0
+    sgn = np.sign(np.diff(x))
     on = np.concatenate([[False], sgn == direction, [False]])
     edges = np.flatnonzero(np.diff(on.astype(np.int8)))
-    runs = [(int(a), int(b) + extra) for a, b in zip(edges[::2], edges[1::2])]
+    runs = [(int(a), int(b) + 1) for a, b in zip(edges[::2], edges[1::2])]  # increments k..m-1: samples k..m
     if not runs:
         return []
     spans = np.array([np.ptp(x[a:b]) for a, b in runs])
@@ -111,7 +109,7 @@ def scan_lines(ideal_x_m: np.ndarray, x_velocity=None, direction: int = 1, compl
 
 
 def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace_only: bool = True,
-            x_velocity=None, extent_m=None, oversample: int = 8, label: str = "") -> AfmImage:
+            oversample: int = 8, label: str = "") -> AfmImage:
     """The image of ``surface`` recorded along the tip path ``actual_xy_m`` (N, 2), each sample filed at its
     ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it was told to be.
 
@@ -119,8 +117,7 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     trace and retrace. A trace line goes to the row of its mean ideal y, a retrace line to the row of the trace
     line before it, a sample to the column of its ideal x; a pixel is the mean of its samples. The grid spans
     the lines' ideal x and, in y, one row per line pitch centred on the first and last trace line
-    (``pixels[0]`` trace lines give one per row); or ``extent_m`` = (x0, x1, y0, y1), the outer edges of the
-    grid, every line in the row of its mean ideal y.
+    (``pixels[0]`` trace lines give one per row).
 
     A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40 Hz the
     tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half way to each
@@ -147,15 +144,13 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
         _bad("pixels", pixels, "(rows, cols), integers >= 1")
     if not (isinstance(oversample, (int, np.integer)) and 1 <= oversample <= 64):
         _bad("oversample", oversample, "an integer in [1, 64]")
-    if x_velocity is not None and np.shape(x_velocity) != (n,):
-        _bad("x_velocity", f"shape {np.shape(x_velocity)}", f"({n},): the ideal x velocity of each sample")
 
-    lines = scan_lines(ide[:, 0], x_velocity, 1)
+    lines = scan_lines(ide[:, 0], 1)
     n_trace = len(lines)
     if not n_trace:
         _bad("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
     if not trace_only:
-        lines += scan_lines(ide[:, 0], x_velocity, -1)
+        lines += scan_lines(ide[:, 0], -1)
     idx = np.concatenate([np.arange(a, b) for a, b in lines])
     line_of = np.concatenate([np.full(b - a, k) for k, (a, b) in enumerate(lines)])
     xi, yi = ide[idx, 0], ide[idx, 1]
@@ -164,29 +159,21 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     starts = np.array([a for a, _ in lines[:n_trace]])
     pair = [k if k < n_trace else max(int(np.searchsorted(starts, lines[k][0])) - 1, 0) for k in range(len(lines))]
 
-    if extent_m is not None:
-        x0, x1, y0, y1 = (float(v) for v in extent_m)
-        if not (x1 > x0 and y1 > y0):
-            _bad("extent_m", extent_m, "(x0, x1, y0, y1) with x1 > x0 and y1 > y0, m")
-        dx, dy = (x1 - x0) / cols, (y1 - y0) / rows
+    x0, x1 = float(xi.min()), float(xi.max())
+    if not x1 > x0:
+        _bad("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
+    dx = (x1 - x0) / cols
+    lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
+    if rows > 1:
+        dy = (hi - lo) / (rows - 1)
+        if not dy > 0:
+            _bad("pixels", pixels, "1 row for lines that all lie at one y")
     else:
-        x0, x1 = float(xi.min()), float(xi.max())
-        if not x1 > x0:
-            _bad("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
-        dx = (x1 - x0) / cols
-        lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
-        if rows > 1:
-            dy = (hi - lo) / (rows - 1)
-            if not dy > 0:
-                _bad("pixels", pixels, "1 row for lines that all lie at one y (or give extent_m)")
-        else:
-            dy = max(hi - lo, float(np.ptp(yi)), dx)
-        y0 = lo - dy / 2
+        dy = max(hi - lo, float(np.ptp(yi)), dx)
+    y0 = lo - dy / 2
     col = np.floor((xi - x0) / dx).astype(int)
     col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1  # the last edge is inside
-    row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)
-    if extent_m is None:
-        row_of_line = row_of_line[pair]
+    row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)[pair]
     row = row_of_line[line_of]
     keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
 
@@ -203,7 +190,7 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     truth = surface(xc[None, :], yc[:, None])
 
     speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]]
-    return AfmImage(height, truth, height - truth, ideal, xc, yc, cnt.reshape(rows, cols),
+    return AfmImage(height, truth, ideal, xc, yc, cnt.reshape(rows, cols),
                     float(np.median(speeds)) if speeds else float("nan"), label,
                     {"lines": len(lines), "trace_only": bool(trace_only)})
 
@@ -241,7 +228,7 @@ def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.
     rest = img.truth_m - step(X, Y)
     f = (getattr(img, field_name) - rest) / step.height_m
     dx = img.pixel_m[1]
-    left, right = img.x_m[0] - dx / 2, img.x_m[-1] + dx / 2
+    left, right = img.x_edges_m
     high_right = math.sin(step.angle_rad) > 0
     out = np.full(img.y_m.size, np.nan)
     j = np.arange(img.x_m.size)
@@ -288,8 +275,7 @@ def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.
         _bad("corrugation_hz", corrugation_hz, "a frequency > 0 Hz")
     shift = edge_shift_m(img, step, field_name)
     x_e = step.edge_x_m(img.y_m)
-    dx = img.pixel_m[1]
-    left, right = img.x_m[0] - dx / 2, img.x_m[-1] + dx / 2
+    left, right = img.x_edges_m
     mid, half = (left + right) / 2, central * (right - left) / 2
     use = np.isfinite(shift) & (np.abs(x_e - mid) <= half)
     n = int(use.sum())
@@ -453,22 +439,35 @@ def case_summary(images: list[AfmImage], step_images: list[AfmImage] | None = No
     return out
 
 
-def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, frequency_hz: float = 40.0,
-                  runner=None) -> dict:
-    """The images of the report: the calibration sample scanned over the range of ``amplitude_V`` in open loop,
-    in each case of :data:`DEFAULT_CASES` (PNG at ``path``); the numbers of :func:`case_summary`, the edge
-    ripple from a diagonal step imaged on the same scans. ``runner``: as in :func:`run_cases`."""
-    from .simulator import ScanSpec, path_models
+def scan_range_m(cfg, amplitude: float, shift_rad_s: float) -> float:
+    """The scan range (full width, m) of ``amplitude`` (V, uC under charge drive) in open loop."""
+    from .simulator import path_models
 
-    base = ScanSpec(amplitude=amplitude_V, frequency_hz=frequency_hz)
-    range_m = 2 * amplitude_V * abs(path_models(cfg, "off", base.shift_rad_s)[2]) * UM
+    return 2 * amplitude * abs(path_models(cfg, "off", shift_rad_s)[2]) * UM
+
+
+def image_cases(cfg, path: str, sample: str = "calibration", lines: int = 64, amplitude: float = 30.0,
+                frequency_hz: float = 40.0, runner=None) -> tuple[dict, list[AfmImage], float]:
+    """``sample`` (calibration: :func:`calibration_sample`; step: :data:`DIAGONAL_STEP`) scanned over the range
+    of ``amplitude`` in open loop, in each case of :data:`DEFAULT_CASES`, every case driven to scan that same
+    area; the PNG at ``path``. Returns the numbers of :func:`case_summary` (the edge ripple from the diagonal
+    step imaged on the same scans), the images and the range, m. ``runner``: as in :func:`run_cases`."""
+    from .simulator import ScanSpec
+
+    base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
+    range_m = scan_range_m(cfg, amplitude, base.shift_rad_s)
     runs = run_cases(cfg, base, rows=lines, range_m=range_m, runner=runner)
     cols = columns_for(lines, cfg.rate_hz, frequency_hz)
-    images = images_from_runs(runs, calibration_sample(range_m), cols)
-    steps = images_from_runs(runs, Flat(0.0) + DIAGONAL_STEP, cols)
-    plot_images(images, path, f"calibration sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz "
-                              f"({cfg.drive} drive)")
-    return case_summary(images, steps, corrugation_hz(cfg, frequency_hz))
+    steps = images_from_runs(runs, DIAGONAL_STEP, cols)
+    images = steps if sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
+    plot_images(images, path, f"{sample} sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz ({cfg.drive} drive)")
+    return case_summary(images, steps, corrugation_hz(cfg, frequency_hz)), images, range_m
+
+
+def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, frequency_hz: float = 40.0,
+                  runner=None) -> dict:
+    """The images of the report: :func:`image_cases` of the calibration sample; its numbers."""
+    return image_cases(cfg, path, "calibration", lines, amplitude_V, frequency_hz, runner)[0]
 
 
 # ---------------------------------------------------------------------------------------------- plot
@@ -476,10 +475,7 @@ def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, fr
 def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
     """One PNG: per case, the image and its error map side by side (a shared height scale for the images,
     one symmetric scale for the errors; axes in um; the RMS error in nm in the titles)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plots import plt, save_figure
 
     if not images:
         _bad("images", images, "at least one AfmImage")
@@ -495,8 +491,7 @@ def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
     for (a1, a2), im in zip(axes, images):
         dy, dx = im.pixel_m
         dy = dy if math.isfinite(dy) else dx
-        ext = [(im.x_m[0] - dx / 2) * 1e6, (im.x_m[-1] + dx / 2) * 1e6,
-               (im.y_m[0] - dy / 2) * 1e6, (im.y_m[-1] + dy / 2) * 1e6]
+        ext = [v * 1e6 for v in (*im.x_edges_m, im.y_m[0] - dy / 2, im.y_m[-1] + dy / 2)]
         p1 = a1.imshow(im.height_m * 1e9, origin="lower", extent=ext, vmin=vmin, vmax=vmax, cmap="afmhot",
                        interpolation="nearest", aspect="equal")
         a1.set_title(f"{im.label or 'image'}: height", fontsize=9)
@@ -510,8 +505,6 @@ def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
             a.set_ylabel("y (um)")
     if title:
         fig.suptitle(title)
-    from .plots import save_figure
-
     return save_figure(fig, path)
 
 
@@ -551,7 +544,7 @@ def _check_args(args, cfg) -> tuple[int, int]:
     per = cfg.rate_hz / f
     if abs(per - round(per)) > 1e-9 * per:
         _bad("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
-    from .simulator import ScanSpec
+    from .simulator import MAX_DURATION_S, ScanSpec
 
     def duration(rows):
         return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s
@@ -565,26 +558,20 @@ def _check_args(args, cfg) -> tuple[int, int]:
     if cols < LINES_RANGE[0]:
         _bad("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
              "samples per trace line")
-    if os.path.exists(args.out) and not args.force:
-        _bad("--out", args.out, "a new file, or --force")
+    from .cli import _refuse_overwrite
+
+    _refuse_overwrite(args)
     return args.lines, cols
 
 
 def cmd_image(args) -> int:
     """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge ripple), a PNG."""
     from .instrument import InstrumentConfig
-    from .simulator import ScanSpec, path_models
 
     cfg = InstrumentConfig.load(args.config)
     rows, cols = _check_args(args, cfg)
-    base = ScanSpec(amplitude=args.amplitude, frequency_hz=args.frequency)
-    # the scan range of the amplitude in open loop; every case is driven to scan that same area
-    range_m = 2 * args.amplitude * abs(path_models(cfg, "off", base.shift_rad_s)[2]) * UM
-    runs = run_cases(cfg, base, rows=rows, range_m=range_m)
-    steps = images_from_runs(runs, Flat(0.0) + DIAGONAL_STEP, cols)
-    images = steps if args.sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
+    summary, images, range_m = image_cases(cfg, args.out, args.sample, rows, args.amplitude, args.frequency)
     f_c = corrugation_hz(cfg, args.frequency)
-    summary = case_summary(images, steps, f_c)
     unit = "V" if cfg.drive == "voltage" else "uC"
     print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
           f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
@@ -597,7 +584,5 @@ def cmd_image(args) -> int:
     print("  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a perfect scanner)")
     if any(im.meta["saturated_samples"] for im in images):
         print("  (some samples reached the amplifier rails)")
-    path = plot_images(images, args.out, f"{args.sample} sample, {range_m * 1e6:.2f} um at {args.frequency:g} Hz "
-                                         f"({cfg.drive} drive)")
-    print(f"  image: {path}")
+    print(f"  image: {args.out}")
     return 0

@@ -36,6 +36,9 @@ EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`pi
 FF_MODELS = ("sampled", "continuous", "fitted")
 
 
+MAX_DURATION_S = 600.0  # the longest scan ScanSpec.check accepts by default, s
+
+
 @dataclass
 class ScanSpec:
     """What to run. Amplitudes in the drive's unit (V, or uC under charge drive)."""
@@ -68,7 +71,7 @@ class ScanSpec:
         return Excitation(self.waveform, float(self.amplitude), float(self.band_low_hz), float(self.band_high_hz),
                           int(self.period_samples), self.excite, rate_hz)
 
-    def check(self, rate_hz: float, rail: float, max_duration_s: float = 600.0) -> None:
+    def check(self, rate_hz: float, rail: float, max_duration_s: float = MAX_DURATION_S) -> None:
         def bad(name, value, accepted):
             raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
 
