@@ -33,7 +33,6 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
     for n in nodes:
         executor.add_node(n)
     loop = RawLoop(context, [pair for n in nodes for pair in n.fast_subs()])
-    recorder_like = [n for n in nodes if hasattr(n, "new_subscriptions")]
     last_service = 0.0
     it = 0
     try:
@@ -46,10 +45,9 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
                 now = time.monotonic()
                 for n in nodes:
                     n.poll(now)
-                for n in recorder_like:  # a recorder that discovered topics: wait on them too
-                    if n.new_subscriptions:
-                        n.new_subscriptions = False
-                        loop.subs = [pair for m in nodes for pair in m.fast_subs()]
+                subs = [pair for n in nodes for pair in n.fast_subs()]
+                if len(subs) != len(loop.subs):  # a node subscribed to more (a recorder that discovered topics)
+                    loop.subs = subs
                 if now - last_service > SERVICE_PERIOD_S:
                     for _ in range(4):
                         executor.spin_once(timeout_sec=0)

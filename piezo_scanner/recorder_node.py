@@ -23,7 +23,7 @@ from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, Sc
 from . import __version__
 from .graph import TAKE_BATCH_S, run_node
 from .mcap_io import McapWriter, qos_yaml
-from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all
+from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all, take_all
 
 # topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None)
 KNOWN = {
@@ -98,7 +98,6 @@ class Recorder(Node):
         sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
         self.subs.append((sub, handler))
         self.subscribed.add(full)
-        self.new_subscriptions = True
 
     def discover_topics(self) -> None:
         """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs too)."""
@@ -109,8 +108,6 @@ class Recorder(Node):
                     base = name.rsplit("/", 1)[-1]
                     known = KNOWN.get(base) or KNOWN.get(name)
                     self._subscribe(name, *(known if known and known[0] is by_type[t][0] else by_type[t]))
-
-    new_subscriptions = False
 
     def _handler(self, topic, cid, off):
         counts, writer, check = self.counts, self.writer, self.checks.get(topic)
@@ -155,11 +152,7 @@ class Recorder(Node):
         if self.writer.closed:
             return self.summary()
         for sub, handler in self.subs:
-            while True:
-                got = sub.handle.take_message(sub.msg_type, True)
-                if got is None:
-                    break
-                handler(got[0])
+            take_all(sub, handler)
         s = self.summary()
         self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
         cfg = self.params["config_file"]

@@ -132,13 +132,19 @@ class RawLoop:
             return 0
         for sub, handler in self.subs:
             if sub.handle.pointer in ready:
-                while True:
-                    got = sub.handle.take_message(sub.msg_type, True)
-                    if got is None:
-                        break
-                    handler(got[0])
-                    n += 1
+                n += take_all(sub, handler)
         return n
+
+
+def take_all(sub, handler: Callable[[bytes], None]) -> int:
+    """Hand every message queued on the raw subscription ``sub`` to ``handler``; how many there were."""
+    n = 0
+    while True:
+        got = sub.handle.take_message(sub.msg_type, True)
+        if got is None:
+            return n
+        handler(got[0])
+        n += 1
 
 
 class RateMeter:

@@ -174,16 +174,16 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
                 Parameter("config_file", value=os.path.abspath(cfg_path(config))),
                 Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov}))])
             recorder = rec
-        params = [Parameter(k, value=v) for k, v in ov.items()]
         # one thread, no hop between processes: the CPU wake-up latency request would only keep the idle core
         # spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without; noise)
-        no_request = Parameter("cpu_wake_latency_us", value=-1)
-        plant = PlantEmulator(context=ctx, parameter_overrides=[p for p in params if p.name in (
-            "max_samples", "perturb", "min_subscribers")] + [no_request])
-        ctrl = PVPFController(context=ctx, parameter_overrides=[p for p in params if p.name.startswith("controller.")
-                                                                or p.name == "min_subscribers"] + [no_request])
-        gen = RasterGenerator(context=ctx, parameter_overrides=[p for p in params if p.name.startswith(
-            ("controller.", "scan."))])
+        loop_ov = dict(ov, cpu_wake_latency_us=-1)
+
+        def params_of(node: str, values: dict) -> list:
+            return [Parameter(k, value=v) for k, v in values.items() if _takes(k, NODE_OVERRIDES[node])]
+
+        plant = PlantEmulator(context=ctx, parameter_overrides=params_of("plant_emulator", loop_ov))
+        ctrl = PVPFController(context=ctx, parameter_overrides=params_of("pvpf_controller", loop_ov))
+        gen = RasterGenerator(context=ctx, parameter_overrides=params_of("raster_generator", ov))
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
         plant.on_sample = col.on_sample
         spin_nodes(nodes, ctx, should_stop=lambda: plant.done or stop.stopped, on_tick=lambda now: prog(col.count))
@@ -231,10 +231,15 @@ NODE_MODULES = {"plant_emulator": "piezo_scanner.plant_emulator_node",
                 "raster_generator": "piezo_scanner.raster_generator_node"}
 
 
+def _takes(key: str, names) -> bool:
+    """Whether ``key`` is one of ``names`` (a name ending with a dot: a prefix)."""
+    return key in names or any(key.startswith(p) for p in names if p.endswith("."))
+
+
 def _param_args(ov: dict, names) -> list[str]:
     out = []
     for k, v in ov.items():
-        if k in names or any(k.startswith(p) for p in names if p.endswith(".")):
+        if _takes(k, names):
             val = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
             val = val or "''"  # an empty string, in YAML (rcl refuses an empty value)
             out += ["-p", f"{k}:={val}"]
