@@ -1,24 +1,13 @@
 """Metrics and plots of a recording: the same definitions as ``simulate --json`` (:mod:`piezo_scanner.metrics`)."""
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
 
-from .bag import Recording, load
+from .bag import load
 from .errors import PiezoScannerError
 from .metrics import scan_metrics
-
-
-def _run_info(rec: Recording) -> dict:
-    info = rec.metadata.get("piezo_scanner.parameters", {}).get("run_info", "")
-    if isinstance(info, str):
-        try:
-            info = json.loads(info) if info else {}
-        except ValueError:
-            info = {}
-    return info or {}
 
 
 def analyze(path: str, frequency_hz: float | None = None) -> dict:
@@ -26,7 +15,7 @@ def analyze(path: str, frequency_hz: float | None = None) -> dict:
     n = min(len(rec.drive), len(rec.measurement))
     if n == 0:
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
-    ov = _run_info(rec).get("overrides", {})
+    ov = rec.run_info.get("overrides", {})
     f = frequency_hz or ov.get("scan.frequency_hz") or 40.0
     rate = rec.rate_hz
     desired = rec.desired_dx()[:n]

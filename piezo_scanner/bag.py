@@ -29,6 +29,17 @@ class Recording:
         return np.concatenate(parts)
 
     @property
+    def run_info(self) -> dict:
+        """How the run was made (mode, overrides, ...), as the recorder stored it; {} if it did not."""
+        info = self.metadata.get("piezo_scanner.parameters", {}).get("run_info", "")
+        if isinstance(info, str):  # (metadata values are decoded from JSON where they can be)
+            try:
+                info = json.loads(info) if info else {}
+            except ValueError:
+                info = {}
+        return info if isinstance(info, dict) else {}
+
+    @property
     def rate_hz(self) -> float:
         return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
 

@@ -68,10 +68,14 @@ def read_yaml(path: str) -> Any:
     except UnicodeDecodeError:
         raise ConfigError("config", f"{path} is not UTF-8 text", "a ROS 2 params YAML file") from None
     except yaml.YAMLError as exc:
-        where = getattr(exc, "problem_mark", None)
-        at = f" at line {where.line + 1}, column {where.column + 1}" if where else ""
-        what = getattr(exc, "problem", None) or "malformed"
-        raise ConfigError("config", f"{path} is not valid YAML{at}: {what}") from None
+        raise _invalid_yaml(path, exc) from None
+
+
+def _invalid_yaml(where: str, exc: yaml.YAMLError) -> ConfigError:
+    mark = getattr(exc, "problem_mark", None)
+    at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+    what = getattr(exc, "problem", None) or "malformed"
+    return ConfigError("config", f"{where} is not valid YAML{at}: {what}")
 
 
 def load_params(path: str, node: str = "/**") -> dict[str, Any]:
@@ -80,7 +84,21 @@ def load_params(path: str, node: str = "/**") -> dict[str, Any]:
     The ``/**`` section applies to every node; a section named after the node
     (with or without a leading slash) overrides it key by key.
     """
-    doc = read_yaml(path)
+    return params_of(read_yaml(path), path, node)
+
+
+def params_from_text(text: str, where: str, node: str = "/**") -> dict[str, Any]:
+    """:func:`load_params` of the text of a params file (a recording keeps its config's text); ``where``
+    names it in errors."""
+    try:
+        doc = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader)
+    except yaml.YAMLError as exc:
+        raise _invalid_yaml(where, exc) from None
+    return params_of(doc, where, node)
+
+
+def params_of(doc: Any, path: str, node: str = "/**") -> dict[str, Any]:
+    """The flattened ``ros__parameters`` of ``node`` in a parsed params file (``path`` names it in errors)."""
     if not isinstance(doc, Mapping):
         raise ConfigError("config", f"{path} holds no parameter sections", "node_name: {ros__parameters: {...}}")
     params: dict[str, Any] = {}

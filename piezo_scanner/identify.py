@@ -14,10 +14,8 @@ goes through :mod:`piezo_scanner.frf` (H1 with coherence) and :mod:`piezo_scanne
 """
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,24 +51,16 @@ def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str =
 def load_experiment(path: str) -> Experiment:
     """An experiment from a recording (graph or offline), with the instrument parameters it was made with."""
     from .bag import load
-    from .config import flatten, load_params
+    from .config import flatten, params_from_text
 
     if not os.path.isfile(path):
         raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
                                 "or multisine)")
     rec = load(path)
     params_meta = rec.metadata.get("piezo_scanner.parameters", {})
-    run_info = params_meta.get("run_info", {})
-    if isinstance(run_info, str):
-        run_info = json.loads(run_info or "{}")
-    ov = dict(run_info.get("overrides", {}))
+    ov = dict(rec.run_info.get("overrides", {}))
     if params_meta.get("config_text"):
-        with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as fh:
-            fh.write(params_meta["config_text"])
-        try:
-            params = load_params(fh.name)
-        finally:
-            os.unlink(fh.name)
+        params = params_from_text(params_meta["config_text"], f"{path}: config_text")
     elif isinstance(params_meta.get("meta"), dict) and "params" in params_meta["meta"]:
         params = params_meta["meta"]["params"]
         spec = params_meta["meta"].get("spec", {})
@@ -80,7 +70,7 @@ def load_experiment(path: str) -> Experiment:
     else:
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
                                 "made by `piezo-scanner run --out` or `simulate --out`)")
-    params = flatten(params) if any(isinstance(v, dict) for v in params.values()) else params
+    params = flatten(params)  # (flat already, unless an offline recording kept nested params)
     cfg = InstrumentConfig.from_params(params, float(ov.get("perturb", 1.0)))
     n = min(len(rec.drive), len(rec.measurement))
     if n == 0:
