@@ -28,10 +28,10 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .errors import PiezoScannerError
+from .errors import PiezoScannerError, refuse
 from .sensors import UM
 from .surfaces import (DIAGONAL_STEP, Flat, Grating, Particles, Step, Sum, Surface,  # noqa: F401 (the API)
-                       _bad, calibration_sample)
+                       calibration_sample)
 
 DEFAULT_CASES = (("open loop", "off", "none"), ("PVPF", "pvpf", "none"),
                  ("PVPF + feed-forward", "pvpf", "closed-loop"))
@@ -129,26 +129,26 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     ide = np.asarray(ideal_xy_m, float)
     n = t.size
     if t.ndim != 1 or n < 2:
-        _bad("t", f"shape {t.shape}", "a 1-D array of at least 2 sample times")
+        refuse("t", f"shape {t.shape}", "a 1-D array of at least 2 sample times")
     for name, a in (("actual_xy_m", act), ("ideal_xy_m", ide)):
         if a.shape != (n, 2):
-            _bad(name, f"shape {a.shape}", f"({n}, 2): x and y of each sample time, m")
+            refuse(name, f"shape {a.shape}", f"({n}, 2): x and y of each sample time, m")
         if not np.all(np.isfinite(a)):
-            _bad(name, "non-finite values", "finite positions, m")
+            refuse(name, "non-finite values", "finite positions, m")
     try:
         rows, cols = (int(p) for p in pixels)
         ok = rows >= 1 and cols >= 1 and (rows, cols) == tuple(pixels)
     except (TypeError, ValueError):
         ok = False
     if not ok:
-        _bad("pixels", pixels, "(rows, cols), integers >= 1")
+        refuse("pixels", pixels, "(rows, cols), integers >= 1")
     if not (isinstance(oversample, (int, np.integer)) and 1 <= oversample <= 64):
-        _bad("oversample", oversample, "an integer in [1, 64]")
+        refuse("oversample", oversample, "an integer in [1, 64]")
 
     lines = scan_lines(ide[:, 0], 1)
     n_trace = len(lines)
     if not n_trace:
-        _bad("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
+        refuse("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
     if not trace_only:
         lines += scan_lines(ide[:, 0], -1)
     idx = np.concatenate([np.arange(a, b) for a, b in lines])
@@ -161,13 +161,13 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
 
     x0, x1 = float(xi.min()), float(xi.max())
     if not x1 > x0:
-        _bad("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
+        refuse("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
     dx = (x1 - x0) / cols
     lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
     if rows > 1:
         dy = (hi - lo) / (rows - 1)
         if not dy > 0:
-            _bad("pixels", pixels, "1 row for lines that all lie at one y")
+            refuse("pixels", pixels, "1 row for lines that all lie at one y")
     else:
         dy = max(hi - lo, float(np.ptp(yi)), dx)
     y0 = lo - dy / 2
@@ -222,7 +222,7 @@ def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.
     pixel width, the empty ones filled from their neighbours.
     """
     if not isinstance(step, Step) or step.height_m == 0:
-        _bad("step", step, "a Step of height != 0")
+        refuse("step", step, "a Step of height != 0")
     x_e = step.edge_x_m(img.y_m)
     X, Y = np.meshgrid(img.x_m, img.y_m)
     rest = img.truth_m - step(X, Y)
@@ -270,9 +270,9 @@ def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.
     shows at ``corrugation_hz / v`` cycles per m: the expected frequency.
     """
     if not (0 < central <= 1):
-        _bad("central", central, "(0, 1]")
+        refuse("central", central, "(0, 1]")
     if not (math.isfinite(corrugation_hz) and corrugation_hz > 0):
-        _bad("corrugation_hz", corrugation_hz, "a frequency > 0 Hz")
+        refuse("corrugation_hz", corrugation_hz, "a frequency > 0 Hz")
     shift = edge_shift_m(img, step, field_name)
     x_e = step.edge_x_m(img.y_m)
     left, right = img.x_edges_m
@@ -280,7 +280,7 @@ def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.
     use = np.isfinite(shift) & (np.abs(x_e - mid) <= half)
     n = int(use.sum())
     if n < 2 * (detrend_degree + 2):
-        _bad("step", step, f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
+        refuse("step", step, f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
              f"{central:g} of the x range (it crosses {n})")
     xe, s = x_e[use], shift[use]
     s = s - np.polyval(np.polyfit(xe, s, detrend_degree), xe)
@@ -353,9 +353,9 @@ def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: 
 
     rows = int(rows)
     if rows < 1:
-        _bad("rows", rows, "an integer >= 1")
+        refuse("rows", rows, "an integer >= 1")
     if range_m is not None and not (math.isfinite(range_m) and range_m > 0):
-        _bad("range_m", range_m, "a scan range > 0 m")
+        refuse("range_m", range_m, "a scan range > 0 m")
     if runner is None:
         def runner(spec, label):
             return simulate(cfg, spec, method)
@@ -374,7 +374,7 @@ def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: 
         win = np.flatnonzero((res.t >= t0) & (res.t <= t1))
         lines = scan_lines(ideal[win, 0]) if win.size > 1 else []
         if len(lines) < rows:  # a run cut short (the graph interrupted); image_spec's frame fits the rows
-            _bad("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
+            refuse("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
         k0 = (len(lines) - rows) // 2
         sl = slice(win[lines[k0][0]], win[lines[k0 + rows - 1][1] - 1] + 1)
         out.append(CaseRun(label, spec, res.t[sl], res.d[sl], ideal[sl], rows, metrics,
@@ -408,7 +408,7 @@ def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixe
     try:
         rows, cols = (int(p) for p in pixels)
     except (TypeError, ValueError):
-        _bad("pixels", pixels, "(rows, cols), integers >= 1")
+        refuse("pixels", pixels, "(rows, cols), integers >= 1")
     runs = run_cases(cfg, base_spec, cases, rows, transient_s, range_m, runner, method)
     return images_from_runs(runs, surface, cols, oversample)
 
@@ -478,7 +478,7 @@ def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
     from .plots import plt, save_figure
 
     if not images:
-        _bad("images", images, "at least one AfmImage")
+        refuse("images", images, "at least one AfmImage")
     h = np.concatenate([np.ravel(a) for im in images for a in (im.height_m, im.truth_m)])
     h = h[np.isfinite(h)]
     vmin, vmax = (float(h.min()) * 1e9, float(h.max()) * 1e9) if h.size else (0.0, 1.0)
@@ -534,16 +534,16 @@ def _check_args(args, cfg) -> tuple[int, int]:
     """(rows, cols) after checking the options; each error names its option and the accepted range."""
     lo, hi = LINES_RANGE
     if not (isinstance(args.lines, int) and lo <= args.lines <= hi):
-        _bad("--lines", args.lines, f"[{lo}, {hi}]")
+        refuse("--lines", args.lines, f"[{lo}, {hi}]")
     amp_hi = 10 * cfg.rail_V
     if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
-        _bad("--amplitude", args.amplitude, f"(0, {amp_hi:g}] in the drive's unit")
+        refuse("--amplitude", args.amplitude, f"(0, {amp_hi:g}] in the drive's unit")
     f = args.frequency
     if not (math.isfinite(f) and 0 < f <= cfg.rate_hz / 4):
-        _bad("--frequency", f, f"(0, {cfg.rate_hz / 4:g}] Hz")
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / 4:g}] Hz")
     per = cfg.rate_hz / f
     if abs(per - round(per)) > 1e-9 * per:
-        _bad("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
+        refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
     from .simulator import MAX_DURATION_S, ScanSpec
 
     def duration(rows):
@@ -552,11 +552,11 @@ def _check_args(args, cfg) -> tuple[int, int]:
     if duration(args.lines) > MAX_DURATION_S:
         fits = [r for r in range(lo, hi + 1) if duration(r) <= MAX_DURATION_S]
         accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
-        _bad("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
+        refuse("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
              f"{MAX_DURATION_S:g} s")
     cols = columns_for(args.lines, cfg.rate_hz, f)
     if cols < LINES_RANGE[0]:
-        _bad("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
              "samples per trace line")
     from .cli import _refuse_overwrite
 

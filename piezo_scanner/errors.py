@@ -18,6 +18,11 @@ class ConfigError(PiezoScannerError):
         super().__init__(msg)
 
 
+def refuse(name: str, value, accepted: str):
+    """Raise the ConfigError of ``value`` refused for parameter ``name``: "parameter 'name': value (accepted: ...)"."""
+    raise ConfigError(name, repr(value), accepted)
+
+
 class InfeasibleDesign(PiezoScannerError):
     """A pole request that violates the PVPF constraints (39)-(42), or that PPF cannot reach."""
 

@@ -38,28 +38,25 @@ class Excitation:
     rate_hz: float = 20000.0
 
     def check(self) -> None:
-        from .errors import PiezoScannerError
-
-        def bad(name, value, accepted):
-            raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
+        from .errors import refuse
 
         if self.kind not in KINDS:
-            bad("waveform", self.kind, " | ".join(KINDS))
+            refuse("waveform", self.kind, " | ".join(KINDS))
         if self.excite not in AXES:
-            bad("excite", self.excite, " | ".join(AXES))
+            refuse("excite", self.excite, " | ".join(AXES))
         if not (isinstance(self.period_samples, int) and 64 <= self.period_samples <= 2 ** 22):
-            bad("period_samples", self.period_samples, "an integer in [64, 4194304]")
+            refuse("period_samples", self.period_samples, "an integer in [64, 4194304]")
         df = self.rate_hz / self.period_samples
         nyq = self.rate_hz / 2
         if not (math.isfinite(self.band_low_hz) and df <= self.band_low_hz < nyq):
-            bad("band_low_hz", self.band_low_hz, f"[{df:g}, {nyq:g}) Hz: one line spacing to Nyquist")
+            refuse("band_low_hz", self.band_low_hz, f"[{df:g}, {nyq:g}) Hz: one line spacing to Nyquist")
         if not (math.isfinite(self.band_high_hz) and self.band_low_hz < self.band_high_hz <= nyq):
-            bad("band_high_hz", self.band_high_hz, f"({self.band_low_hz:g}, {nyq:g}] Hz")
+            refuse("band_high_hz", self.band_high_hz, f"({self.band_low_hz:g}, {nyq:g}] Hz")
         if self.kind == "sweep" and self.excite == "xy":
-            bad("excite", self.excite, "x | y with a sweep (every period of a periodic sweep is the same, so two "
+            refuse("excite", self.excite, "x | y with a sweep (every period of a periodic sweep is the same, so two "
                 "inputs cannot be told apart); 'xy' needs the multisine")
         if len(self.lines()) < (2 if self.excite == "xy" else 1):
-            bad("band_high_hz", self.band_high_hz, "a band holding at least one line of the period's DFT")
+            refuse("band_high_hz", self.band_high_hz, "a band holding at least one line of the period's DFT")
 
     @property
     def line_spacing_hz(self) -> float:

@@ -24,7 +24,7 @@ hold adds about 8 degrees of lag, which a continuous fit would read as extra dam
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.linalg import logm
@@ -144,10 +144,17 @@ class AxisFit:
     split: float | None = None
     weight: float | None = None
     extra: dict = field(default_factory=dict)
+    one_mode: AxisFit | None = None  # modes=2: the one second-order mode fitted on the way (the paper's fit)
+
+    def response(self, w: np.ndarray, dt: float) -> np.ndarray:
+        """(len(w), 2): the fitted G_vv, G_dv (or G_qq, G_dq) of the sampled instrument."""
+        if self.split is None:
+            return axis_response(self.model, w, dt)
+        return two_mode_response(self.model, self.split, self.weight, w, dt)
 
     def as_dict(self) -> dict:
         m = self.model
-        vv_name, dv_name = ("G_vv", "G_dv") if m.drive == "voltage" else ("G_qq", "G_dq")
+        vv_name, dv_name = m.channel_names
         out = {vv_name: {k: getattr(m, k) for k in VV_KEYS},
                dv_name: {k: getattr(m, k) for k in DV_KEYS},
                "fit_quality": self.quality, "method": self.method, "drive": m.drive}
@@ -176,7 +183,8 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
              coh_v: np.ndarray | None = None, coh_d: np.ndarray | None = None, modes: int = 1) -> AxisFit:
     """Fit (G_vv, G_dv) measured at w (rad/s) on the instrument sampled every dt s; d in um per drive unit.
 
-    ``modes=2`` refines with the two-mode model (see the module docstring)."""
+    ``modes=2`` refines with the two-mode model (see the module docstring); the one-mode fit it starts from is
+    its ``one_mode``."""
     if modes not in (1, 2):
         raise PiezoScannerError(f"parameter 'modes': {modes!r} (accepted: 1 | 2)")
     ok = np.isfinite(G_v) & np.isfinite(G_d) & (np.abs(G_v) > 0) & (np.abs(G_d) > 0)
@@ -202,26 +210,32 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
         r = np.concatenate([(Hm[:, 0] - G_v) * wv, (Hm[:, 1] - G_d) * wd])
         return np.concatenate([r.real, r.imag])
 
+    def fitted(model, method, split=None, weight=None) -> AxisFit:
+        f = AxisFit(model, {}, method, split, weight)
+        Hm = f.response(w, dt)
+        f.quality = {"G_v": _quality(G_v, Hm[:, 0], coh_v), "G_d": _quality(G_d, Hm[:, 1], coh_d),
+                     "lines": int(len(w))}
+        return f
+
     sol = least_squares(resid, np.zeros(7), method="lm", x_scale="jac")
-    model = _model(p0 + sol.x * scale, drive)
-    split = weight = None
-    method = "second-order: SK linear start, ZOH-exact nonlinear refinement"
-    if modes == 2:
-        best = None
-        for e0 in (0.002, 0.005, 0.01):
-            for w0 in (0.3, 0.7):
-                lo = np.r_[np.full(7, -np.inf), 0.0, 0.0]
-                hi = np.r_[np.full(7, np.inf), 0.2, 1.0]
-                s2 = least_squares(lambda x: resid(x, True), np.r_[sol.x, e0, w0], bounds=(lo, hi), x_scale="jac")
-                if best is None or s2.cost < best.cost:
-                    best = s2
-        if best.cost < sol.cost:
-            model = _model(p0 + best.x[:7] * scale, drive)
-            split, weight = float(best.x[7]), float(best.x[8])
-            method = "two modes: SK linear start, ZOH-exact nonlinear refinement"
-    Hm = axis_response(model, w, dt) if split is None else two_mode_response(model, split, weight, w, dt)
-    quality = {"G_v": _quality(G_v, Hm[:, 0], coh_v), "G_d": _quality(G_d, Hm[:, 1], coh_d), "lines": int(len(w))}
-    return AxisFit(model, quality, method, split, weight)
+    one = fitted(_model(p0 + sol.x * scale, drive), "second-order: SK linear start, ZOH-exact nonlinear refinement")
+    if modes == 1:
+        return one
+    best = None
+    lo = np.r_[np.full(7, -np.inf), 0.0, 0.0]
+    hi = np.r_[np.full(7, np.inf), 0.2, 1.0]
+    for e0 in (0.002, 0.005, 0.01):
+        for w0 in (0.3, 0.7):
+            s2 = least_squares(lambda x: resid(x, True), np.r_[sol.x, e0, w0], bounds=(lo, hi), x_scale="jac")
+            if best is None or s2.cost < best.cost:
+                best = s2
+    if best.cost < sol.cost:
+        two = fitted(_model(p0 + best.x[:7] * scale, drive), "two modes: SK linear start, ZOH-exact nonlinear "
+                     "refinement", float(best.x[7]), float(best.x[8]))
+    else:  # one mode fits as well: the same fit (its own copy, so that each carries its own extra)
+        two = replace(one, quality=dict(one.quality), extra={})
+    two.one_mode = one
+    return two
 
 
 # -------------------------------------------------------------------------------------- any order

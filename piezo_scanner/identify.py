@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PiezoScannerError
-from .fit import fit_axis, fit_rational_z
+from .fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
 from .frf import FRF, h1_periodic, h1_welch
 from .instrument import InstrumentConfig
+from .plant import CHANNEL_NAMES
 from .sensors import UM
 
 AXES = ("x", "y")
@@ -193,21 +194,19 @@ def identify(exp: Experiment, modes: int = 2, settle_s: float | None = None, ord
         f, Gv, cv = frf.term(i, i)
         _, Gd, cd = frf.term(2 + i, i)
         w = 2 * np.pi * f
+        peaks = {"G_v": float(20 * np.log10(np.abs(Gv).max())), "G_d": float(20 * np.log10(np.abs(Gd).max()))}
         if exp.closed_loop:
             gdx = fit_rational_z(w, Gd, dt, order, cd)
             gvx = fit_rational_z(w, Gv, dt, order, cv)
             ident.closed[f"closed_loop_G_d{AXES[i]}"] = gdx.as_dict() | {"dc_gain_um": gdx.dc_gain}
             ident.closed[f"closed_loop_G_v{AXES[i]}"] = gvx.as_dict()
-            ident.closed[f"peaks_db_{AXES[i]}"] = {"G_v": float(20 * np.log10(np.abs(Gv).max())),
-                                                   "G_d": float(20 * np.log10(np.abs(Gd).max())),
-                                                   "G_v_hz": float(f[np.argmax(np.abs(Gv))]),
-                                                   "G_d_hz": float(f[np.argmax(np.abs(Gd))])}
+            ident.closed[f"peaks_db_{AXES[i]}"] = peaks | {"G_v_hz": float(f[np.argmax(np.abs(Gv))]),
+                                                           "G_d_hz": float(f[np.argmax(np.abs(Gd))])}
         else:
-            ident.fits[AXES[i]] = fit_axis(w, Gv, Gd, dt, exp.cfg.drive, cv, cd, modes=modes)
-            ident.paper_fits[AXES[i]] = (ident.fits[AXES[i]] if modes == 1 else
-                                         fit_axis(w, Gv, Gd, dt, exp.cfg.drive, cv, cd, modes=1))
-            ident.fits[AXES[i]].extra["peak_db"] = {"G_v": float(20 * np.log10(np.abs(Gv).max())),
-                                                    "G_d": float(20 * np.log10(np.abs(Gd).max()))}
+            fit = fit_axis(w, Gv, Gd, dt, exp.cfg.drive, cv, cd, modes=modes)
+            ident.fits[AXES[i]] = fit
+            ident.paper_fits[AXES[i]] = fit if modes == 1 else fit.one_mode
+            fit.extra["peak_db"] = peaks
         ident.cross[AXES[i]] = _cross_summary(frf, i)
     return ident
 
@@ -217,12 +216,12 @@ def format_identification(ident: Identification, truth=None) -> str:
     lines = [f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: {len(ident.frf.f_hz)} lines "
              f"{ident.frf.f_hz[0]:.1f}-{ident.frf.f_hz[-1]:.1f} Hz, {ident.frf.records} record(s) averaged"]
     lines += [f"  WARNING: {w}" for w in ident.frf.warnings]
-    vv, dv = ("G_vv", "G_dv") if ident.drive == "voltage" else ("G_qq", "G_dq")
+    vv, dv = CHANNEL_NAMES[ident.drive]
     for axis, fit in ident.fits.items():
         for label, f in (("fit", fit), ("one second-order mode (the paper's fit)", ident.paper_fits[axis])):
             m = f.model
             lines.append(f"  {axis}: {label}: {f.method}")
-            for name, keys in ((vv, ("k1", "two_zeta_omega", "omega_sq", "d1")), (dv, ("c1", "c2", "c3"))):
+            for name, keys in ((vv, VV_KEYS), (dv, DV_KEYS)):
                 parts = []
                 for k in keys:
                     v = getattr(m, k)
@@ -252,14 +251,15 @@ def format_identification(ident: Identification, truth=None) -> str:
 
 def plot_frf(ident: Identification, path: str, title: str = "") -> str:
     """Figs. 4-5 (22-23): the measured FRFs (direct and cross) with the fitted models."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .fit import axis_response, two_mode_response
+    from .plots import plt, save_figure
 
     frf = ident.frf
+    fitted = {}  # axis -> (f, the fitted model's response): once per axis, for both rows
+    for i in (0, 1):
+        fit = ident.fits.get("xy"[i])
+        if fit is not None:
+            f = frf.term(i, i)[0]
+            fitted[i] = (f, fit.response(2 * np.pi * f, ident.dt), fit.method.split(":")[0])
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     names = ("V", "d")
     for row, name in enumerate(names):
@@ -271,13 +271,9 @@ def plot_frf(ident: Identification, path: str, title: str = "") -> str:
                 label = f"{'V_' if row == 0 else 'd_'}{'xy'[out % 2]}{'-' if row == 0 else ''} / {'xy'[i]}+"
                 axes[row, 0].semilogx(f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}")
                 axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), style, lw=1)
-            fit = ident.fits.get("xy"[i])
-            if fit is not None:
-                f, _, _ = frf.term(i, i)
-                w = 2 * np.pi * f
-                Hm = (axis_response(fit.model, w, ident.dt) if fit.split is None
-                      else two_mode_response(fit.model, fit.split, fit.weight, w, ident.dt))
-                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({fit.method.split(':')[0]})")
+            if i in fitted:
+                f, Hm, how = fitted[i]
+                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})")
                 axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[:, row]))), "k--", lw=1)
         axes[row, 0].set_ylabel(("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
                                 if ident.drive == "voltage" else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)"))
@@ -288,7 +284,4 @@ def plot_frf(ident: Identification, path: str, title: str = "") -> str:
     for ax in axes.flat:
         ax.grid(True, which="both", alpha=0.3)
     fig.suptitle(title or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and fits")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

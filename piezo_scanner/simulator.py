@@ -22,7 +22,7 @@ import numpy as np
 from .closed_loop import block_diag_ss, interconnect, series
 from .controller import MODES, LoopController, design_for
 from .discretize import zoh
-from .errors import PiezoScannerError
+from .errors import PiezoScannerError, refuse
 from .instrument import Instrument, InstrumentConfig, tube_zoh
 from .lti import BlockSimulator
 from .metrics import scan_metrics
@@ -72,40 +72,37 @@ class ScanSpec:
                           int(self.period_samples), self.excite, rate_hz)
 
     def check(self, rate_hz: float, rail: float, max_duration_s: float = MAX_DURATION_S) -> None:
-        def bad(name, value, accepted):
-            raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
-
         for name, v in (("amplitude", self.amplitude), ("y_amplitude", self.y_amplitude)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 10 * rail):
-                bad(name, v, f"[0, {10 * rail:g}] in the drive's unit")
+                refuse(name, v, f"[0, {10 * rail:g}] in the drive's unit")
         if not (math.isfinite(self.frequency_hz) and 0 < self.frequency_hz <= rate_hz / 4):
-            bad("frequency", self.frequency_hz, f"(0, {rate_hz / 4:g}] Hz")
+            refuse("frequency", self.frequency_hz, f"(0, {rate_hz / 4:g}] Hz")
         per = rate_hz / self.frequency_hz
         if abs(per - round(per)) > 1e-9 * per:
-            bad("frequency", self.frequency_hz, f"a frequency that divides the loop rate {rate_hz:g} Hz "
+            refuse("frequency", self.frequency_hz, f"a frequency that divides the loop rate {rate_hz:g} Hz "
                 "(an integer number of samples per period)")
         if not (math.isfinite(self.duration_s) and 1.0 / self.frequency_hz <= self.duration_s <= max_duration_s):
-            bad("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period")
+            refuse("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period")
         if self.frame_s is not None and not (math.isfinite(self.frame_s) and self.frame_s > 0):
-            bad("frame", self.frame_s, "a duration > 0 s")
+            refuse("frame", self.frame_s, "a duration > 0 s")
         if self.waveform not in WAVEFORMS:
-            bad("waveform", self.waveform, " | ".join(WAVEFORMS))
+            refuse("waveform", self.waveform, " | ".join(WAVEFORMS))
         if self.controller not in MODES:
-            bad("controller", self.controller, " | ".join(MODES))
+            refuse("controller", self.controller, " | ".join(MODES))
         if self.feedforward not in FEEDFORWARDS:
-            bad("feedforward", self.feedforward, " | ".join(FEEDFORWARDS))
+            refuse("feedforward", self.feedforward, " | ".join(FEEDFORWARDS))
         if self.ff_model not in FF_MODELS:
-            bad("ff_model", self.ff_model, " | ".join(FF_MODELS))
+            refuse("ff_model", self.ff_model, " | ".join(FF_MODELS))
         if self.feedforward == "closed-loop" and self.controller == "off":
-            bad("feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)")
+            refuse("feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)")
         if self.feedforward != "none" and self.waveform != "triangle":
-            bad("feedforward", self.feedforward, f"'none' with a {self.waveform}; shaping is for the triangle")
+            refuse("feedforward", self.feedforward, f"'none' with a {self.waveform}; shaping is for the triangle")
         if self.ff_model == "fitted" and self.feedforward != "none" and not self.ff_fit_file:
-            bad("ff_fit_file", self.ff_fit_file, "the JSON written by `piezo-scanner identify --json` of a "
+            refuse("ff_fit_file", self.ff_fit_file, "the JSON written by `piezo-scanner identify --json` of a "
                 "closed-loop recording, with ff_model 'fitted'")
         if self.is_excitation:
             if self.y_amplitude:
-                bad("y_amplitude", self.y_amplitude, f"0 with a {self.waveform}: the excitation drives both axes")
+                refuse("y_amplitude", self.y_amplitude, f"0 with a {self.waveform}: the excitation drives both axes")
             self.excitation(rate_hz).check()
 
 

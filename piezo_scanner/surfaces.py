@@ -11,11 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import PiezoScannerError
-
-
-def _bad(name: str, value, accepted: str):
-    raise PiezoScannerError(f"parameter '{name}': {value!r} (accepted: {accepted})")
+from .errors import refuse
 
 
 class Surface:
@@ -87,7 +83,7 @@ class Step(Surface):
         """The x of the edge at ``y_m``; needs an edge that scan lines cross (sin(angle) != 0)."""
         s = math.sin(self.angle_rad)
         if abs(s) < 1e-9:
-            _bad("angle_rad", self.angle_rad, "an edge that the x scan lines cross: sin(angle) != 0")
+            refuse("angle_rad", self.angle_rad, "an edge that the x scan lines cross: sin(angle) != 0")
         x0, y0 = self.point_m
         return x0 + (np.asarray(y_m, float) - y0) * math.cos(self.angle_rad) / s
 
@@ -107,9 +103,9 @@ class Grating(Surface):
 
     def __post_init__(self):
         if not (self.period_m > 0 and math.isfinite(self.period_m)):
-            _bad("period_m", self.period_m, "a period > 0 m")
+            refuse("period_m", self.period_m, "a period > 0 m")
         if not (0.0 < self.duty < 1.0):
-            _bad("duty", self.duty, "(0, 1)")
+            refuse("duty", self.duty, "(0, 1)")
 
     def __call__(self, x_m, y_m) -> np.ndarray:
         x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
@@ -134,9 +130,9 @@ class Particles(Surface):
 
     def __post_init__(self):
         if self.shape not in ("gaussian", "cap"):
-            _bad("shape", self.shape, "gaussian | cap")
+            refuse("shape", self.shape, "gaussian | cap")
         if not (self.radius_m > 0 and math.isfinite(self.radius_m)):
-            _bad("radius_m", self.radius_m, "a radius > 0 m")
+            refuse("radius_m", self.radius_m, "a radius > 0 m")
 
     def __call__(self, x_m, y_m) -> np.ndarray:
         x, y = np.broadcast_arrays(np.asarray(x_m, float), np.asarray(y_m, float))
@@ -162,7 +158,7 @@ def calibration_sample(range_m: float, height_m: float = 20e-9) -> Surface:
     """A sample for a scan of ``range_m`` (full width, centred on 0): a 2-D pillar grating of four periods
     across the range, turned by 10 degrees so that its edges run across the rows, and three particles."""
     if not (range_m > 0 and math.isfinite(range_m)):
-        _bad("range_m", range_m, "a scan range > 0 m")
+        refuse("range_m", range_m, "a scan range > 0 m")
     L = float(range_m)
     grating = Grating(period_m=L / 4, height_m=height_m, duty=0.5, two_d=True, origin_m=(-L / 2, -L / 2),
                       angle_rad=math.radians(10.0))
