@@ -57,9 +57,7 @@ def _rtf(path: str) -> float:
 
 
 def plot_recording(path: str, out_dir: str) -> list[str]:
-    from .plots import plot_scan
-
-    import matplotlib.pyplot as plt
+    from .plots import plot_scan, plt, save_figure
 
     rec = load(path)
     n = min(len(rec.drive), len(rec.measurement))
@@ -79,8 +77,5 @@ def plot_recording(path: str, out_dir: str) -> list[str]:
     ax.set_ylabel("d_y (um)")
     ax.set_title(f"{base}: x-y raster path")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    files.append(os.path.join(out_dir, f"{base}_xy.png"))
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(save_figure(fig, os.path.join(out_dir, f"{base}_xy.png")))
     return files

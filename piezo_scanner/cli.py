@@ -58,6 +58,8 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
                    help="x amplitude, V (or uC under charge drive); default 30, or 10 for a sweep/multisine (peak)")
     p.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
     p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
+    p.add_argument("--perturb", type=float, default=1.0,
+                   help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
     p.add_argument("--waveform", choices=("triangle", "sine", "sweep", "multisine"), default="triangle",
                    help="triangle | sine: a scan; sweep | multisine: an FRF experiment (identify it afterwards)")
     p.add_argument("--y-amplitude", type=float, default=None,
@@ -105,8 +107,6 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
     _add_scan_args(s, config="voltage", y_amplitude=0.0, feedforward="none")
     s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
-    s.add_argument("--perturb", type=float, default=1.0,
-                   help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
     s.add_argument("--method", choices=("auto", "stepped", "block"), default="auto",
                    help="auto: block-LTI when the run stays linear, else stepped per sample")
     s.add_argument("--out", help="write the samples: a .mcap recording (as the graph's) or .npz")
@@ -117,7 +117,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
     _add_scan_args(r, config="config/voltage.yaml", y_amplitude=10.0, feedforward="closed-loop")
-    r.add_argument("--perturb", type=float, default=1.0, help="added mass: resonance factor, e.g. 0.95")
     r.add_argument("--processes", action="store_true",
                    help="one process per node (as ros2 run starts them) instead of all composed in this one")
     r.add_argument("--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)")
@@ -223,7 +222,7 @@ def cmd_simulate(args) -> int:
     from .recording import save_run
     from .simulator import simulate
 
-    _refuse_overwrite(args)
+    _refuse_samples_out(args)
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
     spec = _scan_spec(args, shift_rad_s=args.shift)
     res, metrics = simulate(cfg, spec, args.method)
@@ -256,11 +255,22 @@ def _refuse_overwrite(args) -> None:
         raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
 
 
-def _scan_spec(args, **extra):
-    """The ScanSpec of the options added by :func:`_add_scan_args` (and --perturb)."""
-    from .simulator import ScanSpec
+def _refuse_samples_out(args) -> str:
+    """The extension of ``--out`` for the samples of `simulate` and `run`, checked before the run; '' without."""
+    import os
 
-    excitation = args.waveform in ("sweep", "multisine")
+    _refuse_overwrite(args)
+    ext = os.path.splitext(args.out or "")[1].lower()
+    if args.out and ext not in (".mcap", ".npz"):
+        raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
+    return ext
+
+
+def _scan_spec(args, **extra):
+    """The ScanSpec of the options added by :func:`_add_scan_args`."""
+    from .simulator import EXCITATIONS, ScanSpec
+
+    excitation = args.waveform in EXCITATIONS
     amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
     y_amp = args.y_amplitude if args.y_amplitude is not None else (0.0 if excitation else args.y_amplitude_default)
     feedforward = args.feedforward or ("none" if excitation else args.feedforward_default)
@@ -304,10 +314,7 @@ def cmd_run(args) -> int:
     from .recording import save_run
     from .run_graph import run_composed, run_processes
 
-    _refuse_overwrite(args)
-    ext = os.path.splitext(args.out or "")[1].lower()
-    if args.out and ext not in (".mcap", ".npz"):
-        raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
+    ext = _refuse_samples_out(args)
     record = args.out if ext == ".mcap" else None
     spec = _scan_spec(args)
     run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
@@ -438,13 +445,10 @@ def cmd_report(args) -> int:
 
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
         raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
-    from .config import resolve_config
+    from .run_graph import cfg_path
 
-    paths = []
-    for name, path in (("--voltage-config", args.voltage_config), ("--charge-config", args.charge_config)):
-        paths.append(resolve_config(path))
-        if not os.path.isfile(paths[-1]):
-            raise PiezoScannerError(f"parameter '{name}': {path} not found (accepted: a ROS 2 params YAML file)")
+    paths = [cfg_path(path, name) for name, path in (("--voltage-config", args.voltage_config),
+                                                     ("--charge-config", args.charge_config))]
     rep = make_report(args.out, Settings(short=args.short, offline=args.offline), *paths)
     for figs, paper, ours in rep.rows:
         print(f"  Figs. {figs}: {ours}")

@@ -327,7 +327,7 @@ def _voltage(rep: Report, run: Runner) -> None:
 
 
 def _hysteresis(rep: Report, run: Runner) -> None:
-    from .experiments import hysteresis_comparison
+    from .experiments import hysteresis_comparison, last_period
     from .plots import plot_loops
 
     def sim(cfg, spec):
@@ -340,8 +340,8 @@ def _hysteresis(rep: Report, run: Runner) -> None:
     loops = []
     for key, unit in (("voltage", "V"), ("charge", "uC")):
         r = h[key]
-        P = int(round(run.cfgs[key].rate_hz / r["frequency_hz"]))
-        loops.append((f"{key} drive: width {r['width_pct']:.1f} %", r["run"].u[-P:, 0], r["run"].d[-P:, 0], unit))
+        u, d = last_period(r["run"], r["frequency_hz"], run.cfgs[key].rate_hz)
+        loops.append((f"{key} drive: width {r['width_pct']:.1f} %", u, d, unit))
     plot_loops(rep.path(FIGURES["hysteresis"][0]), loops, "hysteresis: d_x against the drive, closed loop "
                                                           "(Figs. 18-19)")
     rep.numbers["hysteresis_width_pct"] = {k: h[k]["width_pct"] for k in ("voltage", "charge")}

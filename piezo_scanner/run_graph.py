@@ -217,12 +217,13 @@ def _status_dict(node) -> dict:
             "rejected_index": c.rejected_index, "timeouts": c.timeouts, "retransmissions": c.retransmissions}
 
 
-def cfg_path(config: str) -> str:
+def cfg_path(config: str, option: str = "--config") -> str:
+    """The params file ``config`` names (see :func:`config.resolve_config`); an error naming ``option`` if none."""
     from .config import resolve_config
 
     path = resolve_config(config)
     if not os.path.exists(path):
-        raise PiezoScannerError(f"parameter '--config': file not found: {config} (accepted: a ROS 2 params YAML file)")
+        raise PiezoScannerError(f"parameter '{option}': file not found: {config} (accepted: a ROS 2 params YAML file)")
     return path
 
 
