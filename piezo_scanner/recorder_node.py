@@ -34,6 +34,14 @@ KNOWN = {
     "/clock": (Clock, CLOCK_QOS, 4),
 }
 SAMPLE_TOPICS = ("drive", "measurement")
+
+
+def _type_name(msg_type) -> str:
+    """'pkg/msg/Type', as the graph and the MCAP schema name it."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+BY_TYPE = {_type_name(t): (t, q, o) for t, q, o in KNOWN.values()}  # each of our types: its QoS and stamp offset
 TIME = struct.Struct("<iI")
 SAMPLE = struct.Struct("<Q")
 
@@ -74,8 +82,8 @@ class Recorder(Node):
             raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
         self.writer = McapWriter(p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"]))
         self.rate = p["loop_rate_hz"]
-        self.counts = {t: 0 for t in p["topics"]}
-        self.checks = {t: SampleCheck() for t in p["topics"] if t in SAMPLE_TOPICS}
+        self.counts: dict[str, int] = {}  # (filled per topic by _subscribe)
+        self.checks: dict[str, SampleCheck] = {}
         self.subs = []
         self.subscribed: set[str] = set()
         for topic in p["topics"]:
@@ -89,8 +97,7 @@ class Recorder(Node):
         full = self.resolve_topic_name(topic)
         if full in self.subscribed:
             return
-        tname = f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
-        cid = self.writer.add_topic(full, tname, qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth))
+        cid = self.writer.add_topic(full, _type_name(msg_type), qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth))
         self.counts.setdefault(topic, 0)
         if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
             self.checks.setdefault(topic, SampleCheck())
@@ -101,13 +108,10 @@ class Recorder(Node):
 
     def discover_topics(self) -> None:
         """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs too)."""
-        by_type = {f"{t.__module__.split('.')[0]}/msg/{t.__name__}": (t, q, o) for t, q, o in KNOWN.values()}
         for name, types in self.get_topic_names_and_types():
             for t in types:
-                if t in by_type and name not in self.subscribed:
-                    base = name.rsplit("/", 1)[-1]
-                    known = KNOWN.get(base) or KNOWN.get(name)
-                    self._subscribe(name, *(known if known and known[0] is by_type[t][0] else by_type[t]))
+                if t in BY_TYPE and name not in self.subscribed:
+                    self._subscribe(name, *BY_TYPE[t])
 
     def _handler(self, topic, cid, off):
         counts, writer, check = self.counts, self.writer, self.checks.get(topic)
