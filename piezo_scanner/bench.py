@@ -80,20 +80,30 @@ def bench_sim(repeats: int = 5) -> dict:
     return res
 
 
+def _own_domain() -> None:
+    """This benchmark's graphs talk on a ROS domain of their own, on this host only (unless the caller chose)."""
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def _loop_spec(seconds: float):
+    """The scan of the loop benchmarks: PVPF with closed-loop feed-forward and the slow y axis."""
+    from .simulator import ScanSpec
+
+    return ScanSpec(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
+
+
 def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
     """Lock-step samples/s of the graph: (a) composed in one process, (b) one process per node (plus the
     collector that gathers the samples). The figure is the loop's own rate, start-up left out."""
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    _own_domain()
     from .run_graph import run_composed, run_processes
-    from .simulator import ScanSpec
 
-    spec = dict(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
     out = {}
     for name, fn in (("composed", run_composed), ("processes", run_processes)):
         rates = []
         for _ in range(repeats):
-            run = fn("config/voltage.yaml", ScanSpec(**spec), progress=False)
+            run = fn("config/voltage.yaml", _loop_spec(seconds), progress=False)
             rates.append(run.metrics["real_time_factor"] * 20000.0)
         out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
     for name, latency_us in (("nodes alone", 0), ("nodes alone, idle cores halt", -1)):
@@ -112,10 +122,8 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     from .ros_io import CLOCK_QOS, init_context
     from .run_graph import cfg_path, prepare, start_node_processes
-    from .simulator import ScanSpec
 
-    spec = ScanSpec(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
-    cfg, n, ov = prepare("config/voltage.yaml", spec)
+    cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
     ov["min_subscribers"] = 1
     ov["min_clock_subscribers"] = 2  # the generator and this listener: a short loop could end before it hears
     ov["cpu_wake_latency_us"] = cpu_wake_latency_us
@@ -198,7 +206,6 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     rec = load(path)
     meta = rec.metadata["piezo_scanner.recording"]
     got = len(rec.measurement)
-    span = 0.0
     from .mcap_io import iter_raw
 
     logs = [log for _, _, _, log, _ in iter_raw(path)]
@@ -211,8 +218,7 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
 def bench_recorder(repeats: int = 3) -> dict:
     import tempfile
 
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    _own_domain()
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for label, rate in (("flood", None), ("paced 35k/s", 35000.0), ("paced 20k/s", 20000.0)):
@@ -310,22 +316,21 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
     wake-up latency request held, then without."""
     import subprocess
 
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    _own_domain()
+    from .cpu import CpuLatencyRequest, allowed_cores
+
+    cores = allowed_cores()
+
+    def spawn(args, core=None):  # a child of this benchmark, on ``core`` alone if given
+        pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
+        return subprocess.Popen([sys.executable, "-m", "piezo_scanner.bench", *map(str, args)], stdout=subprocess.PIPE,
+                                text=True, preexec_fn=pre, stdin=subprocess.DEVNULL)
 
     def child(role, core=None, readers=1):
-        pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
-        return subprocess.Popen([sys.executable, "-m", "piezo_scanner.bench", "pingpong-child", role, str(n), "30",
-                                 str(readers)], stdout=subprocess.PIPE, text=True, preexec_fn=pre,
-                                stdin=subprocess.DEVNULL)
-
-    from .cpu import CpuLatencyRequest
+        return spawn(("pingpong-child", role, n, 30, readers), core)
 
     def udp(role, core, port=0):
-        pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
-        return subprocess.Popen([sys.executable, "-m", "piezo_scanner.bench", "udp-child", role, str(n), str(port)],
-                                stdout=subprocess.PIPE, text=True, preexec_fn=pre, stdin=subprocess.DEVNULL)
+        return spawn(("udp-child", role, n, port), core)
 
     out = {}
     cases = [(f"{label}{', idle cores halt' if off else ''}", readers, off)

@@ -6,6 +6,7 @@ ROS 2 (parameter descriptors) and again by the core's checks.
 """
 from __future__ import annotations
 
+import functools
 import os
 
 from .config import PACKAGE_CONFIG_DIR, load_params
@@ -84,6 +85,12 @@ NODE_PARAMS = {
 
 def package_defaults() -> dict:
     """Every parameter with its default: the voltage config, the charge-only keys, and the node settings."""
+    return dict(_package_defaults())
+
+
+@functools.lru_cache(maxsize=1)
+def _package_defaults() -> dict:
+    # the package's own files: read once per process (every node declares from them, twice)
     v = load_params(os.path.join(PACKAGE_CONFIG_DIR, "voltage.yaml"))
     q = load_params(os.path.join(PACKAGE_CONFIG_DIR, "charge.yaml"))
     out = dict(v)

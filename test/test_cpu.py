@@ -125,8 +125,7 @@ def test_pinning_covers_every_thread_of_the_process_and_later_ones():
 
 def test_plant_process_pins_itself_with_the_cpu_core_parameter():
     core = allowed_cores()[-1]
-    env = dict(os.environ, ROS_DOMAIN_ID=str(150 + os.getpid() % 50), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")  # (the session's own domain: conftest)
     p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.plant_emulator_node", "--ros-args", "-p",
                           f"cpu_core:={core}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                          start_new_session=True)
