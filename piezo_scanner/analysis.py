@@ -36,24 +36,9 @@ def analyze(path: str, frequency_hz: float | None = None) -> dict:
     metrics["messages"] = rec.counts
     metrics["gaps"] = meta.get("gaps", {}) if not rec.recovered else "unknown: recovered file"
     metrics["samples"] = n
-    metrics["real_time_factor"] = _rtf(path)
+    metrics["real_time_factor"] = rec.real_time_factor
     metrics["recovered"] = rec.recovered
     return metrics
-
-
-def _rtf(path: str) -> float:
-    """Simulated time over wall time between the first and last measurement the recorder received."""
-    from .mcap_io import iter_raw
-
-    first = last = None
-    for topic, schema, _data, log, pub in iter_raw(path, recover=True):
-        if schema.endswith("Measurement"):
-            if first is None:
-                first = (log, pub)
-            last = (log, pub)
-    if first is None or last[0] <= first[0]:
-        return 0.0
-    return (last[1] - first[1]) / (last[0] - first[0])
 
 
 def plot_recording(path: str, out_dir: str) -> list[str]:

@@ -21,6 +21,16 @@ class Recording:
     counts: dict  # messages per topic, as recorded (duplicates included)
     metadata: dict = field(default_factory=dict)
     recovered: bool = False
+    # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall time, stamp
+    measurement_times: tuple | None = None
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated time over wall time between the first and last measurement the recorder received."""
+        if self.measurement_times is None:
+            return 0.0
+        (log0, pub0), (log1, pub1) = self.measurement_times
+        return (pub1 - pub0) / (log1 - log0) if log1 > log0 else 0.0
 
     def desired_dx(self) -> np.ndarray:
         if not self.reference:
@@ -55,7 +65,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
             recover = True
     recovered = bool(recover)
     drives, meas, refs, status, counts = {}, {}, {}, [], {}
-    for topic, schema, data, _log, _pub in iter_raw(path, recover=recover):
+    first = last = None
+    for topic, schema, data, log, pub in iter_raw(path, recover=recover):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
@@ -64,6 +75,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
         elif kind == "Measurement":
             k, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
             meas[k] = (k, vx, vy, dx, dy)
+            first = first or (log, pub)
+            last = (log, pub)
         elif kind == "ReferenceBlock":
             msg = _decode(data, "ReferenceBlock")
             if msg is not None:
@@ -75,7 +88,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
                                                             "rejected_nonfinite", "rejected_duplicate",
                                                             "rejected_index", "timeouts", "real_time_factor")})
     arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
-    return Recording(arr(drives, 3), arr(meas, 5), refs, status, counts, meta, recovered)
+    return Recording(arr(drives, 3), arr(meas, 5), refs, status, counts, meta, recovered,
+                     (first, last) if first is not None else None)
 
 
 def _decode(data: bytes, name: str):

@@ -206,10 +206,8 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     rec = load(path)
     meta = rec.metadata["piezo_scanner.recording"]
     got = len(rec.measurement)
-    from .mcap_io import iter_raw
-
-    logs = [log for _, _, _, log, _ in iter_raw(path)]
-    span = (max(logs) - min(logs)) / 1e9 if logs else 0.0
+    times = rec.measurement_times  # (the recorder records this topic alone)
+    span = (times[1][0] - times[0][0]) / 1e9 if times else 0.0
     return {"sent": n, "recorded": got, "lost": n - got, "gaps": len(meta["gaps"]["measurement"]),
             "publish_s": sent_s, "recorder_span_s": span, "msgs_per_s": got / max(span, sent_s, 1e-9),
             "mb_per_s": got * len(payloads[0]) / 1e6 / max(span, sent_s, 1e-9), "file_mb": os.path.getsize(path) / 1e6}
