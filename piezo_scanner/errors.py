@@ -30,3 +30,21 @@ class InfeasibleDesign(PiezoScannerError):
         self.constraint = constraint
         self.request = request
         super().__init__(f"constraint {constraint} violated by the pole request {request}: {detail}")
+
+
+def os_error_text(exc: OSError, where: str = "") -> str:
+    """One line for an OSError of a file the user named: what could not be done to which file, and what is
+    accepted. ``where`` names the file when the error does not (a write on an open file of a full disk)."""
+    import errno
+
+    path = exc.filename or where or "a file"
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return f"cannot write {path}: {reason} (accepted: an output on a disk with free space)"
+    if exc.errno == errno.EROFS:
+        return f"cannot write {path}: {reason} (accepted: an output on a writable file system)"
+    if exc.errno in (errno.EACCES, errno.EPERM):
+        return f"cannot access {path}: {reason} (accepted: an output in a writable directory, a readable input)"
+    if exc.errno == errno.ENOENT:
+        return f"{path}: {reason} (accepted: an existing file, or an output in an existing directory)"
+    return f"{path}: {reason}"

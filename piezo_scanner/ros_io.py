@@ -248,9 +248,36 @@ def init_context(args=None):
     rclpy installs no signal handlers here: SIGINT and SIGTERM are ours (``graph.StopFlag``). Its own
     handlers would be uninstalled at shutdown, putting Python's KeyboardInterrupt back while the
     process is still exiting, so a late SIGINT would end it with a traceback.
+
+    Each ``--params-file`` is checked first (it exists, is readable UTF-8 text, is YAML), and rcl's own
+    refusal of the arguments becomes one line: a ConfigError naming ``--params-file`` or ``--ros-args``.
     """
     from rclpy.signals import SignalHandlerOptions
 
+    _check_params_files(args or [])
     ctx = rclpy.Context()
-    rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as exc:
+        text = str(exc).split(", at /", 1)[0]  # rcl's source locations add nothing for a user
+        raise ConfigError("--params-file" if "params file" in text else "--ros-args", text,
+                          "a ROS 2 params YAML file: node_name: {ros__parameters: {...}}") from None
     return ctx
+
+
+def _check_params_files(args) -> None:
+    """A ConfigError naming ``--params-file`` for a file given after ``--ros-args`` that cannot be read as YAML."""
+    from .config import read_yaml
+
+    args = list(args)
+    if "--ros-args" not in args:
+        return
+    ros = args[args.index("--ros-args") + 1:]
+    for i, a in enumerate(ros):
+        if a == "--params-file":
+            if i + 1 >= len(ros):
+                raise ConfigError("--params-file", "no file given", "a ROS 2 params YAML file")
+            try:
+                read_yaml(ros[i + 1])
+            except ConfigError as exc:
+                raise ConfigError("--params-file", exc.problem, exc.accepted) from None
