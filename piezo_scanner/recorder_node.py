@@ -3,9 +3,10 @@
 Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS. It counts the
 messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
 and gaps go into the file's metadata (``piezo_scanner.recording``) and are printed at the end.
-SIGINT or SIGTERM finish the file (summary, indexes). After a SIGKILL the file reads up to its last
-complete chunk: ``piezo_scanner.bag.load(path, recover=True)``. It never overwrites a file unless
-``force`` is set.
+SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the
+`run --processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a
+SIGKILL the file reads up to its last complete chunk: ``piezo_scanner.bag.load(path, recover=True)``.
+It never overwrites a file unless ``force`` is set.
 """
 from __future__ import annotations
 

@@ -267,8 +267,17 @@ def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_arg
             node_ov.setdefault("cpu_core", cores[0] if name == "plant_emulator" else cores[1])
         cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
                *_param_args(node_ov, NODE_OVERRIDES[name])]
-        procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True)
+        procs[name] = spawn_node(cmd)
     return procs
+
+
+def spawn_node(cmd: list[str]) -> subprocess.Popen:
+    """A node process of this one, in a session of its own (a Ctrl-C reaches it through this process only),
+    that ends when this process dies, even by SIGKILL (graph.die_with_parent: a SIGTERM from the kernel,
+    which a recorder handles as a stop, finishing its file)."""
+    from .graph import child_env
+
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True, env=child_env())
 
 
 def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
@@ -328,8 +337,8 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
             rec_args = ["-p", f"output:={os.path.abspath(record)}", "-p", f"force:={'true' if force else 'false'}",
                         "-p", f"compression:={compression}", "-p", f"loop_rate_hz:={cfg.rate_hz!r}",
                         "-p", f"config_file:={path}", "-p", f"run_info_file:={info.name}"]
-            procs["recorder"] = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
-                                                  *rec_args], stdin=subprocess.DEVNULL, start_new_session=True)
+            procs["recorder"] = spawn_node([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
+                                            *rec_args])
         procs.update(start_node_processes(path, ov, pin))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
