@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +24,8 @@ class Recording:
     recovered: bool = False
     # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall time, stamp
     measurement_times: tuple | None = None
+    duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
+    rejected: dict = field(default_factory=dict)  # topic -> copies with a non-finite value (never kept)
 
     @property
     def real_time_factor(self) -> float:
@@ -32,11 +35,38 @@ class Recording:
         (log0, pub0), (log1, pub1) = self.measurement_times
         return (pub1 - pub0) / (log1 - log0) if log1 > log0 else 0.0
 
-    def desired_dx(self) -> np.ndarray:
-        if not self.reference:
-            return np.zeros(0)
-        parts = [self.reference[k][2] for k in sorted(self.reference)]
-        return np.concatenate(parts)
+    def desired_dx(self, n: int | None = None) -> np.ndarray:
+        """The desired d_x (m) of samples 0 .. n - 1 from the reference blocks, by their start sample; NaN
+        where no block covers a sample. ``n`` defaults to the end of the last block."""
+        return self.reference_samples(2, n)
+
+    def reference_samples(self, column: int, n: int | None = None) -> np.ndarray:
+        """Column 0 (r_x), 1 (r_y) or 2 (desired d_x) of the reference blocks by sample index (NaN where none)."""
+        if n is None:
+            n = max((k + len(v[column]) for k, v in self.reference.items()), default=0)
+        out = np.full(n, np.nan)
+        for k in sorted(self.reference, reverse=True):  # the lowest start wins where blocks overlap
+            v = self.reference[k][column]
+            if k < n:
+                out[k:min(n, k + len(v))] = v[:max(0, n - k)]
+        return out
+
+    def samples(self) -> "Samples":
+        """Drive, measurement and desired path joined on the sample index, up to the last sample that both
+        drive and measurement have (see :class:`Samples`)."""
+        kd = self.drive[:, 0].astype(np.int64)
+        km = self.measurement[:, 0].astype(np.int64)
+        # the record ends with the last sample both topics reached (an interrupted loop has the next drive
+        # in flight): samples past it are not gaps
+        n = int(min(kd.max(initial=-1), km.max(initial=-1))) + 1
+        u = np.full((n, 2), np.nan)
+        m = np.full((n, 4), np.nan)
+        u[kd[kd < n]] = self.drive[kd < n, 1:3]
+        m[km[km < n]] = self.measurement[km < n, 1:5]
+        desired = self.desired_dx(n)
+        gaps = {"drive": _index_gaps(np.isfinite(u[:, 0])), "measurement": _index_gaps(np.isfinite(m[:, 0])),
+                "reference": _index_gaps(np.isfinite(desired))}
+        return Samples(n, u, m, desired, gaps)
 
     @property
     def run_info(self) -> dict:
@@ -54,8 +84,19 @@ class Recording:
         return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
 
 
+def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of missing samples, [(first, last), ...], in a boolean array of samples present."""
+    miss = np.concatenate([[False], ~present, [False]])
+    edges = np.flatnonzero(np.diff(miss.astype(np.int8)))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def load(path: str, recover: bool | None = None) -> Recording:
-    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file."""
+    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file.
+
+    Samples are joined on their index, not their position in the file: of several copies of a sample (a
+    retransmission, a rogue publisher), the first valid one is kept, as the loop used it; copies with a
+    non-finite value are counted in ``rejected`` and never kept."""
     meta = {}
     if recover is None:
         try:
@@ -65,22 +106,27 @@ def load(path: str, recover: bool | None = None) -> Recording:
             recover = True
     recovered = bool(recover)
     drives, meas, refs, status, counts = {}, {}, {}, [], {}
+    dup = {"drive": 0, "measurement": 0, "reference": 0}
+    rej = {"drive": 0, "measurement": 0}
     first = last = None
     for topic, schema, data, log, pub in iter_raw(path, recover=recover):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
             k, _, _, x, y = wire.unpack_drive(data)
-            drives[k] = (k, x, y)
+            _keep(drives, k, (k, x, y), "drive", dup, rej)
         elif kind == "Measurement":
             k, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
-            meas[k] = (k, vx, vy, dx, dy)
+            _keep(meas, k, (k, vx, vy, dx, dy), "measurement", dup, rej)
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
             msg = _decode(data, "ReferenceBlock")
             if msg is not None:
-                refs[msg.start_sample] = (np.asarray(msg.x), np.asarray(msg.y), np.asarray(msg.desired_dx))
+                if msg.start_sample in refs:
+                    dup["reference"] += 1
+                else:
+                    refs[msg.start_sample] = (np.asarray(msg.x), np.asarray(msg.y), np.asarray(msg.desired_dx))
         elif kind == "ScannerStatus":
             msg = _decode(data, "ScannerStatus")
             if msg is not None:
@@ -89,7 +135,44 @@ def load(path: str, recover: bool | None = None) -> Recording:
                                                             "rejected_index", "timeouts", "real_time_factor")})
     arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
     return Recording(arr(drives, 3), arr(meas, 5), refs, status, counts, meta, recovered,
-                     (first, last) if first is not None else None)
+                     (first, last) if first is not None else None, dup, rej)
+
+
+def _keep(store: dict, k: int, row: tuple, topic: str, dup: dict, rej: dict) -> None:
+    """Keep the first valid copy of sample k; count the others."""
+    if not all(math.isfinite(v) for v in row[1:]):
+        rej[topic] += 1
+    elif k in store:
+        dup[topic] += 1
+    elif k >= 0:
+        store[k] = row
+    else:
+        rej[topic] += 1
+
+
+@dataclass
+class Samples:
+    """A recording's samples 0 .. n - 1 by index; NaN where a topic has no valid copy of a sample."""
+
+    n: int
+    u: np.ndarray  # (n, 2) drive x+, y+
+    m: np.ndarray  # (n, 4) V_x-, V_y-, d_x (m), d_y (m)
+    desired_dx: np.ndarray  # (n,) m
+    gaps: dict  # topic -> [(first, last), ...] missing samples
+
+    @property
+    def complete(self) -> bool:
+        return not any(self.gaps.values())
+
+    def longest_run(self) -> tuple[int, int]:
+        """[start, stop) of the longest stretch of samples that every topic has."""
+        ok = np.isfinite(self.u[:, 0]) & np.isfinite(self.m[:, 0]) & np.isfinite(self.desired_dx)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        runs = list(zip(edges[::2], edges[1::2]))
+        if not runs:
+            return 0, 0
+        a, b = max(runs, key=lambda r: r[1] - r[0])
+        return int(a), int(b)
 
 
 def _decode(data: bytes, name: str):

@@ -79,6 +79,9 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
     p.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
                    help="model the shaping inverts: the ZOH-sampled model (exact for the emulator) or the paper's "
                         "G(jw)")
+    p.add_argument("--harmonics", type=int, default=0,
+                   help="feed-forward: odd harmonics in the finite sum of eq. (7), 1, 3, ..., 2N-1; default 0: "
+                        "all below Nyquist")
     p.add_argument("--ff-fit", metavar="JSON",
                    help="shape with the closed-loop G_dx fitted to data instead (eq. 54): the JSON of "
                         "`piezo-scanner identify --json` on a closed-loop sweep")
@@ -129,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
     a.add_argument("file", metavar="FILE.mcap")
     a.add_argument("--frequency", type=float, default=None, help="scan frequency, Hz (default: from the recording)")
+    a.add_argument("--allow-gaps", action="store_true",
+                   help="metrics over the longest stretch without missing samples, instead of refusing a gap")
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=cmd_analyze)
 
@@ -234,7 +239,8 @@ def cmd_simulate(args) -> int:
 
         plot_scan(args.plot, res.t, res.d[:, 0], res.desired_dx_m,
                   f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
-                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz")
+                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+                  settle_s=metrics.get("window", {}).get("start_s", 0.0), metrics=metrics)
     if args.json:
         print(json.dumps(metrics))
     elif spec.is_excitation:
@@ -284,7 +290,8 @@ def _scan_spec(args, **extra):
     return ScanSpec(amplitude=amplitude, frequency_hz=args.frequency, duration_s=args.duration,
                     waveform=args.waveform, y_amplitude=y_amp, controller=args.controller,
                     feedforward=feedforward, perturb=args.perturb, band_low_hz=args.band[0],
-                    band_high_hz=args.band[1], excite=args.excite, period_samples=args.period_samples, **ff)
+                    band_high_hz=args.band[1], excite=args.excite, period_samples=args.period_samples,
+                    harmonics=args.harmonics, **ff)
 
 
 def _print_excitation(head: str, metrics: dict, out: str | None) -> None:
@@ -298,11 +305,14 @@ def _print_metrics(head: str, metrics: dict) -> None:
     tr, h = metrics["tracking"], metrics["harmonics_db"]
     fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
     print(head)
-    print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of each line), peak {tr['peak_pct']:.4f} %"
-          " of range")
+    print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} scan lines, "
+          f"turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range")
     print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
     w = metrics["window"]
-    print(f"  hysteresis width {metrics['hysteresis_width_pct']:.2f} %, saturated samples "
+    hw = metrics["hysteresis_width_pct"]
+    print(f"  hysteresis width {'n/a' if hw is None else f'{hw:.2f} %'} (d_x against the linear instrument's), "
+          f"d_x-against-drive loop {metrics['io_loop_width_pct']:.2f} % (with the linear phase lag)")
+    print(f"  saturated samples "
           f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
           f"({w['periods']} period{'s' if w['periods'] != 1 else ''}"
           f"{'' if w['steady_state'] else ', NOT settled: run longer'})")
@@ -336,7 +346,9 @@ def cmd_run(args) -> int:
         from .plots import plot_scan
 
         plot_scan(plot, run.result.t, run.result.d[:, 0], run.result.desired_dx_m,
-                  f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}")
+                  f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
+                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+                  settle_s=m.get("window", {}).get("start_s", 0.0), metrics=m)
     head = (f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
             f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
             + (" - INTERRUPTED, partial results kept" if run.interrupted else ""))
@@ -364,7 +376,11 @@ def _existing_file(path: str) -> str:
 def cmd_analyze(args) -> int:
     from .analysis import analyze
 
-    m = analyze(_existing_file(args.file), args.frequency)
+    m = analyze(_existing_file(args.file), args.frequency, allow_gaps=args.allow_gaps)
+    if m["skipped"]:
+        a, b = m["skipped"]["kept"]
+        print(f"{args.file}: {m['skipped']['text']}: metrics over samples {a}-{b} only (--allow-gaps)",
+              file=sys.stderr)
     if args.json:
         print(json.dumps(m))
         return 0
@@ -375,8 +391,11 @@ def cmd_analyze(args) -> int:
               f"FRFs and fits: piezo-scanner identify {args.file}")
     else:
         print(f"{args.file}: {m['samples']} samples (less than one period: no metrics)")
-    print(f"  messages: {m['messages']}")
+    print(f"  messages: {m['messages']}; copies after the first valid one: {m['duplicates']}; "
+          f"non-finite (rejected): {m['rejected']}")
     print(f"  gaps: {m['gaps']}" + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else ""))
+    if not m["parameters_from"].startswith("config"):
+        print(f"  instrument parameters: {m['parameters_from']}")
     return 0
 
 

@@ -57,6 +57,8 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "scan.ff_model": ("sampled | continuous | fitted: the model the shaping inverts (fitted: scan.ff_fit_file)",
                       None, None, True),
     "scan.block_size": ("samples per reference block", 16, 100000, True),
+    "scan.harmonics": ("feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)", 0,
+                       100000, True),
     "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
 }
 
@@ -67,7 +69,7 @@ NODE_DEFAULTS = {
     "scan.amplitude": 30.0, "scan.frequency_hz": 40.0, "scan.y_amplitude": 0.0, "scan.frame_s": 0.0,
     "scan.duration_s": 0.0, "scan.waveform": "triangle", "scan.feedforward": "none", "scan.ff_model": "sampled",
     "scan.ff_fit_file": "", "scan.band_low_hz": 100.0, "scan.band_high_hz": 5000.0, "scan.excite": "x",
-    "scan.period_samples": 8192,
+    "scan.period_samples": 8192, "scan.harmonics": 0,
     "scan.block_size": 1000, "scan.lead_blocks": 4,
 }
 

@@ -37,19 +37,24 @@ def ramp(t: np.ndarray, amplitude: float, frame_s: float) -> np.ndarray:
     return triangle(t, amplitude, 1.0 / frame_s)
 
 
-def triangle_harmonics(amplitude: float, frequency_hz: float, max_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """(k, a_k) of the triangle's Fourier sine series (8) for odd k with k f < max_hz."""
+def triangle_harmonics(amplitude: float, frequency_hz: float, max_hz: float,
+                       harmonics: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(k, a_k) of the triangle's Fourier sine series (8) for odd k with k f < max_hz; with ``harmonics`` > 0,
+    only the first that many terms (k = 1, 3, ..., 2 harmonics - 1): the finite sum of eq. (7)."""
     kmax = int(math.floor(max_hz / frequency_hz - 1e-9))
+    if harmonics > 0:
+        kmax = min(kmax, 2 * int(harmonics) - 1)
     k = np.arange(1, kmax + 1, 2)
     a = 8.0 * amplitude * np.where(((k - 1) // 2) % 2 == 0, 1.0, -1.0) / (math.pi ** 2 * k ** 2)
     return k, a
 
 
 def shaped_triangle(t: np.ndarray, amplitude: float, frequency_hz: float, response: Callable[[np.ndarray], np.ndarray],
-                    dc_gain: float, max_hz: float) -> np.ndarray:
+                    dc_gain: float, max_hz: float, harmonics: int = 0) -> np.ndarray:
     """The input (7) that makes a path of frequency response ``response(w)`` (w in rad/s) give
-    ``dc_gain * triangle``. Evaluated as a sum of sines at the times ``t``."""
-    k, a = triangle_harmonics(amplitude, frequency_hz, max_hz)
+    ``dc_gain * triangle``. Evaluated as a sum of sines at the times ``t``, over the harmonics below
+    ``max_hz`` (the first ``harmonics`` of them when > 0)."""
+    k, a = triangle_harmonics(amplitude, frequency_hz, max_hz, harmonics)
     w = 2.0 * math.pi * frequency_hz * k
     G = np.asarray(response(w), complex)
     if np.any(np.abs(G) == 0) or not np.all(np.isfinite(G)):

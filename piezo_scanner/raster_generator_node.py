@@ -28,7 +28,8 @@ def spec_from_params(p: dict) -> ScanSpec:
                     feedforward=p["scan.feedforward"], ff_model=p["scan.ff_model"],
                     shift_rad_s=p["controller.shift_rad_s"], band_low_hz=p["scan.band_low_hz"],
                     band_high_hz=p["scan.band_high_hz"], excite=p["scan.excite"],
-                    period_samples=int(p["scan.period_samples"]), ff_fit_file=p["scan.ff_fit_file"])
+                    period_samples=int(p["scan.period_samples"]), ff_fit_file=p["scan.ff_fit_file"],
+                    harmonics=int(p["scan.harmonics"]))
 
 
 class RasterGenerator(Node):

@@ -82,6 +82,8 @@ class Report:
         return os.path.join(self.out_dir, name)
 
     def claim(self, figs: str, paper: str, ours: str) -> None:
+        if self.settings.short:
+            ours += f" ({SHORT_NOTE})"
         self.rows.append((figs, paper, ours))
 
 
@@ -122,9 +124,16 @@ def _fig(rows=1, cols=1, size=(10, 4)):
     return fig, axes
 
 
+# the mark of every figure and number of a --short report: they are coarse, and not the README's
+SHORT_NOTE = "SHORT setting: coarse, not the full report's figure"
+_marks: list[str] = []  # the mark make_report puts on every figure it saves ([] for a full report)
+
+
 def _save(fig, path: str) -> str:
     from .plots import save_figure
 
+    for text in _marks:
+        fig.text(0.995, 0.005, text, ha="right", va="bottom", fontsize=8, color="red")
     return save_figure(fig, path, dpi=100)
 
 
@@ -341,13 +350,17 @@ def _hysteresis(rep: Report, run: Runner) -> None:
     for key, unit in (("voltage", "V"), ("charge", "uC")):
         r = h[key]
         u, d = last_period(r["run"], r["frequency_hz"], run.cfgs[key].rate_hz)
-        loops.append((f"{key} drive: width {r['width_pct']:.1f} %", u, d, unit))
+        loops.append((f"{key} drive: hysteresis {r['width_pct']:.1f} %, loop against the drive "
+                      f"{r['io_width_pct']:.1f} %", u, d, unit))
     plot_loops(rep.path(FIGURES["hysteresis"][0]), loops, "hysteresis: d_x against the drive, closed loop "
                                                           "(Figs. 18-19)")
     rep.numbers["hysteresis_width_pct"] = {k: h[k]["width_pct"] for k in ("voltage", "charge")}
+    rep.numbers["io_loop_width_pct"] = {k: h[k]["io_width_pct"] for k in ("voltage", "charge")}
     rep.claim("18-19", "voltage drive shows hysteresis at higher amplitude; charge drive removes most of it",
-              f"loop width {h['voltage']['width_pct']:.1f} % (voltage) against {h['charge']['width_pct']:.1f} % "
-              "(charge) of the range, same displacement (widths include the linear phase lag)")
+              f"hysteresis (d_x against the linear instrument's) {h['voltage']['width_pct']:.1f} % (voltage) against "
+              f"{h['charge']['width_pct']:.2f} % (charge) of the range, same displacement; the loop of d_x against "
+              f"the drive, as Fig. 18 plots it, {h['voltage']['io_width_pct']:.1f} % against "
+              f"{h['charge']['io_width_pct']:.1f} % (with the linear phase lag)")
 
 
 def _charge(rep: Report, run: Runner) -> None:
@@ -429,7 +442,9 @@ def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "
                                 "paper's scans stay below the hysteresis of the amplifier)")
     os.makedirs(out_dir, exist_ok=True)
     rep = Report(out_dir, settings)
+    rep.numbers["settings"] = {"short": settings.short, "offline": settings.offline}
     run = Runner(rep, {"voltage": voltage, "charge": charge}, progress)
+    _marks[:] = [SHORT_NOTE] if settings.short else []
     try:
         for step in (_voltage, _hysteresis, _charge, _images):
             step(rep, run)
@@ -438,6 +453,7 @@ def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "
         rep.interrupted = True
         raise
     finally:
+        _marks.clear()
         with open(rep.path("report.json"), "w", encoding="utf-8") as fh:
             json.dump(rep.numbers, fh, indent=1, default=float)
         write_markdown(rep)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import PiezoScannerError
 from .instrument import InstrumentConfig
-from .simulator import excitation_summary, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
+from .simulator import excitation_summary, linear_dx, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
 from .metrics import scan_metrics
 
 
@@ -53,7 +53,7 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
         "scan.waveform": spec.waveform, "scan.feedforward": spec.feedforward, "scan.ff_model": spec.ff_model,
         "scan.ff_fit_file": spec.ff_fit_file, "scan.band_low_hz": float(spec.band_low_hz),
         "scan.band_high_hz": float(spec.band_high_hz), "scan.excite": spec.excite,
-        "scan.period_samples": int(spec.period_samples),
+        "scan.period_samples": int(spec.period_samples), "scan.harmonics": int(spec.harmonics),
     }
 
 
@@ -134,7 +134,7 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
         metrics = {"excitation": excitation_summary(spec, cfg.rate_hz)}
     elif n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
         metrics = scan_metrics(res.d[:, 0], desired, res.u[:, 0], cfg.rate_hz, spec.frequency_hz,
-                               settle_time_s(cfg, spec), saturated, spec.waveform)
+                               settle_time_s(cfg, spec), saturated, spec.waveform, linear_dx(cfg, res.u))
     rtf = col.loop_rtf(cfg.rate_hz)
     metrics.update({"samples": n_done, "real_time_factor": rtf, "wall_s": wall,
                     "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
@@ -285,10 +285,12 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     """One process per node (as `ros2 run` starts them); this process only collects the samples."""
     from rclpy.node import Node
 
-    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rclpy.serialization import deserialize_message
+
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
 
     from . import wire
-    from .ros_io import LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
+    from .ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context, take_all
 
     cfg, n, ov = prepare(config, spec)
     path = os.path.abspath(cfg_path(config))
@@ -306,7 +308,15 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         k, _, _, vx, vy, dx, dy = wire.unpack_measurement(b)
         col.on_measurement(k, vx, vy, dx, dy)
 
-    loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas)])
+    plant_status = {}  # the plant's last status: its count of saturated samples
+
+    def on_status(b):
+        msg = deserialize_message(b, ScannerStatus)
+        if msg.node.endswith("plant_emulator"):
+            plant_status["saturated"] = msg.saturated_samples
+
+    status_sub = node.create_subscription(ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True)
+    loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas), (status_sub, on_status)])
     from .graph import TAKE_BATCH_S, StopFlag
 
     stop = StopFlag(ctx)
@@ -384,9 +394,10 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
+        take_all(status_sub, on_status)  # the plant's final status, sent before it exited
         node.destroy_node()
         ctx.try_shutdown()
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
-    run = _finish(cfg, spec, col, wall, interrupted, {"exit_codes": codes}, 0)
+    run = _finish(cfg, spec, col, wall, interrupted, {"exit_codes": codes}, plant_status.get("saturated", 0))
     return run

@@ -60,6 +60,7 @@ class ScanSpec:
     excite: str = "x"  # x | y | xy (xy: the multisine only, on alternate lines)
     period_samples: int = 8192  # the excitation's period; FRF lines every rate / period_samples Hz
     ff_fit_file: str = ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
+    harmonics: int = 0  # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
 
     @property
     def is_excitation(self) -> bool:
@@ -91,6 +92,8 @@ class ScanSpec:
             refuse("controller", self.controller, " | ".join(MODES))
         if self.feedforward not in FEEDFORWARDS:
             refuse("feedforward", self.feedforward, " | ".join(FEEDFORWARDS))
+        if not (isinstance(self.harmonics, int) and not isinstance(self.harmonics, bool) and self.harmonics >= 0):
+            refuse("harmonics", self.harmonics, "a whole number >= 0 (0: every odd harmonic below Nyquist)")
         if self.ff_model not in FF_MODELS:
             refuse("ff_model", self.ff_model, " | ".join(FF_MODELS))
         if self.feedforward == "closed-loop" and self.controller == "off":
@@ -188,7 +191,8 @@ class ReferenceGenerator:
         if spec.feedforward == "none":
             rx = raw
         else:
-            rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0)
+            rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0,
+                                 spec.harmonics)
         ry = ramp(t, spec.y_amplitude, self.frame_s)
         return rx, ry, raw, self.dc * raw * UM
 
@@ -249,8 +253,9 @@ def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunR
                      ins.saturated_samples, ins.rejected_inputs, "stepped")
 
 
-def _linear_loop(cfg: InstrumentConfig, spec: ScanSpec) -> StateSpace:
-    """r (2) -> [V_x, V_y, d_x(um), d_y(um), tube input u_eff (2), drive u (2)] of the linear chain."""
+def _linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> StateSpace:
+    """r (2) -> [V_x, V_y, d_x(um), d_y(um), tube input u_eff (2), drive u (2)] of the linear chain
+    (no rails, no hysteresis) closed by ``controller`` ('off': r is the drive)."""
     tube = tube_zoh(cfg)
     # the tube also reports its own inputs, to check rails and thresholds afterwards
     tube = StateSpace(tube.A, tube.B, np.vstack([tube.C, np.zeros((2, 4))]), np.vstack([tube.D, np.eye(2)]), tube.dt)
@@ -262,7 +267,7 @@ def _linear_loop(cfg: InstrumentConfig, spec: ScanSpec) -> StateSpace:
         plant = series(amp, tube)
     else:
         plant = tube  # no hysteresis: the charge amplifier delivers q = q_cmd exactly
-    des = design_for(cfg.axis, spec.controller, spec.shift_rad_s)
+    des = design_for(cfg.axis, controller, shift_rad_s)
     if des is None:
         n = plant.A.shape[0]
         return StateSpace(plant.A, plant.B, np.vstack([plant.C, np.zeros((2, n))]),
@@ -271,8 +276,9 @@ def _linear_loop(cfg: InstrumentConfig, spec: ScanSpec) -> StateSpace:
     return interconnect(plant, block_diag_ss(kd, kd), feedback=(0, 1))
 
 
-def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int) -> np.ndarray:
-    """The capacitive sensor of :mod:`piezo_scanner.sensors` over a whole array (same samples as stepping)."""
+def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: bool = True) -> np.ndarray:
+    """The capacitive sensor of :mod:`piezo_scanner.sensors` over a whole array (same samples as stepping;
+    without its noise when not ``noise``)."""
     from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
 
     from .sensors import CapacitiveSensor
@@ -282,7 +288,7 @@ def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int) -> np.ndar
     y = s.gain * d_um * UM
     if s._a:
         y = lfilter([1.0 - s._a], [1.0, -s._a], y)
-    if s._sigma:
+    if s._sigma and noise:
         blocks = -(-len(y) // 4096)
         noise = np.concatenate([s._rng.standard_normal(4096) * s._sigma for _ in range(blocks)])
         y = y + noise[:len(y)]
@@ -291,7 +297,7 @@ def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int) -> np.ndar
 
 def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
     """The loop as one LTI system; None when the run leaves the linear range (then it must be stepped)."""
-    sys = _linear_loop(cfg, spec)
+    sys = _linear_loop(cfg, spec.controller, spec.shift_rad_s)
     y = BlockSimulator(sys, 64).run(refs.r)[0]
     u_eff, u = y[:, 4:6], y[:, 6:8]
     if not (np.all(np.isfinite(refs.r))):
@@ -308,6 +314,16 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
     return RunResult(refs.t, refs.r, u, y[:, 0:2], d, refs.desired_dx_m, refs.raw_x, 0, 0, "block")
 
 
+def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
+    """d_x (m) of the linear instrument (amplifier without rails, no hysteresis, noise-free sensor) for the
+    drive commands ``u`` (N, 2): the reference of ``hysteresis_width_pct`` (:mod:`piezo_scanner.metrics`)."""
+    u = np.asarray(u, float)
+    if len(u) == 0:
+        return np.zeros(0)
+    y = BlockSimulator(_linear_loop(cfg, "off", 0.0), 64).run(np.nan_to_num(u))[0]
+    return _sensor_array(cfg, y[:, 2], 0, noise=False)
+
+
 def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
     ex = spec.excitation(rate_hz)
     return {"waveform": ex.kind, "excite": ex.excite, "amplitude": ex.amplitude, "band_hz": [ex.band_low_hz,
@@ -318,7 +334,7 @@ def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
 def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
     """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
     drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
-    poles = _linear_loop(cfg, spec).poles()
+    poles = _linear_loop(cfg, spec.controller, spec.shift_rad_s).poles()
     poles = poles[np.abs(poles) > 0]
     rate = -np.log(np.abs(poles)) * cfg.rate_hz  # decay rates, 1/s
     extra = 0.0
@@ -346,7 +362,7 @@ def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tup
         metrics = {"excitation": excitation_summary(spec, cfg.rate_hz), "saturated_samples": res.saturated_samples}
     else:
         metrics = scan_metrics(res.d[:, 0], res.desired_dx_m, res.u[:, 0], cfg.rate_hz, spec.frequency_hz, settle,
-                               res.saturated_samples, spec.waveform)
+                               res.saturated_samples, spec.waveform, linear_dx(cfg, res.u))
     metrics["rejected_inputs"] = res.rejected_inputs
     metrics["method"] = res.method
     metrics["samples"] = int(len(res.t))
