@@ -128,8 +128,8 @@ def axis_response(model: AxisModel, w: np.ndarray, dt: float) -> np.ndarray:
 
 def two_mode_response(model: AxisModel, split: float, weight: float, w: np.ndarray, dt: float) -> np.ndarray:
     """(F, 2): ``weight`` x mode 1 + (1 - weight) x mode 2, omega_{1,2}^2 = omega^2 (1 +- split)."""
-    h1 = axis_response(model.with_resonance_scaled(math.sqrt(1.0 + split)), w, dt)
-    h2 = axis_response(model.with_resonance_scaled(math.sqrt(1.0 - split)), w, dt)
+    h1 = axis_response(model.with_frequency_scaled(math.sqrt(1.0 + split)), w, dt)
+    h2 = axis_response(model.with_frequency_scaled(math.sqrt(1.0 - split)), w, dt)
     return weight * h1 + (1.0 - weight) * h2
 
 

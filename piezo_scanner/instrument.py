@@ -37,7 +37,7 @@ class InstrumentConfig:
     axis: AxisModel
     rate_hz: float = 20000.0
     coupling: Coupling = field(default_factory=Coupling)
-    perturb: float = 1.0  # resonance factor of the added mass (Figs. 9, 17); 1 = nominal
+    perturb: float = 1.0  # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
     amp_gain: float = 1.0
     amp_rail_V: float = 200.0
     amp_bandwidth_hz: float = 0.0
@@ -66,7 +66,8 @@ class InstrumentConfig:
         return self.amp_rail_V if self.drive == "voltage" else self.charge_rail_V
 
     def tube(self) -> TwoAxisTube:
-        axis = self.axis if self.perturb == 1.0 else self.axis.with_resonance_scaled(self.perturb)
+        """The two-axis tube; with ``perturb`` != 1 the added mass of :meth:`AxisModel.with_added_mass`."""
+        axis = self.axis if self.perturb == 1.0 else self.axis.with_added_mass(self.perturb)
         return TwoAxisTube(axis, self.coupling)
 
     @staticmethod

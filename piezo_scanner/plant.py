@@ -142,15 +142,33 @@ class AxisModel:
         D = np.array([[self.d], [self.c1]])
         return StateSpace(A, B, C, D)
 
-    def with_resonance_scaled(self, factor: float) -> "AxisModel":
-        """The tube with an added mass: resonance frequency times ``factor``, DC gains kept (Figs. 9, 17).
+    def with_frequency_scaled(self, factor: float) -> "AxisModel":
+        """The same mode at ``factor`` times the natural frequency, damping ratio and DC gains kept.
 
-        The mass lowers omega; the damping ratio is kept; k1, c3 scale with omega^2 so that
-        ``k1/omega^2`` and ``c3/omega^2`` stay.
+        The form of the tube's two bending modes (:meth:`piezo_scanner.tube.TwoAxisTube.modes`,
+        ``omega_1,2^2 = omega^2 (1 +- mode_split)``): modes of one tube, taken with the same damping
+        ratio and the same DC gains. omega^2, k1, c3 scale with factor^2 (so that ``k1/omega^2`` and
+        ``c3/omega^2`` stay), 2 zeta omega and c2 with factor; d1, c1 stay. Not an added mass: that is
+        :meth:`with_added_mass`.
         """
         f2 = factor * factor
         return AxisModel(self.drive, self.k1 * f2, self.two_zeta_omega * factor, self.omega_sq * f2,
                          self.d1, self.c1, self.c2 * factor, self.c3 * f2)
+
+    def with_added_mass(self, alpha: float) -> "AxisModel":
+        """The tube with an added mass that moves the resonance frequency to ``alpha`` times omega (Figs. 9, 17).
+
+        Same stiffness, same dashpot, mass m' = m / alpha^2: omega^2 = k/m and 2 zeta omega = c/m both
+        scale with alpha^2 (the damping ratio scales with alpha, the decay rate zeta omega with
+        alpha^2), and the modal residues, a force over the mass, with alpha^2 too. With
+        ``a2 = alpha^2``: ``k1' = a2 k1``, ``two_zeta_omega' = a2 two_zeta_omega``, ``omega_sq' = a2 omega_sq``
+        and, since ``G_d = c1 + ((c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)) / den`` has the residue
+        numerator ``(c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)``, ``c2' = a2 c2`` and ``c3' = a2 c3``. The
+        feed-throughs d1 and c1 stay, and so do the DC gains ``k1/omega^2 + d1`` and ``c3/omega^2``.
+        """
+        a2 = alpha * alpha
+        return AxisModel(self.drive, self.k1 * a2, self.two_zeta_omega * a2, self.omega_sq * a2,
+                         self.d1, self.c1, self.c2 * a2, self.c3 * a2)
 
     def as_dict(self) -> dict[str, float | str]:
         return {"drive": self.drive, "k1": self.k1, "two_zeta_omega": self.two_zeta_omega,

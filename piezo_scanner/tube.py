@@ -63,9 +63,12 @@ class TwoAxisTube:
     coupling: Coupling = Coupling()
 
     def modes(self) -> tuple[AxisModel, AxisModel]:
+        """The two bending modes, ``omega_1,2^2 = omega^2 (1 +- mode_split)``, each with the damping ratio and
+        the DC gains of the axis (:meth:`AxisModel.with_frequency_scaled`): the coupling's assumption of two
+        modes of one tube, not an added mass."""
         e = self.coupling.mode_split
-        return (self.axis.with_resonance_scaled(math.sqrt(1.0 + e)),
-                self.axis.with_resonance_scaled(math.sqrt(1.0 - e)))
+        return (self.axis.with_frequency_scaled(math.sqrt(1.0 + e)),
+                self.axis.with_frequency_scaled(math.sqrt(1.0 - e)))
 
     def state_space(self) -> StateSpace:
         c = self.coupling

@@ -107,16 +107,19 @@ def test_cross_coupling_negligible_off_resonance_significant_near_it_and_asymmet
     assert abs(20 * math.log10(abs(Hx[3]) / abs(Hy[2]))) > 0.5  # G_yx != G_xy
 
 
-def test_perturbation_lowers_resonance_and_keeps_dc_gains():
+def test_perturbation_is_an_added_mass_lower_resonance_slower_decay_same_dc_gains():
+    """Figs. 9, 17: the added mass (m' = m / alpha^2, same stiffness and dashpot) moves the resonance by alpha and
+    the decay rate c / 2m by alpha^2; the DC gains stay."""
     base = uncoupled("voltage")
     u = np.tile([1.0, 0.0], (8000, 1))
     y0, _ = stepped(base, u)
     y1, _ = stepped(replace(base, perturb=0.95), u)
     assert y1[-1, 0] == pytest.approx(y0[-1, 0], rel=1e-3)
     assert y1[-1, 2] == pytest.approx(y0[-1, 2], rel=1e-3)
-    w0, _ = impulse_modes(y0[:, 0], 1 / RATE)
-    w1, _ = impulse_modes(y1[:, 0], 1 / RATE)
+    w0, s0 = impulse_modes(y0[:, 0], 1 / RATE)
+    w1, s1 = impulse_modes(y1[:, 0], 1 / RATE)
     assert w1 / w0 == pytest.approx(0.95, rel=2e-3)
+    assert s1 / s0 == pytest.approx(0.95 ** 2, rel=0.01)
 
 
 def test_saturation_is_counted_at_the_rails():

@@ -61,9 +61,56 @@ def test_charge_drive_relation_eq_58_holds_roughly():
     assert q.omega > v.omega
 
 
-def test_resonance_scaling_keeps_dc_gains(plant):
-    p2 = plant.with_resonance_scaled(0.95)
+def test_frequency_scaling_of_the_mode_split_keeps_damping_ratio_and_dc_gains(plant):
+    """The coupling's two bending modes (tube.TwoAxisTube.modes): same damping ratio, same DC gains."""
+    p2 = plant.with_frequency_scaled(0.95)
     assert np.isclose(p2.omega, 0.95 * plant.omega)
     assert np.isclose(p2.zeta, plant.zeta)
     assert np.isclose(p2.dc_gain_y(), plant.dc_gain_y())
     assert np.isclose(p2.dc_gain_d(), plant.dc_gain_d())
+
+
+@pytest.mark.parametrize("alpha", [0.9, 0.95, 1.05])
+def test_added_mass_scales_decay_rate_and_residues_with_alpha_squared(plant, alpha):
+    """Figs. 9, 17: an added mass at the same stiffness and dashpot, m' = m / alpha^2. The poles, found here
+    as the roots of the new denominator, have their real part (-c / 2m) times alpha^2 and their modulus
+    (sqrt(k/m)) times alpha; the DC gains and the feed-throughs stay; the residues (force over mass) of the
+    modal part scale with alpha^2 against the same pole pair."""
+    a2 = alpha * alpha
+    p2 = plant.with_added_mass(alpha)
+    poles0 = np.roots([1.0, plant.two_zeta_omega, plant.omega_sq])
+    poles1 = np.roots([1.0, p2.two_zeta_omega, p2.omega_sq])
+    up0, up1 = poles0[np.argmax(poles0.imag)], poles1[np.argmax(poles1.imag)]
+    lo1 = poles1[np.argmin(poles1.imag)]
+    assert up1.real == pytest.approx(a2 * up0.real, rel=1e-12)
+    assert abs(up1) == pytest.approx(alpha * abs(up0), rel=1e-12)
+    # the damping is c/m: 2 zeta omega scales with alpha^2, not with alpha (the damping ratio with alpha)
+    assert p2.two_zeta_omega == pytest.approx(a2 * plant.two_zeta_omega, rel=1e-12)
+    assert abs(p2.two_zeta_omega - alpha * plant.two_zeta_omega) > 0.01 * plant.two_zeta_omega
+    assert p2.zeta == pytest.approx(alpha * plant.zeta, rel=1e-12)
+    # DC gains and feed-throughs, from the transfer functions themselves
+    assert p2.G_y(0.0).real == pytest.approx(plant.G_y(0.0).real, rel=1e-12)
+    assert p2.G_d(0.0).real == pytest.approx(plant.G_d(0.0).real, rel=1e-12)
+    big = 1e12j
+    assert p2.G_y(big).real == pytest.approx(plant.d1, abs=1e-9)
+    assert p2.G_d(big).real == pytest.approx(plant.c1, abs=1e-9)
+    # residues at the upper pole, numerically: (s - p) G(s) at s next to p
+    eps = 1e-6 * abs(up1)
+    res_y = eps * (p2.G_y(up1 + eps) - p2.d1)
+    res_d = eps * (p2.G_d(up1 + eps) - p2.c1)
+    want_y = a2 * plant.k1 / (up1 - lo1)
+    want_d = a2 * ((plant.c2 - plant.c1 * plant.two_zeta_omega) * up1 + plant.c3 - plant.c1 * plant.omega_sq) / (
+        up1 - lo1)
+    assert abs(res_y / want_y - 1) < 1e-5
+    assert abs(res_d / want_d - 1) < 1e-5
+    # lightly damped: the residue of G_y itself grows by about alpha (k1 / (2 j omega_d), k1 times alpha^2)
+    res0 = plant.k1 / (up0 - poles0[np.argmin(poles0.imag)])
+    assert abs(res_y) / abs(res0) == pytest.approx(alpha, rel=1e-3)
+
+
+def test_instrument_perturbation_is_the_added_mass():
+    from piezo_scanner.instrument import InstrumentConfig
+
+    cfg = InstrumentConfig.load("voltage", perturb=0.95)
+    assert cfg.tube().axis == cfg.axis.with_added_mass(0.95)
+    assert InstrumentConfig.load("voltage").tube().axis == cfg.axis
