@@ -16,7 +16,8 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "drive": ("voltage | charge: Table I or Table II", None, None, True),
     "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
     "perturb": ("added mass: resonance frequency times this factor (Figs. 9, 17)", 0.5, 1.5, True),
-    "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault, s", 0.001, 3600.0,
+    "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault (the controller: "
+                  "for a measurement or a reference before it flags a fault), s", 0.001, 3600.0,
                   False),
     "retransmit_s": ("wall time after which an unanswered message is sent again, s", 0.001, 60.0, False),
     "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2 ** 62, False),
@@ -79,7 +80,7 @@ PHYSICS = ("drive", "loop_rate_hz", "plant.", "coupling.", "sensor.", "voltage_a
 NODE_PARAMS = {
     "plant_emulator": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
                                  "status_period_s", "min_subscribers", "min_clock_subscribers", "cpu_wake_latency_us", "cpu_core"),
-    "pvpf_controller": PHYSICS + ("controller.", "retransmit_s", "status_period_s", "min_subscribers",
+    "pvpf_controller": PHYSICS + ("controller.", "retransmit_s", "timeout_s", "status_period_s", "min_subscribers",
                                   "cpu_wake_latency_us", "cpu_core"),
     "raster_generator": PHYSICS + ("controller.", "scan.", "status_period_s"),
 }

@@ -4,6 +4,8 @@ Subscribes ``measurement`` (uses V_x-, V_y-: eq. 13) and ``reference`` (Referenc
 ``drive`` = controller output + reference (eq. 12) one sample ahead, and ``status``. The
 controller is designed at start by pole placement (eqs. 29-50) from the plant model of the
 parameters; ``controller.enabled`` switches it in or out at run time, at a sample boundary.
+A controller started while a loop runs joins it at the plant's sample, with its state at zero;
+faults (no measurement or no reference for ``timeout_s``, rogue values): docs/faults.md.
 """
 from __future__ import annotations
 
@@ -20,10 +22,10 @@ from .controller import LoopController, design_for
 from .cpu import IDLE_RELEASE_S
 from .graph import run_node
 from .instrument import InstrumentConfig
-from .lockstep import ControllerSide
+from .lockstep import ControllerSide, limits_for
 from .parameters import node_defaults
 from .ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     LoopNodeMixin, refuse_read_only)
+                     LoopNodeMixin, peer_faults, refuse_read_only)
 
 
 class PVPFController(LoopNodeMixin, Node):
@@ -37,8 +39,10 @@ class PVPFController(LoopNodeMixin, Node):
         self.rate = self.cfg.rate_hz
         self.design = design_for(self.cfg.axis, p["controller.type"], p["controller.shift_rad_s"])
         loop = LoopController(self.design, self.cfg.dt, enabled=bool(p["controller.enabled"]))
-        self.side = ControllerSide(loop)
-        self.retransmit_s, self.status_period = p["retransmit_s"], p["status_period_s"]
+        self.limits = limits_for(self.cfg)
+        self.side = ControllerSide(loop, retransmit_s=p["retransmit_s"], timeout_s=p["timeout_s"], limits=self.limits)
+        self.status_period = p["status_period_s"]
+        self.peer_faults: list[str] = []
         self.min_subscribers = int(p["min_subscribers"])
         self.init_cpu(p)
         self._progress = (0, 0.0)  # (next drive, when it last moved): the CPU latency request follows the loop
@@ -49,7 +53,6 @@ class PVPFController(LoopNodeMixin, Node):
                                                 raw=True, **LEAN_SUB)
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
-        self.last_send = time.monotonic()
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
         self.malformed = 0
@@ -60,7 +63,8 @@ class PVPFController(LoopNodeMixin, Node):
                 f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}")
 
     def _on_set(self, params):
-        bad = refuse_read_only(params, set(self.params) - {"controller.enabled", "retransmit_s", "status_period_s"})
+        bad = refuse_read_only(params, set(self.params) - {"controller.enabled", "retransmit_s", "timeout_s",
+                                                           "status_period_s"})
         if bad:
             return bad
         for q in params:
@@ -70,7 +74,9 @@ class PVPFController(LoopNodeMixin, Node):
                                                reason="controller.type is 'off': there is no controller to switch on")
                 self.side.request_enabled(bool(q.value))
             elif q.name == "retransmit_s":
-                self.retransmit_s = q.value
+                self.side.retransmit_s = q.value
+            elif q.name == "timeout_s":
+                self.side.timeout_s = q.value
             elif q.name == "status_period_s":
                 self.status_period = q.value
         return SetParametersResult(successful=True)
@@ -84,11 +90,21 @@ class PVPFController(LoopNodeMixin, Node):
 
     def on_measurement_bytes(self, data: bytes) -> None:
         try:
-            sample, _, _, vx, vy, _, _ = wire.unpack_measurement(data)
+            sample, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
         except ValueError:
             self.malformed += 1
             return
-        self._send(self.side.on_measurement(sample, vx, vy))
+        self._send(self.side.on_measurement(sample, vx, vy, dx=dx, dy=dy))
+        if self.side.events:
+            self._log_events()
+
+    def _log_events(self) -> None:
+        for line in self.side.events:
+            if "(fault)" in line:
+                self.get_logger().error(line)
+            else:
+                self.get_logger().info(line)
+        self.side.events.clear()
 
     def on_reference_bytes(self, data: bytes) -> None:
         msg = deserialize_message(data, ReferenceBlock)
@@ -103,7 +119,6 @@ class PVPFController(LoopNodeMixin, Node):
             return
         sec, ns = wire.stamp_of(d[0], self.rate)
         self.pub.publish(wire.pack_drive(d[0], sec, ns, d[1], d[2]))
-        self.last_send = time.monotonic()
 
     def poll(self, now: float) -> None:
         side = self.side
@@ -111,20 +126,24 @@ class PVPFController(LoopNodeMixin, Node):
             self._progress = (side.next_drive, now)
         self.hold_cpu_latency(side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S)
         if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
-            self._send(side.start())
-        elif side.last_drive is not None and not side.waiting_for_reference and now - self.last_send > self.retransmit_s:
-            side.counters.retransmissions += 1
-            self._send(side.last_drive)
+            self._send(side.start(now))
+        else:
+            self._send(side.poll(now))
+        if side.events:
+            self._log_events()
         if now - self.last_status > self.status_period:
             self.publish_status(now)
 
     def publish_status(self, now: float) -> None:
         self.last_status = now
         side = self.side
-        mode = "finished" if side.finished else ("waiting" if side.waiting_for_reference or side.next_drive == 0
+        self.peer_faults = peer_faults(self, [(self.sub, "measurement", "plant"), (self.pub, "drive", "controller")],
+                                       self.peer_faults)
+        mode = "finished" if side.finished else ("fault" if side.faults or self.peer_faults else
+                                                 "waiting" if side.waiting_for_reference or side.next_drive == 0
                                                  else "running")
         msg = fill_status(ScannerStatus(), self.get_name(), mode, max(side.next_drive - 1, 0), self.rate,
-                          side.counters, [], self.meter.update(side.next_drive),
+                          side.counters, self.peer_faults + side.log.status_lines(), self.meter.update(side.next_drive),
                           controller_enabled=side.controller.enabled, switch_sample=side.switch_sample)
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)

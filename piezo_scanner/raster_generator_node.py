@@ -1,6 +1,9 @@
 """raster_generator: the raster reference, triangle in x and slow ramp in y, with input shaping (eqs. 7, 54, 68).
 
-Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the plant's ``/clock``;
+Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the plant's ``/clock``
+(transient-local: the first block waits for it, and a generator started while a loop runs starts at
+the block of the loop's sample); the block with the scan's last sample says so (``last``), and the
+plant and the controller end there. The node exits once the plant's ``/clock`` reaches that sample.
 ``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
 """
 from __future__ import annotations
@@ -16,7 +19,7 @@ from .errors import PiezoScannerError
 from .graph import run_node
 from .instrument import InstrumentConfig
 from .parameters import node_defaults
-from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
+from .ros_io import CLOCK_STATE_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
 from .simulator import ReferenceGenerator, ScanSpec
 
 
@@ -48,10 +51,11 @@ class RasterGenerator(Node):
         self.gen = ReferenceGenerator(self.cfg, self.spec)
         self.total = int(round(p["scan.duration_s"] * self.rate))  # 0: endless
         self.block, self.lead = int(p["scan.block_size"]), int(p["scan.lead_blocks"])
-        self.published = 0  # samples published
-        self.clock_sample = 0
+        self.published = 0  # samples published (the next block's start)
+        self.clock_sample = -1  # the plant's newest /clock, as a sample index (-1: not heard yet)
+        self.finished = False
         self.pub = self.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
-        self.sub_clock = self.create_subscription(Clock, "/clock", self.on_clock_bytes, CLOCK_QOS, raw=True,
+        self.sub_clock = self.create_subscription(Clock, "/clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True,
                                                   **LEAN_SUB)
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
@@ -91,15 +95,28 @@ class RasterGenerator(Node):
 
     @property
     def done(self) -> bool:
-        return False  # it serves late joiners until stopped
+        """The loop reached the scan's last sample (an endless scan: never); until then it serves late joiners."""
+        return self.finished
 
     def on_clock_bytes(self, data: bytes) -> None:
         c = deserialize_message(data, Clock)
-        self.clock_sample = int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate))
+        sample = int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate))
+        if self.clock_sample < 0 and self.published == 0 and sample >= self.block:
+            # started while a loop runs: from the block of the loop's sample on (a block depends on its index only)
+            self.published = sample // self.block * self.block
+            self.get_logger().info(f"joined a running loop at sample {sample}: reference from sample "
+                                   f"{self.published} on")
+        self.clock_sample = max(self.clock_sample, sample)
+        if self.total and self.clock_sample >= self.total - 1 and not self.finished:
+            self.finished = True
+            self.get_logger().info(f"scan finished: the loop reached its last sample ({self.total - 1})")
         self.fill()
 
     def fill(self) -> None:
-        """Publish blocks until the reference is ``lead`` blocks ahead of the loop, or the scan is complete."""
+        """Publish blocks until the reference is ``lead`` blocks ahead of the loop, or the scan is complete;
+        nothing before the plant's first /clock (it says where the loop stands)."""
+        if self.clock_sample < 0:
+            return
         while self.published < self.clock_sample + self.lead * self.block:
             if self.total and self.published >= self.total:
                 return
@@ -115,7 +132,7 @@ class RasterGenerator(Node):
         self.fill()
         if now - self.last_status > self.status_period:
             self.last_status = now
-            mode = "finished" if self.total and self.published >= self.total else "running"
+            mode = ("finished" if self.finished else "waiting" if self.clock_sample < 0 else "running")
             self.pub_status.publish(fill_status(ScannerStatus(), self.get_name(), mode,
                                                 max(self.published - 1, 0), self.rate))
 

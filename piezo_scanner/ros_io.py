@@ -43,6 +43,11 @@ STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=R
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
+# the plant's /clock, and the raster generator's subscription to it: transient-local, so a generator that
+# starts while a loop runs gets the newest /clock at once and knows where the loop stands (volatile
+# subscribers, such as the recorder's or a use_sim_time node's, still match)
+CLOCK_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
 LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
@@ -179,14 +184,34 @@ def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters
     msg.controller_enabled = bool(controller_enabled)
     msg.controller_switch_sample = int(switch_sample)
     msg.saturated_samples = int(saturated)
+    faults = list(faults)
     if counters is not None:
-        msg.rejected_nonfinite = counters.rejected_nonfinite
+        # rejected_nonfinite counts NaN/Inf and finite values outside the physical limits (lockstep.Limits)
+        out_of_range = getattr(counters, "rejected_range", 0)
+        msg.rejected_nonfinite = counters.rejected_nonfinite + out_of_range
+        if out_of_range:
+            faults.append(f"rejected out of range: {out_of_range}")
         msg.rejected_duplicate = counters.rejected_duplicate
         msg.rejected_index = counters.rejected_index
         msg.timeouts = counters.timeouts
-    msg.faults = list(faults)
+    msg.faults = faults
     msg.real_time_factor = float(rtf) if math.isfinite(rtf) else 0.0
     return msg
+
+
+def peer_faults(node, endpoints, previous=()) -> list[str]:
+    """Faults for per-sample topics with more publishers than the loop has: ``endpoints`` are
+    (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""
+    out = []
+    for ep, topic, role in endpoints:
+        n = node.count_publishers(ep.topic_name)
+        if n > 1:
+            out.append(f"{n} publishers on '{ep.topic_name}' (one {role} expected): a second {role} or a rogue node "
+                       "in this domain")
+    for line in out:
+        if line not in previous:
+            node.get_logger().error(line)
+    return out
 
 
 def flush(*publishers, timeout_s: float = 5.0) -> None:

@@ -47,12 +47,13 @@ def test_message_exchange_gives_the_offline_samples_bit_for_bit(cfg):
 
 def test_bad_messages_never_reach_the_physics(cfg):
     plant, _ = sides(cfg)
-    assert plant.on_drive(0, 1.0, 0.0)[0] == 0
+    assert plant.on_drive(0, 1.0, 0.0, now=0.0)[0] == 0
     state = list(plant.instrument.x)
-    assert plant.on_drive(1, math.nan, 0.0) is None
-    assert plant.on_drive(1, 0.0, math.inf) is None
-    assert plant.on_drive(5, 1.0, 0.0) is None  # ahead
-    again = plant.on_drive(0, 1.0, 0.0)  # duplicate: the last measurement again, state untouched
+    assert plant.on_drive(1, math.nan, 0.0, now=0.0) is None
+    assert plant.on_drive(1, 0.0, math.inf, now=0.0) is None
+    assert plant.on_drive(5, 1.0, 0.0, now=0.0) is None  # ahead
+    # duplicate, after half a retransmission period: the last measurement again, state untouched
+    again = plant.on_drive(0, 1.0, 0.0, now=plant.retransmit_s)
     assert again[0] == 0
     assert plant.instrument.x == state and plant.next_sample == 1
     c = plant.counters
@@ -61,35 +62,41 @@ def test_bad_messages_never_reach_the_physics(cfg):
 
 def test_timeout_drives_zero_and_the_loop_resumes(cfg):
     plant, ctrl = sides(cfg)
-    assert plant.on_timeout() is None  # not started: wait for the first drive without a fault
+    assert plant.on_timeout(now=0.0) is None  # not started: wait for the first drive without a fault
     ctrl.refs.add(0, np.ones(100), np.zeros(100))
-    m = plant.on_drive(*ctrl.start())
-    d = ctrl.on_measurement(*m[:3])
+    m = plant.on_drive(*ctrl.start(now=0.0), now=0.0)
+    d = ctrl.on_measurement(*m[:3], now=0.0)
     # the controller goes quiet: the plant drives zero for sample 1 and flags it
-    m1 = plant.on_timeout()
+    assert plant.poll(now=0.9) == m  # the last measurement again (retransmission), no fault yet
+    assert not plant.faults
+    m1 = plant.poll(now=1.1)
     assert m1[0] == 1 and plant.counters.timeouts == 1 and plant.faults
     ref = Instrument(cfg)
     ref.step(1.0, 0.0)
     assert m1[1:] == ref.step(0.0, 0.0)
     # the drive for sample 1 arrives late: a duplicate now; the new measurement 1 gets drive 2
-    assert plant.on_drive(*d) == m1
-    d2 = ctrl.on_measurement(*m1[:3])
+    assert plant.on_drive(*d, now=1.3) == m1
+    d2 = ctrl.on_measurement(*m1[:3], now=1.3)
     assert d2[0] == 2
-    m2 = plant.on_drive(*d2)
+    m2 = plant.on_drive(*d2, now=1.3)
     assert m2[0] == 2 and not plant.faults  # resumed: the fault clears
 
 
 def test_retransmission_rules(cfg):
     plant, ctrl = sides(cfg)
     ctrl.refs.add(0, np.ones(100), np.zeros(100))
-    d0 = ctrl.start()
-    m0 = plant.on_drive(*d0)
-    d1 = ctrl.on_measurement(*m0[:3])
+    d0 = ctrl.start(now=0.0)
+    m0 = plant.on_drive(*d0, now=0.0)
+    d1 = ctrl.on_measurement(*m0[:3], now=0.0)
+    # a copy of m0 that crossed d1 on its way is not answered
+    assert ctrl.on_measurement(*m0[:3], now=0.01) is None
     # the plant did not get d1 and sends m0 again: the controller sends d1 again, state unchanged
-    assert ctrl.on_measurement(*m0[:3]) == d1
+    assert plant.poll(now=0.3) == m0
+    assert ctrl.on_measurement(*m0[:3], now=0.3) == d1
     assert ctrl.counters.retransmissions == 1
+    assert ctrl.on_measurement(*m0[:3], now=0.31) is None  # at most once per half retransmission period
     # the controller did not get m0 and sends d0 again: the plant sends m0 again
-    assert plant.on_drive(*d0) == m0
+    assert plant.on_drive(*d0, now=0.6) == m0
 
 
 def test_controller_switch_takes_effect_at_a_sample_boundary(cfg):
