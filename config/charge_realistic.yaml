@@ -48,7 +48,11 @@
       rail_V: 200.0
       bandwidth_hz: 0.0
     hysteresis:
-      # The same tube material as config/voltage.yaml, in terms of the electrode voltage v_L.
+      # The same tube material as config/voltage.yaml, in terms of the electrode voltage v_L
+      # (the keys are explained there). It leaks in only below f_c (charge_amplifier.f_c_hz).
       enabled: true
-      thresholds_V: [37.0, 37.5, 38.0, 38.5, 41.0, 41.5, 42.0, 42.5]
-      weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]
+      form: bump                   # bump | list
+      operators: 50                # number of play operators, 2 to 500
+      threshold_min_V: 37.0        # V, the smallest threshold
+      threshold_max_V: 42.0        # V, the incremental gain is back to 1 above it
+      peak_gain: 2.5               # the largest extra incremental gain dv_eff/dv - 1

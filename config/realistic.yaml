@@ -46,10 +46,17 @@
       bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
     hysteresis:
       # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v],
-      # v the electrode voltage. Under PVPF the electrode sees about 1.22 x the reference at
-      # 40 Hz (the loop's DC gain), so a 30 V reference (Figs. 14-17) keeps it below 37 V: linear;
-      # a 32 V reference (Fig. 18) takes it to 39 V: a loop of about 8 % of the range. The
-      # negative weights bring the incremental gain back to 1 above 42.5 V.
+      # v the electrode voltage (piezo_scanner/hysteresis.py). form bump: `operators` thresholds
+      # evenly spaced from threshold_min_V up, r_j = r_0 + j (r_max - r_0) / n, with weights that make
+      # the incremental gain on first loading 1 + peak_gain sin(pi (v - r_0) / (r_max - r_0)) between
+      # r_0 and r_max and 1 elsewhere: loops with rounded tips and no corner (Fig. 18). Under PVPF
+      # the electrode sees about 1.22 x the reference at 40 Hz (the loop's DC gain), so a 30 V
+      # reference (Figs. 14-17) keeps it below 36.7 V: linear, H = 0 exactly; a 32 V sine reference
+      # (Fig. 18) takes it to 39.1 V: a loop of about 12 % of the range (d_x against the linear
+      # model's d_x). form list: thresholds_V (V, > 0) and weights (one per threshold) as given.
       enabled: true
-      thresholds_V: [37.0, 37.5, 38.0, 38.5, 41.0, 41.5, 42.0, 42.5]
-      weights: [0.6, 0.6, 0.6, 0.6, -0.6, -0.6, -0.6, -0.6]
+      form: bump                   # bump | list
+      operators: 50                # number of play operators, 2 to 500
+      threshold_min_V: 37.0        # V, the smallest threshold: linear while |v| stays below it
+      threshold_max_V: 42.0        # V, the incremental gain is back to 1 above it
+      peak_gain: 2.5               # the largest extra incremental gain dv_eff/dv - 1 (at 39.5 V), 0 to 100

@@ -61,6 +61,19 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "scan.harmonics": ("feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)", 0,
                        100000, True),
     "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
+    "hysteresis.enabled": ("Prandtl-Ishlinskii hysteresis of the electrode voltage on (config/voltage.yaml)", None,
+                           None, True),
+    "hysteresis.form": ("bump: play operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
+                        "thresholds_V and weights as given", None, None, True),
+    "hysteresis.operators": ("bump: number of play operators", 2, 500, True),
+    "hysteresis.threshold_min_V": ("bump: the smallest threshold, V (> 0; linear below it)", 0.0, 1.0e4, True),
+    "hysteresis.threshold_max_V": ("bump: the largest threshold, V (> threshold_min_V; incremental gain 1 above it)",
+                                   0.0, 1.0e4, True),
+    "hysteresis.peak_gain": ("bump: the largest extra incremental gain dv_eff/dv - 1 on first loading", 0.0, 100.0,
+                             True),
+    "hysteresis.thresholds_V": ("list: the play thresholds, V (> 0); default: those of the package's bump", None,
+                                None, True),
+    "hysteresis.weights": ("list: one weight per threshold; default: those of the package's bump", None, None, True),
 }
 
 NODE_DEFAULTS = {
@@ -102,6 +115,13 @@ def _package_defaults() -> dict:
     out.pop("controller.shift_rad_s", None)
     out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", 2000.0)
     out.update(NODE_DEFAULTS)
+    # hysteresis.form list reads thresholds_V and weights: declared, by default with the operators of the bump
+    if "hysteresis.thresholds_V" not in out:
+        from .hysteresis import hysteresis_from_params
+
+        h = hysteresis_from_params({**out, "hysteresis.enabled": True})
+        out["hysteresis.thresholds_V"] = list(h.thresholds_V)
+        out["hysteresis.weights"] = list(h.weights)
     out["controller.type"] = v.get("controller.type", "pvpf")
     return out
 
