@@ -5,11 +5,15 @@
   <!-- Participant announcements every 0.5 s instead of 3 s. With one process per node, some pair of
        processes discovered each other only at the first periodic announcement: such a run waited about
        3 s for it before every scan (4.1-4.5 s wall for 0.1 s simulated; 1.6-1.8 s with 0.5 s).
-       More initial announcements did not help. An announcement is one small packet per participant. -->
+       More initial announcements did not help. An announcement is one small packet per participant.
+       Lease of 2 s instead of 20 s: a participant that dies without saying goodbye (SIGKILL) is dropped
+       by the others after 2 s. Until then a reliable writer keeps waiting on the dead reader's
+       acknowledgements, and the loop stalls behind its publish (20 s with the default lease). -->
   <participant profile_name="piezo_scanner_participant" is_default_profile="true">
     <rtps>
       <builtin>
         <discovery_config>
+          <leaseDuration><sec>2</sec><nanosec>0</nanosec></leaseDuration>
           <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
         </discovery_config>
       </builtin>

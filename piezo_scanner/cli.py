@@ -338,9 +338,16 @@ def cmd_run(args) -> int:
     if record:
         from .bag import load
 
-        got = load(record)
-        m["messages"] = got.counts
-        m["gaps"] = {t: len(g) for t, g in (got.metadata.get("piezo_scanner.recording", {}).get("gaps", {})).items()}
+        try:
+            got = load(record)
+        except PiezoScannerError as exc:  # a recorder killed before its first chunk: nothing to read
+            m["recording"] = {"samples": 0, "missing": m["samples"], "recovered": True, "error": str(exc)}
+        else:
+            m["messages"] = got.counts
+            m["gaps"] = {t: len(g) for t, g in got.metadata.get("piezo_scanner.recording", {}).get("gaps", {}).items()}
+            smp = got.samples()
+            missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(0, m["samples"] - smp.n)
+            m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
     plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
     if plot and m.get("samples", 0) > 0:
         from .plots import plot_scan
@@ -362,7 +369,15 @@ def cmd_run(args) -> int:
         print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
     if args.json:
         print(json.dumps(m))
-    return 130 if run.interrupted else 0
+    if run.interrupted:
+        return 130
+    if record and (m["recording"]["missing"] or m["recording"]["recovered"]):
+        r = m["recording"]
+        print(f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the loop ran "
+              f"({r['missing']} missing{', no summary: the recorder did not finish the file' if r['recovered'] else ''}"
+              "): the recorder ended early or lost messages; the metrics above are the loop's own", file=sys.stderr)
+        return 3
+    return 0
 
 
 def _existing_file(path: str) -> str:

@@ -325,6 +325,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     procs = {}
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = False
+    recorder_gone = False
     t0 = time.monotonic()
     try:
         if record:
@@ -355,7 +356,12 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
             prog(col.count)
             for name, p in procs.items():
-                if p.poll() is not None and p.returncode != 0:
+                if name == "recorder" and p.poll() is not None and not recorder_gone:
+                    # a listener: the loop goes on without it, and `run` reports the short recording at the end
+                    recorder_gone = True
+                    print(f"[run] the recorder exited (code {p.returncode}) at sample {col.count}: the loop goes "
+                          "on; the recording will be incomplete", file=sys.stderr, flush=True)
+                elif name != "recorder" and p.poll() is not None and p.returncode != 0:
                     raise PiezoScannerError(f"node {name} exited with code {p.returncode} (see its output above)")
             if time.monotonic() - t0 > timeout_s:
                 miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
