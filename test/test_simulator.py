@@ -92,13 +92,47 @@ def test_hysteresis_voltage_against_charge_drive():
 
 
 def test_hysteresis_barely_shows_at_30_v_and_is_evident_at_32_v(voltage):
+    """The hysteresis width compares d_x with the linear instrument's d_x for the same drive: exactly nothing at
+    30 V (below every play threshold) and for a linear tube at 32 V; a loop at 32 V. The loop against the drive
+    (Fig. 18's plot) also holds the linear phase lag, the same with and without hysteresis at 30 V."""
     lin = replace(voltage, hysteresis=None)
-    w30 = scan(voltage, amplitude=30.0, waveform="sine")["hysteresis_width_pct"]
-    w30_lin = scan(lin, amplitude=30.0, waveform="sine")["hysteresis_width_pct"]
-    w32 = scan(voltage, amplitude=32.0, waveform="sine")["hysteresis_width_pct"]
-    w32_lin = scan(lin, amplitude=32.0, waveform="sine")["hysteresis_width_pct"]
-    assert abs(w30 - w30_lin) < 0.1  # at 30 V all of the (small) gap is the linear phase lag
-    assert w32 - w32_lin > 5.0
+    m30, m30_lin = scan(voltage, amplitude=30.0, waveform="sine"), scan(lin, amplitude=30.0, waveform="sine")
+    m32, m32_lin = scan(voltage, amplitude=32.0, waveform="sine"), scan(lin, amplitude=32.0, waveform="sine")
+    assert m30["hysteresis_width_pct"] < 1e-9 and m30_lin["hysteresis_width_pct"] < 1e-9
+    assert m32_lin["hysteresis_width_pct"] < 1e-9
+    assert m32["hysteresis_width_pct"] > 5.0
+    assert abs(m30["io_loop_width_pct"] - m30_lin["io_loop_width_pct"]) < 1e-9
+    assert m30_lin["io_loop_width_pct"] > 1.0  # the phase lag of G_dv at 40 Hz under PVPF
+    assert m32["io_loop_width_pct"] - m32_lin["io_loop_width_pct"] > 5.0
+
+
+def test_feedforward_floor_is_the_truncated_fourier_series():
+    """The shaped input (7) with the sampled model makes the linear loop give exactly the finite sum of the
+    triangle's odd harmonics: the residual tracking error is the series' truncation, computed here from (8)
+    alone, for the full sum below Nyquist and for a short one (``harmonics``)."""
+    from piezo_scanner.config import load_params, resolve_config
+    from piezo_scanner.metrics import tracking
+
+    params = load_params(resolve_config("voltage"))
+    params["coupling.enabled"] = False
+    cfg = InstrumentConfig.from_params(params)
+    for harmonics in (0, 5, 40):
+        res, m = simulate(cfg, ScanSpec(amplitude=30.0, controller="pvpf", feedforward="closed-loop",
+                                        harmonics=harmonics))
+        n = len(res.t)
+        kmax = 2 * harmonics - 1 if harmonics else int(cfg.rate_hz / 2 / F0 - 1e-9)
+        k = np.arange(1, kmax + 1, 2)
+        a = 8 * np.where(((k - 1) // 2) % 2 == 0, 1.0, -1.0) / (np.pi ** 2 * k ** 2)
+        partial = np.sin(2 * np.pi * F0 * np.outer(res.t, k)) @ a  # the finite sum, unit amplitude
+        tri = (2 / np.pi) * np.arcsin(np.sin(2 * np.pi * F0 * res.t))
+        start = int(np.ceil(m["window"]["start_s"] * cfg.rate_hz))  # whole periods after the settling time
+        want = tracking(partial, tri, start)["rms_central80_pct"]
+        got = tracking(res.d[:, 0], res.desired_dx_m, start)["rms_central80_pct"]
+        assert got == pytest.approx(want, rel=1e-6), harmonics
+        # the run's own figure starts at the settling time, with the last of the start transient in it: within
+        # 1e-5 % of the range (0.2 pm here) of the truncation
+        assert m["tracking"]["rms_central80_pct"] == pytest.approx(want, rel=1e-3, abs=1e-5), harmonics
+    assert want > 0.0
 
 
 @pytest.mark.parametrize("config,kw", [
