@@ -26,6 +26,15 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
 
 
+def assert_same_metrics(a: dict, b: dict, what: str) -> None:
+    """Tracking, harmonics and loop widths agree to 1e-6 (relative, or absolute for values near 0)."""
+    pairs = [(a["tracking"][k], b["tracking"][k], k) for k in ("rms_central80_pct", "peak_pct", "lines")]
+    pairs += [(a["harmonics_db"][k], b["harmonics_db"][k], k) for k in ("h21", "h23")]
+    pairs += [(a[k], b[k], k) for k in ("hysteresis_width_pct", "io_loop_width_pct", "saturated_samples")]
+    for x, y, k in pairs:
+        assert x == pytest.approx(y, rel=1e-6, abs=1e-9), f"{what}: {k}"
+
+
 def check_recording(path, n):
     """Profile, schemas, QoS metadata, every message decoded two ways, stamps, counts and gaps."""
     with open(path, "rb") as fh:
@@ -68,6 +77,12 @@ def test_composed_run_records_everything(tmp_path):
     assert np.array_equal(rec.measurement[:, 3:5], off.d) and np.array_equal(rec.drive[:, 1:], off.u)
     assert np.array_equal(rec.desired_dx()[:n], off.desired_dx_m)
     assert "node_parameters" in rec.metadata["piezo_scanner.parameters"]
+    # one set of figures: the graph's, the offline simulator's and those of its recording
+    from piezo_scanner.analysis import analyze
+
+    _, off_m = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC))
+    assert_same_metrics(run.metrics, off_m, "composed graph against offline")
+    assert_same_metrics(analyze(path), off_m, "analyze of the recording against offline")
 
 
 @pytest.mark.slow
@@ -83,8 +98,12 @@ def test_recorder_in_its_own_process_records_everything(tmp_path):
         else rec.metadata["piezo_scanner.parameters"]["run_info"]
     assert set(info["node_parameters"]) == {"plant_emulator", "pvpf_controller", "raster_generator"}
     assert info["node_parameters"]["plant_emulator"]["plant.G_vv.k1"] == 1.6711e7
-    off, _ = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
+    off, off_m = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
     assert np.array_equal(rec.measurement[:, 3:5], off.d)
+    from piezo_scanner.analysis import analyze
+
+    assert_same_metrics(run.metrics, off_m, "graph by processes against offline")
+    assert_same_metrics(analyze(path), off_m, "analyze of the recording against offline")
 
 
 def test_never_overwrites_without_force(tmp_path):

@@ -53,3 +53,16 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
         if run.p.poll() is None:
             run.p.kill()
         run.p.wait()
+
+
+def test_run_processes_reports_the_plants_saturated_samples():
+    """The plant's own count comes through its status, as in the composed run: the same as offline, not 0."""
+    from piezo_scanner.instrument import InstrumentConfig
+    from piezo_scanner.run_graph import run_processes
+    from piezo_scanner.simulator import ScanSpec, simulate
+
+    spec = dict(amplitude=250.0, controller="off", duration_s=0.05)
+    _, off = simulate(InstrumentConfig.load("voltage"), ScanSpec(**spec))
+    run = run_processes("config/voltage.yaml", ScanSpec(**spec), progress=False, timeout_s=120)
+    assert off["saturated_samples"] > 100
+    assert run.metrics["saturated_samples"] == off["saturated_samples"]
