@@ -247,8 +247,9 @@ def _param_args(ov: dict, names) -> list[str]:
     return out
 
 
-# the run's overrides each node process takes (prefixes end with a dot)
-NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers", "min_clock_subscribers",
+# the run's overrides each node process takes (prefixes end with a dot); the scan's length is the generator's
+# alone (scan.duration_s): its last reference block ends the scan for the plant and the controller
+NODE_OVERRIDES = {"plant_emulator": ("perturb", "min_subscribers", "min_clock_subscribers",
                                      "cpu_wake_latency_us", "cpu_core"),
                   "pvpf_controller": ("controller.", "min_subscribers", "cpu_wake_latency_us", "cpu_core"),
                   "raster_generator": ("controller.", "scan.")}
@@ -257,18 +258,21 @@ NODE_OVERRIDES = {"plant_emulator": ("max_samples", "perturb", "min_subscribers"
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
     """The generator, the controller and the plant, each in a process of its own (as `ros2 run` starts them),
     in that order; with ``pin``, plant and controller on different cores."""
+    return {name: spawn_node(node_command(name, params_file, ov, pin, extra_args))
+            for name in ("raster_generator", "pvpf_controller", "plant_emulator")}
+
+
+def node_command(name: str, params_file: str, ov: dict, pin: bool = True, extra_args=()) -> list[str]:
+    """The command line of one node process (also to start it again while the loop runs); with ``pin``, plant
+    and controller on different cores."""
     from .cpu import allowed_cores
 
     cores = allowed_cores()
-    procs = {}
-    for name in ("raster_generator", "pvpf_controller", "plant_emulator"):
-        node_ov = dict(ov)
-        if pin and len(cores) >= 2 and name != "raster_generator":
-            node_ov.setdefault("cpu_core", cores[0] if name == "plant_emulator" else cores[1])
-        cmd = [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
-               *_param_args(node_ov, NODE_OVERRIDES[name])]
-        procs[name] = spawn_node(cmd)
-    return procs
+    node_ov = dict(ov)
+    if pin and len(cores) >= 2 and name != "raster_generator":
+        node_ov.setdefault("cpu_core", cores[0] if name == "plant_emulator" else cores[1])
+    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
+            *_param_args(node_ov, NODE_OVERRIDES[name])]
 
 
 def spawn_node(cmd: list[str]) -> subprocess.Popen:
