@@ -47,7 +47,7 @@ class PlantEmulator(LoopNodeMixin, Node):
                                             **LEAN_SUB)
         self.sub_ref = self.create_subscription(ReferenceBlock, "reference", self.on_reference_bytes, REFERENCE_QOS,
                                                 raw=True, **LEAN_SUB)
-        self.pub_clock = self.create_publisher(Clock, "/clock", CLOCK_STATE_QOS)
+        self.pub_clock = self.create_publisher(Clock, "clock", CLOCK_STATE_QOS)  # /clock, or <namespace>/clock
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors

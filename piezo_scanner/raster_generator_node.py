@@ -55,7 +55,7 @@ class RasterGenerator(Node):
         self.clock_sample = -1  # the plant's newest /clock, as a sample index (-1: not heard yet)
         self.finished = False
         self.pub = self.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
-        self.sub_clock = self.create_subscription(Clock, "/clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True,
+        self.sub_clock = self.create_subscription(Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True,
                                                   **LEAN_SUB)
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)

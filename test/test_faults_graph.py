@@ -211,3 +211,22 @@ def test_rogue_publishers_are_rejected_and_reported(graph):
     assert any("publishers on '/measurement'" in f for f in logged)
     assert any("publishers on '/drive'" in f for f in logged)
     assert plant.timeouts == 0 and plant.saturated_samples == 0
+
+
+def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
+    """Two graphs, each in a namespace of its own (its /clock is <namespace>/clock): both finish, no plant
+    sees the other's (they used to deadlock: 41 samples in 300 s)."""
+    n = 4000
+    procs = {}
+    try:
+        for ns in ("g1", "g2"):
+            got = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False,
+                                       extra_args=["-r", f"__ns:=/{ns}"])
+            procs.update({f"{ns}/{k}": p for k, p in got.items()})
+        t0 = time.monotonic()
+        while any(p.poll() is None for p in procs.values()):
+            assert time.monotonic() - t0 < 90, {k: p.poll() for k, p in procs.items()}
+            time.sleep(0.05)
+        assert {k: p.returncode for k, p in procs.items()} == {k: 0 for k in procs}
+    finally:
+        stop_all(procs)
