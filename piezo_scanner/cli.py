@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loop rate, Hz, in [1000, 1e6] (default: loop_rate_hz of the config, else 20000)")
     d.add_argument("--method", choices=("zoh", "tustin"), default="zoh", help="controller discretization")
     d.add_argument("--json", action="store_true", help="print one JSON object")
+    d.add_argument("--allow-unstable", action="store_true",
+                   help="give the design even when its closed loop is unstable (refused otherwise)")
     d.set_defaults(func=cmd_design)
 
     s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
@@ -116,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     s.add_argument("--plot", help="write a PNG of d_x against the desired path")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    s.add_argument("--allow-unstable", action="store_true",
+                   help="simulate even when the closed loop of the design is unstable (refused otherwise)")
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
@@ -163,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)")
     i.add_argument("--frf", metavar="NPZ", help="write the FRF data: f_hz, H[f, out, in] (outputs V_x-, V_y-, d_x um, "
                                                 "d_y um; inputs x+, y+; NaN where not excited), coherence")
+    i.add_argument("--force", action="store_true", help="overwrite the files of --save, --plot and --frf")
     i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
     i.set_defaults(func=cmd_identify)
 
@@ -218,6 +223,11 @@ def cmd_design(args) -> int:
             else 20000.0
     summary = design_summary(plant, args.controller, poles, rate, args.method,
                              rate_name="--rate" if args.rate is not None else "loop_rate_hz")
+    if not args.allow_unstable:
+        from .design_report import refuse_unstable
+
+        refuse_unstable(summary, "--poles" if args.poles is not None else "--shift" if args.shift is not None
+                        else "controller.shift_rad_s")
     print(json.dumps(summary) if args.json else format_summary(summary))
     return 0
 
@@ -227,9 +237,19 @@ def cmd_simulate(args) -> int:
     from .recording import save_run
     from .simulator import simulate
 
-    _refuse_samples_out(args)
+    from .config import check_known
+    from .parameters import package_defaults
+
+    _refuse_samples_out(args, args.plot)
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
+    check_known(cfg.params, package_defaults(), args.config)  # as the nodes refuse them: unknown keys, wrong types
     spec = _scan_spec(args, shift_rad_s=args.shift)
+    if spec.controller != "off" and not args.allow_unstable:
+        from .design_report import design_summary, refuse_unstable
+        from .pvpf import shifted_poles
+
+        refuse_unstable(design_summary(cfg.axis, spec.controller, shifted_poles(cfg.axis, args.shift), cfg.rate_hz),
+                        "--shift")
     res, metrics = simulate(cfg, spec, args.method)
     if args.out:
         save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
@@ -254,18 +274,45 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _refuse_overwrite(args) -> None:
+def _refuse_overwrite(args, plot: str | None = None) -> None:
+    """Before the work: ``--out`` and the PNG ``plot`` (``--plot``, or the one `run` writes next to ``--out``) are
+    new files, or ``--force`` is given, and their directories can be written."""
     import os
 
-    if args.out and os.path.exists(args.out) and not args.force:
-        raise PiezoScannerError(f"parameter '--out': {args.out} exists (accepted: a new file, or --force)")
+    for option, path in (("--out", args.out), ("--plot", plot)):
+        if path and os.path.exists(path) and not args.force:
+            auto = option == "--plot" and not args.plot
+            raise PiezoScannerError(f"parameter '{option}': {path} exists" + (f" (the plot of --out {args.out})" if auto
+                                                                             else "")
+                                    + " (accepted: a new file, or --force)")
+        _refuse_unwritable(option, path)
 
 
-def _refuse_samples_out(args) -> str:
+def _refuse_unwritable(option: str, path: str | None) -> None:
+    """A PiezoScannerError naming ``option`` when the file ``path`` cannot be made: the nearest directory of it
+    that exists (the writers make the rest) is not writable (a read-only file system, no permission)."""
+    import os
+
+    if not path:
+        return
+    if os.path.isdir(path):
+        raise PiezoScannerError(f"parameter '{option}': {path} is a directory (accepted: a file name)")
+    d = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(d) and os.path.dirname(d) != d:
+        if os.path.exists(d):
+            raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not a directory "
+                                    "(accepted: a path in a writable directory)")
+        d = os.path.dirname(d)
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not writable (read-only file "
+                                "system, or no permission) (accepted: a path in a writable directory)")
+
+
+def _refuse_samples_out(args, plot: str | None = None) -> str:
     """The extension of ``--out`` for the samples of `simulate` and `run`, checked before the run; '' without."""
     import os
 
-    _refuse_overwrite(args)
+    _refuse_overwrite(args, plot)
     ext = os.path.splitext(args.out or "")[1].lower()
     if args.out and ext not in (".mcap", ".npz"):
         raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
@@ -324,9 +371,10 @@ def cmd_run(args) -> int:
     from .recording import save_run
     from .run_graph import run_composed, run_processes
 
-    ext = _refuse_samples_out(args)
-    record = args.out if ext == ".mcap" else None
     spec = _scan_spec(args)
+    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
+    ext = _refuse_samples_out(args, plot)
+    record = args.out if ext == ".mcap" else None
     run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
                                                               record=record, force=args.force)
     m = run.metrics
@@ -348,7 +396,6 @@ def cmd_run(args) -> int:
             smp = got.samples()
             missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(0, m["samples"] - smp.n)
             m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
-    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
     if plot and m.get("samples", 0) > 0:
         from .plots import plot_scan
 
@@ -443,8 +490,14 @@ def cmd_replay(args) -> int:
 def cmd_identify(args) -> int:
     from .identify import format_identification, identify, load_experiment, plot_frf
 
+    import os
+
     if not 1 <= args.order <= 12:
         raise PiezoScannerError(f"parameter '--order': {args.order} (accepted: [1, 12])")
+    for option, path in (("--save", args.save), ("--plot", args.plot), ("--frf", args.frf)):
+        if path and os.path.exists(path) and not args.force:
+            raise PiezoScannerError(f"parameter '{option}': {path} exists (accepted: a new file, or --force)")
+        _refuse_unwritable(option, path)
     exp = load_experiment(args.file)
     ident = identify(exp, modes=args.modes, settle_s=args.settle, order=args.order)
     doc = ident.as_dict()
@@ -491,8 +544,11 @@ def cmd_report(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    import os
+
     from .analysis import plot_recording
 
+    _refuse_unwritable("--out", os.path.join(args.out, "plot.png"))
     for f in plot_recording(_existing_file(args.file), args.out):
         print(f)
     return 0
@@ -541,13 +597,73 @@ def _join_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
+def _remove_cut_short(paths: list[str], since: float) -> list[str]:
+    """After a failed write (a full disk): remove the files of ``paths`` (and the temporary ``.part.npz`` of an
+    .npz; in a directory of ``paths``, its files written after ``since``, s since the epoch) that were left cut
+    short: an .mcap without its closing magic bytes, a .png without its IEND chunk, an .npz or .json that does
+    not parse, an empty file. The files removed."""
+    import os
+
+    removed = []
+    for path in paths:
+        files = [path, path + ".part.npz"]
+        if os.path.isdir(path):
+            files = [e.path for e in os.scandir(path) if e.is_file()]
+        for p in files:
+            if not os.path.isfile(p) or os.path.getmtime(p) < since - 1.0:
+                continue  # not written by this command
+            ext = os.path.splitext(p)[1].lower()
+            try:
+                with open(p, "rb") as fh:
+                    size = os.fstat(fh.fileno()).st_size
+                    fh.seek(max(0, size - 12))
+                    tail = fh.read()
+                if p.endswith(".part.npz") or size == 0:
+                    cut = True
+                elif ext == ".mcap":
+                    cut = not tail.endswith(b"\x89MCAP0\r\n")
+                elif ext == ".png":
+                    cut = not tail.endswith(b"IEND\xaeB`\x82")
+                elif ext == ".json":
+                    with open(p, encoding="utf-8") as fh:
+                        json.load(fh)
+                    cut = False
+                elif ext == ".npz":
+                    import zipfile
+
+                    cut = zipfile.ZipFile(p).testzip() is not None
+                else:
+                    cut = False
+            except Exception:  # noqa: BLE001 - unreadable: cut short
+                cut = True
+            if cut:
+                try:
+                    os.unlink(p)
+                    removed.append(p)
+                except OSError:
+                    pass
+    return removed
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    import time
+
+    started = time.time()
     try:
         return args.func(args)
     except (PiezoScannerError, ValueError) as exc:
         print(f"piezo-scanner {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # an output that cannot be written (a read-only directory, a full disk)
+        from .errors import os_error_text
+
+        outputs = [(k, getattr(args, k)) for k in ("out", "plot", "save", "frf") if isinstance(getattr(args, k, None), str)]
+        names = ", ".join(f"--{k} {v}" for k, v in outputs)
+        removed = _remove_cut_short([v for _, v in outputs], started)
+        print(f"piezo-scanner {args.command}: error: {os_error_text(exc, f'an output ({names})' if names else '')}"
+              + (f"; removed what was cut short: {', '.join(removed)}" if removed else ""), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"piezo-scanner {args.command}: interrupted", file=sys.stderr)

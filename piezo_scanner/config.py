@@ -171,3 +171,42 @@ def _range_text(low: float, high: float, low_open: bool, high_open: bool, unit: 
     if math.isinf(low):
         return f"a finite number {'<' if high_open else '<='} {high:g}{u}"
     return f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}{u}"
+
+
+# parameters of the recorder and the replay node, and rclpy's own: a shared '/**' section may set them
+OTHER_NODE_PARAMS = ("use_sim_time", "output", "force", "topics", "compression", "chunk_size", "config_file",
+                     "run_info", "run_info_file", "rate", "loop", "discover", "file", "wait_for_subscribers")
+
+
+def check_known(params: Mapping[str, Any], defaults: Mapping[str, Any], where: str,
+                also: tuple[str, ...] = OTHER_NODE_PARAMS) -> None:
+    """A ConfigError for the first parameter of ``params`` that no node has (not in ``defaults`` nor ``also``), or
+    whose value is not of its default's type, as a node refuses it when it declares it (``enabled: "false"`` is a
+    string, not a bool; an integer is taken for a float)."""
+    import difflib
+
+    for name in sorted(params):
+        value = params[name]
+        if name not in defaults:
+            if name in also:
+                continue
+            close = difflib.get_close_matches(name, list(defaults), n=1)
+            raise ConfigError(name, f"unknown parameter in {where}" + (f" (did you mean '{close[0]}'?)" if close else ""),
+                              "the parameters of config/voltage.yaml; `ros2 param list` on a node shows them")
+        default = defaults[name]
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif isinstance(default, str):
+            ok = isinstance(value, str)
+        elif isinstance(default, (list, tuple)):
+            ok = isinstance(value, (list, tuple))
+        else:
+            ok = True
+        if not ok:
+            kind = {bool: "a bool (true | false, unquoted)", int: "an integer", float: "a number", str: "a string",
+                    list: "a list", tuple: "a list"}[type(default)]
+            raise ConfigError(name, f"{value!r} in {where} is a {type(value).__name__}", kind)

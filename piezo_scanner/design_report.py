@@ -105,3 +105,23 @@ def format_summary(s: dict) -> str:
         lines.append(f"WARNING: the sampled loop at {d['rate_hz']:.0f} Hz is UNSTABLE: raise --rate or ask for "
                      "poles nearer the open-loop ones.")
     return "\n".join(lines)
+
+
+def refuse_unstable(s: dict, option: str) -> None:
+    """A PiezoScannerError naming ``option`` when the closed loop of the design summary ``s`` is unstable: the
+    continuous interconnection (a pole with real part >= 0 rad/s) or the sampled loop without delay, as the
+    simulator and the graph run it (a pole with |z| >= 1). Both figures are in the message."""
+    d = s["discrete"]
+    if s["stable"] and d["stable"]:
+        return
+    from .errors import PiezoScannerError
+
+    re_max = max(p[0] for p in s["closed_loop_poles"])
+    re_z = max(p[0] for p in d["closed_loop_poles_s_equivalent"])
+    raise PiezoScannerError(
+        f"parameter '{option}': the closed loop is unstable: its poles' max real part is {re_max:+.6g} rad/s "
+        f"(continuous, {'stable' if s['stable'] else 'UNSTABLE'}) and max |z| is {d['max_pole_radius']:.6f}, "
+        f"s = ln(z)/T with real part {re_z:+.6g} rad/s (sampled at {d['rate_hz']:g} Hz, "
+        f"{'stable' if d['stable'] else 'UNSTABLE'}) (accepted: a design with "
+        "every closed-loop pole's real part < 0 rad/s and |z| < 1, e.g. a smaller shift, poles nearer the "
+        "open-loop ones or a higher rate; or --allow-unstable to go ahead anyway)")

@@ -231,7 +231,8 @@ def node_main(node_cls, argv=None) -> int:
     except OSError as exc:  # an output that cannot be written (read-only directory, full disk)
         from .errors import os_error_text
 
-        print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc)}", file=sys.stderr)
+        out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
+        print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc, out)}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -88,13 +88,17 @@ class _DirectFile:
     Not a RawIOBase, so the mcap Writer does not wrap it in a buffer of its own."""
 
     def __init__(self, path: str):
+        self.path = path
         self._f = open(path, "wb", buffering=0)
 
     def write(self, data) -> int:
         view = memoryview(data)
         done = 0
-        while done < len(view):
-            done += self._f.write(view[done:])
+        try:
+            while done < len(view):
+                done += self._f.write(view[done:])
+        except OSError as exc:  # (a full disk): the error names the file
+            raise OSError(exc.errno, exc.strerror, self.path) from None
         return done
 
     def tell(self) -> int:
@@ -125,7 +129,12 @@ class McapWriter:
         self._fh = _DirectFile(path)  # unbuffered: each finished chunk reaches the disk
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp)
-        self._w.start(profile="ros2", library="piezo_scanner")
+        try:
+            self._w.start(profile="ros2", library="piezo_scanner")
+        except OSError:  # not even the header fits (a full disk): leave no file behind
+            self._fh.close()
+            os.unlink(path)
+            raise
         self._schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.closed = False
@@ -156,23 +165,49 @@ class McapWriter:
             self.closed = True
 
 
+MAGIC = b"\x89MCAP0\r\n"  # the first (and last) 8 bytes of every MCAP file
+
+
+def check_mcap(path: str) -> int:
+    """The size of ``path``, bytes, once it is known to start as an MCAP file does; a PiezoScannerError naming
+    'FILE' for an empty file or one of another kind."""
+    with open(path, "rb") as fh:
+        head = fh.read(len(MAGIC))
+        size = os.fstat(fh.fileno()).st_size
+    if not head:
+        raise PiezoScannerError(f"parameter 'FILE': {path} is empty (accepted: an MCAP recording)")
+    if head != MAGIC:
+        raise PiezoScannerError(f"parameter 'FILE': {path} is not an MCAP file: it does not start with the MCAP "
+                                "magic bytes (accepted: an MCAP recording, e.g. of `piezo-scanner run --out`)")
+    return size
+
+
 def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes, int, int]]:
     """(topic, schema name, data, log_time, publish_time) of every message, in file order.
 
     With ``recover`` a file without summary or footer (its writer was killed) is read linearly up to
-    its last complete chunk.
+    its last complete chunk. A file that is not MCAP, cannot be read, or is cut short before its first
+    complete message raises a PiezoScannerError that says which.
     """
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Message, Schema
 
+    size = check_mcap(path)
     if not recover:
         with open(path, "rb") as fh:
-            r = make_reader(fh)
-            for schema, channel, msg in r.iter_messages(log_time_order=False):
-                yield channel.topic, schema.name if schema else "", msg.data, msg.log_time, msg.publish_time
+            try:
+                r = make_reader(fh)
+                for schema, channel, msg in r.iter_messages(log_time_order=False):
+                    yield channel.topic, schema.name if schema else "", msg.data, msg.log_time, msg.publish_time
+            except PiezoScannerError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - the mcap reader's errors: a damaged file
+                raise PiezoScannerError(f"parameter 'FILE': {path} is a damaged MCAP file ({_reason(exc)}; "
+                                        "accepted: a complete MCAP recording)") from None
         return
     schemas, channels = {}, {}
+    n = 0
     with open(path, "rb") as fh:
         try:
             for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
@@ -183,9 +218,18 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
                 elif isinstance(rec, Message):
                     ch = channels[rec.channel_id]
                     sc = schemas.get(ch.schema_id)
+                    n += 1
                     yield ch.topic, sc.name if sc else "", rec.data, rec.log_time, rec.publish_time
-        except Exception:  # noqa: BLE001 - the torn end of a killed file: stop at the last whole record
+        except Exception as exc:  # noqa: BLE001 - the torn end of a killed file: stop at the last whole record
+            if n == 0:
+                raise PiezoScannerError(
+                    f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first complete message "
+                    f"({_reason(exc)}; accepted: an MCAP recording with at least one complete chunk)") from None
             return
+
+
+def _reason(exc: Exception) -> str:
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
 def read_metadata(path: str) -> dict[str, dict[str, str]]:
@@ -193,3 +237,24 @@ def read_metadata(path: str) -> dict[str, dict[str, str]]:
 
     with open(path, "rb") as fh:
         return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+
+
+def channel_encodings(path: str) -> dict[str, tuple[str, str, str]]:
+    """topic -> (schema name, schema encoding, message encoding) of every channel, read from the start of the
+    file (a killed writer's file too); a PiezoScannerError for a file that is not MCAP."""
+    from mcap.records import Channel, Schema
+    from mcap.stream_reader import StreamReader
+
+    check_mcap(path)
+    schemas, out = {}, {}
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    sc = schemas.get(rec.schema_id)
+                    out.setdefault(rec.topic, (sc.name if sc else "", sc.encoding if sc else "", rec.message_encoding))
+        except Exception:  # noqa: BLE001 - a torn end: the channels before it
+            pass
+    return out

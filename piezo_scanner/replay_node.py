@@ -14,14 +14,41 @@ from rosgraph_msgs.msg import Clock
 
 from .errors import ConfigError
 from .graph import run_node
-from .mcap_io import iter_raw
+from .mcap_io import channel_encodings, iter_raw
 from .recorder_node import KNOWN
 from .ros_io import CLOCK_QOS, SAMPLE_QOS, declare_all
 
 
 def _msg_class(schema_name: str):
+    """The Python class of the ROS 2 message type 'pkg/msg/Type'; None when this environment has no such type."""
     pkg, _, name = schema_name.replace("/msg/", "/").partition("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    if not pkg.isidentifier() or not name.isidentifier():
+        return None
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name, None)
+    except ImportError:
+        return None
+
+
+def _check_channels(path: str, wanted: set[str]) -> dict:
+    """The message class of each topic to replay; a ConfigError naming the first one that is not a ROS 2 message
+    this environment can publish (another encoding than CDR, e.g. an MCAP of JSON messages, or an unknown type)."""
+    classes = {}
+    for topic, (schema, schema_enc, msg_enc) in channel_encodings(path).items():
+        if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
+            continue
+        if msg_enc != "cdr" or (schema_enc and schema_enc != "ros2msg"):
+            raise ConfigError("file", f"{path}: topic {topic!r} holds {msg_enc or 'unknown'} messages (schema "
+                                      f"{schema or 'none'!r}, {schema_enc or 'no schema encoding'}), not ROS 2 CDR",
+                              "a recording of ROS 2 messages (message encoding cdr, schema ros2msg); "
+                              "--topics picks the ones to replay")
+        cls = _msg_class(schema)
+        if cls is None:
+            raise ConfigError("file", f"{path}: topic {topic!r} has the message type {schema!r}, unknown here",
+                              "a recording of message types this environment has (source the workspace that "
+                              "defines them); --topics picks the ones to replay")
+        classes[topic] = cls
+    return classes
 
 
 class Replay(Node):
@@ -36,6 +63,7 @@ class Replay(Node):
         if not (0.0 <= p["rate"] <= 1e6):
             raise ConfigError("rate", f"{p['rate']}", "[0, 1e6]; 0 = as fast as possible")
         wanted = {t for t in p["topics"] if t}
+        classes = _check_channels(p["file"], wanted)
         self.messages = []
         topics = {}
         for topic, schema, data, _log, pub in iter_raw(p["file"], recover=True):
@@ -49,7 +77,7 @@ class Replay(Node):
         self.pubs = {}
         for topic, schema in topics.items():
             qos = KNOWN.get(topic.rsplit("/", 1)[-1] if topic != "/clock" else "/clock", (None, SAMPLE_QOS))[1]
-            self.pubs[topic] = self.create_publisher(_msg_class(schema), topic, qos)
+            self.pubs[topic] = self.create_publisher(classes.get(topic) or _msg_class(schema), topic, qos)
         self.clock = None if "/clock" in topics else self.create_publisher(Clock, "/clock", CLOCK_QOS)
         self.index = 0
         self.t0_wall = None

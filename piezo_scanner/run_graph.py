@@ -360,6 +360,10 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
             prog(col.count)
             for name, p in procs.items():
+                if name == "recorder" and p.poll() is not None and p.returncode != 0 and col.count == 0:
+                    # it never started (an output that cannot be written): the loop, waiting for it, would not
+                    raise PiezoScannerError(f"node recorder exited with code {p.returncode} before the loop started "
+                                            "(see its output above)")
                 if name == "recorder" and p.poll() is not None and not recorder_gone:
                     # a listener: the loop goes on without it, and `run` reports the short recording at the end
                     recorder_gone = True
