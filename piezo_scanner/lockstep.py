@@ -17,6 +17,12 @@
   or a restarted peer's) is answered with the last message only when that was sent at least
   ``retransmit_s / 2`` ago: a duplicate that crossed the answer on its way is not answered, so a
   resend never starts an exchange of resends, and once the loop moves no duplicate is answered.
+* **Sender** (both sides, the ``sender`` argument: the message's ``sender_id``): a side locks onto the
+  peer whose message it takes or answers first (the first valid drive or measurement, or the one it
+  joins with), and rejects and counts the messages of any other sender, unanswered, so a second node
+  or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted peer
+  draws a new id) is accepted once the locked one has been silent for ``timeout_s``. ``sender=None``
+  (the tests of the protocol alone) skips the check.
 * Both follow the same order of operations as :class:`piezo_scanner.simulator.ClosedLoop`, so the
   graph gives the offline simulator's samples bit for bit.
 """
@@ -44,6 +50,7 @@ class Counters:
     rejected_range: int = 0  # finite, but outside the physical limits
     timeouts: int = 0
     retransmissions: int = 0  # messages sent again (timer and answers to duplicates)
+    rejected_sender: int = 0  # messages from a sender other than the loop's peer
 
 
 @dataclass(frozen=True)
@@ -101,6 +108,13 @@ class FaultLog:
     def __init__(self):
         self.active: dict[str, tuple[int, float]] = {}  # name: (first sample, wall time it began)
         self.ended: list[str] = []
+        self.counts: dict[str, int] = {}  # name: events of an active fault counted with count()
+
+    def count(self, name: str, sample: int, now: float) -> bool:
+        """One more event of a counted fault (shown as 'N name'); True when the fault is new."""
+        new = self.raise_(name, sample, now)
+        self.counts[name] = 1 if new else self.counts.get(name, 0) + 1
+        return new
 
     def raise_(self, name: str, sample: int, now: float) -> bool:
         """Flag a fault; True when it is new."""
@@ -114,13 +128,65 @@ class FaultLog:
         out = []
         for name in [n for n in self.active if n.startswith(prefix)]:
             s0, t0 = self.active.pop(name)
-            out.append(f"{name}: samples {s0}-{sample}, {now - t0:.2f} s")
+            n = self.counts.pop(name, None)
+            out.append(f"{'' if n is None else f'{n} '}{name}: samples {s0}-{sample}, {now - t0:.2f} s")
         self.ended += out
         return out
 
     def status_lines(self) -> list[str]:
         """Active faults, then the ended ones as 'ended: ...'."""
-        return list(self.active) + [f"ended: {e}" for e in self.ended[-20:]]
+        return ([f"{self.counts[n]} {n}" if n in self.counts else n for n in self.active]
+                + [f"ended: {e}" for e in self.ended[-20:]])
+
+
+class SenderLock:
+    """The sender id of a side's peer (``role``: 'controller' or 'plant'), and the faults of other senders.
+
+    ``admit`` before a message is handled, ``take`` when the side takes or answers it. The first sender
+    taken is locked onto; another one is admitted only after the locked one has been silent (no message
+    at all) for ``timeout_s``; until then its messages are rejected, counted in ``log`` as
+    'N messages from another <role> (sender 0x...)', a fault that ends ``timeout_s`` after its last one.
+    """
+
+    def __init__(self, role: str, log: FaultLog, counters: Counters, events: list):
+        self.role, self.log, self.counters, self.events = role, log, counters, events
+        self.peer: int | None = None
+        self.heard = -INF  # wall time of the locked sender's newest message
+        self.others: dict[str, float] = {}  # fault name: wall time of that sender's newest message
+
+    def admit(self, sender: int | None, sample: int, now: float, timeout_s: float) -> bool:
+        if sender is None or self.peer is None:
+            return True
+        if sender == self.peer:
+            self.heard = now
+            return True
+        if now - self.heard > timeout_s:
+            return True  # the locked one is silent: a restarted peer (a new id) may take over
+        self.counters.rejected_sender += 1
+        name = f"messages from another {self.role} (sender 0x{sender:016x})"
+        if self.log.count(name, sample, now):
+            self.events.append(f"a {self.role} that is not the loop's (sender 0x{sender:016x}; the loop's: "
+                               f"0x{self.peer:016x}) sends at sample {sample}: its messages are rejected (fault)")
+        self.others[name] = now
+        return False
+
+    def take(self, sender: int | None, sample: int, now: float) -> None:
+        if sender is None:
+            return
+        if sender != self.peer:
+            if self.peer is not None:
+                self.events.append(f"{self.role} 0x{self.peer:016x} silent for {now - self.heard:.2f} s: following "
+                                   f"the new {self.role} 0x{sender:016x} from sample {sample}")
+            self.peer = sender
+        self.heard = now
+
+    def expire(self, sample: int, now: float, timeout_s: float) -> None:
+        """End the faults of the other senders not heard for ``timeout_s``."""
+        for name, t in list(self.others.items()):
+            if now - t > timeout_s:
+                del self.others[name]
+                for line in self.log.clear(name, sample, now):
+                    self.events.append(f"no more messages from that {self.role}: {line}")
 
 
 class PlantSide:
@@ -145,6 +211,7 @@ class PlantSide:
         self.last_sent = -INF  # wall time the last measurement went out (new or again)
         self.last_progress = -INF  # wall time of the last new sample
         self.events: list[str] = []  # lines for the node's log (taken by the node)
+        self.sender = SenderLock("controller", self.log, self.counters, self.events)
 
     @property
     def faults(self) -> list[str]:
@@ -166,9 +233,18 @@ class PlantSide:
         if last:
             self.end_sample = start + n - 1
 
-    def on_drive(self, sample: int, x_plus: float, y_plus: float, now: float | None = None) -> tuple | None:
+    def on_drive(self, sample: int, x_plus: float, y_plus: float, now: float | None = None,
+                 sender: int | None = None) -> tuple | None:
         """The measurement (sample, vx, vy, dx, dy) to publish: a new one, the last one again, or None."""
         now = time.monotonic() if now is None else now
+        if not self.sender.admit(sender, sample, now, self.timeout_s):
+            return None
+        m = self._on_drive(sample, x_plus, y_plus, now)
+        if m is not None:
+            self.sender.take(sender, sample, now)
+        return m
+
+    def _on_drive(self, sample: int, x_plus: float, y_plus: float, now: float) -> tuple | None:
         if not (math.isfinite(x_plus) and math.isfinite(y_plus)):
             self.counters.rejected_nonfinite += 1
             return None
@@ -198,6 +274,7 @@ class PlantSide:
         """Timer: zero drive after ``timeout_s`` without one, else the last measurement again after
         ``retransmit_s`` without sending; None when there is nothing to send."""
         now = time.monotonic() if now is None else now
+        self.sender.expire(self.next_sample, now, self.timeout_s)
         if not self.started or self.finished:
             return None
         if now - self.last_progress > self.timeout_s:
@@ -294,6 +371,7 @@ class ControllerSide:
         self.last_sent = -INF
         self.last_progress = -INF  # wall time of the last new measurement (or of the first drive)
         self.events: list[str] = []
+        self.sender = SenderLock("plant", self.log, self.counters, self.events)
         self._measured = -1
 
     @property
@@ -319,9 +397,18 @@ class ControllerSide:
         return d
 
     def on_measurement(self, sample: int, vx: float, vy: float, now: float | None = None, dx: float = 0.0,
-                       dy: float = 0.0) -> tuple | None:
+                       dy: float = 0.0, sender: int | None = None) -> tuple | None:
         """The drive (sample, x, y) to publish: a new one, the last one again, or None."""
         now = time.monotonic() if now is None else now
+        if not self.sender.admit(sender, sample, now, self.timeout_s):
+            return None
+        before = self._measured
+        d = self._on_measurement(sample, vx, vy, now, dx, dy)
+        if d is not None or self._measured != before:  # taken (a drive that waits for its reference too)
+            self.sender.take(sender, sample, now)
+        return d
+
+    def _on_measurement(self, sample: int, vx: float, vy: float, now: float, dx: float, dy: float) -> tuple | None:
         if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(dx) and math.isfinite(dy)):
             self.counters.rejected_nonfinite += 1
             return None
@@ -362,6 +449,7 @@ class ControllerSide:
         """Timer: the last drive again after ``retransmit_s`` without sending; faults after ``timeout_s``
         without a measurement or a reference."""
         now = time.monotonic() if now is None else now
+        self.sender.expire(self._measured + 1, now, self.timeout_s)
         if self.last_drive is None or self.finished:
             return None
         quiet = now - self.last_progress > self.timeout_s

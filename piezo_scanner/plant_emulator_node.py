@@ -55,11 +55,13 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
         self.malformed = 0
+        self.old_layout = 0  # drives without sender_id (an older piezo_scanner's controller)
+        self.sender_id = wire.new_sender_id()  # in every measurement; the controller keeps to it
         self.peer_faults: list[str] = []
         self._publish_clock(0)  # where the loop stands, for a generator that starts after this plant
         self.get_logger().info(
             f"{self.cfg.drive} drive at {self.rate:g} Hz; waiting for 'drive' (timeout {self.timeout_s:g} s; "
-            f"drives beyond |{self.limits.drive:.4g}| refused)")
+            f"drives beyond |{self.limits.drive:.4g}| refused); sender 0x{self.sender_id:016x}")
 
     @property
     def timeout_s(self) -> float:
@@ -109,7 +111,13 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def on_drive_bytes(self, data: bytes) -> None:
         try:
-            sample, _, _, x, y = wire.unpack_drive(data)
+            sample, _, _, x, y, sender = wire.unpack_drive(data)
+        except wire.OldLayout as exc:
+            self.malformed += 1
+            if not self.old_layout:
+                self.get_logger().error(f"{exc}: a controller of an older piezo_scanner; its drives are rejected")
+            self.old_layout += 1
+            return
         except ValueError:
             self.malformed += 1
             return
@@ -119,7 +127,7 @@ class PlantEmulator(LoopNodeMixin, Node):
             # or it stops 4 blocks ahead and the loop stalls there
             return
         before = self.side.next_sample
-        m = self.side.on_drive(sample, x, y)
+        m = self.side.on_drive(sample, x, y, sender=sender)
         if m is not None:
             self._publish(m, (x, y) if self.side.next_sample != before else None)
         if self.side.events:
@@ -141,7 +149,7 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _publish(self, m, u) -> None:
         sample = m[0]
         sec, ns = wire.stamp_of(sample, self.rate)
-        self.pub.publish(wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4]))
+        self.pub.publish(wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id))
         if u is None:  # a retransmission
             return
         if sample % self.clock_every == 0 or self.side.finished or sample == self.side.joined_at:

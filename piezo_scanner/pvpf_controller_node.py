@@ -56,11 +56,13 @@ class PVPFController(LoopNodeMixin, Node):
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
         self.malformed = 0
+        self.old_layout = 0  # measurements without sender_id (an older piezo_scanner's plant)
+        self.sender_id = wire.new_sender_id()  # in every drive; the plant keeps to it
         if self.design is not None:
             d = self.design
             self.get_logger().info(
                 f"{d.kind.upper()} K(s) = ({d.gamma1:.5g} s + {d.gamma2:.5g}) / (s^2 + {d.two_xi_omega_c:.5g} s + "
-                f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}")
+                f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}; sender 0x{self.sender_id:016x}")
 
     def _on_set(self, params):
         bad = refuse_read_only(params, set(self.params) - {"controller.enabled", "retransmit_s", "timeout_s",
@@ -90,11 +92,17 @@ class PVPFController(LoopNodeMixin, Node):
 
     def on_measurement_bytes(self, data: bytes) -> None:
         try:
-            sample, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
+            sample, _, _, vx, vy, dx, dy, sender = wire.unpack_measurement(data)
+        except wire.OldLayout as exc:
+            self.malformed += 1
+            if not self.old_layout:
+                self.get_logger().error(f"{exc}: a plant of an older piezo_scanner; its measurements are rejected")
+            self.old_layout += 1
+            return
         except ValueError:
             self.malformed += 1
             return
-        self._send(self.side.on_measurement(sample, vx, vy, dx=dx, dy=dy))
+        self._send(self.side.on_measurement(sample, vx, vy, dx=dx, dy=dy, sender=sender))
         if self.side.events:
             self._log_events()
 
@@ -118,7 +126,7 @@ class PVPFController(LoopNodeMixin, Node):
         if d is None:
             return
         sec, ns = wire.stamp_of(d[0], self.rate)
-        self.pub.publish(wire.pack_drive(d[0], sec, ns, d[1], d[2]))
+        self.pub.publish(wire.pack_drive(d[0], sec, ns, d[1], d[2], self.sender_id))
 
     def poll(self, now: float) -> None:
         side = self.side

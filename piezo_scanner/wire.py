@@ -3,16 +3,41 @@
 Layout (little-endian CDR, checked against ``rclpy.serialization`` in the tests): a 4-byte
 encapsulation header ``00 01 00 00``, then the fields with their natural alignment:
 
-* ``DriveCommand``: uint64 sample, int32 sec, uint32 nanosec, float64 x_plus, float64 y_plus (36 bytes)
-* ``Measurement``: uint64 sample, int32 sec, uint32 nanosec, float64 v_x_minus, v_y_minus, d_x, d_y (52 bytes)
+* ``DriveCommand``: uint64 sample, int32 sec, uint32 nanosec, float64 x_plus, float64 y_plus,
+  uint64 sender_id (44 bytes)
+* ``Measurement``: uint64 sample, int32 sec, uint32 nanosec, float64 v_x_minus, v_y_minus, d_x, d_y,
+  uint64 sender_id (60 bytes)
+
+``sender_id`` is last: every field stays at its natural alignment, and the sample index (offset 4)
+and the stamp (offset 12) are where they were before the field existed. A message of the size
+without it (36 and 52 bytes) was made by an older piezo_scanner: :class:`OldLayout`.
 """
 from __future__ import annotations
 
 import struct
 
 HEADER = b"\x00\x01\x00\x00"
-DRIVE = struct.Struct("<4sQiIdd")
-MEASUREMENT = struct.Struct("<4sQiIdddd")
+DRIVE = struct.Struct("<4sQiIddQ")
+MEASUREMENT = struct.Struct("<4sQiIddddQ")
+OLD_SIZE = {"DriveCommand": 36, "Measurement": 52}  # before sender_id
+
+
+class OldLayout(ValueError):
+    """A DriveCommand or Measurement of the layout without ``sender_id``."""
+
+    def __init__(self, kind: str):
+        super().__init__(f"{kind} of {OLD_SIZE[kind]} bytes: recorded by an older piezo_scanner (no sender_id): "
+                         "regenerate it")
+
+
+def new_sender_id() -> int:
+    """A random nonzero 64-bit sender id (one per node process, drawn at start)."""
+    import secrets
+
+    while True:
+        s = secrets.randbits(64)
+        if s:
+            return s
 
 
 def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
@@ -21,27 +46,35 @@ def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 
-def pack_drive(sample: int, sec: int, nanosec: int, x_plus: float, y_plus: float) -> bytes:
-    return DRIVE.pack(HEADER, sample, sec, nanosec, x_plus, y_plus)
+def _check(kind: str, data: bytes, layout: struct.Struct) -> None:
+    if len(data) != layout.size:
+        if len(data) == OLD_SIZE[kind]:
+            raise OldLayout(kind)
+        raise ValueError(f"{kind}: {len(data)} bytes, expected {layout.size}")
 
 
-def unpack_drive(data: bytes) -> tuple[int, int, int, float, float]:
-    """(sample, sec, nanosec, x_plus, y_plus); ValueError on a wrong size or header."""
-    if len(data) != DRIVE.size:
-        raise ValueError(f"DriveCommand: {len(data)} bytes, expected {DRIVE.size}")
+def pack_drive(sample: int, sec: int, nanosec: int, x_plus: float, y_plus: float, sender: int = 0) -> bytes:
+    return DRIVE.pack(HEADER, sample, sec, nanosec, x_plus, y_plus, sender)
+
+
+def unpack_drive(data: bytes) -> tuple[int, int, int, float, float, int]:
+    """(sample, sec, nanosec, x_plus, y_plus, sender); ValueError on a wrong size (OldLayout for the size of the
+    layout without sender_id) or header."""
+    _check("DriveCommand", data, DRIVE)
     h, *rest = DRIVE.unpack(data)
     if h != HEADER:
         raise ValueError("DriveCommand: not little-endian CDR")
     return tuple(rest)  # type: ignore[return-value]
 
 
-def pack_measurement(sample: int, sec: int, nanosec: int, vx: float, vy: float, dx: float, dy: float) -> bytes:
-    return MEASUREMENT.pack(HEADER, sample, sec, nanosec, vx, vy, dx, dy)
+def pack_measurement(sample: int, sec: int, nanosec: int, vx: float, vy: float, dx: float, dy: float,
+                     sender: int = 0) -> bytes:
+    return MEASUREMENT.pack(HEADER, sample, sec, nanosec, vx, vy, dx, dy, sender)
 
 
-def unpack_measurement(data: bytes) -> tuple[int, int, int, float, float, float, float]:
-    if len(data) != MEASUREMENT.size:
-        raise ValueError(f"Measurement: {len(data)} bytes, expected {MEASUREMENT.size}")
+def unpack_measurement(data: bytes) -> tuple[int, int, int, float, float, float, float, int]:
+    """(sample, sec, nanosec, vx, vy, dx, dy, sender); errors as :func:`unpack_drive`."""
+    _check("Measurement", data, MEASUREMENT)
     h, *rest = MEASUREMENT.unpack(data)
     if h != HEADER:
         raise ValueError("Measurement: not little-endian CDR")

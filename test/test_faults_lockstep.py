@@ -290,3 +290,95 @@ def test_a_rogue_measurement_ahead_does_not_move_a_running_controller(cfg):
         d = ctrl.on_measurement(*plant.on_drive(*d, now=0.0)[:3], now=0.0)
     assert ctrl.on_measurement(500, 0.1, 0.1, now=0.01) is None  # the loop moves: ahead is a wrong index
     assert ctrl.counters.rejected_index == 1 and ctrl.next_drive == 11
+
+
+PLANT, CTRL, ROGUE = 0x1111, 0x2222, 0x3333
+
+
+def test_a_rogue_sender_at_the_right_index_ahead_of_the_loop_is_rejected_unanswered(cfg, limits):
+    """From sample 10 on, a rogue sends, ahead of each real message, a copy with plausible other values and its
+    own sender id: the plant and the controller locked onto each other reject it without an answer, count it,
+    and the loop's samples are the offline ones bit for bit; the fault ends timeout_s after the rogue's last."""
+    n = 4000
+    spec = ScanSpec(duration_s=n / cfg.rate_hz, y_amplitude=5.0)
+    refs = make_references(cfg, spec)
+    plant, ctrl = make_plant(cfg, limits), make_ctrl(cfg, limits)
+    ctrl.refs.add(0, refs.r[:, 0], refs.r[:, 1], last=True)
+    plant.on_reference(0, n, True)
+    t, used, sent = 0.0, [], 0
+    d = ctrl.start(now=t)
+    while d is not None:
+        if d[0] >= 10:
+            assert plant.on_drive(d[0], d[1] * 0.9 + 0.5, d[2], now=t, sender=ROGUE) is None
+            sent += 1
+        m = plant.on_drive(*d, now=t, sender=CTRL)
+        used.append(d[1:])
+        if m[0] >= 10:
+            assert ctrl.on_measurement(m[0], m[1] + 0.01, m[2], now=t, dx=m[3] * 1.1, dy=m[4],
+                                       sender=ROGUE) is None
+        d = ctrl.on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4], sender=PLANT)
+        t += 5e-5
+    off = run_stepped(cfg, spec, refs)
+    assert plant.finished and ctrl.finished and np.array_equal(np.array(used), off.u)
+    assert plant.counters.rejected_sender == sent and ctrl.counters.rejected_sender == sent
+    assert plant.counters.retransmissions == 0 and ctrl.counters.retransmissions == 0
+    line = f"{sent} messages from another controller (sender 0x{ROGUE:016x})"
+    assert line in plant.log.status_lines() and plant.faults
+    assert any("not the loop's" in e and "(fault)" in e for e in plant.events)
+    assert f"{sent} messages from another plant (sender 0x{ROGUE:016x})" in ctrl.log.status_lines()
+    ctrl.poll(now=t + TIMEOUT_S + 0.1)
+    assert not ctrl.faults and ctrl.log.ended[-1].startswith(f"{sent} messages from another plant")
+
+
+def _running(cfg, n=10000):
+    plant, ctrl = make_plant(cfg), make_ctrl(cfg)
+    ctrl.refs.add(0, np.ones(n), np.zeros(n), last=True)
+    plant.on_reference(0, n, True)
+    d = ctrl.start(now=0.0)
+    t = 0.0
+    while d[0] < 500:
+        m = plant.on_drive(*d, now=t, sender=CTRL)
+        d = ctrl.on_measurement(*m[:3], now=t, sender=PLANT)
+        t += 1e-4
+    return plant, ctrl, d, t
+
+
+def test_a_new_sender_is_followed_only_once_the_locked_one_is_silent_for_the_timeout(cfg):
+    """A restarted controller draws a new id: while the old one is heard (here: a second controller at once),
+    its drives are rejected; once the old one has been silent for timeout_s, the plant answers the new one and
+    follows it (the restart of the controller, as test_a_restarted_controller_joins_the_running_loop)."""
+    plant, ctrl, d, t = _running(cfg)
+    new = make_ctrl(cfg)
+    new.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
+    d0 = new.start(now=t)
+    assert plant.on_drive(*d0, now=t + 0.5, sender=0x4444) is None  # the loop's controller spoke 0.5 s ago
+    assert plant.counters.rejected_sender == 1 and plant.faults
+    # the old controller dies: silent from t on; after the timeout the plant drives zero, and takes the new one
+    s = t
+    while s < t + 2.5:
+        plant.poll(now=s)
+        s += 0.01
+    k = plant.next_sample
+    m = plant.on_drive(*d0, now=s, sender=0x4444)  # from behind: answered with the last measurement
+    assert m is not None and m[0] == k - 1 and plant.sender.peer == 0x4444
+    assert any("following the new controller 0x0000000000004444" in e for e in plant.events)
+    d = new.on_measurement(*m[:3], now=s, sender=PLANT)
+    assert d[0] == k
+    assert plant.on_drive(*d, now=s, sender=0x4444)[0] == k
+    assert plant.on_drive(k + 1, 0.0, 0.0, now=s, sender=CTRL) is None  # the old id is now the other one
+    # the fault of the second controller ended timeout_s after its last message
+    assert any(e.startswith("1 messages from another controller (sender 0x0000000000004444)")
+               for e in plant.log.ended)
+
+
+def test_a_restarted_plant_with_a_new_id_is_followed_after_the_timeout(cfg):
+    plant, ctrl, d, t = _running(cfg, 5000)
+    new = make_plant(cfg)
+    new.on_reference(0, 5000, True)
+    m = new.on_drive(*d, now=t + 0.3)
+    assert m[0] == d[0]
+    assert ctrl.on_measurement(*m[:3], now=t + 0.3, sender=0x5555) is None  # the old plant spoke 0.3 s ago
+    assert ctrl.counters.rejected_sender == 1
+    assert ctrl.poll(now=t + 1.2) == d and "plant not answering" in ctrl.faults
+    d2 = ctrl.on_measurement(*m[:3], now=t + 1.3, sender=0x5555)
+    assert d2[0] == d[0] + 1 and ctrl.sender.peer == 0x5555 and "plant not answering" not in ctrl.faults

@@ -120,10 +120,28 @@ def test_controller_switch_takes_effect_at_a_sample_boundary(cfg):
 def test_cdr_layout_matches_rclpy():
     rclpy_ser = pytest.importorskip("rclpy.serialization")
     msgs = pytest.importorskip("piezo_scanner_msgs.msg")
-    d = msgs.DriveCommand(sample=123456789, x_plus=1.25, y_plus=-3.5)
+    sender = 0xF00DFACE12345678
+    d = msgs.DriveCommand(sample=123456789, x_plus=1.25, y_plus=-3.5, sender_id=sender)
     d.stamp.sec, d.stamp.nanosec = 6172, 339450000
-    assert rclpy_ser.serialize_message(d) == wire.pack_drive(123456789, 6172, 339450000, 1.25, -3.5)
-    m = msgs.Measurement(sample=7, v_x_minus=0.1, v_y_minus=-0.2, d_x=1e-6, d_y=-2e-9)
+    assert rclpy_ser.serialize_message(d) == wire.pack_drive(123456789, 6172, 339450000, 1.25, -3.5, sender)
+    assert wire.unpack_drive(rclpy_ser.serialize_message(d)) == (123456789, 6172, 339450000, 1.25, -3.5, sender)
+    m = msgs.Measurement(sample=7, v_x_minus=0.1, v_y_minus=-0.2, d_x=1e-6, d_y=-2e-9, sender_id=(1 << 64) - 1)
+    assert rclpy_ser.serialize_message(m) == wire.pack_measurement(7, 0, 0, 0.1, -0.2, 1e-6, -2e-9, (1 << 64) - 1)
+    assert wire.unpack_measurement(rclpy_ser.serialize_message(m)) == (7, 0, 0, 0.1, -0.2, 1e-6, -2e-9, (1 << 64) - 1)
+    m.sender_id = 0
     assert rclpy_ser.serialize_message(m) == wire.pack_measurement(7, 0, 0, 0.1, -0.2, 1e-6, -2e-9)
-    assert wire.unpack_measurement(rclpy_ser.serialize_message(m)) == (7, 0, 0, 0.1, -0.2, 1e-6, -2e-9)
+    assert rclpy_ser.deserialize_message(wire.pack_drive(1, 0, 5, 2.0, 3.0, 42), msgs.DriveCommand).sender_id == 42
     assert wire.stamp_of(20001, 20000.0) == (1, 50000)
+
+
+def test_a_message_of_the_layout_without_sender_id_says_so():
+    old_drive = wire.pack_drive(1, 0, 0, 1.0, 2.0)[:-8]  # the 36 bytes of the layout before sender_id
+    old_meas = wire.pack_measurement(1, 0, 0, 1.0, 2.0, 3.0, 4.0)[:-8]
+    for unpack, data, kind in ((wire.unpack_drive, old_drive, "DriveCommand"),
+                               (wire.unpack_measurement, old_meas, "Measurement")):
+        with pytest.raises(wire.OldLayout, match=f"{kind} of {len(data)} bytes: recorded by an older piezo_scanner.*"
+                                                 "regenerate it"):
+            unpack(data)
+        with pytest.raises(ValueError, match="bytes, expected"):
+            unpack(data + b"\0")
+    assert wire.new_sender_id() != 0 and wire.new_sender_id() != wire.new_sender_id()

@@ -9,3 +9,7 @@ builtin_interfaces/Time stamp
 float64 x_plus
 # Drive of the y+ electrode: V in voltage drive, uC (the charge unit of Table II) in charge drive.
 float64 y_plus
+# Random nonzero id the sending node draws at start (0: none); the receiver keeps to its peer's id
+# and rejects the messages of any other sender (a second node, a rogue one). Last, so that every
+# field keeps its natural CDR alignment and offset.
+uint64 sender_id

@@ -12,3 +12,7 @@ float64 v_y_minus
 float64 d_x
 # Displacement of the tube tip along y (m).
 float64 d_y
+# Random nonzero id the sending node draws at start (0: none); the receiver keeps to its peer's id
+# and rejects the messages of any other sender (a second node, a rogue one). Last, so that every
+# field keeps its natural CDR alignment and offset.
+uint64 sender_id
