@@ -99,6 +99,7 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     metrics["gaps"] = meta.get("gaps", {}) if not rec.recovered else "unknown: recovered file"
     metrics["duplicates"] = rec.duplicates
     metrics["rejected"] = rec.rejected
+    metrics["foreign"] = rec.foreign  # valid copies from a sender other than the loop's (bag.load)
     metrics["samples"] = b - a
     metrics["skipped"] = skipped
     metrics["parameters_from"] = where

@@ -26,6 +26,8 @@ class Recording:
     measurement_times: tuple | None = None
     duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
     rejected: dict = field(default_factory=dict)  # topic -> copies with a non-finite value (never kept)
+    foreign: dict = field(default_factory=dict)  # topic -> valid copies from a sender other than the loop's
+    senders: dict = field(default_factory=dict)  # topic -> the loop's sender_id on that topic (None: no sample)
 
     @property
     def real_time_factor(self) -> float:
@@ -94,9 +96,13 @@ def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
 def load(path: str, recover: bool | None = None) -> Recording:
     """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file.
 
-    Samples are joined on their index, not their position in the file: of several copies of a sample (a
-    retransmission, a rogue publisher), the first valid one is kept, as the loop used it; copies with a
-    non-finite value are counted in ``rejected`` and never kept."""
+    Samples are joined on their index, not their position in the file. On each of ``drive`` and
+    ``measurement``, the loop's sender is the ``sender_id`` with the most valid samples (distinct indices
+    with finite values) on that topic; the valid copies of every other sender (a rogue or second node,
+    or a restarted node's predecessor) are counted in ``foreign`` and never kept. Of the loop sender's
+    copies of a sample (retransmissions), the first valid one is kept, as the loop used it; copies with a
+    non-finite value are counted in ``rejected`` and never kept. A file of the layout without
+    ``sender_id`` is refused (PiezoScannerError: regenerate it)."""
     meta = {}
     if recover is None:
         try:
@@ -105,19 +111,20 @@ def load(path: str, recover: bool | None = None) -> Recording:
         except Exception:  # noqa: BLE001 - no summary: the writer did not finish
             recover = True
     recovered = bool(recover)
-    drives, meas, refs, status, counts = {}, {}, {}, [], {}
-    dup = {"drive": 0, "measurement": 0, "reference": 0}
+    by_sender = {"drive": {}, "measurement": {}}  # topic -> sender -> {sample: row}
+    refs, status, counts = {}, [], {}
+    dup = {"drive": {}, "measurement": {}, "reference": 0}  # (per sender until the loop's is known)
     rej = {"drive": 0, "measurement": 0}
     first = last = None
     for topic, schema, data, log, pub in iter_raw(path, recover=recover):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
-            k, _, _, x, y = wire.unpack_drive(data)
-            _keep(drives, k, (k, x, y), "drive", dup, rej)
+            k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
+            _keep(by_sender["drive"], sender, k, (k, x, y), "drive", dup, rej)
         elif kind == "Measurement":
-            k, _, _, vx, vy, dx, dy = wire.unpack_measurement(data)
-            _keep(meas, k, (k, vx, vy, dx, dy), "measurement", dup, rej)
+            k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
+            _keep(by_sender["measurement"], sender, k, (k, vx, vy, dx, dy), "measurement", dup, rej)
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
@@ -133,21 +140,38 @@ def load(path: str, recover: bool | None = None) -> Recording:
                 status.append({f: getattr(msg, f) for f in ("node", "mode", "sample", "saturated_samples",
                                                             "rejected_nonfinite", "rejected_duplicate",
                                                             "rejected_index", "timeouts", "real_time_factor")})
+    kept, foreign, senders = {}, {}, {}
+    for topic, stores in by_sender.items():
+        loop = max(stores, key=lambda s: len(stores[s]), default=None)
+        senders[topic] = loop
+        kept[topic] = stores.get(loop, {})
+        foreign[topic] = sum(len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s != loop)
+        dup[topic] = dup[topic].get(loop, 0)
     arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
-    return Recording(arr(drives, 3), arr(meas, 5), refs, status, counts, meta, recovered,
-                     (first, last) if first is not None else None, dup, rej)
+    return Recording(arr(kept["drive"], 3), arr(kept["measurement"], 5), refs, status, counts, meta, recovered,
+                     (first, last) if first is not None else None, dup, rej, foreign, senders)
 
 
-def _keep(store: dict, k: int, row: tuple, topic: str, dup: dict, rej: dict) -> None:
-    """Keep the first valid copy of sample k; count the others."""
-    if not all(math.isfinite(v) for v in row[1:]):
+def _unpack(unpack, data: bytes, path: str) -> tuple:
+    """A per-sample message's fields; one line for a file of the layout without sender_id."""
+    try:
+        return unpack(data)
+    except wire.OldLayout as exc:
+        from .errors import PiezoScannerError
+
+        raise PiezoScannerError(f"{path}: {exc}") from None
+
+
+def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict) -> None:
+    """Keep the first valid copy of sample k of this sender; count the others."""
+    if not all(math.isfinite(v) for v in row[1:]) or k < 0:
         rej[topic] += 1
-    elif k in store:
-        dup[topic] += 1
-    elif k >= 0:
-        store[k] = row
+        return
+    store = stores.setdefault(sender, {})
+    if k in store:
+        dup[topic][sender] = dup[topic].get(sender, 0) + 1
     else:
-        rej[topic] += 1
+        store[k] = row
 
 
 @dataclass

@@ -56,8 +56,8 @@ def _sample(data: bytes) -> int:
 
 
 def _with_drive_x(data: bytes, x: float) -> bytes:
-    k, sec, ns, _, y = wire.unpack_drive(data)
-    return wire.pack_drive(k, sec, ns, x, y)
+    k, sec, ns, _, y, sender = wire.unpack_drive(data)
+    return wire.pack_drive(k, sec, ns, x, y, sender)
 
 
 @pytest.fixture(scope="module")
