@@ -78,10 +78,17 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _on_set(self, params):
         from rcl_interfaces.msg import SetParametersResult
 
+        from .drive_limits import timing_refusal
+
         bad = refuse_read_only(params, set(self.params) - {"timeout_s", "retransmit_s", "status_period_s",
                                                            "clock_every", "max_samples"})
         if bad:
             return bad
+        # timeout and retransmission stay settable, within bounds relative to each other (docs/parameters.md)
+        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
+                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
+        if why:
+            return SetParametersResult(successful=False, reason=why)
         for q in params:
             if q.name == "timeout_s":
                 self.side.timeout_s = q.value

@@ -69,6 +69,13 @@ class PVPFController(LoopNodeMixin, Node):
                                                            "status_period_s"})
         if bad:
             return bad
+        from .drive_limits import timing_refusal
+
+        # timeout and retransmission stay settable, within bounds relative to each other (docs/parameters.md)
+        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
+                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
+        if why:
+            return SetParametersResult(successful=False, reason=why)
         for q in params:
             if q.name == "controller.enabled":
                 if q.value and self.design is None:

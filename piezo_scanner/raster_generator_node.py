@@ -84,6 +84,18 @@ class RasterGenerator(Node):
             gen = ReferenceGenerator(self.cfg, spec)
         except PiezoScannerError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        changed = {q.name: q.value for q in params
+                   if q.name in ("scan.amplitude", "scan.y_amplitude", "scan.feedforward")
+                   and q.value != self.params[q.name]}
+        if changed:
+            # the new reference from the next block on: refused if the drive it needs (the controller's share
+            # included, the switch's transient too) would reach the rails (piezo_scanner.drive_limits)
+            from .drive_limits import scan_change_refusal
+
+            why = scan_change_refusal(self.cfg, self.spec, spec, self.published, changed)
+            if why:
+                self.get_logger().warning(why)
+                return SetParametersResult(successful=False, reason=why)
         self.params, self.spec, self.gen = new, spec, gen
         self.status_period = new["status_period_s"]
         self.switches.append((self.published, spec.feedforward))
