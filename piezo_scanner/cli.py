@@ -131,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
+    r.add_argument("--namespace", metavar="NS", default=None,
+                   help="ROS namespace of every node of the graph (topics and clock follow it: /NS/drive, ..., "
+                        "/NS/clock); graphs in different namespaces share a domain")
     r.set_defaults(func=cmd_run)
 
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
@@ -376,7 +379,8 @@ def cmd_run(args) -> int:
     ext = _refuse_samples_out(args, plot)
     record = args.out if ext == ".mcap" else None
     run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
-                                                              record=record, force=args.force)
+                                                              record=record, force=args.force,
+                                                              namespace=args.namespace)
     m = run.metrics
     mode = "one process per node" if args.processes else "composed in one process"
     if args.out and not record:

@@ -26,14 +26,21 @@ from .graph import TAKE_BATCH_S, run_node
 from .mcap_io import McapWriter, qos_yaml
 from .ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all, take_all
 
-# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None)
+# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all relative, so they
+# follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the plant's clock in that graph)
 KNOWN = {
     "drive": (DriveCommand, SAMPLE_QOS, 12),
     "measurement": (Measurement, SAMPLE_QOS, 12),
     "reference": (ReferenceBlock, REFERENCE_QOS, None),
     "status": (ScannerStatus, STATUS_QOS, 4),
-    "/clock": (Clock, CLOCK_QOS, 4),
+    "clock": (Clock, CLOCK_QOS, 4),
 }
+KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (replay looks it up so)
+
+
+def known(topic: str):
+    """(type, QoS, stamp offset) of a topic by its last name component ('clock', '/clock', '/g1/drive'), or None."""
+    return KNOWN.get(topic.rsplit("/", 1)[-1])
 SAMPLE_TOPICS = ("drive", "measurement")
 
 
@@ -73,11 +80,11 @@ class Recorder(Node):
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
         p = declare_all(self, {"output": "bags/recording.mcap", "force": False, "discover": False,
-                               "topics": ["drive", "measurement", "reference", "status", "/clock"],
+                               "topics": ["drive", "measurement", "reference", "status", "clock"],
                                "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
                                "config_file": "", "run_info": "", "run_info_file": ""})
         self.params = p
-        unknown = [t for t in p["topics"] if t not in KNOWN]
+        unknown = [t for t in p["topics"] if known(t) is None]
         if unknown:
             from .errors import ConfigError
             raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
@@ -88,7 +95,7 @@ class Recorder(Node):
         self.subs = []
         self.subscribed: set[str] = set()
         for topic in p["topics"]:
-            self._subscribe(topic, *KNOWN[topic])
+            self._subscribe(topic, *known(topic))
         self.discover = bool(p["discover"])
         self.last_discovery = 0.0
         self.t_start = time.time()

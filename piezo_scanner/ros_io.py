@@ -53,7 +53,7 @@ LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=Fa
 LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
 
 TOPICS = {"drive": "drive", "measurement": "measurement", "reference": "reference", "status": "status",
-          "clock": "/clock"}
+          "clock": "clock"}  # all relative: they follow the node's namespace
 
 
 def descriptor(name: str, value) -> ParameterDescriptor:

@@ -142,9 +142,34 @@ def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, 
     return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
 
 
+def ros_namespace(namespace: str | None) -> str | None:
+    """``namespace`` as an absolute ROS namespace ('g1', '/g1' -> '/g1'; '' or None: the root one, None);
+    a PiezoScannerError naming ``--namespace`` when ROS would refuse it."""
+    if not namespace or namespace.strip("/") == "":
+        return None
+    from rclpy.validate_namespace import validate_namespace
+    from rclpy.exceptions import InvalidNamespaceException
+
+    ns = "/" + namespace.strip("/")
+    try:
+        validate_namespace(ns)
+    except InvalidNamespaceException as exc:
+        reason = (str(exc).splitlines() or ["invalid"])[0].rstrip(": ")
+        raise PiezoScannerError(f"parameter '--namespace': {namespace!r}: {reason} (accepted: names of letters, "
+                                "digits and _ separated by /, not starting with a digit)") from None
+    return ns
+
+
+def namespace_args(namespace: str | None) -> list[str]:
+    """The ROS arguments that put a node in ``namespace`` (none for the root one)."""
+    ns = ros_namespace(namespace)
+    return ["-r", f"__ns:={ns}"] if ns else []
+
+
 def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None = None, force: bool = False,
-                 compression: str = "zstd", log_level: str | None = None) -> GraphRun:
-    """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the recorder too."""
+                 compression: str = "zstd", log_level: str | None = None, namespace: str | None = None) -> GraphRun:
+    """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the recorder too.
+    ``namespace``: every node's (its topics, /clock included, are relative: they follow it)."""
     from rclpy.parameter import Parameter
 
     from .graph import StopFlag, spin_nodes
@@ -154,6 +179,8 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
     from .ros_io import init_context
 
     cfg, n, ov = prepare(config, spec)
+    ns_args = namespace_args(namespace)
+    node_args = ["--ros-args", *ns_args] if ns_args else None
     ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))]
                        + (["--log-level", log_level] if log_level else []))
     stop = StopFlag(ctx)
@@ -168,7 +195,7 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
             from .recorder_node import Recorder
 
             ov["min_subscribers"] = 2  # the peer and the recorder
-            rec = Recorder(context=ctx, parameter_overrides=[
+            rec = Recorder(context=ctx, cli_args=node_args, parameter_overrides=[
                 Parameter("output", value=record), Parameter("force", value=force),
                 Parameter("compression", value=compression), Parameter("loop_rate_hz", value=cfg.rate_hz),
                 Parameter("config_file", value=os.path.abspath(cfg_path(config))),
@@ -181,9 +208,10 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
         def params_of(node: str, values: dict) -> list:
             return [Parameter(k, value=v) for k, v in values.items() if _takes(k, NODE_OVERRIDES[node])]
 
-        plant = PlantEmulator(context=ctx, parameter_overrides=params_of("plant_emulator", loop_ov))
-        ctrl = PVPFController(context=ctx, parameter_overrides=params_of("pvpf_controller", loop_ov))
-        gen = RasterGenerator(context=ctx, parameter_overrides=params_of("raster_generator", ov))
+        plant = PlantEmulator(context=ctx, cli_args=node_args, parameter_overrides=params_of("plant_emulator", loop_ov))
+        ctrl = PVPFController(context=ctx, cli_args=node_args,
+                              parameter_overrides=params_of("pvpf_controller", loop_ov))
+        gen = RasterGenerator(context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov))
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
         plant.on_sample = col.on_sample
         spin_nodes(nodes, ctx, should_stop=lambda: plant.done or stop.stopped, on_tick=lambda now: prog(col.count))
@@ -214,7 +242,8 @@ def _status_dict(node) -> dict:
         return {}
     c = side.counters
     return {"rejected_nonfinite": c.rejected_nonfinite, "rejected_duplicate": c.rejected_duplicate,
-            "rejected_index": c.rejected_index, "timeouts": c.timeouts, "retransmissions": c.retransmissions}
+            "rejected_index": c.rejected_index, "rejected_sender": c.rejected_sender, "timeouts": c.timeouts,
+            "retransmissions": c.retransmissions}
 
 
 def cfg_path(config: str, option: str = "--config") -> str:
@@ -285,8 +314,10 @@ def spawn_node(cmd: list[str]) -> subprocess.Popen:
 
 
 def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
-                  record: str | None = None, force: bool = False, compression: str = "zstd") -> GraphRun:
-    """One process per node (as `ros2 run` starts them); this process only collects the samples."""
+                  record: str | None = None, force: bool = False, compression: str = "zstd",
+                  namespace: str | None = None) -> GraphRun:
+    """One process per node (as `ros2 run` starts them); this process only collects the samples. ``namespace``:
+    every node process's (``-r __ns:=/NS``), and the collector's and the recorder's."""
     from rclpy.node import Node
 
     from rclpy.serialization import deserialize_message
@@ -298,18 +329,19 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
 
     cfg, n, ov = prepare(config, spec)
     path = os.path.abspath(cfg_path(config))
+    ns_args = namespace_args(namespace)
     ctx = init_context([])
     col = Collector(n)
-    node = Node("scan_collector", context=ctx)
+    node = Node("scan_collector", context=ctx, namespace=ros_namespace(namespace) or "")
     subs = [node.create_subscription(DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB),
             node.create_subscription(Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)]
 
     def on_drive(b):
-        k, _, _, x, y = wire.unpack_drive(b)
+        k, _, _, x, y, _ = wire.unpack_drive(b)
         col.on_drive(k, x, y)
 
     def on_meas(b):
-        k, _, _, vx, vy, dx, dy = wire.unpack_measurement(b)
+        k, _, _, vx, vy, dx, dy, _ = wire.unpack_measurement(b)
         col.on_measurement(k, vx, vy, dx, dy)
 
     plant_status = {}  # the plant's last status: its count of saturated samples
@@ -353,8 +385,8 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                         "-p", f"compression:={compression}", "-p", f"loop_rate_hz:={cfg.rate_hz!r}",
                         "-p", f"config_file:={path}", "-p", f"run_info_file:={info.name}"]
             procs["recorder"] = spawn_node([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
-                                            *rec_args])
-        procs.update(start_node_processes(path, ov, pin))
+                                            *ns_args, *rec_args])
+        procs.update(start_node_processes(path, ov, pin, extra_args=ns_args))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches

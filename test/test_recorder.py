@@ -234,7 +234,7 @@ def test_discovery_finds_the_graphs_topics(tmp_path):
     ctx = init_context([])
     ns = ["--ros-args", "-r", "__ns:=/scanner2"]
     rec = Recorder(context=ctx, parameter_overrides=[Parameter("output", value=path),
-                                                     Parameter("topics", value=["/clock"]),
+                                                     Parameter("topics", value=["clock"]),
                                                      Parameter("discover", value=True)])
     plant = PlantEmulator(context=ctx, cli_args=ns, parameter_overrides=[Parameter("max_samples", value=20000)])
     nodes = [rec, plant, PVPFController(context=ctx, cli_args=ns),
@@ -248,4 +248,5 @@ def test_discovery_finds_the_graphs_topics(tmp_path):
         ctx.try_shutdown()
     counts = load(path).counts
     assert counts.get("/scanner2/measurement", 0) > 1000 and counts.get("/scanner2/drive", 0) > 1000
-    assert counts.get("/scanner2/status", 0) >= 1 and counts.get("/clock", 0) > 10
+    # the plant's clock is its graph's (/scanner2/clock); the recorder's own 'clock' is the root one's, silent here
+    assert counts.get("/scanner2/status", 0) >= 1 and counts.get("/scanner2/clock", 0) > 10
