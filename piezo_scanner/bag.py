@@ -25,7 +25,7 @@ class Recording:
     # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall time, stamp
     measurement_times: tuple | None = None
     duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
-    rejected: dict = field(default_factory=dict)  # topic -> copies with a non-finite value (never kept)
+    rejected: dict = field(default_factory=dict)  # topic -> copies non-finite or out of range (never kept)
     foreign: dict = field(default_factory=dict)  # topic -> valid copies from a sender other than the loop's
     senders: dict = field(default_factory=dict)  # topic -> the loop's sender_id on that topic (None: no sample)
 
@@ -101,7 +101,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
     with finite values) on that topic; the valid copies of every other sender (a rogue or second node,
     or a restarted node's predecessor) are counted in ``foreign`` and never kept. Of the loop sender's
     copies of a sample (retransmissions), the first valid one is kept, as the loop used it; copies with a
-    non-finite value are counted in ``rejected`` and never kept. A file of the layout without
+    non-finite value, or outside the physical limits of the recorded config (``lockstep.limits_for``, as
+    the loop checks them; when the file records a config), are counted in ``rejected`` and never kept. A file of the layout without
     ``sender_id`` is refused (PiezoScannerError: regenerate it)."""
     meta = {}
     if recover is None:
@@ -111,6 +112,7 @@ def load(path: str, recover: bool | None = None) -> Recording:
         except Exception:  # noqa: BLE001 - no summary: the writer did not finish
             recover = True
     recovered = bool(recover)
+    limits = _limits_of(meta, path)
     by_sender = {"drive": {}, "measurement": {}}  # topic -> sender -> {sample: row}
     refs, status, counts = {}, [], {}
     dup = {"drive": {}, "measurement": {}, "reference": 0}  # (per sender until the loop's is known)
@@ -121,10 +123,12 @@ def load(path: str, recover: bool | None = None) -> Recording:
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
             k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
-            _keep(by_sender["drive"], sender, k, (k, x, y), "drive", dup, rej)
+            _keep(by_sender["drive"], sender, k, (k, x, y), "drive", dup, rej,
+                  limits is None or limits.drive_ok(x, y))
         elif kind == "Measurement":
             k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
-            _keep(by_sender["measurement"], sender, k, (k, vx, vy, dx, dy), "measurement", dup, rej)
+            _keep(by_sender["measurement"], sender, k, (k, vx, vy, dx, dy), "measurement", dup, rej,
+                  limits is None or limits.measurement_ok(vx, vy, dx, dy))
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
@@ -162,9 +166,24 @@ def _unpack(unpack, data: bytes, path: str) -> tuple:
         raise PiezoScannerError(f"{path}: {exc}") from None
 
 
-def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict) -> None:
+def _limits_of(meta: dict, path: str):
+    """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked them; None
+    when it records none (a recovered file, an old one)."""
+    from .analysis import recorded_setup
+    from .lockstep import limits_for
+
+    probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
+    try:
+        cfg, _, where = recorded_setup(probe, path)
+        return None if where.startswith("none recorded") else limits_for(cfg)
+    except Exception:  # noqa: BLE001 - a config that does not build: values are checked for finiteness only
+        return None
+
+
+def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict,
+          in_range: bool = True) -> None:
     """Keep the first valid copy of sample k of this sender; count the others."""
-    if not all(math.isfinite(v) for v in row[1:]) or k < 0:
+    if not in_range or not all(math.isfinite(v) for v in row[1:]) or k < 0:
         rej[topic] += 1
         return
     store = stores.setdefault(sender, {})

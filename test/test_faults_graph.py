@@ -1,8 +1,10 @@
 """Faults of the graph with real node processes: a stall (SIGSTOP), a node killed and started again, the scan's
-end from the generator alone, rogue publishers. A tester node in this process counts every message."""
+end from the generator alone, rogue publishers, two graphs in one domain. A tester node in this process counts
+every message."""
 import os
 import signal
 import subprocess
+import sys
 import time
 from collections import Counter
 
@@ -24,14 +26,17 @@ RATE_HZ = 20000.0
 
 
 class Listener:
-    """Counts drives and measurements by sample and keeps every node's newest status."""
+    """Counts drives and measurements by sample and keeps every node's newest status; ``hook(topic, fields)`` is
+    called with every drive and measurement heard; ``by_sender[topic][sender][k]``: the first valid copy."""
 
-    def __init__(self):
+    def __init__(self, namespace: str = ""):
         from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
 
         self.ctx = init_context([])
-        self.node = rclpy.create_node("fault_tester", context=self.ctx)
+        self.node = rclpy.create_node("fault_tester", context=self.ctx, namespace=namespace)
         self.drives, self.meas = Counter(), Counter()
+        self.hook = None
+        self.by_sender = {"drive": {}, "measurement": {}}
         self.status = {}
         self.status_log = []
         self.msgs = (DriveCommand, Measurement, ScannerStatus)
@@ -42,10 +47,27 @@ class Listener:
         self.loop = RawLoop(self.ctx, [(subs[0], self.on_drive), (subs[1], self.on_meas), (subs[2], self.on_status)])
 
     def on_drive(self, b):
-        self.drives[wire.unpack_drive(b)[0]] += 1
+        f = wire.unpack_drive(b)
+        self.drives[f[0]] += 1
+        self._keep("drive", f, (f[3], f[4]))
 
     def on_meas(self, b):
-        self.meas[wire.unpack_measurement(b)[0]] += 1
+        f = wire.unpack_measurement(b)
+        self.meas[f[0]] += 1
+        self._keep("measurement", f, f[3:7])
+
+    def _keep(self, topic, f, values):
+        if max(abs(v) for v in values) < 1e20:  # (a spoofed copy of 1e30: never a loop's value)
+            self.by_sender[topic].setdefault(f[-1], {}).setdefault(f[0], values)
+        if self.hook is not None:
+            self.hook(topic, f)
+
+    def loop_samples(self, topic, n):
+        """The first valid copy of samples 0..n-1 of the sender with the most samples on ``topic``; its id."""
+        stores = self.by_sender[topic]
+        sender = max(stores, key=lambda s: len(stores[s]))
+        return sender, np.array([stores[sender].get(k, (np.nan,) * len(next(iter(stores[sender].values()))))
+                                 for k in range(n)])
 
     def on_status(self, b):
         msg = deserialize_message(b, self.msgs[2])
@@ -92,8 +114,9 @@ def graph():
     tester = Listener()
     procs = {}
 
-    def start(ov):
-        procs.update(start_node_processes(PARAMS, dict(ov, min_subscribers=2), pin=False))
+    def start(ov, extra_args=()):
+        procs.update(start_node_processes(PARAMS, dict(ov, min_subscribers=ov.get("min_subscribers", 2)), pin=False,
+                                          extra_args=extra_args))
         return procs
 
     start.tester, start.procs = tester, procs
@@ -179,38 +202,97 @@ def test_a_node_killed_and_started_again_rejoins_the_loop(graph, victim):
     assert all(t.drives[k] <= 1 for k in range(gap_at + 1000, n))
 
 
-def test_rogue_publishers_are_rejected_and_reported(graph):
-    """A second node publishes measurements of 1e30 at the index the controller expects, and out-of-range
-    drives: they are rejected and counted, the loop is not slowed into a fault, and both loop nodes report
-    the second publisher."""
+def _count_in(lines, what):
+    """The count N of a status line 'N <what> ...' (or 'ended: N <what> ...'), summed over its senders."""
+    import re
+
+    return sum(int(m.group(1)) for f in lines for m in [re.match(r"(?:ended: )?(\d+) " + re.escape(what), f)] if m)
+
+
+def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
+    """A rogue node answers each of the loop's drives with a measurement of the same index, and each measurement
+    with the next drive, before the loop's own answer can arrive: plausible values (the loop's last ones,
+    altered) under a sender id of its own; and every tenth time a copy of 1e30 under the loop's own sender id
+    (spoofed). The loop takes neither: its samples are the offline ones bit for bit, it is not slowed into a
+    timeout, the rogue's messages are counted in both nodes' status, and bag.load of the recording gives the
+    loop's samples, the rogue's copies counted as foreign."""
+    from piezo_scanner.bag import load
+    from piezo_scanner.instrument import InstrumentConfig
+    from piezo_scanner.run_graph import prepare
+    from piezo_scanner.simulator import ScanSpec, simulate
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
-    n = 40000
-    procs = graph({"scan.duration_s": n / RATE_HZ})
+    spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    cfg, n, ov = prepare(PARAMS, spec)
+    bag = str(tmp_path / "rogue.mcap")
     t = graph.tester
+    rec = spawn_node([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args", "-p", f"output:={bag}",
+                      "-p", f"config_file:={PARAMS}"])  # the config: bag.load checks the limits of the run
+    graph.procs["recorder"] = rec
     rogue_m = t.node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
     rogue_d = t.node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
-    t.spin_until(lambda: t.newest() >= 2000, 60, "2000 samples", procs)
-    sent = 0
-    while t.newest() < n - 4000 and sent < 3000:
-        k = t.newest() + 1
-        rogue_m.publish(Measurement(sample=k, v_x_minus=1e30, v_y_minus=0.0))
-        rogue_d.publish(DriveCommand(sample=k + 1, x_plus=1e30, y_plus=0.0))
-        sent += 1
-        t.loop.spin_once(0.0005)
+    rogue, last, sent = 0x0BAD0BAD0BAD0BAD, {}, Counter()
+
+    def hook(topic, f):
+        k, sender = f[0], f[-1]
+        if sender == rogue or not (2000 <= k < n - 4000) or abs(f[3]) > 1e20:
+            return
+        last[topic] = f
+        if topic == "drive" and "measurement" in last:  # the loop's plant is about to answer drive k
+            m = last["measurement"]
+            rogue_m.publish(wire.pack_measurement(k, f[1], f[2], m[3] * 0.97 + 1e-3, m[4], m[5] * 1.03, m[6], rogue))
+            sent["measurement"] += 1
+            if k % 10 == 0:
+                rogue_m.publish(wire.pack_measurement(k, f[1], f[2], 1e30, 0.0, 0.0, 0.0, m[-1]))
+        elif topic == "measurement" and "drive" in last:  # the loop's controller is about to send drive k + 1
+            d = last["drive"]
+            sec, ns = wire.stamp_of(k + 1, RATE_HZ)
+            rogue_d.publish(wire.pack_drive(k + 1, sec, ns, d[3] * 1.05 - 0.2, d[4], rogue))
+            sent["drive"] += 1
+            if k % 10 == 0:
+                rogue_d.publish(wire.pack_drive(k + 1, sec, ns, 1e30, 0.0, d[-1]))
+
+    t.hook = hook
+    t0 = time.monotonic()
+    procs = graph(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
     t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
-    codes = ended_by_themselves(t, procs, 30)
+    wall = time.monotonic() - t0
+    t.hook = None
+    codes = ended_by_themselves(t, {k: p for k, p in procs.items() if k != "recorder"}, 30)
     assert set(codes.values()) == {0}, codes
     t.spin_until(lambda: {"plant_emulator", "pvpf_controller"} <= set(t.status)
                  and t.status["pvpf_controller"].mode == "finished" and t.status["plant_emulator"].mode == "finished",
                  10, "last statuses")
+    os.killpg(rec.pid, signal.SIGINT)
+    assert rec.wait(timeout=60) == 0
+    assert sent["measurement"] > 10000 and sent["drive"] > 10000
+    # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline ones
+    off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
+    ctrl_id, u = t.loop_samples("drive", n)
+    plant_id, vd = t.loop_samples("measurement", n)
+    assert rogue not in (ctrl_id, plant_id)
+    assert np.array_equal(u, off.u) and np.array_equal(vd[:, :2], off.V) and np.array_equal(vd[:, 2:], off.d)
+    # one message per sample from the loop (no answer to the rogue), no timeout
     ctrl, plant = t.status["pvpf_controller"], t.status["plant_emulator"]
+    assert plant.timeouts == 0 and plant.saturated_samples == 0
+    assert ctrl.rejected_duplicate + plant.rejected_duplicate <= 4
+    # the rogue counted: its plausible copies by sender, the spoofed 1e30 ones by range
+    assert _count_in(ctrl.faults, "messages from another plant") == sent["measurement"]
+    assert _count_in(plant.faults, "messages from another controller") == sent["drive"]
     assert ctrl.rejected_nonfinite > 0 and plant.rejected_nonfinite > 0
     assert any(f.startswith("rejected out of range") for f in ctrl.faults)
     logged = [f for s in t.status_log for f in s.faults]
     assert any("publishers on '/measurement'" in f for f in logged)
     assert any("publishers on '/drive'" in f for f in logged)
-    assert plant.timeouts == 0 and plant.saturated_samples == 0
+    # the recording: the loop's samples, the rogue's copies foreign
+    got = load(bag)
+    smp = got.samples()
+    assert smp.n == n and smp.complete
+    assert np.array_equal(smp.u, off.u) and np.array_equal(smp.m[:, :2], off.V) and np.array_equal(smp.m[:, 2:], off.d)
+    assert got.senders == {"drive": ctrl_id, "measurement": plant_id}
+    assert got.foreign == {"drive": sent["drive"], "measurement": sent["measurement"]}
+    print(f"rogue: {sent['drive']} drives and {sent['measurement']} measurements; loop of {n} samples in {wall:.1f} s "
+          f"with start-up")
 
 
 def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
@@ -230,3 +312,68 @@ def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
         assert {k: p.returncode for k, p in procs.items()} == {k: 0 for k in procs}
     finally:
         stop_all(procs)
+
+
+def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path):
+    """`run --processes --namespace g1` and `--namespace g2` at once in one domain: both finish with the offline
+    simulator's samples, bit for bit."""
+    from piezo_scanner.cli import _scan_spec, build_parser
+    from piezo_scanner.instrument import InstrumentConfig
+    from piezo_scanner.recording import load_run
+    from piezo_scanner.simulator import simulate
+
+    argv = ["run", "--processes", "--duration", "0.2", "--quiet", "--config", PARAMS]
+    runs = {ns: subprocess.Popen([sys.executable, "-m", "piezo_scanner.cli", *argv, "--namespace", ns,
+                                  "--out", str(tmp_path / f"{ns}.npz")], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True) for ns in ("g1", "g2")}
+    out = {ns: p.communicate(timeout=120)[0] for ns, p in runs.items()}
+    assert {ns: p.returncode for ns, p in runs.items()} == {"g1": 0, "g2": 0}, out
+    spec = _scan_spec(build_parser().parse_args(argv))
+    off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
+    for ns in runs:
+        arrays, _ = load_run(str(tmp_path / f"{ns}.npz"))
+        for name in ("u", "V", "d"):
+            assert np.array_equal(arrays[name], getattr(off, name)), (ns, name)
+
+
+def test_two_graphs_in_one_namespace_say_so_within_seconds():
+    """A second graph started in the namespace of a running one: within a few seconds a plant and a controller
+    report, in their status, the drives of a controller or the measurements of a plant they do not follow (by
+    sender) and the second publishers; whatever happens to the loops then is a named fault."""
+    n = 400000
+    tester = Listener(namespace="/g3")
+    procs = {}
+    try:
+        first = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ, "min_subscribers": 2}, pin=False,
+                                     extra_args=["-r", "__ns:=/g3"])
+        procs.update({f"a/{k}": p for k, p in first.items()})
+        tester.spin_until(lambda: tester.newest() >= 2000, 60, "the first graph's loop", procs)
+        second = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False,
+                                      extra_args=["-r", "__ns:=/g3"])
+        procs.update({f"b/{k}": p for k, p in second.items()})
+        t0 = time.monotonic()
+        seen = len(tester.status_log)
+
+        def named(role, what):
+            return any(s.node == role and any(what in f for f in s.faults) for s in tester.status_log[seen:])
+
+        tester.spin_until(lambda: named("plant_emulator", "messages from another controller")
+                          and named("pvpf_controller", "messages from another plant"), 20,
+                          "both roles to report the other graph's sender", procs)
+        took = time.monotonic() - t0
+        assert named("plant_emulator", "publishers on '/g3/drive'") or named("plant_emulator",
+                                                                             "publishers on '/g3/measurement'")
+        assert took < 10, took  # (process start-up included: about 2 s)
+        # a while later, every loop node that is not finished is in a named fault
+        tester.spin_until(lambda: time.monotonic() - t0 > 4, 10, "4 s")
+        later = len(tester.status_log)
+        tester.spin_until(lambda: time.monotonic() - t0 > 6, 10, "6 s")
+        recent = [s for s in tester.status_log[later:] if s.node in ("plant_emulator", "pvpf_controller")]
+        assert recent and all(s.mode in ("fault", "finished", "waiting") for s in recent), \
+            [(s.node, s.mode, list(s.faults)) for s in recent]
+        assert all(s.faults for s in recent if s.mode == "fault")
+        print(f"second graph reported after {took:.1f} s: "
+              + "; ".join(sorted({f for s in recent for f in s.faults if not f.startswith('ended')}))[:600])
+    finally:
+        stop_all(procs)
+        tester.close()
