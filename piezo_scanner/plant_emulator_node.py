@@ -3,7 +3,10 @@
 Subscribes ``drive`` (DriveCommand) and ``reference`` (ReferenceBlock: only where the scan ends),
 publishes ``measurement`` (Measurement) one sample per drive, ``/clock`` (simulated time: at start,
 every ``clock_every`` samples and at the last sample; transient-local, so a node that starts late
-learns where the loop stands) and ``status`` (ScannerStatus). Faults: docs/faults.md.
+learns where the loop stands) and ``status`` (ScannerStatus). Every measurement carries this plant's random
+``sender_id``; drives of a controller other than the one it follows are rejected (docs/faults.md: the sender
+rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the node in a graph of its own. Faults:
+docs/faults.md.
 """
 from __future__ import annotations
 

@@ -5,7 +5,8 @@ Subscribes ``measurement`` (uses V_x-, V_y-: eq. 13) and ``reference`` (Referenc
 controller is designed at start by pole placement (eqs. 29-50) from the plant model of the
 parameters; ``controller.enabled`` switches it in or out at run time, at a sample boundary.
 A controller started while a loop runs joins it at the plant's sample, with its state at zero;
-faults (no measurement or no reference for ``timeout_s``, rogue values): docs/faults.md.
+faults (no measurement or no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this
+controller's random ``sender_id``; measurements of a plant other than the one it follows are rejected.
 """
 from __future__ import annotations
 

@@ -6,7 +6,8 @@ and gaps go into the file's metadata (``piezo_scanner.recording``) and are print
 SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the
 `run --processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a
 SIGKILL the file reads up to its last complete chunk: ``piezo_scanner.bag.load(path, recover=True)``.
-It never overwrites a file unless ``force`` is set.
+It never overwrites a file unless ``force`` is set. Its topics are relative (``clock`` too): in the
+namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it records that graph.
 """
 from __future__ import annotations
 

@@ -162,10 +162,10 @@ def test_message_fields():
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
     assert DriveCommand.get_fields_and_field_types() == {
         'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
-        'x_plus': 'double', 'y_plus': 'double'}
+        'x_plus': 'double', 'y_plus': 'double', 'sender_id': 'uint64'}
     assert Measurement.get_fields_and_field_types() == {
         'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
-        'v_x_minus': 'double', 'v_y_minus': 'double', 'd_x': 'double', 'd_y': 'double'}
+        'v_x_minus': 'double', 'v_y_minus': 'double', 'd_x': 'double', 'd_y': 'double', 'sender_id': 'uint64'}
 
 
 def test_messages_round_trip_cdr():
@@ -174,18 +174,18 @@ def test_messages_round_trip_cdr():
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     cmd = DriveCommand(sample=2**64 - 1, stamp=Time(sec=12, nanosec=345_678_901),
-                       x_plus=123.456, y_plus=-1e-12)
+                       x_plus=123.456, y_plus=-1e-12, sender_id=0x0123456789ABCDEF)
     meas = Measurement(sample=20_000, stamp=Time(sec=1, nanosec=50_000),
-                       v_x_minus=-0.125, v_y_minus=3.5, d_x=1.5e-6, d_y=-2.25e-9)
+                       v_x_minus=-0.125, v_y_minus=3.5, d_x=1.5e-6, d_y=-2.25e-9, sender_id=2**64 - 1)
     for msg in (cmd, meas):
         data = serialize_message(msg)
         assert isinstance(data, bytes) and data[:2] == b'\x00\x01'  # CDR little endian
         back = deserialize_message(data, type(msg))
         assert back == msg
         assert serialize_message(back) == data
-    # 4 bytes encapsulation + uint64 + Time (2 x 4) + 2 x float64
-    assert len(serialize_message(cmd)) == 4 + 8 + 8 + 16
-    assert len(serialize_message(meas)) == 4 + 8 + 8 + 32
+    # 4 bytes encapsulation + uint64 + Time (2 x 4) + 2 x float64 + uint64 sender_id
+    assert len(serialize_message(cmd)) == 4 + 8 + 8 + 16 + 8
+    assert len(serialize_message(meas)) == 4 + 8 + 8 + 32 + 8
 
 
 # --- the installed executables, as `ros2 run piezo_scanner <exe>` starts them ----------------
