@@ -50,8 +50,10 @@
       # The same tube material as config/voltage.yaml, in terms of the electrode voltage v_L
       # (the keys are explained there). It leaks in only below f_c (charge_amplifier.f_c_hz).
       enabled: true
-      form: bump                   # bump | list
-      operators: 50                # number of play operators, 2 to 500
-      threshold_min_V: 37.0        # V, the smallest threshold
-      threshold_max_V: 42.0        # V, the incremental gain is back to 1 above it
-      peak_gain: 2.5               # the largest extra incremental gain dv_eff/dv - 1
+      form: preisach               # preisach | bump | list
+      threshold_min_V: 37.0        # V, linear while |v_L| stays below it
+      threshold_max_V: 42.0        # V, preisach: largest switch-up voltage; bump: the largest threshold
+      preisach_gain: 3.1           # preisach: the peak of the switch-up density s, 0 to 100
+      lens: 3                      # preisach: the exponent of the switch-down profile, 0 to 8
+      operators: 50                # bump: number of play operators, 2 to 500
+      peak_gain: 2.5               # bump: the largest extra incremental gain dv_eff/dv - 1

@@ -45,18 +45,27 @@
       rail_V: 200.0                # V, output limits +-rail_V
       bandwidth_hz: 0.0            # Hz, first-order; 0 = ideal
     hysteresis:
-      # Prandtl-Ishlinskii play operators in the electrical domain: v_eff = v + sum_j w_j P_rj[v],
-      # v the electrode voltage (piezo_scanner/hysteresis.py). form bump: `operators` thresholds
-      # evenly spaced from threshold_min_V up, r_j = r_0 + j (r_max - r_0) / n, with weights that make
-      # the incremental gain on first loading 1 + peak_gain sin(pi (v - r_0) / (r_max - r_0)) between
-      # r_0 and r_max and 1 elsewhere: loops with rounded tips and no corner (Fig. 18). Under PVPF
-      # the electrode sees about 1.22 x the reference at 40 Hz (the loop's DC gain), so a 30 V
-      # reference (Figs. 14-17) keeps it below 36.7 V: linear, H = 0 exactly; a 32 V sine reference
-      # (Fig. 18) takes it to 39.1 V: a loop of about 12 % of the range (d_x against the linear
-      # model's d_x). form list: thresholds_V (V, > 0) and weights (one per threshold) as given.
+      # Hysteresis in the electrical domain: v_eff = v + H[v], v the electrode voltage
+      # (piezo_scanner/hysteresis.py). form preisach: a Preisach model of relays that switch up at
+      # alpha in (threshold_min_V, threshold_max_V] and down at any beta in [-alpha, alpha], density
+      # s(alpha) K (1 - beta / threshold_max_V)^lens (s a parabola of peak preisach_gain over the band,
+      # K normalizes the profile over [-threshold_max_V, threshold_max_V]), and their mirror images
+      # (-beta, -alpha); it starts demagnetized. No relay switches while |v| stays below
+      # threshold_min_V: H = 0 exactly. A loop bends all along its flanks (a lens, Fig. 18) and has
+      # rounded tips without corner; the rising branch stays below the falling one at any amplitude,
+      # and |H| stays below 9.2 V (the mass of half the density). Under PVPF the electrode sees about
+      # 1.22 x the reference at 40 Hz (the loop's DC gain), so a 30 V reference (Figs. 14-17) keeps it
+      # below 36.7 V: linear; a 32 V sine reference (Fig. 18) takes it to 39-40 V: a loop of about
+      # 12 % of the range (d_x against the linear model's d_x).
+      # form bump: Prandtl-Ishlinskii, `operators` play thresholds evenly spaced from threshold_min_V
+      # up, r_j = r_0 + j (r_max - r_0) / n, weights that make the first-loading incremental gain
+      # 1 + peak_gain sin(pi (v - r_0) / (r_max - r_0)) (a loop of parallel straight flanks; 2.5 gives
+      # the same 12 % loop). form list: thresholds_V (V, > 0) and weights (one per threshold) as given.
       enabled: true
-      form: bump                   # bump | list
-      operators: 50                # number of play operators, 2 to 500
-      threshold_min_V: 37.0        # V, the smallest threshold: linear while |v| stays below it
-      threshold_max_V: 42.0        # V, the incremental gain is back to 1 above it
-      peak_gain: 2.5               # the largest extra incremental gain dv_eff/dv - 1 (at 39.5 V), 0 to 100
+      form: preisach               # preisach | bump | list
+      threshold_min_V: 37.0        # V, linear while |v| stays below it (smallest alpha / threshold)
+      threshold_max_V: 42.0        # V, preisach: largest alpha; bump: the incremental gain is back to 1 above it
+      preisach_gain: 3.1           # preisach: the peak of s (at 39.5 V), 0 to 100
+      lens: 3                      # preisach: integer 0 (straight flanks) to 8: the wide relays weigh more
+      operators: 50                # bump: number of play operators, 2 to 500
+      peak_gain: 2.5               # bump: the largest extra incremental gain dv_eff/dv - 1 (at 39.5 V), 0 to 100

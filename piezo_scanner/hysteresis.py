@@ -1,39 +1,56 @@
-"""Rate-independent hysteresis of the voltage-driven tube: a Prandtl-Ishlinskii (PI) model in the electrical domain.
+"""Rate-independent hysteresis of the voltage-driven tube, in the electrical domain: a Preisach model (the
+package's default) or a Prandtl-Ishlinskii (PI) model.
 
 Section VI: hysteresis shows when the tube is driven with large voltages, and a charge
 source removes most of it. It is modelled, as in the electromechanical model of Goldfarb and
 Celanovic, as a voltage across a hysteretic element in series with the tube's
 capacitance: the linear dynamics of Table I see
 
-    v_eff = v + H[v],   H[v](t) = sum_j w_j P_{r_j}[v](t)
+    v_eff = v + H[v]
 
-where ``P_r`` is the play (backlash) operator of threshold ``r`` (V). Why PI:
+Both models are rate-independent (the loop of a quasi-static drive), exact per sample, and exactly
+linear (H == 0) while |v| stays below a threshold from the start, which gives the paper's observation
+that 30 V shows no hysteresis and 32 V does (Figs. 6-17 vs 18).
 
-* rate-independent (the loop of a quasi-static drive), and exact per sample;
-* purely linear below the smallest threshold (the play output stays at 0), which gives
-  the paper's observation that 30 V shows no hysteresis and 32 V does (Figs. 6-17 vs 18);
-* many operators with weights from a smooth density (:func:`bump_operators`) give loops
-  with rounded tips and no corner, as Fig. 18; the negative lobe of the density brings the
-  incremental gain back to 1 at large amplitude, so the loop does not make the tube ever
-  more sensitive;
-* it has a closed-form inverse (a PI model again), ready for compensation work.
+Preisach (``form: preisach``, :class:`PreisachHysteresis`). ``H = mu(relays up) - mu(relays up at the
+start)``, the relays ``(alpha, beta)`` switching up at alpha and down at beta, with a nonnegative density on
+two mirror strips: relays that switch up at alpha in ``(v0, v1]`` (37-42 V) and down anywhere in
+``[-alpha, alpha]``, the wide ones (low beta) weighing more (the profile ``(1 - beta / v1)^lens``), and their
+mirror images ``(-beta, -alpha)``. The start is the demagnetized state: nothing switches while ``|v| <= v0``.
+On a loop of amplitude A (v0 < A) the relays switch up over the last ``A - v0`` of each sweep and back down
+all along the other: each flank bends all the way (the slope of the falling branch grows towards the
+bottom), the loop opens widest in the middle, like a lens (Fig. 18), with rounded tips. The gap between the
+branches is the density's mass in a rectangle of the Preisach plane, so it is never negative: the rising
+branch stays below the falling one at any amplitude, the incremental gain never drops below 1, and |H|
+never exceeds the mass of one strip. The output comes from the memory sequence of dominant extrema (the
+wiping-out property) and the closed-form Everett function (polynomials of the density); each turning point
+is stored with H at it, so a sample costs O(1) plus the extrema it wipes out.
 
-The loop's shape. On the first loading from rest the incremental gain is ``dv_eff/dv = 1 + W(v)``,
+PI (``form: bump`` or ``list``, :class:`PlayHysteresis`): ``H[v](t) = sum_j w_j P_{r_j}[v](t)``, ``P_r``
+the play (backlash) operator of threshold ``r`` (V). Linear below the smallest threshold (the play output
+stays at 0); many operators with weights from a smooth density (:func:`bump_operators`) give loops with
+rounded tips and no corner; it has a closed-form inverse (a PI model again).
+
+The PI loop's shape. On the first loading from rest the incremental gain is ``dv_eff/dv = 1 + W(v)``,
 with ``W(r) = sum_{r_j < r} w_j`` the cumulative weight; on a branch that starts at a turning point
 v_t it is ``1 + W(|v - v_t| / 2)``. The bump density makes W a half sine over
 [threshold_min_V, threshold_max_V] and 0 outside: the slope of every branch is continuous. As
 with any PI model that is exactly linear below r_0, a loop of amplitude A only bends in the last
-``2 (A - r_0)`` of each sweep; the flanks between are parallel. Above an amplitude of
-``2 threshold_max_V`` every operator saturates and the gap between the branches, ``2 sum_j w_j r_j``, is
-negative: the rising branch runs above the falling one (as with the 8 operators this density replaced).
+``2 (A - r_0)`` of each sweep; the flanks between are parallel straight lines (the Preisach model's are
+not). Above an amplitude of ``2 threshold_max_V`` every operator saturates and the gap between the
+branches, ``2 sum_j w_j r_j``, is negative: the rising branch runs above the falling one.
 
-Per-sample cost (:meth:`PlayHysteresis.step`): with the thresholds sorted, the operators that move
+PI per-sample cost (:meth:`PlayHysteresis.step`): with the thresholds sorted, the operators that move
 on a monotone input step are a contiguous run from the smallest threshold (the play outputs of a
 PI model started at rest satisfy ``|p_j+1 - p_j| <= r_j+1 - r_j``). The state is kept as the
 memory curve: the run attached to the input (``p_j = v -+ r_j``) and a stack of frozen segments
 (``p_j = e + s r_j``, s in {-1, 0, +1}, e a past turning point, or 0 at rest), whose sums over
 the weights come from prefix sums. A sample costs O(1) plus a bisection in the segment being
 entered plus the segments wiped out (each was made once), whatever the number of operators.
+
+Both classes give ``linear_below_V`` (the smallest input amplitude at which H can become nonzero; also
+``min(thresholds_V)``), ``fresh()`` (a model of the same parameters at rest) and ``thresholds_V`` and
+``weights`` with ``|H| <= sum_j |w_j| (|v| + r_j)``.
 
 Loop-width metric (:func:`loop_width_pct`): the largest gap between the rising and the
 falling branch of displacement against input, in % of the peak-to-peak displacement.
@@ -49,8 +66,10 @@ import numpy as np
 
 from .errors import ConfigError
 
-FORMS = ("bump", "list")
+FORMS = ("preisach", "bump", "list")
 OPERATORS_RANGE = (2, 500)
+PREISACH_GAIN_RANGE = (0.0, 100.0)
+LENS_RANGE = (0, 8)
 
 
 @dataclass
@@ -63,6 +82,22 @@ class PlayHysteresis:
 
     thresholds_V: tuple[float, ...]
     weights: tuple[float, ...]
+
+    def __new__(cls, thresholds_V=(), weights=(), *args, **kwargs):
+        # Instrument makes one model per axis as PlayHysteresis(h.thresholds_V, h.weights): for a Preisach model h
+        # its thresholds carry the model, and the call gives a fresh Preisach model (PreisachHysteresis.thresholds_V)
+        if isinstance(thresholds_V, _PreisachThresholds):
+            return thresholds_V.model.fresh()
+        return super().__new__(cls)
+
+    @property
+    def linear_below_V(self) -> float:
+        """The smallest input amplitude at which H can become nonzero, V: the smallest threshold."""
+        return min(self.thresholds_V)
+
+    def fresh(self) -> "PlayHysteresis":
+        """A model of the same operators, at rest."""
+        return PlayHysteresis(self.thresholds_V, self.weights)
 
     def __post_init__(self):
         if len(self.thresholds_V) != len(self.weights):
@@ -179,6 +214,250 @@ class PlayHysteresis:
         return out
 
 
+class _PreisachThresholds(tuple):
+    """``PreisachHysteresis.thresholds_V``: the tuple ``(threshold_min_V,)`` that also carries the model, so that
+    ``PlayHysteresis(h.thresholds_V, h.weights)`` (how :class:`piezo_scanner.instrument.Instrument` makes one
+    model per axis) gives a fresh Preisach model of the same parameters."""
+
+    model: "PreisachHysteresis"
+
+
+def _poly_mul(p: list[float], q: list[float]) -> list[float]:
+    out = [0.0] * (len(p) + len(q) - 1)
+    for i, a in enumerate(p):
+        for j, b in enumerate(q):
+            out[i + j] += a * b
+    return out
+
+
+def _poly_pow(p: list[float], n: int) -> list[float]:
+    out = [1.0]
+    for _ in range(n):
+        out = _poly_mul(out, p)
+    return out
+
+
+class PreisachHysteresis:
+    """H[v] of a Preisach model with a continuous, nonnegative density of relays; voltages and H in V.
+
+    A relay ``(alpha, beta)``, ``alpha >= beta``, switches up when the input reaches alpha and down when it
+    falls to beta. The density lives on two strips, mirror images under ``(alpha, beta) -> (-beta, -alpha)``:
+
+    * ``alpha`` in ``(v0, v1]``, ``beta`` in ``[-alpha, alpha]``:
+      ``mu(alpha, beta) = s(alpha) K (1 - beta / v1)^k``, with ``s(alpha) = 4 g x (1 - x)``,
+      ``x = (alpha - v0) / (v1 - v0)`` (the switch-up density, peak g), ``k = lens`` and
+      ``K = (k + 1) / (v1 2^(k + 1))`` (the profile integrates to 1 over ``[-v1, v1]``); these relays start down;
+    * their mirror images, which start up.
+
+    That start is the AC-demagnetized state (the boundary between the relays up and down is the line
+    ``alpha = -beta``), and ``H = mu(relays up) - mu(relays up at the start)``. While ``|v| <= v0`` no relay
+    of the density switches: H is 0 exactly. The output is the standard Preisach formula over the memory
+    sequence of dominant extrema (wiping-out property) with the closed-form Everett function
+    :meth:`everett` (polynomials); each turning point is kept with H at it, so a sample costs O(1) plus the
+    extrema it wipes out (each was stored once). ``v0, v1, g, k`` are ``threshold_min_V``,
+    ``threshold_max_V``, ``gain`` and ``lens``.
+    """
+
+    def __init__(self, threshold_min_V: float, threshold_max_V: float, gain: float, lens: int):
+        v0, v1, g = map(float, (threshold_min_V, threshold_max_V, gain))
+        if not (math.isfinite(v0) and v0 > 0):
+            raise ConfigError("hysteresis.threshold_min_V", f"{v0!r}", "a number in (0, 10000] V")
+        if not (math.isfinite(v1) and v1 > v0):
+            raise ConfigError("hysteresis.threshold_max_V", f"{v1!r}", f"a number in ({v0:g}, 10000] V")
+        if not (math.isfinite(g) and g >= 0):
+            raise ConfigError("hysteresis.preisach_gain", f"{g!r}", "a number in [0, 100]")
+        if (isinstance(lens, bool) or not isinstance(lens, (int, float)) or not float(lens).is_integer()
+                or not LENS_RANGE[0] <= lens <= LENS_RANGE[1]):
+            raise ConfigError("hysteresis.lens", f"{lens!r}", f"an integer in [{LENS_RANGE[0]}, {LENS_RANGE[1]}]")
+        k = int(lens)
+        self.threshold_min_V, self.threshold_max_V, self.gain, self.lens = v0, v1, g, k
+        span = v1 - v0
+        self._span = span
+        c = 0.5 ** (k + 1)  # K v1 / (k + 1)
+        self._cw = c
+        self._k1 = k + 1
+        # polynomials in u = (alpha - v0) / span, of the integrands times d alpha / du = span
+        s = [0.0, 4.0 * g * span, -4.0 * g * span]
+        plus = _poly_pow([1.0 + v0 / v1, span / v1], k + 1)  # (1 + alpha / v1)^(k+1)
+        minus = _poly_pow([1.0 - v0 / v1, -span / v1], k + 1)  # (1 - alpha / v1)^(k+1)
+
+        def integral(p):  # coefficients of int_0^u p, highest first (for Horner)
+            return tuple(reversed([0.0] + [a / (i + 1) for i, a in enumerate(p)]))
+
+        # P0 = int s; PW = int s c (1 - alpha/v1)^(k+1); PA = int s c ((1 + alpha/v1)^(k+1) - (1 - alpha/v1)^(k+1))
+        self._p0 = integral(s)
+        self._pw = integral([c * a for a in _poly_mul(s, minus)])
+        self._pa = integral([c * (a - b) for a, b in zip(_poly_mul(s, plus), _poly_mul(s, minus))])
+        self._p0pw = tuple(zip((0.0,) * (len(self._pw) - len(self._p0)) + self._p0, self._pw))
+        self._total = self._poly(self._pa, v1)  # mu of one strip: the largest |H|
+        self._th = _PreisachThresholds((v0,))
+        self._th.model = self
+        self.reset()
+
+    # --- the interface shared with PlayHysteresis -----------------------------------------------------------
+    @property
+    def thresholds_V(self) -> tuple[float, ...]:
+        """``(threshold_min_V,)``: the smallest input amplitude at which H can become nonzero (as the smallest
+        play threshold of a PI model)."""
+        return self._th
+
+    @property
+    def weights(self) -> tuple[float, ...]:
+        """``(largest |H| / threshold_min_V,)``: with :attr:`thresholds_V`, the bound
+        ``|H| <= sum_j |w_j| (|v| + r_j)`` of a PI model holds (used for the instrument's limits)."""
+        return (self._total / self.threshold_min_V,)
+
+    @property
+    def linear_below_V(self) -> float:
+        """The smallest input amplitude at which H can become nonzero, V (H == 0 while |v| stays below it)."""
+        return self.threshold_min_V
+
+    @property
+    def max_abs_H_V(self) -> float:
+        """The largest |H| any input can give, V (the mass of one strip of the density)."""
+        return self._total
+
+    def params(self) -> tuple[float, float, float, int]:
+        return self.threshold_min_V, self.threshold_max_V, self.gain, self.lens
+
+    def fresh(self) -> "PreisachHysteresis":
+        """A model of the same parameters, at rest."""
+        return PreisachHysteresis(*self.params())
+
+    def __repr__(self) -> str:
+        return (f"PreisachHysteresis(threshold_min_V={self.threshold_min_V!r}, threshold_max_V="
+                f"{self.threshold_max_V!r}, gain={self.gain!r}, lens={self.lens!r})")
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, PreisachHysteresis) and self.params() == other.params()
+
+    def __hash__(self):
+        return hash(self.params())
+
+    def __reduce__(self):
+        return PreisachHysteresis, self.params()
+
+    # --- the density and its Everett function ---------------------------------------------------------------
+    def density(self, alpha: float, beta: float) -> float:
+        """mu(alpha, beta), 1/V (0 off the support)."""
+        v0, v1, k = self.threshold_min_V, self.threshold_max_V, self.lens
+        if v0 < alpha <= v1 and -alpha <= beta <= alpha:
+            a, b = alpha, beta
+        elif -v1 <= beta < -v0 and beta <= alpha <= -beta:
+            a, b = -beta, -alpha
+        else:
+            return 0.0
+        x = (a - v0) / (v1 - v0)
+        return 4.0 * self.gain * x * (1.0 - x) * (k + 1) / (v1 * 2.0 ** (k + 1)) * (1.0 - b / v1) ** k
+
+    def _poly(self, coef: tuple[float, ...], alpha: float) -> float:
+        u = (alpha - self.threshold_min_V) / self._span
+        out = 0.0
+        for c in coef:
+            out = out * u + c
+        return out
+
+    def _p0w(self, alpha: float) -> tuple[float, float]:
+        """(P0, PW)(alpha): int_v0^alpha s, int_v0^alpha s c (1 - a / v1)^(k+1), in one Horner pass."""
+        u = (alpha - self.threshold_min_V) / self._span
+        p0 = pw = 0.0
+        for c0, cw in self._p0pw:
+            p0 = p0 * u + c0
+            pw = pw * u + cw
+        return p0, pw
+
+    def _e1(self, a: float, b: float) -> float:
+        """mu of {b <= beta <= alpha <= a} within the first strip (a >= b)."""
+        v0, v1 = self.threshold_min_V, self.threshold_max_V
+        hi = a if a < v1 else v1
+        lo = b if b > v0 else v0
+        if hi <= lo:
+            return 0.0
+        m = -b
+        if m < lo:
+            m = lo
+        elif m > hi:
+            m = hi
+        out = 0.0
+        if m > lo:  # whole columns, beta over [-alpha, alpha]
+            out = self._poly(self._pa, m)
+            if lo > v0:
+                out -= self._poly(self._pa, lo)
+        if hi > m:  # beta over [b, alpha]: int s c ((1 - b/v1)^(k+1) - (1 - alpha/v1)^(k+1))
+            p0, pw = self._p0w(hi)
+            if m > v0:
+                q0, qw = self._p0w(m)
+                p0 -= q0
+                pw -= qw
+            out += self._cw * (1.0 - b / v1) ** self._k1 * p0 - pw
+        return out
+
+    def everett(self, a: float, b: float) -> float:
+        """The Everett function: mu of the triangle {b <= beta <= alpha <= a} (a >= b), V."""
+        v0 = self.threshold_min_V
+        # the first strip needs a > v0, its mirror image -b > v0
+        return (self._e1(a, b) if a > v0 else 0.0) + (self._e1(-b, -a) if b < -v0 else 0.0)
+
+    # --- the memory sequence --------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """At rest: the demagnetized state, H = 0."""
+        self._v = 0.0
+        self._dir = 0
+        self._T: list[float] = []  # the turning points still in memory (dominant extrema), outermost first
+        self._C: list[float] = []  # H at each of them
+        self._h = 0.0
+
+    def memory(self) -> list[float]:
+        """The dominant extrema in memory, outermost first, then the last input (V)."""
+        return [*self._T, self._v]
+
+    def step(self, v: float) -> float:
+        """H[v] for the next sample of the input v (V)."""
+        vp = self._v
+        if v == vp:
+            return self._h
+        d = 1 if v > vp else -1
+        T, C = self._T, self._C
+        if d != self._dir:
+            if self._dir:
+                T.append(vp)
+                C.append(self._h)
+            self._dir = d
+        self._v = v
+        # wiping-out: passing the extremum before the last turning point removes both; the outermost turning
+        # point x_1 is paired with -x_1 (the line alpha = -beta of the demagnetized state)
+        while T:
+            prev = T[-2] if len(T) > 1 else -T[0]
+            if d * (v - prev) < 0:
+                break
+            if len(T) > 1:
+                del T[-2:], C[-2:]
+            else:
+                T.pop()
+                C.pop()
+        if T:
+            x = T[-1]
+            h = C[-1] + (self.everett(v, x) if d > 0 else -self.everett(x, v))
+        else:  # monotone from the demagnetized state: H = E(|v|, -|v|) / 2
+            a = v if v > 0 else -v
+            if a <= self.threshold_min_V:
+                h = 0.0
+            else:
+                h = self._poly(self._pa, a if a < self.threshold_max_V else self.threshold_max_V)
+                if v < 0:
+                    h = -h
+        self._h = h
+        return h
+
+    def run(self, v: np.ndarray) -> np.ndarray:
+        """H[v] over a whole input array (same result as repeated :meth:`step`)."""
+        out = np.empty(len(v))
+        step = self.step
+        for k, x in enumerate(np.asarray(v, float).tolist()):
+            out[k] = step(x)
+        return out
+
+
 def bump_operators(operators: int, threshold_min_V: float, threshold_max_V: float,
                    peak_gain: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Thresholds and weights of a smooth PI density: ``operators`` thresholds evenly spaced from
@@ -246,12 +525,14 @@ def _number_list(params, name: str) -> tuple[float, ...]:
     return tuple(float(x) for x in val)
 
 
-def hysteresis_from_params(params, prefix: str = "hysteresis.") -> PlayHysteresis | None:
-    """The PI model of a parameter map, or None when ``hysteresis.enabled`` is false.
+def hysteresis_from_params(params, prefix: str = "hysteresis.") -> PlayHysteresis | PreisachHysteresis | None:
+    """The hysteresis model of a parameter map, or None when ``hysteresis.enabled`` is false.
 
-    ``hysteresis.form``: ``bump`` (the default without ``thresholds_V``) generates the operators from ``operators``,
-    ``threshold_min_V``, ``threshold_max_V`` and ``peak_gain`` (:func:`bump_operators`); ``list``
-    takes ``thresholds_V`` and ``weights`` as given (one weight per threshold)."""
+    ``hysteresis.form``: ``preisach`` (:class:`PreisachHysteresis`) from ``threshold_min_V``,
+    ``threshold_max_V``, ``preisach_gain`` and ``lens``; ``bump`` (the default without ``form`` and without
+    ``thresholds_V``) generates play operators from ``operators``, ``threshold_min_V``, ``threshold_max_V`` and
+    ``peak_gain`` (:func:`bump_operators`); ``list`` takes ``thresholds_V`` and ``weights`` as given (one weight
+    per threshold)."""
     if not params.get(prefix + "enabled", False):
         return None
     form = params.get(prefix + "form", "list" if prefix + "thresholds_V" in params else "bump")
@@ -259,7 +540,8 @@ def hysteresis_from_params(params, prefix: str = "hysteresis.") -> PlayHysteresi
         raise ConfigError(prefix + "form", f"{form!r}", " | ".join(FORMS))
     if form == "list":
         return PlayHysteresis(_number_list(params, prefix + "thresholds_V"), _number_list(params, prefix + "weights"))
-    n = _number(params, prefix + "operators", *OPERATORS_RANGE, integer=True)
+    if form == "bump":
+        n = _number(params, prefix + "operators", *OPERATORS_RANGE, integer=True)
     r0 = _number(params, prefix + "threshold_min_V", 0.0, 1.0e4, unit="V")
     if r0 <= 0.0:
         raise ConfigError(prefix + "threshold_min_V", f"{r0!r}", "a number in (0, 10000] V")
@@ -267,5 +549,9 @@ def hysteresis_from_params(params, prefix: str = "hysteresis.") -> PlayHysteresi
     if r1 <= r0:
         raise ConfigError(prefix + "threshold_max_V", f"{r1!r}", f"a number in ({r0:g}, 10000] V (above "
                           f"{prefix}threshold_min_V)")
+    if form == "preisach":
+        g = _number(params, prefix + "preisach_gain", *PREISACH_GAIN_RANGE)
+        lens = _number(params, prefix + "lens", *LENS_RANGE, integer=True)
+        return PreisachHysteresis(r0, r1, g, lens)
     g = _number(params, prefix + "peak_gain", 0.0, 100.0)
     return PlayHysteresis(*bump_operators(n, r0, r1, g))

@@ -61,14 +61,20 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "scan.harmonics": ("feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)", 0,
                        100000, True),
     "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
-    "hysteresis.enabled": ("Prandtl-Ishlinskii hysteresis of the electrode voltage on (config/voltage.yaml)", None,
-                           None, True),
-    "hysteresis.form": ("bump: play operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
+    "hysteresis.enabled": ("hysteresis of the electrode voltage on (config/voltage.yaml)", None, None, True),
+    "hysteresis.form": ("preisach: relays from threshold_min_V, threshold_max_V, preisach_gain, lens | bump: play "
+                        "operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
                         "thresholds_V and weights as given", None, None, True),
     "hysteresis.operators": ("bump: number of play operators", 2, 500, True),
-    "hysteresis.threshold_min_V": ("bump: the smallest threshold, V (> 0; linear below it)", 0.0, 1.0e4, True),
-    "hysteresis.threshold_max_V": ("bump: the largest threshold, V (> threshold_min_V; incremental gain 1 above it)",
-                                   0.0, 1.0e4, True),
+    "hysteresis.threshold_min_V": ("preisach: the smallest switch-up voltage; bump: the smallest threshold; V (> 0; "
+                                   "linear below it)", 0.0, 1.0e4, True),
+    "hysteresis.threshold_max_V": ("preisach: the largest switch-up voltage; bump: the largest threshold "
+                                   "(incremental gain 1 above it); V (> threshold_min_V)", 0.0, 1.0e4, True),
+    "hysteresis.preisach_gain": ("preisach: the peak of the switch-up density s(alpha) (the first-loading "
+                                 "incremental gain is 1 + s(v) times 0.78 to 1 for lens 3)", 0.0, 100.0, True),
+    "hysteresis.lens": ("preisach: the exponent k of the switch-down profile (1 - beta / threshold_max_V)^k, "
+                        "an integer: 0 uniform in [-alpha, alpha] (straight flanks), more: the wide relays weigh "
+                        "more (flanks bent into a lens)", 0, 8, True),
     "hysteresis.peak_gain": ("bump: the largest extra incremental gain dv_eff/dv - 1 on first loading", 0.0, 100.0,
                              True),
     "hysteresis.thresholds_V": ("list: the play thresholds, V (> 0); default: those of the package's bump", None,
@@ -116,10 +122,11 @@ def _package_defaults() -> dict:
     out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", 2000.0)
     out.update(NODE_DEFAULTS)
     # hysteresis.form list reads thresholds_V and weights: declared, by default with the operators of the bump
+    # (form bump of the same keys, whatever the form of the file)
     if "hysteresis.thresholds_V" not in out:
         from .hysteresis import hysteresis_from_params
 
-        h = hysteresis_from_params({**out, "hysteresis.enabled": True})
+        h = hysteresis_from_params({**out, "hysteresis.enabled": True, "hysteresis.form": "bump"})
         out["hysteresis.thresholds_V"] = list(h.thresholds_V)
         out["hysteresis.weights"] = list(h.weights)
     out["controller.type"] = v.get("controller.type", "pvpf")
