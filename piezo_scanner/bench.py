@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import statistics
 import sys
 import time
@@ -360,6 +361,202 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
     return out
 
 
+# the soak's events, in order: a 0.5 s SIGSTOP of each node, then kill -9 and a new process of each loop node
+SOAK_EVENTS = ("stop:plant_emulator", "stop:pvpf_controller", "stop:raster_generator", "stop:recorder",
+               "kill:plant_emulator", "kill:pvpf_controller", "kill:raster_generator")
+ENDED = re.compile(r"ended: (.*): samples (\d+)-(\d+), ([\d.]+) s")
+
+
+def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, window: int = 2000,
+               progress=None) -> dict:
+    """The graph by processes (generator, controller, plant and the recorder) for a scan of ``seconds``, while
+    the events happen in turn, evenly spread over the scan: ``stop:<node>`` (SIGSTOP for ``stop_s``, then
+    SIGCONT), ``kill:<node>`` (SIGKILL; after the peer's timeout, the same node's command again). Then the
+    recording is read back: its samples by index, the fault intervals of the nodes' status, and the traffic
+    (messages per sample on drive and measurement) after each event."""
+    import signal
+    import subprocess
+    import tempfile
+
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+
+    from .ros_io import CLOCK_STATE_QOS, init_context
+    from .run_graph import cfg_path, node_command, prepare, spawn_node, start_node_processes
+
+    _own_domain()
+    say = progress or (lambda line: None)
+    config = "config/voltage.yaml"
+    cfg, n, ov = prepare(config, _loop_spec(seconds))
+    ov["min_subscribers"] = 2  # the peer and the recorder
+    path = os.path.abspath(cfg_path(config))
+    tmp = tempfile.mkdtemp(prefix="soak_")
+    out_path = os.path.join(tmp, "soak.mcap")
+    ctx = init_context([])
+    node = rclpy.create_node("soak_clock", context=ctx)
+    newest = [-1]
+
+    def on_clock(m):
+        newest[0] = max(newest[0], round((m.clock.sec + m.clock.nanosec * 1e-9) * cfg.rate_hz))
+
+    node.create_subscription(Clock, "/clock", on_clock, CLOCK_STATE_QOS)
+    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    quiet = ("--log-level", "warn")
+    procs: dict = {}
+    done_events = []
+
+    def spin_until(pred, timeout: float, what: str):
+        t0 = time.monotonic()
+        while not pred():
+            ex.spin_once(timeout_sec=0.01)
+            dead = [k for k, p in procs.items() if p.poll() not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"soak: {dead} exited with {[procs[k].returncode for k in dead]} waiting for {what}")
+            if time.monotonic() - t0 > timeout:
+                raise RuntimeError(f"soak: timed out after {timeout:g} s waiting for {what} (sample {newest[0]})")
+
+    def signal_group(p, sig):
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    t_start = time.monotonic()
+    try:
+        procs["recorder"] = spawn_node([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args",
+                                        "-p", f"output:={out_path}", "-p", "force:=true",
+                                        "-p", f"loop_rate_hz:={cfg.rate_hz!r}", "-p", f"config_file:={path}",
+                                        *quiet])
+        procs.update(start_node_processes(path, ov, extra_args=quiet))
+        timeout = float(ov.get("timeout_s", 1.0))
+        for i, ev in enumerate(events):
+            what, name = ev.split(":", 1)
+            at = n * (i + 1) // (len(events) + 1)
+            spin_until(lambda: newest[0] >= at, 300, f"sample {at} (event {ev})")
+            sample = newest[0]
+            t_ev = time.monotonic()
+            if what == "stop":
+                signal_group(procs[name], signal.SIGSTOP)
+                spin_until(lambda: time.monotonic() - t_ev >= stop_s, stop_s + 5, "the stop")
+                signal_group(procs[name], signal.SIGCONT)
+            elif what == "kill":
+                victim = procs.pop(name)  # gone: not a node that failed
+                victim.kill()
+                victim.wait()
+                # the others notice (their timeout), then a new process of the same node joins the loop
+                spin_until(lambda: time.monotonic() - t_ev >= 1.5 * timeout, 5 + 2 * timeout, "the peer's timeout")
+                procs[name] = spawn_node(node_command(name, path, ov, extra_args=quiet))
+            else:
+                raise ValueError(f"soak event {ev!r} (accepted: stop:<node> | kill:<node>)")
+            done_events.append({"event": ev, "sample": sample, "wall_s": time.monotonic() - t_ev})
+            say(f"[soak] {ev} at sample {sample}")
+        loop_nodes = ("plant_emulator", "pvpf_controller")
+        spin_until(lambda: all(procs[k].poll() is not None for k in loop_nodes), 600, "the end of the scan")
+        wall = time.monotonic() - t_start
+        for name in ("raster_generator", "recorder"):  # the generator serves late joiners until stopped
+            signal_group(procs[name], signal.SIGINT)
+            procs[name].wait(timeout=120)
+        codes = {k: p.returncode for k, p in procs.items()}
+    finally:
+        for p in procs.values():  # nothing left behind, whatever happened
+            if p.poll() is None:
+                signal_group(p, signal.SIGCONT)
+                signal_group(p, signal.SIGINT)
+        for p in procs.values():
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                signal_group(p, signal.SIGKILL)
+                p.wait()
+        ex.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+    out = soak_figures(out_path, n, done_events, window)
+    out.update({"samples": n, "wall_s": wall, "exit_codes": codes, "recording": out_path})
+    return out
+
+
+def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
+    """From a recording: its samples by index (bag.load's, and every copy per index), the fault intervals of the
+    nodes' status (`ended:` lines), and per event the messages per sample on drive and measurement."""
+    from rclpy.serialization import deserialize_message
+
+    from piezo_scanner_msgs.msg import ScannerStatus
+
+    from . import wire
+    from .bag import load
+    from .mcap_io import iter_raw
+
+    rec = load(path)
+    s = rec.samples()
+    copies = {"drive": np.zeros(n, np.int64), "measurement": np.zeros(n, np.int64)}
+    faults = {}
+    for topic, schema, data, _, _ in iter_raw(path, recover=rec.recovered):
+        kind = schema.rsplit("/", 1)[-1]
+        if kind in ("DriveCommand", "Measurement"):
+            k = (wire.unpack_drive if kind == "DriveCommand" else wire.unpack_measurement)(data)[0]
+            if 0 <= k < n:
+                copies["drive" if kind == "DriveCommand" else "measurement"][k] += 1
+        elif kind == "ScannerStatus":
+            msg = deserialize_message(data, ScannerStatus)
+            for line in msg.faults:
+                m = ENDED.match(line)
+                if m:
+                    faults.setdefault((msg.node, m.group(1), int(m.group(2)), int(m.group(3))), float(m.group(4)))
+    intervals = sorted(((a, b, node, what, t) for (node, what, a, b), t in faults.items()))
+    traffic = []
+    for ev in events:
+        k = ev["sample"]
+        d, m = copies["drive"], copies["measurement"]
+        first = (d[k:k + window].mean() if k < n else 0.0, m[k:k + window].mean() if k < n else 0.0)
+        # the first sample from which `window` samples in a row have one drive and one measurement each
+        ok = (d == 1) & (m == 1)
+        run = np.convolve(ok[k:].astype(np.int64), np.ones(window, np.int64), "valid") if n - k >= window else []
+        back = int(np.argmax(np.asarray(run) == window)) if len(run) and np.any(np.asarray(run) == window) else None
+        after = ((d[k + back:k + back + window].mean(), m[k + back:k + back + window].mean()) if back is not None
+                 else (float("nan"), float("nan")))
+        traffic.append({**ev, "first_window": first, "back_after": back, "after": after})
+    gaps_copies = {t: _runs(c == 0) for t, c in copies.items()}
+    return {"load": {"samples": s.n, "gaps": s.gaps, "duplicates": rec.duplicates, "rejected": rec.rejected,
+                     "foreign": getattr(rec, "foreign", {}), "counts": rec.counts},
+            "copies": {t: {"once": int(np.sum(c == 1)), "more": int(np.sum(c > 1)), "extra": int(np.sum(c[c > 1] - 1)),
+                           "none": int(np.sum(c == 0)), "gaps": gaps_copies[t]} for t, c in copies.items()},
+            "faults": intervals, "traffic": traffic, "window": window}
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def print_soak(r: dict) -> None:
+    w = r["window"]
+    print(f"soak: {r['samples']:,} samples ({r['samples'] / 20000:g} s simulated) in {r['wall_s']:.1f} s wall; "
+          f"exit codes {r['exit_codes']}; recording {r['recording']}")
+    ld = r["load"]
+    print(f"recording (bag.load, joined by index, first valid copy kept): {ld['samples']:,} samples; "
+          f"gaps {ld['gaps']}; duplicates {ld['duplicates']}; rejected {ld['rejected']}; foreign {ld['foreign']}")
+    for t, c in r["copies"].items():
+        inside = all(any(a <= g0 and g1 <= b for a, b, _, what, _ in r["faults"] if "not answering" in what)
+                     for g0, g1 in c["gaps"])
+        print(f"  {t:11s} every copy by index: once {c['once']:,}, more than once {c['more']:,} ({c['extra']:,} extra "
+              f"copies), none {c['none']:,} {c['gaps'][:8]}"
+              + (f" (all inside a fault interval: {'yes' if inside else 'no'})" if c["gaps"] else ""))
+    print("fault intervals (the nodes' status, 'ended:' lines):")
+    for a, b, node, what, t in r["faults"]:
+        print(f"  {node:17s} samples {a:>8,}-{b:<8,} {t:6.2f} s  {what}")
+    if not r["faults"]:
+        print("  none")
+    print(f"traffic after each event: messages per sample (drive / measurement) over the {w:,} samples after it, "
+          f"samples until {w:,} in a row have 1.00 / 1.00, and over the {w:,} samples from there")
+    print(f"  {'event':24s} {'at sample':>10s} {'first window':>14s} {'back to 1.00 after':>19s} {'then':>12s}")
+    for e in r["traffic"]:
+        f, a = e["first_window"], e["after"]
+        back = "never" if e["back_after"] is None else f"{e['back_after']:,} samples"
+        print(f"  {e['event']:24s} {e['sample']:>10,} {f[0]:6.3f} / {f[1]:5.3f} {back:>19s} {a[0]:5.3f} / {a[1]:5.3f}")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m piezo_scanner.bench")
     argv = sys.argv[1:] if argv is None else argv
@@ -369,8 +566,13 @@ def main(argv=None) -> int:
     if argv and argv[0] == "udp-child":
         _udp_child(argv[1], int(argv[2]), int(argv[3]))
         return 0
-    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong"])
+    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong", "soak"])
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seconds", type=float, default=30.0, help="soak: the scan's simulated length, s")
+    p.add_argument("--events", default=",".join(SOAK_EVENTS),
+                   help="soak: the events in turn, comma-separated: stop:<node> (SIGSTOP 0.5 s) | kill:<node> "
+                        "(kill -9 and a new process), <node> one of plant_emulator, pvpf_controller, "
+                        "raster_generator (and recorder for stop)")
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
     if a.what == "sim":
@@ -405,6 +607,11 @@ def main(argv=None) -> int:
             runs = ", ".join(f"{x:,.0f}" for x in v["runs"])
             rt = v["round_trips_per_s"]
             print(f"  {label:40s} {rt:9,.0f} round trips/s  {0.5e6 / rt:6.1f} us a hop  (runs: {runs})")
+    if a.what == "soak":
+        events = tuple(e for e in a.events.split(",") if e)
+        print(f"soak: the graph by processes (generator, controller, plant, recorder), {a.seconds:g} s simulated, "
+              f"events in turn: {', '.join(events)}", flush=True)
+        print_soak(bench_soak(a.seconds, events, progress=lambda line: print(line, flush=True)))
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
         print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward; "
