@@ -48,9 +48,9 @@ memory curve: the run attached to the input (``p_j = v -+ r_j``) and a stack of 
 the weights come from prefix sums. A sample costs O(1) plus a bisection in the segment being
 entered plus the segments wiped out (each was made once), whatever the number of operators.
 
-Both classes give ``linear_below_V`` (the smallest input amplitude at which H can become nonzero; also
-``min(thresholds_V)``), ``fresh()`` (a model of the same parameters at rest) and ``thresholds_V`` and
-``weights`` with ``|H| <= sum_j |w_j| (|v| + r_j)``.
+Both classes give ``linear_below_V`` (the smallest input amplitude at which H can become nonzero),
+``fresh()`` (a model of the same parameters at rest) and ``h_bound_V(amplitude_V)`` (a bound of |H| for
+any input within +-amplitude_V).
 
 Loop-width metric (:func:`loop_width_pct`): the largest gap between the rising and the
 falling branch of displacement against input, in % of the peak-to-peak displacement.
@@ -83,13 +83,6 @@ class PlayHysteresis:
     thresholds_V: tuple[float, ...]
     weights: tuple[float, ...]
 
-    def __new__(cls, thresholds_V=(), weights=(), *args, **kwargs):
-        # Instrument makes one model per axis as PlayHysteresis(h.thresholds_V, h.weights): for a Preisach model h
-        # its thresholds carry the model, and the call gives a fresh Preisach model (PreisachHysteresis.thresholds_V)
-        if isinstance(thresholds_V, _PreisachThresholds):
-            return thresholds_V.model.fresh()
-        return super().__new__(cls)
-
     @property
     def linear_below_V(self) -> float:
         """The smallest input amplitude at which H can become nonzero, V: the smallest threshold."""
@@ -98,6 +91,10 @@ class PlayHysteresis:
     def fresh(self) -> "PlayHysteresis":
         """A model of the same operators, at rest."""
         return PlayHysteresis(self.thresholds_V, self.weights)
+
+    def h_bound_V(self, amplitude_V: float) -> float:
+        """A bound of |H| for any input within +-amplitude_V: sum_j |w_j| (amplitude_V + r_j)."""
+        return sum(abs(w) * (amplitude_V + r) for w, r in zip(self.weights, self.thresholds_V))
 
     def __post_init__(self):
         if len(self.thresholds_V) != len(self.weights):
@@ -214,14 +211,6 @@ class PlayHysteresis:
         return out
 
 
-class _PreisachThresholds(tuple):
-    """``PreisachHysteresis.thresholds_V``: the tuple ``(threshold_min_V,)`` that also carries the model, so that
-    ``PlayHysteresis(h.thresholds_V, h.weights)`` (how :class:`piezo_scanner.instrument.Instrument` makes one
-    model per axis) gives a fresh Preisach model of the same parameters."""
-
-    model: "PreisachHysteresis"
-
-
 def _poly_mul(p: list[float], q: list[float]) -> list[float]:
     out = [0.0] * (len(p) + len(q) - 1)
     for i, a in enumerate(p):
@@ -290,22 +279,12 @@ class PreisachHysteresis:
         self._pa = integral([c * (a - b) for a, b in zip(_poly_mul(s, plus), _poly_mul(s, minus))])
         self._p0pw = tuple(zip((0.0,) * (len(self._pw) - len(self._p0)) + self._p0, self._pw))
         self._total = self._poly(self._pa, v1)  # mu of one strip: the largest |H|
-        self._th = _PreisachThresholds((v0,))
-        self._th.model = self
         self.reset()
 
     # --- the interface shared with PlayHysteresis -----------------------------------------------------------
-    @property
-    def thresholds_V(self) -> tuple[float, ...]:
-        """``(threshold_min_V,)``: the smallest input amplitude at which H can become nonzero (as the smallest
-        play threshold of a PI model)."""
-        return self._th
-
-    @property
-    def weights(self) -> tuple[float, ...]:
-        """``(largest |H| / threshold_min_V,)``: with :attr:`thresholds_V`, the bound
-        ``|H| <= sum_j |w_j| (|v| + r_j)`` of a PI model holds (used for the instrument's limits)."""
-        return (self._total / self.threshold_min_V,)
+    def h_bound_V(self, amplitude_V: float) -> float:
+        """A bound of |H| for any input: the mass of one strip of the density (:attr:`max_abs_H_V`)."""
+        return self._total
 
     @property
     def linear_below_V(self) -> float:

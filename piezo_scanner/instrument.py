@@ -24,7 +24,7 @@ import numpy as np
 from .amplifiers import ChargeAmplifier, VoltageAmplifier
 from .config import get_choice, get_float, load_params, resolve_config
 from .discretize import check_rate, zoh
-from .hysteresis import PlayHysteresis, hysteresis_from_params
+from .hysteresis import PlayHysteresis, PreisachHysteresis, hysteresis_from_params
 from .plant import DRIVES, AxisModel, StateSpace, axis_model_from_params
 from .sensors import CapacitiveSensor
 from .tube import Coupling, TwoAxisTube
@@ -45,7 +45,7 @@ class InstrumentConfig:
     charge_C_s: float = 2.42
     charge_f_c_hz: float = 2.0
     charge_rail_V: float = 200.0
-    hysteresis: PlayHysteresis | None = None
+    hysteresis: PlayHysteresis | PreisachHysteresis | None = None
     sensor_gain: float = 1.0
     sensor_bandwidth_hz: float = 0.0
     sensor_noise_m_per_rtHz: float = 0.0
@@ -126,7 +126,7 @@ class Instrument:
         self.qamps = [ChargeAmplifier(cfg.charge_C_p, cfg.charge_C_s, cfg.charge_f_c_hz, cfg.charge_rail_V, dt)
                       for _ in range(2)]
         h = cfg.hysteresis
-        self.hyst = [PlayHysteresis(h.thresholds_V, h.weights) for _ in range(2)] if h else None
+        self.hyst = [h.fresh() for _ in range(2)] if h else None
         self.sensors = [CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz,
                                          cfg.sensor_seed + i, dt) for i in range(2)]
         self.charge = cfg.drive == "charge"

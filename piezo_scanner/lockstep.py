@@ -81,7 +81,7 @@ def limits_for(cfg: InstrumentConfig) -> Limits:
 
     rail = cfg.rail_V
     h = cfg.hysteresis
-    h_bound = sum(abs(w) * (rail + r) for w, r in zip(h.weights, h.thresholds_V)) if h else 0.0
+    h_bound = h.h_bound_V(rail) if h else 0.0
     if cfg.drive == "charge":
         u_in = cfg.charge_C_p * (rail + h_bound)  # electrode charge, uC
         drive = DRIVE_MARGIN * cfg.charge_C_p * rail

@@ -308,7 +308,7 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
     if level >= cfg.rail_V:
         return None
     # a play operator that starts at 0 stays at 0 while |v| <= its threshold
-    if cfg.hysteresis is not None and level > min(cfg.hysteresis.thresholds_V):
+    if cfg.hysteresis is not None and level > cfg.hysteresis.linear_below_V:
         return None
     d = np.column_stack([_sensor_array(cfg, y[:, 2], 0), _sensor_array(cfg, y[:, 3], 1)])
     return RunResult(refs.t, refs.r, u, y[:, 0:2], d, refs.desired_dx_m, refs.raw_x, 0, 0, "block")

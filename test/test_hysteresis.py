@@ -99,7 +99,7 @@ def test_linear_up_to_the_smallest_threshold_exactly(amplitude_V):
     h = hysteresis_from_params(InstrumentConfig.load("voltage").params)
     v = amplitude_V * np.sin(np.linspace(0, 40 * math.pi, 20000)) * np.linspace(0.2, 1.0, 20000)
     assert isinstance(h, PreisachHysteresis)
-    assert min(h.thresholds_V) == h.linear_below_V == 37.0  # what the offline simulator's block path checks
+    assert h.linear_below_V == 37.0  # what the offline simulator's block path checks
     assert np.all(h.run(v) == 0.0)
 
 
@@ -245,8 +245,11 @@ def test_h_is_bounded_by_the_density_mass():
     H = h.run(v)
     assert np.max(np.abs(H)) <= h.max_abs_H_V * (1 + 1e-12)
     assert h.run(np.array([200.0, -200.0])).tolist() == pytest.approx([h.max_abs_H_V, -h.max_abs_H_V], rel=1e-12)
-    # the bound the instrument's limits take from thresholds_V and weights (piezo_scanner.lockstep.limits_for)
-    assert sum(abs(w) * (0.0 + r) for w, r in zip(h.weights, h.thresholds_V)) >= h.max_abs_H_V * (1 - 1e-12)
+    # the bound the instrument's limits take (piezo_scanner.lockstep.limits_for)
+    assert h.h_bound_V(200.0) >= h.max_abs_H_V * (1 - 1e-12)
+    pi = bump_model()
+    H = pi.run(v)
+    assert np.max(np.abs(H)) <= pi.h_bound_V(200.0)
 
 
 def mu_first_strip(alpha, beta, v0, v1, g, k):
@@ -359,7 +362,7 @@ def test_preisach_linear_below_threshold_min_from_the_start():
         v = np.clip(rng.standard_normal(3000) * v0, -v0, v0)
         v[::7] = v0 * np.sign(v[::7])
         assert np.all(h.run(v) == 0.0)
-        assert h.linear_below_V == v0 == min(h.thresholds_V)
+        assert h.linear_below_V == v0
 
 
 def test_preisach_run_reset_fresh_and_one_model_per_axis():
@@ -373,7 +376,7 @@ def test_preisach_run_reset_fresh_and_one_model_per_axis():
     a.reset()
     assert a.memory() == [0.0]
     assert np.array_equal(a.run(v), ran)
-    # the instrument makes one model per axis with PlayHysteresis(h.thresholds_V, h.weights)
+    # the instrument makes one model per axis with h.fresh()
     ins = Instrument(cfg)
     assert all(isinstance(x, PreisachHysteresis) and x == h and x is not h for x in ins.hyst)
     assert ins.hyst[0] is not ins.hyst[1]
