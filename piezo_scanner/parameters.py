@@ -17,9 +17,11 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
     "perturb": ("added mass: resonance frequency times this factor (Figs. 9, 17)", 0.5, 1.5, True),
     "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault (the controller: "
-                  "for a measurement or a reference before it flags a fault), s", 0.001, 3600.0,
+                  "for a measurement or a reference before it flags a fault), s; while the loop runs: at least 0.05 s and "
+                  "2 x retransmit_s (docs/parameters.md)", 0.001, 3600.0,
                   False),
-    "retransmit_s": ("wall time after which an unanswered message is sent again, s", 0.001, 60.0, False),
+    "retransmit_s": ("wall time after which an unanswered message is sent again, s; while the loop runs: at least "
+                     "0.01 s and at most timeout_s / 2 (docs/parameters.md)", 0.001, 60.0, False),
     "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2 ** 62, False),
     "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
@@ -38,9 +40,11 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "controller.shift_rad_s": ("PVPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
                                1.0, 1.0e5, True),
     "controller.enabled": ("controller in the loop (switchable at run time, at a sample boundary)", None, None, False),
-    "scan.amplitude": ("x triangle amplitude, V (uC under charge drive)", 0.0, 2000.0, False),
+    "scan.amplitude": ("x triangle amplitude, V (uC under charge drive); a run-time change is refused when the "
+                       "drive it needs would reach the rails (docs/parameters.md)", 0.0, 2000.0, False),
     "scan.frequency_hz": ("x scan frequency, Hz; must divide the loop rate", 0.01, 5000.0, True),
-    "scan.y_amplitude": ("slow y axis: ramps between -A and +A, up then down, from 0, V (uC)", 0.0, 2000.0, False),
+    "scan.y_amplitude": ("slow y axis: ramps between -A and +A, up then down, from 0, V (uC); a run-time change is "
+                         "refused when the drive would reach the rails", 0.0, 2000.0, False),
     "scan.frame_s": ("period of the slow y axis (a frame up and a frame down), s (0: the duration)", 0.0, 1.0e6, True),
     "scan.duration_s": ("scan length, s (0: scan until stopped)", 0.0, 1.0e6, True),
     "scan.waveform": ("triangle | sine | sweep | multisine (the last two: FRF experiments, no ramp)", None, None,
@@ -53,7 +57,8 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
                             4194304, True),
     "scan.ff_fit_file": ("ff_model fitted: JSON of `piezo-scanner identify` with the closed-loop G_dx (eq. 54)",
                          None, None, True),
-    "scan.feedforward": ("none | open-loop | closed-loop: input shaping (eqs. 7, 54); switchable at run time",
+    "scan.feedforward": ("none | open-loop | closed-loop: input shaping (eqs. 7, 54); switchable at run time (refused "
+                         "when the drive would reach the rails)",
                          None, None, False),
     "scan.ff_model": ("sampled | continuous | fitted: the model the shaping inverts (fitted: scan.ff_fit_file)",
                       None, None, True),
