@@ -62,9 +62,9 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
                          None, None, False),
     "scan.ff_model": ("sampled | continuous | fitted: the model the shaping inverts (fitted: scan.ff_fit_file)",
                       None, None, True),
-    "scan.block_size": ("samples per reference block", 16, 100000, True),
     "scan.harmonics": ("feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)", 0,
                        100000, True),
+    "scan.block_size": ("samples per reference block", 16, 100000, True),
     "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
     "hysteresis.enabled": ("hysteresis of the electrode voltage on (config/voltage.yaml)", None, None, True),
     "hysteresis.form": ("preisach: relays from threshold_min_V, threshold_max_V, preisach_gain, lens | bump: play "
