@@ -1,6 +1,7 @@
 """Recordings read back into numpy: ``piezo_scanner.bag.load(path)`` (the analysis and the tests use it)."""
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -27,7 +28,9 @@ class Recording:
     duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
     rejected: dict = field(default_factory=dict)  # topic -> copies non-finite or out of range (never kept)
     foreign: dict = field(default_factory=dict)  # topic -> valid copies from a sender other than the loop's
-    senders: dict = field(default_factory=dict)  # topic -> the loop's sender_id on that topic (None: no sample)
+    # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node took over;
+    # None: no sample
+    senders: dict = field(default_factory=dict)
 
     @property
     def real_time_factor(self) -> float:
@@ -97,10 +100,11 @@ def load(path: str, recover: bool | None = None) -> Recording:
     """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file.
 
     Samples are joined on their index, not their position in the file. On each of ``drive`` and
-    ``measurement``, the loop's sender is the ``sender_id`` with the most valid samples (distinct indices
-    with finite values) on that topic; the valid copies of every other sender (a rogue or second node,
-    or a restarted node's predecessor) are counted in ``foreign`` and never kept. Of the loop sender's
-    copies of a sample (retransmissions), the first valid one is kept, as the loop used it; copies with a
+    ``measurement``, the loop's senders (:func:`loop_senders`) are the ``sender_id`` with the most valid
+    samples and those that take over from it (a restarted node: a new id on samples nobody else sent);
+    the valid copies of every other sender (a rogue or second node sending the same samples) are counted
+    in ``foreign`` and never kept. Of the loop senders' copies of a sample (retransmissions, a restarted
+    node's first message from behind), the first valid one in the file is kept, as the loop used it; copies with a
     non-finite value, or outside the physical limits of the recorded config (``lockstep.limits_for``, as
     the loop checks them; when the file records a config), are counted in ``rejected`` and never kept. A file of the layout without
     ``sender_id`` is refused (PiezoScannerError: regenerate it)."""
@@ -146,14 +150,43 @@ def load(path: str, recover: bool | None = None) -> Recording:
                                                             "rejected_index", "timeouts", "real_time_factor")})
     kept, foreign, senders = {}, {}, {}
     for topic, stores in by_sender.items():
-        loop = max(stores, key=lambda s: len(stores[s]), default=None)
-        senders[topic] = loop
-        kept[topic] = stores.get(loop, {})
-        foreign[topic] = sum(len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s != loop)
-        dup[topic] = dup[topic].get(loop, 0)
+        loop = loop_senders(stores)
+        senders[topic] = (loop[0] if len(loop) == 1 else tuple(loop)) if loop else None
+        merged: dict = {}
+        copies = 0
+        for s in loop:
+            for k, (seq, row) in stores[s].items():
+                if k in merged:
+                    copies += 1
+                    if seq < merged[k][0]:
+                        merged[k] = (seq, row)
+                else:
+                    merged[k] = (seq, row)
+        kept[topic] = {k: row for k, (_, row) in merged.items()}
+        foreign[topic] = sum(len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s not in loop)
+        dup[topic] = sum(dup[topic].get(s, 0) for s in loop) + copies
     arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
     return Recording(arr(kept["drive"], 3), arr(kept["measurement"], 5), refs, status, counts, meta, recovered,
                      (first, last) if first is not None else None, dup, rej, foreign, senders)
+
+
+OVERLAP = 0.05  # a sender whose samples other loop senders sent already, more than this share of them, is foreign
+
+
+def loop_senders(stores: dict) -> list:
+    """The loop's senders on one topic, from ``{sender: {sample: ...}}``: the one with the most samples, then
+    every other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a restarted
+    node sends a few from behind before it joins). A rogue or a second node sends the loop's samples again:
+    its overlap is large, and it is left out. In the order of their first sample."""
+    chosen, covered = [], set()
+    for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
+        idx = set(stores[s])
+        if not idx:
+            continue
+        if not chosen or len(idx & covered) <= OVERLAP * len(idx):
+            chosen.append(s)
+            covered |= idx
+    return sorted(chosen, key=lambda s: min(stores[s]))
 
 
 def _unpack(unpack, data: bytes, path: str) -> tuple:
@@ -180,6 +213,9 @@ def _limits_of(meta: dict, path: str):
         return None
 
 
+_SEQ = itertools.count()  # the order of the copies in the file, across senders
+
+
 def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict,
           in_range: bool = True) -> None:
     """Keep the first valid copy of sample k of this sender; count the others."""
@@ -190,7 +226,7 @@ def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, 
     if k in store:
         dup[topic][sender] = dup[topic].get(sender, 0) + 1
     else:
-        store[k] = row
+        store[k] = (next(_SEQ), row)
 
 
 @dataclass

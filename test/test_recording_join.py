@@ -134,3 +134,42 @@ def test_analyze_json_of_a_clean_file_has_the_join_counts():
     m = json.loads(r.stdout)
     assert m["duplicates"] == {"drive": 0, "measurement": 0, "reference": 0}
     assert m["rejected"] == {"drive": 0, "measurement": 0} and m["skipped"] is None
+
+
+def _with_sender(data: bytes, sender: int) -> bytes:
+    k, sec, ns, x, y, _ = wire.unpack_drive(data)
+    return wire.pack_drive(k, sec, ns, x, y, sender)
+
+
+def test_a_restarted_controller_continues_the_loop_and_a_rogue_sender_is_foreign(tmp_path, clean):
+    """A controller restarted at sample 3000 sends with a new id (and first resends drive 0, from behind);
+    a rogue sends altered copies of samples 1000-1999 under a third id. The loop's drives are the first
+    controller's up to 2999 and the new one's after: the metrics are the clean file's, the rogue is foreign."""
+    path = str(tmp_path / "restart.mcap")
+    first_drive = []
+
+    def edit(t, d, lg, pb):
+        if not t.endswith("drive"):
+            return [(d, lg, pb)]
+        k = _sample(d)
+        if k == 0:
+            first_drive.append(d)
+        out = [(d if k < 3000 else _with_sender(d, 0xBEEF), lg, pb)]
+        if k == 3000:  # the new controller's drive 0, sent when it started (the plant answers it from behind)
+            out.insert(0, (_with_sender(first_drive[0], 0xBEEF), lg - 1, pb))
+        if 1000 <= k < 2000:
+            out.append((_with_sender(_with_drive_x(d, 12.5), 0xBAD), lg + 1, pb))
+        return out
+
+    rewrite(BAG, path, edit)
+    from piezo_scanner.bag import load
+
+    rec = load(path)
+    loop = rec.senders["drive"]
+    assert isinstance(loop, tuple) and len(loop) == 2 and loop[1] == 0xBEEF and 0xBAD not in loop
+    assert rec.foreign["drive"] == 1000
+    assert rec.duplicates["drive"] == 1  # the new controller's drive 0
+    m = analyze(path)
+    for key in ("rms_central80_pct", "peak_pct"):
+        assert m["tracking"][key] == clean["tracking"][key]
+    assert m["samples"] == 5000
