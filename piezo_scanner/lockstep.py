@@ -433,7 +433,7 @@ class ControllerSide:
             self.joined_at = sample + 1
             self.events.append(f"joined the loop at sample {sample + 1} (measurement {sample}; "
                                f"{'controller state from zero' if self._measured < 0 else 'samples skipped'})")
-            if self._measured >= 0:
+            if self._measured >= 0 and sample - 1 > self._measured:  # (else: the plant drove `sample` with zero)
                 self.log.raise_(f"measurements {self._measured + 1}-{sample - 1} missed", self._measured + 1, now)
                 self.log.clear("measurements", sample, now)
             self.next_drive = sample + 1

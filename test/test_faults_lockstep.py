@@ -382,3 +382,27 @@ def test_a_restarted_plant_with_a_new_id_is_followed_after_the_timeout(cfg):
     assert ctrl.poll(now=t + 1.2) == d and "plant not answering" in ctrl.faults
     d2 = ctrl.on_measurement(*m[:3], now=t + 1.3, sender=0x5555)
     assert d2[0] == d[0] + 1 and ctrl.sender.peer == 0x5555 and "plant not answering" not in ctrl.faults
+
+
+def test_a_sample_the_plant_drove_with_zero_is_no_missed_measurement(cfg):
+    """The reference runs out (generator gone): the controller cannot send drive k, the plant times out and
+    drives k with zero, then answers with measurement k. The controller joins at k + 1 and reports no
+    'measurements ... missed' (nothing was: the only message it did not get was its own drive's answer)."""
+    plant, ctrl = make_plant(cfg), make_ctrl(cfg)
+    ctrl.refs.add(0, np.ones(1000), np.zeros(1000))  # no last block: the generator is gone after 1000 samples
+    plant.on_reference(0, 5000, True)
+    d = ctrl.start(now=0.0)
+    t = 0.0
+    while d is not None:
+        m = plant.on_drive(*d, now=t)
+        d = ctrl.on_measurement(*m[:3], now=t)
+        t += 1e-4
+    assert ctrl.next_drive == 1000 and ctrl.waiting_for_reference
+    while plant.next_sample == 1000:
+        m = plant.poll(now=t)
+        t += 0.01
+    assert m[0] == 1000 and plant.counters.timeouts == 1
+    ctrl.refs.add(1000, np.ones(4000), np.zeros(4000), last=True)  # a generator again
+    d = ctrl.on_measurement(*m[:3], now=t)
+    assert d[0] == 1001
+    assert not any("missed" in f for f in [*ctrl.log.active, *ctrl.log.ended]), (ctrl.log.active, ctrl.log.ended)
