@@ -17,23 +17,23 @@ package_name = 'piezo_scanner'
 # ---------------------------------------------------------------------------
 # NODE_EXECUTABLES: the ROS 2 node executables, as console_scripts entries
 # 'name = module:function', for example
-#     'plant_emulator = piezo_scanner.plant_emulator_node:main',
+#     'plant_emulator = piezo_scanner.ros.plant_emulator_node:main',
 # Add new nodes here. Keep it a plain literal list of strings:
 # test/test_package_layout.py reads it with ast.literal_eval (without running
 # setup()) and checks that colcon installs lib/piezo_scanner/<name> for each.
 # After a change, `bash scripts/setup.sh` reinstalls (setup.py is in its stamp)
 # and .venv/bin/<name> appears.
 NODE_EXECUTABLES = [
-    'plant_emulator = piezo_scanner.plant_emulator_node:main',
-    'pvpf_controller = piezo_scanner.pvpf_controller_node:main',
-    'raster_generator = piezo_scanner.raster_generator_node:main',
-    'recorder = piezo_scanner.recorder_node:main',
-    'replay = piezo_scanner.replay_node:main',
+    'plant_emulator = piezo_scanner.ros.plant_emulator_node:main',
+    'pvpf_controller = piezo_scanner.ros.pvpf_controller_node:main',
+    'raster_generator = piezo_scanner.ros.raster_generator_node:main',
+    'recorder = piezo_scanner.ros.recorder_node:main',
+    'replay = piezo_scanner.ros.replay_node:main',
 ]
 # ---------------------------------------------------------------------------
 
 CONSOLE_SCRIPTS = [
-    'piezo-scanner = piezo_scanner.cli:main',
+    'piezo-scanner = piezo_scanner.app.cli:main',
 ] + NODE_EXECUTABLES
 
 setup(

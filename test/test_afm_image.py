@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from piezo_scanner import afm_image as A
-from piezo_scanner.errors import PiezoScannerError
-from piezo_scanner.instrument import InstrumentConfig
-from piezo_scanner.raster import triangle
-from piezo_scanner.simulator import ScanSpec, path_models
+from piezo_scanner.app import afm_image as A
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.instrument.raster import triangle
+from piezo_scanner.instrument.simulator import ScanSpec, path_models
 
 F0 = 40.0
 ROWS = 48  # 2 * 48 samples of the edge across the line: Nyquist 24 cycles per line, the ripple has ~10.5
@@ -230,7 +230,7 @@ def test_report_images_scan_once_and_give_numbers_for_each_case(voltage, tmp_pat
     calls = []
 
     def runner(spec, label):
-        from piezo_scanner.simulator import simulate
+        from piezo_scanner.instrument.simulator import simulate
 
         calls.append(label)
         return simulate(voltage, spec)
@@ -244,5 +244,5 @@ def test_report_images_scan_once_and_give_numbers_for_each_case(voltage, tmp_pat
 
 
 def test_the_module_needs_no_ros():
-    code = "import sys, piezo_scanner.afm_image; sys.exit('rclpy' in sys.modules)"
+    code = "import sys, piezo_scanner.app.afm_image; sys.exit('rclpy' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(__file__))).returncode == 0

@@ -4,7 +4,7 @@ import os
 import pytest
 
 pytest.importorskip("rclpy")
-from piezo_scanner.analysis import analyze  # noqa: E402
+from piezo_scanner.recordings.analysis import analyze  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 BAGS = {"open_loop": "bags/open_loop.mcap", "pvpf": "bags/pvpf.mcap", "pvpf_feedforward": "bags/pvpf_feedforward.mcap"}
@@ -35,20 +35,20 @@ def test_analyze_and_plot_commands(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", BAGS["pvpf"], "--json"],
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "analyze", BAGS["pvpf"], "--json"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     for key in ("tracking", "harmonics_db", "hysteresis_width_pct", "saturated_samples", "messages", "gaps",
                 "real_time_factor"):
         assert key in m
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "plot", BAGS["pvpf"], "--out", str(tmp_path)],
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "plot", BAGS["pvpf"], "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["pvpf_dx.png", "pvpf_xy.png"]
     assert all((tmp_path / p).stat().st_size > 10000 for p in pngs)
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", "nope.mcap"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "analyze", "nope.mcap"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "FILE" in r.stderr and "Traceback" not in r.stderr
 
@@ -64,7 +64,7 @@ def test_offline_simulator_writes_the_same_kind_of_recording(tmp_path):
     from mcap_ros2.decoder import DecoderFactory
 
     path = str(tmp_path / "sim.mcap")
-    args = [sys.executable, "-m", "piezo_scanner.cli", "simulate", "--controller", "pvpf", "--feedforward",
+    args = [sys.executable, "-m", "piezo_scanner.app.cli", "simulate", "--controller", "pvpf", "--feedforward",
             "closed-loop", "--duration", "0.1", "--json"]
     r = subprocess.run(args + ["--out", path], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

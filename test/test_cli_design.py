@@ -6,13 +6,13 @@ import sys
 import numpy as np
 import pytest
 
-from piezo_scanner.closed_loop import interconnect
-from piezo_scanner.plant import load_axis_model
-from piezo_scanner.pvpf import PVPFDesign
+from piezo_scanner.core.closed_loop import interconnect
+from piezo_scanner.core.plant import load_axis_model
+from piezo_scanner.core.pvpf import PVPFDesign
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "design", *args],
+    return subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "design", *args],
                           capture_output=True, text=True, timeout=60)
 
 

@@ -4,9 +4,9 @@ import math
 import pytest
 import yaml
 
-from piezo_scanner.config import load_params, read_yaml
-from piezo_scanner.errors import ConfigError
-from piezo_scanner.plant import axis_model_from_params, load_axis_model
+from piezo_scanner.core.config import load_params, read_yaml
+from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.core.plant import axis_model_from_params, load_axis_model
 
 
 def write_variant(tmp_path, drive, edit):

@@ -14,8 +14,8 @@ import time
 
 import pytest
 
-from piezo_scanner.cpu import DEVICE, CpuLatencyRequest, allowed_cores, in_force, pin_process
-from piezo_scanner.errors import ConfigError
+from piezo_scanner.ros.cpu import DEVICE, CpuLatencyRequest, allowed_cores, in_force, pin_process
+from piezo_scanner.core.errors import ConfigError
 
 WRITABLE = os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)
 needs_device = pytest.mark.skipif(not WRITABLE, reason=f"{DEVICE} is not writable here")
@@ -105,7 +105,7 @@ def test_a_core_this_process_may_not_use_is_refused_with_the_ones_it_may():
 
 PIN_CHILD = """
 import os, sys, threading, time
-from piezo_scanner.cpu import pin_process
+from piezo_scanner.ros.cpu import pin_process
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True); t.start()   # a thread made before pinning
 assert pin_process(int(sys.argv[1]))
@@ -126,7 +126,7 @@ def test_pinning_covers_every_thread_of_the_process_and_later_ones():
 def test_plant_process_pins_itself_with_the_cpu_core_parameter():
     core = allowed_cores()[-1]
     env = dict(os.environ, PYTHONUNBUFFERED="1")  # (the session's own domain: conftest)
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.plant_emulator_node", "--ros-args", "-p",
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node", "--ros-args", "-p",
                           f"cpu_core:={core}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                          start_new_session=True)
     try:
@@ -138,9 +138,21 @@ def test_plant_process_pins_itself_with_the_cpu_core_parameter():
             if "waiting for 'drive'" in line or not line:
                 break
         assert any(f"pinned to CPU core {core}" in x for x in lines), lines
+        # Ctrl-C ends the node cleanly once it is built (its handler caught, not the start-up's default action):
+        # a process pinned to one core with the middleware's threads may take a few ms to get there
+        t1 = time.monotonic()
+        while not _catches(p.pid, signal.SIGINT) and time.monotonic() - t1 < 10:
+            time.sleep(0.01)
         tids = os.listdir(f"/proc/{p.pid}/task")
         assert len(tids) > 1  # the middleware's threads too
         assert {tuple(sorted(os.sched_getaffinity(int(t)))) for t in tids} == {(core,)}
     finally:
         os.killpg(p.pid, signal.SIGINT)
-        assert p.wait(timeout=30) == 0
+        assert p.wait(timeout=30) == 0, lines + [p.stdout.read()]
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Whether the process has a handler of its own for ``sig`` (SigCgt of /proc/PID/status)."""
+    with open(f"/proc/{pid}/status") as fh:
+        mask = next(int(ln.split()[1], 16) for ln in fh if ln.startswith("SigCgt:"))
+    return bool(mask >> (sig - 1) & 1)

@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner import drive_limits as dl
-from piezo_scanner.instrument import InstrumentConfig
-from piezo_scanner.simulator import ReferenceGenerator, ScanSpec, simulate
+from piezo_scanner.instrument import drive_limits as dl
+from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec, simulate
 
 
 @pytest.fixture(scope="module", params=["config/voltage.yaml", "config/charge.yaml"])

@@ -14,9 +14,9 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message  # noqa: E402
 
-from piezo_scanner import wire  # noqa: E402
-from piezo_scanner.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context  # noqa: E402
-from piezo_scanner.run_graph import node_command, spawn_node, start_node_processes  # noqa: E402
+from piezo_scanner.recordings import cdr as wire  # noqa: E402
+from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context  # noqa: E402
+from piezo_scanner.ros.run_graph import node_command, spawn_node, start_node_processes  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 
@@ -216,17 +216,17 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     (spoofed). The loop takes neither: its samples are the offline ones bit for bit, it is not slowed into a
     timeout, the rogue's messages are counted in both nodes' status, and bag.load of the recording gives the
     loop's samples, the rogue's copies counted as foreign."""
-    from piezo_scanner.bag import load
-    from piezo_scanner.instrument import InstrumentConfig
-    from piezo_scanner.run_graph import prepare
-    from piezo_scanner.simulator import ScanSpec, simulate
+    from piezo_scanner.recordings.read import load
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.ros.run_graph import prepare
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)
     bag = str(tmp_path / "rogue.mcap")
     t = graph.tester
-    rec = spawn_node([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args", "-p", f"output:={bag}",
+    rec = spawn_node([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={bag}",
                       "-p", f"config_file:={PARAMS}"])  # the config: bag.load checks the limits of the run
     graph.procs["recorder"] = rec
     rogue_m = t.node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
@@ -317,13 +317,13 @@ def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
 def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path):
     """`run --processes --namespace g1` and `--namespace g2` at once in one domain: both finish with the offline
     simulator's samples, bit for bit."""
-    from piezo_scanner.cli import _scan_spec, build_parser
-    from piezo_scanner.instrument import InstrumentConfig
-    from piezo_scanner.recording import load_run
-    from piezo_scanner.simulator import simulate
+    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.recordings.write import load_run
+    from piezo_scanner.instrument.simulator import simulate
 
     argv = ["run", "--processes", "--duration", "0.2", "--quiet", "--config", PARAMS]
-    runs = {ns: subprocess.Popen([sys.executable, "-m", "piezo_scanner.cli", *argv, "--namespace", ns,
+    runs = {ns: subprocess.Popen([sys.executable, "-m", "piezo_scanner.app.cli", *argv, "--namespace", ns,
                                   "--out", str(tmp_path / f"{ns}.npz")], stdout=subprocess.PIPE,
                                  stderr=subprocess.STDOUT, text=True) for ns in ("g1", "g2")}
     out = {ns: p.communicate(timeout=120)[0] for ns, p in runs.items()}

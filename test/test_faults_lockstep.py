@@ -7,10 +7,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from piezo_scanner.controller import LoopController, design_for
-from piezo_scanner.instrument import Instrument, InstrumentConfig
-from piezo_scanner.lockstep import ControllerSide, PlantSide, limits_for
-from piezo_scanner.simulator import ScanSpec, make_references, run_stepped
+from piezo_scanner.core.controller import LoopController, design_for
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide, limits_for
+from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_stepped
 
 RETRANSMIT_S, TIMEOUT_S = 0.25, 1.0
 

@@ -11,14 +11,14 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
-from piezo_scanner.graph import spin_nodes  # noqa: E402
-from piezo_scanner.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.plant_emulator_node import PlantEmulator  # noqa: E402
-from piezo_scanner.pvpf_controller_node import PVPFController  # noqa: E402
-from piezo_scanner.raster_generator_node import RasterGenerator  # noqa: E402
-from piezo_scanner.ros_io import init_context  # noqa: E402
-from piezo_scanner.run_graph import run_composed, run_processes  # noqa: E402
-from piezo_scanner.simulator import ClosedLoop, ScanSpec, make_references, simulate  # noqa: E402
+from piezo_scanner.ros.spin import spin_nodes  # noqa: E402
+from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.ros.plant_emulator_node import PlantEmulator  # noqa: E402
+from piezo_scanner.ros.pvpf_controller_node import PVPFController  # noqa: E402
+from piezo_scanner.ros.raster_generator_node import RasterGenerator  # noqa: E402
+from piezo_scanner.ros.ros_io import init_context  # noqa: E402
+from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.instrument.simulator import ClosedLoop, ScanSpec, make_references, simulate  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -144,7 +144,7 @@ def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
 def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
-    from piezo_scanner.cpu import in_force
+    from piezo_scanner.ros.cpu import in_force
 
     before = in_force()
     n = 40000
@@ -164,7 +164,7 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
 def test_a_controller_whose_plant_went_away_gives_the_request_up():
-    from piezo_scanner.cpu import IDLE_RELEASE_S
+    from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 
     g = Graph(40000, plant_params=[Parameter("timeout_s", value=30.0)])
     g.start()
@@ -182,7 +182,7 @@ def test_a_controller_whose_plant_went_away_gives_the_request_up():
 
 
 def test_a_bad_cpu_latency_is_refused_by_name():
-    from piezo_scanner.errors import ConfigError
+    from piezo_scanner.core.errors import ConfigError
 
     ctx = init_context([])
     try:
@@ -198,7 +198,7 @@ def test_plant_times_out_drives_zero_and_resumes():
     g = Graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0),
                                Parameter("min_clock_subscribers", value=0)], with_controller=False)
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
-    from piezo_scanner.ros_io import SAMPLE_QOS, STATUS_QOS
+    from piezo_scanner.ros.ros_io import SAMPLE_QOS, STATUS_QOS
 
     pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
     got, status = [], []
@@ -246,7 +246,7 @@ def test_plant_starts_only_once_the_generator_can_hear_clock():
     four blocks in (the plant would then time out and drive zero). The plant waits for a /clock subscriber."""
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
     from rosgraph_msgs.msg import Clock
-    from piezo_scanner.ros_io import CLOCK_QOS, SAMPLE_QOS
+    from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS
 
     # a /clock of its own: no reader left over from another test in this domain can start the loop
     clock = "/clock_wait_test"
@@ -289,10 +289,10 @@ def test_ctrl_c_on_run_stops_cleanly_and_keeps_the_samples(tmp_path):
     import subprocess
     import sys
 
-    from piezo_scanner.recording import load_run
+    from piezo_scanner.recordings.write import load_run
 
     out = tmp_path / "partial.npz"
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.cli", "run", "--duration", "60", "--out", str(out)],
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.app.cli", "run", "--duration", "60", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
                          start_new_session=True)
     try:

@@ -9,12 +9,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner.errors import ConfigError
-from piezo_scanner.experiments import hysteresis_comparison
-from piezo_scanner.hysteresis import (LENS_RANGE, PlayHysteresis, PreisachHysteresis, bump_operators,
+from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
+from piezo_scanner.instrument.hysteresis import (LENS_RANGE, PlayHysteresis, PreisachHysteresis, bump_operators,
                                       hysteresis_from_params, loop_width_pct)
-from piezo_scanner.instrument import Instrument, InstrumentConfig
-from piezo_scanner.simulator import ScanSpec, simulate
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.instrument.simulator import ScanSpec, simulate
 
 RATE = 20000.0
 # the model of config/voltage.yaml before the smooth density: 8 operators, equal weights
@@ -245,7 +245,7 @@ def test_h_is_bounded_by_the_density_mass():
     H = h.run(v)
     assert np.max(np.abs(H)) <= h.max_abs_H_V * (1 + 1e-12)
     assert h.run(np.array([200.0, -200.0])).tolist() == pytest.approx([h.max_abs_H_V, -h.max_abs_H_V], rel=1e-12)
-    # the bound the instrument's limits take (piezo_scanner.lockstep.limits_for)
+    # the bound the instrument's limits take (piezo_scanner.instrument.lockstep.limits_for)
     assert h.h_bound_V(200.0) >= h.max_abs_H_V * (1 - 1e-12)
     pi = bump_model()
     H = pi.run(v)
@@ -478,7 +478,7 @@ def test_preisach_constructor_checks_its_arguments():
 def test_node_parameters_declare_every_form():
     """The nodes declare every hysteresis key: the Preisach model's and the bump's from config/voltage.yaml (the
     default: the Preisach model), and thresholds_V and weights (for form list), by default the bump's operators."""
-    from piezo_scanner.parameters import SPECS, node_defaults
+    from piezo_scanner.ros.parameters import SPECS, node_defaults
 
     for node in ("plant_emulator", "pvpf_controller", "raster_generator"):
         d = node_defaults(node)

@@ -9,17 +9,17 @@ import os
 import numpy as np
 import pytest
 
-from piezo_scanner.closed_loop import interconnect
-from piezo_scanner.config import load_params
-from piezo_scanner.controller import design_for
-from piezo_scanner.discretize import zoh
-from piezo_scanner.errors import PiezoScannerError
-from piezo_scanner.excitation import Excitation
-from piezo_scanner.fit import fit_rational_z
-from piezo_scanner.frf import h1_periodic
-from piezo_scanner.identify import estimate, experiment_from_arrays, identify, load_experiment
-from piezo_scanner.instrument import InstrumentConfig, tube_zoh
-from piezo_scanner.simulator import ScanSpec, simulate
+from piezo_scanner.core.closed_loop import interconnect
+from piezo_scanner.core.config import load_params
+from piezo_scanner.core.controller import design_for
+from piezo_scanner.core.discretize import zoh
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.ident.excitation import Excitation
+from piezo_scanner.ident.fit import fit_rational_z
+from piezo_scanner.ident.frf import h1_periodic
+from piezo_scanner.ident.identify import estimate, experiment_from_arrays, identify, load_experiment
+from piezo_scanner.instrument.instrument import InstrumentConfig, tube_zoh
+from piezo_scanner.instrument.simulator import ScanSpec, simulate
 
 SWEEP_BAG = "bags/open_loop_sweep.mcap"
 KEYS = ("k1", "two_zeta_omega", "omega_sq", "d1", "c1", "c2", "c3")
@@ -199,7 +199,7 @@ def test_h1_needs_a_whole_period_after_settling():
 
 
 def test_identify_cli_json(tmp_path, capsys):
-    from piezo_scanner.cli import main
+    from piezo_scanner.app.cli import main
 
     out = tmp_path / "fit.json"
     assert main(["identify", SWEEP_BAG, "--json", "--save", str(out), "--plot", str(tmp_path / "frf.png"),
@@ -215,7 +215,7 @@ def test_identify_cli_json(tmp_path, capsys):
 
 def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
     """The raster generator node takes scan.ff_model 'fitted': the graph gives the offline samples."""
-    from piezo_scanner.run_graph import run_composed
+    from piezo_scanner.ros.run_graph import run_composed
 
     cfg = _cfg("voltage")
     spec = _fitted_scan(tmp_path, cfg, 2, 4096, 0.05)

@@ -5,8 +5,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner.instrument import Instrument, InstrumentConfig
-from piezo_scanner.tube import Coupling
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.instrument.tube import Coupling
 
 RATE = 20000.0
 

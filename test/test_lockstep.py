@@ -4,11 +4,11 @@ import math
 import numpy as np
 import pytest
 
-from piezo_scanner import wire
-from piezo_scanner.controller import LoopController, design_for
-from piezo_scanner.instrument import Instrument, InstrumentConfig
-from piezo_scanner.lockstep import ControllerSide, PlantSide
-from piezo_scanner.simulator import ScanSpec, make_references, run_stepped
+from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.core.controller import LoopController, design_for
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide
+from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_stepped
 
 
 @pytest.fixture

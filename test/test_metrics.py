@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_scanner.metrics import central_mask, scan_lines, scan_metrics, tracking, turnarounds
-from piezo_scanner.raster import triangle
+from piezo_scanner.instrument.metrics import central_mask, scan_lines, scan_metrics, tracking, turnarounds
+from piezo_scanner.instrument.raster import triangle
 
 RATE, F = 20000.0, 40.0
 P = int(RATE / F)  # 500 samples a period, 250 a line

@@ -12,8 +12,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 
-from piezo_scanner.ros_io import REFERENCE_QOS  # noqa: E402
-from piezo_scanner.run_graph import start_node_processes  # noqa: E402
+from piezo_scanner.ros.ros_io import REFERENCE_QOS  # noqa: E402
+from piezo_scanner.ros.run_graph import start_node_processes  # noqa: E402
 from test_faults_graph import PARAMS, RATE_HZ, Listener, ended_by_themselves, stop_all  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from piezo_scanner.plant import load_axis_model
+from piezo_scanner.core.plant import load_axis_model
 
 
 @pytest.fixture(params=["voltage", "charge"])
@@ -109,7 +109,7 @@ def test_added_mass_scales_decay_rate_and_residues_with_alpha_squared(plant, alp
 
 
 def test_instrument_perturbation_is_the_added_mass():
-    from piezo_scanner.instrument import InstrumentConfig
+    from piezo_scanner.instrument.instrument import InstrumentConfig
 
     cfg = InstrumentConfig.load("voltage", perturb=0.95)
     assert cfg.tube().axis == cfg.axis.with_added_mass(0.95)

@@ -54,7 +54,7 @@ class Run:
     """`run --processes --out` in a process of its own; its progress lines read by a thread."""
 
     def __init__(self, out: str, duration_s: float = 30.0):
-        self.p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.cli", "run", "--processes", "--duration",
+        self.p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.app.cli", "run", "--processes", "--duration",
                                    str(duration_s), "--out", out], cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True)
         self.samples = 0
@@ -71,7 +71,7 @@ class Run:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])
 def test_the_nodes_end_with_run_processes_and_the_recording_is_finished(tmp_path, sig):
-    from piezo_scanner.bag import load
+    from piezo_scanner.recordings.read import load
 
     out = str(tmp_path / "scan.mcap")
     run = Run(out)

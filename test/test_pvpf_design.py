@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from piezo_scanner.closed_loop import analyse, interconnect
-from piezo_scanner.errors import InfeasibleDesign, PiezoScannerError
-from piezo_scanner.plant import load_axis_model
-from piezo_scanner.pvpf import (design_ppf, design_pvpf, linear_constraint_coefficients, poly_from_poles,
+from piezo_scanner.core.closed_loop import analyse, interconnect
+from piezo_scanner.core.errors import InfeasibleDesign, PiezoScannerError
+from piezo_scanner.core.plant import load_axis_model
+from piezo_scanner.core.pvpf import (design_ppf, design_pvpf, linear_constraint_coefficients, poly_from_poles,
                                 shifted_poles)
 
 # eq. (52) and eq. (66), as printed

@@ -14,13 +14,13 @@ from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 
 import piezo_scanner_msgs.msg as msgs  # noqa: E402
-from piezo_scanner import wire  # noqa: E402
-from piezo_scanner.bag import load  # noqa: E402
-from piezo_scanner.errors import PiezoScannerError  # noqa: E402
-from piezo_scanner.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.mcap_io import SEPARATOR, McapWriter  # noqa: E402
-from piezo_scanner.run_graph import run_composed, run_processes  # noqa: E402
-from piezo_scanner.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.recordings import cdr as wire  # noqa: E402
+from piezo_scanner.recordings.read import load  # noqa: E402
+from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
+from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.recordings.mcap_io import SEPARATOR, McapWriter  # noqa: E402
+from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
@@ -78,7 +78,7 @@ def test_composed_run_records_everything(tmp_path):
     assert np.array_equal(rec.desired_dx()[:n], off.desired_dx_m)
     assert "node_parameters" in rec.metadata["piezo_scanner.parameters"]
     # one set of figures: the graph's, the offline simulator's and those of its recording
-    from piezo_scanner.analysis import analyze
+    from piezo_scanner.recordings.analysis import analyze
 
     _, off_m = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC))
     assert_same_metrics(run.metrics, off_m, "composed graph against offline")
@@ -100,7 +100,7 @@ def test_recorder_in_its_own_process_records_everything(tmp_path):
     assert info["node_parameters"]["plant_emulator"]["plant.G_vv.k1"] == 1.6711e7
     off, off_m = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
     assert np.array_equal(rec.measurement[:, 3:5], off.d)
-    from piezo_scanner.analysis import analyze
+    from piezo_scanner.recordings.analysis import analyze
 
     assert_same_metrics(run.metrics, off_m, "graph by processes against offline")
     assert_same_metrics(analyze(path), off_m, "analyze of the recording against offline")
@@ -112,17 +112,17 @@ def test_never_overwrites_without_force(tmp_path):
     with pytest.raises(PiezoScannerError, match="exists"):
         McapWriter(str(path))
     assert path.read_bytes() == b"keep me"
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "run", "--duration", "0.05", "--out", str(path)],
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "run", "--duration", "0.05", "--out", str(path)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--force" in r.stderr and path.read_bytes() == b"keep me"
 
 
 def _recorder_with_publisher(tmp_path, n, sig):
     """A recorder process, n measurements published at it, then signal ``sig``; returns the file path."""
-    from piezo_scanner.ros_io import SAMPLE_QOS
+    from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.recorder_node", "--ros-args", "-p", f"output:={path}",
+    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={path}",
                           "-p", "chunk_size:=65536", "-p", "topics:=[measurement]"],
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
@@ -177,7 +177,7 @@ def test_sigkill_leaves_the_completed_chunks_readable(tmp_path):
 
 
 def _per_topic(path):
-    from piezo_scanner.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_io import iter_raw
 
     out = {}
     for topic, _schema, data, _log, pub in iter_raw(path):
@@ -189,10 +189,10 @@ def _per_topic(path):
 def test_recording_a_replay_gives_the_same_messages(tmp_path, rate):
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.graph import spin_nodes
-    from piezo_scanner.recorder_node import Recorder
-    from piezo_scanner.replay_node import Replay
-    from piezo_scanner.ros_io import init_context
+    from piezo_scanner.ros.spin import spin_nodes
+    from piezo_scanner.ros.recorder_node import Recorder
+    from piezo_scanner.ros.replay_node import Replay
+    from piezo_scanner.ros.ros_io import init_context
 
     a, b = "bags/pvpf_feedforward.mcap", str(tmp_path / "b.mcap")  # an example recording of bags/
     ctx = init_context([])
@@ -223,12 +223,12 @@ def test_discovery_finds_the_graphs_topics(tmp_path):
     """With discover, the recorder also subscribes to topics of our types it finds (e.g. a namespaced graph)."""
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.graph import spin_nodes
-    from piezo_scanner.plant_emulator_node import PlantEmulator
-    from piezo_scanner.pvpf_controller_node import PVPFController
-    from piezo_scanner.raster_generator_node import RasterGenerator
-    from piezo_scanner.recorder_node import Recorder
-    from piezo_scanner.ros_io import init_context
+    from piezo_scanner.ros.spin import spin_nodes
+    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
+    from piezo_scanner.ros.pvpf_controller_node import PVPFController
+    from piezo_scanner.ros.raster_generator_node import RasterGenerator
+    from piezo_scanner.ros.recorder_node import Recorder
+    from piezo_scanner.ros.ros_io import init_context
 
     path = str(tmp_path / "d.mcap")
     ctx = init_context([])

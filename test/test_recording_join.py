@@ -11,9 +11,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from piezo_scanner import wire
-from piezo_scanner.analysis import analyze
-from piezo_scanner.errors import PiezoScannerError
+from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.recordings.analysis import analyze
+from piezo_scanner.core.errors import PiezoScannerError
 
 BAG = "bags/pvpf_feedforward.mcap"
 
@@ -71,7 +71,7 @@ def test_removed_measurements_are_refused_with_one_line_and_allowed_on_request(t
             else [(d, lg, pb)])
     with pytest.raises(PiezoScannerError, match=r"measurement misses 400 sample\(s\) \(2000-2399\)"):
         analyze(path)
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", path], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "analyze", path], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and "--allow-gaps" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
@@ -128,7 +128,7 @@ def test_rows_in_any_order_give_the_same_metrics(tmp_path, clean):
 
 
 def test_analyze_json_of_a_clean_file_has_the_join_counts():
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.cli", "analyze", BAG, "--json"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "analyze", BAG, "--json"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
@@ -162,7 +162,7 @@ def test_a_restarted_controller_continues_the_loop_and_a_rogue_sender_is_foreign
         return out
 
     rewrite(BAG, path, edit)
-    from piezo_scanner.bag import load
+    from piezo_scanner.recordings.read import load
 
     rec = load(path)
     loop = rec.senders["drive"]

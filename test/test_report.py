@@ -2,8 +2,8 @@
 import json
 import os
 
-from piezo_scanner.cli import main
-from piezo_scanner.report import FIGURES
+from piezo_scanner.app.cli import main
+from piezo_scanner.app.report import FIGURES
 
 
 def test_short_report_through_the_graph_writes_every_figure(tmp_path, capsys):

@@ -15,8 +15,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # no Python signal handler and no Python thread runs while it waits.
 HANGING_NODE = """
 import ctypes, sys
-from piezo_scanner import raster_generator_node as m
-from piezo_scanner.graph import run_node
+from piezo_scanner.ros import raster_generator_node as m
+from piezo_scanner.ros.spin import run_node
 
 def hang(self, *args, **kwargs):
     print("building the node", flush=True)
@@ -98,7 +98,7 @@ def test_a_stuck_start_up_times_out_naming_stale_shared_memory_files(hanging_nod
 
 
 def _node(args, **kw):
-    return subprocess.run([sys.executable, "-m", "piezo_scanner.raster_generator_node", "--ros-args", *args],
+    return subprocess.run([sys.executable, "-m", "piezo_scanner.ros.raster_generator_node", "--ros-args", *args],
                           capture_output=True, text=True, cwd=ROOT, timeout=60, **kw)
 
 
@@ -123,7 +123,7 @@ def test_a_node_given_a_bad_params_file_says_so_in_one_line(tmp_path, kind):
 # --- item 10: the README's promises ---------------------------------------------------------------------------
 
 def cli(*args, cwd=ROOT, timeout=120):
-    return subprocess.run([sys.executable, "-m", "piezo_scanner.cli", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", *map(str, args)], capture_output=True,
                           text=True, cwd=cwd, timeout=timeout)
 
 

@@ -25,7 +25,7 @@ def _cmdline(pid: int) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
-    from piezo_scanner.bag import load
+    from piezo_scanner.recordings.read import load
 
     out = str(tmp_path / "scan.mcap")
     run = Run(out, duration_s=3.0)
@@ -57,9 +57,9 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
 
 def test_run_processes_reports_the_plants_saturated_samples():
     """The plant's own count comes through its status, as in the composed run: the same as offline, not 0."""
-    from piezo_scanner.instrument import InstrumentConfig
-    from piezo_scanner.run_graph import run_processes
-    from piezo_scanner.simulator import ScanSpec, simulate
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.ros.run_graph import run_processes
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
 
     spec = dict(amplitude=250.0, controller="off", duration_s=0.05)
     _, off = simulate(InstrumentConfig.load("voltage"), ScanSpec(**spec))

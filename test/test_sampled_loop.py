@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete, dlsim, lsim
 
-from piezo_scanner.closed_loop import analyse, interconnect
-from piezo_scanner.discretize import discretize, zoh
-from piezo_scanner.plant import load_axis_model
-from piezo_scanner.pvpf import design_pvpf, shifted_poles
+from piezo_scanner.core.closed_loop import analyse, interconnect
+from piezo_scanner.core.discretize import discretize, zoh
+from piezo_scanner.core.plant import load_axis_model
+from piezo_scanner.core.pvpf import design_pvpf, shifted_poles
 
 DT = 1.0 / 20000.0
 

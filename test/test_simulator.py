@@ -5,10 +5,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner.experiments import hysteresis_comparison
-from piezo_scanner.instrument import InstrumentConfig
-from piezo_scanner.simulator import ScanSpec, make_references, run_block, run_stepped, simulate
-from piezo_scanner.errors import PiezoScannerError
+from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
+from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_block, run_stepped, simulate
+from piezo_scanner.core.errors import PiezoScannerError
 
 F0 = 40.0
 
@@ -110,8 +110,8 @@ def test_feedforward_floor_is_the_truncated_fourier_series():
     """The shaped input (7) with the sampled model makes the linear loop give exactly the finite sum of the
     triangle's odd harmonics: the residual tracking error is the series' truncation, computed here from (8)
     alone, for the full sum below Nyquist and for a short one (``harmonics``)."""
-    from piezo_scanner.config import load_params, resolve_config
-    from piezo_scanner.metrics import tracking
+    from piezo_scanner.core.config import load_params, resolve_config
+    from piezo_scanner.instrument.metrics import tracking
 
     params = load_params(resolve_config("voltage"))
     params["coupling.enabled"] = False

@@ -1,0 +1,2 @@
+"""What a user runs: the command line, the report, AFM images, plots.
+"""

@@ -1,0 +1,588 @@
+"""The image an AFM would record with the emulated scanner: corrugations and hysteresis seen in a picture.
+
+An instrument samples the height under the tip along the path the scanner really takes, but files each
+sample under the position it asked for: the raster grid of the ideal path (the desired triangle in x,
+the slow ramp in y, both at the DC gain of the path driven). Any tracking error of the tube therefore
+moves the features of the picture. In open loop the 21st harmonic of a 40 Hz triangle (840 Hz) excites
+the lightly damped 849 Hz resonance (Fig. 6): the tip ripples along every trace line and a straight
+edge crossed by the lines comes out wavy, the waviness at ``corrugation_hz / line speed`` cycles per m
+along x. PVPF damping with the closed-loop feed-forward (Figs. 14-16) takes it away.
+
+* Surfaces (:mod:`piezo_scanner.app.surfaces`, re-exported here): :class:`Flat`, :class:`Step`, :class:`Grating`,
+  :class:`Particles`; :func:`calibration_sample`.
+* :func:`emulate`: samples -> :class:`AfmImage`. :func:`run_cases` scans the cases (open loop, PVPF,
+  PVPF + feed-forward) framed for an image, :func:`images_from_runs` images a surface on those scans,
+  :func:`images_for_cases` does both; :func:`report_images`: the figure and numbers of the report.
+* :func:`edge_shift_m`, :func:`ripple`: the apparent edge of a :class:`Step` per row, and its ripple.
+* :func:`plot_images`: PNG; :func:`add_cli`, :func:`cmd_image`: the `piezo-scanner image` subcommand.
+
+Every case scans the same area (its drive set from the DC gain of its path), so at the same electrode
+voltage: above 37 V the hysteresis of ``config/voltage.yaml`` distorts all of them alike.
+
+Pure numpy (and matplotlib, Agg, for the PNG): no ROS.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.instrument.sensors import UM
+from piezo_scanner.app.surfaces import (DIAGONAL_STEP, Flat, Grating, Particles, Step, Sum, Surface,  # noqa: F401 (the API)
+                       calibration_sample)
+
+DEFAULT_CASES = (("open loop", "off", "none"), ("PVPF", "pvpf", "none"),
+                 ("PVPF + feed-forward", "pvpf", "closed-loop"))
+LINES_RANGE = (8, 512)
+
+
+# ---------------------------------------------------------------------------------------------- the image
+
+@dataclass
+class AfmImage:
+    """An emulated image. Pixel (i, j) is at (``x_m[j]``, ``y_m[i]``); NaN where no sample fell.
+
+    ``height_m``: what the instrument records; ``truth_m``: the surface at the pixel centres;
+    ``error_m`` = height - truth; ``ideal_m``: what a perfect scanner would record (the same samples taken
+    at the ideal positions), so that ``height_m - ideal_m`` is the scanner's part of the error alone.
+    """
+
+    height_m: np.ndarray
+    truth_m: np.ndarray
+    ideal_m: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    counts: np.ndarray
+    line_speed_m_s: float  # ideal x speed along a trace line
+    label: str = ""
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def pixel_m(self) -> tuple[float, float]:
+        """(pixel height in y, pixel width in x), m."""
+        dy = float(self.y_m[1] - self.y_m[0]) if self.y_m.size > 1 else float("nan")
+        dx = float(self.x_m[1] - self.x_m[0]) if self.x_m.size > 1 else float("nan")
+        return dy, dx
+
+    @property
+    def error_m(self) -> np.ndarray:
+        return self.height_m - self.truth_m
+
+    @property
+    def x_edges_m(self) -> tuple[float, float]:
+        """The outer edges of the grid in x (left of the first column, right of the last), m."""
+        dx = self.pixel_m[1]
+        return float(self.x_m[0] - dx / 2), float(self.x_m[-1] + dx / 2)
+
+    @property
+    def rms_error_m(self) -> float:
+        """RMS of ``error_m``: the scanner's error and the pixels' own (an edge pixel is neither level)."""
+        return _rms(self.error_m)
+
+    @property
+    def rms_scanner_error_m(self) -> float:
+        """RMS of ``height_m - ideal_m``: the scanner's part of the error alone."""
+        return _rms(self.height_m - self.ideal_m)
+
+
+def _rms(a: np.ndarray) -> float:
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
+
+
+def scan_lines(ideal_x_m: np.ndarray, direction: int = 1, complete: float = 0.9) -> list[tuple]:
+    """The scan lines of the ideal x: [(start, stop), ...] sample slices of monotonic runs of ``direction``
+    (+1 trace, rising x; -1 retrace), read from the increments of x, both turning samples included. Runs
+    that cover less than ``complete`` of the longest run's x span (cut by the ends of the record) are left
+    out."""
+    x = np.asarray(ideal_x_m, float)
+    sgn = np.sign(np.diff(x))
+    on = np.concatenate([[False], sgn == direction, [False]])
+    edges = np.flatnonzero(np.diff(on.astype(np.int8)))
+    runs = [(int(a), int(b) + 1) for a, b in zip(edges[::2], edges[1::2])]  # increments k..m-1: samples k..m
+    if not runs:
+        return []
+    spans = np.array([np.ptp(x[a:b]) for a, b in runs])
+    return [r for r, s in zip(runs, spans) if s >= complete * spans.max() and s > 0]
+
+
+def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace_only: bool = True,
+            oversample: int = 8, label: str = "") -> AfmImage:
+    """The image of ``surface`` recorded along the tip path ``actual_xy_m`` (N, 2), each sample filed at its
+    ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it was told to be.
+
+    Lines are the monotonic runs of the ideal x (:func:`scan_lines`): trace (rising x) only by default, or
+    trace and retrace. A trace line goes to the row of its mean ideal y, a retrace line to the row of the trace
+    line before it, a sample to the column of its ideal x; a pixel is the mean of its samples. The grid spans
+    the lines' ideal x and, in y, one row per line pitch centred on the first and last trace line
+    (``pixels[0]`` trace lines give one per row).
+
+    A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40 Hz the
+    tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half way to each
+    neighbour; ``oversample=1``: the height at the sample point. Point samples locate a sharp edge only to
+    the sample spacing, a ripple of spacing / sqrt(12) in the edge that the scanner has nothing to do with.
+    """
+    t = np.asarray(t, float)
+    act = np.asarray(actual_xy_m, float)
+    ide = np.asarray(ideal_xy_m, float)
+    n = t.size
+    if t.ndim != 1 or n < 2:
+        refuse("t", f"shape {t.shape}", "a 1-D array of at least 2 sample times")
+    for name, a in (("actual_xy_m", act), ("ideal_xy_m", ide)):
+        if a.shape != (n, 2):
+            refuse(name, f"shape {a.shape}", f"({n}, 2): x and y of each sample time, m")
+        if not np.all(np.isfinite(a)):
+            refuse(name, "non-finite values", "finite positions, m")
+    try:
+        rows, cols = (int(p) for p in pixels)
+        ok = rows >= 1 and cols >= 1 and (rows, cols) == tuple(pixels)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        refuse("pixels", pixels, "(rows, cols), integers >= 1")
+    if not (isinstance(oversample, (int, np.integer)) and 1 <= oversample <= 64):
+        refuse("oversample", oversample, "an integer in [1, 64]")
+
+    lines = scan_lines(ide[:, 0], 1)
+    n_trace = len(lines)
+    if not n_trace:
+        refuse("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
+    if not trace_only:
+        lines += scan_lines(ide[:, 0], -1)
+    idx = np.concatenate([np.arange(a, b) for a, b in lines])
+    line_of = np.concatenate([np.full(b - a, k) for k, (a, b) in enumerate(lines)])
+    xi, yi = ide[idx, 0], ide[idx, 1]
+    mean_y = np.array([ide[a:b, 1].mean() for a, b in lines])
+    # a retrace line shares the row of the trace line before it (the first one: the one after it)
+    starts = np.array([a for a, _ in lines[:n_trace]])
+    pair = [k if k < n_trace else max(int(np.searchsorted(starts, lines[k][0])) - 1, 0) for k in range(len(lines))]
+
+    x0, x1 = float(xi.min()), float(xi.max())
+    if not x1 > x0:
+        refuse("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
+    dx = (x1 - x0) / cols
+    lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
+    if rows > 1:
+        dy = (hi - lo) / (rows - 1)
+        if not dy > 0:
+            refuse("pixels", pixels, "1 row for lines that all lie at one y")
+    else:
+        dy = max(hi - lo, float(np.ptp(yi)), dx)
+    y0 = lo - dy / 2
+    col = np.floor((xi - x0) / dx).astype(int)
+    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1  # the last edge is inside
+    row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)[pair]
+    row = row_of_line[line_of]
+    keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+
+    flat = (row * cols + col)[keep]
+    k = idx[keep]
+    z_act = _interval_mean(surface, act, k, oversample)
+    z_ide = _interval_mean(surface, ide, k, oversample)
+    cnt = np.bincount(flat, minlength=rows * cols)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        height = (np.bincount(flat, z_act, rows * cols) / cnt).reshape(rows, cols)
+        ideal = (np.bincount(flat, z_ide, rows * cols) / cnt).reshape(rows, cols)
+    xc = x0 + (np.arange(cols) + 0.5) * dx
+    yc = y0 + (np.arange(rows) + 0.5) * dy
+    truth = surface(xc[None, :], yc[:, None])
+
+    speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]]
+    return AfmImage(height, truth, ideal, xc, yc, cnt.reshape(rows, cols),
+                    float(np.median(speeds)) if speeds else float("nan"), label,
+                    {"lines": len(lines), "trace_only": bool(trace_only)})
+
+
+def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> np.ndarray:
+    """The mean height of ``surface`` over the sample intervals of samples ``k`` of the path ``xy`` (N, 2):
+    ``m`` points, each half interval on the straight line to the neighbouring sample."""
+    if m == 1:
+        return surface(xy[k, 0], xy[k, 1])
+    prev, nxt = xy[np.maximum(k - 1, 0)], xy[np.minimum(k + 1, len(xy) - 1)]
+    z = np.zeros(k.size)
+    for u in (np.arange(m) + 0.5) / m - 0.5:
+        p = xy[k] + u * (nxt - xy[k]) if u > 0 else xy[k] + u * (xy[k] - prev)
+        z += surface(p[:, 0], p[:, 1])
+    return z / m
+
+
+# ---------------------------------------------------------------------------------------------- edge metrics
+
+def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.ndarray:
+    """The apparent x of the edge of ``step`` in each row of the image, minus the true edge x at the row's y
+    (m; NaN where the edge is not inside the row).
+
+    Robust to a tip that crosses the edge several times: the high part of the row is measured by its area,
+    sum over the row of (height - rest) / h times the length of line the pixel stands for, where ``rest`` =
+    truth - step is the rest of the surface at the pixel centres; the edge is that far from the high end of
+    the row. Each sample stands for the same length of line, so a pixel's length is its share of the row's
+    samples (pixels of 3 and of 4 samples differ by a third); a row with empty pixels falls back to the
+    pixel width, the empty ones filled from their neighbours.
+    """
+    if not isinstance(step, Step) or step.height_m == 0:
+        refuse("step", step, "a Step of height != 0")
+    x_e = step.edge_x_m(img.y_m)
+    X, Y = np.meshgrid(img.x_m, img.y_m)
+    rest = img.truth_m - step(X, Y)
+    f = (getattr(img, field_name) - rest) / step.height_m
+    dx = img.pixel_m[1]
+    left, right = img.x_edges_m
+    high_right = math.sin(step.angle_rad) > 0
+    out = np.full(img.y_m.size, np.nan)
+    j = np.arange(img.x_m.size)
+    for i in range(img.y_m.size):
+        ok = np.isfinite(f[i])
+        if ok.sum() < 2 or not (left < x_e[i] < right):
+            continue
+        if ok.all():
+            w = img.counts[i] * ((right - left) / img.counts[i].sum())
+            area = float(np.dot(f[i], w))
+        else:
+            area = float(np.interp(j, j[ok], f[i, ok]).sum() * dx)  # fill empty pixels from their neighbours
+        out[i] = (right - area if high_right else left + area) - x_e[i]
+    return out
+
+
+@dataclass
+class Ripple:
+    """The row-to-row ripple of an edge's apparent shift (see :func:`ripple`)."""
+
+    rms_m: float  # detrended RMS of the edge shift
+    peak_cycles_per_m: float  # spatial frequency of its spectral peak, along x
+    expected_cycles_per_m: float  # corrugation_hz / line speed
+    resolution_cycles_per_m: float  # one bin: 1 / (x span of the edge over the rows used)
+    nyquist_cycles_per_m: float  # half the rows' sampling of the edge x
+    rows_used: int
+    edge_x_m: np.ndarray  # true edge x of the rows used
+    shift_m: np.ndarray  # detrended shift of the rows used
+
+
+def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.8, detrend_degree: int = 2,
+           field_name: str = "height_m") -> Ripple:
+    """The ripple of :func:`edge_shift_m` over the rows whose edge lies in the ``central`` part of the x range
+    (the line's turnarounds left out, as in the metrics' central 80 %): the RMS after removing a polynomial
+    of ``detrend_degree`` in the edge x (image skew and bow: the lag at the scan frequency, cross-coupling,
+    the tilt of the lines), and the spectral peak against edge x (Hann window, zero-padded 16 x).
+
+    A trace line maps time to x at the line speed v, so the corrugation of the tip at ``corrugation_hz``
+    shows at ``corrugation_hz / v`` cycles per m: the expected frequency.
+    """
+    if not (0 < central <= 1):
+        refuse("central", central, "(0, 1]")
+    if not (math.isfinite(corrugation_hz) and corrugation_hz > 0):
+        refuse("corrugation_hz", corrugation_hz, "a frequency > 0 Hz")
+    shift = edge_shift_m(img, step, field_name)
+    x_e = step.edge_x_m(img.y_m)
+    left, right = img.x_edges_m
+    mid, half = (left + right) / 2, central * (right - left) / 2
+    use = np.isfinite(shift) & (np.abs(x_e - mid) <= half)
+    n = int(use.sum())
+    if n < 2 * (detrend_degree + 2):
+        refuse("step", step, f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
+             f"{central:g} of the x range (it crosses {n})")
+    xe, s = x_e[use], shift[use]
+    s = s - np.polyval(np.polyfit(xe, s, detrend_degree), xe)
+    rms = float(np.sqrt(np.mean(s ** 2)))
+    order = np.argsort(xe)
+    xe, s = xe[order], s[order]
+    step_x = float(np.median(np.abs(np.diff(xe))))
+    span = n * step_x
+    nfft = 16 * int(2 ** math.ceil(math.log2(n)))
+    S = np.abs(np.fft.rfft(s * np.hanning(n), nfft))
+    k = np.fft.rfftfreq(nfft, step_x)
+    search = k >= 1.0 / span  # above the detrended band
+    peak = float(k[search][np.argmax(S[search])]) if search.any() else float("nan")
+    return Ripple(rms, peak, float(corrugation_hz / img.line_speed_m_s), 1.0 / span, 0.5 / step_x, n, xe, s)
+
+
+def corrugation_hz(cfg, frequency_hz: float) -> float:
+    """The odd harmonic of the triangle nearest the tube's resonance (21 x 40 Hz = 840 Hz by 849 Hz, Fig. 6)."""
+    f_r = cfg.axis.omega * cfg.perturb / (2 * math.pi)
+    k = max(1, 2 * int(round((f_r / frequency_hz - 1) / 2)) + 1)
+    return k * frequency_hz
+
+
+# ---------------------------------------------------------------------------------------------- runs
+
+def image_spec(base_spec, rows: int, transient_s: float = 0.1):
+    """(spec, (t0, t1)) of a scan that images ``rows`` trace lines on one upward sweep of the y ramp.
+
+    :func:`piezo_scanner.instrument.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way per half frame; its
+    upward sweeps run over [(m + 3/4) F, (m + 5/4) F]. The frame F = 2 (rows + 1) / f gives each sweep
+    rows + 1 periods, so rows whole trace lines fit in it; the first upward sweep that starts after
+    ``transient_s`` is used (the open-loop resonance decays with tau = 33 ms). Unless ``base_spec`` sets a
+    y amplitude, it is the x amplitude times (rows + 1) / rows: the rows span the x range (square pixels).
+    """
+    f = base_spec.frequency_hz
+    F = 2.0 * (rows + 1) / f
+    m = max(0, math.ceil(transient_s / F - 0.75))
+    t0, t1 = (m + 0.75) * F, (m + 1.25) * F
+    y_amp = base_spec.y_amplitude or base_spec.amplitude * (rows + 1) / rows
+    spec = replace(base_spec, duration_s=t1 + 1.0 / f / 4, frame_s=F, y_amplitude=y_amp)
+    return spec, (t0, t1)
+
+
+@dataclass
+class CaseRun:
+    """One scan of :func:`run_cases`, cut to the trace lines of its image: the samples :func:`emulate` needs."""
+
+    label: str
+    spec: object  # the ScanSpec run
+    t: np.ndarray
+    actual_xy_m: np.ndarray  # (N, 2) d_x, d_y
+    ideal_xy_m: np.ndarray  # (N, 2) desired d_x, y reference at the DC gain of the y path
+    rows: int
+    metrics: dict
+    meta: dict = field(default_factory=dict)
+
+
+def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: float = 0.1,
+              range_m: float | None = None, runner=None, method: str = "auto") -> list[CaseRun]:
+    """Scan ``base_spec`` for each case (label, controller, feedforward), framed for ``rows`` trace lines on one
+    upward y sweep after the start transient (:func:`image_spec`), and keep those lines.
+
+    ``range_m``: the x range (peak to peak) of every case, the drive amplitude of each set from the DC gain
+    of its path (PVPF's differs from the open loop's), so that all image the same area, at the same
+    electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) -> (RunResult, metrics)``
+    runs a scan (e.g. through the ROS graph); default the offline :func:`piezo_scanner.instrument.simulator.simulate`.
+    Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped ramp) at the DC gain of the y path.
+    """
+    from piezo_scanner.instrument.simulator import ReferenceGenerator, path_models, simulate
+
+    rows = int(rows)
+    if rows < 1:
+        refuse("rows", rows, "an integer >= 1")
+    if range_m is not None and not (math.isfinite(range_m) and range_m > 0):
+        refuse("range_m", range_m, "a scan range > 0 m")
+    if runner is None:
+        def runner(spec, label):
+            return simulate(cfg, spec, method)
+    out = []
+    for label, controller, feedforward in cases:
+        spec = replace(base_spec, controller=controller, feedforward=feedforward)
+        if range_m is not None:
+            dc = abs(ReferenceGenerator(cfg, spec).dc)  # um per drive unit
+            amp = range_m / 2 / (dc * UM)
+            spec = replace(spec, amplitude=amp, y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
+                           if base_spec.y_amplitude and base_spec.amplitude else 0.0)
+        spec, (t0, t1) = image_spec(spec, rows, transient_s)
+        res, metrics = runner(spec, label)
+        dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
+        ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
+        win = np.flatnonzero((res.t >= t0) & (res.t <= t1))
+        lines = scan_lines(ideal[win, 0]) if win.size > 1 else []
+        if len(lines) < rows:  # a run cut short (the graph interrupted); image_spec's frame fits the rows
+            refuse("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
+        k0 = (len(lines) - rows) // 2
+        sl = slice(win[lines[k0][0]], win[lines[k0 + rows - 1][1] - 1] + 1)
+        out.append(CaseRun(label, spec, res.t[sl], res.d[sl], ideal[sl], rows, metrics,
+                           {"controller": controller, "feedforward": feedforward,
+                            "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])),
+                            "method": getattr(res, "method", ""),
+                            "saturated_samples": int(getattr(res, "saturated_samples", 0))}))
+    return out
+
+
+def images_from_runs(runs: list[CaseRun], surface: Surface, cols: int | None = None,
+                     oversample: int = 8) -> list[AfmImage]:
+    """The image of ``surface`` on each run of :func:`run_cases` (rows x cols; cols default: rows). The scans
+    are the expensive part: image several samples on the same runs."""
+    out = []
+    for run in runs:
+        img = emulate(run.t, run.actual_xy_m, run.ideal_xy_m, surface, (run.rows, cols or run.rows),
+                      oversample=oversample, label=run.label)
+        img.meta.update({**run.meta, "spec": run.spec, "metrics": run.metrics})
+        out.append(img)
+    return out
+
+
+def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
+                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8,
+                     range_m: float | None = None, runner=None) -> list[AfmImage]:
+    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
+    ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`run_cases`,
+    :func:`images_from_runs`). Each image's ``meta`` has the case, the spec and the scan's metrics.
+    """
+    try:
+        rows, cols = (int(p) for p in pixels)
+    except (TypeError, ValueError):
+        refuse("pixels", pixels, "(rows, cols), integers >= 1")
+    runs = run_cases(cfg, base_spec, cases, rows, transient_s, range_m, runner, method)
+    return images_from_runs(runs, surface, cols, oversample)
+
+
+def columns_for(rows: int, rate_hz: float, frequency_hz: float) -> int:
+    """Pixels per line: as many as rows (square pixels), but at least 2 samples per pixel."""
+    return max(1, min(int(rows), int(round(rate_hz / frequency_hz / 2)) // 2))
+
+
+def case_summary(images: list[AfmImage], step_images: list[AfmImage] | None = None,
+                 corrugation: float | None = None) -> dict:
+    """{label: numbers} of the images: drive amplitude, RMS errors (nm), and with the images of
+    :data:`DIAGONAL_STEP` on the same runs, the edge ripple (nm) and its spectral peak (cycles per um)."""
+    out = {}
+    for k, im in enumerate(images):
+        d = {"drive": float(im.meta["spec"].amplitude) if "spec" in im.meta else None,
+             "rms_error_nm": im.rms_error_m * 1e9, "scanner_error_nm": im.rms_scanner_error_m * 1e9,
+             "edge_ripple_nm": None, "ripple_peak_per_um": None, "corrugation_per_um": None,
+             "tracking_rms_pct": im.meta.get("metrics", {}).get("tracking", {}).get("rms_central80_pct")}
+        if step_images is not None and corrugation:
+            try:
+                r = ripple(step_images[k], DIAGONAL_STEP, corrugation)
+                d.update(edge_ripple_nm=r.rms_m * 1e9, ripple_peak_per_um=r.peak_cycles_per_m * 1e-6,
+                         corrugation_per_um=r.expected_cycles_per_m * 1e-6)
+            except PiezoScannerError:
+                pass  # too few rows across the edge
+        out[im.label] = d
+    return out
+
+
+def scan_range_m(cfg, amplitude: float, shift_rad_s: float) -> float:
+    """The scan range (full width, m) of ``amplitude`` (V, uC under charge drive) in open loop."""
+    from piezo_scanner.instrument.simulator import path_models
+
+    return 2 * amplitude * abs(path_models(cfg, "off", shift_rad_s)[2]) * UM
+
+
+def image_cases(cfg, path: str, sample: str = "calibration", lines: int = 64, amplitude: float = 30.0,
+                frequency_hz: float = 40.0, runner=None) -> tuple[dict, list[AfmImage], float]:
+    """``sample`` (calibration: :func:`calibration_sample`; step: :data:`DIAGONAL_STEP`) scanned over the range
+    of ``amplitude`` in open loop, in each case of :data:`DEFAULT_CASES`, every case driven to scan that same
+    area; the PNG at ``path``. Returns the numbers of :func:`case_summary` (the edge ripple from the diagonal
+    step imaged on the same scans), the images and the range, m. ``runner``: as in :func:`run_cases`."""
+    from piezo_scanner.instrument.simulator import ScanSpec
+
+    base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
+    range_m = scan_range_m(cfg, amplitude, base.shift_rad_s)
+    runs = run_cases(cfg, base, rows=lines, range_m=range_m, runner=runner)
+    cols = columns_for(lines, cfg.rate_hz, frequency_hz)
+    steps = images_from_runs(runs, DIAGONAL_STEP, cols)
+    images = steps if sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
+    plot_images(images, path, f"{sample} sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz ({cfg.drive} drive)")
+    return case_summary(images, steps, corrugation_hz(cfg, frequency_hz)), images, range_m
+
+
+def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, frequency_hz: float = 40.0,
+                  runner=None) -> dict:
+    """The images of the report: :func:`image_cases` of the calibration sample; its numbers."""
+    return image_cases(cfg, path, "calibration", lines, amplitude_V, frequency_hz, runner)[0]
+
+
+# ---------------------------------------------------------------------------------------------- plot
+
+def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
+    """One PNG: per case, the image and its error map side by side (a shared height scale for the images,
+    one symmetric scale for the errors; axes in um; the RMS error in nm in the titles)."""
+    from piezo_scanner.app.plots import plt, save_figure
+
+    if not images:
+        refuse("images", images, "at least one AfmImage")
+    h = np.concatenate([np.ravel(a) for im in images for a in (im.height_m, im.truth_m)])
+    h = h[np.isfinite(h)]
+    vmin, vmax = (float(h.min()) * 1e9, float(h.max()) * 1e9) if h.size else (0.0, 1.0)
+    if vmax <= vmin:
+        vmax = vmin + 1.0
+    e = np.concatenate([np.ravel(im.error_m) for im in images])
+    e = e[np.isfinite(e)]
+    emax = float(np.abs(e).max()) * 1e9 if e.size and np.abs(e).max() > 0 else 1.0
+    fig, axes = plt.subplots(len(images), 2, figsize=(9.5, 4.0 * len(images)), squeeze=False)
+    for (a1, a2), im in zip(axes, images):
+        dy, dx = im.pixel_m
+        dy = dy if math.isfinite(dy) else dx
+        ext = [v * 1e6 for v in (*im.x_edges_m, im.y_m[0] - dy / 2, im.y_m[-1] + dy / 2)]
+        p1 = a1.imshow(im.height_m * 1e9, origin="lower", extent=ext, vmin=vmin, vmax=vmax, cmap="afmhot",
+                       interpolation="nearest", aspect="equal")
+        a1.set_title(f"{im.label or 'image'}: height", fontsize=9)
+        fig.colorbar(p1, ax=a1, label="height (nm)", shrink=0.85)
+        p2 = a2.imshow(im.error_m * 1e9, origin="lower", extent=ext, vmin=-emax, vmax=emax, cmap="RdBu_r",
+                       interpolation="nearest", aspect="equal")
+        a2.set_title(f"{im.label or 'image'}: error, RMS {im.rms_error_m * 1e9:.2f} nm", fontsize=9)
+        fig.colorbar(p2, ax=a2, label="error (nm)", shrink=0.85)
+        for a in (a1, a2):
+            a.set_xlabel("x (um)")
+            a.set_ylabel("y (um)")
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+def add_cli(subparsers):
+    """Add the `image` subcommand to the subparsers of `piezo-scanner`; returns its parser."""
+    p = subparsers.add_parser("image", help="the AFM image of a synthetic sample as the emulated scanner records it "
+                                            "(open loop, PVPF, PVPF + feed-forward)")
+    p.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
+    p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
+                   help="calibration: pillar grating and particles; step: one diagonal step; the edge ripple "
+                        "is always that of the step on the same scans; default calibration")
+    p.add_argument("--amplitude", type=float, default=30.0,
+                   help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under charge "
+                        "drive); each case is driven to that range, so all image the same area; default 30")
+    p.add_argument("--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40")
+    p.add_argument("--lines", type=int, default=64, help=f"rows (trace lines), in [{LINES_RANGE[0]}, "
+                                                         f"{LINES_RANGE[1]}]; default 64")
+    p.add_argument("--out", default="bags/afm_image.png", help="PNG path; default bags/afm_image.png")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(func=cmd_image)
+    return p
+
+
+def _check_args(args, cfg) -> tuple[int, int]:
+    """(rows, cols) after checking the options; each error names its option and the accepted range."""
+    lo, hi = LINES_RANGE
+    if not (isinstance(args.lines, int) and lo <= args.lines <= hi):
+        refuse("--lines", args.lines, f"[{lo}, {hi}]")
+    amp_hi = 10 * cfg.rail_V
+    if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
+        refuse("--amplitude", args.amplitude, f"(0, {amp_hi:g}] in the drive's unit")
+    f = args.frequency
+    if not (math.isfinite(f) and 0 < f <= cfg.rate_hz / 4):
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / 4:g}] Hz")
+    per = cfg.rate_hz / f
+    if abs(per - round(per)) > 1e-9 * per:
+        refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
+    from piezo_scanner.instrument.simulator import MAX_DURATION_S, ScanSpec
+
+    def duration(rows):
+        return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s
+
+    if duration(args.lines) > MAX_DURATION_S:
+        fits = [r for r in range(lo, hi + 1) if duration(r) <= MAX_DURATION_S]
+        accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
+        refuse("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
+             f"{MAX_DURATION_S:g} s")
+    cols = columns_for(args.lines, cfg.rate_hz, f)
+    if cols < LINES_RANGE[0]:
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
+             "samples per trace line")
+    from piezo_scanner.app.cli import _refuse_overwrite
+
+    _refuse_overwrite(args)
+    return args.lines, cols
+
+
+def cmd_image(args) -> int:
+    """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge ripple), a PNG."""
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+
+    cfg = InstrumentConfig.load(args.config)
+    rows, cols = _check_args(args, cfg)
+    summary, images, range_m = image_cases(cfg, args.out, args.sample, rows, args.amplitude, args.frequency)
+    f_c = corrugation_hz(cfg, args.frequency)
+    unit = "V" if cfg.drive == "voltage" else "uC"
+    print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
+          f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
+    print(f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
+          f"{'edge ripple (nm)':>17s}")
+    for label, d in summary.items():
+        rip = "n/a" if d["edge_ripple_nm"] is None else f"{d['edge_ripple_nm']:.2f}"
+        amp = f"{d['drive']:.2f} {unit}"
+        print(f"  {label:22s} {amp:>9s} {d['rms_error_nm']:15.2f} {d['scanner_error_nm']:18.2f} {rip:>17s}")
+    print("  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a perfect scanner)")
+    if any(im.meta["saturated_samples"] for im in images):
+        print("  (some samples reached the amplifier rails)")
+    print(f"  image: {args.out}")
+    return 0

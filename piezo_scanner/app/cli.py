@@ -1,0 +1,678 @@
+"""`piezo-scanner`: the command line of the emulated tube scanner.
+
+Every error a user can cause (bad argument, bad config value, infeasible pole
+request) ends in one line naming the parameter and the accepted range, and exit
+code 2; never in a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+
+from piezo_scanner.core.errors import PiezoScannerError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse's own errors: same form as ours
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def parse_poles(text: str) -> list[complex]:
+    """'-2030.1+5337.3j, -2030.1-5337.3j, ...' -> complex poles (rad/s); 'i' is read as 'j'."""
+    poles = []
+    for item in text.replace(" ", "").split(","):
+        if not item:
+            continue
+        try:
+            poles.append(complex(re.sub(r"(?<=[0-9.])i$", "j", item)))
+        except ValueError:
+            raise PiezoScannerError(
+                f"parameter '--poles': cannot read {item!r} (accepted: comma-separated complex numbers "
+                "in rad/s, e.g. \"-2030.1+5337.3j,-2030.1-5337.3j,-2030.1+5337.3j,-2030.1-5337.3j\")") from None
+    return poles
+
+
+def _positive_float(name: str):
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
+        return v
+    return conv
+
+
+def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None:
+    """The options of a scan, shared by `simulate` and `run` (their defaults differ)."""
+    p.add_argument("--config", default=config, help=f"ROS 2 params YAML (a path, or voltage | charge | realistic | charge_realistic); "
+                                                    f"default {config}")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="x amplitude, V (or uC under charge drive); default 30, or 10 for a sweep/multisine (peak)")
+    p.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
+    p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
+    p.add_argument("--perturb", type=float, default=1.0,
+                   help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
+    p.add_argument("--waveform", choices=("triangle", "sine", "sweep", "multisine"), default="triangle",
+                   help="triangle | sine: a scan; sweep | multisine: an FRF experiment (identify it afterwards)")
+    p.add_argument("--y-amplitude", type=float, default=None,
+                   help=f"slow y axis: ramps 0 -> +A -> -A -> 0 over the run (one frame up, one down); "
+                        f"default {y_amplitude:g} (0 with a sweep/multisine)")
+    p.set_defaults(y_amplitude_default=y_amplitude)
+    p.add_argument("--band", type=float, nargs=2, metavar=("LOW_HZ", "HIGH_HZ"), default=(100.0, 5000.0),
+                   help="sweep/multisine band, Hz; default 100 5000 (as the paper's analyser)")
+    p.add_argument("--excite", choices=("x", "y", "xy"), default="x",
+                   help="sweep/multisine: electrodes driven (xy: multisine on alternate lines); default x")
+    p.add_argument("--period-samples", type=int, default=8192,
+                   help="sweep/multisine period, samples: FRF lines every rate/period Hz; default 8192 (2.44 Hz)")
+    p.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
+    p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=None,
+                   help=f"input shaping (eqs. 7, 54); default {feedforward} (none with a sweep/multisine)")
+    p.set_defaults(feedforward_default=feedforward)
+    p.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
+                   help="model the shaping inverts: the ZOH-sampled model (exact for the emulator) or the paper's "
+                        "G(jw)")
+    p.add_argument("--harmonics", type=int, default=0,
+                   help="feed-forward: odd harmonics in the finite sum of eq. (7), 1, 3, ..., 2N-1; default 0: "
+                        "all below Nyquist")
+    p.add_argument("--ff-fit", metavar="JSON",
+                   help="shape with the closed-loop G_dx fitted to data instead (eq. 54): the JSON of "
+                        "`piezo-scanner identify --json` on a closed-loop sweep")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="piezo-scanner", description="Emulated piezoelectric tube scanner (Bhikkaji et al., 2007).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    d = sub.add_parser("design", help="PVPF/PPF pole placement with closed-loop analysis (eqs. 29-50)")
+    d.add_argument("--drive", choices=("voltage", "charge"), default=None,
+                   help="voltage drive (Table I) or charge drive (Table II); default: the config's drive, else voltage")
+    d.add_argument("--config", help="ROS 2 params YAML with the plant (default: config/<drive>.yaml)")
+    d.add_argument("--controller", choices=("pvpf", "ppf"), default="pvpf", help="default pvpf")
+    g = d.add_mutually_exclusive_group()
+    g.add_argument("--shift", type=_positive_float("--shift"),
+                   help="shift the open-loop pole pair left by this much, as a double pair, rad/s "
+                        "(default: controller.shift_rad_s of the config, else 2000)")
+    g.add_argument("--poles", help="four closed-loop poles, rad/s, comma-separated, e.g. -2030.1+5337.3j,...")
+    d.add_argument("--rate", type=_positive_float("--rate"), default=None,
+                   help="loop rate, Hz, in [1000, 1e6] (default: loop_rate_hz of the config, else 20000)")
+    d.add_argument("--method", choices=("zoh", "tustin"), default="zoh", help="controller discretization")
+    d.add_argument("--json", action="store_true", help="print one JSON object")
+    d.add_argument("--allow-unstable", action="store_true",
+                   help="give the design even when its closed loop is unstable (refused otherwise)")
+    d.set_defaults(func=cmd_design)
+
+    s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
+    _add_scan_args(s, config="voltage", y_amplitude=0.0, feedforward="none")
+    s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
+    s.add_argument("--method", choices=("auto", "stepped", "block"), default="auto",
+                   help="auto: block-LTI when the run stays linear, else stepped per sample")
+    s.add_argument("--out", help="write the samples: a .mcap recording (as the graph's) or .npz")
+    s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    s.add_argument("--plot", help="write a PNG of d_x against the desired path")
+    s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    s.add_argument("--allow-unstable", action="store_true",
+                   help="simulate even when the closed loop of the design is unstable (refused otherwise)")
+    s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
+    _add_scan_args(r, config="config/voltage.yaml", y_amplitude=10.0, feedforward="closed-loop")
+    r.add_argument("--processes", action="store_true",
+                   help="one process per node (as ros2 run starts them) instead of all composed in this one")
+    r.add_argument("--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)")
+    r.add_argument("--plot", help="write a PNG of d_x against the desired path (default: next to --out)")
+    r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
+    r.add_argument("--namespace", metavar="NS", default=None,
+                   help="ROS namespace of every node of the graph (topics and clock follow it: /NS/drive, ..., "
+                        "/NS/clock); graphs in different namespaces share a domain")
+    r.set_defaults(func=cmd_run)
+
+    a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
+    a.add_argument("file", metavar="FILE.mcap")
+    a.add_argument("--frequency", type=float, default=None, help="scan frequency, Hz (default: from the recording)")
+    a.add_argument("--allow-gaps", action="store_true",
+                   help="metrics over the longest stretch without missing samples, instead of refusing a gap")
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=cmd_analyze)
+
+    pl = sub.add_parser("plot", help="PNGs of a recording: d_x against the desired path, the error, the x-y path")
+    pl.add_argument("file", metavar="FILE.mcap")
+    pl.add_argument("--out", default="plots", help="output directory; default ./plots")
+    pl.set_defaults(func=cmd_plot)
+
+    rp = sub.add_parser("replay", help="publish a recording again, with its timing in simulated time")
+    rp.add_argument("file", metavar="FILE.mcap")
+    rp.add_argument("--rate", type=float, default=1.0, help="timing scale (2: twice as fast; 0: as fast as possible)")
+    rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    rp.add_argument("--topics", nargs="*", default=[], help="only these recorded topics")
+    rp.set_defaults(func=cmd_replay)
+
+    i = sub.add_parser("identify", help="FRFs (H1, coherence) and Table I/II fits from a sweep or multisine recording")
+    i.add_argument("file", metavar="FILE.mcap", help="a recording of `run --waveform sweep|multisine --out ...`")
+    i.add_argument("--modes", type=int, choices=(1, 2), default=2,
+                   help="2: the direct FRF as two close modes (the x/y mode split of the tube), Table I's "
+                        "parameters for their mean; 1: one second-order mode, as the paper fits; default 2 "
+                        "(both are printed)")
+    i.add_argument("--settle", type=float, help="s of start transient to skip (default: 5 time constants of the "
+                                                "slowest pole, at least one excitation period)")
+    i.add_argument("--order", type=int, default=4, help="closed loop: order of the fitted G_dx (default 4: plant "
+                                                        "and controller)")
+    i.add_argument("--plot", help="PNG of the FRFs with the fits (Figs. 4-5, 22-23)")
+    i.add_argument("--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)")
+    i.add_argument("--frf", metavar="NPZ", help="write the FRF data: f_hz, H[f, out, in] (outputs V_x-, V_y-, d_x um, "
+                                                "d_y um; inputs x+, y+; NaN where not excited), coherence")
+    i.add_argument("--force", action="store_true", help="overwrite the files of --save, --plot and --frf")
+    i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
+    i.set_defaults(func=cmd_identify)
+
+    rp2 = sub.add_parser("report", help="run the paper's experiments on the emulator: PNG figures and report.md")
+    rp2.add_argument("--out", default="report", help="output directory (default: report/)")
+    rp2.add_argument("--short", action="store_true", help="short sweeps and scans (CI): every figure, coarse")
+    rp2.add_argument("--offline", action="store_true",
+                     help="the offline simulator instead of the ROS 2 graph (the same samples, faster)")
+    rp2.add_argument("--voltage-config", default="config/voltage.yaml", help="params YAML of the voltage drive")
+    rp2.add_argument("--charge-config", default="config/charge.yaml", help="params YAML of the charge drive")
+    rp2.add_argument("--force", action="store_true", help="write into --out even if it holds a report")
+    rp2.set_defaults(func=cmd_report)
+
+    from piezo_scanner.app.afm_image import add_cli as add_image_cli
+
+    add_image_cli(sub)
+
+    h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
+    h.add_argument("--voltage-config", default="voltage")
+    h.add_argument("--charge-config", default="charge")
+    h.add_argument("--amplitude", type=float, default=32.0, help="voltage-drive sine amplitude, V; default 32")
+    h.add_argument("--frequency", type=float, default=40.0, help="Hz; default 40")
+    h.add_argument("--low-frequency", type=float, default=0.5, help="the charge run below f_c, Hz; default 0.5")
+    h.add_argument("--out", default="hysteresis", help="output directory; default ./hysteresis")
+    h.add_argument("--json", action="store_true")
+    h.set_defaults(func=cmd_plot_hysteresis)
+    return p
+
+
+def cmd_design(args) -> int:
+    from piezo_scanner.core.config import get_float, load_params, resolve_config
+    from piezo_scanner.core.design_report import design_summary, format_summary
+    from piezo_scanner.core.plant import axis_model_from_params
+    from piezo_scanner.core.pvpf import shifted_poles
+
+    params = load_params(resolve_config(args.config or args.drive or "voltage"))
+    drive = args.drive or params.get("drive", "voltage")
+    if args.config and args.drive and params.get("drive", args.drive) != args.drive:
+        raise PiezoScannerError(f"parameter '--drive': {args.drive} does not match drive: {params.get('drive')} "
+                                f"of {args.config} (accepted: leave --drive out, or give the config's drive)")
+    plant = axis_model_from_params(params, drive)
+    if args.poles is not None:
+        poles = parse_poles(args.poles)
+    else:
+        shift = args.shift
+        if shift is None:
+            shift = get_float(params, "controller.shift_rad_s", low=0.0, low_open=True, unit="rad/s") \
+                if "controller.shift_rad_s" in params else 2000.0
+        poles = shifted_poles(plant, shift)
+    rate = args.rate
+    if rate is None:
+        rate = get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz") if "loop_rate_hz" in params \
+            else 20000.0
+    summary = design_summary(plant, args.controller, poles, rate, args.method,
+                             rate_name="--rate" if args.rate is not None else "loop_rate_hz")
+    if not args.allow_unstable:
+        from piezo_scanner.core.design_report import refuse_unstable
+
+        refuse_unstable(summary, "--poles" if args.poles is not None else "--shift" if args.shift is not None
+                        else "controller.shift_rad_s")
+    print(json.dumps(summary) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.recordings.write import save_run
+    from piezo_scanner.instrument.simulator import simulate
+
+    from piezo_scanner.core.config import check_known
+    from piezo_scanner.ros.parameters import package_defaults
+
+    _refuse_samples_out(args, args.plot)
+    cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
+    check_known(cfg.params, package_defaults(), args.config)  # as the nodes refuse them: unknown keys, wrong types
+    spec = _scan_spec(args, shift_rad_s=args.shift)
+    if spec.controller != "off" and not args.allow_unstable:
+        from piezo_scanner.core.design_report import design_summary, refuse_unstable
+        from piezo_scanner.core.pvpf import shifted_poles
+
+        refuse_unstable(design_summary(cfg.axis, spec.controller, shifted_poles(cfg.axis, args.shift), cfg.rate_hz),
+                        "--shift")
+    res, metrics = simulate(cfg, spec, args.method)
+    if args.out:
+        save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
+                 rate_hz=cfg.rate_hz)
+    if args.plot:
+        from piezo_scanner.app.plots import plot_scan
+
+        plot_scan(args.plot, res.t, res.d[:, 0], res.desired_dx_m,
+                  f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
+                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+                  settle_s=metrics.get("window", {}).get("start_s", 0.0), metrics=metrics)
+    if args.json:
+        print(json.dumps(metrics))
+    elif spec.is_excitation:
+        _print_excitation(f"{cfg.drive} drive, controller {spec.controller}: {metrics['samples']} samples", metrics,
+                          args.out)
+    else:
+        _print_metrics(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
+                       f"{metrics['samples']} samples ({metrics['method']})", metrics)
+        if args.out:
+            print(f"  samples: {args.out}")
+    return 0
+
+
+def _refuse_overwrite(args, plot: str | None = None) -> None:
+    """Before the work: ``--out`` and the PNG ``plot`` (``--plot``, or the one `run` writes next to ``--out``) are
+    new files, or ``--force`` is given, and their directories can be written."""
+    import os
+
+    for option, path in (("--out", args.out), ("--plot", plot)):
+        if path and os.path.exists(path) and not args.force:
+            auto = option == "--plot" and not args.plot
+            raise PiezoScannerError(f"parameter '{option}': {path} exists" + (f" (the plot of --out {args.out})" if auto
+                                                                             else "")
+                                    + " (accepted: a new file, or --force)")
+        _refuse_unwritable(option, path)
+
+
+def _refuse_unwritable(option: str, path: str | None) -> None:
+    """A PiezoScannerError naming ``option`` when the file ``path`` cannot be made: the nearest directory of it
+    that exists (the writers make the rest) is not writable (a read-only file system, no permission)."""
+    import os
+
+    if not path:
+        return
+    if os.path.isdir(path):
+        raise PiezoScannerError(f"parameter '{option}': {path} is a directory (accepted: a file name)")
+    d = os.path.dirname(os.path.abspath(path))
+    while not os.path.isdir(d) and os.path.dirname(d) != d:
+        if os.path.exists(d):
+            raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not a directory "
+                                    "(accepted: a path in a writable directory)")
+        d = os.path.dirname(d)
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not writable (read-only file "
+                                "system, or no permission) (accepted: a path in a writable directory)")
+
+
+def _refuse_samples_out(args, plot: str | None = None) -> str:
+    """The extension of ``--out`` for the samples of `simulate` and `run`, checked before the run; '' without."""
+    import os
+
+    _refuse_overwrite(args, plot)
+    ext = os.path.splitext(args.out or "")[1].lower()
+    if args.out and ext not in (".mcap", ".npz"):
+        raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
+    return ext
+
+
+def _scan_spec(args, **extra):
+    """The ScanSpec of the options added by :func:`_add_scan_args`."""
+    from piezo_scanner.instrument.simulator import EXCITATIONS, ScanSpec
+
+    excitation = args.waveform in EXCITATIONS
+    amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
+    y_amp = args.y_amplitude if args.y_amplitude is not None else (0.0 if excitation else args.y_amplitude_default)
+    feedforward = args.feedforward or ("none" if excitation else args.feedforward_default)
+    ff = {"ff_model": args.ff_model}
+    if args.ff_fit:
+        import os
+
+        # absolute: node processes of `run --processes` read it too
+        ff["ff_model"], ff["ff_fit_file"] = "fitted", os.path.abspath(args.ff_fit)
+    ff.update(extra)
+    return ScanSpec(amplitude=amplitude, frequency_hz=args.frequency, duration_s=args.duration,
+                    waveform=args.waveform, y_amplitude=y_amp, controller=args.controller,
+                    feedforward=feedforward, perturb=args.perturb, band_low_hz=args.band[0],
+                    band_high_hz=args.band[1], excite=args.excite, period_samples=args.period_samples,
+                    harmonics=args.harmonics, **ff)
+
+
+def _print_excitation(head: str, metrics: dict, out: str | None) -> None:
+    ex = metrics["excitation"]
+    print(f"{head}: {ex['waveform']} on {ex['excite']}, {ex['amplitude']:g} peak, {ex['band_hz'][0]:g}-"
+          f"{ex['band_hz'][1]:g} Hz, {ex['lines']} lines every {ex['line_spacing_hz']:.3g} Hz")
+    print(f"  FRFs and fits: piezo-scanner identify {out or 'FILE.mcap (record it with --out)'}")
+
+
+def _print_metrics(head: str, metrics: dict) -> None:
+    tr, h = metrics["tracking"], metrics["harmonics_db"]
+    fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
+    print(head)
+    print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} scan lines, "
+          f"turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range")
+    print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
+    w = metrics["window"]
+    hw = metrics["hysteresis_width_pct"]
+    print(f"  hysteresis width {'n/a' if hw is None else f'{hw:.2f} %'} (d_x against the linear instrument's), "
+          f"d_x-against-drive loop {metrics['io_loop_width_pct']:.2f} % (with the linear phase lag)")
+    print(f"  saturated samples "
+          f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
+          f"({w['periods']} period{'s' if w['periods'] != 1 else ''}"
+          f"{'' if w['steady_state'] else ', NOT settled: run longer'})")
+
+
+def cmd_run(args) -> int:
+    import os
+
+    from piezo_scanner.recordings.write import save_run
+    from piezo_scanner.ros.run_graph import run_composed, run_processes
+
+    spec = _scan_spec(args)
+    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
+    ext = _refuse_samples_out(args, plot)
+    record = args.out if ext == ".mcap" else None
+    run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
+                                                              record=record, force=args.force,
+                                                              namespace=args.namespace)
+    m = run.metrics
+    mode = "one process per node" if args.processes else "composed in one process"
+    if args.out and not record:
+        meta = {"spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__}, "config": args.config,
+                "mode": mode, "metrics": m}
+        save_run(args.out, run.result, meta)
+    if record:
+        from piezo_scanner.recordings.read import load
+
+        try:
+            got = load(record)
+        except PiezoScannerError as exc:  # a recorder killed before its first chunk: nothing to read
+            m["recording"] = {"samples": 0, "missing": m["samples"], "recovered": True, "error": str(exc)}
+        else:
+            m["messages"] = got.counts
+            m["gaps"] = {t: len(g) for t, g in got.metadata.get("piezo_scanner.recording", {}).get("gaps", {}).items()}
+            smp = got.samples()
+            missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(0, m["samples"] - smp.n)
+            m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
+    if plot and m.get("samples", 0) > 0:
+        from piezo_scanner.app.plots import plot_scan
+
+        plot_scan(plot, run.result.t, run.result.d[:, 0], run.result.desired_dx_m,
+                  f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
+                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+                  settle_s=m.get("window", {}).get("start_s", 0.0), metrics=m)
+    head = (f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
+            f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
+            + (" - INTERRUPTED, partial results kept" if run.interrupted else ""))
+    if spec.is_excitation:
+        _print_excitation(head, m, record)
+    elif "tracking" in m:
+        _print_metrics(head, m)
+    else:
+        print(head + " (less than one period: no metrics)")
+    if args.out:
+        print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
+    if args.json:
+        print(json.dumps(m))
+    if run.interrupted:
+        return 130
+    if record and (m["recording"]["missing"] or m["recording"]["recovered"]):
+        r = m["recording"]
+        print(f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the loop ran "
+              f"({r['missing']} missing{', no summary: the recorder did not finish the file' if r['recovered'] else ''}"
+              "): the recorder ended early or lost messages; the metrics above are the loop's own", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _existing_file(path: str) -> str:
+    import os
+
+    if not os.path.isfile(path):
+        raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording)")
+    return path
+
+
+def cmd_analyze(args) -> int:
+    from piezo_scanner.recordings.analysis import analyze
+
+    m = analyze(_existing_file(args.file), args.frequency, allow_gaps=args.allow_gaps)
+    if m["skipped"]:
+        a, b = m["skipped"]["kept"]
+        print(f"{args.file}: {m['skipped']['text']}: metrics over samples {a}-{b} only (--allow-gaps)",
+              file=sys.stderr)
+    if args.json:
+        print(json.dumps(m))
+        return 0
+    if "tracking" in m:
+        _print_metrics(f"{args.file}: {m['samples']} samples, real-time factor {m['real_time_factor']:.2f}", m)
+    elif "excitation" in m:
+        print(f"{args.file}: {m['samples']} samples of a {m['excitation'].get('waveform')}: no scan metrics; "
+              f"FRFs and fits: piezo-scanner identify {args.file}")
+    else:
+        print(f"{args.file}: {m['samples']} samples (less than one period: no metrics)")
+    print(f"  messages: {m['messages']}; copies after the first valid one: {m['duplicates']}; "
+          f"non-finite (rejected): {m['rejected']}")
+    print(f"  gaps: {m['gaps']}" + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else ""))
+    if not m["parameters_from"].startswith("config"):
+        print(f"  instrument parameters: {m['parameters_from']}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.ros.spin import StopFlag, spin_nodes
+    from piezo_scanner.ros.replay_node import Replay
+    from piezo_scanner.ros.ros_io import init_context
+
+    _existing_file(args.file)
+    if not (args.rate >= 0 and math.isfinite(args.rate)):
+        raise PiezoScannerError(f"parameter '--rate': {args.rate} (accepted: a number >= 0; 0 = as fast as possible)")
+    ctx = init_context([])
+    stop = StopFlag(ctx)
+    node = Replay(context=ctx, parameter_overrides=[
+        Parameter("file", value=args.file), Parameter("rate", value=float(args.rate)),
+        Parameter("loop", value=bool(args.loop)), Parameter("topics", value=list(args.topics) or [""])])
+    try:
+        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or node.done)
+        node.finish()
+    finally:
+        stop.restore()
+        node.destroy_node()
+        ctx.try_shutdown()
+    print(f"replayed {node.published} messages" + (" (interrupted)" if stop.stopped else ""))
+    return 130 if stop.stopped else 0
+
+
+def cmd_identify(args) -> int:
+    from piezo_scanner.ident.identify import format_identification, identify, load_experiment, plot_frf
+
+    import os
+
+    if not 1 <= args.order <= 12:
+        raise PiezoScannerError(f"parameter '--order': {args.order} (accepted: [1, 12])")
+    for option, path in (("--save", args.save), ("--plot", args.plot), ("--frf", args.frf)):
+        if path and os.path.exists(path) and not args.force:
+            raise PiezoScannerError(f"parameter '{option}': {path} exists (accepted: a new file, or --force)")
+        _refuse_unwritable(option, path)
+    exp = load_experiment(args.file)
+    ident = identify(exp, modes=args.modes, settle_s=args.settle, order=args.order)
+    doc = ident.as_dict()
+    doc["file"] = args.file
+    if args.save:
+        with open(args.save, "w", encoding="utf-8") as fh:
+            json.dump(doc, fh, indent=1)
+    if args.plot:
+        plot_frf(ident, args.plot, f"{args.file}: H1 FRFs and fits")
+    if args.frf:
+        import numpy as np
+
+        np.savez(args.frf, f_hz=ident.frf.f_hz, H=ident.frf.H, coherence=ident.frf.coherence,
+                 outputs=np.array(ident.frf.outputs), inputs=np.array(ident.frf.inputs), records=ident.frf.records)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"{args.file}:")
+    print(format_identification(ident, exp.cfg.axis if not exp.closed_loop else None))
+    if not exp.closed_loop:
+        print("  (errors against the parameters the emulator ran with, from the recording)")
+    for what, path in (("plot", args.plot), ("JSON", args.save), ("FRF data", args.frf)):
+        if path:
+            print(f"  {what}: {path}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    import os
+
+    from piezo_scanner.app.report import Settings, make_report
+
+    if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
+        raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
+    from piezo_scanner.ros.run_graph import cfg_path
+
+    paths = [cfg_path(path, name) for name, path in (("--voltage-config", args.voltage_config),
+                                                     ("--charge-config", args.charge_config))]
+    rep = make_report(args.out, Settings(short=args.short, offline=args.offline), *paths)
+    for figs, paper, ours in rep.rows:
+        print(f"  Figs. {figs}: {ours}")
+    print(f"report: {os.path.join(args.out, 'report.md')} ({rep.runs} runs, {rep.samples} samples)")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    import os
+
+    from piezo_scanner.recordings.analysis import plot_recording
+
+    _refuse_unwritable("--out", os.path.join(args.out, "plot.png"))
+    for f in plot_recording(_existing_file(args.file), args.out):
+        print(f)
+    return 0
+
+
+def cmd_plot_hysteresis(args) -> int:
+    import os
+
+    from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison, last_period
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.app.plots import plot_loops
+
+    vc, qc = InstrumentConfig.load(args.voltage_config), InstrumentConfig.load(args.charge_config)
+    if vc.drive != "voltage" or qc.drive != "charge":
+        raise PiezoScannerError("parameter '--voltage-config'/'--charge-config': need a voltage and a charge config")
+    out = hysteresis_comparison(vc, qc, args.amplitude, args.frequency, args.low_frequency)
+    loops = []
+    for key, unit in (("voltage", "V"), ("charge", "uC"), ("charge_below_fc", "uC")):
+        e = out[key]
+        u, d = last_period(e["run"], e["frequency_hz"], vc.rate_hz)
+        loops.append((f"{key.replace('_', ' ')}: {e['amplitude']:.1f} {unit} @ {e['frequency_hz']:g} Hz, "
+                      f"width {e['width_pct']:.1f} %", u, d, unit))
+    path = plot_loops(os.path.join(args.out, "hysteresis.png"), loops, "PVPF closed loop, sine drive")
+    summary = {k: {kk: vv for kk, vv in v.items() if kk != "run"} for k, v in out.items()}
+    summary["plot"] = path
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for k, v in summary.items():
+            if k != "plot":
+                print(f"{k:16s} amplitude {v['amplitude']:8.2f}  {v['frequency_hz']:5g} Hz  width {v['width_pct']:.2f} %")
+        print(f"plot: {path}")
+    return 0
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """`--poles -2030+5337j,...` would read as an option to argparse: glue it to its flag."""
+    out: list[str] = []
+    it = iter(argv)
+    for a in it:
+        if a == "--poles":
+            nxt = next(it, None)
+            out.append(a if nxt is None else f"--poles={nxt}")
+        else:
+            out.append(a)
+    return out
+
+
+def _remove_cut_short(paths: list[str], since: float) -> list[str]:
+    """After a failed write (a full disk): remove the files of ``paths`` (and the temporary ``.part.npz`` of an
+    .npz; in a directory of ``paths``, its files written after ``since``, s since the epoch) that were left cut
+    short: an .mcap without its closing magic bytes, a .png without its IEND chunk, an .npz or .json that does
+    not parse, an empty file. The files removed."""
+    import os
+
+    removed = []
+    for path in paths:
+        files = [path, path + ".part.npz"]
+        if os.path.isdir(path):
+            files = [e.path for e in os.scandir(path) if e.is_file()]
+        for p in files:
+            if not os.path.isfile(p) or os.path.getmtime(p) < since - 1.0:
+                continue  # not written by this command
+            ext = os.path.splitext(p)[1].lower()
+            try:
+                with open(p, "rb") as fh:
+                    size = os.fstat(fh.fileno()).st_size
+                    fh.seek(max(0, size - 12))
+                    tail = fh.read()
+                if p.endswith(".part.npz") or size == 0:
+                    cut = True
+                elif ext == ".mcap":
+                    cut = not tail.endswith(b"\x89MCAP0\r\n")
+                elif ext == ".png":
+                    cut = not tail.endswith(b"IEND\xaeB`\x82")
+                elif ext == ".json":
+                    with open(p, encoding="utf-8") as fh:
+                        json.load(fh)
+                    cut = False
+                elif ext == ".npz":
+                    import zipfile
+
+                    cut = zipfile.ZipFile(p).testzip() is not None
+                else:
+                    cut = False
+            except Exception:  # noqa: BLE001 - unreadable: cut short
+                cut = True
+            if cut:
+                try:
+                    os.unlink(p)
+                    removed.append(p)
+                except OSError:
+                    pass
+    return removed
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    import time
+
+    started = time.time()
+    try:
+        return args.func(args)
+    except (PiezoScannerError, ValueError) as exc:
+        print(f"piezo-scanner {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # an output that cannot be written (a read-only directory, a full disk)
+        from piezo_scanner.core.errors import os_error_text
+
+        outputs = [(k, getattr(args, k)) for k in ("out", "plot", "save", "frf") if isinstance(getattr(args, k, None), str)]
+        names = ", ".join(f"--{k} {v}" for k, v in outputs)
+        removed = _remove_cut_short([v for _, v in outputs], started)
+        print(f"piezo-scanner {args.command}: error: {os_error_text(exc, f'an output ({names})' if names else '')}"
+              + (f"; removed what was cut short: {', '.join(removed)}" if removed else ""), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"piezo-scanner {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""Fast simulation of a discrete LTI system over a whole input array ("lifting" by blocks).
+
+For blocks of L samples, ``x[b+1] = A^L x[b] + W u_b`` and ``y_b = O x[b] + T u_b`` with
+precomputed ``O = [C; CA; ...; CA^(L-1)]``, the block Toeplitz ``T`` of Markov parameters and
+``W = [A^(L-1)B ... AB B]``. The inner work is matrix products (BLAS); only the block-start
+states are found in a Python loop, N/L steps. Results equal sample-by-sample stepping to round-off.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from piezo_scanner.core.plant import StateSpace
+
+
+class BlockSimulator:
+    def __init__(self, sys: StateSpace, block: int = 64):
+        A, B, C, D = (np.asarray(m, float) for m in (sys.A, sys.B, sys.C, sys.D))
+        n, m = B.shape
+        p = C.shape[0]
+        L = int(block)
+        powers = [np.eye(n)]
+        for _ in range(L):
+            powers.append(A @ powers[-1])
+        self.AL = powers[L]
+        self.O = np.vstack([C @ powers[j] for j in range(L)])  # (L p, n)
+        markov = [D] + [C @ powers[j - 1] @ B for j in range(1, L)]  # h[0] = D, h[j] = C A^(j-1) B
+        T = np.zeros((L * p, L * m))
+        for i in range(L):
+            for j in range(i + 1):
+                T[i * p:(i + 1) * p, j * m:(j + 1) * m] = markov[i - j]
+        self.T = T
+        self.W = np.hstack([powers[L - 1 - j] @ B for j in range(L)])  # (n, L m)
+        self.A, self.B = A, B
+        self.n, self.m, self.p, self.L = n, m, p, L
+
+    def run(self, u: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Outputs y (N, p) for inputs u (N, m) from state x0; and the state after the last sample."""
+        u = np.asarray(u, float).reshape(len(u), self.m)
+        N, L = u.shape[0], self.L
+        nb = -(-N // L)
+        U = np.zeros((nb * L, self.m))
+        U[:N] = u
+        U = U.reshape(nb, L * self.m)
+        Z = U @ self.W.T  # (nb, n): the input part of each block's state update
+        X = np.empty((nb + 1, self.n))
+        X[0] = np.zeros(self.n) if x0 is None else x0
+        AL = self.AL
+        for b in range(nb):
+            X[b + 1] = AL @ X[b] + Z[b]
+        Y = X[:nb] @ self.O.T + U @ self.T.T  # (nb, L p)
+        Y = Y.reshape(nb * L, self.p)[:N]
+        # the state after sample N-1 (inside the last block when N is not a multiple of L)
+        start = (nb - 1) * L
+        x_end = X[nb - 1].copy()
+        for j in range(N - start):
+            x_end = self.A @ x_end + self.B @ u[start + j]
+        return Y, x_end
+
+
+def simulate(sys: StateSpace, u: np.ndarray, x0: np.ndarray | None = None, block: int = 64) -> np.ndarray:
+    """y (N, p) of the discrete system ``sys`` for inputs u (N, m)."""
+    return BlockSimulator(sys, block).run(u, x0)[0]

@@ -1,0 +1,287 @@
+"""System identification from an emulated experiment (Section II, Figs. 4-5; Section VI-C, Figs. 22-23).
+
+A recording of a sweep or multisine (``run --waveform sweep --out FILE.mcap``, or ``simulate``)
+goes through :mod:`piezo_scanner.ident.frf` (H1 with coherence) and :mod:`piezo_scanner.ident.fit`:
+
+* **open loop** (controller off): the input is the electrode drive. The recording holds the
+  drive *command*; the known electronics are divided out as a user of the rig would (the voltage
+  amplifier's gain and bandwidth, and on the d channels the sensor's gain and bandwidth, m -> um),
+  from the recording's own parameters. Fits: Table I (or II) for each excited axis, plus the cross
+  terms' level against the direct ones;
+* **closed loop** (PVPF on): the input is the reference r of eq. (12). The closed-loop ``G_dx``
+  of eq. (54) is fitted as a rational model at the loop rate (fourth order: plant and
+  controller), which the generator can shape with (``--ff-fit``). Only the sensor is divided out.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.ident.fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
+from piezo_scanner.ident.frf import FRF, h1_periodic, h1_welch
+from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.core.plant import CHANNEL_NAMES
+from piezo_scanner.instrument.sensors import UM
+
+AXES = ("x", "y")
+
+
+@dataclass
+class Experiment:
+    r: np.ndarray  # (N, 2) reference (= drive command in open loop), the drive's unit
+    V: np.ndarray  # (N, 2) V_x-, V_y-
+    d_m: np.ndarray  # (N, 2) d_x, d_y, m
+    cfg: InstrumentConfig
+    scan: dict  # scan.* parameters of the run
+    closed_loop: bool
+    source: str = ""
+
+
+def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str = "") -> Experiment:
+    """An experiment from a simulator or graph run (``RunResult`` arrays and its ``ScanSpec``)."""
+    scan = {f"scan.{k}": getattr(spec, k) for k in ("waveform", "amplitude", "band_low_hz", "band_high_hz",
+                                                    "excite", "period_samples")}
+    scan["controller.type"], scan["controller.shift_rad_s"] = spec.controller, spec.shift_rad_s
+    return Experiment(np.asarray(r), np.asarray(V), np.asarray(d_m), cfg, scan, spec.controller != "off", source)
+
+
+def load_experiment(path: str) -> Experiment:
+    """An experiment from a recording (graph or offline), with the instrument parameters it was made with."""
+    from piezo_scanner.recordings.read import load
+    from piezo_scanner.core.config import flatten, params_from_text
+
+    if not os.path.isfile(path):
+        raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
+                                "or multisine)")
+    rec = load(path)
+    params_meta = rec.metadata.get("piezo_scanner.parameters", {})
+    ov = dict(rec.run_info.get("overrides", {}))
+    if params_meta.get("config_text"):
+        params = params_from_text(params_meta["config_text"], f"{path}: config_text")
+    elif isinstance(params_meta.get("meta"), dict) and "params" in params_meta["meta"]:
+        params = params_meta["meta"]["params"]
+        spec = params_meta["meta"].get("spec", {})
+        ov.setdefault("controller.type", spec.get("controller", "pvpf"))
+        ov.setdefault("controller.shift_rad_s", spec.get("shift_rad_s", 2000.0))
+        ov.setdefault("perturb", spec.get("perturb", 1.0))
+    else:
+        raise PiezoScannerError(f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
+                                "made by `piezo-scanner run --out` or `simulate --out`)")
+    params = flatten(params)  # (flat already, unless an offline recording kept nested params)
+    cfg = InstrumentConfig.from_params(params, float(ov.get("perturb", 1.0)))
+    n = min(len(rec.drive), len(rec.measurement))
+    if n == 0:
+        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
+    if rec.reference:
+        r = np.column_stack([np.concatenate([rec.reference[k][i] for k in sorted(rec.reference)]) for i in (0, 1)])
+    else:
+        r = rec.drive[:, 1:3]
+    n = min(n, len(r))
+    for name, arr in (("drive", rec.drive), ("measurement", rec.measurement)):
+        if not np.array_equal(arr[:n, 0], np.arange(n)):
+            raise PiezoScannerError(f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every "
+                                    "sample")
+    closed = bool(ov.get("controller.enabled", ov.get("controller.type", "off") != "off"))
+    scan = {k: v for k, v in ov.items() if k.startswith("scan.") or k.startswith("controller.")}
+    if not closed:
+        scan["controller.type"] = "off"
+    return Experiment(r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path)
+
+
+def _first_order_z(bandwidth_hz: float, w: np.ndarray, dt: float) -> np.ndarray:
+    """(1 - a) / (1 - a z^-1): the discrete first-order lag of the amplifier and the sensor models."""
+    if bandwidth_hz <= 0:
+        return np.ones_like(w, complex)
+    a = math.exp(-2 * math.pi * bandwidth_hz * dt)
+    return (1 - a) / (1 - a * np.exp(-1j * w * dt))
+
+
+def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
+    """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics divided out."""
+    from piezo_scanner.instrument.simulator import ScanSpec, settle_time_s
+
+    cfg, scan = exp.cfg, exp.scan
+    waveform = scan.get("scan.waveform", "")
+    y = np.column_stack([exp.V, exp.d_m / UM])
+    if settle_s is None:
+        ctrl = scan.get("controller.type", "off") if exp.closed_loop else "off"
+        settle_s = settle_time_s(cfg, ScanSpec(controller=ctrl if ctrl in ("pvpf", "ppf") else "off",
+                                               shift_rad_s=float(scan.get("controller.shift_rad_s", 2000.0))))
+    if not (math.isfinite(settle_s) and settle_s >= 0):
+        raise PiezoScannerError(f"parameter '--settle': {settle_s} (accepted: >= 0 s)")
+    if waveform in ("sweep", "multisine"):
+        from piezo_scanner.ident.excitation import Excitation
+
+        ex = Excitation(waveform, float(scan.get("scan.amplitude", 1.0)), float(scan["scan.band_low_hz"]),
+                        float(scan["scan.band_high_hz"]), int(scan["scan.period_samples"]),
+                        scan.get("scan.excite", "x"), cfg.rate_hz)
+        P = ex.period_samples
+        settle = max(P, int(math.ceil(settle_s * cfg.rate_hz / P)) * P)
+        warnings = []
+        if len(y) < settle + P:
+            want = settle + P
+            settle = P if len(y) >= 2 * P else 0
+            warnings.append(f"the record ({len(y)} samples) is shorter than the settling time plus one period "
+                            f"({want} samples): the start transient is not over where the FRF is taken, so the "
+                            "fits are biased; record longer")
+        frf = h1_periodic(exp.r, y, cfg.rate_hz, P, settle, ex.lines())
+        frf.warnings = warnings
+    else:
+        start = int(settle_s * cfg.rate_hz)
+        frf = h1_welch(exp.r[start:], y[start:], cfg.rate_hz)
+    w = frf.w
+    sensor = cfg.sensor_gain * _first_order_z(cfg.sensor_bandwidth_hz, w, cfg.dt)
+    frf.H[:, 2:4, :] /= sensor[:, None, None]
+    if not exp.closed_loop and cfg.drive == "voltage":
+        amp = cfg.amp_gain * _first_order_z(cfg.amp_bandwidth_hz, w, cfg.dt)
+        frf.H /= amp[:, None, None]
+    return frf
+
+
+@dataclass
+class Identification:
+    frf: FRF
+    closed_loop: bool
+    drive: str
+    dt: float  # s, the loop's sample time (the fits are ZOH models at this rate)
+    fits: dict = field(default_factory=dict)  # axis -> AxisFit (open loop)
+    paper_fits: dict = field(default_factory=dict)  # axis -> AxisFit, one second-order mode (the paper's)
+    closed: dict = field(default_factory=dict)  # closed-loop models and peaks
+    cross: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        out: dict = {"loop": "closed" if self.closed_loop else "open", "drive": self.drive,
+                     "lines": int(len(self.frf.f_hz)), "records_averaged": int(self.frf.records),
+                     "band_hz": [float(self.frf.f_hz[0]), float(self.frf.f_hz[-1])], "warnings": self.frf.warnings}
+        if self.fits:
+            first = next(iter(self.fits))
+            out.update(self.fits[first].as_dict())  # the top-level keys: the first axis excited
+            out["axes"] = {a: f.as_dict() for a, f in self.fits.items()}
+            out["second_order"] = {a: f.as_dict() for a, f in self.paper_fits.items()}
+            out["cross_terms"] = self.cross
+        out.update(self.closed)
+        return out
+
+
+def _cross_summary(frf: FRF, i: int) -> dict:
+    """Level of the cross terms (input i to the other axis) against the direct ones, dB."""
+    o = 1 - i
+    out = {}
+    for name, (direct, cross) in (("V", (i, o)), ("d", (2 + i, 2 + o))):
+        f, hd, _ = frf.term(direct, i)
+        _, hc, _ = frf.term(cross, i)
+        ratio = 20 * np.log10(np.abs(hc) / np.abs(hd))
+        low = f < 500.0
+        k = int(np.argmax(np.abs(hd)))
+        out[name] = {"max_below_500Hz_db": float(ratio[low].max()) if low.any() else None,
+                     "at_resonance_db": float(ratio[k]), "resonance_hz": float(f[k])}
+    return out
+
+
+def identify(exp: Experiment, modes: int = 2, settle_s: float | None = None, order: int = 4) -> Identification:
+    frf = estimate(exp, settle_s)
+    ident = Identification(frf, exp.closed_loop, exp.cfg.drive, exp.cfg.dt)
+    excited = [i for i in (0, 1) if np.isfinite(frf.H[:, i, i]).any()]
+    if not excited:
+        raise PiezoScannerError("identify: no input carries power in the band (accepted: a sweep or multisine "
+                                "recording, or a record with a broadband drive)")
+    dt = exp.cfg.dt
+    for i in excited:
+        f, Gv, cv = frf.term(i, i)
+        _, Gd, cd = frf.term(2 + i, i)
+        w = 2 * np.pi * f
+        peaks = {"G_v": float(20 * np.log10(np.abs(Gv).max())), "G_d": float(20 * np.log10(np.abs(Gd).max()))}
+        if exp.closed_loop:
+            gdx = fit_rational_z(w, Gd, dt, order, cd)
+            gvx = fit_rational_z(w, Gv, dt, order, cv)
+            ident.closed[f"closed_loop_G_d{AXES[i]}"] = gdx.as_dict() | {"dc_gain_um": gdx.dc_gain}
+            ident.closed[f"closed_loop_G_v{AXES[i]}"] = gvx.as_dict()
+            ident.closed[f"peaks_db_{AXES[i]}"] = peaks | {"G_v_hz": float(f[np.argmax(np.abs(Gv))]),
+                                                           "G_d_hz": float(f[np.argmax(np.abs(Gd))])}
+        else:
+            fit = fit_axis(w, Gv, Gd, dt, exp.cfg.drive, cv, cd, modes=modes)
+            ident.fits[AXES[i]] = fit
+            ident.paper_fits[AXES[i]] = fit if modes == 1 else fit.one_mode
+            fit.extra["peak_db"] = peaks
+        ident.cross[AXES[i]] = _cross_summary(frf, i)
+    return ident
+
+
+def format_identification(ident: Identification, truth=None) -> str:
+    """A readable summary; with ``truth`` (an AxisModel), the error of each parameter in %."""
+    lines = [f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: {len(ident.frf.f_hz)} lines "
+             f"{ident.frf.f_hz[0]:.1f}-{ident.frf.f_hz[-1]:.1f} Hz, {ident.frf.records} record(s) averaged"]
+    lines += [f"  WARNING: {w}" for w in ident.frf.warnings]
+    vv, dv = CHANNEL_NAMES[ident.drive]
+    for axis, fit in ident.fits.items():
+        for label, f in (("fit", fit), ("one second-order mode (the paper's fit)", ident.paper_fits[axis])):
+            m = f.model
+            lines.append(f"  {axis}: {label}: {f.method}")
+            for name, keys in ((vv, VV_KEYS), (dv, DV_KEYS)):
+                parts = []
+                for k in keys:
+                    v = getattr(m, k)
+                    err = f" ({100 * (v / getattr(truth, k) - 1):+.2f} %)" if truth is not None and getattr(truth, k) else ""
+                    parts.append(f"{k} {v:.5g}{err}")
+                lines.append(f"    {name}: " + ", ".join(parts))
+            if f.split is not None:
+                lines.append(f"    two modes: split {f.split:.4g}, weight of mode 1 {f.weight:.3f}")
+            q = f.quality
+            lines.append(f"    fit: NRMSE {q['G_v']['nrmse_pct']:.3f} % / {q['G_d']['nrmse_pct']:.3f} %, mean coherence "
+                         f"{q['G_v']['mean_coherence']:.4f} / {q['G_d']['mean_coherence']:.4f}")
+            if f is fit and fit is ident.paper_fits[axis]:
+                break
+    for axis, c in ident.cross.items():
+        lines.append(f"  cross terms from {axis}: V {c['V']['max_below_500Hz_db']:+.1f} dB below 500 Hz, "
+                     f"{c['V']['at_resonance_db']:+.1f} dB at {c['V']['resonance_hz']:.0f} Hz; d "
+                     f"{c['d']['max_below_500Hz_db']:+.1f} dB / {c['d']['at_resonance_db']:+.1f} dB (against direct)")
+    for k, v in ident.closed.items():
+        if k.startswith("closed_loop_G_d"):
+            q = v["quality"]
+            lines.append(f"  {k}: order {q['order']} at the loop rate, NRMSE {q['nrmse_pct']:.3f} %, DC gain "
+                         f"{v['dc_gain_um']:.5g} um per drive unit, stable {q['stable']}")
+        elif k.startswith("peaks_db"):
+            lines.append(f"  {k}: G_v peak {v['G_v']:+.1f} dB at {v['G_v_hz']:.0f} Hz, G_d peak {v['G_d']:+.1f} dB")
+    return "\n".join(lines)
+
+
+def plot_frf(ident: Identification, path: str, title: str = "") -> str:
+    """Figs. 4-5 (22-23): the measured FRFs (direct and cross) with the fitted models."""
+    from piezo_scanner.app.plots import plt, save_figure
+
+    frf = ident.frf
+    fitted = {}  # axis -> (f, the fitted model's response): once per axis, for both rows
+    for i in (0, 1):
+        fit = ident.fits.get("xy"[i])
+        if fit is not None:
+            f = frf.term(i, i)[0]
+            fitted[i] = (f, fit.response(2 * np.pi * f, ident.dt), fit.method.split(":")[0])
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    names = ("V", "d")
+    for row, name in enumerate(names):
+        for i in (0, 1):
+            if not np.isfinite(frf.H[:, i, i]).any():
+                continue
+            for out, style in ((2 * row + i, "-"), (2 * row + 1 - i, ":")):
+                f, h, _ = frf.term(out, i)
+                label = f"{'V_' if row == 0 else 'd_'}{'xy'[out % 2]}{'-' if row == 0 else ''} / {'xy'[i]}+"
+                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}")
+                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), style, lw=1)
+            if i in fitted:
+                f, Hm, how = fitted[i]
+                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})")
+                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[:, row]))), "k--", lw=1)
+        axes[row, 0].set_ylabel(("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
+                                if ident.drive == "voltage" else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)"))
+        axes[row, 1].set_ylabel("phase (deg)")
+        axes[row, 0].legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("frequency (Hz)")
+    for ax in axes.flat:
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(title or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and fits")
+    return save_figure(fig, path)

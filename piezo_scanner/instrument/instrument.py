@@ -1,0 +1,185 @@
+"""The emulated instrument, stepped one sample at a time: amplifier(s), hysteresis, two-axis tube, sensors.
+
+Signal chain of one sample k (both axes):
+
+* voltage drive: command (V) -> voltage amplifier (gain, bandwidth, rails) -> v;
+  hysteresis ``v_eff = v + H[v]`` -> linear tube (Table I);
+* charge drive: command (charge, uC) -> charge amplifier (Fig. 20) -> electrode charge q
+  (with ``H[v_L]`` leaking in below f_c) -> linear tube (Table II);
+* tube outputs ``V_x-, V_y-`` (V) go out as they are; ``d_x, d_y`` (um) through the
+  capacitive sensors, which report m.
+
+The tube is the exact ZOH discretization of :class:`piezo_scanner.instrument.tube.TwoAxisTube`. The per-sample
+arithmetic uses plain floats (numpy costs more than it saves on 4 states).
+A non-finite command is never passed on: the last valid one is held and the sample counted in
+``rejected_inputs``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_scanner.instrument.amplifiers import ChargeAmplifier, VoltageAmplifier
+from piezo_scanner.core.config import get_choice, get_float, load_params, resolve_config
+from piezo_scanner.core.discretize import check_rate, zoh
+from piezo_scanner.instrument.hysteresis import PlayHysteresis, PreisachHysteresis, hysteresis_from_params
+from piezo_scanner.core.plant import DRIVES, AxisModel, StateSpace, axis_model_from_params
+from piezo_scanner.instrument.sensors import CapacitiveSensor
+from piezo_scanner.instrument.tube import Coupling, TwoAxisTube
+
+
+@dataclass
+class InstrumentConfig:
+    """Everything the instrument is built from; see config/voltage.yaml for the parameters."""
+
+    axis: AxisModel
+    rate_hz: float = 20000.0
+    coupling: Coupling = field(default_factory=Coupling)
+    perturb: float = 1.0  # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
+    amp_gain: float = 1.0
+    amp_rail_V: float = 200.0
+    amp_bandwidth_hz: float = 0.0
+    charge_C_p: float = 2.42
+    charge_C_s: float = 2.42
+    charge_f_c_hz: float = 2.0
+    charge_rail_V: float = 200.0
+    hysteresis: PlayHysteresis | PreisachHysteresis | None = None
+    sensor_gain: float = 1.0
+    sensor_bandwidth_hz: float = 0.0
+    sensor_noise_m_per_rtHz: float = 0.0
+    sensor_seed: int = 0
+    params: dict = field(default_factory=dict)
+
+    @property
+    def drive(self) -> str:
+        return self.axis.drive
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def rail_V(self) -> float:
+        """The rails of the amplifier in use: the voltage amplifier's output, or the charge amplifier's compliance."""
+        return self.amp_rail_V if self.drive == "voltage" else self.charge_rail_V
+
+    def tube(self) -> TwoAxisTube:
+        """The two-axis tube; with ``perturb`` != 1 the added mass of :meth:`AxisModel.with_added_mass`."""
+        axis = self.axis if self.perturb == 1.0 else self.axis.with_added_mass(self.perturb)
+        return TwoAxisTube(axis, self.coupling)
+
+    @staticmethod
+    def from_params(params: dict, perturb: float = 1.0) -> "InstrumentConfig":
+        drive = get_choice(params, "drive", DRIVES)
+        rate = check_rate(get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz"), "loop_rate_hz")
+        if not (math.isfinite(perturb) and 0.5 <= perturb <= 1.5):
+            from piezo_scanner.core.errors import ConfigError
+            raise ConfigError("perturb", f"{perturb}", "[0.5, 1.5], the factor on the resonance frequency")
+        dt = 1.0 / rate
+        va = VoltageAmplifier.from_params(params, dt)
+        ca = ChargeAmplifier.from_params(params, dt) if drive == "charge" else ChargeAmplifier()
+        s = CapacitiveSensor.from_params(params, dt, "x")
+        return InstrumentConfig(
+            axis=axis_model_from_params(params, drive), rate_hz=rate, coupling=Coupling.from_params(params),
+            perturb=perturb, amp_gain=va.gain, amp_rail_V=va.rail_V, amp_bandwidth_hz=va.bandwidth_hz,
+            charge_C_p=ca.C_p, charge_C_s=ca.C_s, charge_f_c_hz=ca.f_c_hz, charge_rail_V=ca.rail_V,
+            hysteresis=hysteresis_from_params(params), sensor_gain=s.gain, sensor_bandwidth_hz=s.bandwidth_hz,
+            sensor_noise_m_per_rtHz=s.noise_m_per_rtHz, sensor_seed=s.seed, params=dict(params))
+
+    @staticmethod
+    def load(path: str, perturb: float = 1.0) -> "InstrumentConfig":
+        return InstrumentConfig.from_params(load_params(resolve_config(path)), perturb)
+
+    def is_linear(self) -> bool:
+        """No hysteresis: the chain is linear as long as no rail is reached."""
+        return self.hysteresis is None
+
+
+def tube_zoh(cfg: InstrumentConfig) -> StateSpace:
+    """The tube's exact ZOH model at the loop rate, with the modal blocks of A kept exactly decoupled."""
+    d = zoh(cfg.tube().state_space(), cfg.dt)
+    A = d.A.copy()
+    off = max(np.abs(A[:2, 2:]).max(), np.abs(A[2:, :2]).max())
+    if off > 1e-12 * np.abs(A).max():
+        raise AssertionError("the unrolled step needs a block-diagonal modal A")
+    A[:2, 2:] = 0.0
+    A[2:, :2] = 0.0
+    return StateSpace(A, d.B, d.C, d.D, d.dt)
+
+
+class Instrument:
+    """One sample in, one sample out: ``step(x_plus, y_plus) -> (V_x-, V_y-, d_x, d_y)`` in V, V, m, m."""
+
+    def __init__(self, cfg: InstrumentConfig):
+        self.cfg = cfg
+        self.tube_d: StateSpace = tube_zoh(cfg)
+        A, B, C, D = self.tube_d.A, self.tube_d.B, self.tube_d.C, self.tube_d.D
+        # flattened coefficient tuples for the unrolled step
+        self._A = tuple(map(float, A.ravel()))
+        self._B = tuple(map(float, B.ravel()))
+        self._C = tuple(map(float, C.ravel()))
+        self._D = tuple(map(float, D.ravel()))
+        dt = cfg.dt
+        self.amps = [VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, dt) for _ in range(2)]
+        self.qamps = [ChargeAmplifier(cfg.charge_C_p, cfg.charge_C_s, cfg.charge_f_c_hz, cfg.charge_rail_V, dt)
+                      for _ in range(2)]
+        h = cfg.hysteresis
+        self.hyst = [h.fresh() for _ in range(2)] if h else None
+        self.sensors = [CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz,
+                                         cfg.sensor_seed + i, dt) for i in range(2)]
+        self.charge = cfg.drive == "charge"
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = [0.0, 0.0, 0.0, 0.0]
+        self.sample = 0
+        self.rejected_inputs = 0
+        self._last = (0.0, 0.0)
+        self._h = [0.0, 0.0]
+        self.u_eff = (0.0, 0.0)
+        for part in (*self.amps, *self.qamps, *self.sensors, *(self.hyst or ())):
+            part.reset()
+
+    @property
+    def saturated_samples(self) -> int:
+        parts = self.qamps if self.charge else self.amps
+        return sum(p.saturated_samples for p in parts)
+
+    def _drive(self, i: int, cmd: float) -> float:
+        """The input of the linear tube on axis i for the command of this sample."""
+        if self.charge:
+            qa = self.qamps[i]
+            q = qa.step(cmd, self._h[i])
+            h = self.hyst[i].step(qa.v_load) if self.hyst else 0.0
+            qa.advance(q, cmd, h)
+            self._h[i] = h
+            return q
+        v = self.amps[i].step(cmd)
+        if self.hyst:
+            v += self.hyst[i].step(v)
+        return v
+
+    def step(self, x_plus: float, y_plus: float) -> tuple[float, float, float, float]:
+        if not (math.isfinite(x_plus) and math.isfinite(y_plus)):
+            self.rejected_inputs += 1
+            x_plus, y_plus = self._last
+        else:
+            self._last = (x_plus, y_plus)
+        u0 = self._drive(0, x_plus)
+        u1 = self._drive(1, y_plus)
+        self.u_eff = (u0, u1)
+        x0, x1, x2, x3 = self.x
+        C, D, A, B = self._C, self._D, self._A, self._B
+        vx = C[0] * x0 + C[1] * x1 + C[2] * x2 + C[3] * x3 + D[0] * u0 + D[1] * u1
+        vy = C[4] * x0 + C[5] * x1 + C[6] * x2 + C[7] * x3 + D[2] * u0 + D[3] * u1
+        dx = C[8] * x0 + C[9] * x1 + C[10] * x2 + C[11] * x3 + D[4] * u0 + D[5] * u1
+        dy = C[12] * x0 + C[13] * x1 + C[14] * x2 + C[15] * x3 + D[6] * u0 + D[7] * u1
+        # the modes are decoupled: A is block diagonal
+        self.x = [A[0] * x0 + A[1] * x1 + B[0] * u0 + B[1] * u1,
+                  A[4] * x0 + A[5] * x1 + B[2] * u0 + B[3] * u1,
+                  A[10] * x2 + A[11] * x3 + B[4] * u0 + B[5] * u1,
+                  A[14] * x2 + A[15] * x3 + B[6] * u0 + B[7] * u1]
+        self.sample += 1
+        return vx, vy, self.sensors[0].step(dx), self.sensors[1].step(dy)

@@ -1,0 +1,504 @@
+"""The lock-step protocol of the graph, as pure logic (no rclpy): what each node does with each message.
+
+* :class:`PlantSide` (plant_emulator): a drive for sample k advances the instrument one sample and
+  answers with the measurement of sample k. NaN/Inf payloads, values outside the physical limits
+  (:class:`Limits`) and wrong indices are rejected and counted; they never reach the physics. After
+  ``timeout_s`` without a drive (once the loop has started) the plant drives zero for one sample,
+  flags a fault, and goes on waiting: the loop resumes when the controller answers again. A plant
+  that has not stepped yet joins at the index of the first drive it gets (a restarted plant).
+  The scan ends at ``max_samples`` or at the last sample of the reference (``on_reference``).
+* :class:`ControllerSide` (pvpf_controller): the measurement of sample k updates the controller and
+  gives the drive of sample k+1, ``u = z + r`` (eq. 12), as soon as r[k+1] is there. Switching the
+  controller on or off takes effect at the next drive, a sample boundary, and the sample is kept.
+  A controller that has no measurement yet, or none for ``retransmit_s``, joins at the index of the
+  newest measurement (a restarted controller, or a plant that drove zero without it).
+* **Retransmission** (both sides, ``poll(now)``): a side that has sent nothing for ``retransmit_s``
+  while the loop does not move sends its last message again. A message from behind (a duplicate,
+  or a restarted peer's) is answered with the last message only when that was sent at least
+  ``retransmit_s / 2`` ago: a duplicate that crossed the answer on its way is not answered, so a
+  resend never starts an exchange of resends, and once the loop moves no duplicate is answered.
+* **Sender** (both sides, the ``sender`` argument: the message's ``sender_id``): a side locks onto the
+  peer whose message it takes or answers first (the first valid drive or measurement, or the one it
+  joins with), and rejects and counts the messages of any other sender, unanswered, so a second node
+  or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted peer
+  draws a new id) is accepted once the locked one has been silent for ``timeout_s``. ``sender=None``
+  (the tests of the protocol alone) skips the check.
+* Both follow the same order of operations as :class:`piezo_scanner.instrument.simulator.ClosedLoop`, so the
+  graph gives the offline simulator's samples bit for bit.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_scanner.core.controller import LoopController
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+
+INF = float("inf")
+DRIVE_MARGIN = 10.0  # a drive command may exceed the rails by this factor (the amplifier clips it)
+OUTPUT_MARGIN = 2.0  # on the rigorous bound of the outputs for inputs at the rails
+
+
+@dataclass
+class Counters:
+    rejected_nonfinite: int = 0
+    rejected_duplicate: int = 0
+    rejected_index: int = 0
+    rejected_range: int = 0  # finite, but outside the physical limits
+    timeouts: int = 0
+    retransmissions: int = 0  # messages sent again (timer and answers to duplicates)
+    rejected_sender: int = 0  # messages from a sender other than the loop's peer
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Largest magnitudes a per-sample value can have: drive command (V or uC), V_x-/V_y- (V), d_x/d_y (m)."""
+
+    drive: float = INF
+    voltage: float = INF
+    displacement_m: float = INF
+
+    def drive_ok(self, x: float, y: float) -> bool:
+        return abs(x) <= self.drive and abs(y) <= self.drive
+
+    def measurement_ok(self, vx: float, vy: float, dx: float = 0.0, dy: float = 0.0) -> bool:
+        v, d = self.voltage, self.displacement_m
+        return abs(vx) <= v and abs(vy) <= v and abs(dx) <= d and abs(dy) <= d
+
+
+def limits_for(cfg: InstrumentConfig) -> Limits:
+    """Limits from the model and the rails.
+
+    The tube's input is bounded by the rails (and the hysteresis on top: a play operator's output
+    stays within its threshold of the input); each output is then bounded by the l1 norm of the ZOH
+    model's impulse response times that input bound (rigorous for any input), times OUTPUT_MARGIN.
+    The drive command may exceed the command that reaches the rails by DRIVE_MARGIN.
+    """
+    from piezo_scanner.instrument.instrument import tube_zoh
+
+    rail = cfg.rail_V
+    h = cfg.hysteresis
+    h_bound = h.h_bound_V(rail) if h else 0.0
+    if cfg.drive == "charge":
+        u_in = cfg.charge_C_p * (rail + h_bound)  # electrode charge, uC
+        drive = DRIVE_MARGIN * cfg.charge_C_p * rail
+    else:
+        u_in = rail + h_bound  # electrode voltage, V
+        drive = DRIVE_MARGIN * rail / cfg.amp_gain
+    d = tube_zoh(cfg)
+    rho = float(max(abs(np.linalg.eigvals(d.A))))
+    n = int(min(400_000, math.ceil(math.log(1e-9) / math.log(rho)))) if 0 < rho < 1 else 400_000
+    acc = np.abs(d.D).copy()
+    x = d.B.copy()
+    for _ in range(n):
+        acc += np.abs(d.C @ x)
+        x = d.A @ x
+    l1 = acc.sum(axis=1) * u_in * OUTPUT_MARGIN  # per output: V_x-, V_y- (V), d_x, d_y (um)
+    noise = 10.0 * cfg.sensor_noise_m_per_rtHz * math.sqrt(0.5 * cfg.rate_hz)
+    d_m = max(l1[2], l1[3]) * abs(cfg.sensor_gain) * 1e-6 + noise
+    return Limits(drive=drive, voltage=float(max(l1[0], l1[1])), displacement_m=float(d_m))
+
+
+class FaultLog:
+    """Active faults by name, and the intervals of the ended ones (samples and wall time)."""
+
+    def __init__(self):
+        self.active: dict[str, tuple[int, float]] = {}  # name: (first sample, wall time it began)
+        self.ended: list[str] = []
+        self.counts: dict[str, int] = {}  # name: events of an active fault counted with count()
+
+    def count(self, name: str, sample: int, now: float) -> bool:
+        """One more event of a counted fault (shown as 'N name'); True when the fault is new."""
+        new = self.raise_(name, sample, now)
+        self.counts[name] = 1 if new else self.counts.get(name, 0) + 1
+        return new
+
+    def raise_(self, name: str, sample: int, now: float) -> bool:
+        """Flag a fault; True when it is new."""
+        if name in self.active:
+            return False
+        self.active[name] = (sample, now)
+        return True
+
+    def clear(self, prefix: str, sample: int, now: float) -> list[str]:
+        """End the active faults whose names start with ``prefix``; the interval lines."""
+        out = []
+        for name in [n for n in self.active if n.startswith(prefix)]:
+            s0, t0 = self.active.pop(name)
+            n = self.counts.pop(name, None)
+            out.append(f"{'' if n is None else f'{n} '}{name}: samples {s0}-{sample}, {now - t0:.2f} s")
+        self.ended += out
+        return out
+
+    def status_lines(self) -> list[str]:
+        """Active faults, then the ended ones as 'ended: ...'."""
+        return ([f"{self.counts[n]} {n}" if n in self.counts else n for n in self.active]
+                + [f"ended: {e}" for e in self.ended[-20:]])
+
+
+class SenderLock:
+    """The sender id of a side's peer (``role``: 'controller' or 'plant'), and the faults of other senders.
+
+    ``admit`` before a message is handled, ``take`` when the side takes or answers it. The first sender
+    taken is locked onto; another one is admitted only after the locked one has been silent (no message
+    at all) for ``timeout_s``; until then its messages are rejected, counted in ``log`` as
+    'N messages from another <role> (sender 0x...)', a fault that ends ``timeout_s`` after its last one.
+    """
+
+    def __init__(self, role: str, log: FaultLog, counters: Counters, events: list):
+        self.role, self.log, self.counters, self.events = role, log, counters, events
+        self.peer: int | None = None
+        self.heard = -INF  # wall time of the locked sender's newest message
+        self.others: dict[str, float] = {}  # fault name: wall time of that sender's newest message
+
+    def admit(self, sender: int | None, sample: int, now: float, timeout_s: float) -> bool:
+        if sender is None or self.peer is None:
+            return True
+        if sender == self.peer:
+            self.heard = now
+            return True
+        if now - self.heard > timeout_s:
+            return True  # the locked one is silent: a restarted peer (a new id) may take over
+        self.counters.rejected_sender += 1
+        name = f"messages from another {self.role} (sender 0x{sender:016x})"
+        if self.log.count(name, sample, now):
+            self.events.append(f"a {self.role} that is not the loop's (sender 0x{sender:016x}; the loop's: "
+                               f"0x{self.peer:016x}) sends at sample {sample}: its messages are rejected (fault)")
+        self.others[name] = now
+        return False
+
+    def take(self, sender: int | None, sample: int, now: float) -> None:
+        if sender is None:
+            return
+        if sender != self.peer:
+            if self.peer is not None:
+                self.events.append(f"{self.role} 0x{self.peer:016x} silent for {now - self.heard:.2f} s: following "
+                                   f"the new {self.role} 0x{sender:016x} from sample {sample}")
+            self.peer = sender
+        self.heard = now
+
+    def expire(self, sample: int, now: float, timeout_s: float) -> None:
+        """End the faults of the other senders not heard for ``timeout_s``."""
+        for name, t in list(self.others.items()):
+            if now - t > timeout_s:
+                del self.others[name]
+                for line in self.log.clear(name, sample, now):
+                    self.events.append(f"no more messages from that {self.role}: {line}")
+
+
+class PlantSide:
+    """Drive in, measurement out; sample k's outputs are those of Instrument.step(u[k]).
+
+    ``now`` (monotonic wall time, s) may be given to every call (tests do); it defaults to the clock.
+    """
+
+    def __init__(self, instrument: Instrument, max_samples: int = 0, retransmit_s: float = 0.25,
+                 timeout_s: float = 1.0, limits: Limits | None = None):
+        self.instrument = instrument
+        self.next_sample = 0
+        self.last_measurement: tuple | None = None
+        self.counters = Counters()
+        self.max_samples = max_samples
+        self.end_sample: int | None = None  # the reference's last sample (its last block)
+        self.retransmit_s, self.timeout_s = retransmit_s, timeout_s
+        self.limits = limits or Limits()
+        self.log = FaultLog()
+        self.started = False
+        self.joined_at: int | None = None  # the first sample, when the plant joined a running loop
+        self.last_sent = -INF  # wall time the last measurement went out (new or again)
+        self.last_progress = -INF  # wall time of the last new sample
+        self.events: list[str] = []  # lines for the node's log (taken by the node)
+        self.sender = SenderLock("controller", self.log, self.counters, self.events)
+
+    @property
+    def faults(self) -> list[str]:
+        return list(self.log.active)
+
+    @property
+    def finished(self) -> bool:
+        return self.next_sample >= self.end if self.end is not None else False
+
+    @property
+    def end(self) -> int | None:
+        """Samples in the scan (the first index not run), or None: endless."""
+        ends = [e for e in (self.max_samples or None,
+                            None if self.end_sample is None else self.end_sample + 1) if e is not None]
+        return min(ends) if ends else None
+
+    def on_reference(self, start: int, n: int, last: bool) -> None:
+        """A reference block (start sample, length, last flag): its last sample ends the scan."""
+        if last:
+            self.end_sample = start + n - 1
+
+    def on_drive(self, sample: int, x_plus: float, y_plus: float, now: float | None = None,
+                 sender: int | None = None) -> tuple | None:
+        """The measurement (sample, vx, vy, dx, dy) to publish: a new one, the last one again, or None."""
+        now = time.monotonic() if now is None else now
+        if not self.sender.admit(sender, sample, now, self.timeout_s):
+            return None
+        m = self._on_drive(sample, x_plus, y_plus, now)
+        if m is not None:
+            self.sender.take(sender, sample, now)
+        return m
+
+    def _on_drive(self, sample: int, x_plus: float, y_plus: float, now: float) -> tuple | None:
+        if not (math.isfinite(x_plus) and math.isfinite(y_plus)):
+            self.counters.rejected_nonfinite += 1
+            return None
+        if not self.limits.drive_ok(x_plus, y_plus):
+            self.counters.rejected_range += 1
+            return None
+        if not self.started and sample > self.next_sample and (self.end is None or sample < self.end):
+            # a plant that has not stepped yet joins the loop where the controller stands (a restarted plant)
+            self.next_sample = self.joined_at = sample
+            self.events.append(f"joined a running loop at sample {sample} (the tube starts at rest)")
+        if sample < self.next_sample:
+            self.counters.rejected_duplicate += 1
+            # the controller did not get our last measurement, or it does not know where the loop stands
+            # (restarted): answer with the last measurement, unless that went out less than half a
+            # retransmission period ago (it crossed this drive on its way)
+            if self.last_measurement is not None and now - self.last_sent >= 0.5 * self.retransmit_s:
+                return self._again(now)
+            return None
+        if sample > self.next_sample:
+            self.counters.rejected_index += 1
+            return None
+        if self.finished:
+            return None
+        return self._advance(x_plus, y_plus, now)
+
+    def poll(self, now: float | None = None) -> tuple | None:
+        """Timer: zero drive after ``timeout_s`` without one, else the last measurement again after
+        ``retransmit_s`` without sending; None when there is nothing to send."""
+        now = time.monotonic() if now is None else now
+        self.sender.expire(self.next_sample, now, self.timeout_s)
+        if not self.started or self.finished:
+            return None
+        if now - self.last_progress > self.timeout_s:
+            return self.on_timeout(now)
+        if now - self.last_sent > self.retransmit_s and self.last_measurement is not None:
+            return self._again(now)
+        return None
+
+    def on_timeout(self, now: float | None = None) -> tuple | None:
+        """No drive within the timeout: drive zero for this sample (after the loop has started)."""
+        now = time.monotonic() if now is None else now
+        if not self.started or self.finished:
+            return None
+        self.counters.timeouts += 1
+        if self.log.raise_("controller not answering: driving zero", self.next_sample, now):
+            self.events.append(f"no drive for sample {self.next_sample} within {self.timeout_s:g} s: "
+                               "driving zero (fault)")
+        return self._advance(0.0, 0.0, now, fault=True)
+
+    def _again(self, now: float) -> tuple:
+        self.counters.retransmissions += 1
+        self.last_sent = now
+        return self.last_measurement
+
+    def _advance(self, x_plus: float, y_plus: float, now: float, fault: bool = False) -> tuple:
+        if not fault and self.log.active:
+            for line in self.log.clear("controller not answering", self.next_sample, now):
+                self.events.append(f"drive is back at sample {self.next_sample}: loop resumed ({line})")
+        self.started = True
+        vx, vy, dx, dy = self.instrument.step(x_plus, y_plus)
+        m = (self.next_sample, vx, vy, dx, dy)
+        self.last_measurement = m
+        self.next_sample += 1
+        self.last_sent = self.last_progress = now
+        if self.finished:
+            self.events.append(f"scan finished: {self.next_sample} samples")
+        return m
+
+
+class ReferenceBuffer:
+    """Reference samples by absolute index, filled from blocks; later blocks override earlier ones."""
+
+    def __init__(self):
+        self._blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._starts: list[int] = []
+        self.last_sample: int | None = None  # index of the final sample when the scan is finite
+
+    def add(self, start: int, x, y, last: bool = False) -> None:
+        x = np.asarray(x, float)
+        y = np.asarray(y, float)
+        if start not in self._blocks:
+            self._starts.append(start)
+            self._starts.sort()
+        self._blocks[start] = (x, y)
+        if last:
+            self.last_sample = start + len(x) - 1
+
+    def get(self, sample: int) -> tuple[float, float] | None:
+        # newest block covering the sample (blocks do not overlap in normal operation)
+        for start in reversed(self._starts):
+            if start <= sample:
+                x, y = self._blocks[start]
+                i = sample - start
+                if i < len(x):
+                    return float(x[i]), float(y[i])
+                return None
+        return None
+
+    def drop_before(self, sample: int) -> None:
+        keep = [s for s in self._starts if s + len(self._blocks[s][0]) > sample]
+        for s in self._starts:
+            if s not in keep:
+                del self._blocks[s]
+        self._starts = keep
+
+
+class ControllerSide:
+    """Measurement of sample k in, drive of sample k+1 out (``now`` as for :class:`PlantSide`)."""
+
+    def __init__(self, controller: LoopController, retransmit_s: float = 0.25, timeout_s: float = 1.0,
+                 limits: Limits | None = None):
+        self.controller = controller
+        self.refs = ReferenceBuffer()
+        self.next_drive = 0  # the sample of the next drive to send
+        self.last_drive: tuple | None = None
+        self.counters = Counters()
+        self.pending_enable: bool | None = None
+        self.switch_sample = 0
+        self.waiting_for_reference = False
+        self.retransmit_s, self.timeout_s = retransmit_s, timeout_s
+        self.limits = limits or Limits()
+        self.log = FaultLog()
+        self.joined_at: int | None = None
+        self.last_sent = -INF
+        self.last_progress = -INF  # wall time of the last new measurement (or of the first drive)
+        self.events: list[str] = []
+        self.sender = SenderLock("plant", self.log, self.counters, self.events)
+        self._measured = -1
+
+    @property
+    def faults(self) -> list[str]:
+        return list(self.log.active)
+
+    @property
+    def finished(self) -> bool:
+        return self.refs.last_sample is not None and self.next_drive > self.refs.last_sample
+
+    def request_enabled(self, on: bool) -> None:
+        """Switch the controller on or off at the next drive (a sample boundary)."""
+        self.pending_enable = bool(on)
+
+    def start(self, now: float | None = None) -> tuple | None:
+        """The drive of sample 0, once r[0] is there."""
+        if self.next_drive != 0:
+            return None
+        now = time.monotonic() if now is None else now
+        d = self._drive(now)
+        if d is not None:
+            self.last_progress = now
+        return d
+
+    def on_measurement(self, sample: int, vx: float, vy: float, now: float | None = None, dx: float = 0.0,
+                       dy: float = 0.0, sender: int | None = None) -> tuple | None:
+        """The drive (sample, x, y) to publish: a new one, the last one again, or None."""
+        now = time.monotonic() if now is None else now
+        if not self.sender.admit(sender, sample, now, self.timeout_s):
+            return None
+        before = self._measured
+        d = self._on_measurement(sample, vx, vy, now, dx, dy)
+        if d is not None or self._measured != before:  # taken (a drive that waits for its reference too)
+            self.sender.take(sender, sample, now)
+        return d
+
+    def _on_measurement(self, sample: int, vx: float, vy: float, now: float, dx: float, dy: float) -> tuple | None:
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(dx) and math.isfinite(dy)):
+            self.counters.rejected_nonfinite += 1
+            return None
+        if not self.limits.measurement_ok(vx, vy, dx, dy):
+            self.counters.rejected_range += 1
+            return None
+        if sample <= self._measured:
+            self.counters.rejected_duplicate += 1
+            # the plant did not get our drive: send it again, unless it went out less than half a
+            # retransmission period ago (it crossed this measurement on its way)
+            if (self.last_drive is not None and self.last_drive[0] == self._measured + 1
+                    and now - self.last_sent >= 0.5 * self.retransmit_s):
+                return self._again(now)
+            return None
+        if sample != self.next_drive - 1:
+            stalled = self._measured < 0 or now - self.last_progress >= self.retransmit_s
+            if not stalled or sample < self.next_drive - 1:
+                self.counters.rejected_index += 1
+                return None
+            # the loop stands further on than this controller knows: a restarted controller (its state
+            # starts at zero), or a plant that drove zero without it: join at the plant's sample
+            self.joined_at = sample + 1
+            self.events.append(f"joined the loop at sample {sample + 1} (measurement {sample}; "
+                               f"{'controller state from zero' if self._measured < 0 else 'samples skipped'})")
+            if self._measured >= 0 and sample - 1 > self._measured:  # (else: the plant drove `sample` with zero)
+                self.log.raise_(f"measurements {self._measured + 1}-{sample - 1} missed", self._measured + 1, now)
+                self.log.clear("measurements", sample, now)
+            self.next_drive = sample + 1
+        self.controller.update(vx, vy)
+        self._measured = sample
+        self.last_progress = now
+        if self.log.active:
+            for line in self.log.clear("plant not answering", sample, now):
+                self.events.append(f"measurements are back at sample {sample} ({line})")
+        return self._drive(now)
+
+    def poll(self, now: float | None = None) -> tuple | None:
+        """Timer: the last drive again after ``retransmit_s`` without sending; faults after ``timeout_s``
+        without a measurement or a reference."""
+        now = time.monotonic() if now is None else now
+        self.sender.expire(self._measured + 1, now, self.timeout_s)
+        if self.last_drive is None or self.finished:
+            return None
+        quiet = now - self.last_progress > self.timeout_s
+        if self.waiting_for_reference:
+            if quiet and self.log.raise_("no reference: waiting for the raster generator", self.next_drive, now):
+                self.events.append(f"no reference for sample {self.next_drive} within {self.timeout_s:g} s (fault)")
+            return None
+        if quiet and self.log.raise_("plant not answering", self._measured + 1, now):
+            self.events.append(f"no measurement for sample {self._measured + 1} within {self.timeout_s:g} s "
+                               "(fault)")
+        if now - self.last_sent > self.retransmit_s:
+            return self._again(now)
+        return None
+
+    def resume(self, now: float | None = None) -> tuple | None:
+        """Try again to send the drive that waited for its reference."""
+        if not self.waiting_for_reference:
+            return None
+        return self._drive(time.monotonic() if now is None else now)
+
+    def _again(self, now: float) -> tuple:
+        self.counters.retransmissions += 1
+        self.last_sent = now
+        return self.last_drive
+
+    def _drive(self, now: float) -> tuple | None:
+        k = self.next_drive
+        if self.finished:
+            return None
+        r = self.refs.get(k)
+        if r is None:
+            self.waiting_for_reference = True
+            return None
+        if self.waiting_for_reference:
+            self.waiting_for_reference = False
+            for line in self.log.clear("no reference", k, now):
+                self.events.append(f"reference is back at sample {k} ({line})")
+        if self.pending_enable is not None:
+            if self.pending_enable != self.controller.enabled:
+                self.controller.set_enabled(self.pending_enable)
+                self.switch_sample = k
+            self.pending_enable = None
+        z_x, z_y = self.controller.outputs()
+        d = (k, z_x + r[0], z_y + r[1])
+        self.last_drive = d
+        self.next_drive = k + 1
+        self.last_sent = now
+        if k % 4096 == 0:
+            self.refs.drop_before(k - 1)
+        if self.finished:
+            self.events.append(f"scan finished: last drive {k}")
+        return d

@@ -1,0 +1,371 @@
+"""The offline simulator: the instrument, the controller and the raster generator in the sampled loop.
+
+One sample k of the loop (the same order as the ROS graph, see :class:`ClosedLoop`):
+
+    z[k] = C xc[k]                       controller output (strictly proper)
+    u[k] = z[k] + r[k]                   drive command, eq. (12)
+    V[k], d[k] = instrument.step(u[k])   plant: amplifiers, hysteresis, tube, sensors
+    xc[k+1] = A xc[k] + B V[k]           controller takes the measurement, eq. (13)
+
+:func:`simulate` runs it over whole arrays. When the chain is linear for the run (no rail reached
+and no hysteresis threshold crossed) the loop is an LTI system and is computed by blocks
+(:mod:`piezo_scanner.core.lti`); otherwise the loop is stepped sample by sample. Both give the same
+samples to round-off (tested).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, asdict
+
+import numpy as np
+
+from piezo_scanner.core.closed_loop import block_diag_ss, interconnect, series
+from piezo_scanner.core.controller import MODES, LoopController, design_for
+from piezo_scanner.core.discretize import zoh
+from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig, tube_zoh
+from piezo_scanner.core.lti import BlockSimulator
+from piezo_scanner.instrument.metrics import scan_metrics
+from piezo_scanner.core.plant import StateSpace
+from piezo_scanner.instrument.raster import ramp, shaped_triangle, sine, triangle
+from piezo_scanner.instrument.sensors import UM
+
+FEEDFORWARDS = ("none", "open-loop", "closed-loop")
+WAVEFORMS = ("triangle", "sine", "sweep", "multisine")
+EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`piezo_scanner.ident.excitation`)
+FF_MODELS = ("sampled", "continuous", "fitted")
+
+
+MAX_DURATION_S = 600.0  # the longest scan ScanSpec.check accepts by default, s
+
+
+@dataclass
+class ScanSpec:
+    """What to run. Amplitudes in the drive's unit (V, or uC under charge drive)."""
+
+    amplitude: float = 30.0
+    frequency_hz: float = 40.0
+    duration_s: float = 0.25
+    waveform: str = "triangle"
+    y_amplitude: float = 0.0  # slow y ramp, from -y_amplitude to +y_amplitude per frame
+    frame_s: float | None = None  # y ramp period; default: the duration
+    controller: str = "pvpf"
+    feedforward: str = "none"
+    ff_model: str = "sampled"
+    shift_rad_s: float = 2000.0
+    perturb: float = 1.0
+    # frequency-response experiments (waveform sweep | multisine): amplitude is then the peak drive
+    band_low_hz: float = 100.0
+    band_high_hz: float = 5000.0
+    excite: str = "x"  # x | y | xy (xy: the multisine only, on alternate lines)
+    period_samples: int = 8192  # the excitation's period; FRF lines every rate / period_samples Hz
+    ff_fit_file: str = ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
+    harmonics: int = 0  # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
+
+    @property
+    def is_excitation(self) -> bool:
+        return self.waveform in EXCITATIONS
+
+    def excitation(self, rate_hz: float):
+        from piezo_scanner.ident.excitation import Excitation
+
+        return Excitation(self.waveform, float(self.amplitude), float(self.band_low_hz), float(self.band_high_hz),
+                          int(self.period_samples), self.excite, rate_hz)
+
+    def check(self, rate_hz: float, rail: float, max_duration_s: float = MAX_DURATION_S) -> None:
+        for name, v in (("amplitude", self.amplitude), ("y_amplitude", self.y_amplitude)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 10 * rail):
+                refuse(name, v, f"[0, {10 * rail:g}] in the drive's unit")
+        if not (math.isfinite(self.frequency_hz) and 0 < self.frequency_hz <= rate_hz / 4):
+            refuse("frequency", self.frequency_hz, f"(0, {rate_hz / 4:g}] Hz")
+        per = rate_hz / self.frequency_hz
+        if abs(per - round(per)) > 1e-9 * per:
+            refuse("frequency", self.frequency_hz, f"a frequency that divides the loop rate {rate_hz:g} Hz "
+                "(an integer number of samples per period)")
+        if not (math.isfinite(self.duration_s) and 1.0 / self.frequency_hz <= self.duration_s <= max_duration_s):
+            refuse("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period")
+        if self.frame_s is not None and not (math.isfinite(self.frame_s) and self.frame_s > 0):
+            refuse("frame", self.frame_s, "a duration > 0 s")
+        if self.waveform not in WAVEFORMS:
+            refuse("waveform", self.waveform, " | ".join(WAVEFORMS))
+        if self.controller not in MODES:
+            refuse("controller", self.controller, " | ".join(MODES))
+        if self.feedforward not in FEEDFORWARDS:
+            refuse("feedforward", self.feedforward, " | ".join(FEEDFORWARDS))
+        if not (isinstance(self.harmonics, int) and not isinstance(self.harmonics, bool) and self.harmonics >= 0):
+            refuse("harmonics", self.harmonics, "a whole number >= 0 (0: every odd harmonic below Nyquist)")
+        if self.ff_model not in FF_MODELS:
+            refuse("ff_model", self.ff_model, " | ".join(FF_MODELS))
+        if self.feedforward == "closed-loop" and self.controller == "off":
+            refuse("feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)")
+        if self.feedforward != "none" and self.waveform != "triangle":
+            refuse("feedforward", self.feedforward, f"'none' with a {self.waveform}; shaping is for the triangle")
+        if self.ff_model == "fitted" and self.feedforward != "none" and not self.ff_fit_file:
+            refuse("ff_fit_file", self.ff_fit_file, "the JSON written by `piezo-scanner identify --json` of a "
+                "closed-loop recording, with ff_model 'fitted'")
+        if self.is_excitation:
+            if self.y_amplitude:
+                refuse("y_amplitude", self.y_amplitude, f"0 with a {self.waveform}: the excitation drives both axes")
+            self.excitation(rate_hz).check()
+
+
+class ClosedLoop:
+    """The instrument and the controller, one sample per :meth:`step`: the core the ROS nodes share."""
+
+    def __init__(self, cfg: InstrumentConfig, controller: str = "pvpf", shift_rad_s: float = 2000.0):
+        self.cfg = cfg
+        self.instrument = Instrument(cfg)
+        self.design = design_for(cfg.axis, controller, shift_rad_s)
+        self.controller = LoopController(self.design, cfg.dt)
+
+    def step(self, r_x: float, r_y: float) -> tuple[float, float, float, float, float, float]:
+        """(u_x, u_y, V_x-, V_y-, d_x, d_y) of this sample for the references r_x, r_y."""
+        z_x, z_y = self.controller.outputs()
+        u_x, u_y = z_x + r_x, z_y + r_y
+        vx, vy, dx, dy = self.instrument.step(u_x, u_y)
+        self.controller.update(vx, vy)
+        return u_x, u_y, vx, vy, dx, dy
+
+
+@dataclass
+class References:
+    t: np.ndarray  # s
+    r: np.ndarray  # (N, 2) reference drive, the drive's unit
+    raw_x: np.ndarray  # the unshaped x waveform
+    desired_dx_m: np.ndarray  # desired d_x, m
+    path_dc_gain: float  # um per drive unit
+
+
+def path_models(cfg: InstrumentConfig, controller: str, shift_rad_s: float):
+    """The nominal single-axis model of the path r_x -> d_x: (continuous response fn, sampled response fn, DC gain).
+
+    The generator knows the model, not the emulated tube: no coupling, no perturbation.
+    """
+    axis = cfg.axis
+    gain = cfg.amp_gain if cfg.drive == "voltage" else 1.0
+    ss_c = axis.state_space()
+    ss_c = StateSpace(ss_c.A, ss_c.B * gain, ss_c.C, ss_c.D * gain)
+    des = design_for(axis, controller, shift_rad_s)
+    if des is None:
+        cont, samp = ss_c, zoh(ss_c, cfg.dt)
+    else:
+        cont = interconnect(ss_c, des.state_space())
+        samp = interconnect(zoh(ss_c, cfg.dt), zoh(des.state_space(), cfg.dt))
+
+    def resp(sys):
+        return lambda w: sys.freqresp(w)[:, 1, 0]
+
+    dc = float(np.real(resp(cont)(np.array([0.0]))[0]))
+    return resp(cont), resp(samp), dc
+
+
+class ReferenceGenerator:
+    """The reference of a scan, sample by absolute index: any block [start, start + n) on demand.
+
+    Values depend only on the sample index, so blocks and whole-run arrays agree bit for bit.
+    """
+
+    def __init__(self, cfg: InstrumentConfig, spec: ScanSpec):
+        self.cfg, self.spec = cfg, spec
+        self.wave = sine if spec.waveform == "sine" else triangle
+        ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
+        cont, samp, dc = path_models(cfg, ff_ctrl, spec.shift_rad_s)
+        if spec.feedforward == "none":
+            _, _, dc = path_models(cfg, spec.controller, spec.shift_rad_s)
+        self.model = samp if spec.ff_model == "sampled" else cont
+        if spec.ff_model == "fitted" and spec.feedforward != "none":
+            fitted = load_fitted_model(spec.ff_fit_file, cfg.dt)
+            self.model, dc = fitted.response, fitted.dc_gain
+        self.dc = dc
+        self.frame_s = spec.frame_s or spec.duration_s
+        self.excitation = spec.excitation(cfg.rate_hz) if spec.is_excitation else None
+
+    def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(r_x, r_y, raw x waveform, desired d_x in m) of samples start .. start + n - 1."""
+        spec, cfg = self.spec, self.cfg
+        t = np.arange(start, start + n) / cfg.rate_hz
+        if self.excitation is not None:
+            rx, ry = self.excitation.block(start, n)
+            return rx, ry, rx, np.zeros(n)
+        raw = self.wave(t, spec.amplitude, spec.frequency_hz)
+        if spec.feedforward == "none":
+            rx = raw
+        else:
+            rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0,
+                                 spec.harmonics)
+        ry = ramp(t, spec.y_amplitude, self.frame_s)
+        return rx, ry, raw, self.dc * raw * UM
+
+
+def load_fitted_model(path: str, dt: float):
+    """The closed-loop G_dx fitted by `piezo-scanner identify` (a JSON file), for the shaping of eq. (54)."""
+    import json
+    import os
+
+    from piezo_scanner.ident.fit import RationalZ
+
+    if not path or not os.path.isfile(path):
+        raise PiezoScannerError(f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
+                                "`piezo-scanner identify --json` of a closed-loop recording)")
+    with open(path, encoding="utf-8") as fh:
+        try:
+            doc = json.load(fh)
+        except ValueError as exc:
+            raise PiezoScannerError(f"parameter 'ff_fit_file': {path} is not JSON ({exc})") from None
+    model = RationalZ.from_dict(doc.get("closed_loop_G_dx", doc) if isinstance(doc, dict) else {})
+    if abs(model.dt - dt) > 1e-12 * dt:
+        raise PiezoScannerError(f"parameter 'ff_fit_file': fitted at {1 / model.dt:g} Hz (accepted: a model "
+                                f"fitted at the loop rate {1 / dt:g} Hz)")
+    return model
+
+
+def make_references(cfg: InstrumentConfig, spec: ScanSpec) -> References:
+    n = int(round(spec.duration_s * cfg.rate_hz))
+    gen = ReferenceGenerator(cfg, spec)
+    rx, ry, raw, desired = gen.block(0, n)
+    return References(np.arange(n) / cfg.rate_hz, np.column_stack([rx, ry]), raw, desired, gen.dc)
+
+
+@dataclass
+class RunResult:
+    t: np.ndarray
+    r: np.ndarray  # (N, 2)
+    u: np.ndarray  # (N, 2) drive command
+    V: np.ndarray  # (N, 2) V_x-, V_y-
+    d: np.ndarray  # (N, 2) d_x, d_y, m
+    desired_dx_m: np.ndarray
+    raw_x: np.ndarray
+    saturated_samples: int
+    rejected_inputs: int
+    method: str  # 'block' or 'stepped'
+    meta: dict = field(default_factory=dict)
+
+
+def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult:
+    loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s)
+    n = len(refs.t)
+    out = np.empty((n, 6))
+    step = loop.step
+    for k, (rx, ry) in enumerate(refs.r.tolist()):
+        out[k] = step(rx, ry)
+    ins = loop.instrument
+    return RunResult(refs.t, refs.r, out[:, 0:2], out[:, 2:4], out[:, 4:6], refs.desired_dx_m, refs.raw_x,
+                     ins.saturated_samples, ins.rejected_inputs, "stepped")
+
+
+def _linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> StateSpace:
+    """r (2) -> [V_x, V_y, d_x(um), d_y(um), tube input u_eff (2), drive u (2)] of the linear chain
+    (no rails, no hysteresis) closed by ``controller`` ('off': r is the drive)."""
+    tube = tube_zoh(cfg)
+    # the tube also reports its own inputs, to check rails and thresholds afterwards
+    tube = StateSpace(tube.A, tube.B, np.vstack([tube.C, np.zeros((2, 4))]), np.vstack([tube.D, np.eye(2)]), tube.dt)
+    if cfg.drive == "voltage":
+        a = math.exp(-2 * math.pi * cfg.amp_bandwidth_hz * cfg.dt) if cfg.amp_bandwidth_hz > 0 else 0.0
+        g = cfg.amp_gain
+        amp = StateSpace(a * np.eye(2), (1 - a) * g * np.eye(2), a * np.eye(2), (1 - a) * g * np.eye(2), cfg.dt) \
+            if a else StateSpace(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((2, 0)), g * np.eye(2), cfg.dt)
+        plant = series(amp, tube)
+    else:
+        plant = tube  # no hysteresis: the charge amplifier delivers q = q_cmd exactly
+    des = design_for(cfg.axis, controller, shift_rad_s)
+    if des is None:
+        n = plant.A.shape[0]
+        return StateSpace(plant.A, plant.B, np.vstack([plant.C, np.zeros((2, n))]),
+                          np.vstack([plant.D, np.eye(2)]), cfg.dt)
+    kd = zoh(des.state_space(), cfg.dt)
+    return interconnect(plant, block_diag_ss(kd, kd), feedback=(0, 1))
+
+
+def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: bool = True) -> np.ndarray:
+    """The capacitive sensor of :mod:`piezo_scanner.instrument.sensors` over a whole array (same samples as stepping;
+    without its noise when not ``noise``)."""
+    from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+
+    from piezo_scanner.instrument.sensors import CapacitiveSensor
+
+    s = CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz, cfg.sensor_seed + axis,
+                         cfg.dt)
+    y = s.gain * d_um * UM
+    if s._a:
+        y = lfilter([1.0 - s._a], [1.0, -s._a], y)
+    if s._sigma and noise:
+        blocks = -(-len(y) // 4096)
+        noise = np.concatenate([s._rng.standard_normal(4096) * s._sigma for _ in range(blocks)])
+        y = y + noise[:len(y)]
+    return y
+
+
+def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
+    """The loop as one LTI system; None when the run leaves the linear range (then it must be stepped)."""
+    sys = _linear_loop(cfg, spec.controller, spec.shift_rad_s)
+    y = BlockSimulator(sys, 64).run(refs.r)[0]
+    u_eff, u = y[:, 4:6], y[:, 6:8]
+    if not (np.all(np.isfinite(refs.r))):
+        return None
+    level = np.max(np.abs(u_eff)) if u_eff.size else 0.0
+    if cfg.drive == "charge":
+        level /= cfg.charge_C_p  # the compliance voltage q / C_p
+    if level >= cfg.rail_V:
+        return None
+    # a play operator that starts at 0 stays at 0 while |v| <= its threshold
+    if cfg.hysteresis is not None and level > cfg.hysteresis.linear_below_V:
+        return None
+    d = np.column_stack([_sensor_array(cfg, y[:, 2], 0), _sensor_array(cfg, y[:, 3], 1)])
+    return RunResult(refs.t, refs.r, u, y[:, 0:2], d, refs.desired_dx_m, refs.raw_x, 0, 0, "block")
+
+
+def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
+    """d_x (m) of the linear instrument (amplifier without rails, no hysteresis, noise-free sensor) for the
+    drive commands ``u`` (N, 2): the reference of ``hysteresis_width_pct`` (:mod:`piezo_scanner.instrument.metrics`)."""
+    u = np.asarray(u, float)
+    if len(u) == 0:
+        return np.zeros(0)
+    y = BlockSimulator(_linear_loop(cfg, "off", 0.0), 64).run(np.nan_to_num(u))[0]
+    return _sensor_array(cfg, y[:, 2], 0, noise=False)
+
+
+def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
+    ex = spec.excitation(rate_hz)
+    return {"waveform": ex.kind, "excite": ex.excite, "amplitude": ex.amplitude, "band_hz": [ex.band_low_hz,
+            ex.band_high_hz], "period_samples": ex.period_samples, "line_spacing_hz": ex.line_spacing_hz,
+            "lines": int(len(ex.lines()))}
+
+
+def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
+    """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
+    drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
+    poles = _linear_loop(cfg, spec.controller, spec.shift_rad_s).poles()
+    poles = poles[np.abs(poles) > 0]
+    rate = -np.log(np.abs(poles)) * cfg.rate_hz  # decay rates, 1/s
+    extra = 0.0
+    if cfg.drive == "charge":
+        extra = 5.0 / (2 * math.pi * cfg.charge_f_c_hz) if cfg.hysteresis is not None else 0.0
+    return max(float(5.0 / rate.min()), extra)
+
+
+def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tuple[RunResult, dict]:
+    """Run the scan; return the samples and the metrics of :mod:`piezo_scanner.instrument.metrics`."""
+    spec.check(cfg.rate_hz, cfg.rail_V)
+    if method not in ("auto", "stepped", "block"):
+        raise PiezoScannerError(f"parameter 'method': {method!r} (accepted: auto | stepped | block)")
+    refs = make_references(cfg, spec)
+    res = None
+    if method in ("auto", "block"):
+        res = run_block(cfg, spec, refs)
+        if res is None and method == "block":
+            raise PiezoScannerError("parameter 'method': 'block' needs a run inside the linear range "
+                                    "(no rail reached, no hysteresis threshold crossed)")
+    if res is None:
+        res = run_stepped(cfg, spec, refs)
+    settle = settle_time_s(cfg, spec)
+    if spec.is_excitation:
+        metrics = {"excitation": excitation_summary(spec, cfg.rate_hz), "saturated_samples": res.saturated_samples}
+    else:
+        metrics = scan_metrics(res.d[:, 0], res.desired_dx_m, res.u[:, 0], cfg.rate_hz, spec.frequency_hz, settle,
+                               res.saturated_samples, spec.waveform, linear_dx(cfg, res.u))
+    metrics["rejected_inputs"] = res.rejected_inputs
+    metrics["method"] = res.method
+    metrics["samples"] = int(len(res.t))
+    res.meta = {"spec": asdict(spec), "drive": cfg.drive, "rate_hz": cfg.rate_hz, "path_dc_gain_um": refs.path_dc_gain,
+                "settle_s": settle}
+    return res, metrics

@@ -1,0 +1,275 @@
+"""Recordings read back into numpy: ``piezo_scanner.recordings.read.load(path)`` (the analysis and the tests use it)."""
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.recordings.mcap_io import iter_raw, read_metadata
+
+
+@dataclass
+class Recording:
+    """Per-sample arrays by topic (sorted by sample, duplicates dropped) and the file's metadata."""
+
+    drive: np.ndarray  # (N, 3): sample, x_plus, y_plus
+    measurement: np.ndarray  # (N, 5): sample, V_x-, V_y-, d_x (m), d_y (m)
+    reference: dict  # start_sample -> (x, y, desired_dx) arrays
+    status: list  # decoded ScannerStatus as dicts (needs the generated messages) or []
+    counts: dict  # messages per topic, as recorded (duplicates included)
+    metadata: dict = field(default_factory=dict)
+    recovered: bool = False
+    # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall time, stamp
+    measurement_times: tuple | None = None
+    duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
+    rejected: dict = field(default_factory=dict)  # topic -> copies non-finite or out of range (never kept)
+    foreign: dict = field(default_factory=dict)  # topic -> valid copies from a sender other than the loop's
+    # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node took over;
+    # None: no sample
+    senders: dict = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated time over wall time between the first and last measurement the recorder received."""
+        if self.measurement_times is None:
+            return 0.0
+        (log0, pub0), (log1, pub1) = self.measurement_times
+        return (pub1 - pub0) / (log1 - log0) if log1 > log0 else 0.0
+
+    def desired_dx(self, n: int | None = None) -> np.ndarray:
+        """The desired d_x (m) of samples 0 .. n - 1 from the reference blocks, by their start sample; NaN
+        where no block covers a sample. ``n`` defaults to the end of the last block."""
+        return self.reference_samples(2, n)
+
+    def reference_samples(self, column: int, n: int | None = None) -> np.ndarray:
+        """Column 0 (r_x), 1 (r_y) or 2 (desired d_x) of the reference blocks by sample index (NaN where none)."""
+        if n is None:
+            n = max((k + len(v[column]) for k, v in self.reference.items()), default=0)
+        out = np.full(n, np.nan)
+        for k in sorted(self.reference, reverse=True):  # the lowest start wins where blocks overlap
+            v = self.reference[k][column]
+            if k < n:
+                out[k:min(n, k + len(v))] = v[:max(0, n - k)]
+        return out
+
+    def samples(self) -> "Samples":
+        """Drive, measurement and desired path joined on the sample index, up to the last sample that both
+        drive and measurement have (see :class:`Samples`)."""
+        kd = self.drive[:, 0].astype(np.int64)
+        km = self.measurement[:, 0].astype(np.int64)
+        # the record ends with the last sample both topics reached (an interrupted loop has the next drive
+        # in flight): samples past it are not gaps
+        n = int(min(kd.max(initial=-1), km.max(initial=-1))) + 1
+        u = np.full((n, 2), np.nan)
+        m = np.full((n, 4), np.nan)
+        u[kd[kd < n]] = self.drive[kd < n, 1:3]
+        m[km[km < n]] = self.measurement[km < n, 1:5]
+        desired = self.desired_dx(n)
+        gaps = {"drive": _index_gaps(np.isfinite(u[:, 0])), "measurement": _index_gaps(np.isfinite(m[:, 0])),
+                "reference": _index_gaps(np.isfinite(desired))}
+        return Samples(n, u, m, desired, gaps)
+
+    @property
+    def run_info(self) -> dict:
+        """How the run was made (mode, overrides, ...), as the recorder stored it; {} if it did not."""
+        info = self.metadata.get("piezo_scanner.parameters", {}).get("run_info", "")
+        if isinstance(info, str):  # (metadata values are decoded from JSON where they can be)
+            try:
+                info = json.loads(info) if info else {}
+            except ValueError:
+                info = {}
+        return info if isinstance(info, dict) else {}
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
+
+
+def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
+    """Runs of missing samples, [(first, last), ...], in a boolean array of samples present."""
+    miss = np.concatenate([[False], ~present, [False]])
+    edges = np.flatnonzero(np.diff(miss.astype(np.int8)))
+    return [(int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def load(path: str, recover: bool | None = None) -> Recording:
+    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file.
+
+    Samples are joined on their index, not their position in the file. On each of ``drive`` and
+    ``measurement``, the loop's senders (:func:`loop_senders`) are the ``sender_id`` with the most valid
+    samples and those that take over from it (a restarted node: a new id on samples nobody else sent);
+    the valid copies of every other sender (a rogue or second node sending the same samples) are counted
+    in ``foreign`` and never kept. Of the loop senders' copies of a sample (retransmissions, a restarted
+    node's first message from behind), the first valid one in the file is kept, as the loop used it; copies with a
+    non-finite value, or outside the physical limits of the recorded config (``lockstep.limits_for``, as
+    the loop checks them; when the file records a config), are counted in ``rejected`` and never kept. A file of the layout without
+    ``sender_id`` is refused (PiezoScannerError: regenerate it)."""
+    meta = {}
+    if recover is None:
+        try:
+            meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
+            recover = False
+        except Exception:  # noqa: BLE001 - no summary: the writer did not finish
+            recover = True
+    recovered = bool(recover)
+    limits = _limits_of(meta, path)
+    by_sender = {"drive": {}, "measurement": {}}  # topic -> sender -> {sample: row}
+    refs, status, counts = {}, [], {}
+    dup = {"drive": {}, "measurement": {}, "reference": 0}  # (per sender until the loop's is known)
+    rej = {"drive": 0, "measurement": 0}
+    first = last = None
+    for topic, schema, data, log, pub in iter_raw(path, recover=recover):
+        counts[topic] = counts.get(topic, 0) + 1
+        kind = schema.rsplit("/", 1)[-1]
+        if kind == "DriveCommand":
+            k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
+            _keep(by_sender["drive"], sender, k, (k, x, y), "drive", dup, rej,
+                  limits is None or limits.drive_ok(x, y))
+        elif kind == "Measurement":
+            k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
+            _keep(by_sender["measurement"], sender, k, (k, vx, vy, dx, dy), "measurement", dup, rej,
+                  limits is None or limits.measurement_ok(vx, vy, dx, dy))
+            first = first or (log, pub)
+            last = (log, pub)
+        elif kind == "ReferenceBlock":
+            msg = _decode(data, "ReferenceBlock")
+            if msg is not None:
+                if msg.start_sample in refs:
+                    dup["reference"] += 1
+                else:
+                    refs[msg.start_sample] = (np.asarray(msg.x), np.asarray(msg.y), np.asarray(msg.desired_dx))
+        elif kind == "ScannerStatus":
+            msg = _decode(data, "ScannerStatus")
+            if msg is not None:
+                status.append({f: getattr(msg, f) for f in ("node", "mode", "sample", "saturated_samples",
+                                                            "rejected_nonfinite", "rejected_duplicate",
+                                                            "rejected_index", "timeouts", "real_time_factor")})
+    kept, foreign, senders = {}, {}, {}
+    for topic, stores in by_sender.items():
+        loop = loop_senders(stores)
+        senders[topic] = (loop[0] if len(loop) == 1 else tuple(loop)) if loop else None
+        merged: dict = {}
+        copies = 0
+        for s in loop:
+            for k, (seq, row) in stores[s].items():
+                if k in merged:
+                    copies += 1
+                    if seq < merged[k][0]:
+                        merged[k] = (seq, row)
+                else:
+                    merged[k] = (seq, row)
+        kept[topic] = {k: row for k, (_, row) in merged.items()}
+        foreign[topic] = sum(len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s not in loop)
+        dup[topic] = sum(dup[topic].get(s, 0) for s in loop) + copies
+    arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
+    return Recording(arr(kept["drive"], 3), arr(kept["measurement"], 5), refs, status, counts, meta, recovered,
+                     (first, last) if first is not None else None, dup, rej, foreign, senders)
+
+
+OVERLAP = 0.05  # a sender whose samples other loop senders sent already, more than this share of them, is foreign
+
+
+def loop_senders(stores: dict) -> list:
+    """The loop's senders on one topic, from ``{sender: {sample: ...}}``: the one with the most samples, then
+    every other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a restarted
+    node sends a few from behind before it joins). A rogue or a second node sends the loop's samples again:
+    its overlap is large, and it is left out. In the order of their first sample."""
+    chosen, covered = [], set()
+    for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
+        idx = set(stores[s])
+        if not idx:
+            continue
+        if not chosen or len(idx & covered) <= OVERLAP * len(idx):
+            chosen.append(s)
+            covered |= idx
+    return sorted(chosen, key=lambda s: min(stores[s]))
+
+
+def _unpack(unpack, data: bytes, path: str) -> tuple:
+    """A per-sample message's fields; one line for a file of the layout without sender_id."""
+    try:
+        return unpack(data)
+    except wire.OldLayout as exc:
+        from piezo_scanner.core.errors import PiezoScannerError
+
+        raise PiezoScannerError(f"{path}: {exc}") from None
+
+
+def _limits_of(meta: dict, path: str):
+    """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked them; None
+    when it records none (a recovered file, an old one)."""
+    from piezo_scanner.recordings.analysis import recorded_setup
+    from piezo_scanner.instrument.lockstep import limits_for
+
+    probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
+    try:
+        cfg, _, where = recorded_setup(probe, path)
+        return None if where.startswith("none recorded") else limits_for(cfg)
+    except Exception:  # noqa: BLE001 - a config that does not build: values are checked for finiteness only
+        return None
+
+
+_SEQ = itertools.count()  # the order of the copies in the file, across senders
+
+
+def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict,
+          in_range: bool = True) -> None:
+    """Keep the first valid copy of sample k of this sender; count the others."""
+    if not in_range or not all(math.isfinite(v) for v in row[1:]) or k < 0:
+        rej[topic] += 1
+        return
+    store = stores.setdefault(sender, {})
+    if k in store:
+        dup[topic][sender] = dup[topic].get(sender, 0) + 1
+    else:
+        store[k] = (next(_SEQ), row)
+
+
+@dataclass
+class Samples:
+    """A recording's samples 0 .. n - 1 by index; NaN where a topic has no valid copy of a sample."""
+
+    n: int
+    u: np.ndarray  # (n, 2) drive x+, y+
+    m: np.ndarray  # (n, 4) V_x-, V_y-, d_x (m), d_y (m)
+    desired_dx: np.ndarray  # (n,) m
+    gaps: dict  # topic -> [(first, last), ...] missing samples
+
+    @property
+    def complete(self) -> bool:
+        return not any(self.gaps.values())
+
+    def longest_run(self) -> tuple[int, int]:
+        """[start, stop) of the longest stretch of samples that every topic has."""
+        ok = np.isfinite(self.u[:, 0]) & np.isfinite(self.m[:, 0]) & np.isfinite(self.desired_dx)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        runs = list(zip(edges[::2], edges[1::2]))
+        if not runs:
+            return 0, 0
+        a, b = max(runs, key=lambda r: r[1] - r[0])
+        return int(a), int(b)
+
+
+def _decode(data: bytes, name: str):
+    try:
+        from rclpy.serialization import deserialize_message
+
+        import piezo_scanner_msgs.msg as m
+    except ImportError:
+        return None
+    return deserialize_message(data, getattr(m, name))
+
+
+def _maybe_json(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        try:
+            out[k] = json.loads(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    return out
+

@@ -1,0 +1,195 @@
+"""recorder: every topic of the graph to MCAP (ROS 2 profile), readable by Foxglove, the mcap CLI and rosbag2.
+
+Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS. It counts the
+messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
+and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the end.
+SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the
+`run --processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a
+SIGKILL the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path, recover=True)``.
+It never overwrites a file unless ``force`` is set. Its topics are relative (``clock`` too): in the
+namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it records that graph.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
+
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
+
+from piezo_scanner import __version__
+from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
+from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
+from piezo_scanner.ros.ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all, take_all
+
+# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all relative, so they
+# follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the plant's clock in that graph)
+KNOWN = {
+    "drive": (DriveCommand, SAMPLE_QOS, 12),
+    "measurement": (Measurement, SAMPLE_QOS, 12),
+    "reference": (ReferenceBlock, REFERENCE_QOS, None),
+    "status": (ScannerStatus, STATUS_QOS, 4),
+    "clock": (Clock, CLOCK_QOS, 4),
+}
+KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (replay looks it up so)
+
+
+def known(topic: str):
+    """(type, QoS, stamp offset) of a topic by its last name component ('clock', '/clock', '/g1/drive'), or None."""
+    return KNOWN.get(topic.rsplit("/", 1)[-1])
+SAMPLE_TOPICS = ("drive", "measurement")
+
+
+def _type_name(msg_type) -> str:
+    """'pkg/msg/Type', as the graph and the MCAP schema name it."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+BY_TYPE = {_type_name(t): (t, q, o) for t, q, o in KNOWN.values()}  # each of our types: its QoS and stamp offset
+TIME = struct.Struct("<iI")
+SAMPLE = struct.Struct("<Q")
+
+
+class SampleCheck:
+    """Continuity of a per-sample topic: new samples, duplicates (retransmissions), gaps."""
+
+    def __init__(self):
+        self.next = 0
+        self.duplicates = 0
+        self.gaps: list[tuple[int, int]] = []
+
+    def see(self, k: int) -> None:
+        if k == self.next:
+            self.next += 1
+        elif k < self.next:
+            self.duplicates += 1
+        else:
+            self.gaps.append((self.next, k - 1))
+            self.next = k + 1
+
+
+class Recorder(Node):
+    NODE_NAME = "recorder"
+    SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
+    TAKE_BATCH_S = TAKE_BATCH_S  # in its own process, take messages in batches (graph.TAKE_BATCH_S)
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, {"output": "bags/recording.mcap", "force": False, "discover": False,
+                               "topics": ["drive", "measurement", "reference", "status", "clock"],
+                               "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
+                               "config_file": "", "run_info": "", "run_info_file": ""})
+        self.params = p
+        unknown = [t for t in p["topics"] if known(t) is None]
+        if unknown:
+            from piezo_scanner.core.errors import ConfigError
+            raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
+        self.writer = McapWriter(p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"]))
+        self.rate = p["loop_rate_hz"]
+        self.counts: dict[str, int] = {}  # (filled per topic by _subscribe)
+        self.checks: dict[str, SampleCheck] = {}
+        self.subs = []
+        self.subscribed: set[str] = set()
+        for topic in p["topics"]:
+            self._subscribe(topic, *known(topic))
+        self.discover = bool(p["discover"])
+        self.last_discovery = 0.0
+        self.t_start = time.time()
+        self.get_logger().info(f"recording {', '.join(p['topics'])} to {p['output']}")
+
+    def _subscribe(self, topic, msg_type, qos, off) -> None:
+        full = self.resolve_topic_name(topic)
+        if full in self.subscribed:
+            return
+        cid = self.writer.add_topic(full, _type_name(msg_type), qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth))
+        self.counts.setdefault(topic, 0)
+        if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
+            self.checks.setdefault(topic, SampleCheck())
+        handler = self._handler(topic, cid, off)
+        sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
+        self.subs.append((sub, handler))
+        self.subscribed.add(full)
+
+    def discover_topics(self) -> None:
+        """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs too)."""
+        for name, types in self.get_topic_names_and_types():
+            for t in types:
+                if t in BY_TYPE and name not in self.subscribed:
+                    self._subscribe(name, *BY_TYPE[t])
+
+    def _handler(self, topic, cid, off):
+        counts, writer, check = self.counts, self.writer, self.checks.get(topic)
+
+        def on_bytes(data: bytes) -> None:
+            now = time.time_ns()
+            if off is not None:
+                sec, ns = TIME.unpack_from(data, off)
+                pub = sec * 1_000_000_000 + ns
+            else:  # a reference block: its first sample's time
+                m = deserialize_message(data, ReferenceBlock)
+                pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else now
+            writer.write(cid, data, now, pub, counts[topic] & 0xFFFFFFFF)
+            counts[topic] += 1
+            if check is not None:
+                check.see(SAMPLE.unpack_from(data, 4)[0])
+        return on_bytes
+
+    def fast_subs(self):
+        return list(self.subs)
+
+    def poll(self, now: float) -> None:
+        if self.discover and now - self.last_discovery > 0.5:
+            self.last_discovery = now
+            self.discover_topics()
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def summary(self) -> dict:
+        return {"messages": dict(self.counts),
+                "gaps": {t: c.gaps for t, c in self.checks.items()},
+                "duplicates": {t: c.duplicates for t, c in self.checks.items()},
+                "samples": {t: c.next for t, c in self.checks.items()},
+                "rate_hz": self.rate, "package_version": __version__,
+                "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
+                "publish_time": "simulated time of the sample (its stamp), ns"}
+
+    def finish(self, extra_metadata: dict | None = None, wait_for_acks: bool = True) -> dict:
+        """Take what is still queued, then write counts, gaps and parameters and close the file."""
+        if self.writer.closed:
+            return self.summary()
+        for sub, handler in self.subs:
+            take_all(sub, handler)
+        s = self.summary()
+        self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
+        cfg = self.params["config_file"]
+        info = {"config_file": cfg, "run_info": self.params["run_info"]}
+        if self.params["run_info_file"] and os.path.exists(self.params["run_info_file"]):
+            with open(self.params["run_info_file"], encoding="utf-8") as fh:
+                info["run_info"] = fh.read()
+            os.unlink(self.params["run_info_file"])
+        if cfg and os.path.exists(cfg):
+            with open(cfg, encoding="utf-8") as fh:
+                info["config_text"] = fh.read()
+        for k, v in (extra_metadata or {}).items():
+            info[k] = v if isinstance(v, str) else json.dumps(v)
+        self.writer.metadata("piezo_scanner.parameters", info)
+        self.writer.finish()
+        gaps = sum(len(g) for g in s["gaps"].values())
+        line = ", ".join(f"{t}: {n}" for t, n in s["messages"].items())
+        self.get_logger().info(f"{self.params['output']}: {line}; gaps: {gaps}")
+        return s
+
+
+def main(args=None):
+    run_node(Recorder, args)
+
+
+if __name__ == "__main__":
+    main()

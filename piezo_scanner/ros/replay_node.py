@@ -1,0 +1,134 @@
+"""replay: a recording's messages published again as raw bytes, with their recorded timing in simulated time.
+
+``rate`` scales the timing (2.0: twice as fast; 0: as fast as possible). ``/clock`` is published from the
+recording's simulated time when the recording has none. ``loop`` starts again at the end; ``topics``
+picks some of the recorded topics (all when empty).
+"""
+from __future__ import annotations
+
+import importlib
+import time
+
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.ros.spin import run_node
+from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
+from piezo_scanner.ros.recorder_node import KNOWN
+from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, declare_all
+
+
+def _msg_class(schema_name: str):
+    """The Python class of the ROS 2 message type 'pkg/msg/Type'; None when this environment has no such type."""
+    pkg, _, name = schema_name.replace("/msg/", "/").partition("/")
+    if not pkg.isidentifier() or not name.isidentifier():
+        return None
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name, None)
+    except ImportError:
+        return None
+
+
+def _check_channels(path: str, wanted: set[str]) -> dict:
+    """The message class of each topic to replay; a ConfigError naming the first one that is not a ROS 2 message
+    this environment can publish (another encoding than CDR, e.g. an MCAP of JSON messages, or an unknown type)."""
+    classes = {}
+    for topic, (schema, schema_enc, msg_enc) in channel_encodings(path).items():
+        if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
+            continue
+        if msg_enc != "cdr" or (schema_enc and schema_enc != "ros2msg"):
+            raise ConfigError("file", f"{path}: topic {topic!r} holds {msg_enc or 'unknown'} messages (schema "
+                                      f"{schema or 'none'!r}, {schema_enc or 'no schema encoding'}), not ROS 2 CDR",
+                              "a recording of ROS 2 messages (message encoding cdr, schema ros2msg); "
+                              "--topics picks the ones to replay")
+        cls = _msg_class(schema)
+        if cls is None:
+            raise ConfigError("file", f"{path}: topic {topic!r} has the message type {schema!r}, unknown here",
+                              "a recording of message types this environment has (source the workspace that "
+                              "defines them); --topics picks the ones to replay")
+        classes[topic] = cls
+    return classes
+
+
+class Replay(Node):
+    NODE_NAME = "replay"
+
+    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
+        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+        p = declare_all(self, {"file": "", "rate": 1.0, "loop": False, "topics": [""], "wait_for_subscribers": 0})
+        self.params = p
+        if not p["file"]:
+            raise ConfigError("file", "missing", "the .mcap recording to replay")
+        if not (0.0 <= p["rate"] <= 1e6):
+            raise ConfigError("rate", f"{p['rate']}", "[0, 1e6]; 0 = as fast as possible")
+        wanted = {t for t in p["topics"] if t}
+        classes = _check_channels(p["file"], wanted)
+        self.messages = []
+        topics = {}
+        for topic, schema, data, _log, pub in iter_raw(p["file"], recover=True):
+            if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
+                continue
+            topics.setdefault(topic, schema)
+            self.messages.append((topic, data, pub))
+        if not self.messages:
+            raise ConfigError("file", f"{p['file']} holds no messages on {sorted(wanted) or 'any topic'}",
+                              "a recording of this package's topics")
+        self.pubs = {}
+        for topic, schema in topics.items():
+            qos = KNOWN.get(topic.rsplit("/", 1)[-1] if topic != "/clock" else "/clock", (None, SAMPLE_QOS))[1]
+            self.pubs[topic] = self.create_publisher(classes.get(topic) or _msg_class(schema), topic, qos)
+        self.clock = None if "/clock" in topics else self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self.index = 0
+        self.t0_wall = None
+        self.t0_sim = self.messages[0][2]
+        self.done = False
+        self.published = 0
+        self.get_logger().info(f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}")
+
+    def fast_subs(self):
+        return []
+
+    def poll(self, now: float) -> None:
+        """Publish every message whose time has come (all of them at rate 0)."""
+        if self.done:
+            return
+        if self.t0_wall is None:
+            need = int(self.params["wait_for_subscribers"])
+            if need and min(pub.get_subscription_count() for pub in self.pubs.values()) < need:
+                return
+            self.t0_wall = now
+        rate = self.params["rate"]
+        msgs = self.messages
+        while self.index < len(msgs):
+            topic, data, pub = msgs[self.index]
+            if rate > 0 and (pub - self.t0_sim) / 1e9 / rate > now - self.t0_wall:
+                break
+            self.pubs[topic].publish(data)
+            self.published += 1
+            if self.clock is not None and topic.endswith("measurement") and self.index % 200 == 0:
+                c = Clock()
+                c.clock.sec, c.clock.nanosec = divmod(pub, 1_000_000_000)
+                self.clock.publish(c)
+            self.index += 1
+            if rate > 0 and self.index % 256 == 0:
+                break  # let the loop breathe
+        if self.index >= len(msgs):
+            if self.params["loop"]:
+                self.index, self.t0_wall = 0, time.monotonic()
+            else:
+                self.done = True
+
+    def finish(self, wait_for_acks: bool = True) -> None:
+        from piezo_scanner.ros.ros_io import flush
+
+        if wait_for_acks:
+            flush(*self.pubs.values())
+
+
+def main(args=None):
+    run_node(Replay, args)
+
+
+if __name__ == "__main__":
+    main()

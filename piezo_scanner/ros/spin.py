@@ -1,0 +1,276 @@
+"""Spinning nodes of the graph: the raw wait-set loop for the per-sample topics, an executor for the rest.
+
+Every node of piezo_scanner offers ``fast_subs()`` (subscriptions handled from raw bytes) and
+``poll(now)`` (timeouts, retransmission, status). :func:`spin_nodes` runs any set of them in one
+thread: one node per process (``ros2 run``), or all composed in one (``piezo-scanner run``).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from typing import Callable
+
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+from piezo_scanner.ros.ros_io import RawLoop
+
+SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services, other callbacks)
+
+# A listener of the per-sample topics in a process of its own (the collector of `run --processes`, the
+# recorder) takes its messages in batches: it sleeps this long after each turn that took some, so it wakes
+# ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop for as long as a hop; the queues
+# (20,000 samples) hold the batch many times over. Measured with `run --processes` (1 s simulated,
+# medians of 3): 5,400 samples/s taking each message as it came, 8,200 with 2 ms, 9,600 with 10 ms.
+TAKE_BATCH_S = 0.01
+
+
+def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
+               on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02, batch_s: float = 0.0) -> None:
+    """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn that took
+    messages (a listener in a process of its own, so that it wakes per batch, not per message)."""
+    executor = SingleThreadedExecutor(context=context)
+    for n in nodes:
+        executor.add_node(n)
+    loop = RawLoop(context, [pair for n in nodes for pair in n.fast_subs()])
+    last_service = 0.0
+    it = 0
+    try:
+        while context.ok() and not should_stop():
+            got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
+            if got and batch_s:
+                time.sleep(batch_s)
+            it += 1
+            if got == 0 or it & 63 == 0:
+                now = time.monotonic()
+                for n in nodes:
+                    n.poll(now)
+                subs = [pair for n in nodes for pair in n.fast_subs()]
+                if len(subs) != len(loop.subs):  # a node subscribed to more (a recorder that discovered topics)
+                    loop.subs = subs
+                if now - last_service > SERVICE_PERIOD_S:
+                    for _ in range(4):
+                        executor.spin_once(timeout_sec=0)
+                    last_service = now
+                if on_tick is not None:
+                    on_tick(now)
+    finally:
+        for n in nodes:
+            executor.remove_node(n)
+        executor.shutdown(timeout_sec=0)
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class StopFlag:
+    """SIGINT, SIGTERM and SIGHUP end the run: the flag is set, and the loop ends at its next turn (within its
+    wait timeout); no exception is thrown into whatever code runs at that moment, and the context stays valid
+    until the nodes are finished. Installed after rclpy.init (it replaces rclpy's handler); it also undoes
+    a SIG_IGN inherited from a shell that started the node in the background. SIGHUP (the terminal closed,
+    or a supervisor's hang-up) and the death of a parent ``run --processes`` (:func:`die_with_parent`,
+    delivered as SIGTERM) take the same path as Ctrl-C: a recorder finishes its file."""
+
+    def __init__(self, context):
+        self.context = context
+        self.stopped = False
+        self.signal = None
+        self._old = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
+
+    def _handle(self, signum, frame):
+        if self.stopped and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: the user insists
+        self.stopped = True
+        self.signal = signum
+
+    def restore(self):
+        for s, h in self._old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+# --- start-up: signals and a time limit before the node exists ------------------------------------------------
+
+STARTUP_TIMEOUT_ENV = "PIEZO_SCANNER_STARTUP_TIMEOUT_S"  # seconds a node may take to be built (default 30)
+STARTUP_TIMEOUT_S = 30.0
+STALE_SHM_HINT = ("the likely cause is stale Fast DDS shared-memory files left in /dev/shm by a killed process "
+                  "(fastrtps_*, sem.fastrtps_*, fast_datasharing*): with no ROS 2 process running, remove them "
+                  "(`fastdds shm clean`, or rm -f /dev/shm/fastrtps_* /dev/shm/sem.fastrtps_* "
+                  "/dev/shm/fast_datasharing*) and start again")
+
+
+def startup_timeout_s() -> float:
+    """The start-up time limit, s: ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` if it holds a number > 0, else 30."""
+    try:
+        v = float(os.environ.get(STARTUP_TIMEOUT_ENV, STARTUP_TIMEOUT_S))
+    except ValueError:
+        return STARTUP_TIMEOUT_S
+    return v if v > 0 and v == v else STARTUP_TIMEOUT_S
+
+
+class StartupGuard:
+    """From before rclpy.init until the node is built: SIGINT, SIGTERM and SIGHUP end the process at once
+    (the default action, carried out by the kernel: it works while the main thread is stuck in C code, where a
+    Python handler would never run), and a watchdog process ends it after ``timeout_s`` with one line naming
+    the likely cause. The watchdog is forked before rclpy starts any thread; it waits on a pipe, so it goes
+    as soon as the node is built (:meth:`done`) or the process dies. Nothing needs cleaning up before the
+    node exists, so ending the process there loses nothing."""
+
+    def __init__(self, name: str, timeout_s: float):
+        self.name = name
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_DFL)
+        self.pid = None
+        self._w = None
+        if not hasattr(os, "fork"):
+            return
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the watchdog
+            os.close(w)
+            _startup_watchdog(r, os.getppid(), name, timeout_s)
+        os.close(r)
+        self.pid, self._w = pid, w
+
+    def done(self) -> None:
+        """The node is built: the watchdog goes."""
+        if self._w is None:
+            return
+        try:
+            os.write(self._w, b"1")
+        except OSError:
+            pass
+        os.close(self._w)
+        self._w = None
+        try:
+            os.waitpid(self.pid, 0)
+        except ChildProcessError:
+            pass
+
+
+def _startup_watchdog(r: int, parent: int, name: str, timeout_s: float) -> None:
+    """The watchdog process of :class:`StartupGuard`: it never returns."""
+    import select
+
+    try:
+        for s in (signal.SIGINT, signal.SIGHUP):  # a Ctrl-C to the group: the node goes, then this (pipe EOF)
+            signal.signal(s, signal.SIG_IGN)
+        ready, _, _ = select.select([r], [], [], timeout_s)
+        if not ready and os.getppid() == parent:
+            os.write(2, (f"{name}: error: not started after {timeout_s:g} s ({STARTUP_TIMEOUT_ENV}); "
+                         f"{STALE_SHM_HINT}\n").encode())
+            os.kill(parent, signal.SIGTERM)
+            t0 = time.monotonic()
+            while os.getppid() == parent and time.monotonic() - t0 < 2.0:
+                time.sleep(0.05)
+            if os.getppid() == parent:
+                os.kill(parent, signal.SIGKILL)
+    finally:
+        os._exit(0)
+
+
+# --- a node started by `run --processes` ends with it ---------------------------------------------------------
+
+PARENT_PID_ENV = "PIEZO_SCANNER_PARENT_PID"  # set by run_graph for the processes it starts
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def child_env(env: dict | None = None) -> dict:
+    """The environment of a node process started by this one: it names this process, so that the node ends
+    when this process dies (:func:`die_with_parent`)."""
+    return {**(os.environ if env is None else env), PARENT_PID_ENV: str(os.getpid())}
+
+
+def die_with_parent() -> None:
+    """In a process started with :func:`child_env`: ask the kernel for a SIGTERM when the parent dies (Linux
+    PR_SET_PDEATHSIG; SIGTERM stops a node as Ctrl-C does, so a recorder finishes its file); if the parent is
+    gone already, leave now. Elsewhere, or without the variable, nothing."""
+    want = os.environ.get(PARENT_PID_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(want):  # the parent died before the request was made
+        os._exit(0)
+
+
+def node_main(node_cls, argv=None) -> int:
+    """main() of one node in its own process: exit 0 on SIGINT, SIGTERM or SIGHUP, a clear line (exit 2) on bad
+    parameters, a params file that cannot be read or an output that cannot be written.
+
+    Until the node is built, those signals end the process at once and a watchdog ends it after
+    ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` (30 s) with one line naming the likely cause (:class:`StartupGuard`).
+    The process ends with ``os._exit`` once the node is finished, and a watchdog ends it ``SHUTDOWN_S``
+    (10 s; the recorder 120 s, to write its summary) after the shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block in
+    the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
+    """
+    import threading
+
+    from piezo_scanner.core.errors import PiezoScannerError
+    from piezo_scanner.ros.ros_io import init_context
+
+    argv = sys.argv if argv is None else argv
+    die_with_parent()
+    guard = StartupGuard(node_cls.NODE_NAME, startup_timeout_s())
+    ctx = stop = node = None
+    code = 0
+    try:
+        ctx = init_context(argv)
+        node = node_cls(context=ctx, cli_args=None)
+        stop = StopFlag(ctx)  # SIGINT, SIGTERM and SIGHUP end the node cleanly from here on
+        guard.done()
+        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or getattr(node, "done", False),
+                   batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0))
+    except PiezoScannerError as exc:
+        print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
+        code = 2
+    except OSError as exc:  # an output that cannot be written (read-only directory, full disk)
+        from piezo_scanner.core.errors import os_error_text
+
+        out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
+        print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc, out)}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        guard.done()
+        stopped = stop is not None and stop.stopped
+        watchdog = threading.Timer(getattr(node_cls, "SHUTDOWN_S", 10.0), _hard_exit, args=(code,))
+        watchdog.daemon = True
+        watchdog.start()
+        if node is not None:
+            if stopped:
+                node.get_logger().info("stopping on signal: last messages, then exit")
+            try:
+                node.finish(wait_for_acks=not stopped)
+            except (Exception, KeyboardInterrupt):  # noqa: BLE001 - a second Ctrl-C while finishing
+                pass
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        if ctx is not None:
+            ctx.try_shutdown()
+        # done: a signal that arrives while the process exits changes nothing
+        for s in STOP_SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
+    return code
+
+
+def _hard_exit(code: int) -> None:
+    import os
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
+
+
+def run_node(node_cls, argv=None) -> None:
+    """The console-script entry of a node: run it, then leave at once (no interpreter teardown to hang in)."""
+    _hard_exit(node_main(node_cls, argv))
