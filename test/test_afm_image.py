@@ -1,6 +1,5 @@
 """The emulated AFM image: the open-loop corrugation ripples a diagonal edge at its spatial frequency,
 PVPF with feed-forward does not; a perfect scanner reproduces the surface; bad input names its parameter."""
-import argparse
 import json
 import math
 import os
@@ -181,9 +180,9 @@ def test_surfaces_add_and_keep_their_shapes():
 
 
 def _parser():
-    p = argparse.ArgumentParser()
-    A.add_cli(p.add_subparsers(dest="command"))
-    return p
+    from piezo_scanner.app.cli import build_parser
+
+    return build_parser()
 
 
 @pytest.mark.parametrize("argv, name, accepted", [

@@ -12,7 +12,7 @@ import pytest
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
 from piezo_scanner.instrument.hysteresis import (LENS_RANGE, PlayHysteresis, PreisachHysteresis, bump_operators,
-                                      hysteresis_from_params, loop_width_pct)
+                                      hysteresis_from_params)
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.simulator import ScanSpec, simulate
 

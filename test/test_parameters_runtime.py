@@ -1,7 +1,6 @@
 """Who may change what while a scan runs, with real node processes and a parameter client in this process: an
 amplitude that would reach the rails is refused with the reason and the scan goes on unsaturated; one within the
 rails is taken from the next block on; a timeout_s of 1 ms is refused."""
-import os
 import time
 
 import numpy as np

@@ -4,8 +4,6 @@ itself goes on to the end of the scan."""
 import os
 import re
 import signal
-import subprocess
-import sys
 
 import pytest
 

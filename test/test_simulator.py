@@ -119,7 +119,6 @@ def test_feedforward_floor_is_the_truncated_fourier_series():
     for harmonics in (0, 5, 40):
         res, m = simulate(cfg, ScanSpec(amplitude=30.0, controller="pvpf", feedforward="closed-loop",
                                         harmonics=harmonics))
-        n = len(res.t)
         kmax = 2 * harmonics - 1 if harmonics else int(cfg.rate_hz / 2 / F0 - 1e-9)
         k = np.arange(1, kmax + 1, 2)
         a = 8 * np.where(((k - 1) // 2) % 2 == 0, 1.0, -1.0) / (np.pi ** 2 * k ** 2)

@@ -12,7 +12,7 @@ import math
 import re
 import sys
 
-from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.errors import PiezoScannerError, refuse
 
 EXIT_USAGE = 2
 
@@ -184,9 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument("--force", action="store_true", help="write into --out even if it holds a report")
     rp2.set_defaults(func=cmd_report)
 
-    from piezo_scanner.app.afm_image import add_cli as add_image_cli
-
-    add_image_cli(sub)
+    _add_image_cli(sub)
 
     h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
     h.add_argument("--voltage-config", default="voltage")
@@ -492,7 +490,8 @@ def cmd_replay(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    from piezo_scanner.ident.identify import format_identification, identify, load_experiment, plot_frf
+    from piezo_scanner.app.plots import plot_frf
+    from piezo_scanner.ident.identify import format_identification, identify, load_experiment
 
     import os
 
@@ -550,7 +549,7 @@ def cmd_report(args) -> int:
 def cmd_plot(args) -> int:
     import os
 
-    from piezo_scanner.recordings.analysis import plot_recording
+    from piezo_scanner.app.plots import plot_recording
 
     _refuse_unwritable("--out", os.path.join(args.out, "plot.png"))
     for f in plot_recording(_existing_file(args.file), args.out):
@@ -672,6 +671,90 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"piezo-scanner {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+
+# --- piezo-scanner image -------------------------------------------------------------------------------
+
+def _add_image_cli(subparsers):
+    """Add the `image` subcommand to the subparsers of `piezo-scanner`; returns its parser."""
+    from piezo_scanner.app.afm_image import LINES_RANGE
+
+    p = subparsers.add_parser("image", help="the AFM image of a synthetic sample as the emulated scanner records it "
+                                            "(open loop, PVPF, PVPF + feed-forward)")
+    p.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
+    p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
+                   help="calibration: pillar grating and particles; step: one diagonal step; the edge ripple "
+                        "is always that of the step on the same scans; default calibration")
+    p.add_argument("--amplitude", type=float, default=30.0,
+                   help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under charge "
+                        "drive); each case is driven to that range, so all image the same area; default 30")
+    p.add_argument("--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40")
+    p.add_argument("--lines", type=int, default=64, help=f"rows (trace lines), in [{LINES_RANGE[0]}, "
+                                                         f"{LINES_RANGE[1]}]; default 64")
+    p.add_argument("--out", default="bags/afm_image.png", help="PNG path; default bags/afm_image.png")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(func=cmd_image)
+    return p
+
+
+def _check_image_args(args, cfg) -> tuple[int, int]:
+    """(rows, cols) after checking the options; each error names its option and the accepted range."""
+    from piezo_scanner.app.afm_image import LINES_RANGE, columns_for, image_spec
+
+    lo, hi = LINES_RANGE
+    if not (isinstance(args.lines, int) and lo <= args.lines <= hi):
+        refuse("--lines", args.lines, f"[{lo}, {hi}]")
+    amp_hi = 10 * cfg.rail_V
+    if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
+        refuse("--amplitude", args.amplitude, f"(0, {amp_hi:g}] in the drive's unit")
+    f = args.frequency
+    if not (math.isfinite(f) and 0 < f <= cfg.rate_hz / 4):
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / 4:g}] Hz")
+    per = cfg.rate_hz / f
+    if abs(per - round(per)) > 1e-9 * per:
+        refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
+    from piezo_scanner.instrument.simulator import MAX_DURATION_S, ScanSpec
+
+    def duration(rows):
+        return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s
+
+    if duration(args.lines) > MAX_DURATION_S:
+        fits = [r for r in range(lo, hi + 1) if duration(r) <= MAX_DURATION_S]
+        accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
+        refuse("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
+             f"{MAX_DURATION_S:g} s")
+    cols = columns_for(args.lines, cfg.rate_hz, f)
+    if cols < LINES_RANGE[0]:
+        refuse("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
+             "samples per trace line")
+    _refuse_overwrite(args)
+    return args.lines, cols
+
+
+def cmd_image(args) -> int:
+    """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge ripple), a PNG."""
+    from piezo_scanner.app.afm_image import corrugation_hz, image_cases
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+
+    cfg = InstrumentConfig.load(args.config)
+    rows, cols = _check_image_args(args, cfg)
+    summary, images, range_m = image_cases(cfg, args.out, args.sample, rows, args.amplitude, args.frequency)
+    f_c = corrugation_hz(cfg, args.frequency)
+    unit = "V" if cfg.drive == "voltage" else "uC"
+    print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
+          f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
+    print(f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
+          f"{'edge ripple (nm)':>17s}")
+    for label, d in summary.items():
+        rip = "n/a" if d["edge_ripple_nm"] is None else f"{d['edge_ripple_nm']:.2f}"
+        amp = f"{d['drive']:.2f} {unit}"
+        print(f"  {label:22s} {amp:>9s} {d['rms_error_nm']:15.2f} {d['scanner_error_nm']:18.2f} {rip:>17s}")
+    print("  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a perfect scanner)")
+    if any(im.meta["saturated_samples"] for im in images):
+        print("  (some samples reached the amplifier rails)")
+    print(f"  image: {args.out}")
+    return 0
 
 
 if __name__ == "__main__":

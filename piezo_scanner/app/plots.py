@@ -1,4 +1,4 @@
-"""PNG plots (matplotlib, headless): scans and hysteresis loops."""
+"""PNG plots (matplotlib, headless): scans, hysteresis loops, FRFs with their fits, recordings."""
 from __future__ import annotations
 
 import os
@@ -8,6 +8,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 
 
 def save_figure(fig, path: str, dpi: int = 110) -> str:
@@ -67,3 +69,70 @@ def plot_loops(path: str, loops: list[tuple[str, np.ndarray, np.ndarray, str]], 
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     return save_figure(fig, path)
+
+
+def plot_frf(ident, path: str, title: str = "") -> str:
+    """Figs. 4-5 (22-23): the measured FRFs (direct and cross) with the fitted models."""
+    frf = ident.frf
+    fitted = {}  # axis -> (f, the fitted model's response): once per axis, for both rows
+    for i in (0, 1):
+        fit = ident.fits.get("xy"[i])
+        if fit is not None:
+            f = frf.term(i, i)[0]
+            fitted[i] = (f, fit.response(2 * np.pi * f, ident.dt), fit.method.split(":")[0])
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    names = ("V", "d")
+    for row, name in enumerate(names):
+        for i in (0, 1):
+            if not np.isfinite(frf.H[:, i, i]).any():
+                continue
+            for out, style in ((2 * row + i, "-"), (2 * row + 1 - i, ":")):
+                f, h, _ = frf.term(out, i)
+                label = f"{'V_' if row == 0 else 'd_'}{'xy'[out % 2]}{'-' if row == 0 else ''} / {'xy'[i]}+"
+                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}")
+                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), style, lw=1)
+            if i in fitted:
+                f, Hm, how = fitted[i]
+                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})")
+                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[:, row]))), "k--", lw=1)
+        axes[row, 0].set_ylabel(("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
+                                if ident.drive == "voltage" else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)"))
+        axes[row, 1].set_ylabel("phase (deg)")
+        axes[row, 0].legend(fontsize=7)
+    for ax in axes[1]:
+        ax.set_xlabel("frequency (Hz)")
+    for ax in axes.flat:
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle(title or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and fits")
+    return save_figure(fig, path)
+
+
+def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[str]:
+    """PNGs of a recording: d_x against the desired path with the error (scaled to the steady state), and the
+    x-y path. The samples are joined by index, as :func:`analyze` joins them."""
+    from piezo_scanner.recordings.analysis import analyze
+    from piezo_scanner.recordings.read import load
+
+    rec = load(path)
+    smp = rec.samples()
+    if smp.n == 0:
+        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
+    try:
+        m = analyze(path, allow_gaps=allow_gaps)
+    except PiezoScannerError:
+        m = {}  # a gap: plot the samples as they are (NaN where missing), with no metrics
+    t = np.arange(smp.n) / rec.rate_hz
+    os.makedirs(out_dir, exist_ok=True)
+    base = os.path.splitext(os.path.basename(path))[0]
+    settle = m.get("window", {}).get("start_s", 0.0) + (m["skipped"]["kept"][0] / rec.rate_hz
+                                                        if m.get("skipped") else 0.0)
+    files = [plot_scan(os.path.join(out_dir, f"{base}_dx.png"), t, smp.m[:, 2], smp.desired_dx,
+                       f"{base}: d_x against the desired path, and the error", settle_s=settle, metrics=m)]
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    ax.plot(smp.m[:, 2] * 1e6, smp.m[:, 3] * 1e6, lw=0.6)
+    ax.set_xlabel("d_x (\u00b5m)")
+    ax.set_ylabel("d_y (\u00b5m)")
+    ax.set_title(f"{base}: x-y raster path")
+    ax.grid(alpha=0.3)
+    files.append(save_figure(fig, os.path.join(out_dir, f"{base}_xy.png")))
+    return files

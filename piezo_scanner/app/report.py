@@ -26,7 +26,8 @@ import numpy as np  # noqa: E402
 from piezo_scanner.core.closed_loop import interconnect  # noqa: E402
 from piezo_scanner.core.controller import design_for  # noqa: E402
 from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
-from piezo_scanner.ident.identify import experiment_from_arrays, identify, plot_frf  # noqa: E402
+from piezo_scanner.app.plots import plot_frf  # noqa: E402
+from piezo_scanner.ident.identify import experiment_from_arrays, identify  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
 

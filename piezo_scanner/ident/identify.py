@@ -51,28 +51,16 @@ def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str =
 
 def load_experiment(path: str) -> Experiment:
     """An experiment from a recording (graph or offline), with the instrument parameters it was made with."""
-    from piezo_scanner.recordings.read import load
-    from piezo_scanner.core.config import flatten, params_from_text
+    from piezo_scanner.recordings.read import load, recorded_setup
 
     if not os.path.isfile(path):
         raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
                                 "or multisine)")
     rec = load(path)
-    params_meta = rec.metadata.get("piezo_scanner.parameters", {})
-    ov = dict(rec.run_info.get("overrides", {}))
-    if params_meta.get("config_text"):
-        params = params_from_text(params_meta["config_text"], f"{path}: config_text")
-    elif isinstance(params_meta.get("meta"), dict) and "params" in params_meta["meta"]:
-        params = params_meta["meta"]["params"]
-        spec = params_meta["meta"].get("spec", {})
-        ov.setdefault("controller.type", spec.get("controller", "pvpf"))
-        ov.setdefault("controller.shift_rad_s", spec.get("shift_rad_s", 2000.0))
-        ov.setdefault("perturb", spec.get("perturb", 1.0))
-    else:
+    cfg, ov, where = recorded_setup(rec, path)
+    if where.startswith("none recorded"):
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
                                 "made by `piezo-scanner run --out` or `simulate --out`)")
-    params = flatten(params)  # (flat already, unless an offline recording kept nested params)
-    cfg = InstrumentConfig.from_params(params, float(ov.get("perturb", 1.0)))
     n = min(len(rec.drive), len(rec.measurement))
     if n == 0:
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
@@ -114,7 +102,7 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise PiezoScannerError(f"parameter '--settle': {settle_s} (accepted: >= 0 s)")
     if waveform in ("sweep", "multisine"):
-        from piezo_scanner.ident.excitation import Excitation
+        from piezo_scanner.instrument.excitation import Excitation
 
         ex = Excitation(waveform, float(scan.get("scan.amplitude", 1.0)), float(scan["scan.band_low_hz"]),
                         float(scan["scan.band_high_hz"]), int(scan["scan.period_samples"]),
@@ -247,41 +235,3 @@ def format_identification(ident: Identification, truth=None) -> str:
         elif k.startswith("peaks_db"):
             lines.append(f"  {k}: G_v peak {v['G_v']:+.1f} dB at {v['G_v_hz']:.0f} Hz, G_d peak {v['G_d']:+.1f} dB")
     return "\n".join(lines)
-
-
-def plot_frf(ident: Identification, path: str, title: str = "") -> str:
-    """Figs. 4-5 (22-23): the measured FRFs (direct and cross) with the fitted models."""
-    from piezo_scanner.app.plots import plt, save_figure
-
-    frf = ident.frf
-    fitted = {}  # axis -> (f, the fitted model's response): once per axis, for both rows
-    for i in (0, 1):
-        fit = ident.fits.get("xy"[i])
-        if fit is not None:
-            f = frf.term(i, i)[0]
-            fitted[i] = (f, fit.response(2 * np.pi * f, ident.dt), fit.method.split(":")[0])
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
-    names = ("V", "d")
-    for row, name in enumerate(names):
-        for i in (0, 1):
-            if not np.isfinite(frf.H[:, i, i]).any():
-                continue
-            for out, style in ((2 * row + i, "-"), (2 * row + 1 - i, ":")):
-                f, h, _ = frf.term(out, i)
-                label = f"{'V_' if row == 0 else 'd_'}{'xy'[out % 2]}{'-' if row == 0 else ''} / {'xy'[i]}+"
-                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}")
-                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), style, lw=1)
-            if i in fitted:
-                f, Hm, how = fitted[i]
-                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})")
-                axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[:, row]))), "k--", lw=1)
-        axes[row, 0].set_ylabel(("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
-                                if ident.drive == "voltage" else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)"))
-        axes[row, 1].set_ylabel("phase (deg)")
-        axes[row, 0].legend(fontsize=7)
-    for ax in axes[1]:
-        ax.set_xlabel("frequency (Hz)")
-    for ax in axes.flat:
-        ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(title or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and fits")
-    return save_figure(fig, path)

@@ -1,7 +1,7 @@
 """What a run-time parameter change may do to a running loop: the drive a new reference needs, and the
 retransmission timing (pure, no rclpy; the loop nodes' parameter callbacks call it).
 
-The peak drive is that of the offline simulator's linear loop (:func:`piezo_scanner.instrument.simulator._linear_loop`:
+The peak drive is that of the offline simulator's linear loop (:func:`piezo_scanner.instrument.simulator.linear_loop`:
 no rails, no hysteresis), ``u = z + r``: the reference (the shaped input under feed-forward) plus the
 controller's share. :func:`peak_drive` is the max |u| of a whole scan from rest, as :func:`simulate`
 gives it inside the linear range. :func:`scan_change_refusal` bounds the drive after a change of
@@ -57,11 +57,11 @@ def _period(cfg, spec) -> int:
 def _loop_u(cfg, controller: str, shift_rad_s: float, r: np.ndarray) -> np.ndarray:
     """The drive u (N, 2) of the linear loop from rest for the references r (N, 2)."""
     from piezo_scanner.core.lti import BlockSimulator
-    from piezo_scanner.instrument.simulator import _linear_loop
+    from piezo_scanner.instrument.simulator import linear_loop
 
     if controller == "off":
         return np.asarray(r, float)
-    return BlockSimulator(_linear_loop(cfg, controller, shift_rad_s), 64).run(r)[0][:, 6:8]
+    return BlockSimulator(linear_loop(cfg, controller, shift_rad_s), 64).run(r)[0][:, 6:8]
 
 
 def peak_drive(cfg, spec, samples: int | None = None) -> float:
@@ -79,9 +79,9 @@ def _y_step_terms(cfg, controller: str, shift_rad_s: float) -> tuple[np.ndarray,
     """The step response s(j) of r_y -> (u_x, u_y): (s(inf), sum_j |s(j) - s(inf)|, max_j |s(j) - s(inf)|)."""
     if controller == "off":  # u = r
         return np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
-    from piezo_scanner.instrument.simulator import _linear_loop, settle_time_s, ScanSpec
+    from piezo_scanner.instrument.simulator import linear_loop, settle_time_s, ScanSpec
 
-    sys = _linear_loop(cfg, controller, shift_rad_s)
+    sys = linear_loop(cfg, controller, shift_rad_s)
     settle = settle_time_s(cfg, ScanSpec(controller=controller, shift_rad_s=shift_rad_s))
     n = int(min(400_000, max(1000, math.ceil(6.0 * settle * cfg.rate_hz))))  # 30 time constants: e^-30
     A, B, C, D = sys.A, sys.B[:, 1], sys.C[6:8], sys.D[6:8, 1]

@@ -32,7 +32,7 @@ from piezo_scanner.instrument.sensors import UM
 
 FEEDFORWARDS = ("none", "open-loop", "closed-loop")
 WAVEFORMS = ("triangle", "sine", "sweep", "multisine")
-EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`piezo_scanner.ident.excitation`)
+EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`piezo_scanner.instrument.excitation`)
 FF_MODELS = ("sampled", "continuous", "fitted")
 
 
@@ -67,7 +67,7 @@ class ScanSpec:
         return self.waveform in EXCITATIONS
 
     def excitation(self, rate_hz: float):
-        from piezo_scanner.ident.excitation import Excitation
+        from piezo_scanner.instrument.excitation import Excitation
 
         return Excitation(self.waveform, float(self.amplitude), float(self.band_low_hz), float(self.band_high_hz),
                           int(self.period_samples), self.excite, rate_hz)
@@ -202,7 +202,7 @@ def load_fitted_model(path: str, dt: float):
     import json
     import os
 
-    from piezo_scanner.ident.fit import RationalZ
+    from piezo_scanner.core.rational import RationalZ
 
     if not path or not os.path.isfile(path):
         raise PiezoScannerError(f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
@@ -253,7 +253,7 @@ def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunR
                      ins.saturated_samples, ins.rejected_inputs, "stepped")
 
 
-def _linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> StateSpace:
+def linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> StateSpace:
     """r (2) -> [V_x, V_y, d_x(um), d_y(um), tube input u_eff (2), drive u (2)] of the linear chain
     (no rails, no hysteresis) closed by ``controller`` ('off': r is the drive)."""
     tube = tube_zoh(cfg)
@@ -297,7 +297,7 @@ def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: boo
 
 def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
     """The loop as one LTI system; None when the run leaves the linear range (then it must be stepped)."""
-    sys = _linear_loop(cfg, spec.controller, spec.shift_rad_s)
+    sys = linear_loop(cfg, spec.controller, spec.shift_rad_s)
     y = BlockSimulator(sys, 64).run(refs.r)[0]
     u_eff, u = y[:, 4:6], y[:, 6:8]
     if not (np.all(np.isfinite(refs.r))):
@@ -320,7 +320,7 @@ def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
     u = np.asarray(u, float)
     if len(u) == 0:
         return np.zeros(0)
-    y = BlockSimulator(_linear_loop(cfg, "off", 0.0), 64).run(np.nan_to_num(u))[0]
+    y = BlockSimulator(linear_loop(cfg, "off", 0.0), 64).run(np.nan_to_num(u))[0]
     return _sensor_array(cfg, y[:, 2], 0, noise=False)
 
 
@@ -334,7 +334,7 @@ def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
 def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
     """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
     drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
-    poles = _linear_loop(cfg, spec.controller, spec.shift_rad_s).poles()
+    poles = linear_loop(cfg, spec.controller, spec.shift_rad_s).poles()
     poles = poles[np.abs(poles) > 0]
     rate = -np.log(np.abs(poles)) * cfg.rate_hz  # decay rates, 1/s
     extra = 0.0

@@ -1,39 +1,9 @@
-"""Metrics and plots of a recording: the same definitions as ``simulate --json`` (:mod:`piezo_scanner.instrument.metrics`)."""
+"""Metrics of a recording: the same definitions as ``simulate --json`` (:mod:`piezo_scanner.instrument.metrics`)."""
 from __future__ import annotations
 
-import os
-
-import numpy as np
-
-from piezo_scanner.recordings.read import load
+from piezo_scanner.recordings.read import load, recorded_setup
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.metrics import scan_metrics
-
-
-def recorded_setup(rec, path: str):
-    """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run overrides.
-    ``where`` says where the parameters came from; without any, the package's voltage config."""
-    from piezo_scanner.core.config import flatten, params_from_text
-    from piezo_scanner.instrument.instrument import InstrumentConfig
-
-    params_meta = rec.metadata.get("piezo_scanner.parameters", {})
-    ov = dict(rec.run_info.get("overrides", {}))
-    where = "config_text"
-    if params_meta.get("config_text"):
-        params = params_from_text(params_meta["config_text"], f"{path}: config_text")
-    elif isinstance(params_meta.get("meta"), dict) and "params" in params_meta["meta"]:
-        params = params_meta["meta"]["params"]
-        spec = params_meta["meta"].get("spec", {})
-        ov.setdefault("controller.type", spec.get("controller", "pvpf"))
-        ov.setdefault("controller.shift_rad_s", spec.get("shift_rad_s", 2000.0))
-        ov.setdefault("perturb", spec.get("perturb", 1.0))
-        where = "offline run"
-    else:
-        from piezo_scanner.core.config import load_params, resolve_config
-
-        params, where = load_params(resolve_config("voltage")), "none recorded: config/voltage.yaml assumed"
-    cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)))
-    return cfg, ov, where
 
 
 def spec_of_overrides(ov: dict):
@@ -106,33 +76,3 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     metrics["real_time_factor"] = rec.real_time_factor
     metrics["recovered"] = rec.recovered
     return metrics
-
-
-def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[str]:
-    """PNGs of a recording: d_x against the desired path with the error (scaled to the steady state), and the
-    x-y path. The samples are joined by index, as :func:`analyze` joins them."""
-    from piezo_scanner.app.plots import plot_scan, plt, save_figure
-
-    rec = load(path)
-    smp = rec.samples()
-    if smp.n == 0:
-        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
-    try:
-        m = analyze(path, allow_gaps=allow_gaps)
-    except PiezoScannerError:
-        m = {}  # a gap: plot the samples as they are (NaN where missing), with no metrics
-    t = np.arange(smp.n) / rec.rate_hz
-    os.makedirs(out_dir, exist_ok=True)
-    base = os.path.splitext(os.path.basename(path))[0]
-    settle = m.get("window", {}).get("start_s", 0.0) + (m["skipped"]["kept"][0] / rec.rate_hz
-                                                        if m.get("skipped") else 0.0)
-    files = [plot_scan(os.path.join(out_dir, f"{base}_dx.png"), t, smp.m[:, 2], smp.desired_dx,
-                       f"{base}: d_x against the desired path, and the error", settle_s=settle, metrics=m)]
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    ax.plot(smp.m[:, 2] * 1e6, smp.m[:, 3] * 1e6, lw=0.6)
-    ax.set_xlabel("d_x (\u00b5m)")
-    ax.set_ylabel("d_y (\u00b5m)")
-    ax.set_title(f"{base}: x-y raster path")
-    ax.grid(alpha=0.3)
-    files.append(save_figure(fig, os.path.join(out_dir, f"{base}_xy.png")))
-    return files

@@ -199,10 +199,35 @@ def _unpack(unpack, data: bytes, path: str) -> tuple:
         raise PiezoScannerError(f"{path}: {exc}") from None
 
 
+def recorded_setup(rec, path: str):
+    """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run overrides.
+    ``where`` says where the parameters came from; without any, the package's voltage config."""
+    from piezo_scanner.core.config import flatten, params_from_text
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+
+    params_meta = rec.metadata.get("piezo_scanner.parameters", {})
+    ov = dict(rec.run_info.get("overrides", {}))
+    where = "config_text"
+    if params_meta.get("config_text"):
+        params = params_from_text(params_meta["config_text"], f"{path}: config_text")
+    elif isinstance(params_meta.get("meta"), dict) and "params" in params_meta["meta"]:
+        params = params_meta["meta"]["params"]
+        spec = params_meta["meta"].get("spec", {})
+        ov.setdefault("controller.type", spec.get("controller", "pvpf"))
+        ov.setdefault("controller.shift_rad_s", spec.get("shift_rad_s", 2000.0))
+        ov.setdefault("perturb", spec.get("perturb", 1.0))
+        where = "offline run"
+    else:
+        from piezo_scanner.core.config import load_params, resolve_config
+
+        params, where = load_params(resolve_config("voltage")), "none recorded: config/voltage.yaml assumed"
+    cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)))
+    return cfg, ov, where
+
+
 def _limits_of(meta: dict, path: str):
     """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked them; None
     when it records none (a recovered file, an old one)."""
-    from piezo_scanner.recordings.analysis import recorded_setup
     from piezo_scanner.instrument.lockstep import limits_for
 
     probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)

@@ -10,7 +10,6 @@ controller's random ``sender_id``; measurements of a plant other than the one it
 """
 from __future__ import annotations
 
-import time
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
