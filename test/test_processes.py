@@ -9,45 +9,14 @@ import re
 import signal
 import subprocess
 import sys
-import threading
-import time
 
 import pytest
+
+from common import Lines, alive, children_of, wait_for
 
 pytest.importorskip("rclpy")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-def children_of(pid: int) -> list[int]:
-    out = []
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as fh:
-                    fields = fh.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(d))
-    return out
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie waiting for its reaper counts as gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 class Run:
@@ -58,15 +27,12 @@ class Run:
                                    str(duration_s), "--out", out], cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True)
         self.samples = 0
-        self.err = []
-        threading.Thread(target=self._read, daemon=True).start()
+        self.err = Lines(self.p.stderr, on_line=self._progress).lines
 
-    def _read(self):
-        for line in iter(self.p.stderr.readline, ""):
-            self.err.append(line)
-            m = re.search(r"samples (\d+)/", line)
-            if m:
-                self.samples = int(m.group(1))
+    def _progress(self, line):
+        m = re.search(r"samples (\d+)/", line)
+        if m:
+            self.samples = int(m.group(1))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])

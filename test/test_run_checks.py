@@ -7,7 +7,8 @@ import signal
 
 import pytest
 
-from test_processes import Run, alive, children_of, wait_for
+from common import alive, children_of, wait_for
+from test_processes import Run
 
 pytest.importorskip("rclpy")
 
