@@ -48,3 +48,28 @@ def discretize(sys: StateSpace, dt: float, method: str) -> StateSpace:
     if method == "tustin":
         return tustin(sys, dt)
     raise PiezoScannerError(f"parameter 'method': unknown value {method!r} (accepted: {' | '.join(METHODS)})")
+
+
+# --- the first-order lag of the amplifiers and the sensors ----------------------------------------------------
+
+def lag_pole(bandwidth_hz: float, dt: float) -> float:
+    """The pole a = exp(-2 pi f dt) of a first-order low-pass of ``bandwidth_hz`` (Hz) held over a sample of
+    ``dt`` (s), exactly: y[k] = a y[k-1] + (1 - a) u[k], i.e. (1 - a) / (1 - a z^-1). 0 (no lag) for 0 Hz."""
+    return math.exp(-2 * math.pi * bandwidth_hz * dt) if bandwidth_hz > 0 else 0.0
+
+
+def lag_state_space(bandwidth_hz: float, dt: float, gain: float = 1.0, n: int = 1) -> StateSpace:
+    """``gain`` times the lag of :func:`lag_pole` on ``n`` channels, as a discrete state space (no state at 0 Hz)."""
+    a = lag_pole(bandwidth_hz, dt)
+    eye = np.eye(n)
+    if not a:
+        return StateSpace(np.zeros((0, 0)), np.zeros((0, n)), np.zeros((n, 0)), gain * eye, dt)
+    return StateSpace(a * eye, (1 - a) * gain * eye, a * eye, (1 - a) * gain * eye, dt)
+
+
+def lag_response(bandwidth_hz: float, w: np.ndarray, dt: float) -> np.ndarray:
+    """The lag of :func:`lag_pole` at the frequencies ``w`` (rad/s)."""
+    a = lag_pole(bandwidth_hz, dt)
+    w = np.asarray(w, float)
+    return (1 - a) / (1 - a * np.exp(-1j * w * dt)) if a else np.ones_like(w, complex)
+

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_scanner.core.discretize import lag_response
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.ident.fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
 from piezo_scanner.ident.frf import FRF, h1_periodic, h1_welch
@@ -80,14 +81,6 @@ def load_experiment(path: str) -> Experiment:
     return Experiment(r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path)
 
 
-def _first_order_z(bandwidth_hz: float, w: np.ndarray, dt: float) -> np.ndarray:
-    """(1 - a) / (1 - a z^-1): the discrete first-order lag of the amplifier and the sensor models."""
-    if bandwidth_hz <= 0:
-        return np.ones_like(w, complex)
-    a = math.exp(-2 * math.pi * bandwidth_hz * dt)
-    return (1 - a) / (1 - a * np.exp(-1j * w * dt))
-
-
 def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics divided out."""
     from piezo_scanner.instrument.simulator import ScanSpec, settle_time_s
@@ -122,10 +115,10 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
         start = int(settle_s * cfg.rate_hz)
         frf = h1_welch(exp.r[start:], y[start:], cfg.rate_hz)
     w = frf.w
-    sensor = cfg.sensor_gain * _first_order_z(cfg.sensor_bandwidth_hz, w, cfg.dt)
+    sensor = cfg.sensor_gain * lag_response(cfg.sensor_bandwidth_hz, w, cfg.dt)
     frf.H[:, 2:4, :] /= sensor[:, None, None]
     if not exp.closed_loop and cfg.drive == "voltage":
-        amp = cfg.amp_gain * _first_order_z(cfg.amp_bandwidth_hz, w, cfg.dt)
+        amp = cfg.amp_gain * lag_response(cfg.amp_bandwidth_hz, w, cfg.dt)
         frf.H /= amp[:, None, None]
     return frf
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from piezo_scanner.core.discretize import lag_pole, lag_state_space
 from piezo_scanner.core.config import get_float
 
 
@@ -24,8 +25,12 @@ class VoltageAmplifier:
     dt: float = 5e-5
 
     def __post_init__(self):
-        self._a = math.exp(-2 * math.pi * self.bandwidth_hz * self.dt) if self.bandwidth_hz > 0 else 0.0
+        self._a = lag_pole(self.bandwidth_hz, self.dt)
         self.reset()
+
+    def linear_model(self, n: int = 2):
+        """The amplifier without its rails, on ``n`` channels: gain times its first-order lag (a StateSpace)."""
+        return lag_state_space(self.bandwidth_hz, self.dt, self.gain, n)
 
     def reset(self) -> None:
         self._v = 0.0
@@ -78,7 +83,7 @@ class ChargeAmplifier:
     dt: float = 5e-5
 
     def __post_init__(self):
-        self._a = math.exp(-2 * math.pi * self.f_c_hz * self.dt)
+        self._a = lag_pole(self.f_c_hz, self.dt)
         self.reset()
 
     @property

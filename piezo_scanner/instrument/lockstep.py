@@ -23,8 +23,8 @@
   or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted peer
   draws a new id) is accepted once the locked one has been silent for ``timeout_s``. ``sender=None``
   (the tests of the protocol alone) skips the check.
-* Both follow the same order of operations as :class:`piezo_scanner.instrument.simulator.ClosedLoop`, so the
-  graph gives the offline simulator's samples bit for bit.
+* The offline simulator steps these same two sides (:class:`piezo_scanner.instrument.simulator.ClosedLoop`),
+  so the graph gives the offline simulator's samples bit for bit.
 """
 from __future__ import annotations
 
@@ -219,14 +219,16 @@ class PlantSide:
 
     @property
     def finished(self) -> bool:
-        return self.next_sample >= self.end if self.end is not None else False
+        end = self.end
+        return end is not None and self.next_sample >= end
 
     @property
     def end(self) -> int | None:
-        """Samples in the scan (the first index not run), or None: endless."""
-        ends = [e for e in (self.max_samples or None,
-                            None if self.end_sample is None else self.end_sample + 1) if e is not None]
-        return min(ends) if ends else None
+        """Samples in the scan (the first index not run), or None: endless (on the hot path: kept cheap)."""
+        m, e = self.max_samples, self.end_sample
+        if e is None:
+            return m or None
+        return min(m, e + 1) if m else e + 1
 
     def on_reference(self, start: int, n: int, last: bool) -> None:
         """A reference block (start sample, length, last flag): its last sample ends the scan."""

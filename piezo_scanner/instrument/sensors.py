@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_scanner.core.config import get_float
+from piezo_scanner.core.discretize import lag_pole
 
 UM = 1e-6  # m per um
 
@@ -26,7 +27,7 @@ class CapacitiveSensor:
     dt: float = 5e-5
 
     def __post_init__(self):
-        self._a = math.exp(-2 * math.pi * self.bandwidth_hz * self.dt) if self.bandwidth_hz > 0 else 0.0
+        self._a = lag_pole(self.bandwidth_hz, self.dt)
         self._sigma = self.noise_m_per_rtHz * math.sqrt(0.5 / self.dt)
         self.reset()
 
@@ -51,6 +52,21 @@ class CapacitiveSensor:
             y = self._y = self._a * self._y + (1.0 - self._a) * y
         if self._sigma:
             y += self._noise()
+        return y
+
+    def run(self, d_um: np.ndarray, noise: bool = True) -> np.ndarray:
+        """The readings (m) of a whole array of displacements (um) from rest: the samples of repeated
+        :meth:`step` (the lag by a filter, the noise in the same blocks of the same generator); without the
+        noise when not ``noise``. Leaves the sensor as it is."""
+        from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+
+        y = self.gain * np.asarray(d_um, float) * UM
+        if self._a:
+            y = lfilter([1.0 - self._a], [1.0, -self._a], y)
+        if self._sigma and noise:
+            rng = np.random.default_rng(self.seed)
+            blocks = -(-len(y) // 4096)
+            y = y + np.concatenate([rng.standard_normal(4096) * self._sigma for _ in range(blocks)])[:len(y)]
         return y
 
     @staticmethod

@@ -1,6 +1,7 @@
 """The offline simulator: the instrument, the controller and the raster generator in the sampled loop.
 
-One sample k of the loop (the same order as the ROS graph, see :class:`ClosedLoop`):
+One sample k of the loop, as the plant and controller nodes step it (:class:`ClosedLoop` runs their
+lock-step sides, :mod:`piezo_scanner.instrument.lockstep`, offline):
 
     z[k] = C xc[k]                       controller output (strictly proper)
     u[k] = z[k] + r[k]                   drive command, eq. (12)
@@ -110,21 +111,49 @@ class ScanSpec:
 
 
 class ClosedLoop:
-    """The instrument and the controller, one sample per :meth:`step`: the core the ROS nodes share."""
+    """The loop offline: the plant's and the controller's sides of the lock-step protocol
+    (:class:`~piezo_scanner.instrument.lockstep.PlantSide`, :class:`~piezo_scanner.instrument.lockstep.ControllerSide`),
+    the same objects the plant_emulator and pvpf_controller nodes step, exchanging their messages directly.
+    One sample per :meth:`step` (the references given as they come), or a whole reference with :meth:`run`."""
 
     def __init__(self, cfg: InstrumentConfig, controller: str = "pvpf", shift_rad_s: float = 2000.0):
+        from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide, limits_for
+
         self.cfg = cfg
         self.instrument = Instrument(cfg)
         self.design = design_for(cfg.axis, controller, shift_rad_s)
         self.controller = LoopController(self.design, cfg.dt)
+        limits = limits_for(cfg)
+        self.plant = PlantSide(self.instrument, limits=limits)
+        self.ctrl = ControllerSide(self.controller, limits=limits)
+        self._k = 0
 
     def step(self, r_x: float, r_y: float) -> tuple[float, float, float, float, float, float]:
-        """(u_x, u_y, V_x-, V_y-, d_x, d_y) of this sample for the references r_x, r_y."""
-        z_x, z_y = self.controller.outputs()
-        u_x, u_y = z_x + r_x, z_y + r_y
-        vx, vy, dx, dy = self.instrument.step(u_x, u_y)
-        self.controller.update(vx, vy)
-        return u_x, u_y, vx, vy, dx, dy
+        """(u_x, u_y, V_x-, V_y-, d_x, d_y) of the next sample for the references r_x, r_y: the controller's
+        drive u = z + r (eq. 12), the plant's measurement, and the controller's update with it (eq. 13)."""
+        k, ctrl = self._k, self.ctrl
+        ctrl.refs.add(k, (r_x,), (r_y,))
+        d = ctrl.start(now=0.0) if k == 0 else ctrl.resume(now=0.0)
+        m = self.plant.on_drive(*d, now=0.0)
+        ctrl.on_measurement(m[0], m[1], m[2], now=0.0, dx=m[3], dy=m[4])  # waits for r[k + 1]: None
+        self._k = k + 1
+        return d[1], d[2], m[1], m[2], m[3], m[4]
+
+    def run(self, r: np.ndarray) -> np.ndarray:
+        """(N, 6) rows of :meth:`step` for the reference r (N, 2), given as one block."""
+        n = len(r)
+        self.ctrl.refs.add(self._k, r[:, 0], r[:, 1], last=True)
+        self.plant.on_reference(self._k, n, True)
+        out = np.empty((n, 6))
+        on_drive, on_measurement = self.plant.on_drive, self.ctrl.on_measurement
+        d = self.ctrl.start(now=0.0) if self._k == 0 else self.ctrl.resume(now=0.0)
+        k0 = self._k
+        while d is not None:
+            m = on_drive(*d, now=0.0)
+            out[d[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
+            d = on_measurement(m[0], m[1], m[2], now=0.0, dx=m[3], dy=m[4])
+        self._k += n
+        return out
 
 
 @dataclass
@@ -242,12 +271,9 @@ class RunResult:
 
 
 def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult:
+    """The loop stepped sample by sample through the lock-step sides the nodes use (:class:`ClosedLoop`)."""
     loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s)
-    n = len(refs.t)
-    out = np.empty((n, 6))
-    step = loop.step
-    for k, (rx, ry) in enumerate(refs.r.tolist()):
-        out[k] = step(rx, ry)
+    out = loop.run(refs.r)
     ins = loop.instrument
     return RunResult(refs.t, refs.r, out[:, 0:2], out[:, 2:4], out[:, 4:6], refs.desired_dx_m, refs.raw_x,
                      ins.saturated_samples, ins.rejected_inputs, "stepped")
@@ -260,10 +286,9 @@ def linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> S
     # the tube also reports its own inputs, to check rails and thresholds afterwards
     tube = StateSpace(tube.A, tube.B, np.vstack([tube.C, np.zeros((2, 4))]), np.vstack([tube.D, np.eye(2)]), tube.dt)
     if cfg.drive == "voltage":
-        a = math.exp(-2 * math.pi * cfg.amp_bandwidth_hz * cfg.dt) if cfg.amp_bandwidth_hz > 0 else 0.0
-        g = cfg.amp_gain
-        amp = StateSpace(a * np.eye(2), (1 - a) * g * np.eye(2), a * np.eye(2), (1 - a) * g * np.eye(2), cfg.dt) \
-            if a else StateSpace(np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((2, 0)), g * np.eye(2), cfg.dt)
+        from piezo_scanner.instrument.amplifiers import VoltageAmplifier
+
+        amp = VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, cfg.dt).linear_model(2)
         plant = series(amp, tube)
     else:
         plant = tube  # no hysteresis: the charge amplifier delivers q = q_cmd exactly
@@ -277,22 +302,12 @@ def linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> S
 
 
 def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: bool = True) -> np.ndarray:
-    """The capacitive sensor of :mod:`piezo_scanner.instrument.sensors` over a whole array (same samples as stepping;
+    """The capacitive sensor of axis ``axis`` (0: x, 1: y) over a whole array (the samples of stepping;
     without its noise when not ``noise``)."""
-    from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
-
     from piezo_scanner.instrument.sensors import CapacitiveSensor
 
-    s = CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz, cfg.sensor_seed + axis,
-                         cfg.dt)
-    y = s.gain * d_um * UM
-    if s._a:
-        y = lfilter([1.0 - s._a], [1.0, -s._a], y)
-    if s._sigma and noise:
-        blocks = -(-len(y) // 4096)
-        noise = np.concatenate([s._rng.standard_normal(4096) * s._sigma for _ in range(blocks)])
-        y = y + noise[:len(y)]
-    return y
+    return CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz,
+                            cfg.sensor_seed + axis, cfg.dt).run(d_um, noise)
 
 
 def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
