@@ -3,10 +3,11 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
+
+from common import Lines, wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -28,34 +29,6 @@ def hang(self, *args, **kwargs):
 m.RasterGenerator.__init__ = hang
 run_node(m.RasterGenerator, [sys.argv[0]])
 """
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
-
-
-class Lines:
-    """The lines a process writes to a pipe, read by a thread."""
-
-    def __init__(self, stream):
-        self.lines = []
-        self._t = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._t.start()
-
-    def _read(self, stream):
-        for line in iter(stream.readline, ""):
-            self.lines.append(line)
-
-    def has(self, text: str) -> bool:
-        return any(text in line for line in self.lines)
-
-    @property
-    def text(self) -> str:
-        return "".join(self.lines)
 
 
 @pytest.fixture
