@@ -72,8 +72,20 @@ PREISACH_GAIN_RANGE = (0.0, 100.0)
 LENS_RANGE = (0, 8)
 
 
+class _Stepped:
+    """What both models give beyond ``step``: a whole array at once."""
+
+    def run(self, v: np.ndarray) -> np.ndarray:
+        """H[v] over a whole input array (same result as repeated :meth:`step`)."""
+        out = np.empty(len(v))
+        step = self.step
+        for k, x in enumerate(np.asarray(v, float).tolist()):
+            out[k] = step(x)
+        return out
+
+
 @dataclass
-class PlayHysteresis:
+class PlayHysteresis(_Stepped):
     """H[v] = sum_j w_j P_{r_j}[v]; thresholds in V, dimensionless weights. State: the play outputs.
 
     The result equals the plain play-operator update ``p_j <- min(max(p_j, v - r_j), v + r_j)``,
@@ -184,13 +196,6 @@ class PlayHysteresis:
         self._h = h
         return h
 
-    def run(self, v: np.ndarray) -> np.ndarray:
-        """H[v] over a whole input array (same result as repeated :meth:`step`)."""
-        out = np.empty(len(v))
-        step = self.step
-        for k, x in enumerate(np.asarray(v, float).tolist()):
-            out[k] = step(x)
-        return out
 
     def state(self) -> list[float]:
         """The play outputs p_j (V), in the order of the thresholds as given."""
@@ -226,7 +231,7 @@ def _poly_pow(p: list[float], n: int) -> list[float]:
     return out
 
 
-class PreisachHysteresis:
+class PreisachHysteresis(_Stepped):
     """H[v] of a Preisach model with a continuous, nonnegative density of relays; voltages and H in V.
 
     A relay ``(alpha, beta)``, ``alpha >= beta``, switches up when the input reaches alpha and down when it
@@ -428,13 +433,6 @@ class PreisachHysteresis:
         self._h = h
         return h
 
-    def run(self, v: np.ndarray) -> np.ndarray:
-        """H[v] over a whole input array (same result as repeated :meth:`step`)."""
-        out = np.empty(len(v))
-        step = self.step
-        for k, x in enumerate(np.asarray(v, float).tolist()):
-            out[k] = step(x)
-        return out
 
 
 def bump_operators(operators: int, threshold_min_V: float, threshold_max_V: float,

@@ -143,14 +143,6 @@ class PlantEmulator(LoopNodeMixin, Node):
         if self.side.events:
             self._log_events()
 
-    def _log_events(self) -> None:
-        for line in self.side.events:
-            if "(fault)" in line:
-                self.get_logger().error(line)
-            else:
-                self.get_logger().info(line)
-        self.side.events.clear()
-
     def _publish_clock(self, sample: int) -> None:
         c = Clock()
         c.clock.sec, c.clock.nanosec = wire.stamp_of(sample, self.rate)

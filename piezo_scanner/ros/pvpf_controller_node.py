@@ -113,14 +113,6 @@ class PVPFController(LoopNodeMixin, Node):
         if self.side.events:
             self._log_events()
 
-    def _log_events(self) -> None:
-        for line in self.side.events:
-            if "(fault)" in line:
-                self.get_logger().error(line)
-            else:
-                self.get_logger().info(line)
-        self.side.events.clear()
-
     def on_reference_bytes(self, data: bytes) -> None:
         msg = deserialize_message(data, ReferenceBlock)
         if msg.rate_hz != self.rate:

@@ -229,6 +229,15 @@ class LoopNodeMixin:
 
     cpu_latency = None
 
+    def _log_events(self) -> None:
+        """The lines the node's lock-step side (``self.side``) left for the log: faults as errors."""
+        for line in self.side.events:
+            if "(fault)" in line:
+                self.get_logger().error(line)
+            else:
+                self.get_logger().info(line)
+        self.side.events.clear()
+
     def init_cpu(self, params: dict) -> None:
         """``cpu_core`` (pin the process now) and ``cpu_wake_latency_us`` (held while the loop runs)."""
         from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
