@@ -1,6 +1,5 @@
 """The ROS 2 graph, launch-free: the tests start the nodes themselves, each with its own rclpy Context."""
 import os
-import threading
 import time
 from dataclasses import replace
 
@@ -11,24 +10,15 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
-from piezo_scanner.ros.spin import spin_nodes  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.ros.plant_emulator_node import PlantEmulator  # noqa: E402
 from piezo_scanner.ros.pvpf_controller_node import PVPFController  # noqa: E402
 from piezo_scanner.ros.raster_generator_node import RasterGenerator  # noqa: E402
-from piezo_scanner.ros.ros_io import init_context  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
 from piezo_scanner.instrument.simulator import ClosedLoop, ScanSpec, make_references, simulate  # noqa: E402
+from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
-
-
-def wait_for(pred, timeout=20.0, what="condition"):
-    t0 = time.monotonic()
-    while not pred():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.01)
 
 
 @pytest.fixture(scope="module")
@@ -68,26 +58,38 @@ def test_graph_closed_loop_feedforward_tracks_within_0_1_pct():
 
 
 class Graph:
-    """The three nodes composed in one thread, with a context of its own; a tester node beside them."""
+    """The three nodes composed in one thread, on the context of the ``ros`` fixture (common.InProcess, torn
+    down after the test whatever it did); a tester node beside them. ``ticks``: the loop's turns that polled
+    the nodes (its timers)."""
 
-    def __init__(self, n, plant_params=(), ctrl_params=(), gen_params=(), with_controller=True, plant_args=None):
-        self.ctx = init_context([])
-        self.plant = PlantEmulator(context=self.ctx, parameter_overrides=[Parameter("max_samples", value=n),
-                                                                          *plant_params], cli_args=plant_args)
+    def __init__(self, ros, n, plant_params=(), ctrl_params=(), gen_params=(), with_controller=True,
+                 plant_args=None):
+        self.ros, self.ctx = ros, ros.ctx
+        self.plant = ros.add(PlantEmulator(context=self.ctx, parameter_overrides=[
+            Parameter("max_samples", value=n), *plant_params], cli_args=plant_args))
         self.nodes = [self.plant]
         if with_controller:
-            self.ctrl = PVPFController(context=self.ctx, parameter_overrides=list(ctrl_params))
-            self.gen = RasterGenerator(context=self.ctx, parameter_overrides=[
-                Parameter("scan.duration_s", value=n / 20000.0), *gen_params])
+            self.ctrl = ros.add(PVPFController(context=self.ctx, parameter_overrides=list(ctrl_params)))
+            self.gen = ros.add(RasterGenerator(context=self.ctx, parameter_overrides=[
+                Parameter("scan.duration_s", value=n / 20000.0), *gen_params]))
             self.nodes += [self.ctrl, self.gen]
         self.samples = []
         self.plant.on_sample = lambda *a: self.samples.append(a)
-        self.stop = False
-        self.thread = threading.Thread(target=spin_nodes, args=(self.nodes, self.ctx),
-                                       kwargs=dict(should_stop=lambda: self.stop or self.plant.done), daemon=True)
-        self.tester = rclpy.create_node("tester", context=self.ctx)
-        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.tester)
+        self.ticks = 0
+        self.thread = ros.spin_in_thread(self.nodes, should_stop=lambda: self.plant.done, on_tick=self._tick)
+        self.tester = ros.node("tester")
+        self.ex = ros.executor(self.tester)
+
+    def _tick(self, now):
+        self.ticks += 1
+
+    @property
+    def stop(self):
+        return self.ros.stop
+
+    @stop.setter
+    def stop(self, value):
+        self.ros.stop = value
 
     def start(self):
         self.thread.start()
@@ -98,18 +100,24 @@ class Graph:
         assert future.done(), "no answer from the parameter service"
         return future.result()
 
+    def polled_twice(self, what):
+        """Until the loop has polled its nodes twice more: a turn that began before a change is over."""
+        t = self.ticks
+        wait_for(lambda: self.ticks >= t + 2, 10, what)
+
     def close(self):
-        self.stop = True
-        self.thread.join(10)
-        for n in self.nodes + [self.tester]:
-            n.destroy_node()
-        self.ex.shutdown()
-        self.ctx.try_shutdown()
+        self.ros.close()
 
 
-def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(voltage):
+@pytest.fixture
+def graph(ros):
+    """``graph(n, ...)``: a Graph on the test's own context (see Graph), closed after the test."""
+    return lambda *args, **kwargs: Graph(ros, *args, **kwargs)
+
+
+def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(graph, voltage):
     n = 6000
-    g = Graph(n, ctrl_params=[Parameter("controller.enabled", value=False),
+    g = graph(n, ctrl_params=[Parameter("controller.enabled", value=False),
                               Parameter("retransmit_s", value=5.0)],
               plant_params=[Parameter("timeout_s", value=30.0), Parameter("retransmit_s", value=5.0)]).start()
     try:
@@ -143,12 +151,12 @@ def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(
 
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
-def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
+def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs(graph):
     from piezo_scanner.ros.cpu import in_force
 
     before = in_force()
     n = 40000
-    g = Graph(n)
+    g = graph(n)
     assert not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active  # not before the loop starts
     g.start()
     try:
@@ -163,39 +171,37 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs():
 
 
 @pytest.mark.skipif(not os.access("/dev/cpu_dma_latency", os.W_OK), reason="/dev/cpu_dma_latency not writable")
-def test_a_controller_whose_plant_went_away_gives_the_request_up():
+def test_a_controller_whose_plant_went_away_gives_the_request_up(graph):
     from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 
-    g = Graph(40000, plant_params=[Parameter("timeout_s", value=30.0)])
+    g = graph(40000, plant_params=[Parameter("timeout_s", value=30.0)])
     g.start()
     try:
         wait_for(lambda: g.ctrl.cpu_latency.active, what="the controller's request held")
         g.stop = True  # the plant (and the whole composed loop) stops answering
         g.thread.join(10)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < IDLE_RELEASE_S + 0.5:
+
+        def poll():
             g.ctrl.poll(time.monotonic())
             time.sleep(0.05)
+
+        wait_for(lambda: not g.ctrl.cpu_latency.active, IDLE_RELEASE_S + 0.5, "the request given up", poll=poll)
         assert not g.ctrl.cpu_latency.active
     finally:
         g.close()
 
 
-def test_a_bad_cpu_latency_is_refused_by_name():
+def test_a_bad_cpu_latency_is_refused_by_name(ros):
     from piezo_scanner.core.errors import ConfigError
 
-    ctx = init_context([])
-    try:
-        with pytest.raises(ConfigError) as e:
-            PlantEmulator(context=ctx, parameter_overrides=[Parameter("cpu_wake_latency_us", value=-5)])
-        assert "cpu_wake_latency_us" in str(e.value) and "[-1, 1000000]" in str(e.value)
-    finally:
-        ctx.try_shutdown()
+    with pytest.raises(ConfigError) as e:
+        PlantEmulator(context=ros.ctx, parameter_overrides=[Parameter("cpu_wake_latency_us", value=-5)])
+    assert "cpu_wake_latency_us" in str(e.value) and "[-1, 1000000]" in str(e.value)
 
 
-def test_plant_times_out_drives_zero_and_resumes():
+def test_plant_times_out_drives_zero_and_resumes(graph):
     """The controller stops answering: the plant waits timeout_s, drives zero, flags a fault; it resumes."""
-    g = Graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0),
+    g = graph(0, plant_params=[Parameter("timeout_s", value=0.05), Parameter("retransmit_s", value=10.0),
                                Parameter("min_clock_subscribers", value=0)], with_controller=False)
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
     from piezo_scanner.ros.ros_io import SAMPLE_QOS, STATUS_QOS
@@ -207,10 +213,7 @@ def test_plant_times_out_drives_zero_and_resumes():
     g.start()
     try:
         def spin_until(pred, what):
-            t0 = time.monotonic()
-            while not pred():
-                g.ex.spin_once(timeout_sec=0.01)
-                assert time.monotonic() - t0 < 20, what
+            wait_for(pred, 20, what, poll=lambda: g.ex.spin_once(timeout_sec=0.01))
 
         spin_until(lambda: pub.get_subscription_count() > 0, "plant discovery")
         for k in range(3):
@@ -229,7 +232,7 @@ def test_plant_times_out_drives_zero_and_resumes():
                    "rejections")
         # the controller answers again: the loop resumes and the fault clears
         g.plant.timeout_s = 5.0
-        time.sleep(0.1)
+        g.polled_twice("the plant to poll with the new timeout")  # (no zero drive of the old one in flight)
         k = g.plant.side.next_sample
         pub.publish(DriveCommand(sample=k, x_plus=2.0, y_plus=0.0))
         spin_until(lambda: any(m.sample == k for m in got) and not g.plant.side.faults, "resume")
@@ -241,7 +244,7 @@ def test_plant_times_out_drives_zero_and_resumes():
     assert samples == sorted(set(samples))  # every sample once, in order
 
 
-def test_plant_starts_only_once_the_generator_can_hear_clock():
+def test_plant_starts_only_once_the_generator_can_hear_clock(graph):
     """The generator paces its reference blocks by /clock: a loop started before it hears /clock would stall
     four blocks in (the plant would then time out and drive zero). The plant waits for a /clock subscriber."""
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
@@ -250,23 +253,23 @@ def test_plant_starts_only_once_the_generator_can_hear_clock():
 
     # a /clock of its own: no reader left over from another test in this domain can start the loop
     clock = "/clock_wait_test"
-    g = Graph(0, with_controller=False, plant_args=["--ros-args", "-r", f"/clock:={clock}"])
+    g = graph(0, with_controller=False, plant_args=["--ros-args", "-r", f"/clock:={clock}"])
     pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
     got = []
     g.tester.create_subscription(Measurement, "measurement", lambda m: got.append(m.sample), SAMPLE_QOS)
     g.start()
     try:
-        def spin_for(seconds, pred=lambda: False):
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < seconds and not pred():
-                pub.publish(DriveCommand(sample=0, x_plus=1.0, y_plus=0.0))  # as the controller retransmits
-                g.ex.spin_once(timeout_sec=0.05)
+        def retransmit():
+            pub.publish(DriveCommand(sample=0, x_plus=1.0, y_plus=0.0))  # as the controller retransmits
+            g.ex.spin_once(timeout_sec=0.05)
 
         wait_for(lambda: pub.get_subscription_count() > 0, what="plant discovery")
-        spin_for(1.0)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.0:  # the thing under test: 1 s of drives, no start without a /clock reader
+            retransmit()
         assert got == [] and not g.plant.side.started
         g.tester.create_subscription(Clock, clock, lambda m: None, CLOCK_QOS)
-        spin_for(20.0, lambda: bool(got))
+        wait_for(lambda: bool(got), 20.0, "the first measurement once /clock has a reader", poll=retransmit)
         assert got and got[0] == 0
     finally:
         g.close()
@@ -295,15 +298,20 @@ def test_ctrl_c_on_run_stops_cleanly_and_keeps_the_samples(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.app.cli", "run", "--duration", "60", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
                          start_new_session=True)
+    out_lines, err_lines = Lines(p.stdout), Lines(p.stderr)
     try:
-        t0 = time.monotonic()
-        buf = ""
-        while "samples" not in buf or "t_sim   0.000" in buf.splitlines()[-1]:
-            buf += p.stderr.readline()
-            assert time.monotonic() - t0 < 60 and p.poll() is None, buf
-        time.sleep(0.5)
+        def moving(count):
+            """``count`` progress lines past t_sim 0 (the loop runs; one more: it has run on for a while)."""
+            assert p.poll() is None, err_lines.text
+            return sum("samples" in ln and "t_sim   0.000" not in ln for ln in err_lines.lines) >= count
+
+        wait_for(lambda: moving(1), 60, "the loop's progress")
+        wait_for(lambda: moving(2), 60, "the next progress line")
         os.killpg(p.pid, signal.SIGINT)
-        stdout, stderr = p.communicate(timeout=30)
+        p.wait(timeout=30)
+        out_lines.join(30)
+        err_lines.join(30)
+        stdout, stderr = out_lines.text, err_lines.text
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
