@@ -21,6 +21,7 @@ from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.recordings.mcap_io import SEPARATOR, McapWriter  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
 from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
@@ -117,44 +118,62 @@ def test_never_overwrites_without_force(tmp_path):
     assert r.returncode == 2 and "--force" in r.stderr and path.read_bytes() == b"keep me"
 
 
-def _recorder_with_publisher(tmp_path, n, sig):
-    """A recorder process, n measurements published at it, then signal ``sig``; returns the file path."""
+CHUNK = 65536  # the recorder's chunk_size: 64 KiB of records, about 720 measurements (91 bytes each)
+
+
+def _written(path: str) -> int:
+    """The measurements in the completed chunks of a file being written (0 before its first)."""
+    from piezo_scanner.recordings.mcap_io import iter_raw
+
+    try:
+        return sum(1 for _ in iter_raw(path, recover=True))
+    except (PiezoScannerError, OSError):
+        return 0
+
+
+def _recorder_with_publisher(ros, tmp_path, n, sig):
+    """A recorder process, n measurements published at it, then signal ``sig`` once it has written all but the
+    last (unfinished) chunk; returns the file path, its exit code and its stderr."""
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
     p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={path}",
-                          "-p", "chunk_size:=65536", "-p", "topics:=[measurement]"],
+                          "-p", f"chunk_size:={CHUNK}", "-p", "topics:=[measurement]"],
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node("feeder", context=ctx)
-    pub = node.create_publisher(msgs.Measurement, "measurement", SAMPLE_QOS)
     try:
-        t0 = time.monotonic()
-        while pub.get_subscription_count() == 0:
-            time.sleep(0.05)
-            assert time.monotonic() - t0 < 30 and p.poll() is None, p.stderr.read() if p.poll() is not None else ""
+        out, err = Lines(p.stdout), Lines(p.stderr)
+
+        def running():
+            assert p.poll() is None, err.text
+            return True
+
+        pub = ros.node("feeder").create_publisher(msgs.Measurement, "measurement", SAMPLE_QOS)
+        wait_for(lambda: running() and pub.get_subscription_count() > 0, 30, "the recorder's subscription",
+                 interval_s=0.05)
         for k in range(n):
             pub.publish(wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0))
         from rclpy.duration import Duration
 
         assert pub.wait_for_all_acked(Duration(seconds=20))
-        time.sleep(0.5)  # let the recorder take and write what it has received
+        # the recorder has taken and written what it has received: every chunk but the one it is filling
+        wait_for(lambda: running() and _written(path) >= n - 2 * CHUNK // 91, 30,
+                 "the recorder to write what it has received", interval_s=0.1,
+                 detail=lambda: f"{_written(path)} of {n} written")
         os.killpg(p.pid, sig)
-        out, err = p.communicate(timeout=30)
+        p.wait(timeout=30)
+        out.join(30)
+        err.join(30)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
-        node.destroy_node()
-        ctx.try_shutdown()
-    return path, p.returncode, err
+    return path, p.returncode, err.text
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_sigint_and_sigterm_finish_a_valid_file(tmp_path, sig):
-    path, code, err = _recorder_with_publisher(tmp_path, 20000, sig)
+def test_sigint_and_sigterm_finish_a_valid_file(ros, tmp_path, sig):
+    path, code, err = _recorder_with_publisher(ros, tmp_path, 20000, sig)
     assert code == 0 and "Traceback" not in err, err
     rec = load(path)
     assert not rec.recovered
@@ -162,8 +181,8 @@ def test_sigint_and_sigterm_finish_a_valid_file(tmp_path, sig):
     assert rec.metadata["piezo_scanner.recording"]["gaps"] == {"measurement": []}
 
 
-def test_sigkill_leaves_the_completed_chunks_readable(tmp_path):
-    path, code, _ = _recorder_with_publisher(tmp_path, 30000, signal.SIGKILL)
+def test_sigkill_leaves_the_completed_chunks_readable(ros, tmp_path):
+    path, code, _ = _recorder_with_publisher(ros, tmp_path, 30000, signal.SIGKILL)
     assert code == -signal.SIGKILL
     with pytest.raises(Exception):
         with open(path, "rb") as fh:
@@ -186,31 +205,26 @@ def _per_topic(path):
 
 
 @pytest.mark.parametrize("rate", [0.0, 4.0])
-def test_recording_a_replay_gives_the_same_messages(tmp_path, rate):
+def test_recording_a_replay_gives_the_same_messages(ros, tmp_path, rate):
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import spin_nodes
     from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.replay_node import Replay
-    from piezo_scanner.ros.ros_io import init_context
 
     a, b = "bags/pvpf_feedforward.mcap", str(tmp_path / "b.mcap")  # an example recording of bags/
-    ctx = init_context([])
-    rec = Recorder(context=ctx, parameter_overrides=[Parameter("output", value=b),
-                                                     Parameter("topics", value=["drive", "measurement"])])
-    rep = Replay(context=ctx, parameter_overrides=[Parameter("file", value=a), Parameter("rate", value=rate),
-                                                   Parameter("topics", value=["/drive", "/measurement"]),
-                                                   Parameter("wait_for_subscribers", value=1)])
+    ctx = ros.ctx
+    rec = ros.add(Recorder(context=ctx, parameter_overrides=[Parameter("output", value=b),
+                                                             Parameter("topics", value=["drive", "measurement"])]))
+    rep = ros.add(Replay(context=ctx, parameter_overrides=[Parameter("file", value=a), Parameter("rate", value=rate),
+                                                           Parameter("topics", value=["/drive", "/measurement"]),
+                                                           Parameter("wait_for_subscribers", value=1)]))
     t0 = time.monotonic()
-    try:
-        spin_nodes([rec, rep], ctx, should_stop=lambda: rep.done)
-        spin_nodes([rec], ctx, should_stop=lambda: rec.counts["measurement"] >= 5000 or time.monotonic() - t0 > 30)
-        wall = time.monotonic() - t0
-        rec.finish()
-    finally:
-        rec.destroy_node()
-        rep.destroy_node()
-        ctx.try_shutdown()
+    spin_nodes([rec, rep], ctx, should_stop=lambda: rep.done)
+    spin_nodes([rec], ctx, should_stop=lambda: rec.counts["measurement"] >= 5000 or time.monotonic() - t0 > 30)
+    wall = time.monotonic() - t0
+    rec.finish()
+    ros.close()
     A, B = _per_topic(a), _per_topic(b)
     for topic in ("/drive", "/measurement"):
         assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], topic  # same payloads, same order
@@ -219,7 +233,7 @@ def test_recording_a_replay_gives_the_same_messages(tmp_path, rate):
         assert wall >= 0.8 * 0.25 / rate  # the recorded timing (0.25 s simulated), scaled
 
 
-def test_discovery_finds_the_graphs_topics(tmp_path):
+def test_discovery_finds_the_graphs_topics(ros, tmp_path):
     """With discover, the recorder also subscribes to topics of our types it finds (e.g. a namespaced graph)."""
     from rclpy.parameter import Parameter
 
@@ -228,24 +242,21 @@ def test_discovery_finds_the_graphs_topics(tmp_path):
     from piezo_scanner.ros.pvpf_controller_node import PVPFController
     from piezo_scanner.ros.raster_generator_node import RasterGenerator
     from piezo_scanner.ros.recorder_node import Recorder
-    from piezo_scanner.ros.ros_io import init_context
 
     path = str(tmp_path / "d.mcap")
-    ctx = init_context([])
+    ctx = ros.ctx
     ns = ["--ros-args", "-r", "__ns:=/scanner2"]
-    rec = Recorder(context=ctx, parameter_overrides=[Parameter("output", value=path),
-                                                     Parameter("topics", value=["clock"]),
-                                                     Parameter("discover", value=True)])
-    plant = PlantEmulator(context=ctx, cli_args=ns, parameter_overrides=[Parameter("max_samples", value=20000)])
-    nodes = [rec, plant, PVPFController(context=ctx, cli_args=ns),
-             RasterGenerator(context=ctx, cli_args=ns, parameter_overrides=[Parameter("scan.duration_s", value=1.0)])]
-    try:
-        spin_nodes(nodes, ctx, should_stop=lambda: plant.done)
-        rec.finish()
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        ctx.try_shutdown()
+    rec = ros.add(Recorder(context=ctx, parameter_overrides=[Parameter("output", value=path),
+                                                             Parameter("topics", value=["clock"]),
+                                                             Parameter("discover", value=True)]))
+    plant = ros.add(PlantEmulator(context=ctx, cli_args=ns,
+                                  parameter_overrides=[Parameter("max_samples", value=20000)]))
+    ctrl = ros.add(PVPFController(context=ctx, cli_args=ns))
+    gen = ros.add(RasterGenerator(context=ctx, cli_args=ns,
+                                  parameter_overrides=[Parameter("scan.duration_s", value=1.0)]))
+    spin_nodes([rec, plant, ctrl, gen], ctx, should_stop=lambda: plant.done)
+    rec.finish()
+    ros.close()
     counts = load(path).counts
     assert counts.get("/scanner2/measurement", 0) > 1000 and counts.get("/scanner2/drive", 0) > 1000
     # the plant's clock is its graph's (/scanner2/clock); the recorder's own 'clock' is the root one's, silent here
