@@ -16,6 +16,7 @@ import pytest
 
 from piezo_scanner.ros.cpu import DEVICE, CpuLatencyRequest, allowed_cores, in_force, pin_process
 from piezo_scanner.core.errors import ConfigError
+from common import Lines, catches, wait_for
 
 WRITABLE = os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)
 needs_device = pytest.mark.skipif(not WRITABLE, reason=f"{DEVICE} is not writable here")
@@ -129,30 +130,19 @@ def test_plant_process_pins_itself_with_the_cpu_core_parameter():
     p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node", "--ros-args", "-p",
                           f"cpu_core:={core}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                          start_new_session=True)
+    out = Lines(p.stdout)
+    lines = out.lines
     try:
-        lines = []
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 60:
-            line = p.stdout.readline()
-            lines.append(line)
-            if "waiting for 'drive'" in line or not line:
-                break
+        wait_for(lambda: out.has("waiting for 'drive'") or out.ended, 60, "the plant's start-up lines")
         assert any(f"pinned to CPU core {core}" in x for x in lines), lines
         # Ctrl-C ends the node cleanly once it is built (its handler caught, not the start-up's default action):
         # a process pinned to one core with the middleware's threads may take a few ms to get there
-        t1 = time.monotonic()
-        while not _catches(p.pid, signal.SIGINT) and time.monotonic() - t1 < 10:
-            time.sleep(0.01)
+        wait_for(lambda: catches(p.pid, signal.SIGINT), 10, "the plant to catch SIGINT")
         tids = os.listdir(f"/proc/{p.pid}/task")
         assert len(tids) > 1  # the middleware's threads too
         assert {tuple(sorted(os.sched_getaffinity(int(t)))) for t in tids} == {(core,)}
     finally:
         os.killpg(p.pid, signal.SIGINT)
-        assert p.wait(timeout=30) == 0, lines + [p.stdout.read()]
-
-
-def _catches(pid: int, sig: int) -> bool:
-    """Whether the process has a handler of its own for ``sig`` (SigCgt of /proc/PID/status)."""
-    with open(f"/proc/{pid}/status") as fh:
-        mask = next(int(ln.split()[1], 16) for ln in fh if ln.startswith("SigCgt:"))
-    return bool(mask >> (sig - 1) & 1)
+        code = p.wait(timeout=30)
+        out.join(30)
+        assert code == 0, lines
