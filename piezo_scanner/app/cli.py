@@ -88,6 +88,9 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of `piezo-scanner` and its subcommands; each sets ``func`` to its
+    ``cmd_*`` handler. Its own usage errors exit 2.
+    """
     p = _Parser(prog="piezo-scanner", description="Emulated piezoelectric tube scanner (Bhikkaji et al., 2007).")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -199,6 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_design(args) -> int:
+    """`piezo-scanner design`: PVPF/PPF pole placement (eqs. 29-50) for the config's plant, poles
+    from --poles or the open-loop pair shifted by --shift (rad/s), discretized at --rate (Hz);
+    prints the design and its closed-loop analysis (or JSON). An unstable closed loop is
+    refused (exit 2) unless --allow-unstable. Returns 0.
+    """
     from piezo_scanner.core.config import get_float, load_params, resolve_config
     from piezo_scanner.core.design_report import design_summary, format_summary
     from piezo_scanner.core.plant import axis_model_from_params
@@ -234,6 +242,10 @@ def cmd_design(args) -> int:
 
 
 def cmd_simulate(args) -> int:
+    """`piezo-scanner simulate`: the offline run (no ROS graph) of instrument, controller and raster
+    generator; prints the metrics (or JSON), writes --out (.mcap or .npz) and --plot (PNG).
+    An unstable closed loop is refused (exit 2) unless --allow-unstable. Returns 0.
+    """
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import save_run
     from piezo_scanner.instrument.simulator import simulate
@@ -367,6 +379,11 @@ def _print_metrics(head: str, metrics: dict) -> None:
 
 
 def cmd_run(args) -> int:
+    """`piezo-scanner run`: the scan through the ROS 2 graph (lock-step, simulated time), composed
+    or one process per node, recorded to --out (.mcap by the recorder node, or .npz); prints
+    the metrics. Returns 130 when interrupted (partial results kept), 3 when the recording
+    misses samples or has no summary, else 0.
+    """
     import os
 
     from piezo_scanner.recordings.write import save_run
@@ -438,6 +455,9 @@ def _existing_file(path: str) -> str:
 
 
 def cmd_analyze(args) -> int:
+    """`piezo-scanner analyze`: the scan metrics of a recording (.mcap), printed or as JSON;
+    with --allow-gaps over its longest stretch without missing samples. Returns 0.
+    """
     from piezo_scanner.recordings.analysis import analyze
 
     m = analyze(_existing_file(args.file), args.frequency, allow_gaps=args.allow_gaps)
@@ -464,6 +484,9 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    """`piezo-scanner replay`: publish a recording again with its timing in simulated time,
+    scaled by --rate (0: as fast as possible). Returns 130 when interrupted, else 0.
+    """
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import StopFlag, spin_nodes
@@ -490,6 +513,10 @@ def cmd_replay(args) -> int:
 
 
 def cmd_identify(args) -> int:
+    """`piezo-scanner identify`: H1 FRFs, coherence and the Table I/II fits (closed loop: a
+    G_dx of --order) of a sweep or multisine recording; printed or as JSON, optionally
+    saved (--save JSON, --plot PNG, --frf NPZ). Returns 0.
+    """
     from piezo_scanner.app.plots import plot_frf
     from piezo_scanner.ident.identify import format_identification, identify, load_experiment
 
@@ -529,6 +556,9 @@ def cmd_identify(args) -> int:
 
 
 def cmd_report(args) -> int:
+    """`piezo-scanner report`: the paper's experiments on the emulator, PNG figures, report.json
+    and report.md in --out (refused, exit 2, if it holds a report, unless --force). Returns 0.
+    """
     import os
 
     from piezo_scanner.app.report import Settings, make_report
@@ -547,6 +577,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_plot(args) -> int:
+    """`piezo-scanner plot`: PNGs of a recording in --out; prints their paths. Returns 0."""
     import os
 
     from piezo_scanner.app.plots import plot_recording
@@ -558,6 +589,10 @@ def cmd_plot(args) -> int:
 
 
 def cmd_plot_hysteresis(args) -> int:
+    """`piezo-scanner plot-hysteresis`: voltage against charge drive, closed-loop sine
+    (Figs. 18-19): hysteresis widths (%) printed (or JSON), hysteresis.png in --out.
+    Returns 0.
+    """
     import os
 
     from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison, last_period
@@ -649,6 +684,10 @@ def _remove_cut_short(paths: list[str], since: float) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run `piezo-scanner` on ``argv`` (default sys.argv[1:]); the exit code: the handler's, 2 for
+    bad input (a PiezoScannerError or ValueError, or an output that cannot be written: what
+    was cut short is removed), 130 when interrupted. Usage errors exit 2 from the parser.
+    """
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
     import time

@@ -45,6 +45,11 @@ FIGURES = {
 
 @dataclass
 class Settings:
+    """The settings of a report: ``short`` (CI: short sweeps and scans), ``offline`` (the offline
+    simulator instead of the graph), the triangle's amplitude (V) and frequency (Hz), and the
+    charge-drive amplitude (uC, Fig. 28).
+    """
+
     short: bool = False
     offline: bool = False
     amplitude_V: float = 30.0
@@ -53,23 +58,32 @@ class Settings:
 
     @property
     def period_samples(self) -> int:
+        """Samples per period of the swept sine: 4096 when short, else 8192."""
         return 4096 if self.short else 8192
 
     @property
     def sweep_periods(self) -> int:
+        """Periods per swept-sine run, the first skipped as the transient: 2 when short, else 4."""
         return 2 if self.short else 4  # the first is skipped as the start transient
 
     @property
     def scan_s(self) -> float:
+        """Duration of a triangle scan, s: 0.2 when short, else 0.35."""
         return 0.2 if self.short else 0.35  # open loop needs 166 ms to settle
 
     @property
     def image_lines(self) -> int:
+        """Rows of the AFM images: 16 when short, else 64."""
         return 16 if self.short else 64
 
 
 @dataclass
 class Report:
+    """A report being made: its directory, settings, the rows (figures, the paper's claim, the
+    emulator's result) of report.md, the numbers of report.json, the runs and samples so far,
+    whether it was interrupted, and its start (time.monotonic(), s).
+    """
+
     out_dir: str
     settings: Settings
     rows: list = field(default_factory=list)  # (figures, claim, ours)
@@ -80,9 +94,11 @@ class Report:
     t0: float = field(default_factory=time.monotonic)
 
     def path(self, name: str) -> str:
+        """The path of the file ``name`` in the report's directory."""
         return os.path.join(self.out_dir, name)
 
     def claim(self, figs: str, paper: str, ours: str) -> None:
+        """Add a row (figures, the paper's claim, ours) to report.md; ours is marked when short."""
         if self.settings.short:
             ours += f" ({SHORT_NOTE})"
         self.rows.append((figs, paper, ours))
@@ -117,6 +133,7 @@ class Runner:
 
 
 def run_mode(rep: Report) -> str:
+    """How the report's runs are made, for its text: 'offline simulator' or 'through the graph'."""
     return "offline simulator" if rep.settings.offline else "through the graph"
 
 
@@ -411,6 +428,9 @@ def _nm(v) -> str:
 
 
 def write_markdown(rep: Report) -> str:
+    """Write report.md (header, the table of rows, the figures by group) in the report's
+    directory; returns its path.
+    """
     s = rep.settings
     lines = ["# piezo_scanner: the paper's experiments on the emulator", "",
              "Bhikkaji, Ratnam, Fleming, Moheimani, *High-performance control of piezoelectric tube scanners*, "
@@ -437,6 +457,12 @@ def write_markdown(rep: Report) -> str:
 
 def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "config/voltage.yaml",
                 charge: str = "config/charge.yaml", progress=sys.stderr) -> Report:
+    """Run the paper's experiments (voltage drive, hysteresis, charge drive, AFM images) with the
+    configs ``voltage`` and ``charge``; the PNGs, report.json and report.md go to ``out_dir``.
+    Progress lines go to ``progress`` (None: none). A PiezoScannerError for an amplitude
+    outside (0, 35] V. report.json and report.md are written even when a step fails; on
+    Ctrl-C ``interrupted`` is set and the KeyboardInterrupt raised again. Returns the Report.
+    """
     settings = settings or Settings()
     if not (math.isfinite(settings.amplitude_V) and 0 < settings.amplitude_V <= 35):
         raise PiezoScannerError(f"parameter '--amplitude': {settings.amplitude_V} (accepted: (0, 35] V: the "

@@ -41,6 +41,7 @@ class StateSpace:
     dt: float | None = None
 
     def poles(self) -> np.ndarray:
+        """Eigenvalues of A: rad/s when continuous, points of the z-plane when discrete."""
         return np.linalg.eigvals(self.A) if self.A.size else np.zeros(0, complex)
 
     def freqresp(self, omega: np.ndarray) -> np.ndarray:
@@ -76,18 +77,22 @@ class AxisModel:
 
     @property
     def zeta(self) -> float:
+        """Damping ratio of the mode, dimensionless: ``two_zeta_omega / (2 omega)``."""
         return self.two_zeta_omega / (2.0 * self.omega)
 
     @property
     def Psi1(self) -> float:
+        """Psi1 of eq. (10), the input gain of the mode: ``k1``."""
         return self.k1
 
     @property
     def Psi2(self) -> float:
+        """Psi2 of eq. (11), the output gain of the mode: 1."""
         return 1.0
 
     @property
     def d(self) -> float:
+        """Feed-through d of eq. (11): ``d1``."""
         return self.d1
 
     @property
@@ -97,19 +102,21 @@ class AxisModel:
 
     @property
     def channel_names(self) -> tuple[str, str]:
+        """The paper's names of (feedback, displacement) channel: (G_vv, G_dv) or (G_qq, G_dq)."""
         return CHANNEL_NAMES[self.drive]
 
     # --- transfer functions ------------------------------------------------
     def den(self) -> np.ndarray:
+        """Shared denominator ``[1, 2 zeta omega, omega^2]`` in descending powers of s."""
         return np.array([1.0, self.two_zeta_omega, self.omega_sq])
 
     def tf_y(self) -> tuple[np.ndarray, np.ndarray]:
-        """G_vv (or G_qq) as (num, den) in descending powers of s."""
+        """G_vv (or G_qq), eq. (5) / (63), as (num, den) in descending powers of s."""
         num = self.d1 * self.den() + np.array([0.0, 0.0, self.k1])
         return num, self.den()
 
     def tf_d(self) -> tuple[np.ndarray, np.ndarray]:
-        """G_dv (or G_dq) as (num, den)."""
+        """G_dv (or G_dq), eq. (6) / (64), as (num, den)."""
         return np.array([self.c1, self.c2, self.c3]), self.den()
 
     def poles(self) -> np.ndarray:
@@ -117,22 +124,26 @@ class AxisModel:
         return np.roots(self.den())
 
     def dc_gain_y(self) -> float:
+        """G_y(0) = k1 / omega^2 + d1: V per V (voltage drive) or per Table II's charge unit."""
         return self.k1 / self.omega_sq + self.d1
 
     def dc_gain_d(self) -> float:
+        """G_d(0) = c3 / omega^2: um per V (voltage drive) or per Table II's charge unit."""
         return self.c3 / self.omega_sq
 
     def G_y(self, s: np.ndarray | complex) -> np.ndarray:
+        """G_vv or G_qq, eq. (5) / (63), at the complex frequency s (rad/s): V per unit input."""
         s = np.asarray(s, complex)
         return self.k1 / (s * s + self.two_zeta_omega * s + self.omega_sq) + self.d1
 
     def G_d(self, s: np.ndarray | complex) -> np.ndarray:
+        """G_dv or G_dq, eq. (6) / (64), at the complex frequency s (rad/s): um per unit input."""
         s = np.asarray(s, complex)
         return (self.c1 * s * s + self.c2 * s + self.c3) / (s * s + self.two_zeta_omega * s + self.omega_sq)
 
     # --- state space, eqs. (10)-(11) --------------------------------------
     def state_space(self) -> StateSpace:
-        """States [x, xdot]; input u; outputs [y, d] = [G_y u, G_d u]."""
+        """Eqs. (10)-(11): states [x, xdot]; input u; outputs [y, d] = [G_y u, G_d u] (V, um)."""
         a = self.two_zeta_omega
         A = np.array([[0.0, 1.0], [-self.omega_sq, -a]])
         B = np.array([[0.0], [self.Psi1]])
@@ -171,6 +182,7 @@ class AxisModel:
                          self.d1, self.c1, self.c2 * a2, self.c3 * a2)
 
     def as_dict(self) -> dict[str, float | str]:
+        """The drive and the seven parameters of Table I/II, by name (for JSON)."""
         return {"drive": self.drive, "k1": self.k1, "two_zeta_omega": self.two_zeta_omega,
                 "omega_sq": self.omega_sq, "d1": self.d1, "c1": self.c1, "c2": self.c2, "c3": self.c3}
 
@@ -200,4 +212,5 @@ def load_axis_model(path: str, drive: str | None = None) -> AxisModel:
 
 
 def default_config_for(drive: str) -> str:
+    """The params file of ``drive`` by :func:`resolve_config`: the package's config/<drive>.yaml."""
     return resolve_config(drive)

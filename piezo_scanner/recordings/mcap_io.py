@@ -35,6 +35,9 @@ def _msg_dirs() -> list[str]:
 
 
 def msg_text(pkg: str, name: str) -> str:
+    """The text of ``pkg/msg/name.msg``, from the first of the share/ directories (the venv,
+    AMENT_PREFIX_PATH) or msg_defs/ that holds it; a PiezoScannerError naming them if none does.
+    """
     for d in _msg_dirs():
         path = os.path.join(d, pkg, "msg", f"{name}.msg")
         if os.path.exists(path):
@@ -142,6 +145,10 @@ class McapWriter:
         self.closed = False
 
     def add_topic(self, topic: str, type_name: str, qos: str) -> int:
+        """The channel id of ``topic``: registered on first call, with message encoding cdr, the
+        ros2msg schema of ``type_name`` (registered once per type) and ``qos`` (see
+        :func:`qos_yaml`) as offered_qos_profiles; a topic already added keeps its channel.
+        """
         if topic in self.channels:
             return self.channels[topic]
         if type_name not in self._schemas:
@@ -154,13 +161,19 @@ class McapWriter:
         return cid
 
     def write(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
+        """Append one CDR message to ``channel``: ``publish_time_ns`` the sample's simulated
+        stamp, ns; ``log_time_ns`` the recorder's wall-clock receive time, ns since the epoch
+        (written offline: the simulated time too).
+        """
         self._w.add_message(channel_id=channel, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
                             sequence=sequence)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
+        """Add a metadata record ``name``, its values written as strings."""
         self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
 
     def finish(self) -> None:
+        """Write the summary and footer and close the file; a second call does nothing."""
         if not self.closed:
             self._w.finish()
             self._fh.close()
@@ -235,6 +248,7 @@ def _reason(exc: Exception) -> str:
 
 
 def read_metadata(path: str) -> dict[str, dict[str, str]]:
+    """name -> {key: value} of every metadata record of the MCAP file at ``path``."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as fh:
