@@ -17,6 +17,7 @@ from rclpy.serialization import deserialize_message  # noqa: E402
 from piezo_scanner.recordings import cdr as wire  # noqa: E402
 from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context  # noqa: E402
 from piezo_scanner.ros.run_graph import node_command, spawn_node, start_node_processes  # noqa: E402
+from common import wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 
@@ -75,14 +76,13 @@ class Listener:
         self.status_log.append(msg)
 
     def spin_until(self, pred, timeout, what, procs=None):
-        t0 = time.monotonic()
-        while not pred():
-            self.loop.spin_once(0.01)
-            if time.monotonic() - t0 > timeout:
-                states = {k: p.poll() for k, p in (procs or {}).items()}
-                raise AssertionError(f"timed out after {timeout} s waiting for {what}; newest sample "
-                                     f"{max(self.meas, default=-1)}; processes {states}; status "
-                                     f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }")
+        """common.wait_for, taking the messages meanwhile; on a timeout, the state of the loop and processes."""
+        def state():
+            states = {k: p.poll() for k, p in (procs or {}).items()}
+            return (f"newest sample {max(self.meas, default=-1)}; processes {states}; status "
+                    f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }")
+
+        wait_for(pred, timeout, what, poll=lambda: self.loop.spin_once(0.01), detail=state)
 
     def newest(self):
         return max(self.meas, default=-1)
@@ -305,10 +305,8 @@ def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
             got = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False,
                                        extra_args=["-r", f"__ns:=/{ns}"])
             procs.update({f"{ns}/{k}": p for k, p in got.items()})
-        t0 = time.monotonic()
-        while any(p.poll() is None for p in procs.values()):
-            assert time.monotonic() - t0 < 90, {k: p.poll() for k, p in procs.items()}
-            time.sleep(0.05)
+        wait_for(lambda: all(p.poll() is not None for p in procs.values()), 90, "both graphs to finish",
+                 interval_s=0.05, detail=lambda: {k: p.poll() for k, p in procs.items()})
         assert {k: p.returncode for k, p in procs.items()} == {k: 0 for k in procs}
     finally:
         stop_all(procs)

@@ -1,8 +1,6 @@
 """Who may change what while a scan runs, with real node processes and a parameter client in this process: an
 amplitude that would reach the rails is refused with the reason and the scan goes on unsaturated; one within the
 rails is taken from the next block on; a timeout_s of 1 ms is refused."""
-import time
-
 import numpy as np
 import pytest
 
@@ -13,6 +11,7 @@ from rclpy.serialization import deserialize_message  # noqa: E402
 
 from piezo_scanner.ros.ros_io import REFERENCE_QOS  # noqa: E402
 from piezo_scanner.ros.run_graph import start_node_processes  # noqa: E402
+from common import wait_for  # noqa: E402
 from test_faults_graph import PARAMS, RATE_HZ, Listener, ended_by_themselves, stop_all  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
@@ -44,17 +43,11 @@ class ParamSetter(Listener):
         cli = self.clients.get(node)
         if cli is None:
             cli = self.clients[node] = AsyncParameterClient(self.client_node, node)
-            t0 = time.monotonic()
-            while not cli.services_are_ready():
-                assert time.monotonic() - t0 < 20, f"no parameter services of {node}"
-                self.ex.spin_once(timeout_sec=0.01)
-                self.loop.spin_once(0.001)
+            wait_for(cli.services_are_ready, 20, f"the parameter services of {node}",
+                     poll=lambda: self.ex.spin_once(timeout_sec=0.01) or self.loop.spin_once(0.001))
         fut = cli.set_parameters([Parameter(name, value=value)])
-        t0 = time.monotonic()
-        while not fut.done():
-            assert time.monotonic() - t0 < 20, f"no answer from {node}"
-            self.ex.spin_once(timeout_sec=0.005)
-            self.loop.spin_once(0.001)
+        wait_for(fut.done, 20, f"an answer from {node}",
+                 poll=lambda: self.ex.spin_once(timeout_sec=0.005) or self.loop.spin_once(0.001))
         return fut.result().results[0]
 
     def close(self):
