@@ -122,7 +122,8 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
     from rosgraph_msgs.msg import Clock
 
     from piezo_scanner.ros.ros_io import CLOCK_QOS, init_context
-    from piezo_scanner.ros.run_graph import cfg_path, prepare, start_node_processes
+    from piezo_scanner.core.config import cfg_path
+    from piezo_scanner.ros.run_graph import prepare, start_node_processes
 
     cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
     ov["min_subscribers"] = 1
@@ -382,7 +383,8 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
     from rosgraph_msgs.msg import Clock
 
     from piezo_scanner.ros.ros_io import CLOCK_STATE_QOS, init_context
-    from piezo_scanner.ros.run_graph import cfg_path, node_command, prepare, spawn_node, start_node_processes
+    from piezo_scanner.core.config import cfg_path
+    from piezo_scanner.ros.run_graph import node_command, prepare, spawn_node, start_node_processes
 
     _own_domain()
     say = progress or (lambda line: None)

@@ -565,7 +565,7 @@ def cmd_report(args) -> int:
 
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
         raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
-    from piezo_scanner.ros.run_graph import cfg_path
+    from piezo_scanner.core.config import cfg_path
 
     paths = [cfg_path(path, name) for name, path in (("--voltage-config", args.voltage_config),
                                                      ("--charge-config", args.charge_config))]

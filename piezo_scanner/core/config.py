@@ -13,7 +13,8 @@ from typing import Any, Mapping
 
 import yaml
 
-from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.core.errors import ConfigError, PiezoScannerError
+
 
 class _Loader(yaml.SafeLoader):
     """YAML as ROS 2 reads a params file: '1e7' and '2.5e-3' are floats (YAML 1.1 needs '1.0e+7')."""
@@ -136,6 +137,14 @@ def resolve_config(name_or_path: str) -> str:
         if candidate and os.path.exists(candidate):
             return candidate
     return name_or_path
+
+
+def cfg_path(config: str, option: str = "--config") -> str:
+    """The params file ``config`` names (see :func:`resolve_config`); an error naming ``option`` if none."""
+    path = resolve_config(config)
+    if not os.path.exists(path):
+        raise PiezoScannerError(f"parameter '{option}': file not found: {config} (accepted: a ROS 2 params YAML file)")
+    return path
 
 
 def get_float(params: Mapping[str, Any], name: str, *, low: float = -math.inf, high: float = math.inf,

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezo_scanner.core.config import cfg_path
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.simulator import excitation_summary, linear_dx, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
@@ -244,16 +245,6 @@ def _status_dict(node) -> dict:
     return {"rejected_nonfinite": c.rejected_nonfinite, "rejected_duplicate": c.rejected_duplicate,
             "rejected_index": c.rejected_index, "rejected_sender": c.rejected_sender, "timeouts": c.timeouts,
             "retransmissions": c.retransmissions}
-
-
-def cfg_path(config: str, option: str = "--config") -> str:
-    """The params file ``config`` names (see :func:`config.resolve_config`); an error naming ``option`` if none."""
-    from piezo_scanner.core.config import resolve_config
-
-    path = resolve_config(config)
-    if not os.path.exists(path):
-        raise PiezoScannerError(f"parameter '{option}': file not found: {config} (accepted: a ROS 2 params YAML file)")
-    return path
 
 
 NODE_MODULES = {"plant_emulator": "piezo_scanner.ros.plant_emulator_node",
