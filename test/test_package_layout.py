@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 
+from common import wait_for
+
 # rosidl_parser's lark-parser 0.12 (imported with every message type support)
 # warns about sre_parse on Python 3.11.
 pytestmark = pytest.mark.filterwarnings('ignore::DeprecationWarning:lark.*')
@@ -190,13 +192,11 @@ def test_messages_round_trip_cdr():
 
 # --- the installed executables, as `ros2 run piezo_scanner <exe>` starts them ----------------
 
-def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install):
+def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install, ros):
     """Start lib/piezo_scanner/<exe> of the colcon install for the three nodes, see measurements flow, then
     SIGINT each: exit 0, no traceback."""
     import signal
-    import time
 
-    import rclpy
     from piezo_scanner_msgs.msg import Measurement
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
@@ -205,13 +205,10 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
     env['PYTHONPATH'] = str(site)
     env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(colcon_install), str(VENV_BIN.parent)])
     procs = {}
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = rclpy.create_node('layout_tester', context=ctx)
+    node = ros.node('layout_tester')
     got = []
     node.create_subscription(Measurement, 'measurement', lambda m: got.append(m.sample), SAMPLE_QOS)
-    ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
+    ex = ros.executor(node)
     try:
         for name in ('raster_generator', 'pvpf_controller', 'plant_emulator'):
             # the plant starts once the controller and this tester both hear its measurements
@@ -220,12 +217,13 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
                 [str(colcon_install / 'lib' / PKG / name), '--ros-args', '-p', 'status_period_s:=0.2', *extra],
                 env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                 text=True, start_new_session=True)
-        t0 = time.monotonic()
-        while len(got) < 200:
-            ex.spin_once(timeout_sec=0.05)
+        def flowing():
             for name, p in procs.items():
                 assert p.poll() is None, f'{name} exited early: {p.communicate()}'
-            assert time.monotonic() - t0 < 60, f'no measurements after 60 s (got {len(got)})'
+            return len(got) >= 200
+
+        wait_for(flowing, 60, '200 measurements', poll=lambda: ex.spin_once(timeout_sec=0.05),
+                 detail=lambda: f'got {len(got)}')
         for p in procs.values():
             os.killpg(p.pid, signal.SIGINT)
         for name, p in procs.items():
@@ -242,9 +240,7 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
-        node.destroy_node()
-        ex.shutdown()
-        ctx.try_shutdown()
+        ros.close()
     # every sample from the first on (a stalled start may repeat one: the retransmission rule)
     assert sorted(set(got))[:50] == list(range(50))
 
