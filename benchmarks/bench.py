@@ -625,11 +625,11 @@ def main(argv=None) -> int:
             runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
             print(f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
                   f"runs: {runs})")
-        from piezo_scanner.ros.cpu import in_force
+        from piezo_scanner.ros.cpu import NO_REQUEST_US, in_force
 
         now = in_force()
         print(f"  CPU wake-up latency in force after the runs: {now if now is not None else 'unknown'} us "
-              "(2000000000: no request)")
+              f"({NO_REQUEST_US}: no request)")
     return 0
 
 

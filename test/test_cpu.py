@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from piezo_scanner.ros.cpu import DEVICE, CpuLatencyRequest, allowed_cores, in_force, pin_process
+from piezo_scanner.ros.cpu import DEVICE, NO_REQUEST_US, CpuLatencyRequest, allowed_cores, in_force, pin_process
 from piezo_scanner.core.errors import ConfigError
 from common import Lines, catches, wait_for
 
@@ -84,7 +84,7 @@ def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
         time.sleep(0.3)  # mostly idle: without the request the CPUs would halt hundreds of times
         n1 = _halting_usage()
     assert n1 == n0
-    if in_force() == 2_000_000_000:  # nobody else asks: now they halt again
+    if in_force() == NO_REQUEST_US:  # nobody else asks: now they halt again
         time.sleep(0.3)
         assert _halting_usage() > n1
 

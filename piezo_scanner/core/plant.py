@@ -25,9 +25,6 @@ from piezo_scanner.core.config import get_choice, get_float, load_params, resolv
 DRIVES = ("voltage", "charge")
 # Names of the two channels in the paper, by drive.
 CHANNEL_NAMES = {"voltage": ("G_vv", "G_dv"), "charge": ("G_qq", "G_dq")}
-# Units of the drive input and of the displacement channel's output, by drive.
-INPUT_UNIT = {"voltage": "V", "charge": "charge unit of Table II"}
-DISPLACEMENT_UNIT = "um"
 
 
 @dataclass(frozen=True)
@@ -209,8 +206,3 @@ def axis_model_from_params(params: Mapping[str, Any], drive: str | None = None) 
 def load_axis_model(path: str, drive: str | None = None) -> AxisModel:
     """The AxisModel of a params file (a path, or a bare name in the package's config/)."""
     return axis_model_from_params(load_params(resolve_config(path)), drive)
-
-
-def default_config_for(drive: str) -> str:
-    """The params file of ``drive`` by :func:`resolve_config`: the package's config/<drive>.yaml."""
-    return resolve_config(drive)

@@ -22,7 +22,7 @@ interconnection (see :mod:`piezo_scanner.core.closed_loop`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -200,9 +200,3 @@ def design(plant: AxisModel, kind: str, poles: Sequence[complex]) -> PVPFDesign:
     if kind == "ppf":
         return design_ppf(plant, poles)
     raise PiezoScannerError(f"parameter 'controller': unknown value {kind!r} (accepted: pvpf | ppf)")
-
-
-def design_to_dict(des: PVPFDesign) -> dict:
-    d = asdict(des)
-    d["requested_poles"] = [[p.real, p.imag] for p in des.requested_poles]
-    return d

@@ -32,8 +32,6 @@ import numpy as np
 from piezo_scanner.core.config import get_float
 from piezo_scanner.core.plant import AxisModel, StateSpace
 
-OUTPUTS = ("V_x-", "V_y-", "d_x", "d_y")
-
 
 @dataclass(frozen=True)
 class Coupling:

@@ -1,8 +1,8 @@
 """The thin ROS 2 layer shared by the nodes: QoS, parameters with descriptors, the raw wait-set loop, status.
 
 The wait-set loop uses rclpy's internal ``_rclpy.WaitSet`` and ``take_message(..., raw=True)``:
-the executors cost several times more per message (shared/notes). It is internal API, so it is
-kept to :class:`RawLoop` and tested.
+the executors cost several times more per message. It is internal API, so it is kept to
+:class:`RawLoop` and tested.
 """
 from __future__ import annotations
 
@@ -51,9 +51,6 @@ CLOCK_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliabili
 
 LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
 LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
-
-TOPICS = {"drive": "drive", "measurement": "measurement", "reference": "reference", "status": "status",
-          "clock": "clock"}  # all relative: they follow the node's namespace
 
 
 def descriptor(name: str, value) -> ParameterDescriptor:
