@@ -433,6 +433,10 @@ def cmd_run(args) -> int:
         print(head + " (less than one period: no metrics)")
     if args.out:
         print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
+    if record:
+        r = m["recording"]
+        print(f"  recording: {r['samples']} of {m['samples']} samples joined by index"
+              + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else ""))
     if args.json:
         print(json.dumps(m))
     if run.interrupted:
