@@ -251,11 +251,12 @@ def cmd_simulate(args) -> int:
     from piezo_scanner.instrument.simulator import simulate
 
     from piezo_scanner.core.config import check_known
-    from piezo_scanner.ros.parameters import package_defaults
+    from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     _refuse_samples_out(args, args.plot)
     cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
-    check_known(cfg.params, package_defaults(), args.config)  # as the nodes refuse them: unknown keys, wrong types
+    # as the nodes refuse them: unknown keys, wrong types
+    check_known(cfg.params, package_defaults(), args.config, also=OTHER_NODE_PARAMS)
     spec = _scan_spec(args, shift_rad_s=args.shift)
     if spec.controller != "off" and not args.allow_unstable:
         from piezo_scanner.core.design_report import design_summary, refuse_unstable
@@ -332,26 +333,32 @@ def _refuse_samples_out(args, plot: str | None = None) -> str:
     return ext
 
 
-def _scan_spec(args, **extra):
-    """The ScanSpec of the options added by :func:`_add_scan_args`."""
-    from piezo_scanner.instrument.simulator import EXCITATIONS, ScanSpec
+def _scan_spec(args, shift_rad_s: float | None = None):
+    """The ScanSpec of the options added by :func:`_add_scan_args`, through the node parameters
+    they stand for (:func:`piezo_scanner.instrument.scan_params.spec_from_params`);
+    ``shift_rad_s``: the PVPF shift, rad/s (default: ScanSpec's)."""
+    from piezo_scanner.instrument.scan_params import spec_from_params
+    from piezo_scanner.instrument.simulator import EXCITATIONS
 
     excitation = args.waveform in EXCITATIONS
     amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
-    y_amp = args.y_amplitude if args.y_amplitude is not None else (0.0 if excitation else args.y_amplitude_default)
-    feedforward = args.feedforward or ("none" if excitation else args.feedforward_default)
-    ff = {"ff_model": args.ff_model}
+    y_amp = (args.y_amplitude if args.y_amplitude is not None
+             else 0.0 if excitation else args.y_amplitude_default)
+    p = {"scan.amplitude": amplitude, "scan.frequency_hz": args.frequency,
+         "scan.duration_s": args.duration, "scan.waveform": args.waveform,
+         "scan.y_amplitude": y_amp, "controller.type": args.controller,
+         "scan.feedforward": args.feedforward or ("none" if excitation else args.feedforward_default),
+         "perturb": args.perturb, "scan.band_low_hz": args.band[0], "scan.band_high_hz": args.band[1],
+         "scan.excite": args.excite, "scan.period_samples": args.period_samples,
+         "scan.harmonics": args.harmonics, "scan.ff_model": args.ff_model}
     if args.ff_fit:
         import os
 
         # absolute: node processes of `run --processes` read it too
-        ff["ff_model"], ff["ff_fit_file"] = "fitted", os.path.abspath(args.ff_fit)
-    ff.update(extra)
-    return ScanSpec(amplitude=amplitude, frequency_hz=args.frequency, duration_s=args.duration,
-                    waveform=args.waveform, y_amplitude=y_amp, controller=args.controller,
-                    feedforward=feedforward, perturb=args.perturb, band_low_hz=args.band[0],
-                    band_high_hz=args.band[1], excite=args.excite, period_samples=args.period_samples,
-                    harmonics=args.harmonics, **ff)
+        p["scan.ff_model"], p["scan.ff_fit_file"] = "fitted", os.path.abspath(args.ff_fit)
+    if shift_rad_s is not None:
+        p["controller.shift_rad_s"] = shift_rad_s
+    return spec_from_params(p, endless_s=0.0)  # --duration 0 is refused as it is, not taken for endless
 
 
 def _print_excitation(head: str, metrics: dict, out: str | None) -> None:

@@ -185,16 +185,11 @@ def _range_text(low: float, high: float, low_open: bool, high_open: bool, unit: 
     return f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}{u}"
 
 
-# parameters of the recorder and the replay node, and rclpy's own: a shared '/**' section may set them
-OTHER_NODE_PARAMS = ("use_sim_time", "output", "force", "topics", "compression", "chunk_size", "config_file",
-                     "run_info", "run_info_file", "rate", "loop", "discover", "file", "wait_for_subscribers")
-
-
 def check_known(params: Mapping[str, Any], defaults: Mapping[str, Any], where: str,
-                also: tuple[str, ...] = OTHER_NODE_PARAMS) -> None:
-    """A ConfigError for the first parameter of ``params`` that no node has (not in ``defaults`` nor ``also``), or
-    whose value is not of its default's type, as a node refuses it when it declares it (``enabled: "false"`` is a
-    string, not a bool; an integer is taken for a float)."""
+                also: tuple[str, ...] = ()) -> None:
+    """A ConfigError for the first parameter of ``params`` that no node has (not in ``defaults`` nor ``also``,
+    e.g. ``ros.parameters.OTHER_NODE_PARAMS``), or whose value is not of its default's type, as a node refuses
+    it when it declares it (``enabled: "false"`` is a string, not a bool; an integer is taken for a float)."""
     import difflib
 
     for name in sorted(params):

@@ -7,14 +7,11 @@ from piezo_scanner.instrument.metrics import scan_metrics
 
 
 def spec_of_overrides(ov: dict):
-    """The ScanSpec of a run's node parameters (``run_graph.overrides``): what the metrics need of it."""
-    from piezo_scanner.instrument.simulator import ScanSpec
+    """The ScanSpec of a run's node parameters (``run_graph.overrides``; those a recording lacks: ScanSpec's
+    defaults)."""
+    from piezo_scanner.instrument.scan_params import spec_from_params
 
-    on = ov.get("controller.enabled", True)
-    return ScanSpec(amplitude=float(ov.get("scan.amplitude", 30.0)), frequency_hz=float(ov.get("scan.frequency_hz", 40.0)),
-                    waveform=ov.get("scan.waveform", "triangle"),
-                    controller=ov.get("controller.type", "pvpf") if on else "off",
-                    shift_rad_s=float(ov.get("controller.shift_rad_s", 2000.0)), perturb=float(ov.get("perturb", 1.0)))
+    return spec_from_params(ov)
 
 
 def _gap_text(gaps: dict) -> str:

@@ -10,12 +10,13 @@ import functools
 import os
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, load_params
+from piezo_scanner.instrument import scan_params
 
-# name: (description with unit, low, high, read_only). Numbers without an entry get no range.
+# name: (description with unit, low, high, read_only). Numbers without an entry get no range. The scan's
+# parameters (scan.*, controller.*, perturb) come from instrument/scan_params.py.
 SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "drive": ("voltage | charge: Table I or Table II", None, None, True),
     "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
-    "perturb": ("added mass: resonance frequency times this factor (Figs. 9, 17)", 0.5, 1.5, True),
     "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault (the controller: "
                   "for a measurement or a reference before it flags a fault), s; while the loop runs: at least 0.05 s and "
                   "2 x retransmit_s (docs/parameters.md)", 0.001, 3600.0,
@@ -36,36 +37,6 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "cpu_core": ("pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave it to "
                  "the scheduler (one process per node: 13,500 samples/s with plant and controller on different "
                  "cores, 7,200 unpinned)", -1, 4095, True),
-    "controller.type": ("off | pvpf | ppf: the controller designed at start", None, None, True),
-    "controller.shift_rad_s": ("PVPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
-                               1.0, 1.0e5, True),
-    "controller.enabled": ("controller in the loop (switchable at run time, at a sample boundary)", None, None, False),
-    "scan.amplitude": ("x triangle amplitude, V (uC under charge drive); a run-time change is refused when the "
-                       "drive it needs would reach the rails (docs/parameters.md)", 0.0, 2000.0, False),
-    "scan.frequency_hz": ("x scan frequency, Hz; must divide the loop rate", 0.01, 5000.0, True),
-    "scan.y_amplitude": ("slow y axis: ramps between -A and +A, up then down, from 0, V (uC); a run-time change is "
-                         "refused when the drive would reach the rails", 0.0, 2000.0, False),
-    "scan.frame_s": ("period of the slow y axis (a frame up and a frame down), s (0: the duration)", 0.0, 1.0e6, True),
-    "scan.duration_s": ("scan length, s (0: scan until stopped)", 0.0, 1.0e6, True),
-    "scan.waveform": ("triangle | sine | sweep | multisine (the last two: FRF experiments, no ramp)", None, None,
-                      True),
-    "scan.band_low_hz": ("sweep/multisine: lowest frequency, Hz", 0.0, 1.0e6, True),
-    "scan.band_high_hz": ("sweep/multisine: highest frequency, Hz (at most half the loop rate)", 0.0, 1.0e6, True),
-    "scan.excite": ("sweep/multisine: the electrodes driven, x | y | xy (xy: multisine, alternate lines)", None,
-                    None, True),
-    "scan.period_samples": ("sweep/multisine: period in samples; FRF lines every loop rate / period Hz", 64,
-                            4194304, True),
-    "scan.ff_fit_file": ("ff_model fitted: JSON of `piezo-scanner identify` with the closed-loop G_dx (eq. 54)",
-                         None, None, True),
-    "scan.feedforward": ("none | open-loop | closed-loop: input shaping (eqs. 7, 54); switchable at run time (refused "
-                         "when the drive would reach the rails)",
-                         None, None, False),
-    "scan.ff_model": ("sampled | continuous | fitted: the model the shaping inverts (fitted: scan.ff_fit_file)",
-                      None, None, True),
-    "scan.harmonics": ("feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)", 0,
-                       100000, True),
-    "scan.block_size": ("samples per reference block", 16, 100000, True),
-    "scan.lead_blocks": ("blocks published ahead of the loop", 2, 1000, True),
     "hysteresis.enabled": ("hysteresis of the electrode voltage on (config/voltage.yaml)", None, None, True),
     "hysteresis.form": ("preisach: relays from threshold_min_V, threshold_max_V, preisach_gain, lens | bump: play "
                         "operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
@@ -85,29 +56,66 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "hysteresis.thresholds_V": ("list: the play thresholds, V (> 0); default: those of the package's bump", None,
                                 None, True),
     "hysteresis.weights": ("list: one weight per threshold; default: those of the package's bump", None, None, True),
+    **{p.name: (p.description, p.low, p.high, not p.settable) for p in scan_params.PARAMS},
 }
 
+# the node settings; the scan's parameters with their defaults from instrument/scan_params.py
 NODE_DEFAULTS = {
     "timeout_s": 1.0, "retransmit_s": 0.25, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
-    "perturb": 1.0, "min_subscribers": 1, "min_clock_subscribers": 1,
-    "cpu_wake_latency_us": 0, "cpu_core": -1, "controller.type": "pvpf", "controller.enabled": True,
-    "scan.amplitude": 30.0, "scan.frequency_hz": 40.0, "scan.y_amplitude": 0.0, "scan.frame_s": 0.0,
-    "scan.duration_s": 0.0, "scan.waveform": "triangle", "scan.feedforward": "none", "scan.ff_model": "sampled",
-    "scan.ff_fit_file": "", "scan.band_low_hz": 100.0, "scan.band_high_hz": 5000.0, "scan.excite": "x",
-    "scan.period_samples": 8192, "scan.harmonics": 0,
-    "scan.block_size": 1000, "scan.lead_blocks": 4,
+    "min_subscribers": 1, "min_clock_subscribers": 1, "cpu_wake_latency_us": 0, "cpu_core": -1,
+    **scan_params.defaults(),
 }
 
-# which parameters each node declares (prefixes end with a dot)
 PHYSICS = ("drive", "loop_rate_hz", "plant.", "coupling.", "sensor.", "voltage_amplifier.", "charge_amplifier.",
            "hysteresis.")
-NODE_PARAMS = {
-    "plant_emulator": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
-                                 "status_period_s", "min_subscribers", "min_clock_subscribers", "cpu_wake_latency_us", "cpu_core"),
-    "pvpf_controller": PHYSICS + ("controller.", "retransmit_s", "timeout_s", "status_period_s", "min_subscribers",
-                                  "cpu_wake_latency_us", "cpu_core"),
-    "raster_generator": PHYSICS + ("controller.", "scan.", "status_period_s"),
+LOOP_NODE_CPU = ("min_subscribers", "cpu_wake_latency_us", "cpu_core")
+# The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a dot is a
+# prefix) and those of them `piezo-scanner run` passes to it ("overrides", run_graph.overrides). The scan's
+# length is the generator's alone (scan.duration_s): its last reference block ends the scan for the plant and
+# the controller.
+NODES = {
+    "plant_emulator": {
+        "declares": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
+                               "status_period_s", "min_clock_subscribers") + LOOP_NODE_CPU,
+        "overrides": ("perturb", "min_clock_subscribers") + LOOP_NODE_CPU,
+    },
+    "pvpf_controller": {
+        "declares": PHYSICS + ("controller.", "retransmit_s", "timeout_s", "status_period_s") + LOOP_NODE_CPU,
+        "overrides": ("controller.",) + LOOP_NODE_CPU,
+    },
+    "raster_generator": {
+        "declares": PHYSICS + ("controller.", "scan.", "status_period_s"),
+        "overrides": ("controller.", "scan."),
+    },
 }
+NODE_PARAMS = {node: t["declares"] for node, t in NODES.items()}
+NODE_OVERRIDES = {node: t["overrides"] for node, t in NODES.items()}
+
+# the recorder's and the replay node's parameters (they declare these), and rclpy's own: a params file's
+# shared '/**' section may set them
+RECORDER_DEFAULTS = {"output": "bags/recording.mcap", "force": False, "discover": False,
+                     "topics": ["drive", "measurement", "reference", "status", "clock"],
+                     "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
+                     "config_file": "", "run_info": "", "run_info_file": ""}
+REPLAY_DEFAULTS = {"file": "", "rate": 1.0, "loop": False, "topics": [""], "wait_for_subscribers": 0}
+OTHER_NODE_PARAMS = tuple(dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS)))
+
+
+def takes(name: str, names) -> bool:
+    """Whether the parameter ``name`` is one of ``names`` (a name ending with a dot: a prefix)."""
+    return name in names or any(name.startswith(p) for p in names if p.endswith("."))
+
+
+def read_only(name: str) -> bool:
+    """Whether ``name`` is fixed while a node runs (the physics always is)."""
+    spec = SPECS.get(name)
+    return spec[3] if spec is not None else name.split(".")[0] in (
+        "plant", "coupling", "sensor", "voltage_amplifier", "charge_amplifier", "hysteresis")
+
+
+def settable(names) -> set[str]:
+    """Those of ``names`` that may be set while the loop runs."""
+    return {n for n in names if not read_only(n)}
 
 
 def package_defaults() -> dict:
@@ -123,9 +131,9 @@ def _package_defaults() -> dict:
     out = dict(v)
     for k, val in q.items():
         out.setdefault(k, val)
-    out.pop("controller.shift_rad_s", None)
-    out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", 2000.0)
     out.update(NODE_DEFAULTS)
+    # the controller's design: the voltage config's (charge.yaml has its own)
+    out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", NODE_DEFAULTS["controller.shift_rad_s"])
     # hysteresis.form list reads thresholds_V and weights: declared, by default with the operators of the bump
     # (form bump of the same keys, whatever the form of the file)
     if "hysteresis.thresholds_V" not in out:
@@ -139,6 +147,5 @@ def _package_defaults() -> dict:
 
 
 def node_defaults(node: str) -> dict:
-    prefixes = NODE_PARAMS[node]
-    return {k: v for k, v in package_defaults().items()
-            if any(k == p or (p.endswith(".") and k.startswith(p)) for p in prefixes)}
+    """The parameters ``node`` declares, with their defaults."""
+    return {k: v for k, v in package_defaults().items() if takes(k, NODE_PARAMS[node])}

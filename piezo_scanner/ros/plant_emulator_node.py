@@ -23,7 +23,7 @@ from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
-from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.ros_io import (CLOCK_STATE_QOS, LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter,
                      declare_all, fill_status, LoopNodeMixin, peer_faults, refuse_read_only)
 
@@ -83,8 +83,7 @@ class PlantEmulator(LoopNodeMixin, Node):
 
         from piezo_scanner.instrument.drive_limits import timing_refusal
 
-        bad = refuse_read_only(params, set(self.params) - {"timeout_s", "retransmit_s", "status_period_s",
-                                                           "clock_every", "max_samples"})
+        bad = refuse_read_only(params, set(self.params) - settable(self.params))
         if bad:
             return bad
         # timeout and retransmission stay settable, within bounds relative to each other (docs/parameters.md)

@@ -23,7 +23,7 @@ from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.lockstep import ControllerSide, limits_for
-from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
                      LoopNodeMixin, peer_faults, refuse_read_only)
 
@@ -65,8 +65,7 @@ class PVPFController(LoopNodeMixin, Node):
                 f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}; sender 0x{self.sender_id:016x}")
 
     def _on_set(self, params):
-        bad = refuse_read_only(params, set(self.params) - {"controller.enabled", "retransmit_s", "timeout_s",
-                                                           "status_period_s"})
+        bad = refuse_read_only(params, set(self.params) - settable(self.params))
         if bad:
             return bad
         from piezo_scanner.instrument.drive_limits import timing_refusal

@@ -18,21 +18,10 @@ from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params
+from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.ros_io import CLOCK_STATE_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
-from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
-
-
-def spec_from_params(p: dict) -> ScanSpec:
-    return ScanSpec(amplitude=p["scan.amplitude"], frequency_hz=p["scan.frequency_hz"],
-                    duration_s=p["scan.duration_s"] or 1.0e6, waveform=p["scan.waveform"],
-                    y_amplitude=p["scan.y_amplitude"], frame_s=p["scan.frame_s"] or None,
-                    controller=p["controller.type"],
-                    feedforward=p["scan.feedforward"], ff_model=p["scan.ff_model"],
-                    shift_rad_s=p["controller.shift_rad_s"], band_low_hz=p["scan.band_low_hz"],
-                    band_high_hz=p["scan.band_high_hz"], excite=p["scan.excite"],
-                    period_samples=int(p["scan.period_samples"]), ff_fit_file=p["scan.ff_fit_file"],
-                    harmonics=int(p["scan.harmonics"]))
+from piezo_scanner.instrument.simulator import ReferenceGenerator
 
 
 class RasterGenerator(Node):
@@ -70,8 +59,7 @@ class RasterGenerator(Node):
         self.get_logger().info(f"{what}, {'endless' if not self.total else f'{self.total} samples'}")
 
     def _on_set(self, params):
-        bad = refuse_read_only(params, set(self.params) - {"scan.feedforward", "scan.amplitude", "scan.y_amplitude",
-                                                           "status_period_s", "controller.enabled"})
+        bad = refuse_read_only(params, set(self.params) - settable(self.params))
         if bad:
             return bad
         new = dict(self.params)
@@ -79,13 +67,15 @@ class RasterGenerator(Node):
             new[q.name] = q.value
         try:
             spec = spec_from_params(new)
-            spec.frame_s = self.spec.frame_s
+            # fixed at start: the y ramp's period, and the controller the shaping and the desired d_x are
+            # designed for (a run-time controller.enabled switch leaves the reference as it is)
+            spec.frame_s, spec.controller = self.spec.frame_s, self.spec.controller
             spec.check(self.rate, self.cfg.rail_V, max_duration_s=1.0e6)
             gen = ReferenceGenerator(self.cfg, spec)
         except PiezoScannerError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         changed = {q.name: q.value for q in params
-                   if q.name in ("scan.amplitude", "scan.y_amplitude", "scan.feedforward")
+                   if q.name in SETTABLE and q.name.startswith("scan.")
                    and q.value != self.params[q.name]}
         if changed:
             # the new reference from the next block on: refused if the drive it needs (the controller's share

@@ -23,6 +23,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from piezo_scanner import __version__
+from piezo_scanner.ros.parameters import RECORDER_DEFAULTS
 from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
 from piezo_scanner.ros.ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all, take_all
@@ -80,10 +81,7 @@ class Recorder(Node):
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
-        p = declare_all(self, {"output": "bags/recording.mcap", "force": False, "discover": False,
-                               "topics": ["drive", "measurement", "reference", "status", "clock"],
-                               "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
-                               "config_file": "", "run_info": "", "run_info_file": ""})
+        p = declare_all(self, dict(RECORDER_DEFAULTS))
         self.params = p
         unknown = [t for t in p["topics"] if known(t) is None]
         if unknown:

@@ -13,6 +13,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
@@ -56,7 +57,7 @@ class Replay(Node):
 
     def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
         super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
-        p = declare_all(self, {"file": "", "rate": 1.0, "loop": False, "topics": [""], "wait_for_subscribers": 0})
+        p = declare_all(self, dict(REPLAY_DEFAULTS))
         self.params = p
         if not p["file"]:
             raise ConfigError("file", "missing", "the .mcap recording to replay")

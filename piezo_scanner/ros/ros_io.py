@@ -29,7 +29,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from piezo_scanner.core.errors import ConfigError
-from piezo_scanner.ros.parameters import SPECS
+from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
 
 # per-sample topics: reliable, and a queue of one second of samples at 20 kHz on both sides, so that a
 # subscriber starved of CPU for a while (a recorder, a collector) loses nothing: reliable KEEP_LAST only
@@ -54,9 +54,8 @@ LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks
 
 
 def descriptor(name: str, value) -> ParameterDescriptor:
-    desc, lo, hi, ro = SPECS.get(name, ("", None, None, name.split(".")[0] in (
-        "plant", "coupling", "sensor", "voltage_amplifier", "charge_amplifier", "hysteresis")))
-    d = ParameterDescriptor(description=desc or f"see config/voltage.yaml: {name}", read_only=ro)
+    desc, lo, hi, _ = SPECS.get(name, ("", None, None, True))
+    d = ParameterDescriptor(description=desc or f"see config/voltage.yaml: {name}", read_only=read_only(name))
     if lo is not None and isinstance(value, float) and not isinstance(value, bool):
         d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
     elif lo is not None and isinstance(value, int) and not isinstance(value, bool):
@@ -92,9 +91,7 @@ def declare_all(node: Node, defaults: dict) -> dict:
     from piezo_scanner.ros.parameters import package_defaults
 
     # a params file with '/**' gives every node every key: warn only of names no node of the package has
-    known = set(package_defaults()) | set(defaults) | {"use_sim_time", "output", "force", "topics", "compression",
-                                                       "chunk_size", "config_file", "run_info", "run_info_file", "rate", "loop",
-                                                       "discover", "file", "wait_for_subscribers"}
+    known = set(package_defaults()) | set(defaults) | set(OTHER_NODE_PARAMS)
     unknown = sorted(k for k in overrides if k not in known)
     if unknown:
         node.get_logger().warning(f"ignoring parameters this node does not have: {', '.join(unknown)} "

@@ -20,7 +20,9 @@ from piezo_scanner.core.config import cfg_path
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.simulator import excitation_summary, linear_dx, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
+from piezo_scanner.instrument import scan_params
 from piezo_scanner.instrument.metrics import scan_metrics
+from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes
 
 
 @dataclass
@@ -42,20 +44,9 @@ def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
 
 
 def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
-    """Node parameters that make the graph run ``spec`` for n samples at rate_hz."""
-    return {
-        "max_samples": n, "perturb": float(spec.perturb),
-        "controller.type": spec.controller if spec.controller != "off" else "pvpf",
-        "controller.enabled": spec.controller != "off",
-        "controller.shift_rad_s": float(spec.shift_rad_s),
-        "scan.amplitude": float(spec.amplitude), "scan.frequency_hz": float(spec.frequency_hz),
-        "scan.y_amplitude": float(spec.y_amplitude), "scan.frame_s": float(spec.frame_s or 0.0),
-        "scan.duration_s": n / rate_hz,
-        "scan.waveform": spec.waveform, "scan.feedforward": spec.feedforward, "scan.ff_model": spec.ff_model,
-        "scan.ff_fit_file": spec.ff_fit_file, "scan.band_low_hz": float(spec.band_low_hz),
-        "scan.band_high_hz": float(spec.band_high_hz), "scan.excite": spec.excite,
-        "scan.period_samples": int(spec.period_samples), "scan.harmonics": int(spec.harmonics),
-    }
+    """Node parameters that make the graph run ``spec`` for n samples at rate_hz (the scan's through
+    :func:`piezo_scanner.instrument.scan_params.overrides`)."""
+    return {"max_samples": n, **scan_params.overrides(spec, duration_s=n / rate_hz)}
 
 
 class Collector:
@@ -207,7 +198,7 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
         loop_ov = dict(ov, cpu_wake_latency_us=-1)
 
         def params_of(node: str, values: dict) -> list:
-            return [Parameter(k, value=v) for k, v in values.items() if _takes(k, NODE_OVERRIDES[node])]
+            return [Parameter(k, value=v) for k, v in values.items() if takes(k, NODE_OVERRIDES[node])]
 
         plant = PlantEmulator(context=ctx, cli_args=node_args, parameter_overrides=params_of("plant_emulator", loop_ov))
         ctrl = PVPFController(context=ctx, cli_args=node_args,
@@ -252,27 +243,14 @@ NODE_MODULES = {"plant_emulator": "piezo_scanner.ros.plant_emulator_node",
                 "raster_generator": "piezo_scanner.ros.raster_generator_node"}
 
 
-def _takes(key: str, names) -> bool:
-    """Whether ``key`` is one of ``names`` (a name ending with a dot: a prefix)."""
-    return key in names or any(key.startswith(p) for p in names if p.endswith("."))
-
-
 def _param_args(ov: dict, names) -> list[str]:
     out = []
     for k, v in ov.items():
-        if _takes(k, names):
+        if takes(k, names):
             val = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
             val = val or "''"  # an empty string, in YAML (rcl refuses an empty value)
             out += ["-p", f"{k}:={val}"]
     return out
-
-
-# the run's overrides each node process takes (prefixes end with a dot); the scan's length is the generator's
-# alone (scan.duration_s): its last reference block ends the scan for the plant and the controller
-NODE_OVERRIDES = {"plant_emulator": ("perturb", "min_subscribers", "min_clock_subscribers",
-                                     "cpu_wake_latency_us", "cpu_core"),
-                  "pvpf_controller": ("controller.", "min_subscribers", "cpu_wake_latency_us", "cpu_core"),
-                  "raster_generator": ("controller.", "scan.")}
 
 
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
