@@ -140,18 +140,30 @@ class ClosedLoop:
         return d[1], d[2], m[1], m[2], m[3], m[4]
 
     def run(self, r: np.ndarray) -> np.ndarray:
-        """(N, 6) rows of :meth:`step` for the reference r (N, 2), given as one block."""
+        """(N, 6) rows of :meth:`step` for the reference r (N, 2), given as one block.
+
+        When a side refuses a message (a value beyond the physical limits: an unstable loop), the offline
+        loop does what the graph does: the plant drives zero for the sample after its timeout (the row's drive
+        is then 0), and the controller joins again at the next measurement it accepts. Time (s) is then
+        simulated wall time, advanced by the plant's timeout at each such sample."""
         n = len(r)
-        self.ctrl.refs.add(self._k, r[:, 0], r[:, 1], last=True)
-        self.plant.on_reference(self._k, n, True)
-        out = np.empty((n, 6))
-        on_drive, on_measurement = self.plant.on_drive, self.ctrl.on_measurement
-        d = self.ctrl.start(now=0.0) if self._k == 0 else self.ctrl.resume(now=0.0)
         k0 = self._k
-        while d is not None:
-            m = on_drive(*d, now=0.0)
-            out[d[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
-            d = on_measurement(m[0], m[1], m[2], now=0.0, dx=m[3], dy=m[4])
+        self.ctrl.refs.add(k0, r[:, 0], r[:, 1], last=True)
+        self.plant.on_reference(k0, n, True)
+        out = np.full((n, 6), np.nan)
+        plant, on_drive, on_measurement = self.plant, self.plant.on_drive, self.ctrl.on_measurement
+        t = 0.0
+        d = self.ctrl.start(now=t) if k0 == 0 else self.ctrl.resume(now=t)
+        while not plant.finished:
+            m = on_drive(*d, now=t) if d is not None else None
+            if m is None:  # no drive, or one the plant refused: it drives zero after its timeout
+                t += 1.01 * plant.timeout_s
+                m = plant.on_timeout(now=t)
+                if m is None:
+                    break
+                d = (m[0], 0.0, 0.0)
+            out[m[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
+            d = on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4])
         self._k += n
         return out
 
