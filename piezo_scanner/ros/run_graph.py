@@ -329,7 +329,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     ov["min_subscribers"] = 3 if record else 2  # the other node, this collector, and the recorder
     procs = {}
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
-    interrupted = False
+    interrupted = failed = False
     recorder_gone = False
     t0 = time.monotonic()
     try:
@@ -380,6 +380,9 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                     f"missing drives {miss_u[:5].tolist()}, measurements {miss_v[:5].tolist()})")
     except KeyboardInterrupt:
         interrupted = True
+    except BaseException:
+        failed = True  # the run ends with an error: no waiting for the loop to finish by itself
+        raise
     finally:
         interrupted = interrupted or stop.stopped
         stop.restore()
@@ -387,7 +390,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         # plant and controller end by themselves once the scan is done (after everyone has acknowledged
         # their last messages): give them that time, as a SIGINT while a process exits ends it by signal.
         # Then the generator (it serves late joiners until stopped), the recorder last.
-        if not interrupted:
+        if not interrupted and not failed:
             for name in ("plant_emulator", "pvpf_controller"):
                 if name in procs:
                     try:
