@@ -79,3 +79,21 @@ def test_offline_simulator_writes_the_same_kind_of_recording(tmp_path):
         for _s, _c, _m, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
             n += 1
     assert n == 2 * 2000 + 2
+
+
+@pytest.mark.parametrize("name, controller, feedforward", [("open_loop", "off", "none"), ("pvpf", "pvpf", "none"),
+                                                           ("pvpf_feedforward", "pvpf", "closed-loop")])
+def test_each_example_analyses_to_the_offline_simulators_figures(name, controller, feedforward):
+    """The example bags were made by `run` (the graph) with a +-10 V y ramp: analyze of each gives the metrics of
+    the same scan offline, to 1e-6 (the desired path of a controller-off run at the open-loop gain)."""
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+
+    m = analyze(BAGS[name])
+    _, off = simulate(InstrumentConfig.load("voltage"), ScanSpec(controller=controller, feedforward=feedforward,
+                                                                 y_amplitude=10.0))
+    for key in ("rms_central80_pct", "peak_pct", "lines"):
+        assert m["tracking"][key] == pytest.approx(off["tracking"][key], rel=1e-6), key
+    for key in ("h21", "h23"):
+        assert m["harmonics_db"][key] == pytest.approx(off["harmonics_db"][key], rel=1e-6), key
+
