@@ -23,9 +23,9 @@ from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
-from piezo_scanner.ros.parameters import node_defaults, settable
+from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.ros_io import (CLOCK_STATE_QOS, LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter,
-                     declare_all, fill_status, LoopNodeMixin, peer_faults, refuse_read_only)
+                     declare_all, fill_status, LoopNodeMixin, peer_faults)
 
 
 class PlantEmulator(LoopNodeMixin, Node):
@@ -81,16 +81,9 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _on_set(self, params):
         from rcl_interfaces.msg import SetParametersResult
 
-        from piezo_scanner.instrument.drive_limits import timing_refusal
-
-        bad = refuse_read_only(params, set(self.params) - settable(self.params))
+        bad = self._refuse_set(params)
         if bad:
             return bad
-        # timeout and retransmission stay settable, within bounds relative to each other (docs/parameters.md)
-        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
-                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
-        if why:
-            return SetParametersResult(successful=False, reason=why)
         for q in params:
             if q.name == "timeout_s":
                 self.side.timeout_s = q.value

@@ -23,9 +23,9 @@ from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.lockstep import ControllerSide, limits_for
-from piezo_scanner.ros.parameters import node_defaults, settable
+from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     LoopNodeMixin, peer_faults, refuse_read_only)
+                     LoopNodeMixin, peer_faults)
 
 
 class PVPFController(LoopNodeMixin, Node):
@@ -65,16 +65,9 @@ class PVPFController(LoopNodeMixin, Node):
                 f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}; sender 0x{self.sender_id:016x}")
 
     def _on_set(self, params):
-        bad = refuse_read_only(params, set(self.params) - settable(self.params))
+        bad = self._refuse_set(params)
         if bad:
             return bad
-        from piezo_scanner.instrument.drive_limits import timing_refusal
-
-        # timeout and retransmission stay settable, within bounds relative to each other (docs/parameters.md)
-        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
-                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
-        if why:
-            return SetParametersResult(successful=False, reason=why)
         for q in params:
             if q.name == "controller.enabled":
                 if q.value and self.design is None:

@@ -223,6 +223,19 @@ class LoopNodeMixin:
 
     cpu_latency = None
 
+    def _refuse_set(self, params) -> SetParametersResult | None:
+        """The refusal of a parameter change, or None: read-only parameters (``settable`` says which are not),
+        and timeout_s / retransmit_s outside their bounds relative to each other (docs/parameters.md)."""
+        from piezo_scanner.instrument.drive_limits import timing_refusal
+        from piezo_scanner.ros.parameters import settable
+
+        bad = refuse_read_only(params, set(self.params) - settable(self.params))
+        if bad:
+            return bad
+        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
+                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
+        return SetParametersResult(successful=False, reason=why) if why else None
+
     def _log_events(self) -> None:
         """The lines the node's lock-step side (``self.side``) left for the log: faults as errors."""
         for line in self.side.events:
