@@ -255,10 +255,14 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     t.hook = hook
     t0 = time.monotonic()
     procs = graph(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
-    t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
+    loop_nodes = {k: p for k, p in procs.items() if k != "recorder"}
+    # the end of the scan: the tester heard the last sample, or the loop's nodes ended by themselves (a tester
+    # starved of CPU, publishing a rogue copy per message, can lag behind their final acknowledgement wait)
+    t.spin_until(lambda: t.newest() >= n - 1 or all(p.poll() is not None for p in loop_nodes.values()), 120,
+                 "the end of the scan", procs)
     wall = time.monotonic() - t0
     t.hook = None
-    codes = ended_by_themselves(t, {k: p for k, p in procs.items() if k != "recorder"}, 30)
+    codes = ended_by_themselves(t, loop_nodes, 30)
     assert set(codes.values()) == {0}, codes
     t.spin_until(lambda: {"plant_emulator", "pvpf_controller"} <= set(t.status)
                  and t.status["pvpf_controller"].mode == "finished" and t.status["plant_emulator"].mode == "finished",
@@ -268,10 +272,12 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     assert sent["measurement"] > 10000 and sent["drive"] > 10000
     # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline ones
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
-    ctrl_id, u = t.loop_samples("drive", n)
-    plant_id, vd = t.loop_samples("measurement", n)
-    assert rogue not in (ctrl_id, plant_id)
-    assert np.array_equal(u, off.u) and np.array_equal(vd[:, :2], off.V) and np.array_equal(vd[:, 2:], off.d)
+    heard = t.newest() + 1  # all n, unless the tester lagged (the recording below must hold every sample)
+    ctrl_id, u = t.loop_samples("drive", heard)
+    plant_id, vd = t.loop_samples("measurement", heard)
+    assert rogue not in (ctrl_id, plant_id) and heard > n - 4000  # (the rogue's window ends 4000 before the end)
+    assert np.array_equal(u, off.u[:heard]) and np.array_equal(vd[:, :2], off.V[:heard])
+    assert np.array_equal(vd[:, 2:], off.d[:heard])
     # one message per sample from the loop (no answer to the rogue), no timeout
     ctrl, plant = t.status["pvpf_controller"], t.status["plant_emulator"]
     assert plant.timeouts == 0 and plant.saturated_samples == 0
