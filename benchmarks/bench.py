@@ -480,7 +480,7 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
 
 
 def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
-    """From a recording: its samples by index (bag.load's, and every copy per index), the fault intervals of the
+    """From a recording: its samples by index (read.load's, and every copy per index), the fault intervals of the
     nodes' status (`ended:` lines), and per event the messages per sample on drive and measurement."""
     from rclpy.serialization import deserialize_message
 
@@ -537,7 +537,7 @@ def print_soak(r: dict) -> None:
     print(f"soak: {r['samples']:,} samples ({r['samples'] / 20000:g} s simulated) in {r['wall_s']:.1f} s wall; "
           f"exit codes {r['exit_codes']}; recording {r['recording']}")
     ld = r["load"]
-    print(f"recording (bag.load, joined by index, first valid copy kept): {ld['samples']:,} samples; "
+    print(f"recording (read.load, joined by index, first valid copy kept): {ld['samples']:,} samples; "
           f"gaps {ld['gaps']}; duplicates {ld['duplicates']}; rejected {ld['rejected']}; foreign {ld['foreign']}")
     for t, c in r["copies"].items():
         inside = all(any(a <= g0 and g1 <= b for a, b, _, what, _ in r["faults"] if "not answering" in what)
