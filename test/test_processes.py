@@ -29,6 +29,15 @@ class Run:
         self.samples = 0
         self.err = Lines(self.p.stderr, on_line=self._progress).lines
 
+    def kill(self, kids) -> None:
+        """Teardown: the node processes ``kids`` and the run itself, killed if still alive, and reaped."""
+        for k in kids:
+            if alive(k):
+                os.kill(k, signal.SIGKILL)
+        if self.p.poll() is None:
+            self.p.kill()
+        self.p.wait()
+
     def _progress(self, line):
         m = re.search(r"samples (\d+)/", line)
         if m:
@@ -55,9 +64,4 @@ def test_the_nodes_end_with_run_processes_and_the_recording_is_finished(tmp_path
         assert rec.counts.get("/measurement", 0) >= 1000
         assert "piezo_scanner.recording" in rec.metadata
     finally:
-        for k in kids:
-            if alive(k):
-                os.kill(k, signal.SIGKILL)
-        if run.p.poll() is None:
-            run.p.kill()
-        run.p.wait()
+        run.kill(kids)

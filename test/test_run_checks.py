@@ -7,7 +7,7 @@ import signal
 
 import pytest
 
-from common import alive, children_of, wait_for
+from common import children_of, wait_for
 from test_processes import Run
 
 pytest.importorskip("rclpy")
@@ -46,12 +46,7 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
         if sig == signal.SIGTERM:  # a finished file with part of the scan
             assert not load(out).recovered and held >= 1000
     finally:
-        for k in kids:
-            if alive(k):
-                os.kill(k, signal.SIGKILL)
-        if run.p.poll() is None:
-            run.p.kill()
-        run.p.wait()
+        run.kill(kids)
 
 
 def test_run_processes_reports_the_plants_saturated_samples():
