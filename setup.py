@@ -7,6 +7,7 @@ Two ways it is used:
     install/piezo_scanner/ (ament index marker, share/piezo_scanner/package.xml,
     share/piezo_scanner/config/*.yaml, lib/piezo_scanner/<exe> for `ros2 run`).
 """
+
 from glob import glob
 import os
 
@@ -41,12 +42,12 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
     data_files=[
-        ('share/ament_index/resource_index/packages',
-            ['resource/' + package_name]),
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config',
-            sorted(glob(os.path.join('config', '*.yaml'))
-                   + glob(os.path.join('config', '*.xml')))),
+        (
+            'share/' + package_name + '/config',
+            sorted(glob(os.path.join('config', '*.yaml')) + glob(os.path.join('config', '*.xml'))),
+        ),
     ],
     # Runtime dependencies are declared in package.xml (ROS) and pinned in
     # requirements.txt (venv); rclpy and the messages are not pip-installable
@@ -54,7 +55,8 @@ setup(
     install_requires=['setuptools'],
     maintainer='piezo_scanner maintainers',
     maintainer_email='piezo-scanner@example.com',
-    description='Emulated piezoelectric tube scanner (AFM/STM) with PVPF damping control, raster generation and MCAP recording, on ROS 2 Jazzy.',
+    description='Emulated piezoelectric tube scanner (AFM/STM) with PVPF damping control, raster '
+    'generation and MCAP recording, on ROS 2 Jazzy.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': CONSOLE_SCRIPTS,

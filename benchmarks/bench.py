@@ -3,6 +3,7 @@
 Each figure is the median of several runs; the machine is named first. These machines are shared
 and noisy: compare ratios and medians, not single runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,7 +29,10 @@ def machine() -> str:
                     break
     except OSError:
         pass
-    return f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}"
+    python = platform.python_version()
+    return (
+        f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {python}, numpy {np.__version__}"
+    )
 
 
 def median_time(fn, repeats: int) -> float:
@@ -71,18 +75,23 @@ def bench_sim(repeats: int = 5) -> dict:
     spec = ScanSpec(duration_s=60.0, controller="pvpf", feedforward="none", y_amplitude=10.0)
     refs = make_references(lin, spec)
     N = len(refs.t)
-    res["offline_block_samples_per_s"] = N / median_time(lambda: run_block(lin, spec, refs), repeats)
+    res["offline_block_samples_per_s"] = N / median_time(
+        lambda: run_block(lin, spec, refs), repeats
+    )
     spec_s = ScanSpec(duration_s=1.0, amplitude=32.0, controller="pvpf")
     refs_s = make_references(cfg, spec_s)
     res["offline_stepped_hysteresis_samples_per_s"] = len(refs_s.t) / median_time(
-        lambda: run_stepped(cfg, spec_s, refs_s), max(3, repeats // 2))
+        lambda: run_stepped(cfg, spec_s, refs_s), max(3, repeats // 2)
+    )
     res["offline_stepped_linear_samples_per_s"] = len(refs_s.t) / median_time(
-        lambda: run_stepped(lin, spec_s, refs_s), max(3, repeats // 2))
+        lambda: run_stepped(lin, spec_s, refs_s), max(3, repeats // 2)
+    )
     return res
 
 
 def _own_domain() -> None:
-    """This benchmark's graphs talk on a ROS domain of their own, on this host only (unless the caller chose)."""
+    """This benchmark's graphs talk on a ROS domain of their own, on this host only (unless the
+    caller chose)."""
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
@@ -91,12 +100,15 @@ def _loop_spec(seconds: float):
     """The scan of the loop benchmarks: PVPF with closed-loop feed-forward and the slow y axis."""
     from piezo_scanner.instrument.simulator import ScanSpec
 
-    return ScanSpec(duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
+    return ScanSpec(
+        duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0
+    )
 
 
 def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
-    """Lock-step samples/s of the graph: (a) composed in one process, (b) one process per node (plus the
-    collector that gathers the samples). The figure is the loop's own rate, start-up left out."""
+    """Lock-step samples/s of the graph: (a) composed in one process, (b) one process per node (plus
+    the collector that gathers the samples). The figure is the loop's own rate, start-up left out.
+    """
     _own_domain()
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
@@ -114,9 +126,9 @@ def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
 
 
 def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) -> float:
-    """One process per node and nothing else on the per-sample topics: the loop's samples/s from the plant's
-    /clock (every 200 samples), start-up left out. The nodes' own processes, as `ros2 run` starts them, with
-    their CPU wake-up latency request (-1: none)."""
+    """One process per node and nothing else on the per-sample topics: the loop's samples/s from the
+    plant's /clock (every 200 samples), start-up left out. The nodes' own processes, as `ros2 run`
+    starts them, with their CPU wake-up latency request (-1: none)."""
     import subprocess
 
     from rosgraph_msgs.msg import Clock
@@ -127,7 +139,9 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
     ov["min_subscribers"] = 1
-    ov["min_clock_subscribers"] = 2  # the generator and this listener: a short loop could end before it hears
+    ov["min_clock_subscribers"] = (
+        2  # the generator and this listener: a short loop could end before it hears
+    )
     ov["cpu_wake_latency_us"] = cpu_wake_latency_us
     path = os.path.abspath(cfg_path("config/voltage.yaml"))
     ctx = init_context([])
@@ -135,8 +149,14 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     node = rclpy.create_node("bench_clock", context=ctx)
     marks = []
-    node.create_subscription(Clock, "/clock", lambda m: marks.append(
-        (time.perf_counter(), round((m.clock.sec + m.clock.nanosec * 1e-9) * cfg.rate_hz))), CLOCK_QOS)
+    node.create_subscription(
+        Clock,
+        "/clock",
+        lambda m: marks.append(
+            (time.perf_counter(), round((m.clock.sec + m.clock.nanosec * 1e-9) * cfg.rate_hz))
+        ),
+        CLOCK_QOS,
+    )
     ex = rclpy.executors.SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     procs = []
@@ -166,7 +186,8 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
 
 def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
-    """Publish n small Measurement messages (at rate_msgs/s, or as fast as possible) to a recorder process."""
+    """Publish n small Measurement messages (at rate_msgs/s, or as fast as possible) to a
+    recorder process."""
     import signal
     import subprocess
 
@@ -180,9 +201,24 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = os.path.join(tmp, f"flood_{n}_{int(rate_msgs or 0)}.mcap")
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={path}",
-                          "-p", "force:=true", "-p", "topics:=[measurement]"], stdin=subprocess.DEVNULL,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.ros.recorder_node",
+            "--ros-args",
+            "-p",
+            f"output:={path}",
+            "-p",
+            "force:=true",
+            "-p",
+            "topics:=[measurement]",
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node("flood", context=ctx)
@@ -190,7 +226,9 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     while pub.get_subscription_count() == 0:
         time.sleep(0.05)
     time.sleep(0.5)
-    payloads = [wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, 3.0, 4.0) for k in range(n)]
+    payloads = [
+        wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, 3.0, 4.0) for k in range(n)
+    ]
     t0 = time.perf_counter()
     for k, data in enumerate(payloads):
         if rate_msgs and k % 100 == 0:
@@ -210,9 +248,17 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     got = len(rec.measurement)
     times = rec.measurement_times  # (the recorder records this topic alone)
     span = (times[1][0] - times[0][0]) / 1e9 if times else 0.0
-    return {"sent": n, "recorded": got, "lost": n - got, "gaps": len(meta["gaps"]["measurement"]),
-            "publish_s": sent_s, "recorder_span_s": span, "msgs_per_s": got / max(span, sent_s, 1e-9),
-            "mb_per_s": got * len(payloads[0]) / 1e6 / max(span, sent_s, 1e-9), "file_mb": os.path.getsize(path) / 1e6}
+    return {
+        "sent": n,
+        "recorded": got,
+        "lost": n - got,
+        "gaps": len(meta["gaps"]["measurement"]),
+        "publish_s": sent_s,
+        "recorder_span_s": span,
+        "msgs_per_s": got / max(span, sent_s, 1e-9),
+        "mb_per_s": got * len(payloads[0]) / 1e6 / max(span, sent_s, 1e-9),
+        "file_mb": os.path.getsize(path) / 1e6,
+    }
 
 
 def bench_recorder(repeats: int = 3) -> dict:
@@ -228,18 +274,27 @@ def bench_recorder(repeats: int = 3) -> dict:
         from piezo_scanner.instrument.simulator import ScanSpec
 
         path = os.path.join(tmp, "graph.mcap")
-        run = run_processes("config/voltage.yaml", ScanSpec(duration_s=1.0, y_amplitude=10.0,
-                                                            feedforward="closed-loop"), progress=False, record=path)
+        run = run_processes(
+            "config/voltage.yaml",
+            ScanSpec(duration_s=1.0, y_amplitude=10.0, feedforward="closed-loop"),
+            progress=False,
+            record=path,
+        )
         from piezo_scanner.recordings.read import load
 
         meta = load(path).metadata["piezo_scanner.recording"]
-        out["graph"] = {"samples": run.metrics["samples"], "gaps": meta["gaps"], "messages": meta["messages"],
-                        "samples_per_s": run.metrics["real_time_factor"] * 20000}
+        out["graph"] = {
+            "samples": run.metrics["samples"],
+            "gaps": meta["gaps"],
+            "messages": meta["messages"],
+            "samples_per_s": run.metrics["real_time_factor"] * 20000,
+        }
     return out
 
 
 def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
-    """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to both."""
+    """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to
+    both."""
     from rclpy.node import Node
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
@@ -252,7 +307,9 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
     t0 = time.monotonic()
     if role == "a":
         pub = node.create_publisher(DriveCommand, "ping", SAMPLE_QOS, **LEAN_PUB)
-        sub = node.create_subscription(Measurement, "pong", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+        sub = node.create_subscription(
+            Measurement, "pong", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+        )
         got = [0]
 
         def on_pong(_b):
@@ -261,7 +318,9 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
                 pub.publish(wire.pack_drive(got[0], 0, 0, 1.0, 2.0))
 
         loop = RawLoop(ctx, [(sub, on_pong)])
-        while (pub.get_subscription_count() < readers or sub.get_publisher_count() < 1) and time.monotonic() - t0 < 30:
+        while (
+            pub.get_subscription_count() < readers or sub.get_publisher_count() < 1
+        ) and time.monotonic() - t0 < 30:
             time.sleep(0.05)
         time.sleep(0.5)
         t = time.perf_counter()
@@ -271,14 +330,27 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
         print(json.dumps({"round_trips_per_s": got[0] / (time.perf_counter() - t)}), flush=True)
     elif role == "b":
         pub = node.create_publisher(Measurement, "pong", SAMPLE_QOS, **LEAN_PUB)
-        sub = node.create_subscription(DriveCommand, "ping", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
-        loop = RawLoop(ctx, [(sub, lambda b: pub.publish(wire.pack_measurement(wire.unpack_drive(b)[0], 0, 0, 1.0,
-                                                                                2.0, 3.0, 4.0)))])
+        sub = node.create_subscription(
+            DriveCommand, "ping", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+        )
+        loop = RawLoop(
+            ctx,
+            [
+                (
+                    sub,
+                    lambda b: pub.publish(
+                        wire.pack_measurement(wire.unpack_drive(b)[0], 0, 0, 1.0, 2.0, 3.0, 4.0)
+                    ),
+                )
+            ],
+        )
         while time.monotonic() - t0 < seconds:
             loop.spin_once(0.1)
     else:
-        subs = [node.create_subscription(t, name, lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
-                for t, name in ((DriveCommand, "ping"), (Measurement, "pong"))]
+        subs = [
+            node.create_subscription(t, name, lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+            for t, name in ((DriveCommand, "ping"), (Measurement, "pong"))
+        ]
         loop = RawLoop(ctx, [(x, lambda b: None) for x in subs])
         while time.monotonic() - t0 < seconds:
             loop.spin_once(0.05)
@@ -286,8 +358,8 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
 
 
 def _udp_child(role: str, n: int, port: int) -> None:
-    """Plain UDP ping-pong on the loopback, no middleware: the machine's floor for a hop between processes.
-    'b' echoes (and prints its port first), 'a' sends, times and prints the rate."""
+    """Plain UDP ping-pong on the loopback, no middleware: the machine's floor for a hop between
+    processes. 'b' echoes (and prints its port first), 'a' sends, times and prints the rate."""
     import socket
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -310,10 +382,10 @@ def _udp_child(role: str, n: int, port: int) -> None:
 
 
 def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
-    """The transport's ceiling for (b): bare lock-step ping-pong of our raw messages between two processes pinned to
-    different cores (the loop's two hops per sample, no physics), without and with a third process listening
-    to both topics (as the collector does), and plain UDP sockets (the machine's floor); each with the CPU
-    wake-up latency request held, then without."""
+    """The transport's ceiling for (b): bare lock-step ping-pong of our raw messages between two
+    processes pinned to different cores (the loop's two hops per sample, no physics), without and
+    with a third process listening to both topics (as the collector does), and plain UDP sockets
+    (the machine's floor); each with the CPU wake-up latency request held, then without."""
     import subprocess
 
     _own_domain()
@@ -323,8 +395,13 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
 
     def spawn(args, core=None):  # a child of this benchmark, on ``core`` alone if given
         pre = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
-        return subprocess.Popen([sys.executable, "-m", "benchmarks.bench", *map(str, args)], stdout=subprocess.PIPE,
-                                text=True, preexec_fn=pre, stdin=subprocess.DEVNULL)
+        return subprocess.Popen(
+            [sys.executable, "-m", "benchmarks.bench", *map(str, args)],
+            stdout=subprocess.PIPE,
+            text=True,
+            preexec_fn=pre,
+            stdin=subprocess.DEVNULL,
+        )
 
     def child(role, core=None, readers=1):
         return spawn(("pingpong-child", role, n, 30, readers), core)
@@ -333,9 +410,15 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
         return spawn(("udp-child", role, n, port), core)
 
     out = {}
-    cases = [(f"{label}{', idle cores halt' if off else ''}", readers, off)
-             for off in (False, True) for label, readers in (("two processes", 1), ("plus a listener", 2),
-                                                             ("plain UDP sockets", 0))]
+    cases = [
+        (f"{label}{', idle cores halt' if off else ''}", readers, off)
+        for off in (False, True)
+        for label, readers in (
+            ("two processes", 1),
+            ("plus a listener", 2),
+            ("plain UDP sockets", 0),
+        )
+    ]
     for label, readers, off in cases:
         rates = []
         request = CpuLatencyRequest(-1 if off else 0)
@@ -362,19 +445,33 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
     return out
 
 
-# the soak's events, in order: a 0.5 s SIGSTOP of each node, then kill -9 and a new process of each loop node
-SOAK_EVENTS = ("stop:plant_emulator", "stop:pvpf_controller", "stop:raster_generator", "stop:recorder",
-               "kill:plant_emulator", "kill:pvpf_controller", "kill:raster_generator")
+# the soak's events, in order: a 0.5 s SIGSTOP of each node, then kill -9 and a new process of each
+# loop node
+SOAK_EVENTS = (
+    "stop:plant_emulator",
+    "stop:pvpf_controller",
+    "stop:raster_generator",
+    "stop:recorder",
+    "kill:plant_emulator",
+    "kill:pvpf_controller",
+    "kill:raster_generator",
+)
 ENDED = re.compile(r"ended: (.*): samples (\d+)-(\d+), ([\d.]+) s")
 
 
-def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, window: int = 2000,
-               progress=None) -> dict:
-    """The graph by processes (generator, controller, plant and the recorder) for a scan of ``seconds``, while
-    the events happen in turn, evenly spread over the scan: ``stop:<node>`` (SIGSTOP for ``stop_s``, then
-    SIGCONT), ``kill:<node>`` (SIGKILL; after the peer's timeout, the same node's command again). Then the
-    recording is read back: its samples by index, the fault intervals of the nodes' status, and the traffic
-    (messages per sample on drive and measurement) after each event."""
+def bench_soak(
+    seconds: float = 30.0,
+    events=SOAK_EVENTS,
+    stop_s: float = 0.5,
+    window: int = 2000,
+    progress=None,
+) -> dict:
+    """The graph by processes (generator, controller, plant and the recorder) for a scan of
+    ``seconds``, while the events happen in turn, evenly spread over the scan: ``stop:<node>``
+    (SIGSTOP for ``stop_s``, then SIGCONT), ``kill:<node>`` (SIGKILL; after the peer's timeout, the
+    same node's command again). Then the recording is read back: its samples by index, the fault
+    intervals of the nodes' status, and the traffic (messages per sample on drive and measurement)
+    after each event."""
     import signal
     import subprocess
     import tempfile
@@ -414,9 +511,14 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
             ex.spin_once(timeout_sec=0.01)
             dead = [k for k, p in procs.items() if p.poll() not in (None, 0)]
             if dead:
-                raise RuntimeError(f"soak: {dead} exited with {[procs[k].returncode for k in dead]} waiting for {what}")
+                raise RuntimeError(
+                    f"soak: {dead} exited with {[procs[k].returncode for k in dead]} waiting for "
+                    f"{what}"
+                )
             if time.monotonic() - t0 > timeout:
-                raise RuntimeError(f"soak: timed out after {timeout:g} s waiting for {what} (sample {newest[0]})")
+                raise RuntimeError(
+                    f"soak: timed out after {timeout:g} s waiting for {what} (sample {newest[0]})"
+                )
 
     def signal_group(p, sig):
         try:
@@ -426,10 +528,23 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
 
     t_start = time.monotonic()
     try:
-        procs["recorder"] = spawn_node([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args",
-                                        "-p", f"output:={out_path}", "-p", "force:=true",
-                                        "-p", f"loop_rate_hz:={cfg.rate_hz!r}", "-p", f"config_file:={path}",
-                                        *quiet])
+        procs["recorder"] = spawn_node(
+            [
+                sys.executable,
+                "-m",
+                "piezo_scanner.ros.recorder_node",
+                "--ros-args",
+                "-p",
+                f"output:={out_path}",
+                "-p",
+                "force:=true",
+                "-p",
+                f"loop_rate_hz:={cfg.rate_hz!r}",
+                "-p",
+                f"config_file:={path}",
+                *quiet,
+            ]
+        )
         procs.update(start_node_processes(path, ov, extra_args=quiet))
         timeout = float(ov.get("timeout_s", 1.0))
         for i, ev in enumerate(events):
@@ -446,17 +561,27 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
                 victim = procs.pop(name)  # gone: not a node that failed
                 victim.kill()
                 victim.wait()
-                # the others notice (their timeout), then a new process of the same node joins the loop
-                spin_until(lambda: time.monotonic() - t_ev >= 1.5 * timeout, 5 + 2 * timeout, "the peer's timeout")
+                # the others notice (their timeout), then a new process of the same node joins the
+                # loop
+                spin_until(
+                    lambda: time.monotonic() - t_ev >= 1.5 * timeout,
+                    5 + 2 * timeout,
+                    "the peer's timeout",
+                )
                 procs[name] = spawn_node(node_command(name, path, ov, extra_args=quiet))
             else:
                 raise ValueError(f"soak event {ev!r} (accepted: stop:<node> | kill:<node>)")
             done_events.append({"event": ev, "sample": sample, "wall_s": time.monotonic() - t_ev})
             say(f"[soak] {ev} at sample {sample}")
         loop_nodes = ("plant_emulator", "pvpf_controller")
-        spin_until(lambda: all(procs[k].poll() is not None for k in loop_nodes), 600, "the end of the scan")
+        spin_until(
+            lambda: all(procs[k].poll() is not None for k in loop_nodes), 600, "the end of the scan"
+        )
         wall = time.monotonic() - t_start
-        for name in ("raster_generator", "recorder"):  # the generator serves late joiners until stopped
+        for name in (
+            "raster_generator",
+            "recorder",
+        ):  # the generator serves late joiners until stopped
             signal_group(procs[name], signal.SIGINT)
             procs[name].wait(timeout=120)
         codes = {k: p.returncode for k, p in procs.items()}
@@ -480,8 +605,9 @@ def bench_soak(seconds: float = 30.0, events=SOAK_EVENTS, stop_s: float = 0.5, w
 
 
 def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
-    """From a recording: its samples by index (read.load's, and every copy per index), the fault intervals of the
-    nodes' status (`ended:` lines), and per event the messages per sample on drive and measurement."""
+    """From a recording: its samples by index (read.load's, and every copy per index), the fault
+    intervals of the nodes' status (`ended:` lines), and per event the messages per sample on drive
+    and measurement."""
     from rclpy.serialization import deserialize_message
 
     from piezo_scanner_msgs.msg import ScannerStatus
@@ -505,26 +631,61 @@ def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
             for line in msg.faults:
                 m = ENDED.match(line)
                 if m:
-                    faults.setdefault((msg.node, m.group(1), int(m.group(2)), int(m.group(3))), float(m.group(4)))
+                    faults.setdefault(
+                        (msg.node, m.group(1), int(m.group(2)), int(m.group(3))), float(m.group(4))
+                    )
     intervals = sorted(((a, b, node, what, t) for (node, what, a, b), t in faults.items()))
     traffic = []
     for ev in events:
         k = ev["sample"]
         d, m = copies["drive"], copies["measurement"]
-        first = (d[k:k + window].mean() if k < n else 0.0, m[k:k + window].mean() if k < n else 0.0)
-        # the first sample from which `window` samples in a row have one drive and one measurement each
+        first = (
+            d[k : k + window].mean() if k < n else 0.0,
+            m[k : k + window].mean() if k < n else 0.0,
+        )
+        # the first sample from which `window` samples in a row have one drive and one measurement
+        # each
         ok = (d == 1) & (m == 1)
-        run = np.convolve(ok[k:].astype(np.int64), np.ones(window, np.int64), "valid") if n - k >= window else []
-        back = int(np.argmax(np.asarray(run) == window)) if len(run) and np.any(np.asarray(run) == window) else None
-        after = ((d[k + back:k + back + window].mean(), m[k + back:k + back + window].mean()) if back is not None
-                 else (float("nan"), float("nan")))
+        run = (
+            np.convolve(ok[k:].astype(np.int64), np.ones(window, np.int64), "valid")
+            if n - k >= window
+            else []
+        )
+        back = (
+            int(np.argmax(np.asarray(run) == window))
+            if len(run) and np.any(np.asarray(run) == window)
+            else None
+        )
+        after = (
+            (d[k + back : k + back + window].mean(), m[k + back : k + back + window].mean())
+            if back is not None
+            else (float("nan"), float("nan"))
+        )
         traffic.append({**ev, "first_window": first, "back_after": back, "after": after})
     gaps_copies = {t: _runs(c == 0) for t, c in copies.items()}
-    return {"load": {"samples": s.n, "gaps": s.gaps, "duplicates": rec.duplicates, "rejected": rec.rejected,
-                     "foreign": getattr(rec, "foreign", {}), "counts": rec.counts},
-            "copies": {t: {"once": int(np.sum(c == 1)), "more": int(np.sum(c > 1)), "extra": int(np.sum(c[c > 1] - 1)),
-                           "none": int(np.sum(c == 0)), "gaps": gaps_copies[t]} for t, c in copies.items()},
-            "faults": intervals, "traffic": traffic, "window": window}
+    return {
+        "load": {
+            "samples": s.n,
+            "gaps": s.gaps,
+            "duplicates": rec.duplicates,
+            "rejected": rec.rejected,
+            "foreign": getattr(rec, "foreign", {}),
+            "counts": rec.counts,
+        },
+        "copies": {
+            t: {
+                "once": int(np.sum(c == 1)),
+                "more": int(np.sum(c > 1)),
+                "extra": int(np.sum(c[c > 1] - 1)),
+                "none": int(np.sum(c == 0)),
+                "gaps": gaps_copies[t],
+            }
+            for t, c in copies.items()
+        },
+        "faults": intervals,
+        "traffic": traffic,
+        "window": window,
+    }
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -534,29 +695,47 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def print_soak(r: dict) -> None:
     w = r["window"]
-    print(f"soak: {r['samples']:,} samples ({r['samples'] / 20000:g} s simulated) in {r['wall_s']:.1f} s wall; "
-          f"exit codes {r['exit_codes']}; recording {r['recording']}")
+    print(
+        f"soak: {r['samples']:,} samples ({r['samples'] / 20000:g} s simulated) in "
+        f"{r['wall_s']:.1f} s wall; exit codes {r['exit_codes']}; recording {r['recording']}"
+    )
     ld = r["load"]
-    print(f"recording (read.load, joined by index, first valid copy kept): {ld['samples']:,} samples; "
-          f"gaps {ld['gaps']}; duplicates {ld['duplicates']}; rejected {ld['rejected']}; foreign {ld['foreign']}")
+    print(
+        f"recording (read.load, joined by index, first valid copy kept): {ld['samples']:,} "
+        f"samples; gaps {ld['gaps']}; duplicates {ld['duplicates']}; rejected {ld['rejected']}; "
+        f"foreign {ld['foreign']}"
+    )
     for t, c in r["copies"].items():
-        inside = all(any(a <= g0 and g1 <= b for a, b, _, what, _ in r["faults"] if "not answering" in what)
-                     for g0, g1 in c["gaps"])
-        print(f"  {t:11s} every copy by index: once {c['once']:,}, more than once {c['more']:,} ({c['extra']:,} extra "
-              f"copies), none {c['none']:,} {c['gaps'][:8]}"
-              + (f" (all inside a fault interval: {'yes' if inside else 'no'})" if c["gaps"] else ""))
+        inside = all(
+            any(a <= g0 and g1 <= b for a, b, _, what, _ in r["faults"] if "not answering" in what)
+            for g0, g1 in c["gaps"]
+        )
+        print(
+            f"  {t:11s} every copy by index: once {c['once']:,}, more than once {c['more']:,} "
+            f"({c['extra']:,} extra copies), none {c['none']:,} {c['gaps'][:8]}"
+            + (f" (all inside a fault interval: {'yes' if inside else 'no'})" if c["gaps"] else "")
+        )
     print("fault intervals (the nodes' status, 'ended:' lines):")
     for a, b, node, what, t in r["faults"]:
         print(f"  {node:17s} samples {a:>8,}-{b:<8,} {t:6.2f} s  {what}")
     if not r["faults"]:
         print("  none")
-    print(f"traffic after each event: messages per sample (drive / measurement) over the {w:,} samples after it, "
-          f"samples until {w:,} in a row have 1.00 / 1.00, and over the {w:,} samples from there")
-    print(f"  {'event':24s} {'at sample':>10s} {'first window':>14s} {'back to 1.00 after':>19s} {'then':>12s}")
+    print(
+        f"traffic after each event: messages per sample (drive / measurement) over the {w:,} "
+        f"samples after it, samples until {w:,} in a row have 1.00 / 1.00, and over the {w:,} "
+        "samples from there"
+    )
+    print(
+        f"  {'event':24s} {'at sample':>10s} {'first window':>14s} {'back to 1.00 after':>19s} "
+        f"{'then':>12s}"
+    )
     for e in r["traffic"]:
         f, a = e["first_window"], e["after"]
         back = "never" if e["back_after"] is None else f"{e['back_after']:,} samples"
-        print(f"  {e['event']:24s} {e['sample']:>10,} {f[0]:6.3f} / {f[1]:5.3f} {back:>19s} {a[0]:5.3f} / {a[1]:5.3f}")
+        print(
+            f"  {e['event']:24s} {e['sample']:>10,} {f[0]:6.3f} / {f[1]:5.3f} {back:>19s} "
+            f"{a[0]:5.3f} / {a[1]:5.3f}"
+        )
 
 
 def main(argv=None) -> int:
@@ -570,26 +749,50 @@ def main(argv=None) -> int:
         return 0
     p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong", "soak"])
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--seconds", type=float, default=30.0, help="soak: the scan's simulated length, s")
-    p.add_argument("--events", default=",".join(SOAK_EVENTS),
-                   help="soak: the events in turn, comma-separated: stop:<node> (SIGSTOP 0.5 s) | kill:<node> "
-                        "(kill -9 and a new process), <node> one of plant_emulator, pvpf_controller, "
-                        "raster_generator (and recorder for stop)")
+    p.add_argument(
+        "--seconds", type=float, default=30.0, help="soak: the scan's simulated length, s"
+    )
+    p.add_argument(
+        "--events",
+        default=",".join(SOAK_EVENTS),
+        help="soak: the events in turn, comma-separated: stop:<node> (SIGSTOP 0.5 s) | kill:<node> "
+        "(kill -9 and a new process), <node> one of plant_emulator, pvpf_controller, "
+        "raster_generator (and recorder for stop)",
+    )
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
     if a.what == "sim":
         r = bench_sim(a.repeats)
         print(f"median of {a.repeats} runs")
-        print(f"  plant step (2 axes, linear)        {r['plant_step_us_linear']:7.2f} us/sample   (target <= 10)")
-        print(f"  plant step (2 axes, hysteresis on) {r['plant_step_us_hysteresis']:7.2f} us/sample")
-        print(f"  PVPF controller step (2 axes)      {r['controller_step_us_two_axes']:7.2f} us/sample   (target <= 10)")
-        print(f"  offline, block LTI (closed loop)   {r['offline_block_samples_per_s'] / 1e6:7.2f} M samples/s (target >= 5)")
-        print(f"  offline, stepped, linear           {r['offline_stepped_linear_samples_per_s'] / 1e3:7.1f} k samples/s")
-        print(f"  offline, stepped, hysteresis on    {r['offline_stepped_hysteresis_samples_per_s'] / 1e3:7.1f} k samples/s")
+        print(
+            f"  plant step (2 axes, linear)        {r['plant_step_us_linear']:7.2f} us/sample   "
+            "(target <= 10)"
+        )
+        print(
+            f"  plant step (2 axes, hysteresis on) {r['plant_step_us_hysteresis']:7.2f} us/sample"
+        )
+        print(
+            f"  PVPF controller step (2 axes)      {r['controller_step_us_two_axes']:7.2f} "
+            "us/sample   (target <= 10)"
+        )
+        print(
+            f"  offline, block LTI (closed loop)   {r['offline_block_samples_per_s'] / 1e6:7.2f} M "
+            "samples/s (target >= 5)"
+        )
+        print(
+            "  offline, stepped, linear           "
+            f"{r['offline_stepped_linear_samples_per_s'] / 1e3:7.1f} k samples/s"
+        )
+        print(
+            "  offline, stepped, hysteresis on    "
+            f"{r['offline_stepped_hysteresis_samples_per_s'] / 1e3:7.1f} k samples/s"
+        )
     if a.what == "recorder":
         r = bench_recorder(max(1, a.repeats))
-        print(f"recorder in its own process, reliable QoS (keep-last 20,000); median of {max(1, a.repeats)} runs "
-              "of 100,000 Measurement messages (52 bytes)")
+        print(
+            "recorder in its own process, reliable QoS (keep-last 20,000); median of "
+            f"{max(1, a.repeats)} runs of 100,000 Measurement messages (52 bytes)"
+        )
         for label in ("flood", "paced 35k/s", "paced 20k/s"):
             runs = r[label]
             med = statistics.median(x["msgs_per_s"] for x in runs)
@@ -598,38 +801,60 @@ def main(argv=None) -> int:
             print(f"  {label:12s} {med:9,.0f} msgs/s recorded  {mb:5.2f} MB/s  lost per run {lost}")
         g = r["graph"]
         gaps = sum(len(v) for v in g["gaps"].values())
-        print(f"  graph, one process per node, 1 s simulated: {g['samples']} samples at {g['samples_per_s']:,.0f}/s, "
-              f"recorded {g['messages']}, gaps {gaps}")
+        print(
+            f"  graph, one process per node, 1 s simulated: {g['samples']} samples at "
+            f"{g['samples_per_s']:,.0f}/s, recorded {g['messages']}, gaps {gaps}"
+        )
     if a.what == "pingpong":
         r = bench_pingpong(max(1, a.repeats))
-        print(f"bare ping-pong of raw DriveCommand/Measurement between two pinned processes, 10,000 round trips; "
-              f"median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b)); a CPU wake-up latency request "
-              "of 0 us held, then none ('idle cores halt'); a hop is half a round trip")
+        print(
+            "bare ping-pong of raw DriveCommand/Measurement between two pinned processes, 10,000 "
+            f"round trips; median of {max(1, a.repeats)} runs (the ceiling of 'loop' case (b)); a "
+            "CPU wake-up latency request of 0 us held, then none ('idle cores halt'); a hop is "
+            "half a round trip"
+        )
         for label, v in r.items():
             runs = ", ".join(f"{x:,.0f}" for x in v["runs"])
             rt = v["round_trips_per_s"]
-            print(f"  {label:40s} {rt:9,.0f} round trips/s  {0.5e6 / rt:6.1f} us a hop  (runs: {runs})")
+            print(
+                f"  {label:40s} {rt:9,.0f} round trips/s  {0.5e6 / rt:6.1f} us a hop  (runs: "
+                f"{runs})"
+            )
     if a.what == "soak":
         events = tuple(e for e in a.events.split(",") if e)
-        print(f"soak: the graph by processes (generator, controller, plant, recorder), {a.seconds:g} s simulated, "
-              f"events in turn: {', '.join(events)}", flush=True)
+        print(
+            f"soak: the graph by processes (generator, controller, plant, recorder), {a.seconds:g} "
+            f"s simulated, events in turn: {', '.join(events)}",
+            flush=True,
+        )
         print_soak(bench_soak(a.seconds, events, progress=lambda line: print(line, flush=True)))
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
-        print(f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + closed-loop feed-forward; "
-              "(b) one process per node: 'processes' with the run's collector taking every sample, 'nodes alone' "
-              "as ros2 run starts them (with their CPU wake-up latency request of 0 us, then without)")
-        for name, target in (("composed", 20000), ("processes", 5000), ("nodes alone", 5000),
-                             ("nodes alone, idle cores halt", 5000)):
+        print(
+            f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + "
+            "closed-loop feed-forward; (b) one process per node: 'processes' with the run's "
+            "collector taking every sample, 'nodes alone' as ros2 run starts them (with their CPU "
+            "wake-up latency request of 0 us, then without)"
+        )
+        for name, target in (
+            ("composed", 20000),
+            ("processes", 5000),
+            ("nodes alone", 5000),
+            ("nodes alone, idle cores halt", 5000),
+        ):
             v = r[name]["samples_per_s"]
             runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
-            print(f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= {target:,}; "
-                  f"runs: {runs})")
+            print(
+                f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= "
+                f"{target:,}; runs: {runs})"
+            )
         from piezo_scanner.ros.cpu import NO_REQUEST_US, in_force
 
         now = in_force()
-        print(f"  CPU wake-up latency in force after the runs: {now if now is not None else 'unknown'} us "
-              f"({NO_REQUEST_US}: no request)")
+        print(
+            "  CPU wake-up latency in force after the runs: "
+            f"{now if now is not None else 'unknown'} us ({NO_REQUEST_US}: no request)"
+        )
     return 0
 
 

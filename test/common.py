@@ -1,20 +1,28 @@
-"""What the tests share: one wait on a condition, the lines a process writes (read by a thread), processes
-seen through /proc, and nodes in this process on a context of their own, always torn down (the ``ros``
-fixture of conftest.py).
+"""What the tests share: one wait on a condition, the lines a process writes (read by a thread),
+processes seen through /proc, and nodes in this process on a context of their own, always torn down
+(the ``ros`` fixture of conftest.py).
 
 The tests run with test/ on sys.path: ``from common import wait_for``.
 """
+
 import os
 import threading
 import time
 
 
-def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition", poll=None, interval_s: float = 0.01,
-             detail=None):
-    """Return ``predicate()``'s first true value; between tries ``poll()`` (e.g. spin an executor for a few ms)
-    or, without it, a sleep of ``interval_s``. An AssertionError naming ``what`` and the timeout when it is
-    still false after ``timeout_s``, with ``detail()`` appended if given (the state worth seeing then).
-    An AssertionError of the predicate itself (e.g. a process that ended early) passes through."""
+def wait_for(
+    predicate,
+    timeout_s: float = 20.0,
+    what: str = "condition",
+    poll=None,
+    interval_s: float = 0.01,
+    detail=None,
+):
+    """Return ``predicate()``'s first true value; between tries ``poll()`` (e.g. spin an executor
+    for a few ms) or, without it, a sleep of ``interval_s``. An AssertionError naming ``what`` and
+    the timeout when it is still false after ``timeout_s``, with ``detail()`` appended if given (the
+    state worth seeing then). An AssertionError of the predicate itself (e.g. a process that ended
+    early) passes through."""
     t0 = time.monotonic()
     while True:
         value = predicate()
@@ -30,7 +38,8 @@ def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition", poll=N
 
 
 class Lines:
-    """The lines a process writes to a pipe, read by a thread; ``on_line(line)`` is called with each."""
+    """The lines a process writes to a pipe, read by a thread; ``on_line(line)`` is called with
+    each."""
 
     def __init__(self, stream, on_line=None):
         self.lines = []
@@ -93,10 +102,10 @@ def catches(pid: int, sig: int) -> bool:
 
 
 class InProcess:
-    """Nodes in this process on an rclpy context of their own: ``add`` the nodes made on ``ctx``, ``executor``
-    for a tester's, ``spin_in_thread`` for the graph's loop. ``close`` (idempotent; the ``ros`` fixture's
-    teardown, whatever the test did) stops and joins the spin threads, destroys the nodes, shuts the
-    executors and the context down."""
+    """Nodes in this process on an rclpy context of their own: ``add`` the nodes made on ``ctx``,
+    ``executor`` for a tester's, ``spin_in_thread`` for the graph's loop. ``close`` (idempotent; the
+    ``ros`` fixture's teardown, whatever the test did) stops and joins the spin threads, destroys
+    the nodes, shuts the executors and the context down."""
 
     def __init__(self, args=()):
         from piezo_scanner.ros.ros_io import init_context
@@ -126,11 +135,16 @@ class InProcess:
         return ex
 
     def spin_in_thread(self, nodes, should_stop=lambda: False, on_tick=None) -> threading.Thread:
-        """A thread (not started) spinning ``nodes`` with ros.spin.spin_nodes until ``should_stop()`` or close."""
+        """A thread (not started) spinning ``nodes`` with ros.spin.spin_nodes until
+        ``should_stop()`` or close."""
         from piezo_scanner.ros.spin import spin_nodes
 
-        t = threading.Thread(target=spin_nodes, args=(list(nodes), self.ctx), daemon=True,
-                             kwargs=dict(should_stop=lambda: self.stop or should_stop(), on_tick=on_tick))
+        t = threading.Thread(
+            target=spin_nodes,
+            args=(list(nodes), self.ctx),
+            daemon=True,
+            kwargs=dict(should_stop=lambda: self.stop or should_stop(), on_tick=on_tick),
+        )
         self.threads.append(t)
         return t
 

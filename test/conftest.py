@@ -1,4 +1,5 @@
 """Tests run from the checkout's top, whatever the caller's working directory."""
+
 import os
 
 import pytest
@@ -19,8 +20,9 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 @pytest.fixture
 def ros():
-    """Nodes in this process on a context of their own (common.InProcess), torn down after the test whatever
-    it did: spin threads stopped and joined, nodes destroyed, executors and context shut down."""
+    """Nodes in this process on a context of their own (common.InProcess), torn down after the test
+    whatever it did: spin threads stopped and joined, nodes destroyed, executors and context shut
+    down."""
     from common import InProcess
 
     harness = InProcess()

@@ -1,5 +1,7 @@
-"""The emulated AFM image: the open-loop corrugation ripples a diagonal edge at its spatial frequency,
-PVPF with feed-forward does not; a perfect scanner reproduces the surface; bad input names its parameter."""
+"""The emulated AFM image: the open-loop corrugation ripples a diagonal edge at its spatial
+frequency, PVPF with feed-forward does not; a perfect scanner reproduces the surface; bad input
+names its parameter."""
+
 import json
 import math
 import os
@@ -16,7 +18,8 @@ from piezo_scanner.instrument.raster import triangle
 from piezo_scanner.instrument.simulator import ScanSpec, path_models
 
 F0 = 40.0
-ROWS = 48  # 2 * 48 samples of the edge across the line: Nyquist 24 cycles per line, the ripple has ~10.5
+# 2 * 48 samples of the edge across the line: Nyquist 24 cycles per line, the ripple has ~10.5.
+ROWS = 48
 STEP = A.Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)
 
 
@@ -28,8 +31,13 @@ def voltage():
 @pytest.fixture(scope="module")
 def step_images(voltage):
     range_m = 2 * 30.0 * path_models(voltage, "off", 2000.0)[2] * 1e-6  # 30 V in open loop: 3.8 um
-    imgs = A.images_for_cases(voltage, A.Flat(0.0) + STEP, ScanSpec(amplitude=30.0, frequency_hz=F0),
-                              pixels=(ROWS, ROWS), range_m=range_m)
+    imgs = A.images_for_cases(
+        voltage,
+        A.Flat(0.0) + STEP,
+        ScanSpec(amplitude=30.0, frequency_hz=F0),
+        pixels=(ROWS, ROWS),
+        range_m=range_m,
+    )
     return {im.label: im for im in imgs}, range_m
 
 
@@ -49,24 +57,32 @@ def test_images_cover_the_same_square_area_with_one_line_per_row(voltage, step_i
         assert im.meta["saturated_samples"] == 0
 
 
-def test_open_loop_corrugation_shows_as_an_edge_ripple_that_pvpf_with_feedforward_removes(voltage, step_images):
-    """Fig. 6 seen in a picture. The open-loop tip ripples at the 21st harmonic (840 Hz); a trace line maps it to
-    840 Hz / v along x, and every row crosses the diagonal edge at another x, so the edge shift per row samples
-    that ripple. Its RMS is the 21st harmonic of the tracking error: a_21 X |G(j w_21)| / G(0) / sqrt(2)."""
+def test_open_loop_corrugation_shows_as_an_edge_ripple_that_pvpf_with_feedforward_removes(
+    voltage, step_images
+):
+    """Fig. 6 seen in a picture. The open-loop tip ripples at the 21st harmonic (840 Hz); a trace
+    line maps it to 840 Hz / v along x, and every row crosses the diagonal edge at another x, so the
+    edge shift per row samples that ripple. Its RMS is the 21st harmonic of the tracking error: a_21
+    X |G(j w_21)| / G(0) / sqrt(2)."""
     imgs, range_m = step_images
     f_c = A.corrugation_hz(voltage, F0)
     assert f_c == 21 * F0
-    ol, pv, ff = (A.ripple(imgs[k], STEP, f_c) for k in ("open loop", "PVPF", "PVPF + feed-forward"))
-    assert ol.expected_cycles_per_m == pytest.approx(f_c / (2 * F0 * range_m))  # 10.5 cycles per line
+    ol, pv, ff = (
+        A.ripple(imgs[k], STEP, f_c) for k in ("open loop", "PVPF", "PVPF + feed-forward")
+    )
+    assert ol.expected_cycles_per_m == pytest.approx(
+        f_c / (2 * F0 * range_m)
+    )  # 10.5 cycles per line
     assert ol.expected_cycles_per_m < ol.nyquist_cycles_per_m  # the rows resolve it
     # the spectral peak of the open-loop edge shift is the corrugation, within one resolution bin
     assert abs(ol.peak_cycles_per_m - ol.expected_cycles_per_m) <= ol.resolution_cycles_per_m
-    # Its amplitude. The tip's corrugation: the 21st harmonic of the triangle, 8 X / (pi^2 21^2), at the gain
-    # h21 of the simulator (+31 dB): 124 nm. It moves the tip back and forth faster than the line moves
-    # (2 pi 840 Hz x 124 nm = 650 um/s against 305 um/s), so the tip crosses the edge three times and the
-    # measured edge (by its area) moves less than the tip: the model x + a sin(2 pi k x) gives the ripple.
+    # Its amplitude. The tip's corrugation: the 21st harmonic of the triangle, 8 X / (pi^2 21^2), at
+    # the gain h21 of the simulator (+31 dB): 124 nm. It moves the tip back and forth faster than
+    # the line moves (2 pi 840 Hz x 124 nm = 650 um/s against 305 um/s), so the tip crosses the edge
+    # three times and the measured edge (by its area) moves less than the tip: the model x + a sin(2
+    # pi k x) gives the ripple.
     h21 = imgs["open loop"].meta["metrics"]["harmonics_db"]["h21"]
-    a = 8 * (range_m / 2) / (math.pi ** 2 * 21 ** 2) * 10 ** (h21 / 20)
+    a = 8 * (range_m / 2) / (math.pi**2 * 21**2) * 10 ** (h21 / 20)
     assert 2 * math.pi * f_c * a > imgs["open loop"].line_speed_m_s
     want = _area_edge_ripple(a, ol.expected_cycles_per_m, range_m)
     assert want < 0.7 * a / math.sqrt(2)  # smeared: well below the tip's RMS
@@ -74,10 +90,11 @@ def test_open_loop_corrugation_shows_as_an_edge_ripple_that_pvpf_with_feedforwar
     # PVPF damps the resonance (h21 cut by > 15 dB), the feed-forward takes the rest away
     assert ol.rms_m > 10 * ff.rms_m
     assert ff.rms_m < pv.rms_m < ol.rms_m / 3
-    # The bound for PVPF + feed-forward. Its tip follows the triangle to < 0.01 % of the range (0.3 nm), so
-    # what is left is the resolution of locating a sharp edge: a sample averages the surface over its 15 nm
-    # interval at 8 points, so the edge sits on a 15 nm / 8 grid, a ripple of (15 / 8) / sqrt(12) = 0.55 nm.
-    # Three times that is 1.6 nm, 2 % of the 79 nm pixel: an edge straight to the eye.
+    # The bound for PVPF + feed-forward. Its tip follows the triangle to < 0.01 % of the range (0.3
+    # nm), so what is left is the resolution of locating a sharp edge: a sample averages the surface
+    # over its 15 nm interval at 8 points, so the edge sits on a 15 nm / 8 grid, a ripple of (15 /
+    # 8) / sqrt(12) = 0.55 nm. Three times that is 1.6 nm, 2 % of the 79 nm pixel: an edge straight
+    # to the eye.
     spacing = imgs["PVPF + feed-forward"].line_speed_m_s / voltage.rate_hz
     floor = spacing / 8 / math.sqrt(12)
     assert ff.rms_m < 3 * floor < 0.05 * imgs["PVPF + feed-forward"].pixel_m[1]
@@ -86,35 +103,44 @@ def test_open_loop_corrugation_shows_as_an_edge_ripple_that_pvpf_with_feedforwar
 
 
 def _area_edge_ripple(a, k, L, central=0.8):
-    """The detrended RMS of the edge of a step found by its area, on lines [0, L] along which the tip is at
-    x + a sin(2 pi k x): a line of the corrugated open-loop scan, reduced to its 21st harmonic."""
+    """The detrended RMS of the edge of a step found by its area, on lines [0, L] along which the
+    tip is at x + a sin(2 pi k x): a line of the corrugated open-loop scan, reduced to its 21st
+    harmonic."""
     x = np.linspace(0, L, 20001)
     tip = x + a * np.sin(2 * math.pi * k * x)
     edge = np.linspace((1 - central) / 2 * L, (1 + central) / 2 * L, 801)
     shift = np.array([L - np.mean(tip > e) * L - e for e in edge])
     shift -= np.polyval(np.polyfit(edge, shift, 2), edge)
-    return float(np.sqrt(np.mean(shift ** 2)))
+    return float(np.sqrt(np.mean(shift**2)))
 
 
 def _perfect_scan(rows=32, amplitude_m=2e-6, f=F0, rate=20000.0):
-    """x: a triangle of +-amplitude_m; y: a ramp rising one line pitch per period; rows whole trace lines."""
+    """x: a triangle of +-amplitude_m; y: a ramp rising one line pitch per period; rows whole
+    trace lines."""
     T = 1 / f
-    t = np.arange(int(round((rows + 0.5) * T * rate)) + 1) / rate  # trace lines k T +- T/4, k = 1 .. rows
+    t = (
+        np.arange(int(round((rows + 0.5) * T * rate)) + 1) / rate
+    )  # trace lines k T +- T/4, k = 1 .. rows
     pitch = 2 * amplitude_m / rows
     xy = np.column_stack([triangle(t, amplitude_m, f), -amplitude_m + pitch * (t / T - 0.5)])
     return t, xy, rate
 
 
 def _away_from_edges(img, half_x, half_y, vertical, horizontal, step):
-    """Pixels whose sampled footprint (centre +- half_x, +- half_y) touches no edge of the surface."""
+    """Pixels whose sampled footprint (centre +- half_x, +- half_y) touches no edge of the
+    surface."""
     X, Y = np.meshgrid(img.x_m, img.y_m)
     far = np.ones(X.shape, bool)
     for e in vertical:
         far &= np.abs(X - e) > half_x
     for e in horizontal:
         far &= np.abs(Y - e) > half_y
-    s = (X - step.point_m[0]) * math.sin(step.angle_rad) - (Y - step.point_m[1]) * math.cos(step.angle_rad)
-    far &= np.abs(s) > half_x * abs(math.sin(step.angle_rad)) + half_y * abs(math.cos(step.angle_rad))
+    s = (X - step.point_m[0]) * math.sin(step.angle_rad) - (Y - step.point_m[1]) * math.cos(
+        step.angle_rad
+    )
+    far &= np.abs(s) > half_x * abs(math.sin(step.angle_rad)) + half_y * abs(
+        math.cos(step.angle_rad)
+    )
     return far
 
 
@@ -122,7 +148,9 @@ def _away_from_edges(img, half_x, half_y, vertical, horizontal, step):
 def test_a_perfect_scanner_reproduces_the_surface(trace_only):
     t, xy, rate = _perfect_scan()
     period = 1.1e-6
-    grating = A.Grating(period_m=period, height_m=15e-9, duty=0.5, two_d=True, origin_m=(-2e-6, -2e-6))
+    grating = A.Grating(
+        period_m=period, height_m=15e-9, duty=0.5, two_d=True, origin_m=(-2e-6, -2e-6)
+    )
     step = A.Step(height_m=10e-9, point_m=(0.2e-6, -0.1e-6), angle_rad=math.radians(60))
     surface = A.Flat(1e-9) + grating + step
     img = A.emulate(t, xy, xy, surface, pixels=(32, 40), trace_only=trace_only)
@@ -130,9 +158,9 @@ def test_a_perfect_scanner_reproduces_the_surface(trace_only):
     assert np.array_equal(img.height_m, img.ideal_m)  # actual == ideal: the scanner adds nothing
     dy, dx = img.pixel_m
     assert dy == pytest.approx(4e-6 / 32) and dx == pytest.approx(4e-6 / 40, rel=1e-6)
-    # a sample covers its pixel, half a sample interval more in x, and the line's rise in y: a quarter of the
-    # pitch each side of the row's centre for a trace line; the retrace that follows it, half a pitch higher,
-    # reaches three quarters of the pitch above
+    # a sample covers its pixel, half a sample interval more in x, and the line's rise in y: a
+    # quarter of the pitch each side of the row's centre for a trace line; the retrace that follows
+    # it, half a pitch higher, reaches three quarters of the pitch above
     spacing = 4 * 2e-6 * F0 / rate
     half_x, half_y = dx / 2 + spacing, (dy / 4 if trace_only else 3 * dy / 4) * 1.01
     ks = np.arange(-5, 6)
@@ -141,8 +169,9 @@ def test_a_perfect_scanner_reproduces_the_surface(trace_only):
     assert far.mean() > 0.3
     assert np.max(np.abs(img.error_m[far])) < 1e-6 * 25e-9  # exact but for the rounding of the mean
     assert np.max(np.abs(img.error_m)) <= 25e-9 + 1e-15  # an edge pixel lies between the levels
-    # the apparent edge of the step sits where the (slightly tilted) lines cross it; on a flat sample (the
-    # measure counts the grating's edge pixels in, whose means are not the level at their centres)
+    # the apparent edge of the step sits where the (slightly tilted) lines cross it; on a flat
+    # sample (the measure counts the grating's edge pixels in, whose means are not the level at
+    # their centres)
     img = A.emulate(t, xy, xy, A.Flat(1e-9) + step, pixels=(32, 40), trace_only=trace_only)
     shift = A.edge_shift_m(img, step)
     ok = np.isfinite(shift)
@@ -156,7 +185,9 @@ def test_a_perfect_scanner_blurs_a_smooth_surface_by_no_more_than_its_slope_time
     dots = A.Particles(centres_m=((-0.5e-6, 0.4e-6), (0.9e-6, -0.7e-6)), radius_m=sigma, height_m=h)
     img = A.emulate(t, xy, xy, dots, pixels=(32, 32))
     dy, dx = img.pixel_m
-    reach = math.hypot(dx / 2 + 4 * 2e-6 * F0 / rate, dy / 4)  # the farthest sample from its pixel's centre
+    reach = math.hypot(
+        dx / 2 + 4 * 2e-6 * F0 / rate, dy / 4
+    )  # the farthest sample from its pixel's centre
     slope = h / sigma * math.exp(-0.5)  # the steepest slope of a Gaussian bump
     assert np.max(np.abs(img.error_m)) <= slope * reach
     assert np.nanmax(img.height_m) == pytest.approx(h, rel=0.05)
@@ -170,7 +201,7 @@ def test_surfaces_add_and_keep_their_shapes():
     assert np.allclose(sum([A.Flat(1e-9), A.Flat(2e-9)])(X, Y), 3e-9)
     g = A.Grating(period_m=0.5e-6, height_m=10e-9, duty=0.25, two_d=True, angle_rad=0.3)
     px, py = np.random.default_rng(0).uniform(-1e-6, 1e-6, (2, 40000))
-    assert g(px, py).mean() == pytest.approx(0.25 ** 2 * 10e-9, rel=0.05)  # the pillars cover duty^2
+    assert g(px, py).mean() == pytest.approx(0.25**2 * 10e-9, rel=0.05)  # the pillars cover duty^2
     cap = A.Particles(centres_m=((0.0, 0.0),), radius_m=0.2e-6, height_m=8e-9, shape="cap")
     z = cap(X, Y)
     assert z.max() == pytest.approx(8e-9) and np.all(z[np.hypot(X, Y) >= 0.2e-6] == 0)
@@ -185,13 +216,16 @@ def _parser():
     return build_parser()
 
 
-@pytest.mark.parametrize("argv, name, accepted", [
-    (["--lines", "3"], "--lines", "[8, 512]"),
-    (["--lines", "600"], "--lines", "[8, 512]"),
-    (["--amplitude", "0"], "--amplitude", "(0, 2000]"),
-    (["--frequency", "33"], "--frequency", "divides the loop rate"),
-    (["--frequency", "1", "--lines", "512"], "--lines", "at most 600 s"),
-])
+@pytest.mark.parametrize(
+    "argv, name, accepted",
+    [
+        (["--lines", "3"], "--lines", "[8, 512]"),
+        (["--lines", "600"], "--lines", "[8, 512]"),
+        (["--amplitude", "0"], "--amplitude", "(0, 2000]"),
+        (["--frequency", "33"], "--frequency", "divides the loop rate"),
+        (["--frequency", "1", "--lines", "512"], "--lines", "at most 600 s"),
+    ],
+)
 def test_bad_options_name_the_parameter_and_the_accepted_range(argv, name, accepted):
     args = _parser().parse_args(["image", *argv])
     with pytest.raises(PiezoScannerError) as e:
@@ -221,7 +255,9 @@ def test_image_command_writes_the_png_and_the_table(tmp_path, capsys):
     for label, _, _ in A.DEFAULT_CASES:
         assert label in text
     assert str(out) in text
-    with pytest.raises(PiezoScannerError, match="parameter '--out'"):  # no overwrite without --force
+    with pytest.raises(
+        PiezoScannerError, match="parameter '--out'"
+    ):  # no overwrite without --force
         args.func(args)
 
 
@@ -235,13 +271,23 @@ def test_report_images_scan_once_and_give_numbers_for_each_case(voltage, tmp_pat
         return simulate(voltage, spec)
 
     out = A.report_images(voltage, str(tmp_path / "afm.png"), lines=16, runner=runner)
-    assert calls == [label for label, _, _ in A.DEFAULT_CASES]  # both samples imaged on the same three scans
+    assert calls == [
+        label for label, _, _ in A.DEFAULT_CASES
+    ]  # both samples imaged on the same three scans
     assert list(out) == calls and (tmp_path / "afm.png").stat().st_size > 0
     json.dumps(out, allow_nan=False)  # the report keeps them in report.json
     ol, ff = out["open loop"], out["PVPF + feed-forward"]
-    assert ol["scanner_error_nm"] > ff["scanner_error_nm"] and ol["edge_ripple_nm"] > 10 * ff["edge_ripple_nm"]
+    assert (
+        ol["scanner_error_nm"] > ff["scanner_error_nm"]
+        and ol["edge_ripple_nm"] > 10 * ff["edge_ripple_nm"]
+    )
 
 
 def test_the_module_needs_no_ros():
     code = "import sys, piezo_scanner.app.afm_image; sys.exit('rclpy' in sys.modules)"
-    assert subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(__file__))).returncode == 0
+    assert (
+        subprocess.run(
+            [sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(__file__))
+        ).returncode
+        == 0
+    )

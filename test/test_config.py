@@ -1,4 +1,5 @@
 """Parameter files: ROS 2 params format, and clear errors for bad values."""
+
 import math
 
 import pytest
@@ -27,15 +28,27 @@ def test_shipped_files_are_ros2_params_with_dotted_names():
 
 def test_node_section_overrides_wildcard(tmp_path):
     path = tmp_path / "p.yaml"
-    path.write_text("/**:\n  ros__parameters:\n    a: 1\n    b: 2\nplant_emulator:\n  ros__parameters:\n    b: 3\n")
+    path.write_text(
+        "/**:\n  ros__parameters:\n    a: 1\n    b: 2\nplant_emulator:\n  ros__parameters:\n    b: "
+        "3\n"
+    )
     assert load_params(str(path), "plant_emulator") == {"a": 1, "b": 3}
     assert load_params(str(path)) == {"a": 1, "b": 2}
 
 
-@pytest.mark.parametrize("value,problem", [(-2.8488e7, "out of range"), (float("nan"), "not finite"),
-                                           ("fast", "not a number"), (0.0, "out of range")])
+@pytest.mark.parametrize(
+    "value,problem",
+    [
+        (-2.8488e7, "out of range"),
+        (float("nan"), "not finite"),
+        ("fast", "not a number"),
+        (0.0, "out of range"),
+    ],
+)
 def test_bad_omega_sq_is_named(tmp_path, value, problem):
-    path = write_variant(tmp_path, "voltage", lambda t: t["plant"]["G_vv"].__setitem__("omega_sq", value))
+    path = write_variant(
+        tmp_path, "voltage", lambda t: t["plant"]["G_vv"].__setitem__("omega_sq", value)
+    )
     with pytest.raises(ConfigError) as info:
         load_axis_model(path)
     msg = str(info.value)

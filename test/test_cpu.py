@@ -1,9 +1,10 @@
-"""The CPU settings of the loop nodes: the wake-up latency request (Linux PM QoS, /dev/cpu_dma_latency) they
-hold while their loop runs, and pinning a node's process to a core.
+"""The CPU settings of the loop nodes: the wake-up latency request (Linux PM QoS,
+/dev/cpu_dma_latency) they hold while their loop runs, and pinning a node's process to a core.
 
-The request's own logic is tested on a stand-in file; the kernel's side (the value in force, the idle
-states it keeps the CPUs out of) where this machine lets us write the device.
+The request's own logic is tested on a stand-in file; the kernel's side (the value in force, the
+idle states it keeps the CPUs out of) where this machine lets us write the device.
 """
+
 import glob
 import os
 import signal
@@ -14,7 +15,14 @@ import time
 
 import pytest
 
-from piezo_scanner.ros.cpu import DEVICE, NO_REQUEST_US, CpuLatencyRequest, allowed_cores, in_force, pin_process
+from piezo_scanner.ros.cpu import (
+    DEVICE,
+    NO_REQUEST_US,
+    CpuLatencyRequest,
+    allowed_cores,
+    in_force,
+    pin_process,
+)
 from piezo_scanner.core.errors import ConfigError
 from common import Lines, catches, wait_for
 
@@ -26,7 +34,9 @@ needs_device = pytest.mark.skipif(not WRITABLE, reason=f"{DEVICE} is not writabl
 def test_bad_latency_is_refused_naming_the_parameter_and_range(bad):
     with pytest.raises(ConfigError) as e:
         CpuLatencyRequest(bad)
-    assert "cpu_wake_latency_us" in str(e.value) and "-1 (off) or an integer 0..1,000,000 us" in str(e.value)
+    assert "cpu_wake_latency_us" in str(
+        e.value
+    ) and "-1 (off) or an integer 0..1,000,000 us" in str(e.value)
 
 
 def test_request_writes_the_latency_and_holds_the_file_until_released(tmp_path):
@@ -34,7 +44,9 @@ def test_request_writes_the_latency_and_holds_the_file_until_released(tmp_path):
     dev.write_bytes(b"")
     req = CpuLatencyRequest(7, device=str(dev))
     assert req.acquire() is None and req.active
-    assert struct.unpack("=i", dev.read_bytes()) == (7,)  # a native 32-bit integer, as the kernel reads it
+    assert struct.unpack("=i", dev.read_bytes()) == (
+        7,
+    )  # a native 32-bit integer, as the kernel reads it
     fd = req._fd
     os.fstat(fd)  # open while held
     req.acquire()  # a second acquire does not open it again
@@ -64,7 +76,8 @@ def test_the_kernel_grants_the_request_while_it_is_held_and_drops_it_after():
 
 
 def _halting_usage():
-    """Entries into the idle states that take time to leave (exit latency > 0 us), summed over the CPUs."""
+    """Entries into the idle states that take time to leave (exit latency > 0 us), summed over
+    the CPUs."""
     total = 0
     for state in glob.glob("/sys/devices/system/cpu/cpu[0-9]*/cpuidle/state[0-9]*"):
         with open(os.path.join(state, "latency")) as fh:
@@ -76,10 +89,14 @@ def _halting_usage():
 
 
 @needs_device
-@pytest.mark.skipif(not glob.glob("/sys/devices/system/cpu/cpu0/cpuidle/state1"), reason="no cpuidle states here")
+@pytest.mark.skipif(
+    not glob.glob("/sys/devices/system/cpu/cpu0/cpuidle/state1"), reason="no cpuidle states here"
+)
 def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
     with CpuLatencyRequest(0):
-        time.sleep(0.05)  # a CPU that was halted when the request came leaves that state on its next wake
+        time.sleep(
+            0.05
+        )  # a CPU that was halted when the request came leaves that state on its next wake
         n0 = _halting_usage()
         time.sleep(0.3)  # mostly idle: without the request the CPUs would halt hundreds of times
         n1 = _halting_usage()
@@ -112,31 +129,51 @@ t = threading.Thread(target=ev.wait, daemon=True); t.start()   # a thread made b
 assert pin_process(int(sys.argv[1]))
 t2 = threading.Thread(target=ev.wait, daemon=True); t2.start()  # and one after
 time.sleep(0.05)
-print(sorted({tuple(sorted(os.sched_getaffinity(int(tid)))) for tid in os.listdir('/proc/self/task')}))
+tids = os.listdir('/proc/self/task')
+print(sorted({tuple(sorted(os.sched_getaffinity(int(tid)))) for tid in tids}))
 """
 
 
 def test_pinning_covers_every_thread_of_the_process_and_later_ones():
     cores = allowed_cores()
     core = cores[-1]
-    out = subprocess.run([sys.executable, "-c", PIN_CHILD, str(core)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", PIN_CHILD, str(core)], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == str([(core,)])  # all threads (main, before, after) on that core alone
+    assert out.stdout.strip() == str(
+        [(core,)]
+    )  # all threads (main, before, after) on that core alone
 
 
 def test_plant_process_pins_itself_with_the_cpu_core_parameter():
     core = allowed_cores()[-1]
     env = dict(os.environ, PYTHONUNBUFFERED="1")  # (the session's own domain: conftest)
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node", "--ros-args", "-p",
-                          f"cpu_core:={core}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                         start_new_session=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.ros.plant_emulator_node",
+            "--ros-args",
+            "-p",
+            f"cpu_core:={core}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        start_new_session=True,
+    )
     out = Lines(p.stdout)
     lines = out.lines
     try:
-        wait_for(lambda: out.has("waiting for 'drive'") or out.ended, 60, "the plant's start-up lines")
+        wait_for(
+            lambda: out.has("waiting for 'drive'") or out.ended, 60, "the plant's start-up lines"
+        )
         assert any(f"pinned to CPU core {core}" in x for x in lines), lines
-        # Ctrl-C ends the node cleanly once it is built (its handler caught, not the start-up's default action):
-        # a process pinned to one core with the middleware's threads may take a few ms to get there
+        # Ctrl-C ends the node cleanly once it is built (its handler caught, not the start-up's
+        # default action): a process pinned to one core with the middleware's threads may take a few
+        # ms to get there
         wait_for(lambda: catches(p.pid, signal.SIGINT), 10, "the plant to catch SIGINT")
         tids = os.listdir(f"/proc/{p.pid}/task")
         assert len(tids) > 1  # the middleware's threads too

@@ -1,16 +1,22 @@
 """Every public definition of plant, mcap_io, cli and report has a docstring (issue 12, item 9).
 
 Public: a function, class, method or property whose name has no leading underscore, at module level
-or in a public class (the `cmd_*` handlers of the CLI among them). Parsed with ast: nothing is imported.
+or in a public class (the `cmd_*` handlers of the CLI among them). Parsed with ast: nothing is
+imported.
 """
+
 import ast
 import os
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MODULES = ["piezo_scanner/core/plant.py", "piezo_scanner/recordings/mcap_io.py",
-           "piezo_scanner/app/cli.py", "piezo_scanner/app/report.py"]
+MODULES = [
+    "piezo_scanner/core/plant.py",
+    "piezo_scanner/recordings/mcap_io.py",
+    "piezo_scanner/app/cli.py",
+    "piezo_scanner/app/report.py",
+]
 
 
 def public_definitions(path: str) -> list[tuple[str, ast.AST]]:
@@ -20,7 +26,9 @@ def public_definitions(path: str) -> list[tuple[str, ast.AST]]:
 
     def walk(node, prefix):
         for n in ast.iter_child_nodes(node):
-            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and not n.name.startswith("_"):
+            if isinstance(
+                n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)
+            ) and not n.name.startswith("_"):
                 out.append((prefix + n.name, n))
                 if isinstance(n, ast.ClassDef):
                     walk(n, prefix + n.name + ".")
@@ -33,7 +41,11 @@ def public_definitions(path: str) -> list[tuple[str, ast.AST]]:
 def test_public_definitions_have_docstrings(module):
     defs = public_definitions(os.path.join(ROOT, module))
     assert defs, f"{module}: no public definitions found"
-    missing = [f"{module}:{n.lineno} {name}" for name, n in defs if not (ast.get_docstring(n) or "").strip()]
+    missing = [
+        f"{module}:{n.lineno} {name}"
+        for name, n in defs
+        if not (ast.get_docstring(n) or "").strip()
+    ]
     assert not missing, "public definitions without a docstring:\n" + "\n".join(missing)
 
 

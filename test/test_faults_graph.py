@@ -1,6 +1,7 @@
-"""Faults of the graph with real node processes: a stall (SIGSTOP), a node killed and started again, the scan's
-end from the generator alone, rogue publishers, two graphs in one domain. A tester node in this process counts
-every message."""
+"""Faults of the graph with real node processes: a stall (SIGSTOP), a node killed and started again,
+the scan's end from the generator alone, rogue publishers, two graphs in one domain. A tester node
+in this process counts every message."""
+
 import os
 import signal
 import subprocess
@@ -21,14 +22,20 @@ from common import wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 
-PARAMS = os.path.abspath("config/voltage.yaml") if os.path.exists("config/voltage.yaml") else os.path.join(
-    os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "voltage.yaml")
+PARAMS = (
+    os.path.abspath("config/voltage.yaml")
+    if os.path.exists("config/voltage.yaml")
+    else os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "voltage.yaml"
+    )
+)
 RATE_HZ = 20000.0
 
 
 class Listener:
-    """Counts drives and measurements by sample and keeps every node's newest status; ``hook(topic, fields)`` is
-    called with every drive and measurement heard; ``by_sender[topic][sender][k]``: the first valid copy."""
+    """Counts drives and measurements by sample and keeps every node's newest status; ``hook(topic,
+    fields)`` is called with every drive and measurement heard; ``by_sender[topic][sender][k]``: the
+    first valid copy."""
 
     def __init__(self, namespace: str = ""):
         from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
@@ -41,11 +48,20 @@ class Listener:
         self.status = {}
         self.status_log = []
         self.msgs = (DriveCommand, Measurement, ScannerStatus)
-        subs = [self.node.create_subscription(DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB),
-                self.node.create_subscription(Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True,
-                                              **LEAN_SUB),
-                self.node.create_subscription(ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True)]
-        self.loop = RawLoop(self.ctx, [(subs[0], self.on_drive), (subs[1], self.on_meas), (subs[2], self.on_status)])
+        subs = [
+            self.node.create_subscription(
+                DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+            ),
+            self.node.create_subscription(
+                Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+            ),
+            self.node.create_subscription(
+                ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
+            ),
+        ]
+        self.loop = RawLoop(
+            self.ctx, [(subs[0], self.on_drive), (subs[1], self.on_meas), (subs[2], self.on_status)]
+        )
 
     def on_drive(self, b):
         f = wire.unpack_drive(b)
@@ -64,11 +80,16 @@ class Listener:
             self.hook(topic, f)
 
     def loop_samples(self, topic, n):
-        """The first valid copy of samples 0..n-1 of the sender with the most samples on ``topic``; its id."""
+        """The first valid copy of samples 0..n-1 of the sender with the most samples on
+        ``topic``; its id."""
         stores = self.by_sender[topic]
         sender = max(stores, key=lambda s: len(stores[s]))
-        return sender, np.array([stores[sender].get(k, (np.nan,) * len(next(iter(stores[sender].values()))))
-                                 for k in range(n)])
+        return sender, np.array(
+            [
+                stores[sender].get(k, (np.nan,) * len(next(iter(stores[sender].values()))))
+                for k in range(n)
+            ]
+        )
 
     def on_status(self, b):
         msg = deserialize_message(b, self.msgs[2])
@@ -76,11 +97,15 @@ class Listener:
         self.status_log.append(msg)
 
     def spin_until(self, pred, timeout, what, procs=None):
-        """common.wait_for, taking the messages meanwhile; on a timeout, the state of the loop and processes."""
+        """common.wait_for, taking the messages meanwhile; on a timeout, the state of the loop
+        and processes."""
+
         def state():
             states = {k: p.poll() for k, p in (procs or {}).items()}
-            return (f"newest sample {max(self.meas, default=-1)}; processes {states}; status "
-                    f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }")
+            return (
+                f"newest sample {max(self.meas, default=-1)}; processes {states}; status "
+                f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }"
+            )
 
         wait_for(pred, timeout, what, poll=lambda: self.loop.spin_once(0.01), detail=state)
 
@@ -110,13 +135,20 @@ def stop_all(procs):
 
 @pytest.fixture
 def graph():
-    """Start node processes with start(ov); the tester hears everything (min_subscribers 2); all torn down."""
+    """Start node processes with start(ov); the tester hears everything (min_subscribers 2); all
+    torn down."""
     tester = Listener()
     procs = {}
 
     def start(ov, extra_args=()):
-        procs.update(start_node_processes(PARAMS, dict(ov, min_subscribers=ov.get("min_subscribers", 2)), pin=False,
-                                          extra_args=extra_args))
+        procs.update(
+            start_node_processes(
+                PARAMS,
+                dict(ov, min_subscribers=ov.get("min_subscribers", 2)),
+                pin=False,
+                extra_args=extra_args,
+            )
+        )
         return procs
 
     start.tester, start.procs = tester, procs
@@ -128,16 +160,20 @@ def graph():
 
 
 def ended_by_themselves(tester, procs, timeout):
-    """Wait for every node process to exit by itself (the listener goes on taking: a reader that does not
-    take its messages slows the loop's reliable writers); their exit codes."""
-    tester.spin_until(lambda: all(p.poll() is not None for p in procs.values()), timeout,
-                      "every node to exit by itself", procs)
+    """Wait for every node process to exit by itself (the listener goes on taking: a reader that
+    does not take its messages slows the loop's reliable writers); their exit codes."""
+    tester.spin_until(
+        lambda: all(p.poll() is not None for p in procs.values()),
+        timeout,
+        "every node to exit by itself",
+        procs,
+    )
     return {k: p.returncode for k, p in procs.items()}
 
 
 def test_a_stall_does_not_start_a_retransmission_echo(graph):
-    """SIGSTOP of the controller for 0.5 s: after it, one drive and one measurement per sample (it used to be
-    two of each for the rest of the scan)."""
+    """SIGSTOP of the controller for 0.5 s: after it, one drive and one measurement per sample (it
+    used to be two of each for the rest of the scan)."""
     n = 40000
     procs = graph({"scan.duration_s": n / RATE_HZ})
     t = graph.tester
@@ -153,29 +189,37 @@ def test_a_stall_does_not_start_a_retransmission_echo(graph):
     copies_m = {k: c for k, c in t.meas.items() if c > 1}
     after = stalled_at + 5
     assert all(t.drives[k] == 1 and t.meas[k] == 1 for k in range(after, n)), (
-        f"{sum(1 for k in range(after, n) if t.drives[k] > 1)} samples sent twice after the stall")
+        f"{sum(1 for k in range(after, n) if t.drives[k] > 1)} samples sent twice after the stall"
+    )
     assert sum(copies.values()) - len(copies) <= 4 and sum(copies_m.values()) - len(copies_m) <= 4
     assert set(ended_by_themselves(t, procs, 30).values()) == {0}
 
 
 def test_the_generators_scan_length_alone_ends_every_node(graph):
-    """Only scan.duration_s (the generator's) sets the length: the plant reads the end from the reference's last
-    block; plant, controller and generator each finish, log it, and exit 0."""
+    """Only scan.duration_s (the generator's) sets the length: the plant reads the end from the
+    reference's last block; plant, controller and generator each finish, log it, and exit 0."""
     n = 4000
     procs = graph({"scan.duration_s": n / RATE_HZ})
     t = graph.tester
     codes = ended_by_themselves(t, procs, 60)
     assert set(codes.values()) == {0}, codes
-    t.spin_until(lambda: t.status.get("plant_emulator") is not None and t.status["plant_emulator"].mode == "finished",
-                 10, "the plant's last status")
+    t.spin_until(
+        lambda: (
+            t.status.get("plant_emulator") is not None
+            and t.status["plant_emulator"].mode == "finished"
+        ),
+        10,
+        "the plant's last status",
+    )
     assert t.status["plant_emulator"].sample == n - 1
     assert sorted(t.meas) == list(range(n))
 
 
 @pytest.mark.parametrize("victim", ["pvpf_controller", "plant_emulator", "raster_generator"])
 def test_a_node_killed_and_started_again_rejoins_the_loop(graph, victim):
-    """kill -9 of one node while the loop runs: the others report the gap as a fault; a new process of that node
-    learns where the loop stands and joins there; the scan finishes with the fault interval in the status."""
+    """kill -9 of one node while the loop runs: the others report the gap as a fault; a new process
+    of that node learns where the loop stands and joins there; the scan finishes with the fault
+    interval in the status."""
     n = 60000
     ov = {"scan.duration_s": n / RATE_HZ}
     procs = graph(ov)
@@ -183,39 +227,62 @@ def test_a_node_killed_and_started_again_rejoins_the_loop(graph, victim):
     t.spin_until(lambda: t.newest() >= 6000, 60, "6000 samples", procs)
     procs[victim].kill()
     procs[victim].wait()
-    watcher, fault = {"pvpf_controller": ("plant_emulator", "controller not answering"),
-                      "plant_emulator": ("pvpf_controller", "plant not answering"),
-                      "raster_generator": ("pvpf_controller", "no reference")}[victim]
-    t.spin_until(lambda: watcher in t.status and t.status[watcher].mode == "fault"
-                 and any(f.startswith(fault) for f in t.status[watcher].faults), 30, f"{watcher}: {fault}", procs)
+    watcher, fault = {
+        "pvpf_controller": ("plant_emulator", "controller not answering"),
+        "plant_emulator": ("pvpf_controller", "plant not answering"),
+        "raster_generator": ("pvpf_controller", "no reference"),
+    }[victim]
+    t.spin_until(
+        lambda: (
+            watcher in t.status
+            and t.status[watcher].mode == "fault"
+            and any(f.startswith(fault) for f in t.status[watcher].faults)
+        ),
+        30,
+        f"{watcher}: {fault}",
+        procs,
+    )
     gap_at = t.newest()
     procs[victim] = spawn_node(node_command(victim, PARAMS, dict(ov, min_subscribers=2), pin=False))
     t.spin_until(lambda: t.newest() >= gap_at + 2000, 60, "the loop moving again", procs)
-    t.spin_until(lambda: watcher in t.status and t.status[watcher].mode in ("running", "finished"), 30,
-                 f"{watcher} healthy again", procs)
+    t.spin_until(
+        lambda: watcher in t.status and t.status[watcher].mode in ("running", "finished"),
+        30,
+        f"{watcher} healthy again",
+        procs,
+    )
     codes = ended_by_themselves(t, procs, 120)
     assert set(codes.values()) == {0}, codes
     t.spin_until(lambda: t.status[watcher].mode == "finished", 10, f"{watcher} finished")
-    assert any(f.startswith(f"ended: {fault}") for f in t.status[watcher].faults), t.status[watcher].faults
+    assert any(f.startswith(f"ended: {fault}") for f in t.status[watcher].faults), t.status[
+        watcher
+    ].faults
     assert t.newest() == n - 1
     # after the join: one drive per sample again
     assert all(t.drives[k] <= 1 for k in range(gap_at + 1000, n))
 
 
 def _count_in(lines, what):
-    """The count N of a status line 'N <what> ...' (or 'ended: N <what> ...'), summed over its senders."""
+    """The count N of a status line 'N <what> ...' (or 'ended: N <what> ...'), summed over its
+    senders."""
     import re
 
-    return sum(int(m.group(1)) for f in lines for m in [re.match(r"(?:ended: )?(\d+) " + re.escape(what), f)] if m)
+    return sum(
+        int(m.group(1))
+        for f in lines
+        for m in [re.match(r"(?:ended: )?(\d+) " + re.escape(what), f)]
+        if m
+    )
 
 
 def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
-    """A rogue node answers each of the loop's drives with a measurement of the same index, and each measurement
-    with the next drive, before the loop's own answer can arrive: plausible values (the loop's last ones,
-    altered) under a sender id of its own; and every tenth time a copy of 1e30 under the loop's own sender id
-    (spoofed). The loop takes neither: its samples are the offline ones bit for bit, it is not slowed into a
-    timeout, the rogue's messages are counted in both nodes' status, and bag.load of the recording gives the
-    loop's samples, the rogue's copies counted as foreign."""
+    """A rogue node answers each of the loop's drives with a measurement of the same index, and each
+    measurement with the next drive, before the loop's own answer can arrive: plausible values (the
+    loop's last ones, altered) under a sender id of its own; and every tenth time a copy of 1e30
+    under the loop's own sender id (spoofed). The loop takes neither: its samples are the offline
+    ones bit for bit, it is not slowed into a timeout, the rogue's messages are counted in both
+    nodes' status, and bag.load of the recording gives the loop's samples, the rogue's copies
+    counted as foreign."""
     from piezo_scanner.recordings.read import load
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.run_graph import prepare
@@ -226,8 +293,18 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     cfg, n, ov = prepare(PARAMS, spec)
     bag = str(tmp_path / "rogue.mcap")
     t = graph.tester
-    rec = spawn_node([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={bag}",
-                      "-p", f"config_file:={PARAMS}"])  # the config: bag.load checks the limits of the run
+    rec = spawn_node(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.ros.recorder_node",
+            "--ros-args",
+            "-p",
+            f"output:={bag}",
+            "-p",
+            f"config_file:={PARAMS}",
+        ]
+    )  # the config: bag.load checks the limits of the run
     graph.procs["recorder"] = rec
     rogue_m = t.node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
     rogue_d = t.node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
@@ -238,13 +315,21 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
         if sender == rogue or not (2000 <= k < n - 4000) or abs(f[3]) > 1e20:
             return
         last[topic] = f
-        if topic == "drive" and "measurement" in last:  # the loop's plant is about to answer drive k
+        if (
+            topic == "drive" and "measurement" in last
+        ):  # the loop's plant is about to answer drive k
             m = last["measurement"]
-            rogue_m.publish(wire.pack_measurement(k, f[1], f[2], m[3] * 0.97 + 1e-3, m[4], m[5] * 1.03, m[6], rogue))
+            rogue_m.publish(
+                wire.pack_measurement(
+                    k, f[1], f[2], m[3] * 0.97 + 1e-3, m[4], m[5] * 1.03, m[6], rogue
+                )
+            )
             sent["measurement"] += 1
             if k % 10 == 0:
                 rogue_m.publish(wire.pack_measurement(k, f[1], f[2], 1e30, 0.0, 0.0, 0.0, m[-1]))
-        elif topic == "measurement" and "drive" in last:  # the loop's controller is about to send drive k + 1
+        elif (
+            topic == "measurement" and "drive" in last
+        ):  # the loop's controller is about to send drive k + 1
             d = last["drive"]
             sec, ns = wire.stamp_of(k + 1, RATE_HZ)
             rogue_d.publish(wire.pack_drive(k + 1, sec, ns, d[3] * 1.05 - 0.2, d[4], rogue))
@@ -256,26 +341,42 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     t0 = time.monotonic()
     procs = graph(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
     loop_nodes = {k: p for k, p in procs.items() if k != "recorder"}
-    # the end of the scan: the tester heard the last sample, or the loop's nodes ended by themselves (a tester
-    # starved of CPU, publishing a rogue copy per message, can lag behind their final acknowledgement wait)
-    t.spin_until(lambda: t.newest() >= n - 1 or all(p.poll() is not None for p in loop_nodes.values()), 120,
-                 "the end of the scan", procs)
+    # the end of the scan: the tester heard the last sample, or the loop's nodes ended by themselves
+    # (a tester starved of CPU, publishing a rogue copy per message, can lag behind their final
+    # acknowledgement wait)
+    t.spin_until(
+        lambda: t.newest() >= n - 1 or all(p.poll() is not None for p in loop_nodes.values()),
+        120,
+        "the end of the scan",
+        procs,
+    )
     wall = time.monotonic() - t0
     t.hook = None
     codes = ended_by_themselves(t, loop_nodes, 30)
     assert set(codes.values()) == {0}, codes
-    t.spin_until(lambda: {"plant_emulator", "pvpf_controller"} <= set(t.status)
-                 and t.status["pvpf_controller"].mode == "finished" and t.status["plant_emulator"].mode == "finished",
-                 10, "last statuses")
+    t.spin_until(
+        lambda: (
+            {"plant_emulator", "pvpf_controller"} <= set(t.status)
+            and t.status["pvpf_controller"].mode == "finished"
+            and t.status["plant_emulator"].mode == "finished"
+        ),
+        10,
+        "last statuses",
+    )
     os.killpg(rec.pid, signal.SIGINT)
     assert rec.wait(timeout=60) == 0
     assert sent["measurement"] > 10000 and sent["drive"] > 10000
-    # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline ones
+    # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline
+    # ones
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
-    heard = t.newest() + 1  # all n, unless the tester lagged (the recording below must hold every sample)
+    heard = (
+        t.newest() + 1
+    )  # all n, unless the tester lagged (the recording below must hold every sample)
     ctrl_id, u = t.loop_samples("drive", heard)
     plant_id, vd = t.loop_samples("measurement", heard)
-    assert rogue not in (ctrl_id, plant_id) and heard > n - 4000  # (the rogue's window ends 4000 before the end)
+    assert (
+        rogue not in (ctrl_id, plant_id) and heard > n - 4000
+    )  # (the rogue's window ends 4000 before the end)
     assert np.array_equal(u, off.u[:heard]) and np.array_equal(vd[:, :2], off.V[:heard])
     assert np.array_equal(vd[:, 2:], off.d[:heard])
     # one message per sample from the loop (no answer to the rogue), no timeout
@@ -294,42 +395,72 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     got = load(bag)
     smp = got.samples()
     assert smp.n == n and smp.complete
-    assert np.array_equal(smp.u, off.u) and np.array_equal(smp.m[:, :2], off.V) and np.array_equal(smp.m[:, 2:], off.d)
+    assert (
+        np.array_equal(smp.u, off.u)
+        and np.array_equal(smp.m[:, :2], off.V)
+        and np.array_equal(smp.m[:, 2:], off.d)
+    )
     assert got.senders == {"drive": ctrl_id, "measurement": plant_id}
     assert got.foreign == {"drive": sent["drive"], "measurement": sent["measurement"]}
-    print(f"rogue: {sent['drive']} drives and {sent['measurement']} measurements; loop of {n} samples in {wall:.1f} s "
-          f"with start-up")
+    print(
+        f"rogue: {sent['drive']} drives and {sent['measurement']} measurements; loop of {n} "
+        f"samples in {wall:.1f} s with start-up"
+    )
 
 
 def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
-    """Two graphs, each in a namespace of its own (its /clock is <namespace>/clock): both finish, no plant
-    sees the other's (they used to deadlock: 41 samples in 300 s)."""
+    """Two graphs, each in a namespace of its own (its /clock is <namespace>/clock): both finish, no
+    plant sees the other's (they used to deadlock: 41 samples in 300 s)."""
     n = 4000
     procs = {}
     try:
         for ns in ("g1", "g2"):
-            got = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False,
-                                       extra_args=["-r", f"__ns:=/{ns}"])
+            got = start_node_processes(
+                PARAMS,
+                {"scan.duration_s": n / RATE_HZ},
+                pin=False,
+                extra_args=["-r", f"__ns:=/{ns}"],
+            )
             procs.update({f"{ns}/{k}": p for k, p in got.items()})
-        wait_for(lambda: all(p.poll() is not None for p in procs.values()), 90, "both graphs to finish",
-                 interval_s=0.05, detail=lambda: {k: p.poll() for k, p in procs.items()})
+        wait_for(
+            lambda: all(p.poll() is not None for p in procs.values()),
+            90,
+            "both graphs to finish",
+            interval_s=0.05,
+            detail=lambda: {k: p.poll() for k, p in procs.items()},
+        )
         assert {k: p.returncode for k, p in procs.items()} == {k: 0 for k in procs}
     finally:
         stop_all(procs)
 
 
 def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path):
-    """`run --processes --namespace g1` and `--namespace g2` at once in one domain: both finish with the offline
-    simulator's samples, bit for bit."""
+    """`run --processes --namespace g1` and `--namespace g2` at once in one domain: both finish with
+    the offline simulator's samples, bit for bit."""
     from piezo_scanner.app.cli import _scan_spec, build_parser
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import load_run
     from piezo_scanner.instrument.simulator import simulate
 
     argv = ["run", "--processes", "--duration", "0.2", "--quiet", "--config", PARAMS]
-    runs = {ns: subprocess.Popen([sys.executable, "-m", "piezo_scanner.app.cli", *argv, "--namespace", ns,
-                                  "--out", str(tmp_path / f"{ns}.npz")], stdout=subprocess.PIPE,
-                                 stderr=subprocess.STDOUT, text=True) for ns in ("g1", "g2")}
+    runs = {
+        ns: subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "piezo_scanner.app.cli",
+                *argv,
+                "--namespace",
+                ns,
+                "--out",
+                str(tmp_path / f"{ns}.npz"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for ns in ("g1", "g2")
+    }
     out = {ns: p.communicate(timeout=120)[0] for ns, p in runs.items()}
     assert {ns: p.returncode for ns, p in runs.items()} == {"g1": 0, "g2": 0}, out
     spec = _scan_spec(build_parser().parse_args(argv))
@@ -341,43 +472,66 @@ def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path)
 
 
 def test_two_graphs_in_one_namespace_say_so_within_seconds():
-    """A second graph started in the namespace of a running one: within a few seconds a plant and a controller
-    report, in their status, the drives of a controller or the measurements of a plant they do not follow (by
-    sender) and the second publishers; whatever happens to the loops then is a named fault."""
+    """A second graph started in the namespace of a running one: within a few seconds a plant and a
+    controller report, in their status, the drives of a controller or the measurements of a plant
+    they do not follow (by sender) and the second publishers; whatever happens to the loops then is
+    a named fault."""
     n = 400000
     tester = Listener(namespace="/g3")
     procs = {}
     try:
-        first = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ, "min_subscribers": 2}, pin=False,
-                                     extra_args=["-r", "__ns:=/g3"])
+        first = start_node_processes(
+            PARAMS,
+            {"scan.duration_s": n / RATE_HZ, "min_subscribers": 2},
+            pin=False,
+            extra_args=["-r", "__ns:=/g3"],
+        )
         procs.update({f"a/{k}": p for k, p in first.items()})
         tester.spin_until(lambda: tester.newest() >= 2000, 60, "the first graph's loop", procs)
-        second = start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False,
-                                      extra_args=["-r", "__ns:=/g3"])
+        second = start_node_processes(
+            PARAMS, {"scan.duration_s": n / RATE_HZ}, pin=False, extra_args=["-r", "__ns:=/g3"]
+        )
         procs.update({f"b/{k}": p for k, p in second.items()})
         t0 = time.monotonic()
         seen = len(tester.status_log)
 
         def named(role, what):
-            return any(s.node == role and any(what in f for f in s.faults) for s in tester.status_log[seen:])
+            return any(
+                s.node == role and any(what in f for f in s.faults)
+                for s in tester.status_log[seen:]
+            )
 
-        tester.spin_until(lambda: named("plant_emulator", "messages from another controller")
-                          and named("pvpf_controller", "messages from another plant"), 20,
-                          "both roles to report the other graph's sender", procs)
+        tester.spin_until(
+            lambda: (
+                named("plant_emulator", "messages from another controller")
+                and named("pvpf_controller", "messages from another plant")
+            ),
+            20,
+            "both roles to report the other graph's sender",
+            procs,
+        )
         took = time.monotonic() - t0
-        assert named("plant_emulator", "publishers on '/g3/drive'") or named("plant_emulator",
-                                                                             "publishers on '/g3/measurement'")
+        assert named("plant_emulator", "publishers on '/g3/drive'") or named(
+            "plant_emulator", "publishers on '/g3/measurement'"
+        )
         assert took < 10, took  # (process start-up included: about 2 s)
         # a while later, every loop node that is not finished is in a named fault
         tester.spin_until(lambda: time.monotonic() - t0 > 4, 10, "4 s")
         later = len(tester.status_log)
         tester.spin_until(lambda: time.monotonic() - t0 > 6, 10, "6 s")
-        recent = [s for s in tester.status_log[later:] if s.node in ("plant_emulator", "pvpf_controller")]
-        assert recent and all(s.mode in ("fault", "finished", "waiting") for s in recent), \
-            [(s.node, s.mode, list(s.faults)) for s in recent]
+        recent = [
+            s for s in tester.status_log[later:] if s.node in ("plant_emulator", "pvpf_controller")
+        ]
+        assert recent and all(s.mode in ("fault", "finished", "waiting") for s in recent), [
+            (s.node, s.mode, list(s.faults)) for s in recent
+        ]
         assert all(s.faults for s in recent if s.mode == "fault")
-        print(f"second graph reported after {took:.1f} s: "
-              + "; ".join(sorted({f for s in recent for f in s.faults if not f.startswith('ended')}))[:600])
+        print(
+            f"second graph reported after {took:.1f} s: "
+            + "; ".join(sorted({f for s in recent for f in s.faults if not f.startswith('ended')}))[
+                :600
+            ]
+        )
     finally:
         stop_all(procs)
         tester.close()

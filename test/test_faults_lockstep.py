@@ -1,5 +1,7 @@
-"""Faults of the lock-step protocol without ROS: the two sides exchange messages over a simulated link
-(latency, loss, duplicates, a stalled side) with a simulated wall clock, and every message is counted."""
+"""Faults of the lock-step protocol without ROS: the two sides exchange messages over a simulated
+link (latency, loss, duplicates, a stalled side) with a simulated wall clock, and every message is
+counted."""
+
 import heapq
 import math
 from collections import Counter
@@ -26,21 +28,39 @@ def limits(cfg):
 
 
 def make_plant(cfg, limits=None, **kw):
-    return PlantSide(Instrument(cfg), retransmit_s=RETRANSMIT_S, timeout_s=TIMEOUT_S, limits=limits, **kw)
+    return PlantSide(
+        Instrument(cfg), retransmit_s=RETRANSMIT_S, timeout_s=TIMEOUT_S, limits=limits, **kw
+    )
 
 
 def make_ctrl(cfg, limits=None):
-    return ControllerSide(LoopController(design_for(cfg.axis, "pvpf"), cfg.dt), retransmit_s=RETRANSMIT_S,
-                          timeout_s=TIMEOUT_S, limits=limits)
+    return ControllerSide(
+        LoopController(design_for(cfg.axis, "pvpf"), cfg.dt),
+        retransmit_s=RETRANSMIT_S,
+        timeout_s=TIMEOUT_S,
+        limits=limits,
+    )
 
 
 class Link:
-    """Plant and controller on a simulated link: ``latency_s`` a hop, ``work_s`` to handle a message, both
-    sides polled every ``poll_s`` (the nodes poll when idle). ``stall`` = {side: (t0, t1)}: the side handles
-    nothing in between (SIGSTOP); ``drop`` and ``dup`` are (topic, sample) pairs lost or sent twice, once."""
+    """Plant and controller on a simulated link: ``latency_s`` a hop, ``work_s`` to handle a
+    message, both sides polled every ``poll_s`` (the nodes poll when idle). ``stall`` = {side: (t0,
+    t1)}: the side handles nothing in between (SIGSTOP); ``drop`` and ``dup`` are (topic, sample)
+    pairs lost or sent twice, once."""
 
-    def __init__(self, plant, ctrl, refs, n, latency_s=50e-6, work_s=20e-6, poll_s=1e-3, stall=None,
-                 drop=(), dup=()):
+    def __init__(
+        self,
+        plant,
+        ctrl,
+        refs,
+        n,
+        latency_s=50e-6,
+        work_s=20e-6,
+        poll_s=1e-3,
+        stall=None,
+        drop=(),
+        dup=(),
+    ):
         self.plant, self.ctrl = plant, ctrl
         self.latency, self.work, self.poll_s = latency_s, work_s, poll_s
         self.stall = stall or {}
@@ -51,7 +71,12 @@ class Link:
         self.seq = 0
         self.busy = {"plant": 0.0, "ctrl": 0.0}
         for start in range(0, n, 1000):
-            ctrl.refs.add(start, refs.r[start:start + 1000, 0], refs.r[start:start + 1000, 1], last=start + 1000 >= n)
+            ctrl.refs.add(
+                start,
+                refs.r[start : start + 1000, 0],
+                refs.r[start : start + 1000, 1],
+                last=start + 1000 >= n,
+            )
             plant.on_reference(start, min(1000, n - start), start + 1000 >= n)
         self.at(0.0, "ctrl", "start", None)
         self.at(0.0, "plant", "poll", None)
@@ -104,8 +129,9 @@ class Link:
                     self.at(now + self.poll_s, "plant", "poll", None)
             else:
                 if kind == "measurement":
-                    d = self.ctrl.on_measurement(payload[0], payload[1], payload[2], now=now, dx=payload[3],
-                                                 dy=payload[4])
+                    d = self.ctrl.on_measurement(
+                        payload[0], payload[1], payload[2], now=now, dx=payload[3], dy=payload[4]
+                    )
                 elif kind == "start":
                     d = self.ctrl.start(now)
                 else:
@@ -121,7 +147,11 @@ class Link:
 def loop(cfg, n, **kw):
     spec = ScanSpec(duration_s=n / cfg.rate_hz, y_amplitude=5.0)
     refs = make_references(cfg, spec)
-    return Link(make_plant(cfg, limits_for(cfg)), make_ctrl(cfg, limits_for(cfg)), refs, n, **kw), spec, refs
+    return (
+        Link(make_plant(cfg, limits_for(cfg)), make_ctrl(cfg, limits_for(cfg)), refs, n, **kw),
+        spec,
+        refs,
+    )
 
 
 def test_the_happy_path_sends_one_message_per_sample_and_gives_the_offline_samples(cfg):
@@ -136,9 +166,9 @@ def test_the_happy_path_sends_one_message_per_sample_and_gives_the_offline_sampl
 
 @pytest.mark.parametrize("stalled", ["plant", "ctrl"])
 def test_a_stall_is_followed_by_one_message_per_sample(cfg, stalled):
-    """A side stopped for 0.5 s (SIGSTOP): the other resends its last message (twice, at 0.25 s and 0.5 s);
-    the copies are not answered again, and the loop goes on with one message per sample (it used to go on
-    with two for ever: the retransmission echo)."""
+    """A side stopped for 0.5 s (SIGSTOP): the other resends its last message (twice, at 0.25 s and
+    0.5 s); the copies are not answered again, and the loop goes on with one message per sample (it
+    used to go on with two for ever: the retransmission echo)."""
     n = 20000
     t_stall = 0.05  # about sample 700 at 50 us + 20 us a hop each way
     link, spec, refs = loop(cfg, n, stall={stalled: (t_stall, t_stall + 0.5)})
@@ -161,8 +191,12 @@ def test_a_stall_is_followed_by_one_message_per_sample(cfg, stalled):
 
 def test_a_lost_or_duplicated_message_costs_one_resend(cfg):
     n = 6000
-    link, spec, refs = loop(cfg, n, drop=[("drive", 1000), ("measurement", 2000)],
-                            dup=[("drive", 3000), ("measurement", 4000)])
+    link, spec, refs = loop(
+        cfg,
+        n,
+        drop=[("drive", 1000), ("measurement", 2000)],
+        dup=[("drive", 3000), ("measurement", 4000)],
+    )
     link.run()
     assert link.plant.finished and link.ctrl.finished
     total = sum(link.sent["drive"].values()) + sum(link.sent["measurement"].values())
@@ -184,9 +218,9 @@ def test_a_duplicate_is_answered_at_most_once_per_retransmission_period(cfg):
 
 
 def test_a_restarted_controller_joins_the_running_loop(cfg):
-    """The controller is killed (its messages stop) and a new one starts with a zero state: the plant drives
-    zero after its timeout and says so; the new controller's drive 0 is answered with the plant's last
-    measurement, the controller joins there, and the fault interval is kept."""
+    """The controller is killed (its messages stop) and a new one starts with a zero state: the
+    plant drives zero after its timeout and says so; the new controller's drive 0 is answered with
+    the plant's last measurement, the controller joins there, and the fault interval is kept."""
     plant = make_plant(cfg)
     ctrl = make_ctrl(cfg)
     ctrl.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
@@ -207,7 +241,9 @@ def test_a_restarted_controller_joins_the_running_loop(cfg):
     new.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
     d0 = new.start(now=t)
     assert d0[0] == 0
-    m = plant.on_drive(*d0, now=t)  # from behind: the last measurement, which says where the loop is
+    m = plant.on_drive(
+        *d0, now=t
+    )  # from behind: the last measurement, which says where the loop is
     assert m[0] == k - 1 and plant.next_sample == k
     d = new.on_measurement(*m[:3], now=t)
     assert d[0] == k and new.joined_at == k
@@ -277,7 +313,11 @@ def test_rogue_values_at_the_right_index_are_rejected_and_counted(cfg, limits):
     assert ctrl.counters.rejected_range == 2 and ctrl.next_drive == 1
     assert [(a.x0, a.x1) for a in ctrl.controller.axes] == state
     assert plant.on_drive(0, 1e30, 0.0, now=0.0) is None
-    assert plant.counters.rejected_range == 1 and plant.next_sample == 0 and plant.instrument.x == [0.0] * 4
+    assert (
+        plant.counters.rejected_range == 1
+        and plant.next_sample == 0
+        and plant.instrument.x == [0.0] * 4
+    )
     m0 = plant.on_drive(*d0, now=0.0)
     assert ctrl.on_measurement(*m0[:3], now=0.0)[0] == 1  # the real one still goes through
 
@@ -288,7 +328,9 @@ def test_a_rogue_measurement_ahead_does_not_move_a_running_controller(cfg):
     d = ctrl.start(now=0.0)
     for _ in range(10):
         d = ctrl.on_measurement(*plant.on_drive(*d, now=0.0)[:3], now=0.0)
-    assert ctrl.on_measurement(500, 0.1, 0.1, now=0.01) is None  # the loop moves: ahead is a wrong index
+    assert (
+        ctrl.on_measurement(500, 0.1, 0.1, now=0.01) is None
+    )  # the loop moves: ahead is a wrong index
     assert ctrl.counters.rejected_index == 1 and ctrl.next_drive == 11
 
 
@@ -296,9 +338,10 @@ PLANT, CTRL, ROGUE = 0x1111, 0x2222, 0x3333
 
 
 def test_a_rogue_sender_at_the_right_index_ahead_of_the_loop_is_rejected_unanswered(cfg, limits):
-    """From sample 10 on, a rogue sends, ahead of each real message, a copy with plausible other values and its
-    own sender id: the plant and the controller locked onto each other reject it without an answer, count it,
-    and the loop's samples are the offline ones bit for bit; the fault ends timeout_s after the rogue's last."""
+    """From sample 10 on, a rogue sends, ahead of each real message, a copy with plausible other
+    values and its own sender id: the plant and the controller locked onto each other reject it
+    without an answer, count it, and the loop's samples are the offline ones bit for bit; the fault
+    ends timeout_s after the rogue's last."""
     n = 4000
     spec = ScanSpec(duration_s=n / cfg.rate_hz, y_amplitude=5.0)
     refs = make_references(cfg, spec)
@@ -314,8 +357,12 @@ def test_a_rogue_sender_at_the_right_index_ahead_of_the_loop_is_rejected_unanswe
         m = plant.on_drive(*d, now=t, sender=CTRL)
         used.append(d[1:])
         if m[0] >= 10:
-            assert ctrl.on_measurement(m[0], m[1] + 0.01, m[2], now=t, dx=m[3] * 1.1, dy=m[4],
-                                       sender=ROGUE) is None
+            assert (
+                ctrl.on_measurement(
+                    m[0], m[1] + 0.01, m[2], now=t, dx=m[3] * 1.1, dy=m[4], sender=ROGUE
+                )
+                is None
+            )
         d = ctrl.on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4], sender=PLANT)
         t += 5e-5
     off = run_stepped(cfg, spec, refs)
@@ -344,16 +391,20 @@ def _running(cfg, n=10000):
 
 
 def test_a_new_sender_is_followed_only_once_the_locked_one_is_silent_for_the_timeout(cfg):
-    """A restarted controller draws a new id: while the old one is heard (here: a second controller at once),
-    its drives are rejected; once the old one has been silent for timeout_s, the plant answers the new one and
-    follows it (the restart of the controller, as test_a_restarted_controller_joins_the_running_loop)."""
+    """A restarted controller draws a new id: while the old one is heard (here: a second controller
+    at once), its drives are rejected; once the old one has been silent for timeout_s, the plant
+    answers the new one and follows it (the restart of the controller, as
+    test_a_restarted_controller_joins_the_running_loop)."""
     plant, ctrl, d, t = _running(cfg)
     new = make_ctrl(cfg)
     new.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
     d0 = new.start(now=t)
-    assert plant.on_drive(*d0, now=t + 0.5, sender=0x4444) is None  # the loop's controller spoke 0.5 s ago
+    assert (
+        plant.on_drive(*d0, now=t + 0.5, sender=0x4444) is None
+    )  # the loop's controller spoke 0.5 s ago
     assert plant.counters.rejected_sender == 1 and plant.faults
-    # the old controller dies: silent from t on; after the timeout the plant drives zero, and takes the new one
+    # the old controller dies: silent from t on; after the timeout the plant drives zero, and takes
+    # the new one
     s = t
     while s < t + 2.5:
         plant.poll(now=s)
@@ -365,10 +416,14 @@ def test_a_new_sender_is_followed_only_once_the_locked_one_is_silent_for_the_tim
     d = new.on_measurement(*m[:3], now=s, sender=PLANT)
     assert d[0] == k
     assert plant.on_drive(*d, now=s, sender=0x4444)[0] == k
-    assert plant.on_drive(k + 1, 0.0, 0.0, now=s, sender=CTRL) is None  # the old id is now the other one
+    assert (
+        plant.on_drive(k + 1, 0.0, 0.0, now=s, sender=CTRL) is None
+    )  # the old id is now the other one
     # the fault of the second controller ended timeout_s after its last message
-    assert any(e.startswith("1 messages from another controller (sender 0x0000000000004444)")
-               for e in plant.log.ended)
+    assert any(
+        e.startswith("1 messages from another controller (sender 0x0000000000004444)")
+        for e in plant.log.ended
+    )
 
 
 def test_a_restarted_plant_with_a_new_id_is_followed_after_the_timeout(cfg):
@@ -377,19 +432,28 @@ def test_a_restarted_plant_with_a_new_id_is_followed_after_the_timeout(cfg):
     new.on_reference(0, 5000, True)
     m = new.on_drive(*d, now=t + 0.3)
     assert m[0] == d[0]
-    assert ctrl.on_measurement(*m[:3], now=t + 0.3, sender=0x5555) is None  # the old plant spoke 0.3 s ago
+    assert (
+        ctrl.on_measurement(*m[:3], now=t + 0.3, sender=0x5555) is None
+    )  # the old plant spoke 0.3 s ago
     assert ctrl.counters.rejected_sender == 1
     assert ctrl.poll(now=t + 1.2) == d and "plant not answering" in ctrl.faults
     d2 = ctrl.on_measurement(*m[:3], now=t + 1.3, sender=0x5555)
-    assert d2[0] == d[0] + 1 and ctrl.sender.peer == 0x5555 and "plant not answering" not in ctrl.faults
+    assert (
+        d2[0] == d[0] + 1
+        and ctrl.sender.peer == 0x5555
+        and "plant not answering" not in ctrl.faults
+    )
 
 
 def test_a_sample_the_plant_drove_with_zero_is_no_missed_measurement(cfg):
-    """The reference runs out (generator gone): the controller cannot send drive k, the plant times out and
-    drives k with zero, then answers with measurement k. The controller joins at k + 1 and reports no
-    'measurements ... missed' (nothing was: the only message it did not get was its own drive's answer)."""
+    """The reference runs out (generator gone): the controller cannot send drive k, the plant times
+    out and drives k with zero, then answers with measurement k. The controller joins at k + 1 and
+    reports no 'measurements ... missed' (nothing was: the only message it did not get was its own
+    drive's answer)."""
     plant, ctrl = make_plant(cfg), make_ctrl(cfg)
-    ctrl.refs.add(0, np.ones(1000), np.zeros(1000))  # no last block: the generator is gone after 1000 samples
+    ctrl.refs.add(
+        0, np.ones(1000), np.zeros(1000)
+    )  # no last block: the generator is gone after 1000 samples
     plant.on_reference(0, 5000, True)
     d = ctrl.start(now=0.0)
     t = 0.0
@@ -405,4 +469,7 @@ def test_a_sample_the_plant_drove_with_zero_is_no_missed_measurement(cfg):
     ctrl.refs.add(1000, np.ones(4000), np.zeros(4000), last=True)  # a generator again
     d = ctrl.on_measurement(*m[:3], now=t)
     assert d[0] == 1001
-    assert not any("missed" in f for f in [*ctrl.log.active, *ctrl.log.ended]), (ctrl.log.active, ctrl.log.ended)
+    assert not any("missed" in f for f in [*ctrl.log.active, *ctrl.log.ended]), (
+        ctrl.log.active,
+        ctrl.log.ended,
+    )

@@ -1,8 +1,10 @@
-"""System identification: excitation, H1 FRFs, fits (Tables I and II), closed-loop G_dx for the shaping (eq. 54).
+"""System identification: excitation, H1 FRFs, fits (Tables I and II), closed-loop G_dx for the
+shaping (eq. 54).
 
 The references are computed independently of the estimator: the exact ZOH frequency response of
 the emulator's tube state space, and the closed-loop poles of the sampled interconnection.
 """
+
 import json
 import os
 
@@ -35,9 +37,17 @@ def _cfg(name, **extra):
     return InstrumentConfig.from_params(p)
 
 
-def _sweep_run(cfg, periods, P=8192, controller="off", waveform="sweep", excite="x", amplitude=10.0):
-    spec = ScanSpec(waveform=waveform, amplitude=amplitude, controller=controller, excite=excite,
-                    duration_s=P * periods / cfg.rate_hz, period_samples=P)
+def _sweep_run(
+    cfg, periods, P=8192, controller="off", waveform="sweep", excite="x", amplitude=10.0
+):
+    spec = ScanSpec(
+        waveform=waveform,
+        amplitude=amplitude,
+        controller=controller,
+        excite=excite,
+        duration_s=P * periods / cfg.rate_hz,
+        period_samples=P,
+    )
     res, _ = simulate(cfg, spec)
     return experiment_from_arrays(res.r, res.V, res.d, cfg, spec)
 
@@ -59,15 +69,25 @@ def test_excitations_are_periodic_and_cover_the_band():
     assert np.abs(Z[lx, 1]).max() < 1e-9 * np.abs(Z[lx, 0]).min()  # x lines carry no y
 
 
-@pytest.mark.parametrize("kw, name", [
-    (dict(band_high_hz=12000.0), "band_high_hz"),
-    (dict(kind="sweep", excite="xy"), "excite"),
-    (dict(period_samples=10), "period_samples"),
-    (dict(band_low_hz=0.5), "band_low_hz"),
-])
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        (dict(band_high_hz=12000.0), "band_high_hz"),
+        (dict(kind="sweep", excite="xy"), "excite"),
+        (dict(period_samples=10), "period_samples"),
+        (dict(band_low_hz=0.5), "band_low_hz"),
+    ],
+)
 def test_bad_excitation_names_the_parameter(kw, name):
-    base = dict(kind="multisine", amplitude=1.0, band_low_hz=100.0, band_high_hz=5000.0, period_samples=4096,
-                excite="x", rate_hz=20000.0)
+    base = dict(
+        kind="multisine",
+        amplitude=1.0,
+        band_low_hz=100.0,
+        band_high_hz=5000.0,
+        period_samples=4096,
+        excite="x",
+        rate_hz=20000.0,
+    )
     base.update(kw)
     with pytest.raises(PiezoScannerError, match=f"parameter '{name}'"):
         Excitation(**base).check()
@@ -81,10 +101,13 @@ def test_sweep_spec_refuses_a_ramp_and_shaping():
 
 
 def test_h1_of_zippered_multisine_is_the_exact_sampled_tube():
-    """All four terms (x/y in, x/y out) from one run, against the ZOH tube's own frequency response."""
+    """All four terms (x/y in, x/y out) from one run, against the ZOH tube's own frequency
+    response."""
     cfg = _cfg("voltage")
     exp = _sweep_run(cfg, 5, P=4096, waveform="multisine", excite="xy", amplitude=2.0)
-    frf = estimate(exp, settle_s=0.4)  # 12 time constants of the open-loop resonance: 3 records left
+    frf = estimate(
+        exp, settle_s=0.4
+    )  # 12 time constants of the open-loop resonance: 3 records left
     ref = tube_zoh(cfg).freqresp(frf.w)  # outputs V_x-, V_y-, d_x (um), d_y (um); inputs x+, y+
     for i in (0, 1):
         for o in range(4):
@@ -108,7 +131,9 @@ def test_identify_from_the_sweep_bag_recovers_table_I_within_2pct():
     fit = ident.fits["x"]
     for k, e in _errors_pct(fit.model, truth).items():
         assert abs(e) < 2.0, (k, e)
-    assert fit.split == pytest.approx(load_params("config/voltage.yaml")["coupling.mode_split"], rel=0.02)
+    assert fit.split == pytest.approx(
+        load_params("config/voltage.yaml")["coupling.mode_split"], rel=0.02
+    )
     # one second-order mode (the paper's fit) reads the x/y mode split as extra damping
     paper = ident.paper_fits["x"]
     assert paper.model.two_zeta_omega > truth.two_zeta_omega
@@ -122,10 +147,19 @@ def test_identify_from_the_sweep_bag_recovers_table_I_within_2pct():
 
 def test_the_sweep_bag_holds_what_the_offline_simulator_gives():
     exp = load_experiment(SWEEP_BAG)
-    spec = ScanSpec(waveform="sweep", amplitude=float(exp.scan["scan.amplitude"]), controller="off",
-                    duration_s=len(exp.r) / exp.cfg.rate_hz, period_samples=int(exp.scan["scan.period_samples"]))
+    spec = ScanSpec(
+        waveform="sweep",
+        amplitude=float(exp.scan["scan.amplitude"]),
+        controller="off",
+        duration_s=len(exp.r) / exp.cfg.rate_hz,
+        period_samples=int(exp.scan["scan.period_samples"]),
+    )
     off, _ = simulate(InstrumentConfig.load("config/voltage.yaml"), spec, "stepped")
-    assert np.array_equal(exp.r, off.r) and np.array_equal(exp.V, off.V) and np.array_equal(exp.d_m, off.d)
+    assert (
+        np.array_equal(exp.r, off.r)
+        and np.array_equal(exp.V, off.V)
+        and np.array_equal(exp.d_m, off.d)
+    )
 
 
 @pytest.mark.parametrize("config", ["realistic", "charge_realistic"])
@@ -146,12 +180,16 @@ def test_charge_drive_identifies_table_II_on_both_axes_and_the_asymmetric_coupli
         for k, e in _errors_pct(ident.fits[axis].model, cfg.axis).items():
             assert abs(e) < 2.0, (axis, k, e)
     # G_yx != G_xy near the resonance (Figs. 22-23), both small below 500 Hz
-    assert abs(ident.cross["x"]["d"]["at_resonance_db"] - ident.cross["y"]["d"]["at_resonance_db"]) > 1.0
+    assert (
+        abs(ident.cross["x"]["d"]["at_resonance_db"] - ident.cross["y"]["d"]["at_resonance_db"])
+        > 1.0
+    )
     assert max(ident.cross[a]["d"]["max_below_500Hz_db"] for a in ("x", "y")) < -30
 
 
 def test_closed_loop_fit_has_the_poles_of_the_sampled_interconnection():
-    """Uncoupled tube: r -> d_x is exactly fourth order; its poles come from plant (ZOH) and PVPF (ZOH)."""
+    """Uncoupled tube: r -> d_x is exactly fourth order; its poles come from plant (ZOH) and PVPF
+    (ZOH)."""
     cfg = _cfg("voltage", **{"coupling.enabled": False})
     exp = _sweep_run(cfg, 3, P=4096, controller="pvpf")
     frf = estimate(exp)
@@ -166,28 +204,41 @@ def test_closed_loop_fit_has_the_poles_of_the_sampled_interconnection():
 
 
 def _fitted_scan(tmp_path, cfg, periods, P, duration_s):
-    """A closed-loop sweep identified, its G_dx saved as JSON, and a scan shaped with it (eq. 54)."""
+    """A closed-loop sweep identified, its G_dx saved as JSON, and a scan shaped with it (eq.
+    54)."""
     ident = identify(_sweep_run(cfg, periods, P=P, controller="pvpf"))
     path = tmp_path / "cl.json"
     path.write_text(json.dumps(ident.as_dict()))
-    return ScanSpec(duration_s=duration_s, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
-                    ff_fit_file=str(path))
+    return ScanSpec(
+        duration_s=duration_s,
+        controller="pvpf",
+        feedforward="closed-loop",
+        ff_model="fitted",
+        ff_fit_file=str(path),
+    )
 
 
 def test_feedforward_with_the_fitted_closed_loop_model_tracks(tmp_path):
-    """Eq. (54) with G_dx fitted to closed-loop data (coupled tube): RMS error below 0.1 % of the range."""
+    """Eq. (54) with G_dx fitted to closed-loop data (coupled tube): RMS error below 0.1 % of the
+    range."""
     cfg = _cfg("voltage")
     spec = _fitted_scan(tmp_path, cfg, 3, 8192, 0.25)
     _, m = simulate(cfg, spec)
     assert m["tracking"]["rms_central80_pct"] < 0.1
-    spec_bad = ScanSpec(duration_s=0.25, controller="pvpf", feedforward="closed-loop", ff_model="fitted",
-                        ff_fit_file=str(tmp_path / "missing.json"))
+    spec_bad = ScanSpec(
+        duration_s=0.25,
+        controller="pvpf",
+        feedforward="closed-loop",
+        ff_model="fitted",
+        ff_fit_file=str(tmp_path / "missing.json"),
+    )
     with pytest.raises(PiezoScannerError, match="ff_fit_file"):
         simulate(cfg, spec_bad)
 
 
 def test_a_record_shorter_than_the_settling_time_is_flagged():
-    """Open loop settles in 5 x 33 ms: three periods of 1024 samples (154 ms) cannot hold it and a record."""
+    """Open loop settles in 5 x 33 ms: three periods of 1024 samples (154 ms) cannot hold it and
+    a record."""
     ident = identify(_sweep_run(_cfg("voltage"), 3, P=1024))
     assert ident.frf.warnings and "transient" in ident.frf.warnings[0]
     assert ident.as_dict()["warnings"] == ident.frf.warnings
@@ -202,19 +253,40 @@ def test_identify_cli_json(tmp_path, capsys):
     from piezo_scanner.app.cli import main
 
     out = tmp_path / "fit.json"
-    assert main(["identify", SWEEP_BAG, "--json", "--save", str(out), "--plot", str(tmp_path / "frf.png"),
-                 "--frf", str(tmp_path / "frf.npz")]) == 0
+    assert (
+        main(
+            [
+                "identify",
+                SWEEP_BAG,
+                "--json",
+                "--save",
+                str(out),
+                "--plot",
+                str(tmp_path / "frf.png"),
+                "--frf",
+                str(tmp_path / "frf.npz"),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(doc["G_vv"]) == {"k1", "two_zeta_omega", "omega_sq", "d1"} and set(doc["G_dv"]) == {"c1", "c2", "c3"}
+    assert set(doc["G_vv"]) == {"k1", "two_zeta_omega", "omega_sq", "d1"} and set(doc["G_dv"]) == {
+        "c1",
+        "c2",
+        "c3",
+    }
     assert doc["fit_quality"]["G_v"]["nrmse_pct"] < 1.0
     assert json.loads(out.read_text())["G_vv"] == doc["G_vv"]
     assert os.path.getsize(tmp_path / "frf.png") > 10000
     data = np.load(tmp_path / "frf.npz")
-    assert data["H"].shape == (len(data["f_hz"]), 4, 2) and np.isnan(data["H"][:, :, 1]).all()  # only x excited
+    assert (
+        data["H"].shape == (len(data["f_hz"]), 4, 2) and np.isnan(data["H"][:, :, 1]).all()
+    )  # only x excited
 
 
 def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
-    """The raster generator node takes scan.ff_model 'fitted': the graph gives the offline samples."""
+    """The raster generator node takes scan.ff_model 'fitted': the graph gives the offline
+    samples."""
     from piezo_scanner.ros.run_graph import run_composed
 
     cfg = _cfg("voltage")

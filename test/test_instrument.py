@@ -1,4 +1,6 @@
-"""The emulated instrument, stepped one sample at a time, against the Table I/II models and the paper's descriptions."""
+"""The emulated instrument, stepped one sample at a time, against the Table I/II models and the
+paper's descriptions."""
+
 import math
 from dataclasses import replace
 
@@ -23,12 +25,13 @@ def uncoupled(drive):
 
 def impulse_modes(y, dt):
     """Damped frequency (rad/s) and decay rate (1/s) of a ringing signal, by an independent route:
-    FFT peak (parabolic interpolation) for the frequency, a log-linear fit of the peaks for the decay."""
+    FFT peak (parabolic interpolation) for the frequency, a log-linear fit of the peaks for the
+    decay."""
     y = y - y[-200:].mean()
     n = len(y)
     Y = np.abs(np.fft.rfft(y * np.hanning(n), 16 * n))
     k = int(np.argmax(Y[1:])) + 1
-    a, b, c = np.log(Y[k - 1:k + 2])
+    a, b, c = np.log(Y[k - 1 : k + 2])
     k_frac = k + 0.5 * (a - c) / (a - 2 * b + c)
     wd = 2 * math.pi * k_frac / (16 * n * dt)
     peaks = [i for i in range(1, n - 1) if y[i] > y[i - 1] and y[i] >= y[i + 1] and y[i] > 0]
@@ -50,18 +53,23 @@ def test_stepped_plant_dc_gain_resonance_and_damping_equal_tables(drive):
     wd, sigma = impulse_modes(y[:, 0], 1 / RATE)
     # the poles of Table I/II: -zeta*omega +- j omega sqrt(1 - zeta^2)
     assert sigma == pytest.approx(a.two_zeta_omega / 2, rel=0.02)
-    assert wd == pytest.approx(a.omega * math.sqrt(1 - a.zeta ** 2), rel=1e-3)
+    assert wd == pytest.approx(a.omega * math.sqrt(1 - a.zeta**2), rel=1e-3)
 
 
 def test_charge_driven_tube_is_stiffer():
     """Section VI-B: under charge drive the resonance is higher (eqs. 58-59)."""
-    wv, _ = impulse_modes(stepped(uncoupled("voltage"), np.tile([1.0, 0.0], (6000, 1)))[0][:, 0], 1 / RATE)
-    wq, _ = impulse_modes(stepped(uncoupled("charge"), np.tile([1.0, 0.0], (6000, 1)))[0][:, 0], 1 / RATE)
+    wv, _ = impulse_modes(
+        stepped(uncoupled("voltage"), np.tile([1.0, 0.0], (6000, 1)))[0][:, 0], 1 / RATE
+    )
+    wq, _ = impulse_modes(
+        stepped(uncoupled("charge"), np.tile([1.0, 0.0], (6000, 1)))[0][:, 0], 1 / RATE
+    )
     assert wq > wv * 1.01
 
 
 def sine_gain(cfg, f_hz, inp=0, periods=30, settle_s=0.25):
-    """The stepped instrument's complex gain to each output for a sine on input ``inp``, by the DFT."""
+    """The stepped instrument's complex gain to each output for a sine on input ``inp``, by the
+    DFT."""
     P = RATE / f_hz
     n_settle = int(math.ceil(settle_s * f_hz)) * int(round(P))
     N = int(round(periods * P))
@@ -78,8 +86,9 @@ def sine_gain(cfg, f_hz, inp=0, periods=30, settle_s=0.25):
 @pytest.mark.parametrize("f_hz", [50, 400, 800, 850, 1000, 2500, 5000])
 def test_sampled_plant_frequency_response_matches_continuous(f_hz):
     """Up to 5 kHz the stepped (ZOH) plant has the continuous model's response, but for the hold's
-    half-sample delay on the dynamic part: within 0.5 dB and 2 degrees. The hold's droop and aliasing
-    leave 0.47 dB on G_dv at 5 kHz (a quarter of the sample rate); below 2.5 kHz it is under 0.1 dB."""
+    half-sample delay on the dynamic part: within 0.5 dB and 2 degrees. The hold's droop and
+    aliasing leave 0.47 dB on G_dv at 5 kHz (a quarter of the sample rate); below 2.5 kHz it is
+    under 0.1 dB."""
     cfg = uncoupled("voltage")
     a = cfg.axis
     H = sine_gain(cfg, f_hz, settle_s=0.3 if f_hz in (800, 850) else 0.2)
@@ -103,13 +112,15 @@ def test_cross_coupling_negligible_off_resonance_significant_near_it_and_asymmet
     Hx = sine_gain(cfg, round(f_res), inp=0, settle_s=0.35)
     Hy = sine_gain(cfg, round(f_res), inp=1, settle_s=0.35)
     yx, xy = abs(Hx[3]) / abs(Hx[2]), abs(Hy[2]) / abs(Hy[3])
-    assert 20 * math.log10(yx) > -20.0 and 20 * math.log10(xy) > -20.0  # significant near the resonance
+    assert (
+        20 * math.log10(yx) > -20.0 and 20 * math.log10(xy) > -20.0
+    )  # significant near the resonance
     assert abs(20 * math.log10(abs(Hx[3]) / abs(Hy[2]))) > 0.5  # G_yx != G_xy
 
 
 def test_perturbation_is_an_added_mass_lower_resonance_slower_decay_same_dc_gains():
-    """Figs. 9, 17: the added mass (m' = m / alpha^2, same stiffness and dashpot) moves the resonance by alpha and
-    the decay rate c / 2m by alpha^2; the DC gains stay."""
+    """Figs. 9, 17: the added mass (m' = m / alpha^2, same stiffness and dashpot) moves the
+    resonance by alpha and the decay rate c / 2m by alpha^2; the DC gains stay."""
     base = uncoupled("voltage")
     u = np.tile([1.0, 0.0], (8000, 1))
     y0, _ = stepped(base, u)
@@ -119,7 +130,7 @@ def test_perturbation_is_an_added_mass_lower_resonance_slower_decay_same_dc_gain
     w0, s0 = impulse_modes(y0[:, 0], 1 / RATE)
     w1, s1 = impulse_modes(y1[:, 0], 1 / RATE)
     assert w1 / w0 == pytest.approx(0.95, rel=2e-3)
-    assert s1 / s0 == pytest.approx(0.95 ** 2, rel=0.01)
+    assert s1 / s0 == pytest.approx(0.95**2, rel=0.01)
 
 
 def test_saturation_is_counted_at_the_rails():

@@ -1,6 +1,7 @@
-"""The package's layers: every import runs downward (core < instrument < recordings < ident < ros < app), no
-module imports another's private names, there is no import cycle, and core, instrument and ident load
-neither rclpy nor matplotlib."""
+"""The package's layers: every import runs downward (core < instrument < recordings < ident < ros <
+app), no module imports another's private names, there is no import cycle, and core, instrument and
+ident load neither rclpy nor matplotlib."""
+
 import ast
 import os
 import subprocess
@@ -33,14 +34,18 @@ def imports(path: str) -> list[tuple[str, list[str], int]]:
         if isinstance(node, ast.Import):
             out += [(a.name, [], node.lineno) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            assert node.level == 0, f"{path}:{node.lineno}: a relative import (the package imports absolutely)"
+            assert node.level == 0, (
+                f"{path}:{node.lineno}: a relative import (the package imports absolutely)"
+            )
             out.append((node.module or "", [a.name for a in node.names], node.lineno))
     return out
 
 
 def layer_of(mod: str) -> str | None:
     parts = mod.split(".")
-    return parts[1] if len(parts) > 1 and parts[0] == "piezo_scanner" and parts[1] in LAYERS else None
+    return (
+        parts[1] if len(parts) > 1 and parts[0] == "piezo_scanner" and parts[1] in LAYERS else None
+    )
 
 
 def test_every_module_is_in_a_layer():
@@ -81,7 +86,7 @@ def test_no_import_cycles():
 
     def visit(m):
         if m in stack:
-            cycles.append(stack[stack.index(m):] + [m])
+            cycles.append(stack[stack.index(m) :] + [m])
             return
         if m in seen:
             return
@@ -100,11 +105,15 @@ def test_no_import_cycles():
 def test_pure_layers_load_neither_rclpy_nor_matplotlib(layer):
     """Each module of the layer, imported alone in a fresh interpreter."""
     mods = [m for m in modules() if layer_of(m) == layer]
-    code = ("import importlib, sys\n"
-            f"for m in {mods!r}:\n"
-            "    importlib.import_module(m)\n"
-            "    bad = sorted(k for k in sys.modules if k.split('.')[0] in ('rclpy', 'matplotlib'))\n"
-            "    assert not bad, (m, bad[:3])\n"
-            "print('ok')\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    code = (
+        "import importlib, sys\n"
+        f"for m in {mods!r}:\n"
+        "    importlib.import_module(m)\n"
+        "    bad = sorted(k for k in sys.modules if k.split('.')[0] in ('rclpy', 'matplotlib'))\n"
+        "    assert not bad, (m, bad[:3])\n"
+        "print('ok')\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr

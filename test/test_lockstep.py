@@ -1,4 +1,6 @@
-"""The lock-step protocol as pure logic (no ROS): same samples as the offline loop, and the fault rules."""
+"""The lock-step protocol as pure logic (no ROS): same samples as the offline loop, and the fault
+rules."""
+
 import math
 
 import numpy as np
@@ -27,8 +29,12 @@ def test_message_exchange_gives_the_offline_samples_bit_for_bit(cfg):
     refs = make_references(cfg, spec)
     plant, ctrl = sides(cfg)
     for start in range(0, len(refs.t), 256):  # the generator's blocks
-        ctrl.refs.add(start, refs.r[start:start + 256, 0], refs.r[start:start + 256, 1],
-                      last=start + 256 >= len(refs.t))
+        ctrl.refs.add(
+            start,
+            refs.r[start : start + 256, 0],
+            refs.r[start : start + 256, 1],
+            last=start + 256 >= len(refs.t),
+        )
     drives, meas = [], []
     d = ctrl.start()
     while d is not None:
@@ -62,7 +68,9 @@ def test_bad_messages_never_reach_the_physics(cfg):
 
 def test_timeout_drives_zero_and_the_loop_resumes(cfg):
     plant, ctrl = sides(cfg)
-    assert plant.on_timeout(now=0.0) is None  # not started: wait for the first drive without a fault
+    assert (
+        plant.on_timeout(now=0.0) is None
+    )  # not started: wait for the first drive without a fault
     ctrl.refs.add(0, np.ones(100), np.zeros(100))
     m = plant.on_drive(*ctrl.start(now=0.0), now=0.0)
     d = ctrl.on_measurement(*m[:3], now=0.0)
@@ -94,7 +102,9 @@ def test_retransmission_rules(cfg):
     assert plant.poll(now=0.3) == m0
     assert ctrl.on_measurement(*m0[:3], now=0.3) == d1
     assert ctrl.counters.retransmissions == 1
-    assert ctrl.on_measurement(*m0[:3], now=0.31) is None  # at most once per half retransmission period
+    assert (
+        ctrl.on_measurement(*m0[:3], now=0.31) is None
+    )  # at most once per half retransmission period
     # the controller did not get m0 and sends d0 again: the plant sends m0 again
     assert plant.on_drive(*d0, now=0.6) == m0
 
@@ -123,24 +133,57 @@ def test_cdr_layout_matches_rclpy():
     sender = 0xF00DFACE12345678
     d = msgs.DriveCommand(sample=123456789, x_plus=1.25, y_plus=-3.5, sender_id=sender)
     d.stamp.sec, d.stamp.nanosec = 6172, 339450000
-    assert rclpy_ser.serialize_message(d) == wire.pack_drive(123456789, 6172, 339450000, 1.25, -3.5, sender)
-    assert wire.unpack_drive(rclpy_ser.serialize_message(d)) == (123456789, 6172, 339450000, 1.25, -3.5, sender)
-    m = msgs.Measurement(sample=7, v_x_minus=0.1, v_y_minus=-0.2, d_x=1e-6, d_y=-2e-9, sender_id=(1 << 64) - 1)
-    assert rclpy_ser.serialize_message(m) == wire.pack_measurement(7, 0, 0, 0.1, -0.2, 1e-6, -2e-9, (1 << 64) - 1)
-    assert wire.unpack_measurement(rclpy_ser.serialize_message(m)) == (7, 0, 0, 0.1, -0.2, 1e-6, -2e-9, (1 << 64) - 1)
+    assert rclpy_ser.serialize_message(d) == wire.pack_drive(
+        123456789, 6172, 339450000, 1.25, -3.5, sender
+    )
+    assert wire.unpack_drive(rclpy_ser.serialize_message(d)) == (
+        123456789,
+        6172,
+        339450000,
+        1.25,
+        -3.5,
+        sender,
+    )
+    m = msgs.Measurement(
+        sample=7, v_x_minus=0.1, v_y_minus=-0.2, d_x=1e-6, d_y=-2e-9, sender_id=(1 << 64) - 1
+    )
+    assert rclpy_ser.serialize_message(m) == wire.pack_measurement(
+        7, 0, 0, 0.1, -0.2, 1e-6, -2e-9, (1 << 64) - 1
+    )
+    assert wire.unpack_measurement(rclpy_ser.serialize_message(m)) == (
+        7,
+        0,
+        0,
+        0.1,
+        -0.2,
+        1e-6,
+        -2e-9,
+        (1 << 64) - 1,
+    )
     m.sender_id = 0
     assert rclpy_ser.serialize_message(m) == wire.pack_measurement(7, 0, 0, 0.1, -0.2, 1e-6, -2e-9)
-    assert rclpy_ser.deserialize_message(wire.pack_drive(1, 0, 5, 2.0, 3.0, 42), msgs.DriveCommand).sender_id == 42
+    assert (
+        rclpy_ser.deserialize_message(
+            wire.pack_drive(1, 0, 5, 2.0, 3.0, 42), msgs.DriveCommand
+        ).sender_id
+        == 42
+    )
     assert wire.stamp_of(20001, 20000.0) == (1, 50000)
 
 
 def test_a_message_of_the_layout_without_sender_id_says_so():
-    old_drive = wire.pack_drive(1, 0, 0, 1.0, 2.0)[:-8]  # the 36 bytes of the layout before sender_id
+    old_drive = wire.pack_drive(1, 0, 0, 1.0, 2.0)[
+        :-8
+    ]  # the 36 bytes of the layout before sender_id
     old_meas = wire.pack_measurement(1, 0, 0, 1.0, 2.0, 3.0, 4.0)[:-8]
-    for unpack, data, kind in ((wire.unpack_drive, old_drive, "DriveCommand"),
-                               (wire.unpack_measurement, old_meas, "Measurement")):
-        with pytest.raises(wire.OldLayout, match=f"{kind} of {len(data)} bytes: recorded by an older piezo_scanner.*"
-                                                 "regenerate it"):
+    for unpack, data, kind in (
+        (wire.unpack_drive, old_drive, "DriveCommand"),
+        (wire.unpack_measurement, old_meas, "Measurement"),
+    ):
+        with pytest.raises(
+            wire.OldLayout,
+            match=f"{kind} of {len(data)} bytes: recorded by an older piezo_scanner.*regenerate it",
+        ):
             unpack(data)
         with pytest.raises(ValueError, match="bytes, expected"):
             unpack(data + b"\0")

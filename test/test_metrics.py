@@ -1,11 +1,18 @@
 """The scan metrics on signals whose answer is known: where a scan line starts and ends, what the
 central 80 % keeps, and that the start phase of the record does not matter."""
+
 import math
 
 import numpy as np
 import pytest
 
-from piezo_scanner.instrument.metrics import central_mask, scan_lines, scan_metrics, tracking, turnarounds
+from piezo_scanner.instrument.metrics import (
+    central_mask,
+    scan_lines,
+    scan_metrics,
+    tracking,
+    turnarounds,
+)
 from piezo_scanner.instrument.raster import triangle
 
 RATE, F = 20000.0, 40.0
@@ -18,8 +25,9 @@ def _desired(n, phase_samples=0, amplitude=1e-6, wave=triangle):
 
 
 def _pos_from_phase(n, phase_samples):
-    """Position along its line (0 at a turnaround, 1 at the next) of every sample, from the triangle's own
-    formula, not from the code under test: the triangle turns at t = (2 j + 1) / (4 F)."""
+    """Position along its line (0 at a turnaround, 1 at the next) of every sample, from the
+    triangle's own formula, not from the code under test: the triangle turns at t = (2 j + 1) / (4
+    F)."""
     t = (np.arange(n) + phase_samples) / RATE
     q = (t * F * 2.0 - 0.5) % 1.0  # 0 at a turnaround, growing to 1 at the next
     return q
@@ -77,7 +85,20 @@ def test_start_phase_and_a_record_that_begins_mid_line_do_not_change_the_result(
 def test_a_sine_has_lines_too():
     n = 6 * P
     d = _desired(n, 0, wave=lambda t, a, f: a * np.sin(2 * np.pi * f * t))
-    assert turnarounds(d).tolist() == [125, 375, 625, 875, 1125, 1375, 1625, 1875, 2125, 2375, 2625, 2875]
+    assert turnarounds(d).tolist() == [
+        125,
+        375,
+        625,
+        875,
+        1125,
+        1375,
+        1625,
+        1875,
+        2125,
+        2375,
+        2625,
+        2875,
+    ]
     assert tracking(d, d)["rms_central80_pct"] == 0.0
 
 
@@ -85,7 +106,7 @@ def test_settle_leaves_out_the_lines_that_begin_before_it():
     n = 10 * P
     d = _desired(n)
     e = np.zeros(n)
-    e[:2 * P] = 1e-7  # a start transient in the first two periods only
+    e[: 2 * P] = 1e-7  # a start transient in the first two periods only
     m = scan_metrics(d + e, d, d, RATE, F, 2 * P / RATE, 0)
     assert m["tracking"]["rms_central80_pct"] == 0.0 and m["tracking"]["peak_pct"] == 0.0
     m0 = scan_metrics(d + e, d, d, RATE, F, 0.0, 0)

@@ -11,6 +11,7 @@
 Run with the venv's Python (`.venv/bin/python -m pytest test`), after
 `bash scripts/setup.sh`.
 """
+
 from __future__ import annotations
 
 import ast
@@ -40,10 +41,12 @@ def _node_executables() -> list[str]:
     tree = ast.parse((ROOT / 'setup.py').read_text(), filename='setup.py')
     for node in tree.body:
         if isinstance(node, ast.Assign) and any(
-                isinstance(t, ast.Name) and t.id == 'NODE_EXECUTABLES' for t in node.targets):
+            isinstance(t, ast.Name) and t.id == 'NODE_EXECUTABLES' for t in node.targets
+        ):
             value = ast.literal_eval(node.value)
-            assert isinstance(value, list) and all(isinstance(v, str) for v in value), \
+            assert isinstance(value, list) and all(isinstance(v, str) for v in value), (
                 'NODE_EXECUTABLES in setup.py must be a literal list of strings'
+            )
             return value
     raise AssertionError('setup.py has no NODE_EXECUTABLES = [...] assignment')
 
@@ -56,8 +59,17 @@ def _entry_name(entry: str) -> str:
 
 NODE_EXECUTABLES = _node_executables()
 IGNORE_IN_COPY = shutil.ignore_patterns(
-    '.git', '.venv', 'build', 'install', 'log', 'bags', '__pycache__',
-    '*.egg-info', '.pytest_cache', '*.pyc')
+    '.git',
+    '.venv',
+    'build',
+    'install',
+    'log',
+    'bags',
+    '__pycache__',
+    '*.egg-info',
+    '.pytest_cache',
+    '*.pyc',
+)
 
 
 @pytest.fixture(scope='module')
@@ -65,8 +77,10 @@ def colcon_install(tmp_path_factory) -> Path:
     """colcon build of a copy of the checkout; returns install/piezo_scanner."""
     colcon = VENV_BIN / 'colcon'
     if not colcon.is_file():
-        pytest.fail(f'{colcon} is missing: run `bash scripts/setup.sh` and run the '
-                    f'tests with .venv/bin/python')
+        pytest.fail(
+            f'{colcon} is missing: run `bash scripts/setup.sh` and run the '
+            f'tests with .venv/bin/python'
+        )
     work = tmp_path_factory.mktemp('colcon')
     src = work / 'src' / PKG
     shutil.copytree(ROOT, src, ignore=IGNORE_IN_COPY)
@@ -78,19 +92,39 @@ def colcon_install(tmp_path_factory) -> Path:
     env['PATH'] = str(VENV_BIN) + os.pathsep + env.get('PATH', '')
     env['VIRTUAL_ENV'] = venv
     env['AMENT_PREFIX_PATH'] = os.pathsep.join(
-        p for p in [venv, env.get('AMENT_PREFIX_PATH', '')] if p)
-    env['COLCON_HOME'] = str(work / 'colcon_home')   # no user defaults
+        p for p in [venv, env.get('AMENT_PREFIX_PATH', '')] if p
+    )
+    env['COLCON_HOME'] = str(work / 'colcon_home')  # no user defaults
     env.pop('COLCON_DEFAULTS_FILE', None)
-    cmd = [str(colcon), '--log-base', str(work / 'log'), 'build',
-           '--base-paths', str(work / 'src'),
-           '--build-base', str(work / 'build'),
-           '--install-base', str(work / 'install'),
-           '--packages-select', PKG,
-           '--event-handlers', 'console_direct-', 'console_stderr+']
-    proc = subprocess.run(cmd, cwd=work, env=env, stdin=subprocess.DEVNULL,
-                          capture_output=True, text=True, timeout=120)
+    cmd = [
+        str(colcon),
+        '--log-base',
+        str(work / 'log'),
+        'build',
+        '--base-paths',
+        str(work / 'src'),
+        '--build-base',
+        str(work / 'build'),
+        '--install-base',
+        str(work / 'install'),
+        '--packages-select',
+        PKG,
+        '--event-handlers',
+        'console_direct-',
+        'console_stderr+',
+    ]
+    proc = subprocess.run(
+        cmd,
+        cwd=work,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, (
-        f'colcon build failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}')
+        f'colcon build failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}'
+    )
     install = work / 'install' / PKG
     assert install.is_dir(), f'no {install}:\n{proc.stdout}\n{proc.stderr}'
     return install
@@ -128,7 +162,9 @@ def test_executables_installed_for_ros2_run(colcon_install):
     expected = ['piezo-scanner'] + [_entry_name(e) for e in NODE_EXECUTABLES]
     for name in expected:
         exe = lib / name
-        assert exe.is_file(), f'{exe} missing (have: {sorted(os.listdir(lib)) if lib.is_dir() else "no dir"})'
+        assert exe.is_file(), (
+            f'{exe} missing (have: {sorted(os.listdir(lib)) if lib.is_dir() else "no dir"})'
+        )
         assert os.access(exe, os.X_OK), f'{exe} is not executable'
 
 
@@ -154,20 +190,33 @@ def test_console_scripts_resolve(colcon_install):
 def test_editable_install_puts_cli_into_venv_bin():
     exe = VENV_BIN / 'piezo-scanner'
     assert exe.is_file() and os.access(exe, os.X_OK), f'{exe} missing: run scripts/setup.sh'
-    assert not (VENV_BIN.parent / 'lib' / PKG / 'piezo-scanner').exists(), \
+    assert not (VENV_BIN.parent / 'lib' / PKG / 'piezo-scanner').exists(), (
         'a legacy `setup.py develop` install put piezo-scanner into .venv/lib/piezo_scanner'
+    )
 
 
 # --- generated messages -----------------------------------------------------
 
+
 def test_message_fields():
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
+
     assert DriveCommand.get_fields_and_field_types() == {
-        'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
-        'x_plus': 'double', 'y_plus': 'double', 'sender_id': 'uint64'}
+        'sample': 'uint64',
+        'stamp': 'builtin_interfaces/Time',
+        'x_plus': 'double',
+        'y_plus': 'double',
+        'sender_id': 'uint64',
+    }
     assert Measurement.get_fields_and_field_types() == {
-        'sample': 'uint64', 'stamp': 'builtin_interfaces/Time',
-        'v_x_minus': 'double', 'v_y_minus': 'double', 'd_x': 'double', 'd_y': 'double', 'sender_id': 'uint64'}
+        'sample': 'uint64',
+        'stamp': 'builtin_interfaces/Time',
+        'v_x_minus': 'double',
+        'v_y_minus': 'double',
+        'd_x': 'double',
+        'd_y': 'double',
+        'sender_id': 'uint64',
+    }
 
 
 def test_messages_round_trip_cdr():
@@ -175,10 +224,22 @@ def test_messages_round_trip_cdr():
     from rclpy.serialization import deserialize_message, serialize_message
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
-    cmd = DriveCommand(sample=2**64 - 1, stamp=Time(sec=12, nanosec=345_678_901),
-                       x_plus=123.456, y_plus=-1e-12, sender_id=0x0123456789ABCDEF)
-    meas = Measurement(sample=20_000, stamp=Time(sec=1, nanosec=50_000),
-                       v_x_minus=-0.125, v_y_minus=3.5, d_x=1.5e-6, d_y=-2.25e-9, sender_id=2**64 - 1)
+    cmd = DriveCommand(
+        sample=2**64 - 1,
+        stamp=Time(sec=12, nanosec=345_678_901),
+        x_plus=123.456,
+        y_plus=-1e-12,
+        sender_id=0x0123456789ABCDEF,
+    )
+    meas = Measurement(
+        sample=20_000,
+        stamp=Time(sec=1, nanosec=50_000),
+        v_x_minus=-0.125,
+        v_y_minus=3.5,
+        d_x=1.5e-6,
+        d_y=-2.25e-9,
+        sender_id=2**64 - 1,
+    )
     for msg in (cmd, meas):
         data = serialize_message(msg)
         assert isinstance(data, bytes) and data[:2] == b'\x00\x01'  # CDR little endian
@@ -192,9 +253,10 @@ def test_messages_round_trip_cdr():
 
 # --- the installed executables, as `ros2 run piezo_scanner <exe>` starts them ----------------
 
+
 def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install, ros):
-    """Start lib/piezo_scanner/<exe> of the colcon install for the three nodes, see measurements flow, then
-    SIGINT each: exit 0, no traceback."""
+    """Start lib/piezo_scanner/<exe> of the colcon install for the three nodes, see measurements
+    flow, then SIGINT each: exit 0, no traceback."""
     import signal
 
     from piezo_scanner_msgs.msg import Measurement
@@ -214,16 +276,33 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
             # the plant starts once the controller and this tester both hear its measurements
             extra = ['-p', 'min_subscribers:=2'] if name == 'plant_emulator' else []
             procs[name] = subprocess.Popen(
-                [str(colcon_install / 'lib' / PKG / name), '--ros-args', '-p', 'status_period_s:=0.2', *extra],
-                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                text=True, start_new_session=True)
+                [
+                    str(colcon_install / 'lib' / PKG / name),
+                    '--ros-args',
+                    '-p',
+                    'status_period_s:=0.2',
+                    *extra,
+                ],
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                start_new_session=True,
+            )
+
         def flowing():
             for name, p in procs.items():
                 assert p.poll() is None, f'{name} exited early: {p.communicate()}'
             return len(got) >= 200
 
-        wait_for(flowing, 60, '200 measurements', poll=lambda: ex.spin_once(timeout_sec=0.05),
-                 detail=lambda: f'got {len(got)}')
+        wait_for(
+            flowing,
+            60,
+            '200 measurements',
+            poll=lambda: ex.spin_once(timeout_sec=0.05),
+            detail=lambda: f'got {len(got)}',
+        )
         for p in procs.values():
             os.killpg(p.pid, signal.SIGINT)
         for name, p in procs.items():
@@ -246,8 +325,8 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
 
 
 def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path):
-    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat, participant announcements every
-    0.5 s) before rclpy starts."""
+    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat, participant
+    announcements every 0.5 s) before rclpy starts."""
     import xml.etree.ElementTree as ET
 
     ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
@@ -255,22 +334,36 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
     hb = root.find('p:data_writer/p:times/p:heartbeatPeriod', ns)
     assert root.find('p:data_writer', ns).get('is_default_profile') == 'true'
     assert int(hb.find('p:sec', ns).text) + int(hb.find('p:nanosec', ns).text) * 1e-9 == 0.05
-    # participant announcements every 0.5 s (one process per node waited 3 s for discovery at the first
-    # periodic announcement)
+    # participant announcements every 0.5 s (one process per node waited 3 s for discovery at the
+    # first periodic announcement)
     part = root.find('p:participant', ns)
     la = part.find('p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement', ns)
     assert part.get('is_default_profile') == 'true'
     assert int(la.find('p:sec', ns).text) + int(la.find('p:nanosec', ns).text) * 1e-9 == 0.5
-    code = 'import os, piezo_scanner.ros.ros_io; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
+    code = (
+        'import os, piezo_scanner.ros.ros_io; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
+    )
     env = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
-    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, '-c', code], env=env, capture_output=True, text=True, check=True
+    )
     assert out.stdout.strip().endswith('config/fastdds_profile.xml')
-    # and Fast DDS itself takes it: no XMLPARSER error when a node is made (it rejects unknown elements)
-    make = ('import piezo_scanner.ros.ros_io as r, rclpy; ctx = r.init_context([]); '
-            'rclpy.create_node("profile_check", context=ctx); print("made")')
-    out = subprocess.run([sys.executable, '-c', make], env=env, capture_output=True, text=True, timeout=60)
+    # and Fast DDS itself takes it: no XMLPARSER error when a node is made (it rejects unknown
+    # elements)
+    make = (
+        'import piezo_scanner.ros.ros_io as r, rclpy; ctx = r.init_context([]); '
+        'rclpy.create_node("profile_check", context=ctx); print("made")'
+    )
+    out = subprocess.run(
+        [sys.executable, '-c', make], env=env, capture_output=True, text=True, timeout=60
+    )
     assert out.stdout.strip() == 'made' and 'XMLPARSER' not in out.stderr, out.stderr
     own = str(tmp_path / 'mine.xml')
-    out = subprocess.run([sys.executable, '-c', code], env={**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': own},
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, '-c', code],
+        env={**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': own},
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.strip() == own

@@ -1,6 +1,8 @@
-"""Who may change what while a scan runs, with real node processes and a parameter client in this process: an
-amplitude that would reach the rails is refused with the reason and the scan goes on unsaturated; one within the
-rails is taken from the next block on; a timeout_s of 1 ms is refused."""
+"""Who may change what while a scan runs, with real node processes and a parameter client in this
+process: an amplitude that would reach the rails is refused with the reason and the scan goes on
+unsaturated; one within the rails is taken from the next block on; a timeout_s of 1 ms is refused.
+"""
+
 import numpy as np
 import pytest
 
@@ -18,14 +20,17 @@ pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.m
 
 
 class ParamSetter(Listener):
-    """The fault tests' listener, plus the reference blocks (start sample -> max |r_x|) and parameter clients."""
+    """The fault tests' listener, plus the reference blocks (start sample -> max |r_x|) and
+    parameter clients."""
 
     def __init__(self):
         super().__init__()
         from piezo_scanner_msgs.msg import ReferenceBlock
 
         self.blocks = {}
-        sub = self.node.create_subscription(ReferenceBlock, "reference", lambda b: None, REFERENCE_QOS, raw=True)
+        sub = self.node.create_subscription(
+            ReferenceBlock, "reference", lambda b: None, REFERENCE_QOS, raw=True
+        )
         self.loop.subs.append((sub, self.on_block))
         self.client_node = rclpy.create_node("parameter_tester", context=self.ctx)
         self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
@@ -39,15 +44,24 @@ class ParamSetter(Listener):
         self.blocks.setdefault(msg.start_sample, float(np.max(np.abs(msg.x))))
 
     def set(self, node: str, name: str, value):
-        """Set one parameter of ``node``; its SetParametersResult (the loop's messages taken meanwhile)."""
+        """Set one parameter of ``node``; its SetParametersResult (the loop's messages taken
+        meanwhile)."""
         cli = self.clients.get(node)
         if cli is None:
             cli = self.clients[node] = AsyncParameterClient(self.client_node, node)
-            wait_for(cli.services_are_ready, 20, f"the parameter services of {node}",
-                     poll=lambda: self.ex.spin_once(timeout_sec=0.01) or self.loop.spin_once(0.001))
+            wait_for(
+                cli.services_are_ready,
+                20,
+                f"the parameter services of {node}",
+                poll=lambda: self.ex.spin_once(timeout_sec=0.01) or self.loop.spin_once(0.001),
+            )
         fut = cli.set_parameters([Parameter(name, value=value)])
-        wait_for(fut.done, 20, f"an answer from {node}",
-                 poll=lambda: self.ex.spin_once(timeout_sec=0.005) or self.loop.spin_once(0.001))
+        wait_for(
+            fut.done,
+            20,
+            f"an answer from {node}",
+            poll=lambda: self.ex.spin_once(timeout_sec=0.005) or self.loop.spin_once(0.001),
+        )
         return fut.result().results[0]
 
     def close(self):
@@ -61,12 +75,19 @@ def test_run_time_changes_are_bounded():
     t = ParamSetter()
     procs = {}
     try:
-        procs.update(start_node_processes(PARAMS, {"scan.duration_s": n / RATE_HZ, "min_subscribers": 2}, pin=False))
+        procs.update(
+            start_node_processes(
+                PARAMS, {"scan.duration_s": n / RATE_HZ, "min_subscribers": 2}, pin=False
+            )
+        )
         t.spin_until(lambda: t.newest() >= 4000, 60, "4000 samples", procs)
-        # 2000 V: 20,000 samples at the rails before; refused, with the parameter, the peak and the rail
+        # 2000 V: 20,000 samples at the rails before; refused, with the parameter, the peak and the
+        # rail
         bad = t.set("raster_generator", "scan.amplitude", 2000.0)
         assert not bad.successful
-        assert bad.reason.startswith("scan.amplitude 2000 refused") and "rail 200 V" in bad.reason, bad.reason
+        assert (
+            bad.reason.startswith("scan.amplitude 2000 refused") and "rail 200 V" in bad.reason
+        ), bad.reason
         assert "voltage_amplifier.rail_V" in bad.reason and "peak at" in bad.reason
         bad_y = t.set("raster_generator", "scan.y_amplitude", 500.0)
         assert not bad_y.successful and "scan.y_amplitude 500" in bad_y.reason
@@ -83,8 +104,14 @@ def test_run_time_changes_are_bounded():
         t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
         codes = ended_by_themselves(t, procs, 60)
         assert set(codes.values()) == {0}, codes
-        t.spin_until(lambda: t.status.get("plant_emulator") is not None
-                     and t.status["plant_emulator"].mode == "finished", 10, "the plant's last status")
+        t.spin_until(
+            lambda: (
+                t.status.get("plant_emulator") is not None
+                and t.status["plant_emulator"].mode == "finished"
+            ),
+            10,
+            "the plant's last status",
+        )
         assert t.status["plant_emulator"].saturated_samples == 0
         assert t.status["plant_emulator"].timeouts == 0
         starts = sorted(t.blocks)

@@ -1,4 +1,6 @@
-"""Table I / Table II models: values, poles, and the state space of eqs. (10)-(11) against the transfer functions."""
+"""Table I / Table II models: values, poles, and the state space of eqs. (10)-(11) against the
+transfer functions."""
+
 import numpy as np
 import pytest
 
@@ -62,7 +64,8 @@ def test_charge_drive_relation_eq_58_holds_roughly():
 
 
 def test_frequency_scaling_of_the_mode_split_keeps_damping_ratio_and_dc_gains(plant):
-    """The coupling's two bending modes (tube.TwoAxisTube.modes): same damping ratio, same DC gains."""
+    """The coupling's two bending modes (tube.TwoAxisTube.modes): same damping ratio, same DC
+    gains."""
     p2 = plant.with_frequency_scaled(0.95)
     assert np.isclose(p2.omega, 0.95 * plant.omega)
     assert np.isclose(p2.zeta, plant.zeta)
@@ -72,10 +75,10 @@ def test_frequency_scaling_of_the_mode_split_keeps_damping_ratio_and_dc_gains(pl
 
 @pytest.mark.parametrize("alpha", [0.9, 0.95, 1.05])
 def test_added_mass_scales_decay_rate_and_residues_with_alpha_squared(plant, alpha):
-    """Figs. 9, 17: an added mass at the same stiffness and dashpot, m' = m / alpha^2. The poles, found here
-    as the roots of the new denominator, have their real part (-c / 2m) times alpha^2 and their modulus
-    (sqrt(k/m)) times alpha; the DC gains and the feed-throughs stay; the residues (force over mass) of the
-    modal part scale with alpha^2 against the same pole pair."""
+    """Figs. 9, 17: an added mass at the same stiffness and dashpot, m' = m / alpha^2. The poles,
+    found here as the roots of the new denominator, have their real part (-c / 2m) times alpha^2 and
+    their modulus (sqrt(k/m)) times alpha; the DC gains and the feed-throughs stay; the residues
+    (force over mass) of the modal part scale with alpha^2 against the same pole pair."""
     a2 = alpha * alpha
     p2 = plant.with_added_mass(alpha)
     poles0 = np.roots([1.0, plant.two_zeta_omega, plant.omega_sq])
@@ -84,7 +87,8 @@ def test_added_mass_scales_decay_rate_and_residues_with_alpha_squared(plant, alp
     lo1 = poles1[np.argmin(poles1.imag)]
     assert up1.real == pytest.approx(a2 * up0.real, rel=1e-12)
     assert abs(up1) == pytest.approx(alpha * abs(up0), rel=1e-12)
-    # the damping is c/m: 2 zeta omega scales with alpha^2, not with alpha (the damping ratio with alpha)
+    # the damping is c/m: 2 zeta omega scales with alpha^2, not with alpha (the damping ratio with
+    # alpha)
     assert p2.two_zeta_omega == pytest.approx(a2 * plant.two_zeta_omega, rel=1e-12)
     assert abs(p2.two_zeta_omega - alpha * plant.two_zeta_omega) > 0.01 * plant.two_zeta_omega
     assert p2.zeta == pytest.approx(alpha * plant.zeta, rel=1e-12)
@@ -99,11 +103,19 @@ def test_added_mass_scales_decay_rate_and_residues_with_alpha_squared(plant, alp
     res_y = eps * (p2.G_y(up1 + eps) - p2.d1)
     res_d = eps * (p2.G_d(up1 + eps) - p2.c1)
     want_y = a2 * plant.k1 / (up1 - lo1)
-    want_d = a2 * ((plant.c2 - plant.c1 * plant.two_zeta_omega) * up1 + plant.c3 - plant.c1 * plant.omega_sq) / (
-        up1 - lo1)
+    want_d = (
+        a2
+        * (
+            (plant.c2 - plant.c1 * plant.two_zeta_omega) * up1
+            + plant.c3
+            - plant.c1 * plant.omega_sq
+        )
+        / (up1 - lo1)
+    )
     assert abs(res_y / want_y - 1) < 1e-5
     assert abs(res_d / want_d - 1) < 1e-5
-    # lightly damped: the residue of G_y itself grows by about alpha (k1 / (2 j omega_d), k1 times alpha^2)
+    # lightly damped: the residue of G_y itself grows by about alpha (k1 / (2 j omega_d), k1 times
+    # alpha^2)
     res0 = plant.k1 / (up0 - poles0[np.argmin(poles0.imag)])
     assert abs(res_y) / abs(res0) == pytest.approx(alpha, rel=1e-3)
 

@@ -1,12 +1,19 @@
-"""PVPF pole placement, eqs. (29)-(50), checked against the paper's printed numbers and an independent interconnection."""
+"""PVPF pole placement, eqs. (29)-(50), checked against the paper's printed numbers and an
+independent interconnection."""
+
 import numpy as np
 import pytest
 
 from piezo_scanner.core.closed_loop import analyse, interconnect
 from piezo_scanner.core.errors import InfeasibleDesign, PiezoScannerError
 from piezo_scanner.core.plant import load_axis_model
-from piezo_scanner.core.pvpf import (design_ppf, design_pvpf, linear_constraint_coefficients, poly_from_poles,
-                                shifted_poles)
+from piezo_scanner.core.pvpf import (
+    design_ppf,
+    design_pvpf,
+    linear_constraint_coefficients,
+    poly_from_poles,
+    shifted_poles,
+)
 
 # eq. (52) and eq. (66), as printed
 POLES_52 = [-2030.1 + 5337.3j, -2030.1 - 5337.3j, -2030.1 + 5337.3j, -2030.1 - 5337.3j]
@@ -31,8 +38,14 @@ def charge():
 def test_voltage_design_reproduces_K_and_controller_53(voltage):
     d = design_pvpf(voltage, POLES_52)
     K1, K2, K3, K4 = d.K
-    # Section V: K1 = 8.1204e3, K2 = 8.1701e7, K3 = 2.6479e11, K4 = 1.0633e15 (printed "10^18" by the OCR)
-    assert (sig(K1, 5), sig(K2, 5), sig(K3, 5), sig(K4, 5)) == (8.1204e3, 8.1701e7, 2.6479e11, 1.0633e15)
+    # Section V: K1 = 8.1204e3, K2 = 8.1701e7, K3 = 2.6479e11, K4 = 1.0633e15 (printed "10^18" by
+    # the OCR)
+    assert (sig(K1, 5), sig(K2, 5), sig(K3, 5), sig(K4, 5)) == (
+        8.1204e3,
+        8.1701e7,
+        2.6479e11,
+        1.0633e15,
+    )
     # (53): K(s) = (-1915 s + 2.626e7) / (s^2 + 8582 s + 4.558e7)
     assert sig(d.gamma1, 4) == -1915.0
     assert sig(d.gamma2, 4) == 2.626e7
@@ -47,7 +60,12 @@ def test_charge_design_against_printed_controller_67(charge):
     unrounded shift of the Table II poles (what (66) rounds), Gamma1, 2 xi wc and wc^2 agree to all
     4 printed digits and Gamma2 is 9.3026e7 against the printed 9.302e7 (0.06 %). README:
     'Charge design against (67)'."""
-    printed = {"gamma1": -6564.0, "gamma2": 9.302e7, "two_xi_omega_c": 8591.0, "omega_c_sq": 4.649e7}
+    printed = {
+        "gamma1": -6564.0,
+        "gamma2": 9.302e7,
+        "two_xi_omega_c": 8591.0,
+        "omega_c_sq": 4.649e7,
+    }
     d66 = design_pvpf(charge, POLES_66)
     for name, value in printed.items():
         assert abs(getattr(d66, name) / value - 1) < 1.5e-3, name
@@ -75,9 +93,11 @@ def test_interconnection_poles_equal_requested(drive, poles):
     plant = load_axis_model(drive)
     d = design_pvpf(plant, poles)
     cl = interconnect(plant.state_space(), d.state_space())
-    # a double pole pair: the eigenvalues of a nearly defective matrix split by ~sqrt(eps)|p| (0.1 rad/s)
+    # a double pole pair: the eigenvalues of a nearly defective matrix split by ~sqrt(eps)|p| (0.1
+    # rad/s)
     assert match_poles(cl.poles(), poles) < 1e-4 * abs(poles[0])
-    # an independent route: the characteristic polynomial den_G den_K - num_G num_K by polynomial algebra
+    # an independent route: the characteristic polynomial den_G den_K - num_G num_K by polynomial
+    # algebra
     num_y, den_y = plant.tf_y()
     char = np.polysub(np.polymul(den_y, d.den), np.polymul(num_y, d.num))
     assert np.allclose(char / char[0], np.poly(poles), rtol=1e-9)
@@ -133,11 +153,14 @@ def test_infeasible_request_names_constraint_39(voltage):
 
 
 def test_infeasible_request_names_constraint_40(voltage):
-    # slow poles: omega1^2 = K2 - omega^2 - 2 zeta omega (K1 - 2 zeta omega) < 0, so omega_c^2 < 0 (38)
+    # slow poles: omega1^2 = K2 - omega^2 - 2 zeta omega (K1 - 2 zeta omega) < 0, so omega_c^2 < 0
+    # (38)
     poles = [-50 + 50j, -50 - 50j, -50 + 50j, -50 - 50j]
     a_coef, b_coef = linear_constraint_coefficients(voltage)
     K1, K2, K3, K4 = poly_from_poles(poles)
-    assert b_coef[0] * K1 + b_coef[1] * K2 + b_coef[2] * K4 <= b_coef[3]  # the request really violates (42)
+    assert (
+        b_coef[0] * K1 + b_coef[1] * K2 + b_coef[2] * K4 <= b_coef[3]
+    )  # the request really violates (42)
     assert a_coef[0] * K1 + a_coef[1] * K2 + a_coef[2] * K3 > a_coef[3]  # and not (41)
     with pytest.raises(InfeasibleDesign, match=r"\(40\)"):
         design_pvpf(voltage, poles)
@@ -150,7 +173,12 @@ def test_linear_inequalities_41_42_agree_with_39_40(voltage, charge):
         for _ in range(200):
             re = -rng.uniform(50, 6000, 2)
             im = rng.uniform(100, 12000, 2)
-            poles = [complex(re[0], im[0]), complex(re[0], -im[0]), complex(re[1], im[1]), complex(re[1], -im[1])]
+            poles = [
+                complex(re[0], im[0]),
+                complex(re[0], -im[0]),
+                complex(re[1], im[1]),
+                complex(re[1], -im[1]),
+            ]
             K1, K2, K3, K4 = poly_from_poles(poles)
             lhs39 = a1 * K1 + a2 * K2 + a3 * K3 - a4
             lhs40 = b1 * K1 + b2 * K2 + b3 * K4 - b4

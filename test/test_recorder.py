@@ -1,4 +1,6 @@
-"""The recorder: MCAP in the ROS 2 profile, nothing lost, valid after SIGINT/SIGTERM, readable after SIGKILL."""
+"""The recorder: MCAP in the ROS 2 profile, nothing lost, valid after SIGINT/SIGTERM, readable
+after SIGKILL."""
+
 import os
 import signal
 import subprocess
@@ -28,10 +30,15 @@ SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amp
 
 
 def assert_same_metrics(a: dict, b: dict, what: str) -> None:
-    """Tracking, harmonics and loop widths agree to 1e-6 (relative, or absolute for values near 0)."""
-    pairs = [(a["tracking"][k], b["tracking"][k], k) for k in ("rms_central80_pct", "peak_pct", "lines")]
+    """Tracking, harmonics and loop widths agree to 1e-6 (relative, or absolute for values near
+    0)."""
+    pairs = [
+        (a["tracking"][k], b["tracking"][k], k) for k in ("rms_central80_pct", "peak_pct", "lines")
+    ]
     pairs += [(a["harmonics_db"][k], b["harmonics_db"][k], k) for k in ("h21", "h23")]
-    pairs += [(a[k], b[k], k) for k in ("hysteresis_width_pct", "io_loop_width_pct", "saturated_samples")]
+    pairs += [
+        (a[k], b[k], k) for k in ("hysteresis_width_pct", "io_loop_width_pct", "saturated_samples")
+    ]
     for x, y, k in pairs:
         assert x == pytest.approx(y, rel=1e-6, abs=1e-9), f"{what}: {k}"
 
@@ -44,10 +51,15 @@ def check_recording(path, n):
         assert summary is not None and reader.get_header().profile == "ros2"
         for schema in summary.schemas.values():
             assert schema.encoding == "ros2msg"
-        drive = summary.schemas[next(c.schema_id for c in summary.channels.values() if c.topic.endswith("/drive"))]
+        drive = summary.schemas[
+            next(c.schema_id for c in summary.channels.values() if c.topic.endswith("/drive"))
+        ]
         assert f"{SEPARATOR}\nMSG: builtin_interfaces/Time\n" in drive.data.decode()
         for ch in summary.channels.values():
-            assert ch.message_encoding == "cdr" and "reliability" in ch.metadata["offered_qos_profiles"]
+            assert (
+                ch.message_encoding == "cdr"
+                and "reliability" in ch.metadata["offered_qos_profiles"]
+            )
         seen = {}
         for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
             cls = getattr(msgs, schema.name.split("/")[-1], None)
@@ -75,7 +87,9 @@ def test_composed_run_records_everything(tmp_path):
     n = run.metrics["samples"]
     rec = check_recording(path, n)
     off, _ = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
-    assert np.array_equal(rec.measurement[:, 3:5], off.d) and np.array_equal(rec.drive[:, 1:], off.u)
+    assert np.array_equal(rec.measurement[:, 3:5], off.d) and np.array_equal(
+        rec.drive[:, 1:], off.u
+    )
     assert np.array_equal(rec.desired_dx()[:n], off.desired_dx_m)
     assert "node_parameters" in rec.metadata["piezo_scanner.parameters"]
     # one set of figures: the graph's, the offline simulator's and those of its recording
@@ -89,14 +103,18 @@ def test_composed_run_records_everything(tmp_path):
 @pytest.mark.slow
 def test_recorder_in_its_own_process_records_everything(tmp_path):
     path = str(tmp_path / "scan.mcap")
-    run = run_processes("config/voltage.yaml", ScanSpec(**SPEC), progress=False, record=path, timeout_s=120)
+    run = run_processes(
+        "config/voltage.yaml", ScanSpec(**SPEC), progress=False, record=path, timeout_s=120
+    )
     assert run.statuses["exit_codes"]["recorder"] == 0
     rec = check_recording(path, run.metrics["samples"])
     import json
 
-    info = json.loads(rec.metadata["piezo_scanner.parameters"]["run_info"]) \
-        if isinstance(rec.metadata["piezo_scanner.parameters"]["run_info"], str) \
+    info = (
+        json.loads(rec.metadata["piezo_scanner.parameters"]["run_info"])
+        if isinstance(rec.metadata["piezo_scanner.parameters"]["run_info"], str)
         else rec.metadata["piezo_scanner.parameters"]["run_info"]
+    )
     assert set(info["node_parameters"]) == {"plant_emulator", "pvpf_controller", "raster_generator"}
     assert info["node_parameters"]["plant_emulator"]["plant.G_vv.k1"] == 1.6711e7
     off, off_m = simulate(InstrumentConfig.load("voltage"), ScanSpec(**SPEC), "stepped")
@@ -113,12 +131,27 @@ def test_never_overwrites_without_force(tmp_path):
     with pytest.raises(PiezoScannerError, match="exists"):
         McapWriter(str(path))
     assert path.read_bytes() == b"keep me"
-    r = subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", "run", "--duration", "0.05", "--out", str(path)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.app.cli",
+            "run",
+            "--duration",
+            "0.05",
+            "--out",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--force" in r.stderr and path.read_bytes() == b"keep me"
 
 
-CHUNK = 65536  # the recorder's chunk_size: 64 KiB of records, about 720 measurements (91 bytes each)
+CHUNK = (
+    65536  # the recorder's chunk_size: 64 KiB of records, about 720 measurements (91 bytes each)
+)
 
 
 def _written(path: str) -> int:
@@ -132,15 +165,30 @@ def _written(path: str) -> int:
 
 
 def _recorder_with_publisher(ros, tmp_path, n, sig):
-    """A recorder process, n measurements published at it, then signal ``sig`` once it has written all but the
-    last (unfinished) chunk; returns the file path, its exit code and its stderr."""
+    """A recorder process, n measurements published at it, then signal ``sig`` once it has written
+    all but the last (unfinished) chunk; returns the file path, its exit code and its stderr."""
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
-    p = subprocess.Popen([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args", "-p", f"output:={path}",
-                          "-p", f"chunk_size:={CHUNK}", "-p", "topics:=[measurement]"],
-                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.ros.recorder_node",
+            "--ros-args",
+            "-p",
+            f"output:={path}",
+            "-p",
+            f"chunk_size:={CHUNK}",
+            "-p",
+            "topics:=[measurement]",
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, err = Lines(p.stdout), Lines(p.stderr)
 
@@ -149,17 +197,28 @@ def _recorder_with_publisher(ros, tmp_path, n, sig):
             return True
 
         pub = ros.node("feeder").create_publisher(msgs.Measurement, "measurement", SAMPLE_QOS)
-        wait_for(lambda: running() and pub.get_subscription_count() > 0, 30, "the recorder's subscription",
-                 interval_s=0.05)
+        wait_for(
+            lambda: running() and pub.get_subscription_count() > 0,
+            30,
+            "the recorder's subscription",
+            interval_s=0.05,
+        )
         for k in range(n):
-            pub.publish(wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0))
+            pub.publish(
+                wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0)
+            )
         from rclpy.duration import Duration
 
         assert pub.wait_for_all_acked(Duration(seconds=20))
-        # the recorder has taken and written what it has received: every chunk but the one it is filling
-        wait_for(lambda: running() and _written(path) >= n - 2 * CHUNK // 91, 30,
-                 "the recorder to write what it has received", interval_s=0.1,
-                 detail=lambda: f"{_written(path)} of {n} written")
+        # the recorder has taken and written what it has received: every chunk but the one it is
+        # filling
+        wait_for(
+            lambda: running() and _written(path) >= n - 2 * CHUNK // 91,
+            30,
+            "the recorder to write what it has received",
+            interval_s=0.1,
+            detail=lambda: f"{_written(path)} of {n} written",
+        )
         os.killpg(p.pid, sig)
         p.wait(timeout=30)
         out.join(30)
@@ -214,27 +273,51 @@ def test_recording_a_replay_gives_the_same_messages(ros, tmp_path, rate):
 
     a, b = "bags/pvpf_feedforward.mcap", str(tmp_path / "b.mcap")  # an example recording of bags/
     ctx = ros.ctx
-    rec = ros.add(Recorder(context=ctx, parameter_overrides=[Parameter("output", value=b),
-                                                             Parameter("topics", value=["drive", "measurement"])]))
-    rep = ros.add(Replay(context=ctx, parameter_overrides=[Parameter("file", value=a), Parameter("rate", value=rate),
-                                                           Parameter("topics", value=["/drive", "/measurement"]),
-                                                           Parameter("wait_for_subscribers", value=1)]))
+    rec = ros.add(
+        Recorder(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("output", value=b),
+                Parameter("topics", value=["drive", "measurement"]),
+            ],
+        )
+    )
+    rep = ros.add(
+        Replay(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("file", value=a),
+                Parameter("rate", value=rate),
+                Parameter("topics", value=["/drive", "/measurement"]),
+                Parameter("wait_for_subscribers", value=1),
+            ],
+        )
+    )
     t0 = time.monotonic()
     spin_nodes([rec, rep], ctx, should_stop=lambda: rep.done)
-    spin_nodes([rec], ctx, should_stop=lambda: rec.counts["measurement"] >= 5000 or time.monotonic() - t0 > 30)
+    spin_nodes(
+        [rec],
+        ctx,
+        should_stop=lambda: rec.counts["measurement"] >= 5000 or time.monotonic() - t0 > 30,
+    )
     wall = time.monotonic() - t0
     rec.finish()
     ros.close()
     A, B = _per_topic(a), _per_topic(b)
     for topic in ("/drive", "/measurement"):
-        assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], topic  # same payloads, same order
-        assert [p for _, p in B[topic]] == [p for _, p in A[topic]]  # the simulated stamps travel with them
+        assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], (
+            topic
+        )  # same payloads, same order
+        assert [p for _, p in B[topic]] == [
+            p for _, p in A[topic]
+        ]  # the simulated stamps travel with them
     if rate:
         assert wall >= 0.8 * 0.25 / rate  # the recorded timing (0.25 s simulated), scaled
 
 
 def test_discovery_finds_the_graphs_topics(ros, tmp_path):
-    """With discover, the recorder also subscribes to topics of our types it finds (e.g. a namespaced graph)."""
+    """With discover, the recorder also subscribes to topics of our types it finds (e.g. a
+    namespaced graph)."""
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import spin_nodes
@@ -246,18 +329,32 @@ def test_discovery_finds_the_graphs_topics(ros, tmp_path):
     path = str(tmp_path / "d.mcap")
     ctx = ros.ctx
     ns = ["--ros-args", "-r", "__ns:=/scanner2"]
-    rec = ros.add(Recorder(context=ctx, parameter_overrides=[Parameter("output", value=path),
-                                                             Parameter("topics", value=["clock"]),
-                                                             Parameter("discover", value=True)]))
-    plant = ros.add(PlantEmulator(context=ctx, cli_args=ns,
-                                  parameter_overrides=[Parameter("max_samples", value=20000)]))
+    rec = ros.add(
+        Recorder(
+            context=ctx,
+            parameter_overrides=[
+                Parameter("output", value=path),
+                Parameter("topics", value=["clock"]),
+                Parameter("discover", value=True),
+            ],
+        )
+    )
+    plant = ros.add(
+        PlantEmulator(
+            context=ctx, cli_args=ns, parameter_overrides=[Parameter("max_samples", value=20000)]
+        )
+    )
     ctrl = ros.add(PVPFController(context=ctx, cli_args=ns))
-    gen = ros.add(RasterGenerator(context=ctx, cli_args=ns,
-                                  parameter_overrides=[Parameter("scan.duration_s", value=1.0)]))
+    gen = ros.add(
+        RasterGenerator(
+            context=ctx, cli_args=ns, parameter_overrides=[Parameter("scan.duration_s", value=1.0)]
+        )
+    )
     spin_nodes([rec, plant, ctrl, gen], ctx, should_stop=lambda: plant.done)
     rec.finish()
     ros.close()
     counts = load(path).counts
     assert counts.get("/scanner2/measurement", 0) > 1000 and counts.get("/scanner2/drive", 0) > 1000
-    # the plant's clock is its graph's (/scanner2/clock); the recorder's own 'clock' is the root one's, silent here
+    # the plant's clock is its graph's (/scanner2/clock); the recorder's own 'clock' is the root
+    # one's, silent here
     assert counts.get("/scanner2/status", 0) >= 1 and counts.get("/scanner2/clock", 0) > 10

@@ -1,4 +1,6 @@
-"""`piezo-scanner report --short`: every figure of the paper's experiments, through the ROS 2 graph."""
+"""`piezo-scanner report --short`: every figure of the paper's experiments, through the ROS 2
+graph."""
+
 import json
 import os
 

@@ -1,4 +1,6 @@
-"""Issue 11, items 6 and 10: a stuck start-up, and errors that end in one line (never a traceback)."""
+"""Issue 11, items 6 and 10: a stuck start-up, and errors that end in one line (never a
+traceback)."""
+
 import os
 import signal
 import subprocess
@@ -11,9 +13,9 @@ from common import Lines, wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# A node process whose construction hangs in C code that keeps the GIL (a self-deadlocked pthread mutex,
-# locked through ctypes.PyDLL), as a participant stuck on a stale Fast DDS shared-memory port file does:
-# no Python signal handler and no Python thread runs while it waits.
+# A node process whose construction hangs in C code that keeps the GIL (a self-deadlocked pthread
+# mutex, locked through ctypes.PyDLL), as a participant stuck on a stale Fast DDS shared-memory port
+# file does: no Python signal handler and no Python thread runs while it waits.
 HANGING_NODE = """
 import ctypes, sys
 from piezo_scanner.ros import raster_generator_node as m
@@ -36,8 +38,14 @@ def hanging_node():
     procs = []
 
     def start(**env):
-        p = subprocess.Popen([sys.executable, "-c", HANGING_NODE], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, cwd=ROOT, env={**os.environ, **env})
+        p = subprocess.Popen(
+            [sys.executable, "-c", HANGING_NODE],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, **env},
+        )
         procs.append(p)
         return p, Lines(p.stdout), Lines(p.stderr)
 
@@ -51,7 +59,9 @@ def hanging_node():
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_node_stuck_in_its_construction_ends_on_a_signal(hanging_node, sig):
     p, out, _ = hanging_node()
-    wait_for(lambda: out.has("building the node") or p.poll() is not None, 30, "the node's construction")
+    wait_for(
+        lambda: out.has("building the node") or p.poll() is not None, 30, "the node's construction"
+    )
     assert p.poll() is None
     t0 = time.monotonic()
     p.send_signal(sig)
@@ -71,8 +81,14 @@ def test_a_stuck_start_up_times_out_naming_stale_shared_memory_files(hanging_nod
 
 
 def _node(args, **kw):
-    return subprocess.run([sys.executable, "-m", "piezo_scanner.ros.raster_generator_node", "--ros-args", *args],
-                          capture_output=True, text=True, cwd=ROOT, timeout=60, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.ros.raster_generator_node", "--ros-args", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+        **kw,
+    )
 
 
 @pytest.mark.parametrize("kind", ["missing", "binary", "directory", "not yaml", "not params"])
@@ -93,19 +109,29 @@ def test_a_node_given_a_bad_params_file_says_so_in_one_line(tmp_path, kind):
     assert len(errors) == 1 and "parameter '--params-file'" in errors[0], r.stderr
 
 
-# --- item 10: the README's promises ---------------------------------------------------------------------------
+# --- item 10: the README's promises
+# ---------------------------------------------------------------------------
+
 
 def cli(*args, cwd=ROOT, timeout=120):
-    return subprocess.run([sys.executable, "-m", "piezo_scanner.app.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=timeout,
+    )
 
 
 def one_line(r, code=2, *needles):
-    """The command failed with ``code`` and one error line holding every needle, and no traceback."""
+    """The command failed with ``code`` and one error line holding every needle, and no
+    traceback."""
     assert r.returncode == code, (r.returncode, r.stdout, r.stderr)
     assert "Traceback" not in r.stderr and "Traceback" not in r.stdout, r.stderr
     # (a node process of `run --processes` may say why it ended, before the run's own line)
-    errors = [ln for ln in r.stderr.splitlines() if "error:" in ln and not ln.startswith("recorder: ")]
+    errors = [
+        ln for ln in r.stderr.splitlines() if "error:" in ln and not ln.startswith("recorder: ")
+    ]
     assert len(errors) == 1, r.stderr
     for n in needles:
         assert n in errors[0], errors[0]
@@ -118,20 +144,29 @@ def recording(tmp_path_factory):
     d = tmp_path_factory.mktemp("rec")
     scan, ms = d / "scan.mcap", d / "ms.mcap"
     assert cli("simulate", "--duration", "0.1", "--out", scan).returncode == 0
-    assert cli("simulate", "--waveform", "multisine", "--duration", "0.5", "--out", ms).returncode == 0
+    assert (
+        cli("simulate", "--waveform", "multisine", "--duration", "0.5", "--out", ms).returncode == 0
+    )
     return scan, ms
 
 
 def _mount(path, options: str) -> bool:
     path.mkdir(exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True
+    )
     return r.returncode == 0
 
 
 @pytest.fixture(scope="module")
 def filesystems(tmp_path_factory):
-    """A read-only file system and a full one (64 KiB tmpfs, filled), mounted for the test (root only)."""
-    if os.geteuid() != 0 or not os.path.exists("/bin/mount") and not os.path.exists("/usr/bin/mount"):
+    """A read-only file system and a full one (64 KiB tmpfs, filled), mounted for the test (root
+    only)."""
+    if (
+        os.geteuid() != 0
+        or not os.path.exists("/bin/mount")
+        and not os.path.exists("/usr/bin/mount")
+    ):
         pytest.skip("mounting a tmpfs needs root")
     d = tmp_path_factory.mktemp("fs")
     ro, full = d / "ro", d / "full"
@@ -163,10 +198,18 @@ def _fill(full):
             pass
 
 
-@pytest.mark.parametrize("command", ["simulate --out {d}/a.mcap", "simulate --out {d}/a.npz",
-                                     "simulate --plot {d}/a.png", "run --quiet --duration 0.3 --out {d}/a.mcap",
-                                     "run --processes --quiet --duration 0.3 --out {d}/a.mcap",
-                                     "plot {scan} --out {d}/plots", "identify {ms} --save {d}/fit.json"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        "simulate --out {d}/a.mcap",
+        "simulate --out {d}/a.npz",
+        "simulate --plot {d}/a.png",
+        "run --quiet --duration 0.3 --out {d}/a.mcap",
+        "run --processes --quiet --duration 0.3 --out {d}/a.mcap",
+        "plot {scan} --out {d}/plots",
+        "identify {ms} --save {d}/fit.json",
+    ],
+)
 @pytest.mark.parametrize("fs", ["read-only", "full"])
 def test_an_output_that_cannot_be_written_is_one_line(filesystems, recording, command, fs):
     ro, full = filesystems
@@ -178,7 +221,9 @@ def test_an_output_that_cannot_be_written_is_one_line(filesystems, recording, co
     if args[0] == "simulate":
         args += ["--duration", "0.2"]
     r = cli(*args)
-    if "--processes" in args and fs == "full":  # the recorder process says why, and run that it ended
+    if (
+        "--processes" in args and fs == "full"
+    ):  # the recorder process says why, and run that it ended
         one_line(r, 2, "node recorder exited with code 2")
         line = [ln for ln in r.stderr.splitlines() if ln.startswith("recorder: error:")][0]
     else:
@@ -205,7 +250,9 @@ def test_replay_of_a_non_ros_mcap_is_one_line(tmp_path):
         sid = w.register_schema(name="Point", encoding="jsonschema", data=b'{"type": "object"}')
         cid = w.register_channel(topic="/points", message_encoding="json", schema_id=sid)
         for i in range(5):
-            w.add_message(channel_id=cid, log_time=i, publish_time=i, data=json.dumps({"x": i}).encode())
+            w.add_message(
+                channel_id=cid, log_time=i, publish_time=i, data=json.dumps({"x": i}).encode()
+            )
         w.finish()
     one_line(cli("replay", path, timeout=120), 2, "/points", "json", "not ROS 2 CDR")
 
@@ -260,21 +307,43 @@ def _config(tmp_path, edit):
 
 
 def test_simulate_refuses_a_string_for_a_bool(tmp_path):
-    path = _config(tmp_path, lambda t: t.replace("controller:\n", "controller:\n      enabled: \"false\"\n", 1))
-    one_line(cli("simulate", "--config", path, "--duration", "0.05"), 2, "'controller.enabled'", "'false'", "bool")
+    path = _config(
+        tmp_path, lambda t: t.replace("controller:\n", "controller:\n      enabled: \"false\"\n", 1)
+    )
+    one_line(
+        cli("simulate", "--config", path, "--duration", "0.05"),
+        2,
+        "'controller.enabled'",
+        "'false'",
+        "bool",
+    )
 
 
 def test_simulate_refuses_an_unknown_key_naming_it(tmp_path):
-    path = _config(tmp_path, lambda t: t.replace("loop_rate_hz:", "loop_rate_hzz: 1\n    loop_rate_hz:", 1))
-    one_line(cli("simulate", "--config", path, "--duration", "0.05"), 2, "'loop_rate_hzz'", "unknown",
-             "loop_rate_hz'?")
+    path = _config(
+        tmp_path, lambda t: t.replace("loop_rate_hz:", "loop_rate_hzz: 1\n    loop_rate_hz:", 1)
+    )
+    one_line(
+        cli("simulate", "--config", path, "--duration", "0.05"),
+        2,
+        "'loop_rate_hzz'",
+        "unknown",
+        "loop_rate_hz'?",
+    )
 
 
-@pytest.mark.parametrize("args, option", [(["design", "--shift", "1e9"], "'--shift'"),
-                                          (["simulate", "--shift", "1e5", "--duration", "0.05"], "'--shift'")])
+@pytest.mark.parametrize(
+    "args, option",
+    [
+        (["design", "--shift", "1e9"], "'--shift'"),
+        (["simulate", "--shift", "1e5", "--duration", "0.05"], "'--shift'"),
+    ],
+)
 def test_an_unstable_design_is_refused_unless_asked_for(args, option):
     line = one_line(cli(*args), 2, option, "unstable", "max |z|", "real part", "--allow-unstable")
     assert "1.29" in line or "1.31" in line  # the sampled loop's max |z|
     r = cli(*args, "--allow-unstable")
     assert r.returncode == 0, r.stderr
-    assert cli(*args[:1], *(["--duration", "0.05"] if args[0] == "simulate" else [])).returncode == 0
+    assert (
+        cli(*args[:1], *(["--duration", "0.05"] if args[0] == "simulate" else [])).returncode == 0
+    )

@@ -1,6 +1,7 @@
-"""`run` checks its recording against the loop: a recorder that ends early (SIGTERM: a complete file with part
-of the scan; SIGKILL: an unfinished one) makes `run` say how much is missing and exit 3, while the loop
-itself goes on to the end of the scan."""
+"""`run` checks its recording against the loop: a recorder that ends early (SIGTERM: a complete file
+with part of the scan; SIGKILL: an unfinished one) makes `run` say how much is missing and exit 3,
+while the loop itself goes on to the end of the scan."""
+
 import os
 import re
 import signal
@@ -50,7 +51,8 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
 
 
 def test_run_processes_reports_the_plants_saturated_samples():
-    """The plant's own count comes through its status, as in the composed run: the same as offline, not 0."""
+    """The plant's own count comes through its status, as in the composed run: the same as
+    offline, not 0."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.run_graph import run_processes
     from piezo_scanner.instrument.simulator import ScanSpec, simulate

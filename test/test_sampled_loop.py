@@ -1,4 +1,6 @@
-"""The loop sampled at 20 kHz (ZOH plant; ZOH or Tustin controller; with and without a one-sample delay)."""
+"""The loop sampled at 20 kHz (ZOH plant; ZOH or Tustin controller; with and without a one-sample
+delay)."""
+
 import numpy as np
 import pytest
 from scipy.signal import cont2discrete, dlsim, lsim
@@ -25,7 +27,8 @@ def test_zoh_matches_scipy(plant):
 
 
 def test_zoh_plant_step_response_is_exact_at_the_samples(plant):
-    """A ZOH-discretized plant fed a piecewise-constant input equals the continuous one at the samples."""
+    """A ZOH-discretized plant fed a piecewise-constant input equals the continuous one at the
+    samples."""
     ss = plant.state_space()
     n = 400
     rng = np.random.default_rng(0)
@@ -46,14 +49,17 @@ def test_zoh_plant_step_response_is_exact_at_the_samples(plant):
 def test_sampled_loop_is_stable_and_damps_within_2_db(plant, method, delay):
     d = design_pvpf(plant, shifted_poles(plant, 2000.0))
     cont = analyse(plant, plant.state_space(), d.state_space())
-    samp = analyse(plant, zoh(plant.state_space(), DT), discretize(d.state_space(), DT, method), delay=delay)
+    samp = analyse(
+        plant, zoh(plant.state_space(), DT), discretize(d.state_space(), DT, method), delay=delay
+    )
     assert samp.stable and np.max(np.abs(samp.poles)) < 1.0
     assert abs(samp.damping_vv.at_resonance_db - cont.damping_vv.at_resonance_db) < 2.0
     assert abs(samp.damping_dv.at_resonance_db - cont.damping_dv.at_resonance_db) < 2.0
 
 
 def test_sampled_closed_loop_by_simulation(plant):
-    """The discrete interconnection equals a hand-written sample loop: u[k] = z[k] + r[k], z from y."""
+    """The discrete interconnection equals a hand-written sample loop: u[k] = z[k] + r[k], z from
+    y."""
     d = design_pvpf(plant, shifted_poles(plant, 2000.0))
     pd_, cd = zoh(plant.state_space(), DT), discretize(d.state_space(), DT, "zoh")
     assert np.all(cd.D == 0)  # strictly proper controller: no algebraic loop

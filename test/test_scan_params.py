@@ -1,5 +1,6 @@
 """The scan's node parameters come from one declaration (instrument/scan_params.py): the round trip
 spec -> overrides -> node parameters -> spec, the node defaults, the descriptors, the node table."""
+
 import dataclasses
 
 import pytest
@@ -7,26 +8,60 @@ import pytest
 from piezo_scanner.instrument import scan_params
 from piezo_scanner.instrument.simulator import ScanSpec
 from piezo_scanner.recordings.analysis import spec_of_overrides
-from piezo_scanner.ros.parameters import (NODE_DEFAULTS, NODE_OVERRIDES, NODE_PARAMS, NODES, OTHER_NODE_PARAMS,
-                                          PHYSICS, SPECS, node_defaults, package_defaults, read_only, takes)
+from piezo_scanner.ros.parameters import (
+    NODE_DEFAULTS,
+    NODE_OVERRIDES,
+    NODE_PARAMS,
+    NODES,
+    OTHER_NODE_PARAMS,
+    PHYSICS,
+    SPECS,
+    node_defaults,
+    package_defaults,
+    read_only,
+    takes,
+)
 from piezo_scanner.ros.run_graph import overrides
 
 RATE_HZ = 20000.0
 
 SPECS_TO_TRY = [
-    ScanSpec(duration_s=0.1, feedforward="closed-loop", ff_model="continuous", y_amplitude=5.0, frame_s=0.05,
-             amplitude=45.0, harmonics=7, shift_rad_s=1500.0, perturb=0.95),
-    ScanSpec(duration_s=0.2, waveform="sweep", amplitude=10.0, band_low_hz=50.0, band_high_hz=4000.0,
-             excite="y", period_samples=4096, controller="off"),
+    ScanSpec(
+        duration_s=0.1,
+        feedforward="closed-loop",
+        ff_model="continuous",
+        y_amplitude=5.0,
+        frame_s=0.05,
+        amplitude=45.0,
+        harmonics=7,
+        shift_rad_s=1500.0,
+        perturb=0.95,
+    ),
+    ScanSpec(
+        duration_s=0.2,
+        waveform="sweep",
+        amplitude=10.0,
+        band_low_hz=50.0,
+        band_high_hz=4000.0,
+        excite="y",
+        period_samples=4096,
+        controller="off",
+    ),
     ScanSpec(duration_s=0.2, waveform="multisine", amplitude=8.0, excite="xy", controller="ppf"),
-    ScanSpec(duration_s=0.05, controller="off", feedforward="open-loop", ff_model="fitted",
-             ff_fit_file="/tmp/fit.json"),
+    ScanSpec(
+        duration_s=0.05,
+        controller="off",
+        feedforward="open-loop",
+        ff_model="fitted",
+        ff_fit_file="/tmp/fit.json",
+    ),
     ScanSpec(),
 ]
 
 
 def _node_params(node: str, ov: dict) -> dict:
-    """A node's parameters when `piezo-scanner run` starts it: its defaults and the overrides it takes."""
+    """A node's parameters when `piezo-scanner run` starts it: its defaults and the overrides it
+    takes."""
     p = node_defaults(node)
     p.update({k: v for k, v in ov.items() if takes(k, NODE_OVERRIDES[node])})
     return p
@@ -36,11 +71,14 @@ def _fields_carried() -> set[str]:
     return {p.field for p in scan_params.PARAMS if p.field is not None}
 
 
-@pytest.mark.parametrize("spec", SPECS_TO_TRY, ids=lambda s: f"{s.waveform}-{s.controller}-{s.feedforward}")
+@pytest.mark.parametrize(
+    "spec", SPECS_TO_TRY, ids=lambda s: f"{s.waveform}-{s.controller}-{s.feedforward}"
+)
 def test_a_spec_round_trips_through_the_node_parameters(spec):
     n = int(round(spec.duration_s * RATE_HZ))
     ov = overrides(spec, n, RATE_HZ)
-    # as the generator sees it: all but perturb (the plant's; the generator keeps ScanSpec's default there)
+    # as the generator sees it: all but perturb (the plant's; the generator keeps ScanSpec's default
+    # there)
     gen = dataclasses.asdict(scan_params.spec_from_params(_node_params("raster_generator", ov)))
     want = dataclasses.asdict(spec)
     for name in _fields_carried() - {"perturb"}:
@@ -87,7 +125,8 @@ def test_every_parameter_a_loop_node_declares_is_described_with_a_range():
     for node in NODES:
         for name, value in node_defaults(node).items():
             if takes(name, PHYSICS) and name not in SPECS:
-                continue  # the physics: described by config/voltage.yaml (the descriptor says so), read-only
+                # the physics: described by config/voltage.yaml (the descriptor says so), read-only
+                continue
             assert name in SPECS, (node, name)
             desc, lo, hi, _ = SPECS[name]
             assert desc, (node, name)
@@ -108,11 +147,14 @@ def test_the_node_table():
         # a node takes as an override only what it declares
         for name in t["overrides"]:
             assert takes(name, t["declares"]), (node, name)
-    # every parameter `run` passes reaches a node that declares it (max_samples: the plant ends by the reference)
+    # every parameter `run` passes reaches a node that declares it (max_samples: the plant ends by
+    # the reference)
     ov = overrides(ScanSpec(), 5000, RATE_HZ)
     for name in ov:
         if name != "max_samples":
             assert any(takes(name, NODE_OVERRIDES[n]) for n in NODES), name
     # the settable ones are what the nodes' parameter callbacks let through
-    assert {p.name for p in scan_params.PARAMS if not read_only(p.name)} == set(scan_params.SETTABLE)
+    assert {p.name for p in scan_params.PARAMS if not read_only(p.name)} == set(
+        scan_params.SETTABLE
+    )
     assert "use_sim_time" in OTHER_NODE_PARAMS and "output" in OTHER_NODE_PARAMS

@@ -1,2 +1,1 @@
-"""What a user runs: the command line, the report, AFM images, plots.
-"""
+"""What a user runs: the command line, the report, AFM images, plots."""

@@ -1,26 +1,31 @@
-"""The image an AFM would record with the emulated scanner: corrugations and hysteresis seen in a picture.
+"""The image an AFM would record with the emulated scanner: corrugations and hysteresis seen in a
+picture.
 
-An instrument samples the height under the tip along the path the scanner really takes, but files each
-sample under the position it asked for: the raster grid of the ideal path (the desired triangle in x,
-the slow ramp in y, both at the DC gain of the path driven). Any tracking error of the tube therefore
-moves the features of the picture. In open loop the 21st harmonic of a 40 Hz triangle (840 Hz) excites
-the lightly damped 849 Hz resonance (Fig. 6): the tip ripples along every trace line and a straight
-edge crossed by the lines comes out wavy, the waviness at ``corrugation_hz / line speed`` cycles per m
-along x. PVPF damping with the closed-loop feed-forward (Figs. 14-16) takes it away.
+An instrument samples the height under the tip along the path the scanner really takes, but files
+each sample under the position it asked for: the raster grid of the ideal path (the desired triangle
+in x, the slow ramp in y, both at the DC gain of the path driven). Any tracking error of the tube
+therefore moves the features of the picture. In open loop the 21st harmonic of a 40 Hz triangle (840
+Hz) excites the lightly damped 849 Hz resonance (Fig. 6): the tip ripples along every trace line and
+a straight edge crossed by the lines comes out wavy, the waviness at ``corrugation_hz / line speed``
+cycles per m along x. PVPF damping with the closed-loop feed-forward (Figs. 14-16) takes it away.
 
-* Surfaces (:mod:`piezo_scanner.app.surfaces`, re-exported here): :class:`Flat`, :class:`Step`, :class:`Grating`,
-  :class:`Particles`; :func:`calibration_sample`.
+* Surfaces (:mod:`piezo_scanner.app.surfaces`, re-exported here): :class:`Flat`, :class:`Step`,
+  :class:`Grating`, :class:`Particles`; :func:`calibration_sample`.
 * :func:`emulate`: samples -> :class:`AfmImage`. :func:`run_cases` scans the cases (open loop, PVPF,
-  PVPF + feed-forward) framed for an image, :func:`images_from_runs` images a surface on those scans,
-  :func:`images_for_cases` does both; :func:`report_images`: the figure and numbers of the report.
-* :func:`edge_shift_m`, :func:`ripple`: the apparent edge of a :class:`Step` per row, and its ripple.
-* :func:`plot_images`: PNG (the `piezo-scanner image` subcommand is in :mod:`piezo_scanner.app.cli`).
+  PVPF + feed-forward) framed for an image, :func:`images_from_runs` images a surface on those
+  scans, :func:`images_for_cases` does both; :func:`report_images`: the figure and numbers of the
+  report.
+* :func:`edge_shift_m`, :func:`ripple`: the apparent edge of a :class:`Step` per row, and its
+  ripple.
+* :func:`plot_images`: PNG (the `piezo-scanner image` subcommand is in
+  :mod:`piezo_scanner.app.cli`).
 
-Every case scans the same area (its drive set from the DC gain of its path), so at the same electrode
-voltage: above 37 V the hysteresis of ``config/voltage.yaml`` distorts all of them alike.
+Every case scans the same area (its drive set from the DC gain of its path), so at the same
+electrode voltage: above 37 V the hysteresis of ``config/voltage.yaml`` distorts all of them alike.
 
 Pure numpy (and matplotlib, Agg, for the PNG): no ROS.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,23 +35,36 @@ import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError, refuse
 from piezo_scanner.instrument.sensors import UM
-from piezo_scanner.app.surfaces import (DIAGONAL_STEP, Flat, Grating, Particles, Step, Sum, Surface,  # noqa: F401 (the API)
-                       calibration_sample)
+from piezo_scanner.app.surfaces import (  # the surfaces are re-exported (the API)
+    DIAGONAL_STEP,
+    Flat,  # noqa: F401
+    Grating,  # noqa: F401
+    Particles,  # noqa: F401
+    Step,
+    Sum,  # noqa: F401
+    Surface,
+    calibration_sample,
+)
 
-DEFAULT_CASES = (("open loop", "off", "none"), ("PVPF", "pvpf", "none"),
-                 ("PVPF + feed-forward", "pvpf", "closed-loop"))
+DEFAULT_CASES = (
+    ("open loop", "off", "none"),
+    ("PVPF", "pvpf", "none"),
+    ("PVPF + feed-forward", "pvpf", "closed-loop"),
+)
 LINES_RANGE = (8, 512)
 
 
-# ---------------------------------------------------------------------------------------------- the image
+# ---------------------------------------------------------------------------------------- the image
+
 
 @dataclass
 class AfmImage:
     """An emulated image. Pixel (i, j) is at (``x_m[j]``, ``y_m[i]``); NaN where no sample fell.
 
     ``height_m``: what the instrument records; ``truth_m``: the surface at the pixel centres;
-    ``error_m`` = height - truth; ``ideal_m``: what a perfect scanner would record (the same samples taken
-    at the ideal positions), so that ``height_m - ideal_m`` is the scanner's part of the error alone.
+    ``error_m`` = height - truth; ``ideal_m``: what a perfect scanner would record (the same samples
+    taken at the ideal positions), so that ``height_m - ideal_m`` is the scanner's part of the error
+    alone.
     """
 
     height_m: np.ndarray
@@ -78,7 +96,8 @@ class AfmImage:
 
     @property
     def rms_error_m(self) -> float:
-        """RMS of ``error_m``: the scanner's error and the pixels' own (an edge pixel is neither level)."""
+        """RMS of ``error_m``: the scanner's error and the pixels' own (an edge pixel is neither
+        level)."""
         return _rms(self.error_m)
 
     @property
@@ -89,40 +108,52 @@ class AfmImage:
 
 def _rms(a: np.ndarray) -> float:
     a = a[np.isfinite(a)]
-    return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
+    return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
 
 
 def scan_lines(ideal_x_m: np.ndarray, direction: int = 1, complete: float = 0.9) -> list[tuple]:
-    """The scan lines of the ideal x: [(start, stop), ...] sample slices of monotonic runs of ``direction``
-    (+1 trace, rising x; -1 retrace), read from the increments of x, both turning samples included. Runs
-    that cover less than ``complete`` of the longest run's x span (cut by the ends of the record) are left
-    out."""
+    """The scan lines of the ideal x: [(start, stop), ...] sample slices of monotonic runs of
+    ``direction`` (+1 trace, rising x; -1 retrace), read from the increments of x, both turning
+    samples included. Runs that cover less than ``complete`` of the longest run's x span (cut by the
+    ends of the record) are left out."""
     x = np.asarray(ideal_x_m, float)
     sgn = np.sign(np.diff(x))
     on = np.concatenate([[False], sgn == direction, [False]])
     edges = np.flatnonzero(np.diff(on.astype(np.int8)))
-    runs = [(int(a), int(b) + 1) for a, b in zip(edges[::2], edges[1::2])]  # increments k..m-1: samples k..m
+    runs = [
+        (int(a), int(b) + 1) for a, b in zip(edges[::2], edges[1::2])
+    ]  # increments k..m-1: samples k..m
     if not runs:
         return []
     spans = np.array([np.ptp(x[a:b]) for a, b in runs])
     return [r for r, s in zip(runs, spans) if s >= complete * spans.max() and s > 0]
 
 
-def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace_only: bool = True,
-            oversample: int = 8, label: str = "") -> AfmImage:
-    """The image of ``surface`` recorded along the tip path ``actual_xy_m`` (N, 2), each sample filed at its
-    ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it was told to be.
+def emulate(
+    t,
+    actual_xy_m,
+    ideal_xy_m,
+    surface: Surface,
+    pixels=(64, 64),
+    trace_only: bool = True,
+    oversample: int = 8,
+    label: str = "",
+) -> AfmImage:
+    """The image of ``surface`` recorded along the tip path ``actual_xy_m`` (N, 2), each sample
+    filed at its ideal position ``ideal_xy_m`` (N, 2), as the instrument assumes the tip is where it
+    was told to be.
 
-    Lines are the monotonic runs of the ideal x (:func:`scan_lines`): trace (rising x) only by default, or
-    trace and retrace. A trace line goes to the row of its mean ideal y, a retrace line to the row of the trace
-    line before it, a sample to the column of its ideal x; a pixel is the mean of its samples. The grid spans
-    the lines' ideal x and, in y, one row per line pitch centred on the first and last trace line
-    (``pixels[0]`` trace lines give one per row).
+    Lines are the monotonic runs of the ideal x (:func:`scan_lines`): trace (rising x) only by
+    default, or trace and retrace. A trace line goes to the row of its mean ideal y, a retrace line
+    to the row of the trace line before it, a sample to the column of its ideal x; a pixel is the
+    mean of its samples. The grid spans the lines' ideal x and, in y, one row per line pitch centred
+    on the first and last trace line (``pixels[0]`` trace lines give one per row).
 
-    A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40 Hz the
-    tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half way to each
-    neighbour; ``oversample=1``: the height at the sample point. Point samples locate a sharp edge only to
-    the sample spacing, a ripple of spacing / sqrt(12) in the edge that the scanner has nothing to do with.
+    A sample is the mean height over its sample interval (an integrating converter; at 30 V and 40
+    Hz the tip moves 15 nm per sample), taken at ``oversample`` points on the path interpolated half
+    way to each neighbour; ``oversample=1``: the height at the sample point. Point samples locate a
+    sharp edge only to the sample spacing, a ripple of spacing / sqrt(12) in the edge that the
+    scanner has nothing to do with.
     """
     t = np.asarray(t, float)
     act = np.asarray(actual_xy_m, float)
@@ -148,7 +179,11 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     lines = scan_lines(ide[:, 0], 1)
     n_trace = len(lines)
     if not n_trace:
-        refuse("ideal_xy_m", "no complete trace line", "an ideal x that rises over at least one whole line")
+        refuse(
+            "ideal_xy_m",
+            "no complete trace line",
+            "an ideal x that rises over at least one whole line",
+        )
     if not trace_only:
         lines += scan_lines(ide[:, 0], -1)
     idx = np.concatenate([np.arange(a, b) for a, b in lines])
@@ -157,7 +192,10 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     mean_y = np.array([ide[a:b, 1].mean() for a, b in lines])
     # a retrace line shares the row of the trace line before it (the first one: the one after it)
     starts = np.array([a for a, _ in lines[:n_trace]])
-    pair = [k if k < n_trace else max(int(np.searchsorted(starts, lines[k][0])) - 1, 0) for k in range(len(lines))]
+    pair = [
+        k if k < n_trace else max(int(np.searchsorted(starts, lines[k][0])) - 1, 0)
+        for k in range(len(lines))
+    ]
 
     x0, x1 = float(xi.min()), float(xi.max())
     if not x1 > x0:
@@ -172,7 +210,9 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
         dy = max(hi - lo, float(np.ptp(yi)), dx)
     y0 = lo - dy / 2
     col = np.floor((xi - x0) / dx).astype(int)
-    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1  # the last edge is inside
+    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = (
+        cols - 1
+    )  # the last edge is inside
     row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)[pair]
     row = row_of_line[line_of]
     keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
@@ -189,15 +229,25 @@ def emulate(t, actual_xy_m, ideal_xy_m, surface: Surface, pixels=(64, 64), trace
     yc = y0 + (np.arange(rows) + 0.5) * dy
     truth = surface(xc[None, :], yc[:, None])
 
-    speeds = [abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]]
-    return AfmImage(height, truth, ideal, xc, yc, cnt.reshape(rows, cols),
-                    float(np.median(speeds)) if speeds else float("nan"), label,
-                    {"lines": len(lines), "trace_only": bool(trace_only)})
+    speeds = [
+        abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]
+    ]
+    return AfmImage(
+        height,
+        truth,
+        ideal,
+        xc,
+        yc,
+        cnt.reshape(rows, cols),
+        float(np.median(speeds)) if speeds else float("nan"),
+        label,
+        {"lines": len(lines), "trace_only": bool(trace_only)},
+    )
 
 
 def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> np.ndarray:
-    """The mean height of ``surface`` over the sample intervals of samples ``k`` of the path ``xy`` (N, 2):
-    ``m`` points, each half interval on the straight line to the neighbouring sample."""
+    """The mean height of ``surface`` over the sample intervals of samples ``k`` of the path ``xy``
+    (N, 2): ``m`` points, each half interval on the straight line to the neighbouring sample."""
     if m == 1:
         return surface(xy[k, 0], xy[k, 1])
     prev, nxt = xy[np.maximum(k - 1, 0)], xy[np.minimum(k + 1, len(xy) - 1)]
@@ -208,18 +258,19 @@ def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> n
     return z / m
 
 
-# ---------------------------------------------------------------------------------------------- edge metrics
+# ------------------------------------------------------------------------------------- edge metrics
+
 
 def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.ndarray:
-    """The apparent x of the edge of ``step`` in each row of the image, minus the true edge x at the row's y
-    (m; NaN where the edge is not inside the row).
+    """The apparent x of the edge of ``step`` in each row of the image, minus the true edge x at the
+    row's y (m; NaN where the edge is not inside the row).
 
-    Robust to a tip that crosses the edge several times: the high part of the row is measured by its area,
-    sum over the row of (height - rest) / h times the length of line the pixel stands for, where ``rest`` =
-    truth - step is the rest of the surface at the pixel centres; the edge is that far from the high end of
-    the row. Each sample stands for the same length of line, so a pixel's length is its share of the row's
-    samples (pixels of 3 and of 4 samples differ by a third); a row with empty pixels falls back to the
-    pixel width, the empty ones filled from their neighbours.
+    Robust to a tip that crosses the edge several times: the high part of the row is measured by its
+    area, sum over the row of (height - rest) / h times the length of line the pixel stands for,
+    where ``rest`` = truth - step is the rest of the surface at the pixel centres; the edge is that
+    far from the high end of the row. Each sample stands for the same length of line, so a pixel's
+    length is its share of the row's samples (pixels of 3 and of 4 samples differ by a third); a row
+    with empty pixels falls back to the pixel width, the empty ones filled from their neighbours.
     """
     if not isinstance(step, Step) or step.height_m == 0:
         refuse("step", step, "a Step of height != 0")
@@ -240,7 +291,9 @@ def edge_shift_m(img: AfmImage, step: Step, field_name: str = "height_m") -> np.
             w = img.counts[i] * ((right - left) / img.counts[i].sum())
             area = float(np.dot(f[i], w))
         else:
-            area = float(np.interp(j, j[ok], f[i, ok]).sum() * dx)  # fill empty pixels from their neighbours
+            area = float(
+                np.interp(j, j[ok], f[i, ok]).sum() * dx
+            )  # fill empty pixels from their neighbours
         out[i] = (right - area if high_right else left + area) - x_e[i]
     return out
 
@@ -259,15 +312,22 @@ class Ripple:
     shift_m: np.ndarray  # detrended shift of the rows used
 
 
-def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.8, detrend_degree: int = 2,
-           field_name: str = "height_m") -> Ripple:
-    """The ripple of :func:`edge_shift_m` over the rows whose edge lies in the ``central`` part of the x range
-    (the line's turnarounds left out, as in the metrics' central 80 %): the RMS after removing a polynomial
-    of ``detrend_degree`` in the edge x (image skew and bow: the lag at the scan frequency, cross-coupling,
-    the tilt of the lines), and the spectral peak against edge x (Hann window, zero-padded 16 x).
+def ripple(
+    img: AfmImage,
+    step: Step,
+    corrugation_hz: float,
+    central: float = 0.8,
+    detrend_degree: int = 2,
+    field_name: str = "height_m",
+) -> Ripple:
+    """The ripple of :func:`edge_shift_m` over the rows whose edge lies in the ``central`` part of
+    the x range (the line's turnarounds left out, as in the metrics' central 80 %): the RMS after
+    removing a polynomial of ``detrend_degree`` in the edge x (image skew and bow: the lag at the
+    scan frequency, cross-coupling, the tilt of the lines), and the spectral peak against edge x
+    (Hann window, zero-padded 16 x).
 
-    A trace line maps time to x at the line speed v, so the corrugation of the tip at ``corrugation_hz``
-    shows at ``corrugation_hz / v`` cycles per m: the expected frequency.
+    A trace line maps time to x at the line speed v, so the corrugation of the tip at
+    ``corrugation_hz`` shows at ``corrugation_hz / v`` cycles per m: the expected frequency.
     """
     if not (0 < central <= 1):
         refuse("central", central, "(0, 1]")
@@ -280,11 +340,15 @@ def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.
     use = np.isfinite(shift) & (np.abs(x_e - mid) <= half)
     n = int(use.sum())
     if n < 2 * (detrend_degree + 2):
-        refuse("step", step, f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
-             f"{central:g} of the x range (it crosses {n})")
+        refuse(
+            "step",
+            step,
+            f"an edge that crosses at least {2 * (detrend_degree + 2)} rows inside the central "
+            f"{central:g} of the x range (it crosses {n})",
+        )
     xe, s = x_e[use], shift[use]
     s = s - np.polyval(np.polyfit(xe, s, detrend_degree), xe)
-    rms = float(np.sqrt(np.mean(s ** 2)))
+    rms = float(np.sqrt(np.mean(s**2)))
     order = np.argsort(xe)
     xe, s = xe[order], s[order]
     step_x = float(np.median(np.abs(np.diff(xe))))
@@ -294,26 +358,32 @@ def ripple(img: AfmImage, step: Step, corrugation_hz: float, central: float = 0.
     k = np.fft.rfftfreq(nfft, step_x)
     search = k >= 1.0 / span  # above the detrended band
     peak = float(k[search][np.argmax(S[search])]) if search.any() else float("nan")
-    return Ripple(rms, peak, float(corrugation_hz / img.line_speed_m_s), 1.0 / span, 0.5 / step_x, n, xe, s)
+    return Ripple(
+        rms, peak, float(corrugation_hz / img.line_speed_m_s), 1.0 / span, 0.5 / step_x, n, xe, s
+    )
 
 
 def corrugation_hz(cfg, frequency_hz: float) -> float:
-    """The odd harmonic of the triangle nearest the tube's resonance (21 x 40 Hz = 840 Hz by 849 Hz, Fig. 6)."""
+    """The odd harmonic of the triangle nearest the tube's resonance (21 x 40 Hz = 840 Hz by 849
+    Hz, Fig. 6)."""
     f_r = cfg.axis.omega * cfg.perturb / (2 * math.pi)
     k = max(1, 2 * int(round((f_r / frequency_hz - 1) / 2)) + 1)
     return k * frequency_hz
 
 
-# ---------------------------------------------------------------------------------------------- runs
+# --------------------------------------------------------------------------------------------- runs
+
 
 def image_spec(base_spec, rows: int, transient_s: float = 0.1):
-    """(spec, (t0, t1)) of a scan that images ``rows`` trace lines on one upward sweep of the y ramp.
+    """(spec, (t0, t1)) of a scan that images ``rows`` trace lines on one upward sweep of the y
+    ramp.
 
-    :func:`piezo_scanner.instrument.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way per half frame; its
-    upward sweeps run over [(m + 3/4) F, (m + 5/4) F]. The frame F = 2 (rows + 1) / f gives each sweep
-    rows + 1 periods, so rows whole trace lines fit in it; the first upward sweep that starts after
-    ``transient_s`` is used (the open-loop resonance decays with tau = 33 ms). Unless ``base_spec`` sets a
-    y amplitude, it is the x amplitude times (rows + 1) / rows: the rows span the x range (square pixels).
+    :func:`piezo_scanner.instrument.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way
+    per half frame; its upward sweeps run over [(m + 3/4) F, (m + 5/4) F]. The frame F = 2 (rows +
+    1) / f gives each sweep rows + 1 periods, so rows whole trace lines fit in it; the first upward
+    sweep that starts after ``transient_s`` is used (the open-loop resonance decays with tau = 33
+    ms). Unless ``base_spec`` sets a y amplitude, it is the x amplitude times (rows + 1) / rows: the
+    rows span the x range (square pixels).
     """
     f = base_spec.frequency_hz
     F = 2.0 * (rows + 1) / f
@@ -326,7 +396,8 @@ def image_spec(base_spec, rows: int, transient_s: float = 0.1):
 
 @dataclass
 class CaseRun:
-    """One scan of :func:`run_cases`, cut to the trace lines of its image: the samples :func:`emulate` needs."""
+    """One scan of :func:`run_cases`, cut to the trace lines of its image: the samples
+    :func:`emulate` needs."""
 
     label: str
     spec: object  # the ScanSpec run
@@ -338,16 +409,26 @@ class CaseRun:
     meta: dict = field(default_factory=dict)
 
 
-def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: float = 0.1,
-              range_m: float | None = None, runner=None, method: str = "auto") -> list[CaseRun]:
-    """Scan ``base_spec`` for each case (label, controller, feedforward), framed for ``rows`` trace lines on one
-    upward y sweep after the start transient (:func:`image_spec`), and keep those lines.
+def run_cases(
+    cfg,
+    base_spec,
+    cases=DEFAULT_CASES,
+    rows: int = 64,
+    transient_s: float = 0.1,
+    range_m: float | None = None,
+    runner=None,
+    method: str = "auto",
+) -> list[CaseRun]:
+    """Scan ``base_spec`` for each case (label, controller, feedforward), framed for ``rows`` trace
+    lines on one upward y sweep after the start transient (:func:`image_spec`), and keep those
+    lines.
 
-    ``range_m``: the x range (peak to peak) of every case, the drive amplitude of each set from the DC gain
-    of its path (PVPF's differs from the open loop's), so that all image the same area, at the same
-    electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) -> (RunResult, metrics)``
-    runs a scan (e.g. through the ROS graph); default the offline :func:`piezo_scanner.instrument.simulator.simulate`.
-    Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped ramp) at the DC gain of the y path.
+    ``range_m``: the x range (peak to peak) of every case, the drive amplitude of each set from the
+    DC gain of its path (PVPF's differs from the open loop's), so that all image the same area, at
+    the same electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) ->
+    (RunResult, metrics)`` runs a scan (e.g. through the ROS graph); default the offline
+    :func:`piezo_scanner.instrument.simulator.simulate`. Ideal x: the run's desired d_x; ideal y:
+    the y reference (the unshaped ramp) at the DC gain of the y path.
     """
     from piezo_scanner.instrument.simulator import ReferenceGenerator, path_models, simulate
 
@@ -357,53 +438,93 @@ def run_cases(cfg, base_spec, cases=DEFAULT_CASES, rows: int = 64, transient_s: 
     if range_m is not None and not (math.isfinite(range_m) and range_m > 0):
         refuse("range_m", range_m, "a scan range > 0 m")
     if runner is None:
+
         def runner(spec, label):
             return simulate(cfg, spec, method)
+
     out = []
     for label, controller, feedforward in cases:
         spec = replace(base_spec, controller=controller, feedforward=feedforward)
         if range_m is not None:
             dc = abs(ReferenceGenerator(cfg, spec).dc)  # um per drive unit
             amp = range_m / 2 / (dc * UM)
-            spec = replace(spec, amplitude=amp, y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
-                           if base_spec.y_amplitude and base_spec.amplitude else 0.0)
+            spec = replace(
+                spec,
+                amplitude=amp,
+                y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
+                if base_spec.y_amplitude and base_spec.amplitude
+                else 0.0,
+            )
         spec, (t0, t1) = image_spec(spec, rows, transient_s)
         res, metrics = runner(spec, label)
         dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
         ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
         win = np.flatnonzero((res.t >= t0) & (res.t <= t1))
         lines = scan_lines(ideal[win, 0]) if win.size > 1 else []
-        if len(lines) < rows:  # a run cut short (the graph interrupted); image_spec's frame fits the rows
+        if (
+            len(lines) < rows
+        ):  # a run cut short (the graph interrupted); image_spec's frame fits the rows
             refuse("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
         k0 = (len(lines) - rows) // 2
         sl = slice(win[lines[k0][0]], win[lines[k0 + rows - 1][1] - 1] + 1)
-        out.append(CaseRun(label, spec, res.t[sl], res.d[sl], ideal[sl], rows, metrics,
-                           {"controller": controller, "feedforward": feedforward,
-                            "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])),
-                            "method": getattr(res, "method", ""),
-                            "saturated_samples": int(getattr(res, "saturated_samples", 0))}))
+        out.append(
+            CaseRun(
+                label,
+                spec,
+                res.t[sl],
+                res.d[sl],
+                ideal[sl],
+                rows,
+                metrics,
+                {
+                    "controller": controller,
+                    "feedforward": feedforward,
+                    "window_s": (float(res.t[sl.start]), float(res.t[sl.stop - 1])),
+                    "method": getattr(res, "method", ""),
+                    "saturated_samples": int(getattr(res, "saturated_samples", 0)),
+                },
+            )
+        )
     return out
 
 
-def images_from_runs(runs: list[CaseRun], surface: Surface, cols: int | None = None,
-                     oversample: int = 8) -> list[AfmImage]:
-    """The image of ``surface`` on each run of :func:`run_cases` (rows x cols; cols default: rows). The scans
-    are the expensive part: image several samples on the same runs."""
+def images_from_runs(
+    runs: list[CaseRun], surface: Surface, cols: int | None = None, oversample: int = 8
+) -> list[AfmImage]:
+    """The image of ``surface`` on each run of :func:`run_cases` (rows x cols; cols default: rows).
+    The scans are the expensive part: image several samples on the same runs."""
     out = []
     for run in runs:
-        img = emulate(run.t, run.actual_xy_m, run.ideal_xy_m, surface, (run.rows, cols or run.rows),
-                      oversample=oversample, label=run.label)
+        img = emulate(
+            run.t,
+            run.actual_xy_m,
+            run.ideal_xy_m,
+            surface,
+            (run.rows, cols or run.rows),
+            oversample=oversample,
+            label=run.label,
+        )
         img.meta.update({**run.meta, "spec": run.spec, "metrics": run.metrics})
         out.append(img)
     return out
 
 
-def images_for_cases(cfg, surface: Surface, base_spec, cases=DEFAULT_CASES, pixels=(64, 64),
-                     transient_s: float = 0.1, method: str = "auto", oversample: int = 8,
-                     range_m: float | None = None, runner=None) -> list[AfmImage]:
-    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``: the
-    ``pixels[0]`` trace lines of one upward y sweep after the start transient (:func:`run_cases`,
-    :func:`images_from_runs`). Each image's ``meta`` has the case, the spec and the scan's metrics.
+def images_for_cases(
+    cfg,
+    surface: Surface,
+    base_spec,
+    cases=DEFAULT_CASES,
+    pixels=(64, 64),
+    transient_s: float = 0.1,
+    method: str = "auto",
+    oversample: int = 8,
+    range_m: float | None = None,
+    runner=None,
+) -> list[AfmImage]:
+    """Simulate ``base_spec`` for each case (label, controller, feedforward) and image ``surface``:
+    the ``pixels[0]`` trace lines of one upward y sweep after the start transient
+    (:func:`run_cases`, :func:`images_from_runs`). Each image's ``meta`` has the case, the spec and
+    the scan's metrics.
     """
     try:
         rows, cols = (int(p) for p in pixels)
@@ -418,21 +539,35 @@ def columns_for(rows: int, rate_hz: float, frequency_hz: float) -> int:
     return max(1, min(int(rows), int(round(rate_hz / frequency_hz / 2)) // 2))
 
 
-def case_summary(images: list[AfmImage], step_images: list[AfmImage] | None = None,
-                 corrugation: float | None = None) -> dict:
+def case_summary(
+    images: list[AfmImage],
+    step_images: list[AfmImage] | None = None,
+    corrugation: float | None = None,
+) -> dict:
     """{label: numbers} of the images: drive amplitude, RMS errors (nm), and with the images of
-    :data:`DIAGONAL_STEP` on the same runs, the edge ripple (nm) and its spectral peak (cycles per um)."""
+    :data:`DIAGONAL_STEP` on the same runs, the edge ripple (nm) and its spectral peak (cycles per
+    um)."""
     out = {}
     for k, im in enumerate(images):
-        d = {"drive": float(im.meta["spec"].amplitude) if "spec" in im.meta else None,
-             "rms_error_nm": im.rms_error_m * 1e9, "scanner_error_nm": im.rms_scanner_error_m * 1e9,
-             "edge_ripple_nm": None, "ripple_peak_per_um": None, "corrugation_per_um": None,
-             "tracking_rms_pct": im.meta.get("metrics", {}).get("tracking", {}).get("rms_central80_pct")}
+        d = {
+            "drive": float(im.meta["spec"].amplitude) if "spec" in im.meta else None,
+            "rms_error_nm": im.rms_error_m * 1e9,
+            "scanner_error_nm": im.rms_scanner_error_m * 1e9,
+            "edge_ripple_nm": None,
+            "ripple_peak_per_um": None,
+            "corrugation_per_um": None,
+            "tracking_rms_pct": im.meta.get("metrics", {})
+            .get("tracking", {})
+            .get("rms_central80_pct"),
+        }
         if step_images is not None and corrugation:
             try:
                 r = ripple(step_images[k], DIAGONAL_STEP, corrugation)
-                d.update(edge_ripple_nm=r.rms_m * 1e9, ripple_peak_per_um=r.peak_cycles_per_m * 1e-6,
-                         corrugation_per_um=r.expected_cycles_per_m * 1e-6)
+                d.update(
+                    edge_ripple_nm=r.rms_m * 1e9,
+                    ripple_peak_per_um=r.peak_cycles_per_m * 1e-6,
+                    corrugation_per_um=r.expected_cycles_per_m * 1e-6,
+                )
             except PiezoScannerError:
                 pass  # too few rows across the edge
         out[im.label] = d
@@ -446,12 +581,20 @@ def scan_range_m(cfg, amplitude: float, shift_rad_s: float) -> float:
     return 2 * amplitude * abs(path_models(cfg, "off", shift_rad_s)[2]) * UM
 
 
-def image_cases(cfg, path: str, sample: str = "calibration", lines: int = 64, amplitude: float = 30.0,
-                frequency_hz: float = 40.0, runner=None) -> tuple[dict, list[AfmImage], float]:
-    """``sample`` (calibration: :func:`calibration_sample`; step: :data:`DIAGONAL_STEP`) scanned over the range
-    of ``amplitude`` in open loop, in each case of :data:`DEFAULT_CASES`, every case driven to scan that same
-    area; the PNG at ``path``. Returns the numbers of :func:`case_summary` (the edge ripple from the diagonal
-    step imaged on the same scans), the images and the range, m. ``runner``: as in :func:`run_cases`."""
+def image_cases(
+    cfg,
+    path: str,
+    sample: str = "calibration",
+    lines: int = 64,
+    amplitude: float = 30.0,
+    frequency_hz: float = 40.0,
+    runner=None,
+) -> tuple[dict, list[AfmImage], float]:
+    """``sample`` (calibration: :func:`calibration_sample`; step: :data:`DIAGONAL_STEP`) scanned
+    over the range of ``amplitude`` in open loop, in each case of :data:`DEFAULT_CASES`, every case
+    driven to scan that same area; the PNG at ``path``. Returns the numbers of :func:`case_summary`
+    (the edge ripple from the diagonal step imaged on the same scans), the images and the range, m.
+    ``runner``: as in :func:`run_cases`."""
     from piezo_scanner.instrument.simulator import ScanSpec
 
     base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
@@ -459,22 +602,35 @@ def image_cases(cfg, path: str, sample: str = "calibration", lines: int = 64, am
     runs = run_cases(cfg, base, rows=lines, range_m=range_m, runner=runner)
     cols = columns_for(lines, cfg.rate_hz, frequency_hz)
     steps = images_from_runs(runs, DIAGONAL_STEP, cols)
-    images = steps if sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
-    plot_images(images, path, f"{sample} sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz ({cfg.drive} drive)")
+    images = (
+        steps if sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
+    )
+    plot_images(
+        images,
+        path,
+        f"{sample} sample, {range_m * 1e6:.2f} um at {frequency_hz:g} Hz ({cfg.drive} drive)",
+    )
     return case_summary(images, steps, corrugation_hz(cfg, frequency_hz)), images, range_m
 
 
-def report_images(cfg, path: str, lines: int = 64, amplitude_V: float = 30.0, frequency_hz: float = 40.0,
-                  runner=None) -> dict:
+def report_images(
+    cfg,
+    path: str,
+    lines: int = 64,
+    amplitude_V: float = 30.0,
+    frequency_hz: float = 40.0,
+    runner=None,
+) -> dict:
     """The images of the report: :func:`image_cases` of the calibration sample; its numbers."""
     return image_cases(cfg, path, "calibration", lines, amplitude_V, frequency_hz, runner)[0]
 
 
-# ---------------------------------------------------------------------------------------------- plot
+# --------------------------------------------------------------------------------------------- plot
+
 
 def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
-    """One PNG: per case, the image and its error map side by side (a shared height scale for the images,
-    one symmetric scale for the errors; axes in um; the RMS error in nm in the titles)."""
+    """One PNG: per case, the image and its error map side by side (a shared height scale for the
+    images, one symmetric scale for the errors; axes in um; the RMS error in nm in the titles)."""
     from piezo_scanner.app.plots import plt, save_figure
 
     if not images:
@@ -492,12 +648,28 @@ def plot_images(images: list[AfmImage], path: str, title: str = "") -> str:
         dy, dx = im.pixel_m
         dy = dy if math.isfinite(dy) else dx
         ext = [v * 1e6 for v in (*im.x_edges_m, im.y_m[0] - dy / 2, im.y_m[-1] + dy / 2)]
-        p1 = a1.imshow(im.height_m * 1e9, origin="lower", extent=ext, vmin=vmin, vmax=vmax, cmap="afmhot",
-                       interpolation="nearest", aspect="equal")
+        p1 = a1.imshow(
+            im.height_m * 1e9,
+            origin="lower",
+            extent=ext,
+            vmin=vmin,
+            vmax=vmax,
+            cmap="afmhot",
+            interpolation="nearest",
+            aspect="equal",
+        )
         a1.set_title(f"{im.label or 'image'}: height", fontsize=9)
         fig.colorbar(p1, ax=a1, label="height (nm)", shrink=0.85)
-        p2 = a2.imshow(im.error_m * 1e9, origin="lower", extent=ext, vmin=-emax, vmax=emax, cmap="RdBu_r",
-                       interpolation="nearest", aspect="equal")
+        p2 = a2.imshow(
+            im.error_m * 1e9,
+            origin="lower",
+            extent=ext,
+            vmin=-emax,
+            vmax=emax,
+            cmap="RdBu_r",
+            interpolation="nearest",
+            aspect="equal",
+        )
         a2.set_title(f"{im.label or 'image'}: error, RMS {im.rms_error_m * 1e9:.2f} nm", fontsize=9)
         fig.colorbar(p2, ax=a2, label="error (nm)", shrink=0.85)
         for a in (a1, a2):

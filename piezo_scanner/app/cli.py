@@ -4,6 +4,7 @@ Every error a user can cause (bad argument, bad config value, infeasible pole
 request) ends in one line naming the parameter and the accepted range, and exit
 code 2; never in a traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,10 @@ def parse_poles(text: str) -> list[complex]:
             poles.append(complex(re.sub(r"(?<=[0-9.])i$", "j", item)))
         except ValueError:
             raise PiezoScannerError(
-                f"parameter '--poles': cannot read {item!r} (accepted: comma-separated complex numbers "
-                "in rad/s, e.g. \"-2030.1+5337.3j,-2030.1-5337.3j,-2030.1+5337.3j,-2030.1-5337.3j\")") from None
+                f"parameter '--poles': cannot read {item!r} (accepted: comma-separated complex "
+                "numbers in rad/s, e.g. "
+                "\"-2030.1+5337.3j,-2030.1-5337.3j,-2030.1+5337.3j,-2030.1-5337.3j\")"
+            ) from None
     return poles
 
 
@@ -47,154 +50,327 @@ def _positive_float(name: str):
         if not math.isfinite(v) or v <= 0:
             raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0, got {text!r}")
         return v
+
     return conv
 
 
 def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None:
     """The options of a scan, shared by `simulate` and `run` (their defaults differ)."""
-    p.add_argument("--config", default=config, help=f"ROS 2 params YAML (a path, or voltage | charge | realistic | charge_realistic); "
-                                                    f"default {config}")
-    p.add_argument("--amplitude", type=float, default=None,
-                   help="x amplitude, V (or uC under charge drive); default 30, or 10 for a sweep/multisine (peak)")
-    p.add_argument("--frequency", type=float, default=40.0, help="x scan frequency, Hz; it must divide the loop rate")
+    p.add_argument(
+        "--config",
+        default=config,
+        help=f"ROS 2 params YAML (a path, or voltage | charge | realistic | charge_realistic); "
+        f"default {config}",
+    )
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        default=None,
+        help="x amplitude, V (or uC under charge drive); default 30, or 10 for a sweep/multisine "
+        "(peak)",
+    )
+    p.add_argument(
+        "--frequency",
+        type=float,
+        default=40.0,
+        help="x scan frequency, Hz; it must divide the loop rate",
+    )
     p.add_argument("--duration", type=float, default=0.25, help="simulated time, s; default 0.25")
-    p.add_argument("--perturb", type=float, default=1.0,
-                   help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1")
-    p.add_argument("--waveform", choices=("triangle", "sine", "sweep", "multisine"), default="triangle",
-                   help="triangle | sine: a scan; sweep | multisine: an FRF experiment (identify it afterwards)")
-    p.add_argument("--y-amplitude", type=float, default=None,
-                   help=f"slow y axis: ramps 0 -> +A -> -A -> 0 over the run (one frame up, one down); "
-                        f"default {y_amplitude:g} (0 with a sweep/multisine)")
+    p.add_argument(
+        "--perturb",
+        type=float,
+        default=1.0,
+        help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1",
+    )
+    p.add_argument(
+        "--waveform",
+        choices=("triangle", "sine", "sweep", "multisine"),
+        default="triangle",
+        help="triangle | sine: a scan; sweep | multisine: an FRF experiment (identify it "
+        "afterwards)",
+    )
+    p.add_argument(
+        "--y-amplitude",
+        type=float,
+        default=None,
+        help=f"slow y axis: ramps 0 -> +A -> -A -> 0 over the run (one frame up, one down); "
+        f"default {y_amplitude:g} (0 with a sweep/multisine)",
+    )
     p.set_defaults(y_amplitude_default=y_amplitude)
-    p.add_argument("--band", type=float, nargs=2, metavar=("LOW_HZ", "HIGH_HZ"), default=(100.0, 5000.0),
-                   help="sweep/multisine band, Hz; default 100 5000 (as the paper's analyser)")
-    p.add_argument("--excite", choices=("x", "y", "xy"), default="x",
-                   help="sweep/multisine: electrodes driven (xy: multisine on alternate lines); default x")
-    p.add_argument("--period-samples", type=int, default=8192,
-                   help="sweep/multisine period, samples: FRF lines every rate/period Hz; default 8192 (2.44 Hz)")
+    p.add_argument(
+        "--band",
+        type=float,
+        nargs=2,
+        metavar=("LOW_HZ", "HIGH_HZ"),
+        default=(100.0, 5000.0),
+        help="sweep/multisine band, Hz; default 100 5000 (as the paper's analyser)",
+    )
+    p.add_argument(
+        "--excite",
+        choices=("x", "y", "xy"),
+        default="x",
+        help="sweep/multisine: electrodes driven (xy: multisine on alternate lines); default x",
+    )
+    p.add_argument(
+        "--period-samples",
+        type=int,
+        default=8192,
+        help="sweep/multisine period, samples: FRF lines every rate/period Hz; default 8192 (2.44 "
+        "Hz)",
+    )
     p.add_argument("--controller", choices=("off", "pvpf", "ppf"), default="pvpf")
-    p.add_argument("--feedforward", choices=("none", "open-loop", "closed-loop"), default=None,
-                   help=f"input shaping (eqs. 7, 54); default {feedforward} (none with a sweep/multisine)")
+    p.add_argument(
+        "--feedforward",
+        choices=("none", "open-loop", "closed-loop"),
+        default=None,
+        help=f"input shaping (eqs. 7, 54); default {feedforward} (none with a sweep/multisine)",
+    )
     p.set_defaults(feedforward_default=feedforward)
-    p.add_argument("--ff-model", choices=("sampled", "continuous"), default="sampled",
-                   help="model the shaping inverts: the ZOH-sampled model (exact for the emulator) or the paper's "
-                        "G(jw)")
-    p.add_argument("--harmonics", type=int, default=0,
-                   help="feed-forward: odd harmonics in the finite sum of eq. (7), 1, 3, ..., 2N-1; default 0: "
-                        "all below Nyquist")
-    p.add_argument("--ff-fit", metavar="JSON",
-                   help="shape with the closed-loop G_dx fitted to data instead (eq. 54): the JSON of "
-                        "`piezo-scanner identify --json` on a closed-loop sweep")
+    p.add_argument(
+        "--ff-model",
+        choices=("sampled", "continuous"),
+        default="sampled",
+        help="model the shaping inverts: the ZOH-sampled model (exact for the emulator) or the "
+        "paper's "
+        "G(jw)",
+    )
+    p.add_argument(
+        "--harmonics",
+        type=int,
+        default=0,
+        help="feed-forward: odd harmonics in the finite sum of eq. (7), 1, 3, ..., 2N-1; default "
+        "0: "
+        "all below Nyquist",
+    )
+    p.add_argument(
+        "--ff-fit",
+        metavar="JSON",
+        help="shape with the closed-loop G_dx fitted to data instead (eq. 54): the JSON of "
+        "`piezo-scanner identify --json` on a closed-loop sweep",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `piezo-scanner` and its subcommands; each sets ``func`` to its
     ``cmd_*`` handler. Its own usage errors exit 2.
     """
-    p = _Parser(prog="piezo-scanner", description="Emulated piezoelectric tube scanner (Bhikkaji et al., 2007).")
+    p = _Parser(
+        prog="piezo-scanner",
+        description="Emulated piezoelectric tube scanner (Bhikkaji et al., 2007).",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    d = sub.add_parser("design", help="PVPF/PPF pole placement with closed-loop analysis (eqs. 29-50)")
-    d.add_argument("--drive", choices=("voltage", "charge"), default=None,
-                   help="voltage drive (Table I) or charge drive (Table II); default: the config's drive, else voltage")
-    d.add_argument("--config", help="ROS 2 params YAML with the plant (default: config/<drive>.yaml)")
+    d = sub.add_parser(
+        "design", help="PVPF/PPF pole placement with closed-loop analysis (eqs. 29-50)"
+    )
+    d.add_argument(
+        "--drive",
+        choices=("voltage", "charge"),
+        default=None,
+        help="voltage drive (Table I) or charge drive (Table II); default: the config's drive, "
+        "else voltage",
+    )
+    d.add_argument(
+        "--config", help="ROS 2 params YAML with the plant (default: config/<drive>.yaml)"
+    )
     d.add_argument("--controller", choices=("pvpf", "ppf"), default="pvpf", help="default pvpf")
     g = d.add_mutually_exclusive_group()
-    g.add_argument("--shift", type=_positive_float("--shift"),
-                   help="shift the open-loop pole pair left by this much, as a double pair, rad/s "
-                        "(default: controller.shift_rad_s of the config, else 2000)")
-    g.add_argument("--poles", help="four closed-loop poles, rad/s, comma-separated, e.g. -2030.1+5337.3j,...")
-    d.add_argument("--rate", type=_positive_float("--rate"), default=None,
-                   help="loop rate, Hz, in [1000, 1e6] (default: loop_rate_hz of the config, else 20000)")
-    d.add_argument("--method", choices=("zoh", "tustin"), default="zoh", help="controller discretization")
+    g.add_argument(
+        "--shift",
+        type=_positive_float("--shift"),
+        help="shift the open-loop pole pair left by this much, as a double pair, rad/s "
+        "(default: controller.shift_rad_s of the config, else 2000)",
+    )
+    g.add_argument(
+        "--poles", help="four closed-loop poles, rad/s, comma-separated, e.g. -2030.1+5337.3j,..."
+    )
+    d.add_argument(
+        "--rate",
+        type=_positive_float("--rate"),
+        default=None,
+        help="loop rate, Hz, in [1000, 1e6] (default: loop_rate_hz of the config, else 20000)",
+    )
+    d.add_argument(
+        "--method", choices=("zoh", "tustin"), default="zoh", help="controller discretization"
+    )
     d.add_argument("--json", action="store_true", help="print one JSON object")
-    d.add_argument("--allow-unstable", action="store_true",
-                   help="give the design even when its closed loop is unstable (refused otherwise)")
+    d.add_argument(
+        "--allow-unstable",
+        action="store_true",
+        help="give the design even when its closed loop is unstable (refused otherwise)",
+    )
     d.set_defaults(func=cmd_design)
 
-    s = sub.add_parser("simulate", help="offline run of the instrument, controller and raster generator")
+    s = sub.add_parser(
+        "simulate", help="offline run of the instrument, controller and raster generator"
+    )
     _add_scan_args(s, config="voltage", y_amplitude=0.0, feedforward="none")
-    s.add_argument("--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s")
-    s.add_argument("--method", choices=("auto", "stepped", "block"), default="auto",
-                   help="auto: block-LTI when the run stays linear, else stepped per sample")
+    s.add_argument(
+        "--shift", type=_positive_float("--shift"), default=2000.0, help="PVPF pole shift, rad/s"
+    )
+    s.add_argument(
+        "--method",
+        choices=("auto", "stepped", "block"),
+        default="auto",
+        help="auto: block-LTI when the run stays linear, else stepped per sample",
+    )
     s.add_argument("--out", help="write the samples: a .mcap recording (as the graph's) or .npz")
     s.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     s.add_argument("--plot", help="write a PNG of d_x against the desired path")
     s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
-    s.add_argument("--allow-unstable", action="store_true",
-                   help="simulate even when the closed loop of the design is unstable (refused otherwise)")
+    s.add_argument(
+        "--allow-unstable",
+        action="store_true",
+        help="simulate even when the closed loop of the design is unstable (refused otherwise)",
+    )
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("run", help="the ROS 2 graph doing a scan (lock-step, simulated time)")
     _add_scan_args(r, config="config/voltage.yaml", y_amplitude=10.0, feedforward="closed-loop")
-    r.add_argument("--processes", action="store_true",
-                   help="one process per node (as ros2 run starts them) instead of all composed in this one")
-    r.add_argument("--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)")
-    r.add_argument("--plot", help="write a PNG of d_x against the desired path (default: next to --out)")
+    r.add_argument(
+        "--processes",
+        action="store_true",
+        help="one process per node (as ros2 run starts them) instead of all composed in this one",
+    )
+    r.add_argument(
+        "--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)"
+    )
+    r.add_argument(
+        "--plot", help="write a PNG of d_x against the desired path (default: next to --out)"
+    )
     r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
-    r.add_argument("--namespace", metavar="NS", default=None,
-                   help="ROS namespace of every node of the graph (topics and clock follow it: /NS/drive, ..., "
-                        "/NS/clock); graphs in different namespaces share a domain")
+    r.add_argument(
+        "--namespace",
+        metavar="NS",
+        default=None,
+        help="ROS namespace of every node of the graph (topics and clock follow it: /NS/drive, "
+        "..., "
+        "/NS/clock); graphs in different namespaces share a domain",
+    )
     r.set_defaults(func=cmd_run)
 
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
     a.add_argument("file", metavar="FILE.mcap")
-    a.add_argument("--frequency", type=float, default=None, help="scan frequency, Hz (default: from the recording)")
-    a.add_argument("--allow-gaps", action="store_true",
-                   help="metrics over the longest stretch without missing samples, instead of refusing a gap")
+    a.add_argument(
+        "--frequency",
+        type=float,
+        default=None,
+        help="scan frequency, Hz (default: from the recording)",
+    )
+    a.add_argument(
+        "--allow-gaps",
+        action="store_true",
+        help="metrics over the longest stretch without missing samples, instead of refusing a gap",
+    )
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=cmd_analyze)
 
-    pl = sub.add_parser("plot", help="PNGs of a recording: d_x against the desired path, the error, the x-y path")
+    pl = sub.add_parser(
+        "plot", help="PNGs of a recording: d_x against the desired path, the error, the x-y path"
+    )
     pl.add_argument("file", metavar="FILE.mcap")
     pl.add_argument("--out", default="plots", help="output directory; default ./plots")
     pl.set_defaults(func=cmd_plot)
 
-    rp = sub.add_parser("replay", help="publish a recording again, with its timing in simulated time")
+    rp = sub.add_parser(
+        "replay", help="publish a recording again, with its timing in simulated time"
+    )
     rp.add_argument("file", metavar="FILE.mcap")
-    rp.add_argument("--rate", type=float, default=1.0, help="timing scale (2: twice as fast; 0: as fast as possible)")
+    rp.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="timing scale (2: twice as fast; 0: as fast as possible)",
+    )
     rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     rp.add_argument("--topics", nargs="*", default=[], help="only these recorded topics")
     rp.set_defaults(func=cmd_replay)
 
-    i = sub.add_parser("identify", help="FRFs (H1, coherence) and Table I/II fits from a sweep or multisine recording")
-    i.add_argument("file", metavar="FILE.mcap", help="a recording of `run --waveform sweep|multisine --out ...`")
-    i.add_argument("--modes", type=int, choices=(1, 2), default=2,
-                   help="2: the direct FRF as two close modes (the x/y mode split of the tube), Table I's "
-                        "parameters for their mean; 1: one second-order mode, as the paper fits; default 2 "
-                        "(both are printed)")
-    i.add_argument("--settle", type=float, help="s of start transient to skip (default: 5 time constants of the "
-                                                "slowest pole, at least one excitation period)")
-    i.add_argument("--order", type=int, default=4, help="closed loop: order of the fitted G_dx (default 4: plant "
-                                                        "and controller)")
+    i = sub.add_parser(
+        "identify",
+        help="FRFs (H1, coherence) and Table I/II fits from a sweep or multisine recording",
+    )
+    i.add_argument(
+        "file",
+        metavar="FILE.mcap",
+        help="a recording of `run --waveform sweep|multisine --out ...`",
+    )
+    i.add_argument(
+        "--modes",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="2: the direct FRF as two close modes (the x/y mode split of the tube), Table I's "
+        "parameters for their mean; 1: one second-order mode, as the paper fits; default 2 "
+        "(both are printed)",
+    )
+    i.add_argument(
+        "--settle",
+        type=float,
+        help="s of start transient to skip (default: 5 time constants of the "
+        "slowest pole, at least one excitation period)",
+    )
+    i.add_argument(
+        "--order",
+        type=int,
+        default=4,
+        help="closed loop: order of the fitted G_dx (default 4: plant and controller)",
+    )
     i.add_argument("--plot", help="PNG of the FRFs with the fits (Figs. 4-5, 22-23)")
-    i.add_argument("--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)")
-    i.add_argument("--frf", metavar="NPZ", help="write the FRF data: f_hz, H[f, out, in] (outputs V_x-, V_y-, d_x um, "
-                                                "d_y um; inputs x+, y+; NaN where not excited), coherence")
-    i.add_argument("--force", action="store_true", help="overwrite the files of --save, --plot and --frf")
+    i.add_argument(
+        "--save", metavar="JSON", help="write the JSON result to this file (for --ff-fit)"
+    )
+    i.add_argument(
+        "--frf",
+        metavar="NPZ",
+        help="write the FRF data: f_hz, H[f, out, in] (outputs V_x-, V_y-, d_x um, "
+        "d_y um; inputs x+, y+; NaN where not excited), coherence",
+    )
+    i.add_argument(
+        "--force", action="store_true", help="overwrite the files of --save, --plot and --frf"
+    )
     i.add_argument("--json", action="store_true", help="print only the JSON result (one line)")
     i.set_defaults(func=cmd_identify)
 
-    rp2 = sub.add_parser("report", help="run the paper's experiments on the emulator: PNG figures and report.md")
+    rp2 = sub.add_parser(
+        "report", help="run the paper's experiments on the emulator: PNG figures and report.md"
+    )
     rp2.add_argument("--out", default="report", help="output directory (default: report/)")
-    rp2.add_argument("--short", action="store_true", help="short sweeps and scans (CI): every figure, coarse")
-    rp2.add_argument("--offline", action="store_true",
-                     help="the offline simulator instead of the ROS 2 graph (the same samples, faster)")
-    rp2.add_argument("--voltage-config", default="config/voltage.yaml", help="params YAML of the voltage drive")
-    rp2.add_argument("--charge-config", default="config/charge.yaml", help="params YAML of the charge drive")
-    rp2.add_argument("--force", action="store_true", help="write into --out even if it holds a report")
+    rp2.add_argument(
+        "--short", action="store_true", help="short sweeps and scans (CI): every figure, coarse"
+    )
+    rp2.add_argument(
+        "--offline",
+        action="store_true",
+        help="the offline simulator instead of the ROS 2 graph (the same samples, faster)",
+    )
+    rp2.add_argument(
+        "--voltage-config", default="config/voltage.yaml", help="params YAML of the voltage drive"
+    )
+    rp2.add_argument(
+        "--charge-config", default="config/charge.yaml", help="params YAML of the charge drive"
+    )
+    rp2.add_argument(
+        "--force", action="store_true", help="write into --out even if it holds a report"
+    )
     rp2.set_defaults(func=cmd_report)
 
     _add_image_cli(sub)
 
-    h = sub.add_parser("plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19")
+    h = sub.add_parser(
+        "plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19"
+    )
     h.add_argument("--voltage-config", default="voltage")
     h.add_argument("--charge-config", default="charge")
-    h.add_argument("--amplitude", type=float, default=32.0, help="voltage-drive sine amplitude, V; default 32")
+    h.add_argument(
+        "--amplitude", type=float, default=32.0, help="voltage-drive sine amplitude, V; default 32"
+    )
     h.add_argument("--frequency", type=float, default=40.0, help="Hz; default 40")
-    h.add_argument("--low-frequency", type=float, default=0.5, help="the charge run below f_c, Hz; default 0.5")
+    h.add_argument(
+        "--low-frequency", type=float, default=0.5, help="the charge run below f_c, Hz; default 0.5"
+    )
     h.add_argument("--out", default="hysteresis", help="output directory; default ./hysteresis")
     h.add_argument("--json", action="store_true")
     h.set_defaults(func=cmd_plot_hysteresis)
@@ -215,28 +391,48 @@ def cmd_design(args) -> int:
     params = load_params(resolve_config(args.config or args.drive or "voltage"))
     drive = args.drive or params.get("drive", "voltage")
     if args.config and args.drive and params.get("drive", args.drive) != args.drive:
-        raise PiezoScannerError(f"parameter '--drive': {args.drive} does not match drive: {params.get('drive')} "
-                                f"of {args.config} (accepted: leave --drive out, or give the config's drive)")
+        raise PiezoScannerError(
+            f"parameter '--drive': {args.drive} does not match drive: {params.get('drive')} "
+            f"of {args.config} (accepted: leave --drive out, or give the config's drive)"
+        )
     plant = axis_model_from_params(params, drive)
     if args.poles is not None:
         poles = parse_poles(args.poles)
     else:
         shift = args.shift
         if shift is None:
-            shift = get_float(params, "controller.shift_rad_s", low=0.0, low_open=True, unit="rad/s") \
-                if "controller.shift_rad_s" in params else 2000.0
+            shift = (
+                get_float(params, "controller.shift_rad_s", low=0.0, low_open=True, unit="rad/s")
+                if "controller.shift_rad_s" in params
+                else 2000.0
+            )
         poles = shifted_poles(plant, shift)
     rate = args.rate
     if rate is None:
-        rate = get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz") if "loop_rate_hz" in params \
+        rate = (
+            get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz")
+            if "loop_rate_hz" in params
             else 20000.0
-    summary = design_summary(plant, args.controller, poles, rate, args.method,
-                             rate_name="--rate" if args.rate is not None else "loop_rate_hz")
+        )
+    summary = design_summary(
+        plant,
+        args.controller,
+        poles,
+        rate,
+        args.method,
+        rate_name="--rate" if args.rate is not None else "loop_rate_hz",
+    )
     if not args.allow_unstable:
         from piezo_scanner.core.design_report import refuse_unstable
 
-        refuse_unstable(summary, "--poles" if args.poles is not None else "--shift" if args.shift is not None
-                        else "controller.shift_rad_s")
+        refuse_unstable(
+            summary,
+            "--poles"
+            if args.poles is not None
+            else "--shift"
+            if args.shift is not None
+            else "controller.shift_rad_s",
+        )
     print(json.dumps(summary) if args.json else format_summary(summary))
     return 0
 
@@ -262,74 +458,107 @@ def cmd_simulate(args) -> int:
         from piezo_scanner.core.design_report import design_summary, refuse_unstable
         from piezo_scanner.core.pvpf import shifted_poles
 
-        refuse_unstable(design_summary(cfg.axis, spec.controller, shifted_poles(cfg.axis, args.shift), cfg.rate_hz),
-                        "--shift")
+        refuse_unstable(
+            design_summary(
+                cfg.axis, spec.controller, shifted_poles(cfg.axis, args.shift), cfg.rate_hz
+            ),
+            "--shift",
+        )
     res, metrics = simulate(cfg, spec, args.method)
     if args.out:
-        save_run(args.out, res, {**res.meta, "metrics": metrics, "params": cfg.params}, force=True,
-                 rate_hz=cfg.rate_hz)
+        save_run(
+            args.out,
+            res,
+            {**res.meta, "metrics": metrics, "params": cfg.params},
+            force=True,
+            rate_hz=cfg.rate_hz,
+        )
     if args.plot:
         from piezo_scanner.app.plots import plot_scan
 
-        plot_scan(args.plot, res.t, res.d[:, 0], res.desired_dx_m,
-                  f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
-                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
-                  settle_s=metrics.get("window", {}).get("start_s", 0.0), metrics=metrics)
+        plot_scan(
+            args.plot,
+            res.t,
+            res.d[:, 0],
+            res.desired_dx_m,
+            f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
+            f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+            settle_s=metrics.get("window", {}).get("start_s", 0.0),
+            metrics=metrics,
+        )
     if args.json:
         print(json.dumps(metrics))
     elif spec.is_excitation:
-        _print_excitation(f"{cfg.drive} drive, controller {spec.controller}: {metrics['samples']} samples", metrics,
-                          args.out)
+        _print_excitation(
+            f"{cfg.drive} drive, controller {spec.controller}: {metrics['samples']} samples",
+            metrics,
+            args.out,
+        )
     else:
-        _print_metrics(f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
-                       f"{metrics['samples']} samples ({metrics['method']})", metrics)
+        _print_metrics(
+            f"{cfg.drive} drive, controller {spec.controller}, feed-forward {spec.feedforward}: "
+            f"{metrics['samples']} samples ({metrics['method']})",
+            metrics,
+        )
         if args.out:
             print(f"  samples: {args.out}")
     return 0
 
 
 def _refuse_overwrite(args, plot: str | None = None) -> None:
-    """Before the work: ``--out`` and the PNG ``plot`` (``--plot``, or the one `run` writes next to ``--out``) are
-    new files, or ``--force`` is given, and their directories can be written."""
+    """Before the work: ``--out`` and the PNG ``plot`` (``--plot``, or the one `run` writes next to
+    ``--out``) are new files, or ``--force`` is given, and their directories can be written."""
     import os
 
     for option, path in (("--out", args.out), ("--plot", plot)):
         if path and os.path.exists(path) and not args.force:
             auto = option == "--plot" and not args.plot
-            raise PiezoScannerError(f"parameter '{option}': {path} exists" + (f" (the plot of --out {args.out})" if auto
-                                                                             else "")
-                                    + " (accepted: a new file, or --force)")
+            raise PiezoScannerError(
+                f"parameter '{option}': {path} exists"
+                + (f" (the plot of --out {args.out})" if auto else "")
+                + " (accepted: a new file, or --force)"
+            )
         _refuse_unwritable(option, path)
 
 
 def _refuse_unwritable(option: str, path: str | None) -> None:
-    """A PiezoScannerError naming ``option`` when the file ``path`` cannot be made: the nearest directory of it
-    that exists (the writers make the rest) is not writable (a read-only file system, no permission)."""
+    """A PiezoScannerError naming ``option`` when the file ``path`` cannot be made: the nearest
+    directory of it that exists (the writers make the rest) is not writable (a read-only file
+    system, no permission)."""
     import os
 
     if not path:
         return
     if os.path.isdir(path):
-        raise PiezoScannerError(f"parameter '{option}': {path} is a directory (accepted: a file name)")
+        raise PiezoScannerError(
+            f"parameter '{option}': {path} is a directory (accepted: a file name)"
+        )
     d = os.path.dirname(os.path.abspath(path))
     while not os.path.isdir(d) and os.path.dirname(d) != d:
         if os.path.exists(d):
-            raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not a directory "
-                                    "(accepted: a path in a writable directory)")
+            raise PiezoScannerError(
+                f"parameter '{option}': cannot write {path}: {d} is not a directory "
+                "(accepted: a path in a writable directory)"
+            )
         d = os.path.dirname(d)
     if not os.access(d, os.W_OK | os.X_OK):
-        raise PiezoScannerError(f"parameter '{option}': cannot write {path}: {d} is not writable (read-only file "
-                                "system, or no permission) (accepted: a path in a writable directory)")
+        raise PiezoScannerError(
+            f"parameter '{option}': cannot write {path}: {d} is not writable (read-only file "
+            "system, or no permission) (accepted: a path in a writable directory)"
+        )
 
 
 def _refuse_samples_out(args, plot: str | None = None) -> str:
-    """The extension of ``--out`` for the samples of `simulate` and `run`, checked before the run; '' without."""
+    """The extension of ``--out`` for the samples of `simulate` and `run`, checked before the
+    run; '' without."""
     import os
 
     _refuse_overwrite(args, plot)
     ext = os.path.splitext(args.out or "")[1].lower()
     if args.out and ext not in (".mcap", ".npz"):
-        raise PiezoScannerError(f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)")
+        raise PiezoScannerError(
+            f"parameter '--out': {args.out!r} (accepted: a .mcap recording or .npz samples)"
+        )
     return ext
 
 
@@ -342,15 +571,30 @@ def _scan_spec(args, shift_rad_s: float | None = None):
 
     excitation = args.waveform in EXCITATIONS
     amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
-    y_amp = (args.y_amplitude if args.y_amplitude is not None
-             else 0.0 if excitation else args.y_amplitude_default)
-    p = {"scan.amplitude": amplitude, "scan.frequency_hz": args.frequency,
-         "scan.duration_s": args.duration, "scan.waveform": args.waveform,
-         "scan.y_amplitude": y_amp, "controller.type": args.controller,
-         "scan.feedforward": args.feedforward or ("none" if excitation else args.feedforward_default),
-         "perturb": args.perturb, "scan.band_low_hz": args.band[0], "scan.band_high_hz": args.band[1],
-         "scan.excite": args.excite, "scan.period_samples": args.period_samples,
-         "scan.harmonics": args.harmonics, "scan.ff_model": args.ff_model}
+    y_amp = (
+        args.y_amplitude
+        if args.y_amplitude is not None
+        else 0.0
+        if excitation
+        else args.y_amplitude_default
+    )
+    p = {
+        "scan.amplitude": amplitude,
+        "scan.frequency_hz": args.frequency,
+        "scan.duration_s": args.duration,
+        "scan.waveform": args.waveform,
+        "scan.y_amplitude": y_amp,
+        "controller.type": args.controller,
+        "scan.feedforward": args.feedforward
+        or ("none" if excitation else args.feedforward_default),
+        "perturb": args.perturb,
+        "scan.band_low_hz": args.band[0],
+        "scan.band_high_hz": args.band[1],
+        "scan.excite": args.excite,
+        "scan.period_samples": args.period_samples,
+        "scan.harmonics": args.harmonics,
+        "scan.ff_model": args.ff_model,
+    }
     if args.ff_fit:
         import os
 
@@ -358,13 +602,18 @@ def _scan_spec(args, shift_rad_s: float | None = None):
         p["scan.ff_model"], p["scan.ff_fit_file"] = "fitted", os.path.abspath(args.ff_fit)
     if shift_rad_s is not None:
         p["controller.shift_rad_s"] = shift_rad_s
-    return spec_from_params(p, endless_s=0.0)  # --duration 0 is refused as it is, not taken for endless
+    return spec_from_params(
+        p, endless_s=0.0
+    )  # --duration 0 is refused as it is, not taken for endless
 
 
 def _print_excitation(head: str, metrics: dict, out: str | None) -> None:
     ex = metrics["excitation"]
-    print(f"{head}: {ex['waveform']} on {ex['excite']}, {ex['amplitude']:g} peak, {ex['band_hz'][0]:g}-"
-          f"{ex['band_hz'][1]:g} Hz, {ex['lines']} lines every {ex['line_spacing_hz']:.3g} Hz")
+    print(
+        f"{head}: {ex['waveform']} on {ex['excite']}, {ex['amplitude']:g} peak, "
+        f"{ex['band_hz'][0]:g}-{ex['band_hz'][1]:g} Hz, {ex['lines']} lines every "
+        f"{ex['line_spacing_hz']:.3g} Hz"
+    )
     print(f"  FRFs and fits: piezo-scanner identify {out or 'FILE.mcap (record it with --out)'}")
 
 
@@ -372,17 +621,24 @@ def _print_metrics(head: str, metrics: dict) -> None:
     tr, h = metrics["tracking"], metrics["harmonics_db"]
     fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
     print(head)
-    print(f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} scan lines, "
-          f"turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range")
+    print(
+        f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} scan "
+        f"lines, turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range"
+    )
     print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
     w = metrics["window"]
     hw = metrics["hysteresis_width_pct"]
-    print(f"  hysteresis width {'n/a' if hw is None else f'{hw:.2f} %'} (d_x against the linear instrument's), "
-          f"d_x-against-drive loop {metrics['io_loop_width_pct']:.2f} % (with the linear phase lag)")
-    print(f"  saturated samples "
-          f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
-          f"({w['periods']} period{'s' if w['periods'] != 1 else ''}"
-          f"{'' if w['steady_state'] else ', NOT settled: run longer'})")
+    print(
+        f"  hysteresis width {'n/a' if hw is None else f'{hw:.2f} %'} (d_x against the linear "
+        f"instrument's), d_x-against-drive loop {metrics['io_loop_width_pct']:.2f} % (with the "
+        "linear phase lag)"
+    )
+    print(
+        f"  saturated samples "
+        f"{metrics['saturated_samples']}, steady-state window from {w['start_s']:.3f} s "
+        f"({w['periods']} period{'s' if w['periods'] != 1 else ''}"
+        f"{'' if w['steady_state'] else ', NOT settled: run longer'})"
+    )
 
 
 def cmd_run(args) -> int:
@@ -397,41 +653,72 @@ def cmd_run(args) -> int:
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
     spec = _scan_spec(args)
-    plot = args.plot or (os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None)
+    plot = args.plot or (
+        os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None
+    )
     ext = _refuse_samples_out(args, plot)
     record = args.out if ext == ".mcap" else None
-    run = (run_processes if args.processes else run_composed)(args.config, spec, progress=not args.quiet,
-                                                              record=record, force=args.force,
-                                                              namespace=args.namespace)
+    run = (run_processes if args.processes else run_composed)(
+        args.config,
+        spec,
+        progress=not args.quiet,
+        record=record,
+        force=args.force,
+        namespace=args.namespace,
+    )
     m = run.metrics
     mode = "one process per node" if args.processes else "composed in one process"
     if args.out and not record:
-        meta = {"spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__}, "config": args.config,
-                "mode": mode, "metrics": m}
+        meta = {
+            "spec": {k: getattr(spec, k) for k in spec.__dataclass_fields__},
+            "config": args.config,
+            "mode": mode,
+            "metrics": m,
+        }
         save_run(args.out, run.result, meta)
     if record:
         from piezo_scanner.recordings.read import load
 
         try:
             got = load(record)
-        except PiezoScannerError as exc:  # a recorder killed before its first chunk: nothing to read
-            m["recording"] = {"samples": 0, "missing": m["samples"], "recovered": True, "error": str(exc)}
+        except (
+            PiezoScannerError
+        ) as exc:  # a recorder killed before its first chunk: nothing to read
+            m["recording"] = {
+                "samples": 0,
+                "missing": m["samples"],
+                "recovered": True,
+                "error": str(exc),
+            }
         else:
             m["messages"] = got.counts
-            m["gaps"] = {t: len(g) for t, g in got.metadata.get("piezo_scanner.recording", {}).get("gaps", {}).items()}
+            m["gaps"] = {
+                t: len(g)
+                for t, g in got.metadata.get("piezo_scanner.recording", {}).get("gaps", {}).items()
+            }
             smp = got.samples()
-            missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(0, m["samples"] - smp.n)
+            missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(
+                0, m["samples"] - smp.n
+            )
             m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
     if plot and m.get("samples", 0) > 0:
         from piezo_scanner.app.plots import plot_scan
 
-        plot_scan(plot, run.result.t, run.result.d[:, 0], run.result.desired_dx_m,
-                  f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
-                  f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
-                  settle_s=m.get("window", {}).get("start_s", 0.0), metrics=m)
-    head = (f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
-            f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
-            + (" - INTERRUPTED, partial results kept" if run.interrupted else ""))
+        plot_scan(
+            plot,
+            run.result.t,
+            run.result.d[:, 0],
+            run.result.desired_dx_m,
+            f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
+            f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+            settle_s=m.get("window", {}).get("start_s", 0.0),
+            metrics=m,
+        )
+    head = (
+        f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
+        f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
+        + (" - INTERRUPTED, partial results kept" if run.interrupted else "")
+    )
     if spec.is_excitation:
         _print_excitation(head, m, record)
     elif "tracking" in m:
@@ -442,17 +729,23 @@ def cmd_run(args) -> int:
         print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
     if record:
         r = m["recording"]
-        print(f"  recording: {r['samples']} of {m['samples']} samples joined by index"
-              + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else ""))
+        print(
+            f"  recording: {r['samples']} of {m['samples']} samples joined by index"
+            + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else "")
+        )
     if args.json:
         print(json.dumps(m))
     if run.interrupted:
         return 130
     if record and (m["recording"]["missing"] or m["recording"]["recovered"]):
         r = m["recording"]
-        print(f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the loop ran "
-              f"({r['missing']} missing{', no summary: the recorder did not finish the file' if r['recovered'] else ''}"
-              "): the recorder ended early or lost messages; the metrics above are the loop's own", file=sys.stderr)
+        unfinished = ", no summary: the recorder did not finish the file" if r["recovered"] else ""
+        print(
+            f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the "
+            f"loop ran ({r['missing']} missing{unfinished}): the recorder ended early or lost "
+            "messages; the metrics above are the loop's own",
+            file=sys.stderr,
+        )
         return 3
     return 0
 
@@ -461,7 +754,9 @@ def _existing_file(path: str) -> str:
     import os
 
     if not os.path.isfile(path):
-        raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording)")
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} not found (accepted: an .mcap recording)"
+        )
     return path
 
 
@@ -474,21 +769,33 @@ def cmd_analyze(args) -> int:
     m = analyze(_existing_file(args.file), args.frequency, allow_gaps=args.allow_gaps)
     if m["skipped"]:
         a, b = m["skipped"]["kept"]
-        print(f"{args.file}: {m['skipped']['text']}: metrics over samples {a}-{b} only (--allow-gaps)",
-              file=sys.stderr)
+        print(
+            f"{args.file}: {m['skipped']['text']}: metrics over samples {a}-{b} only "
+            "(--allow-gaps)",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps(m))
         return 0
     if "tracking" in m:
-        _print_metrics(f"{args.file}: {m['samples']} samples, real-time factor {m['real_time_factor']:.2f}", m)
+        _print_metrics(
+            f"{args.file}: {m['samples']} samples, real-time factor {m['real_time_factor']:.2f}", m
+        )
     elif "excitation" in m:
-        print(f"{args.file}: {m['samples']} samples of a {m['excitation'].get('waveform')}: no scan metrics; "
-              f"FRFs and fits: piezo-scanner identify {args.file}")
+        print(
+            f"{args.file}: {m['samples']} samples of a {m['excitation'].get('waveform')}: no scan "
+            f"metrics; FRFs and fits: piezo-scanner identify {args.file}"
+        )
     else:
         print(f"{args.file}: {m['samples']} samples (less than one period: no metrics)")
-    print(f"  messages: {m['messages']}; copies after the first valid one: {m['duplicates']}; "
-          f"non-finite (rejected): {m['rejected']}")
-    print(f"  gaps: {m['gaps']}" + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else ""))
+    print(
+        f"  messages: {m['messages']}; copies after the first valid one: {m['duplicates']}; "
+        f"non-finite (rejected): {m['rejected']}"
+    )
+    print(
+        f"  gaps: {m['gaps']}"
+        + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else "")
+    )
     if not m["parameters_from"].startswith("config"):
         print(f"  instrument parameters: {m['parameters_from']}")
     return 0
@@ -506,12 +813,20 @@ def cmd_replay(args) -> int:
 
     _existing_file(args.file)
     if not (args.rate >= 0 and math.isfinite(args.rate)):
-        raise PiezoScannerError(f"parameter '--rate': {args.rate} (accepted: a number >= 0; 0 = as fast as possible)")
+        raise PiezoScannerError(
+            f"parameter '--rate': {args.rate} (accepted: a number >= 0; 0 = as fast as possible)"
+        )
     ctx = init_context([])
     stop = StopFlag(ctx)
-    node = Replay(context=ctx, parameter_overrides=[
-        Parameter("file", value=args.file), Parameter("rate", value=float(args.rate)),
-        Parameter("loop", value=bool(args.loop)), Parameter("topics", value=list(args.topics) or [""])])
+    node = Replay(
+        context=ctx,
+        parameter_overrides=[
+            Parameter("file", value=args.file),
+            Parameter("rate", value=float(args.rate)),
+            Parameter("loop", value=bool(args.loop)),
+            Parameter("topics", value=list(args.topics) or [""]),
+        ],
+    )
     try:
         spin_nodes([node], ctx, should_stop=lambda: stop.stopped or node.done)
         node.finish()
@@ -537,7 +852,9 @@ def cmd_identify(args) -> int:
         raise PiezoScannerError(f"parameter '--order': {args.order} (accepted: [1, 12])")
     for option, path in (("--save", args.save), ("--plot", args.plot), ("--frf", args.frf)):
         if path and os.path.exists(path) and not args.force:
-            raise PiezoScannerError(f"parameter '{option}': {path} exists (accepted: a new file, or --force)")
+            raise PiezoScannerError(
+                f"parameter '{option}': {path} exists (accepted: a new file, or --force)"
+            )
         _refuse_unwritable(option, path)
     exp = load_experiment(args.file)
     ident = identify(exp, modes=args.modes, settle_s=args.settle, order=args.order)
@@ -551,8 +868,15 @@ def cmd_identify(args) -> int:
     if args.frf:
         import numpy as np
 
-        np.savez(args.frf, f_hz=ident.frf.f_hz, H=ident.frf.H, coherence=ident.frf.coherence,
-                 outputs=np.array(ident.frf.outputs), inputs=np.array(ident.frf.inputs), records=ident.frf.records)
+        np.savez(
+            args.frf,
+            f_hz=ident.frf.f_hz,
+            H=ident.frf.H,
+            coherence=ident.frf.coherence,
+            outputs=np.array(ident.frf.outputs),
+            inputs=np.array(ident.frf.inputs),
+            records=ident.frf.records,
+        )
     if args.json:
         print(json.dumps(doc))
         return 0
@@ -575,11 +899,18 @@ def cmd_report(args) -> int:
     from piezo_scanner.app.report import Settings, make_report
 
     if os.path.exists(os.path.join(args.out, "report.md")) and not args.force:
-        raise PiezoScannerError(f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)")
+        raise PiezoScannerError(
+            f"parameter '--out': {args.out} holds a report (accepted: a new directory, or --force)"
+        )
     from piezo_scanner.core.config import cfg_path
 
-    paths = [cfg_path(path, name) for name, path in (("--voltage-config", args.voltage_config),
-                                                     ("--charge-config", args.charge_config))]
+    paths = [
+        cfg_path(path, name)
+        for name, path in (
+            ("--voltage-config", args.voltage_config),
+            ("--charge-config", args.charge_config),
+        )
+    ]
     rep = make_report(args.out, Settings(short=args.short, offline=args.offline), *paths)
     for figs, paper, ours in rep.rows:
         print(f"  Figs. {figs}: {ours}")
@@ -612,15 +943,26 @@ def cmd_plot_hysteresis(args) -> int:
 
     vc, qc = InstrumentConfig.load(args.voltage_config), InstrumentConfig.load(args.charge_config)
     if vc.drive != "voltage" or qc.drive != "charge":
-        raise PiezoScannerError("parameter '--voltage-config'/'--charge-config': need a voltage and a charge config")
+        raise PiezoScannerError(
+            "parameter '--voltage-config'/'--charge-config': need a voltage and a charge config"
+        )
     out = hysteresis_comparison(vc, qc, args.amplitude, args.frequency, args.low_frequency)
     loops = []
     for key, unit in (("voltage", "V"), ("charge", "uC"), ("charge_below_fc", "uC")):
         e = out[key]
         u, d = last_period(e["run"], e["frequency_hz"], vc.rate_hz)
-        loops.append((f"{key.replace('_', ' ')}: {e['amplitude']:.1f} {unit} @ {e['frequency_hz']:g} Hz, "
-                      f"width {e['width_pct']:.1f} %", u, d, unit))
-    path = plot_loops(os.path.join(args.out, "hysteresis.png"), loops, "PVPF closed loop, sine drive")
+        loops.append(
+            (
+                f"{key.replace('_', ' ')}: {e['amplitude']:.1f} {unit} @ {e['frequency_hz']:g} Hz, "
+                f"width {e['width_pct']:.1f} %",
+                u,
+                d,
+                unit,
+            )
+        )
+    path = plot_loops(
+        os.path.join(args.out, "hysteresis.png"), loops, "PVPF closed loop, sine drive"
+    )
     summary = {k: {kk: vv for kk, vv in v.items() if kk != "run"} for k, v in out.items()}
     summary["plot"] = path
     if args.json:
@@ -628,7 +970,10 @@ def cmd_plot_hysteresis(args) -> int:
     else:
         for k, v in summary.items():
             if k != "plot":
-                print(f"{k:16s} amplitude {v['amplitude']:8.2f}  {v['frequency_hz']:5g} Hz  width {v['width_pct']:.2f} %")
+                print(
+                    f"{k:16s} amplitude {v['amplitude']:8.2f}  {v['frequency_hz']:5g} Hz  width "
+                    f"{v['width_pct']:.2f} %"
+                )
         print(f"plot: {path}")
     return 0
 
@@ -647,10 +992,11 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 
 def _remove_cut_short(paths: list[str], since: float) -> list[str]:
-    """After a failed write (a full disk): remove the files of ``paths`` (and the temporary ``.part.npz`` of an
-    .npz; in a directory of ``paths``, its files written after ``since``, s since the epoch) that were left cut
-    short: an .mcap without its closing magic bytes, a .png without its IEND chunk, an .npz or .json that does
-    not parse, an empty file. The files removed."""
+    """After a failed write (a full disk): remove the files of ``paths`` (and the temporary
+    ``.part.npz`` of an .npz; in a directory of ``paths``, its files written after ``since``, s
+    since the epoch) that were left cut short: an .mcap without its closing magic bytes, a .png
+    without its IEND chunk, an .npz or .json that does not parse, an empty file. The files removed.
+    """
     import os
 
     removed = []
@@ -712,44 +1058,78 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # an output that cannot be written (a read-only directory, a full disk)
         from piezo_scanner.core.errors import os_error_text
 
-        outputs = [(k, getattr(args, k)) for k in ("out", "plot", "save", "frf") if isinstance(getattr(args, k, None), str)]
+        outputs = [
+            (k, getattr(args, k))
+            for k in ("out", "plot", "save", "frf")
+            if isinstance(getattr(args, k, None), str)
+        ]
         names = ", ".join(f"--{k} {v}" for k, v in outputs)
         removed = _remove_cut_short([v for _, v in outputs], started)
-        print(f"piezo-scanner {args.command}: error: {os_error_text(exc, f'an output ({names})' if names else '')}"
-              + (f"; removed what was cut short: {', '.join(removed)}" if removed else ""), file=sys.stderr)
+        print(
+            f"piezo-scanner {args.command}: error: "
+            f"{os_error_text(exc, f'an output ({names})' if names else '')}"
+            + (f"; removed what was cut short: {', '.join(removed)}" if removed else ""),
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"piezo-scanner {args.command}: interrupted", file=sys.stderr)
         return 130
 
 
+# --- piezo-scanner image
+# -------------------------------------------------------------------------------
 
-# --- piezo-scanner image -------------------------------------------------------------------------------
 
 def _add_image_cli(subparsers):
     """Add the `image` subcommand to the subparsers of `piezo-scanner`; returns its parser."""
     from piezo_scanner.app.afm_image import LINES_RANGE
 
-    p = subparsers.add_parser("image", help="the AFM image of a synthetic sample as the emulated scanner records it "
-                                            "(open loop, PVPF, PVPF + feed-forward)")
-    p.add_argument("--config", default="config/voltage.yaml", help="ROS 2 params YAML; default config/voltage.yaml")
-    p.add_argument("--sample", choices=("calibration", "step"), default="calibration",
-                   help="calibration: pillar grating and particles; step: one diagonal step; the edge ripple "
-                        "is always that of the step on the same scans; default calibration")
-    p.add_argument("--amplitude", type=float, default=30.0,
-                   help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under charge "
-                        "drive); each case is driven to that range, so all image the same area; default 30")
-    p.add_argument("--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40")
-    p.add_argument("--lines", type=int, default=64, help=f"rows (trace lines), in [{LINES_RANGE[0]}, "
-                                                         f"{LINES_RANGE[1]}]; default 64")
-    p.add_argument("--out", default="bags/afm_image.png", help="PNG path; default bags/afm_image.png")
+    p = subparsers.add_parser(
+        "image",
+        help="the AFM image of a synthetic sample as the emulated scanner records it "
+        "(open loop, PVPF, PVPF + feed-forward)",
+    )
+    p.add_argument(
+        "--config",
+        default="config/voltage.yaml",
+        help="ROS 2 params YAML; default config/voltage.yaml",
+    )
+    p.add_argument(
+        "--sample",
+        choices=("calibration", "step"),
+        default="calibration",
+        help="calibration: pillar grating and particles; step: one diagonal step; the edge ripple "
+        "is always that of the step on the same scans; default calibration",
+    )
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        default=30.0,
+        help="sets the scan range, x and y: the range of this amplitude in open loop (V, uC under "
+        "charge "
+        "drive); each case is driven to that range, so all image the same area; default 30",
+    )
+    p.add_argument(
+        "--frequency", type=float, default=40.0, help="x triangle frequency, Hz; default 40"
+    )
+    p.add_argument(
+        "--lines",
+        type=int,
+        default=64,
+        help=f"rows (trace lines), in [{LINES_RANGE[0]}, {LINES_RANGE[1]}]; default 64",
+    )
+    p.add_argument(
+        "--out", default="bags/afm_image.png", help="PNG path; default bags/afm_image.png"
+    )
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.set_defaults(func=cmd_image)
     return p
 
 
 def _check_image_args(args, cfg) -> tuple[int, int]:
-    """(rows, cols) after checking the options; each error names its option and the accepted range."""
+    """(rows, cols) after checking the options; each error names its option and the accepted
+    range."""
     from piezo_scanner.app.afm_image import LINES_RANGE, columns_for, image_spec
 
     lo, hi = LINES_RANGE
@@ -771,36 +1151,62 @@ def _check_image_args(args, cfg) -> tuple[int, int]:
 
     if duration(args.lines) > MAX_DURATION_S:
         fits = [r for r in range(lo, hi + 1) if duration(r) <= MAX_DURATION_S]
-        accepted = f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz" if fits else f"none at --frequency {f:g} Hz"
-        refuse("--lines", args.lines, f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
-             f"{MAX_DURATION_S:g} s")
+        accepted = (
+            f"[{lo}, {fits[-1]}] at --frequency {f:g} Hz"
+            if fits
+            else f"none at --frequency {f:g} Hz"
+        )
+        refuse(
+            "--lines",
+            args.lines,
+            f"{accepted}: the scan takes {duration(args.lines):.0f} s, at most "
+            f"{MAX_DURATION_S:g} s",
+        )
     cols = columns_for(args.lines, cfg.rate_hz, f)
     if cols < LINES_RANGE[0]:
-        refuse("--frequency", f, f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
-             "samples per trace line")
+        refuse(
+            "--frequency",
+            f,
+            f"(0, {cfg.rate_hz / (4 * LINES_RANGE[0]):g}] Hz: at least {2 * LINES_RANGE[0]} "
+            "samples per trace line",
+        )
     _refuse_overwrite(args)
     return args.lines, cols
 
 
 def cmd_image(args) -> int:
-    """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge ripple), a PNG."""
+    """`piezo-scanner image`: the images of the three cases, a table (case, RMS error, edge
+    ripple), a PNG."""
     from piezo_scanner.app.afm_image import corrugation_hz, image_cases
     from piezo_scanner.instrument.instrument import InstrumentConfig
 
     cfg = InstrumentConfig.load(args.config)
     rows, cols = _check_image_args(args, cfg)
-    summary, images, range_m = image_cases(cfg, args.out, args.sample, rows, args.amplitude, args.frequency)
+    summary, images, range_m = image_cases(
+        cfg, args.out, args.sample, rows, args.amplitude, args.frequency
+    )
     f_c = corrugation_hz(cfg, args.frequency)
     unit = "V" if cfg.drive == "voltage" else "uC"
-    print(f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range {range_m * 1e6:.2f} um "
-          f"({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, corrugation {f_c:g} Hz")
-    print(f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
-          f"{'edge ripple (nm)':>17s}")
+    print(
+        f"{args.sample} sample, {cfg.drive} drive, {args.frequency:g} Hz, range "
+        f"{range_m * 1e6:.2f} um ({args.amplitude:g} {unit} in open loop), {rows} x {cols} pixels, "
+        f"corrugation {f_c:g} Hz"
+    )
+    print(
+        f"  {'case':22s} {'drive':>9s} {'RMS error (nm)':>15s} {'scanner part (nm)':>18s} "
+        f"{'edge ripple (nm)':>17s}"
+    )
     for label, d in summary.items():
         rip = "n/a" if d["edge_ripple_nm"] is None else f"{d['edge_ripple_nm']:.2f}"
         amp = f"{d['drive']:.2f} {unit}"
-        print(f"  {label:22s} {amp:>9s} {d['rms_error_nm']:15.2f} {d['scanner_error_nm']:18.2f} {rip:>17s}")
-    print("  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a perfect scanner)")
+        print(
+            f"  {label:22s} {amp:>9s} {d['rms_error_nm']:15.2f} {d['scanner_error_nm']:18.2f} "
+            f"{rip:>17s}"
+        )
+    print(
+        "  (edge ripple: of a diagonal step imaged on the same scans; scanner part: against a "
+        "perfect scanner)"
+    )
     if any(im.meta["saturated_samples"] for im in images):
         print("  (some samples reached the amplifier rails)")
     print(f"  image: {args.out}")

@@ -1,4 +1,5 @@
 """PNG plots (matplotlib, headless): scans, hysteresis loops, FRFs with their fits, recordings."""
+
 from __future__ import annotations
 
 import os
@@ -21,20 +22,28 @@ def save_figure(fig, path: str, dpi: int = 110) -> str:
     return path
 
 
-def plot_scan(path: str, t, d_x_m, desired_m, title: str, settle_s: float = 0.0, metrics: dict | None = None) -> str:
-    """d_x against the desired path (um), and the error (nm). The error panel is scaled to the samples after
-    ``settle_s`` (the start transient is shaded and may run off the panel); the title gives the amplitude and,
-    with ``metrics``, the RMS and peak tracking error."""
+def plot_scan(
+    path: str, t, d_x_m, desired_m, title: str, settle_s: float = 0.0, metrics: dict | None = None
+) -> str:
+    """d_x against the desired path (um), and the error (nm). The error panel is scaled to the
+    samples after ``settle_s`` (the start transient is shaded and may run off the panel); the title
+    gives the amplitude and, with ``metrics``, the RMS and peak tracking error."""
     t = np.asarray(t, float)
     d_x_m, desired_m = np.asarray(d_x_m, float), np.asarray(desired_m, float)
     err_nm = (d_x_m - desired_m) * 1e9
-    amp_um = 0.5 * float(np.nanmax(desired_m) - np.nanmin(desired_m)) * 1e6 if np.isfinite(desired_m).any() else 0.0
+    amp_um = (
+        0.5 * float(np.nanmax(desired_m) - np.nanmin(desired_m)) * 1e6
+        if np.isfinite(desired_m).any()
+        else 0.0
+    )
     head = f"{title}\namplitude {amp_um:.3g} \u00b5m"
     tr = (metrics or {}).get("tracking")
     if tr and tr.get("rms_central80_pct") is not None:
         rms_nm = tr["rms_central80_pct"] / 100 * 2 * amp_um * 1e3
-        head += (f", RMS error {tr['rms_central80_pct']:.4f} % ({rms_nm:.3g} nm, central 80 % of {tr['lines']} lines)"
-                 f", peak {tr['peak_pct']:.3f} %")
+        head += (
+            f", RMS error {tr['rms_central80_pct']:.4f} % ({rms_nm:.3g} nm, central 80 % of "
+            f"{tr['lines']} lines), peak {tr['peak_pct']:.3f} %"
+        )
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     a1.plot(t * 1e3, desired_m * 1e6, "k--", lw=1, label="desired")
     a1.plot(t * 1e3, d_x_m * 1e6, lw=1, label="d_x")
@@ -46,8 +55,15 @@ def plot_scan(path: str, t, d_x_m, desired_m, title: str, settle_s: float = 0.0,
     if settle_s > 0 and t.size and settle_s < t[-1]:
         for ax in (a1, a2):
             ax.axvspan(t[0] * 1e3, settle_s * 1e3, color="0.85", lw=0, zorder=0)
-        a2.text(t[0] * 1e3, 1.0, " start transient (not scored)", transform=a2.get_xaxis_transform(),
-                va="top", fontsize=8, color="0.3")
+        a2.text(
+            t[0] * 1e3,
+            1.0,
+            " start transient (not scored)",
+            transform=a2.get_xaxis_transform(),
+            va="top",
+            fontsize=8,
+            color="0.3",
+        )
     if steady.any():
         lo, hi = float(err_nm[steady].min()), float(err_nm[steady].max())
         pad = 0.1 * (hi - lo) or max(abs(hi), 1e-3)
@@ -88,28 +104,40 @@ def plot_frf(ident, path: str, title: str = "") -> str:
                 continue
             for out, style in ((2 * row + i, "-"), (2 * row + 1 - i, ":")):
                 f, h, _ = frf.term(out, i)
-                label = f"{'V_' if row == 0 else 'd_'}{'xy'[out % 2]}{'-' if row == 0 else ''} / {'xy'[i]}+"
-                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}")
+                head, sign = ("V_", "-") if row == 0 else ("d_", "")
+                label = f"{head}{'xy'[out % 2]}{sign} / {'xy'[i]}+"
+                axes[row, 0].semilogx(
+                    f, 20 * np.log10(np.abs(h)), style, lw=1, label=f"data {label}"
+                )
                 axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(h))), style, lw=1)
             if i in fitted:
                 f, Hm, how = fitted[i]
-                axes[row, 0].semilogx(f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})")
+                axes[row, 0].semilogx(
+                    f, 20 * np.log10(np.abs(Hm[:, row])), "k--", lw=1, label=f"fit ({how})"
+                )
                 axes[row, 1].semilogx(f, np.degrees(np.unwrap(np.angle(Hm[:, row]))), "k--", lw=1)
-        axes[row, 0].set_ylabel(("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
-                                if ident.drive == "voltage" else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)"))
+        axes[row, 0].set_ylabel(
+            ("|G_vv| (dB, V/V)" if row == 0 else "|G_dv| (dB, um/V)")
+            if ident.drive == "voltage"
+            else ("|G_qq| (dB)" if row == 0 else "|G_dq| (dB)")
+        )
         axes[row, 1].set_ylabel("phase (deg)")
         axes[row, 0].legend(fontsize=7)
     for ax in axes[1]:
         ax.set_xlabel("frequency (Hz)")
     for ax in axes.flat:
         ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle(title or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and fits")
+    fig.suptitle(
+        title
+        or f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: H1 FRFs and "
+        "fits"
+    )
     return save_figure(fig, path)
 
 
 def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[str]:
-    """PNGs of a recording: d_x against the desired path with the error (scaled to the steady state), and the
-    x-y path. The samples are joined by index, as :func:`analyze` joins them."""
+    """PNGs of a recording: d_x against the desired path with the error (scaled to the steady
+    state), and the x-y path. The samples are joined by index, as :func:`analyze` joins them."""
     from piezo_scanner.recordings.analysis import analyze
     from piezo_scanner.recordings.read import load
 
@@ -124,10 +152,20 @@ def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[st
     t = np.arange(smp.n) / rec.rate_hz
     os.makedirs(out_dir, exist_ok=True)
     base = os.path.splitext(os.path.basename(path))[0]
-    settle = m.get("window", {}).get("start_s", 0.0) + (m["skipped"]["kept"][0] / rec.rate_hz
-                                                        if m.get("skipped") else 0.0)
-    files = [plot_scan(os.path.join(out_dir, f"{base}_dx.png"), t, smp.m[:, 2], smp.desired_dx,
-                       f"{base}: d_x against the desired path, and the error", settle_s=settle, metrics=m)]
+    settle = m.get("window", {}).get("start_s", 0.0) + (
+        m["skipped"]["kept"][0] / rec.rate_hz if m.get("skipped") else 0.0
+    )
+    files = [
+        plot_scan(
+            os.path.join(out_dir, f"{base}_dx.png"),
+            t,
+            smp.m[:, 2],
+            smp.desired_dx,
+            f"{base}: d_x against the desired path, and the error",
+            settle_s=settle,
+            metrics=m,
+        )
+    ]
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     ax.plot(smp.m[:, 2] * 1e6, smp.m[:, 3] * 1e6, lw=0.6)
     ax.set_xlabel("d_x (\u00b5m)")

@@ -1,4 +1,5 @@
-"""``piezo-scanner report``: the paper's experiments run on the emulator, figures and a markdown summary.
+"""``piezo-scanner report``: the paper's experiments run on the emulator, figures and a markdown
+summary.
 
 Each experiment runs through the ROS 2 graph (all nodes composed in one process, lock-step in
 simulated time), or with ``offline=True`` through the offline simulator, which gives the same
@@ -8,6 +9,7 @@ the resonance (12-13, 15), scan closed loop with the shaping of eq. (54) (14, 16
 voltage and charge drive for hysteresis (18-19), and repeat under charge drive (22-28). The AFM
 images an instrument would record close the report.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,12 +35,21 @@ from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
 
 PERTURB = 0.95  # the added mass: resonance frequency x 0.95 (Figs. 9, 17)
 FIGURES = {
-    "voltage": ("fig04_05_frf_fits_voltage.png", "fig06_07_open_loop_triangle.png",
-                "fig08_09_feedforward_open_loop.png", "fig11_controller_voltage.png",
-                "fig12_13_15_closed_loop_frf_voltage.png", "fig14_16_17_closed_loop_tracking_voltage.png"),
+    "voltage": (
+        "fig04_05_frf_fits_voltage.png",
+        "fig06_07_open_loop_triangle.png",
+        "fig08_09_feedforward_open_loop.png",
+        "fig11_controller_voltage.png",
+        "fig12_13_15_closed_loop_frf_voltage.png",
+        "fig14_16_17_closed_loop_tracking_voltage.png",
+    ),
     "hysteresis": ("fig18_19_hysteresis.png",),
-    "charge": ("fig22_23_frf_fits_charge.png", "fig24_controller_charge.png",
-               "fig25_26_27_closed_loop_frf_charge.png", "fig28_tracking_charge.png"),
+    "charge": (
+        "fig22_23_frf_fits_charge.png",
+        "fig24_controller_charge.png",
+        "fig25_26_27_closed_loop_frf_charge.png",
+        "fig28_tracking_charge.png",
+    ),
     "images": ("afm_images.png",),
 }
 
@@ -118,8 +129,12 @@ class Runner:
         cfg = InstrumentConfig.load(self.configs[drive], perturb=spec.perturb)
         n = int(round(spec.duration_s * cfg.rate_hz))
         if self.progress:
-            print(f"[report {time.monotonic() - rep.t0:6.1f} s] {label}: {n} samples "
-                  f"({'offline' if rep.settings.offline else 'graph'})", file=self.progress, flush=True)
+            print(
+                f"[report {time.monotonic() - rep.t0:6.1f} s] {label}: {n} samples "
+                f"({'offline' if rep.settings.offline else 'graph'})",
+                file=self.progress,
+                flush=True,
+            )
         if rep.settings.offline:
             res, m = simulate(cfg, spec)
         else:
@@ -162,8 +177,13 @@ def _last_periods(res, rate_hz: float, f_hz: float, k: int = 2):
 
 
 def _sweep(run: Runner, drive: str, controller: str, s: Settings, label: str):
-    spec = ScanSpec(waveform="sweep", amplitude=10.0, controller=controller, period_samples=s.period_samples,
-                    duration_s=s.period_samples * s.sweep_periods / run.cfgs[drive].rate_hz)
+    spec = ScanSpec(
+        waveform="sweep",
+        amplitude=10.0,
+        controller=controller,
+        period_samples=s.period_samples,
+        duration_s=s.period_samples * s.sweep_periods / run.cfgs[drive].rate_hz,
+    )
     res, _, cfg = run(drive, spec, label)
     return identify(experiment_from_arrays(res.r, res.V, res.d, cfg, spec, label)), cfg
 
@@ -188,17 +208,25 @@ def _controller_bode(path: str, cfg: InstrumentConfig, title: str) -> dict:
     ax[1, 0].semilogx(f, np.degrees(np.angle(K)))
     ax[1, 0].set_ylabel("phase (deg)")
     ax[1, 0].set_xlabel("frequency (Hz)")
-    ax[0, 0].set_title(f"{title}: K(s) = ({des.gamma1:.4g} s + {des.gamma2:.4g}) / (s^2 + {des.two_xi_omega_c:.4g} s "
-                       f"+ {des.omega_c_sq:.4g})", fontsize=9)
+    ax[0, 0].set_title(
+        f"{title}: K(s) = ({des.gamma1:.4g} s + {des.gamma2:.4g}) / (s^2 + "
+        f"{des.two_xi_omega_c:.4g} s + {des.omega_c_sq:.4g})",
+        fontsize=9,
+    )
     for a in ax[:, 0]:
         a.grid(True, which="both", alpha=0.3)
     _save(fig, path)
-    return {"gamma1": des.gamma1, "gamma2": des.gamma2, "two_xi_omega_c": des.two_xi_omega_c,
-            "omega_c_sq": des.omega_c_sq}
+    return {
+        "gamma1": des.gamma1,
+        "gamma2": des.gamma2,
+        "two_xi_omega_c": des.two_xi_omega_c,
+        "omega_c_sq": des.omega_c_sq,
+    }
 
 
 def _damping_figure(path: str, cfg: InstrumentConfig, ol, cl, title: str) -> dict:
-    """Model (Fig. 12/25) and measured (Figs. 13, 15 / 26, 27) open- and closed-loop FRFs; damping in dB."""
+    """Model (Fig. 12/25) and measured (Figs. 13, 15 / 26, 27) open- and closed-loop FRFs;
+    damping in dB."""
     plant = cfg.axis.state_space()
     des = design_for(cfg.axis, "pvpf", 2000.0)
     loop = interconnect(plant, des.state_space())
@@ -214,17 +242,28 @@ def _damping_figure(path: str, cfg: InstrumentConfig, ol, cl, title: str) -> dic
         k = int(np.argmax(np.abs(ho)))
         at_res = 20 * np.log10(np.abs(ho[k]) / np.abs(hc[np.argmin(np.abs(fc - fo[k]))]))
         peak = 20 * np.log10(np.abs(ho).max() / np.abs(hc).max())
-        out[name] = {"model_peak_db": float(model_db), "measured_at_resonance_db": float(at_res),
-                     "measured_peak_db": float(peak)}
+        out[name] = {
+            "model_peak_db": float(model_db),
+            "measured_at_resonance_db": float(at_res),
+            "measured_peak_db": float(peak),
+        }
         ax[0, c + 1].semilogx(fo, 20 * np.log10(np.abs(ho)), lw=1, label="open loop (measured)")
-        ax[0, c + 1].semilogx(fc, 20 * np.log10(np.abs(hc)), "-.", lw=1, label="closed loop (measured)")
+        ax[0, c + 1].semilogx(
+            fc, 20 * np.log10(np.abs(hc)), "-.", lw=1, label="closed loop (measured)"
+        )
         _, hxy, _ = cl.frf.term(2 * row + 1, 0)
-        ax[0, c + 1].semilogx(fc, 20 * np.log10(np.abs(hxy)), ":", lw=1, label="closed loop, cross term y/x")
-        ax[0, c + 1].set_title(f"measured {'G_vv' if row == 0 else 'G_dv'}: {at_res:.1f} dB at the resonance",
-                               fontsize=9)
+        ax[0, c + 1].semilogx(
+            fc, 20 * np.log10(np.abs(hxy)), ":", lw=1, label="closed loop, cross term y/x"
+        )
+        ax[0, c + 1].set_title(
+            f"measured {'G_vv' if row == 0 else 'G_dv'}: {at_res:.1f} dB at the resonance",
+            fontsize=9,
+        )
         ax[0, c + 1].legend(fontsize=7)
     ax[0, 0].semilogx(f, 20 * np.log10(np.abs(Hol[:, 0, 0])), lw=1, label="open-loop model")
-    ax[0, 0].semilogx(f, 20 * np.log10(np.abs(Hcl[:, 0, 0])), ":", lw=1.5, label="closed-loop model (24)")
+    ax[0, 0].semilogx(
+        f, 20 * np.log10(np.abs(Hcl[:, 0, 0])), ":", lw=1.5, label="closed-loop model (24)"
+    )
     ax[0, 0].set_title(f"model: {out['V']['model_peak_db']:.1f} dB damping", fontsize=9)
     ax[0, 0].legend(fontsize=7)
     for a in ax[0]:
@@ -243,7 +282,10 @@ def _tracking_figure(path: str, panels: list, title: str) -> None:
         a.plot(t, desired, "k--", lw=1, label="desired")
         a.plot(t, d, lw=1, label="d_x")
         a.set_ylabel("d_x (um)")
-        a.set_title(f"{label}: RMS error {_rms(m):.3f} % of range, h21 {m['harmonics_db']['h21']:+.1f} dB", fontsize=9)
+        a.set_title(
+            f"{label}: RMS error {_rms(m):.3f} % of range, h21 {m['harmonics_db']['h21']:+.1f} dB",
+            fontsize=9,
+        )
         a.legend(fontsize=7, loc="upper right")
     ax[-1, 0].set_xlabel("time (ms, last two periods)")
     fig.suptitle(title)
@@ -251,15 +293,19 @@ def _tracking_figure(path: str, panels: list, title: str) -> None:
 
 
 def _open_loop_figure(path: str, panel) -> float:
-    """Figs. 6-7: d_x (corrugated) and d_y (the cross-coupling) for the x triangle; returns ptp(d_y)/ptp(d_x) in %."""
+    """Figs. 6-7: d_x (corrugated) and d_y (the cross-coupling) for the x triangle; returns
+    ptp(d_y)/ptp(d_x) in %."""
     label, res, cfg, m, f_hz = panel
     t, d, desired = _last_periods(res, cfg.rate_hz, f_hz)
-    dy = res.d[-len(t):, 1] * 1e6
+    dy = res.d[-len(t) :, 1] * 1e6
     fig, ax = _fig(2, 1, (9, 5.2))
     ax[0, 0].plot(t, desired, "k--", lw=1, label="desired")
     ax[0, 0].plot(t, d, lw=1, label="d_x")
-    ax[0, 0].set_title(f"Fig. 6: d_x, {label}: RMS error {_rms(m):.2f} % of range, h21 "
-                       f"{m['harmonics_db']['h21']:+.1f} dB", fontsize=9)
+    ax[0, 0].set_title(
+        f"Fig. 6: d_x, {label}: RMS error {_rms(m):.2f} % of range, h21 "
+        f"{m['harmonics_db']['h21']:+.1f} dB",
+        fontsize=9,
+    )
     ax[0, 0].legend(fontsize=7, loc="upper right")
     ax[1, 0].plot(t, dy * 1e3, lw=1, color="C2")
     pct = float(100 * np.ptp(dy) / np.ptp(d))
@@ -274,36 +320,63 @@ def _open_loop_figure(path: str, panel) -> float:
 
 def _fit_row(rep: Report, ident, cfg, figs: str, table: str) -> dict:
     fit = ident.fits["x"]
-    errs = {k: 100 * (getattr(fit.model, k) / getattr(cfg.axis, k) - 1)
-            for k in ("k1", "two_zeta_omega", "omega_sq", "d1", "c1", "c2", "c3")}
+    errs = {
+        k: 100 * (getattr(fit.model, k) / getattr(cfg.axis, k) - 1)
+        for k in ("k1", "two_zeta_omega", "omega_sq", "d1", "c1", "c2", "c3")
+    }
     paper = ident.paper_fits["x"]
     worst = max(errs, key=lambda k: abs(errs[k]))
-    rep.claim(figs, f"second-order models fit the measured FRFs ({table}); cross terms small off resonance",
-              f"two-mode fit within {abs(errs[worst]):.2f} % of every parameter ({worst} worst); one second-order "
-              f"mode (the paper's) NRMSE {paper.quality['G_v']['nrmse_pct']:.1f} % with 2ζω "
-              f"{100 * (paper.model.two_zeta_omega / cfg.axis.two_zeta_omega - 1):+.1f} % (the x/y mode split); "
-              f"cross terms {ident.cross['x']['d']['max_below_500Hz_db']:+.0f} dB below 500 Hz, "
-              f"{ident.cross['x']['d']['at_resonance_db']:+.0f} dB at resonance")
+    rep.claim(
+        figs,
+        f"second-order models fit the measured FRFs ({table}); cross terms small off resonance",
+        f"two-mode fit within {abs(errs[worst]):.2f} % of every parameter ({worst} worst); one "
+        f"second-order mode (the paper's) NRMSE {paper.quality['G_v']['nrmse_pct']:.1f} % with 2ζω "
+        f"{100 * (paper.model.two_zeta_omega / cfg.axis.two_zeta_omega - 1):+.1f} % (the x/y mode "
+        f"split); cross terms {ident.cross['x']['d']['max_below_500Hz_db']:+.0f} dB below 500 Hz, "
+        f"{ident.cross['x']['d']['at_resonance_db']:+.0f} dB at resonance",
+    )
     return {"errors_pct": errs, "fit": fit.as_dict(), "second_order": paper.as_dict()}
 
 
 def _identify_open_loop(rep: Report, run: Runner, drive: str, figs: str, table: str, png: str):
     """The open-loop swept sine, its FRFs and fits (Figs. 4-5 / 22-23)."""
-    ol, cfg = _sweep(run, drive, "off", rep.settings, f"{drive}: open-loop swept sine (Figs. {figs})")
-    plot_frf(ol, rep.path(png), f"{drive} drive: FRFs of the swept sine and the fits (Figs. {figs})")
+    ol, cfg = _sweep(
+        run, drive, "off", rep.settings, f"{drive}: open-loop swept sine (Figs. {figs})"
+    )
+    plot_frf(
+        ol, rep.path(png), f"{drive} drive: FRFs of the swept sine and the fits (Figs. {figs})"
+    )
     rep.numbers[f"{drive}_fit"] = _fit_row(rep, ol, cfg, figs, table)
     return ol, cfg
 
 
-def _damping_step(rep: Report, run: Runner, drive: str, ol, cfg, png: str, figs: str, sweep_figs: str, paper: str,
-                  names: tuple[str, str]) -> None:
+def _damping_step(
+    rep: Report,
+    run: Runner,
+    drive: str,
+    ol,
+    cfg,
+    png: str,
+    figs: str,
+    sweep_figs: str,
+    paper: str,
+    names: tuple[str, str],
+) -> None:
     """The closed-loop swept sine and the damping against the open loop, model and measured."""
-    cl, _ = _sweep(run, drive, "pvpf", rep.settings, f"{drive}: closed-loop swept sine (Figs. {sweep_figs})")
-    dmp = _damping_figure(rep.path(png), cfg, ol, cl, f"{drive} drive: damping by PVPF (Figs. {figs})")
+    cl, _ = _sweep(
+        run, drive, "pvpf", rep.settings, f"{drive}: closed-loop swept sine (Figs. {sweep_figs})"
+    )
+    dmp = _damping_figure(
+        rep.path(png), cfg, ol, cl, f"{drive} drive: damping by PVPF (Figs. {figs})"
+    )
     rep.numbers[f"{drive}_damping_db"] = dmp
-    rep.claim(figs, paper, f"model {dmp['V']['model_peak_db']:.1f} dB; measured ({run_mode(rep)}) "
-              f"{dmp['V']['measured_at_resonance_db']:.1f} dB ({names[0]}), {dmp['d']['measured_at_resonance_db']:.1f} "
-              f"dB ({names[1]}) at the resonance")
+    rep.claim(
+        figs,
+        paper,
+        f"model {dmp['V']['model_peak_db']:.1f} dB; measured ({run_mode(rep)}) "
+        f"{dmp['V']['measured_at_resonance_db']:.1f} dB ({names[0]}), "
+        f"{dmp['d']['measured_at_resonance_db']:.1f} dB ({names[1]}) at the resonance",
+    )
 
 
 def _voltage(rep: Report, run: Runner) -> None:
@@ -313,44 +386,99 @@ def _voltage(rep: Report, run: Runner) -> None:
 
     runs = {}
     for key, label, spec in (
-            ("ol", "open loop", _tri(s, controller="off")),
-            ("ol_ff", "open loop + feed-forward (7)", _tri(s, controller="off", feedforward="open-loop")),
-            ("ol_ff_p", "open loop + feed-forward (7), perturbed", _tri(s, controller="off", feedforward="open-loop",
-                                                                        perturb=PERTURB)),
-            ("cl", "PVPF", _tri(s)),
-            ("cl_ff", "PVPF + feed-forward (54)", _tri(s, feedforward="closed-loop")),
-            ("cl_ff_p", "PVPF + feed-forward (54), perturbed", _tri(s, feedforward="closed-loop", perturb=PERTURB))):
-        res, m, c = run("voltage", spec, f"voltage: {label}, triangle {s.amplitude_V:g} V @ {s.frequency_hz:g} Hz")
+        ("ol", "open loop", _tri(s, controller="off")),
+        (
+            "ol_ff",
+            "open loop + feed-forward (7)",
+            _tri(s, controller="off", feedforward="open-loop"),
+        ),
+        (
+            "ol_ff_p",
+            "open loop + feed-forward (7), perturbed",
+            _tri(s, controller="off", feedforward="open-loop", perturb=PERTURB),
+        ),
+        ("cl", "PVPF", _tri(s)),
+        ("cl_ff", "PVPF + feed-forward (54)", _tri(s, feedforward="closed-loop")),
+        (
+            "cl_ff_p",
+            "PVPF + feed-forward (54), perturbed",
+            _tri(s, feedforward="closed-loop", perturb=PERTURB),
+        ),
+    ):
+        res, m, c = run(
+            "voltage",
+            spec,
+            f"voltage: {label}, triangle {s.amplitude_V:g} V @ {s.frequency_hz:g} Hz",
+        )
         runs[key] = (label, res, c, m, s.frequency_hz)
-        rep.numbers.setdefault("voltage_scans", {})[key] = {"rms_pct": _rms(m), "h21_db": m["harmonics_db"]["h21"],
-                                                            "h23_db": m["harmonics_db"]["h23"]}
+        rep.numbers.setdefault("voltage_scans", {})[key] = {
+            "rms_pct": _rms(m),
+            "h21_db": m["harmonics_db"]["h21"],
+            "h23_db": m["harmonics_db"]["h23"],
+        }
     dy_pct = _open_loop_figure(rep.path(f[1]), runs["ol"])
-    _tracking_figure(rep.path(f[2]), [runs["ol_ff"], runs["ol_ff_p"]],
-                     "open-loop feed-forward (7): nominal and with the added mass (Figs. 8-9)")
+    _tracking_figure(
+        rep.path(f[2]),
+        [runs["ol_ff"], runs["ol_ff_p"]],
+        "open-loop feed-forward (7): nominal and with the added mass (Figs. 8-9)",
+    )
     v = rep.numbers["voltage_scans"]
     v["ol"]["d_y_ptp_pct_of_d_x"] = dy_pct
-    rep.claim("6-7", "open-loop triangle (30 V, 40 Hz, y+ earthed): d_x corrugated, the harmonics near the "
-              "resonance amplified; d_y a triangle of negligible amplitude (weak coupling)",
-              f"h21 {v['ol']['h21_db']:+.1f} dB against DC, RMS error {v['ol']['rms_pct']:.2f} % of range; d_y "
-              f"peak-to-peak {dy_pct:.2f} % of d_x's, but mostly the 840 Hz ripple on a small triangle: the "
-              f"coupling we assume at the resonance ({ol.cross['x']['d']['at_resonance_db']:+.0f} dB) is likely "
-              "stronger than the paper's tube had")
-    rep.claim("8-9", "feed-forward (7) gives a smooth triangle, but the corrugations return when the resonance "
-              "moves (added mass)", f"RMS {v['ol_ff']['rms_pct']:.3f} % nominal, {v['ol_ff_p']['rms_pct']:.2f} % "
-              f"with the resonance x {PERTURB}")
-    rep.numbers["voltage_controller"] = _controller_bode(rep.path(f[3]), cfg, "voltage drive: PVPF controller (Fig. 11)")
+    rep.claim(
+        "6-7",
+        "open-loop triangle (30 V, 40 Hz, y+ earthed): d_x corrugated, the harmonics near the "
+        "resonance amplified; d_y a triangle of negligible amplitude (weak coupling)",
+        f"h21 {v['ol']['h21_db']:+.1f} dB against DC, RMS error {v['ol']['rms_pct']:.2f} % of "
+        f"range; d_y peak-to-peak {dy_pct:.2f} % of d_x's, but mostly the 840 Hz ripple on a small "
+        "triangle: the coupling we assume at the resonance "
+        f"({ol.cross['x']['d']['at_resonance_db']:+.0f} dB) is likely stronger than the paper's "
+        "tube had",
+    )
+    rep.claim(
+        "8-9",
+        "feed-forward (7) gives a smooth triangle, but the corrugations return when the resonance "
+        "moves (added mass)",
+        f"RMS {v['ol_ff']['rms_pct']:.3f} % nominal, {v['ol_ff_p']['rms_pct']:.2f} % "
+        f"with the resonance x {PERTURB}",
+    )
+    rep.numbers["voltage_controller"] = _controller_bode(
+        rep.path(f[3]), cfg, "voltage drive: PVPF controller (Fig. 11)"
+    )
     k = rep.numbers["voltage_controller"]
-    rep.claim("11", "the PVPF controller (53) from the pole placement (29)-(50)",
-              f"K(s) = ({k['gamma1']:.4g} s + {k['gamma2']:.4g}) / (s² + {k['two_xi_omega_c']:.5g} s + "
-              f"{k['omega_c_sq']:.5g})")
-    _damping_step(rep, run, "voltage", ol, cfg, f[4], "12-13, 15", "13, 15",
-                  "about 30 dB damping of the resonance, model and experiment, in G_vv and G_dv", ("G_vv", "G_dv"))
-    _tracking_figure(rep.path(f[5]), [runs["cl"], runs["cl_ff"], runs["cl_ff_p"]],
-                     "closed loop: PVPF, with the shaping (54), and with the added mass (Figs. 14, 16-17)")
-    rep.claim("14", "PVPF removes the corrugations; the triangle is still not smooth at the peaks",
-              f"h21 {v['cl']['h21_db']:+.1f} dB, RMS {v['cl']['rms_pct']:.2f} %")
-    rep.claim("16-17", "PVPF + shaped input (54): a smooth triangle, also with the added mass (robust)",
-              f"RMS {v['cl_ff']['rms_pct']:.4f} % nominal, {v['cl_ff_p']['rms_pct']:.3f} % with the resonance x {PERTURB}")
+    rep.claim(
+        "11",
+        "the PVPF controller (53) from the pole placement (29)-(50)",
+        f"K(s) = ({k['gamma1']:.4g} s + {k['gamma2']:.4g}) / (s² + {k['two_xi_omega_c']:.5g} s + "
+        f"{k['omega_c_sq']:.5g})",
+    )
+    _damping_step(
+        rep,
+        run,
+        "voltage",
+        ol,
+        cfg,
+        f[4],
+        "12-13, 15",
+        "13, 15",
+        "about 30 dB damping of the resonance, model and experiment, in G_vv and G_dv",
+        ("G_vv", "G_dv"),
+    )
+    _tracking_figure(
+        rep.path(f[5]),
+        [runs["cl"], runs["cl_ff"], runs["cl_ff_p"]],
+        "closed loop: PVPF, with the shaping (54), and with the added mass (Figs. 14, 16-17)",
+    )
+    rep.claim(
+        "14",
+        "PVPF removes the corrugations; the triangle is still not smooth at the peaks",
+        f"h21 {v['cl']['h21_db']:+.1f} dB, RMS {v['cl']['rms_pct']:.2f} %",
+    )
+    rep.claim(
+        "16-17",
+        "PVPF + shaped input (54): a smooth triangle, also with the added mass (robust)",
+        f"RMS {v['cl_ff']['rms_pct']:.4f} % nominal, {v['cl_ff_p']['rms_pct']:.3f} % with the "
+        f"resonance x {PERTURB}",
+    )
 
 
 def _hysteresis(rep: Report, run: Runner) -> None:
@@ -358,55 +486,105 @@ def _hysteresis(rep: Report, run: Runner) -> None:
     from piezo_scanner.app.plots import plot_loops
 
     def sim(cfg, spec):
-        res, m, _ = run(cfg.drive, spec, f"hysteresis: {cfg.drive} drive, sine {spec.amplitude:.3g} @ "
-                                         f"{spec.frequency_hz:g} Hz")
+        res, m, _ = run(
+            cfg.drive,
+            spec,
+            f"hysteresis: {cfg.drive} drive, sine {spec.amplitude:.3g} @ {spec.frequency_hz:g} Hz",
+        )
         return res, m
 
-    h = hysteresis_comparison(run.cfgs["voltage"], run.cfgs["charge"], amplitude_V=32.0,
-                              periods=3 if rep.settings.short else 4, runner=sim, low_frequency=False)
+    h = hysteresis_comparison(
+        run.cfgs["voltage"],
+        run.cfgs["charge"],
+        amplitude_V=32.0,
+        periods=3 if rep.settings.short else 4,
+        runner=sim,
+        low_frequency=False,
+    )
     loops = []
     for key, unit in (("voltage", "V"), ("charge", "uC")):
         r = h[key]
         u, d = last_period(r["run"], r["frequency_hz"], run.cfgs[key].rate_hz)
-        loops.append((f"{key} drive: hysteresis {r['width_pct']:.1f} %, loop against the drive "
-                      f"{r['io_width_pct']:.1f} %", u, d, unit))
-    plot_loops(rep.path(FIGURES["hysteresis"][0]), loops, "hysteresis: d_x against the drive, closed loop "
-                                                          "(Figs. 18-19)")
+        loops.append(
+            (
+                f"{key} drive: hysteresis {r['width_pct']:.1f} %, loop against the drive "
+                f"{r['io_width_pct']:.1f} %",
+                u,
+                d,
+                unit,
+            )
+        )
+    plot_loops(
+        rep.path(FIGURES["hysteresis"][0]),
+        loops,
+        "hysteresis: d_x against the drive, closed loop (Figs. 18-19)",
+    )
     rep.numbers["hysteresis_width_pct"] = {k: h[k]["width_pct"] for k in ("voltage", "charge")}
     rep.numbers["io_loop_width_pct"] = {k: h[k]["io_width_pct"] for k in ("voltage", "charge")}
-    rep.claim("18-19", "voltage drive shows hysteresis at higher amplitude; charge drive removes most of it",
-              f"hysteresis (d_x against the linear instrument's) {h['voltage']['width_pct']:.1f} % (voltage) against "
-              f"{h['charge']['width_pct']:.2f} % (charge) of the range, same displacement; the loop of d_x against "
-              f"the drive, as Fig. 18 plots it, {h['voltage']['io_width_pct']:.1f} % against "
-              f"{h['charge']['io_width_pct']:.1f} % (with the linear phase lag)")
+    rep.claim(
+        "18-19",
+        "voltage drive shows hysteresis at higher amplitude; charge drive removes most of it",
+        f"hysteresis (d_x against the linear instrument's) {h['voltage']['width_pct']:.1f} % "
+        f"(voltage) against {h['charge']['width_pct']:.2f} % (charge) of the range, same "
+        "displacement; the loop of d_x against the drive, as Fig. 18 plots it, "
+        f"{h['voltage']['io_width_pct']:.1f} % against {h['charge']['io_width_pct']:.1f} % (with "
+        "the linear phase lag)",
+    )
 
 
 def _charge(rep: Report, run: Runner) -> None:
     s = rep.settings
     f = FIGURES["charge"]
     ol, cfg = _identify_open_loop(rep, run, "charge", "22-23", "Table II", f[0])
-    rep.numbers["charge_controller"] = _controller_bode(rep.path(f[1]), cfg, "charge drive: PVPF controller (Fig. 24)")
-    _damping_step(rep, run, "charge", ol, cfg, f[2], "25-27", "26-27", "about 30 dB damping under charge drive too",
-                  ("G_qq", "G_dq"))
+    rep.numbers["charge_controller"] = _controller_bode(
+        rep.path(f[1]), cfg, "charge drive: PVPF controller (Fig. 24)"
+    )
+    _damping_step(
+        rep,
+        run,
+        "charge",
+        ol,
+        cfg,
+        f[2],
+        "25-27",
+        "26-27",
+        "about 30 dB damping under charge drive too",
+        ("G_qq", "G_dq"),
+    )
     q = s.charge_amplitude_uC
     panels = []
-    for key, label, spec in (("cl_ff", f"PVPF + feed-forward (54), {q:g} uC",
-                              _tri(s, amplitude=q, feedforward="closed-loop")),
-                             ("cl_ff_p", f"PVPF + feed-forward (54), {q:g} uC, perturbed",
-                              _tri(s, amplitude=q, feedforward="closed-loop", perturb=PERTURB))):
+    for key, label, spec in (
+        (
+            "cl_ff",
+            f"PVPF + feed-forward (54), {q:g} uC",
+            _tri(s, amplitude=q, feedforward="closed-loop"),
+        ),
+        (
+            "cl_ff_p",
+            f"PVPF + feed-forward (54), {q:g} uC, perturbed",
+            _tri(s, amplitude=q, feedforward="closed-loop", perturb=PERTURB),
+        ),
+    ):
         # under charge drive the leak of the amplifier (f_c) settles slowly: scan longer
         spec.duration_s = max(spec.duration_s, 0.3 if s.short else 0.6)
         res, m, c = run("charge", spec, f"charge: {label}")
         panels.append((label, res, c, m, s.frequency_hz))
-        rep.numbers.setdefault("charge_scans", {})[key] = {"rms_pct": _rms(m), "hysteresis_width_pct":
-                                                           m["hysteresis_width_pct"]}
+        rep.numbers.setdefault("charge_scans", {})[key] = {
+            "rms_pct": _rms(m),
+            "hysteresis_width_pct": m["hysteresis_width_pct"],
+        }
     _tracking_figure(rep.path(f[3]), panels, "charge drive, closed loop with the shaping (Fig. 28)")
     c = rep.numbers["charge_scans"]
-    rep.claim("28", "charge drive + PVPF + shaping: a smooth triangle at large amplitude, free of hysteresis",
-              f"RMS {c['cl_ff']['rms_pct']:.3f} % at {q:g} uC, {c['cl_ff_p']['rms_pct']:.3f} % perturbed: smooth, "
-              f"but {c['cl_ff']['rms_pct'] / rep.numbers['voltage_scans']['cl_ff']['rms_pct']:.0f} times the "
-              f"voltage-drive figure at {s.amplitude_V:g} V; at {q:g} uC the electrode passes the hysteresis "
-              "thresholds and the emulator's compliance voltage leaves out the tube's strain voltage (README)")
+    rep.claim(
+        "28",
+        "charge drive + PVPF + shaping: a smooth triangle at large amplitude, free of hysteresis",
+        f"RMS {c['cl_ff']['rms_pct']:.3f} % at {q:g} uC, {c['cl_ff_p']['rms_pct']:.3f} % "
+        "perturbed: smooth, but "
+        f"{c['cl_ff']['rms_pct'] / rep.numbers['voltage_scans']['cl_ff']['rms_pct']:.0f} times the "
+        f"voltage-drive figure at {s.amplitude_V:g} V; at {q:g} uC the electrode passes the "
+        "hysteresis thresholds and the emulator's compliance voltage leaves out the tube's strain "
+        "voltage (README)",
+    )
 
 
 def _images(rep: Report, run: Runner) -> None:
@@ -414,13 +592,25 @@ def _images(rep: Report, run: Runner) -> None:
 
     s = rep.settings
     path = rep.path(FIGURES["images"][0])
-    out = afm_image.report_images(run.cfgs["voltage"], path, lines=s.image_lines,
-                                  amplitude_V=s.amplitude_V, frequency_hz=s.frequency_hz,
-                                  runner=(None if s.offline else lambda spec, label: run("voltage", spec, label)[:2]))
+    out = afm_image.report_images(
+        run.cfgs["voltage"],
+        path,
+        lines=s.image_lines,
+        amplitude_V=s.amplitude_V,
+        frequency_hz=s.frequency_hz,
+        runner=(None if s.offline else lambda spec, label: run("voltage", spec, label)[:2]),
+    )
     rep.numbers["afm_images"] = out
-    rep.claim("(beyond the paper)", "what the corrugations do to an AFM image",
-              "; ".join(f"{k}: edge ripple {_nm(v['edge_ripple_nm'])}, RMS height error {_nm(v['rms_error_nm'])}"
-                        for k, v in out.items()) + " (a diagonal 20 nm step; the error includes the pixel size)")
+    rep.claim(
+        "(beyond the paper)",
+        "what the corrugations do to an AFM image",
+        "; ".join(
+            f"{k}: edge ripple {_nm(v['edge_ripple_nm'])}, RMS height error "
+            f"{_nm(v['rms_error_nm'])}"
+            for k, v in out.items()
+        )
+        + " (a diagonal 20 nm step; the error includes the pixel size)",
+    )
 
 
 def _nm(v) -> str:
@@ -432,19 +622,34 @@ def write_markdown(rep: Report) -> str:
     directory; returns its path.
     """
     s = rep.settings
-    lines = ["# piezo_scanner: the paper's experiments on the emulator", "",
-             "Bhikkaji, Ratnam, Fleming, Moheimani, *High-performance control of piezoelectric tube scanners*, "
-             "IEEE TCST 15(5), 2007, reproduced on the emulated instrument.", "",
-             f"- runs: {rep.runs} ({'offline simulator' if s.offline else 'ROS 2 graph, nodes composed, lock-step'}), "
-             f"{rep.samples} samples in all, {time.monotonic() - rep.t0:.0f} s wall"
-             + (" - SHORT setting (CI): short sweeps and scans, coarse figures" if s.short else "")
-             + (" - **INTERRUPTED**: only the experiments above the break are in" if rep.interrupted else ""),
-             "- figures: the PNG files next to this file, named after the paper's figure numbers", "",
-             "| Figs. | the paper | the emulator |", "|---|---|---|"]
+    lines = [
+        "# piezo_scanner: the paper's experiments on the emulator",
+        "",
+        "Bhikkaji, Ratnam, Fleming, Moheimani, *High-performance control of piezoelectric tube "
+        "scanners*, IEEE TCST 15(5), 2007, reproduced on the emulated instrument.",
+        "",
+        f"- runs: {rep.runs} "
+        f"({'offline simulator' if s.offline else 'ROS 2 graph, nodes composed, lock-step'}), "
+        f"{rep.samples} samples in all, {time.monotonic() - rep.t0:.0f} s wall"
+        + (" - SHORT setting (CI): short sweeps and scans, coarse figures" if s.short else "")
+        + (
+            " - **INTERRUPTED**: only the experiments above the break are in"
+            if rep.interrupted
+            else ""
+        ),
+        "- figures: the PNG files next to this file, named after the paper's figure numbers",
+        "",
+        "| Figs. | the paper | the emulator |",
+        "|---|---|---|",
+    ]
     for figs, paper, ours in rep.rows:
         lines.append(f"| {figs} | {paper} | {ours} |")
-    lines += ["", "All numbers are in `report.json`. The emulator's cross-coupling and hysteresis parameters are "
-              "our assumptions (see `config/voltage.yaml`); the paper gives no fits for them.", ""]
+    lines += [
+        "",
+        "All numbers are in `report.json`. The emulator's cross-coupling and hysteresis parameters "
+        "are our assumptions (see `config/voltage.yaml`); the paper gives no fits for them.",
+        "",
+    ]
     for group, names in FIGURES.items():
         lines.append(f"## {group}")
         lines += [f"![{n}]({n})" for n in names]
@@ -455,8 +660,13 @@ def write_markdown(rep: Report) -> str:
     return path
 
 
-def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "config/voltage.yaml",
-                charge: str = "config/charge.yaml", progress=sys.stderr) -> Report:
+def make_report(
+    out_dir: str,
+    settings: Settings | None = None,
+    voltage: str = "config/voltage.yaml",
+    charge: str = "config/charge.yaml",
+    progress=sys.stderr,
+) -> Report:
     """Run the paper's experiments (voltage drive, hysteresis, charge drive, AFM images) with the
     configs ``voltage`` and ``charge``; the PNGs, report.json and report.md go to ``out_dir``.
     Progress lines go to ``progress`` (None: none). A PiezoScannerError for an amplitude
@@ -465,8 +675,10 @@ def make_report(out_dir: str, settings: Settings | None = None, voltage: str = "
     """
     settings = settings or Settings()
     if not (math.isfinite(settings.amplitude_V) and 0 < settings.amplitude_V <= 35):
-        raise PiezoScannerError(f"parameter '--amplitude': {settings.amplitude_V} (accepted: (0, 35] V: the "
-                                "paper's scans stay below the hysteresis of the amplifier)")
+        raise PiezoScannerError(
+            f"parameter '--amplitude': {settings.amplitude_V} (accepted: (0, 35] V: the "
+            "paper's scans stay below the hysteresis of the amplifier)"
+        )
     os.makedirs(out_dir, exist_ok=True)
     rep = Report(out_dir, settings)
     rep.numbers["settings"] = {"short": settings.short, "offline": settings.offline}

@@ -1,9 +1,11 @@
-"""Synthetic AFM samples: heights in m as functions of (x_m, y_m) arrays, added with ``+`` (:mod:`afm_image`).
+"""Synthetic AFM samples: heights in m as functions of (x_m, y_m) arrays, added with ``+``
+(:mod:`afm_image`).
 
-:class:`Flat`, :class:`Step` (one straight edge, diagonal by default, so that every scan line crosses
-it at another x), :class:`Grating` (calibration ridges or pillars), :class:`Particles`;
+:class:`Flat`, :class:`Step` (one straight edge, diagonal by default, so that every scan line
+crosses it at another x), :class:`Grating` (calibration ridges or pillars), :class:`Particles`;
 :func:`calibration_sample` is a grating and three particles sized to a scan range.
 """
+
 from __future__ import annotations
 
 import math
@@ -15,8 +17,8 @@ from piezo_scanner.core.errors import refuse
 
 
 class Surface:
-    """A sample: ``surface(x_m, y_m)`` gives the height (m) at those points (arrays broadcast). Add surfaces
-    with ``+``."""
+    """A sample: ``surface(x_m, y_m)`` gives the height (m) at those points (arrays broadcast). Add
+    surfaces with ``+``."""
 
     def __call__(self, x_m, y_m) -> np.ndarray:
         raise NotImplementedError
@@ -63,9 +65,10 @@ class Flat(Surface):
 
 @dataclass(frozen=True)
 class Step(Surface):
-    """A single sharp step of ``height_m``; its edge is the straight line through ``point_m`` at ``angle_rad``
-    from the x axis (default pi/4, a diagonal: every scan line crosses it at a different x). The high side is
-    on the right of the edge's direction, i.e. at larger x when 0 < angle < pi."""
+    """A single sharp step of ``height_m``; its edge is the straight line through ``point_m`` at
+    ``angle_rad`` from the x axis (default pi/4, a diagonal: every scan line crosses it at a
+    different x). The high side is on the right of the edge's direction, i.e. at larger x when 0 <
+    angle < pi."""
 
     height_m: float = 20e-9
     point_m: tuple[float, float] = (0.0, 0.0)
@@ -83,16 +86,19 @@ class Step(Surface):
         """The x of the edge at ``y_m``; needs an edge that scan lines cross (sin(angle) != 0)."""
         s = math.sin(self.angle_rad)
         if abs(s) < 1e-9:
-            refuse("angle_rad", self.angle_rad, "an edge that the x scan lines cross: sin(angle) != 0")
+            refuse(
+                "angle_rad", self.angle_rad, "an edge that the x scan lines cross: sin(angle) != 0"
+            )
         x0, y0 = self.point_m
         return x0 + (np.asarray(y_m, float) - y0) * math.cos(self.angle_rad) / s
 
 
 @dataclass(frozen=True)
 class Grating(Surface):
-    """A calibration grating: square ridges of ``height_m``, ``period_m`` and ``duty`` (ridge width / period),
-    ridges along y (each scan line crosses them); ``two_d``: square pillars on a square lattice instead.
-    The lattice is turned by ``angle_rad`` about ``origin_m`` (a sample is rarely mounted square)."""
+    """A calibration grating: square ridges of ``height_m``, ``period_m`` and ``duty`` (ridge width
+    / period), ridges along y (each scan line crosses them); ``two_d``: square pillars on a square
+    lattice instead. The lattice is turned by ``angle_rad`` about ``origin_m`` (a sample is rarely
+    mounted square)."""
 
     period_m: float = 1e-6
     height_m: float = 20e-9
@@ -120,8 +126,9 @@ class Grating(Surface):
 
 @dataclass(frozen=True)
 class Particles(Surface):
-    """Round bumps of ``height_m`` at ``centres_m`` [(x, y), ...]: ``shape`` 'gaussian' (``radius_m`` is the
-    standard deviation) or 'cap', a spherical cap of base radius ``radius_m``. Overlaps take the highest."""
+    """Round bumps of ``height_m`` at ``centres_m`` [(x, y), ...]: ``shape`` 'gaussian'
+    (``radius_m`` is the standard deviation) or 'cap', a spherical cap of base radius ``radius_m``.
+    Overlaps take the highest."""
 
     centres_m: tuple = ((0.0, 0.0),)
     radius_m: float = 100e-9
@@ -151,17 +158,30 @@ class Particles(Surface):
         return out if self.height_m > 0 else -out  # a negative height: pits
 
 
-DIAGONAL_STEP = Step(height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4)  # the edge-ripple probe
+DIAGONAL_STEP = Step(
+    height_m=20e-9, point_m=(0.0, 0.0), angle_rad=math.pi / 4
+)  # the edge-ripple probe
 
 
 def calibration_sample(range_m: float, height_m: float = 20e-9) -> Surface:
-    """A sample for a scan of ``range_m`` (full width, centred on 0): a 2-D pillar grating of four periods
-    across the range, turned by 10 degrees so that its edges run across the rows, and three particles."""
+    """A sample for a scan of ``range_m`` (full width, centred on 0): a 2-D pillar grating of four
+    periods across the range, turned by 10 degrees so that its edges run across the rows, and three
+    particles."""
     if not (range_m > 0 and math.isfinite(range_m)):
         refuse("range_m", range_m, "a scan range > 0 m")
     L = float(range_m)
-    grating = Grating(period_m=L / 4, height_m=height_m, duty=0.5, two_d=True, origin_m=(-L / 2, -L / 2),
-                      angle_rad=math.radians(10.0))
-    dots = Particles(centres_m=((-0.22 * L, 0.27 * L), (0.18 * L, -0.2 * L), (0.31 * L, 0.33 * L)),
-                     radius_m=L / 30, height_m=1.5 * height_m, shape="gaussian")
+    grating = Grating(
+        period_m=L / 4,
+        height_m=height_m,
+        duty=0.5,
+        two_d=True,
+        origin_m=(-L / 2, -L / 2),
+        angle_rad=math.radians(10.0),
+    )
+    dots = Particles(
+        centres_m=((-0.22 * L, 0.27 * L), (0.18 * L, -0.2 * L), (0.31 * L, 0.33 * L)),
+        radius_m=L / 30,
+        height_m=1.5 * height_m,
+        shape="gaussian",
+    )
     return Flat(0.0) + grating + dots

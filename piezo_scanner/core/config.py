@@ -4,6 +4,7 @@ The files are in the ROS 2 params format (``node: {ros__parameters: {...}}``,
 ``/**`` for every node); nested maps flatten to dotted parameter names, as
 rclpy does (``plant.G_vv.k1``).
 """
+
 from __future__ import annotations
 
 import math
@@ -17,7 +18,8 @@ from piezo_scanner.core.errors import ConfigError, PiezoScannerError
 
 
 class _Loader(yaml.SafeLoader):
-    """YAML as ROS 2 reads a params file: '1e7' and '2.5e-3' are floats (YAML 1.1 needs '1.0e+7')."""
+    """YAML as ROS 2 reads a params file: '1e7' and '2.5e-3' are floats (YAML 1.1 needs
+    '1.0e+7')."""
 
 
 _Loader.add_implicit_resolver(
@@ -26,11 +28,14 @@ _Loader.add_implicit_resolver(
     list("-+0123456789"),
 )
 
-PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the piezo_scanner package
+PACKAGE_DIR = os.path.dirname(
+    os.path.dirname(os.path.abspath(__file__))
+)  # the piezo_scanner package
 
 
 def _package_config_dir() -> str:
-    """config/ of the checkout (editable install), else share/piezo_scanner/config of a colcon install."""
+    """config/ of the checkout (editable install), else share/piezo_scanner/config of a colcon
+    install."""
     here = os.path.join(os.path.dirname(PACKAGE_DIR), "config")
     if os.path.isdir(here):
         return here
@@ -68,9 +73,13 @@ def read_yaml(path: str) -> Any:
     except IsADirectoryError:
         raise ConfigError("config", f"{path} is a directory", "a ROS 2 params YAML file") from None
     except OSError as exc:
-        raise ConfigError("config", f"cannot read {path}: {exc.strerror}", "a readable ROS 2 params YAML file") from None
+        raise ConfigError(
+            "config", f"cannot read {path}: {exc.strerror}", "a readable ROS 2 params YAML file"
+        ) from None
     except UnicodeDecodeError:
-        raise ConfigError("config", f"{path} is not UTF-8 text", "a ROS 2 params YAML file") from None
+        raise ConfigError(
+            "config", f"{path} is not UTF-8 text", "a ROS 2 params YAML file"
+        ) from None
     except yaml.YAMLError as exc:
         raise _invalid_yaml(path, exc) from None
 
@@ -92,8 +101,8 @@ def load_params(path: str, node: str = "/**") -> dict[str, Any]:
 
 
 def params_from_text(text: str, where: str, node: str = "/**") -> dict[str, Any]:
-    """:func:`load_params` of the text of a params file (a recording keeps its config's text); ``where``
-    names it in errors."""
+    """:func:`load_params` of the text of a params file (a recording keeps its config's text);
+    ``where`` names it in errors."""
     try:
         doc = yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader)
     except yaml.YAMLError as exc:
@@ -102,9 +111,12 @@ def params_from_text(text: str, where: str, node: str = "/**") -> dict[str, Any]
 
 
 def params_of(doc: Any, path: str, node: str = "/**") -> dict[str, Any]:
-    """The flattened ``ros__parameters`` of ``node`` in a parsed params file (``path`` names it in errors)."""
+    """The flattened ``ros__parameters`` of ``node`` in a parsed params file (``path`` names it
+    in errors)."""
     if not isinstance(doc, Mapping):
-        raise ConfigError("config", f"{path} holds no parameter sections", "node_name: {ros__parameters: {...}}")
+        raise ConfigError(
+            "config", f"{path} holds no parameter sections", "node_name: {ros__parameters: {...}}"
+        )
     params: dict[str, Any] = {}
     names = ["/**", node.lstrip("/"), "/" + node.lstrip("/")] if node != "/**" else ["/**"]
     found = False
@@ -113,43 +125,65 @@ def params_of(doc: Any, path: str, node: str = "/**") -> dict[str, Any]:
         if section is None:
             continue
         if not isinstance(section, Mapping) or "ros__parameters" not in section:
-            raise ConfigError(f"{name}.ros__parameters", f"missing in {path}", "a map of parameters")
+            raise ConfigError(
+                f"{name}.ros__parameters", f"missing in {path}", "a map of parameters"
+            )
         body = section["ros__parameters"] or {}
         if not isinstance(body, Mapping):
-            raise ConfigError(f"{name}.ros__parameters", f"is {body!r} in {path}", "a map of parameters")
+            raise ConfigError(
+                f"{name}.ros__parameters", f"is {body!r} in {path}", "a map of parameters"
+            )
         params.update(flatten(body))
         found = True
     if not found:
         sections = "'/**'" if node == "/**" else f"'/**' or '{node}'"
-        raise ConfigError("config", f"{path} has no {sections} section", "node_name: {ros__parameters: {...}}")
+        raise ConfigError(
+            "config", f"{path} has no {sections} section", "node_name: {ros__parameters: {...}}"
+        )
     return params
 
 
 def resolve_config(name_or_path: str) -> str:
-    """A path as given, or a bare name ('voltage'), or config/<name>.yaml, looked up in the package's config/."""
+    """A path as given, or a bare name ('voltage'), or config/<name>.yaml, looked up in the
+    package's config/."""
     if os.path.exists(name_or_path):
         return name_or_path
     name = name_or_path if name_or_path.endswith(".yaml") else name_or_path + ".yaml"
     # a bare name, or the package's own relative path (config/voltage.yaml) run from elsewhere
-    for candidate in (os.path.join(PACKAGE_CONFIG_DIR, name),
-                      os.path.join(PACKAGE_CONFIG_DIR, os.path.basename(name))
-                      if os.path.dirname(name) == "config" else ""):
+    for candidate in (
+        os.path.join(PACKAGE_CONFIG_DIR, name),
+        os.path.join(PACKAGE_CONFIG_DIR, os.path.basename(name))
+        if os.path.dirname(name) == "config"
+        else "",
+    ):
         if candidate and os.path.exists(candidate):
             return candidate
     return name_or_path
 
 
 def cfg_path(config: str, option: str = "--config") -> str:
-    """The params file ``config`` names (see :func:`resolve_config`); an error naming ``option`` if none."""
+    """The params file ``config`` names (see :func:`resolve_config`); an error naming ``option``
+    if none."""
     path = resolve_config(config)
     if not os.path.exists(path):
-        raise PiezoScannerError(f"parameter '{option}': file not found: {config} (accepted: a ROS 2 params YAML file)")
+        raise PiezoScannerError(
+            f"parameter '{option}': file not found: {config} (accepted: a ROS 2 params YAML file)"
+        )
     return path
 
 
-def get_float(params: Mapping[str, Any], name: str, *, low: float = -math.inf, high: float = math.inf,
-              low_open: bool = False, high_open: bool = False, unit: str = "") -> float:
-    """A finite float parameter within [low, high] (open ends where asked), or a ConfigError naming it."""
+def get_float(
+    params: Mapping[str, Any],
+    name: str,
+    *,
+    low: float = -math.inf,
+    high: float = math.inf,
+    low_open: bool = False,
+    high_open: bool = False,
+    unit: str = "",
+) -> float:
+    """A finite float parameter within [low, high] (open ends where asked), or a ConfigError
+    naming it."""
     accepted = _range_text(low, high, low_open, high_open, unit)
     if name not in params:
         raise ConfigError(name, "missing", accepted)
@@ -164,7 +198,9 @@ def get_float(params: Mapping[str, Any], name: str, *, low: float = -math.inf, h
     return value
 
 
-def get_choice(params: Mapping[str, Any], name: str, choices: tuple[str, ...], default: str | None = None) -> str:
+def get_choice(
+    params: Mapping[str, Any], name: str, choices: tuple[str, ...], default: str | None = None
+) -> str:
     """A string parameter that must be one of ``choices``."""
     value = params.get(name, default)
     if value is None:
@@ -185,11 +221,13 @@ def _range_text(low: float, high: float, low_open: bool, high_open: bool, unit: 
     return f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}{u}"
 
 
-def check_known(params: Mapping[str, Any], defaults: Mapping[str, Any], where: str,
-                also: tuple[str, ...] = ()) -> None:
-    """A ConfigError for the first parameter of ``params`` that no node has (not in ``defaults`` nor ``also``,
-    e.g. ``ros.parameters.OTHER_NODE_PARAMS``), or whose value is not of its default's type, as a node refuses
-    it when it declares it (``enabled: "false"`` is a string, not a bool; an integer is taken for a float)."""
+def check_known(
+    params: Mapping[str, Any], defaults: Mapping[str, Any], where: str, also: tuple[str, ...] = ()
+) -> None:
+    """A ConfigError for the first parameter of ``params`` that no node has (not in ``defaults`` nor
+    ``also``, e.g. ``ros.parameters.OTHER_NODE_PARAMS``), or whose value is not of its default's
+    type, as a node refuses it when it declares it (``enabled: "false"`` is a string, not a bool; an
+    integer is taken for a float)."""
     import difflib
 
     for name in sorted(params):
@@ -198,8 +236,12 @@ def check_known(params: Mapping[str, Any], defaults: Mapping[str, Any], where: s
             if name in also:
                 continue
             close = difflib.get_close_matches(name, list(defaults), n=1)
-            raise ConfigError(name, f"unknown parameter in {where}" + (f" (did you mean '{close[0]}'?)" if close else ""),
-                              "the parameters of config/voltage.yaml; `ros2 param list` on a node shows them")
+            raise ConfigError(
+                name,
+                f"unknown parameter in {where}"
+                + (f" (did you mean '{close[0]}'?)" if close else ""),
+                "the parameters of config/voltage.yaml; `ros2 param list` on a node shows them",
+            )
         default = defaults[name]
         if isinstance(default, bool):
             ok = isinstance(value, bool)
@@ -214,6 +256,12 @@ def check_known(params: Mapping[str, Any], defaults: Mapping[str, Any], where: s
         else:
             ok = True
         if not ok:
-            kind = {bool: "a bool (true | false, unquoted)", int: "an integer", float: "a number", str: "a string",
-                    list: "a list", tuple: "a list"}[type(default)]
+            kind = {
+                bool: "a bool (true | false, unquoted)",
+                int: "an integer",
+                float: "a number",
+                str: "a string",
+                list: "a list",
+                tuple: "a list",
+            }[type(default)]
             raise ConfigError(name, f"{value!r} in {where} is a {type(value).__name__}", kind)

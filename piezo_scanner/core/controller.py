@@ -6,6 +6,7 @@ measurements up to k-1, so the lock-step loop has no algebraic loop. Each axis h
 controller; both use the same design (the tube is symmetric, Section II). The loop is
 ``u[k] = z[k] + r[k]`` (12) with ``v = V_-`` (13).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,7 +29,9 @@ class AxisController:
 
     def __post_init__(self):
         if np.any(self.sys.D):
-            raise PiezoScannerError("the loop needs a strictly proper discrete controller (D = 0): use ZOH")
+            raise PiezoScannerError(
+                "the loop needs a strictly proper discrete controller (D = 0): use ZOH"
+            )
         a, b, c = self.sys.A, self.sys.B, self.sys.C
         self._a = (float(a[0, 0]), float(a[0, 1]), float(a[1, 0]), float(a[1, 1]))
         self._b = (float(b[0, 0]), float(b[1, 0]))
@@ -50,17 +53,22 @@ class AxisController:
 
 
 class LoopController:
-    """Both axes; switchable at a sample boundary between off and on (state reset on switching on)."""
+    """Both axes; switchable at a sample boundary between off and on (state reset on switching
+    on)."""
 
     def __init__(self, design_: PVPFDesign | None, dt: float, enabled: bool = True):
         self.design = design_
         self.dt = dt
-        self.axes = [AxisController(zoh(design_.state_space(), dt)) for _ in range(2)] if design_ else []
+        self.axes = (
+            [AxisController(zoh(design_.state_space(), dt)) for _ in range(2)] if design_ else []
+        )
         self.enabled = bool(design_) and enabled
 
     def set_enabled(self, on: bool) -> None:
         if on and not self.axes:
-            raise PiezoScannerError("parameter 'controller': no controller was designed (controller type 'off')")
+            raise PiezoScannerError(
+                "parameter 'controller': no controller was designed (controller type 'off')"
+            )
         if on and not self.enabled:
             for a in self.axes:
                 a.reset()
@@ -87,9 +95,12 @@ class LoopController:
 
 
 def design_for(axis: AxisModel, mode: str, shift_rad_s: float = 2000.0) -> PVPFDesign | None:
-    """The controller of ``mode`` for the nominal axis model, poles shifted by ``shift_rad_s`` (eq. 52)."""
+    """The controller of ``mode`` for the nominal axis model, poles shifted by ``shift_rad_s``
+    (eq. 52)."""
     if mode not in MODES:
-        raise PiezoScannerError(f"parameter 'controller': unknown value {mode!r} (accepted: {' | '.join(MODES)})")
+        raise PiezoScannerError(
+            f"parameter 'controller': unknown value {mode!r} (accepted: {' | '.join(MODES)})"
+        )
     if mode == "off":
         return None
     return design(axis, mode, shifted_poles(axis, shift_rad_s))

@@ -1,10 +1,12 @@
-"""Sampled-data versions of plant and controller at the loop rate (20 kHz on the paper's dSPACE board).
+"""Sampled-data versions of plant and controller at the loop rate (20 kHz on the paper's dSPACE
+board).
 
 * ZOH: exact, by the matrix exponential of the augmented matrix ``[[A, B], [0, 0]] T``.
 * Tustin: the bilinear map ``s = (2/T)(z - 1)/(z + 1)``, through :func:`scipy.signal.cont2discrete`.
 
 The plant is always ZOH-discretized: a DAC holds the drive between samples.
 """
+
 from __future__ import annotations
 
 import math
@@ -36,7 +38,9 @@ def zoh(sys: StateSpace, dt: float) -> StateSpace:
 
 
 def tustin(sys: StateSpace, dt: float) -> StateSpace:
-    from scipy.signal import cont2discrete  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+    from scipy.signal import (
+        cont2discrete,
+    )  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
 
     Ad, Bd, Cd, Dd, _ = cont2discrete((sys.A, sys.B, sys.C, sys.D), dt, method="bilinear")
     return StateSpace(Ad, Bd, Cd, Dd, dt)
@@ -47,19 +51,25 @@ def discretize(sys: StateSpace, dt: float, method: str) -> StateSpace:
         return zoh(sys, dt)
     if method == "tustin":
         return tustin(sys, dt)
-    raise PiezoScannerError(f"parameter 'method': unknown value {method!r} (accepted: {' | '.join(METHODS)})")
+    raise PiezoScannerError(
+        f"parameter 'method': unknown value {method!r} (accepted: {' | '.join(METHODS)})"
+    )
 
 
-# --- the first-order lag of the amplifiers and the sensors ----------------------------------------------------
+# --- the first-order lag of the amplifiers and the sensors
+# ----------------------------------------------------
+
 
 def lag_pole(bandwidth_hz: float, dt: float) -> float:
-    """The pole a = exp(-2 pi f dt) of a first-order low-pass of ``bandwidth_hz`` (Hz) held over a sample of
-    ``dt`` (s), exactly: y[k] = a y[k-1] + (1 - a) u[k], i.e. (1 - a) / (1 - a z^-1). 0 (no lag) for 0 Hz."""
+    """The pole a = exp(-2 pi f dt) of a first-order low-pass of ``bandwidth_hz`` (Hz) held over a
+    sample of ``dt`` (s), exactly: y[k] = a y[k-1] + (1 - a) u[k], i.e. (1 - a) / (1 - a z^-1). 0
+    (no lag) for 0 Hz."""
     return math.exp(-2 * math.pi * bandwidth_hz * dt) if bandwidth_hz > 0 else 0.0
 
 
 def lag_state_space(bandwidth_hz: float, dt: float, gain: float = 1.0, n: int = 1) -> StateSpace:
-    """``gain`` times the lag of :func:`lag_pole` on ``n`` channels, as a discrete state space (no state at 0 Hz)."""
+    """``gain`` times the lag of :func:`lag_pole` on ``n`` channels, as a discrete state space
+    (no state at 0 Hz)."""
     a = lag_pole(bandwidth_hz, dt)
     eye = np.eye(n)
     if not a:
@@ -72,4 +82,3 @@ def lag_response(bandwidth_hz: float, w: np.ndarray, dt: float) -> np.ndarray:
     a = lag_pole(bandwidth_hz, dt)
     w = np.asarray(w, float)
     return (1 - a) / (1 - a * np.exp(-1j * w * dt)) if a else np.ones_like(w, complex)
-

@@ -19,7 +19,8 @@ class ConfigError(PiezoScannerError):
 
 
 def refuse(name: str, value, accepted: str):
-    """Raise the ConfigError of ``value`` refused for parameter ``name``: "parameter 'name': value (accepted: ...)"."""
+    """Raise the ConfigError of ``value`` refused for parameter ``name``: "parameter 'name':
+    value (accepted: ...)"."""
     raise ConfigError(name, repr(value), accepted)
 
 
@@ -29,12 +30,15 @@ class InfeasibleDesign(PiezoScannerError):
     def __init__(self, constraint: str, request: str, detail: str):
         self.constraint = constraint
         self.request = request
-        super().__init__(f"constraint {constraint} violated by the pole request {request}: {detail}")
+        super().__init__(
+            f"constraint {constraint} violated by the pole request {request}: {detail}"
+        )
 
 
 def os_error_text(exc: OSError, where: str = "") -> str:
-    """One line for an OSError of a file the user named: what could not be done to which file, and what is
-    accepted. ``where`` names the file when the error does not (a write on an open file of a full disk)."""
+    """One line for an OSError of a file the user named: what could not be done to which file, and
+    what is accepted. ``where`` names the file when the error does not (a write on an open file of a
+    full disk)."""
     import errno
 
     path = exc.filename or where or "a file"
@@ -44,7 +48,12 @@ def os_error_text(exc: OSError, where: str = "") -> str:
     if exc.errno == errno.EROFS:
         return f"cannot write {path}: {reason} (accepted: an output on a writable file system)"
     if exc.errno in (errno.EACCES, errno.EPERM):
-        return f"cannot access {path}: {reason} (accepted: an output in a writable directory, a readable input)"
+        return (
+            f"cannot access {path}: {reason} "
+            "(accepted: an output in a writable directory, a readable input)"
+        )
     if exc.errno == errno.ENOENT:
-        return f"{path}: {reason} (accepted: an existing file, or an output in an existing directory)"
+        return (
+            f"{path}: {reason} (accepted: an existing file, or an output in an existing directory)"
+        )
     return f"{path}: {reason}"

@@ -5,6 +5,7 @@ precomputed ``O = [C; CA; ...; CA^(L-1)]``, the block Toeplitz ``T`` of Markov p
 ``W = [A^(L-1)B ... AB B]``. The inner work is matrix products (BLAS); only the block-start
 states are found in a Python loop, N/L steps. Results equal sample-by-sample stepping to round-off.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,14 +28,15 @@ class BlockSimulator:
         T = np.zeros((L * p, L * m))
         for i in range(L):
             for j in range(i + 1):
-                T[i * p:(i + 1) * p, j * m:(j + 1) * m] = markov[i - j]
+                T[i * p : (i + 1) * p, j * m : (j + 1) * m] = markov[i - j]
         self.T = T
         self.W = np.hstack([powers[L - 1 - j] @ B for j in range(L)])  # (n, L m)
         self.A, self.B = A, B
         self.n, self.m, self.p, self.L = n, m, p, L
 
     def run(self, u: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Outputs y (N, p) for inputs u (N, m) from state x0; and the state after the last sample."""
+        """Outputs y (N, p) for inputs u (N, m) from state x0; and the state after the last
+        sample."""
         u = np.asarray(u, float).reshape(len(u), self.m)
         N, L = u.shape[0], self.L
         nb = -(-N // L)
@@ -57,6 +59,8 @@ class BlockSimulator:
         return Y, x_end
 
 
-def simulate(sys: StateSpace, u: np.ndarray, x0: np.ndarray | None = None, block: int = 64) -> np.ndarray:
+def simulate(
+    sys: StateSpace, u: np.ndarray, x0: np.ndarray | None = None, block: int = 64
+) -> np.ndarray:
     """y (N, p) of the discrete system ``sys`` for inputs u (N, m)."""
     return BlockSimulator(sys, block).run(u, x0)[0]

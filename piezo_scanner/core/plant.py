@@ -12,6 +12,7 @@ Both drives have the same structure, eqs. (5)-(6) and (63)-(64):
 The state space follows eqs. (10)-(11): ``xddot + 2 zeta omega xdot + omega^2 x = Psi1 u``,
 ``y = Psi2 x + d u`` with ``Psi1 = k1``, ``Psi2 = 1``, ``d = d1``.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,7 +30,8 @@ CHANNEL_NAMES = {"voltage": ("G_vv", "G_dv"), "charge": ("G_qq", "G_dq")}
 
 @dataclass(frozen=True)
 class StateSpace:
-    """Continuous or discrete state space ``x' = A x + B u, y = C x + D u`` (dt is None when continuous)."""
+    """Continuous or discrete state space ``x' = A x + B u, y = C x + D u`` (dt is None when
+    continuous)."""
 
     A: np.ndarray
     B: np.ndarray
@@ -136,7 +138,9 @@ class AxisModel:
     def G_d(self, s: np.ndarray | complex) -> np.ndarray:
         """G_dv or G_dq, eq. (6) / (64), at the complex frequency s (rad/s): um per unit input."""
         s = np.asarray(s, complex)
-        return (self.c1 * s * s + self.c2 * s + self.c3) / (s * s + self.two_zeta_omega * s + self.omega_sq)
+        return (self.c1 * s * s + self.c2 * s + self.c3) / (
+            s * s + self.two_zeta_omega * s + self.omega_sq
+        )
 
     # --- state space, eqs. (10)-(11) --------------------------------------
     def state_space(self) -> StateSpace:
@@ -144,48 +148,83 @@ class AxisModel:
         a = self.two_zeta_omega
         A = np.array([[0.0, 1.0], [-self.omega_sq, -a]])
         B = np.array([[0.0], [self.Psi1]])
-        # G_d = c1 + ((c2 - c1 a) s + (c3 - c1 w^2)) / den, written on the shared state x = Psi1 u / den.
-        C = np.array([[self.Psi2, 0.0],
-                      [(self.c3 - self.c1 * self.omega_sq) / self.Psi1, (self.c2 - self.c1 * a) / self.Psi1]])
+        # G_d = c1 + ((c2 - c1 a) s + (c3 - c1 w^2)) / den, written on the shared state x = Psi1 u /
+        # den.
+        C = np.array(
+            [
+                [self.Psi2, 0.0],
+                [
+                    (self.c3 - self.c1 * self.omega_sq) / self.Psi1,
+                    (self.c2 - self.c1 * a) / self.Psi1,
+                ],
+            ]
+        )
         D = np.array([[self.d], [self.c1]])
         return StateSpace(A, B, C, D)
 
     def with_frequency_scaled(self, factor: float) -> "AxisModel":
         """The same mode at ``factor`` times the natural frequency, damping ratio and DC gains kept.
 
-        The form of the tube's two bending modes (:meth:`piezo_scanner.instrument.tube.TwoAxisTube.modes`,
-        ``omega_1,2^2 = omega^2 (1 +- mode_split)``): modes of one tube, taken with the same damping
-        ratio and the same DC gains. omega^2, k1, c3 scale with factor^2 (so that ``k1/omega^2`` and
-        ``c3/omega^2`` stay), 2 zeta omega and c2 with factor; d1, c1 stay. Not an added mass: that is
-        :meth:`with_added_mass`.
+        The form of the tube's two bending modes
+        (:meth:`piezo_scanner.instrument.tube.TwoAxisTube.modes`, ``omega_1,2^2 = omega^2 (1 +-
+        mode_split)``): modes of one tube, taken with the same damping ratio and the same DC gains.
+        omega^2, k1, c3 scale with factor^2 (so that ``k1/omega^2`` and ``c3/omega^2`` stay), 2 zeta
+        omega and c2 with factor; d1, c1 stay. Not an added mass: that is :meth:`with_added_mass`.
         """
         f2 = factor * factor
-        return AxisModel(self.drive, self.k1 * f2, self.two_zeta_omega * factor, self.omega_sq * f2,
-                         self.d1, self.c1, self.c2 * factor, self.c3 * f2)
+        return AxisModel(
+            self.drive,
+            self.k1 * f2,
+            self.two_zeta_omega * factor,
+            self.omega_sq * f2,
+            self.d1,
+            self.c1,
+            self.c2 * factor,
+            self.c3 * f2,
+        )
 
     def with_added_mass(self, alpha: float) -> "AxisModel":
-        """The tube with an added mass that moves the resonance frequency to ``alpha`` times omega (Figs. 9, 17).
+        """The tube with an added mass that moves the resonance frequency to ``alpha`` times omega
+        (Figs. 9, 17).
 
-        Same stiffness, same dashpot, mass m' = m / alpha^2: omega^2 = k/m and 2 zeta omega = c/m both
-        scale with alpha^2 (the damping ratio scales with alpha, the decay rate zeta omega with
-        alpha^2), and the modal residues, a force over the mass, with alpha^2 too. With
-        ``a2 = alpha^2``: ``k1' = a2 k1``, ``two_zeta_omega' = a2 two_zeta_omega``, ``omega_sq' = a2 omega_sq``
-        and, since ``G_d = c1 + ((c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)) / den`` has the residue
-        numerator ``(c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)``, ``c2' = a2 c2`` and ``c3' = a2 c3``. The
-        feed-throughs d1 and c1 stay, and so do the DC gains ``k1/omega^2 + d1`` and ``c3/omega^2``.
+        Same stiffness, same dashpot, mass m' = m / alpha^2: omega^2 = k/m and 2 zeta omega = c/m
+        both scale with alpha^2 (the damping ratio scales with alpha, the decay rate zeta omega with
+        alpha^2), and the modal residues, a force over the mass, with alpha^2 too. With ``a2 =
+        alpha^2``: ``k1' = a2 k1``, ``two_zeta_omega' = a2 two_zeta_omega``, ``omega_sq' = a2
+        omega_sq`` and, since ``G_d = c1 + ((c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)) / den``
+        has the residue numerator ``(c2 - c1 2 zeta omega) s + (c3 - c1 omega^2)``, ``c2' = a2 c2``
+        and ``c3' = a2 c3``. The feed-throughs d1 and c1 stay, and so do the DC gains ``k1/omega^2 +
+        d1`` and ``c3/omega^2``.
         """
         a2 = alpha * alpha
-        return AxisModel(self.drive, self.k1 * a2, self.two_zeta_omega * a2, self.omega_sq * a2,
-                         self.d1, self.c1, self.c2 * a2, self.c3 * a2)
+        return AxisModel(
+            self.drive,
+            self.k1 * a2,
+            self.two_zeta_omega * a2,
+            self.omega_sq * a2,
+            self.d1,
+            self.c1,
+            self.c2 * a2,
+            self.c3 * a2,
+        )
 
     def as_dict(self) -> dict[str, float | str]:
         """The drive and the seven parameters of Table I/II, by name (for JSON)."""
-        return {"drive": self.drive, "k1": self.k1, "two_zeta_omega": self.two_zeta_omega,
-                "omega_sq": self.omega_sq, "d1": self.d1, "c1": self.c1, "c2": self.c2, "c3": self.c3}
+        return {
+            "drive": self.drive,
+            "k1": self.k1,
+            "two_zeta_omega": self.two_zeta_omega,
+            "omega_sq": self.omega_sq,
+            "d1": self.d1,
+            "c1": self.c1,
+            "c2": self.c2,
+            "c3": self.c3,
+        }
 
 
 def axis_model_from_params(params: Mapping[str, Any], drive: str | None = None) -> AxisModel:
-    """The AxisModel of a flattened parameter map (see config/voltage.yaml), checked value by value."""
+    """The AxisModel of a flattened parameter map (see config/voltage.yaml), checked value by
+    value."""
     drive = drive or get_choice(params, "drive", DRIVES)
     if drive not in DRIVES:
         get_choice({"drive": drive}, "drive", DRIVES)
@@ -194,7 +233,9 @@ def axis_model_from_params(params: Mapping[str, Any], drive: str | None = None) 
     return AxisModel(
         drive=drive,
         k1=get_float(params, py + "k1", low=0.0, low_open=True),
-        two_zeta_omega=get_float(params, py + "two_zeta_omega", low=0.0, low_open=True, unit="rad/s"),
+        two_zeta_omega=get_float(
+            params, py + "two_zeta_omega", low=0.0, low_open=True, unit="rad/s"
+        ),
         omega_sq=get_float(params, py + "omega_sq", low=0.0, low_open=True, unit="rad^2/s^2"),
         d1=get_float(params, py + "d1"),
         c1=get_float(params, pd + "c1"),

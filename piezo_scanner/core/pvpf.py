@@ -19,6 +19,7 @@ family. The paper's double pair (52) is not in it. :func:`design_ppf` matches
 K1, K2 and K4 and lets K3 fall where it must; its real poles come from the
 interconnection (see :mod:`piezo_scanner.core.closed_loop`).
 """
+
 from __future__ import annotations
 
 import math
@@ -90,19 +91,27 @@ def check_pole_request(poles: Sequence[complex]) -> tuple[complex, ...]:
     """Four finite poles, closed under complex conjugation; a PiezoScannerError otherwise."""
     poles = tuple(complex(p) for p in poles)
     if len(poles) != 4:
-        raise PiezoScannerError(f"parameter 'poles': {len(poles)} given (accepted: exactly 4 closed-loop poles, rad/s)")
+        raise PiezoScannerError(
+            f"parameter 'poles': {len(poles)} given (accepted: exactly 4 closed-loop poles, rad/s)"
+        )
     for p in poles:
         if not (math.isfinite(p.real) and math.isfinite(p.imag)):
-            raise PiezoScannerError(f"parameter 'poles': {p} is not finite (accepted: finite complex numbers, rad/s)")
+            raise PiezoScannerError(
+                f"parameter 'poles': {p} is not finite (accepted: finite complex numbers, rad/s)"
+            )
     remaining = list(poles)
     while remaining:
         p = remaining.pop(0)
         if abs(p.imag) <= 1e-9 * max(1.0, abs(p)):
             continue
-        match = min(range(len(remaining)), key=lambda i: abs(remaining[i] - p.conjugate()), default=None)
+        match = min(
+            range(len(remaining)), key=lambda i: abs(remaining[i] - p.conjugate()), default=None
+        )
         if match is None or abs(remaining[match] - p.conjugate()) > 1e-6 * max(1.0, abs(p)):
             raise PiezoScannerError(
-                f"parameter 'poles': {p} has no conjugate partner (accepted: a set closed under conjugation)")
+                f"parameter 'poles': {p} has no conjugate partner (accepted: a set closed under "
+                "conjugation)"
+            )
         remaining.pop(match)
     return poles
 
@@ -110,7 +119,9 @@ def check_pole_request(poles: Sequence[complex]) -> tuple[complex, ...]:
 def shifted_poles(plant: AxisModel, shift_rad_s: float) -> tuple[complex, ...]:
     """The open-loop pole pair moved left by ``shift_rad_s``, as a double pair: eq. (52) / (66)."""
     if not (math.isfinite(shift_rad_s) and shift_rad_s > 0):
-        raise PiezoScannerError(f"parameter 'shift': {shift_rad_s} (accepted: a finite number > 0 rad/s)")
+        raise PiezoScannerError(
+            f"parameter 'shift': {shift_rad_s} (accepted: a finite number > 0 rad/s)"
+        )
     p = plant.poles()
     p_up = p[np.argmax(p.imag)] - shift_rad_s
     return (p_up, p_up.conjugate(), p_up, p_up.conjugate())
@@ -131,8 +142,17 @@ def design_pvpf(plant: AxisModel, poles: Sequence[complex]) -> PVPFDesign:
     gamma2 = (omega1_sq * w2 - K4) / psi  # (36)
     two_xi_omega_c = two_xi1_omega1 + gamma1 * d  # (37)
     omega_c_sq = omega1_sq + gamma2 * d  # (38)
-    design = PVPFDesign("pvpf", poles, (K1, K2, K3, K4), two_xi1_omega1, omega1_sq, gamma1, gamma2,
-                        two_xi_omega_c, omega_c_sq)
+    design = PVPFDesign(
+        "pvpf",
+        poles,
+        (K1, K2, K3, K4),
+        two_xi1_omega1,
+        omega1_sq,
+        gamma1,
+        gamma2,
+        two_xi_omega_c,
+        omega_c_sq,
+    )
     _check_constraints(plant, design)
     return design
 
@@ -163,16 +183,21 @@ def _check_constraints(plant: AxisModel, design: PVPFDesign) -> None:
     (a1, a2, a3, a4), (b1, b2, b3, b4) = linear_constraint_coefficients(plant)
     if not design.two_xi_omega_c > 0:
         raise InfeasibleDesign(
-            "(39)/(41)", req,
+            "(39)/(41)",
+            req,
             f"the controller damping 2*xi*omega_c = {design.two_xi_omega_c:.6g} rad/s must be > 0 "
-            f"(a1*K1 + a2*K2 + a3*K3 = {a1 * K1 + a2 * K2 + a3 * K3:.6g} must exceed a4 = {a4:.6g}); "
-            "the controller itself would be unstable; move the requested poles (their sum sets K1, eq. 29).")
+            f"(a1*K1 + a2*K2 + a3*K3 = {a1 * K1 + a2 * K2 + a3 * K3:.6g} must exceed a4 = "
+            f"{a4:.6g}); the controller itself would be unstable; move the requested poles (their "
+            "sum sets K1, eq. 29).",
+        )
     if not design.omega_c_sq > 0:
         raise InfeasibleDesign(
-            "(40)/(42)", req,
-            f"the controller frequency squared omega_c^2 = {design.omega_c_sq:.6g} rad^2/s^2 must be > 0 "
-            f"(b1*K1 + b2*K2 + b3*K4 = {b1 * K1 + b2 * K2 + b3 * K4:.6g} must exceed b4 = {b4:.6g}). "
-            "Ask for poles nearer the open-loop ones.")
+            "(40)/(42)",
+            req,
+            f"the controller frequency squared omega_c^2 = {design.omega_c_sq:.6g} rad^2/s^2 must "
+            f"be > 0 (b1*K1 + b2*K2 + b3*K4 = {b1 * K1 + b2 * K2 + b3 * K4:.6g} must exceed b4 = "
+            f"{b4:.6g}). Ask for poles nearer the open-loop ones.",
+        )
 
 
 def design_ppf(plant: AxisModel, poles: Sequence[complex]) -> PVPFDesign:
@@ -188,8 +213,17 @@ def design_ppf(plant: AxisModel, poles: Sequence[complex]) -> PVPFDesign:
     omega1_sq = K2 - w2 - a * (K1 - a)
     gamma2 = (omega1_sq * w2 - K4) / psi
     K3_ach = a * omega1_sq + two_xi1_omega1 * w2
-    design = PVPFDesign("ppf", poles, (K1, K2, K3_ach, K4), two_xi1_omega1, omega1_sq, 0.0, gamma2,
-                        two_xi1_omega1, omega1_sq + gamma2 * d)
+    design = PVPFDesign(
+        "ppf",
+        poles,
+        (K1, K2, K3_ach, K4),
+        two_xi1_omega1,
+        omega1_sq,
+        0.0,
+        gamma2,
+        two_xi1_omega1,
+        omega1_sq + gamma2 * d,
+    )
     _check_constraints(plant, design)
     return design
 
@@ -199,4 +233,6 @@ def design(plant: AxisModel, kind: str, poles: Sequence[complex]) -> PVPFDesign:
         return design_pvpf(plant, poles)
     if kind == "ppf":
         return design_ppf(plant, poles)
-    raise PiezoScannerError(f"parameter 'controller': unknown value {kind!r} (accepted: pvpf | ppf)")
+    raise PiezoScannerError(
+        f"parameter 'controller': unknown value {kind!r} (accepted: pvpf | ppf)"
+    )

@@ -21,6 +21,7 @@ hold adds about 8 degrees of lag, which a continuous fit would read as extra dam
 
 :func:`fit_rational_z` is the same linear fit for any order: the closed-loop ``G_dx`` of eq. (54).
 """
+
 from __future__ import annotations
 
 import math
@@ -49,32 +50,44 @@ def snr_weight(coherence: np.ndarray, floor: float = 1e-8) -> np.ndarray:
     g = np.clip(np.nan_to_num(coherence), 0.0, 1.0)
     return np.sqrt(g / (1.0 - g + floor))
 
-def _sk(w: np.ndarray, dt: float, Hs: list[np.ndarray], weights: list[np.ndarray], nb: int, na: int,
-        iterations: int = 12) -> tuple[list[np.ndarray], np.ndarray]:
-    """Common-denominator SK fit in q = z^-1: H_o(q) = B_o(q) / A(q), A monic. Returns ([b_o], a)."""
+
+def _sk(
+    w: np.ndarray,
+    dt: float,
+    Hs: list[np.ndarray],
+    weights: list[np.ndarray],
+    nb: int,
+    na: int,
+    iterations: int = 12,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Common-denominator SK fit in q = z^-1: H_o(q) = B_o(q) / A(q), A monic. Returns ([b_o],
+    a)."""
     q = np.exp(-1j * w * dt)
     Q = q[:, None] ** np.arange(max(nb, na) + 1)[None, :]
     a = np.r_[1.0, np.zeros(na)]
     n_out = len(Hs)
     for _ in range(iterations):
-        Aprev = Q[:, :na + 1] @ a
+        Aprev = Q[:, : na + 1] @ a
         rows, rhs = [], []
         for o, (H, wt) in enumerate(zip(Hs, weights)):
             s = wt / np.abs(Aprev)
             blocks = [np.zeros((len(w), nb + 1), complex) for _ in range(n_out)]
-            blocks[o] = Q[:, :nb + 1] * s[:, None]
-            rows.append(np.hstack([-(H * s)[:, None] * Q[:, 1:na + 1]] + blocks))
+            blocks[o] = Q[:, : nb + 1] * s[:, None]
+            rows.append(np.hstack([-(H * s)[:, None] * Q[:, 1 : na + 1]] + blocks))
             rhs.append(H * s)
         M = np.vstack(rows)
         r = np.concatenate(rhs)
-        x = np.linalg.lstsq(np.vstack([M.real, M.imag]), np.concatenate([r.real, r.imag]), rcond=None)[0]
+        x = np.linalg.lstsq(
+            np.vstack([M.real, M.imag]), np.concatenate([r.real, r.imag]), rcond=None
+        )[0]
         a = np.r_[1.0, x[:na]]
-    bs = [x[na + o * (nb + 1): na + (o + 1) * (nb + 1)] for o in range(n_out)]
+    bs = [x[na + o * (nb + 1) : na + (o + 1) * (nb + 1)] for o in range(n_out)]
     return bs, a
 
 
 def d2c(sys: StateSpace) -> StateSpace:
-    """The continuous system whose ZOH discretization is ``sys`` (the principal matrix logarithm)."""
+    """The continuous system whose ZOH discretization is ``sys`` (the principal matrix
+    logarithm)."""
     n, m = sys.B.shape
     E = np.eye(n + m)
     E[:n, :n], E[:n, n:] = sys.A, sys.B
@@ -83,7 +96,8 @@ def d2c(sys: StateSpace) -> StateSpace:
 
 
 def _tf_ss_z(bs: list[np.ndarray], a: np.ndarray, dt: float) -> StateSpace:
-    """A state space (controllable canonical form) of B_o(z^-1)/A(z^-1), numerators of the order of A."""
+    """A state space (controllable canonical form) of B_o(z^-1)/A(z^-1), numerators of the order
+    of A."""
     na = len(a) - 1
     A = np.zeros((na, na))
     A[0, :] = -a[1:]
@@ -100,23 +114,35 @@ def _tf_ss_z(bs: list[np.ndarray], a: np.ndarray, dt: float) -> StateSpace:
 
 
 def axis_from_discrete(bs: list[np.ndarray], a: np.ndarray, dt: float, drive: str) -> AxisModel:
-    """Table I/II parameters from a discrete second-order fit of (G_vv, G_dv) with one denominator."""
+    """Table I/II parameters from a discrete second-order fit of (G_vv, G_dv) with one
+    denominator."""
     c = d2c(_tf_ss_z(bs, a, dt))
     num, den = ss2tf(c.A, c.B, c.C, c.D)
     den = np.real(den)
     num = np.real(num)
     if den[1] <= 0 or den[2] <= 0:
-        raise PiezoScannerError("fit: the identified pole pair is not stable and oscillatory "
-                                f"(s^2 + {den[1]:.4g} s + {den[2]:.4g}); check the excitation band and the coherence")
+        raise PiezoScannerError(
+            "fit: the identified pole pair is not stable and oscillatory "
+            f"(s^2 + {den[1]:.4g} s + {den[2]:.4g}); check the excitation band and the coherence"
+        )
     d1 = num[0, 0]
     k1 = num[0, 2] - d1 * den[2]
-    return AxisModel(drive, float(k1), float(den[1]), float(den[2]), float(d1), float(num[1, 0]),
-                     float(num[1, 1]), float(num[1, 2]))
+    return AxisModel(
+        drive,
+        float(k1),
+        float(den[1]),
+        float(den[2]),
+        float(d1),
+        float(num[1, 0]),
+        float(num[1, 1]),
+        float(num[1, 2]),
+    )
 
 
 # -------------------------------------------------------------------------------------- models
 def _tf_eval(sys_d: StateSpace, w: np.ndarray) -> np.ndarray:
-    """Frequency response (F, n_out) of a single-input discrete system, via its transfer functions."""
+    """Frequency response (F, n_out) of a single-input discrete system, via its transfer
+    functions."""
     num, den = ss2tf(sys_d.A, sys_d.B, sys_d.C, sys_d.D)
     z = np.exp(1j * w * sys_d.dt)
     return np.stack([np.polyval(n, z) for n in num], axis=1) / np.polyval(den, z)[:, None]
@@ -127,7 +153,9 @@ def axis_response(model: AxisModel, w: np.ndarray, dt: float) -> np.ndarray:
     return _tf_eval(zoh(model.state_space(), dt), w)
 
 
-def two_mode_response(model: AxisModel, split: float, weight: float, w: np.ndarray, dt: float) -> np.ndarray:
+def two_mode_response(
+    model: AxisModel, split: float, weight: float, w: np.ndarray, dt: float
+) -> np.ndarray:
     """(F, 2): ``weight`` x mode 1 + (1 - weight) x mode 2, omega_{1,2}^2 = omega^2 (1 +- split)."""
     h1 = axis_response(model.with_frequency_scaled(math.sqrt(1.0 + split)), w, dt)
     h2 = axis_response(model.with_frequency_scaled(math.sqrt(1.0 - split)), w, dt)
@@ -145,7 +173,9 @@ class AxisFit:
     split: float | None = None
     weight: float | None = None
     extra: dict = field(default_factory=dict)
-    one_mode: AxisFit | None = None  # modes=2: the one second-order mode fitted on the way (the paper's fit)
+    one_mode: AxisFit | None = (
+        None  # modes=2: the one second-order mode fitted on the way (the paper's fit)
+    )
 
     def response(self, w: np.ndarray, dt: float) -> np.ndarray:
         """(len(w), 2): the fitted G_vv, G_dv (or G_qq, G_dq) of the sampled instrument."""
@@ -156,9 +186,13 @@ class AxisFit:
     def as_dict(self) -> dict:
         m = self.model
         vv_name, dv_name = m.channel_names
-        out = {vv_name: {k: getattr(m, k) for k in VV_KEYS},
-               dv_name: {k: getattr(m, k) for k in DV_KEYS},
-               "fit_quality": self.quality, "method": self.method, "drive": m.drive}
+        out = {
+            vv_name: {k: getattr(m, k) for k in VV_KEYS},
+            dv_name: {k: getattr(m, k) for k in DV_KEYS},
+            "fit_quality": self.quality,
+            "method": self.method,
+            "drive": m.drive,
+        }
         if self.split is not None:
             out["two_mode"] = {"mode_split": self.split, "weight_mode_1": self.weight}
         out.update(self.extra)
@@ -167,9 +201,11 @@ class AxisFit:
 
 def _quality(H: np.ndarray, Hm: np.ndarray, coh: np.ndarray) -> dict:
     e = Hm - H
-    return {"nrmse_pct": float(100 * np.linalg.norm(e) / np.linalg.norm(H)),
-            "max_rel_err_pct": float(100 * np.max(np.abs(e) / np.abs(H))),
-            "mean_coherence": float(np.mean(coh))}
+    return {
+        "nrmse_pct": float(100 * np.linalg.norm(e) / np.linalg.norm(H)),
+        "max_rel_err_pct": float(100 * np.max(np.abs(e) / np.abs(H))),
+        "mean_coherence": float(np.mean(coh)),
+    }
 
 
 def _params(m: AxisModel) -> np.ndarray:
@@ -180,12 +216,21 @@ def _model(p: np.ndarray, drive: str) -> AxisModel:
     return AxisModel(drive, *map(float, p))
 
 
-def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: str = "voltage",
-             coh_v: np.ndarray | None = None, coh_d: np.ndarray | None = None, modes: int = 1) -> AxisFit:
-    """Fit (G_vv, G_dv) measured at w (rad/s) on the instrument sampled every dt s; d in um per drive unit.
+def fit_axis(
+    w: np.ndarray,
+    G_v: np.ndarray,
+    G_d: np.ndarray,
+    dt: float,
+    drive: str = "voltage",
+    coh_v: np.ndarray | None = None,
+    coh_d: np.ndarray | None = None,
+    modes: int = 1,
+) -> AxisFit:
+    """Fit (G_vv, G_dv) measured at w (rad/s) on the instrument sampled every dt s; d in um per
+    drive unit.
 
-    ``modes=2`` refines with the two-mode model (see the module docstring); the one-mode fit it starts from is
-    its ``one_mode``."""
+    ``modes=2`` refines with the two-mode model (see the module docstring); the one-mode fit it
+    starts from is its ``one_mode``."""
     if modes not in (1, 2):
         raise PiezoScannerError(f"parameter 'modes': {modes!r} (accepted: 1 | 2)")
     ok = np.isfinite(G_v) & np.isfinite(G_d) & (np.abs(G_v) > 0) & (np.abs(G_d) > 0)
@@ -194,13 +239,18 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
     w, G_v, G_d = w[ok], G_v[ok], G_d[ok]
     coh_v = np.ones_like(w) if coh_v is None else np.nan_to_num(coh_v[ok])
     coh_d = np.ones_like(w) if coh_d is None else np.nan_to_num(coh_d[ok])
-    wv, wd = snr_weight(coh_v) / np.abs(G_v), snr_weight(coh_d) / np.abs(G_d)  # relative error, by SNR
+    wv, wd = (
+        snr_weight(coh_v) / np.abs(G_v),
+        snr_weight(coh_d) / np.abs(G_d),
+    )  # relative error, by SNR
     bs, a = _sk(w, dt, [G_v, G_d], [wv, wd], 2, 2)
     start = axis_from_discrete(bs, a, dt, drive)
     p0 = _params(start)
     scale = np.where(np.abs(p0) > 0, np.abs(p0), 1.0)
     # c2 is small against sqrt(omega^2) c1 and c3 / sqrt(omega^2): give it the scale of those
-    scale[5] = max(scale[5], 1e-3 * (abs(p0[4]) * math.sqrt(abs(p0[2])) + abs(p0[6]) / math.sqrt(abs(p0[2]))))
+    scale[5] = max(
+        scale[5], 1e-3 * (abs(p0[4]) * math.sqrt(abs(p0[2])) + abs(p0[6]) / math.sqrt(abs(p0[2])))
+    )
 
     def resid(x, extra=None):
         m = _model(p0 + x[:7] * scale, drive)
@@ -214,12 +264,18 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
     def fitted(model, method, split=None, weight=None) -> AxisFit:
         f = AxisFit(model, {}, method, split, weight)
         Hm = f.response(w, dt)
-        f.quality = {"G_v": _quality(G_v, Hm[:, 0], coh_v), "G_d": _quality(G_d, Hm[:, 1], coh_d),
-                     "lines": int(len(w))}
+        f.quality = {
+            "G_v": _quality(G_v, Hm[:, 0], coh_v),
+            "G_d": _quality(G_d, Hm[:, 1], coh_d),
+            "lines": int(len(w)),
+        }
         return f
 
     sol = least_squares(resid, np.zeros(7), method="lm", x_scale="jac")
-    one = fitted(_model(p0 + sol.x * scale, drive), "second-order: SK linear start, ZOH-exact nonlinear refinement")
+    one = fitted(
+        _model(p0 + sol.x * scale, drive),
+        "second-order: SK linear start, ZOH-exact nonlinear refinement",
+    )
     if modes == 1:
         return one
     best = None
@@ -227,12 +283,18 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
     hi = np.r_[np.full(7, np.inf), 0.2, 1.0]
     for e0 in (0.002, 0.005, 0.01):
         for w0 in (0.3, 0.7):
-            s2 = least_squares(lambda x: resid(x, True), np.r_[sol.x, e0, w0], bounds=(lo, hi), x_scale="jac")
+            s2 = least_squares(
+                lambda x: resid(x, True), np.r_[sol.x, e0, w0], bounds=(lo, hi), x_scale="jac"
+            )
             if best is None or s2.cost < best.cost:
                 best = s2
     if best.cost < sol.cost:
-        two = fitted(_model(p0 + best.x[:7] * scale, drive), "two modes: SK linear start, ZOH-exact nonlinear "
-                     "refinement", float(best.x[7]), float(best.x[8]))
+        two = fitted(
+            _model(p0 + best.x[:7] * scale, drive),
+            "two modes: SK linear start, ZOH-exact nonlinear refinement",
+            float(best.x[7]),
+            float(best.x[8]),
+        )
     else:  # one mode fits as well: the same fit (its own copy, so that each carries its own extra)
         two = replace(one, quality=dict(one.quality), extra={})
     two.one_mode = one
@@ -240,8 +302,9 @@ def fit_axis(w: np.ndarray, G_v: np.ndarray, G_d: np.ndarray, dt: float, drive: 
 
 
 # -------------------------------------------------------------------------------------- any order
-def fit_rational_z(w: np.ndarray, H: np.ndarray, dt: float, order: int = 4, coherence: np.ndarray | None = None
-                   ) -> RationalZ:
+def fit_rational_z(
+    w: np.ndarray, H: np.ndarray, dt: float, order: int = 4, coherence: np.ndarray | None = None
+) -> RationalZ:
     """SK fit of B/A with deg B = deg A = order (e.g. the closed loop of plant and PVPF: 4)."""
     ok = np.isfinite(H) & (np.abs(H) > 0)
     w, H = w[ok], H[ok]

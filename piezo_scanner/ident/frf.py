@@ -5,14 +5,15 @@ which is unbiased by output noise; the coherence ``|S_yu|^2 / (S_uu S_yy)`` is 1
 linear path and falls where noise or nonlinearity dominate. This is what the paper's HP 35670A
 computes from its two channels (Section II).
 
-* :func:`h1_periodic` for periodic excitation (:mod:`piezo_scanner.instrument.excitation`): the records are
-  the whole periods after the settling time, with a rectangular window: no leakage.
+* :func:`h1_periodic` for periodic excitation (:mod:`piezo_scanner.instrument.excitation`): the
+  records are the whole periods after the settling time, with a rectangular window: no leakage.
 * :func:`h1_welch` for any other record: Hann-windowed segments with 50 % overlap (scipy's csd).
 
 Several inputs: each line is estimated from the inputs that carry power on it. With one such
 input (a sweep on x, or a zippered multisine) it is the SISO H1 of that input; with several, the
 MIMO ``H = S_yu S_uu^-1``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -45,7 +46,9 @@ class FRF:
         return self.f_hz[ok], h[ok], self.coherence[ok, out, inp]
 
 
-def _estimate(U: np.ndarray, Y: np.ndarray, f: np.ndarray, records: int, rel_power: float = 1e-6) -> FRF:
+def _estimate(
+    U: np.ndarray, Y: np.ndarray, f: np.ndarray, records: int, rel_power: float = 1e-6
+) -> FRF:
     """U: (records, F, n_in), Y: (records, F, n_out) spectra -> FRF."""
     Suu = np.einsum("rfi,rfj->fij", U, U.conj()) / records
     Syu = np.einsum("rfo,rfi->foi", Y, U.conj()) / records
@@ -72,17 +75,25 @@ def _estimate(U: np.ndarray, Y: np.ndarray, f: np.ndarray, records: int, rel_pow
     return FRF(f, H, coh, records)
 
 
-def h1_periodic(u: np.ndarray, y: np.ndarray, rate_hz: float, period_samples: int, settle_samples: int,
-                lines: np.ndarray | None = None) -> FRF:
+def h1_periodic(
+    u: np.ndarray,
+    y: np.ndarray,
+    rate_hz: float,
+    period_samples: int,
+    settle_samples: int,
+    lines: np.ndarray | None = None,
+) -> FRF:
     """H1 over the whole periods after ``settle_samples``; u (N, n_in), y (N, n_out)."""
     u, y = np.atleast_2d(u.T).T, np.atleast_2d(y.T).T
     P = int(period_samples)
     start = int(np.ceil(settle_samples / P)) * P
     records = (len(u) - start) // P
     if records < 1:
-        raise PiezoScannerError(f"parameter 'settle': no whole period of {P} samples after {start} samples "
-                                f"(record of {len(u)}; accepted: a record longer than the settling time plus "
-                                "one period)")
+        raise PiezoScannerError(
+            f"parameter 'settle': no whole period of {P} samples after {start} samples "
+            f"(record of {len(u)}; accepted: a record longer than the settling time plus "
+            "one period)"
+        )
     seg = slice(start, start + records * P)
     U = np.fft.rfft(u[seg].reshape(records, P, -1), axis=1)
     Y = np.fft.rfft(y[seg].reshape(records, P, -1), axis=1)
@@ -100,13 +111,23 @@ def h1_welch(u: np.ndarray, y: np.ndarray, rate_hz: float, nperseg: int = 4096) 
 
     u, y = np.atleast_2d(u.T).T, np.atleast_2d(y.T).T
     if len(u) < nperseg:
-        raise PiezoScannerError(f"parameter 'nperseg': {nperseg} (accepted: at most the record length {len(u)})")
+        raise PiezoScannerError(
+            f"parameter 'nperseg': {nperseg} (accepted: at most the record length {len(u)})"
+        )
     win = get_window("hann", nperseg)
     step = nperseg // 2
     starts = range(0, len(u) - nperseg + 1, step)
-    U = np.stack([np.fft.rfft(win[:, None] * (u[s:s + nperseg] - u[s:s + nperseg].mean(0)), axis=0)
-                  for s in starts])
-    Y = np.stack([np.fft.rfft(win[:, None] * (y[s:s + nperseg] - y[s:s + nperseg].mean(0)), axis=0)
-                  for s in starts])
+    U = np.stack(
+        [
+            np.fft.rfft(win[:, None] * (u[s : s + nperseg] - u[s : s + nperseg].mean(0)), axis=0)
+            for s in starts
+        ]
+    )
+    Y = np.stack(
+        [
+            np.fft.rfft(win[:, None] * (y[s : s + nperseg] - y[s : s + nperseg].mean(0)), axis=0)
+            for s in starts
+        ]
+    )
     f = np.fft.rfftfreq(nperseg, 1.0 / rate_hz)
     return _estimate(U[:, 1:], Y[:, 1:], f[1:], len(starts))

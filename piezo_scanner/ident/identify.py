@@ -1,4 +1,5 @@
-"""System identification from an emulated experiment (Section II, Figs. 4-5; Section VI-C, Figs. 22-23).
+"""System identification from an emulated experiment (Section II, Figs. 4-5; Section VI-C, Figs.
+22-23).
 
 A recording of a sweep or multisine (``run --waveform sweep --out FILE.mcap``, or ``simulate``)
 goes through :mod:`piezo_scanner.ident.frf` (H1 with coherence) and :mod:`piezo_scanner.ident.fit`:
@@ -12,6 +13,7 @@ goes through :mod:`piezo_scanner.ident.frf` (H1 with coherence) and :mod:`piezo_
   of eq. (54) is fitted as a rational model at the loop rate (fourth order: plant and
   controller), which the generator can shape with (``--ff-fit``). Only the sensor is divided out.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,45 +46,67 @@ class Experiment:
 
 def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str = "") -> Experiment:
     """An experiment from a simulator or graph run (``RunResult`` arrays and its ``ScanSpec``)."""
-    scan = {f"scan.{k}": getattr(spec, k) for k in ("waveform", "amplitude", "band_low_hz", "band_high_hz",
-                                                    "excite", "period_samples")}
+    scan = {
+        f"scan.{k}": getattr(spec, k)
+        for k in (
+            "waveform",
+            "amplitude",
+            "band_low_hz",
+            "band_high_hz",
+            "excite",
+            "period_samples",
+        )
+    }
     scan["controller.type"], scan["controller.shift_rad_s"] = spec.controller, spec.shift_rad_s
-    return Experiment(np.asarray(r), np.asarray(V), np.asarray(d_m), cfg, scan, spec.controller != "off", source)
+    return Experiment(
+        np.asarray(r), np.asarray(V), np.asarray(d_m), cfg, scan, spec.controller != "off", source
+    )
 
 
 def load_experiment(path: str) -> Experiment:
-    """An experiment from a recording (graph or offline), with the instrument parameters it was made with."""
+    """An experiment from a recording (graph or offline), with the instrument parameters it was
+    made with."""
     from piezo_scanner.recordings.read import load, recorded_setup
 
     if not os.path.isfile(path):
-        raise PiezoScannerError(f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
-                                "or multisine)")
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
+            "or multisine)"
+        )
     rec = load(path)
     cfg, ov, where = recorded_setup(rec, path)
     if where.startswith("none recorded"):
-        raise PiezoScannerError(f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
-                                "made by `piezo-scanner run --out` or `simulate --out`)")
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
+            "made by `piezo-scanner run --out` or `simulate --out`)"
+        )
     n = min(len(rec.drive), len(rec.measurement))
     if n == 0:
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
     if rec.reference:
-        r = np.column_stack([np.concatenate([rec.reference[k][i] for k in sorted(rec.reference)]) for i in (0, 1)])
+        r = np.column_stack(
+            [np.concatenate([rec.reference[k][i] for k in sorted(rec.reference)]) for i in (0, 1)]
+        )
     else:
         r = rec.drive[:, 1:3]
     n = min(n, len(r))
     for name, arr in (("drive", rec.drive), ("measurement", rec.measurement)):
         if not np.array_equal(arr[:n, 0], np.arange(n)):
-            raise PiezoScannerError(f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every "
-                                    "sample")
+            raise PiezoScannerError(
+                f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample"
+            )
     closed = bool(ov.get("controller.enabled", ov.get("controller.type", "off") != "off"))
     scan = {k: v for k, v in ov.items() if k.startswith("scan.") or k.startswith("controller.")}
     if not closed:
         scan["controller.type"] = "off"
-    return Experiment(r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path)
+    return Experiment(
+        r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path
+    )
 
 
 def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
-    """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics divided out."""
+    """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics
+    divided out."""
     from piezo_scanner.instrument.simulator import ScanSpec, settle_time_s
 
     cfg, scan = exp.cfg, exp.scan
@@ -90,25 +114,38 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     y = np.column_stack([exp.V, exp.d_m / UM])
     if settle_s is None:
         ctrl = scan.get("controller.type", "off") if exp.closed_loop else "off"
-        settle_s = settle_time_s(cfg, ScanSpec(controller=ctrl if ctrl in ("pvpf", "ppf") else "off",
-                                               shift_rad_s=float(scan.get("controller.shift_rad_s", 2000.0))))
+        settle_s = settle_time_s(
+            cfg,
+            ScanSpec(
+                controller=ctrl if ctrl in ("pvpf", "ppf") else "off",
+                shift_rad_s=float(scan.get("controller.shift_rad_s", 2000.0)),
+            ),
+        )
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise PiezoScannerError(f"parameter '--settle': {settle_s} (accepted: >= 0 s)")
     if waveform in ("sweep", "multisine"):
         from piezo_scanner.instrument.excitation import Excitation
 
-        ex = Excitation(waveform, float(scan.get("scan.amplitude", 1.0)), float(scan["scan.band_low_hz"]),
-                        float(scan["scan.band_high_hz"]), int(scan["scan.period_samples"]),
-                        scan.get("scan.excite", "x"), cfg.rate_hz)
+        ex = Excitation(
+            waveform,
+            float(scan.get("scan.amplitude", 1.0)),
+            float(scan["scan.band_low_hz"]),
+            float(scan["scan.band_high_hz"]),
+            int(scan["scan.period_samples"]),
+            scan.get("scan.excite", "x"),
+            cfg.rate_hz,
+        )
         P = ex.period_samples
         settle = max(P, int(math.ceil(settle_s * cfg.rate_hz / P)) * P)
         warnings = []
         if len(y) < settle + P:
             want = settle + P
             settle = P if len(y) >= 2 * P else 0
-            warnings.append(f"the record ({len(y)} samples) is shorter than the settling time plus one period "
-                            f"({want} samples): the start transient is not over where the FRF is taken, so the "
-                            "fits are biased; record longer")
+            warnings.append(
+                f"the record ({len(y)} samples) is shorter than the settling time plus one period "
+                f"({want} samples): the start transient is not over where the FRF is taken, so the "
+                "fits are biased; record longer"
+            )
         frf = h1_periodic(exp.r, y, cfg.rate_hz, P, settle, ex.lines())
         frf.warnings = warnings
     else:
@@ -130,14 +167,21 @@ class Identification:
     drive: str
     dt: float  # s, the loop's sample time (the fits are ZOH models at this rate)
     fits: dict = field(default_factory=dict)  # axis -> AxisFit (open loop)
-    paper_fits: dict = field(default_factory=dict)  # axis -> AxisFit, one second-order mode (the paper's)
+    paper_fits: dict = field(
+        default_factory=dict
+    )  # axis -> AxisFit, one second-order mode (the paper's)
     closed: dict = field(default_factory=dict)  # closed-loop models and peaks
     cross: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        out: dict = {"loop": "closed" if self.closed_loop else "open", "drive": self.drive,
-                     "lines": int(len(self.frf.f_hz)), "records_averaged": int(self.frf.records),
-                     "band_hz": [float(self.frf.f_hz[0]), float(self.frf.f_hz[-1])], "warnings": self.frf.warnings}
+        out: dict = {
+            "loop": "closed" if self.closed_loop else "open",
+            "drive": self.drive,
+            "lines": int(len(self.frf.f_hz)),
+            "records_averaged": int(self.frf.records),
+            "band_hz": [float(self.frf.f_hz[0]), float(self.frf.f_hz[-1])],
+            "warnings": self.frf.warnings,
+        }
         if self.fits:
             first = next(iter(self.fits))
             out.update(self.fits[first].as_dict())  # the top-level keys: the first axis excited
@@ -158,31 +202,43 @@ def _cross_summary(frf: FRF, i: int) -> dict:
         ratio = 20 * np.log10(np.abs(hc) / np.abs(hd))
         low = f < 500.0
         k = int(np.argmax(np.abs(hd)))
-        out[name] = {"max_below_500Hz_db": float(ratio[low].max()) if low.any() else None,
-                     "at_resonance_db": float(ratio[k]), "resonance_hz": float(f[k])}
+        out[name] = {
+            "max_below_500Hz_db": float(ratio[low].max()) if low.any() else None,
+            "at_resonance_db": float(ratio[k]),
+            "resonance_hz": float(f[k]),
+        }
     return out
 
 
-def identify(exp: Experiment, modes: int = 2, settle_s: float | None = None, order: int = 4) -> Identification:
+def identify(
+    exp: Experiment, modes: int = 2, settle_s: float | None = None, order: int = 4
+) -> Identification:
     frf = estimate(exp, settle_s)
     ident = Identification(frf, exp.closed_loop, exp.cfg.drive, exp.cfg.dt)
     excited = [i for i in (0, 1) if np.isfinite(frf.H[:, i, i]).any()]
     if not excited:
-        raise PiezoScannerError("identify: no input carries power in the band (accepted: a sweep or multisine "
-                                "recording, or a record with a broadband drive)")
+        raise PiezoScannerError(
+            "identify: no input carries power in the band (accepted: a sweep or multisine "
+            "recording, or a record with a broadband drive)"
+        )
     dt = exp.cfg.dt
     for i in excited:
         f, Gv, cv = frf.term(i, i)
         _, Gd, cd = frf.term(2 + i, i)
         w = 2 * np.pi * f
-        peaks = {"G_v": float(20 * np.log10(np.abs(Gv).max())), "G_d": float(20 * np.log10(np.abs(Gd).max()))}
+        peaks = {
+            "G_v": float(20 * np.log10(np.abs(Gv).max())),
+            "G_d": float(20 * np.log10(np.abs(Gd).max())),
+        }
         if exp.closed_loop:
             gdx = fit_rational_z(w, Gd, dt, order, cd)
             gvx = fit_rational_z(w, Gv, dt, order, cv)
             ident.closed[f"closed_loop_G_d{AXES[i]}"] = gdx.as_dict() | {"dc_gain_um": gdx.dc_gain}
             ident.closed[f"closed_loop_G_v{AXES[i]}"] = gvx.as_dict()
-            ident.closed[f"peaks_db_{AXES[i]}"] = peaks | {"G_v_hz": float(f[np.argmax(np.abs(Gv))]),
-                                                           "G_d_hz": float(f[np.argmax(np.abs(Gd))])}
+            ident.closed[f"peaks_db_{AXES[i]}"] = peaks | {
+                "G_v_hz": float(f[np.argmax(np.abs(Gv))]),
+                "G_d_hz": float(f[np.argmax(np.abs(Gd))]),
+            }
         else:
             fit = fit_axis(w, Gv, Gd, dt, exp.cfg.drive, cv, cd, modes=modes)
             ident.fits[AXES[i]] = fit
@@ -194,37 +250,58 @@ def identify(exp: Experiment, modes: int = 2, settle_s: float | None = None, ord
 
 def format_identification(ident: Identification, truth=None) -> str:
     """A readable summary; with ``truth`` (an AxisModel), the error of each parameter in %."""
-    lines = [f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: {len(ident.frf.f_hz)} lines "
-             f"{ident.frf.f_hz[0]:.1f}-{ident.frf.f_hz[-1]:.1f} Hz, {ident.frf.records} record(s) averaged"]
+    lines = [
+        f"{ident.drive} drive, {'closed' if ident.closed_loop else 'open'} loop: "
+        f"{len(ident.frf.f_hz)} lines {ident.frf.f_hz[0]:.1f}-{ident.frf.f_hz[-1]:.1f} Hz, "
+        f"{ident.frf.records} record(s) averaged"
+    ]
     lines += [f"  WARNING: {w}" for w in ident.frf.warnings]
     vv, dv = CHANNEL_NAMES[ident.drive]
     for axis, fit in ident.fits.items():
-        for label, f in (("fit", fit), ("one second-order mode (the paper's fit)", ident.paper_fits[axis])):
+        for label, f in (
+            ("fit", fit),
+            ("one second-order mode (the paper's fit)", ident.paper_fits[axis]),
+        ):
             m = f.model
             lines.append(f"  {axis}: {label}: {f.method}")
             for name, keys in ((vv, VV_KEYS), (dv, DV_KEYS)):
                 parts = []
                 for k in keys:
                     v = getattr(m, k)
-                    err = f" ({100 * (v / getattr(truth, k) - 1):+.2f} %)" if truth is not None and getattr(truth, k) else ""
+                    err = (
+                        f" ({100 * (v / getattr(truth, k) - 1):+.2f} %)"
+                        if truth is not None and getattr(truth, k)
+                        else ""
+                    )
                     parts.append(f"{k} {v:.5g}{err}")
                 lines.append(f"    {name}: " + ", ".join(parts))
             if f.split is not None:
                 lines.append(f"    two modes: split {f.split:.4g}, weight of mode 1 {f.weight:.3f}")
             q = f.quality
-            lines.append(f"    fit: NRMSE {q['G_v']['nrmse_pct']:.3f} % / {q['G_d']['nrmse_pct']:.3f} %, mean coherence "
-                         f"{q['G_v']['mean_coherence']:.4f} / {q['G_d']['mean_coherence']:.4f}")
+            lines.append(
+                f"    fit: NRMSE {q['G_v']['nrmse_pct']:.3f} % / {q['G_d']['nrmse_pct']:.3f} %, "
+                f"mean coherence {q['G_v']['mean_coherence']:.4f} / "
+                f"{q['G_d']['mean_coherence']:.4f}"
+            )
             if f is fit and fit is ident.paper_fits[axis]:
                 break
     for axis, c in ident.cross.items():
-        lines.append(f"  cross terms from {axis}: V {c['V']['max_below_500Hz_db']:+.1f} dB below 500 Hz, "
-                     f"{c['V']['at_resonance_db']:+.1f} dB at {c['V']['resonance_hz']:.0f} Hz; d "
-                     f"{c['d']['max_below_500Hz_db']:+.1f} dB / {c['d']['at_resonance_db']:+.1f} dB (against direct)")
+        lines.append(
+            f"  cross terms from {axis}: V {c['V']['max_below_500Hz_db']:+.1f} dB below 500 Hz, "
+            f"{c['V']['at_resonance_db']:+.1f} dB at {c['V']['resonance_hz']:.0f} Hz; d "
+            f"{c['d']['max_below_500Hz_db']:+.1f} dB / {c['d']['at_resonance_db']:+.1f} dB "
+            "(against direct)"
+        )
     for k, v in ident.closed.items():
         if k.startswith("closed_loop_G_d"):
             q = v["quality"]
-            lines.append(f"  {k}: order {q['order']} at the loop rate, NRMSE {q['nrmse_pct']:.3f} %, DC gain "
-                         f"{v['dc_gain_um']:.5g} um per drive unit, stable {q['stable']}")
+            lines.append(
+                f"  {k}: order {q['order']} at the loop rate, NRMSE {q['nrmse_pct']:.3f} %, DC "
+                f"gain {v['dc_gain_um']:.5g} um per drive unit, stable {q['stable']}"
+            )
         elif k.startswith("peaks_db"):
-            lines.append(f"  {k}: G_v peak {v['G_v']:+.1f} dB at {v['G_v_hz']:.0f} Hz, G_d peak {v['G_d']:+.1f} dB")
+            lines.append(
+                f"  {k}: G_v peak {v['G_v']:+.1f} dB at {v['G_v_hz']:.0f} Hz, G_d peak "
+                f"{v['G_d']:+.1f} dB"
+            )
     return "\n".join(lines)

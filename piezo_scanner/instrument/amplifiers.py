@@ -1,7 +1,9 @@
-"""Drive electronics: the voltage amplifier and the DC-accurate grounded-load charge amplifier (Section VI-A, Fig. 20).
+"""Drive electronics: the voltage amplifier and the DC-accurate grounded-load charge amplifier
+(Section VI-A, Fig. 20).
 
 Both are stepped once per sample with plain floats (they sit in the per-sample loop).
 """
+
 from __future__ import annotations
 
 import math
@@ -29,7 +31,8 @@ class VoltageAmplifier:
         self.reset()
 
     def linear_model(self, n: int = 2):
-        """The amplifier without its rails, on ``n`` channels: gain times its first-order lag (a StateSpace)."""
+        """The amplifier without its rails, on ``n`` channels: gain times its first-order lag (a
+        StateSpace)."""
         return lag_state_space(self.bandwidth_hz, self.dt, self.gain, n)
 
     def reset(self) -> None:
@@ -52,10 +55,17 @@ class VoltageAmplifier:
     @staticmethod
     def from_params(params, dt: float) -> "VoltageAmplifier":
         return VoltageAmplifier(
-            gain=get_float(params, "voltage_amplifier.gain", low=0.0, low_open=True, high=1000.0, unit="V/V"),
-            rail_V=get_float(params, "voltage_amplifier.rail_V", low=0.0, low_open=True, high=2000.0, unit="V"),
-            bandwidth_hz=get_float(params, "voltage_amplifier.bandwidth_hz", low=0.0, high=1e7, unit="Hz"),
-            dt=dt)
+            gain=get_float(
+                params, "voltage_amplifier.gain", low=0.0, low_open=True, high=1000.0, unit="V/V"
+            ),
+            rail_V=get_float(
+                params, "voltage_amplifier.rail_V", low=0.0, low_open=True, high=2000.0, unit="V"
+            ),
+            bandwidth_hz=get_float(
+                params, "voltage_amplifier.bandwidth_hz", low=0.0, high=1e7, unit="Hz"
+            ),
+            dt=dt,
+        )
 
 
 @dataclass
@@ -64,9 +74,9 @@ class ChargeAmplifier:
 
     The amplifier forces the load current ``i = C_s dv_ref/dt + v_ref/R_s`` with the reference
     ``v_ref = q_cmd / C_s`` (gain C_s, charge per volt). Part of it leaks through the parallel
-    resistance R_p as ``v_L / R_p``; the rest charges the electrode. With ``R_p C_p = R_s C_s = tau``
-    (eq. 55) and the electrode voltage ``v_L = q / C_p - H``, where H is the hysteresis voltage of
-    :mod:`piezo_scanner.instrument.hysteresis`, the charge error ``e = q - q_cmd`` obeys
+    resistance R_p as ``v_L / R_p``; the rest charges the electrode. With ``R_p C_p = R_s C_s =
+    tau`` (eq. 55) and the electrode voltage ``v_L = q / C_p - H``, where H is the hysteresis
+    voltage of :mod:`piezo_scanner.instrument.hysteresis`, the charge error ``e = q - q_cmd`` obeys
 
         de/dt = -(e - C_p H) / tau.
 
@@ -124,5 +134,8 @@ class ChargeAmplifier:
             C_p=get_float(params, "charge_amplifier.C_p_uF", low=0.0, low_open=True, unit="uF"),
             C_s=get_float(params, "charge_amplifier.C_s_uF", low=0.0, low_open=True, unit="uF"),
             f_c_hz=get_float(params, "charge_amplifier.f_c_hz", low=1e-4, high=1e4, unit="Hz"),
-            rail_V=get_float(params, "charge_amplifier.rail_V", low=0.0, low_open=True, high=2000.0, unit="V"),
-            dt=dt)
+            rail_V=get_float(
+                params, "charge_amplifier.rail_V", low=0.0, low_open=True, high=2000.0, unit="V"
+            ),
+            dt=dt,
+        )

@@ -1,18 +1,19 @@
-"""What a run-time parameter change may do to a running loop: the drive a new reference needs, and the
-retransmission timing (pure, no rclpy; the loop nodes' parameter callbacks call it).
+"""What a run-time parameter change may do to a running loop: the drive a new reference needs, and
+the retransmission timing (pure, no rclpy; the loop nodes' parameter callbacks call it).
 
-The peak drive is that of the offline simulator's linear loop (:func:`piezo_scanner.instrument.simulator.linear_loop`:
-no rails, no hysteresis), ``u = z + r``: the reference (the shaped input under feed-forward) plus the
-controller's share. :func:`peak_drive` is the max |u| of a whole scan from rest, as :func:`simulate`
-gives it inside the linear range. :func:`scan_change_refusal` bounds the drive after a change of
-``scan.amplitude`` / ``scan.y_amplitude`` at a block boundary of a running scan:
+The peak drive is that of the offline simulator's linear loop
+(:func:`piezo_scanner.instrument.simulator.linear_loop`: no rails, no hysteresis), ``u = z + r``:
+the reference (the shaped input under feed-forward) plus the controller's share. :func:`peak_drive`
+is the max |u| of a whole scan from rest, as :func:`simulate` gives it inside the linear range.
+:func:`scan_change_refusal` bounds the drive after a change of ``scan.amplitude`` /
+``scan.y_amplitude`` at a block boundary of a running scan:
 
 * the periodic part (the x triangle or the excitation, ``y_amplitude`` 0) is simulated: the old
   reference long enough to reach its steady state, at the phase of the switch, then the new one for
   ``2 x settle + 2`` periods; the max |u| from the switch on, transient included;
 * the slow y ramp adds at most ``|s(inf)| A_y + (4 A_y / frame) sum_j |s(j) - s(inf)| + |dA_y| max_j
-  |s(j) - s(inf)|`` per axis, with s the loop's step response r_y -> u (its DC gain, the ramp's slope,
-  and the jump a change of A_y makes at the switch): a bound for any such ramp;
+  |s(j) - s(inf)|`` per axis, with s the loop's step response r_y -> u (its DC gain, the ramp's
+  slope, and the jump a change of A_y makes at the switch): a bound for any such ramp;
 * the same for the loop without the controller (``controller.enabled`` is switchable on the
   controller node: ``u = r``); the larger of the two.
 
@@ -21,6 +22,7 @@ The change is refused when that bound exceeds the rail of the drive command: ``r
 drive, uC: the compliance voltage ``q / C_p``). The hysteresis is outside the linear model: above
 its thresholds the controller's share differs by the hysteresis's part of the measured voltage.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,8 +31,12 @@ from dataclasses import replace
 import numpy as np
 
 # run-time bounds of the retransmission timing (docs/parameters.md says why)
-MIN_RETRANSMIT_S = 0.01  # below: a scheduler slice of a busy machine already looks like a lost message
-MIN_TIMEOUT_S = 0.05  # below: a stall of tens of ms (page faults, a shared CPU) drives the tube with zero
+MIN_RETRANSMIT_S = (
+    0.01  # below: a scheduler slice of a busy machine already looks like a lost message
+)
+MIN_TIMEOUT_S = (
+    0.05  # below: a stall of tens of ms (page faults, a shared CPU) drives the tube with zero
+)
 TIMEOUT_OVER_RETRANSMIT = 2.0  # a lost message is sent again at least once before the peer gives up
 MAX_TIMEOUT_S = 3600.0
 MAX_RETRANSMIT_S = 60.0
@@ -48,7 +54,8 @@ def _samples(cfg, spec) -> int:
 
 
 def _period(cfg, spec) -> int:
-    """Samples per period of the periodic part of the reference (the x triangle or the excitation)."""
+    """Samples per period of the periodic part of the reference (the x triangle or the
+    excitation)."""
     if spec.is_excitation:
         return int(spec.period_samples)
     return int(round(cfg.rate_hz / spec.frequency_hz))
@@ -65,8 +72,9 @@ def _loop_u(cfg, controller: str, shift_rad_s: float, r: np.ndarray) -> np.ndarr
 
 
 def peak_drive(cfg, spec, samples: int | None = None) -> float:
-    """max |u| over both axes of the linear loop from rest, over the scan's first ``samples`` (default: all):
-    the reference of :class:`simulator.ReferenceGenerator` plus the controller's share (spec.controller)."""
+    """max |u| over both axes of the linear loop from rest, over the scan's first ``samples``
+    (default: all): the reference of :class:`simulator.ReferenceGenerator` plus the controller's
+    share (spec.controller)."""
     from piezo_scanner.instrument.simulator import ReferenceGenerator
 
     n = _samples(cfg, spec) if samples is None else int(samples)
@@ -75,15 +83,20 @@ def peak_drive(cfg, spec, samples: int | None = None) -> float:
     return float(np.max(np.abs(u))) if u.size else 0.0
 
 
-def _y_step_terms(cfg, controller: str, shift_rad_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The step response s(j) of r_y -> (u_x, u_y): (s(inf), sum_j |s(j) - s(inf)|, max_j |s(j) - s(inf)|)."""
+def _y_step_terms(
+    cfg, controller: str, shift_rad_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The step response s(j) of r_y -> (u_x, u_y): (s(inf), sum_j |s(j) - s(inf)|, max_j |s(j) -
+    s(inf)|)."""
     if controller == "off":  # u = r
         return np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
     from piezo_scanner.instrument.simulator import linear_loop, settle_time_s, ScanSpec
 
     sys = linear_loop(cfg, controller, shift_rad_s)
     settle = settle_time_s(cfg, ScanSpec(controller=controller, shift_rad_s=shift_rad_s))
-    n = int(min(400_000, max(1000, math.ceil(6.0 * settle * cfg.rate_hz))))  # 30 time constants: e^-30
+    n = int(
+        min(400_000, max(1000, math.ceil(6.0 * settle * cfg.rate_hz)))
+    )  # 30 time constants: e^-30
     A, B, C, D = sys.A, sys.B[:, 1], sys.C[6:8], sys.D[6:8, 1]
     s_inf = D + C @ np.linalg.solve(np.eye(A.shape[0]) - A, B)
     x = np.zeros(A.shape[0])
@@ -96,9 +109,9 @@ def _y_step_terms(cfg, controller: str, shift_rad_s: float) -> tuple[np.ndarray,
 
 
 def _y_bound(cfg, old, new, controller: str) -> np.ndarray:
-    """A bound of |u_x|, |u_y| from the slow y ramp after the switch: with u = s(inf) r + sum_j (s(j) - s(inf))
-    dr(k - j), |r| <= A_new, a slope of at most 4 max(A) per frame, and one jump of at most |A_new - A_old| at the
-    switch (the ramp's value scales with the amplitude)."""
+    """A bound of |u_x|, |u_y| from the slow y ramp after the switch: with u = s(inf) r + sum_j
+    (s(j) - s(inf)) dr(k - j), |r| <= A_new, a slope of at most 4 max(A) per frame, and one jump of
+    at most |A_new - A_old| at the switch (the ramp's value scales with the amplitude)."""
     a_new, a_old = abs(new.y_amplitude), abs(old.y_amplitude)
     if not (a_new or a_old):
         return np.zeros(2)
@@ -109,11 +122,15 @@ def _y_bound(cfg, old, new, controller: str) -> np.ndarray:
 
 
 def _switch_drive(cfg, old, new, switch_sample: int, controller: str) -> np.ndarray:
-    """The drive u (N, 2) of the periodic part (y ramp left out) from the switch on: old reference until a sample at
-    the switch's phase in steady state, the new one after it, for 2 x settle + 2 periods."""
+    """The drive u (N, 2) of the periodic part (y ramp left out) from the switch on: old reference
+    until a sample at the switch's phase in steady state, the new one after it, for 2 x settle + 2
+    periods."""
     from piezo_scanner.instrument.simulator import ReferenceGenerator, settle_time_s
 
-    o, w = replace(old, y_amplitude=0.0, controller=controller), replace(new, y_amplitude=0.0, controller=controller)
+    o, w = (
+        replace(old, y_amplitude=0.0, controller=controller),
+        replace(new, y_amplitude=0.0, controller=controller),
+    )
     period = _period(cfg, new)
     settle = int(math.ceil(settle_time_s(cfg, w) * cfg.rate_hz))
     if switch_sample <= 0:
@@ -131,8 +148,8 @@ def _switch_drive(cfg, old, new, switch_sample: int, controller: str) -> np.ndar
 
 
 def scan_change_peak(cfg, old, new, switch_sample: int) -> tuple[float, str]:
-    """A bound of the drive command's peak after ``old`` becomes ``new`` at ``switch_sample`` (a block
-    boundary; 0: before the loop starts), and which loop gives it ('pvpf', 'ppf' or 'off')."""
+    """A bound of the drive command's peak after ``old`` becomes ``new`` at ``switch_sample`` (a
+    block boundary; 0: before the loop starts), and which loop gives it ('pvpf', 'ppf' or 'off')."""
     best, which = 0.0, "off"
     for controller in dict.fromkeys((new.controller, "off")):
         u = _switch_drive(cfg, old, new, switch_sample, controller)
@@ -143,38 +160,55 @@ def scan_change_peak(cfg, old, new, switch_sample: int) -> tuple[float, str]:
     return best, which
 
 
-def scan_change_refusal(cfg, old, new, switch_sample: int, changed: dict | None = None) -> str | None:
-    """None if the drive stays within the rails after the change; else the reason, naming the parameters
-    (``changed``: name -> new value; default: the amplitudes that differ), the peak and the rail."""
+def scan_change_refusal(
+    cfg, old, new, switch_sample: int, changed: dict | None = None
+) -> str | None:
+    """None if the drive stays within the rails after the change; else the reason, naming the
+    parameters (``changed``: name -> new value; default: the amplitudes that differ), the peak and
+    the rail."""
     peak, loop = scan_change_peak(cfg, old, new, switch_sample)
     rail, unit, rail_name = command_rail(cfg)
     if peak <= rail:
         return None
     if not changed:
-        changed = {n: b for n, a, b in (("scan.amplitude", old.amplitude, new.amplitude),
-                                        ("scan.y_amplitude", old.y_amplitude, new.y_amplitude)) if a != b}
-    values = ", ".join(f"{n} {v:g}" if isinstance(v, float) else f"{n} {v!r}" for n, v in changed.items())
+        changed = {
+            n: b
+            for n, a, b in (
+                ("scan.amplitude", old.amplitude, new.amplitude),
+                ("scan.y_amplitude", old.y_amplitude, new.y_amplitude),
+            )
+            if a != b
+        }
+    values = ", ".join(
+        f"{n} {v:g}" if isinstance(v, float) else f"{n} {v!r}" for n, v in changed.items()
+    )
     share = "with the controller's share" if loop != "off" else "the reference alone"
-    return (f"{values or 'the scan'} refused while the scan runs: the drive would peak at {peak:.4g} {unit} ({share}, "
-            f"from the switch at sample {switch_sample} on), beyond the rail {rail:g} {unit} ({rail_name}); accepted: "
-            f"a drive peak within +-{rail:g} {unit}")
+    return (
+        f"{values or 'the scan'} refused while the scan runs: the drive would peak at {peak:.4g} "
+        f"{unit} ({share}, from the switch at sample {switch_sample} on), beyond the rail {rail:g} "
+        f"{unit} ({rail_name}); accepted: a drive peak within +-{rail:g} {unit}"
+    )
 
 
 def timing_refusal(current: dict, changes: dict) -> str | None:
-    """None if ``timeout_s`` and ``retransmit_s`` (current values updated by ``changes``) are within their
-    run-time bounds; else the reason, naming the parameter and the range it accepts."""
+    """None if ``timeout_s`` and ``retransmit_s`` (current values updated by ``changes``) are within
+    their run-time bounds; else the reason, naming the parameter and the range it accepts."""
     t = float(changes.get("timeout_s", current["timeout_s"]))
     r = float(changes.get("retransmit_s", current["retransmit_s"]))
     if "retransmit_s" in changes:
         hi = min(MAX_RETRANSMIT_S, t / TIMEOUT_OVER_RETRANSMIT)
         if not MIN_RETRANSMIT_S <= r <= hi:
-            return (f"retransmit_s: {r:g} refused while the loop runs (accepted: [{MIN_RETRANSMIT_S:g}, {hi:g}] s: at "
-                    f"least {MIN_RETRANSMIT_S:g} s, and at most timeout_s / {TIMEOUT_OVER_RETRANSMIT:g} with timeout_s "
-                    f"{t:g} s)")
+            return (
+                f"retransmit_s: {r:g} refused while the loop runs (accepted: "
+                f"[{MIN_RETRANSMIT_S:g}, {hi:g}] s: at least {MIN_RETRANSMIT_S:g} s, and at most "
+                f"timeout_s / {TIMEOUT_OVER_RETRANSMIT:g} with timeout_s {t:g} s)"
+            )
     if "timeout_s" in changes:
         lo = max(MIN_TIMEOUT_S, TIMEOUT_OVER_RETRANSMIT * r)
         if not lo <= t <= MAX_TIMEOUT_S:
-            return (f"timeout_s: {t:g} refused while the loop runs (accepted: [{lo:g}, {MAX_TIMEOUT_S:g}] s: at least "
-                    f"{MIN_TIMEOUT_S:g} s, and at least {TIMEOUT_OVER_RETRANSMIT:g} x retransmit_s with retransmit_s "
-                    f"{r:g} s)")
+            return (
+                f"timeout_s: {t:g} refused while the loop runs (accepted: [{lo:g}, "
+                f"{MAX_TIMEOUT_S:g}] s: at least {MIN_TIMEOUT_S:g} s, and at least "
+                f"{TIMEOUT_OVER_RETRANSMIT:g} x retransmit_s with retransmit_s {r:g} s)"
+            )
     return None

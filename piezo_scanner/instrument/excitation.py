@@ -1,10 +1,12 @@
-"""Excitation for frequency-response experiments: the swept sine and the multisine (Section II, Figs. 4-5, 22-23).
+"""Excitation for frequency-response experiments: the swept sine and the multisine (Section II,
+Figs. 4-5, 22-23).
 
 The paper measured its FRFs with swept sines from an HP 35670A analyser. Here both signals are
 *periodic* with a period of ``period_samples`` samples, so that, once the start transient has died
-out, every period of the response is the same and the DFT of one period is free of leakage: the
-FRF at the excited lines is exact for a linear noise-free plant, and averaging periods (H1,
-:mod:`piezo_scanner.ident.frf`) takes out the noise. The line spacing is ``rate_hz / period_samples``.
+out, every period of the response is the same and the DFT of one period is free of leakage: the FRF
+at the excited lines is exact for a linear noise-free plant, and averaging periods (H1,
+:mod:`piezo_scanner.ident.frf`) takes out the noise. The line spacing is ``rate_hz /
+period_samples``.
 
 * ``sweep``: a logarithmic swept sine from ``band_low_hz`` to ``band_high_hz`` over one period,
   its rate of sweep rounded so that the phase advances by whole turns per period (the signal
@@ -15,6 +17,7 @@ FRF at the excited lines is exact for a linear noise-free plant, and averaging p
 
 Amplitudes are peak values, in the drive's unit (V, or uC under charge drive).
 """
+
 from __future__ import annotations
 
 import functools
@@ -44,19 +47,31 @@ class Excitation:
             refuse("waveform", self.kind, " | ".join(KINDS))
         if self.excite not in AXES:
             refuse("excite", self.excite, " | ".join(AXES))
-        if not (isinstance(self.period_samples, int) and 64 <= self.period_samples <= 2 ** 22):
+        if not (isinstance(self.period_samples, int) and 64 <= self.period_samples <= 2**22):
             refuse("period_samples", self.period_samples, "an integer in [64, 4194304]")
         df = self.rate_hz / self.period_samples
         nyq = self.rate_hz / 2
         if not (math.isfinite(self.band_low_hz) and df <= self.band_low_hz < nyq):
-            refuse("band_low_hz", self.band_low_hz, f"[{df:g}, {nyq:g}) Hz: one line spacing to Nyquist")
+            refuse(
+                "band_low_hz",
+                self.band_low_hz,
+                f"[{df:g}, {nyq:g}) Hz: one line spacing to Nyquist",
+            )
         if not (math.isfinite(self.band_high_hz) and self.band_low_hz < self.band_high_hz <= nyq):
             refuse("band_high_hz", self.band_high_hz, f"({self.band_low_hz:g}, {nyq:g}] Hz")
         if self.kind == "sweep" and self.excite == "xy":
-            refuse("excite", self.excite, "x | y with a sweep (every period of a periodic sweep is the same, so two "
-                "inputs cannot be told apart); 'xy' needs the multisine")
+            refuse(
+                "excite",
+                self.excite,
+                "x | y with a sweep (every period of a periodic sweep is the same, so two "
+                "inputs cannot be told apart); 'xy' needs the multisine",
+            )
         if len(self.lines()) < (2 if self.excite == "xy" else 1):
-            refuse("band_high_hz", self.band_high_hz, "a band holding at least one line of the period's DFT")
+            refuse(
+                "band_high_hz",
+                self.band_high_hz,
+                "a band holding at least one line of the period's DFT",
+            )
 
     @property
     def line_spacing_hz(self) -> float:
@@ -77,7 +92,8 @@ class Excitation:
         return k if self.excite == "xy"[axis] else k[:0]
 
     def period(self) -> np.ndarray:
-        """One period, (period_samples, 2): x and y drives (computed once per excitation; do not modify)."""
+        """One period, (period_samples, 2): x and y drives (computed once per excitation; do not
+        modify)."""
         return _period(self)
 
     def _compute_period(self) -> np.ndarray:
@@ -90,7 +106,8 @@ class Excitation:
         return out
 
     def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x, y) drives of the absolute samples start .. start + n - 1 (the signal repeats each period)."""
+        """(x, y) drives of the absolute samples start .. start + n - 1 (the signal repeats each
+        period)."""
         per = self.period()
         idx = np.arange(start, start + n) % self.period_samples
         return per[idx, 0], per[idx, 1]
@@ -102,7 +119,8 @@ def _period(ex: Excitation) -> np.ndarray:
 
 
 def multisine(ex: Excitation, lines: np.ndarray) -> np.ndarray:
-    """Sum of equal cosines on ``lines`` with Schroeder phases -pi k (k+1) / K, scaled to the peak amplitude."""
+    """Sum of equal cosines on ``lines`` with Schroeder phases -pi k (k+1) / K, scaled to the
+    peak amplitude."""
     P = ex.period_samples
     K = len(lines)
     spec = np.zeros(P // 2 + 1, complex)
@@ -113,13 +131,16 @@ def multisine(ex: Excitation, lines: np.ndarray) -> np.ndarray:
 
 
 def swept_sine(ex: Excitation, lines: np.ndarray) -> np.ndarray:
-    """A logarithmic sweep over one period from the lowest to the highest line, whole turns per period."""
+    """A logarithmic sweep over one period from the lowest to the highest line, whole turns per
+    period."""
     P = ex.period_samples
     f1, f2 = lines[0] * ex.line_spacing_hz, lines[-1] * ex.line_spacing_hz
     T = P / ex.rate_hz
     t = np.arange(P) / ex.rate_hz
     L = T / math.log(f2 / f1)
     phase_end = 2 * math.pi * f1 * L * (math.exp(T / L) - 1.0)
-    scale = round(phase_end / (2 * math.pi)) * 2 * math.pi / phase_end  # whole turns: no jump at the period
+    scale = (
+        round(phase_end / (2 * math.pi)) * 2 * math.pi / phase_end
+    )  # whole turns: no jump at the period
     phase = 2 * math.pi * f1 * L * (np.exp(t / L) - 1.0) * scale
     return ex.amplitude * np.sin(phase)

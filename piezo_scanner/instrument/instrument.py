@@ -1,4 +1,5 @@
-"""The emulated instrument, stepped one sample at a time: amplifier(s), hysteresis, two-axis tube, sensors.
+"""The emulated instrument, stepped one sample at a time: amplifier(s), hysteresis, two-axis tube,
+sensors.
 
 Signal chain of one sample k (both axes):
 
@@ -9,11 +10,12 @@ Signal chain of one sample k (both axes):
 * tube outputs ``V_x-, V_y-`` (V) go out as they are; ``d_x, d_y`` (um) through the
   capacitive sensors, which report m.
 
-The tube is the exact ZOH discretization of :class:`piezo_scanner.instrument.tube.TwoAxisTube`. The per-sample
-arithmetic uses plain floats (numpy costs more than it saves on 4 states).
-A non-finite command is never passed on: the last valid one is held and the sample counted in
+The tube is the exact ZOH discretization of :class:`piezo_scanner.instrument.tube.TwoAxisTube`. The
+per-sample arithmetic uses plain floats (numpy costs more than it saves on 4 states). A non-finite
+command is never passed on: the last valid one is held and the sample counted in
 ``rejected_inputs``.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,7 +26,11 @@ import numpy as np
 from piezo_scanner.instrument.amplifiers import ChargeAmplifier, VoltageAmplifier
 from piezo_scanner.core.config import get_choice, get_float, load_params, resolve_config
 from piezo_scanner.core.discretize import check_rate, zoh
-from piezo_scanner.instrument.hysteresis import PlayHysteresis, PreisachHysteresis, hysteresis_from_params
+from piezo_scanner.instrument.hysteresis import (
+    PlayHysteresis,
+    PreisachHysteresis,
+    hysteresis_from_params,
+)
 from piezo_scanner.core.plant import DRIVES, AxisModel, StateSpace, axis_model_from_params
 from piezo_scanner.instrument.sensors import CapacitiveSensor
 from piezo_scanner.instrument.tube import Coupling, TwoAxisTube
@@ -37,7 +43,9 @@ class InstrumentConfig:
     axis: AxisModel
     rate_hz: float = 20000.0
     coupling: Coupling = field(default_factory=Coupling)
-    perturb: float = 1.0  # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
+    perturb: float = (
+        1.0  # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
+    )
     amp_gain: float = 1.0
     amp_rail_V: float = 200.0
     amp_bandwidth_hz: float = 0.0
@@ -62,31 +70,51 @@ class InstrumentConfig:
 
     @property
     def rail_V(self) -> float:
-        """The rails of the amplifier in use: the voltage amplifier's output, or the charge amplifier's compliance."""
+        """The rails of the amplifier in use: the voltage amplifier's output, or the charge
+        amplifier's compliance."""
         return self.amp_rail_V if self.drive == "voltage" else self.charge_rail_V
 
     def tube(self) -> TwoAxisTube:
-        """The two-axis tube; with ``perturb`` != 1 the added mass of :meth:`AxisModel.with_added_mass`."""
+        """The two-axis tube; with ``perturb`` != 1 the added mass of
+        :meth:`AxisModel.with_added_mass`."""
         axis = self.axis if self.perturb == 1.0 else self.axis.with_added_mass(self.perturb)
         return TwoAxisTube(axis, self.coupling)
 
     @staticmethod
     def from_params(params: dict, perturb: float = 1.0) -> "InstrumentConfig":
         drive = get_choice(params, "drive", DRIVES)
-        rate = check_rate(get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz"), "loop_rate_hz")
+        rate = check_rate(
+            get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz"), "loop_rate_hz"
+        )
         if not (math.isfinite(perturb) and 0.5 <= perturb <= 1.5):
             from piezo_scanner.core.errors import ConfigError
-            raise ConfigError("perturb", f"{perturb}", "[0.5, 1.5], the factor on the resonance frequency")
+
+            raise ConfigError(
+                "perturb", f"{perturb}", "[0.5, 1.5], the factor on the resonance frequency"
+            )
         dt = 1.0 / rate
         va = VoltageAmplifier.from_params(params, dt)
         ca = ChargeAmplifier.from_params(params, dt) if drive == "charge" else ChargeAmplifier()
         s = CapacitiveSensor.from_params(params, dt, "x")
         return InstrumentConfig(
-            axis=axis_model_from_params(params, drive), rate_hz=rate, coupling=Coupling.from_params(params),
-            perturb=perturb, amp_gain=va.gain, amp_rail_V=va.rail_V, amp_bandwidth_hz=va.bandwidth_hz,
-            charge_C_p=ca.C_p, charge_C_s=ca.C_s, charge_f_c_hz=ca.f_c_hz, charge_rail_V=ca.rail_V,
-            hysteresis=hysteresis_from_params(params), sensor_gain=s.gain, sensor_bandwidth_hz=s.bandwidth_hz,
-            sensor_noise_m_per_rtHz=s.noise_m_per_rtHz, sensor_seed=s.seed, params=dict(params))
+            axis=axis_model_from_params(params, drive),
+            rate_hz=rate,
+            coupling=Coupling.from_params(params),
+            perturb=perturb,
+            amp_gain=va.gain,
+            amp_rail_V=va.rail_V,
+            amp_bandwidth_hz=va.bandwidth_hz,
+            charge_C_p=ca.C_p,
+            charge_C_s=ca.C_s,
+            charge_f_c_hz=ca.f_c_hz,
+            charge_rail_V=ca.rail_V,
+            hysteresis=hysteresis_from_params(params),
+            sensor_gain=s.gain,
+            sensor_bandwidth_hz=s.bandwidth_hz,
+            sensor_noise_m_per_rtHz=s.noise_m_per_rtHz,
+            sensor_seed=s.seed,
+            params=dict(params),
+        )
 
     @staticmethod
     def load(path: str, perturb: float = 1.0) -> "InstrumentConfig":
@@ -98,7 +126,8 @@ class InstrumentConfig:
 
 
 def tube_zoh(cfg: InstrumentConfig) -> StateSpace:
-    """The tube's exact ZOH model at the loop rate, with the modal blocks of A kept exactly decoupled."""
+    """The tube's exact ZOH model at the loop rate, with the modal blocks of A kept exactly
+    decoupled."""
     d = zoh(cfg.tube().state_space(), cfg.dt)
     A = d.A.copy()
     off = max(np.abs(A[:2, 2:]).max(), np.abs(A[2:, :2]).max())
@@ -110,7 +139,8 @@ def tube_zoh(cfg: InstrumentConfig) -> StateSpace:
 
 
 class Instrument:
-    """One sample in, one sample out: ``step(x_plus, y_plus) -> (V_x-, V_y-, d_x, d_y)`` in V, V, m, m."""
+    """One sample in, one sample out: ``step(x_plus, y_plus) -> (V_x-, V_y-, d_x, d_y)`` in V, V,
+    m, m."""
 
     def __init__(self, cfg: InstrumentConfig):
         self.cfg = cfg
@@ -122,13 +152,28 @@ class Instrument:
         self._C = tuple(map(float, C.ravel()))
         self._D = tuple(map(float, D.ravel()))
         dt = cfg.dt
-        self.amps = [VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, dt) for _ in range(2)]
-        self.qamps = [ChargeAmplifier(cfg.charge_C_p, cfg.charge_C_s, cfg.charge_f_c_hz, cfg.charge_rail_V, dt)
-                      for _ in range(2)]
+        self.amps = [
+            VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, dt)
+            for _ in range(2)
+        ]
+        self.qamps = [
+            ChargeAmplifier(
+                cfg.charge_C_p, cfg.charge_C_s, cfg.charge_f_c_hz, cfg.charge_rail_V, dt
+            )
+            for _ in range(2)
+        ]
         h = cfg.hysteresis
         self.hyst = [h.fresh() for _ in range(2)] if h else None
-        self.sensors = [CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz,
-                                         cfg.sensor_seed + i, dt) for i in range(2)]
+        self.sensors = [
+            CapacitiveSensor(
+                cfg.sensor_gain,
+                cfg.sensor_bandwidth_hz,
+                cfg.sensor_noise_m_per_rtHz,
+                cfg.sensor_seed + i,
+                dt,
+            )
+            for i in range(2)
+        ]
         self.charge = cfg.drive == "charge"
         self.reset()
 
@@ -177,9 +222,11 @@ class Instrument:
         dx = C[8] * x0 + C[9] * x1 + C[10] * x2 + C[11] * x3 + D[4] * u0 + D[5] * u1
         dy = C[12] * x0 + C[13] * x1 + C[14] * x2 + C[15] * x3 + D[6] * u0 + D[7] * u1
         # the modes are decoupled: A is block diagonal
-        self.x = [A[0] * x0 + A[1] * x1 + B[0] * u0 + B[1] * u1,
-                  A[4] * x0 + A[5] * x1 + B[2] * u0 + B[3] * u1,
-                  A[10] * x2 + A[11] * x3 + B[4] * u0 + B[5] * u1,
-                  A[14] * x2 + A[15] * x3 + B[6] * u0 + B[7] * u1]
+        self.x = [
+            A[0] * x0 + A[1] * x1 + B[0] * u0 + B[1] * u1,
+            A[4] * x0 + A[5] * x1 + B[2] * u0 + B[3] * u1,
+            A[10] * x2 + A[11] * x3 + B[4] * u0 + B[5] * u1,
+            A[14] * x2 + A[15] * x3 + B[6] * u0 + B[7] * u1,
+        ]
         self.sample += 1
         return vx, vy, self.sensors[0].step(dx), self.sensors[1].step(dy)

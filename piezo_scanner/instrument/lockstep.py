@@ -1,4 +1,5 @@
-"""The lock-step protocol of the graph, as pure logic (no rclpy): what each node does with each message.
+"""The lock-step protocol of the graph, as pure logic (no rclpy): what each node does with each
+message.
 
 * :class:`PlantSide` (plant_emulator): a drive for sample k advances the instrument one sample and
   answers with the measurement of sample k. NaN/Inf payloads, values outside the physical limits
@@ -17,15 +18,17 @@
   or a restarted peer's) is answered with the last message only when that was sent at least
   ``retransmit_s / 2`` ago: a duplicate that crossed the answer on its way is not answered, so a
   resend never starts an exchange of resends, and once the loop moves no duplicate is answered.
-* **Sender** (both sides, the ``sender`` argument: the message's ``sender_id``): a side locks onto the
-  peer whose message it takes or answers first (the first valid drive or measurement, or the one it
-  joins with), and rejects and counts the messages of any other sender, unanswered, so a second node
-  or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted peer
-  draws a new id) is accepted once the locked one has been silent for ``timeout_s``. ``sender=None``
-  (the tests of the protocol alone) skips the check.
-* The offline simulator steps these same two sides (:class:`piezo_scanner.instrument.simulator.ClosedLoop`),
-  so the graph gives the offline simulator's samples bit for bit.
+* **Sender** (both sides, the ``sender`` argument: the message's ``sender_id``): a side locks onto
+  the peer whose message it takes or answers first (the first valid drive or measurement, or the one
+  it joins with), and rejects and counts the messages of any other sender, unanswered, so a second
+  node or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted
+  peer draws a new id) is accepted once the locked one has been silent for ``timeout_s``.
+  ``sender=None`` (the tests of the protocol alone) skips the check.
+* The offline simulator steps these same two sides
+  (:class:`piezo_scanner.instrument.simulator.ClosedLoop`), so the graph gives the offline
+  simulator's samples bit for bit.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,7 +58,8 @@ class Counters:
 
 @dataclass(frozen=True)
 class Limits:
-    """Largest magnitudes a per-sample value can have: drive command (V or uC), V_x-/V_y- (V), d_x/d_y (m)."""
+    """Largest magnitudes a per-sample value can have: drive command (V or uC), V_x-/V_y- (V),
+    d_x/d_y (m)."""
 
     drive: float = INF
     voltage: float = INF
@@ -129,23 +133,28 @@ class FaultLog:
         for name in [n for n in self.active if n.startswith(prefix)]:
             s0, t0 = self.active.pop(name)
             n = self.counts.pop(name, None)
-            out.append(f"{'' if n is None else f'{n} '}{name}: samples {s0}-{sample}, {now - t0:.2f} s")
+            out.append(
+                f"{'' if n is None else f'{n} '}{name}: samples {s0}-{sample}, {now - t0:.2f} s"
+            )
         self.ended += out
         return out
 
     def status_lines(self) -> list[str]:
         """Active faults, then the ended ones as 'ended: ...'."""
-        return ([f"{self.counts[n]} {n}" if n in self.counts else n for n in self.active]
-                + [f"ended: {e}" for e in self.ended[-20:]])
+        return [f"{self.counts[n]} {n}" if n in self.counts else n for n in self.active] + [
+            f"ended: {e}" for e in self.ended[-20:]
+        ]
 
 
 class SenderLock:
-    """The sender id of a side's peer (``role``: 'controller' or 'plant'), and the faults of other senders.
+    """The sender id of a side's peer (``role``: 'controller' or 'plant'), and the faults of other
+    senders.
 
-    ``admit`` before a message is handled, ``take`` when the side takes or answers it. The first sender
-    taken is locked onto; another one is admitted only after the locked one has been silent (no message
-    at all) for ``timeout_s``; until then its messages are rejected, counted in ``log`` as
-    'N messages from another <role> (sender 0x...)', a fault that ends ``timeout_s`` after its last one.
+    ``admit`` before a message is handled, ``take`` when the side takes or answers it. The first
+    sender taken is locked onto; another one is admitted only after the locked one has been silent
+    (no message at all) for ``timeout_s``; until then its messages are rejected, counted in ``log``
+    as 'N messages from another <role> (sender 0x...)', a fault that ends ``timeout_s`` after its
+    last one.
     """
 
     def __init__(self, role: str, log: FaultLog, counters: Counters, events: list):
@@ -165,8 +174,10 @@ class SenderLock:
         self.counters.rejected_sender += 1
         name = f"messages from another {self.role} (sender 0x{sender:016x})"
         if self.log.count(name, sample, now):
-            self.events.append(f"a {self.role} that is not the loop's (sender 0x{sender:016x}; the loop's: "
-                               f"0x{self.peer:016x}) sends at sample {sample}: its messages are rejected (fault)")
+            self.events.append(
+                f"a {self.role} that is not the loop's (sender 0x{sender:016x}; the loop's: "
+                f"0x{self.peer:016x}) sends at sample {sample}: its messages are rejected (fault)"
+            )
         self.others[name] = now
         return False
 
@@ -175,8 +186,10 @@ class SenderLock:
             return
         if sender != self.peer:
             if self.peer is not None:
-                self.events.append(f"{self.role} 0x{self.peer:016x} silent for {now - self.heard:.2f} s: following "
-                                   f"the new {self.role} 0x{sender:016x} from sample {sample}")
+                self.events.append(
+                    f"{self.role} 0x{self.peer:016x} silent for {now - self.heard:.2f} s: "
+                    f"following the new {self.role} 0x{sender:016x} from sample {sample}"
+                )
             self.peer = sender
         self.heard = now
 
@@ -192,11 +205,18 @@ class SenderLock:
 class PlantSide:
     """Drive in, measurement out; sample k's outputs are those of Instrument.step(u[k]).
 
-    ``now`` (monotonic wall time, s) may be given to every call (tests do); it defaults to the clock.
+    ``now`` (monotonic wall time, s) may be given to every call (tests do); it defaults to the
+    clock.
     """
 
-    def __init__(self, instrument: Instrument, max_samples: int = 0, retransmit_s: float = 0.25,
-                 timeout_s: float = 1.0, limits: Limits | None = None):
+    def __init__(
+        self,
+        instrument: Instrument,
+        max_samples: int = 0,
+        retransmit_s: float = 0.25,
+        timeout_s: float = 1.0,
+        limits: Limits | None = None,
+    ):
         self.instrument = instrument
         self.next_sample = 0
         self.last_measurement: tuple | None = None
@@ -224,7 +244,8 @@ class PlantSide:
 
     @property
     def end(self) -> int | None:
-        """Samples in the scan (the first index not run), or None: endless (on the hot path: kept cheap)."""
+        """Samples in the scan (the first index not run), or None: endless (on the hot path: kept
+        cheap)."""
         m, e = self.max_samples, self.end_sample
         if e is None:
             return m or None
@@ -235,9 +256,16 @@ class PlantSide:
         if last:
             self.end_sample = start + n - 1
 
-    def on_drive(self, sample: int, x_plus: float, y_plus: float, now: float | None = None,
-                 sender: int | None = None) -> tuple | None:
-        """The measurement (sample, vx, vy, dx, dy) to publish: a new one, the last one again, or None."""
+    def on_drive(
+        self,
+        sample: int,
+        x_plus: float,
+        y_plus: float,
+        now: float | None = None,
+        sender: int | None = None,
+    ) -> tuple | None:
+        """The measurement (sample, vx, vy, dx, dy) to publish: a new one, the last one again, or
+        None."""
         now = time.monotonic() if now is None else now
         if not self.sender.admit(sender, sample, now, self.timeout_s):
             return None
@@ -253,16 +281,26 @@ class PlantSide:
         if not self.limits.drive_ok(x_plus, y_plus):
             self.counters.rejected_range += 1
             return None
-        if not self.started and sample > self.next_sample and (self.end is None or sample < self.end):
-            # a plant that has not stepped yet joins the loop where the controller stands (a restarted plant)
+        if (
+            not self.started
+            and sample > self.next_sample
+            and (self.end is None or sample < self.end)
+        ):
+            # a plant that has not stepped yet joins the loop where the controller stands (a
+            # restarted plant)
             self.next_sample = self.joined_at = sample
-            self.events.append(f"joined a running loop at sample {sample} (the tube starts at rest)")
+            self.events.append(
+                f"joined a running loop at sample {sample} (the tube starts at rest)"
+            )
         if sample < self.next_sample:
             self.counters.rejected_duplicate += 1
-            # the controller did not get our last measurement, or it does not know where the loop stands
-            # (restarted): answer with the last measurement, unless that went out less than half a
-            # retransmission period ago (it crossed this drive on its way)
-            if self.last_measurement is not None and now - self.last_sent >= 0.5 * self.retransmit_s:
+            # the controller did not get our last measurement, or it does not know where the loop
+            # stands (restarted): answer with the last measurement, unless that went out less than
+            # half a retransmission period ago (it crossed this drive on its way)
+            if (
+                self.last_measurement is not None
+                and now - self.last_sent >= 0.5 * self.retransmit_s
+            ):
                 return self._again(now)
             return None
         if sample > self.next_sample:
@@ -292,8 +330,10 @@ class PlantSide:
             return None
         self.counters.timeouts += 1
         if self.log.raise_("controller not answering: driving zero", self.next_sample, now):
-            self.events.append(f"no drive for sample {self.next_sample} within {self.timeout_s:g} s: "
-                               "driving zero (fault)")
+            self.events.append(
+                f"no drive for sample {self.next_sample} within {self.timeout_s:g} s: "
+                "driving zero (fault)"
+            )
         return self._advance(0.0, 0.0, now, fault=True)
 
     def _again(self, now: float) -> tuple:
@@ -304,7 +344,9 @@ class PlantSide:
     def _advance(self, x_plus: float, y_plus: float, now: float, fault: bool = False) -> tuple:
         if not fault and self.log.active:
             for line in self.log.clear("controller not answering", self.next_sample, now):
-                self.events.append(f"drive is back at sample {self.next_sample}: loop resumed ({line})")
+                self.events.append(
+                    f"drive is back at sample {self.next_sample}: loop resumed ({line})"
+                )
         self.started = True
         vx, vy, dx, dy = self.instrument.step(x_plus, y_plus)
         m = (self.next_sample, vx, vy, dx, dy)
@@ -317,7 +359,8 @@ class PlantSide:
 
 
 class ReferenceBuffer:
-    """Reference samples by absolute index, filled from blocks; later blocks override earlier ones."""
+    """Reference samples by absolute index, filled from blocks; later blocks override earlier
+    ones."""
 
     def __init__(self):
         self._blocks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -356,8 +399,13 @@ class ReferenceBuffer:
 class ControllerSide:
     """Measurement of sample k in, drive of sample k+1 out (``now`` as for :class:`PlantSide`)."""
 
-    def __init__(self, controller: LoopController, retransmit_s: float = 0.25, timeout_s: float = 1.0,
-                 limits: Limits | None = None):
+    def __init__(
+        self,
+        controller: LoopController,
+        retransmit_s: float = 0.25,
+        timeout_s: float = 1.0,
+        limits: Limits | None = None,
+    ):
         self.controller = controller
         self.refs = ReferenceBuffer()
         self.next_drive = 0  # the sample of the next drive to send
@@ -398,20 +446,34 @@ class ControllerSide:
             self.last_progress = now
         return d
 
-    def on_measurement(self, sample: int, vx: float, vy: float, now: float | None = None, dx: float = 0.0,
-                       dy: float = 0.0, sender: int | None = None) -> tuple | None:
+    def on_measurement(
+        self,
+        sample: int,
+        vx: float,
+        vy: float,
+        now: float | None = None,
+        dx: float = 0.0,
+        dy: float = 0.0,
+        sender: int | None = None,
+    ) -> tuple | None:
         """The drive (sample, x, y) to publish: a new one, the last one again, or None."""
         now = time.monotonic() if now is None else now
         if not self.sender.admit(sender, sample, now, self.timeout_s):
             return None
         before = self._measured
         d = self._on_measurement(sample, vx, vy, now, dx, dy)
-        if d is not None or self._measured != before:  # taken (a drive that waits for its reference too)
+        if (
+            d is not None or self._measured != before
+        ):  # taken (a drive that waits for its reference too)
             self.sender.take(sender, sample, now)
         return d
 
-    def _on_measurement(self, sample: int, vx: float, vy: float, now: float, dx: float, dy: float) -> tuple | None:
-        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(dx) and math.isfinite(dy)):
+    def _on_measurement(
+        self, sample: int, vx: float, vy: float, now: float, dx: float, dy: float
+    ) -> tuple | None:
+        if not (
+            math.isfinite(vx) and math.isfinite(vy) and math.isfinite(dx) and math.isfinite(dy)
+        ):
             self.counters.rejected_nonfinite += 1
             return None
         if not self.limits.measurement_ok(vx, vy, dx, dy):
@@ -421,8 +483,11 @@ class ControllerSide:
             self.counters.rejected_duplicate += 1
             # the plant did not get our drive: send it again, unless it went out less than half a
             # retransmission period ago (it crossed this measurement on its way)
-            if (self.last_drive is not None and self.last_drive[0] == self._measured + 1
-                    and now - self.last_sent >= 0.5 * self.retransmit_s):
+            if (
+                self.last_drive is not None
+                and self.last_drive[0] == self._measured + 1
+                and now - self.last_sent >= 0.5 * self.retransmit_s
+            ):
                 return self._again(now)
             return None
         if sample != self.next_drive - 1:
@@ -430,13 +495,22 @@ class ControllerSide:
             if not stalled or sample < self.next_drive - 1:
                 self.counters.rejected_index += 1
                 return None
-            # the loop stands further on than this controller knows: a restarted controller (its state
-            # starts at zero), or a plant that drove zero without it: join at the plant's sample
+            # the loop stands further on than this controller knows: a restarted controller (its
+            # state starts at zero), or a plant that drove zero without it: join at the plant's
+            # sample
             self.joined_at = sample + 1
-            self.events.append(f"joined the loop at sample {sample + 1} (measurement {sample}; "
-                               f"{'controller state from zero' if self._measured < 0 else 'samples skipped'})")
-            if self._measured >= 0 and sample - 1 > self._measured:  # (else: the plant drove `sample` with zero)
-                self.log.raise_(f"measurements {self._measured + 1}-{sample - 1} missed", self._measured + 1, now)
+            self.events.append(
+                f"joined the loop at sample {sample + 1} (measurement {sample}; "
+                f"{'controller state from zero' if self._measured < 0 else 'samples skipped'})"
+            )
+            if (
+                self._measured >= 0 and sample - 1 > self._measured
+            ):  # (else: the plant drove `sample` with zero)
+                self.log.raise_(
+                    f"measurements {self._measured + 1}-{sample - 1} missed",
+                    self._measured + 1,
+                    now,
+                )
                 self.log.clear("measurements", sample, now)
             self.next_drive = sample + 1
         self.controller.update(vx, vy)
@@ -448,20 +522,26 @@ class ControllerSide:
         return self._drive(now)
 
     def poll(self, now: float | None = None) -> tuple | None:
-        """Timer: the last drive again after ``retransmit_s`` without sending; faults after ``timeout_s``
-        without a measurement or a reference."""
+        """Timer: the last drive again after ``retransmit_s`` without sending; faults after
+        ``timeout_s`` without a measurement or a reference."""
         now = time.monotonic() if now is None else now
         self.sender.expire(self._measured + 1, now, self.timeout_s)
         if self.last_drive is None or self.finished:
             return None
         quiet = now - self.last_progress > self.timeout_s
         if self.waiting_for_reference:
-            if quiet and self.log.raise_("no reference: waiting for the raster generator", self.next_drive, now):
-                self.events.append(f"no reference for sample {self.next_drive} within {self.timeout_s:g} s (fault)")
+            if quiet and self.log.raise_(
+                "no reference: waiting for the raster generator", self.next_drive, now
+            ):
+                self.events.append(
+                    f"no reference for sample {self.next_drive} within {self.timeout_s:g} s (fault)"
+                )
             return None
         if quiet and self.log.raise_("plant not answering", self._measured + 1, now):
-            self.events.append(f"no measurement for sample {self._measured + 1} within {self.timeout_s:g} s "
-                               "(fault)")
+            self.events.append(
+                f"no measurement for sample {self._measured + 1} within {self.timeout_s:g} s "
+                "(fault)"
+            )
         if now - self.last_sent > self.retransmit_s:
             return self._again(now)
         return None

@@ -11,13 +11,15 @@
   desired output, dB, over whole periods after ``settle_s``. The desired output has the DC gain
   of the path, so this is the gain of the harmonic relative to DC (about +25 dB in open loop:
   the corrugations of Fig. 6).
-* ``hysteresis_width_pct``: the hysteresis itself: :func:`piezo_scanner.instrument.hysteresis.loop_width_pct`
-  of d_x against ``d_x_linear``, the displacement the linear instrument (no hysteresis, no rails)
-  gives for the same drive, over the last period. It is 0 for a linear run.
+* ``hysteresis_width_pct``: the hysteresis itself:
+  :func:`piezo_scanner.instrument.hysteresis.loop_width_pct` of d_x against ``d_x_linear``, the
+  displacement the linear instrument (no hysteresis, no rails) gives for the same drive, over the
+  last period. It is 0 for a linear run.
 * ``io_loop_width_pct``: the loop of d_x against the drive command u_x (the plot of Fig. 18). It
   counts every gap between the branches: the hysteresis, and also the phase lag of G_dv at the
   scan frequency (about 1.6 % at 40 Hz under voltage drive) and any ripple of the resonance.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,16 +31,22 @@ from piezo_scanner.instrument.hysteresis import loop_width_pct
 CENTRAL = 0.8  # the share of each scan line that rms_central80_pct keeps
 
 
-def steady_window(n: int, rate_hz: float, frequency_hz: float, settle_s: float) -> tuple[slice, int, bool]:
-    """(slice of whole periods after settle_s, number of periods, whether a full period fits after settle_s).
+def steady_window(
+    n: int, rate_hz: float, frequency_hz: float, settle_s: float
+) -> tuple[slice, int, bool]:
+    """(slice of whole periods after settle_s, number of periods, whether a full period fits after
+    settle_s).
 
-    Needs an integer number of samples per period. When the run is too short, the last period is used.
+    Needs an integer number of samples per period. When the run is too short, the last period is
+    used.
     """
     per = rate_hz / frequency_hz
     P = int(round(per))
     if abs(per - P) > 1e-9 * per:
-        raise ValueError(f"parameter 'frequency': {rate_hz:g} Hz / {frequency_hz:g} Hz is not an integer number "
-                         "of samples per period (accepted: frequencies that divide the loop rate)")
+        raise ValueError(
+            f"parameter 'frequency': {rate_hz:g} Hz / {frequency_hz:g} Hz is not an integer number "
+            "of samples per period (accepted: frequencies that divide the loop rate)"
+        )
     start = int(math.ceil(settle_s * rate_hz / P)) * P
     periods = (n - start) // P
     steady = periods >= 1
@@ -63,19 +71,21 @@ def turnarounds(desired: np.ndarray) -> np.ndarray:
     if nz.size < 2:
         return np.zeros(0, int)
     change = np.flatnonzero(s[nz[1:]] != s[nz[:-1]])
-    # increments nz[c] and nz[c + 1] have opposite signs: the path turns between samples nz[c] + 1 and nz[c + 1]
+    # increments nz[c] and nz[c + 1] have opposite signs: the path turns between samples nz[c] + 1
+    # and nz[c + 1]
     return ((nz[change] + 1 + nz[change + 1]) // 2).astype(int)
 
 
 def scan_lines(desired: np.ndarray, start: int = 0, pairs: bool = True) -> list[tuple[int, int]]:
-    """The complete scan lines of the desired path that begin at or after sample ``start``:
-    [(a, b), ...] with a and b consecutive turnarounds (samples a .. b, both ends included). With ``pairs``
-    an even number (trace and retrace alike: whole periods of the path), so that the metrics of a periodic
-    error do not depend on where the record starts; a record with one complete line keeps it."""
+    """The complete scan lines of the desired path that begin at or after sample ``start``: [(a, b),
+    ...] with a and b consecutive turnarounds (samples a .. b, both ends included). With ``pairs``
+    an even number (trace and retrace alike: whole periods of the path), so that the metrics of a
+    periodic error do not depend on where the record starts; a record with one complete line keeps
+    it."""
     t = turnarounds(desired)
     t = t[t >= start]
     lines = [(int(a), int(b)) for a, b in zip(t[:-1], t[1:]) if b > a]
-    return lines[:max(1, len(lines) // 2 * 2)] if pairs else lines
+    return lines[: max(1, len(lines) // 2 * 2)] if pairs else lines
 
 
 def central_mask(n: int, lines: list[tuple[int, int]], central: float = CENTRAL) -> np.ndarray:
@@ -101,43 +111,63 @@ def tracking(d: np.ndarray, desired: np.ndarray, start: int = 0) -> dict:
         return nan
     whole = np.zeros(len(d), bool)
     for a, b in lines:
-        whole[a:b + 1] = True
+        whole[a : b + 1] = True
     span = np.ptp(desired[whole])
     if span <= 0:
         return nan
     e = d - desired
     c = central_mask(len(d), lines)
-    return {"rms_central80_pct": float(100.0 * np.sqrt(np.mean(e[c] ** 2)) / span),
-            "peak_pct": float(100.0 * np.max(np.abs(e[whole])) / span), "lines": len(lines)}
+    return {
+        "rms_central80_pct": float(100.0 * np.sqrt(np.mean(e[c] ** 2)) / span),
+        "peak_pct": float(100.0 * np.max(np.abs(e[whole])) / span),
+        "lines": len(lines),
+    }
 
 
-def harmonic_gains_db(d: np.ndarray, desired: np.ndarray, window: slice, periods: int,
-                      harmonics=(21, 23)) -> dict:
+def harmonic_gains_db(
+    d: np.ndarray, desired: np.ndarray, window: slice, periods: int, harmonics=(21, 23)
+) -> dict:
     Y = np.fft.rfft(d[window])
     F = np.fft.rfft(desired[window])
     out = {}
     for k in harmonics:
         b = k * periods
-        out[f"h{k}"] = float(20.0 * np.log10(abs(Y[b]) / abs(F[b]))) if b < F.size and abs(F[b]) > 0 else float("nan")
+        out[f"h{k}"] = (
+            float(20.0 * np.log10(abs(Y[b]) / abs(F[b])))
+            if b < F.size and abs(F[b]) > 0
+            else float("nan")
+        )
     return out
 
 
-def scan_metrics(d_x: np.ndarray, desired: np.ndarray, drive_x: np.ndarray, rate_hz: float, frequency_hz: float,
-                 settle_s: float, saturated_samples: int, waveform: str = "triangle",
-                 d_x_linear: np.ndarray | None = None) -> dict:
-    """The metrics of one scan (see the module's docstring). ``d_x_linear``: the linear instrument's d_x for
-    the same drive (:func:`piezo_scanner.instrument.simulator.linear_dx`); without it ``hysteresis_width_pct`` is None."""
+def scan_metrics(
+    d_x: np.ndarray,
+    desired: np.ndarray,
+    drive_x: np.ndarray,
+    rate_hz: float,
+    frequency_hz: float,
+    settle_s: float,
+    saturated_samples: int,
+    waveform: str = "triangle",
+    d_x_linear: np.ndarray | None = None,
+) -> dict:
+    """The metrics of one scan (see the module's docstring). ``d_x_linear``: the linear instrument's
+    d_x for the same drive (:func:`piezo_scanner.instrument.simulator.linear_dx`); without it
+    ``hysteresis_width_pct`` is None."""
     window, periods, steady = steady_window(len(d_x), rate_hz, frequency_hz, settle_s)
     P = int(round(rate_hz / frequency_hz))
     last = slice(window.stop - P, window.stop)
-    # scan lines that begin after settle_s (or in the last period, when the run is too short to settle)
+    # scan lines that begin after settle_s (or in the last period, when the run is too short to
+    # settle)
     line_start = min(int(math.ceil(settle_s * rate_hz - 1e-9)), window.start)
     return {
         "tracking": tracking(d_x, desired, line_start),
-        "harmonics_db": harmonic_gains_db(d_x, desired, window, periods) if waveform == "triangle"
+        "harmonics_db": harmonic_gains_db(d_x, desired, window, periods)
+        if waveform == "triangle"
         else {"h21": None, "h23": None},  # a sine has no harmonics to amplify
-        "hysteresis_width_pct": (loop_width_pct(d_x_linear[last], d_x[last]) if d_x_linear is not None
-                                 else None),
+        "hysteresis_width_pct": (
+            loop_width_pct(d_x_linear[last], d_x[last]) if d_x_linear is not None else None
+        ),
         "io_loop_width_pct": loop_width_pct(drive_x[last], d_x[last]),
         "saturated_samples": int(saturated_samples),
         "window": {"start_s": window.start / rate_hz, "periods": periods, "steady_state": steady},

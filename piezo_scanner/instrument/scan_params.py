@@ -1,18 +1,22 @@
 """The scan's node parameters, declared once (pure, no rclpy).
 
-Each :class:`ScanParam` names a ROS 2 parameter of the nodes, the :class:`~piezo_scanner.instrument.simulator.ScanSpec`
-field it carries, its description (with unit), its range or choices, and whether it may be set while the
-loop runs. The nodes' defaults and descriptors (:mod:`piezo_scanner.ros.parameters`), the overrides that make
-the graph run a spec (:func:`overrides`), and the spec of a node's parameters (:func:`spec_from_params`) are
-computed from :data:`PARAMS`.
+Each :class:`ScanParam` names a ROS 2 parameter of the nodes, the
+:class:`~piezo_scanner.instrument.simulator.ScanSpec` field it carries, its description (with unit),
+its range or choices, and whether it may be set while the loop runs. The nodes' defaults and
+descriptors (:mod:`piezo_scanner.ros.parameters`), the overrides that make the graph run a spec
+(:func:`overrides`), and the spec of a node's parameters (:func:`spec_from_params`) are computed
+from :data:`PARAMS`.
 
 The special cases of the mapping:
 
-* ``scan.duration_s`` 0: scan until stopped (the node default; ScanSpec's 0.25 s is the offline run's);
+* ``scan.duration_s`` 0: scan until stopped (the node default; ScanSpec's 0.25 s is the offline
+  run's);
 * ``scan.frame_s`` 0: ``frame_s`` None (the y ramp's period is the scan's duration);
-* ``controller.type`` and ``controller.enabled`` carry ``controller``: 'off' is a disabled PVPF design;
+* ``controller.type`` and ``controller.enabled`` carry ``controller``: 'off' is a disabled PVPF
+  design;
 * ``scan.block_size`` and ``scan.lead_blocks`` are the generator's alone (no ScanSpec field).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -55,43 +59,136 @@ class ScanParam:
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ScanSpec)}
 
 PARAMS: tuple[ScanParam, ...] = (
-    ScanParam("perturb", "perturb", "added mass: resonance frequency times this factor (Figs. 9, 17)", 0.5, 1.5),
-    ScanParam("controller.type", "controller", "the controller designed at start ('off' with "
-              "controller.enabled: false is ScanSpec's controller 'off')", choices=MODES),
-    ScanParam("controller.enabled", None, "controller in the loop (switchable at run time, at a sample boundary)",
-              settable=True, node_default=True),
-    ScanParam("controller.shift_rad_s", "shift_rad_s", "PVPF: open-loop poles shifted left by this much, as a "
-              "double pair, rad/s (eq. 52)", 1.0, 1.0e5),
-    ScanParam("scan.amplitude", "amplitude", "x triangle amplitude, V (uC under charge drive); a run-time change "
-              "is refused when the drive it needs would reach the rails (docs/parameters.md)", 0.0, 2000.0,
-              settable=True),
-    ScanParam("scan.frequency_hz", "frequency_hz", "x scan frequency, Hz; must divide the loop rate", 0.01, 5000.0),
-    ScanParam("scan.y_amplitude", "y_amplitude", "slow y axis: ramps between -A and +A, up then down, from 0, V "
-              "(uC); a run-time change is refused when the drive would reach the rails", 0.0, 2000.0,
-              settable=True),
-    ScanParam("scan.frame_s", "frame_s", "period of the slow y axis (a frame up and a frame down), s (0: the "
-              "duration)", 0.0, 1.0e6),
-    ScanParam("scan.duration_s", "duration_s", "scan length, s (0: scan until stopped)", 0.0, 1.0e6,
-              node_default=0.0, differs="a node scans until stopped; an offline run is 0.25 s"),
-    ScanParam("scan.waveform", "waveform", "the reference's shape (sweep and multisine: FRF experiments, no "
-              "ramp)", choices=WAVEFORMS),
-    ScanParam("scan.band_low_hz", "band_low_hz", "sweep/multisine: lowest frequency, Hz", 0.0, 1.0e6),
-    ScanParam("scan.band_high_hz", "band_high_hz", "sweep/multisine: highest frequency, Hz (at most half the loop "
-              "rate)", 0.0, 1.0e6),
-    ScanParam("scan.excite", "excite", "sweep/multisine: the electrodes driven (xy: multisine, alternate lines)",
-              choices=AXES),
-    ScanParam("scan.period_samples", "period_samples", "sweep/multisine: period in samples; FRF lines every loop "
-              "rate / period Hz", 64, 4194304),
-    ScanParam("scan.ff_fit_file", "ff_fit_file", "ff_model fitted: JSON of `piezo-scanner identify` with the "
-              "closed-loop G_dx (eq. 54)"),
-    ScanParam("scan.feedforward", "feedforward", "input shaping (eqs. 7, 54); switchable at run time (refused "
-              "when the drive would reach the rails)", choices=FEEDFORWARDS, settable=True),
-    ScanParam("scan.ff_model", "ff_model", "the model the shaping inverts (fitted: scan.ff_fit_file)",
-              choices=FF_MODELS),
-    ScanParam("scan.harmonics", "harmonics", "feed-forward: odd harmonics in the finite sum of eq. (7) (0: all "
-              "below Nyquist)", 0, 100000),
-    ScanParam("scan.block_size", None, "samples per reference block", 16, 100000, node_default=1000),
-    ScanParam("scan.lead_blocks", None, "blocks published ahead of the loop", 2, 1000, node_default=4),
+    ScanParam(
+        "perturb",
+        "perturb",
+        "added mass: resonance frequency times this factor (Figs. 9, 17)",
+        0.5,
+        1.5,
+    ),
+    ScanParam(
+        "controller.type",
+        "controller",
+        "the controller designed at start ('off' with "
+        "controller.enabled: false is ScanSpec's controller 'off')",
+        choices=MODES,
+    ),
+    ScanParam(
+        "controller.enabled",
+        None,
+        "controller in the loop (switchable at run time, at a sample boundary)",
+        settable=True,
+        node_default=True,
+    ),
+    ScanParam(
+        "controller.shift_rad_s",
+        "shift_rad_s",
+        "PVPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
+        1.0,
+        1.0e5,
+    ),
+    ScanParam(
+        "scan.amplitude",
+        "amplitude",
+        "x triangle amplitude, V (uC under charge drive); a run-time change "
+        "is refused when the drive it needs would reach the rails (docs/parameters.md)",
+        0.0,
+        2000.0,
+        settable=True,
+    ),
+    ScanParam(
+        "scan.frequency_hz",
+        "frequency_hz",
+        "x scan frequency, Hz; must divide the loop rate",
+        0.01,
+        5000.0,
+    ),
+    ScanParam(
+        "scan.y_amplitude",
+        "y_amplitude",
+        "slow y axis: ramps between -A and +A, up then down, from 0, V "
+        "(uC); a run-time change is refused when the drive would reach the rails",
+        0.0,
+        2000.0,
+        settable=True,
+    ),
+    ScanParam(
+        "scan.frame_s",
+        "frame_s",
+        "period of the slow y axis (a frame up and a frame down), s (0: the duration)",
+        0.0,
+        1.0e6,
+    ),
+    ScanParam(
+        "scan.duration_s",
+        "duration_s",
+        "scan length, s (0: scan until stopped)",
+        0.0,
+        1.0e6,
+        node_default=0.0,
+        differs="a node scans until stopped; an offline run is 0.25 s",
+    ),
+    ScanParam(
+        "scan.waveform",
+        "waveform",
+        "the reference's shape (sweep and multisine: FRF experiments, no ramp)",
+        choices=WAVEFORMS,
+    ),
+    ScanParam(
+        "scan.band_low_hz", "band_low_hz", "sweep/multisine: lowest frequency, Hz", 0.0, 1.0e6
+    ),
+    ScanParam(
+        "scan.band_high_hz",
+        "band_high_hz",
+        "sweep/multisine: highest frequency, Hz (at most half the loop rate)",
+        0.0,
+        1.0e6,
+    ),
+    ScanParam(
+        "scan.excite",
+        "excite",
+        "sweep/multisine: the electrodes driven (xy: multisine, alternate lines)",
+        choices=AXES,
+    ),
+    ScanParam(
+        "scan.period_samples",
+        "period_samples",
+        "sweep/multisine: period in samples; FRF lines every loop rate / period Hz",
+        64,
+        4194304,
+    ),
+    ScanParam(
+        "scan.ff_fit_file",
+        "ff_fit_file",
+        "ff_model fitted: JSON of `piezo-scanner identify` with the closed-loop G_dx (eq. 54)",
+    ),
+    ScanParam(
+        "scan.feedforward",
+        "feedforward",
+        "input shaping (eqs. 7, 54); switchable at run time (refused "
+        "when the drive would reach the rails)",
+        choices=FEEDFORWARDS,
+        settable=True,
+    ),
+    ScanParam(
+        "scan.ff_model",
+        "ff_model",
+        "the model the shaping inverts (fitted: scan.ff_fit_file)",
+        choices=FF_MODELS,
+    ),
+    ScanParam(
+        "scan.harmonics",
+        "harmonics",
+        "feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)",
+        0,
+        100000,
+    ),
+    ScanParam(
+        "scan.block_size", None, "samples per reference block", 16, 100000, node_default=1000
+    ),
+    ScanParam(
+        "scan.lead_blocks", None, "blocks published ahead of the loop", 2, 1000, node_default=4
+    ),
 )
 BY_NAME = {p.name: p for p in PARAMS}
 SETTABLE = tuple(p.name for p in PARAMS if p.settable)
@@ -114,8 +211,9 @@ def defaults() -> dict[str, Any]:
 
 
 def overrides(spec: ScanSpec, duration_s: float | None = None) -> dict[str, Any]:
-    """The node parameters that carry ``spec`` (every :data:`PARAMS` entry with a ScanSpec field, and
-    ``controller.enabled``); ``duration_s``: the scan's length instead of ``spec.duration_s``, s."""
+    """The node parameters that carry ``spec`` (every :data:`PARAMS` entry with a ScanSpec field,
+    and ``controller.enabled``); ``duration_s``: the scan's length instead of ``spec.duration_s``,
+    s."""
     out: dict[str, Any] = {}
     for p in PARAMS:
         if p.field is not None:
@@ -128,8 +226,9 @@ def overrides(spec: ScanSpec, duration_s: float | None = None) -> dict[str, Any]
 
 
 def spec_from_params(params: Mapping[str, Any], endless_s: float = ENDLESS_DURATION_S) -> ScanSpec:
-    """The ScanSpec that node parameters carry; a parameter not in ``params`` keeps ScanSpec's default.
-    ``scan.duration_s`` 0 (endless) becomes ``endless_s``, ``scan.frame_s`` 0 None, a disabled controller 'off'."""
+    """The ScanSpec that node parameters carry; a parameter not in ``params`` keeps ScanSpec's
+    default. ``scan.duration_s`` 0 (endless) becomes ``endless_s``, ``scan.frame_s`` 0 None, a
+    disabled controller 'off'."""
     kw: dict[str, Any] = {}
     for p in PARAMS:
         if p.field is None or p.name not in params:

@@ -1,10 +1,12 @@
-"""Capacitive displacement sensors (ADE 4810 in the paper): gain, first-order bandwidth, white noise.
+"""Capacitive displacement sensors (ADE 4810 in the paper): gain, first-order bandwidth, white
+noise.
 
 The sensor reads the tube's displacement (um, the unit of Table I's G_dv) and reports it in m.
 ``bandwidth_hz = 0`` is an ideal sensor; ``noise_m_per_rtHz = 0`` is noise-free. With noise the
 samples are reproducible from ``seed``. The noise is white over the sampled band: its standard
 deviation per sample is ``density * sqrt(rate / 2)``.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,10 +57,12 @@ class CapacitiveSensor:
         return y
 
     def run(self, d_um: np.ndarray, noise: bool = True) -> np.ndarray:
-        """The readings (m) of a whole array of displacements (um) from rest: the samples of repeated
-        :meth:`step` (the lag by a filter, the noise in the same blocks of the same generator); without the
-        noise when not ``noise``. Leaves the sensor as it is."""
-        from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
+        """The readings (m) of a whole array of displacements (um) from rest: the samples of
+        repeated :meth:`step` (the lag by a filter, the noise in the same blocks of the same
+        generator); without the noise when not ``noise``. Leaves the sensor as it is."""
+        from scipy.signal import (
+            lfilter,
+        )  # here: scipy.signal takes 0.5 s to import, and the nodes never need it
 
         y = self.gain * np.asarray(d_um, float) * UM
         if self._a:
@@ -66,7 +70,12 @@ class CapacitiveSensor:
         if self._sigma and noise:
             rng = np.random.default_rng(self.seed)
             blocks = -(-len(y) // 4096)
-            y = y + np.concatenate([rng.standard_normal(4096) * self._sigma for _ in range(blocks)])[:len(y)]
+            y = (
+                y
+                + np.concatenate([rng.standard_normal(4096) * self._sigma for _ in range(blocks)])[
+                    : len(y)
+                ]
+            )
         return y
 
     @staticmethod
@@ -74,9 +83,14 @@ class CapacitiveSensor:
         seed = params.get("sensor.seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             from piezo_scanner.core.errors import ConfigError
+
             raise ConfigError("sensor.seed", f"{seed!r}", "an integer >= 0")
         return CapacitiveSensor(
             gain=get_float(params, "sensor.gain", low=0.0, low_open=True, high=10.0),
             bandwidth_hz=get_float(params, "sensor.bandwidth_hz", low=0.0, high=1e7, unit="Hz"),
-            noise_m_per_rtHz=get_float(params, "sensor.noise_m_per_rtHz", low=0.0, high=1e-6, unit="m/sqrt(Hz)"),
-            seed=seed + (0 if axis == "x" else 1), dt=dt)
+            noise_m_per_rtHz=get_float(
+                params, "sensor.noise_m_per_rtHz", low=0.0, high=1e-6, unit="m/sqrt(Hz)"
+            ),
+            seed=seed + (0 if axis == "x" else 1),
+            dt=dt,
+        )

@@ -1,4 +1,5 @@
-"""The offline simulator: the instrument, the controller and the raster generator in the sampled loop.
+"""The offline simulator: the instrument, the controller and the raster generator in the sampled
+loop.
 
 One sample k of the loop, as the plant and controller nodes step it (:class:`ClosedLoop` runs their
 lock-step sides, :mod:`piezo_scanner.instrument.lockstep`, offline):
@@ -13,6 +14,7 @@ and no hysteresis threshold crossed) the loop is an LTI system and is computed b
 (:mod:`piezo_scanner.core.lti`); otherwise the loop is stepped sample by sample. Both give the same
 samples to round-off (tested).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,7 +35,10 @@ from piezo_scanner.instrument.sensors import UM
 
 FEEDFORWARDS = ("none", "open-loop", "closed-loop")
 WAVEFORMS = ("triangle", "sine", "sweep", "multisine")
-EXCITATIONS = ("sweep", "multisine")  # frequency-response experiments (:mod:`piezo_scanner.instrument.excitation`)
+EXCITATIONS = (
+    "sweep",
+    "multisine",
+)  # frequency-response experiments (:mod:`piezo_scanner.instrument.excitation`)
 FF_MODELS = ("sampled", "continuous", "fitted")
 
 
@@ -60,8 +65,12 @@ class ScanSpec:
     band_high_hz: float = 5000.0
     excite: str = "x"  # x | y | xy (xy: the multisine only, on alternate lines)
     period_samples: int = 8192  # the excitation's period; FRF lines every rate / period_samples Hz
-    ff_fit_file: str = ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
-    harmonics: int = 0  # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
+    ff_fit_file: str = (
+        ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
+    )
+    harmonics: int = (
+        0  # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
+    )
 
     @property
     def is_excitation(self) -> bool:
@@ -70,8 +79,15 @@ class ScanSpec:
     def excitation(self, rate_hz: float):
         from piezo_scanner.instrument.excitation import Excitation
 
-        return Excitation(self.waveform, float(self.amplitude), float(self.band_low_hz), float(self.band_high_hz),
-                          int(self.period_samples), self.excite, rate_hz)
+        return Excitation(
+            self.waveform,
+            float(self.amplitude),
+            float(self.band_low_hz),
+            float(self.band_high_hz),
+            int(self.period_samples),
+            self.excite,
+            rate_hz,
+        )
 
     def check(self, rate_hz: float, rail: float, max_duration_s: float = MAX_DURATION_S) -> None:
         for name, v in (("amplitude", self.amplitude), ("y_amplitude", self.y_amplitude)):
@@ -81,10 +97,21 @@ class ScanSpec:
             refuse("frequency", self.frequency_hz, f"(0, {rate_hz / 4:g}] Hz")
         per = rate_hz / self.frequency_hz
         if abs(per - round(per)) > 1e-9 * per:
-            refuse("frequency", self.frequency_hz, f"a frequency that divides the loop rate {rate_hz:g} Hz "
-                "(an integer number of samples per period)")
-        if not (math.isfinite(self.duration_s) and 1.0 / self.frequency_hz <= self.duration_s <= max_duration_s):
-            refuse("duration", self.duration_s, f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period")
+            refuse(
+                "frequency",
+                self.frequency_hz,
+                f"a frequency that divides the loop rate {rate_hz:g} Hz "
+                "(an integer number of samples per period)",
+            )
+        if not (
+            math.isfinite(self.duration_s)
+            and 1.0 / self.frequency_hz <= self.duration_s <= max_duration_s
+        ):
+            refuse(
+                "duration",
+                self.duration_s,
+                f"[{1.0 / self.frequency_hz:g}, {max_duration_s:g}] s: at least one period",
+            )
         if self.frame_s is not None and not (math.isfinite(self.frame_s) and self.frame_s > 0):
             refuse("frame", self.frame_s, "a duration > 0 s")
         if self.waveform not in WAVEFORMS:
@@ -93,30 +120,55 @@ class ScanSpec:
             refuse("controller", self.controller, " | ".join(MODES))
         if self.feedforward not in FEEDFORWARDS:
             refuse("feedforward", self.feedforward, " | ".join(FEEDFORWARDS))
-        if not (isinstance(self.harmonics, int) and not isinstance(self.harmonics, bool) and self.harmonics >= 0):
-            refuse("harmonics", self.harmonics, "a whole number >= 0 (0: every odd harmonic below Nyquist)")
+        if not (
+            isinstance(self.harmonics, int)
+            and not isinstance(self.harmonics, bool)
+            and self.harmonics >= 0
+        ):
+            refuse(
+                "harmonics",
+                self.harmonics,
+                "a whole number >= 0 (0: every odd harmonic below Nyquist)",
+            )
         if self.ff_model not in FF_MODELS:
             refuse("ff_model", self.ff_model, " | ".join(FF_MODELS))
         if self.feedforward == "closed-loop" and self.controller == "off":
-            refuse("feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)")
+            refuse(
+                "feedforward", self.feedforward, "'closed-loop' needs a controller (pvpf or ppf)"
+            )
         if self.feedforward != "none" and self.waveform != "triangle":
-            refuse("feedforward", self.feedforward, f"'none' with a {self.waveform}; shaping is for the triangle")
+            refuse(
+                "feedforward",
+                self.feedforward,
+                f"'none' with a {self.waveform}; shaping is for the triangle",
+            )
         if self.ff_model == "fitted" and self.feedforward != "none" and not self.ff_fit_file:
-            refuse("ff_fit_file", self.ff_fit_file, "the JSON written by `piezo-scanner identify --json` of a "
-                "closed-loop recording, with ff_model 'fitted'")
+            refuse(
+                "ff_fit_file",
+                self.ff_fit_file,
+                "the JSON written by `piezo-scanner identify --json` of a "
+                "closed-loop recording, with ff_model 'fitted'",
+            )
         if self.is_excitation:
             if self.y_amplitude:
-                refuse("y_amplitude", self.y_amplitude, f"0 with a {self.waveform}: the excitation drives both axes")
+                refuse(
+                    "y_amplitude",
+                    self.y_amplitude,
+                    f"0 with a {self.waveform}: the excitation drives both axes",
+                )
             self.excitation(rate_hz).check()
 
 
 class ClosedLoop:
     """The loop offline: the plant's and the controller's sides of the lock-step protocol
-    (:class:`~piezo_scanner.instrument.lockstep.PlantSide`, :class:`~piezo_scanner.instrument.lockstep.ControllerSide`),
-    the same objects the plant_emulator and pvpf_controller nodes step, exchanging their messages directly.
-    One sample per :meth:`step` (the references given as they come), or a whole reference with :meth:`run`."""
+    (:class:`~piezo_scanner.instrument.lockstep.PlantSide`,
+    :class:`~piezo_scanner.instrument.lockstep.ControllerSide`), the same objects the plant_emulator
+    and pvpf_controller nodes step, exchanging their messages directly. One sample per :meth:`step`
+    (the references given as they come), or a whole reference with :meth:`run`."""
 
-    def __init__(self, cfg: InstrumentConfig, controller: str = "pvpf", shift_rad_s: float = 2000.0):
+    def __init__(
+        self, cfg: InstrumentConfig, controller: str = "pvpf", shift_rad_s: float = 2000.0
+    ):
         from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide, limits_for
 
         self.cfg = cfg
@@ -129,8 +181,9 @@ class ClosedLoop:
         self._k = 0
 
     def step(self, r_x: float, r_y: float) -> tuple[float, float, float, float, float, float]:
-        """(u_x, u_y, V_x-, V_y-, d_x, d_y) of the next sample for the references r_x, r_y: the controller's
-        drive u = z + r (eq. 12), the plant's measurement, and the controller's update with it (eq. 13)."""
+        """(u_x, u_y, V_x-, V_y-, d_x, d_y) of the next sample for the references r_x, r_y: the
+        controller's drive u = z + r (eq. 12), the plant's measurement, and the controller's update
+        with it (eq. 13)."""
         k, ctrl = self._k, self.ctrl
         ctrl.refs.add(k, (r_x,), (r_y,))
         d = ctrl.start(now=0.0) if k == 0 else ctrl.resume(now=0.0)
@@ -142,10 +195,11 @@ class ClosedLoop:
     def run(self, r: np.ndarray) -> np.ndarray:
         """(N, 6) rows of :meth:`step` for the reference r (N, 2), given as one block.
 
-        When a side refuses a message (a value beyond the physical limits: an unstable loop), the offline
-        loop does what the graph does: the plant drives zero for the sample after its timeout (the row's drive
-        is then 0), and the controller joins again at the next measurement it accepts. Time (s) is then
-        simulated wall time, advanced by the plant's timeout at each such sample."""
+        When a side refuses a message (a value beyond the physical limits: an unstable loop), the
+        offline loop does what the graph does: the plant drives zero for the sample after its
+        timeout (the row's drive is then 0), and the controller joins again at the next measurement
+        it accepts. Time (s) is then simulated wall time, advanced by the plant's timeout at each
+        such sample."""
         n = len(r)
         k0 = self._k
         self.ctrl.refs.add(k0, r[:, 0], r[:, 1], last=True)
@@ -178,7 +232,8 @@ class References:
 
 
 def path_models(cfg: InstrumentConfig, controller: str, shift_rad_s: float):
-    """The nominal single-axis model of the path r_x -> d_x: (continuous response fn, sampled response fn, DC gain).
+    """The nominal single-axis model of the path r_x -> d_x: (continuous response fn, sampled
+    response fn, DC gain).
 
     The generator knows the model, not the emulated tube: no coupling, no perturbation.
     """
@@ -232,31 +287,45 @@ class ReferenceGenerator:
         if spec.feedforward == "none":
             rx = raw
         else:
-            rx = shaped_triangle(t, spec.amplitude, spec.frequency_hz, self.model, self.dc, cfg.rate_hz / 2.0,
-                                 spec.harmonics)
+            rx = shaped_triangle(
+                t,
+                spec.amplitude,
+                spec.frequency_hz,
+                self.model,
+                self.dc,
+                cfg.rate_hz / 2.0,
+                spec.harmonics,
+            )
         ry = ramp(t, spec.y_amplitude, self.frame_s)
         return rx, ry, raw, self.dc * raw * UM
 
 
 def load_fitted_model(path: str, dt: float):
-    """The closed-loop G_dx fitted by `piezo-scanner identify` (a JSON file), for the shaping of eq. (54)."""
+    """The closed-loop G_dx fitted by `piezo-scanner identify` (a JSON file), for the shaping of
+    eq. (54)."""
     import json
     import os
 
     from piezo_scanner.core.rational import RationalZ
 
     if not path or not os.path.isfile(path):
-        raise PiezoScannerError(f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
-                                "`piezo-scanner identify --json` of a closed-loop recording)")
+        raise PiezoScannerError(
+            f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
+            "`piezo-scanner identify --json` of a closed-loop recording)"
+        )
     with open(path, encoding="utf-8") as fh:
         try:
             doc = json.load(fh)
         except ValueError as exc:
-            raise PiezoScannerError(f"parameter 'ff_fit_file': {path} is not JSON ({exc})") from None
+            raise PiezoScannerError(
+                f"parameter 'ff_fit_file': {path} is not JSON ({exc})"
+            ) from None
     model = RationalZ.from_dict(doc.get("closed_loop_G_dx", doc) if isinstance(doc, dict) else {})
     if abs(model.dt - dt) > 1e-12 * dt:
-        raise PiezoScannerError(f"parameter 'ff_fit_file': fitted at {1 / model.dt:g} Hz (accepted: a model "
-                                f"fitted at the loop rate {1 / dt:g} Hz)")
+        raise PiezoScannerError(
+            f"parameter 'ff_fit_file': fitted at {1 / model.dt:g} Hz (accepted: a model "
+            f"fitted at the loop rate {1 / dt:g} Hz)"
+        )
     return model
 
 
@@ -283,12 +352,23 @@ class RunResult:
 
 
 def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult:
-    """The loop stepped sample by sample through the lock-step sides the nodes use (:class:`ClosedLoop`)."""
+    """The loop stepped sample by sample through the lock-step sides the nodes use
+    (:class:`ClosedLoop`)."""
     loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s)
     out = loop.run(refs.r)
     ins = loop.instrument
-    return RunResult(refs.t, refs.r, out[:, 0:2], out[:, 2:4], out[:, 4:6], refs.desired_dx_m, refs.raw_x,
-                     ins.saturated_samples, ins.rejected_inputs, "stepped")
+    return RunResult(
+        refs.t,
+        refs.r,
+        out[:, 0:2],
+        out[:, 2:4],
+        out[:, 4:6],
+        refs.desired_dx_m,
+        refs.raw_x,
+        ins.saturated_samples,
+        ins.rejected_inputs,
+        "stepped",
+    )
 
 
 def linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> StateSpace:
@@ -296,34 +376,55 @@ def linear_loop(cfg: InstrumentConfig, controller: str, shift_rad_s: float) -> S
     (no rails, no hysteresis) closed by ``controller`` ('off': r is the drive)."""
     tube = tube_zoh(cfg)
     # the tube also reports its own inputs, to check rails and thresholds afterwards
-    tube = StateSpace(tube.A, tube.B, np.vstack([tube.C, np.zeros((2, 4))]), np.vstack([tube.D, np.eye(2)]), tube.dt)
+    tube = StateSpace(
+        tube.A,
+        tube.B,
+        np.vstack([tube.C, np.zeros((2, 4))]),
+        np.vstack([tube.D, np.eye(2)]),
+        tube.dt,
+    )
     if cfg.drive == "voltage":
         from piezo_scanner.instrument.amplifiers import VoltageAmplifier
 
-        amp = VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, cfg.dt).linear_model(2)
+        amp = VoltageAmplifier(
+            cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, cfg.dt
+        ).linear_model(2)
         plant = series(amp, tube)
     else:
         plant = tube  # no hysteresis: the charge amplifier delivers q = q_cmd exactly
     des = design_for(cfg.axis, controller, shift_rad_s)
     if des is None:
         n = plant.A.shape[0]
-        return StateSpace(plant.A, plant.B, np.vstack([plant.C, np.zeros((2, n))]),
-                          np.vstack([plant.D, np.eye(2)]), cfg.dt)
+        return StateSpace(
+            plant.A,
+            plant.B,
+            np.vstack([plant.C, np.zeros((2, n))]),
+            np.vstack([plant.D, np.eye(2)]),
+            cfg.dt,
+        )
     kd = zoh(des.state_space(), cfg.dt)
     return interconnect(plant, block_diag_ss(kd, kd), feedback=(0, 1))
 
 
-def _sensor_array(cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: bool = True) -> np.ndarray:
-    """The capacitive sensor of axis ``axis`` (0: x, 1: y) over a whole array (the samples of stepping;
-    without its noise when not ``noise``)."""
+def _sensor_array(
+    cfg: InstrumentConfig, d_um: np.ndarray, axis: int, noise: bool = True
+) -> np.ndarray:
+    """The capacitive sensor of axis ``axis`` (0: x, 1: y) over a whole array (the samples of
+    stepping; without its noise when not ``noise``)."""
     from piezo_scanner.instrument.sensors import CapacitiveSensor
 
-    return CapacitiveSensor(cfg.sensor_gain, cfg.sensor_bandwidth_hz, cfg.sensor_noise_m_per_rtHz,
-                            cfg.sensor_seed + axis, cfg.dt).run(d_um, noise)
+    return CapacitiveSensor(
+        cfg.sensor_gain,
+        cfg.sensor_bandwidth_hz,
+        cfg.sensor_noise_m_per_rtHz,
+        cfg.sensor_seed + axis,
+        cfg.dt,
+    ).run(d_um, noise)
 
 
 def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
-    """The loop as one LTI system; None when the run leaves the linear range (then it must be stepped)."""
+    """The loop as one LTI system; None when the run leaves the linear range (then it must be
+    stepped)."""
     sys = linear_loop(cfg, spec.controller, spec.shift_rad_s)
     y = BlockSimulator(sys, 64).run(refs.r)[0]
     u_eff, u = y[:, 4:6], y[:, 6:8]
@@ -342,8 +443,9 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
 
 
 def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
-    """d_x (m) of the linear instrument (amplifier without rails, no hysteresis, noise-free sensor) for the
-    drive commands ``u`` (N, 2): the reference of ``hysteresis_width_pct`` (:mod:`piezo_scanner.instrument.metrics`)."""
+    """d_x (m) of the linear instrument (amplifier without rails, no hysteresis, noise-free sensor)
+    for the drive commands ``u`` (N, 2): the reference of ``hysteresis_width_pct``
+    (:mod:`piezo_scanner.instrument.metrics`)."""
     u = np.asarray(u, float)
     if len(u) == 0:
         return np.zeros(0)
@@ -353,14 +455,21 @@ def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
 
 def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:
     ex = spec.excitation(rate_hz)
-    return {"waveform": ex.kind, "excite": ex.excite, "amplitude": ex.amplitude, "band_hz": [ex.band_low_hz,
-            ex.band_high_hz], "period_samples": ex.period_samples, "line_spacing_hz": ex.line_spacing_hz,
-            "lines": int(len(ex.lines()))}
+    return {
+        "waveform": ex.kind,
+        "excite": ex.excite,
+        "amplitude": ex.amplitude,
+        "band_hz": [ex.band_low_hz, ex.band_high_hz],
+        "period_samples": ex.period_samples,
+        "line_spacing_hz": ex.line_spacing_hz,
+        "lines": int(len(ex.lines())),
+    }
 
 
 def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
-    """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms); under charge
-    drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi f_c) (400 ms at 2 Hz)."""
+    """Five time constants of the slowest pole of the sampled loop (open loop: 5 / 30.1 s = 166 ms);
+    under charge drive with hysteresis, also five of the charge amplifier's leak, tau = 1 / (2 pi
+    f_c) (400 ms at 2 Hz)."""
     poles = linear_loop(cfg, spec.controller, spec.shift_rad_s).poles()
     poles = poles[np.abs(poles) > 0]
     rate = -np.log(np.abs(poles)) * cfg.rate_hz  # decay rates, 1/s
@@ -371,28 +480,50 @@ def settle_time_s(cfg: InstrumentConfig, spec: ScanSpec) -> float:
 
 
 def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tuple[RunResult, dict]:
-    """Run the scan; return the samples and the metrics of :mod:`piezo_scanner.instrument.metrics`."""
+    """Run the scan; return the samples and the metrics of
+    :mod:`piezo_scanner.instrument.metrics`."""
     spec.check(cfg.rate_hz, cfg.rail_V)
     if method not in ("auto", "stepped", "block"):
-        raise PiezoScannerError(f"parameter 'method': {method!r} (accepted: auto | stepped | block)")
+        raise PiezoScannerError(
+            f"parameter 'method': {method!r} (accepted: auto | stepped | block)"
+        )
     refs = make_references(cfg, spec)
     res = None
     if method in ("auto", "block"):
         res = run_block(cfg, spec, refs)
         if res is None and method == "block":
-            raise PiezoScannerError("parameter 'method': 'block' needs a run inside the linear range "
-                                    "(no rail reached, no hysteresis threshold crossed)")
+            raise PiezoScannerError(
+                "parameter 'method': 'block' needs a run inside the linear range "
+                "(no rail reached, no hysteresis threshold crossed)"
+            )
     if res is None:
         res = run_stepped(cfg, spec, refs)
     settle = settle_time_s(cfg, spec)
     if spec.is_excitation:
-        metrics = {"excitation": excitation_summary(spec, cfg.rate_hz), "saturated_samples": res.saturated_samples}
+        metrics = {
+            "excitation": excitation_summary(spec, cfg.rate_hz),
+            "saturated_samples": res.saturated_samples,
+        }
     else:
-        metrics = scan_metrics(res.d[:, 0], res.desired_dx_m, res.u[:, 0], cfg.rate_hz, spec.frequency_hz, settle,
-                               res.saturated_samples, spec.waveform, linear_dx(cfg, res.u))
+        metrics = scan_metrics(
+            res.d[:, 0],
+            res.desired_dx_m,
+            res.u[:, 0],
+            cfg.rate_hz,
+            spec.frequency_hz,
+            settle,
+            res.saturated_samples,
+            spec.waveform,
+            linear_dx(cfg, res.u),
+        )
     metrics["rejected_inputs"] = res.rejected_inputs
     metrics["method"] = res.method
     metrics["samples"] = int(len(res.t))
-    res.meta = {"spec": asdict(spec), "drive": cfg.drive, "rate_hz": cfg.rate_hz, "path_dc_gain_um": refs.path_dc_gain,
-                "settle_s": settle}
+    res.meta = {
+        "spec": asdict(spec),
+        "drive": cfg.drive,
+        "rate_hz": cfg.rate_hz,
+        "path_dc_gain_um": refs.path_dc_gain,
+        "settle_s": settle,
+    }
     return res, metrics

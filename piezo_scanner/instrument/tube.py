@@ -1,9 +1,11 @@
-"""The two-axis tube: x and y, the voltage subsystem V and the capacitive subsystem C (Section II, Figs. 3-5).
+"""The two-axis tube: x and y, the voltage subsystem V and the capacitive subsystem C (Section II,
+Figs. 3-5).
 
-Each axis on its own is the single-mode model of Table I (or II), see :mod:`piezo_scanner.core.plant`.
-The paper gives no fits for the cross terms, only what they look like: negligible off the
-resonance, significant near it, and not symmetric (``G_yx != G_xy``). Our assumption, kept in
-``config/*.yaml`` under ``coupling``, is the usual mechanism of an eccentric tube:
+Each axis on its own is the single-mode model of Table I (or II), see
+:mod:`piezo_scanner.core.plant`. The paper gives no fits for the cross terms, only what they look
+like: negligible off the resonance, significant near it, and not symmetric (``G_yx != G_xy``). Our
+assumption, kept in ``config/*.yaml`` under ``coupling``, is the usual mechanism of an eccentric
+tube:
 
 * the two bending modes have principal axes turned by ``principal_axis_rad`` from the electrode
   axes, and frequencies split by ``mode_split``: ``omega_{1,2}^2 = omega^2 (1 +- mode_split)``,
@@ -22,6 +24,7 @@ States: ``[q1, q1dot, q2, q2dot]`` (modal coordinates in the units of eqs. 10-11
 inputs ``[u_x, u_y]`` (the drive of the x+ and y+ electrodes as seen by the linear tube);
 outputs ``[V_x-, V_y-, d_x, d_y]`` (V, V, um, um).
 """
+
 from __future__ import annotations
 
 import math
@@ -46,8 +49,9 @@ class Coupling:
         if not params.get("coupling.enabled", False):
             return Coupling()
         return Coupling(
-            principal_axis_rad=get_float(params, "coupling.principal_axis_rad", low=-math.pi, high=math.pi,
-                                         unit="rad"),
+            principal_axis_rad=get_float(
+                params, "coupling.principal_axis_rad", low=-math.pi, high=math.pi, unit="rad"
+            ),
             mode_split=get_float(params, "coupling.mode_split", low=0.0, high=0.2),
             skew_x_rad=get_float(params, "coupling.skew_x_rad", low=-0.2, high=0.2, unit="rad"),
             skew_y_rad=get_float(params, "coupling.skew_y_rad", low=-0.2, high=0.2, unit="rad"),
@@ -61,12 +65,14 @@ class TwoAxisTube:
     coupling: Coupling = Coupling()
 
     def modes(self) -> tuple[AxisModel, AxisModel]:
-        """The two bending modes, ``omega_1,2^2 = omega^2 (1 +- mode_split)``, each with the damping ratio and
-        the DC gains of the axis (:meth:`AxisModel.with_frequency_scaled`): the coupling's assumption of two
-        modes of one tube, not an added mass."""
+        """The two bending modes, ``omega_1,2^2 = omega^2 (1 +- mode_split)``, each with the damping
+        ratio and the DC gains of the axis (:meth:`AxisModel.with_frequency_scaled`): the coupling's
+        assumption of two modes of one tube, not an added mass."""
         e = self.coupling.mode_split
-        return (self.axis.with_frequency_scaled(math.sqrt(1.0 + e)),
-                self.axis.with_frequency_scaled(math.sqrt(1.0 - e)))
+        return (
+            self.axis.with_frequency_scaled(math.sqrt(1.0 + e)),
+            self.axis.with_frequency_scaled(math.sqrt(1.0 - e)),
+        )
 
     def state_space(self) -> StateSpace:
         c = self.coupling
@@ -74,8 +80,12 @@ class TwoAxisTube:
         m1 = np.array([math.cos(phi), math.sin(phi)])
         m2 = np.array([-math.sin(phi), math.cos(phi)])
         eta = c.actuation_skew
-        f = np.array([[math.cos(c.skew_x_rad), -math.sin(c.skew_y_rad)],
-                      [math.sin(c.skew_x_rad), math.cos(c.skew_y_rad)]])  # columns: electrode force directions
+        f = np.array(
+            [
+                [math.cos(c.skew_x_rad), -math.sin(c.skew_y_rad)],
+                [math.sin(c.skew_x_rad), math.cos(c.skew_y_rad)],
+            ]
+        )  # columns: electrode force directions
         # sensed mode directions (columns) and actuated ones (rows), with sense @ act = I
         m = np.column_stack([m1, m2 - eta * m1])
         modal_in = np.vstack([m1 + eta * m2, m2]) @ f  # [mode i, input j]
@@ -87,7 +97,7 @@ class TwoAxisTube:
             ss = mode.state_space()
             s = slice(2 * i, 2 * i + 2)
             A[s, s] = ss.A
-            B[s, :] = ss.B @ modal_in[i:i + 1, :]
+            B[s, :] = ss.B @ modal_in[i : i + 1, :]
             # V outputs: Psi2 q_i projected on the axis; d outputs: the G_d state weights projected
             C[0:2, s] = np.outer(m[:, i], ss.C[0])
             C[2:4, s] = np.outer(m[:, i], ss.C[1])

@@ -1,4 +1,6 @@
-"""Metrics of a recording: the same definitions as ``simulate --json`` (:mod:`piezo_scanner.instrument.metrics`)."""
+"""Metrics of a recording: the same definitions as ``simulate --json``
+(:mod:`piezo_scanner.instrument.metrics`)."""
+
 from __future__ import annotations
 
 from piezo_scanner.recordings.read import load, recorded_setup
@@ -7,8 +9,8 @@ from piezo_scanner.instrument.metrics import scan_metrics
 
 
 def spec_of_overrides(ov: dict):
-    """The ScanSpec of a run's node parameters (``run_graph.overrides``; those a recording lacks: ScanSpec's
-    defaults)."""
+    """The ScanSpec of a run's node parameters (``run_graph.overrides``; those a recording lacks:
+    ScanSpec's defaults)."""
     from piezo_scanner.instrument.scan_params import spec_from_params
 
     return spec_from_params(ov)
@@ -19,7 +21,9 @@ def _gap_text(gaps: dict) -> str:
     for topic, runs in gaps.items():
         if runs:
             missing = sum(b - a + 1 for a, b in runs)
-            shown = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs[:3]) + (" ..." if len(runs) > 3 else "")
+            shown = ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs[:3]) + (
+                " ..." if len(runs) > 3 else ""
+            )
             parts.append(f"{topic} misses {missing} sample(s) ({shown})")
     return "; ".join(parts)
 
@@ -27,8 +31,9 @@ def _gap_text(gaps: dict) -> str:
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 
-    A recording with missing samples is refused (one line naming them) unless ``allow_gaps``: then the
-    metrics are those of the longest stretch every topic has, and ``skipped`` says what was left out."""
+    A recording with missing samples is refused (one line naming them) unless ``allow_gaps``: then
+    the metrics are those of the longest stretch every topic has, and ``skipped`` says what was left
+    out."""
     from piezo_scanner.instrument.simulator import linear_dx, settle_time_s
 
     rec = load(path)
@@ -44,9 +49,11 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     if not smp.complete:
         text = _gap_text(smp.gaps)
         if not allow_gaps:
-            raise PiezoScannerError(f"parameter 'FILE': {path}: {text}; metrics over a gap would be wrong "
-                                    "(accepted: a complete recording, or --allow-gaps for the longest complete "
-                                    "stretch)")
+            raise PiezoScannerError(
+                f"parameter 'FILE': {path}: {text}; metrics over a gap would be wrong "
+                "(accepted: a complete recording, or --allow-gaps for the longest complete "
+                "stretch)"
+            )
         a, b = smp.longest_run()
         skipped = {"kept": [a, b - 1], "gaps": smp.gaps, "text": text}
     rate = cfg.rate_hz
@@ -59,8 +66,17 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     elif b - a >= int(round(rate / f)):
         settle = max(0.0, settle_time_s(cfg, spec) - a / rate)
         u = smp.u[a:b]
-        metrics = scan_metrics(smp.m[a:b, 2], smp.desired_dx[a:b], u[:, 0], rate, f, settle, saturated,
-                               spec.waveform, linear_dx(cfg, u) if a == 0 else None)
+        metrics = scan_metrics(
+            smp.m[a:b, 2],
+            smp.desired_dx[a:b],
+            u[:, 0],
+            rate,
+            f,
+            settle,
+            saturated,
+            spec.waveform,
+            linear_dx(cfg, u) if a == 0 else None,
+        )
     meta = rec.metadata.get("piezo_scanner.recording", {})
     metrics["messages"] = rec.counts
     metrics["gaps"] = meta.get("gaps", {}) if not rec.recovered else "unknown: recovered file"

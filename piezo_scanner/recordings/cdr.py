@@ -12,6 +12,7 @@ encapsulation header ``00 01 00 00``, then the fields with their natural alignme
 and the stamp (offset 12) are where they were before the field existed. A message of the size
 without it (36 and 52 bytes) was made by an older piezo_scanner: :class:`OldLayout`.
 """
+
 from __future__ import annotations
 
 import struct
@@ -26,8 +27,10 @@ class OldLayout(ValueError):
     """A DriveCommand or Measurement of the layout without ``sender_id``."""
 
     def __init__(self, kind: str):
-        super().__init__(f"{kind} of {OLD_SIZE[kind]} bytes: recorded by an older piezo_scanner (no sender_id): "
-                         "regenerate it")
+        super().__init__(
+            f"{kind} of {OLD_SIZE[kind]} bytes: recorded by an older piezo_scanner (no sender_id): "
+            "regenerate it"
+        )
 
 
 def new_sender_id() -> int:
@@ -42,7 +45,11 @@ def new_sender_id() -> int:
 
 def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
     """Simulated time of a sample as (sec, nanosec): sample / rate, exact in integer nanoseconds."""
-    ns = (sample * 1_000_000_000) // int(rate_hz) if rate_hz == int(rate_hz) else int(round(sample * 1e9 / rate_hz))
+    ns = (
+        (sample * 1_000_000_000) // int(rate_hz)
+        if rate_hz == int(rate_hz)
+        else int(round(sample * 1e9 / rate_hz))
+    )
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 
@@ -53,13 +60,15 @@ def _check(kind: str, data: bytes, layout: struct.Struct) -> None:
         raise ValueError(f"{kind}: {len(data)} bytes, expected {layout.size}")
 
 
-def pack_drive(sample: int, sec: int, nanosec: int, x_plus: float, y_plus: float, sender: int = 0) -> bytes:
+def pack_drive(
+    sample: int, sec: int, nanosec: int, x_plus: float, y_plus: float, sender: int = 0
+) -> bytes:
     return DRIVE.pack(HEADER, sample, sec, nanosec, x_plus, y_plus, sender)
 
 
 def unpack_drive(data: bytes) -> tuple[int, int, int, float, float, int]:
-    """(sample, sec, nanosec, x_plus, y_plus, sender); ValueError on a wrong size (OldLayout for the size of the
-    layout without sender_id) or header."""
+    """(sample, sec, nanosec, x_plus, y_plus, sender); ValueError on a wrong size (OldLayout for the
+    size of the layout without sender_id) or header."""
     _check("DriveCommand", data, DRIVE)
     h, *rest = DRIVE.unpack(data)
     if h != HEADER:
@@ -67,8 +76,9 @@ def unpack_drive(data: bytes) -> tuple[int, int, int, float, float, int]:
     return tuple(rest)  # type: ignore[return-value]
 
 
-def pack_measurement(sample: int, sec: int, nanosec: int, vx: float, vy: float, dx: float, dy: float,
-                     sender: int = 0) -> bytes:
+def pack_measurement(
+    sample: int, sec: int, nanosec: int, vx: float, vy: float, dx: float, dy: float, sender: int = 0
+) -> bytes:
     return MEASUREMENT.pack(HEADER, sample, sec, nanosec, vx, vy, dx, dy, sender)
 
 

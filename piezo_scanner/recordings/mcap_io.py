@@ -9,6 +9,7 @@
 * The file is opened unbuffered: every finished chunk is on disk, so a file whose writer was killed
   can be read up to its last complete chunk (:func:`iter_raw` with ``recover=True``).
 """
+
 from __future__ import annotations
 
 import os
@@ -20,13 +21,32 @@ from piezo_scanner.core.errors import PiezoScannerError
 
 SEPARATOR = "=" * 80
 COMPRESSIONS = ("zstd", "lz4", "none")
-_BUILTIN = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
-            "int64", "uint64", "string", "wstring"}
+_BUILTIN = {
+    "bool",
+    "byte",
+    "char",
+    "float32",
+    "float64",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "int64",
+    "uint64",
+    "string",
+    "wstring",
+}
 
 
 def _msg_dirs() -> list[str]:
     dirs = [os.path.join(sys.prefix, "share")]
-    dirs += [os.path.join(p, "share") for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    dirs += [
+        os.path.join(p, "share")
+        for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
+        if p
+    ]
     from piezo_scanner.core.config import PACKAGE_DIR
 
     here = os.path.dirname(PACKAGE_DIR)
@@ -43,7 +63,9 @@ def msg_text(pkg: str, name: str) -> str:
         if os.path.exists(path):
             with open(path, encoding="utf-8") as fh:
                 return fh.read()
-    raise PiezoScannerError(f"message definition {pkg}/msg/{name}.msg not found (looked in {', '.join(_msg_dirs())})")
+    raise PiezoScannerError(
+        f"message definition {pkg}/msg/{name}.msg not found (looked in {', '.join(_msg_dirs())})"
+    )
 
 
 def _field_types(text: str, pkg: str) -> list[tuple[str, str]]:
@@ -79,12 +101,14 @@ def schema_text(type_name: str) -> str:
 
 def qos_yaml(reliable: bool, transient_local: bool, depth: int) -> str:
     """rosbag2's offered_qos_profiles text for one publisher (history 1 = keep last)."""
-    return (f"- history: 1\n  depth: {depth}\n  reliability: {1 if reliable else 2}\n"
-            f"  durability: {1 if transient_local else 2}\n"
-            "  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n"
-            "  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n"
-            "  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n"
-            "  avoid_ros_namespace_conventions: false\n")
+    return (
+        f"- history: 1\n  depth: {depth}\n  reliability: {1 if reliable else 2}\n"
+        f"  durability: {1 if transient_local else 2}\n"
+        "  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n"
+        "  avoid_ros_namespace_conventions: false\n"
+    )
 
 
 class _DirectFile:
@@ -117,22 +141,35 @@ class _DirectFile:
 
 
 class McapWriter:
-    """Topics registered once; raw CDR messages appended; summary and metadata written by :meth:`finish`."""
+    """Topics registered once; raw CDR messages appended; summary and metadata written by
+    :meth:`finish`."""
 
-    def __init__(self, path: str, compression: str = "zstd", chunk_size: int = 1 << 20, force: bool = False):
+    def __init__(
+        self, path: str, compression: str = "zstd", chunk_size: int = 1 << 20, force: bool = False
+    ):
         from mcap.writer import CompressionType, Writer
 
         if compression not in COMPRESSIONS:
-            raise PiezoScannerError(f"parameter 'compression': {compression!r} (accepted: {' | '.join(COMPRESSIONS)})")
+            raise PiezoScannerError(
+                f"parameter 'compression': {compression!r} (accepted: {' | '.join(COMPRESSIONS)})"
+            )
         if not (1024 <= chunk_size <= 1 << 30):
-            raise PiezoScannerError(f"parameter 'chunk_size': {chunk_size} (accepted: [1024, 1073741824] bytes)")
+            raise PiezoScannerError(
+                f"parameter 'chunk_size': {chunk_size} (accepted: [1024, 1073741824] bytes)"
+            )
         if os.path.exists(path) and not force:
-            raise PiezoScannerError(f"parameter 'output': {path} exists (accepted: a new file, or force / --force)")
+            raise PiezoScannerError(
+                f"parameter 'output': {path} exists (accepted: a new file, or force / --force)"
+            )
         d = os.path.dirname(os.path.abspath(path))
         os.makedirs(d, exist_ok=True)
         self.path = path
         self._fh = _DirectFile(path)  # unbuffered: each finished chunk reaches the disk
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        comp = {
+            "zstd": CompressionType.ZSTD,
+            "lz4": CompressionType.LZ4,
+            "none": CompressionType.NONE,
+        }[compression]
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=comp)
         try:
             self._w.start(profile="ros2", library="piezo_scanner")
@@ -153,20 +190,33 @@ class McapWriter:
             return self.channels[topic]
         if type_name not in self._schemas:
             self._schemas[type_name] = self._w.register_schema(
-                name=type_name.replace("/msg/", "/").replace("/", "/msg/", 1), encoding="ros2msg",
-                data=schema_text(type_name).encode())
-        cid = self._w.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
-                                       metadata={"offered_qos_profiles": qos})
+                name=type_name.replace("/msg/", "/").replace("/", "/msg/", 1),
+                encoding="ros2msg",
+                data=schema_text(type_name).encode(),
+            )
+        cid = self._w.register_channel(
+            topic=topic,
+            message_encoding="cdr",
+            schema_id=self._schemas[type_name],
+            metadata={"offered_qos_profiles": qos},
+        )
         self.channels[topic] = cid
         return cid
 
-    def write(self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0) -> None:
+    def write(
+        self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0
+    ) -> None:
         """Append one CDR message to ``channel``: ``publish_time_ns`` the sample's simulated
         stamp, ns; ``log_time_ns`` the recorder's wall-clock receive time, ns since the epoch
         (written offline: the simulated time too).
         """
-        self._w.add_message(channel_id=channel, log_time=log_time_ns, data=data, publish_time=publish_time_ns,
-                            sequence=sequence)
+        self._w.add_message(
+            channel_id=channel,
+            log_time=log_time_ns,
+            data=data,
+            publish_time=publish_time_ns,
+            sequence=sequence,
+        )
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         """Add a metadata record ``name``, its values written as strings."""
@@ -184,16 +234,18 @@ MAGIC = b"\x89MCAP0\r\n"  # the first (and last) 8 bytes of every MCAP file
 
 
 def check_mcap(path: str) -> int:
-    """The size of ``path``, bytes, once it is known to start as an MCAP file does; a PiezoScannerError naming
-    'FILE' for an empty file or one of another kind."""
+    """The size of ``path``, bytes, once it is known to start as an MCAP file does; a
+    PiezoScannerError naming 'FILE' for an empty file or one of another kind."""
     with open(path, "rb") as fh:
         head = fh.read(len(MAGIC))
         size = os.fstat(fh.fileno()).st_size
     if not head:
         raise PiezoScannerError(f"parameter 'FILE': {path} is empty (accepted: an MCAP recording)")
     if head != MAGIC:
-        raise PiezoScannerError(f"parameter 'FILE': {path} is not an MCAP file: it does not start with the MCAP "
-                                "magic bytes (accepted: an MCAP recording, e.g. of `piezo-scanner run --out`)")
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} is not an MCAP file: it does not start with the MCAP "
+            "magic bytes (accepted: an MCAP recording, e.g. of `piezo-scanner run --out`)"
+        )
     return size
 
 
@@ -201,8 +253,8 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
     """(topic, schema name, data, log_time, publish_time) of every message, in file order.
 
     With ``recover`` a file without summary or footer (its writer was killed) is read linearly up to
-    its last complete chunk. A file that is not MCAP, cannot be read, or is cut short before its first
-    complete message raises a PiezoScannerError that says which.
+    its last complete chunk. A file that is not MCAP, cannot be read, or is cut short before its
+    first complete message raises a PiezoScannerError that says which.
     """
     from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
@@ -214,12 +266,20 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
             try:
                 r = make_reader(fh)
                 for schema, channel, msg in r.iter_messages(log_time_order=False):
-                    yield channel.topic, schema.name if schema else "", msg.data, msg.log_time, msg.publish_time
+                    yield (
+                        channel.topic,
+                        schema.name if schema else "",
+                        msg.data,
+                        msg.log_time,
+                        msg.publish_time,
+                    )
             except PiezoScannerError:
                 raise
             except Exception as exc:  # noqa: BLE001 - the mcap reader's errors: a damaged file
-                raise PiezoScannerError(f"parameter 'FILE': {path} is a damaged MCAP file ({_reason(exc)}; "
-                                        "accepted: a complete MCAP recording)") from None
+                raise PiezoScannerError(
+                    f"parameter 'FILE': {path} is a damaged MCAP file ({_reason(exc)}; "
+                    "accepted: a complete MCAP recording)"
+                ) from None
         return
     schemas, channels = {}, {}
     n = 0
@@ -238,8 +298,10 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
         except Exception as exc:  # noqa: BLE001 - the torn end of a killed file: stop at the last whole record
             if n == 0:
                 raise PiezoScannerError(
-                    f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first complete message "
-                    f"({_reason(exc)}; accepted: an MCAP recording with at least one complete chunk)") from None
+                    f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first "
+                    f"complete message ({_reason(exc)}; accepted: an MCAP recording with at least "
+                    "one complete chunk)"
+                ) from None
             return
 
 
@@ -256,8 +318,9 @@ def read_metadata(path: str) -> dict[str, dict[str, str]]:
 
 
 def channel_encodings(path: str) -> dict[str, tuple[str, str, str]]:
-    """topic -> (schema name, schema encoding, message encoding) of every channel, read from the start of the
-    file (a killed writer's file too); a PiezoScannerError for a file that is not MCAP."""
+    """topic -> (schema name, schema encoding, message encoding) of every channel, read from the
+    start of the file (a killed writer's file too); a PiezoScannerError for a file that is not MCAP.
+    """
     from mcap.records import Channel, Schema
     from mcap.stream_reader import StreamReader
 
@@ -270,7 +333,10 @@ def channel_encodings(path: str) -> dict[str, tuple[str, str, str]]:
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
                     sc = schemas.get(rec.schema_id)
-                    out.setdefault(rec.topic, (sc.name if sc else "", sc.encoding if sc else "", rec.message_encoding))
+                    out.setdefault(
+                        rec.topic,
+                        (sc.name if sc else "", sc.encoding if sc else "", rec.message_encoding),
+                    )
         except Exception:  # noqa: BLE001 - a torn end: the channels before it
             pass
     return out

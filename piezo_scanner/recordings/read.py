@@ -1,4 +1,6 @@
-"""Recordings read back into numpy: ``piezo_scanner.recordings.read.load(path)`` (the analysis and the tests use it)."""
+"""Recordings read back into numpy: ``piezo_scanner.recordings.read.load(path)`` (the analysis
+and the tests use it)."""
+
 from __future__ import annotations
 
 import itertools
@@ -23,59 +25,72 @@ class Recording:
     counts: dict  # messages per topic, as recorded (duplicates included)
     metadata: dict = field(default_factory=dict)
     recovered: bool = False
-    # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall time, stamp
+    # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall
+    # time, stamp
     measurement_times: tuple | None = None
-    duplicates: dict = field(default_factory=dict)  # topic -> copies of a sample after the first valid one
-    rejected: dict = field(default_factory=dict)  # topic -> copies non-finite or out of range (never kept)
-    foreign: dict = field(default_factory=dict)  # topic -> valid copies from a sender other than the loop's
-    # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node took over;
-    # None: no sample
+    duplicates: dict = field(
+        default_factory=dict
+    )  # topic -> copies of a sample after the first valid one
+    rejected: dict = field(
+        default_factory=dict
+    )  # topic -> copies non-finite or out of range (never kept)
+    foreign: dict = field(
+        default_factory=dict
+    )  # topic -> valid copies from a sender other than the loop's
+    # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node
+    # took over; None: no sample
     senders: dict = field(default_factory=dict)
 
     @property
     def real_time_factor(self) -> float:
-        """Simulated time over wall time between the first and last measurement the recorder received."""
+        """Simulated time over wall time between the first and last measurement the recorder
+        received."""
         if self.measurement_times is None:
             return 0.0
         (log0, pub0), (log1, pub1) = self.measurement_times
         return (pub1 - pub0) / (log1 - log0) if log1 > log0 else 0.0
 
     def desired_dx(self, n: int | None = None) -> np.ndarray:
-        """The desired d_x (m) of samples 0 .. n - 1 from the reference blocks, by their start sample; NaN
-        where no block covers a sample. ``n`` defaults to the end of the last block."""
+        """The desired d_x (m) of samples 0 .. n - 1 from the reference blocks, by their start
+        sample; NaN where no block covers a sample. ``n`` defaults to the end of the last block."""
         return self.reference_samples(2, n)
 
     def reference_samples(self, column: int, n: int | None = None) -> np.ndarray:
-        """Column 0 (r_x), 1 (r_y) or 2 (desired d_x) of the reference blocks by sample index (NaN where none)."""
+        """Column 0 (r_x), 1 (r_y) or 2 (desired d_x) of the reference blocks by sample index
+        (NaN where none)."""
         if n is None:
             n = max((k + len(v[column]) for k, v in self.reference.items()), default=0)
         out = np.full(n, np.nan)
         for k in sorted(self.reference, reverse=True):  # the lowest start wins where blocks overlap
             v = self.reference[k][column]
             if k < n:
-                out[k:min(n, k + len(v))] = v[:max(0, n - k)]
+                out[k : min(n, k + len(v))] = v[: max(0, n - k)]
         return out
 
     def samples(self) -> "Samples":
-        """Drive, measurement and desired path joined on the sample index, up to the last sample that both
-        drive and measurement have (see :class:`Samples`)."""
+        """Drive, measurement and desired path joined on the sample index, up to the last sample
+        that both drive and measurement have (see :class:`Samples`)."""
         kd = self.drive[:, 0].astype(np.int64)
         km = self.measurement[:, 0].astype(np.int64)
-        # the record ends with the last sample both topics reached (an interrupted loop has the next drive
-        # in flight): samples past it are not gaps
+        # the record ends with the last sample both topics reached (an interrupted loop has the next
+        # drive in flight): samples past it are not gaps
         n = int(min(kd.max(initial=-1), km.max(initial=-1))) + 1
         u = np.full((n, 2), np.nan)
         m = np.full((n, 4), np.nan)
         u[kd[kd < n]] = self.drive[kd < n, 1:3]
         m[km[km < n]] = self.measurement[km < n, 1:5]
         desired = self.desired_dx(n)
-        gaps = {"drive": _index_gaps(np.isfinite(u[:, 0])), "measurement": _index_gaps(np.isfinite(m[:, 0])),
-                "reference": _index_gaps(np.isfinite(desired))}
+        gaps = {
+            "drive": _index_gaps(np.isfinite(u[:, 0])),
+            "measurement": _index_gaps(np.isfinite(m[:, 0])),
+            "reference": _index_gaps(np.isfinite(desired)),
+        }
         return Samples(n, u, m, desired, gaps)
 
     @property
     def run_info(self) -> dict:
-        """How the run was made (mode, overrides, ...), as the recorder stored it; {} if it did not."""
+        """How the run was made (mode, overrides, ...), as the recorder stored it; {} if it did
+        not."""
         info = self.metadata.get("piezo_scanner.parameters", {}).get("run_info", "")
         if isinstance(info, str):  # (metadata values are decoded from JSON where they can be)
             try:
@@ -97,17 +112,19 @@ def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
 
 
 def load(path: str, recover: bool | None = None) -> Recording:
-    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's file.
+    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's
+    file.
 
     Samples are joined on their index, not their position in the file. On each of ``drive`` and
-    ``measurement``, the loop's senders (:func:`loop_senders`) are the ``sender_id`` with the most valid
-    samples and those that take over from it (a restarted node: a new id on samples nobody else sent);
-    the valid copies of every other sender (a rogue or second node sending the same samples) are counted
-    in ``foreign`` and never kept. Of the loop senders' copies of a sample (retransmissions, a restarted
-    node's first message from behind), the first valid one in the file is kept, as the loop used it; copies with a
-    non-finite value, or outside the physical limits of the recorded config (``lockstep.limits_for``, as
-    the loop checks them; when the file records a config), are counted in ``rejected`` and never kept. A file of the layout without
-    ``sender_id`` is refused (PiezoScannerError: regenerate it)."""
+    ``measurement``, the loop's senders (:func:`loop_senders`) are the ``sender_id`` with the most
+    valid samples and those that take over from it (a restarted node: a new id on samples nobody
+    else sent); the valid copies of every other sender (a rogue or second node sending the same
+    samples) are counted in ``foreign`` and never kept. Of the loop senders' copies of a sample
+    (retransmissions, a restarted node's first message from behind), the first valid one in the file
+    is kept, as the loop used it; copies with a non-finite value, or outside the physical limits of
+    the recorded config (``lockstep.limits_for``, as the loop checks them; when the file records a
+    config), are counted in ``rejected`` and never kept. A file of the layout without ``sender_id``
+    is refused (PiezoScannerError: regenerate it)."""
     meta = {}
     if recover is None:
         try:
@@ -127,12 +144,28 @@ def load(path: str, recover: bool | None = None) -> Recording:
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
             k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
-            _keep(by_sender["drive"], sender, k, (k, x, y), "drive", dup, rej,
-                  limits is None or limits.drive_ok(x, y))
+            _keep(
+                by_sender["drive"],
+                sender,
+                k,
+                (k, x, y),
+                "drive",
+                dup,
+                rej,
+                limits is None or limits.drive_ok(x, y),
+            )
         elif kind == "Measurement":
             k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
-            _keep(by_sender["measurement"], sender, k, (k, vx, vy, dx, dy), "measurement", dup, rej,
-                  limits is None or limits.measurement_ok(vx, vy, dx, dy))
+            _keep(
+                by_sender["measurement"],
+                sender,
+                k,
+                (k, vx, vy, dx, dy),
+                "measurement",
+                dup,
+                rej,
+                limits is None or limits.measurement_ok(vx, vy, dx, dy),
+            )
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
@@ -141,13 +174,30 @@ def load(path: str, recover: bool | None = None) -> Recording:
                 if msg.start_sample in refs:
                     dup["reference"] += 1
                 else:
-                    refs[msg.start_sample] = (np.asarray(msg.x), np.asarray(msg.y), np.asarray(msg.desired_dx))
+                    refs[msg.start_sample] = (
+                        np.asarray(msg.x),
+                        np.asarray(msg.y),
+                        np.asarray(msg.desired_dx),
+                    )
         elif kind == "ScannerStatus":
             msg = _decode(data, "ScannerStatus")
             if msg is not None:
-                status.append({f: getattr(msg, f) for f in ("node", "mode", "sample", "saturated_samples",
-                                                            "rejected_nonfinite", "rejected_duplicate",
-                                                            "rejected_index", "timeouts", "real_time_factor")})
+                status.append(
+                    {
+                        f: getattr(msg, f)
+                        for f in (
+                            "node",
+                            "mode",
+                            "sample",
+                            "saturated_samples",
+                            "rejected_nonfinite",
+                            "rejected_duplicate",
+                            "rejected_index",
+                            "timeouts",
+                            "real_time_factor",
+                        )
+                    }
+                )
     kept, foreign, senders = {}, {}, {}
     for topic, stores in by_sender.items():
         loop = loop_senders(stores)
@@ -163,21 +213,37 @@ def load(path: str, recover: bool | None = None) -> Recording:
                 else:
                     merged[k] = (seq, row)
         kept[topic] = {k: row for k, (_, row) in merged.items()}
-        foreign[topic] = sum(len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s not in loop)
+        foreign[topic] = sum(
+            len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s not in loop
+        )
         dup[topic] = sum(dup[topic].get(s, 0) for s in loop) + copies
     arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
-    return Recording(arr(kept["drive"], 3), arr(kept["measurement"], 5), refs, status, counts, meta, recovered,
-                     (first, last) if first is not None else None, dup, rej, foreign, senders)
+    return Recording(
+        arr(kept["drive"], 3),
+        arr(kept["measurement"], 5),
+        refs,
+        status,
+        counts,
+        meta,
+        recovered,
+        (first, last) if first is not None else None,
+        dup,
+        rej,
+        foreign,
+        senders,
+    )
 
 
-OVERLAP = 0.05  # a sender whose samples other loop senders sent already, more than this share of them, is foreign
+# A sender whose samples other loop senders sent already, more than this share of them, is foreign.
+OVERLAP = 0.05
 
 
 def loop_senders(stores: dict) -> list:
-    """The loop's senders on one topic, from ``{sender: {sample: ...}}``: the one with the most samples, then
-    every other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a restarted
-    node sends a few from behind before it joins). A rogue or a second node sends the loop's samples again:
-    its overlap is large, and it is left out. In the order of their first sample."""
+    """The loop's senders on one topic, from ``{sender: {sample: ...}}``: the one with the most
+    samples, then every other, by size, whose samples the chosen ones had not sent (at most
+    ``OVERLAP`` of them: a restarted node sends a few from behind before it joins). A rogue or a
+    second node sends the loop's samples again: its overlap is large, and it is left out. In the
+    order of their first sample."""
     chosen, covered = [], set()
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
         idx = set(stores[s])
@@ -200,8 +266,9 @@ def _unpack(unpack, data: bytes, path: str) -> tuple:
 
 
 def recorded_setup(rec, path: str):
-    """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run overrides.
-    ``where`` says where the parameters came from; without any, the package's voltage config."""
+    """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run
+    overrides. ``where`` says where the parameters came from; without any, the package's voltage
+    config."""
     from piezo_scanner.core.config import flatten, params_from_text
     from piezo_scanner.instrument.instrument import InstrumentConfig
 
@@ -220,14 +287,17 @@ def recorded_setup(rec, path: str):
     else:
         from piezo_scanner.core.config import load_params, resolve_config
 
-        params, where = load_params(resolve_config("voltage")), "none recorded: config/voltage.yaml assumed"
+        params, where = (
+            load_params(resolve_config("voltage")),
+            "none recorded: config/voltage.yaml assumed",
+        )
     cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)))
     return cfg, ov, where
 
 
 def _limits_of(meta: dict, path: str):
-    """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked them; None
-    when it records none (a recovered file, an old one)."""
+    """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked
+    them; None when it records none (a recovered file, an old one)."""
     from piezo_scanner.instrument.lockstep import limits_for
 
     probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
@@ -241,8 +311,16 @@ def _limits_of(meta: dict, path: str):
 _SEQ = itertools.count()  # the order of the copies in the file, across senders
 
 
-def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, rej: dict,
-          in_range: bool = True) -> None:
+def _keep(
+    stores: dict,
+    sender: int,
+    k: int,
+    row: tuple,
+    topic: str,
+    dup: dict,
+    rej: dict,
+    in_range: bool = True,
+) -> None:
     """Keep the first valid copy of sample k of this sender; count the others."""
     if not in_range or not all(math.isfinite(v) for v in row[1:]) or k < 0:
         rej[topic] += 1
@@ -256,7 +334,8 @@ def _keep(stores: dict, sender: int, k: int, row: tuple, topic: str, dup: dict, 
 
 @dataclass
 class Samples:
-    """A recording's samples 0 .. n - 1 by index; NaN where a topic has no valid copy of a sample."""
+    """A recording's samples 0 .. n - 1 by index; NaN where a topic has no valid copy of a
+    sample."""
 
     n: int
     u: np.ndarray  # (n, 2) drive x+, y+
@@ -297,4 +376,3 @@ def _maybe_json(d: dict) -> dict:
         except (TypeError, ValueError):
             out[k] = v
     return out
-

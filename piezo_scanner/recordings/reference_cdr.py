@@ -1,9 +1,12 @@
-"""CDR of a ReferenceBlock without rclpy (the offline simulator writes MCAP on machines without ROS too).
+"""CDR of a ReferenceBlock without rclpy (the offline simulator writes MCAP on machines without ROS
+too).
 
-Layout (little-endian CDR, decoded by rclpy's deserializer and mcap-ros2-support in the tests; padding bytes may differ from rclpy's own output): uint64 start_sample,
-float64 rate_hz, string feedforward (uint32 length with the NUL, bytes, NUL), bool last, then three
-float64 sequences (uint32 count, aligned to 8, values).
+Layout (little-endian CDR, decoded by rclpy's deserializer and mcap-ros2-support in the tests;
+padding bytes may differ from rclpy's own output): uint64 start_sample, float64 rate_hz, string
+feedforward (uint32 length with the NUL, bytes, NUL), bool last, then three float64 sequences
+(uint32 count, aligned to 8, values).
 """
+
 from __future__ import annotations
 
 import struct
@@ -11,7 +14,9 @@ import struct
 import numpy as np
 
 
-def reference_block_cdr(start: int, rate_hz: float, feedforward: str, last: bool, x, y, desired) -> bytes:
+def reference_block_cdr(
+    start: int, rate_hz: float, feedforward: str, last: bool, x, y, desired
+) -> bytes:
     out = bytearray(b"\x00\x01\x00\x00")
     pos = 0  # offset after the 4-byte header, for alignment
 

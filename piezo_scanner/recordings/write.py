@@ -1,11 +1,13 @@
 """One writer for every run's samples, the offline simulator's and the graph's.
 
 * ``.mcap``: the same topics and file layout as the recorder writes from the graph (``/drive``,
-  ``/measurement``, ``/reference`` blocks of 1000 samples), through :class:`piezo_scanner.recordings.mcap_io.McapWriter`;
-  ``log_time`` is the simulated time too (there is no receive time offline).
+  ``/measurement``, ``/reference`` blocks of 1000 samples), through
+  :class:`piezo_scanner.recordings.mcap_io.McapWriter`; ``log_time`` is the simulated time too
+  (there is no receive time offline).
 * ``.npz``: arrays ``t, r, u, V, d, desired_dx_m`` (s, drive unit, drive unit, V, m, m) and a JSON
   string ``meta`` (the scan, the config parameters, the metrics).
 """
+
 from __future__ import annotations
 
 import json
@@ -23,12 +25,16 @@ def save_run(path: str, result, meta: dict, force: bool = True, rate_hz: float =
     if ext == ".mcap":
         return _save_mcap(path, result, meta, force, rate_hz)
     if ext != ".npz":
-        raise PiezoScannerError(f"parameter '--out': {path!r} (accepted: a .mcap recording or .npz samples)")
+        raise PiezoScannerError(
+            f"parameter '--out': {path!r} (accepted: a .mcap recording or .npz samples)"
+        )
     if os.path.exists(path) and not force:
         raise PiezoScannerError(f"parameter '--out': {path} exists (pass --force to overwrite)")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".part.npz"
-    np.savez_compressed(tmp, **{k: getattr(result, k) for k in ARRAYS}, meta=json.dumps(meta, default=str))
+    np.savez_compressed(
+        tmp, **{k: getattr(result, k) for k in ARRAYS}, meta=json.dumps(meta, default=str)
+    )
     os.replace(tmp, path)
     return path
 
@@ -40,23 +46,37 @@ def load_run(path: str) -> tuple[dict, dict]:
     return arrays, meta
 
 
-def _save_mcap(path: str, result, meta: dict, force: bool, rate_hz: float, block: int = 1000) -> str:
+def _save_mcap(
+    path: str, result, meta: dict, force: bool, rate_hz: float, block: int = 1000
+) -> str:
     from piezo_scanner import __version__
     from piezo_scanner.recordings import cdr as wire
     from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
     from piezo_scanner.recordings.reference_cdr import reference_block_cdr
 
     w = McapWriter(path, force=force)
-    drive = w.add_topic("/drive", "piezo_scanner_msgs/msg/DriveCommand", qos_yaml(True, False, 20000))
-    meas = w.add_topic("/measurement", "piezo_scanner_msgs/msg/Measurement", qos_yaml(True, False, 20000))
-    ref = w.add_topic("/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos_yaml(True, True, 64))
+    drive = w.add_topic(
+        "/drive", "piezo_scanner_msgs/msg/DriveCommand", qos_yaml(True, False, 20000)
+    )
+    meas = w.add_topic(
+        "/measurement", "piezo_scanner_msgs/msg/Measurement", qos_yaml(True, False, 20000)
+    )
+    ref = w.add_topic(
+        "/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos_yaml(True, True, 64)
+    )
     n = len(result.t)
     spec = meta.get("spec", {})
     for start in range(0, n, block):
         m = min(block, n - start)
-        data = reference_block_cdr(start, rate_hz, spec.get("feedforward", "none"), start + m >= n,
-                                   result.r[start:start + m, 0], result.r[start:start + m, 1],
-                                   result.desired_dx_m[start:start + m])
+        data = reference_block_cdr(
+            start,
+            rate_hz,
+            spec.get("feedforward", "none"),
+            start + m >= n,
+            result.r[start : start + m, 0],
+            result.r[start : start + m, 1],
+            result.desired_dx_m[start : start + m],
+        )
         t = int(start * 1_000_000_000 // int(rate_hz))
         w.write(ref, data, t, t)
     u, V, d = result.u.tolist(), result.V.tolist(), result.d.tolist()
@@ -64,17 +84,43 @@ def _save_mcap(path: str, result, meta: dict, force: bool, rate_hz: float, block
         sec, ns = wire.stamp_of(k, rate_hz)
         t = sec * 1_000_000_000 + ns
         w.write(drive, wire.pack_drive(k, sec, ns, u[k][0], u[k][1]), t, t, k)
-        w.write(meas, wire.pack_measurement(k, sec, ns, V[k][0], V[k][1], d[k][0], d[k][1]), t, t, k)
-    overrides = {f"scan.{k}": spec.get(k) for k in ("amplitude", "frequency_hz", "waveform", "feedforward",
-                                                   "band_low_hz", "band_high_hz", "excite", "period_samples")
-                 if spec.get(k) is not None}
+        w.write(
+            meas, wire.pack_measurement(k, sec, ns, V[k][0], V[k][1], d[k][0], d[k][1]), t, t, k
+        )
+    overrides = {
+        f"scan.{k}": spec.get(k)
+        for k in (
+            "amplitude",
+            "frequency_hz",
+            "waveform",
+            "feedforward",
+            "band_low_hz",
+            "band_high_hz",
+            "excite",
+            "period_samples",
+        )
+        if spec.get(k) is not None
+    }
     overrides["controller.enabled"] = spec.get("controller", "pvpf") != "off"
-    w.metadata("piezo_scanner.recording", {
-        "messages": json.dumps({"drive": n, "measurement": n}), "gaps": json.dumps({"drive": [], "measurement": []}),
-        "samples": json.dumps({"drive": n, "measurement": n}), "rate_hz": json.dumps(rate_hz),
-        "package_version": json.dumps(__version__), "source": json.dumps("offline simulator"),
-        "log_time": json.dumps("offline: the simulated time"), "publish_time": json.dumps("simulated time, ns")})
-    w.metadata("piezo_scanner.parameters", {"run_info": json.dumps({"mode": "offline", "overrides": overrides}),
-                                            "meta": json.dumps(meta, default=str)})
+    w.metadata(
+        "piezo_scanner.recording",
+        {
+            "messages": json.dumps({"drive": n, "measurement": n}),
+            "gaps": json.dumps({"drive": [], "measurement": []}),
+            "samples": json.dumps({"drive": n, "measurement": n}),
+            "rate_hz": json.dumps(rate_hz),
+            "package_version": json.dumps(__version__),
+            "source": json.dumps("offline simulator"),
+            "log_time": json.dumps("offline: the simulated time"),
+            "publish_time": json.dumps("simulated time, ns"),
+        },
+    )
+    w.metadata(
+        "piezo_scanner.parameters",
+        {
+            "run_info": json.dumps({"mode": "offline", "overrides": overrides}),
+            "meta": json.dumps(meta, default=str),
+        },
+    )
     w.finish()
     return path

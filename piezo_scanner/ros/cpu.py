@@ -1,5 +1,5 @@
-"""CPU settings for the lock-step loop between processes (pure, no rclpy): a short CPU wake-up latency
-while the loop runs (a Linux PM QoS request), and pinning a node's process to a core.
+"""CPU settings for the lock-step loop between processes (pure, no rclpy): a short CPU wake-up
+latency while the loop runs (a Linux PM QoS request), and pinning a node's process to a core.
 
 With one process per node, every sample is two hops (measurement to the controller, drive back), and
 the loop is serial: while one process computes, the other's core is idle. Each hop therefore costs
@@ -19,6 +19,7 @@ while their loop moves: from its first sample to its end, and not while it waits
 stopped answering (a plant in fault, a controller without measurements for ``IDLE_RELEASE_S``);
 ``cpu_wake_latency_us: -1`` turns it off.
 """
+
 from __future__ import annotations
 
 import os
@@ -27,10 +28,14 @@ import struct
 from piezo_scanner.core.errors import ConfigError
 
 DEVICE = "/dev/cpu_dma_latency"
-IDLE_RELEASE_S = 1.0  # a loop that has made no progress for this long gives its request up until it moves again
+IDLE_RELEASE_S = (
+    1.0  # a loop that has made no progress for this long gives its request up until it moves again
+)
 OFF = -1
 MAX_US = 1_000_000
-NO_REQUEST_US = 2_000_000_000  # what the device reads when nobody asks (PM_QOS_CPU_LATENCY_DEFAULT_VALUE)
+NO_REQUEST_US = (
+    2_000_000_000  # what the device reads when nobody asks (PM_QOS_CPU_LATENCY_DEFAULT_VALUE)
+)
 
 
 def in_force(device: str = DEVICE) -> int | None:
@@ -52,8 +57,14 @@ class CpuLatencyRequest:
     _fd: int | None = None
 
     def __init__(self, latency_us: int, device: str = DEVICE, name: str = "cpu_wake_latency_us"):
-        if isinstance(latency_us, bool) or not isinstance(latency_us, int) or not OFF <= latency_us <= MAX_US:
-            raise ConfigError(name, f"{latency_us!r} refused", f"{OFF} (off) or an integer 0..{MAX_US:,} us")
+        if (
+            isinstance(latency_us, bool)
+            or not isinstance(latency_us, int)
+            or not OFF <= latency_us <= MAX_US
+        ):
+            raise ConfigError(
+                name, f"{latency_us!r} refused", f"{OFF} (off) or an integer 0..{MAX_US:,} us"
+            )
         self.latency_us = latency_us
         self.device = device
         self.failure: str | None = None  # why the last acquire failed
@@ -67,7 +78,8 @@ class CpuLatencyRequest:
         return self._fd is not None
 
     def acquire(self) -> str | None:
-        """Ask for the latency; None when it is held (or off), else the reason it could not be asked."""
+        """Ask for the latency; None when it is held (or off), else the reason it could not be
+        asked."""
         if not self.enabled or self.active:
             return None
         try:
@@ -106,18 +118,23 @@ def allowed_cores() -> list[int]:
 
 
 def pin_process(core: int, name: str = "cpu_core") -> bool:
-    """Pin every thread of this process to ``core``, as ``taskset -c`` does at start (-1: leave it alone).
+    """Pin every thread of this process to ``core``, as ``taskset -c`` does at start (-1: leave it
+    alone).
 
-    The middleware's threads exist before a node is made, so each of them is pinned, not only the caller;
-    threads made later inherit the setting. With one process per node, plant and controller on
-    different cores ran 13,500 samples/s against 7,200 unpinned (README, Benchmarks).
+    The middleware's threads exist before a node is made, so each of them is pinned, not only the
+    caller; threads made later inherit the setting. With one process per node, plant and controller
+    on different cores ran 13,500 samples/s against 7,200 unpinned (README, Benchmarks).
     """
     if isinstance(core, bool) or not isinstance(core, int) or core < -1:
-        raise ConfigError(name, f"{core!r} refused", "-1 (no pinning) or a core of " + _cores_text())
+        raise ConfigError(
+            name, f"{core!r} refused", "-1 (no pinning) or a core of " + _cores_text()
+        )
     if core == -1:
         return False
     if core not in allowed_cores():
-        raise ConfigError(name, f"core {core} is not available to this process", "-1 or one of " + _cores_text())
+        raise ConfigError(
+            name, f"core {core} is not available to this process", "-1 or one of " + _cores_text()
+        )
     for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
         try:
             os.sched_setaffinity(tid, {core})

@@ -1,9 +1,11 @@
-"""The ROS 2 parameters of each node: names, defaults, descriptions and accepted ranges (pure, no rclpy).
+"""The ROS 2 parameters of each node: names, defaults, descriptions and accepted ranges (pure, no
+rclpy).
 
 The physics defaults come from the package's own ``config/voltage.yaml`` and ``config/charge.yaml``,
 so a node started without a params file is the paper's voltage-driven tube. Ranges are enforced by
 ROS 2 (parameter descriptors) and again by the core's checks.
 """
+
 from __future__ import annotations
 
 import functools
@@ -12,75 +14,172 @@ import os
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, load_params
 from piezo_scanner.instrument import scan_params
 
-# name: (description with unit, low, high, read_only). Numbers without an entry get no range. The scan's
-# parameters (scan.*, controller.*, perturb) come from instrument/scan_params.py.
+# name: (description with unit, low, high, read_only). Numbers without an entry get no range. The
+# scan's parameters (scan.*, controller.*, perturb) come from instrument/scan_params.py.
 SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "drive": ("voltage | charge: Table I or Table II", None, None, True),
     "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
-    "timeout_s": ("wall time the plant waits for a drive before it drives zero and flags a fault (the controller: "
-                  "for a measurement or a reference before it flags a fault), s; while the loop runs: at least 0.05 s and "
-                  "2 x retransmit_s (docs/parameters.md)", 0.001, 3600.0,
-                  False),
-    "retransmit_s": ("wall time after which an unanswered message is sent again, s; while the loop runs: at least "
-                     "0.01 s and at most timeout_s / 2 (docs/parameters.md)", 0.001, 60.0, False),
-    "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2 ** 62, False),
+    "timeout_s": (
+        "wall time the plant waits for a drive before it drives zero and flags a fault (the "
+        "controller: for a measurement or a reference before it flags a fault), s; while the loop "
+        "runs: at least 0.05 s and 2 x retransmit_s (docs/parameters.md)",
+        0.001,
+        3600.0,
+        False,
+    ),
+    "retransmit_s": (
+        "wall time after which an unanswered message is sent again, s; while the loop runs: at "
+        "least 0.01 s and at most timeout_s / 2 (docs/parameters.md)",
+        0.001,
+        60.0,
+        False,
+    ),
+    "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2**62, False),
     "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
-    "min_subscribers": ("the loop starts once this many subscribers hear the node's per-sample topic "
-                        "(2 with a recorder)", 1, 100, True),
-    "min_clock_subscribers": ("plant: the loop starts once this many nodes hear /clock (the raster generator paces "
-                              "its reference blocks by it; 0: do not wait)", 0, 100, True),
-    "cpu_wake_latency_us": ("Linux PM QoS request held while the loop runs (/dev/cpu_dma_latency): no CPU takes "
-                            "longer than this to wake, us; 0: idle cores poll, which cuts a hop between processes "
-                            "from ~100 us to ~25 us on a VM that halts idle cores; -1: leave the machine as it is",
-                            -1, 1_000_000, True),
-    "cpu_core": ("pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave it to "
-                 "the scheduler (one process per node: 13,500 samples/s with plant and controller on different "
-                 "cores, 7,200 unpinned)", -1, 4095, True),
-    "hysteresis.enabled": ("hysteresis of the electrode voltage on (config/voltage.yaml)", None, None, True),
-    "hysteresis.form": ("preisach: relays from threshold_min_V, threshold_max_V, preisach_gain, lens | bump: play "
-                        "operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
-                        "thresholds_V and weights as given", None, None, True),
+    "min_subscribers": (
+        "the loop starts once this many subscribers hear the node's per-sample topic "
+        "(2 with a recorder)",
+        1,
+        100,
+        True,
+    ),
+    "min_clock_subscribers": (
+        "plant: the loop starts once this many nodes hear /clock (the raster generator paces "
+        "its reference blocks by it; 0: do not wait)",
+        0,
+        100,
+        True,
+    ),
+    "cpu_wake_latency_us": (
+        "Linux PM QoS request held while the loop runs (/dev/cpu_dma_latency): no CPU takes "
+        "longer than this to wake, us; 0: idle cores poll, which cuts a hop between processes "
+        "from ~100 us to ~25 us on a VM that halts idle cores; -1: leave the machine as it is",
+        -1,
+        1_000_000,
+        True,
+    ),
+    "cpu_core": (
+        "pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave "
+        "it to the scheduler (one process per node: 13,500 samples/s with plant and controller on "
+        "different cores, 7,200 unpinned)",
+        -1,
+        4095,
+        True,
+    ),
+    "hysteresis.enabled": (
+        "hysteresis of the electrode voltage on (config/voltage.yaml)",
+        None,
+        None,
+        True,
+    ),
+    "hysteresis.form": (
+        "preisach: relays from threshold_min_V, threshold_max_V, preisach_gain, lens | bump: play "
+        "operators from operators, threshold_min_V, threshold_max_V, peak_gain | list: "
+        "thresholds_V and weights as given",
+        None,
+        None,
+        True,
+    ),
     "hysteresis.operators": ("bump: number of play operators", 2, 500, True),
-    "hysteresis.threshold_min_V": ("preisach: the smallest switch-up voltage; bump: the smallest threshold; V (> 0; "
-                                   "linear below it)", 0.0, 1.0e4, True),
-    "hysteresis.threshold_max_V": ("preisach: the largest switch-up voltage; bump: the largest threshold "
-                                   "(incremental gain 1 above it); V (> threshold_min_V)", 0.0, 1.0e4, True),
-    "hysteresis.preisach_gain": ("preisach: the peak of the switch-up density s(alpha) (the first-loading "
-                                 "incremental gain is 1 + s(v) times 0.78 to 1 for lens 3)", 0.0, 100.0, True),
-    "hysteresis.lens": ("preisach: the exponent k of the switch-down profile (1 - beta / threshold_max_V)^k, "
-                        "an integer: 0 uniform in [-alpha, alpha] (straight flanks), more: the wide relays weigh "
-                        "more (flanks bent into a lens)", 0, 8, True),
-    "hysteresis.peak_gain": ("bump: the largest extra incremental gain dv_eff/dv - 1 on first loading", 0.0, 100.0,
-                             True),
-    "hysteresis.thresholds_V": ("list: the play thresholds, V (> 0); default: those of the package's bump", None,
-                                None, True),
-    "hysteresis.weights": ("list: one weight per threshold; default: those of the package's bump", None, None, True),
+    "hysteresis.threshold_min_V": (
+        "preisach: the smallest switch-up voltage; bump: the smallest threshold; V (> 0; "
+        "linear below it)",
+        0.0,
+        1.0e4,
+        True,
+    ),
+    "hysteresis.threshold_max_V": (
+        "preisach: the largest switch-up voltage; bump: the largest threshold "
+        "(incremental gain 1 above it); V (> threshold_min_V)",
+        0.0,
+        1.0e4,
+        True,
+    ),
+    "hysteresis.preisach_gain": (
+        "preisach: the peak of the switch-up density s(alpha) (the first-loading "
+        "incremental gain is 1 + s(v) times 0.78 to 1 for lens 3)",
+        0.0,
+        100.0,
+        True,
+    ),
+    "hysteresis.lens": (
+        "preisach: the exponent k of the switch-down profile (1 - beta / threshold_max_V)^k, "
+        "an integer: 0 uniform in [-alpha, alpha] (straight flanks), more: the wide relays weigh "
+        "more (flanks bent into a lens)",
+        0,
+        8,
+        True,
+    ),
+    "hysteresis.peak_gain": (
+        "bump: the largest extra incremental gain dv_eff/dv - 1 on first loading",
+        0.0,
+        100.0,
+        True,
+    ),
+    "hysteresis.thresholds_V": (
+        "list: the play thresholds, V (> 0); default: those of the package's bump",
+        None,
+        None,
+        True,
+    ),
+    "hysteresis.weights": (
+        "list: one weight per threshold; default: those of the package's bump",
+        None,
+        None,
+        True,
+    ),
     **{p.name: (p.description, p.low, p.high, not p.settable) for p in scan_params.PARAMS},
 }
 
 # the node settings; the scan's parameters with their defaults from instrument/scan_params.py
 NODE_DEFAULTS = {
-    "timeout_s": 1.0, "retransmit_s": 0.25, "max_samples": 0, "clock_every": 200, "status_period_s": 0.5,
-    "min_subscribers": 1, "min_clock_subscribers": 1, "cpu_wake_latency_us": 0, "cpu_core": -1,
+    "timeout_s": 1.0,
+    "retransmit_s": 0.25,
+    "max_samples": 0,
+    "clock_every": 200,
+    "status_period_s": 0.5,
+    "min_subscribers": 1,
+    "min_clock_subscribers": 1,
+    "cpu_wake_latency_us": 0,
+    "cpu_core": -1,
     **scan_params.defaults(),
 }
 
-PHYSICS = ("drive", "loop_rate_hz", "plant.", "coupling.", "sensor.", "voltage_amplifier.", "charge_amplifier.",
-           "hysteresis.")
+PHYSICS = (
+    "drive",
+    "loop_rate_hz",
+    "plant.",
+    "coupling.",
+    "sensor.",
+    "voltage_amplifier.",
+    "charge_amplifier.",
+    "hysteresis.",
+)
 LOOP_NODE_CPU = ("min_subscribers", "cpu_wake_latency_us", "cpu_core")
-# The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a dot is a
-# prefix) and those of them `piezo-scanner run` passes to it ("overrides", run_graph.overrides). The scan's
-# length is the generator's alone (scan.duration_s): its last reference block ends the scan for the plant and
-# the controller.
+# The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a
+# dot is a prefix) and those of them `piezo-scanner run` passes to it ("overrides",
+# run_graph.overrides). The scan's length is the generator's alone (scan.duration_s): its last
+# reference block ends the scan for the plant and the controller.
 NODES = {
     "plant_emulator": {
-        "declares": PHYSICS + ("perturb", "timeout_s", "retransmit_s", "max_samples", "clock_every",
-                               "status_period_s", "min_clock_subscribers") + LOOP_NODE_CPU,
+        "declares": PHYSICS
+        + (
+            "perturb",
+            "timeout_s",
+            "retransmit_s",
+            "max_samples",
+            "clock_every",
+            "status_period_s",
+            "min_clock_subscribers",
+        )
+        + LOOP_NODE_CPU,
         "overrides": ("perturb", "min_clock_subscribers") + LOOP_NODE_CPU,
     },
     "pvpf_controller": {
-        "declares": PHYSICS + ("controller.", "retransmit_s", "timeout_s", "status_period_s") + LOOP_NODE_CPU,
+        "declares": PHYSICS
+        + ("controller.", "retransmit_s", "timeout_s", "status_period_s")
+        + LOOP_NODE_CPU,
         "overrides": ("controller.",) + LOOP_NODE_CPU,
     },
     "raster_generator": {
@@ -91,13 +190,27 @@ NODES = {
 NODE_PARAMS = {node: t["declares"] for node, t in NODES.items()}
 NODE_OVERRIDES = {node: t["overrides"] for node, t in NODES.items()}
 
-# the recorder's and the replay node's parameters (they declare these), and rclpy's own: a params file's
-# shared '/**' section may set them
-RECORDER_DEFAULTS = {"output": "bags/recording.mcap", "force": False, "discover": False,
-                     "topics": ["drive", "measurement", "reference", "status", "clock"],
-                     "compression": "zstd", "chunk_size": 1 << 20, "loop_rate_hz": 20000.0,
-                     "config_file": "", "run_info": "", "run_info_file": ""}
-REPLAY_DEFAULTS = {"file": "", "rate": 1.0, "loop": False, "topics": [""], "wait_for_subscribers": 0}
+# the recorder's and the replay node's parameters (they declare these), and rclpy's own: a params
+# file's shared '/**' section may set them
+RECORDER_DEFAULTS = {
+    "output": "bags/recording.mcap",
+    "force": False,
+    "discover": False,
+    "topics": ["drive", "measurement", "reference", "status", "clock"],
+    "compression": "zstd",
+    "chunk_size": 1 << 20,
+    "loop_rate_hz": 20000.0,
+    "config_file": "",
+    "run_info": "",
+    "run_info_file": "",
+}
+REPLAY_DEFAULTS = {
+    "file": "",
+    "rate": 1.0,
+    "loop": False,
+    "topics": [""],
+    "wait_for_subscribers": 0,
+}
 OTHER_NODE_PARAMS = tuple(dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS)))
 
 
@@ -109,8 +222,12 @@ def takes(name: str, names) -> bool:
 def read_only(name: str) -> bool:
     """Whether ``name`` is fixed while a node runs (the physics always is)."""
     spec = SPECS.get(name)
-    return spec[3] if spec is not None else name.split(".")[0] in (
-        "plant", "coupling", "sensor", "voltage_amplifier", "charge_amplifier", "hysteresis")
+    return (
+        spec[3]
+        if spec is not None
+        else name.split(".")[0]
+        in ("plant", "coupling", "sensor", "voltage_amplifier", "charge_amplifier", "hysteresis")
+    )
 
 
 def settable(names) -> set[str]:
@@ -119,7 +236,8 @@ def settable(names) -> set[str]:
 
 
 def package_defaults() -> dict:
-    """Every parameter with its default: the voltage config, the charge-only keys, and the node settings."""
+    """Every parameter with its default: the voltage config, the charge-only keys, and the node
+    settings."""
     return dict(_package_defaults())
 
 
@@ -133,9 +251,11 @@ def _package_defaults() -> dict:
         out.setdefault(k, val)
     out.update(NODE_DEFAULTS)
     # the controller's design: the voltage config's (charge.yaml has its own)
-    out["controller.shift_rad_s"] = v.get("controller.shift_rad_s", NODE_DEFAULTS["controller.shift_rad_s"])
-    # hysteresis.form list reads thresholds_V and weights: declared, by default with the operators of the bump
-    # (form bump of the same keys, whatever the form of the file)
+    out["controller.shift_rad_s"] = v.get(
+        "controller.shift_rad_s", NODE_DEFAULTS["controller.shift_rad_s"]
+    )
+    # hysteresis.form list reads thresholds_V and weights: declared, by default with the operators
+    # of the bump (form bump of the same keys, whatever the form of the file)
     if "hysteresis.thresholds_V" not in out:
         from piezo_scanner.instrument.hysteresis import hysteresis_from_params
 

@@ -1,13 +1,15 @@
-"""plant_emulator: the emulated tube, amplifiers and sensors (pure core: :mod:`piezo_scanner.instrument.instrument`).
+"""plant_emulator: the emulated tube, amplifiers and sensors (pure core:
+:mod:`piezo_scanner.instrument.instrument`).
 
 Subscribes ``drive`` (DriveCommand) and ``reference`` (ReferenceBlock: only where the scan ends),
 publishes ``measurement`` (Measurement) one sample per drive, ``/clock`` (simulated time: at start,
 every ``clock_every`` samples and at the last sample; transient-local, so a node that starts late
-learns where the loop stands) and ``status`` (ScannerStatus). Every measurement carries this plant's random
-``sender_id``; drives of a controller other than the one it follows are rejected (docs/faults.md: the sender
-rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the node in a graph of its own. Faults:
-docs/faults.md.
+learns where the loop stands) and ``status`` (ScannerStatus). Every measurement carries this plant's
+random ``sender_id``; drives of a controller other than the one it follows are rejected
+(docs/faults.md: the sender rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the
+node in a graph of its own. Faults: docs/faults.md.
 """
+
 from __future__ import annotations
 
 import time
@@ -24,33 +26,62 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
-from piezo_scanner.ros.ros_io import (CLOCK_STATE_QOS, LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter,
-                     declare_all, fill_status, LoopNodeMixin, peer_faults)
+from piezo_scanner.ros.ros_io import (
+    CLOCK_STATE_QOS,
+    LEAN_PUB,
+    LEAN_SUB,
+    REFERENCE_QOS,
+    SAMPLE_QOS,
+    STATUS_QOS,
+    RateMeter,
+    declare_all,
+    fill_status,
+    LoopNodeMixin,
+    peer_faults,
+)
 
 
 class PlantEmulator(LoopNodeMixin, Node):
     NODE_NAME = "plant_emulator"
 
-    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
-        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+    def __init__(
+        self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
+    ):
+        super().__init__(
+            name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args
+        )
         p = declare_all(self, node_defaults("plant_emulator"))
         self.params = p
         self.cfg = InstrumentConfig.from_params(p, perturb=p["perturb"])
         self.rate = self.cfg.rate_hz
         self.limits = limits_for(self.cfg)
-        self.side = PlantSide(Instrument(self.cfg), max_samples=int(p["max_samples"]), retransmit_s=p["retransmit_s"],
-                              timeout_s=p["timeout_s"], limits=self.limits)
+        self.side = PlantSide(
+            Instrument(self.cfg),
+            max_samples=int(p["max_samples"]),
+            retransmit_s=p["retransmit_s"],
+            timeout_s=p["timeout_s"],
+            limits=self.limits,
+        )
         self.clock_every, self.status_period = int(p["clock_every"]), p["status_period_s"]
         self.min_subscribers = int(p["min_subscribers"])
         self.min_clock_subscribers = int(p["min_clock_subscribers"])
         self._clock_wait_logged = False
         self.init_cpu(p)
         self.pub = self.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
-        self.sub = self.create_subscription(DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True,
-                                            **LEAN_SUB)
-        self.sub_ref = self.create_subscription(ReferenceBlock, "reference", self.on_reference_bytes, REFERENCE_QOS,
-                                                raw=True, **LEAN_SUB)
-        self.pub_clock = self.create_publisher(Clock, "clock", CLOCK_STATE_QOS)  # /clock, or <namespace>/clock
+        self.sub = self.create_subscription(
+            DriveCommand, "drive", self.on_drive_bytes, SAMPLE_QOS, raw=True, **LEAN_SUB
+        )
+        self.sub_ref = self.create_subscription(
+            ReferenceBlock,
+            "reference",
+            self.on_reference_bytes,
+            REFERENCE_QOS,
+            raw=True,
+            **LEAN_SUB,
+        )
+        self.pub_clock = self.create_publisher(
+            Clock, "clock", CLOCK_STATE_QOS
+        )  # /clock, or <namespace>/clock
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
@@ -61,10 +92,14 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.old_layout = 0  # drives without sender_id (an older piezo_scanner's controller)
         self.sender_id = wire.new_sender_id()  # in every measurement; the controller keeps to it
         self.peer_faults: list[str] = []
-        self._publish_clock(0)  # where the loop stands, for a generator that starts after this plant
+        self._publish_clock(
+            0
+        )  # where the loop stands, for a generator that starts after this plant
         self.get_logger().info(
-            f"{self.cfg.drive} drive at {self.rate:g} Hz; waiting for 'drive' (timeout {self.timeout_s:g} s; "
-            f"drives beyond |{self.limits.drive:.4g}| refused); sender 0x{self.sender_id:016x}")
+            f"{self.cfg.drive} drive at {self.rate:g} Hz; waiting for 'drive' (timeout "
+            f"{self.timeout_s:g} s; drives beyond |{self.limits.drive:.4g}| refused); sender "
+            f"0x{self.sender_id:016x}"
+        )
 
     @property
     def timeout_s(self) -> float:
@@ -117,16 +152,20 @@ class PlantEmulator(LoopNodeMixin, Node):
         except wire.OldLayout as exc:
             self.malformed += 1
             if not self.old_layout:
-                self.get_logger().error(f"{exc}: a controller of an older piezo_scanner; its drives are rejected")
+                self.get_logger().error(
+                    f"{exc}: a controller of an older piezo_scanner; its drives are rejected"
+                )
             self.old_layout += 1
             return
         except ValueError:
             self.malformed += 1
             return
-        if not self.side.started and (self.pub.get_subscription_count() < self.min_subscribers
-                                      or self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
-            # not everyone hears us yet (the controller will send it again); the generator must hear /clock,
-            # or it stops 4 blocks ahead and the loop stalls there
+        if not self.side.started and (
+            self.pub.get_subscription_count() < self.min_subscribers
+            or self.pub_clock.get_subscription_count() < self.min_clock_subscribers
+        ):
+            # not everyone hears us yet (the controller will send it again); the generator must hear
+            # /clock, or it stops 4 blocks ahead and the loop stalls there
             return
         before = self.side.next_sample
         m = self.side.on_drive(sample, x, y, sender=sender)
@@ -143,7 +182,9 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _publish(self, m, u) -> None:
         sample = m[0]
         sec, ns = wire.stamp_of(sample, self.rate)
-        self.pub.publish(wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id))
+        self.pub.publish(
+            wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
+        )
         if u is None:  # a retransmission
             return
         if sample % self.clock_every == 0 or self.side.finished or sample == self.side.joined_at:
@@ -154,11 +195,17 @@ class PlantEmulator(LoopNodeMixin, Node):
     def poll(self, now: float) -> None:
         side = self.side
         self.hold_cpu_latency(side.started and not side.finished and not side.faults)
-        if (not side.started and not self._clock_wait_logged and now - self.t_created > 2.0
-                and self.pub_clock.get_subscription_count() < self.min_clock_subscribers):
+        if (
+            not side.started
+            and not self._clock_wait_logged
+            and now - self.t_created > 2.0
+            and self.pub_clock.get_subscription_count() < self.min_clock_subscribers
+        ):
             self._clock_wait_logged = True
-            self.get_logger().info(f"waiting for {self.min_clock_subscribers} subscriber(s) of /clock (the raster "
-                                   "generator); min_clock_subscribers: 0 starts without")
+            self.get_logger().info(
+                f"waiting for {self.min_clock_subscribers} subscriber(s) of /clock (the raster "
+                "generator); min_clock_subscribers: 0 starts without"
+            )
         before = side.next_sample
         m = side.poll(now)
         if m is not None:
@@ -173,14 +220,32 @@ class PlantEmulator(LoopNodeMixin, Node):
     def publish_status(self, now: float) -> None:
         self.last_status = now
         side = self.side
-        self.peer_faults = peer_faults(self, [(self.sub, "drive", "controller"), (self.pub, "measurement", "plant")],
-                                       self.peer_faults)
+        self.peer_faults = peer_faults(
+            self,
+            [(self.sub, "drive", "controller"), (self.pub, "measurement", "plant")],
+            self.peer_faults,
+        )
         faults = self.peer_faults + side.log.status_lines()
-        mode = "finished" if side.finished else ("fault" if side.faults or self.peer_faults else
-                                                 ("running" if side.started else "waiting"))
-        msg = fill_status(ScannerStatus(), self.get_name(), mode, max(side.next_sample - 1, 0), self.rate,
-                          side.counters, faults, self.meter.update(side.next_sample),
-                          saturated=side.instrument.saturated_samples)
+        mode = (
+            "finished"
+            if side.finished
+            else (
+                "fault"
+                if side.faults or self.peer_faults
+                else ("running" if side.started else "waiting")
+            )
+        )
+        msg = fill_status(
+            ScannerStatus(),
+            self.get_name(),
+            mode,
+            max(side.next_sample - 1, 0),
+            self.rate,
+            side.counters,
+            faults,
+            self.meter.update(side.next_sample),
+            saturated=side.instrument.saturated_samples,
+        )
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
 

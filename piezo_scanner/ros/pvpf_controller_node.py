@@ -1,13 +1,15 @@
-"""pvpf_controller: the PVPF (or PPF) damping controller in the sampled loop (core: :mod:`piezo_scanner.instrument.lockstep`).
+"""pvpf_controller: the PVPF (or PPF) damping controller in the sampled loop (core:
+:mod:`piezo_scanner.instrument.lockstep`).
 
 Subscribes ``measurement`` (uses V_x-, V_y-: eq. 13) and ``reference`` (ReferenceBlock), publishes
-``drive`` = controller output + reference (eq. 12) one sample ahead, and ``status``. The
-controller is designed at start by pole placement (eqs. 29-50) from the plant model of the
-parameters; ``controller.enabled`` switches it in or out at run time, at a sample boundary.
-A controller started while a loop runs joins it at the plant's sample, with its state at zero;
-faults (no measurement or no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this
-controller's random ``sender_id``; measurements of a plant other than the one it follows are rejected.
+``drive`` = controller output + reference (eq. 12) one sample ahead, and ``status``. The controller
+is designed at start by pole placement (eqs. 29-50) from the plant model of the parameters;
+``controller.enabled`` switches it in or out at run time, at a sample boundary. A controller started
+while a loop runs joins it at the plant's sample, with its state at zero; faults (no measurement or
+no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this controller's
+random ``sender_id``; measurements of a plant other than the one it follows are rejected.
 """
+
 from __future__ import annotations
 
 
@@ -24,15 +26,29 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.lockstep import ControllerSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
-from piezo_scanner.ros.ros_io import (LEAN_PUB, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, RateMeter, declare_all, fill_status,
-                     LoopNodeMixin, peer_faults)
+from piezo_scanner.ros.ros_io import (
+    LEAN_PUB,
+    LEAN_SUB,
+    REFERENCE_QOS,
+    SAMPLE_QOS,
+    STATUS_QOS,
+    RateMeter,
+    declare_all,
+    fill_status,
+    LoopNodeMixin,
+    peer_faults,
+)
 
 
 class PVPFController(LoopNodeMixin, Node):
     NODE_NAME = "pvpf_controller"
 
-    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
-        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+    def __init__(
+        self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
+    ):
+        super().__init__(
+            name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args
+        )
         p = declare_all(self, node_defaults("pvpf_controller"))
         self.params = p
         self.cfg = InstrumentConfig.from_params(p)
@@ -40,17 +56,29 @@ class PVPFController(LoopNodeMixin, Node):
         self.design = design_for(self.cfg.axis, p["controller.type"], p["controller.shift_rad_s"])
         loop = LoopController(self.design, self.cfg.dt, enabled=bool(p["controller.enabled"]))
         self.limits = limits_for(self.cfg)
-        self.side = ControllerSide(loop, retransmit_s=p["retransmit_s"], timeout_s=p["timeout_s"], limits=self.limits)
+        self.side = ControllerSide(
+            loop, retransmit_s=p["retransmit_s"], timeout_s=p["timeout_s"], limits=self.limits
+        )
         self.status_period = p["status_period_s"]
         self.peer_faults: list[str] = []
         self.min_subscribers = int(p["min_subscribers"])
         self.init_cpu(p)
-        self._progress = (0, 0.0)  # (next drive, when it last moved): the CPU latency request follows the loop
+        self._progress = (
+            0,
+            0.0,
+        )  # (next drive, when it last moved): the CPU latency request follows the loop
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
-        self.sub = self.create_subscription(Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS,
-                                            raw=True, **LEAN_SUB)
-        self.sub_ref = self.create_subscription(ReferenceBlock, "reference", self.on_reference_bytes, REFERENCE_QOS,
-                                                raw=True, **LEAN_SUB)
+        self.sub = self.create_subscription(
+            Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS, raw=True, **LEAN_SUB
+        )
+        self.sub_ref = self.create_subscription(
+            ReferenceBlock,
+            "reference",
+            self.on_reference_bytes,
+            REFERENCE_QOS,
+            raw=True,
+            **LEAN_SUB,
+        )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
@@ -61,8 +89,10 @@ class PVPFController(LoopNodeMixin, Node):
         if self.design is not None:
             d = self.design
             self.get_logger().info(
-                f"{d.kind.upper()} K(s) = ({d.gamma1:.5g} s + {d.gamma2:.5g}) / (s^2 + {d.two_xi_omega_c:.5g} s + "
-                f"{d.omega_c_sq:.5g}) at {self.rate:g} Hz, {'on' if loop.enabled else 'off'}; sender 0x{self.sender_id:016x}")
+                f"{d.kind.upper()} K(s) = ({d.gamma1:.5g} s + {d.gamma2:.5g}) / (s^2 + "
+                f"{d.two_xi_omega_c:.5g} s + {d.omega_c_sq:.5g}) at {self.rate:g} Hz, "
+                f"{'on' if loop.enabled else 'off'}; sender 0x{self.sender_id:016x}"
+            )
 
     def _on_set(self, params):
         bad = self._refuse_set(params)
@@ -71,8 +101,10 @@ class PVPFController(LoopNodeMixin, Node):
         for q in params:
             if q.name == "controller.enabled":
                 if q.value and self.design is None:
-                    return SetParametersResult(successful=False,
-                                               reason="controller.type is 'off': there is no controller to switch on")
+                    return SetParametersResult(
+                        successful=False,
+                        reason="controller.type is 'off': there is no controller to switch on",
+                    )
                 self.side.request_enabled(bool(q.value))
             elif q.name == "retransmit_s":
                 self.side.retransmit_s = q.value
@@ -95,7 +127,9 @@ class PVPFController(LoopNodeMixin, Node):
         except wire.OldLayout as exc:
             self.malformed += 1
             if not self.old_layout:
-                self.get_logger().error(f"{exc}: a plant of an older piezo_scanner; its measurements are rejected")
+                self.get_logger().error(
+                    f"{exc}: a plant of an older piezo_scanner; its measurements are rejected"
+                )
             self.old_layout += 1
             return
         except ValueError:
@@ -108,7 +142,9 @@ class PVPFController(LoopNodeMixin, Node):
     def on_reference_bytes(self, data: bytes) -> None:
         msg = deserialize_message(data, ReferenceBlock)
         if msg.rate_hz != self.rate:
-            self.get_logger().error(f"reference block at {msg.rate_hz:g} Hz ignored: the loop runs at {self.rate:g} Hz")
+            self.get_logger().error(
+                f"reference block at {msg.rate_hz:g} Hz ignored: the loop runs at {self.rate:g} Hz"
+            )
             return
         self.side.refs.add(msg.start_sample, msg.x, msg.y, last=msg.last)
         self._send(self.side.resume())
@@ -123,7 +159,9 @@ class PVPFController(LoopNodeMixin, Node):
         side = self.side
         if side.next_drive != self._progress[0]:
             self._progress = (side.next_drive, now)
-        self.hold_cpu_latency(side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S)
+        self.hold_cpu_latency(
+            side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S
+        )
         if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
             self._send(side.start(now))
         else:
@@ -136,14 +174,34 @@ class PVPFController(LoopNodeMixin, Node):
     def publish_status(self, now: float) -> None:
         self.last_status = now
         side = self.side
-        self.peer_faults = peer_faults(self, [(self.sub, "measurement", "plant"), (self.pub, "drive", "controller")],
-                                       self.peer_faults)
-        mode = "finished" if side.finished else ("fault" if side.faults or self.peer_faults else
-                                                 "waiting" if side.waiting_for_reference or side.next_drive == 0
-                                                 else "running")
-        msg = fill_status(ScannerStatus(), self.get_name(), mode, max(side.next_drive - 1, 0), self.rate,
-                          side.counters, self.peer_faults + side.log.status_lines(), self.meter.update(side.next_drive),
-                          controller_enabled=side.controller.enabled, switch_sample=side.switch_sample)
+        self.peer_faults = peer_faults(
+            self,
+            [(self.sub, "measurement", "plant"), (self.pub, "drive", "controller")],
+            self.peer_faults,
+        )
+        mode = (
+            "finished"
+            if side.finished
+            else (
+                "fault"
+                if side.faults or self.peer_faults
+                else "waiting"
+                if side.waiting_for_reference or side.next_drive == 0
+                else "running"
+            )
+        )
+        msg = fill_status(
+            ScannerStatus(),
+            self.get_name(),
+            mode,
+            max(side.next_drive - 1, 0),
+            self.rate,
+            side.counters,
+            self.peer_faults + side.log.status_lines(),
+            self.meter.update(side.next_drive),
+            controller_enabled=side.controller.enabled,
+            switch_sample=side.switch_sample,
+        )
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
 

@@ -1,4 +1,5 @@
-"""raster_generator: the raster reference, triangle in x and slow ramp in y, with input shaping (eqs. 7, 54, 68).
+"""raster_generator: the raster reference, triangle in x and slow ramp in y, with input shaping
+(eqs. 7, 54, 68).
 
 Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the plant's ``/clock``
 (transient-local: the first block waits for it, and a generator started while a loop runs starts at
@@ -6,6 +7,7 @@ the block of the loop's sample); the block with the scan's last sample says so (
 plant and the controller end there. The node exits once the plant's ``/clock`` reaches that sample.
 ``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
 """
+
 from __future__ import annotations
 
 from rcl_interfaces.msg import SetParametersResult
@@ -20,15 +22,27 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params
 from piezo_scanner.ros.parameters import node_defaults, settable
-from piezo_scanner.ros.ros_io import CLOCK_STATE_QOS, LEAN_SUB, REFERENCE_QOS, STATUS_QOS, declare_all, fill_status, refuse_read_only
+from piezo_scanner.ros.ros_io import (
+    CLOCK_STATE_QOS,
+    LEAN_SUB,
+    REFERENCE_QOS,
+    STATUS_QOS,
+    declare_all,
+    fill_status,
+    refuse_read_only,
+)
 from piezo_scanner.instrument.simulator import ReferenceGenerator
 
 
 class RasterGenerator(Node):
     NODE_NAME = "raster_generator"
 
-    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
-        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+    def __init__(
+        self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
+    ):
+        super().__init__(
+            name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args
+        )
         p = declare_all(self, node_defaults("raster_generator"))
         self.params = p
         self.cfg = InstrumentConfig.from_params(p)
@@ -44,19 +58,26 @@ class RasterGenerator(Node):
         self.clock_sample = -1  # the plant's newest /clock, as a sample index (-1: not heard yet)
         self.finished = False
         self.pub = self.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
-        self.sub_clock = self.create_subscription(Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True,
-                                                  **LEAN_SUB)
+        self.sub_clock = self.create_subscription(
+            Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True, **LEAN_SUB
+        )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
         self.last_status = 0.0
         self.status_period = p["status_period_s"]
-        what = (f"{self.spec.waveform} on {self.spec.excite}, {self.spec.amplitude:g} peak, "
-                f"{self.spec.band_low_hz:g}-{self.spec.band_high_hz:g} Hz, period {self.spec.period_samples} samples"
-                if self.spec.is_excitation else
-                f"{self.spec.waveform} {self.spec.amplitude:g} @ {self.spec.frequency_hz:g} Hz, feed-forward "
-                f"{self.spec.feedforward}")
-        self.get_logger().info(f"{what}, {'endless' if not self.total else f'{self.total} samples'}")
+        what = (
+            f"{self.spec.waveform} on {self.spec.excite}, {self.spec.amplitude:g} peak, "
+            f"{self.spec.band_low_hz:g}-{self.spec.band_high_hz:g} Hz, period "
+            f"{self.spec.period_samples} samples"
+            if self.spec.is_excitation
+            else f"{self.spec.waveform} {self.spec.amplitude:g} @ {self.spec.frequency_hz:g} Hz, "
+            "feed-forward "
+            f"{self.spec.feedforward}"
+        )
+        self.get_logger().info(
+            f"{what}, {'endless' if not self.total else f'{self.total} samples'}"
+        )
 
     def _on_set(self, params):
         bad = refuse_read_only(params, set(self.params) - settable(self.params))
@@ -67,19 +88,23 @@ class RasterGenerator(Node):
             new[q.name] = q.value
         try:
             spec = spec_from_params(new)
-            # fixed at start: the y ramp's period, and the controller the shaping and the desired d_x are
-            # designed for (a run-time controller.enabled switch leaves the reference as it is)
+            # fixed at start: the y ramp's period, and the controller the shaping and the desired
+            # d_x are designed for (a run-time controller.enabled switch leaves the reference as it
+            # is)
             spec.frame_s, spec.controller = self.spec.frame_s, self.spec.controller
             spec.check(self.rate, self.cfg.rail_V, max_duration_s=1.0e6)
             gen = ReferenceGenerator(self.cfg, spec)
         except PiezoScannerError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        changed = {q.name: q.value for q in params
-                   if q.name in SETTABLE and q.name.startswith("scan.")
-                   and q.value != self.params[q.name]}
+        changed = {
+            q.name: q.value
+            for q in params
+            if q.name in SETTABLE and q.name.startswith("scan.") and q.value != self.params[q.name]
+        }
         if changed:
-            # the new reference from the next block on: refused if the drive it needs (the controller's share
-            # included, the switch's transient too) would reach the rails (piezo_scanner.instrument.drive_limits)
+            # the new reference from the next block on: refused if the drive it needs (the
+            # controller's share included, the switch's transient too) would reach the rails
+            # (piezo_scanner.instrument.drive_limits)
             from piezo_scanner.instrument.drive_limits import scan_change_refusal
 
             why = scan_change_refusal(self.cfg, self.spec, spec, self.published, changed)
@@ -89,7 +114,9 @@ class RasterGenerator(Node):
         self.params, self.spec, self.gen = new, spec, gen
         self.status_period = new["status_period_s"]
         self.switches.append((self.published, spec.feedforward))
-        self.get_logger().info(f"scan changed from sample {self.published} on (feed-forward {spec.feedforward})")
+        self.get_logger().info(
+            f"scan changed from sample {self.published} on (feed-forward {spec.feedforward})"
+        )
         return SetParametersResult(successful=True)
 
     def fast_subs(self):
@@ -97,26 +124,32 @@ class RasterGenerator(Node):
 
     @property
     def done(self) -> bool:
-        """The loop reached the scan's last sample (an endless scan: never); until then it serves late joiners."""
+        """The loop reached the scan's last sample (an endless scan: never); until then it serves
+        late joiners."""
         return self.finished
 
     def on_clock_bytes(self, data: bytes) -> None:
         c = deserialize_message(data, Clock)
         sample = int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate))
         if self.clock_sample < 0 and self.published == 0 and sample >= self.block:
-            # started while a loop runs: from the block of the loop's sample on (a block depends on its index only)
+            # started while a loop runs: from the block of the loop's sample on (a block depends on
+            # its index only)
             self.published = sample // self.block * self.block
-            self.get_logger().info(f"joined a running loop at sample {sample}: reference from sample "
-                                   f"{self.published} on")
+            self.get_logger().info(
+                f"joined a running loop at sample {sample}: reference from sample "
+                f"{self.published} on"
+            )
         self.clock_sample = max(self.clock_sample, sample)
         if self.total and self.clock_sample >= self.total - 1 and not self.finished:
             self.finished = True
-            self.get_logger().info(f"scan finished: the loop reached its last sample ({self.total - 1})")
+            self.get_logger().info(
+                f"scan finished: the loop reached its last sample ({self.total - 1})"
+            )
         self.fill()
 
     def fill(self) -> None:
-        """Publish blocks until the reference is ``lead`` blocks ahead of the loop, or the scan is complete;
-        nothing before the plant's first /clock (it says where the loop stands)."""
+        """Publish blocks until the reference is ``lead`` blocks ahead of the loop, or the scan is
+        complete; nothing before the plant's first /clock (it says where the loop stands)."""
         if self.clock_sample < 0:
             return
         while self.published < self.clock_sample + self.lead * self.block:
@@ -124,8 +157,12 @@ class RasterGenerator(Node):
                 return
             n = self.block if not self.total else min(self.block, self.total - self.published)
             rx, ry, _, desired = self.gen.block(self.published, n)
-            msg = ReferenceBlock(start_sample=self.published, rate_hz=self.rate, feedforward=self.spec.feedforward,
-                                 last=bool(self.total) and self.published + n >= self.total)
+            msg = ReferenceBlock(
+                start_sample=self.published,
+                rate_hz=self.rate,
+                feedforward=self.spec.feedforward,
+                last=bool(self.total) and self.published + n >= self.total,
+            )
             msg.x, msg.y, msg.desired_dx = rx.tolist(), ry.tolist(), desired.tolist()
             self.pub.publish(msg)
             self.published += n
@@ -134,9 +171,14 @@ class RasterGenerator(Node):
         self.fill()
         if now - self.last_status > self.status_period:
             self.last_status = now
-            mode = ("finished" if self.finished else "waiting" if self.clock_sample < 0 else "running")
-            self.pub_status.publish(fill_status(ScannerStatus(), self.get_name(), mode,
-                                                max(self.published - 1, 0), self.rate))
+            mode = (
+                "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
+            )
+            self.pub_status.publish(
+                fill_status(
+                    ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
+                )
+            )
 
     def finish(self, wait_for_acks: bool = True) -> None:
         pass

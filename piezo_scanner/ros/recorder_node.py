@@ -1,14 +1,17 @@
-"""recorder: every topic of the graph to MCAP (ROS 2 profile), readable by Foxglove, the mcap CLI and rosbag2.
+"""recorder: every topic of the graph to MCAP (ROS 2 profile), readable by Foxglove, the mcap CLI
+and rosbag2.
 
 Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS. It counts the
 messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
-and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the end.
-SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the
-`run --processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a
-SIGKILL the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path, recover=True)``.
-It never overwrites a file unless ``force`` is set. Its topics are relative (``clock`` too): in the
-namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it records that graph.
+and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the
+end. SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the `run
+--processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a SIGKILL
+the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path,
+recover=True)``. It never overwrites a file unless ``force`` is set. Its topics are relative
+(``clock`` too): in the namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it
+records that graph.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,10 +29,19 @@ from piezo_scanner import __version__
 from piezo_scanner.ros.parameters import RECORDER_DEFAULTS
 from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
-from piezo_scanner.ros.ros_io import CLOCK_QOS, LEAN_SUB, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, declare_all, take_all
+from piezo_scanner.ros.ros_io import (
+    CLOCK_QOS,
+    LEAN_SUB,
+    REFERENCE_QOS,
+    SAMPLE_QOS,
+    STATUS_QOS,
+    declare_all,
+    take_all,
+)
 
-# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all relative, so they
-# follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the plant's clock in that graph)
+# topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all
+# relative, so they follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the
+# plant's clock in that graph)
 KNOWN = {
     "drive": (DriveCommand, SAMPLE_QOS, 12),
     "measurement": (Measurement, SAMPLE_QOS, 12),
@@ -41,8 +53,11 @@ KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (rep
 
 
 def known(topic: str):
-    """(type, QoS, stamp offset) of a topic by its last name component ('clock', '/clock', '/g1/drive'), or None."""
+    """(type, QoS, stamp offset) of a topic by its last name component ('clock', '/clock',
+    '/g1/drive'), or None."""
     return KNOWN.get(topic.rsplit("/", 1)[-1])
+
+
 SAMPLE_TOPICS = ("drive", "measurement")
 
 
@@ -51,7 +66,9 @@ def _type_name(msg_type) -> str:
     return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
 
 
-BY_TYPE = {_type_name(t): (t, q, o) for t, q, o in KNOWN.values()}  # each of our types: its QoS and stamp offset
+BY_TYPE = {
+    _type_name(t): (t, q, o) for t, q, o in KNOWN.values()
+}  # each of our types: its QoS and stamp offset
 TIME = struct.Struct("<iI")
 SAMPLE = struct.Struct("<Q")
 
@@ -79,15 +96,22 @@ class Recorder(Node):
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
     TAKE_BATCH_S = TAKE_BATCH_S  # in its own process, take messages in batches (graph.TAKE_BATCH_S)
 
-    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
-        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+    def __init__(
+        self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
+    ):
+        super().__init__(
+            name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args
+        )
         p = declare_all(self, dict(RECORDER_DEFAULTS))
         self.params = p
         unknown = [t for t in p["topics"] if known(t) is None]
         if unknown:
             from piezo_scanner.core.errors import ConfigError
+
             raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
-        self.writer = McapWriter(p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"]))
+        self.writer = McapWriter(
+            p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"])
+        )
         self.rate = p["loop_rate_hz"]
         self.counts: dict[str, int] = {}  # (filled per topic by _subscribe)
         self.checks: dict[str, SampleCheck] = {}
@@ -104,7 +128,11 @@ class Recorder(Node):
         full = self.resolve_topic_name(topic)
         if full in self.subscribed:
             return
-        cid = self.writer.add_topic(full, _type_name(msg_type), qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth))
+        cid = self.writer.add_topic(
+            full,
+            _type_name(msg_type),
+            qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth),
+        )
         self.counts.setdefault(topic, 0)
         if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
             self.checks.setdefault(topic, SampleCheck())
@@ -114,7 +142,8 @@ class Recorder(Node):
         self.subscribed.add(full)
 
     def discover_topics(self) -> None:
-        """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs too)."""
+        """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs
+        too)."""
         for name, types in self.get_topic_names_and_types():
             for t in types:
                 if t in BY_TYPE and name not in self.subscribed:
@@ -135,6 +164,7 @@ class Recorder(Node):
             counts[topic] += 1
             if check is not None:
                 check.see(SAMPLE.unpack_from(data, 4)[0])
+
         return on_bytes
 
     def fast_subs(self):
@@ -150,13 +180,16 @@ class Recorder(Node):
         return False
 
     def summary(self) -> dict:
-        return {"messages": dict(self.counts),
-                "gaps": {t: c.gaps for t, c in self.checks.items()},
-                "duplicates": {t: c.duplicates for t, c in self.checks.items()},
-                "samples": {t: c.next for t, c in self.checks.items()},
-                "rate_hz": self.rate, "package_version": __version__,
-                "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
-                "publish_time": "simulated time of the sample (its stamp), ns"}
+        return {
+            "messages": dict(self.counts),
+            "gaps": {t: c.gaps for t, c in self.checks.items()},
+            "duplicates": {t: c.duplicates for t, c in self.checks.items()},
+            "samples": {t: c.next for t, c in self.checks.items()},
+            "rate_hz": self.rate,
+            "package_version": __version__,
+            "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
+            "publish_time": "simulated time of the sample (its stamp), ns",
+        }
 
     def finish(self, extra_metadata: dict | None = None, wait_for_acks: bool = True) -> dict:
         """Take what is still queued, then write counts, gaps and parameters and close the file."""

@@ -1,9 +1,11 @@
-"""replay: a recording's messages published again as raw bytes, with their recorded timing in simulated time.
+"""replay: a recording's messages published again as raw bytes, with their recorded timing in
+simulated time.
 
-``rate`` scales the timing (2.0: twice as fast; 0: as fast as possible). ``/clock`` is published from the
-recording's simulated time when the recording has none. ``loop`` starts again at the end; ``topics``
-picks some of the recorded topics (all when empty).
+``rate`` scales the timing (2.0: twice as fast; 0: as fast as possible). ``/clock`` is published
+from the recording's simulated time when the recording has none. ``loop`` starts again at the end;
+``topics`` picks some of the recorded topics (all when empty).
 """
+
 from __future__ import annotations
 
 import importlib
@@ -21,7 +23,8 @@ from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, declare_all
 
 
 def _msg_class(schema_name: str):
-    """The Python class of the ROS 2 message type 'pkg/msg/Type'; None when this environment has no such type."""
+    """The Python class of the ROS 2 message type 'pkg/msg/Type'; None when this environment has
+    no such type."""
     pkg, _, name = schema_name.replace("/msg/", "/").partition("/")
     if not pkg.isidentifier() or not name.isidentifier():
         return None
@@ -32,22 +35,29 @@ def _msg_class(schema_name: str):
 
 
 def _check_channels(path: str, wanted: set[str]) -> dict:
-    """The message class of each topic to replay; a ConfigError naming the first one that is not a ROS 2 message
-    this environment can publish (another encoding than CDR, e.g. an MCAP of JSON messages, or an unknown type)."""
+    """The message class of each topic to replay; a ConfigError naming the first one that is not a
+    ROS 2 message this environment can publish (another encoding than CDR, e.g. an MCAP of JSON
+    messages, or an unknown type)."""
     classes = {}
     for topic, (schema, schema_enc, msg_enc) in channel_encodings(path).items():
         if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
             continue
         if msg_enc != "cdr" or (schema_enc and schema_enc != "ros2msg"):
-            raise ConfigError("file", f"{path}: topic {topic!r} holds {msg_enc or 'unknown'} messages (schema "
-                                      f"{schema or 'none'!r}, {schema_enc or 'no schema encoding'}), not ROS 2 CDR",
-                              "a recording of ROS 2 messages (message encoding cdr, schema ros2msg); "
-                              "--topics picks the ones to replay")
+            raise ConfigError(
+                "file",
+                f"{path}: topic {topic!r} holds {msg_enc or 'unknown'} messages (schema "
+                f"{schema or 'none'!r}, {schema_enc or 'no schema encoding'}), not ROS 2 CDR",
+                "a recording of ROS 2 messages (message encoding cdr, schema ros2msg); "
+                "--topics picks the ones to replay",
+            )
         cls = _msg_class(schema)
         if cls is None:
-            raise ConfigError("file", f"{path}: topic {topic!r} has the message type {schema!r}, unknown here",
-                              "a recording of message types this environment has (source the workspace that "
-                              "defines them); --topics picks the ones to replay")
+            raise ConfigError(
+                "file",
+                f"{path}: topic {topic!r} has the message type {schema!r}, unknown here",
+                "a recording of message types this environment has (source the workspace that "
+                "defines them); --topics picks the ones to replay",
+            )
         classes[topic] = cls
     return classes
 
@@ -55,8 +65,12 @@ def _check_channels(path: str, wanted: set[str]) -> dict:
 class Replay(Node):
     NODE_NAME = "replay"
 
-    def __init__(self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME):
-        super().__init__(name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args)
+    def __init__(
+        self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
+    ):
+        super().__init__(
+            name, context=context, parameter_overrides=parameter_overrides or [], cli_args=cli_args
+        )
         p = declare_all(self, dict(REPLAY_DEFAULTS))
         self.params = p
         if not p["file"]:
@@ -73,19 +87,30 @@ class Replay(Node):
             topics.setdefault(topic, schema)
             self.messages.append((topic, data, pub))
         if not self.messages:
-            raise ConfigError("file", f"{p['file']} holds no messages on {sorted(wanted) or 'any topic'}",
-                              "a recording of this package's topics")
+            raise ConfigError(
+                "file",
+                f"{p['file']} holds no messages on {sorted(wanted) or 'any topic'}",
+                "a recording of this package's topics",
+            )
         self.pubs = {}
         for topic, schema in topics.items():
-            qos = KNOWN.get(topic.rsplit("/", 1)[-1] if topic != "/clock" else "/clock", (None, SAMPLE_QOS))[1]
-            self.pubs[topic] = self.create_publisher(classes.get(topic) or _msg_class(schema), topic, qos)
-        self.clock = None if "/clock" in topics else self.create_publisher(Clock, "/clock", CLOCK_QOS)
+            qos = KNOWN.get(
+                topic.rsplit("/", 1)[-1] if topic != "/clock" else "/clock", (None, SAMPLE_QOS)
+            )[1]
+            self.pubs[topic] = self.create_publisher(
+                classes.get(topic) or _msg_class(schema), topic, qos
+            )
+        self.clock = (
+            None if "/clock" in topics else self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        )
         self.index = 0
         self.t0_wall = None
         self.t0_sim = self.messages[0][2]
         self.done = False
         self.published = 0
-        self.get_logger().info(f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}")
+        self.get_logger().info(
+            f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}"
+        )
 
     def fast_subs(self):
         return []

@@ -1,9 +1,11 @@
-"""The thin ROS 2 layer shared by the nodes: QoS, parameters with descriptors, the raw wait-set loop, status.
+"""The thin ROS 2 layer shared by the nodes: QoS, parameters with descriptors, the raw wait-set
+loop, status.
 
 The wait-set loop uses rclpy's internal ``_rclpy.WaitSet`` and ``take_message(..., raw=True)``:
 the executors cost several times more per message. It is internal API, so it is kept to
 :class:`RawLoop` and tested.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,7 +22,12 @@ if os.path.exists(FASTDDS_PROFILE):
     os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", FASTDDS_PROFILE)
 
 import rclpy  # noqa: E402
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -31,23 +38,43 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
 
-# per-sample topics: reliable, and a queue of one second of samples at 20 kHz on both sides, so that a
-# subscriber starved of CPU for a while (a recorder, a collector) loses nothing: reliable KEEP_LAST only
-# overwrites what is older than the depth
-SAMPLE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
+# per-sample topics: reliable, and a queue of one second of samples at 20 kHz on both sides, so that
+# a subscriber starved of CPU for a while (a recorder, a collector) loses nothing: reliable
+# KEEP_LAST only overwrites what is older than the depth
+SAMPLE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=20000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 # reference blocks: late joiners get what is buffered
-REFERENCE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-# the plant's /clock, and the raster generator's subscription to it: transient-local, so a generator that
-# starts while a loop runs gets the newest /clock at once and knows where the loop stands (volatile
-# subscribers, such as the recorder's or a use_sim_time node's, still match)
-CLOCK_STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+REFERENCE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=64,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+STATUS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+CLOCK_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+# the plant's /clock, and the raster generator's subscription to it: transient-local, so a generator
+# that starts while a loop runs gets the newest /clock at once and knows where the loop stands
+# (volatile subscribers, such as the recorder's or a use_sim_time node's, still match)
+CLOCK_STATE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
 LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
@@ -55,9 +82,13 @@ LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks
 
 def descriptor(name: str, value) -> ParameterDescriptor:
     desc, lo, hi, _ = SPECS.get(name, ("", None, None, True))
-    d = ParameterDescriptor(description=desc or f"see config/voltage.yaml: {name}", read_only=read_only(name))
+    d = ParameterDescriptor(
+        description=desc or f"see config/voltage.yaml: {name}", read_only=read_only(name)
+    )
     if lo is not None and isinstance(value, float) and not isinstance(value, bool):
-        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+        d.floating_point_range = [
+            FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)
+        ]
     elif lo is not None and isinstance(value, int) and not isinstance(value, bool):
         d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
     return d
@@ -72,14 +103,26 @@ def declare_all(node: Node, defaults: dict) -> dict:
     overrides = getattr(node, "_parameter_overrides", {})
     for name, value in defaults.items():
         ov = overrides.get(name)
-        if ov is not None and isinstance(value, float) and isinstance(ov.value, int) and not isinstance(ov.value, bool):
+        if (
+            ov is not None
+            and isinstance(value, float)
+            and isinstance(ov.value, int)
+            and not isinstance(ov.value, bool)
+        ):
             overrides[name] = Parameter(name, value=float(ov.value))  # '30' where 30.0 is meant
         try:
             p = node.declare_parameter(name, value, descriptor(name, value))
         except (InvalidParameterValueException, ParameterException, TypeError) as exc:
             lo_hi = SPECS.get(name, ("", None, None, False))
-            accepted = (f"[{lo_hi[1]:g}, {lo_hi[2]:g}]" if isinstance(lo_hi[1], float) else f"[{lo_hi[1]}, {lo_hi[2]}]"
-                        ) if lo_hi[1] is not None else f"a {type(value).__name__}"
+            accepted = (
+                (
+                    f"[{lo_hi[1]:g}, {lo_hi[2]:g}]"
+                    if isinstance(lo_hi[1], float)
+                    else f"[{lo_hi[1]}, {lo_hi[2]}]"
+                )
+                if lo_hi[1] is not None
+                else f"a {type(value).__name__}"
+            )
             got = overrides.get(name)
             problem = f"{got.value!r} refused" if got is not None else "refused"
             if not isinstance(exc, InvalidParameterValueException):
@@ -90,19 +133,24 @@ def declare_all(node: Node, defaults: dict) -> dict:
             out[name] = float(out[name])
     from piezo_scanner.ros.parameters import package_defaults
 
-    # a params file with '/**' gives every node every key: warn only of names no node of the package has
+    # a params file with '/**' gives every node every key: warn only of names no node of the package
+    # has
     known = set(package_defaults()) | set(defaults) | set(OTHER_NODE_PARAMS)
     unknown = sorted(k for k in overrides if k not in known)
     if unknown:
-        node.get_logger().warning(f"ignoring parameters this node does not have: {', '.join(unknown)} "
-                                  "(a typo? `ros2 param list` shows the known ones)")
+        node.get_logger().warning(
+            f"ignoring parameters this node does not have: {', '.join(unknown)} "
+            "(a typo? `ros2 param list` shows the known ones)"
+        )
     return out
 
 
 def refuse_read_only(params, read_only: set[str]) -> SetParametersResult | None:
     for p in params:
         if p.name in read_only:
-            return SetParametersResult(successful=False, reason=f"{p.name} is fixed while the node runs")
+            return SetParametersResult(
+                successful=False, reason=f"{p.name} is fixed while the node runs"
+            )
     return None
 
 
@@ -112,11 +160,16 @@ class RawLoop:
     def __init__(self, context, subscriptions: list[tuple[object, Callable[[bytes], None]]]):
         self.context = context
         self.subs = subscriptions
-        self.wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle) if subscriptions else None
+        self.wait_set = (
+            _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
+            if subscriptions
+            else None
+        )
         self._n = len(subscriptions)
 
     def spin_once(self, timeout_s: float) -> int:
-        """Wait up to timeout_s for messages; handle all that are there. Returns how many were handled."""
+        """Wait up to timeout_s for messages; handle all that are there. Returns how many were
+        handled."""
         if len(self.subs) != self._n:
             self.wait_set = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, self.context.handle)
             self._n = len(self.subs)
@@ -136,7 +189,8 @@ class RawLoop:
 
 
 def take_all(sub, handler: Callable[[bytes], None]) -> int:
-    """Hand every message queued on the raw subscription ``sub`` to ``handler``; how many there were."""
+    """Hand every message queued on the raw subscription ``sub`` to ``handler``; how many there
+    were."""
     n = 0
     while True:
         got = sub.handle.take_message(sub.msg_type, True)
@@ -169,8 +223,19 @@ class RateMeter:
         return sample / self.rate_hz / dt if dt > 0 else 0.0
 
 
-def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters=None, faults=(), rtf=0.0,
-                saturated=0, controller_enabled=False, switch_sample=0):
+def fill_status(
+    msg,
+    node: str,
+    mode: str,
+    sample: int,
+    rate_hz: float,
+    counters=None,
+    faults=(),
+    rtf=0.0,
+    saturated=0,
+    controller_enabled=False,
+    switch_sample=0,
+):
     from piezo_scanner.recordings.cdr import stamp_of
 
     msg.stamp.sec, msg.stamp.nanosec = stamp_of(sample, rate_hz)
@@ -180,7 +245,8 @@ def fill_status(msg, node: str, mode: str, sample: int, rate_hz: float, counters
     msg.saturated_samples = int(saturated)
     faults = list(faults)
     if counters is not None:
-        # rejected_nonfinite counts NaN/Inf and finite values outside the physical limits (lockstep.Limits)
+        # rejected_nonfinite counts NaN/Inf and finite values outside the physical limits
+        # (lockstep.Limits)
         out_of_range = getattr(counters, "rejected_range", 0)
         msg.rejected_nonfinite = counters.rejected_nonfinite + out_of_range
         if out_of_range:
@@ -200,8 +266,10 @@ def peer_faults(node, endpoints, previous=()) -> list[str]:
     for ep, topic, role in endpoints:
         n = node.count_publishers(ep.topic_name)
         if n > 1:
-            out.append(f"{n} publishers on '{ep.topic_name}' (one {role} expected): a second {role} or a rogue node "
-                       "in this domain")
+            out.append(
+                f"{n} publishers on '{ep.topic_name}' (one {role} expected): a second {role} or a "
+                "rogue node in this domain"
+            )
     for line in out:
         if line not in previous:
             node.get_logger().error(line)
@@ -209,7 +277,8 @@ def peer_faults(node, endpoints, previous=()) -> list[str]:
 
 
 def flush(*publishers, timeout_s: float = 5.0) -> None:
-    """Wait (up to timeout_s each) until every subscriber has acknowledged what the publishers sent."""
+    """Wait (up to timeout_s each) until every subscriber has acknowledged what the publishers
+    sent."""
     from rclpy.duration import Duration
 
     for pub in publishers:
@@ -218,26 +287,30 @@ def flush(*publishers, timeout_s: float = 5.0) -> None:
 
 class LoopNodeMixin:
     """What the plant and the controller share: ``pub`` (their per-sample topic), ``pub_status`` and
-    ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.ros.cpu`) held while
-    their loop runs."""
+    ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.ros.cpu`) held
+    while their loop runs."""
 
     cpu_latency = None
 
     def _refuse_set(self, params) -> SetParametersResult | None:
-        """The refusal of a parameter change, or None: read-only parameters (``settable`` says which are not),
-        and timeout_s / retransmit_s outside their bounds relative to each other (docs/parameters.md)."""
+        """The refusal of a parameter change, or None: read-only parameters (``settable`` says which
+        are not), and timeout_s / retransmit_s outside their bounds relative to each other
+        (docs/parameters.md)."""
         from piezo_scanner.instrument.drive_limits import timing_refusal
         from piezo_scanner.ros.parameters import settable
 
         bad = refuse_read_only(params, set(self.params) - settable(self.params))
         if bad:
             return bad
-        why = timing_refusal({"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
-                             {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")})
+        why = timing_refusal(
+            {"timeout_s": self.side.timeout_s, "retransmit_s": self.side.retransmit_s},
+            {q.name: q.value for q in params if q.name in ("timeout_s", "retransmit_s")},
+        )
         return SetParametersResult(successful=False, reason=why) if why else None
 
     def _log_events(self) -> None:
-        """The lines the node's lock-step side (``self.side``) left for the log: faults as errors."""
+        """The lines the node's lock-step side (``self.side``) left for the log: faults as
+        errors."""
         for line in self.side.events:
             if "(fault)" in line:
                 self.get_logger().error(line)
@@ -246,7 +319,8 @@ class LoopNodeMixin:
         self.side.events.clear()
 
     def init_cpu(self, params: dict) -> None:
-        """``cpu_core`` (pin the process now) and ``cpu_wake_latency_us`` (held while the loop runs)."""
+        """``cpu_core`` (pin the process now) and ``cpu_wake_latency_us`` (held while the loop
+        runs)."""
         from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
 
         self.cpu_latency = CpuLatencyRequest(int(params["cpu_wake_latency_us"]))
@@ -262,12 +336,16 @@ class LoopNodeMixin:
             why = req.acquire()
             if why:
                 self.get_logger().warning(
-                    f"cpu_wake_latency_us: {why}: the loop runs at the machine's own wake-up latency (on a VM, "
-                    "about 100 us a hop between processes); run as root or grant write access to the device, "
-                    "or set cpu_wake_latency_us to -1 to silence this")
+                    f"cpu_wake_latency_us: {why}: the loop runs at the machine's own wake-up "
+                    "latency (on a VM, about 100 us a hop between processes); run as root or "
+                    "grant write access to the device, or set cpu_wake_latency_us to -1 to "
+                    "silence this"
+                )
             else:
-                self.get_logger().info(f"holding a CPU wake-up latency of {req.latency_us} us while the loop runs "
-                                       f"({req.device}; cpu_wake_latency_us: -1 turns it off)")
+                self.get_logger().info(
+                    f"holding a CPU wake-up latency of {req.latency_us} us while the loop runs "
+                    f"({req.device}; cpu_wake_latency_us: -1 turns it off)"
+                )
         elif not running and req.active:
             req.release()
 
@@ -276,7 +354,8 @@ class LoopNodeMixin:
         return super().destroy_node()
 
     def finish(self, wait_for_acks: bool = True) -> None:
-        """Last status, and (at the end of a scan) everything sent acknowledged before the node goes."""
+        """Last status, and (at the end of a scan) everything sent acknowledged before the node
+        goes."""
         self.hold_cpu_latency(False)
         self.publish_status(time.monotonic())
         if wait_for_acks:
@@ -286,12 +365,13 @@ class LoopNodeMixin:
 def init_context(args=None):
     """A fresh rclpy context (the tests make their own; the nodes' main() uses this one).
 
-    rclpy installs no signal handlers here: SIGINT and SIGTERM are ours (``graph.StopFlag``). Its own
-    handlers would be uninstalled at shutdown, putting Python's KeyboardInterrupt back while the
+    rclpy installs no signal handlers here: SIGINT and SIGTERM are ours (``graph.StopFlag``). Its
+    own handlers would be uninstalled at shutdown, putting Python's KeyboardInterrupt back while the
     process is still exiting, so a late SIGINT would end it with a traceback.
 
-    Each ``--params-file`` is checked first (it exists, is readable UTF-8 text, is YAML), and rcl's own
-    refusal of the arguments becomes one line: a ConfigError naming ``--params-file`` or ``--ros-args``.
+    Each ``--params-file`` is checked first (it exists, is readable UTF-8 text, is YAML), and rcl's
+    own refusal of the arguments becomes one line: a ConfigError naming ``--params-file`` or
+    ``--ros-args``.
     """
     from rclpy.signals import SignalHandlerOptions
 
@@ -301,19 +381,23 @@ def init_context(args=None):
         rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     except _rclpy.RCLError as exc:
         text = str(exc).split(", at /", 1)[0]  # rcl's source locations add nothing for a user
-        raise ConfigError("--params-file" if "params file" in text else "--ros-args", text,
-                          "a ROS 2 params YAML file: node_name: {ros__parameters: {...}}") from None
+        raise ConfigError(
+            "--params-file" if "params file" in text else "--ros-args",
+            text,
+            "a ROS 2 params YAML file: node_name: {ros__parameters: {...}}",
+        ) from None
     return ctx
 
 
 def _check_params_files(args) -> None:
-    """A ConfigError naming ``--params-file`` for a file given after ``--ros-args`` that cannot be read as YAML."""
+    """A ConfigError naming ``--params-file`` for a file given after ``--ros-args`` that cannot
+    be read as YAML."""
     from piezo_scanner.core.config import read_yaml
 
     args = list(args)
     if "--ros-args" not in args:
         return
-    ros = args[args.index("--ros-args") + 1:]
+    ros = args[args.index("--ros-args") + 1 :]
     for i, a in enumerate(ros):
         if a == "--params-file":
             if i + 1 >= len(ros):

@@ -4,6 +4,7 @@ The samples are collected from the graph itself (in-process from the plant node 
 a subscriber of ``drive`` and ``measurement`` with one process per node), then measured with
 :mod:`piezo_scanner.instrument.metrics`, as the offline simulator's are.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,7 +20,14 @@ import numpy as np
 from piezo_scanner.core.config import cfg_path
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.simulator import excitation_summary, linear_dx, ReferenceGenerator, RunResult, ScanSpec, settle_time_s
+from piezo_scanner.instrument.simulator import (
+    excitation_summary,
+    linear_dx,
+    ReferenceGenerator,
+    RunResult,
+    ScanSpec,
+    settle_time_s,
+)
 from piezo_scanner.instrument import scan_params
 from piezo_scanner.instrument.metrics import scan_metrics
 from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes
@@ -36,7 +44,8 @@ class GraphRun:
 
 
 def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
-    """The checked config, the number of samples, and the node parameters that make the graph run ``spec``."""
+    """The checked config, the number of samples, and the node parameters that make the graph run
+    ``spec``."""
     cfg = InstrumentConfig.load(config, perturb=spec.perturb)
     spec.check(cfg.rate_hz, cfg.rail_V)
     n = int(round(spec.duration_s * cfg.rate_hz))
@@ -68,7 +77,8 @@ class Collector:
         self.t_last = now
 
     def loop_rtf(self, rate_hz: float) -> float:
-        """Real-time factor of the loop itself: from its first sample to its last (start-up left out)."""
+        """Real-time factor of the loop itself: from its first sample to its last (start-up left
+        out)."""
         if self.t_first is None or self.t_last <= self.t_first:
             return 0.0
         return (self.count - 1) / rate_hz / (self.t_last - self.t_first)
@@ -109,34 +119,70 @@ class Progress:
         self.last = now
         wall = now - self.t0
         rtf = count / self.rate / wall if wall > 0 else 0.0
-        print(f"[run] t_sim {count / self.rate:7.3f} s  samples {count}/{self.n}  RTF {rtf:5.2f} (with start-up)  "
-              f"wall {wall:6.1f} s", file=self.stream, flush=True)
+        print(
+            f"[run] t_sim {count / self.rate:7.3f} s  samples {count}/{self.n}  RTF {rtf:5.2f} "
+            f"(with start-up)  wall {wall:6.1f} s",
+            file=self.stream,
+            flush=True,
+        )
 
 
-def _finish(cfg: InstrumentConfig, spec: ScanSpec, col: Collector, wall: float, interrupted: bool, statuses: dict,
-            saturated: int) -> GraphRun:
+def _finish(
+    cfg: InstrumentConfig,
+    spec: ScanSpec,
+    col: Collector,
+    wall: float,
+    interrupted: bool,
+    statuses: dict,
+    saturated: int,
+) -> GraphRun:
     gen = ReferenceGenerator(cfg, spec)
     n_done = int(np.argmin(~np.isnan(col.V[:, 0]))) if np.isnan(col.V[:, 0]).any() else col.n
     rx, ry, raw, desired = gen.block(0, n_done)
     t = np.arange(n_done) / cfg.rate_hz
-    res = RunResult(t, np.column_stack([rx, ry]), col.u[:n_done], col.V[:n_done], col.d[:n_done], desired, raw,
-                    saturated, 0, "graph")
+    res = RunResult(
+        t,
+        np.column_stack([rx, ry]),
+        col.u[:n_done],
+        col.V[:n_done],
+        col.d[:n_done],
+        desired,
+        raw,
+        saturated,
+        0,
+        "graph",
+    )
     metrics = {}
     if spec.is_excitation:
         metrics = {"excitation": excitation_summary(spec, cfg.rate_hz)}
     elif n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
-        metrics = scan_metrics(res.d[:, 0], desired, res.u[:, 0], cfg.rate_hz, spec.frequency_hz,
-                               settle_time_s(cfg, spec), saturated, spec.waveform, linear_dx(cfg, res.u))
+        metrics = scan_metrics(
+            res.d[:, 0],
+            desired,
+            res.u[:, 0],
+            cfg.rate_hz,
+            spec.frequency_hz,
+            settle_time_s(cfg, spec),
+            saturated,
+            spec.waveform,
+            linear_dx(cfg, res.u),
+        )
     rtf = col.loop_rtf(cfg.rate_hz)
-    metrics.update({"samples": n_done, "real_time_factor": rtf, "wall_s": wall,
-                    "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
-                    "interrupted": interrupted})
+    metrics.update(
+        {
+            "samples": n_done,
+            "real_time_factor": rtf,
+            "wall_s": wall,
+            "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
+            "interrupted": interrupted,
+        }
+    )
     return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
 
 
 def ros_namespace(namespace: str | None) -> str | None:
-    """``namespace`` as an absolute ROS namespace ('g1', '/g1' -> '/g1'; '' or None: the root one, None);
-    a PiezoScannerError naming ``--namespace`` when ROS would refuse it."""
+    """``namespace`` as an absolute ROS namespace ('g1', '/g1' -> '/g1'; '' or None: the root one,
+    None); a PiezoScannerError naming ``--namespace`` when ROS would refuse it."""
     if not namespace or namespace.strip("/") == "":
         return None
     from rclpy.validate_namespace import validate_namespace
@@ -147,8 +193,10 @@ def ros_namespace(namespace: str | None) -> str | None:
         validate_namespace(ns)
     except InvalidNamespaceException as exc:
         reason = (str(exc).splitlines() or ["invalid"])[0].rstrip(": ")
-        raise PiezoScannerError(f"parameter '--namespace': {namespace!r}: {reason} (accepted: names of letters, "
-                                "digits and _ separated by /, not starting with a digit)") from None
+        raise PiezoScannerError(
+            f"parameter '--namespace': {namespace!r}: {reason} (accepted: names of letters, "
+            "digits and _ separated by /, not starting with a digit)"
+        ) from None
     return ns
 
 
@@ -158,10 +206,19 @@ def namespace_args(namespace: str | None) -> list[str]:
     return ["-r", f"__ns:={ns}"] if ns else []
 
 
-def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None = None, force: bool = False,
-                 compression: str = "zstd", log_level: str | None = None, namespace: str | None = None) -> GraphRun:
-    """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the recorder too.
-    ``namespace``: every node's (its topics, /clock included, are relative: they follow it)."""
+def run_composed(
+    config: str,
+    spec: ScanSpec,
+    progress=True,
+    record: str | None = None,
+    force: bool = False,
+    compression: str = "zstd",
+    log_level: str | None = None,
+    namespace: str | None = None,
+) -> GraphRun:
+    """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the
+    recorder too. ``namespace``: every node's (its topics, /clock included, are relative: they
+    follow it)."""
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import StopFlag, spin_nodes
@@ -173,8 +230,10 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
     cfg, n, ov = prepare(config, spec)
     ns_args = namespace_args(namespace)
     node_args = ["--ros-args", *ns_args] if ns_args else None
-    ctx = init_context(["--ros-args", "--params-file", os.path.abspath(cfg_path(config))]
-                       + (["--log-level", log_level] if log_level else []))
+    ctx = init_context(
+        ["--ros-args", "--params-file", os.path.abspath(cfg_path(config))]
+        + (["--log-level", log_level] if log_level else [])
+    )
     stop = StopFlag(ctx)
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
@@ -187,26 +246,50 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
             from piezo_scanner.ros.recorder_node import Recorder
 
             ov["min_subscribers"] = 2  # the peer and the recorder
-            rec = Recorder(context=ctx, cli_args=node_args, parameter_overrides=[
-                Parameter("output", value=record), Parameter("force", value=force),
-                Parameter("compression", value=compression), Parameter("loop_rate_hz", value=cfg.rate_hz),
-                Parameter("config_file", value=os.path.abspath(cfg_path(config))),
-                Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov}))])
+            rec = Recorder(
+                context=ctx,
+                cli_args=node_args,
+                parameter_overrides=[
+                    Parameter("output", value=record),
+                    Parameter("force", value=force),
+                    Parameter("compression", value=compression),
+                    Parameter("loop_rate_hz", value=cfg.rate_hz),
+                    Parameter("config_file", value=os.path.abspath(cfg_path(config))),
+                    Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov})),
+                ],
+            )
             recorder = rec
-        # one thread, no hop between processes: the CPU wake-up latency request would only keep the idle core
-        # spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without; noise)
+        # one thread, no hop between processes: the CPU wake-up latency request would only keep the
+        # idle core spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without;
+        # noise)
         loop_ov = dict(ov, cpu_wake_latency_us=-1)
 
         def params_of(node: str, values: dict) -> list:
-            return [Parameter(k, value=v) for k, v in values.items() if takes(k, NODE_OVERRIDES[node])]
+            return [
+                Parameter(k, value=v) for k, v in values.items() if takes(k, NODE_OVERRIDES[node])
+            ]
 
-        plant = PlantEmulator(context=ctx, cli_args=node_args, parameter_overrides=params_of("plant_emulator", loop_ov))
-        ctrl = PVPFController(context=ctx, cli_args=node_args,
-                              parameter_overrides=params_of("pvpf_controller", loop_ov))
-        gen = RasterGenerator(context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov))
+        plant = PlantEmulator(
+            context=ctx,
+            cli_args=node_args,
+            parameter_overrides=params_of("plant_emulator", loop_ov),
+        )
+        ctrl = PVPFController(
+            context=ctx,
+            cli_args=node_args,
+            parameter_overrides=params_of("pvpf_controller", loop_ov),
+        )
+        gen = RasterGenerator(
+            context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov)
+        )
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
         plant.on_sample = col.on_sample
-        spin_nodes(nodes, ctx, should_stop=lambda: plant.done or stop.stopped, on_tick=lambda now: prog(col.count))
+        spin_nodes(
+            nodes,
+            ctx,
+            should_stop=lambda: plant.done or stop.stopped,
+            on_tick=lambda now: prog(col.count),
+        )
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -219,7 +302,11 @@ def run_composed(config: str, spec: ScanSpec, progress=True, record: str | None 
             if node is not recorder:
                 statuses[node.get_name()] = _status_dict(node)
         if recorder is not None:
-            params = {n.get_name(): {k: v for k, v in n.params.items()} for n in nodes if n is not recorder}
+            params = {
+                n.get_name(): {k: v for k, v in n.params.items()}
+                for n in nodes
+                if n is not recorder
+            }
             statuses["recorder"] = recorder.finish({"node_parameters": params})
         for node in nodes:
             node.destroy_node()
@@ -233,60 +320,94 @@ def _status_dict(node) -> dict:
     if side is None:
         return {}
     c = side.counters
-    return {"rejected_nonfinite": c.rejected_nonfinite, "rejected_duplicate": c.rejected_duplicate,
-            "rejected_index": c.rejected_index, "rejected_sender": c.rejected_sender, "timeouts": c.timeouts,
-            "retransmissions": c.retransmissions}
+    return {
+        "rejected_nonfinite": c.rejected_nonfinite,
+        "rejected_duplicate": c.rejected_duplicate,
+        "rejected_index": c.rejected_index,
+        "rejected_sender": c.rejected_sender,
+        "timeouts": c.timeouts,
+        "retransmissions": c.retransmissions,
+    }
 
 
-NODE_MODULES = {"plant_emulator": "piezo_scanner.ros.plant_emulator_node",
-                "pvpf_controller": "piezo_scanner.ros.pvpf_controller_node",
-                "raster_generator": "piezo_scanner.ros.raster_generator_node"}
+NODE_MODULES = {
+    "plant_emulator": "piezo_scanner.ros.plant_emulator_node",
+    "pvpf_controller": "piezo_scanner.ros.pvpf_controller_node",
+    "raster_generator": "piezo_scanner.ros.raster_generator_node",
+}
 
 
 def _param_args(ov: dict, names) -> list[str]:
     out = []
     for k, v in ov.items():
         if takes(k, names):
-            val = ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)
+            val = (
+                ("true" if v else "false")
+                if isinstance(v, bool)
+                else repr(v)
+                if isinstance(v, float)
+                else str(v)
+            )
             val = val or "''"  # an empty string, in YAML (rcl refuses an empty value)
             out += ["-p", f"{k}:={val}"]
     return out
 
 
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
-    """The generator, the controller and the plant, each in a process of its own (as `ros2 run` starts them),
-    in that order; with ``pin``, plant and controller on different cores."""
-    return {name: spawn_node(node_command(name, params_file, ov, pin, extra_args))
-            for name in ("raster_generator", "pvpf_controller", "plant_emulator")}
+    """The generator, the controller and the plant, each in a process of its own (as `ros2 run`
+    starts them), in that order; with ``pin``, plant and controller on different cores."""
+    return {
+        name: spawn_node(node_command(name, params_file, ov, pin, extra_args))
+        for name in ("raster_generator", "pvpf_controller", "plant_emulator")
+    }
 
 
-def node_command(name: str, params_file: str, ov: dict, pin: bool = True, extra_args=()) -> list[str]:
-    """The command line of one node process (also to start it again while the loop runs); with ``pin``, plant
-    and controller on different cores."""
+def node_command(
+    name: str, params_file: str, ov: dict, pin: bool = True, extra_args=()
+) -> list[str]:
+    """The command line of one node process (also to start it again while the loop runs); with
+    ``pin``, plant and controller on different cores."""
     from piezo_scanner.ros.cpu import allowed_cores
 
     cores = allowed_cores()
     node_ov = dict(ov)
     if pin and len(cores) >= 2 and name != "raster_generator":
         node_ov.setdefault("cpu_core", cores[0] if name == "plant_emulator" else cores[1])
-    return [sys.executable, "-m", NODE_MODULES[name], "--ros-args", "--params-file", params_file, *extra_args,
-            *_param_args(node_ov, NODE_OVERRIDES[name])]
+    return [
+        sys.executable,
+        "-m",
+        NODE_MODULES[name],
+        "--ros-args",
+        "--params-file",
+        params_file,
+        *extra_args,
+        *_param_args(node_ov, NODE_OVERRIDES[name]),
+    ]
 
 
 def spawn_node(cmd: list[str]) -> subprocess.Popen:
-    """A node process of this one, in a session of its own (a Ctrl-C reaches it through this process only),
-    that ends when this process dies, even by SIGKILL (graph.die_with_parent: a SIGTERM from the kernel,
-    which a recorder handles as a stop, finishing its file)."""
+    """A node process of this one, in a session of its own (a Ctrl-C reaches it through this process
+    only), that ends when this process dies, even by SIGKILL (graph.die_with_parent: a SIGTERM from
+    the kernel, which a recorder handles as a stop, finishing its file)."""
     from piezo_scanner.ros.spin import child_env
 
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True, env=child_env())
 
 
-def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, timeout_s: float = 600.0,
-                  record: str | None = None, force: bool = False, compression: str = "zstd",
-                  namespace: str | None = None) -> GraphRun:
-    """One process per node (as `ros2 run` starts them); this process only collects the samples. ``namespace``:
-    every node process's (``-r __ns:=/NS``), and the collector's and the recorder's."""
+def run_processes(
+    config: str,
+    spec: ScanSpec,
+    progress=True,
+    pin: bool = True,
+    timeout_s: float = 600.0,
+    record: str | None = None,
+    force: bool = False,
+    compression: str = "zstd",
+    namespace: str | None = None,
+) -> GraphRun:
+    """One process per node (as `ros2 run` starts them); this process only collects the samples.
+    ``namespace``: every node process's (``-r __ns:=/NS``), and the collector's and the recorder's.
+    """
     from rclpy.node import Node
 
     from rclpy.serialization import deserialize_message
@@ -294,7 +415,14 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
 
     from piezo_scanner.recordings import cdr as wire
-    from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context, take_all
+    from piezo_scanner.ros.ros_io import (
+        LEAN_SUB,
+        SAMPLE_QOS,
+        STATUS_QOS,
+        RawLoop,
+        init_context,
+        take_all,
+    )
 
     cfg, n, ov = prepare(config, spec)
     path = os.path.abspath(cfg_path(config))
@@ -302,8 +430,14 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
     ctx = init_context([])
     col = Collector(n)
     node = Node("scan_collector", context=ctx, namespace=ros_namespace(namespace) or "")
-    subs = [node.create_subscription(DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB),
-            node.create_subscription(Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)]
+    subs = [
+        node.create_subscription(
+            DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+        ),
+        node.create_subscription(
+            Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+        ),
+    ]
 
     def on_drive(b):
         k, _, _, x, y, _ = wire.unpack_drive(b)
@@ -320,7 +454,9 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         if msg.node.endswith("plant_emulator"):
             plant_status["saturated"] = msg.saturated_samples
 
-    status_sub = node.create_subscription(ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True)
+    status_sub = node.create_subscription(
+        ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
+    )
     loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas), (status_sub, on_status)])
     from piezo_scanner.ros.spin import TAKE_BATCH_S, StopFlag
 
@@ -348,36 +484,76 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
                 d.update({k: v for k, v in ov.items() if k in d})
                 node_params[name] = d
             info = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
-            json.dump({"mode": "processes", "overrides": ov, "node_parameters": node_params}, info, default=str)
+            json.dump(
+                {"mode": "processes", "overrides": ov, "node_parameters": node_params},
+                info,
+                default=str,
+            )
             info.close()
-            rec_args = ["-p", f"output:={os.path.abspath(record)}", "-p", f"force:={'true' if force else 'false'}",
-                        "-p", f"compression:={compression}", "-p", f"loop_rate_hz:={cfg.rate_hz!r}",
-                        "-p", f"config_file:={path}", "-p", f"run_info_file:={info.name}"]
-            procs["recorder"] = spawn_node([sys.executable, "-m", "piezo_scanner.ros.recorder_node", "--ros-args",
-                                            *ns_args, *rec_args])
+            rec_args = [
+                "-p",
+                f"output:={os.path.abspath(record)}",
+                "-p",
+                f"force:={'true' if force else 'false'}",
+                "-p",
+                f"compression:={compression}",
+                "-p",
+                f"loop_rate_hz:={cfg.rate_hz!r}",
+                "-p",
+                f"config_file:={path}",
+                "-p",
+                f"run_info_file:={info.name}",
+            ]
+            procs["recorder"] = spawn_node(
+                [
+                    sys.executable,
+                    "-m",
+                    "piezo_scanner.ros.recorder_node",
+                    "--ros-args",
+                    *ns_args,
+                    *rec_args,
+                ]
+            )
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
             prog(col.count)
             for name, p in procs.items():
-                if name == "recorder" and p.poll() is not None and p.returncode != 0 and col.count == 0:
-                    # it never started (an output that cannot be written): the loop, waiting for it, would not
-                    raise PiezoScannerError(f"node recorder exited with code {p.returncode} before the loop started "
-                                            "(see its output above)")
+                if (
+                    name == "recorder"
+                    and p.poll() is not None
+                    and p.returncode != 0
+                    and col.count == 0
+                ):
+                    # it never started (an output that cannot be written): the loop, waiting for it,
+                    # would not
+                    raise PiezoScannerError(
+                        f"node recorder exited with code {p.returncode} before the loop started "
+                        "(see its output above)"
+                    )
                 if name == "recorder" and p.poll() is not None and not recorder_gone:
-                    # a listener: the loop goes on without it, and `run` reports the short recording at the end
+                    # a listener: the loop goes on without it, and `run` reports the short recording
+                    # at the end
                     recorder_gone = True
-                    print(f"[run] the recorder exited (code {p.returncode}) at sample {col.count}: the loop goes "
-                          "on; the recording will be incomplete", file=sys.stderr, flush=True)
+                    print(
+                        f"[run] the recorder exited (code {p.returncode}) at sample {col.count}: "
+                        "the loop goes on; the recording will be incomplete",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 elif name != "recorder" and p.poll() is not None and p.returncode != 0:
-                    raise PiezoScannerError(f"node {name} exited with code {p.returncode} (see its output above)")
+                    raise PiezoScannerError(
+                        f"node {name} exited with code {p.returncode} (see its output above)"
+                    )
             if time.monotonic() - t0 > timeout_s:
                 miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
                 miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
                 raise PiezoScannerError(
-                    f"parameter 'timeout': the graph did not finish in {timeout_s:g} s ({col.count}/{n} measurements; "
-                    f"missing drives {miss_u[:5].tolist()}, measurements {miss_v[:5].tolist()})")
+                    f"parameter 'timeout': the graph did not finish in {timeout_s:g} s "
+                    f"({col.count}/{n} measurements; missing drives {miss_u[:5].tolist()}, "
+                    f"measurements {miss_v[:5].tolist()})"
+                )
     except KeyboardInterrupt:
         interrupted = True
     except BaseException:
@@ -387,9 +563,10 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         interrupted = interrupted or stop.stopped
         stop.restore()
         wall = time.monotonic() - t0
-        # plant and controller end by themselves once the scan is done (after everyone has acknowledged
-        # their last messages): give them that time, as a SIGINT while a process exits ends it by signal.
-        # Then the generator (it serves late joiners until stopped), the recorder last.
+        # plant and controller end by themselves once the scan is done (after everyone has
+        # acknowledged their last messages): give them that time, as a SIGINT while a process exits
+        # ends it by signal. Then the generator (it serves late joiners until stopped), the recorder
+        # last.
         if not interrupted and not failed:
             for name in ("plant_emulator", "pvpf_controller"):
                 if name in procs:
@@ -417,5 +594,7 @@ def run_processes(config: str, spec: ScanSpec, progress=True, pin: bool = True, 
         ctx.try_shutdown()
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
-    run = _finish(cfg, spec, col, wall, interrupted, {"exit_codes": codes}, plant_status.get("saturated", 0))
+    run = _finish(
+        cfg, spec, col, wall, interrupted, {"exit_codes": codes}, plant_status.get("saturated", 0)
+    )
     return run

@@ -1,9 +1,11 @@
-"""Spinning nodes of the graph: the raw wait-set loop for the per-sample topics, an executor for the rest.
+"""Spinning nodes of the graph: the raw wait-set loop for the per-sample topics, an executor for the
+rest.
 
 Every node of piezo_scanner offers ``fast_subs()`` (subscriptions handled from raw bytes) and
 ``poll(now)`` (timeouts, retransmission, status). :func:`spin_nodes` runs any set of them in one
 thread: one node per process (``ros2 run``), or all composed in one (``piezo-scanner run``).
 """
+
 from __future__ import annotations
 
 import os
@@ -18,18 +20,26 @@ from piezo_scanner.ros.ros_io import RawLoop
 
 SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services, other callbacks)
 
-# A listener of the per-sample topics in a process of its own (the collector of `run --processes`, the
-# recorder) takes its messages in batches: it sleeps this long after each turn that took some, so it wakes
-# ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop for as long as a hop; the queues
-# (20,000 samples) hold the batch many times over. Measured with `run --processes` (1 s simulated,
-# medians of 3): 5,400 samples/s taking each message as it came, 8,200 with 2 ms, 9,600 with 10 ms.
+# A listener of the per-sample topics in a process of its own (the collector of `run --processes`,
+# the recorder) takes its messages in batches: it sleeps this long after each turn that took some,
+# so it wakes ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop
+# for as long as a hop; the queues (20,000 samples) hold the batch many times over. Measured with
+# `run --processes` (1 s simulated, medians of 3): 5,400 samples/s taking each message as it came,
+# 8,200 with 2 ms, 9,600 with 10 ms.
 TAKE_BATCH_S = 0.01
 
 
-def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
-               on_tick: Callable[[float], None] | None = None, wait_s: float = 0.02, batch_s: float = 0.0) -> None:
-    """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn that took
-    messages (a listener in a process of its own, so that it wakes per batch, not per message)."""
+def spin_nodes(
+    nodes,
+    context,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_tick: Callable[[float], None] | None = None,
+    wait_s: float = 0.02,
+    batch_s: float = 0.0,
+) -> None:
+    """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn
+    that took messages (a listener in a process of its own, so that it wakes per batch, not per
+    message)."""
     executor = SingleThreadedExecutor(context=context)
     for n in nodes:
         executor.add_node(n)
@@ -47,7 +57,9 @@ def spin_nodes(nodes, context, should_stop: Callable[[], bool] = lambda: False,
                 for n in nodes:
                     n.poll(now)
                 subs = [pair for n in nodes for pair in n.fast_subs()]
-                if len(subs) != len(loop.subs):  # a node subscribed to more (a recorder that discovered topics)
+                if len(subs) != len(
+                    loop.subs
+                ):  # a node subscribed to more (a recorder that discovered topics)
                     loop.subs = subs
                 if now - last_service > SERVICE_PERIOD_S:
                     for _ in range(4):
@@ -65,12 +77,13 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class StopFlag:
-    """SIGINT, SIGTERM and SIGHUP end the run: the flag is set, and the loop ends at its next turn (within its
-    wait timeout); no exception is thrown into whatever code runs at that moment, and the context stays valid
-    until the nodes are finished. Installed after rclpy.init (it replaces rclpy's handler); it also undoes
-    a SIG_IGN inherited from a shell that started the node in the background. SIGHUP (the terminal closed,
-    or a supervisor's hang-up) and the death of a parent ``run --processes`` (:func:`die_with_parent`,
-    delivered as SIGTERM) take the same path as Ctrl-C: a recorder finishes its file."""
+    """SIGINT, SIGTERM and SIGHUP end the run: the flag is set, and the loop ends at its next turn
+    (within its wait timeout); no exception is thrown into whatever code runs at that moment, and
+    the context stays valid until the nodes are finished. Installed after rclpy.init (it replaces
+    rclpy's handler); it also undoes a SIG_IGN inherited from a shell that started the node in the
+    background. SIGHUP (the terminal closed, or a supervisor's hang-up) and the death of a parent
+    ``run --processes`` (:func:`die_with_parent`, delivered as SIGTERM) take the same path as
+    Ctrl-C: a recorder finishes its file."""
 
     def __init__(self, context):
         self.context = context
@@ -89,18 +102,24 @@ class StopFlag:
             signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
-# --- start-up: signals and a time limit before the node exists ------------------------------------------------
+# --- start-up: signals and a time limit before the node exists
+# ------------------------------------------------
 
-STARTUP_TIMEOUT_ENV = "PIEZO_SCANNER_STARTUP_TIMEOUT_S"  # seconds a node may take to be built (default 30)
+STARTUP_TIMEOUT_ENV = (
+    "PIEZO_SCANNER_STARTUP_TIMEOUT_S"  # seconds a node may take to be built (default 30)
+)
 STARTUP_TIMEOUT_S = 30.0
-STALE_SHM_HINT = ("the likely cause is stale Fast DDS shared-memory files left in /dev/shm by a killed process "
-                  "(fastrtps_*, sem.fastrtps_*, fast_datasharing*): with no ROS 2 process running, remove them "
-                  "(`fastdds shm clean`, or rm -f /dev/shm/fastrtps_* /dev/shm/sem.fastrtps_* "
-                  "/dev/shm/fast_datasharing*) and start again")
+STALE_SHM_HINT = (
+    "the likely cause is stale Fast DDS shared-memory files left in /dev/shm by a killed process "
+    "(fastrtps_*, sem.fastrtps_*, fast_datasharing*): with no ROS 2 process running, remove them "
+    "(`fastdds shm clean`, or rm -f /dev/shm/fastrtps_* /dev/shm/sem.fastrtps_* "
+    "/dev/shm/fast_datasharing*) and start again"
+)
 
 
 def startup_timeout_s() -> float:
-    """The start-up time limit, s: ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` if it holds a number > 0, else 30."""
+    """The start-up time limit, s: ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` if it holds a number > 0,
+    else 30."""
     try:
         v = float(os.environ.get(STARTUP_TIMEOUT_ENV, STARTUP_TIMEOUT_S))
     except ValueError:
@@ -109,12 +128,13 @@ def startup_timeout_s() -> float:
 
 
 class StartupGuard:
-    """From before rclpy.init until the node is built: SIGINT, SIGTERM and SIGHUP end the process at once
-    (the default action, carried out by the kernel: it works while the main thread is stuck in C code, where a
-    Python handler would never run), and a watchdog process ends it after ``timeout_s`` with one line naming
-    the likely cause. The watchdog is forked before rclpy starts any thread; it waits on a pipe, so it goes
-    as soon as the node is built (:meth:`done`) or the process dies. Nothing needs cleaning up before the
-    node exists, so ending the process there loses nothing."""
+    """From before rclpy.init until the node is built: SIGINT, SIGTERM and SIGHUP end the process at
+    once (the default action, carried out by the kernel: it works while the main thread is stuck in
+    C code, where a Python handler would never run), and a watchdog process ends it after
+    ``timeout_s`` with one line naming the likely cause. The watchdog is forked before rclpy starts
+    any thread; it waits on a pipe, so it goes as soon as the node is built (:meth:`done`) or the
+    process dies. Nothing needs cleaning up before the node exists, so ending the process there
+    loses nothing."""
 
     def __init__(self, name: str, timeout_s: float):
         self.name = name
@@ -153,12 +173,20 @@ def _startup_watchdog(r: int, parent: int, name: str, timeout_s: float) -> None:
     import select
 
     try:
-        for s in (signal.SIGINT, signal.SIGHUP):  # a Ctrl-C to the group: the node goes, then this (pipe EOF)
+        for s in (
+            signal.SIGINT,
+            signal.SIGHUP,
+        ):  # a Ctrl-C to the group: the node goes, then this (pipe EOF)
             signal.signal(s, signal.SIG_IGN)
         ready, _, _ = select.select([r], [], [], timeout_s)
         if not ready and os.getppid() == parent:
-            os.write(2, (f"{name}: error: not started after {timeout_s:g} s ({STARTUP_TIMEOUT_ENV}); "
-                         f"{STALE_SHM_HINT}\n").encode())
+            os.write(
+                2,
+                (
+                    f"{name}: error: not started after {timeout_s:g} s ({STARTUP_TIMEOUT_ENV}); "
+                    f"{STALE_SHM_HINT}\n"
+                ).encode(),
+            )
             os.kill(parent, signal.SIGTERM)
             t0 = time.monotonic()
             while os.getppid() == parent and time.monotonic() - t0 < 2.0:
@@ -169,22 +197,23 @@ def _startup_watchdog(r: int, parent: int, name: str, timeout_s: float) -> None:
         os._exit(0)
 
 
-# --- a node started by `run --processes` ends with it ---------------------------------------------------------
+# --- a node started by `run --processes` ends with it
+# ---------------------------------------------------------
 
 PARENT_PID_ENV = "PIEZO_SCANNER_PARENT_PID"  # set by run_graph for the processes it starts
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def child_env(env: dict | None = None) -> dict:
-    """The environment of a node process started by this one: it names this process, so that the node ends
-    when this process dies (:func:`die_with_parent`)."""
+    """The environment of a node process started by this one: it names this process, so that the
+    node ends when this process dies (:func:`die_with_parent`)."""
     return {**(os.environ if env is None else env), PARENT_PID_ENV: str(os.getpid())}
 
 
 def die_with_parent() -> None:
-    """In a process started with :func:`child_env`: ask the kernel for a SIGTERM when the parent dies (Linux
-    PR_SET_PDEATHSIG; SIGTERM stops a node as Ctrl-C does, so a recorder finishes its file); if the parent is
-    gone already, leave now. Elsewhere, or without the variable, nothing."""
+    """In a process started with :func:`child_env`: ask the kernel for a SIGTERM when the parent
+    dies (Linux PR_SET_PDEATHSIG; SIGTERM stops a node as Ctrl-C does, so a recorder finishes its
+    file); if the parent is gone already, leave now. Elsewhere, or without the variable, nothing."""
     want = os.environ.get(PARENT_PID_ENV, "")
     if not want.isdigit() or not sys.platform.startswith("linux"):
         return
@@ -199,14 +228,16 @@ def die_with_parent() -> None:
 
 
 def node_main(node_cls, argv=None) -> int:
-    """main() of one node in its own process: exit 0 on SIGINT, SIGTERM or SIGHUP, a clear line (exit 2) on bad
-    parameters, a params file that cannot be read or an output that cannot be written.
+    """main() of one node in its own process: exit 0 on SIGINT, SIGTERM or SIGHUP, a clear line
+    (exit 2) on bad parameters, a params file that cannot be read or an output that cannot be
+    written.
 
     Until the node is built, those signals end the process at once and a watchdog ends it after
-    ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` (30 s) with one line naming the likely cause (:class:`StartupGuard`).
-    The process ends with ``os._exit`` once the node is finished, and a watchdog ends it ``SHUTDOWN_S``
-    (10 s; the recorder 120 s, to write its summary) after the shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block in
-    the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
+    ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` (30 s) with one line naming the likely cause
+    (:class:`StartupGuard`). The process ends with ``os._exit`` once the node is finished, and a
+    watchdog ends it ``SHUTDOWN_S`` (10 s; the recorder 120 s, to write its summary) after the
+    shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block
+    in the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
     """
     import threading
 
@@ -223,8 +254,12 @@ def node_main(node_cls, argv=None) -> int:
         node = node_cls(context=ctx, cli_args=None)
         stop = StopFlag(ctx)  # SIGINT, SIGTERM and SIGHUP end the node cleanly from here on
         guard.done()
-        spin_nodes([node], ctx, should_stop=lambda: stop.stopped or getattr(node, "done", False),
-                   batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0))
+        spin_nodes(
+            [node],
+            ctx,
+            should_stop=lambda: stop.stopped or getattr(node, "done", False),
+            batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0),
+        )
     except PiezoScannerError as exc:
         print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
         code = 2
@@ -272,5 +307,6 @@ def _hard_exit(code: int) -> None:
 
 
 def run_node(node_cls, argv=None) -> None:
-    """The console-script entry of a node: run it, then leave at once (no interpreter teardown to hang in)."""
+    """The console-script entry of a node: run it, then leave at once (no interpreter teardown to
+    hang in)."""
     _hard_exit(node_main(node_cls, argv))
