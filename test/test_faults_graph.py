@@ -291,6 +291,10 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
 
     spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)
+    # The rogue's window: samples 2000 .. n/2. It ends half a scan before the loop does, so that a
+    # tester starved of CPU (it publishes a rogue copy per message it takes) has sent its last copy
+    # long before the controller and the plant finish and stop counting them.
+    ROGUE_END = n // 2
     bag = str(tmp_path / "rogue.mcap")
     t = graph.tester
     rec = spawn_node(
@@ -312,7 +316,7 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
 
     def hook(topic, f):
         k, sender = f[0], f[-1]
-        if sender == rogue or not (2000 <= k < n - 4000) or abs(f[3]) > 1e20:
+        if sender == rogue or not (2000 <= k < ROGUE_END) or abs(f[3]) > 1e20:
             return
         last[topic] = f
         if (
@@ -365,7 +369,7 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     )
     os.killpg(rec.pid, signal.SIGINT)
     assert rec.wait(timeout=60) == 0
-    assert sent["measurement"] > 10000 and sent["drive"] > 10000
+    assert sent["measurement"] > 10000 and sent["drive"] > 10000  # (2000 .. 20000)
     # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline
     # ones
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
@@ -375,8 +379,8 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     ctrl_id, u = t.loop_samples("drive", heard)
     plant_id, vd = t.loop_samples("measurement", heard)
     assert (
-        rogue not in (ctrl_id, plant_id) and heard > n - 4000
-    )  # (the rogue's window ends 4000 before the end)
+        rogue not in (ctrl_id, plant_id) and heard > ROGUE_END
+    )  # (the rogue's window ends half a scan before the end)
     assert np.array_equal(u, off.u[:heard]) and np.array_equal(vd[:, :2], off.V[:heard])
     assert np.array_equal(vd[:, 2:], off.d[:heard])
     # one message per sample from the loop (no answer to the rogue), no timeout

@@ -146,6 +146,11 @@ def test_identify_from_the_sweep_bag_recovers_table_I_within_2pct():
 
 
 def test_the_sweep_bag_holds_what_the_offline_simulator_gives():
+    """The stored bag against the offline simulator on this machine. The bag was made on another
+    machine: numpy's vectorised sin (the sweep) rounds differently on another CPU's SIMD units
+    (AVX-512 against AVX2), by ~1e-12 of the signal, so the two agree to 1e-9 of each signal's
+    peak, not bit for bit (bit for bit is checked where the graph and the simulator run on one
+    machine: test_graph.py, test_processes.py)."""
     exp = load_experiment(SWEEP_BAG)
     spec = ScanSpec(
         waveform="sweep",
@@ -155,11 +160,10 @@ def test_the_sweep_bag_holds_what_the_offline_simulator_gives():
         period_samples=int(exp.scan["scan.period_samples"]),
     )
     off, _ = simulate(InstrumentConfig.load("config/voltage.yaml"), spec, "stepped")
-    assert (
-        np.array_equal(exp.r, off.r)
-        and np.array_equal(exp.V, off.V)
-        and np.array_equal(exp.d_m, off.d)
-    )
+    for got, want in ((exp.r, off.r), (exp.V, off.V), (exp.d_m, off.d)):
+        assert got.shape == want.shape
+        peak = np.max(np.abs(want))
+        assert peak > 0 and np.max(np.abs(got - want)) <= 1e-9 * peak
 
 
 @pytest.mark.parametrize("config", ["realistic", "charge_realistic"])
