@@ -105,24 +105,83 @@ def _loop_spec(seconds: float):
     )
 
 
-def bench_loop(repeats: int = 3, seconds: float = 1.0) -> dict:
-    """Lock-step samples/s of the graph: (a) composed in one process, (b) one process per node (plus
-    the collector that gathers the samples). The figure is the loop's own rate, start-up left out.
-    """
+LOOP_ROWS = (
+    # name, what it runs, target samples/s on the project's 2-core machine (docs/benchmarks.md)
+    ("composed, with recorder", "the main job: `run --out`, the recorder composed", 20000),
+    ("composed", "`run`: the three nodes in one process", 26000),
+    ("processes, with recorder", "`run --processes --out`", 12000),
+    ("processes", "`run --processes`: its collector takes every sample", 8000),
+    ("nodes alone", "one process per node, as ros2 run starts them", 16000),
+    ("nodes alone, idle cores halt", "the same, no CPU wake-up latency request", 5000),
+    ("naive baseline", "benchmarks/naive_graph.py: executor, typed messages, one process", 0),
+)
+
+
+def bench_loop(repeats: int = 5, seconds: float = 1.0, rows=None) -> dict:
+    """Lock-step samples/s of the graph, every row of LOOP_ROWS, the runs of the rows interleaved
+    (round by round) so that the machine's drift spreads over all of them. The figure is the
+    loop's own rate, start-up left out. Each naive run is also checked against the offline
+    simulator (bit for bit)."""
+    import tempfile
+
     _own_domain()
+    from benchmarks.naive_graph import run_naive
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import simulate
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
-    out = {}
-    for name, fn in (("composed", run_composed), ("processes", run_processes)):
-        rates = []
+    names = [r[0] for r in LOOP_ROWS if rows is None or r[0] in rows]
+    out = {name: {"runs": []} for name in names}
+    off, _ = simulate(InstrumentConfig.load("config/voltage.yaml"), _loop_spec(seconds), "stepped")
+    naive_equal = []
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = os.path.join(tmp, "loop.mcap")
+
+        def one(name: str) -> float:
+            spec = _loop_spec(seconds)
+            if name.startswith("composed") or name.startswith("processes"):
+                fn = run_composed if name.startswith("composed") else run_processes
+                record = bag if name.endswith("with recorder") else None
+                run = fn("config/voltage.yaml", spec, progress=False, record=record, force=True)
+                return run.metrics["real_time_factor"] * 20000.0
+            if name == "naive baseline":
+                rate, u, V, d = run_naive("config/voltage.yaml", spec)
+                naive_equal.append(
+                    bool(np.array_equal(u, off.u) and np.array_equal(V, off.V))
+                    and bool(np.array_equal(d, off.d))
+                )
+                return rate
+            return _processes_clock_rate(seconds, 0 if name == "nodes alone" else -1)
+
         for _ in range(repeats):
-            run = fn("config/voltage.yaml", _loop_spec(seconds), progress=False)
-            rates.append(run.metrics["real_time_factor"] * 20000.0)
-        out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
-    for name, latency_us in (("nodes alone", 0), ("nodes alone, idle cores halt", -1)):
-        rates = [_processes_clock_rate(seconds, latency_us) for _ in range(repeats)]
-        out[name] = {"samples_per_s": statistics.median(rates), "runs": rates}
+            for name in names:
+                out[name]["runs"].append(one(name))
+    for name in names:
+        out[name]["samples_per_s"] = statistics.median(out[name]["runs"])
+    out["naive_bit_for_bit"] = naive_equal
     return out
+
+
+def print_loop(r: dict, repeats: int) -> None:
+    print(
+        f"median of {repeats} runs of 1 s simulated (20,000 samples), PVPF + closed-loop "
+        "feed-forward, the rows' runs interleaved; samples/s of the loop (start-up left out)"
+    )
+    naive = r.get("naive baseline", {}).get("samples_per_s")
+    for name, what, target in LOOP_ROWS:
+        if name not in r:
+            continue
+        v = r[name]["samples_per_s"]
+        runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
+        ratio = f"  x{v / naive:4.2f} naive" if naive else ""
+        goal = f"target >= {target:,}; " if target else ""
+        print(
+            f"  {name:29s} {v:9,.0f} samples/s  RTF {v / 20000:5.2f}{ratio}  ({goal}runs: {runs})"
+        )
+        print(f"  {'':29s} {what}")
+    if r.get("naive_bit_for_bit"):
+        same = "yes" if all(r["naive_bit_for_bit"]) else "NO"
+        print(f"  naive baseline's samples equal to the offline simulator's, bit for bit: {same}")
 
 
 def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) -> float:
@@ -830,24 +889,7 @@ def main(argv=None) -> int:
         print_soak(bench_soak(a.seconds, events, progress=lambda line: print(line, flush=True)))
     if a.what == "loop":
         r = bench_loop(max(1, a.repeats))
-        print(
-            f"median of {max(1, a.repeats)} runs of 1 s simulated (20,000 samples), PVPF + "
-            "closed-loop feed-forward; (b) one process per node: 'processes' with the run's "
-            "collector taking every sample, 'nodes alone' as ros2 run starts them (with their CPU "
-            "wake-up latency request of 0 us, then without)"
-        )
-        for name, target in (
-            ("composed", 20000),
-            ("processes", 5000),
-            ("nodes alone", 5000),
-            ("nodes alone, idle cores halt", 5000),
-        ):
-            v = r[name]["samples_per_s"]
-            runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
-            print(
-                f"  {name:29s} {v:9,.0f} samples/s  real-time factor {v / 20000:5.2f}  (target >= "
-                f"{target:,}; runs: {runs})"
-            )
+        print_loop(r, max(1, a.repeats))
         from piezo_scanner.ros.cpu import NO_REQUEST_US, in_force
 
         now = in_force()

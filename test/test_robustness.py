@@ -275,9 +275,14 @@ def test_a_file_that_is_not_mcap_or_is_cut_short_says_so(tmp_path, recording, ki
 
 
 def test_a_damaged_mcap_says_so(tmp_path, recording):
+    from mcap.reader import make_reader
+
     scan, _ = recording
+    with open(scan, "rb") as fh:
+        first = make_reader(fh).get_summary().chunk_indexes[0]
     data = bytearray(scan.read_bytes())
-    data[100:4000] = b"\xff" * 3900  # the first chunk's bytes, with its summary and footer intact
+    a = first.chunk_start_offset + 40  # inside the first chunk's compressed records
+    data[a : a + 3900] = b"\xff" * 3900  # with the summary and footer intact
     path = tmp_path / "damaged.mcap"
     path.write_bytes(bytes(data))
     one_line(cli("analyze", path), 2, str(path))

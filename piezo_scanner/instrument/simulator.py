@@ -255,6 +255,24 @@ def path_models(cfg: InstrumentConfig, controller: str, shift_rad_s: float):
     return resp(cont), resp(samp), dc
 
 
+def _memo_response(response):
+    """``response(w)`` computed once per frequency vector: every block of a scan asks for the same
+    harmonics (the same values, so blocks stay bit for bit the whole-run arrays)."""
+    cache: dict[bytes, np.ndarray] = {}
+
+    def memo(w):
+        w = np.asarray(w, float)
+        key = w.tobytes()
+        got = cache.get(key)
+        if got is None:
+            got = cache[key] = np.asarray(response(w))
+            if len(cache) > 64:
+                cache.pop(next(iter(cache)))
+        return got
+
+    return memo
+
+
 class ReferenceGenerator:
     """The reference of a scan, sample by absolute index: any block [start, start + n) on demand.
 
@@ -272,6 +290,7 @@ class ReferenceGenerator:
         if spec.ff_model == "fitted" and spec.feedforward != "none":
             fitted = load_fitted_model(spec.ff_fit_file, cfg.dt)
             self.model, dc = fitted.response, fitted.dc_gain
+        self.model = _memo_response(self.model)
         self.dc = dc
         self.frame_s = spec.frame_s or spec.duration_s
         self.excitation = spec.excitation(cfg.rate_hz) if spec.is_excitation else None

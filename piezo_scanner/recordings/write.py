@@ -56,10 +56,12 @@ def _save_mcap(
 
     w = McapWriter(path, force=force)
     drive = w.add_topic(
-        "/drive", "piezo_scanner_msgs/msg/DriveCommand", qos_yaml(True, False, 20000)
+        "/drive", "piezo_scanner_msgs/msg/DriveCommand", qos_yaml(True, False, 0, keep_all=True)
     )
     meas = w.add_topic(
-        "/measurement", "piezo_scanner_msgs/msg/Measurement", qos_yaml(True, False, 20000)
+        "/measurement",
+        "piezo_scanner_msgs/msg/Measurement",
+        qos_yaml(True, False, 0, keep_all=True),
     )
     ref = w.add_topic(
         "/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos_yaml(True, True, 64)

@@ -35,6 +35,15 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         False,
     ),
     "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2**62, False),
+    "queue_depth": (
+        "recorder: the depth of its queue of each per-sample topic, messages (2,000,000: 100 s of "
+        "samples at 20 kHz). Fast DDS stores and acknowledges what arrives as it arrives, so a "
+        "publisher never waits and nothing is lost while the backlog of messages not yet written "
+        "stays below it; memory grows with the backlog only (~0.3 kB a message)",
+        1000,
+        100_000_000,
+        True,
+    ),
     "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
     "min_subscribers": (
@@ -199,6 +208,7 @@ RECORDER_DEFAULTS = {
     "topics": ["drive", "measurement", "reference", "status", "clock"],
     "compression": "zstd",
     "chunk_size": 1 << 20,
+    "queue_depth": 2_000_000,
     "loop_rate_hz": 20000.0,
     "config_file": "",
     "run_info": "",

@@ -1,7 +1,12 @@
 """recorder: every topic of the graph to MCAP (ROS 2 profile), readable by Foxglove, the mcap CLI
 and rosbag2.
 
-Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS. It counts the
+Raw subscriptions (the bytes are written as they arrive), with the publishers' QoS, except that
+the per-sample topics have a queue of ``queue_depth`` messages (2,000,000): with the publishers'
+keep-all history, nothing is lost while the recorder's backlog stays below it, at any publisher rate
+(docs/benchmarks.md). Composed with the loop (`run --out`) its subscriptions are drained every 10 ms
+by the loop's thread (``take_in_batches``); in a process of its own it wakes per batch. Messages are
+packed into chunks by :class:`piezo_scanner.recordings.mcap_io.McapWriter`. It counts the
 messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
 and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the
 end. SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the `run
@@ -20,6 +25,7 @@ import struct
 import time
 
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
@@ -131,12 +137,24 @@ class Recorder(Node):
         cid = self.writer.add_topic(
             full,
             _type_name(msg_type),
-            qos_yaml(True, qos.durability.name == "TRANSIENT_LOCAL", qos.depth),
+            qos_yaml(
+                True,
+                qos.durability.name == "TRANSIENT_LOCAL",
+                qos.depth,
+                keep_all=qos.history.name == "KEEP_ALL",
+            ),
         )
         self.counts.setdefault(topic, 0)
         if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
             self.checks.setdefault(topic, SampleCheck())
         handler = self._handler(topic, cid, off)
+        if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:  # a queue deeper than any backlog
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=int(self.params["queue_depth"]),
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE,
+            )
         sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
         self.subs.append((sub, handler))
         self.subscribed.add(full)
@@ -167,8 +185,16 @@ class Recorder(Node):
 
         return on_bytes
 
+    # Composed with the loop in one thread (`run --out`), the recorder is not waited on: the loop
+    # drains its subscriptions every TAKE_BATCH_S (spin.spin_nodes), so that a sample costs the loop
+    # no wait-set entries of the recorder's; their queues (SAMPLE_QOS) hold the batch many times.
+    take_in_batches = False
+
     def fast_subs(self):
-        return list(self.subs)
+        return [] if self.take_in_batches else list(self.subs)
+
+    def batched_subs(self):
+        return list(self.subs) if self.take_in_batches else []
 
     def poll(self, now: float) -> None:
         if self.discover and now - self.last_discovery > 0.5:

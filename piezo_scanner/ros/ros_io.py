@@ -38,12 +38,15 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
 
-# per-sample topics: reliable, and a queue of one second of samples at 20 kHz on both sides, so that
-# a subscriber starved of CPU for a while (a recorder, a collector) loses nothing: reliable
-# KEEP_LAST only overwrites what is older than the depth
+# Per-sample topics: reliable keep-all. A writer keeps every sample until each reader has
+# acknowledged it (rmw_fastrtps sets no sample limit for keep-all), so a reader starved of CPU for a
+# while (a recorder, a collector) loses nothing and no publisher waits: the backlog is held in
+# memory (about 0.3 kB a message) until the reader catches up, or until its participant's lease
+# (2 s, config/fastdds_profile.xml) ends after it died. Keep-last 20,000 overwrote the oldest
+# unacknowledged samples of a flood: a recorder lost 1,655 and 1,894 of 100,000 in two of five
+# runs, none with keep-all (docs/benchmarks.md).
 SAMPLE_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=20000,
+    history=HistoryPolicy.KEEP_ALL,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
@@ -155,36 +158,57 @@ def refuse_read_only(params, read_only: set[str]) -> SetParametersResult | None:
 
 
 class RawLoop:
-    """Wait on a few subscriptions and hand their serialized messages to handlers; nothing else."""
+    """Wait on a few subscriptions and hand their serialized messages to handlers; nothing else.
+
+    The handles, their pointers and the bound take functions are looked up once (rclpy's
+    ``Subscription.handle`` and ``.pointer`` cost ~0.2 and ~0.7 us a call, several times a sample);
+    ``subs`` may be replaced or appended to: a change of its length or identity rebuilds them.
+    """
 
     def __init__(self, context, subscriptions: list[tuple[object, Callable[[bytes], None]]]):
         self.context = context
         self.subs = subscriptions
+        self.wait_set = None
+        self._n = -1
+        self._key = None
+        self._entries: list = []
+
+    def _rebuild(self) -> None:
+        self._n = len(self.subs)
+        self._key = id(self.subs)
         self.wait_set = (
-            _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
-            if subscriptions
-            else None
+            _rclpy.WaitSet(self._n, 0, 0, 0, 0, 0, self.context.handle) if self._n else None
         )
-        self._n = len(subscriptions)
+        self._entries = [
+            (sub.handle, sub.handle.pointer, sub.handle.take_message, sub.msg_type, handler)
+            for sub, handler in self.subs
+        ]
 
     def spin_once(self, timeout_s: float) -> int:
         """Wait up to timeout_s for messages; handle all that are there. Returns how many were
         handled."""
-        if len(self.subs) != self._n:
-            self.wait_set = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, self.context.handle)
-            self._n = len(self.subs)
+        if len(self.subs) != self._n or id(self.subs) != self._key:
+            self._rebuild()
         ws = self.wait_set
+        if ws is None:
+            time.sleep(timeout_s)
+            return 0
         ws.clear_entities()
-        for sub, _ in self.subs:
-            ws.add_subscription(sub.handle)
+        for e in self._entries:
+            ws.add_subscription(e[0])
         ws.wait(int(timeout_s * 1e9))
         ready = ws.get_ready_entities("subscription")
-        n = 0
         if not ready:
             return 0
-        for sub, handler in self.subs:
-            if sub.handle.pointer in ready:
-                n += take_all(sub, handler)
+        n = 0
+        for _, ptr, take, msg_type, handler in self._entries:
+            if ptr in ready:
+                while True:
+                    got = take(msg_type, True)
+                    if got is None:
+                        break
+                    handler(got[0])
+                    n += 1
         return n
 
 

@@ -59,17 +59,32 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
 
 
 class Collector:
-    """Samples by index: u (drive), V, d."""
+    """Samples by index: u (drive), V, d (``n`` x 2 arrays, NaN where no sample came).
+
+    One row of six values per sample, written as a tuple (one numpy assignment a sample), and a
+    byte per sample that says whether its measurement came."""
 
     def __init__(self, n: int):
         self.n = n
-        self.u = np.full((n, 2), np.nan)
-        self.V = np.full((n, 2), np.nan)
-        self.d = np.full((n, 2), np.nan)
+        self._rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y
+        self._seen = bytearray(n)
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
 
-    def _new(self):
+    @property
+    def u(self) -> np.ndarray:
+        return self._rows[:, 0:2]
+
+    @property
+    def V(self) -> np.ndarray:
+        return self._rows[:, 2:4]
+
+    @property
+    def d(self) -> np.ndarray:
+        return self._rows[:, 4:6]
+
+    def _new(self, k: int):
+        self._seen[k] = 1
         self.count += 1
         now = time.monotonic()
         if self.t_first is None:
@@ -85,22 +100,19 @@ class Collector:
 
     def on_sample(self, k, ux, uy, vx, vy, dx, dy):
         if 0 <= k < self.n:
-            if np.isnan(self.V[k, 0]):
-                self._new()
-            self.u[k] = ux, uy
-            self.V[k] = vx, vy
-            self.d[k] = dx, dy
+            if not self._seen[k]:
+                self._new(k)
+            self._rows[k] = (ux, uy, vx, vy, dx, dy)
 
     def on_drive(self, k, ux, uy):
         if 0 <= k < self.n:
-            self.u[k] = ux, uy
+            self._rows[k, 0:2] = (ux, uy)
 
     def on_measurement(self, k, vx, vy, dx, dy):
         if 0 <= k < self.n:
-            if np.isnan(self.V[k, 0]):
-                self._new()
-            self.V[k] = vx, vy
-            self.d[k] = dx, dy
+            if not self._seen[k]:
+                self._new(k)
+            self._rows[k, 2:6] = (vx, vy, dx, dy)
 
     def complete(self) -> bool:
         return self.count >= self.n and not np.isnan(self.u).any()
@@ -258,6 +270,7 @@ def run_composed(
                     Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov})),
                 ],
             )
+            rec.take_in_batches = True  # drained every TAKE_BATCH_S, not waited on
             recorder = rec
         # one thread, no hop between processes: the CPU wake-up latency request would only keep the
         # idle core spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without;

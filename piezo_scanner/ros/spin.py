@@ -16,17 +16,24 @@ from typing import Callable
 
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from piezo_scanner.ros.ros_io import RawLoop
+from piezo_scanner.ros.ros_io import RawLoop, take_all
 
-SERVICE_PERIOD_S = 0.02  # wall time between executor turns (parameter services, other callbacks)
+# Wall time between executor turns (parameter services, other callbacks). One turn of rclpy's
+# executor over the graph's four nodes costs ~0.2-0.4 ms (it builds a wait set of their two dozen
+# services): four turns every 20 ms took 8 % of the composed loop. One turn every 50 ms while the
+# loop runs (four when it idles) costs under 1 %, and a `ros2 param set` is answered within
+# about 50 ms.
+SERVICE_PERIOD_S = 0.05
 
 # A listener of the per-sample topics in a process of its own (the collector of `run --processes`,
 # the recorder) takes its messages in batches: it sleeps this long after each turn that took some,
 # so it wakes ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop
 # for as long as a hop; the queues (20,000 samples) hold the batch many times over. Measured with
 # `run --processes` (1 s simulated, medians of 3): 5,400 samples/s taking each message as it came,
-# 8,200 with 2 ms, 9,600 with 10 ms.
+# 8,200 with 2 ms, 9,600 with 10 ms. A listener composed with the loop (the recorder of `run
+# --out`) is not waited on at all: its ``batched_subs()`` are drained every TAKE_BATCH_S.
 TAKE_BATCH_S = 0.01
+OK_EVERY = 64  # loop turns between checks of the context and of the nodes' poll (a power of 2)
 
 
 def spin_nodes(
@@ -39,30 +46,41 @@ def spin_nodes(
 ) -> None:
     """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn
     that took messages (a listener in a process of its own, so that it wakes per batch, not per
-    message)."""
+    message). A node's ``batched_subs()`` (if it has them) are not waited on: they are drained
+    every TAKE_BATCH_S, and whenever the loop has nothing else to do."""
     executor = SingleThreadedExecutor(context=context)
     for n in nodes:
         executor.add_node(n)
-    loop = RawLoop(context, [pair for n in nodes for pair in n.fast_subs()])
-    last_service = 0.0
+
+    def gather(kind):
+        return [pair for n in nodes for pair in getattr(n, kind, list)()]
+
+    loop = RawLoop(context, gather("fast_subs"))
+    batched = gather("batched_subs")
+    last_service = last_drain = 0.0
     it = 0
     try:
-        while context.ok() and not should_stop():
+        while not should_stop():
             got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
             if got and batch_s:
                 time.sleep(batch_s)
             it += 1
-            if got == 0 or it & 63 == 0:
+            if got == 0 or it & (OK_EVERY - 1) == 0:
+                if not context.ok():
+                    break
                 now = time.monotonic()
+                if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
+                    for sub, handler in batched:
+                        take_all(sub, handler)
+                    last_drain = now
                 for n in nodes:
                     n.poll(now)
-                subs = [pair for n in nodes for pair in n.fast_subs()]
-                if len(subs) != len(
-                    loop.subs
-                ):  # a node subscribed to more (a recorder that discovered topics)
+                subs = gather("fast_subs")
+                if len(subs) != len(loop.subs):  # a node subscribed to more
                     loop.subs = subs
+                batched = gather("batched_subs")  # (a recorder that discovered topics)
                 if now - last_service > SERVICE_PERIOD_S:
-                    for _ in range(4):
+                    for _ in range(1 if got else 4):  # idle: room for a burst of requests
                         executor.spin_once(timeout_sec=0)
                     last_service = now
                 if on_tick is not None:
