@@ -182,7 +182,7 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _publish(self, m, u) -> None:
         sample = m[0]
         sec, ns = wire.stamp_of(sample, self.rate)
-        self.pub.publish(
+        self.publish_sample(
             wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
         )
         if u is None:  # a retransmission
@@ -225,7 +225,7 @@ class PlantEmulator(LoopNodeMixin, Node):
             [(self.sub, "drive", "controller"), (self.pub, "measurement", "plant")],
             self.peer_faults,
         )
-        faults = self.peer_faults + side.log.status_lines()
+        faults = self.peer_faults + side.log.status_lines() + self.refused_lines()
         mode = (
             "finished"
             if side.finished

@@ -153,7 +153,7 @@ class PVPFController(LoopNodeMixin, Node):
         if d is None:
             return
         sec, ns = wire.stamp_of(d[0], self.rate)
-        self.pub.publish(wire.pack_drive(d[0], sec, ns, d[1], d[2], self.sender_id))
+        self.publish_sample(wire.pack_drive(d[0], sec, ns, d[1], d[2], self.sender_id))
 
     def poll(self, now: float) -> None:
         side = self.side
@@ -197,7 +197,7 @@ class PVPFController(LoopNodeMixin, Node):
             max(side.next_drive - 1, 0),
             self.rate,
             side.counters,
-            self.peer_faults + side.log.status_lines(),
+            self.peer_faults + side.log.status_lines() + self.refused_lines(),
             self.meter.update(side.next_drive),
             controller_enabled=side.controller.enabled,
             switch_sample=side.switch_sample,

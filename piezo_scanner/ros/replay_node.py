@@ -19,7 +19,7 @@ from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
-from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, declare_all
+from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, RCLError, declare_all
 
 
 def _msg_class(schema_name: str):
@@ -108,6 +108,7 @@ class Replay(Node):
         self.t0_sim = self.messages[0][2]
         self.done = False
         self.published = 0
+        self.refused = 0  # publishes a lagging keep-all reader refused (tried again)
         self.get_logger().info(
             f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}"
         )
@@ -130,7 +131,11 @@ class Replay(Node):
             topic, data, pub = msgs[self.index]
             if rate > 0 and (pub - self.t0_sim) / 1e9 / rate > now - self.t0_wall:
                 break
-            self.pubs[topic].publish(data)
+            try:
+                self.pubs[topic].publish(data)
+            except RCLError:  # a keep-all writer whose reader lags: try again next turn
+                self.refused += 1
+                break
             self.published += 1
             if self.clock is not None and topic.endswith("measurement") and self.index % 200 == 0:
                 c = Clock()

@@ -38,6 +38,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
 
+RCLError = _rclpy.RCLError  # what rcl raises, e.g. for a publish Fast DDS refused
+
 # Per-sample topics: reliable keep-all. A writer keeps every sample until each reader has
 # acknowledged it (rmw_fastrtps sets no sample limit for keep-all), so a reader starved of CPU for a
 # while (a recorder, a collector) loses nothing and no publisher waits: the backlog is held in
@@ -165,9 +167,19 @@ class RawLoop:
     ``subs`` may be replaced or appended to: a change of its length or identity rebuilds them.
     """
 
-    def __init__(self, context, subscriptions: list[tuple[object, Callable[[bytes], None]]]):
+    def __init__(
+        self,
+        context,
+        subscriptions: list[tuple[object, Callable[[bytes], None]]],
+        chain: bool = False,
+    ):
         self.context = context
         self.subs = subscriptions
+        # chain: after a turn that took messages, try every subscription again before the next
+        # wait, for as long as that finds more. Nodes composed in one process publish to each
+        # other's queues synchronously (Fast DDS's intra-process delivery), so the answer to a
+        # message is there at once: a take that misses costs ~1 us, a turn of the wait set several.
+        self.chain = chain
         self.wait_set = None
         self._n = -1
         self._key = None
@@ -209,6 +221,19 @@ class RawLoop:
                         break
                     handler(got[0])
                     n += 1
+        more = n if self.chain else 0
+        while more:
+            more = 0
+            for _, _, take, msg_type, handler in self._entries:
+                while True:
+                    got = take(msg_type, True)
+                    if got is None:
+                        break
+                    handler(got[0])
+                    more += 1
+            n += more
+            if n > 256:  # back to the caller now and then (stop flag, poll, services)
+                break
         return n
 
 
@@ -315,6 +340,41 @@ class LoopNodeMixin:
     while their loop runs."""
 
     cpu_latency = None
+    refused_publishes = 0  # per-sample messages Fast DDS refused (a reader not acknowledging)
+    _refused_run = 0
+
+    def publish_sample(self, data: bytes) -> bool:
+        """Publish a per-sample message; False if Fast DDS refused it. A keep-all writer refuses
+        (after blocking 100 ms) when a reader has not acknowledged its backlog, e.g. a recorder
+        stopped by SIGSTOP; the message then counts as lost on the way, and the lock-step
+        retransmission sends it again (docs/faults.md), so the loop waits for that reader
+        instead of dropping what it has not received: until the reader takes its backlog, or its
+        participant's lease (2 s) ends and it is dropped."""
+        try:
+            self.pub.publish(data)
+        except RCLError:
+            self.refused_publishes += 1
+            self._refused_run += 1
+            if self._refused_run == 1:
+                self.get_logger().error(
+                    f"publish on '{self.pub.topic_name}' refused: a subscriber has not "
+                    "acknowledged its backlog (stopped, or starved of CPU); the loop waits for it "
+                    "(fault)"
+                )
+            return False
+        if self._refused_run:
+            self.get_logger().info(
+                f"publishing on '{self.pub.topic_name}' again after {self._refused_run} refused"
+            )
+            self._refused_run = 0
+        return True
+
+    def refused_lines(self) -> list[str]:
+        """Status lines of refused publishes (a fault while the latest ones were refused)."""
+        if not self.refused_publishes:
+            return []
+        now = " (now)" if self._refused_run else ""
+        return [f"publishes refused: {self.refused_publishes}{now}"]
 
     def _refuse_set(self, params) -> SetParametersResult | None:
         """The refusal of a parameter change, or None: read-only parameters (``settable`` says which

@@ -33,7 +33,7 @@ SERVICE_PERIOD_S = 0.05
 # 8,200 with 2 ms, 9,600 with 10 ms. A listener composed with the loop (the recorder of `run
 # --out`) is not waited on at all: its ``batched_subs()`` are drained every TAKE_BATCH_S.
 TAKE_BATCH_S = 0.01
-OK_EVERY = 64  # loop turns between checks of the context and of the nodes' poll (a power of 2)
+POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' poll (timeouts)
 
 
 def spin_nodes(
@@ -55,24 +55,24 @@ def spin_nodes(
     def gather(kind):
         return [pair for n in nodes for pair in getattr(n, kind, list)()]
 
-    loop = RawLoop(context, gather("fast_subs"))
+    loop = RawLoop(context, gather("fast_subs"), chain=len(nodes) > 1)
     batched = gather("batched_subs")
-    last_service = last_drain = 0.0
-    it = 0
+    last_service = last_drain = last_poll = 0.0
+    clock = time.monotonic
     try:
         while not should_stop():
             got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
             if got and batch_s:
                 time.sleep(batch_s)
-            it += 1
-            if got == 0 or it & (OK_EVERY - 1) == 0:
+            now = clock()
+            if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
+                for sub, handler in batched:
+                    take_all(sub, handler)
+                last_drain = now
+            if got == 0 or now - last_poll > POLL_PERIOD_S:
+                last_poll = now
                 if not context.ok():
                     break
-                now = time.monotonic()
-                if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
-                    for sub, handler in batched:
-                        take_all(sub, handler)
-                    last_drain = now
                 for n in nodes:
                     n.poll(now)
                 subs = gather("fast_subs")
