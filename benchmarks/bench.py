@@ -849,15 +849,21 @@ def main(argv=None) -> int:
     if a.what == "recorder":
         r = bench_recorder(max(1, a.repeats))
         print(
-            "recorder in its own process, reliable QoS (keep-last 20,000); median of "
-            f"{max(1, a.repeats)} runs of 100,000 Measurement messages (52 bytes)"
+            "recorder in its own process; the publisher reliable keep-all (SAMPLE_QOS), the "
+            f"recorder's queue queue_depth deep; median of {max(1, a.repeats)} runs of 100,000 "
+            "Measurement messages (60 bytes); 'published' is the publisher's own rate (its "
+            "slow-down instead of losses)"
         )
         for label in ("flood", "paced 35k/s", "paced 20k/s"):
             runs = r[label]
             med = statistics.median(x["msgs_per_s"] for x in runs)
             mb = statistics.median(x["mb_per_s"] for x in runs)
+            pub = statistics.median(x["sent"] / x["publish_s"] for x in runs)
             lost = [x["lost"] for x in runs]
-            print(f"  {label:12s} {med:9,.0f} msgs/s recorded  {mb:5.2f} MB/s  lost per run {lost}")
+            print(
+                f"  {label:12s} published {pub:9,.0f} msgs/s, recorded {med:9,.0f} msgs/s  "
+                f"{mb:5.2f} MB/s  lost per run {lost}"
+            )
         g = r["graph"]
         gaps = sum(len(v) for v in g["gaps"].values())
         print(
