@@ -267,6 +267,31 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=cmd_analyze)
 
+    cc = sub.add_parser(
+        "check-controller",
+        help="a short scripted scan against a running controller node: pass or fail per rule of "
+        "the lock-step contract (docs/protocol.md), and the loop rate it reached",
+    )
+    cc.add_argument("node", metavar="NODE", help="the controller node's name, e.g. pvpf_controller")
+    cc.add_argument("--config", default="voltage", help="the plant the check emulates")
+    cc.add_argument(
+        "--samples",
+        type=int,
+        default=4000,
+        help="samples of the scan, 100 to 60000; default 4000",
+    )
+    cc.add_argument("--namespace", default=None, help="the graph's namespace (topics /NS/...)")
+    cc.add_argument(
+        "--timeout",
+        type=float,
+        default=1.0,
+        help="s within which a drive must answer its measurement; default 1",
+    )
+    cc.add_argument(
+        "--wait", type=float, default=30.0, help="s to wait for the node to appear; default 30"
+    )
+    cc.set_defaults(func=cmd_check_controller)
+
     pl = sub.add_parser(
         "plot", help="PNGs of a recording: d_x against the desired path, the error, the x-y path"
     )
@@ -758,6 +783,38 @@ def _existing_file(path: str) -> str:
             f"parameter 'FILE': {path} not found (accepted: an .mcap recording)"
         )
     return path
+
+
+def cmd_check_controller(args) -> int:
+    """Exit 0 when the controller keeps every rule, 1 when it breaks one, 2 on bad arguments or
+    no such node."""
+    from piezo_scanner.core.config import cfg_path
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.ros.check_controller import check_controller
+
+    if not 100 <= args.samples <= 60000:
+        raise PiezoScannerError(
+            f"parameter '--samples': {args.samples} (accepted: 100 to 60000 samples)"
+        )
+    if not (math.isfinite(args.timeout) and 0 < args.timeout <= 60):
+        raise PiezoScannerError(f"parameter '--timeout': {args.timeout:g} (accepted: (0, 60] s)")
+    check = check_controller(
+        args.node,
+        cfg_path(args.config),
+        samples=args.samples,
+        namespace=args.namespace,
+        timeout_s=args.timeout,
+        wait_s=args.wait,
+    )
+    verdicts = check.verdicts()
+    for rule, ok, detail in verdicts:
+        print(f"  {'PASS' if ok else 'FAIL'}  {rule:25s} {detail}")
+    rate, loop_hz = check.rate_hz(), InstrumentConfig.load(cfg_path(args.config)).rate_hz
+    print(
+        f"{args.node}: {len(check.drives)} of {args.samples} drives, loop rate {rate:,.0f} "
+        f"samples/s (real-time factor {rate / loop_hz:.2f} at {loop_hz:g} Hz)"
+    )
+    return 0 if all(ok for _, ok, _ in verdicts) else 1
 
 
 def cmd_analyze(args) -> int:

@@ -1,0 +1,126 @@
+"""`piezo-scanner check-controller NODE`: a short scripted scan against any controller node of the
+graph, checked rule by rule (:mod:`piezo_scanner.instrument.conformance`, docs/protocol.md).
+
+The check plays the plant and the generator: it publishes the reference blocks of a short triangle
+scan (transient-local, so a controller that subscribes late still gets them), answers each drive k
+with measurement k of the emulated instrument (``--config``), and sends one measurement twice on
+purpose. It reports pass or fail per rule and the loop rate the controller reached.
+"""
+
+from __future__ import annotations
+
+import time
+
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.instrument.conformance import ControllerCheck
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.instrument.lockstep import limits_for
+from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
+from piezo_scanner.recordings import cdr as wire
+
+BLOCK = 1000  # samples a reference block
+
+
+def check_controller(
+    node_name: str,
+    config: str,
+    samples: int = 4000,
+    namespace: str | None = None,
+    timeout_s: float = 1.0,
+    wait_s: float = 30.0,
+    progress=None,
+) -> ControllerCheck:
+    """Run the check against the controller node ``node_name`` (its name without namespace);
+    a PiezoScannerError if no such node publishes ``drive`` within ``wait_s``."""
+    from rclpy.node import Node
+
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
+
+    from piezo_scanner.ros.ros_io import (
+        LEAN_PUB,
+        LEAN_SUB,
+        REFERENCE_QOS,
+        SAMPLE_QOS,
+        RawLoop,
+        init_context,
+    )
+    from piezo_scanner.ros.run_graph import namespace_args
+
+    cfg = InstrumentConfig.load(config)
+    instrument = Instrument(cfg)
+    limit = limits_for(cfg).drive
+    spec = ScanSpec(duration_s=samples / cfg.rate_hz, y_amplitude=5.0)
+    gen = ReferenceGenerator(cfg, spec)
+    check = ControllerCheck(samples, limit, timeout_s, duplicate_at=samples // 2)
+    sender = wire.new_sender_id()
+    ns_args = namespace_args(namespace)
+    ctx = init_context(["--ros-args", *ns_args] if ns_args else [])
+    node = Node("controller_check", context=ctx)
+    try:
+        pub = node.create_publisher(Measurement, "measurement", SAMPLE_QOS, **LEAN_PUB)
+        ref = node.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
+
+        def on_drive(data: bytes) -> None:
+            try:
+                k, _, _, x, y, who = wire.unpack_drive(data)
+            except ValueError as exc:
+                check.fail("finite, within the rails", f"a drive that does not decode: {exc}")
+                return
+            now = time.monotonic()
+            first = k not in check.drives
+            check.drive(k, x, y, who, now)
+            if not first or k != len(check.drives) - 1 or k >= samples:
+                return
+            ok = all(map(lambda v: v == v and abs(v) <= limit, (x, y)))
+            vx, vy, dx, dy = instrument.step(x if ok else 0.0, y if ok else 0.0)
+            sec, ns = wire.stamp_of(k, cfg.rate_hz)
+            m = wire.pack_measurement(k, sec, ns, vx, vy, dx, dy, sender)
+            pub.publish(m)
+            check.sent(k, time.monotonic())
+            if k == check.duplicate_at:
+                pub.publish(m)  # the same measurement again
+
+        sub = node.create_subscription(
+            DriveCommand, "drive", on_drive, SAMPLE_QOS, raw=True, **LEAN_SUB
+        )
+        for start in range(0, samples, BLOCK):
+            n = min(BLOCK, samples - start)
+            rx, ry, _, desired = gen.block(start, n)
+            msg = ReferenceBlock(
+                start_sample=start, rate_hz=cfg.rate_hz, feedforward=spec.feedforward
+            )
+            msg.x, msg.y, msg.desired_dx = rx.tolist(), ry.tolist(), desired.tolist()
+            msg.last = start + n >= samples
+            ref.publish(msg)
+        t0 = time.monotonic()
+        topic = node.resolve_topic_name("drive")
+        while time.monotonic() - t0 < wait_s:
+            names = {i.node_name for i in node.get_publishers_info_by_topic(topic)}
+            if node_name in names and pub.get_subscription_count() > 0:
+                break
+            time.sleep(0.05)
+        else:
+            raise PiezoScannerError(
+                f"parameter 'NODE': no node '{node_name}' publishing {topic} and subscribing "
+                f"{node.resolve_topic_name('measurement')} within {wait_s:g} s (accepted: the "
+                "name of a running controller node, e.g. pvpf_controller)"
+            )
+        loop = RawLoop(ctx, [(sub, on_drive)])
+        last_progress, last_count = time.monotonic(), -1
+        while not check.complete:
+            loop.spin_once(0.05)
+            now = time.monotonic()
+            if len(check.drives) != last_count:
+                last_count, last_progress = len(check.drives), now
+                if progress is not None:
+                    progress(last_count)
+            elif now - last_progress > max(3 * timeout_s, 2.0):
+                break
+        # late copies of the last drives: give them a moment to arrive
+        t_end = time.monotonic() + 0.2
+        while time.monotonic() < t_end:
+            loop.spin_once(0.05)
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+    return check
