@@ -11,11 +11,13 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from common import wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXAMPLE = os.path.join(ROOT, "examples", "plain_rclpy_controller.py")
+FAST = os.path.join(ROOT, "examples", "fast_controller.py")
 PARAMS = os.path.join(ROOT, "config", "voltage.yaml")
 
 
@@ -40,7 +42,8 @@ def _design(tmp_path) -> str:
     return str(path)
 
 
-def test_the_plain_controller_runs_a_scan_with_the_offline_samples(tmp_path):
+@pytest.mark.parametrize("example", [EXAMPLE, FAST], ids=["plain", "fast"])
+def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, example):
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
     from piezo_scanner.recordings.read import load
@@ -68,7 +71,7 @@ def test_the_plain_controller_runs_a_scan_with_the_offline_samples(tmp_path):
         for name in ("raster_generator", "plant_emulator"):
             procs[name] = spawn_node(node_command(name, PARAMS, ov, pin=False))
         ctrl = subprocess.Popen(
-            [sys.executable, EXAMPLE, design, "--min-subscribers", "2"],
+            [sys.executable, example, design, "--min-subscribers", "2"],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
