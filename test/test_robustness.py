@@ -352,3 +352,32 @@ def test_an_unstable_design_is_refused_unless_asked_for(args, option):
     assert (
         cli(*args[:1], *(["--duration", "0.05"] if args[0] == "simulate" else [])).returncode == 0
     )
+
+
+def test_replay_waits_for_a_listener_says_so_and_gives_up_in_one_line(tmp_path):
+    """No subscriber at all: `replay` publishes nothing, logs what it waits for, and after
+    --wait-timeout ends in one line naming --wait-for (exit 2)."""
+    bag = os.path.join(ROOT, "bags", "open_loop_sweep.mcap")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))  # a domain of its own
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", "replay", bag, "--wait-timeout", "3"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        env=env,
+    )
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "waiting for 1 subscriber(s) on every replayed topic" in r.stderr, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("piezo-scanner replay: error:")]
+    assert len(errors) == 1 and "'--wait-for'" in errors[0], r.stderr
+    assert "Traceback" not in r.stderr and "replayed" not in r.stdout
+
+
+@pytest.mark.parametrize(
+    "args, name",
+    [(["--wait-for", "-1"], "--wait-for"), (["--wait-timeout", "nan"], "--wait-timeout")],
+)
+def test_replay_refuses_bad_waits(args, name):
+    bag = os.path.join(ROOT, "bags", "open_loop_sweep.mcap")
+    one_line(cli("replay", bag, *args), 2, f"'{name}'")

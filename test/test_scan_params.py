@@ -158,3 +158,14 @@ def test_the_node_table():
         scan_params.SETTABLE
     )
     assert "use_sim_time" in OTHER_NODE_PARAMS and "output" in OTHER_NODE_PARAMS
+
+
+def test_refusals_name_the_generators_parameters_in_full():
+    from piezo_scanner.instrument.scan_params import with_full_names
+
+    assert with_full_names("parameter 'amplitude': 1e9 (accepted: ...)").startswith(
+        "parameter 'scan.amplitude'"
+    )
+    assert "parameter 'scan.frequency_hz'" in with_full_names("parameter 'frequency': 7 Hz")
+    assert "parameter 'scan.duration_s'" in with_full_names("x; parameter 'duration': -1")
+    assert with_full_names("parameter 'method': 'x'") == "parameter 'method': 'x'"  # not a scan one

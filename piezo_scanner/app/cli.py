@@ -311,6 +311,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
     rp.add_argument("--topics", nargs="*", default=[], help="only these recorded topics")
+    rp.add_argument(
+        "--wait-for",
+        type=int,
+        default=1,
+        help="subscribers every replayed topic must have before the first message (0: start at "
+        "once); default 1, so that nothing is published before discovery ends",
+    )
+    rp.add_argument(
+        "--wait-timeout",
+        type=float,
+        default=30.0,
+        help="s to wait for them before giving up (exit 2; 0: for ever); default 30",
+    )
     rp.set_defaults(func=cmd_replay)
 
     i = sub.add_parser(
@@ -873,6 +886,12 @@ def cmd_replay(args) -> int:
         raise PiezoScannerError(
             f"parameter '--rate': {args.rate} (accepted: a number >= 0; 0 = as fast as possible)"
         )
+    if not 0 <= args.wait_for <= 100:
+        raise PiezoScannerError(f"parameter '--wait-for': {args.wait_for} (accepted: 0 to 100)")
+    if not (math.isfinite(args.wait_timeout) and 0 <= args.wait_timeout <= 86400):
+        raise PiezoScannerError(
+            f"parameter '--wait-timeout': {args.wait_timeout:g} (accepted: 0 to 86400 s)"
+        )
     ctx = init_context([])
     stop = StopFlag(ctx)
     node = Replay(
@@ -882,6 +901,8 @@ def cmd_replay(args) -> int:
             Parameter("rate", value=float(args.rate)),
             Parameter("loop", value=bool(args.loop)),
             Parameter("topics", value=list(args.topics) or [""]),
+            Parameter("wait_for_subscribers", value=int(args.wait_for)),
+            Parameter("wait_timeout_s", value=float(args.wait_timeout)),
         ],
     )
     try:
@@ -891,6 +912,14 @@ def cmd_replay(args) -> int:
         stop.restore()
         node.destroy_node()
         ctx.try_shutdown()
+    if node.gave_up:
+        print(
+            f"piezo-scanner replay: error: parameter '--wait-for': no {args.wait_for} "
+            f"subscriber(s) on every replayed topic within {args.wait_timeout:g} s (accepted: "
+            "start the listeners first, or --wait-for 0)",
+            file=sys.stderr,
+        )
+        return 2
     print(f"replayed {node.published} messages" + (" (interrupted)" if stop.stopped else ""))
     return 130 if stop.stopped else 0
 

@@ -247,3 +247,21 @@ def spec_from_params(params: Mapping[str, Any], endless_s: float = ENDLESS_DURAT
     if not params.get("controller.enabled", True):
         kw["controller"] = "off"
     return ScanSpec(**kw)
+
+
+def with_full_names(text: str) -> str:
+    """An error text of :meth:`ScanSpec.check` with each parameter named as the generator's node
+    declares it ('amplitude' -> 'scan.amplitude', 'frequency' -> 'scan.frequency_hz'), for the
+    refusal of `ros2 param set`."""
+    import re
+
+    names = {p.name for p in PARAMS}
+
+    def full(m):
+        short = m.group(1)
+        for cand in (f"scan.{short}", f"scan.{short}_hz", f"scan.{short}_s"):
+            if cand in names:
+                return f"parameter '{cand}'"
+        return m.group(0)
+
+    return re.sub(r"parameter '([A-Za-z_]\w*)'", full, text)

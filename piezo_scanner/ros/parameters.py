@@ -35,6 +35,13 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         False,
     ),
     "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2**62, False),
+    "wait_timeout_s": (
+        "replay: wall time to wait for wait_for_subscribers on every replayed topic before it "
+        "gives up, s (0: wait for ever); it logs what it waits for every 5 s",
+        0.0,
+        86400.0,
+        True,
+    ),
     "queue_depth": (
         "recorder: the depth of its queue of each per-sample topic, messages (2,000,000: 100 s of "
         "samples at 20 kHz). Fast DDS stores and acknowledges what arrives as it arrives, so a "
@@ -220,6 +227,7 @@ REPLAY_DEFAULTS = {
     "loop": False,
     "topics": [""],
     "wait_for_subscribers": 0,
+    "wait_timeout_s": 30.0,
 }
 OTHER_NODE_PARAMS = tuple(dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS)))
 

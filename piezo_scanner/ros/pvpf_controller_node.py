@@ -106,6 +106,11 @@ class PVPFController(LoopNodeMixin, Node):
                         reason="controller.type is 'off': there is no controller to switch on",
                     )
                 self.side.request_enabled(bool(q.value))
+                if bool(q.value) != self.side.controller.enabled:
+                    self.get_logger().info(
+                        f"controller.enabled {bool(q.value)}: the controller is switched "
+                        f"{'on' if q.value else 'off'} from drive {self.side.next_drive} on"
+                    )
             elif q.name == "retransmit_s":
                 self.side.retransmit_s = q.value
             elif q.name == "timeout_s":

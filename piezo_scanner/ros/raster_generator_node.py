@@ -20,7 +20,7 @@ from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params
+from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params, with_full_names
 from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.ros_io import (
     CLOCK_STATE_QOS,
@@ -95,7 +95,7 @@ class RasterGenerator(Node):
             spec.check(self.rate, self.cfg.rail_V, max_duration_s=1.0e6)
             gen = ReferenceGenerator(self.cfg, spec)
         except PiezoScannerError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=False, reason=with_full_names(str(exc)))
         changed = {
             q.name: q.value
             for q in params

@@ -109,6 +109,8 @@ class Replay(Node):
         self.done = False
         self.published = 0
         self.refused = 0  # publishes a lagging keep-all reader refused (tried again)
+        self.wait_started = self.wait_logged = None
+        self.gave_up = False
         self.get_logger().info(
             f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}"
         )
@@ -116,13 +118,37 @@ class Replay(Node):
     def fast_subs(self):
         return []
 
+    def _wait_log(self, now: float, need: int, have: dict) -> None:
+        """While waiting for subscribers: a line after 1 s and every 5 s, and the end (``done``,
+        ``gave_up``) after ``wait_timeout_s``."""
+        if self.wait_started is None:
+            self.wait_started = self.wait_logged = now
+            return
+        waited = now - self.wait_started
+        limit = self.params["wait_timeout_s"]
+        counts = ", ".join(f"{t}: {n}" for t, n in have.items())
+        if limit and waited > limit:
+            self.get_logger().error(
+                f"no {need} subscriber(s) on every replayed topic within {limit:g} s "
+                f"(wait_timeout_s; have {counts}): nothing replayed"
+            )
+            self.gave_up = self.done = True
+        elif now - self.wait_logged > (1.0 if self.wait_logged == self.wait_started else 5.0):
+            self.wait_logged = now
+            self.get_logger().info(
+                f"waiting for {need} subscriber(s) on every replayed topic ({counts}) for "
+                f"{waited:.0f} s; wait_for_subscribers: 0 starts at once"
+            )
+
     def poll(self, now: float) -> None:
         """Publish every message whose time has come (all of them at rate 0)."""
         if self.done:
             return
         if self.t0_wall is None:
             need = int(self.params["wait_for_subscribers"])
-            if need and min(pub.get_subscription_count() for pub in self.pubs.values()) < need:
+            have = {t: pub.get_subscription_count() for t, pub in self.pubs.items()}
+            if need and min(have.values()) < need:
+                self._wait_log(now, need, have)
                 return
             self.t0_wall = now
         rate = self.params["rate"]
