@@ -48,6 +48,7 @@ setup(
             'share/' + package_name + '/config',
             sorted(glob(os.path.join('config', '*.yaml')) + glob(os.path.join('config', '*.xml'))),
         ),
+        ('share/' + package_name + '/launch', sorted(glob(os.path.join('launch', '*.launch.py')))),
     ],
     # Runtime dependencies are declared in package.xml (ROS) and pinned in
     # requirements.txt (venv); rclpy and the messages are not pip-installable

@@ -84,6 +84,7 @@ compute_hash() {
 # The checks that end every run (also the whole of a warm run).
 quick_check() {
     [[ -x "$VPY" && -x "$VENV/bin/piezo-scanner" ]] || return 1
+    [[ -f "$VENV/share/ament_index/resource_index/packages/piezo_scanner" ]] || return 1
     # A moved or copied checkout leaves scripts whose #! names the old venv.
     head -n 1 "$VENV/bin/piezo-scanner" | grep -qF "$VENV/bin/python" || return 1
     "$VPY" - "$ROOT" <<'PY'
@@ -251,6 +252,29 @@ step "pip install -e . (editable piezo_scanner; console scripts into .venv/bin)"
 logged pip-editable "$VPY" -m pip install --no-deps --no-build-isolation --use-pep517 -e "$ROOT"
 [[ -x "$VENV/bin/piezo-scanner" ]] ||
     die ".venv/bin/piezo-scanner was not created by pip install -e . (see build/setup-logs/pip-editable.log)"
+
+step "registering piezo_scanner in the venv's ament index (for ros2 and ament_index_python)"
+# pip's editable install leaves out setup.py's data_files: the index marker, share/piezo_scanner
+# and lib/piezo_scanner/<exe> (where `ros2 run` looks) are made here, as links into the checkout
+# and .venv/bin, so that AMENT_PREFIX_PATH=.venv (scripts/env.sh) finds the package as colcon's
+# install/ does.
+mkdir -p "$VENV/share/ament_index/resource_index/packages" "$VENV/share/piezo_scanner" \
+    "$VENV/lib/piezo_scanner"
+: >"$VENV/share/ament_index/resource_index/packages/piezo_scanner"
+for f in package.xml config launch; do
+    ln -sfn "$ROOT/$f" "$VENV/share/piezo_scanner/$f"
+done
+for exe in $("$VPY" - "$ROOT/setup.py" <<'PY'
+import ast, sys
+tree = ast.parse(open(sys.argv[1]).read())
+for node in tree.body:
+    if isinstance(node, ast.Assign) and getattr(node.targets[0], 'id', '') == 'NODE_EXECUTABLES':
+        print(' '.join(e.split('=')[0].strip() for e in ast.literal_eval(node.value)))
+PY
+); do
+    [[ -x "$VENV/bin/$exe" ]] || die ".venv/bin/$exe is missing (a NODE_EXECUTABLES entry of setup.py)"
+    ln -sfn "../../bin/$exe" "$VENV/lib/piezo_scanner/$exe"
+done
 
 step "checking: import rclpy, piezo_scanner_msgs messages, serialize_message"
 LOG="$LOGDIR/check.log"

@@ -367,3 +367,109 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
         check=True,
     )
     assert out.stdout.strip() == own
+
+
+# --- the launch file (the launch packages are not on PyPI: checked by parsing it)
+# --------------------------------------------------------------------------------------------
+
+
+LAUNCH = ROOT / 'launch' / 'scanner.launch.py'
+
+
+def _launch_nodes():
+    """(executable, [parameter names set by dict literals]) of each Node(...) of the launch file."""
+    import ast
+
+    tree = ast.parse(LAUNCH.read_text())
+    out = []
+    for call in ast.walk(tree):
+        if not (isinstance(call, ast.Call) and getattr(call.func, 'id', '') == 'Node'):
+            continue
+        kw = {k.arg: k.value for k in call.keywords}
+        names = []
+        for item in getattr(kw.get('parameters'), 'elts', []):
+            if isinstance(item, ast.Dict):
+                names += [ast.literal_eval(k) for k in item.keys]
+        out.append((ast.literal_eval(kw['executable']), names))
+    return out, tree
+
+
+def test_the_launch_file_names_our_executables_and_parameters_they_declare():
+    import ast
+
+    from piezo_scanner.ros.parameters import RECORDER_DEFAULTS, node_defaults
+
+    nodes, tree = _launch_nodes()
+    assert sorted(e for e, _ in nodes) == [
+        'plant_emulator',
+        'pvpf_controller',
+        'raster_generator',
+        'recorder',
+    ]
+    for exe, names in nodes:
+        assert exe in [_entry_name(e) for e in NODE_EXECUTABLES], exe
+        declared = RECORDER_DEFAULTS if exe == 'recorder' else node_defaults(exe)
+        assert names and all(n in declared for n in names), (exe, names)
+    # every LaunchConfiguration used is declared as an argument, and the four of the issue exist
+    used = {
+        ast.literal_eval(c.args[0])
+        for c in ast.walk(tree)
+        if isinstance(c, ast.Call) and getattr(c.func, 'id', '') == 'LaunchConfiguration'
+    }
+    declared = {
+        ast.literal_eval(c.args[0])
+        for c in ast.walk(tree)
+        if isinstance(c, ast.Call) and getattr(c.func, 'id', '') == 'DeclareLaunchArgument'
+    }
+    assert used <= declared and {'config', 'duration_s', 'namespace', 'output'} <= declared
+
+
+def test_launch_file_installed(colcon_install):
+    installed = colcon_install / 'share' / PKG / 'launch' / LAUNCH.name
+    assert installed.is_file() and installed.read_bytes() == LAUNCH.read_bytes()
+
+
+# --- the ament index: the venv alone, and a colcon install with the venv (scripts/env.sh)
+# --------------------------------------------------------------------------------------------
+
+_FIND = (
+    'import json, os; from ament_index_python.packages import get_package_prefix as p, '
+    'get_package_share_directory as s; '
+    'print(json.dumps({"pkg": p("piezo_scanner"), "msgs": p("piezo_scanner_msgs"), '
+    '"share": s("piezo_scanner")}))'
+)
+
+
+def _find_after_env_sh(ament_prefix_path: str | None) -> dict:
+    import json
+
+    env = {k: v for k, v in os.environ.items() if k != 'AMENT_PREFIX_PATH'}
+    if ament_prefix_path:
+        env['AMENT_PREFIX_PATH'] = ament_prefix_path
+    r = subprocess.run(
+        ['bash', '-c', f'source scripts/env.sh && python -c \'{_FIND}\''],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_the_venv_alone_is_an_ament_prefix_of_both_packages():
+    venv = str(ROOT / '.venv')
+    got = _find_after_env_sh(None)
+    assert got['pkg'] == venv and got['msgs'] == venv
+    share = Path(got['share'])
+    assert (share / 'package.xml').is_file() and (share / 'launch' / LAUNCH.name).is_file()
+    for name in (_entry_name(e) for e in NODE_EXECUTABLES):  # where `ros2 run` looks
+        exe = Path(venv) / 'lib' / PKG / name
+        assert exe.is_file() and os.access(exe, os.X_OK), exe
+
+
+def test_a_colcon_install_and_the_venv_together(colcon_install):
+    got = _find_after_env_sh(str(colcon_install))
+    assert got['pkg'] == str(colcon_install)  # the install's package wins
+    assert got['msgs'] == str(ROOT / '.venv')  # the messages come from the venv

@@ -159,6 +159,9 @@ def refuse_read_only(params, read_only: set[str]) -> SetParametersResult | None:
     return None
 
 
+TAKE_CAP = 512  # messages taken from one subscription in one turn of RawLoop
+
+
 class RawLoop:
     """Wait on a few subscriptions and hand their serialized messages to handlers; nothing else.
 
@@ -215,7 +218,10 @@ class RawLoop:
         n = 0
         for _, ptr, take, msg_type, handler in self._entries:
             if ptr in ready:
-                while True:
+                # at most TAKE_CAP a subscription a turn: a queue that fills as fast as it is
+                # taken (a listener of a busy graph) must not starve the others (its status); what
+                # is left keeps the subscription ready for the next wait
+                for _ in range(TAKE_CAP):
                     got = take(msg_type, True)
                     if got is None:
                         break
@@ -225,7 +231,7 @@ class RawLoop:
         while more:
             more = 0
             for _, _, take, msg_type, handler in self._entries:
-                while True:
+                for _ in range(TAKE_CAP):
                     got = take(msg_type, True)
                     if got is None:
                         break
