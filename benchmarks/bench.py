@@ -260,19 +260,10 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = os.path.join(tmp, f"flood_{n}_{int(rate_msgs or 0)}.mcap")
+    from piezo_scanner.ros.run_graph import recorder_command
+
     p = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.ros.recorder_node",
-            "--ros-args",
-            "-p",
-            f"output:={path}",
-            "-p",
-            "force:=true",
-            "-p",
-            "topics:=[measurement]",
-        ],
+        recorder_command({"output": path, "force": True, "topics": ["measurement"]}),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -540,7 +531,13 @@ def bench_soak(
 
     from piezo_scanner.ros.ros_io import CLOCK_STATE_QOS, init_context
     from piezo_scanner.core.config import cfg_path
-    from piezo_scanner.ros.run_graph import node_command, prepare, spawn_node, start_node_processes
+    from piezo_scanner.ros.run_graph import (
+        node_command,
+        prepare,
+        recorder_command,
+        spawn_node,
+        start_node_processes,
+    )
 
     _own_domain()
     say = progress or (lambda line: None)
@@ -587,23 +584,8 @@ def bench_soak(
 
     t_start = time.monotonic()
     try:
-        procs["recorder"] = spawn_node(
-            [
-                sys.executable,
-                "-m",
-                "piezo_scanner.ros.recorder_node",
-                "--ros-args",
-                "-p",
-                f"output:={out_path}",
-                "-p",
-                "force:=true",
-                "-p",
-                f"loop_rate_hz:={cfg.rate_hz!r}",
-                "-p",
-                f"config_file:={path}",
-                *quiet,
-            ]
-        )
+        rec = {"output": out_path, "force": True, "loop_rate_hz": float(cfg.rate_hz)}
+        procs["recorder"] = spawn_node(recorder_command(dict(rec, config_file=path), quiet))
         procs.update(start_node_processes(path, ov, extra_args=quiet))
         timeout = float(ov.get("timeout_s", 1.0))
         for i, ev in enumerate(events):

@@ -47,7 +47,7 @@ def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, e
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
     from piezo_scanner.recordings.read import load
-    from piezo_scanner.ros.run_graph import node_command, prepare, spawn_node
+    from piezo_scanner.ros.run_graph import node_command, prepare, recorder_command, spawn_node
 
     spec = ScanSpec(duration_s=0.1, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)
@@ -56,18 +56,7 @@ def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, e
     design = _design(tmp_path)
     procs = {}
     try:
-        procs["recorder"] = spawn_node(
-            [
-                sys.executable,
-                "-m",
-                "piezo_scanner.ros.recorder_node",
-                "--ros-args",
-                "-p",
-                f"output:={bag}",
-                "-p",
-                f"config_file:={PARAMS}",
-            ]
-        )
+        procs["recorder"] = spawn_node(recorder_command({"output": bag, "config_file": PARAMS}))
         for name in ("raster_generator", "plant_emulator"):
             procs[name] = spawn_node(node_command(name, PARAMS, ov, pin=False))
         ctrl = subprocess.Popen(

@@ -17,7 +17,12 @@ from rclpy.serialization import deserialize_message  # noqa: E402
 
 from piezo_scanner.recordings import cdr as wire  # noqa: E402
 from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context  # noqa: E402
-from piezo_scanner.ros.run_graph import node_command, spawn_node, start_node_processes  # noqa: E402
+from piezo_scanner.ros.run_graph import (  # noqa: E402
+    node_command,
+    recorder_command,
+    spawn_node,
+    start_node_processes,
+)
 from common import wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
@@ -297,18 +302,8 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     ROGUE_END = n // 2
     bag = str(tmp_path / "rogue.mcap")
     t = graph.tester
-    rec = spawn_node(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.ros.recorder_node",
-            "--ros-args",
-            "-p",
-            f"output:={bag}",
-            "-p",
-            f"config_file:={PARAMS}",
-        ]
-    )  # the config: bag.load checks the limits of the run
+    # the config: bag.load checks the limits of the run
+    rec = spawn_node(recorder_command({"output": bag, "config_file": PARAMS}))
     graph.procs["recorder"] = rec
     rogue_m = t.node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
     rogue_d = t.node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)

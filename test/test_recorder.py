@@ -170,19 +170,10 @@ def _recorder_with_publisher(ros, tmp_path, n, sig):
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
+    from piezo_scanner.ros.run_graph import recorder_command
+
     p = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.ros.recorder_node",
-            "--ros-args",
-            "-p",
-            f"output:={path}",
-            "-p",
-            f"chunk_size:={CHUNK}",
-            "-p",
-            "topics:=[measurement]",
-        ],
+        recorder_command({"output": path, "chunk_size": CHUNK, "topics": ["measurement"]}),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

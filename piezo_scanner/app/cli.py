@@ -802,7 +802,6 @@ def cmd_check_controller(args) -> int:
     """Exit 0 when the controller keeps every rule, 1 when it breaks one, 2 on bad arguments or
     no such node."""
     from piezo_scanner.core.config import cfg_path
-    from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.check_controller import check_controller
 
     if not 100 <= args.samples <= 60000:
@@ -822,7 +821,7 @@ def cmd_check_controller(args) -> int:
     verdicts = check.verdicts()
     for rule, ok, detail in verdicts:
         print(f"  {'PASS' if ok else 'FAIL'}  {rule:25s} {detail}")
-    rate, loop_hz = check.rate_hz(), InstrumentConfig.load(cfg_path(args.config)).rate_hz
+    rate, loop_hz = check.rate_hz(), check.loop_rate_hz
     print(
         f"{args.node}: {len(check.drives)} of {args.samples} drives, loop rate {rate:,.0f} "
         f"samples/s (real-time factor {rate / loop_hz:.2f} at {loop_hz:g} Hz)"

@@ -32,11 +32,11 @@ class ControllerCheck:
     drive_limit: float
     timeout_s: float = 1.0
     duplicate_at: int = -1
+    loop_rate_hz: float = 20000.0  # the plant's loop rate: rate_hz() against it is the RTF
     failures: dict = field(default_factory=dict)
     drives: dict = field(default_factory=dict)  # sample -> (x, y) of its first drive
     sent_at: dict = field(default_factory=dict)  # measurement sample -> wall time sent
     senders: set = field(default_factory=set)
-    extra: int = 0
     t_first: float | None = None
     t_last: float | None = None
 
@@ -63,7 +63,6 @@ class ControllerCheck:
         if k in self.drives:
             if self.drives[k] == (x, y) and k == self.duplicate_at + 1:
                 return  # the allowed answer to the duplicate: the same drive again
-            self.extra += 1
             rule = "duplicate" if k == self.duplicate_at + 1 else "once"
             self.fail(
                 rule,

@@ -9,6 +9,7 @@ purpose. It reports pass or fail per rule and the loop rate the controller reach
 
 from __future__ import annotations
 
+import math
 import time
 
 from piezo_scanner.core.errors import PiezoScannerError
@@ -48,10 +49,12 @@ def check_controller(
 
     cfg = InstrumentConfig.load(config)
     instrument = Instrument(cfg)
-    limit = limits_for(cfg).drive
+    limits = limits_for(cfg)
     spec = ScanSpec(duration_s=samples / cfg.rate_hz, y_amplitude=5.0)
     gen = ReferenceGenerator(cfg, spec)
-    check = ControllerCheck(samples, limit, timeout_s, duplicate_at=samples // 2)
+    check = ControllerCheck(
+        samples, limits.drive, timeout_s, duplicate_at=samples // 2, loop_rate_hz=cfg.rate_hz
+    )
     sender = wire.new_sender_id()
     ns_args = namespace_args(namespace)
     ctx = init_context(["--ros-args", *ns_args] if ns_args else [])
@@ -71,7 +74,7 @@ def check_controller(
             check.drive(k, x, y, who, now)
             if not first or k != len(check.drives) - 1 or k >= samples:
                 return
-            ok = all(map(lambda v: v == v and abs(v) <= limit, (x, y)))
+            ok = math.isfinite(x) and math.isfinite(y) and limits.drive_ok(x, y)
             vx, vy, dx, dy = instrument.step(x if ok else 0.0, y if ok else 0.0)
             sec, ns = wire.stamp_of(k, cfg.rate_hz)
             m = wire.pack_measurement(k, sec, ns, vx, vy, dx, dy, sender)

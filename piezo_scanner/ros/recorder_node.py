@@ -145,10 +145,11 @@ class Recorder(Node):
             ),
         )
         self.counts.setdefault(topic, 0)
-        if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
+        per_sample = topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS
+        if per_sample:
             self.checks.setdefault(topic, SampleCheck())
         handler = self._handler(topic, cid, off)
-        if topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS:  # a queue deeper than any backlog
+        if per_sample:  # a queue deeper than any backlog
             qos = QoSProfile(
                 history=HistoryPolicy.KEEP_LAST,
                 depth=int(self.params["queue_depth"]),
@@ -187,7 +188,7 @@ class Recorder(Node):
 
     # Composed with the loop in one thread (`run --out`), the recorder is not waited on: the loop
     # drains its subscriptions every TAKE_BATCH_S (spin.spin_nodes), so that a sample costs the loop
-    # no wait-set entries of the recorder's; their queues (SAMPLE_QOS) hold the batch many times.
+    # no wait-set entries of the recorder's; their queues (queue_depth) hold the batch many times.
     take_in_batches = False
 
     def fast_subs(self):

@@ -215,44 +215,40 @@ class RawLoop:
         ready = ws.get_ready_entities("subscription")
         if not ready:
             return 0
-        n = 0
-        for _, ptr, take, msg_type, handler in self._entries:
-            if ptr in ready:
-                # at most TAKE_CAP a subscription a turn: a queue that fills as fast as it is
-                # taken (a listener of a busy graph) must not starve the others (its status); what
-                # is left keeps the subscription ready for the next wait
-                for _ in range(TAKE_CAP):
-                    got = take(msg_type, True)
-                    if got is None:
-                        break
-                    handler(got[0])
-                    n += 1
+        n = sum(
+            _take(take, msg_type, handler, TAKE_CAP)
+            for _, ptr, take, msg_type, handler in self._entries
+            if ptr in ready
+        )
         more = n if self.chain else 0
         while more:
-            more = 0
-            for _, _, take, msg_type, handler in self._entries:
-                for _ in range(TAKE_CAP):
-                    got = take(msg_type, True)
-                    if got is None:
-                        break
-                    handler(got[0])
-                    more += 1
+            more = sum(_take(e[2], e[3], e[4], TAKE_CAP) for e in self._entries)
             n += more
             if n > 256:  # back to the caller now and then (stop flag, poll, services)
                 break
         return n
 
 
+def _take(take, msg_type, handler: Callable[[bytes], None], limit: int | None) -> int:
+    """Take raw messages with the bound ``take`` (a subscription handle's take_message) and hand
+    them to ``handler`` until none is left, or ``limit`` of them (RawLoop's TAKE_CAP: a queue that
+    fills as fast as it is taken, a listener's of a busy graph, must not starve the other
+    subscriptions, its status among them; what is left keeps the subscription ready for the next
+    wait). How many there were."""
+    n = 0
+    while limit is None or n < limit:
+        got = take(msg_type, True)
+        if got is None:
+            break
+        handler(got[0])
+        n += 1
+    return n
+
+
 def take_all(sub, handler: Callable[[bytes], None]) -> int:
     """Hand every message queued on the raw subscription ``sub`` to ``handler``; how many there
     were."""
-    n = 0
-    while True:
-        got = sub.handle.take_message(sub.msg_type, True)
-        if got is None:
-            return n
-        handler(got[0])
-        n += 1
+    return _take(sub.handle.take_message, sub.msg_type, handler, None)
 
 
 class RateMeter:

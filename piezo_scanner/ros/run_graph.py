@@ -366,6 +366,19 @@ def _param_args(ov: dict, names) -> list[str]:
     return out
 
 
+def recorder_command(params: dict, extra_args=()) -> list[str]:
+    """The command line of a recorder process with ``params`` (name -> value, each as ``-p
+    name:=value``) after ``extra_args`` (``-r __ns:=/NS``, ``--log-level warn``)."""
+    return [
+        sys.executable,
+        "-m",
+        "piezo_scanner.ros.recorder_node",
+        "--ros-args",
+        *extra_args,
+        *_param_args(params, params),
+    ]
+
+
 def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
     """The generator, the controller and the plant, each in a process of its own (as `ros2 run`
     starts them), in that order; with ``pin``, plant and controller on different cores."""
@@ -503,30 +516,15 @@ def run_processes(
                 default=str,
             )
             info.close()
-            rec_args = [
-                "-p",
-                f"output:={os.path.abspath(record)}",
-                "-p",
-                f"force:={'true' if force else 'false'}",
-                "-p",
-                f"compression:={compression}",
-                "-p",
-                f"loop_rate_hz:={cfg.rate_hz!r}",
-                "-p",
-                f"config_file:={path}",
-                "-p",
-                f"run_info_file:={info.name}",
-            ]
-            procs["recorder"] = spawn_node(
-                [
-                    sys.executable,
-                    "-m",
-                    "piezo_scanner.ros.recorder_node",
-                    "--ros-args",
-                    *ns_args,
-                    *rec_args,
-                ]
-            )
+            rec_params = {
+                "output": os.path.abspath(record),
+                "force": bool(force),
+                "compression": compression,
+                "loop_rate_hz": float(cfg.rate_hz),
+                "config_file": path,
+                "run_info_file": info.name,
+            }
+            procs["recorder"] = spawn_node(recorder_command(rec_params, ns_args))
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):

@@ -28,10 +28,11 @@ SERVICE_PERIOD_S = 0.05
 # A listener of the per-sample topics in a process of its own (the collector of `run --processes`,
 # the recorder) takes its messages in batches: it sleeps this long after each turn that took some,
 # so it wakes ~100 times a second instead of twice a sample. Each wake-up takes a core from the loop
-# for as long as a hop; the queues (20,000 samples) hold the batch many times over. Measured with
-# `run --processes` (1 s simulated, medians of 3): 5,400 samples/s taking each message as it came,
-# 8,200 with 2 ms, 9,600 with 10 ms. A listener composed with the loop (the recorder of `run
-# --out`) is not waited on at all: its ``batched_subs()`` are drained every TAKE_BATCH_S.
+# for as long as a hop; the queues (keep-all, the recorder's queue_depth) hold the batch many times
+# over. Measured with `run --processes` (1 s simulated, medians of 3): 5,400 samples/s taking each
+# message as it came, 8,200 with 2 ms, 9,600 with 10 ms. A listener composed with the loop (the
+# recorder of `run --out`) is not waited on at all: its ``batched_subs()`` are drained every
+# TAKE_BATCH_S.
 TAKE_BATCH_S = 0.01
 POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' poll (timeouts)
 
