@@ -514,10 +514,14 @@ def test_two_graphs_in_one_namespace_say_so_within_seconds():
             "plant_emulator", "publishers on '/g3/measurement'"
         )
         assert took < 10, took  # (process start-up included: about 2 s)
-        # a while later, every loop node that is not finished is in a named fault
-        tester.spin_until(lambda: time.monotonic() - t0 > 4, 10, "4 s")
+        # a while later, every loop node that is not finished is in a named fault: the statuses of
+        # 2 to 4 s after both roles reported (counted from then, not from the start of the second
+        # graph, whose three processes can take 5 s to start on a loaded machine, which left the
+        # window empty)
+        t_seen = time.monotonic()
+        tester.spin_until(lambda: time.monotonic() - t_seen > 2, 10, "2 s")
         later = len(tester.status_log)
-        tester.spin_until(lambda: time.monotonic() - t0 > 6, 10, "6 s")
+        tester.spin_until(lambda: time.monotonic() - t_seen > 4, 10, "4 s")
         recent = [
             s for s in tester.status_log[later:] if s.node in ("plant_emulator", "pvpf_controller")
         ]
