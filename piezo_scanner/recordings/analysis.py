@@ -28,6 +28,51 @@ def _gap_text(gaps: dict) -> str:
     return "; ".join(parts)
 
 
+def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturated: int) -> None:
+    """The metrics of each regime (controller and scan as set, :mod:`.regimes`) into
+    ``metrics["regimes"]``, and a ``warning`` when the run mixes more than one: the figures over
+    the whole run then mix them."""
+    from piezo_scanner.instrument.scan_params import spec_from_params
+    from piezo_scanner.instrument.simulator import settle_time_s
+    from piezo_scanner.recordings.regimes import find_regimes
+
+    regimes = find_regimes(rec, cfg, ov, smp.n)
+    out = []
+    for r in regimes:
+        lo, hi = max(a, r["first_sample"]), min(b, r["last_sample"] + 1)
+        if hi <= lo:
+            continue
+        spec = spec_from_params(r["overrides"])
+        entry = {k: r[k] for k in ("first_sample", "last_sample", "started_by", "changed")}
+        entry["first_sample"], entry["last_sample"] = lo, hi - 1
+        if hi - lo >= int(round(cfg.rate_hz / spec.frequency_hz)):
+            # the transient of the switch (or of the start) settles first
+            settle = max(0.0, settle_time_s(cfg, spec) - (lo - r["first_sample"]) / cfg.rate_hz)
+            m = scan_metrics(
+                smp.m[lo:hi, 2],
+                smp.desired_dx[lo:hi],
+                smp.u[lo:hi, 0],
+                cfg.rate_hz,
+                spec.frequency_hz,
+                settle,
+                saturated,
+                spec.waveform,
+            )
+            entry["tracking"] = m["tracking"]
+            entry["harmonics_db"] = m["harmonics_db"]
+            entry["window"] = m["window"]
+        out.append(entry)
+    metrics["regimes"] = out
+    if len(out) > 1:
+        what = "; ".join(
+            f"samples {e['first_sample']}-{e['last_sample']}: {e['started_by']}" for e in out
+        )
+        metrics["warning"] = (
+            f"the run mixes {len(out)} regimes ({what}): the figures over the whole run mix them; "
+            "each regime's are under 'regimes'"
+        )
+
+
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 
@@ -77,6 +122,8 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
             spec.waveform,
             linear_dx(cfg, u) if a == 0 else None,
         )
+    if "tracking" in metrics:
+        _per_regime(metrics, rec, cfg, ov, smp, a, b, saturated)
     meta = rec.metadata.get("piezo_scanner.recording", {})
     metrics["messages"] = rec.counts
     metrics["gaps"] = meta.get("gaps", {}) if not rec.recovered else "unknown: recovered file"

@@ -195,6 +195,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
                             "rejected_index",
                             "timeouts",
                             "real_time_factor",
+                            "controller_enabled",
+                            "controller_switch_sample",
                         )
                     }
                 )
@@ -284,6 +286,14 @@ def recorded_setup(rec, path: str):
         ov.setdefault("controller.shift_rad_s", spec.get("shift_rad_s", 2000.0))
         ov.setdefault("perturb", spec.get("perturb", 1.0))
         where = "offline run"
+    elif "plant_emulator" in _learnt(rec):
+        from piezo_scanner.recordings.regimes import overrides_from_nodes
+
+        nodes = _learnt(rec)
+        params = nodes["plant_emulator"]
+        for k, v in overrides_from_nodes(nodes).items():
+            ov.setdefault(k, v)
+        where = "learnt from the graph (the nodes' parameters)"
     else:
         from piezo_scanner.core.config import load_params, resolve_config
 
@@ -293,6 +303,12 @@ def recorded_setup(rec, path: str):
         )
     cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)))
     return cfg, ov, where
+
+
+def _learnt(rec) -> dict:
+    from piezo_scanner.recordings.regimes import initial_parameters
+
+    return initial_parameters(rec)
 
 
 def _limits_of(meta: dict, path: str):

@@ -1,0 +1,153 @@
+"""The regimes of a recorded run: stretches of samples over which the controller and the scan stayed
+as they were set.
+
+A run changes regime when the controller is switched on or off (``controller.enabled``) or the
+scan is changed (``scan.*``, ``ros2 param set`` on the generator) while it runs. The boundaries
+are exact:
+
+* a controller switch at the sample its status reports (``controller_switch_sample``, the sample
+  boundary at which the loop took it);
+* a scan change at the first reference block that differs from what the previous scan gives: the
+  generator applies a change from its next block on, and a block depends on its index and the scan
+  alone (:class:`piezo_scanner.instrument.simulator.ReferenceGenerator`), so the recorded blocks are
+  compared with the old scan's from the block the recorder received after the change
+  (``first_block_after``, a few blocks earlier to be safe).
+
+The changes come from the recorder's ``piezo_scanner.graph`` metadata (parameter events,
+:mod:`piezo_scanner.ros.graph_watch`) and from the recorded status.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+REGIME_PREFIXES = ("scan.", "controller.")
+SEARCH_BACK_BLOCKS = 3  # blocks before first_block_after searched for the boundary
+
+
+def graph_metadata(rec) -> dict:
+    """The recorder's ``piezo_scanner.graph`` record: node parameters and parameter events."""
+    return rec.metadata.get("piezo_scanner.graph", {}) or {}
+
+
+def initial_parameters(rec) -> dict:
+    """node short name -> the parameters the node started with, as the recorder learnt them from
+    the graph: its first parameter snapshot, with the values it declared where the recorder heard
+    them (a declaration is the start value; a snapshot may follow a change)."""
+    out = {}
+    for full, d in (graph_metadata(rec).get("node_parameters") or {}).items():
+        values = dict((d.get("snapshots") or [{}])[0].get("parameters", {}))
+        values.update(d.get("declared") or {})
+        if values:
+            out[full.rsplit("/", 1)[-1]] = dict(values)
+    return out
+
+
+def overrides_from_nodes(nodes: dict) -> dict:
+    """The run's overrides (scan.*, controller.*, perturb, max_samples) from the nodes'
+    parameters: the scan from the generator, the controller's state from the controller, the
+    perturbation from the plant."""
+    ov = {}
+    for name, keys in (
+        ("plant_emulator", ("perturb", "max_samples")),
+        ("raster_generator", REGIME_PREFIXES),
+        ("pvpf_controller", ("controller.",)),
+    ):
+        for k, v in nodes.get(name, {}).items():
+            if any(k == p or (p.endswith(".") and k.startswith(p)) for p in keys):
+                ov[k] = v
+    return ov
+
+
+def _controller_switches(rec) -> list[tuple[int, bool]]:
+    """(sample, enabled) of every controller switch the controller's status reports."""
+    seen = {}
+    for s in rec.status:
+        if s.get("node", "").endswith("pvpf_controller") and s.get("controller_switch_sample"):
+            seen[int(s["controller_switch_sample"])] = bool(s["controller_enabled"])
+    return sorted(seen.items())
+
+
+def _blocks_equal(rec, gen, start: int) -> bool:
+    x, y, desired = rec.reference[start]
+    rx, ry, _, dd = gen.block(start, len(x))
+    return bool(
+        np.allclose(x, rx, rtol=1e-9, atol=1e-12)
+        and np.allclose(y, ry, rtol=1e-9, atol=1e-12)
+        and np.allclose(desired, dd, rtol=1e-9, atol=1e-18)
+    )
+
+
+def _scan_boundary(rec, cfg, spec_old, event: dict, after: int) -> int | None:
+    """The first block start at or after ``after`` (and near the event) whose recorded reference
+    differs from the old scan's: where the change took effect."""
+    from piezo_scanner.instrument.simulator import ReferenceGenerator
+
+    starts = sorted(k for k in rec.reference if k >= after)
+    if not starts:
+        return None
+    hint = event.get("first_block_after")
+    if hint is None:
+        hint = event.get("sample_seen", after)
+    i0 = max(
+        0, next((i for i, k in enumerate(starts) if k >= hint), len(starts)) - SEARCH_BACK_BLOCKS
+    )
+    gen = ReferenceGenerator(cfg, spec_old)
+    for k in starts[i0:]:
+        if not _blocks_equal(rec, gen, k):
+            return k
+    return None
+
+
+def find_regimes(rec, cfg, ov: dict, n: int) -> list[dict]:
+    """The regimes of samples 0 .. n - 1: [{"first_sample", "last_sample", "overrides", "changed"}]
+    in order; one regime when nothing was changed while the run went."""
+    from piezo_scanner.instrument.scan_params import spec_from_params
+
+    changes: list[tuple[int, dict, str]] = []  # (sample, new values, what)
+    switches = _controller_switches(rec)
+    for k, on in switches:
+        changes.append((k, {"controller.enabled": on}, f"controller {'on' if on else 'off'}"))
+    events = graph_metadata(rec).get("parameter_events") or []
+    if (
+        not switches
+    ):  # no controller status recorded: the event's sample, to within the recorder's lag
+        for e in events:
+            if e.get("node", "").endswith("pvpf_controller") and "controller.enabled" in e.get(
+                "changed", {}
+            ):
+                on = bool(e["changed"]["controller.enabled"])
+                changes.append(
+                    (int(e.get("sample_seen", 0)) + 1, {"controller.enabled": on}, "controller")
+                )
+    current = dict(ov)
+    after = 0
+    for e in events:
+        if not e.get("node", "").endswith("raster_generator"):
+            continue
+        new = {k: v for k, v in e.get("changed", {}).items() if k.startswith("scan.")}
+        if not new:
+            continue
+        spec_old = spec_from_params(current)
+        start = spec_from_params(ov)
+        spec_old.frame_s, spec_old.controller = start.frame_s, start.controller
+        k = _scan_boundary(rec, cfg, spec_old, e, after)
+        current.update(new)
+        if k is not None:
+            changes.append((k, new, ", ".join(f"{a}={b}" for a, b in new.items())))
+            after = k
+    changes.sort(key=lambda c: c[0])
+    base = {"controller.enabled": True, **ov}
+    out = [{"first_sample": 0, "overrides": dict(base), "started_by": "start"}]
+    for k, new, what in changes:
+        k = min(max(k, 0), n)
+        if all(out[-1]["overrides"].get(a) == b for a, b in new.items()):
+            continue  # no change
+        if k > out[-1]["first_sample"]:
+            out.append({"first_sample": k, "overrides": dict(out[-1]["overrides"])})
+        out[-1]["overrides"].update(new)
+        out[-1]["started_by"] = what
+    for r, nxt in zip(out, out[1:] + [{"first_sample": n}]):
+        r["last_sample"] = nxt["first_sample"] - 1
+        r["changed"] = {key: v for key, v in r["overrides"].items() if base.get(key) != v}
+    return [r for r in out if r["last_sample"] >= r["first_sample"]]
