@@ -117,9 +117,11 @@ def find_regimes(rec, cfg, ov: dict, n: int) -> list[dict]:
                 "changed", {}
             ):
                 on = bool(e["changed"]["controller.enabled"])
-                changes.append(
-                    (int(e.get("sample_seen", 0)) + 1, {"controller.enabled": on}, "controller")
+                what = (
+                    f"controller {'on' if on else 'off'} (from its parameter event: to within "
+                    "the recorder's lag)"
                 )
+                changes.append((int(e.get("sample_seen", 0)) + 1, {"controller.enabled": on}, what))
     current = dict(ov)
     after = 0
     for e in events:
