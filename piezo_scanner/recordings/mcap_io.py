@@ -3,15 +3,22 @@
 * Schemas: encoding ``ros2msg``, the type's ``.msg`` text, then each nested type after a line of 80
   ``=`` and ``MSG: pkg/Type`` (as rosbag2 writes them). The ``.msg`` files are found in the share/
   directories of the ROS prefixes (the venv, AMENT_PREFIX_PATH) or in this checkout's msg_defs/.
-* Channels: message encoding ``cdr``, metadata ``offered_qos_profiles`` (rosbag2's YAML).
-* Messages: ``publish_time`` is the simulated stamp of the sample, ``log_time`` the wall-clock time
-  (ns since the epoch) at which the recorder received it.
+* Channels: message encoding ``cdr``, metadata ``offered_qos_profiles`` (rosbag2's YAML) and
+  ``topic_type_hash`` (the type's RIHS01 hash, :func:`type_hash`), as rosbag2's MCAP storage plugin
+  writes them on Jazzy.
+* Metadata record ``rosbag2``: key ``serialized_metadata``, the YAML of rosbag2's BagMetadata
+  (version 9; :func:`bag_metadata_yaml`), which ``ros2 bag info`` and ``ros2 bag reindex`` read.
+* Messages: ``publish_time`` is the simulated stamp of the sample, ``log_time`` the time the
+  recorder gives it (its parameter ``log_time``: the wall-clock receive time, ns since the epoch, or
+  the simulated stamp).
 * The file is opened unbuffered: every finished chunk is on disk, so a file whose writer was killed
   can be read up to its last complete chunk (:func:`iter_raw` with ``recover=True``).
 """
 
 from __future__ import annotations
 
+import functools
+import json
 import os
 import re
 import struct
@@ -43,6 +50,7 @@ _BUILTIN = {
 
 
 def _msg_dirs() -> list[str]:
+    """The share/ directories of the ROS prefixes (the venv, AMENT_PREFIX_PATH), then msg_defs/."""
     dirs = [os.path.join(sys.prefix, "share")]
     dirs += [
         os.path.join(p, "share")
@@ -102,17 +110,93 @@ def schema_text(type_name: str) -> str:
 
 
 def qos_yaml(reliable: bool, transient_local: bool, depth: int, keep_all: bool = False) -> str:
-    """rosbag2's offered_qos_profiles text for one publisher (history 1 = keep last, 2 = keep all;
-    a keep-all profile has depth 0)."""
+    """rosbag2's offered_qos_profiles text for one publisher, in the form of its metadata version 9
+    (Jazzy: policies by name, an infinite duration as sec 9223372036, nsec 854775807; a keep-all
+    profile has depth 0)."""
+    inf = "    sec: 9223372036\n    nsec: 854775807\n"
     return (
-        f"- history: {2 if keep_all else 1}\n  depth: {0 if keep_all else depth}\n"
-        f"  reliability: {1 if reliable else 2}\n"
-        f"  durability: {1 if transient_local else 2}\n"
-        "  deadline:\n    sec: 2147483647\n    nsec: 4294967295\n"
-        "  lifespan:\n    sec: 2147483647\n    nsec: 4294967295\n"
-        "  liveliness: 1\n  liveliness_lease_duration:\n    sec: 2147483647\n    nsec: 4294967295\n"
-        "  avoid_ros_namespace_conventions: false\n"
+        f"- history: {'keep_all' if keep_all else 'keep_last'}\n"
+        f"  depth: {0 if keep_all else depth}\n"
+        f"  reliability: {'reliable' if reliable else 'best_effort'}\n"
+        f"  durability: {'transient_local' if transient_local else 'volatile'}\n"
+        f"  deadline:\n{inf}  lifespan:\n{inf}  liveliness: automatic\n"
+        f"  liveliness_lease_duration:\n{inf}  avoid_ros_namespace_conventions: false\n"
     )
+
+
+@functools.lru_cache(maxsize=None)
+def type_hash(type_name: str) -> str:
+    """The RIHS01 type hash ('RIHS01_' and 64 hex digits, REP 2011) of 'pkg/msg/Type' (or
+    'pkg/Type'), read from the type description ``pkg/msg/Type.json`` that rosidl generates next to
+    the .msg file; "" where no such file is found (rosbag2 writes "" for a type without a hash)."""
+    pkg, _, name = type_name.replace("/msg/", "/").partition("/")
+    full = f"{pkg}/msg/{name}"
+    for d in _msg_dirs():
+        path = os.path.join(d, pkg, "msg", f"{name}.json")
+        if os.path.exists(path):
+            with open(path, encoding="utf-8") as fh:
+                hashes = json.load(fh).get("type_hashes", [])
+            for h in hashes:
+                if h.get("type_name") == full:
+                    return h["hash_string"]
+    return ""
+
+
+_PLAIN = re.compile(r"[A-Za-z_/][A-Za-z0-9_/.\-]*")
+_YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null"}
+
+
+def _scalar(text: str) -> str:
+    """A YAML scalar for ``text``: plain where that reads back as the same string, else quoted."""
+    if _PLAIN.fullmatch(text) and text.lower() not in _YAML_WORDS:
+        return text
+    return json.dumps(text)  # a JSON string is a YAML double-quoted scalar
+
+
+def bag_metadata_yaml(
+    file_name: str,
+    topics: list[tuple[str, str, str, str, int]],
+    start_ns: int | None,
+    end_ns: int,
+    ros_distro: str = "jazzy",
+) -> str:
+    """The YAML of rosbag2's BagMetadata, version 9 (rosbag2_storage/yaml.hpp on Jazzy), for one
+    MCAP file ``file_name`` holding ``topics``: (name, 'pkg/msg/Type', offered_qos_profiles text,
+    type hash, message count) each. ``start_ns``, ``end_ns``: the first and last log time, ns
+    (``start_ns`` None: no message; rosbag2 then writes the largest int64 and a duration of 0)."""
+    start = 2**63 - 1 if start_ns is None else start_ns
+    duration = 0 if start_ns is None else end_ns - start_ns
+    n = sum(t[4] for t in topics)
+    lines = [
+        "version: 9",
+        "storage_identifier: mcap",
+        f"duration:\n  nanoseconds: {duration}",
+        f"starting_time:\n  nanoseconds_since_epoch: {start}",
+        f"message_count: {n}",
+        "topics_with_message_count:" + ("" if topics else "\n  []"),
+    ]
+    for name, type_name, qos, hash_, count in topics:
+        profiles = "".join(f"\n        {q}" for q in qos.rstrip("\n").splitlines())
+        lines += [
+            f"  - topic_metadata:\n      name: {_scalar(name)}",
+            f"      type: {_scalar(type_name)}",
+            "      serialization_format: cdr",
+            "      offered_qos_profiles:" + (profiles if profiles else " []"),
+            f"      type_description_hash: {_scalar(hash_)}",
+            f"    message_count: {count}",
+        ]
+    lines += [
+        'compression_format: ""',
+        'compression_mode: ""',
+        f"relative_file_paths:\n  - {_scalar(file_name)}",
+        f"files:\n  - path: {_scalar(file_name)}",
+        f"    starting_time:\n      nanoseconds_since_epoch: {start}",
+        f"    duration:\n      nanoseconds: {duration}",
+        f"    message_count: {n}",
+        "custom_data: ~",
+        f"ros_distro: {_scalar(ros_distro)}",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 class _DirectFile:
@@ -216,8 +300,9 @@ class McapWriter:
 
     def add_topic(self, topic: str, type_name: str, qos: str) -> int:
         """The channel id of ``topic``: registered on first call, with message encoding cdr, the
-        ros2msg schema of ``type_name`` (registered once per type) and ``qos`` (see
-        :func:`qos_yaml`) as offered_qos_profiles; a topic already added keeps its channel.
+        ros2msg schema of ``type_name`` (registered once per type), ``qos`` (see :func:`qos_yaml`)
+        as offered_qos_profiles and the type's hash as topic_type_hash; a topic already added keeps
+        its channel.
         """
         from mcap.records import Channel, Schema
 
@@ -239,7 +324,7 @@ class McapWriter:
             topic=topic,
             message_encoding="cdr",
             schema_id=self._schemas[type_name].id,
-            metadata={"offered_qos_profiles": qos},
+            metadata={"offered_qos_profiles": qos, "topic_type_hash": type_hash(type_name)},
         )
         channel.write(self._rb)
         self._flush()
@@ -252,8 +337,8 @@ class McapWriter:
         self, channel: int, data: bytes, log_time_ns: int, publish_time_ns: int, sequence: int = 0
     ) -> None:
         """Append one CDR message to ``channel``: ``publish_time_ns`` the sample's simulated
-        stamp, ns; ``log_time_ns`` the recorder's wall-clock receive time, ns since the epoch
-        (written offline: the simulated time too).
+        stamp, ns; ``log_time_ns`` the recorder's wall-clock receive time, ns since the epoch, or
+        the simulated stamp (the recorder's ``log_time`` simulated; written offline).
         """
         chunk = self._chunk
         index = self._index.get(channel)
@@ -340,9 +425,28 @@ class McapWriter:
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
         self._n_metadata += 1
 
+    def rosbag2_yaml(self) -> str:
+        """The ``serialized_metadata`` of the ``rosbag2`` record: the topics with the messages
+        written so far (those of finished chunks), the first and last log time."""
+        names = {sc.id: sc.name for sc in self._schemas.values()}
+        topics = [
+            (
+                ch.topic,
+                names[ch.schema_id],
+                ch.metadata["offered_qos_profiles"],
+                ch.metadata["topic_type_hash"],
+                self._counts[cid],
+            )
+            for cid, ch in self._channel_records.items()
+        ]
+        distro = os.environ.get("ROS_DISTRO") or "jazzy"
+        return bag_metadata_yaml(
+            os.path.basename(self.path), topics, self._t_min, self._t_max, distro
+        )
+
     def finish(self) -> None:
-        """Write the last chunk, the summary and footer and close the file; a second call does
-        nothing."""
+        """Write the last chunk, the ``rosbag2`` metadata record, the summary and footer and close
+        the file; a second call does nothing."""
         from mcap.data_stream import RecordBuilder
         from mcap.opcode import Opcode
         from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
@@ -350,6 +454,7 @@ class McapWriter:
         if self.closed:
             return
         self._finish_chunk()
+        self.metadata("rosbag2", {"serialized_metadata": self.rosbag2_yaml()})
         DataEnd(data_section_crc=0).write(self._rb)
         self._flush()
         summary_start = self._fh.tell()

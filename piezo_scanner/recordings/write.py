@@ -2,8 +2,9 @@
 
 * ``.mcap``: the same topics and file layout as the recorder writes from the graph (``/drive``,
   ``/measurement``, ``/reference`` blocks of 1000 samples), through
-  :class:`piezo_scanner.recordings.mcap_io.McapWriter`; ``log_time`` is the simulated time too
-  (there is no receive time offline).
+  :class:`piezo_scanner.recordings.mcap_io.McapWriter` (with the ``rosbag2`` record and the type
+  hashes); ``log_time`` is the simulated time too (there is no receive time offline), as the
+  recorder writes it with ``log_time: simulated``.
 * ``.npz``: arrays ``t, r, u, V, d, desired_dx_m`` (s, drive unit, drive unit, V, m, m) and a JSON
   string ``meta`` (the scan, the config parameters, the metrics).
 """
@@ -113,7 +114,7 @@ def _save_mcap(
             "rate_hz": json.dumps(rate_hz),
             "package_version": json.dumps(__version__),
             "source": json.dumps("offline simulator"),
-            "log_time": json.dumps("offline: the simulated time"),
+            "log_time": json.dumps("simulated: the simulated stamp, ns (offline: no receive time)"),
             "publish_time": json.dumps("simulated time, ns"),
         },
     )

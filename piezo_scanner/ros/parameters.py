@@ -42,6 +42,15 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         86400.0,
         True,
     ),
+    "log_time": (
+        "wall | simulated: recorder: the log time of each message (ros2 bag play paces by it). "
+        "wall: the recorder's wall-clock receive time, ns since the Unix epoch (the pace the graph "
+        "ran); simulated: the message's simulated stamp, ns (a reference block: its first sample's "
+        "time), as a use_sim_time recorder stamps it (the instrument's real pace)",
+        None,
+        None,
+        True,
+    ),
     "queue_depth": (
         "recorder: the depth of its queue of each per-sample topic, messages (2,000,000: 100 s of "
         "samples at 20 kHz). Fast DDS stores and acknowledges what arrives as it arrives, so a "
@@ -215,12 +224,14 @@ RECORDER_DEFAULTS = {
     "topics": ["drive", "measurement", "reference", "status", "clock"],
     "compression": "zstd",
     "chunk_size": 1 << 20,
+    "log_time": "wall",
     "queue_depth": 2_000_000,
     "loop_rate_hz": 20000.0,
     "config_file": "",
     "run_info": "",
     "run_info_file": "",
 }
+LOG_TIMES = ("wall", "simulated")  # the recorder's log_time choices
 REPLAY_DEFAULTS = {
     "file": "",
     "rate": 1.0,

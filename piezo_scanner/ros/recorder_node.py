@@ -32,7 +32,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from piezo_scanner import __version__
-from piezo_scanner.ros.parameters import RECORDER_DEFAULTS
+from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
 from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
 from piezo_scanner.ros.ros_io import (
@@ -72,6 +72,11 @@ def _type_name(msg_type) -> str:
     return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
 
 
+LOG_TIME_TEXT = {  # the recording's 'log_time' entry for each choice of the parameter
+    "wall": "wall: the wall-clock receive time of the recorder, ns since the Unix epoch",
+    "simulated": "simulated: the message's simulated stamp, ns (a reference block: its first "
+    "sample's time)",
+}
 BY_TYPE = {
     _type_name(t): (t, q, o) for t, q, o in KNOWN.values()
 }  # each of our types: its QoS and stamp offset
@@ -110,6 +115,10 @@ class Recorder(Node):
         )
         p = declare_all(self, dict(RECORDER_DEFAULTS))
         self.params = p
+        from piezo_scanner.core.config import get_choice
+
+        get_choice(p, "log_time", LOG_TIMES)
+        self.newest_sim_ns = [0]  # the newest simulated stamp seen (log_time simulated), ns
         unknown = [t for t in p["topics"] if known(t) is None]
         if unknown:
             from piezo_scanner.core.errors import ConfigError
@@ -169,6 +178,8 @@ class Recorder(Node):
                     self._subscribe(name, *BY_TYPE[t])
 
     def _handler(self, topic, cid, off):
+        """The writer of a topic's messages: log time the receive wall time or (log_time
+        simulated) the message's simulated stamp, chosen here once."""
         counts, writer, check = self.counts, self.writer, self.checks.get(topic)
 
         def on_bytes(data: bytes) -> None:
@@ -184,7 +195,23 @@ class Recorder(Node):
             if check is not None:
                 check.see(SAMPLE.unpack_from(data, 4)[0])
 
-        return on_bytes
+        newest = self.newest_sim_ns
+
+        def on_bytes_simulated(data: bytes) -> None:
+            if off is not None:
+                sec, ns = TIME.unpack_from(data, off)
+                pub = sec * 1_000_000_000 + ns
+                if pub > newest[0]:
+                    newest[0] = pub
+            else:  # a reference block: its first sample's time
+                m = deserialize_message(data, ReferenceBlock)
+                pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else newest[0]
+            writer.write(cid, data, pub, pub, counts[topic] & 0xFFFFFFFF)
+            counts[topic] += 1
+            if check is not None:
+                check.see(SAMPLE.unpack_from(data, 4)[0])
+
+        return on_bytes_simulated if self.params["log_time"] == "simulated" else on_bytes
 
     # Composed with the loop in one thread (`run --out`), the recorder is not waited on: the loop
     # drains its subscriptions every TAKE_BATCH_S (spin.spin_nodes), so that a sample costs the loop
@@ -214,7 +241,7 @@ class Recorder(Node):
             "samples": {t: c.next for t, c in self.checks.items()},
             "rate_hz": self.rate,
             "package_version": __version__,
-            "log_time": "wall-clock receive time of the recorder, ns since the Unix epoch",
+            "log_time": LOG_TIME_TEXT[self.params["log_time"]],
             "publish_time": "simulated time of the sample (its stamp), ns",
         }
 
