@@ -64,9 +64,34 @@ class Listener:
                 ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
             ),
         ]
-        self.loop = RawLoop(
-            self.ctx, [(subs[0], self.on_drive), (subs[1], self.on_meas), (subs[2], self.on_status)]
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.diagnostics = []  # (name, level, message, key values) as heard on /diagnostics
+        subs.append(
+            self.node.create_subscription(
+                DiagnosticArray, "/diagnostics", lambda b: None, 10, raw=True
+            )
         )
+        self.loop = RawLoop(
+            self.ctx,
+            [
+                (subs[0], self.on_drive),
+                (subs[1], self.on_meas),
+                (subs[2], self.on_status),
+                (subs[3], self.on_diagnostics),
+            ],
+        )
+
+    def on_diagnostics(self, b):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        for st in deserialize_message(b, DiagnosticArray).status:
+            values = {kv.key: kv.value for kv in st.values}
+            self.diagnostics.append((st.name, ord(st.level), st.message, values))
+
+    def last_diagnostics(self, node):
+        """The newest /diagnostics status of ``node`` (its name in the graph's namespace)."""
+        return next((d for d in reversed(self.diagnostics) if d[0].endswith("/" + node)), None)
 
     def on_drive(self, b):
         f = wire.unpack_drive(b)
@@ -265,6 +290,16 @@ def test_a_node_killed_and_started_again_rejoins_the_loop(graph, victim):
     assert t.newest() == n - 1
     # after the join: one drive per sample again
     assert all(t.drives[k] <= 1 for k in range(gap_at + 1000, n))
+    # /diagnostics said the same: an error naming the fault while it lasted, then a warning that
+    # names it as ended
+    ours = [d for d in t.diagnostics if d[0] == f"piezo_scanner: /{watcher}"]
+    assert any(lvl == 2 and fault in text for _, lvl, text, _ in ours), ours[-3:]
+    t.spin_until(
+        lambda: t.last_diagnostics(watcher)[2].startswith("finished"), 10, "final diagnostics"
+    )
+    name, level, text, values = t.last_diagnostics(watcher)
+    assert level == 1 and f"ended: {fault}" in text, (level, text)
+    assert values["mode"] == "finished" and int(values["sample"]) == n - 1
 
 
 def _count_in(lines, what):

@@ -194,10 +194,20 @@ def _recorder_with_publisher(ros, tmp_path, n, sig):
             "the recorder's subscription",
             interval_s=0.05,
         )
+        from piezo_scanner.ros.ros_io import RCLError
+
         for k in range(n):
-            pub.publish(
-                wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0)
-            )
+            data = wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0)
+            # a keep-all writer whose history is full of unacknowledged samples refuses after its
+            # blocking time (on a loaded machine): publish again, as the graph's publishers do
+            for _ in range(100):
+                try:
+                    pub.publish(data)
+                    break
+                except RCLError:
+                    time.sleep(0.01)
+            else:
+                raise AssertionError(f"the recorder acknowledged nothing for 1 s at message {k}")
         from rclpy.duration import Duration
 
         assert pub.wait_for_all_acked(Duration(seconds=20))

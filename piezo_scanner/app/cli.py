@@ -867,6 +867,12 @@ def cmd_analyze(args) -> int:
     )
     if not m["parameters_from"].startswith("config"):
         print(f"  instrument parameters: {m['parameters_from']}")
+    if m.get("warning"):
+        print(f"{args.file}: warning: {m['warning']}", file=sys.stderr)
+        for r in m["regimes"]:
+            t = r.get("tracking")
+            rms = f"RMS error {t['rms_central80_pct']:.4f} %" if t else "shorter than a period"
+            print(f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}): {rms}")
     return 0
 
 

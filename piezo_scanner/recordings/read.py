@@ -44,8 +44,10 @@ class Recording:
     @property
     def real_time_factor(self) -> float:
         """Simulated time over wall time between the first and last measurement the recorder
-        received."""
-        if self.measurement_times is None:
+        received; 0 (unknown) when the log times are not the recorder's wall clock (log_time
+        simulated, an offline run)."""
+        log_time = str(self.metadata.get("piezo_scanner.recording", {}).get("log_time", "wall"))
+        if self.measurement_times is None or not log_time.startswith("wall"):
             return 0.0
         (log0, pub0), (log1, pub1) = self.measurement_times
         return (pub1 - pub0) / (log1 - log0) if log1 > log0 else 0.0

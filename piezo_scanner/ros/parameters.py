@@ -60,6 +60,14 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         100_000_000,
         True,
     ),
+    "learn_parameters": (
+        "recorder: ask every node of its namespace for its parameters (parameter services) and "
+        "record their changes (/parameter_events), so that a recording made without a params file "
+        "still says how the instrument and the scan were set (piezo-scanner analyze reads them)",
+        None,
+        None,
+        True,
+    ),
     "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
     "min_subscribers": (
@@ -221,7 +229,7 @@ RECORDER_DEFAULTS = {
     "output": "bags/recording.mcap",
     "force": False,
     "discover": False,
-    "topics": ["drive", "measurement", "reference", "status", "clock"],
+    "topics": ["drive", "measurement", "reference", "status", "clock", "/diagnostics"],
     "compression": "zstd",
     "chunk_size": 1 << 20,
     "log_time": "wall",
@@ -230,6 +238,7 @@ RECORDER_DEFAULTS = {
     "config_file": "",
     "run_info": "",
     "run_info_file": "",
+    "learn_parameters": True,
 }
 LOG_TIMES = ("wall", "simulated")  # the recorder's log_time choices
 REPLAY_DEFAULTS = {

@@ -26,6 +26,7 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (
     CLOCK_STATE_QOS,
     LEAN_PUB,
@@ -83,6 +84,7 @@ class PlantEmulator(LoopNodeMixin, Node):
             Clock, "clock", CLOCK_STATE_QOS
         )  # /clock, or <namespace>/clock
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
         self.t_created = time.monotonic()
@@ -248,6 +250,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         )
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
+        self.diagnostics.publish_status(now, msg)
 
 
 def main(args=None):

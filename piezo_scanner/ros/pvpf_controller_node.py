@@ -26,6 +26,7 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.lockstep import ControllerSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (
     LEAN_PUB,
     LEAN_SUB,
@@ -80,6 +81,7 @@ class PVPFController(LoopNodeMixin, Node):
             **LEAN_SUB,
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
@@ -209,6 +211,7 @@ class PVPFController(LoopNodeMixin, Node):
         )
         msg.rejected_index += self.malformed
         self.pub_status.publish(msg)
+        self.diagnostics.publish_status(now, msg, controller_enabled=msg.controller_enabled)
 
 
 def main(args=None):

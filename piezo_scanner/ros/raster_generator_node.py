@@ -22,6 +22,7 @@ from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params, with_full_names
 from piezo_scanner.ros.parameters import node_defaults, settable
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (
     CLOCK_STATE_QOS,
     LEAN_SUB,
@@ -62,6 +63,7 @@ class RasterGenerator(Node):
             Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True, **LEAN_SUB
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
         self.last_status = 0.0
@@ -174,10 +176,12 @@ class RasterGenerator(Node):
             mode = (
                 "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
             )
-            self.pub_status.publish(
-                fill_status(
-                    ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
-                )
+            msg = fill_status(
+                ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
+            )
+            self.pub_status.publish(msg)
+            self.diagnostics.publish_status(
+                now, msg, feedforward=self.spec.feedforward, scan_changes=len(self.switches)
             )
 
     def finish(self, wait_for_acks: bool = True) -> None:

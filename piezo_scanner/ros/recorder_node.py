@@ -27,12 +27,15 @@ import time
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from piezo_scanner import __version__
 from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
+from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
 from piezo_scanner.ros.ros_io import (
@@ -56,6 +59,9 @@ KNOWN = {
     "clock": (Clock, CLOCK_QOS, 4),
 }
 KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (replay looks it up so)
+# every node's /diagnostics (absolute, as diagnostic_updater names it: every graph of the domain)
+KNOWN["diagnostics"] = (DiagnosticArray, QoSProfile(depth=DIAGNOSTICS_DEPTH), 4)
+KNOWN["/diagnostics"] = KNOWN["diagnostics"]
 
 
 def known(topic: str):
@@ -102,6 +108,18 @@ class SampleCheck:
             self.next = k + 1
 
 
+WALL_NS = 10**17  # a stamp above this (1973 on) is wall time; below it, simulated time
+
+
+def first_block_after(reference_log, event: dict):
+    """The start sample of the first reference block the recorder received after the node made the
+    change ``event`` (its stamp when the node's clock is the wall clock, else when the event
+    arrived): where a scan change (scan.*) takes effect, since the generator applies it from its
+    next block on. None if no block came after it."""
+    t = event["stamp_ns"] if event["stamp_ns"] > WALL_NS else event["received_ns"]
+    return next((k for ns, k in sorted(reference_log) if ns > t), None)
+
+
 class Recorder(Node):
     NODE_NAME = "recorder"
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
@@ -132,8 +150,16 @@ class Recorder(Node):
         self.checks: dict[str, SampleCheck] = {}
         self.subs = []
         self.subscribed: set[str] = set()
+        self.reference_log: list[tuple[int, int]] = []  # (receive wall ns, start sample) a block
         for topic in p["topics"]:
             self._subscribe(topic, *known(topic))
+        self.watch = None
+        if p["learn_parameters"]:
+            from piezo_scanner.ros.graph_watch import GraphWatch
+
+            self.watch = GraphWatch(self, self._newest_sample, self._write_event)
+        self.diagnostics = Diagnostics(self)
+        self.last_diagnostics = -1.0e9
         self.discover = bool(p["discover"])
         self.last_discovery = 0.0
         self.t_start = time.time()
@@ -169,6 +195,25 @@ class Recorder(Node):
         self.subs.append((sub, handler))
         self.subscribed.add(full)
 
+    def _newest_sample(self) -> int:
+        return max((c.next - 1 for c in self.checks.values()), default=-1)
+
+    def _write_event(self, data: bytes) -> None:
+        """A parameter event of the graph's nodes (GraphWatch) into the file, stamped with the
+        simulated time of the newest sample seen."""
+        topic = "/parameter_events"
+        if topic not in self.writer.channels:
+            self.writer.add_topic(
+                topic, "rcl_interfaces/msg/ParameterEvent", qos_yaml(True, False, 1000)
+            )
+            self.counts.setdefault(topic, 0)
+        sim = int(max(self._newest_sample(), 0) * 1e9 / self.rate)
+        log = sim if self.params["log_time"] == "simulated" else time.time_ns()
+        self.writer.write(
+            self.writer.channels[topic], data, log, sim, self.counts[topic] & 0xFFFFFFFF
+        )
+        self.counts[topic] += 1
+
     def discover_topics(self) -> None:
         """Subscribe to every topic of the graph whose type is one of ours (namespaced graphs
         too)."""
@@ -181,6 +226,7 @@ class Recorder(Node):
         """The writer of a topic's messages: log time the receive wall time or (log_time
         simulated) the message's simulated stamp, chosen here once."""
         counts, writer, check = self.counts, self.writer, self.checks.get(topic)
+        reference_log = self.reference_log
 
         def on_bytes(data: bytes) -> None:
             now = time.time_ns()
@@ -190,6 +236,7 @@ class Recorder(Node):
             else:  # a reference block: its first sample's time
                 m = deserialize_message(data, ReferenceBlock)
                 pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else now
+                reference_log.append((now, m.start_sample))
             writer.write(cid, data, now, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:
@@ -206,6 +253,7 @@ class Recorder(Node):
             else:  # a reference block: its first sample's time
                 m = deserialize_message(data, ReferenceBlock)
                 pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else newest[0]
+                reference_log.append((time.time_ns(), m.start_sample))
             writer.write(cid, data, pub, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:
@@ -224,7 +272,27 @@ class Recorder(Node):
     def batched_subs(self):
         return list(self.subs) if self.take_in_batches else []
 
+    def publish_diagnostics(self, now: float) -> None:
+        """Its /diagnostics once a second: OK while it records, WARN once a per-sample topic has a
+        gap; key values: messages, gaps and duplicates per topic, the output file."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        self.last_diagnostics = now
+        gaps = {t: c.gaps for t, c in self.checks.items()}
+        n_gaps = sum(len(g) for g in gaps.values())
+        level = DiagnosticStatus.WARN if n_gaps else DiagnosticStatus.OK
+        text = f"recording; gaps: {n_gaps}" if n_gaps else "recording"
+        values = {f"messages {t}": n for t, n in self.counts.items()}
+        values.update({f"gaps {t}": len(g) for t, g in gaps.items()})
+        values.update({f"duplicates {t}": c.duplicates for t, c in self.checks.items()})
+        values["output"] = self.params["output"]
+        self.diagnostics.publish(now, level, text, values)
+
     def poll(self, now: float) -> None:
+        if now - self.last_diagnostics >= 1.0:
+            self.publish_diagnostics(now)
+        if self.watch is not None:
+            self.watch.poll(now)
         if self.discover and now - self.last_discovery > 0.5:
             self.last_discovery = now
             self.discover_topics()
@@ -265,6 +333,13 @@ class Recorder(Node):
         for k, v in (extra_metadata or {}).items():
             info[k] = v if isinstance(v, str) else json.dumps(v)
         self.writer.metadata("piezo_scanner.parameters", info)
+        if self.watch is not None:
+            graph = self.watch.metadata()
+            for e in graph["parameter_events"]:
+                e["first_block_after"] = first_block_after(self.reference_log, e)
+            self.writer.metadata(
+                "piezo_scanner.graph", {k: json.dumps(v) for k, v in graph.items()}
+            )
         self.writer.finish()
         gaps = sum(len(g) for g in s["gaps"].values())
         line = ", ".join(f"{t}: {n}" for t, n in s["messages"].items())

@@ -19,6 +19,7 @@ from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, RCLError, declare_all
 
 
@@ -111,6 +112,8 @@ class Replay(Node):
         self.refused = 0  # publishes a lagging keep-all reader refused (tried again)
         self.wait_started = self.wait_logged = None
         self.gave_up = False
+        self.diagnostics = Diagnostics(self)
+        self.last_diagnostics = -1.0e9
         self.get_logger().info(
             f"replaying {len(self.messages)} messages of {', '.join(topics)} at rate {p['rate']:g}"
         )
@@ -140,8 +143,30 @@ class Replay(Node):
                 f"{waited:.0f} s; wait_for_subscribers: 0 starts at once"
             )
 
+    def publish_diagnostics(self, now: float) -> None:
+        """Its /diagnostics once a second: OK while it replays or has replayed everything, WARN
+        while it waits for subscribers, ERROR when it gave up waiting."""
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        self.last_diagnostics = now
+        if self.gave_up:
+            level, text = DiagnosticStatus.ERROR, "gave up waiting for subscribers"
+        elif self.t0_wall is None:
+            level, text = DiagnosticStatus.WARN, "waiting for subscribers"
+        else:
+            level, text = DiagnosticStatus.OK, "finished" if self.done else "replaying"
+        values = {
+            "published": self.published,
+            "messages": len(self.messages),
+            "refused": self.refused,
+            "rate": self.params["rate"],
+        }
+        self.diagnostics.publish(now, level, text, values)
+
     def poll(self, now: float) -> None:
         """Publish every message whose time has come (all of them at rate 0)."""
+        if now - self.last_diagnostics >= 1.0:
+            self.publish_diagnostics(now)
         if self.done:
             return
         if self.t0_wall is None:
