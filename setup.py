@@ -30,6 +30,7 @@ NODE_EXECUTABLES = [
     'raster_generator = piezo_scanner.ros.raster_generator_node:main',
     'recorder = piezo_scanner.ros.recorder_node:main',
     'replay = piezo_scanner.ros.replay_node:main',
+    'live_view = piezo_scanner.ros.live_view_node:main',
 ]
 # ---------------------------------------------------------------------------
 

@@ -249,6 +249,16 @@ def build_parser() -> argparse.ArgumentParser:
         "..., "
         "/NS/clock); graphs in different namespaces share a domain",
     )
+    r.add_argument(
+        "--live",
+        nargs="?",
+        type=int,
+        const=8765,
+        default=None,
+        metavar="PORT",
+        help="serve the scan live to Foxglove (the live_view node, WebSocket on 127.0.0.1:PORT, "
+        "default 8765); it prints the URL and the layout to import",
+    )
     r.set_defaults(func=cmd_run)
 
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
@@ -703,6 +713,7 @@ def cmd_run(args) -> int:
         record=record,
         force=args.force,
         namespace=args.namespace,
+        live_port=args.live,
     )
     m = run.metrics
     mode = "one process per node" if args.processes else "composed in one process"

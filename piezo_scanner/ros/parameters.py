@@ -251,6 +251,61 @@ REPLAY_DEFAULTS = {
 }
 OTHER_NODE_PARAMS = tuple(dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS)))
 
+# the live view's parameters (ros/live_view_node.py): defaults and specs; loop_rate_hz has its entry
+# above
+LIVE_VIEW_DEFAULTS = {
+    "rate_hz": 1000.0,
+    "port": 8765,
+    "host": "127.0.0.1",
+    "rms_window_s": 0.025,
+    "serve_topics": ["measurement", "reference", "status"],
+    "loop_rate_hz": 20000.0,
+}
+SPECS.update(
+    {
+        "rate_hz": (
+            "live view: per-sample topics (drive, measurement) and the derived series are served "
+            "at this rate of simulated time, every (loop_rate_hz / rate_hz)-th sample, Hz; must "
+            "divide loop_rate_hz",
+            1.0,
+            1.0e6,
+            True,
+        ),
+        "port": (
+            "live view: TCP port of the Foxglove WebSocket server (0: a free port, named in the "
+            "log)",
+            0,
+            65535,
+            True,
+        ),
+        "host": (
+            "live view: address the Foxglove WebSocket server binds to (127.0.0.1: this machine "
+            "only; 0.0.0.0: every interface)",
+            None,
+            None,
+            True,
+        ),
+        "rms_window_s": (
+            "live view: the running RMS of the tracking error is over the served samples of this "
+            "much simulated time, s (0.025 s: one period of the 40 Hz scan; `run --live` sets the "
+            "scan's period)",
+            1.0e-4,
+            3600.0,
+            True,
+        ),
+        "serve_topics": (
+            "live view: the graph's topics it serves, of drive, measurement, reference, status "
+            "(measurement, reference: also the derived series); each per-sample topic adds a "
+            "reader the loop delivers every sample to, which is most of the live view's cost to "
+            "the loop: drive is left out by default",
+            None,
+            None,
+            True,
+        ),
+    }
+)
+OTHER_NODE_PARAMS += tuple(k for k in LIVE_VIEW_DEFAULTS if k not in OTHER_NODE_PARAMS)
+
 
 def takes(name: str, names) -> bool:
     """Whether the parameter ``name`` is one of ``names`` (a name ending with a dot: a prefix)."""

@@ -227,10 +227,11 @@ def run_composed(
     compression: str = "zstd",
     log_level: str | None = None,
     namespace: str | None = None,
+    live_port: int | None = None,
 ) -> GraphRun:
     """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the
-    recorder too. ``namespace``: every node's (its topics, /clock included, are relative: they
-    follow it)."""
+    recorder too; with ``live_port``, the live view serving on that port. ``namespace``: every
+    node's (its topics, /clock included, are relative: they follow it)."""
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import StopFlag, spin_nodes
@@ -250,7 +251,7 @@ def run_composed(
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
-    recorder = None
+    recorder = live = None
     interrupted = False
     t0 = time.monotonic()
     try:
@@ -272,6 +273,15 @@ def run_composed(
             )
             rec.take_in_batches = True  # drained every TAKE_BATCH_S, not waited on
             recorder = rec
+        if live_port is not None:
+            from piezo_scanner.ros.live_view_node import LiveView
+
+            live = LiveView(
+                context=ctx,
+                cli_args=node_args,
+                parameter_overrides=live_params(cfg, spec, live_port),
+            )
+            live.take_in_batches = True  # drained every TAKE_BATCH_S, not waited on
         # one thread, no hop between processes: the CPU wake-up latency request would only keep the
         # idle core spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without;
         # noise)
@@ -285,7 +295,8 @@ def run_composed(
         plant = PlantEmulator(
             context=ctx,
             cli_args=node_args,
-            parameter_overrides=params_of("plant_emulator", loop_ov),
+            parameter_overrides=params_of("plant_emulator", loop_ov)
+            + live_wait(live, loop_ov.get("min_subscribers", 1)),
         )
         ctrl = PVPFController(
             context=ctx,
@@ -295,7 +306,7 @@ def run_composed(
         gen = RasterGenerator(
             context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov)
         )
-        nodes = [plant, ctrl, gen] + ([recorder] if recorder else [])
+        nodes = [plant, ctrl, gen] + ([recorder] if recorder else []) + ([live] if live else [])
         plant.on_sample = col.on_sample
         spin_nodes(
             nodes,
@@ -310,15 +321,17 @@ def run_composed(
         stop.restore()
         wall = time.monotonic() - t0
         statuses = {}
+        if live is not None:
+            statuses["live_view"] = live.finish()
         saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
         for node in nodes:
-            if node is not recorder:
+            if node is not recorder and node is not live:
                 statuses[node.get_name()] = _status_dict(node)
         if recorder is not None:
             params = {
                 n.get_name(): {k: v for k, v in n.params.items()}
                 for n in nodes
-                if n is not recorder
+                if n is not recorder and n is not live
             }
             statuses["recorder"] = recorder.finish({"node_parameters": params})
         for node in nodes:
@@ -364,6 +377,28 @@ def _param_args(ov: dict, names) -> list[str]:
             val = val or "''"  # an empty string, in YAML (rcl refuses an empty value)
             out += ["-p", f"{k}:={val}"]
     return out
+
+
+def live_params(cfg: InstrumentConfig, spec: ScanSpec, port: int) -> list:
+    """The live view's parameters for a run of ``spec``: ``port``, the loop rate, and the running
+    RMS over one scan period."""
+    from rclpy.parameter import Parameter
+
+    return [
+        Parameter("port", value=int(port)),
+        Parameter("loop_rate_hz", value=float(cfg.rate_hz)),
+        Parameter("rms_window_s", value=min(max(1.0 / spec.frequency_hz, 1e-4), 3600.0)),
+    ]
+
+
+def live_wait(live, min_subscribers: int) -> list:
+    """The plant's min_subscribers that makes the loop wait for the ``live`` view's measurement
+    subscription too (none without a live view)."""
+    from rclpy.parameter import Parameter
+
+    if live is None or "measurement" not in live.topics:
+        return []
+    return [Parameter("min_subscribers", value=min_subscribers + 1)]
 
 
 def recorder_command(params: dict, extra_args=()) -> list[str]:
@@ -430,9 +465,11 @@ def run_processes(
     force: bool = False,
     compression: str = "zstd",
     namespace: str | None = None,
+    live_port: int | None = None,
 ) -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples.
     ``namespace``: every node process's (``-r __ns:=/NS``), and the collector's and the recorder's.
+    ``live_port``: the live view too, serving on that port.
     """
     from rclpy.node import Node
 
@@ -525,6 +562,30 @@ def run_processes(
                 "run_info_file": info.name,
             }
             procs["recorder"] = spawn_node(recorder_command(rec_params, ns_args))
+        if live_port is not None:
+            live = {q.name: q.value for q in live_params(cfg, spec, live_port)}
+            procs["live_view"] = spawn_node(
+                [
+                    sys.executable,
+                    "-m",
+                    "piezo_scanner.ros.live_view_node",
+                    "--ros-args",
+                    *ns_args,
+                    *_param_args(live, live),
+                ]
+            )
+            # its start-up (foxglove, the server) done and its measurement subscription seen before
+            # the loop's nodes start: the plant finds it with the others (min_subscribers does not
+            # count it, as it does not subscribe to drive)
+            seen = node.resolve_topic_name("measurement")
+            t_live = time.monotonic()
+            while node.count_subscribers(seen) < 2 and time.monotonic() - t_live < 30:
+                code = procs["live_view"].poll()
+                if code is not None:
+                    raise PiezoScannerError(
+                        f"node live_view exited with code {code} (see its output above)"
+                    )
+                time.sleep(0.05)
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args))
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
