@@ -132,6 +132,11 @@ apt_pkgs=()
 for tool in cmake g++ make; do
     command -v "$tool" >/dev/null 2>&1 || apt_pkgs+=("$tool")
 done
+# `ip` (iproute2) for the two-host scan over network namespaces (scripts/two_hosts.sh,
+# test/test_two_hosts.py): installed where it can be (as root), optional elsewhere.
+if ! command -v ip >/dev/null 2>&1 && [[ "$(id -u)" == 0 ]]; then
+    apt_pkgs+=(iproute2)
+fi
 # Debian's own python3 needs python3-venv for `-m venv` and python3-dev for
 # Python.h (the message build compiles a C extension).
 if ! "$PYTHON" -c 'import ensurepip, venv' >/dev/null 2>&1; then
