@@ -473,3 +473,21 @@ def test_a_sample_the_plant_drove_with_zero_is_no_missed_measurement(cfg):
         ctrl.log.active,
         ctrl.log.ended,
     )
+
+
+def test_a_first_drive_sent_late_for_its_reference_is_no_fault(cfg):
+    """The controller is up long before the first reference block: drive 0 goes out when the block
+    comes (resume), and the wait for its measurement starts then, not when the controller
+    started (there was a false 'no measurement for sample 0' fault at every start)."""
+    ctrl = make_ctrl(cfg)
+    t0 = 100.0
+    assert ctrl.start(t0) is None and ctrl.waiting_for_reference
+    assert ctrl.poll(t0 + 10 * TIMEOUT_S) is None
+    ctrl.refs.add(0, np.zeros(1000), np.zeros(1000))
+    t1 = t0 + 20 * TIMEOUT_S
+    d = ctrl.resume(t1)
+    assert d is not None and d[0] == 0
+    ctrl.poll(t1 + 0.5 * TIMEOUT_S)
+    assert not ctrl.faults and not any("fault" in e for e in ctrl.events), ctrl.events
+    ctrl.poll(t1 + 1.5 * TIMEOUT_S)  # no answer for longer than the timeout: the fault, as before
+    assert ctrl.faults and "plant not answering" in ctrl.faults[0]

@@ -579,6 +579,8 @@ class ControllerSide:
         self.last_drive = d
         self.next_drive = k + 1
         self.last_sent = now
+        if self.last_progress == -INF:  # the first drive (sent once its reference came) starts
+            self.last_progress = now  # the wait for a measurement
         if k % 4096 == 0:
             self.refs.drop_before(k - 1)
         if self.finished:
