@@ -779,6 +779,50 @@ def print_soak(r: dict) -> None:
         )
 
 
+def bench_lab(repeats: int = 5) -> dict:
+    """What a lab adds to the graph, in one run: the live view's cost to the main job
+    (benchmarks.live_cost: RTF without it, with it, and with a Foxglove client watching), and the
+    scan across two emulated hosts against one host (benchmarks.two_hosts; None with the reason
+    where network namespaces cannot be made)."""
+    from benchmarks import live_cost, two_hosts
+
+    _own_domain()
+    out = {"live": live_cost.live_cost(repeats, 1.0)}
+    reason = two_hosts.unavailable()
+    out["two_hosts"] = (
+        {"unavailable": reason}
+        if reason
+        else two_hosts.figures(duration_s=0.25, delays_us=(200, 1000), repeats=repeats)
+    )
+    return out
+
+
+def print_lab(r: dict, repeats: int) -> None:
+    print(
+        f"live view: the main job composed with the recorder, 1 s simulated, RTF medians of "
+        f"{repeats} interleaved runs"
+    )
+    for name, row in r["live"].items():
+        cost = f"  {row['cost_pct']:+5.1f} % slower" if row.get("cost_pct") else ""
+        print(f"  {name:22s} RTF {row['rtf']:5.2f}{cost}")
+    h = r["two_hosts"]
+    if "unavailable" in h:
+        print(f"two hosts: not run: {h['unavailable']}")
+        return
+    print(
+        f"two hosts (network namespaces, UDPv4, initial peers), 0.25 s simulated, RTF medians of "
+        f"{repeats}: one host (run --processes) {h['rtf_one_host']:.3f}, two hosts "
+        f"{h['rtf_two_hosts']:.3f} (x{h['rtf_two_hosts'] / h['rtf_one_host']:.2f}); samples "
+        f"{h['samples']}, complete {h['complete']}, bit for bit {h['bit_for_bit']}"
+    )
+    for d in h.get("delays", []):
+        print(
+            f"  two hosts, {d['delay_us']:g} us sleep before each drive "
+            f"({d['measured_sleep_us']:.0f} us measured): RTF {d['rtf']:.3f}, bit for bit "
+            f"{d['bit_for_bit']}"
+        )
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.bench")
     argv = sys.argv[1:] if argv is None else argv
@@ -788,7 +832,7 @@ def main(argv=None) -> int:
     if argv and argv[0] == "udp-child":
         _udp_child(argv[1], int(argv[2]), int(argv[3]))
         return 0
-    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong", "soak"])
+    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong", "soak", "lab"])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument(
         "--seconds", type=float, default=30.0, help="soak: the scan's simulated length, s"
@@ -802,6 +846,8 @@ def main(argv=None) -> int:
     )
     a = p.parse_args(argv)
     print(f"machine: {machine()}")
+    if a.what == "lab":
+        print_lab(bench_lab(max(1, a.repeats)), max(1, a.repeats))
     if a.what == "sim":
         r = bench_sim(a.repeats)
         print(f"median of {a.repeats} runs")
