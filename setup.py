@@ -5,7 +5,8 @@ Two ways it is used:
     console scripts land in .venv/bin (piezo-scanner and every node executable).
   * `colcon build --packages-select piezo_scanner`: the ROS layout under
     install/piezo_scanner/ (ament index marker, share/piezo_scanner/package.xml,
-    share/piezo_scanner/config/*.yaml, lib/piezo_scanner/<exe> for `ros2 run`).
+    share/piezo_scanner/config/: parameter files, Fast DDS profiles, the Foxglove layout;
+    lib/piezo_scanner/<exe> for `ros2 run`).
 """
 
 from glob import glob
@@ -47,7 +48,11 @@ setup(
         ('share/' + package_name, ['package.xml']),
         (
             'share/' + package_name + '/config',
-            sorted(glob(os.path.join('config', '*.yaml')) + glob(os.path.join('config', '*.xml'))),
+            sorted(
+                glob(os.path.join('config', '*.yaml'))
+                + glob(os.path.join('config', '*.xml'))
+                + glob(os.path.join('config', '*.json'))
+            ),
         ),
         ('share/' + package_name + '/launch', sorted(glob(os.path.join('launch', '*.launch.py')))),
     ],
