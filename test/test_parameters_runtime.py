@@ -83,7 +83,9 @@ def test_run_time_changes_are_bounded():
         t.spin_until(lambda: t.newest() >= 4000, 60, "4000 samples", procs)
         # 2000 V: 20,000 samples at the rails before; refused, with the parameter, the peak and the
         # rail
-        bad = t.set("raster_generator", "scan.amplitude", 2000.0)
+        # an integer, as `ros2 param set ... scan.amplitude 2000` sends it: the node's own check
+        # answers, not rclpy's type error
+        bad = t.set("raster_generator", "scan.amplitude", 2000)
         assert not bad.successful
         assert (
             bad.reason.startswith("scan.amplitude 2000 refused") and "rail 200 V" in bad.reason
@@ -99,7 +101,7 @@ def test_run_time_changes_are_bounded():
         assert t.set("plant_emulator", "timeout_s", 2.0).successful  # within the bounds: taken
         # within the rails: taken from the next block on
         published_before = max(t.blocks)
-        ok = t.set("raster_generator", "scan.amplitude", 40.0)
+        ok = t.set("raster_generator", "scan.amplitude", 40)
         assert ok.successful, ok.reason
         t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
         codes = ended_by_themselves(t, procs, 60)

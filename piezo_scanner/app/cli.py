@@ -883,7 +883,11 @@ def cmd_analyze(args) -> int:
         for r in m["regimes"]:
             t = r.get("tracking")
             rms = f"RMS error {t['rms_central80_pct']:.4f} %" if t else "shorter than a period"
-            print(f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}): {rms}")
+            on = "on" if r["controller_enabled"] else "off"
+            print(
+                f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}; "
+                f"controller {on}): {rms}"
+            )
     return 0
 
 

@@ -44,6 +44,7 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
             continue
         spec = spec_from_params(r["overrides"])
         entry = {k: r[k] for k in ("first_sample", "last_sample", "started_by", "changed")}
+        entry["controller_enabled"] = bool(r["overrides"].get("controller.enabled", True))
         entry["first_sample"], entry["last_sample"] = lo, hi - 1
         if hi - lo >= int(round(cfg.rate_hz / spec.frequency_hz)):
             # the transient of the switch (or of the start) settles first
@@ -69,7 +70,7 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
         )
         metrics["warning"] = (
             f"the run mixes {len(out)} regimes ({what}): the figures over the whole run mix them; "
-            "each regime's are under 'regimes'"
+            "each regime has its own (the regime lines; --json: 'regimes')"
         )
 
 

@@ -163,7 +163,12 @@ class Recorder(Node):
         self.discover = bool(p["discover"])
         self.last_discovery = 0.0
         self.t_start = time.time()
-        self.get_logger().info(f"recording {', '.join(p['topics'])} to {p['output']}")
+        learnt = (
+            " (and /parameter_events; the nodes' parameters through their services)"
+            if self.watch is not None
+            else ""
+        )
+        self.get_logger().info(f"recording {', '.join(p['topics'])}{learnt} to {p['output']}")
 
     def _subscribe(self, topic, msg_type, qos, off) -> None:
         full = self.resolve_topic_name(topic)

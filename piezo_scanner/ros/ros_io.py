@@ -136,6 +136,19 @@ def declare_all(node: Node, defaults: dict) -> dict:
         out[name] = p.value
         if isinstance(value, float) and isinstance(out[name], int):
             out[name] = float(out[name])
+    doubles = {n for n, v in defaults.items() if isinstance(v, float)}
+
+    def ints_to_doubles(params):
+        """`ros2 param set /node scan.amplitude 40`: 40 where 40.0 is meant, so that the node's
+        own check (naming the parameter and its range) answers instead of rclpy's type error."""
+        return [
+            Parameter(q.name, value=float(q.value))
+            if q.name in doubles and q.type_ == Parameter.Type.INTEGER
+            else q
+            for q in params
+        ]
+
+    node.add_pre_set_parameters_callback(ints_to_doubles)
     from piezo_scanner.ros.parameters import package_defaults
 
     # a params file with '/**' gives every node every key: warn only of names no node of the package

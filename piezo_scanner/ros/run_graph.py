@@ -529,7 +529,7 @@ def run_processes(
     procs = {}
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = failed = False
-    recorder_gone = False
+    recorder_gone = live_gone = False
     t0 = time.monotonic()
     try:
         if record:
@@ -614,7 +614,20 @@ def run_processes(
                         file=sys.stderr,
                         flush=True,
                     )
-                elif name != "recorder" and p.poll() is not None and p.returncode != 0:
+                elif name == "live_view" and p.poll() is not None and not live_gone:
+                    # a viewer: the scan goes on without it
+                    live_gone = True
+                    print(
+                        f"[run] the live view exited (code {p.returncode}) at sample {col.count}: "
+                        "the scan goes on without it",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                elif (
+                    name not in ("recorder", "live_view")
+                    and p.poll() is not None
+                    and p.returncode != 0
+                ):
                     raise PiezoScannerError(
                         f"node {name} exited with code {p.returncode} (see its output above)"
                     )
