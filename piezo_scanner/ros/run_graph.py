@@ -455,6 +455,13 @@ def spawn_node(cmd: list[str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True, env=child_env())
 
 
+# the processes of `run --processes` that only listen: the loop goes on when one exits
+LISTENERS = {
+    "recorder": "the loop goes on; the recording will be incomplete",
+    "live_view": "the scan goes on without it",
+}
+
+
 def run_processes(
     config: str,
     spec: ScanSpec,
@@ -529,7 +536,7 @@ def run_processes(
     procs = {}
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = failed = False
-    recorder_gone = live_gone = False
+    gone = set()  # listeners that exited
     t0 = time.monotonic()
     try:
         if record:
@@ -604,30 +611,17 @@ def run_processes(
                         f"node recorder exited with code {p.returncode} before the loop started "
                         "(see its output above)"
                     )
-                if name == "recorder" and p.poll() is not None and not recorder_gone:
-                    # a listener: the loop goes on without it, and `run` reports the short recording
-                    # at the end
-                    recorder_gone = True
+                if name in LISTENERS and p.poll() is not None and name not in gone:
+                    # a listener: the loop goes on without it (`run` reports a short recording at
+                    # the end)
+                    gone.add(name)
                     print(
-                        f"[run] the recorder exited (code {p.returncode}) at sample {col.count}: "
-                        "the loop goes on; the recording will be incomplete",
+                        f"[run] the {name.replace('_', ' ')} exited (code {p.returncode}) at "
+                        f"sample {col.count}: {LISTENERS[name]}",
                         file=sys.stderr,
                         flush=True,
                     )
-                elif name == "live_view" and p.poll() is not None and not live_gone:
-                    # a viewer: the scan goes on without it
-                    live_gone = True
-                    print(
-                        f"[run] the live view exited (code {p.returncode}) at sample {col.count}: "
-                        "the scan goes on without it",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                elif (
-                    name not in ("recorder", "live_view")
-                    and p.poll() is not None
-                    and p.returncode != 0
-                ):
+                elif name not in LISTENERS and p.poll() is not None and p.returncode != 0:
                     raise PiezoScannerError(
                         f"node {name} exited with code {p.returncode} (see its output above)"
                     )
