@@ -95,8 +95,8 @@ class GraphWatch:
 
     def _advance(self, full: str, st: dict, now: float) -> None:
         if st["stage"] == "new" or (st["stage"] != "done" and now - st["t"] > REQUEST_TIMEOUT_S):
-            if full not in self.present:
-                del self.pending[full]
+            if full not in self.present:  # gone before it answered
+                self._drop(full, st)
                 return
             if "list" not in st:
                 st["list"] = self.node.create_client(ListParameters, f"{full}/list_parameters")
@@ -123,9 +123,13 @@ class GraphWatch:
                     }
                 )
                 self.node.get_logger().info(f"parameters of {full}: {len(values)} recorded")
-            for key in ("list", "get"):
+            self._drop(full, st)
+
+    def _drop(self, full: str, st: dict) -> None:
+        for key in ("list", "get"):
+            if key in st:
                 self.node.destroy_client(st[key])
-            del self.pending[full]
+        del self.pending[full]
 
     def metadata(self) -> dict:
         """What the recorder writes to its metadata record ``piezo_scanner.graph``: for each node,
