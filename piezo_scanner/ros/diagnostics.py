@@ -13,7 +13,8 @@ domain stay apart: ``/g1/plant_emulator``), hardware_id ``piezo_scanner``:
 
 The topic is absolute, as diagnostic_updater publishes it, with its QoS (reliable, volatile, depth
 10). The stamp is the simulated time of the status. A node publishes at most one message every
-``MIN_PERIOD_S`` unless the level changes, however often its status goes out.
+``MIN_PERIOD_S`` unless its level or its mode changes (a fault, its end, the scan's end), however
+often its status goes out.
 """
 
 from __future__ import annotations
@@ -65,14 +66,16 @@ class Diagnostics:
         self.pub = node.create_publisher(DiagnosticArray, TOPIC, QoSProfile(depth=DEPTH))
         self.name = f"{HARDWARE_ID}: {node.get_fully_qualified_name()}"
         self.last_t = -1.0e9
-        self.last_level = None
+        self.last = None  # the key of the last message published
 
-    def publish(self, now: float, level, message: str, values: dict, stamp=None) -> bool:
+    def publish(self, now: float, level, message: str, values: dict, stamp=None, key=None) -> bool:
         """One DiagnosticArray (``stamp``: a builtin_interfaces Time, the simulated time); False
-        when held back by MIN_PERIOD_S."""
-        if level == self.last_level and now - self.last_t < MIN_PERIOD_S:
+        when held back by MIN_PERIOD_S (the same ``key`` as the last one: by default the level and
+        the message)."""
+        key = (level, message) if key is None else key
+        if key == self.last and now - self.last_t < MIN_PERIOD_S:
             return False
-        self.last_t, self.last_level = now, level
+        self.last_t, self.last = now, key
         arr = DiagnosticArray()
         if stamp is not None:
             arr.header.stamp = stamp
@@ -85,4 +88,6 @@ class Diagnostics:
     def publish_status(self, now: float, msg, **extra) -> bool:
         """The diagnostics of a ScannerStatus just published, with ``extra`` key values."""
         level, text = level_and_message(msg.mode, msg.faults)
-        return self.publish(now, level, text, {**status_values(msg), **extra}, msg.stamp)
+        values = {**status_values(msg), **extra}
+        # held back by level and mode, not by the text (a fault's text may change each time)
+        return self.publish(now, level, text, values, msg.stamp, key=(level, msg.mode))

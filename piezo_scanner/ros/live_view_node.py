@@ -334,9 +334,13 @@ class LiveView(Node):
         return False
 
     def finish(self, wait_for_acks: bool = True) -> dict:
-        """Stop the server; the messages served per topic."""
+        """Serve what is still queued, stop the server; the messages served per topic."""
         server, self.server = getattr(self, "server", None), None
         if server is not None:
+            from piezo_scanner.ros.ros_io import take_all
+
+            for sub, handler in self.subs:
+                take_all(sub, handler)
             server.stop()
         return dict(self.served)
 
