@@ -148,8 +148,14 @@ def test_a_client_gets_every_channel_decoded_at_the_decimated_rate(ros):
 def test_run_composed_serves_and_prints_where_to_connect(capfd):
     from piezo_scanner.ros.run_graph import run_composed
 
+    # log_level info: the line is an INFO log, and rclpy's log level is the process's (an earlier
+    # run of this process may have set it to warn)
     run = run_composed(
-        "config/voltage.yaml", ScanSpec(**dict(SPEC, duration_s=0.05)), progress=False, live_port=0
+        "config/voltage.yaml",
+        ScanSpec(**dict(SPEC, duration_s=0.05)),
+        progress=False,
+        live_port=0,
+        log_level="info",
     )
     n = run.metrics["samples"]
     assert n == 1000
