@@ -53,7 +53,7 @@ from piezo_scanner.recordings.mcap_io import schema_text
 from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
 from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
 from piezo_scanner.ros.ros_io import LEAN_SUB, declare_all
-from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
+from piezo_scanner.ros.spin import BatchedListener, run_node
 
 LAYOUT_FILE = os.path.join(PACKAGE_CONFIG_DIR, "foxglove_layout.json")
 SAMPLE_TOPICS = ("drive", "measurement")  # decimated to rate_hz
@@ -152,9 +152,8 @@ class RunningRms:
         return math.sqrt(max(self.sum_sq, 0.0) / len(v))
 
 
-class LiveView(Node):
+class LiveView(BatchedListener, Node):
     NODE_NAME = "live_view"
-    TAKE_BATCH_S = TAKE_BATCH_S  # in its own process, take messages in batches
 
     def __init__(
         self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
@@ -315,16 +314,6 @@ class LiveView(Node):
                     "window_samples": len(self.rms.values),
                 }
             )
-
-    # Composed with the loop in one thread (`run --live`), the live view is not waited on: the loop
-    # drains its subscriptions every TAKE_BATCH_S (spin.spin_nodes), as the recorder's.
-    take_in_batches = False
-
-    def fast_subs(self):
-        return [] if self.take_in_batches else list(self.subs)
-
-    def batched_subs(self):
-        return list(self.subs) if self.take_in_batches else []
 
     def poll(self, now: float) -> None:
         pass

@@ -36,7 +36,7 @@ from piezo_scanner import __version__
 from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
 from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
-from piezo_scanner.ros.spin import TAKE_BATCH_S, run_node
+from piezo_scanner.ros.spin import BatchedListener, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
 from piezo_scanner.ros.ros_io import (
     CLOCK_QOS,
@@ -120,10 +120,9 @@ def first_block_after(reference_log, event: dict):
     return next((k for ns, k in sorted(reference_log) if ns > t), None)
 
 
-class Recorder(Node):
+class Recorder(BatchedListener, Node):
     NODE_NAME = "recorder"
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
-    TAKE_BATCH_S = TAKE_BATCH_S  # in its own process, take messages in batches (graph.TAKE_BATCH_S)
 
     def __init__(
         self, context=None, parameter_overrides=None, cli_args=None, name: str = NODE_NAME
@@ -265,17 +264,6 @@ class Recorder(Node):
                 check.see(SAMPLE.unpack_from(data, 4)[0])
 
         return on_bytes_simulated if self.params["log_time"] == "simulated" else on_bytes
-
-    # Composed with the loop in one thread (`run --out`), the recorder is not waited on: the loop
-    # drains its subscriptions every TAKE_BATCH_S (spin.spin_nodes), so that a sample costs the loop
-    # no wait-set entries of the recorder's; their queues (queue_depth) hold the batch many times.
-    take_in_batches = False
-
-    def fast_subs(self):
-        return [] if self.take_in_batches else list(self.subs)
-
-    def batched_subs(self):
-        return list(self.subs) if self.take_in_batches else []
 
     def publish_diagnostics(self, now: float) -> None:
         """Its /diagnostics once a second: OK while it records, WARN once a per-sample topic has a

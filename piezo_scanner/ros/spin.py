@@ -37,6 +37,24 @@ TAKE_BATCH_S = 0.01
 POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' poll (timeouts)
 
 
+class BatchedListener:
+    """A node that only listens to the per-sample topics (the recorder, the live view; its
+    subscriptions with their handlers in ``subs``). In a process of its own it is woken by them
+    (``fast_subs``, and it sleeps TAKE_BATCH_S after each turn that took some); composed with the
+    loop in one thread (``take_in_batches``) it is not waited on at all: the loop drains its
+    subscriptions every TAKE_BATCH_S (``batched_subs``), so that a sample costs the loop no wait-set
+    entries of the listener's."""
+
+    take_in_batches = False
+    TAKE_BATCH_S = TAKE_BATCH_S
+
+    def fast_subs(self):
+        return [] if self.take_in_batches else list(self.subs)
+
+    def batched_subs(self):
+        return list(self.subs) if self.take_in_batches else []
+
+
 def spin_nodes(
     nodes,
     context,
