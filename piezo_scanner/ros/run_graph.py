@@ -643,9 +643,11 @@ def run_processes(
         stop.restore()
         wall = time.monotonic() - t0
         # plant and controller end by themselves once the scan is done (after everyone has
-        # acknowledged their last messages): give them that time, as a SIGINT while a process exits
+        # acknowledged their last messages): give them that time, as a signal while a process exits
         # ends it by signal. Then the generator (it serves late joiners until stopped), the recorder
-        # last.
+        # last, each by SIGTERM: a node stops on it as on Ctrl-C, and a process still importing its
+        # modules (a run that failed at once) ends quietly, where a SIGINT would print a
+        # KeyboardInterrupt traceback.
         if not interrupted and not failed:
             for name in ("plant_emulator", "pvpf_controller"):
                 if name in procs:
@@ -656,7 +658,7 @@ def run_processes(
         for name in sorted(procs, key=lambda k: k == "recorder"):
             p = procs[name]
             if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
+                os.killpg(p.pid, signal.SIGTERM)
             if name != "recorder":
                 try:
                     p.wait(timeout=10)
