@@ -315,7 +315,10 @@ class Recorder(BatchedListener, Node):
         s = self.summary()
         self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
         cfg = self.params["config_file"]
-        info = {"config_file": cfg, "run_info": self.params["run_info"]}
+        # the path as the user would write it: relative to the working directory when under it
+        here = os.getcwd() + os.sep
+        shown = os.path.relpath(cfg) if cfg.startswith(here) else cfg
+        info = {"config_file": shown, "run_info": self.params["run_info"]}
         if self.params["run_info_file"] and os.path.exists(self.params["run_info_file"]):
             with open(self.params["run_info_file"], encoding="utf-8") as fh:
                 info["run_info"] = fh.read()
