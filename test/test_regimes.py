@@ -138,3 +138,37 @@ def test_start_values_come_from_declarations_over_a_later_snapshot():
         "scan.frequency_hz": 10.0,
         "controller.enabled": False,
     }
+
+
+def test_the_graph_watch_takes_every_queued_parameter_event_at_once(ros):
+    """A recorder started before the nodes hears one event a parameter declared (hundreds); they
+    are taken all at once at each poll, not one an executor turn, so that the changes made later in
+    the scan are not left in the queue when the recording ends (they were, on a loaded machine)."""
+    import time
+
+    from rcl_interfaces.msg import Parameter, ParameterEvent, ParameterValue
+    from rclpy.qos import qos_profile_parameter_events
+
+    from common import wait_for
+    from piezo_scanner.ros.graph_watch import GraphWatch
+
+    watcher = ros.node("watcher")
+    written = []
+    watch = GraphWatch(watcher, lambda: 0, written.append)
+    pub = ros.node("raster_generator").create_publisher(
+        ParameterEvent, "/parameter_events", qos_profile_parameter_events
+    )
+    wait_for(lambda: pub.get_subscription_count() >= 1, 10, "the watch's subscription")
+    n = 600
+    for k in range(n):
+        e = ParameterEvent(node="/raster_generator")
+        value = ParameterValue(type=3, double_value=float(k))  # PARAMETER_DOUBLE
+        p = Parameter(name=f"p{k}" if k < n - 1 else "scan.amplitude", value=value)
+        (e.changed_parameters if k == n - 1 else e.new_parameters).append(p)
+        pub.publish(e)
+    wait_for(lambda: watch.drain() == 0 and len(written) >= n, 10, "every event", interval_s=0.05)
+    time.sleep(0.2)
+    # (the node's own start-up events too: it declares use_sim_time)
+    assert watch.drain() == 0 and n <= len(written) <= n + 5
+    assert {f"p{k}" for k in range(n - 1)} <= set(watch.declared["/raster_generator"])
+    assert [e["changed"] for e in watch.events] == [{"scan.amplitude": float(n - 1)}]

@@ -19,7 +19,7 @@ from rcl_interfaces.msg import ParameterEvent
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import qos_profile_parameter_events
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message
 
 LIST_PERIOD_S = 1.0  # wall time between looks at the node list
 REQUEST_TIMEOUT_S = 5.0  # a parameter request unanswered this long is asked again
@@ -50,15 +50,28 @@ class GraphWatch:
         self.present: set[str] = set()
         self.pending: dict[str, dict] = {}  # node -> request state
         self.last_list = 0.0
+        # raw, and drained at every poll (``drain``): the executor of a busy node takes one message
+        # a turn, every 50 ms, and the nodes' start-up alone sends one event a parameter declared
         self.sub = node.create_subscription(
-            ParameterEvent, "/parameter_events", self._on_event, qos_profile_parameter_events
+            ParameterEvent,
+            "/parameter_events",
+            self._on_bytes,
+            qos_profile_parameter_events,
+            raw=True,
         )
 
     def _ours(self, full: str) -> bool:
         rest = full[len(self.prefix) :] if full.startswith(self.prefix) else None
         return bool(rest) and "/" not in rest and not rest.startswith("_") and full != self.me
 
-    def _on_event(self, msg: ParameterEvent) -> None:
+    def drain(self) -> int:
+        """Handle every parameter event queued; how many there were."""
+        from piezo_scanner.ros.ros_io import take_all
+
+        return take_all(self.sub, self._on_bytes)
+
+    def _on_bytes(self, data: bytes) -> None:
+        msg = deserialize_message(data, ParameterEvent)
         if not self._ours(msg.node):
             return
         if msg.new_parameters:
@@ -78,11 +91,12 @@ class GraphWatch:
                 }
             )
         if self.on_event is not None:
-            self.on_event(serialize_message(msg))
+            self.on_event(data)
 
     def poll(self, now: float) -> None:
         """Look for new (or restarted) nodes every LIST_PERIOD_S, and ask each for its
         parameters."""
+        self.drain()
         if now - self.last_list >= LIST_PERIOD_S:
             self.last_list = now
             names = {f"{ns.rstrip('/')}/{n}" for n, ns in self.node.get_node_names_and_namespaces()}

@@ -312,6 +312,8 @@ class Recorder(BatchedListener, Node):
             return self.summary()
         for sub, handler in self.subs:
             take_all(sub, handler)
+        if self.watch is not None:
+            self.watch.drain()  # the parameter events still queued
         s = self.summary()
         self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
         cfg = self.params["config_file"]
