@@ -68,7 +68,8 @@ def test_a_recorder_on_its_own_learns_the_run_and_its_regimes(tmp_path):
     assert {"/plant_emulator", "/pvpf_controller", "/raster_generator"} <= set(nodes)
     file_params = load_params(PARAMS)
     plant = nodes["/plant_emulator"]
-    values = plant["declared"] or plant["snapshots"][0]["parameters"]
+    # the snapshot, with the declarations the recorder heard (it may hear only some of them)
+    values = {**plant["snapshots"][0]["parameters"], **plant["declared"]}
     for k in ("plant.G_vv.k1", "plant.G_dv.c3", "voltage_amplifier.rail_V", "drive"):
         assert values[k] == file_params[k], k
     assert nodes["/raster_generator"]["snapshots"], "no answer from the parameter services"
