@@ -228,6 +228,17 @@ class _DirectFile:
         self._f.close()
 
 
+def _compress(compression: str, raw: bytes) -> bytes:
+    """A chunk's body (in the compression thread: both libraries release the GIL)."""
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.compress(raw)
+    import lz4.frame
+
+    return lz4.frame.compress(raw)
+
+
 # A Message record's fixed part: opcode 0x05, record length, channel id, sequence, log time,
 # publish time (the MCAP specification, "Message"); the data follows.
 _MESSAGE = struct.Struct("<BQHIQQ")
@@ -273,6 +284,9 @@ class McapWriter:
         self.chunk_size = chunk_size
         self._fh = _DirectFile(path)  # unbuffered: each finished chunk reaches the disk
         self._rb = RecordBuilder()
+        self._pending = None  # (future of the compressed body, raw chunk, its index)
+        self._batch_types: dict = {}
+        self._pool = None
         try:
             self._fh.write(MAGIC)
             Header(profile="ros2", library="piezo_scanner").write(self._rb)
@@ -296,6 +310,7 @@ class McapWriter:
         self.closed = False
 
     def _flush(self) -> None:
+        self._write_pending()  # records follow the chunk before them
         self._fh.write(self._rb.end())
 
     def add_topic(self, topic: str, type_name: str, qos: str) -> int:
@@ -353,29 +368,93 @@ class McapWriter:
         if len(chunk) >= self.chunk_size:
             self._finish_chunk()
 
+    def write_batch(
+        self, channel: int, data: bytes, size: int, log_time_ns, publish_time_ns, sequence: int
+    ) -> None:
+        """Append ``len(data) // size`` messages of ``size`` bytes each (``data``: them joined) to
+        ``channel``, packed by numpy in one go: what :meth:`write` does for each, at a fraction of
+        its cost a message. ``publish_time_ns``: an array, one a message; ``log_time_ns``: an
+        array, or one time for all; ``sequence``: the first message's, counting up (mod 2**32)."""
+        import numpy as np
+
+        n = len(data) // size
+        dtype = self._batch_types.get(size)
+        if dtype is None:
+            dtype = self._batch_types[size] = np.dtype(
+                [
+                    ("op", "u1"),
+                    ("length", "<u8"),
+                    ("channel", "<u2"),
+                    ("sequence", "<u4"),
+                    ("log", "<u8"),
+                    ("publish", "<u8"),
+                    ("data", f"V{size}"),
+                ]
+            )
+        rec = np.empty(n, dtype)
+        rec["op"] = 5
+        rec["length"] = _MESSAGE_FIXED + size
+        rec["channel"] = channel
+        rec["sequence"] = (sequence + np.arange(n, dtype=np.uint64)) & 0xFFFFFFFF
+        rec["log"] = log_time_ns
+        rec["publish"] = publish_time_ns
+        rec["data"] = np.frombuffer(data, f"V{size}", n)
+        chunk = self._chunk
+        index = self._index.get(channel)
+        if index is None:
+            index = self._index[channel] = ([], [])
+        logs = rec["log"].tolist()
+        index[0].extend(logs)
+        index[1].extend(range(len(chunk), len(chunk) + n * dtype.itemsize, dtype.itemsize))
+        chunk += rec.tobytes()
+        if len(chunk) >= self.chunk_size:
+            self._finish_chunk()
+
     def _finish_chunk(self) -> None:
-        """Compress the pending messages into a Chunk record, followed by its Message Index
-        records; keep its Chunk Index for the summary."""
+        """Hand the pending messages to the compression thread, to become a Chunk record followed
+        by its Message Index records (:meth:`_write_chunk`). One chunk is compressed at a time
+        while the messages of the next are packed: zstd and lz4 release the GIL, so the compression
+        of a chunk (~10 ms for 1 MB of the graph's messages with zstd) runs on the other core
+        instead of in the recorder's thread. The chunk before is written first."""
+        if not self._index:
+            return
+        raw = bytes(self._chunk)
+        index = self._index
+        self._chunk = bytearray()
+        self._index = {}
+        self._write_pending()
+        if not self.compression:
+            self._write_chunk(raw, raw, index)
+            return
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-compress")
+        self._pending = (self._pool.submit(_compress, self.compression, raw), raw, index)
+
+    def poll(self) -> None:
+        """Write the chunk compressed in the meantime, if it is done (so that it reaches the disk
+        without waiting for the next chunk to fill)."""
+        if self._pending is not None and self._pending[0].done():
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        """Write the chunk still being compressed, if there is one (before any other record)."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            future, raw, index = pending
+            self._write_chunk(raw, future.result(), index)
+
+    def _write_chunk(self, raw: bytes, body: bytes, index: dict) -> None:
+        """The Chunk record of ``raw`` (compressed: ``body``) and its Message Index records; its
+        Chunk Index kept for the summary."""
         import zlib
 
         import numpy as np
         from mcap.records import ChunkIndex
 
-        if not self._index:
-            return
-        raw = bytes(self._chunk)
-        if self.compression == "zstd":
-            import zstandard
-
-            body = zstandard.compress(raw)
-        elif self.compression == "lz4":
-            import lz4.frame
-
-            body = lz4.frame.compress(raw)
-        else:
-            body = raw
-        t_min = min(min(t) for t, _ in self._index.values())
-        t_max = max(max(t) for t, _ in self._index.values())
+        t_min = min(min(t) for t, _ in index.values())
+        t_max = max(max(t) for t, _ in index.values())
         comp = self.compression.encode()
         content = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(body)
         start = self._fh.tell()
@@ -385,7 +464,7 @@ class McapWriter:
         )
         chunk_length = self._fh.tell() - start
         offsets, parts, pos = {}, [], self._fh.tell()
-        for cid, (times, offs) in sorted(self._index.items()):
+        for cid, (times, offs) in sorted(index.items()):
             pairs = np.empty((len(times), 2), dtype="<u8")
             pairs[:, 0], pairs[:, 1] = times, offs
             entries = pairs.tobytes()
@@ -411,8 +490,6 @@ class McapWriter:
         )
         self._t_min = t_min if self._t_min is None else min(self._t_min, t_min)
         self._t_max = max(self._t_max, t_max)
-        self._chunk = bytearray()
-        self._index = {}
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         """Add a metadata record ``name``, its values written as strings."""
@@ -454,6 +531,9 @@ class McapWriter:
         if self.closed:
             return
         self._finish_chunk()
+        self._write_pending()
+        if self._pool is not None:
+            self._pool.shutdown()
         self.metadata("rosbag2", {"serialized_metadata": self.rosbag2_yaml()})
         DataEnd(data_section_crc=0).write(self._rb)
         self._flush()

@@ -196,6 +196,7 @@ class Recorder(BatchedListener, Node):
                 durability=DurabilityPolicy.VOLATILE,
             )
         sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
+        self.intra_subscribe(sub)
         self.subs.append((sub, handler))
         self.subscribed.add(full)
 
@@ -263,7 +264,59 @@ class Recorder(BatchedListener, Node):
             if check is not None:
                 check.see(SAMPLE.unpack_from(data, 4)[0])
 
-        return on_bytes_simulated if self.params["log_time"] == "simulated" else on_bytes
+        simulated = self.params["log_time"] == "simulated"
+        single = on_bytes_simulated if simulated else on_bytes
+        if check is not None and off is not None:
+            single.many = self._batch_handler(topic, cid, off, single, simulated)
+        return single
+
+    def _batch_handler(self, topic, cid, off, single, simulated):
+        """The writer of a batch of a per-sample topic's messages (its intra-process queue, taken
+        at once): one numpy pass for a batch of messages of one size, the stamps, indices and
+        checks as :meth:`_handler`'s; a batch of mixed sizes (a rogue message) one at a time. The
+        log time of the batch (log_time wall) is the time it was taken."""
+        import numpy as np
+
+        counts, writer, check, newest = self.counts, self.writer, self.checks[topic], self.newest_sim_ns
+        layouts: dict = {}
+
+        def many(batch: list) -> None:
+            size = len(batch[0])
+            if len(batch) < 8 or any(len(d) != size for d in batch):
+                for d in batch:
+                    single(d)
+                return
+            layout = layouts.get(size)
+            if layout is None:
+                layout = layouts[size] = np.dtype(
+                    {
+                        "names": ["k", "sec", "ns"],
+                        "formats": ["<u8", "<i4", "<u4"],
+                        "offsets": [4, off, off + 4],
+                        "itemsize": size,
+                    }
+                )
+            data = b"".join(batch)
+            fields = np.frombuffer(data, layout)
+            pub = fields["sec"].astype(np.int64) * 1_000_000_000 + fields["ns"]
+            if simulated:
+                log = pub
+                newest[0] = max(newest[0], int(pub.max()))
+            else:
+                log = time.time_ns()
+            writer.write_batch(cid, data, size, log, pub, counts[topic])
+            counts[topic] += len(batch)
+            ks = fields["k"]
+            first = int(ks[0])
+            if first == check.next and int(ks[-1]) - first == len(ks) - 1 and (
+                len(ks) < 2 or bool(np.all(np.diff(ks) == 1))
+            ):
+                check.next = first + len(ks)
+            else:
+                for k in ks.tolist():
+                    check.see(k)
+
+        return many
 
     def publish_diagnostics(self, now: float) -> None:
         """Its /diagnostics once a second: OK while it records, WARN once a per-sample topic has a
@@ -282,6 +335,7 @@ class Recorder(BatchedListener, Node):
         self.diagnostics.publish(now, level, text, values)
 
     def poll(self, now: float) -> None:
+        self.writer.poll()  # a chunk compressed in the meantime reaches the disk now
         if now - self.last_diagnostics >= 1.0:
             self.publish_diagnostics(now)
         if self.watch is not None:

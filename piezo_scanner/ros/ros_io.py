@@ -173,6 +173,8 @@ def refuse_read_only(params, read_only: set[str]) -> SetParametersResult | None:
 
 
 TAKE_CAP = 512  # messages taken from one subscription in one turn of RawLoop
+# messages handled from the intra-process queues between two looks at the wait set
+LOCAL_RUN = 128
 
 
 class RawLoop:
@@ -211,12 +213,42 @@ class RawLoop:
             (sub.handle, sub.handle.pointer, sub.handle.take_message, sub.msg_type, handler)
             for sub, handler in self.subs
         ]
+        # the queues of intra-process delivery (intra_process.IntraProcess), drained before a wait
+        self._queues = [
+            (sub.intra_queue, handler)
+            for sub, handler in self.subs
+            if getattr(sub, "intra_queue", None) is not None
+        ]
+        self._local_run = 0
+
+    def _drain_queues(self) -> int:
+        """Hand what the intra-process queues hold to their handlers, for as long as that adds
+        more (an answer lands in the peer's queue at once), up to TAKE_CAP; how many."""
+        n = 0
+        while n < TAKE_CAP:
+            m = 0
+            for q, handler in self._queues:
+                while q:
+                    handler(q.popleft())
+                    m += 1
+            if not m:
+                break
+            n += m
+        return n
 
     def spin_once(self, timeout_s: float) -> int:
         """Wait up to timeout_s for messages; handle all that are there. Returns how many were
         handled."""
         if len(self.subs) != self._n or id(self.subs) != self._key:
             self._rebuild()
+        if self._queues:
+            n = self._drain_queues()
+            if n:
+                self._local_run += n
+                if self._local_run < LOCAL_RUN:
+                    return n
+                timeout_s = 0.0  # now and then a look at DDS (reference blocks, /clock, others)
+            self._local_run = 0
         ws = self.wait_set
         if ws is None:
             time.sleep(timeout_s)
@@ -236,6 +268,8 @@ class RawLoop:
         more = n if self.chain else 0
         while more:
             more = sum(_take(e[2], e[3], e[4], TAKE_CAP) for e in self._entries)
+            if self._queues:
+                more += self._drain_queues()
             n += more
             if n > 256:  # back to the caller now and then (stop flag, poll, services)
                 break
@@ -259,9 +293,20 @@ def _take(take, msg_type, handler: Callable[[bytes], None], limit: int | None) -
 
 
 def take_all(sub, handler: Callable[[bytes], None]) -> int:
-    """Hand every message queued on the raw subscription ``sub`` to ``handler``; how many there
-    were."""
-    return _take(sub.handle.take_message, sub.msg_type, handler, None)
+    """Hand every message queued on the raw subscription ``sub`` (its intra-process queue first,
+    if it has one) to ``handler``; how many there were."""
+    n = 0
+    q = getattr(sub, "intra_queue", None)
+    if q:
+        n = len(q)
+        many = getattr(handler, "many", None)
+        if many is not None:  # the handler takes the batch at once
+            batch = [q.popleft() for _ in range(n)]
+            many(batch)
+        else:
+            for _ in range(n):
+                handler(q.popleft())
+    return n + _take(sub.handle.take_message, sub.msg_type, handler, None)
 
 
 class RateMeter:
@@ -356,6 +401,7 @@ class LoopNodeMixin:
 
     cpu_latency = None
     refused_publishes = 0  # per-sample messages Fast DDS refused (a reader not acknowledging)
+    sample_out = None  # pub with intra-process delivery (intra_process.IntraPublisher), or None
     _refused_run = 0
 
     def publish_sample(self, data: bytes) -> bool:
@@ -366,7 +412,10 @@ class LoopNodeMixin:
         instead of dropping what it has not received: until the reader takes its backlog, or its
         participant's lease (2 s) ends and it is dropped."""
         try:
-            self.pub.publish(data)
+            if self.sample_out is None:
+                self.pub.publish(data)
+            else:
+                self.sample_out.publish(data)
         except RCLError:
             self.refused_publishes += 1
             self._refused_run += 1
@@ -383,6 +432,12 @@ class LoopNodeMixin:
             )
             self._refused_run = 0
         return True
+
+    def use_intra_process(self, intra) -> None:
+        """Composed in one process (``intra``: its intra_process.IntraProcess): the per-sample
+        topic published and subscribed with intra-process delivery."""
+        self.sample_out = intra.publisher(self.pub)
+        intra.subscribe(self.sub)
 
     def refused_lines(self) -> list[str]:
         """Status lines of refused publishes (a fault while the latest ones were refused)."""

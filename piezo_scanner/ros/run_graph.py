@@ -228,10 +228,13 @@ def run_composed(
     log_level: str | None = None,
     namespace: str | None = None,
     live_port: int | None = None,
+    intra_process: bool = True,
 ) -> GraphRun:
     """All three nodes in this process, stepped by one raw wait-set loop; with ``record``, the
     recorder too; with ``live_port``, the live view serving on that port. ``namespace``: every
-    node's (its topics, /clock included, are relative: they follow it)."""
+    node's (its topics, /clock included, are relative: they follow it). ``intra_process``: the
+    per-sample topics delivered intra-process while no subscriber outside the process is matched
+    (:mod:`piezo_scanner.ros.intra_process`)."""
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.spin import StopFlag, spin_nodes
@@ -307,6 +310,13 @@ def run_composed(
             context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov)
         )
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else []) + ([live] if live else [])
+        if intra_process:
+            from piezo_scanner.ros.intra_process import IntraProcess
+
+            intra = IntraProcess()
+            for node in nodes:
+                if hasattr(node, "use_intra_process"):
+                    node.use_intra_process(intra)
         plant.on_sample = col.on_sample
         spin_nodes(
             nodes,

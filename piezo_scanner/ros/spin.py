@@ -47,6 +47,19 @@ class BatchedListener:
 
     take_in_batches = False
     TAKE_BATCH_S = TAKE_BATCH_S
+    SAMPLE_TOPICS = ("drive", "measurement")
+    intra = None  # composed: the process's intra_process.IntraProcess
+
+    def use_intra_process(self, intra) -> None:
+        """Composed with the loop: the per-sample topics delivered intra-process (now and for
+        subscriptions made later, :meth:`intra_subscribe`)."""
+        self.intra = intra
+        for sub, _ in self.subs:
+            self.intra_subscribe(sub)
+
+    def intra_subscribe(self, sub) -> None:
+        if self.intra is not None and sub.topic_name.rsplit("/", 1)[-1] in self.SAMPLE_TOPICS:
+            self.intra.subscribe(sub)
 
     def fast_subs(self):
         return [] if self.take_in_batches else list(self.subs)

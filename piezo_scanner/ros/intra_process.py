@@ -1,0 +1,76 @@
+"""Intra-process delivery of the per-sample topics between nodes composed in one process, as
+rclcpp's ``use_intra_process_comms`` does for C++ nodes (rclpy has none of its own).
+
+Every node keeps its publishers and subscriptions in DDS, so the graph looks the same to ``ros2
+node info`` and a publisher outside the process (a controller of your own, a rogue node) is heard
+as before. What changes is the way a message goes from a publisher to the subscriptions of the
+same process: its CDR bytes are appended to their queues (:attr:`IntraPublisher.local`) instead of
+going through Fast DDS, which costs the publisher its write to each reader and the reader its
+wake-up and take. A message goes one way only, never both: while a subscriber outside the process
+is matched (``ros2 topic echo``, a recorder or a live view of its own), every message of that topic
+goes through DDS, and the subscriptions of the process take it from there as before. So each local
+subscription receives every message exactly once, in the order published, whichever way it came.
+
+The queues are unbounded (a keep-all history): the loop's thread drains them, a listener's
+(:class:`~piezo_scanner.ros.spin.BatchedListener`) every ``TAKE_BATCH_S``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+
+class IntraProcess:
+    """The local subscriptions of one process's per-sample topics, by fully qualified topic name."""
+
+    def __init__(self):
+        self.queues: dict[str, list[deque]] = {}
+
+    def subscribe(self, sub) -> deque:
+        """Deliver the topic of ``sub`` (an rclpy subscription of this process) to it directly from
+        now on: its queue, also kept as ``sub.intra_queue`` (read by ``ros_io.RawLoop`` and
+        ``ros_io.take_all``)."""
+        q = getattr(sub, "intra_queue", None)
+        if q is None:
+            q = deque()
+            sub.intra_queue = q
+            self.queues.setdefault(sub.topic_name, []).append(q)
+        return q
+
+    def publisher(self, pub) -> IntraPublisher:
+        """The publisher ``pub`` (of raw CDR bytes) with delivery to the local subscriptions."""
+        return IntraPublisher(pub, self.queues.setdefault(pub.topic_name, []))
+
+
+class IntraPublisher:
+    """``publish(data)``: to the local subscriptions' queues while nobody outside the process is
+    matched, through DDS otherwise. Counts both ways (``intra``, ``inter``)."""
+
+    def __init__(self, pub, local: list[deque]):
+        self.pub = pub
+        self.topic_name = pub.topic_name
+        self.local = local  # shared with IntraProcess: later subscriptions join it
+        self._matched = pub.handle.get_subscription_count  # bound once: ~0.3 us a call
+        self.intra = 0
+        self.inter = 0
+
+    def outside(self) -> bool:
+        """A DDS subscription other than the local ones is matched. (One that is not matched yet
+        has not heard of the publisher either: it misses what it would have missed anyway.)"""
+        return self._matched() > len(self.local)
+
+    def publish(self, data: bytes) -> None:
+        local = self.local
+        if local and self._matched() <= len(local):
+            for q in local:
+                q.append(data)
+            self.intra += 1
+            return
+        self.pub.publish(data)
+        self.inter += 1
+
+    def get_subscription_count(self) -> int:
+        return self.pub.get_subscription_count()
+
+    def wait_for_all_acked(self, timeout) -> bool:
+        return self.pub.wait_for_all_acked(timeout)
