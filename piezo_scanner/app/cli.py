@@ -259,6 +259,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve the scan live to Foxglove (the live_view node, WebSocket on 127.0.0.1:PORT, "
         "default 8765); it prints the URL and the layout to import",
     )
+    r.add_argument(
+        "--no-intra-process",
+        dest="intra_process",
+        action="store_false",
+        help="composed: every per-sample message through DDS, also between the nodes of this "
+        "process (default: intra-process delivery while no subscriber outside the process is "
+        "matched, as rclcpp's use_intra_process_comms)",
+    )
     r.set_defaults(func=cmd_run)
 
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")
@@ -714,6 +722,7 @@ def cmd_run(args) -> int:
         force=args.force,
         namespace=args.namespace,
         live_port=args.live,
+        **({} if args.processes else {"intra_process": args.intra_process}),
     )
     m = run.metrics
     mode = "one process per node" if args.processes else "composed in one process"
@@ -774,6 +783,16 @@ def cmd_run(args) -> int:
         _print_metrics(head, m)
     else:
         print(head + " (less than one period: no metrics)")
+    ways = [
+        (name, st["intra_process"], st["through_dds"])
+        for name, st in run.statuses.items()
+        if "intra_process" in st
+    ]
+    if ways:
+        print(
+            "  per-sample messages intra-process / through DDS: "
+            + ", ".join(f"{name} {a} / {b}" for name, a, b in ways)
+        )
     if args.out:
         print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
     if record:

@@ -495,6 +495,7 @@ class McapWriter:
         """Add a metadata record ``name``, its values written as strings."""
         from mcap.records import Metadata, MetadataIndex
 
+        self._write_pending()  # (its offset is where the file stands after the chunk)
         offset = self._fh.tell()
         Metadata(name=name, metadata={k: str(v) for k, v in data.items()}).write(self._rb)
         length = self._rb.count

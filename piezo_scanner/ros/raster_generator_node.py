@@ -172,17 +172,19 @@ class RasterGenerator(Node):
     def poll(self, now: float) -> None:
         self.fill()
         if now - self.last_status > self.status_period:
-            self.last_status = now
-            mode = (
-                "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
-            )
-            msg = fill_status(
-                ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
-            )
-            self.pub_status.publish(msg)
-            self.diagnostics.publish_status(
-                now, msg, feedforward=self.spec.feedforward, scan_changes=len(self.switches)
-            )
+            self.publish_status(now)
+
+    def publish_status(self, now: float) -> None:
+        """Its status and /diagnostics."""
+        self.last_status = now
+        mode = "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
+        msg = fill_status(
+            ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
+        )
+        self.pub_status.publish(msg)
+        self.diagnostics.publish_status(
+            now, msg, feedforward=self.spec.feedforward, scan_changes=len(self.switches)
+        )
 
     def finish(self, wait_for_acks: bool = True) -> None:
         pass

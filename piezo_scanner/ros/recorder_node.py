@@ -277,7 +277,12 @@ class Recorder(BatchedListener, Node):
         log time of the batch (log_time wall) is the time it was taken."""
         import numpy as np
 
-        counts, writer, check, newest = self.counts, self.writer, self.checks[topic], self.newest_sim_ns
+        counts, writer, check, newest = (
+            self.counts,
+            self.writer,
+            self.checks[topic],
+            self.newest_sim_ns,
+        )
         layouts: dict = {}
 
         def many(batch: list) -> None:
@@ -308,8 +313,10 @@ class Recorder(BatchedListener, Node):
             counts[topic] += len(batch)
             ks = fields["k"]
             first = int(ks[0])
-            if first == check.next and int(ks[-1]) - first == len(ks) - 1 and (
-                len(ks) < 2 or bool(np.all(np.diff(ks) == 1))
+            if (
+                first == check.next
+                and int(ks[-1]) - first == len(ks) - 1
+                and (len(ks) < 2 or bool(np.all(np.diff(ks) == 1)))
             ):
                 check.next = first + len(ks)
             else:

@@ -331,6 +331,10 @@ def run_composed(
         stop.restore()
         wall = time.monotonic() - t0
         statuses = {}
+        now = time.monotonic()
+        for node in nodes:  # the last word of each, into the recording (and for the live view)
+            if node is not recorder and node is not live and ctx.ok():
+                node.publish_status(now)
         if live is not None:
             statuses["live_view"] = live.finish()
         saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
@@ -356,7 +360,10 @@ def _status_dict(node) -> dict:
     if side is None:
         return {}
     c = side.counters
+    out = getattr(node, "sample_out", None)
+    intra = {} if out is None else {"intra_process": out.intra, "through_dds": out.inter}
     return {
+        **intra,
         "rejected_nonfinite": c.rejected_nonfinite,
         "rejected_duplicate": c.rejected_duplicate,
         "rejected_index": c.rejected_index,

@@ -1,0 +1,213 @@
+"""Intra-process delivery in the composed graph (ros/intra_process.py) and the recorder's batch
+path: every local subscription gets every message exactly once, whichever way it goes; a
+subscriber outside the process turns a topic over to DDS while it runs; a batch is written as the
+same records as one message at a time."""
+
+import numpy as np
+import pytest
+
+from piezo_scanner.recordings.cdr import pack_measurement, stamp_of
+from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
+from piezo_scanner.ros.intra_process import IntraProcess
+
+
+class _Handle:
+    def __init__(self):
+        self.matched = 0
+
+    def get_subscription_count(self):
+        return self.matched
+
+
+class _Pub:
+    """A publisher as IntraPublisher sees one: its DDS matches and what it sent through DDS."""
+
+    def __init__(self, topic):
+        self.topic_name = topic
+        self.handle = _Handle()
+        self.sent = []
+
+    def publish(self, data):
+        self.sent.append(data)
+
+
+class _Sub:
+    def __init__(self, topic):
+        self.topic_name = topic
+
+
+def test_a_message_goes_to_the_local_queues_or_through_dds_never_both():
+    intra = IntraProcess()
+    pub = _Pub("/g/measurement")
+    out = intra.publisher(pub)
+    out.publish(b"0")  # nobody subscribes in this process: DDS
+    assert pub.sent == [b"0"]
+    a, b = _Sub("/g/measurement"), _Sub("/g/measurement")
+    qa, qb = intra.subscribe(a), intra.subscribe(b)
+    assert intra.subscribe(a) is qa  # once a subscription
+    intra.subscribe(_Sub("/g/drive"))  # another topic is not delivered to
+    pub.handle.matched = 2  # the two local ones, matched in DDS too
+    out.publish(b"1")
+    assert list(qa) == list(qb) == [b"1"] and pub.sent == [b"0"]
+    pub.handle.matched = 3  # a subscriber outside the process: DDS for everyone
+    out.publish(b"2")
+    assert list(qa) == [b"1"] and pub.sent == [b"0", b"2"]
+    assert out.outside()
+    pub.handle.matched = 1  # a local one not matched yet in DDS: still local
+    out.publish(b"3")
+    assert list(qa) == list(qb) == [b"1", b"3"]
+    assert (out.intra, out.inter) == (2, 2)
+
+
+def _messages(n):
+    return [
+        pack_measurement(k, *stamp_of(k, 20000.0), 0.1 * k, -0.2, 1e-7 * k, 0.0, 0x1234)
+        for k in range(n)
+    ]
+
+
+def _write(path, msgs, batch, chunk_size):
+    w = McapWriter(str(path), "zstd", chunk_size)
+    cid = w.add_topic(
+        "/measurement", "piezo_scanner_msgs/msg/Measurement", qos_yaml(True, False, 1)
+    )
+    log = [1_700_000_000_000_000_000 + 37 * i for i in range(len(msgs))]
+    pub = [k * 50_000 for k in range(len(msgs))]
+    if batch:
+        for s in range(0, len(msgs), batch):
+            part = msgs[s : s + batch]
+            w.write_batch(
+                cid,
+                b"".join(part),
+                len(part[0]),
+                np.array(log[s : s + batch]),
+                np.array(pub[s : s + batch]),
+                s,
+            )
+    else:
+        for i, m in enumerate(msgs):
+            w.write(cid, m, log[i], pub[i], i)
+    w.metadata("piezo_scanner.test", {"messages": str(len(msgs))})
+    w.finish()
+
+
+def test_a_batch_is_written_as_the_same_records_as_one_message_at_a_time(tmp_path):
+    from mcap.reader import make_reader
+
+    msgs = _messages(5000)
+    # one chunk: the very same file (of the same name: the rosbag2 record names it)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _write(tmp_path / "a" / "scan.mcap", msgs, 0, 1 << 24)
+    _write(tmp_path / "b" / "scan.mcap", msgs, 700, 1 << 24)
+    assert (tmp_path / "a" / "scan.mcap").read_bytes() == (
+        tmp_path / "b" / "scan.mcap"
+    ).read_bytes()
+    # small chunks (their boundaries differ): the same messages, read by the mcap package
+    _write(tmp_path / "one_s.mcap", msgs, 0, 8192)
+    _write(tmp_path / "batch_s.mcap", msgs, 333, 8192)
+
+    def read(name):
+        with open(tmp_path / name, "rb") as fh:
+            return [
+                (ch.topic, m.sequence, m.log_time, m.publish_time, m.data)
+                for _, ch, m in make_reader(fh).iter_messages()
+            ]
+
+    a, b = read("one_s.mcap"), read("batch_s.mcap")
+    assert len(a) == 5000 and a == b
+    assert [r[4] for r in a] == msgs
+    # the records after the chunks (compressed in a thread of their own) are where the summary
+    # says: the metadata, read through its index
+    for name in ("one_s.mcap", "batch_s.mcap", "a/scan.mcap"):
+        with open(tmp_path / name, "rb") as fh:
+            meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+        assert meta["piezo_scanner.test"] == {"messages": "5000"}
+        assert "rosbag2" in meta
+
+
+rclpy = pytest.importorskip("rclpy")
+
+
+OUTSIDER = """
+import json, sys, time
+import rclpy
+from piezo_scanner.recordings.cdr import unpack_measurement
+from piezo_scanner.ros.ros_io import SAMPLE_QOS, RawLoop, init_context
+from piezo_scanner_msgs.msg import Measurement
+
+ctx = init_context([])
+node = rclpy.create_node("outsider", context=ctx, namespace="/ipc")
+print("ready", flush=True)
+sys.stdin.readline()  # subscribe on the word of the test
+got = []
+sub = node.create_subscription(
+    Measurement, "/ipc/measurement", lambda d: None, SAMPLE_QOS, raw=True
+)
+loop = RawLoop(ctx, [(sub, lambda d: got.append(unpack_measurement(d)[0]))])
+t0 = time.monotonic()
+while (not got or got[-1] < LAST) and time.monotonic() - t0 < 120:
+    loop.spin_once(0.05)
+print(json.dumps(got), flush=True)
+"""
+
+
+def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through_dds(
+    tmp_path, monkeypatch
+):
+    """The composed main job with its recorder; at sample 4,000 a subscriber in a process of its
+    own subscribes to the measurements. From then on the plant publishes them through DDS: that
+    subscriber gets an unbroken run of them up to the last, the recording holds every sample once
+    (copies only of what the lock-step sent again), and the samples are the offline simulator's
+    bit for bit."""
+    import json
+    import subprocess
+    import sys
+
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.ros import run_graph
+
+    n = 40000
+    proc = subprocess.Popen(
+        [sys.executable, "-c", OUTSIDER.replace("LAST", str(n - 1))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        on_sample = run_graph.Collector.on_sample
+
+        def hook(self, k, *rest):
+            if k == 4000:
+                proc.stdin.write("go\n")
+                proc.stdin.flush()
+            on_sample(self, k, *rest)
+
+        monkeypatch.setattr(run_graph.Collector, "on_sample", hook)
+        spec = ScanSpec(
+            duration_s=n / 20000, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0
+        )
+        out = tmp_path / "ipc.mcap"
+        run = run_graph.run_composed(
+            "config/voltage.yaml", spec, progress=False, record=str(out), namespace="ipc"
+        )
+        got = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
+    finally:
+        proc.kill()
+    plant = run.statuses["plant_emulator"]
+    assert plant["intra_process"] >= 4000 and plant["through_dds"] > 0, plant
+    assert plant["intra_process"] + plant["through_dds"] == n + plant["retransmissions"]
+    assert got, "the outside subscriber got nothing"
+    assert sorted(set(got)) == list(range(got[0], n)), "an outside subscriber's run is unbroken"
+    rec = run.statuses["recorder"]
+    assert rec["gaps"] == {"drive": [], "measurement": []}, rec["gaps"]
+    assert rec["duplicates"] == {
+        "drive": run.statuses["pvpf_controller"]["retransmissions"],
+        "measurement": plant["retransmissions"],
+    }
+    assert rec["samples"] == {"drive": n, "measurement": n}
+    off, _ = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
