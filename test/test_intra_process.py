@@ -36,7 +36,10 @@ class _Sub:
         self.topic_name = topic
 
 
-def test_a_message_goes_to_the_local_queues_or_through_dds_never_both():
+def test_a_message_goes_to_the_local_queues_or_through_dds_never_both(monkeypatch):
+    from piezo_scanner.ros import intra_process
+
+    monkeypatch.setattr(intra_process, "CHECK_EVERY", 1)  # the matches looked at every message
     intra = IntraProcess()
     pub = _Pub("/g/measurement")
     out = intra.publisher(pub)
@@ -57,6 +60,24 @@ def test_a_message_goes_to_the_local_queues_or_through_dds_never_both():
     out.publish(b"3")
     assert list(qa) == list(qb) == [b"1", b"3"]
     assert (out.intra, out.inter) == (2, 2)
+
+
+def test_the_matches_are_looked_at_every_check_every_messages():
+    from piezo_scanner.ros.intra_process import CHECK_EVERY
+
+    intra = IntraProcess()
+    pub = _Pub("/measurement")
+    out = intra.publisher(pub)
+    q = intra.subscribe(_Sub("/measurement"))
+    pub.handle.matched = 1
+    for i in range(3 * CHECK_EVERY):
+        out.publish(i)
+    assert list(q) == list(range(3 * CHECK_EVERY)) and pub.sent == []
+    pub.handle.matched = 2  # an outsider: DDS from the next look on, each message one way
+    for i in range(3 * CHECK_EVERY, 5 * CHECK_EVERY):
+        out.publish(i)
+    assert 0 < len(pub.sent) and len(q) < 4 * CHECK_EVERY
+    assert list(q) + pub.sent == list(range(5 * CHECK_EVERY))
 
 
 def _messages(n):

@@ -210,3 +210,33 @@ def test_auto_falls_back_to_stepping_when_nonlinear(voltage):
 def test_bad_scan_parameters_are_named(voltage, kw, name):
     with pytest.raises(PiezoScannerError, match=f"'{name}'"):
         simulate(voltage, ScanSpec(**kw))
+
+
+@pytest.mark.parametrize("frequency_hz", [40.0, 37.0])  # a period of 500 samples; of 540.54
+def test_reference_blocks_are_the_whole_run_and_the_sum_of_sines(voltage, frequency_hz):
+    """Any block of the reference is the same samples as the whole run, bit for bit (the graph's
+    generator and the offline run agree), and both are the shaped triangle (7) computed directly
+    at the samples' own times, to round-off: the phases reduced by whole periods change nothing
+    but the rounding."""
+    from piezo_scanner.instrument.raster import shaped_triangle
+    from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
+
+    spec = ScanSpec(
+        duration_s=0.3, frequency_hz=frequency_hz, controller="pvpf", feedforward="closed-loop"
+    )
+    n = int(spec.duration_s * voltage.rate_hz)
+    whole = ReferenceGenerator(voltage, spec).block(0, n)[0]
+    gen = ReferenceGenerator(voltage, spec)
+    for start, length in ((0, 1000), (4321, 777), (5999 - 5, 5)):
+        assert np.array_equal(gen.block(start, length)[0], whole[start : start + length])
+    g = ReferenceGenerator(voltage, spec)
+    direct = shaped_triangle(
+        np.arange(n) / voltage.rate_hz,
+        spec.amplitude,
+        frequency_hz,
+        g.model,
+        g.dc,
+        voltage.rate_hz / 2.0,
+        spec.harmonics,
+    )
+    assert np.max(np.abs(whole - direct)) < 1e-9 * np.max(np.abs(direct))

@@ -368,25 +368,39 @@ class ReferenceBuffer:
         self.last_sample: int | None = None  # index of the final sample when the scan is finite
 
     def add(self, start: int, x, y, last: bool = False) -> None:
-        x = np.asarray(x, float)
-        y = np.asarray(y, float)
+        x = np.asarray(x, float).tolist()  # Python floats: what get() hands out, at once
+        y = np.asarray(y, float).tolist()
         if start not in self._blocks:
             self._starts.append(start)
             self._starts.sort()
         self._blocks[start] = (x, y)
+        self._hit = None
         if last:
             self.last_sample = start + len(x) - 1
 
+    _hit = None  # (start, end, x, y) of the block of the last lookup, while no block came since
+
     def get(self, sample: int) -> tuple[float, float] | None:
+        hit = self._hit
+        if hit is not None and hit[0] <= sample < hit[1]:
+            i = sample - hit[0]
+            return hit[2][i], hit[3][i]
         # newest block covering the sample (blocks do not overlap in normal operation)
         for start in reversed(self._starts):
             if start <= sample:
                 x, y = self._blocks[start]
                 i = sample - start
                 if i < len(x):
-                    return float(x[i]), float(y[i])
+                    if start == self._starts[-1] or start + len(x) <= self._next_start(start):
+                        self._hit = (start, start + len(x), x, y)
+                    return x[i], y[i]
                 return None
         return None
+
+    def _next_start(self, start: int) -> int:
+        """The start of the block after ``start`` (one that begins inside it overrides it)."""
+        i = self._starts.index(start)
+        return self._starts[i + 1]
 
     def drop_before(self, sample: int) -> None:
         keep = [s for s in self._starts if s + len(self._blocks[s][0]) > sample]
@@ -394,6 +408,7 @@ class ReferenceBuffer:
             if s not in keep:
                 del self._blocks[s]
         self._starts = keep
+        self._hit = None
 
 
 class ControllerSide:

@@ -295,6 +295,42 @@ class ReferenceGenerator:
         self.frame_s = spec.frame_s or spec.duration_s
         self.excitation = spec.excitation(cfg.rate_hz) if spec.is_excitation else None
 
+    # a scan period of at most this many samples is computed once, as a table (at 20 kHz, a scan
+    # of 0.4 Hz and faster)
+    PERIOD_TABLE_MAX = 50_000
+
+    def _shaped(self, start: int, n: int) -> np.ndarray:
+        """The shaped input (7) of samples start .. start + n - 1. When a scan period is a whole
+        number P of samples, sample k is computed at the time (k mod P) / rate: the sum of sines
+        is periodic in P, and its phases stay small however long the scan runs. Its value depends
+        on the sample alone, whatever the block: a period of up to PERIOD_TABLE_MAX samples is
+        computed once and looked up (a block of the main job: 125 sines a sample otherwise)."""
+        spec, cfg = self.spec, self.cfg
+        k = np.arange(start, start + n)
+        period = cfg.rate_hz / spec.frequency_hz
+        whole = abs(period - round(period)) < 1e-9 * period
+        if whole:
+            k = k % int(round(period))
+
+        def shaped(samples: np.ndarray) -> np.ndarray:
+            return shaped_triangle(
+                samples / cfg.rate_hz,
+                spec.amplitude,
+                spec.frequency_hz,
+                self.model,
+                self.dc,
+                cfg.rate_hz / 2.0,
+                spec.harmonics,
+            )
+
+        if not whole or round(period) > self.PERIOD_TABLE_MAX:
+            return shaped(k)
+        if self._table is None:
+            self._table = shaped(np.arange(int(round(period))))
+        return self._table[k]
+
+    _table = None  # the shaped input over one period, when tabulated
+
     def block(self, start: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(r_x, r_y, raw x waveform, desired d_x in m) of samples start .. start + n - 1."""
         spec, cfg = self.spec, self.cfg
@@ -303,18 +339,7 @@ class ReferenceGenerator:
             rx, ry = self.excitation.block(start, n)
             return rx, ry, rx, np.zeros(n)
         raw = self.wave(t, spec.amplitude, spec.frequency_hz)
-        if spec.feedforward == "none":
-            rx = raw
-        else:
-            rx = shaped_triangle(
-                t,
-                spec.amplitude,
-                spec.frequency_hz,
-                self.model,
-                self.dc,
-                cfg.rate_hz / 2.0,
-                spec.harmonics,
-            )
+        rx = raw if spec.feedforward == "none" else self._shaped(start, n)
         ry = ramp(t, spec.y_amplitude, self.frame_s)
         return rx, ry, raw, self.dc * raw * UM
 

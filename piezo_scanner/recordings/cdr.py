@@ -53,6 +53,16 @@ def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 
+def stamper(rate_hz: float):
+    """:func:`stamp_of` for one rate, as a function of the sample alone: a multiplication and a
+    divmod when the rate divides 1 s in whole nanoseconds (the same values), else stamp_of
+    itself."""
+    if rate_hz == int(rate_hz) and 1_000_000_000 % int(rate_hz) == 0:
+        step = 1_000_000_000 // int(rate_hz)
+        return lambda sample: divmod(sample * step, 1_000_000_000)
+    return lambda sample: stamp_of(sample, rate_hz)
+
+
 def _check(kind: str, data: bytes, layout: struct.Struct) -> None:
     if len(data) != layout.size:
         if len(data) == OLD_SIZE[kind]:

@@ -19,6 +19,11 @@ from __future__ import annotations
 
 from collections import deque
 
+# The DDS matches are looked at every this many messages (~0.3 us a look): a subscriber that
+# appears outside the process gets the topic within as many messages (1.6 ms at 20 kHz) after its
+# match, one that leaves stops the DDS writes as late. Either way each message goes one way.
+CHECK_EVERY = 32
+
 
 class IntraProcess:
     """The local subscriptions of one process's per-sample topics, by fully qualified topic name."""
@@ -53,6 +58,8 @@ class IntraPublisher:
         self._matched = pub.handle.get_subscription_count  # bound once: ~0.3 us a call
         self.intra = 0
         self.inter = 0
+        self._left = 0  # publishes until the matches are looked at again
+        self._local = False
 
     def outside(self) -> bool:
         """A DDS subscription other than the local ones is matched. (One that is not matched yet
@@ -60,9 +67,13 @@ class IntraPublisher:
         return self._matched() > len(self.local)
 
     def publish(self, data: bytes) -> None:
-        local = self.local
-        if local and self._matched() <= len(local):
-            for q in local:
+        self._left -= 1
+        if self._left <= 0:
+            self._left = CHECK_EVERY
+            local = self.local
+            self._local = bool(local) and self._matched() <= len(local)
+        if self._local:
+            for q in self.local:
                 q.append(data)
             self.intra += 1
             return

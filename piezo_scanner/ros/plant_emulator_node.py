@@ -90,6 +90,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.t_created = time.monotonic()
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
+        self._stamp = wire.stamper(self.rate)
         self.malformed = 0
         self.old_layout = 0  # drives without sender_id (an older piezo_scanner's controller)
         self.sender_id = wire.new_sender_id()  # in every measurement; the controller keeps to it
@@ -183,7 +184,7 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def _publish(self, m, u) -> None:
         sample = m[0]
-        sec, ns = wire.stamp_of(sample, self.rate)
+        sec, ns = self._stamp(sample)
         self.publish_sample(
             wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
         )

@@ -85,6 +85,7 @@ class PVPFController(LoopNodeMixin, Node):
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
+        self._stamp = wire.stamper(self.rate)
         self.malformed = 0
         self.old_layout = 0  # measurements without sender_id (an older piezo_scanner's plant)
         self.sender_id = wire.new_sender_id()  # in every drive; the plant keeps to it
@@ -159,7 +160,7 @@ class PVPFController(LoopNodeMixin, Node):
     def _send(self, d) -> None:
         if d is None:
             return
-        sec, ns = wire.stamp_of(d[0], self.rate)
+        sec, ns = self._stamp(d[0])
         self.publish_sample(wire.pack_drive(d[0], sec, ns, d[1], d[2], self.sender_id))
 
     def poll(self, now: float) -> None:

@@ -61,15 +61,34 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
 class Collector:
     """Samples by index: u (drive), V, d (``n`` x 2 arrays, NaN where no sample came).
 
-    One row of six values per sample, written as a tuple (one numpy assignment a sample), and a
-    byte per sample that says whether its measurement came."""
+    A sample's drive and measurement are kept as two tuples (two list stores a sample; the arrays
+    are made when asked for), and a byte per sample says whether its measurement came."""
 
     def __init__(self, n: int):
         self.n = n
-        self._rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y
+        self._u: list = [None] * n  # (u_x, u_y)
+        self._m: list = [None] * n  # (V_x, V_y, d_x, d_y)
         self._seen = bytearray(n)
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
+
+    @property
+    def _rows(self) -> np.ndarray:
+        """u_x, u_y, V_x, V_y, d_x, d_y: one row a sample (made again after a sample came)."""
+        if self._built is not None and self._built[0] == self._stores:
+            return self._built[1]
+        rows = np.full((self.n, 6), np.nan)
+        for k, u in enumerate(self._u):
+            if u is not None:
+                rows[k, 0:2] = u
+        for k, m in enumerate(self._m):
+            if m is not None:
+                rows[k, 2:6] = m
+        self._built = (self._stores, rows)
+        return rows
+
+    _built = None  # (stores, rows) of the last _rows
+    _stores = 0  # samples stored (on_drive, on_measurement: the processes' collector)
 
     @property
     def u(self) -> np.ndarray:
@@ -102,17 +121,21 @@ class Collector:
         if 0 <= k < self.n:
             if not self._seen[k]:
                 self._new(k)
-            self._rows[k] = (ux, uy, vx, vy, dx, dy)
+            self._u[k] = (ux, uy)
+            self._m[k] = (vx, vy, dx, dy)
+            self._stores += 1
 
     def on_drive(self, k, ux, uy):
         if 0 <= k < self.n:
-            self._rows[k, 0:2] = (ux, uy)
+            self._u[k] = (ux, uy)
+            self._stores += 1
 
     def on_measurement(self, k, vx, vy, dx, dy):
         if 0 <= k < self.n:
             if not self._seen[k]:
                 self._new(k)
-            self._rows[k, 2:6] = (vx, vy, dx, dy)
+            self._m[k] = (vx, vy, dx, dy)
+            self._stores += 1
 
     def complete(self) -> bool:
         return self.count >= self.n and not np.isnan(self.u).any()
