@@ -109,6 +109,12 @@ LOOP_ROWS = (
     # name, what it runs, target samples/s on the project's 2-core machine (docs/benchmarks.md)
     ("composed, with recorder", "the main job: `run --out`, the recorder composed", 20000),
     ("composed", "`run`: the three nodes in one process", 26000),
+    (
+        "composed, with recorder, DDS",
+        "`run --out --no-intra-process`: every message through Fast DDS",
+        0,
+    ),
+    ("composed, DDS", "`run --no-intra-process`", 0),
     ("processes, with recorder", "`run --processes --out`", 12000),
     ("processes", "`run --processes`: its collector takes every sample", 8000),
     ("nodes alone", "one process per node, as ros2 run starts them", 16000),
@@ -140,9 +146,14 @@ def bench_loop(repeats: int = 5, seconds: float = 1.0, rows=None) -> dict:
         def one(name: str) -> float:
             spec = _loop_spec(seconds)
             if name.startswith("composed") or name.startswith("processes"):
-                fn = run_composed if name.startswith("composed") else run_processes
-                record = bag if name.endswith("with recorder") else None
-                run = fn("config/voltage.yaml", spec, progress=False, record=record, force=True)
+                record = bag if "with recorder" in name else None
+                kw = dict(progress=False, record=record, force=True)
+                if name.startswith("composed"):
+                    run = run_composed(
+                        "config/voltage.yaml", spec, intra_process=not name.endswith("DDS"), **kw
+                    )
+                else:
+                    run = run_processes("config/voltage.yaml", spec, **kw)
                 return run.metrics["real_time_factor"] * 20000.0
             if name == "naive baseline":
                 rate, u, V, d = run_naive("config/voltage.yaml", spec)

@@ -53,6 +53,16 @@ def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 
+def float64_array(values):
+    """``values`` as an ``array.array('d')``: what a generated message's float64[] field takes as
+    it is (a list is checked element by element: ~3 ms for a reference block's three fields)."""
+    import array
+
+    import numpy as np
+
+    return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
+
+
 def stamper(rate_hz: float):
     """:func:`stamp_of` for one rate, as a function of the sample alone: a multiplication and a
     divmod when the rate divides 1 s in whole nanoseconds (the same values), else stamp_of

@@ -92,7 +92,7 @@ def check_controller(
             msg = ReferenceBlock(
                 start_sample=start, rate_hz=cfg.rate_hz, feedforward=spec.feedforward
             )
-            msg.x, msg.y, msg.desired_dx = rx.tolist(), ry.tolist(), desired.tolist()
+            msg.x, msg.y, msg.desired_dx = (wire.float64_array(v) for v in (rx, ry, desired))
             msg.last = start + n >= samples
             ref.publish(msg)
         t0 = time.monotonic()

@@ -15,6 +15,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
+from piezo_scanner.recordings import cdr as wire
 from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 
 from piezo_scanner.core.errors import PiezoScannerError
@@ -165,7 +166,7 @@ class RasterGenerator(Node):
                 feedforward=self.spec.feedforward,
                 last=bool(self.total) and self.published + n >= self.total,
             )
-            msg.x, msg.y, msg.desired_dx = rx.tolist(), ry.tolist(), desired.tolist()
+            msg.x, msg.y, msg.desired_dx = (wire.float64_array(v) for v in (rx, ry, desired))
             self.pub.publish(msg)
             self.published += n
 
