@@ -28,9 +28,16 @@ def voltage():
     return InstrumentConfig.load("voltage")
 
 
-def test_composed_graph_gives_the_offline_samples(voltage):
+@pytest.mark.parametrize("intra_process", [True, False])
+def test_composed_graph_gives_the_offline_samples(voltage, intra_process):
     spec = ScanSpec(duration_s=0.06, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
-    run = run_composed("config/voltage.yaml", spec, progress=False)
+    run = run_composed("config/voltage.yaml", spec, progress=False, intra_process=intra_process)
+    plant = run.statuses["plant_emulator"]
+    if intra_process:  # every message went one way: intra-process (nobody outside listened)
+        sent = len(run.result.t) + plant["retransmissions"]
+        assert (plant["intra_process"], plant["through_dds"]) == (sent, 0)
+    else:
+        assert "intra_process" not in plant
     off, _ = simulate(voltage, spec, "stepped")
     assert run.metrics["samples"] == len(off.t)
     for name in ("u", "V", "d"):
