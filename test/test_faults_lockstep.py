@@ -491,3 +491,20 @@ def test_a_first_drive_sent_late_for_its_reference_is_no_fault(cfg):
     assert not ctrl.faults and not any("fault" in e for e in ctrl.events), ctrl.events
     ctrl.poll(t1 + 1.5 * TIMEOUT_S)  # no answer for longer than the timeout: the fault, as before
     assert ctrl.faults and "plant not answering" in ctrl.faults[0]
+
+
+def test_a_pinned_sender_lock_takes_no_other_sender_ever():
+    """Composed in one process, each side's peer is pinned before any message: another sender is
+    rejected before the peer has said anything, and after any silence of the peer."""
+    from piezo_scanner.instrument.lockstep import Counters, FaultLog, SenderLock
+
+    log, counters, events = FaultLog(), Counters(), []
+    lock = SenderLock("controller", log, counters, events)
+    lock.pin(0xA)
+    assert not lock.admit(0xB, 100, now=0.0, timeout_s=1.0)  # before the peer said a word
+    assert lock.admit(0xA, 0, now=0.1, timeout_s=1.0)
+    assert not lock.admit(0xB, 101, now=50.0, timeout_s=1.0)  # after 50 s of silence
+    assert counters.rejected_sender == 2 and any("not the loop's" in e for e in events)
+    free = SenderLock("controller", FaultLog(), Counters(), [])
+    free.take(0xA, 0, now=0.0)
+    assert free.admit(0xB, 101, now=50.0, timeout_s=1.0)  # unpinned: a restarted peer takes over

@@ -232,3 +232,77 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     off, _ = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
     for name in ("u", "V", "d"):
         assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+
+
+ROGUE = """
+import sys, time
+import rclpy
+from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.ros.ros_io import SAMPLE_QOS, init_context
+from piezo_scanner_msgs.msg import DriveCommand
+
+ctx = init_context([])
+node = rclpy.create_node("rogue", context=ctx)
+pub = node.create_publisher(DriveCommand, "/ipc_r/drive", SAMPLE_QOS)
+me = wire.new_sender_id()
+print("ready", flush=True)
+k = 5000
+t0 = time.monotonic()
+while time.monotonic() - t0 < 30:
+    sec, ns = wire.stamp_of(k, 20000.0)
+    pub.publish(wire.pack_drive(k, sec, ns, 1.0, 1.0, me))
+    k += 7
+    time.sleep(0.0005)
+"""
+
+
+def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_running_loop(
+    monkeypatch,
+):
+    """A rogue controller in another process publishes drives of its own (sample 5,000 on, 2 kHz)
+    on the graph's topic before the composed graph starts and while it runs; the controller's first
+    drive is held back until the plant has heard the rogue. Each composed side's peer is pinned
+    from the start, so the plant does not join the rogue's 'running loop' at its index: the samples
+    are the offline ones bit for bit, and the rogue's messages are rejected and counted."""
+    import subprocess
+    import sys
+    import time
+
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.ros import plant_emulator_node, pvpf_controller_node, run_graph
+
+    plants = []
+    made = plant_emulator_node.PlantEmulator.__init__
+
+    def init(self, *a, **kw):
+        made(self, *a, **kw)
+        plants.append(self)
+
+    poll = pvpf_controller_node.PVPFController.poll
+    t0 = time.monotonic()
+
+    def held(self, now):
+        heard = plants and plants[0].side.counters.rejected_sender + plants[0].side.next_sample
+        if self.side.next_drive == 0 and not heard and now - t0 < 30:
+            return  # the first drive waits until the plant has heard the rogue (or taken it)
+        poll(self, now)
+
+    monkeypatch.setattr(plant_emulator_node.PlantEmulator, "__init__", init)
+    monkeypatch.setattr(pvpf_controller_node.PVPFController, "poll", held)
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", ROGUE], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop")
+        run = run_graph.run_composed("config/voltage.yaml", spec, progress=False, namespace="ipc_r")
+    finally:
+        proc.kill()
+        proc.wait()
+    off, _ = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
+    assert run.metrics["samples"] == len(off.t)
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+    assert run.statuses["plant_emulator"]["rejected_sender"] > 0

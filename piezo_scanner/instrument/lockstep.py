@@ -163,13 +163,22 @@ class SenderLock:
         self.heard = -INF  # wall time of the locked sender's newest message
         self.others: dict[str, float] = {}  # fault name: wall time of that sender's newest message
 
+    pinned = False
+
+    def pin(self, peer: int) -> None:
+        """Lock onto ``peer`` for good, before any message: the peer of a side composed with it in
+        one process, whose id is known from the start and which cannot restart on its own. No other
+        sender is taken then, however early it comes (a rogue driving before the loop started would
+        otherwise be taken for a loop already running) or however long the peer is silent."""
+        self.peer, self.pinned = peer, True
+
     def admit(self, sender: int | None, sample: int, now: float, timeout_s: float) -> bool:
         if sender is None or self.peer is None:
             return True
         if sender == self.peer:
             self.heard = now
             return True
-        if now - self.heard > timeout_s:
+        if now - self.heard > timeout_s and not self.pinned:
             return True  # the locked one is silent: a restarted peer (a new id) may take over
         self.counters.rejected_sender += 1
         name = f"messages from another {self.role} (sender 0x{sender:016x})"

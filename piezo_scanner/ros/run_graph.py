@@ -333,6 +333,9 @@ def run_composed(
             context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov)
         )
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else []) + ([live] if live else [])
+        # each side's peer is the one in this process, from the start
+        plant.side.sender.pin(ctrl.sender_id)
+        ctrl.side.sender.pin(plant.sender_id)
         if intra_process:
             from piezo_scanner.ros.intra_process import IntraProcess
 
