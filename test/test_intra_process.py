@@ -184,10 +184,11 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     import json
     import subprocess
     import sys
+    import time
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
-    from piezo_scanner.ros import run_graph
+    from piezo_scanner.ros import plant_emulator_node, run_graph
 
     n = 40000
     proc = subprocess.Popen(
@@ -200,12 +201,24 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
         assert proc.stdout.readline().strip() == "ready"
         on_sample = run_graph.Collector.on_sample
 
+        plants = []
+        made = plant_emulator_node.PlantEmulator.__init__
+
+        def init(self, *a, **kw):
+            made(self, *a, **kw)
+            plants.append(self)
+
         def hook(self, k, *rest):
             if k == 4000:
                 proc.stdin.write("go\n")
                 proc.stdin.flush()
+                # (the loop waits up to 0.2 s for the match: less than a retransmission period)
+                t = time.monotonic()
+                while plants[0].pub.get_subscription_count() < 3 and time.monotonic() - t < 0.2:
+                    time.sleep(0.005)
             on_sample(self, k, *rest)
 
+        monkeypatch.setattr(plant_emulator_node.PlantEmulator, "__init__", init)
         monkeypatch.setattr(run_graph.Collector, "on_sample", hook)
         spec = ScanSpec(
             duration_s=n / 20000, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0
