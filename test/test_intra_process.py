@@ -150,6 +150,21 @@ def test_a_batch_is_written_as_the_same_records_as_one_message_at_a_time(tmp_pat
 rclpy = pytest.importorskip("rclpy")
 
 
+@pytest.fixture
+def plants(monkeypatch):
+    """The plant emulators made during the test, in order."""
+    from piezo_scanner.ros import plant_emulator_node
+
+    made, out = plant_emulator_node.PlantEmulator.__init__, []
+
+    def init(self, *a, **kw):
+        made(self, *a, **kw)
+        out.append(self)
+
+    monkeypatch.setattr(plant_emulator_node.PlantEmulator, "__init__", init)
+    return out
+
+
 OUTSIDER = """
 import json, sys, time
 import rclpy
@@ -174,7 +189,7 @@ print(json.dumps(got), flush=True)
 
 
 def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through_dds(
-    tmp_path, monkeypatch
+    tmp_path, monkeypatch, plants
 ):
     """The composed main job with its recorder; at sample 4,000 a subscriber in a process of its
     own subscribes to the measurements. From then on the plant publishes them through DDS: that
@@ -188,7 +203,7 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
-    from piezo_scanner.ros import plant_emulator_node, run_graph
+    from piezo_scanner.ros import run_graph
 
     n = 40000
     proc = subprocess.Popen(
@@ -201,13 +216,6 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
         assert proc.stdout.readline().strip() == "ready"
         on_sample = run_graph.Collector.on_sample
 
-        plants = []
-        made = plant_emulator_node.PlantEmulator.__init__
-
-        def init(self, *a, **kw):
-            made(self, *a, **kw)
-            plants.append(self)
-
         def hook(self, k, *rest):
             if k == 4000:
                 proc.stdin.write("go\n")
@@ -218,7 +226,6 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
                     time.sleep(0.005)
             on_sample(self, k, *rest)
 
-        monkeypatch.setattr(plant_emulator_node.PlantEmulator, "__init__", init)
         monkeypatch.setattr(run_graph.Collector, "on_sample", hook)
         spec = ScanSpec(
             duration_s=n / 20000, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0
@@ -270,7 +277,7 @@ while time.monotonic() - t0 < 30:
 
 
 def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_running_loop(
-    monkeypatch,
+    monkeypatch, plants
 ):
     """A rogue controller in another process publishes drives of its own (sample 5,000 on, 2 kHz)
     on the graph's topic before the composed graph starts and while it runs; the controller's first
@@ -283,14 +290,7 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
-    from piezo_scanner.ros import plant_emulator_node, pvpf_controller_node, run_graph
-
-    plants = []
-    made = plant_emulator_node.PlantEmulator.__init__
-
-    def init(self, *a, **kw):
-        made(self, *a, **kw)
-        plants.append(self)
+    from piezo_scanner.ros import pvpf_controller_node, run_graph
 
     poll = pvpf_controller_node.PVPFController.poll
     t0 = time.monotonic()
@@ -301,7 +301,6 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
             return  # the first drive waits until the plant has heard the rogue (or taken it)
         poll(self, now)
 
-    monkeypatch.setattr(plant_emulator_node.PlantEmulator, "__init__", init)
     monkeypatch.setattr(pvpf_controller_node.PVPFController, "poll", held)
 
     proc = subprocess.Popen(

@@ -188,3 +188,34 @@ def test_a_message_of_the_layout_without_sender_id_says_so():
         with pytest.raises(ValueError, match="bytes, expected"):
             unpack(data + b"\0")
     assert wire.new_sender_id() != 0 and wire.new_sender_id() != wire.new_sender_id()
+
+
+def test_reference_buffer_gives_the_newest_block_at_or_before_each_sample():
+    """Lookups against the rule written out by brute force: the block that starts last at or before
+    the sample, None past its end or before the first block, whatever was looked up before (the
+    buffer keeps the block of its last lookup) and after a block that starts inside another."""
+    from piezo_scanner.instrument.lockstep import ReferenceBuffer
+
+    buf, blocks = ReferenceBuffer(), {}
+
+    def rule(k):
+        starts = [s for s in blocks if s <= k]
+        if not starts:
+            return None
+        s = max(starts)
+        x, y = blocks[s]
+        return (x[k - s], y[k - s]) if k - s < len(x) else None
+
+    def add(start, n):
+        x, y = np.arange(n) + 1000.0 * start, -np.arange(n) - 0.5
+        blocks[start] = (x.tolist(), y.tolist())
+        buf.add(start, x, y)
+
+    add(100, 50)
+    add(300, 50)  # a hole 150..299
+    for k in list(range(90, 360)) + [120, 299, 120, 340]:
+        assert buf.get(k) == rule(k), k
+    add(120, 10)  # starts inside the first: overrides it from 120 on, and ends at 130
+    for k in [110, 125, 129, 130, 135, 110, 149, 150, 305, 125]:
+        assert buf.get(k) == rule(k), k
+    assert buf.get(135) is None and buf.get(110) == (1000.0 * 100 + 10, -10.5)

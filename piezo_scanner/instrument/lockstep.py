@@ -31,6 +31,7 @@ message.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from dataclasses import dataclass
@@ -387,29 +388,28 @@ class ReferenceBuffer:
         if last:
             self.last_sample = start + len(x) - 1
 
-    _hit = None  # (start, end, x, y) of the block of the last lookup, while no block came since
+    # (start, end, x, y) of the block of the last lookup, while no block came since: the samples
+    # start .. end - 1 are its own (up to its end, or to the start of a newer block within it)
+    _hit = None
 
     def get(self, sample: int) -> tuple[float, float] | None:
         hit = self._hit
-        if hit is not None and hit[0] <= sample < hit[1]:
-            i = sample - hit[0]
-            return hit[2][i], hit[3][i]
-        # newest block covering the sample (blocks do not overlap in normal operation)
-        for start in reversed(self._starts):
-            if start <= sample:
-                x, y = self._blocks[start]
-                i = sample - start
-                if i < len(x):
-                    if start == self._starts[-1] or start + len(x) <= self._next_start(start):
-                        self._hit = (start, start + len(x), x, y)
-                    return x[i], y[i]
+        if hit is None or not hit[0] <= sample < hit[1]:
+            # the block that starts last at or before the sample (a later block overrides an
+            # earlier one; blocks do not overlap in normal operation)
+            i = bisect.bisect_right(self._starts, sample) - 1
+            if i < 0:
                 return None
-        return None
-
-    def _next_start(self, start: int) -> int:
-        """The start of the block after ``start`` (one that begins inside it overrides it)."""
-        i = self._starts.index(start)
-        return self._starts[i + 1]
+            start = self._starts[i]
+            x, y = self._blocks[start]
+            end = start + len(x)
+            if i + 1 < len(self._starts):
+                end = min(end, self._starts[i + 1])
+            if sample >= end:
+                return None
+            hit = self._hit = (start, end, x, y)
+        i = sample - hit[0]
+        return hit[2][i], hit[3][i]
 
     def drop_before(self, sample: int) -> None:
         keep = [s for s in self._starts if s + len(self._blocks[s][0]) > sample]

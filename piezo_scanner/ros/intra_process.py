@@ -53,7 +53,6 @@ class IntraPublisher:
 
     def __init__(self, pub, local: list[deque]):
         self.pub = pub
-        self.topic_name = pub.topic_name
         self.local = local  # shared with IntraProcess: later subscriptions join it
         self._matched = pub.handle.get_subscription_count  # bound once: ~0.3 us a call
         self.intra = 0
@@ -70,8 +69,7 @@ class IntraPublisher:
         self._left -= 1
         if self._left <= 0:
             self._left = CHECK_EVERY
-            local = self.local
-            self._local = bool(local) and self._matched() <= len(local)
+            self._local = bool(self.local) and not self.outside()
         if self._local:
             for q in self.local:
                 q.append(data)
@@ -79,9 +77,3 @@ class IntraPublisher:
             return
         self.pub.publish(data)
         self.inter += 1
-
-    def get_subscription_count(self) -> int:
-        return self.pub.get_subscription_count()
-
-    def wait_for_all_acked(self, timeout) -> bool:
-        return self.pub.wait_for_all_acked(timeout)

@@ -52,11 +52,11 @@ from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.mcap_io import schema_text
 from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
 from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
-from piezo_scanner.ros.ros_io import LEAN_SUB, declare_all
+from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_TOPICS, declare_all
 from piezo_scanner.ros.spin import BatchedListener, run_node
 
 LAYOUT_FILE = os.path.join(PACKAGE_CONFIG_DIR, "foxglove_layout.json")
-SAMPLE_TOPICS = ("drive", "measurement")  # decimated to rate_hz
+# SAMPLE_TOPICS (ros_io): decimated to rate_hz
 WHOLE_TOPICS = ("reference", "status")  # every message
 RAW_TOPICS = SAMPLE_TOPICS + WHOLE_TOPICS
 # per-sample subscriptions: best effort, a queue that holds many batches (0.25 s at 20 kHz)

@@ -43,6 +43,7 @@ from piezo_scanner.ros.ros_io import (
     LEAN_SUB,
     REFERENCE_QOS,
     SAMPLE_QOS,
+    SAMPLE_TOPICS,
     STATUS_QOS,
     declare_all,
     take_all,
@@ -68,9 +69,6 @@ def known(topic: str):
     """(type, QoS, stamp offset) of a topic by its last name component ('clock', '/clock',
     '/g1/drive'), or None."""
     return KNOWN.get(topic.rsplit("/", 1)[-1])
-
-
-SAMPLE_TOPICS = ("drive", "measurement")
 
 
 def _type_name(msg_type) -> str:
@@ -312,13 +310,8 @@ class Recorder(BatchedListener, Node):
             writer.write_batch(cid, data, size, log, pub, counts[topic])
             counts[topic] += len(batch)
             ks = fields["k"]
-            first = int(ks[0])
-            if (
-                first == check.next
-                and int(ks[-1]) - first == len(ks) - 1
-                and (len(ks) < 2 or bool(np.all(np.diff(ks) == 1)))
-            ):
-                check.next = first + len(ks)
+            if int(ks[0]) == check.next and bool(np.all(np.diff(ks) == 1)):  # the usual run
+                check.next += len(ks)
             else:
                 for k in ks.tolist():
                     check.see(k)

@@ -52,6 +52,9 @@ SAMPLE_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
+# the per-sample topics (their last name component): one message a sample of the loop
+SAMPLE_TOPICS = ("drive", "measurement")
+
 # reference blocks: late joiners get what is buffered
 REFERENCE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
@@ -301,7 +304,8 @@ def take_all(sub, handler: Callable[[bytes], None]) -> int:
         n = len(q)
         many = getattr(handler, "many", None)
         if many is not None:  # the handler takes the batch at once
-            batch = [q.popleft() for _ in range(n)]
+            batch = list(q)
+            q.clear()
             many(batch)
         else:
             for _ in range(n):

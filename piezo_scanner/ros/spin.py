@@ -16,7 +16,7 @@ from typing import Callable
 
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from piezo_scanner.ros.ros_io import RawLoop, take_all
+from piezo_scanner.ros.ros_io import SAMPLE_TOPICS, RawLoop, take_all
 
 # Wall time between executor turns (parameter services, other callbacks). One turn of rclpy's
 # executor over the graph's four nodes costs ~0.2-0.4 ms (it builds a wait set of their two dozen
@@ -47,7 +47,6 @@ class BatchedListener:
 
     take_in_batches = False
     TAKE_BATCH_S = TAKE_BATCH_S
-    SAMPLE_TOPICS = ("drive", "measurement")
     intra = None  # composed: the process's intra_process.IntraProcess
 
     def use_intra_process(self, intra) -> None:
@@ -58,7 +57,7 @@ class BatchedListener:
             self.intra_subscribe(sub)
 
     def intra_subscribe(self, sub) -> None:
-        if self.intra is not None and sub.topic_name.rsplit("/", 1)[-1] in self.SAMPLE_TOPICS:
+        if self.intra is not None and sub.topic_name.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
             self.intra.subscribe(sub)
 
     def fast_subs(self):
