@@ -105,10 +105,29 @@ if where != os.path.join(os.path.realpath(root), 'piezo_scanner'):
 PY
 }
 
+# share/piezo_scanner as ros2 finds things in it: `ros2 launch PKG FILE` looks for FILE with an
+# os.walk of the share directory, which does not descend into a directory symlink. So launch/ and
+# config/ are real directories there, holding a link to each file of the checkout's (edits show at
+# once; a file added or removed shows after the next set-up, warm runs included).
+share_files() {
+    local share="$VENV/share/piezo_scanner" d f
+    mkdir -p "$share"
+    ln -sfn "$ROOT/package.xml" "$share/package.xml"
+    for d in config launch; do
+        [[ -L "$share/$d" ]] && rm -f "$share/$d"  # a directory link of an older set-up
+        mkdir -p "$share/$d"
+        find "$share/$d" -maxdepth 1 -type l -delete
+        for f in "$ROOT/$d"/*; do
+            [[ -f "$f" ]] && ln -sfn "$f" "$share/$d/$(basename "$f")"
+        done
+    done
+}
+
 HASH="$(compute_hash)"
 if [[ "${PIEZO_SETUP_FORCE:-0}" != 1 && -f "$STAMP" && "$(cat "$STAMP")" == "$HASH" ]]; then
     step "nothing changed since the last set-up: quick check"
     if quick_check; then
+        share_files
         say "ok: .venv is ready (rclpy, piezo_scanner_msgs, piezo-scanner)"
         exit 0
     fi
@@ -266,9 +285,7 @@ step "registering piezo_scanner in the venv's ament index (for ros2 and ament_in
 mkdir -p "$VENV/share/ament_index/resource_index/packages" "$VENV/share/piezo_scanner" \
     "$VENV/lib/piezo_scanner"
 : >"$VENV/share/ament_index/resource_index/packages/piezo_scanner"
-for f in package.xml config launch; do
-    ln -sfn "$ROOT/$f" "$VENV/share/piezo_scanner/$f"
-done
+share_files
 for exe in $("$VPY" - "$ROOT/setup.py" <<'PY'
 import ast, sys
 tree = ast.parse(open(sys.argv[1]).read())

@@ -469,6 +469,34 @@ def test_the_venv_alone_is_an_ament_prefix_of_both_packages():
         assert exe.is_file() and os.access(exe, os.X_OK), exe
 
 
+def _walk_finds(share: Path) -> dict:
+    """What `ros2 launch PKG FILE` finds in ``share`` (ros2launch's lookup: an os.walk of the
+    package's share directory, which does not descend into directory symlinks), by file name."""
+    found = {}
+    for dirpath, _, files in os.walk(share):
+        for f in files:
+            found.setdefault(f, Path(dirpath) / f)
+    return found
+
+
+def _share_holds_every_launch_and_config_file(share: Path) -> None:
+    found = _walk_finds(share)
+    for sub in ('launch', 'config'):
+        for f in sorted((ROOT / sub).iterdir()):
+            if f.is_file():
+                assert f.name in found, f'{f.name}: not found by an os.walk of {share}'
+                assert found[f.name].read_bytes() == f.read_bytes(), found[f.name]
+
+
+def test_ros2_launch_finds_every_launch_file_by_package_in_the_venv():
+    share = Path(_find_after_env_sh(None)['share'])
+    _share_holds_every_launch_and_config_file(share)
+
+
+def test_ros2_launch_finds_every_launch_file_by_package_in_a_colcon_install(colcon_install):
+    _share_holds_every_launch_and_config_file(colcon_install / 'share' / PKG)
+
+
 def test_a_colcon_install_and_the_venv_together(colcon_install):
     got = _find_after_env_sh(str(colcon_install))
     assert got['pkg'] == str(colcon_install)  # the install's package wins
