@@ -18,6 +18,7 @@ import ast
 import configparser
 import importlib
 import os
+import time
 import shutil
 import subprocess
 import sys
@@ -256,7 +257,8 @@ def test_messages_round_trip_cdr():
 
 def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install, ros):
     """Start lib/piezo_scanner/<exe> of the colcon install for the three nodes, see measurements
-    flow, then SIGINT each: exit 0, no traceback."""
+    flow, then SIGINT each process group twice, 50 ms apart (a terminal's Ctrl-C under `ros2
+    launch`: the terminal's and the one launch forwards): exit 0, no traceback."""
     import signal
 
     from piezo_scanner_msgs.msg import Measurement
@@ -303,8 +305,10 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
             poll=lambda: ex.spin_once(timeout_sec=0.05),
             detail=lambda: f'got {len(got)}',
         )
-        for p in procs.values():
-            os.killpg(p.pid, signal.SIGINT)
+        for _ in range(2):
+            for p in procs.values():
+                os.killpg(p.pid, signal.SIGINT)
+            time.sleep(0.05)
         for name, p in procs.items():
             try:
                 out, err = p.communicate(timeout=60)

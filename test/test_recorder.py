@@ -164,9 +164,10 @@ def _written(path: str) -> int:
         return 0
 
 
-def _recorder_with_publisher(ros, tmp_path, n, sig):
-    """A recorder process, n measurements published at it, then signal ``sig`` once it has written
-    all but the last (unfinished) chunk; returns the file path, its exit code and its stderr."""
+def _recorder_with_publisher(ros, tmp_path, n, sig, repeat_after_s=()):
+    """A recorder process, n measurements published at it, then signal ``sig`` to its process group
+    once it has written all but the last (unfinished) chunk, and again after each delay of
+    ``repeat_after_s`` (s); returns the file path, its exit code and its stderr."""
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
@@ -221,6 +222,10 @@ def _recorder_with_publisher(ros, tmp_path, n, sig):
             detail=lambda: f"{_written(path)} of {n} written",
         )
         os.killpg(p.pid, sig)
+        for delay in repeat_after_s:
+            time.sleep(delay)
+            if p.poll() is None:
+                os.killpg(p.pid, sig)
         p.wait(timeout=30)
         out.join(30)
         err.join(30)
@@ -239,6 +244,18 @@ def test_sigint_and_sigterm_finish_a_valid_file(ros, tmp_path, sig):
     assert not rec.recovered
     assert np.array_equal(rec.measurement[:, 0], np.arange(20000))
     assert rec.metadata["piezo_scanner.recording"]["gaps"] == {"measurement": []}
+
+
+def test_a_group_ctrl_c_twice_within_a_second_finishes_the_file(ros, tmp_path):
+    """`ros2 launch` under a terminal: the terminal's SIGINT to the group and the one launch
+    forwards, 50 ms apart. The repeat is the same stop: exit 0, no traceback, a finished file."""
+    path, code, err = _recorder_with_publisher(
+        ros, tmp_path, 20000, signal.SIGINT, repeat_after_s=(0.05,)
+    )
+    assert code == 0 and "Traceback" not in err, err
+    rec = load(path)
+    assert not rec.recovered
+    assert np.array_equal(rec.measurement[:, 0], np.arange(20000))
 
 
 def test_sigkill_leaves_the_completed_chunks_readable(ros, tmp_path):

@@ -124,6 +124,19 @@ def spin_nodes(
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
+# A stop signal repeated within this many seconds of the first is the same stop: a terminal's Ctrl-C
+# under `ros2 launch` reaches a node twice (the terminal's SIGINT to the process group, and the one
+# launch forwards), and a supervisor may send SIGINT then SIGTERM at once.
+SAME_STOP_S = 1.0
+INSIST_EXIT = 130  # a node cut short by an insisting stop signal (as a shell's 128 + SIGINT)
+
+
+def stop_is_insisting(times: list[float], same_stop_s: float = SAME_STOP_S) -> bool:
+    """The stop rule, on the arrival times (s) of the stop signals so far: the newest one insists
+    (cut the node short) when it is the third, or when it came ``same_stop_s`` or more after the
+    first; the first, and a repeat within ``same_stop_s``, stop it cleanly."""
+    return len(times) >= 3 or (len(times) == 2 and times[1] - times[0] >= same_stop_s)
+
 
 class StopFlag:
     """SIGINT, SIGTERM and SIGHUP end the run: the flag is set, and the loop ends at its next turn
@@ -132,23 +145,55 @@ class StopFlag:
     rclpy's handler); it also undoes a SIG_IGN inherited from a shell that started the node in the
     background. SIGHUP (the terminal closed, or a supervisor's hang-up) and the death of a parent
     ``run --processes`` (:func:`die_with_parent`, delivered as SIGTERM) take the same path as
-    Ctrl-C: a recorder finishes its file."""
+    Ctrl-C: a recorder finishes its file.
 
-    def __init__(self, context):
+    A repeat within SAME_STOP_S of the first signal changes nothing (:func:`stop_is_insisting`). A
+    third signal, or a repeat later than that, insists: ``on_insist(signum)`` runs, by default a
+    KeyboardInterrupt (the command line's runs catch it); a node process leaves at once with one
+    line and exit INSIST_EXIT (:func:`node_main`)."""
+
+    def __init__(self, context, on_insist=None, clock=time.monotonic):
         self.context = context
         self.stopped = False
         self.signal = None
+        self.times: list[float] = []
+        self.on_insist = on_insist
+        self._clock = clock
         self._old = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
 
     def _handle(self, signum, frame):
-        if self.stopped and signum == signal.SIGINT:
-            raise KeyboardInterrupt  # a second Ctrl-C: the user insists
-        self.stopped = True
-        self.signal = signum
+        self.times.append(self._clock())
+        if self.stopped and stop_is_insisting(self.times):
+            if self.on_insist is not None:
+                self.on_insist(signum)
+                return
+            raise KeyboardInterrupt  # the user insists
+        if not self.stopped:
+            self.stopped = True
+            self.signal = signum
 
     def restore(self):
         for s, h in self._old.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+def _insist_exit(name: str, what: str):
+    """A node's answer to an insisting stop signal: one line, then exit INSIST_EXIT at once (no
+    traceback, whatever the main thread was doing)."""
+
+    def on_insist(signum) -> None:
+        try:
+            os.write(
+                2,
+                (
+                    f"{name}: stopped at once by a repeated {signal.Signals(signum).name} "
+                    f"(exit {INSIST_EXIT}){what}\n"
+                ).encode(),
+            )
+        finally:
+            os._exit(INSIST_EXIT)
+
+    return on_insist
 
 
 # --- start-up: signals and a time limit before the node exists
@@ -301,7 +346,8 @@ def node_main(node_cls, argv=None) -> int:
     try:
         ctx = init_context(argv)
         node = node_cls(context=ctx, cli_args=None)
-        stop = StopFlag(ctx)  # SIGINT, SIGTERM and SIGHUP end the node cleanly from here on
+        # SIGINT, SIGTERM and SIGHUP end the node cleanly from here on
+        stop = StopFlag(ctx, on_insist=_insist_exit(node_cls.NODE_NAME, _cut_short_text(node)))
         guard.done()
         spin_nodes(
             [node],
@@ -343,6 +389,14 @@ def node_main(node_cls, argv=None) -> int:
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)
     return code
+
+
+def _cut_short_text(node) -> str:
+    """What an insisting stop leaves of a node's output (the recorder's file), for its line."""
+    out = (getattr(node, "params", None) or {}).get("output", "")
+    if not out:
+        return ""
+    return f"; {out} was not finished: it reads up to its last complete chunk (recover=True)"
 
 
 def _hard_exit(code: int) -> None:
