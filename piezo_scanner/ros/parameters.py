@@ -77,6 +77,21 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         100,
         True,
     ),
+    "start_settle_s": (
+        "before the loop starts: once min_subscribers hear the per-sample topic and every "
+        "subscriber the graph shows is matched, wait this long more for subscribers still being "
+        "discovered (a recorder started before the loop hears sample 0), s; 0: start at once",
+        0.0,
+        60.0,
+        True,
+    ),
+    "end_with_scan": (
+        "recorder: finish the file and exit once the scan has ended (the plant's 'finished' status, "
+        "and every sample up to it recorded or END_WAIT_S passed); false: record until stopped",
+        None,
+        None,
+        True,
+    ),
     "min_clock_subscribers": (
         "plant: the loop starts once this many nodes hear /clock (the raster generator paces "
         "its reference blocks by it; 0: do not wait)",
@@ -173,6 +188,7 @@ NODE_DEFAULTS = {
     "clock_every": 200,
     "status_period_s": 0.5,
     "min_subscribers": 1,
+    "start_settle_s": 0.5,
     "min_clock_subscribers": 1,
     "cpu_wake_latency_us": 0,
     "cpu_core": -1,
@@ -189,7 +205,7 @@ PHYSICS = (
     "charge_amplifier.",
     "hysteresis.",
 )
-LOOP_NODE_CPU = ("min_subscribers", "cpu_wake_latency_us", "cpu_core")
+LOOP_NODE_CPU = ("min_subscribers", "start_settle_s", "cpu_wake_latency_us", "cpu_core")
 # The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a
 # dot is a prefix) and those of them `piezo-scanner run` passes to it ("overrides",
 # run_graph.overrides). The scan's length is the generator's alone (scan.duration_s): its last
@@ -239,6 +255,7 @@ RECORDER_DEFAULTS = {
     "run_info": "",
     "run_info_file": "",
     "learn_parameters": True,
+    "end_with_scan": True,
 }
 LOG_TIMES = ("wall", "simulated")  # the recorder's log_time choices
 REPLAY_DEFAULTS = {

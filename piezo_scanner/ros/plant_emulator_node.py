@@ -38,6 +38,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     fill_status,
     LoopNodeMixin,
+    StartGate,
     peer_faults,
 )
 
@@ -64,7 +65,6 @@ class PlantEmulator(LoopNodeMixin, Node):
             limits=self.limits,
         )
         self.clock_every, self.status_period = int(p["clock_every"]), p["status_period_s"]
-        self.min_subscribers = int(p["min_subscribers"])
         self.min_clock_subscribers = int(p["min_clock_subscribers"])
         self._clock_wait_logged = False
         self.init_cpu(p)
@@ -80,6 +80,8 @@ class PlantEmulator(LoopNodeMixin, Node):
             raw=True,
             **LEAN_SUB,
         )
+        self.gate = StartGate(self, self.pub, p["min_subscribers"], p["start_settle_s"])
+        self._held = None  # a drive that came before the loop could start (StartGate)
         self.pub_clock = self.create_publisher(
             Clock, "clock", CLOCK_STATE_QOS
         )  # /clock, or <namespace>/clock
@@ -163,13 +165,20 @@ class PlantEmulator(LoopNodeMixin, Node):
         except ValueError:
             self.malformed += 1
             return
-        if not self.side.started and (
-            self.pub.get_subscription_count() < self.min_subscribers
-            or self.pub_clock.get_subscription_count() < self.min_clock_subscribers
-        ):
-            # not everyone hears us yet (the controller will send it again); the generator must hear
-            # /clock, or it stops 4 blocks ahead and the loop stalls there
+        if not self.side.started and not self._may_start():
+            # not everyone hears us yet: the newest drive is held and answered once they do (poll);
+            # the generator must hear /clock, or it stops 4 blocks ahead and the loop stalls there
+            self._held = data
             return
+        self._step_drive(sample, x, y, sender)
+
+    def _may_start(self) -> bool:
+        return (
+            self.pub_clock.get_subscription_count() >= self.min_clock_subscribers
+            and self.gate.ready()
+        )
+
+    def _step_drive(self, sample, x, y, sender) -> None:
         before = self.side.next_sample
         m = self.side.on_drive(sample, x, y, sender=sender)
         if m is not None:
@@ -209,6 +218,10 @@ class PlantEmulator(LoopNodeMixin, Node):
                 f"waiting for {self.min_clock_subscribers} subscriber(s) of /clock (the raster "
                 "generator); min_clock_subscribers: 0 starts without"
             )
+        if self._held is not None and self._may_start():
+            held, self._held = self._held, None
+            sample, _, _, x, y, sender = wire.unpack_drive(held)
+            self._step_drive(sample, x, y, sender)
         before = side.next_sample
         m = side.poll(now)
         if m is not None:

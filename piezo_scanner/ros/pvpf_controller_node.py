@@ -37,6 +37,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     fill_status,
     LoopNodeMixin,
+    StartGate,
     peer_faults,
 )
 
@@ -62,13 +63,13 @@ class PVPFController(LoopNodeMixin, Node):
         )
         self.status_period = p["status_period_s"]
         self.peer_faults: list[str] = []
-        self.min_subscribers = int(p["min_subscribers"])
         self.init_cpu(p)
         self._progress = (
             0,
             0.0,
         )  # (next drive, when it last moved): the CPU latency request follows the loop
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
+        self.gate = StartGate(self, self.pub, p["min_subscribers"], p["start_settle_s"])
         self.sub = self.create_subscription(
             Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS, raw=True, **LEAN_SUB
         )
@@ -170,7 +171,7 @@ class PVPFController(LoopNodeMixin, Node):
         self.hold_cpu_latency(
             side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S
         )
-        if side.next_drive == 0 and self.pub.get_subscription_count() >= self.min_subscribers:
+        if side.next_drive == 0 and self.gate.ready(now):
             self._send(side.start(now))
         else:
             self._send(side.poll(now))

@@ -106,6 +106,19 @@ class SampleCheck:
             self.next = k + 1
 
 
+# after a loop node's 'finished' status, the recorder waits at most this long for the samples up to
+# the scan's end that it has not yet received, then finishes its file and names the gap
+END_WAIT_S = 3.0
+
+
+def scan_end_reached(end_sample, checks: dict) -> bool:
+    """Every per-sample topic (``checks``: SampleCheck by topic) holds the scan's samples up to
+    ``end_sample`` (exclusive: the last reference block's end), recorded or named as gaps."""
+    return end_sample is not None and bool(checks) and all(
+        c.next >= end_sample for c in checks.values()
+    )
+
+
 WALL_NS = 10**17  # a stamp above this (1973 on) is wall time; below it, simulated time
 
 
@@ -148,6 +161,9 @@ class Recorder(BatchedListener, Node):
         self.subs = []
         self.subscribed: set[str] = set()
         self.reference_log: list[tuple[int, int]] = []  # (receive wall ns, start sample) a block
+        self.end_sample = None  # the scan's end (the last reference block's), exclusive
+        self.finished_seen = None  # wall time (monotonic) of the first 'finished' status
+        self._done = False
         for topic in p["topics"]:
             self._subscribe(topic, *known(topic))
         self.watch = None
@@ -186,6 +202,8 @@ class Recorder(BatchedListener, Node):
         if per_sample:
             self.checks.setdefault(topic, SampleCheck())
         handler = self._handler(topic, cid, off)
+        if topic.rsplit("/", 1)[-1] in ("reference", "status"):
+            handler = self._watching_the_end(topic.rsplit("/", 1)[-1], handler)
         if per_sample:  # a queue deeper than any backlog
             qos = QoSProfile(
                 history=HistoryPolicy.KEEP_LAST,
@@ -197,6 +215,46 @@ class Recorder(BatchedListener, Node):
         self.intra_subscribe(sub)
         self.subs.append((sub, handler))
         self.subscribed.add(full)
+
+    def _watching_the_end(self, kind: str, handler):
+        """``handler`` of a reference or status topic that also notes the scan's end: the last
+        reference block's end sample, and the first 'finished' status of a loop node."""
+
+        def on_reference(data: bytes) -> None:
+            handler(data)
+            m = deserialize_message(data, ReferenceBlock)
+            if m.last:
+                self.end_sample = int(m.start_sample) + len(m.x)
+
+        def on_status(data: bytes) -> None:
+            handler(data)
+            if self.finished_seen is None:
+                m = deserialize_message(data, ScannerStatus)
+                if m.mode == "finished" and m.node != self.get_name():
+                    self.finished_seen = time.monotonic()
+
+        return on_reference if kind == "reference" else on_status
+
+    def _check_end(self, now: float) -> None:
+        """``done`` once the scan has ended (end_with_scan): every per-sample topic holds the
+        samples up to the last reference block's end, or END_WAIT_S passed after a loop node said
+        'finished'."""
+        if self._done or not self.params["end_with_scan"]:
+            return
+        if scan_end_reached(self.end_sample, self.checks):
+            self._done = True
+            self.get_logger().info(
+                f"the scan ended at sample {self.end_sample - 1}: every sample up to it is in; "
+                "finishing the file (end_with_scan: false records until stopped)"
+            )
+        elif self.finished_seen is not None and now - self.finished_seen > END_WAIT_S:
+            self._done = True
+            got = {t: c.next for t, c in self.checks.items()}
+            self.get_logger().warning(
+                f"the loop finished {END_WAIT_S:g} s ago, the scan's end ({self.end_sample}) "
+                f"not reached on every topic (next sample by topic: {got}): finishing the file; "
+                "what is missing is named as a gap"
+            )
 
     def _newest_sample(self) -> int:
         return max((c.next - 1 for c in self.checks.values()), default=-1)
@@ -336,6 +394,7 @@ class Recorder(BatchedListener, Node):
 
     def poll(self, now: float) -> None:
         self.writer.poll()  # a chunk compressed in the meantime reaches the disk now
+        self._check_end(now)
         if now - self.last_diagnostics >= 1.0:
             self.publish_diagnostics(now)
         if self.watch is not None:
@@ -346,7 +405,9 @@ class Recorder(BatchedListener, Node):
 
     @property
     def done(self) -> bool:
-        return False
+        """The scan has ended and its samples are in (end_with_scan): the node's process finishes
+        the file and exits."""
+        return self._done
 
     def summary(self) -> dict:
         return {

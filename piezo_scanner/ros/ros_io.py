@@ -520,6 +520,68 @@ class LoopNodeMixin:
             flush(self.pub, self.pub_status)
 
 
+# a subscription the graph shows that has not matched within this long after the loop could start
+# (an incompatible QoS, e.g. a transient-local reader of a volatile writer) is not waited for
+DISCOVERY_WAIT_S = 5.0
+WAIT_LOG_FIRST_S, WAIT_LOG_EVERY_S = 2.0, 5.0  # a waiting loop says so after 2 s, then every 5 s
+
+
+class StartGate:
+    """When a loop node may start the loop (the controller send drive 0, the plant answer it): once
+    ``min_subscribers`` subscriptions are matched to its per-sample publisher ``pub``, every
+    subscription of that topic the graph shows is matched too (for at most DISCOVERY_WAIT_S), and
+    that has held for ``settle_s``, so that a recorder started before the loop, still being
+    discovered, hears sample 0. A node that waits says so after WAIT_LOG_FIRST_S and every
+    WAIT_LOG_EVERY_S: the topic, how many are matched, how many it waits for, and the parameter.
+    Once open, it stays open (``ready`` costs nothing then)."""
+
+    def __init__(self, node, pub, min_subscribers: int, settle_s: float, clock=time.monotonic):
+        self.node, self.pub = node, pub
+        self.min_subscribers, self.settle_s = int(min_subscribers), float(settle_s)
+        self.open = False
+        self._clock = clock
+        self.t0 = clock()
+        self._full_since = None  # min_subscribers matched since
+        self._settled_since = None  # and every subscription the graph shows
+        self._next_log = self.t0 + WAIT_LOG_FIRST_S
+
+    def ready(self, now: float | None = None) -> bool:
+        if self.open:
+            return True
+        now = self._clock() if now is None else now
+        matched = self.pub.get_subscription_count()
+        if matched < self.min_subscribers:
+            self._full_since = self._settled_since = None
+            self._say(
+                now,
+                f"waiting for {self.min_subscribers} subscriber(s) of '{self.pub.topic_name}' "
+                f"({matched} matched; parameter min_subscribers)",
+            )
+            return False
+        if self._full_since is None:
+            self._full_since = now
+        seen = self.node.count_subscribers(self.pub.topic_name)
+        if seen > matched and now - self._full_since < DISCOVERY_WAIT_S:
+            self._settled_since = None
+            return False
+        if seen > matched:
+            self.node.get_logger().warning(
+                f"{seen - matched} subscriber(s) of '{self.pub.topic_name}' in the graph did not "
+                f"match in {DISCOVERY_WAIT_S:g} s (an incompatible QoS?): starting without them"
+            )
+        if self._settled_since is None:
+            self._settled_since = now
+        if now - self._settled_since < self.settle_s:
+            return False
+        self.open = True
+        return True
+
+    def _say(self, now: float, line: str) -> None:
+        if now >= self._next_log:
+            self._next_log = now + WAIT_LOG_EVERY_S
+            self.node.get_logger().warning(f"{line} for {now - self.t0:.0f} s")
+
+
 def init_context(args=None):
     """A fresh rclpy context (the tests make their own; the nodes' main() uses this one).
 

@@ -311,7 +311,8 @@ def run_composed(
         # one thread, no hop between processes: the CPU wake-up latency request would only keep the
         # idle core spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without;
         # noise)
-        loop_ov = dict(ov, cpu_wake_latency_us=-1)
+        # and every subscriber is in this process's participant, matched at once: no settling
+        loop_ov = dict(ov, cpu_wake_latency_us=-1, start_settle_s=0.0)
 
         def params_of(node: str, values: dict) -> list:
             return [
@@ -656,8 +657,10 @@ def run_processes(
                     )
                 if name in LISTENERS and p.poll() is not None and name not in gone:
                     # a listener: the loop goes on without it (`run` reports a short recording at
-                    # the end)
+                    # the end); a recorder that exits 0 has recorded the scan to its end
                     gone.add(name)
+                    if name == "recorder" and p.returncode == 0:
+                        continue
                     print(
                         f"[run] the {name.replace('_', ' ')} exited (code {p.returncode}) at "
                         f"sample {col.count}: {LISTENERS[name]}",
