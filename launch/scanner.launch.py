@@ -1,4 +1,4 @@
-"""The scanner's graph for a lab with a full ROS 2 install: the three loop nodes and the recorder.
+"""The scanner's graph for a lab with a full ROS 2 install: the recorder and the three loop nodes.
 
     ros2 launch piezo_scanner scanner.launch.py config:=config/voltage.yaml duration_s:=0.25 \\
         namespace:=scanner output:=bags/scan.mcap
@@ -6,20 +6,54 @@
 Arguments: ``config`` (a ROS 2 params YAML, default the installed config/voltage.yaml),
 ``duration_s`` (the scan's simulated length, s; the generator's scan.duration_s), ``namespace``
 (every node's, topics and clock follow it; empty: the root), ``output`` (the recorder's MCAP file;
-it refuses to overwrite one). With a recorder, plant and controller wait for two subscribers
-(min_subscribers: 2), so that it hears the first samples too.
+it refuses to overwrite one). Plant and controller start the loop once the recorder hears them too
+(min_subscribers: 2; the processes start at once, in any order), and the launch ends by
+piezo_scanner.ros.launch_rules: exit 0 once the recorder has finished its file after the scan's last
+sample; a node that exits with another code (a refusal at start, such as an existing output) ends
+it with that node's line and exit 1.
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import (
+    DeclareLaunchArgument,
+    LogInfo,
+    OpaqueFunction,
+    RegisterEventHandler,
+    Shutdown,
+)
+from launch.event_handlers import OnProcessExit
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from piezo_scanner.ros.launch_rules import END, on_node_exit
+
 PACKAGE = "piezo_scanner"
+
+
+class NodeExited(RuntimeError):
+    """A node of the graph exited with a code other than 0: ros2 launch exits 1 with this line."""
+
+
+def _raise(line):
+    def fail(context):
+        raise NodeExited(line)
+
+    return fail
+
+
+def on_exit(event, context):
+    """The launch's answer to a node's exit (launch_rules.on_node_exit)."""
+    verdict = on_node_exit(event.cmd[0], event.returncode)
+    if verdict is None:
+        return None
+    what, line = verdict
+    if what == END:
+        return [LogInfo(msg=line), Shutdown(reason=line)]
+    return [OpaqueFunction(function=_raise(line))]
 
 
 def generate_launch_description():
@@ -32,6 +66,7 @@ def generate_launch_description():
             DeclareLaunchArgument("duration_s", default_value="0.25"),
             DeclareLaunchArgument("namespace", default_value=""),
             DeclareLaunchArgument("output", default_value="bags/scan.mcap"),
+            RegisterEventHandler(OnProcessExit(on_exit=on_exit)),
             Node(
                 package=PACKAGE,
                 executable="recorder",
@@ -57,14 +92,14 @@ def generate_launch_description():
                 package=PACKAGE,
                 executable="pvpf_controller",
                 namespace=namespace,
-                parameters=[config, {"min_subscribers": 2}],
+                parameters=[config, {"min_subscribers": 2}],  # the plant and the recorder
                 output="screen",
             ),
             Node(
                 package=PACKAGE,
                 executable="plant_emulator",
                 namespace=namespace,
-                parameters=[config, {"min_subscribers": 2}],
+                parameters=[config, {"min_subscribers": 2}],  # the controller and the recorder
                 output="screen",
             ),
         ]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import ast
 import configparser
 import importlib
+import importlib.util
 import os
 import time
 import shutil
@@ -426,6 +427,91 @@ def test_the_launch_file_names_our_executables_and_parameters_they_declare():
         if isinstance(c, ast.Call) and getattr(c.func, 'id', '') == 'DeclareLaunchArgument'
     }
     assert used <= declared and {'config', 'duration_s', 'namespace', 'output'} <= declared
+
+
+class _Stub:
+    """A stand-in for a class of the launch packages: it keeps its arguments."""
+
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+
+def _launch_description():
+    """The launch file's generate_launch_description(), run with stand-ins for launch, launch_ros
+    and ament_index_python (not on PyPI): the entities it returns."""
+    import types
+
+    stubs = {
+        'launch': ['LaunchDescription'],
+        'launch.actions': [
+            'DeclareLaunchArgument',
+            'LogInfo',
+            'OpaqueFunction',
+            'RegisterEventHandler',
+            'Shutdown',
+        ],
+        'launch.event_handlers': ['OnProcessExit'],
+        'launch.substitutions': ['LaunchConfiguration'],
+        'launch_ros.actions': ['Node'],
+        'launch_ros.parameter_descriptions': ['ParameterValue'],
+    }
+    saved = {m: sys.modules.get(m) for m in [*stubs, 'launch_ros', 'ament_index_python.packages']}
+    try:
+        for mod, names in stubs.items():
+            m = types.ModuleType(mod)
+            for n in names:
+                setattr(m, n, type(n, (_Stub,), {}))
+            sys.modules[mod] = m
+        sys.modules['launch_ros'] = types.ModuleType('launch_ros')
+        ament = types.ModuleType('ament_index_python.packages')
+        ament.get_package_share_directory = lambda pkg: str(ROOT)
+        sys.modules['ament_index_python.packages'] = ament
+        spec = importlib.util.spec_from_file_location('scanner_launch', LAUNCH)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module, module.generate_launch_description().args[0]
+    finally:
+        for m, v in saved.items():
+            if v is None:
+                sys.modules.pop(m, None)
+            else:
+                sys.modules[m] = v
+
+
+class _Exited:
+    def __init__(self, exe, code):
+        self.cmd = [f'/prefix/lib/{PKG}/{exe}', '--ros-args']
+        self.returncode = code
+
+
+def test_the_launch_ends_when_the_recorder_finishes_and_fails_when_a_node_does():
+    module, entities = _launch_description()
+    handlers = [e for e in entities if type(e).__name__ == 'RegisterEventHandler']
+    assert len(handlers) == 1
+    on_exit = handlers[0].args[0]
+    assert type(on_exit).__name__ == 'OnProcessExit' and 'target_action' not in on_exit.kwargs
+    answer = on_exit.kwargs['on_exit']
+    # the recorder finished its file at the scan's end: Shutdown (launch exits 0)
+    got = answer(_Exited('recorder', 0), None)
+    assert [type(a).__name__ for a in got] == ['LogInfo', 'Shutdown']
+    # a loop node done with its part: the launch goes on (the recorder ends it)
+    for exe in ('plant_emulator', 'pvpf_controller', 'raster_generator'):
+        assert answer(_Exited(exe, 0), None) is None
+    # a refusal at start (exit 2), a repeated Ctrl-C (130), a signal: an error, so exit 1
+    for exe, code, text in [
+        ('recorder', 2, 'code 2'),
+        ('plant_emulator', 130, 'code 130'),
+        ('pvpf_controller', -9, 'signal SIGKILL'),
+    ]:
+        (fail,) = answer(_Exited(exe, code), None)
+        assert type(fail).__name__ == 'OpaqueFunction'
+        with pytest.raises(module.NodeExited, match=f'{exe} exited with {text}'):
+            fail.kwargs['function'](None)
+    # plant and controller wait for the recorder too: it hears sample 0
+    nodes = {e.kwargs['executable']: e for e in entities if type(e).__name__ == 'Node'}
+    for exe in ('plant_emulator', 'pvpf_controller'):
+        dicts = [p for p in nodes[exe].kwargs['parameters'] if isinstance(p, dict)]
+        assert {'min_subscribers': 2} in dicts
 
 
 def test_launch_file_installed(colcon_install):

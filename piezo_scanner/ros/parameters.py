@@ -86,8 +86,9 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         True,
     ),
     "end_with_scan": (
-        "recorder: finish the file and exit once the scan has ended (the plant's 'finished' status, "
-        "and every sample up to it recorded or END_WAIT_S passed); false: record until stopped",
+        "recorder: finish the file and exit once the scan has ended (every sample up to the last "
+        "reference block's end recorded, or 3 s after a loop node's 'finished' status); false: "
+        "record until stopped",
         None,
         None,
         True,

@@ -114,8 +114,10 @@ END_WAIT_S = 3.0
 def scan_end_reached(end_sample, checks: dict) -> bool:
     """Every per-sample topic (``checks``: SampleCheck by topic) holds the scan's samples up to
     ``end_sample`` (exclusive: the last reference block's end), recorded or named as gaps."""
-    return end_sample is not None and bool(checks) and all(
-        c.next >= end_sample for c in checks.values()
+    return (
+        end_sample is not None
+        and bool(checks)
+        and all(c.next >= end_sample for c in checks.values())
     )
 
 

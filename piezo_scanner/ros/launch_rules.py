@@ -1,0 +1,42 @@
+"""What ends a launch of the scanner's graph (launch/scanner.launch.py), as a rule without the
+launch packages, so that it is tested where they are not installed.
+
+* The recorder exits 0: it has finished its file after the scan's last sample (end_with_scan), so
+  the scan is over and the launch shuts down, exit 0.
+* Any node exits with a code other than 0: a refusal at start (an existing output, a bad
+  parameter: its one line is above), a fault, a repeated Ctrl-C (exit 130) or a signal; the launch
+  ends with that line and a nonzero exit (ros2 launch exits 1 on an error raised in the launch).
+* A loop node or the generator exits 0: its part of the scan is done; the recorder ends the launch
+  once it has the scan's last samples.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+END, FAIL = "end", "fail"
+
+
+def exit_text(returncode: int) -> str:
+    """'code 2', or 'signal SIGKILL' for a process ended by a signal (a negative code)."""
+    if returncode < 0:
+        try:
+            return f"signal {signal.Signals(-returncode).name}"
+        except ValueError:
+            return f"signal {-returncode}"
+    return f"code {returncode}"
+
+
+def on_node_exit(executable: str, returncode: int) -> tuple[str, str] | None:
+    """(END or FAIL, the line to log) for the exit of node ``executable`` with ``returncode``, or
+    None when the launch goes on."""
+    exe = os.path.basename(executable)
+    if returncode != 0:
+        return (
+            FAIL,
+            f"{exe} exited with {exit_text(returncode)} (see its output above): the launch ends",
+        )
+    if exe == "recorder":
+        return END, "the recorder has finished its file at the scan's end: the launch ends"
+    return None
