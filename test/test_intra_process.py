@@ -1,7 +1,8 @@
 """Intra-process delivery in the composed graph (ros/intra_process.py) and the recorder's batch
-path: every local subscription gets every message exactly once, whichever way it goes; a
-subscriber outside the process turns a topic over to DDS while it runs; a batch is written as the
-same records as one message at a time."""
+path: every local subscription gets every message exactly once, from its queue; a subscriber
+outside the process gets the topic through DDS as well while it runs, and the DDS copies of the
+process's own messages are dropped; a batch is written as the same records as one message at a
+time."""
 
 import numpy as np
 import pytest
@@ -36,30 +37,66 @@ class _Sub:
         self.topic_name = topic
 
 
-def test_a_message_goes_to_the_local_queues_or_through_dds_never_both(monkeypatch):
+def test_local_subscriptions_get_every_message_and_dds_carries_it_while_an_outsider_listens(
+    monkeypatch,
+):
     from piezo_scanner.ros import intra_process
 
     monkeypatch.setattr(intra_process, "CHECK_EVERY", 1)  # the matches looked at every message
     intra = IntraProcess()
     pub = _Pub("/g/measurement")
-    out = intra.publisher(pub)
+    out = intra.publisher(pub, 0x1234)
     out.publish(b"0")  # nobody subscribes in this process: DDS
     assert pub.sent == [b"0"]
     a, b = _Sub("/g/measurement"), _Sub("/g/measurement")
     qa, qb = intra.subscribe(a), intra.subscribe(b)
     assert intra.subscribe(a) is qa  # once a subscription
     intra.subscribe(_Sub("/g/drive"))  # another topic is not delivered to
-    pub.handle.matched = 2  # the two local ones, matched in DDS too
+    pub.handle.matched = 2  # the two local ones, matched in DDS too: no DDS write
     out.publish(b"1")
     assert list(qa) == list(qb) == [b"1"] and pub.sent == [b"0"]
-    pub.handle.matched = 3  # a subscriber outside the process: DDS for everyone
+    pub.handle.matched = 3  # a subscriber outside the process: local as before, and DDS
     out.publish(b"2")
-    assert list(qa) == [b"1"] and pub.sent == [b"0", b"2"]
+    assert list(qa) == list(qb) == [b"1", b"2"] and pub.sent == [b"0", b"2"]
     assert out.outside()
-    pub.handle.matched = 1  # a local one not matched yet in DDS: still local
+    pub.handle.matched = 1  # a local one not matched yet in DDS: local only
     out.publish(b"3")
-    assert list(qa) == list(qb) == [b"1", b"3"]
-    assert (out.intra, out.inter) == (2, 2)
+    assert list(qa) == list(qb) == [b"1", b"2", b"3"] and pub.sent == [b"0", b"2"]
+    assert (out.intra, out.inter) == (3, 2)
+
+
+def test_a_refused_dds_write_costs_the_local_delivery_nothing(monkeypatch):
+    """A watcher that has not acknowledged its backlog: Fast DDS refuses the write; the loop's own
+    subscriptions still get the message, and the refusal is counted."""
+    from piezo_scanner.ros import intra_process
+
+    monkeypatch.setattr(intra_process, "CHECK_EVERY", 1)
+
+    class Refusing(_Pub):
+        def publish(self, data):
+            raise intra_process.RCLError("refused")
+
+    intra = IntraProcess()
+    pub = Refusing("/measurement")
+    out = intra.publisher(pub, 7)
+    q = intra.subscribe(_Sub("/measurement"))
+    pub.handle.matched = 2
+    out.publish(b"a")
+    assert list(q) == [b"a"] and out.refused == 1
+
+
+def test_dds_copies_of_the_process_own_messages_are_dropped_others_handled():
+    from piezo_scanner.recordings.cdr import pack_drive
+
+    intra = IntraProcess()
+    intra.publisher(_Pub("/drive"), 0xAB)
+    got = []
+    handler = intra.from_outside(got.append)
+    own = pack_drive(5, 0, 250000, 1.0, 2.0, 0xAB)
+    rogue = pack_drive(5, 0, 250000, 1.0, 2.0, 0xCD)
+    handler(own)
+    handler(rogue)
+    assert got == [rogue]
 
 
 def test_the_matches_are_looked_at_every_check_every_messages():
@@ -67,17 +104,18 @@ def test_the_matches_are_looked_at_every_check_every_messages():
 
     intra = IntraProcess()
     pub = _Pub("/measurement")
-    out = intra.publisher(pub)
+    out = intra.publisher(pub, 1)
     q = intra.subscribe(_Sub("/measurement"))
     pub.handle.matched = 1
     for i in range(3 * CHECK_EVERY):
         out.publish(i)
     assert list(q) == list(range(3 * CHECK_EVERY)) and pub.sent == []
-    pub.handle.matched = 2  # an outsider: DDS from the next look on, each message one way
+    pub.handle.matched = 2  # an outsider: DDS too from the next look on
     for i in range(3 * CHECK_EVERY, 5 * CHECK_EVERY):
         out.publish(i)
-    assert 0 < len(pub.sent) and len(q) < 4 * CHECK_EVERY
-    assert list(q) + pub.sent == list(range(5 * CHECK_EVERY))
+    assert list(q) == list(range(5 * CHECK_EVERY))
+    assert pub.sent and pub.sent == list(range(5 * CHECK_EVERY - len(pub.sent), 5 * CHECK_EVERY))
+    assert len(pub.sent) >= CHECK_EVERY
 
 
 def _messages(n):
@@ -192,8 +230,8 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     tmp_path, monkeypatch, plants
 ):
     """The composed main job with its recorder; at sample 4,000 a subscriber in a process of its
-    own subscribes to the measurements. From then on the plant publishes them through DDS: that
-    subscriber gets an unbroken run of them up to the last, the recording holds every sample once
+    own subscribes to the measurements. From then on the plant publishes them through DDS as well:
+    that subscriber gets them in order up to the last, the recording holds every sample once
     (copies only of what the lock-step sent again), and the samples are the offline simulator's
     bit for bit."""
     import json
@@ -238,10 +276,13 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     finally:
         proc.kill()
     plant = run.statuses["plant_emulator"]
-    assert plant["intra_process"] >= 4000 and plant["through_dds"] > 0, plant
-    assert plant["intra_process"] + plant["through_dds"] == n + plant["retransmissions"]
+    # every measurement went to the local subscriptions; through DDS as well from the match on
+    assert plant["intra_process"] == n + plant["retransmissions"], plant
+    assert 0 < plant["through_dds"] <= n - 4000 + plant["retransmissions"] + 64, plant
     assert got, "the outside subscriber got nothing"
-    assert sorted(set(got)) == list(range(got[0], n)), "an outside subscriber's run is unbroken"
+    # in order, to the last; a reader that falls WATCH_DEPTH behind loses its oldest (keep-last)
+    assert got == sorted(set(got)) and got[-1] == n - 1, "an outside subscriber's run"
+    assert len(got) > 0.5 * (n - got[0]), f"{len(got)} of {n - got[0]} after the match"
     rec = run.statuses["recorder"]
     assert rec["gaps"] == {"drive": [], "measurement": []}, rec["gaps"]
     assert rec["duplicates"] == {

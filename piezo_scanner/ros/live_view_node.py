@@ -255,8 +255,9 @@ class LiveView(BatchedListener, Node):
 
         def on_sample(data: bytes) -> None:
             k = unpack(data, 4)[0]
-            # not served, or a copy (a retransmission); sample 0 again starts a new scan
-            if k % step or (k <= last[topic] and k):
+            # not served, or a copy (a retransmission, drive 0 at the start too); sample 0 after
+            # later ones starts a new scan
+            if k % step or (k <= last[topic] and (k or last[topic] == 0)):
                 return
             last[topic] = k
             served[topic] += 1

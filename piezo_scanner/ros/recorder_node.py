@@ -214,7 +214,7 @@ class Recorder(BatchedListener, Node):
                 durability=DurabilityPolicy.VOLATILE,
             )
         sub = self.create_subscription(msg_type, topic, handler, qos, raw=True, **LEAN_SUB)
-        self.intra_subscribe(sub)
+        sub = self.intra_subscribe(sub)
         self.subs.append((sub, handler))
         self.subscribed.add(full)
 

@@ -213,8 +213,14 @@ class RawLoop:
             _rclpy.WaitSet(self._n, 0, 0, 0, 0, 0, self.context.handle) if self._n else None
         )
         self._entries = [
-            (sub.handle, sub.handle.pointer, sub.handle.take_message, sub.msg_type, handler)
-            for sub, handler in self.subs
+            (
+                sub.handle,
+                sub.handle.pointer,
+                sub.handle.take_message,
+                sub.msg_type,
+                dds_side(sub, h),
+            )
+            for sub, h in self.subs
         ]
         # the queues of intra-process delivery (intra_process.IntraProcess), drained before a wait
         self._queues = [
@@ -295,6 +301,13 @@ def _take(take, msg_type, handler: Callable[[bytes], None], limit: int | None) -
     return n
 
 
+def dds_side(sub, handler: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    """The handler of what DDS hands ``sub``: ``handler`` itself, or for a subscription with
+    intra-process delivery, ``handler`` for messages from outside the process only."""
+    intra = getattr(sub, "intra_process", None)
+    return handler if intra is None else intra.from_outside(handler)
+
+
 def take_all(sub, handler: Callable[[bytes], None]) -> int:
     """Hand every message queued on the raw subscription ``sub`` (its intra-process queue first,
     if it has one) to ``handler``; how many there were."""
@@ -310,7 +323,7 @@ def take_all(sub, handler: Callable[[bytes], None]) -> int:
         else:
             for _ in range(n):
                 handler(q.popleft())
-    return n + _take(sub.handle.take_message, sub.msg_type, handler, None)
+    return n + _take(sub.handle.take_message, sub.msg_type, dds_side(sub, handler), None)
 
 
 class RateMeter:
@@ -439,8 +452,15 @@ class LoopNodeMixin:
 
     def use_intra_process(self, intra) -> None:
         """Composed in one process (``intra``: its intra_process.IntraProcess): the per-sample
-        topic published and subscribed with intra-process delivery."""
-        self.sample_out = intra.publisher(self.pub)
+        topic published and subscribed with intra-process delivery, the publisher and the
+        subscription made again with the QoS of their DDS side (intra_process.WATCHER_QOS,
+        LOCAL_DDS_QOS)."""
+        from piezo_scanner.ros.intra_process import local_twin, watched_publisher
+
+        self.pub = watched_publisher(self, self.pub)
+        self.gate.pub = self.pub
+        self.sample_out = intra.publisher(self.pub, self.sender_id)
+        self.sub = local_twin(self, self.sub)
         intra.subscribe(self.sub)
 
     def refused_lines(self) -> list[str]:

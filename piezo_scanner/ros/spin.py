@@ -53,12 +53,17 @@ class BatchedListener:
         """Composed with the loop: the per-sample topics delivered intra-process (now and for
         subscriptions made later, :meth:`intra_subscribe`)."""
         self.intra = intra
-        for sub, _ in self.subs:
-            self.intra_subscribe(sub)
+        self.subs = [(self.intra_subscribe(sub), h) for sub, h in self.subs]
 
-    def intra_subscribe(self, sub) -> None:
+    def intra_subscribe(self, sub):
+        """The subscription to keep for ``sub``: with intra-process delivery of a per-sample
+        topic, its twin of LOCAL_DDS_QOS (intra_process.local_twin) with the queue; else ``sub``."""
         if self.intra is not None and sub.topic_name.rsplit("/", 1)[-1] in SAMPLE_TOPICS:
+            from piezo_scanner.ros.intra_process import local_twin
+
+            sub = local_twin(self, sub)
             self.intra.subscribe(sub)
+        return sub
 
     def fast_subs(self):
         return [] if self.take_in_batches else list(self.subs)
