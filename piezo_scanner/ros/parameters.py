@@ -108,6 +108,15 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         1_000_000,
         True,
     ),
+    "spin_wait_us": (
+        "before the node's loop blocks waiting for a message, it tries to take one for up to this "
+        "long, yielding the CPU between tries, us: between processes the answer then finds it "
+        "awake instead of a halted core woken through the kernel and the hypervisor; it blocks "
+        "once nothing came for this long (an idle graph costs no CPU); 0: block at once",
+        0,
+        100_000,
+        True,
+    ),
     "cpu_core": (
         "pin the node's process (all its threads) to this CPU core, as taskset -c does; -1: leave "
         "it to the scheduler (one process per node: 13,500 samples/s with plant and controller on "
@@ -192,6 +201,7 @@ NODE_DEFAULTS = {
     "start_settle_s": 0.5,
     "min_clock_subscribers": 1,
     "cpu_wake_latency_us": 0,
+    "spin_wait_us": 0,
     "cpu_core": -1,
     **scan_params.defaults(),
 }
@@ -206,7 +216,13 @@ PHYSICS = (
     "charge_amplifier.",
     "hysteresis.",
 )
-LOOP_NODE_CPU = ("min_subscribers", "start_settle_s", "cpu_wake_latency_us", "cpu_core")
+LOOP_NODE_CPU = (
+    "min_subscribers",
+    "start_settle_s",
+    "cpu_wake_latency_us",
+    "spin_wait_us",
+    "cpu_core",
+)
 # The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a
 # dot is a prefix) and those of them `piezo-scanner run` passes to it ("overrides",
 # run_graph.overrides). The scan's length is the generator's alone (scan.duration_s): its last

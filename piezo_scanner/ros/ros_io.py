@@ -193,9 +193,17 @@ class RawLoop:
         context,
         subscriptions: list[tuple[object, Callable[[bytes], None]]],
         chain: bool = False,
+        spin_s: float = 0.0,
     ):
         self.context = context
         self.subs = subscriptions
+        # spin_s: before each wait, try the subscriptions' takes for up to this long (yielding the
+        # CPU between tries) and return as soon as one gives a message. A process of its own
+        # blocked in the wait set is woken through the kernel and, on a VM whose idle vCPUs halt,
+        # the hypervisor: ~100 us a hop between processes. A wait that spins keeps its vCPU
+        # awake while the peer answers, for as long as the loop runs; once the graph is idle for
+        # spin_s, it blocks as before (docs/benchmarks.md: spin_wait_us).
+        self.spin_s = spin_s
         # chain: after a turn that took messages, try every subscription again before the next
         # wait, for as long as that finds more. Nodes composed in one process publish to each
         # other's queues synchronously (Fast DDS's intra-process delivery), so the answer to a
@@ -262,6 +270,10 @@ class RawLoop:
         if ws is None:
             time.sleep(timeout_s)
             return 0
+        if self.spin_s and timeout_s > 0:
+            n = self._spin(min(self.spin_s, timeout_s))
+            if n:
+                return n
         ws.clear_entities()
         for e in self._entries:
             ws.add_subscription(e[0])
@@ -283,6 +295,21 @@ class RawLoop:
             if n > 256:  # back to the caller now and then (stop flag, poll, services)
                 break
         return n
+
+
+    def _spin(self, spin_s: float) -> int:
+        """Take from every subscription until one gives messages (how many) or ``spin_s`` has
+        passed (0), the CPU yielded between tries."""
+        entries = self._entries
+        clock, yield_cpu = time.perf_counter, os.sched_yield
+        end = clock() + spin_s
+        while True:
+            n = 0
+            for e in entries:
+                n += _take(e[2], e[3], e[4], TAKE_CAP)
+            if n or clock() > end:
+                return n
+            yield_cpu()
 
 
 def _take(take, msg_type, handler: Callable[[bytes], None], limit: int | None) -> int:
@@ -497,9 +524,11 @@ class LoopNodeMixin:
         self.side.events.clear()
 
     def init_cpu(self, params: dict) -> None:
-        """``cpu_core`` (pin the process now) and ``cpu_wake_latency_us`` (held while the loop
-        runs)."""
+        """``cpu_core`` (pin the process now), ``cpu_wake_latency_us`` (held while the loop
+        runs) and ``spin_wait_us`` (the wait of the node's spin loop, RawLoop.spin_s)."""
         from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
+
+        self.spin_wait_s = int(params["spin_wait_us"]) * 1e-6
 
         self.cpu_latency = CpuLatencyRequest(int(params["cpu_wake_latency_us"]))
         if pin_process(int(params["cpu_core"])):

@@ -312,7 +312,7 @@ def run_composed(
         # idle core spinning (the main job, 5 runs each: 23,300 samples/s with it, 24,800 without;
         # noise)
         # and every subscriber is in this process's participant, matched at once: no settling
-        loop_ov = dict(ov, cpu_wake_latency_us=-1, start_settle_s=0.0)
+        loop_ov = dict(ov, cpu_wake_latency_us=-1, start_settle_s=0.0, spin_wait_us=0)
 
         def params_of(node: str, values: dict) -> list:
             return [

@@ -91,7 +91,8 @@ def spin_nodes(
     def gather(kind):
         return [pair for n in nodes for pair in getattr(n, kind, list)()]
 
-    loop = RawLoop(context, gather("fast_subs"), chain=len(nodes) > 1)
+    spin_s = max((getattr(n, "spin_wait_s", 0.0) for n in nodes), default=0.0)
+    loop = RawLoop(context, gather("fast_subs"), chain=len(nodes) > 1, spin_s=spin_s)
     batched = gather("batched_subs")
     last_service = last_drain = last_poll = 0.0
     clock = time.monotonic
