@@ -591,3 +591,14 @@ def test_a_colcon_install_and_the_venv_together(colcon_install):
     got = _find_after_env_sh(str(colcon_install))
     assert got['pkg'] == str(colcon_install)  # the install's package wins
     assert got['msgs'] == str(ROOT / '.venv')  # the messages come from the venv
+
+
+def test_every_node_executable_answers_help_and_exits():
+    """`ros2 run piezo_scanner EXE --help` (before --ros-args) prints the node's usage and exits 0,
+    instead of starting the node (a generator would scan forever)."""
+    for name in (_entry_name(e) for e in NODE_EXECUTABLES):
+        r = subprocess.run(
+            [str(VENV_BIN / name), '--help'], capture_output=True, text=True, timeout=60
+        )
+        assert r.returncode == 0, (name, r.stderr)
+        assert r.stdout.startswith(f'usage: {name} ') and '--params-file' in r.stdout, r.stdout

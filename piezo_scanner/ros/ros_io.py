@@ -296,7 +296,6 @@ class RawLoop:
                 break
         return n
 
-
     def _spin(self, spin_s: float) -> int:
         """Take from every subscription until one gives messages (how many) or ``spin_s`` has
         passed (0), the CPU yielded between tries."""

@@ -345,6 +345,9 @@ def node_main(node_cls, argv=None) -> int:
     from piezo_scanner.ros.ros_io import init_context
 
     argv = sys.argv if argv is None else argv
+    if _asks_for_help(argv):
+        print(node_usage(node_cls))
+        return 0
     die_with_parent()
     guard = StartupGuard(node_cls.NODE_NAME, startup_timeout_s())
     ctx = stop = node = None
@@ -395,6 +398,26 @@ def node_main(node_cls, argv=None) -> int:
         for s in STOP_SIGNALS:
             signal.signal(s, signal.SIG_IGN)
     return code
+
+
+def _asks_for_help(argv) -> bool:
+    """``-h`` or ``--help`` before any ``--ros-args`` (after it, the words are rcl's)."""
+    args = list(argv[1:])
+    if "--ros-args" in args:
+        args = args[: args.index("--ros-args")]
+    return "-h" in args or "--help" in args
+
+
+def node_usage(node_cls) -> str:
+    """What ``EXE --help`` prints: the node's module docstring and how to give it parameters."""
+    doc = (sys.modules[node_cls.__module__].__doc__ or "").strip()
+    name = node_cls.NODE_NAME
+    return (
+        f"usage: {name} [--ros-args [--params-file FILE] [-p NAME:=VALUE ...] [-r __ns:=/NS]]\n"
+        f"   or: ros2 run piezo_scanner {name} --ros-args ...\n\n{doc}\n\n"
+        f"Its parameters, with descriptions and ranges: `ros2 param describe /{name} NAME` while it "
+        "runs; docs/parameters.md. A bad value is refused in one line naming it."
+    )
 
 
 def _cut_short_text(node) -> str:
