@@ -415,8 +415,8 @@ def node_usage(node_cls) -> str:
     return (
         f"usage: {name} [--ros-args [--params-file FILE] [-p NAME:=VALUE ...] [-r __ns:=/NS]]\n"
         f"   or: ros2 run piezo_scanner {name} --ros-args ...\n\n{doc}\n\n"
-        f"Its parameters, with descriptions and ranges: `ros2 param describe /{name} NAME` while it "
-        "runs; docs/parameters.md. A bad value is refused in one line naming it."
+        f"Its parameters, with descriptions and ranges: `ros2 param describe /{name} NAME` while "
+        "it runs; docs/parameters.md. A bad value is refused in one line naming it."
     )
 
 
