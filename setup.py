@@ -19,19 +19,20 @@ package_name = 'piezo_scanner'
 # ---------------------------------------------------------------------------
 # NODE_EXECUTABLES: the ROS 2 node executables, as console_scripts entries
 # 'name = module:function', for example
-#     'plant_emulator = piezo_scanner.ros.plant_emulator_node:main',
+#     'plant_emulator = piezo_scanner.ros.entry:plant_emulator',
+# (ros/entry.py: the stop signals' defaults set before the node's module is imported)
 # Add new nodes here. Keep it a plain literal list of strings:
 # test/test_package_layout.py reads it with ast.literal_eval (without running
 # setup()) and checks that colcon installs lib/piezo_scanner/<name> for each.
 # After a change, `bash scripts/setup.sh` reinstalls (setup.py is in its stamp)
 # and .venv/bin/<name> appears.
 NODE_EXECUTABLES = [
-    'plant_emulator = piezo_scanner.ros.plant_emulator_node:main',
-    'pvpf_controller = piezo_scanner.ros.pvpf_controller_node:main',
-    'raster_generator = piezo_scanner.ros.raster_generator_node:main',
-    'recorder = piezo_scanner.ros.recorder_node:main',
-    'replay = piezo_scanner.ros.replay_node:main',
-    'live_view = piezo_scanner.ros.live_view_node:main',
+    'plant_emulator = piezo_scanner.ros.entry:plant_emulator',
+    'pvpf_controller = piezo_scanner.ros.entry:pvpf_controller',
+    'raster_generator = piezo_scanner.ros.entry:raster_generator',
+    'recorder = piezo_scanner.ros.entry:recorder',
+    'replay = piezo_scanner.ros.entry:replay',
+    'live_view = piezo_scanner.ros.entry:live_view',
 ]
 # ---------------------------------------------------------------------------
 

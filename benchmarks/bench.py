@@ -353,9 +353,9 @@ def bench_recorder(repeats: int = 3) -> dict:
     return out
 
 
-def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
+def _pingpong_child(role: str, n: int, seconds: float, readers: int, spin_us: int = 0) -> None:
     """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to
-    both."""
+    both; 'a' and 'b' wait spinning on take for ``spin_us`` before they block (spin_wait_us)."""
     from rclpy.node import Node
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
@@ -378,7 +378,7 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
             if got[0] < n:
                 pub.publish(wire.pack_drive(got[0], 0, 0, 1.0, 2.0))
 
-        loop = RawLoop(ctx, [(sub, on_pong)])
+        loop = RawLoop(ctx, [(sub, on_pong)], spin_s=spin_us * 1e-6)
         while (
             pub.get_subscription_count() < readers or sub.get_publisher_count() < 1
         ) and time.monotonic() - t0 < 30:
@@ -404,6 +404,7 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int) -> None:
                     ),
                 )
             ],
+            spin_s=spin_us * 1e-6,
         )
         while time.monotonic() - t0 < seconds:
             loop.spin_once(0.1)
@@ -442,6 +443,9 @@ def _udp_child(role: str, n: int, port: int) -> None:
     os._exit(0)
 
 
+PINGPONG_SPIN_US = 1000  # the spinning wait of the ping-pong's case with one
+
+
 def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
     """The transport's ceiling for (b): bare lock-step ping-pong of our raw messages between two
     processes pinned to different cores (the loop's two hops per sample, no physics), without and
@@ -464,23 +468,24 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
             stdin=subprocess.DEVNULL,
         )
 
-    def child(role, core=None, readers=1):
-        return spawn(("pingpong-child", role, n, 30, readers), core)
+    def child(role, core=None, readers=1, spin_us=0):
+        return spawn(("pingpong-child", role, n, 30, readers, spin_us), core)
 
     def udp(role, core, port=0):
         return spawn(("udp-child", role, n, port), core)
 
     out = {}
     cases = [
-        (f"{label}{', idle cores halt' if off else ''}", readers, off)
+        (f"{label}{', idle cores halt' if off else ''}", readers, off, spin)
         for off in (False, True)
-        for label, readers in (
-            ("two processes", 1),
-            ("plus a listener", 2),
-            ("plain UDP sockets", 0),
+        for label, readers, spin in (
+            ("two processes", 1, 0),
+            (f"two processes, waits spin {PINGPONG_SPIN_US} us", 1, PINGPONG_SPIN_US),
+            ("plus a listener", 2, 0),
+            ("plain UDP sockets", 0, 0),
         )
     ]
-    for label, readers, off in cases:
+    for label, readers, off, spin in cases:
         rates = []
         request = CpuLatencyRequest(-1 if off else 0)
         if request.acquire():
@@ -492,10 +497,10 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
                 procs = [b]
                 a = udp("a", cores[0] if two else None, int(b.stdout.readline()))
             else:
-                procs = [child("b", cores[1] if two else None)]
+                procs = [child("b", cores[1] if two else None, spin_us=spin)]
                 if readers == 2:
                     procs.append(child("c"))
-                a = child("a", cores[0] if two else None, readers)
+                a = child("a", cores[0] if two else None, readers, spin)
             line = a.communicate(timeout=120)[0].strip().splitlines()[-1]
             rates.append(json.loads(line)["round_trips_per_s"])
             for p in procs:
@@ -838,7 +843,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.bench")
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "pingpong-child":
-        _pingpong_child(argv[1], int(argv[2]), float(argv[3]), int(argv[4]))
+        _pingpong_child(
+            argv[1], int(argv[2]), float(argv[3]), int(argv[4]), int(argv[5]) if argv[5:] else 0
+        )
         return 0
     if argv and argv[0] == "udp-child":
         _udp_child(argv[1], int(argv[2]), int(argv[3]))

@@ -29,7 +29,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
-from piezo_scanner.ros.launch_rules import END, on_node_exit
+from piezo_scanner.ros.launch_rules import END, LaunchEnd
 
 PACKAGE = "piezo_scanner"
 
@@ -45,15 +45,20 @@ def _raise(line):
     return fail
 
 
-def on_exit(event, context):
-    """The launch's answer to a node's exit (launch_rules.on_node_exit)."""
-    verdict = on_node_exit(event.cmd[0], event.returncode)
-    if verdict is None:
-        return None
-    what, line = verdict
-    if what == END:
-        return [LogInfo(msg=line), Shutdown(reason=line)]
-    return [OpaqueFunction(function=_raise(line))]
+def exit_handler():
+    """The launch's answer to a node's exit (launch_rules.LaunchEnd: the first that ends it)."""
+    ending = LaunchEnd()
+
+    def on_exit(event, context):
+        verdict = ending.on_exit(event.cmd[0], event.returncode, context.is_shutdown)
+        if verdict is None:
+            return None
+        what, line = verdict
+        if what == END:
+            return [LogInfo(msg=line), Shutdown(reason=line)]
+        return [OpaqueFunction(function=_raise(line))]
+
+    return on_exit
 
 
 def generate_launch_description():
@@ -66,7 +71,7 @@ def generate_launch_description():
             DeclareLaunchArgument("duration_s", default_value="0.25"),
             DeclareLaunchArgument("namespace", default_value=""),
             DeclareLaunchArgument("output", default_value="bags/scan.mcap"),
-            RegisterEventHandler(OnProcessExit(on_exit=on_exit)),
+            RegisterEventHandler(OnProcessExit(on_exit=exit_handler())),
             Node(
                 package=PACKAGE,
                 executable="recorder",

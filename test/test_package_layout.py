@@ -478,6 +478,10 @@ def _launch_description():
                 sys.modules[m] = v
 
 
+class _Context:
+    is_shutdown = False
+
+
 class _Exited:
     def __init__(self, exe, code):
         self.cmd = [f'/prefix/lib/{PKG}/{exe}', '--ros-args']
@@ -492,21 +496,46 @@ def test_the_launch_ends_when_the_recorder_finishes_and_fails_when_a_node_does()
     assert type(on_exit).__name__ == 'OnProcessExit' and 'target_action' not in on_exit.kwargs
     answer = on_exit.kwargs['on_exit']
     # the recorder finished its file at the scan's end: Shutdown (launch exits 0)
-    got = answer(_Exited('recorder', 0), None)
+    got = answer(_Exited('recorder', 0), _Context())
     assert [type(a).__name__ for a in got] == ['LogInfo', 'Shutdown']
     # a loop node done with its part: the launch goes on (the recorder ends it)
     for exe in ('plant_emulator', 'pvpf_controller', 'raster_generator'):
-        assert answer(_Exited(exe, 0), None) is None
-    # a refusal at start (exit 2), a repeated Ctrl-C (130), a signal: an error, so exit 1
+        assert answer(_Exited(exe, 0), _Context()) is None
+    # the recorder's end decided the launch: the nodes stopped by the shutdown add nothing
+    assert answer(_Exited('plant_emulator', -2), _Context()) is None
+    # a refusal at start (exit 2), a repeated Ctrl-C (130), a signal: an error, so exit 1; only the
+    # first such exit of a launch is reported (the others are the shutdown's)
     for exe, code, text in [
         ('recorder', 2, 'code 2'),
         ('plant_emulator', 130, 'code 130'),
         ('pvpf_controller', -9, 'signal SIGKILL'),
     ]:
-        (fail,) = answer(_Exited(exe, code), None)
+        module, entities = _launch_description()  # a launch of its own
+        answer = (
+            next(e for e in entities if type(e).__name__ == 'RegisterEventHandler')
+            .args[0]
+            .kwargs['on_exit']
+        )
+        (fail,) = answer(_Exited(exe, code), _Context())
         assert type(fail).__name__ == 'OpaqueFunction'
         with pytest.raises(module.NodeExited, match=f'{exe} exited with {text}'):
             fail.kwargs['function'](None)
+        for other in ('raster_generator', 'plant_emulator'):
+            assert answer(_Exited(other, -2), _Context()) is None
+    # a Ctrl-C: launch stops its nodes; one still starting dies by the SIGINT, one running exits
+    # 0: neither is a failure; a node cut short by a repeated Ctrl-C (130) is
+    module, entities = _launch_description()
+    answer = (
+        next(e for e in entities if type(e).__name__ == 'RegisterEventHandler')
+        .args[0]
+        .kwargs['on_exit']
+    )
+    stopping = _Context()
+    stopping.is_shutdown = True
+    for exe, code in (('plant_emulator', -2), ('pvpf_controller', -15), ('raster_generator', 0)):
+        assert answer(_Exited(exe, code), stopping) is None
+    (fail,) = answer(_Exited('recorder', 130), stopping)
+    assert type(fail).__name__ == 'OpaqueFunction'
     # plant and controller wait for the recorder too: it hears sample 0
     nodes = {e.kwargs['executable']: e for e in entities if type(e).__name__ == 'Node'}
     for exe in ('plant_emulator', 'pvpf_controller'):

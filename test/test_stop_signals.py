@@ -93,3 +93,24 @@ def test_a_node_cut_short_says_so_in_one_line_and_exits_with_its_code():
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "SIGINT" in lines[0] and "run.mcap" in lines[0], r.stderr
     assert "not reached" not in r.stdout
+
+
+@pytest.mark.parametrize("exe", ["plant_emulator", "recorder"])
+def test_a_ctrl_c_while_a_node_is_still_importing_leaves_no_traceback(exe, tmp_path):
+    """A launch stopped (or a terminal's Ctrl-C) while a node is still importing its modules: the
+    node ends at once by the signal's default action, without a KeyboardInterrupt traceback."""
+    import time
+
+    venv_bin = os.path.dirname(sys.executable)
+    p = subprocess.Popen(
+        [os.path.join(venv_bin, exe), "--ros-args", "-p", f"output:={tmp_path / 'x.mcap'}"],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(0.15)  # importing rclpy, numpy, scipy takes longer than this
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode in (0, -signal.SIGINT), (p.returncode, err)
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err

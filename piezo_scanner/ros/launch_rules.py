@@ -6,8 +6,12 @@ launch packages, so that it is tested where they are not installed.
 * Any node exits with a code other than 0: a refusal at start (an existing output, a bad
   parameter: its one line is above), a fault, a repeated Ctrl-C (exit 130) or a signal; the launch
   ends with that line and a nonzero exit (ros2 launch exits 1 on an error raised in the launch).
+  While the launch stops its nodes (a Ctrl-C), a node that exits 0 or by that SIGINT or SIGTERM
+  (still starting) is no failure.
 * A loop node or the generator exits 0: its part of the scan is done; the recorder ends the launch
   once it has the scan's last samples.
+
+Only the first exit that ends the launch counts (:class:`LaunchEnd`).
 """
 
 from __future__ import annotations
@@ -28,10 +32,20 @@ def exit_text(returncode: int) -> str:
     return f"code {returncode}"
 
 
-def on_node_exit(executable: str, returncode: int) -> tuple[str, str] | None:
+# how a node ends when the launch stops it: exit 0, or its default action for the signal (it was
+# still starting)
+STOPPED = (0, -signal.SIGINT, -signal.SIGTERM)
+
+
+def on_node_exit(
+    executable: str, returncode: int, shutting_down: bool = False
+) -> tuple[str, str] | None:
     """(END or FAIL, the line to log) for the exit of node ``executable`` with ``returncode``, or
-    None when the launch goes on."""
+    None when the launch goes on. ``shutting_down``: the launch is stopping its nodes (Ctrl-C, or an
+    end already decided); a node it stopped that way is no failure."""
     exe = os.path.basename(executable)
+    if shutting_down and returncode in STOPPED:
+        return None
     if returncode != 0:
         return (
             FAIL,
@@ -40,3 +54,20 @@ def on_node_exit(executable: str, returncode: int) -> tuple[str, str] | None:
     if exe == "recorder":
         return END, "the recorder has finished its file at the scan's end: the launch ends"
     return None
+
+
+class LaunchEnd:
+    """The rule over a launch's life: the first exit that ends the launch decides its line and its
+    exit code; the exits that follow (the nodes stopped by the shutdown, with SIGINT while they
+    were still starting) add nothing."""
+
+    def __init__(self):
+        self.verdict = None
+
+    def on_exit(
+        self, executable: str, returncode: int, shutting_down: bool = False
+    ) -> tuple[str, str] | None:
+        if self.verdict is not None:
+            return None
+        self.verdict = on_node_exit(executable, returncode, shutting_down)
+        return self.verdict
