@@ -64,6 +64,14 @@ def test_a_correct_sequence_passes_every_rule_and_gives_its_rate():
             "in time",
         ),
         (lambda ev: [], "starts"),
+        # a controller counting measurements: the repeat of measurement 2 answered with a new
+        # drive 4, which comes while the checker holds measurement 3 back
+        (
+            lambda ev: (
+                ev[:7] + [("d", 4, 4.0, 0.0, 7, 0.031)] + [e for e in ev[7:] if e[:2] != ("d", 4)]
+            ),
+            "duplicate",
+        ),
     ],
 )
 def test_each_broken_sequence_fails_its_rule(edit, rule):
@@ -77,7 +85,9 @@ def test_each_broken_sequence_fails_its_rule(edit, rule):
 
 def broken_controller(ctx, how, at=300):
     """A raw controller node that answers measurement k with drive k + 1 of a constant 0.1 V, and
-    breaks one rule at sample ``at`` (``how``: skip, twice, nan); ``how`` None: a correct one."""
+    breaks one rule at sample ``at`` (``how``: skip, twice, nan), or answers every measurement it
+    receives with the next drive of its own count (counter: a duplicate taken for a new one);
+    ``how`` None: a correct one."""
     from rclpy.node import Node
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
@@ -99,6 +109,10 @@ def broken_controller(ctx, how, at=300):
 
         def on_measurement(self, data):
             k = wire.unpack_measurement(data)[0]
+            if how == "counter":  # counts measurements: a duplicate is taken for the next one
+                self.count = getattr(self, "count", 0) + 1
+                self.send(self.count)
+                return
             nxt = k + 2 if (k == at and how == "skip") else k + 1
             self.send(nxt, math.nan if (k == at and how == "nan") else 0.1)
             if k == at and how == "twice":
@@ -140,7 +154,13 @@ def test_the_packages_controller_passes(ros):
 
 @pytest.mark.parametrize(
     "how, rule",
-    [(None, None), ("skip", "in order"), ("twice", "once"), ("nan", "finite, within the rails")],
+    [
+        (None, None),
+        ("skip", "in order"),
+        ("twice", "once"),
+        ("nan", "finite, within the rails"),
+        ("counter", "duplicate"),
+    ],
 )
 def test_a_broken_controller_fails_the_rule_it_breaks(ros, how, rule):
     bad = ros.add(broken_controller(ros.ctx, how))

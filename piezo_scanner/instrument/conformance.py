@@ -5,12 +5,16 @@ plays the plant and the generator.
 The checker sends measurement k (sample k's V_x-, V_y-) and expects drive k + 1 once; it sends one
 measurement twice on purpose (``duplicate_at``) and expects no new drive for the copy (an identical
 copy of the drive already sent is allowed: a controller may answer a duplicate with its last drive).
+It then holds the next measurement back for DUPLICATE_QUIET_S, so that a drive answering the copy
+as a new measurement comes before it and is caught.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+DUPLICATE_QUIET_S = 0.2  # the checker's pause after the answer to the repeated measurement, s
 
 RULES = (
     ("starts", "sends drive 0 once the plant hears it and the reference is there"),
@@ -77,7 +81,15 @@ class ControllerCheck:
             self.t_first = t
         else:
             t_meas = self.sent_at.get(k - 1)
-            if t_meas is None:
+            if t_meas is None and k - 1 == self.duplicate_at + 1:
+                # the checker holds measurement duplicate_at + 1 back for a while (DUPLICATE_QUIET_S):
+                # a drive now answers the repeated measurement, counted as a new one
+                self.fail(
+                    "duplicate",
+                    f"drive {k} came after the repeated measurement {self.duplicate_at}, before "
+                    f"measurement {k - 1} was sent: the repeat was answered with a new drive",
+                )
+            elif t_meas is None:
                 self.fail("in order", f"drive {k} came before measurement {k - 1} was sent")
             elif t - t_meas > self.timeout_s:
                 self.fail("in time", f"drive {k} came {t - t_meas:.3f} s after its measurement")

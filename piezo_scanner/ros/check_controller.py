@@ -13,7 +13,7 @@ import math
 import time
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.instrument.conformance import ControllerCheck
+from piezo_scanner.instrument.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import limits_for
 from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
@@ -78,10 +78,16 @@ def check_controller(
             vx, vy, dx, dy = instrument.step(x if ok else 0.0, y if ok else 0.0)
             sec, ns = wire.stamp_of(k, cfg.rate_hz)
             m = wire.pack_measurement(k, sec, ns, vx, vy, dx, dy, sender)
+            if k == check.duplicate_at + 1:
+                # quiet after the repeat: a drive answering it as new comes before this one
+                held.append((now + DUPLICATE_QUIET_S, k, m))
+                return
             pub.publish(m)
             check.sent(k, time.monotonic())
             if k == check.duplicate_at:
                 pub.publish(m)  # the same measurement again
+
+        held = []  # (when, sample, bytes): the measurement held back after the repeat
 
         sub = node.create_subscription(
             DriveCommand, "drive", on_drive, SAMPLE_QOS, raw=True, **LEAN_SUB
@@ -111,8 +117,12 @@ def check_controller(
         loop = RawLoop(ctx, [(sub, on_drive)])
         last_progress, last_count = time.monotonic(), -1
         while not check.complete:
-            loop.spin_once(0.05)
+            loop.spin_once(0.01 if held else 0.05)
             now = time.monotonic()
+            if held and now >= held[0][0]:
+                _, k, m = held.pop()
+                pub.publish(m)
+                check.sent(k, time.monotonic())
             if len(check.drives) != last_count:
                 last_count, last_progress = len(check.drives), now
                 if progress is not None:
