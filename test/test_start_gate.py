@@ -81,3 +81,28 @@ def test_one_that_never_matches_is_given_up_after_the_discovery_wait_with_a_warn
     assert not g.ready(0.0)
     assert g.ready(DISCOVERY_WAIT_S + 0.01)
     assert any("did not match" in line for line in node.log.lines)
+
+
+@pytest.mark.parametrize("name, value", [("max_samples", 1), ("clock_every", 1_000_000)])
+def test_a_parameter_that_would_cut_or_stall_the_loop_is_refused_while_it_runs(ros, name, value):
+    """max_samples set from outside cut a scan short unseen; clock_every of 10^6 made the loop
+    crawl at the generator's lead: both are fixed while the plant runs, and the refusal names
+    them."""
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
+
+    plant = ros.add(PlantEmulator(context=ros.ctx))
+    (result,) = plant.set_parameters([Parameter(name, value=value)])
+    assert not result.successful and name in result.reason, result.reason
+    assert plant.get_parameter(name).value != value
+
+
+def test_clock_every_beyond_a_block_is_refused_at_start(ros):
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.core.errors import ConfigError
+    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
+
+    with pytest.raises(ConfigError, match=r"clock_every.*\[1, 1000\]"):
+        PlantEmulator(context=ros.ctx, parameter_overrides=[Parameter("clock_every", value=5000)])

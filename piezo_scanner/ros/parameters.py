@@ -34,7 +34,13 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         60.0,
         False,
     ),
-    "max_samples": ("stop after this many samples (0: run until stopped)", 0, 2**62, False),
+    "max_samples": (
+        "stop after this many samples (0: at the reference's last block); fixed while the node "
+        "runs (a change from outside would cut the scan short unseen)",
+        0,
+        2**62,
+        True,
+    ),
     "wait_timeout_s": (
         "replay: wall time to wait for wait_for_subscribers on every replayed topic before it "
         "gives up, s (0: wait for ever); it logs what it waits for every 5 s",
@@ -68,7 +74,14 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         None,
         True,
     ),
-    "clock_every": ("publish /clock every this many samples", 1, 1_000_000, False),
+    "clock_every": (
+        "publish /clock every this many samples; at most 1000, a block: the generator keeps its "
+        "blocks ahead of /clock, and a rarer /clock would stall the loop at its lead; fixed while "
+        "the node runs",
+        1,
+        1000,
+        True,
+    ),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
     "min_subscribers": (
         "the loop starts once this many subscribers hear the node's per-sample topic "

@@ -131,10 +131,6 @@ class PlantEmulator(LoopNodeMixin, Node):
                 self.side.retransmit_s = q.value
             elif q.name == "status_period_s":
                 self.status_period = q.value
-            elif q.name == "clock_every":
-                self.clock_every = int(q.value)
-            elif q.name == "max_samples":
-                self.side.max_samples = int(q.value)
         return SetParametersResult(successful=True)
 
     @property
