@@ -82,8 +82,8 @@ class ControllerCheck:
         else:
             t_meas = self.sent_at.get(k - 1)
             if t_meas is None and k - 1 == self.duplicate_at + 1:
-                # the checker holds measurement duplicate_at + 1 back for a while (DUPLICATE_QUIET_S):
-                # a drive now answers the repeated measurement, counted as a new one
+                # the checker holds measurement duplicate_at + 1 back (DUPLICATE_QUIET_S): a drive
+                # now answers the repeated measurement, counted as a new one
                 self.fail(
                     "duplicate",
                     f"drive {k} came after the repeated measurement {self.duplicate_at}, before "
