@@ -759,6 +759,7 @@ def cmd_run(args) -> int:
                 0, m["samples"] - smp.n
             )
             m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
+            del got, smp  # (its arrays: not held while the plot is drawn)
     if plot and m.get("samples", 0) > 0:
         from piezo_scanner.app.plots import plot_scan
 

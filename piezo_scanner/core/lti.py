@@ -40,6 +40,21 @@ class BlockSimulator:
         u = np.asarray(u, float).reshape(len(u), self.m)
         N, L = u.shape[0], self.L
         nb = -(-N // L)
+        U, X = self._blocks(u, x0)
+        Y = X[:nb] @ self.O.T + U @ self.T.T  # (nb, L p)
+        Y = Y.reshape(nb * L, self.p)[:N]
+        # the state after sample N-1 (inside the last block when N is not a multiple of L)
+        start = (nb - 1) * L
+        x_end = X[nb - 1].copy()
+        for j in range(N - start):
+            x_end = self.A @ x_end + self.B @ u[start + j]
+        return Y, x_end
+
+    def _blocks(self, u: np.ndarray, x0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The inputs by block U (nb, L m), zero after the last sample, and the block-start states
+        X (nb + 1, n) from x0."""
+        N, L = u.shape[0], self.L
+        nb = -(-N // L)
         U = np.zeros((nb * L, self.m))
         U[:N] = u
         U = U.reshape(nb, L * self.m)
@@ -49,14 +64,30 @@ class BlockSimulator:
         AL = self.AL
         for b in range(nb):
             X[b + 1] = AL @ X[b] + Z[b]
-        Y = X[:nb] @ self.O.T + U @ self.T.T  # (nb, L p)
-        Y = Y.reshape(nb * L, self.p)[:N]
-        # the state after sample N-1 (inside the last block when N is not a multiple of L)
-        start = (nb - 1) * L
-        x_end = X[nb - 1].copy()
-        for j in range(N - start):
-            x_end = self.A @ x_end + self.B @ u[start + j]
-        return Y, x_end
+        return U, X
+
+    # blocks whose outputs :meth:`outputs` computes at a time (64 samples a block: 16,384 samples)
+    CHUNK_BLOCKS = 256
+
+    def outputs(self, u: np.ndarray, columns=None, x0: np.ndarray | None = None) -> np.ndarray:
+        """The outputs ``columns`` (default: all) of :meth:`run`, (N, len(columns)), for inputs u
+        (N, m) from state x0: the same values, computed CHUNK_BLOCKS blocks at a time, so that only
+        the columns asked for are held for the whole run. Every chunk is a product of
+        CHUNK_BLOCKS rows (the last one overlaps the one before), or, for a shorter run, the one
+        product :meth:`run` computes."""
+        u = np.asarray(u, float).reshape(len(u), self.m)
+        N, L, p = u.shape[0], self.L, self.p
+        columns = list(range(p)) if columns is None else list(columns)
+        nb = -(-N // L)
+        U, X = self._blocks(u, x0)
+        out = np.empty((nb * L, len(columns)))
+        step = self.CHUNK_BLOCKS
+        for b0 in range(0, nb, step):
+            a = max(0, min(b0, nb - step))  # (the last chunk: as many rows as the others)
+            b1 = min(nb, a + step)
+            Y = X[a:b1] @ self.O.T + U[a:b1] @ self.T.T  # (b1 - a, L p)
+            out[a * L : b1 * L] = Y.reshape((b1 - a) * L, p)[:, columns]
+        return out[:N]
 
 
 def simulate(

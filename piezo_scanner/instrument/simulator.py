@@ -192,8 +192,15 @@ class ClosedLoop:
         self._k = k + 1
         return d[1], d[2], m[1], m[2], m[3], m[4]
 
+    # reference samples handed to the controller's buffer at a time by :meth:`run`, as the
+    # generator's blocks reach the node (the buffer drops the blocks behind the loop)
+    REF_BLOCK = 4096
+
     def run(self, r: np.ndarray) -> np.ndarray:
-        """(N, 6) rows of :meth:`step` for the reference r (N, 2), given as one block.
+        """(N, 6) rows of :meth:`step` for the reference r (N, 2), the whole scan.
+
+        The scan's last sample is known from the start; its references reach the controller's
+        buffer REF_BLOCK samples at a time, each block before the loop needs it.
 
         When a side refuses a message (a value beyond the physical limits: an unstable loop), the
         offline loop does what the graph does: the plant drives zero for the sample after its
@@ -202,7 +209,10 @@ class ClosedLoop:
         such sample."""
         n = len(r)
         k0 = self._k
-        self.ctrl.refs.add(k0, r[:, 0], r[:, 1], last=True)
+        refs = self.ctrl.refs
+        fed = min(n, self.REF_BLOCK)  # samples of r in the buffer so far
+        refs.add(k0, r[:fed, 0], r[:fed, 1])
+        refs.last_sample = k0 + n - 1  # (where the scan ends, whatever blocks are in)
         self.plant.on_reference(k0, n, True)
         out = np.full((n, 6), np.nan)
         plant, on_drive, on_measurement = self.plant, self.plant.on_drive, self.ctrl.on_measurement
@@ -217,6 +227,10 @@ class ClosedLoop:
                     break
                 d = (m[0], 0.0, 0.0)
             out[m[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
+            if fed < n and m[0] + 1 - k0 >= fed:  # the next drive's reference: the next block
+                end = min(n, fed + self.REF_BLOCK)
+                refs.add(k0 + fed, r[fed:end, 0], r[fed:end, 1])
+                fed = end
             d = on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4])
         self._k += n
         return out
@@ -470,7 +484,7 @@ def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunRes
     """The loop as one LTI system; None when the run leaves the linear range (then it must be
     stepped)."""
     sys = linear_loop(cfg, spec.controller, spec.shift_rad_s)
-    y = BlockSimulator(sys, 64).run(refs.r)[0]
+    y = BlockSimulator(sys, 64).outputs(refs.r)  # (run's y, by chunks)
     u_eff, u = y[:, 4:6], y[:, 6:8]
     if not (np.all(np.isfinite(refs.r))):
         return None
@@ -493,8 +507,8 @@ def linear_dx(cfg: InstrumentConfig, u: np.ndarray) -> np.ndarray:
     u = np.asarray(u, float)
     if len(u) == 0:
         return np.zeros(0)
-    y = BlockSimulator(linear_loop(cfg, "off", 0.0), 64).run(np.nan_to_num(u))[0]
-    return _sensor_array(cfg, y[:, 2], 0, noise=False)
+    d_um = BlockSimulator(linear_loop(cfg, "off", 0.0), 64).outputs(np.nan_to_num(u), [2])
+    return _sensor_array(cfg, d_um[:, 0], 0, noise=False)
 
 
 def excitation_summary(spec: ScanSpec, rate_hz: float) -> dict:

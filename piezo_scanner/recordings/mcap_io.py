@@ -599,7 +599,6 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
     its last complete chunk. A file that is not MCAP, cannot be read, or is cut short before its
     first complete message raises a PiezoScannerError that says which.
     """
-    from mcap.reader import make_reader
     from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Message, Schema
 
@@ -607,15 +606,7 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
     if not recover:
         with open(path, "rb") as fh:
             try:
-                r = make_reader(fh)
-                for schema, channel, msg in r.iter_messages(log_time_order=False):
-                    yield (
-                        channel.topic,
-                        schema.name if schema else "",
-                        msg.data,
-                        msg.log_time,
-                        msg.publish_time,
-                    )
+                yield from _indexed_messages(fh)
             except PiezoScannerError:
                 raise
             except Exception as exc:  # noqa: BLE001 - the mcap reader's errors: a damaged file
@@ -646,6 +637,43 @@ def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes
                     "one complete chunk)"
                 ) from None
             return
+
+
+def _indexed_messages(fh) -> Iterator[tuple[str, str, bytes, int, int]]:
+    """What :func:`iter_raw` yields, for a file with a summary: the messages of each chunk of the
+    chunk index in turn, in file order, as mcap's ``SeekingReader.iter_messages(log_time_order=
+    False)`` gives them, but one chunk in memory at a time (that one, in mcap 1.6, decodes every
+    chunk of the file before it yields the first message)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    reader = make_reader(fh)
+    summary = reader.get_summary()
+    if summary is None or not summary.chunk_indexes:  # no index: mcap reads the file linearly
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            yield (
+                channel.topic,
+                schema.name if schema else "",
+                msg.data,
+                msg.log_time,
+                msg.publish_time,
+            )
+        return
+    for index in summary.chunk_indexes:
+        fh.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the record length
+        for rec in breakup_chunk(Chunk.read(ReadDataStream(fh))):
+            if isinstance(rec, Message):
+                channel = summary.channels[rec.channel_id]
+                schema = summary.schemas[channel.schema_id] if channel.schema_id else None
+                yield (
+                    channel.topic,
+                    schema.name if schema else "",
+                    rec.data,
+                    rec.log_time,
+                    rec.publish_time,
+                )
 
 
 def _reason(exc: Exception) -> str:

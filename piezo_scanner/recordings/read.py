@@ -3,7 +3,7 @@ and the tests use it)."""
 
 from __future__ import annotations
 
-import itertools
+import array
 import json
 import math
 from dataclasses import dataclass, field
@@ -79,8 +79,8 @@ class Recording:
         n = int(min(kd.max(initial=-1), km.max(initial=-1))) + 1
         u = np.full((n, 2), np.nan)
         m = np.full((n, 4), np.nan)
-        u[kd[kd < n]] = self.drive[kd < n, 1:3]
-        m[km[km < n]] = self.measurement[km < n, 1:5]
+        _put(u, kd, self.drive[:, 1:3], n)
+        _put(m, km, self.measurement[:, 1:5], n)
         desired = self.desired_dx(n)
         gaps = {
             "drive": _index_gaps(np.isfinite(u[:, 0])),
@@ -104,6 +104,16 @@ class Recording:
     @property
     def rate_hz(self) -> float:
         return float(self.metadata.get("piezo_scanner.recording", {}).get("rate_hz", 20000.0))
+
+
+def _put(out: np.ndarray, k: np.ndarray, rows: np.ndarray, n: int) -> None:
+    """``out[k] = rows`` for the rows whose index k is below n. Rows sorted by index, each once (as
+    :func:`load` gives them): those are the first ones, assigned from views, not copies."""
+    if k.size < 2 or bool(np.all(k[1:] > k[:-1])):
+        c = int(np.searchsorted(k, n))
+        out[k[:c]] = rows[:c]
+    else:
+        out[k[k < n]] = rows[k < n]
 
 
 def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
@@ -136,9 +146,9 @@ def load(path: str, recover: bool | None = None) -> Recording:
             recover = True
     recovered = bool(recover)
     limits = _limits_of(meta, path)
-    by_sender = {"drive": {}, "measurement": {}}  # topic -> sender -> {sample: row}
+    copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
     refs, status, counts = {}, [], {}
-    dup = {"drive": {}, "measurement": {}, "reference": 0}  # (per sender until the loop's is known)
+    dup = {"drive": 0, "measurement": 0, "reference": 0}
     rej = {"drive": 0, "measurement": 0}
     first = last = None
     for topic, schema, data, log, pub in iter_raw(path, recover=recover):
@@ -146,28 +156,18 @@ def load(path: str, recover: bool | None = None) -> Recording:
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
             k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
-            _keep(
-                by_sender["drive"],
-                sender,
-                k,
-                (k, x, y),
-                "drive",
-                dup,
-                rej,
-                limits is None or limits.drive_ok(x, y),
-            )
+            if (limits is None or limits.drive_ok(x, y)) and _finite(x, y):
+                copies["drive"].add(sender, k, (x, y))
+            else:
+                rej["drive"] += 1
         elif kind == "Measurement":
             k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
-            _keep(
-                by_sender["measurement"],
-                sender,
-                k,
-                (k, vx, vy, dx, dy),
-                "measurement",
-                dup,
-                rej,
-                limits is None or limits.measurement_ok(vx, vy, dx, dy),
-            )
+            if (limits is None or limits.measurement_ok(vx, vy, dx, dy)) and _finite(
+                vx, vy, dx, dy
+            ):
+                copies["measurement"].add(sender, k, (vx, vy, dx, dy))
+            else:
+                rej["measurement"] += 1
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
@@ -203,28 +203,12 @@ def load(path: str, recover: bool | None = None) -> Recording:
                     }
                 )
     kept, foreign, senders = {}, {}, {}
-    for topic, stores in by_sender.items():
-        loop = loop_senders(stores)
+    for topic in ("drive", "measurement"):
+        kept[topic], loop, dup[topic], foreign[topic] = copies.pop(topic).join()
         senders[topic] = (loop[0] if len(loop) == 1 else tuple(loop)) if loop else None
-        merged: dict = {}
-        copies = 0
-        for s in loop:
-            for k, (seq, row) in stores[s].items():
-                if k in merged:
-                    copies += 1
-                    if seq < merged[k][0]:
-                        merged[k] = (seq, row)
-                else:
-                    merged[k] = (seq, row)
-        kept[topic] = {k: row for k, (_, row) in merged.items()}
-        foreign[topic] = sum(
-            len(v) + dup[topic].get(s, 0) for s, v in stores.items() if s not in loop
-        )
-        dup[topic] = sum(dup[topic].get(s, 0) for s in loop) + copies
-    arr = lambda d, w: np.array([d[k] for k in sorted(d)], float).reshape(-1, w)  # noqa: E731
     return Recording(
-        arr(kept["drive"], 3),
-        arr(kept["measurement"], 5),
+        kept["drive"],
+        kept["measurement"],
         refs,
         status,
         counts,
@@ -243,20 +227,79 @@ OVERLAP = 0.05
 
 
 def loop_senders(stores: dict) -> list:
-    """The loop's senders on one topic, from ``{sender: {sample: ...}}``: the one with the most
-    samples, then every other, by size, whose samples the chosen ones had not sent (at most
-    ``OVERLAP`` of them: a restarted node sends a few from behind before it joins). A rogue or a
-    second node sends the loop's samples again: its overlap is large, and it is left out. In the
-    order of their first sample."""
-    chosen, covered = [], set()
+    """The loop's senders on one topic, from ``{sender: its samples}`` (sorted, each once; in the
+    order of the senders' first copy in the file): the one with the most samples, then every
+    other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a
+    restarted node sends a few from behind before it joins). A rogue or a second node sends the
+    loop's samples again: its overlap is large, and it is left out. In the order of their first
+    sample."""
+    chosen, covered = [], np.zeros(0, np.uint64)
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
-        idx = set(stores[s])
-        if not idx:
+        idx = np.asarray(stores[s], np.uint64)
+        if not idx.size:
             continue
-        if not chosen or len(idx & covered) <= OVERLAP * len(idx):
+        if not chosen or np.count_nonzero(np.isin(idx, covered)) <= OVERLAP * idx.size:
             chosen.append(s)
-            covered |= idx
-    return sorted(chosen, key=lambda s: min(stores[s]))
+            covered = np.union1d(covered, idx)
+    return sorted(chosen, key=lambda s: stores[s][0])
+
+
+class Copies:
+    """The valid copies of one per-sample topic's samples, in file order, packed in ``array``
+    columns (no Python object a copy): the sample index (uint64); the row, the index as a float
+    and the ``width`` values (a row of :attr:`Recording.drive` or ``measurement``); and the
+    sender, by runs. Joined on the sample index by :meth:`join`."""
+
+    def __init__(self, width: int):
+        self.width = width
+        self.sample = array.array("Q")
+        self.rows = array.array("d")
+        self.runs: list[tuple[int, int]] = []  # (first copy, sender) wherever the sender changes
+
+    def add(self, sender: int, k: int, values: tuple) -> None:
+        if not self.runs or self.runs[-1][1] != sender:
+            self.runs.append((len(self.sample), sender))
+        self.sample.append(k)
+        self.rows.append(k)
+        self.rows.extend(values)
+
+    def join(self) -> tuple[np.ndarray, list, int, int]:
+        """(rows, loop senders, duplicates, foreign copies): rows (N, 1 + width) of sample index
+        and values, sorted by index, one a sample: the first copy in the file among the loop's
+        senders (:func:`loop_senders`); duplicates: the loop senders' other copies; foreign: the
+        copies of every other sender."""
+        w = self.width
+        n = len(self.sample)
+        if not n:
+            return np.zeros((0, 1 + w)), [], 0, 0
+        ks = np.frombuffer(self.sample, np.uint64)
+        table = np.frombuffer(self.rows, float).reshape(n, 1 + w)
+        if len(self.runs) == 1 and bool(np.all(ks[1:] > ks[:-1])):
+            return table, [self.runs[0][1]], 0, 0  # one sender, each sample once, in order
+        starts = [p for p, _ in self.runs] + [n]
+        snd = np.repeat(np.array([s for _, s in self.runs], np.uint64), np.diff(starts))
+        # each sender's first copy of each of its samples (by sender, then sample, then position)
+        o = np.lexsort((np.arange(n), ks, snd))
+        so, ko = snd[o], ks[o]
+        new = np.ones(n, bool)
+        new[1:] = (so[1:] != so[:-1]) | (ko[1:] != ko[:-1])
+        del so, ko
+        firsts = o[new]
+        cuts = np.flatnonzero(np.diff(snd[firsts])) + 1
+        ids, first_copy, total = np.unique(snd, return_index=True, return_counts=True)
+        runs = dict(zip(ids.tolist(), np.split(ks[firsts], cuts)))  # sender: its samples
+        dups = {s: int(t) - len(runs[s]) for s, t in zip(ids.tolist(), total)}
+        stores = {s: runs[s] for s in ids[np.argsort(first_copy, kind="stable")].tolist()}
+        loop = loop_senders(stores)
+        mine = np.isin(snd, np.array(loop, np.uint64))
+        # of the loop senders' first copies of a sample, the first in the file
+        ours = firsts[mine[firsts]]
+        ours = ours[np.lexsort((ours, ks[ours]))]
+        one = np.ones(ours.size, bool)
+        one[1:] = ks[ours][1:] != ks[ours][:-1]
+        rows = ours[one]
+        duplicates = sum(dups[s] for s in loop) + int(ours.size - rows.size)
+        return table[rows], loop, duplicates, int(n - np.count_nonzero(mine))
 
 
 def _unpack(unpack, data: bytes, path: str) -> tuple:
@@ -326,28 +369,8 @@ def _limits_of(meta: dict, path: str):
         return None
 
 
-_SEQ = itertools.count()  # the order of the copies in the file, across senders
-
-
-def _keep(
-    stores: dict,
-    sender: int,
-    k: int,
-    row: tuple,
-    topic: str,
-    dup: dict,
-    rej: dict,
-    in_range: bool = True,
-) -> None:
-    """Keep the first valid copy of sample k of this sender; count the others."""
-    if not in_range or not all(math.isfinite(v) for v in row[1:]) or k < 0:
-        rej[topic] += 1
-        return
-    store = stores.setdefault(sender, {})
-    if k in store:
-        dup[topic][sender] = dup[topic].get(sender, 0) + 1
-    else:
-        store[k] = (next(_SEQ), row)
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
 
 
 @dataclass

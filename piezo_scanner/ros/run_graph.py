@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -59,48 +60,31 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
 
 
 class Collector:
-    """Samples by index: u (drive), V, d (``n`` x 2 arrays, NaN where no sample came).
+    """Samples by index: u (drive), V, d (``n`` x 2 views of one ``n`` x 6 float64 array, NaN where
+    no sample came).
 
-    A sample's drive and measurement are kept as two tuples (two list stores a sample; the arrays
-    are made when asked for), and a byte per sample says whether its measurement came."""
+    A sample is written in place into that preallocated array (``struct.pack_into``): 48 bytes a
+    sample, and a byte more that says whether its measurement came; no Python object is kept per
+    sample."""
 
     def __init__(self, n: int):
         self.n = n
-        self._u: list = [None] * n  # (u_x, u_y)
-        self._m: list = [None] * n  # (V_x, V_y, d_x, d_y)
+        self.rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y: one row a sample
         self._seen = bytearray(n)
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
 
     @property
-    def _rows(self) -> np.ndarray:
-        """u_x, u_y, V_x, V_y, d_x, d_y: one row a sample (made again after a sample came)."""
-        if self._built is not None and self._built[0] == self._stores:
-            return self._built[1]
-        rows = np.full((self.n, 6), np.nan)
-        for k, u in enumerate(self._u):
-            if u is not None:
-                rows[k, 0:2] = u
-        for k, m in enumerate(self._m):
-            if m is not None:
-                rows[k, 2:6] = m
-        self._built = (self._stores, rows)
-        return rows
-
-    _built = None  # (stores, rows) of the last _rows
-    _stores = 0  # samples stored (on_drive, on_measurement: the processes' collector)
-
-    @property
     def u(self) -> np.ndarray:
-        return self._rows[:, 0:2]
+        return self.rows[:, 0:2]
 
     @property
     def V(self) -> np.ndarray:
-        return self._rows[:, 2:4]
+        return self.rows[:, 2:4]
 
     @property
     def d(self) -> np.ndarray:
-        return self._rows[:, 4:6]
+        return self.rows[:, 4:6]
 
     def _new(self, k: int):
         self._seen[k] = 1
@@ -121,24 +105,24 @@ class Collector:
         if 0 <= k < self.n:
             if not self._seen[k]:
                 self._new(k)
-            self._u[k] = (ux, uy)
-            self._m[k] = (vx, vy, dx, dy)
-            self._stores += 1
+            _ROW.pack_into(self.rows, _ROW.size * k, ux, uy, vx, vy, dx, dy)
 
     def on_drive(self, k, ux, uy):
         if 0 <= k < self.n:
-            self._u[k] = (ux, uy)
-            self._stores += 1
+            _DRIVE.pack_into(self.rows, _ROW.size * k, ux, uy)
 
     def on_measurement(self, k, vx, vy, dx, dy):
         if 0 <= k < self.n:
             if not self._seen[k]:
                 self._new(k)
-            self._m[k] = (vx, vy, dx, dy)
-            self._stores += 1
+            _MEASUREMENT.pack_into(self.rows, _ROW.size * k + _DRIVE.size, vx, vy, dx, dy)
 
     def complete(self) -> bool:
         return self.count >= self.n and not np.isnan(self.u).any()
+
+
+# a row of Collector.rows, its drive part and its measurement part (native float64, as numpy's)
+_ROW, _DRIVE, _MEASUREMENT = struct.Struct("=6d"), struct.Struct("=2d"), struct.Struct("=4d")
 
 
 class Progress:
