@@ -289,8 +289,8 @@ def scan_two_hosts(
             for name, p in procs.p.items():
                 if p.poll() is not None and p.returncode != 0:
                     raise TwoHostsError(procs.failure(name))
-                if name == "recorder" and p.poll() is not None:
-                    raise TwoHostsError("before the scan ended: " + procs.failure(name))
+            # the recorder exits 0 by itself once it holds the scan's last sample (end_with_scan):
+            # the scan is over when it and the loop's two nodes are
             if all(procs.p[k].poll() is not None for k in loop):
                 t_end = time.monotonic()
                 break

@@ -484,6 +484,7 @@ def spawn_node(cmd: list[str]) -> subprocess.Popen:
 
 
 # the processes of `run --processes` that only listen: the loop goes on when one exits
+END_GRACE_S = 2.0  # a recorder that exits 0 this long before the loop's last sample ended early
 LISTENERS = {
     "recorder": "the loop goes on; the recording will be incomplete",
     "live_view": "the scan goes on without it",
@@ -565,6 +566,7 @@ def run_processes(
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = failed = False
     gone = set()  # listeners that exited
+    quiet_exit = None  # (when, sample) the recorder exited 0 before the loop's last sample came
     t0 = time.monotonic()
     try:
         if record:
@@ -643,7 +645,10 @@ def run_processes(
                     # a listener: the loop goes on without it (`run` reports a short recording at
                     # the end); a recorder that exits 0 has recorded the scan to its end
                     gone.add(name)
-                    if name == "recorder" and p.returncode == 0:
+                    if name == "recorder" and p.returncode == 0 and col.count:
+                        # it finished its file at the scan's end (end_with_scan), or was stopped:
+                        # said below if the loop's samples do not all come within END_GRACE_S
+                        quiet_exit = (time.monotonic(), col.count)
                         continue
                     print(
                         f"[run] the {name.replace('_', ' ')} exited (code {p.returncode}) at "
@@ -655,6 +660,14 @@ def run_processes(
                     raise PiezoScannerError(
                         f"node {name} exited with code {p.returncode} (see its output above)"
                     )
+            if quiet_exit is not None and time.monotonic() - quiet_exit[0] > END_GRACE_S:
+                print(
+                    f"[run] the recorder exited (code 0) at sample {quiet_exit[1]}: "
+                    f"{LISTENERS['recorder']}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                quiet_exit = None
             if time.monotonic() - t0 > timeout_s:
                 miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
                 miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
