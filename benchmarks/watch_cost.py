@@ -77,21 +77,26 @@ def start_watcher(topic: str) -> subprocess.Popen:
     return p
 
 
-def stop_watcher(p: subprocess.Popen) -> None:
+def stop_watcher(p: subprocess.Popen) -> int:
+    """Stop the watcher; the messages it echoed."""
     try:
         os.killpg(p.pid, signal.SIGCONT)
         os.killpg(p.pid, signal.SIGINT)
-        p.wait(timeout=20)
+        err = p.communicate(timeout=20)[1]
     except (ProcessLookupError, subprocess.TimeoutExpired):
         p.kill()
         p.wait()
+        return 0
+    found = [line for line in err.splitlines() if line.startswith("echoed ")]
+    return int(found[-1].split()[1]) if found else 0
 
 
 def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     """One run of ``row``: the loop's RTF, the recorder's gaps, the loop nodes' timeouts, the
     samples recorded against the scan's."""
     from piezo_scanner.instrument.simulator import ScanSpec
-    from piezo_scanner.ros.run_graph import run_composed
+    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
+    from piezo_scanner.ros.run_graph import Collector, run_composed
 
     ns = f"watch{os.getpid()}"
     dur = stopped_seconds if row == ROWS[2] else seconds
@@ -110,9 +115,29 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
 
             timer = threading.Timer(2.0, stop_for_5_s)
             timer.daemon = True
+    plants = []
+    made = PlantEmulator.__init__
+    on_sample = Collector.on_sample
+
+    def init(self, *a, **kw):
+        made(self, *a, **kw)
+        plants.append(self)
+
+    def first_sample_waits_for_the_watcher(self, k, *rest):
+        # the loop's figures count from its first sample: a watcher matched from there on (DDS
+        # discovery between two processes takes up to a participant announcement, 0.5 s)
+        if k == 0 and watcher is not None:
+            out = plants[0].sample_out
+            t = time.monotonic()
+            while not out.outside() and time.monotonic() - t < 10.0:
+                time.sleep(0.005)
+            if timer is not None:
+                timer.start()
+        on_sample(self, k, *rest)
+
+    PlantEmulator.__init__ = init
+    Collector.on_sample = first_sample_waits_for_the_watcher
     try:
-        if timer is not None:
-            timer.start()
         run = run_composed(
             "config/voltage.yaml",
             spec,
@@ -123,10 +148,11 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
             log_level="warn",
         )
     finally:
-        if timer is not None:
+        PlantEmulator.__init__ = made
+        Collector.on_sample = on_sample
+        if timer is not None and timer.is_alive():
             timer.join()
-        if watcher is not None:
-            stop_watcher(watcher)
+        echoed = stop_watcher(watcher) if watcher is not None else 0
     rec = run.statuses["recorder"]
     return {
         "rtf": run.metrics["real_time_factor"],
@@ -137,6 +163,8 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
         "recorded": rec["samples"],
         "samples": int(round(dur * 20000)),
         "through_dds": run.statuses["plant_emulator"].get("through_dds", 0),
+        "mirror": run.statuses.get("watch_mirror", {}),
+        "echoed": echoed,
     }
 
 
@@ -167,7 +195,10 @@ def print_watch(r: dict, repeats: int) -> None:
             f"(runs {each}; gaps "
             f"{[x['gaps'] for x in runs]}, timeouts {[x['timeouts'] for x in runs]}, "
             f"recorded {[min(x['recorded'].values()) for x in runs]} of "
-            f"{runs[0]['samples']}, through DDS {[x['through_dds'] for x in runs]})"
+            f"{runs[0]['samples']}, through DDS {[x['through_dds'] for x in runs]}, mirrored "
+            f"{[x['mirror'].get('sent', 0) for x in runs]}, dropped for the watcher "
+            f"{[x['mirror'].get('dropped', 0) for x in runs]}, echoed "
+            f"{[x['echoed'] for x in runs]})"
         )
 
 

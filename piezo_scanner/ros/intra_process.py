@@ -8,9 +8,11 @@ a publisher to the subscriptions of the same process as its CDR bytes, appended 
 subscriber outside the process is matched (``ros2 topic echo``, ``ros2 topic hz``, Foxglove, a
 recorder of its own), the message also goes through DDS, to it alone in effect:
 
-* the publisher is reliable keep-last WATCH_DEPTH (:data:`WATCHER_QOS`, 0.1 s of samples at
-  20 kHz), so a watcher that falls behind, or is stopped, loses its own oldest samples, as ROS users
-  expect of keep-last, and never blocks the loop;
+* the DDS write is done by the watch mirror, a process of its own (:mod:`watch_mirror`: a write
+  to a reader in another process costs more than a whole sample of the loop), from a reliable
+  keep-last WATCH_DEPTH writer (:data:`WATCHER_QOS`, 0.1 s of samples at 20 kHz), so a watcher
+  that falls behind, or is stopped, loses its own oldest samples, as ROS users expect of keep-last,
+  and never blocks the loop (without a mirror, the publisher writes itself, with the same QoS);
 * the local subscriptions' DDS side is best-effort keep-last 1 (:data:`LOCAL_DDS_QOS`): the copies
   DDS hands them of their own process's messages cost no acknowledgement and at most one message
   of memory, and they are dropped by sender id (:meth:`IntraProcess.from_outside`) when taken, so
@@ -54,9 +56,12 @@ class IntraProcess:
     """The local subscriptions of one process's per-sample topics, by fully qualified topic name,
     and the sender ids of its per-sample publishers."""
 
-    def __init__(self):
+    def __init__(self, mirror=None):
         self.queues: dict[str, list[deque]] = {}
         self.senders: set[bytes] = set()
+        # watch_mirror.Mirror: the DDS writes to outside subscribers, done by a process of their
+        # own; None: by the publisher itself
+        self.mirror = mirror
 
     def subscribe(self, sub) -> deque:
         """Deliver the topic of ``sub`` (an rclpy subscription of this process) to it directly from
@@ -74,7 +79,14 @@ class IntraProcess:
         """The publisher ``pub`` (of raw CDR bytes; its messages carry ``sender_id``) with delivery
         to the local subscriptions."""
         self.senders.add(SENDER.pack(sender_id))
-        return IntraPublisher(pub, self.queues.setdefault(pub.topic_name, []))
+        out = IntraPublisher(pub, self.queues.setdefault(pub.topic_name, []))
+        if self.mirror is not None:
+            if pub.topic_name not in self.mirror.topics:
+                self.mirror.topics.append(pub.topic_name)
+                self.mirror.bufs.append(bytearray())
+                self.mirror.counts.append(0)
+            out.mirror = (self.mirror, self.mirror.index(pub.topic_name))
+        return out
 
     def from_outside(self, handler):
         """``handler`` for what DDS hands a local subscription: the copies of this process's own
@@ -125,6 +137,7 @@ class IntraPublisher:
         self.refused = 0
         self._left = 0  # publishes until the matches are looked at again
         self._dds = True
+        self.mirror = None  # (watch_mirror.Mirror, topic index): outside writes by the mirror
 
     def outside(self) -> bool:
         """A DDS subscription other than the local ones is matched. (One that is not matched yet
@@ -141,6 +154,10 @@ class IntraPublisher:
                 q.append(data)
             self.intra += 1
         if self._dds:
+            if self.mirror is not None and self.local:
+                self.mirror[0].append(self.mirror[1], data)
+                self.inter += 1
+                return
             try:
                 self.pub.publish(data)
                 self.inter += 1

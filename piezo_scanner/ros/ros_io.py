@@ -414,9 +414,13 @@ def fill_status(
 def peer_faults(node, endpoints, previous=()) -> list[str]:
     """Faults for per-sample topics with more publishers than the loop has: ``endpoints`` are
     (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""
+    from piezo_scanner.ros.watch_mirror import NODE_NAME as MIRROR
+
     out = []
     for ep, topic, role in endpoints:
         n = node.count_publishers(ep.topic_name)
+        if n > 1:  # the composed graph's watch mirror writes these topics too: not a peer
+            n = sum(i.node_name != MIRROR for i in node.get_publishers_info_by_topic(ep.topic_name))
         if n > 1:
             out.append(
                 f"{n} publishers on '{ep.topic_name}' (one {role} expected): a second {role} or a "

@@ -261,7 +261,7 @@ def run_composed(
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
-    recorder = live = None
+    recorder = live = mirror = None
     interrupted = False
     t0 = time.monotonic()
     try:
@@ -323,11 +323,15 @@ def run_composed(
         ctrl.side.sender.pin(plant.sender_id)
         if intra_process:
             from piezo_scanner.ros.intra_process import IntraProcess
+            from piezo_scanner.ros.watch_mirror import Mirror
 
-            intra = IntraProcess()
+            mirror = Mirror([], ns_args + (["--log-level", log_level] if log_level else []))
+            intra = IntraProcess(mirror)
             for node in nodes:
                 if hasattr(node, "use_intra_process"):
                     node.use_intra_process(intra)
+            # with the graph: a watcher finds its writers by the time it matters
+            mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
         spin_nodes(
             nodes,
@@ -348,6 +352,13 @@ def run_composed(
                 node.publish_status(now)
         if live is not None:
             statuses["live_view"] = live.finish()
+        if mirror is not None:
+            mirror.close()
+            statuses["watch_mirror"] = {
+                "sent": mirror.sent,
+                "dropped": mirror.dropped,
+                "failed": mirror.failed,
+            }
         saturated = nodes[0].side.instrument.saturated_samples if nodes else 0
         for node in nodes:
             if node is not recorder and node is not live:

@@ -1,0 +1,235 @@
+"""The watch mirror: the DDS writes of a composed graph's per-sample topics to subscribers outside
+its process, done by a process of their own.
+
+A reliable DDS write to a reader in another process costs the writing thread 15-30 us on the
+project's 2-core VM, more than a whole sample of the composed loop (docs/benchmarks.md): a
+`ros2 topic echo` of `measurement` cut the main job's RTF to a third. So while a subscriber outside
+the process is matched (``intra_process.IntraPublisher``), the loop's thread only appends each
+message's CDR bytes to a batch (:class:`Mirror`), and every MIRROR_BATCH messages writes the batch
+to a pipe, without blocking: a batch the pipe has no room for is dropped and counted, never waited
+for. The mirror process (``python -m piezo_scanner.ros.watch_mirror``, node ``watch_mirror`` in the
+graph's namespace, niced so that the loop keeps its core) drains the pipe at once into the newest
+WATCH_DEPTH messages of each topic and publishes them, oldest first, through its own reliable
+keep-last writer (intra_process.WATCHER_QOS). A watcher that falls behind, or a mirror that cannot
+write as fast as the loop runs, loses the oldest samples, as ROS users expect of keep-last; the
+newest always reach it, and the loop never waits for it.
+
+Frames on the pipe: ``<BI`` (the topic's index in the mirror's argument list, the byte count), then
+that many bytes: messages of the topic's fixed size (DriveCommand 44, Measurement 60).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+
+NODE_NAME = "watch_mirror"
+MIRROR_BATCH = 64  # messages a frame (3.2 ms of one topic at 20 kHz)
+PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of lag
+FRAME = struct.Struct("<BI")
+F_SETPIPE_SZ = 1031  # <linux/fcntl.h>
+TYPES = {"drive": "DriveCommand", "measurement": "Measurement"}
+
+
+class Mirror:
+    """The loop process's side: batches of each topic's messages to the mirror process (started by
+    :meth:`start`, or by the first batch). ``topics``: the fully qualified per-sample topic names
+    it may carry; ``ros_args``: the mirror node's ROS arguments (the graph's namespace)."""
+
+    def __init__(self, topics: list[str], ros_args=()):
+        self.topics = list(topics)
+        self.ros_args = list(ros_args)
+        self.bufs = [bytearray() for _ in self.topics]
+        self.counts = [0] * len(self.topics)
+        self.sent = 0  # messages written to the pipe
+        self.dropped = 0  # messages of batches the pipe had no room for
+        self.proc = None
+        self.fd = None
+        self.failed = None  # why the mirror is not there (it could not start, or died)
+        self.local: dict[str, int] = {}  # topic -> the loop process's own subscriptions of it
+
+    def index(self, topic: str) -> int:
+        return self.topics.index(topic)
+
+    def append(self, i: int, data: bytes) -> None:
+        buf = self.bufs[i]
+        buf += data
+        self.counts[i] += 1
+        if self.counts[i] >= MIRROR_BATCH:
+            self._write(i)
+
+    def flush(self) -> None:
+        for i in range(len(self.bufs)):
+            if self.counts[i]:
+                self._write(i)
+
+    def _write(self, i: int) -> None:
+        n, buf = self.counts[i], self.bufs[i]
+        self.counts[i] = 0
+        if self.fd is None and self.failed is None:
+            self.start()
+        if self.fd is None:
+            self.dropped += n
+            buf.clear()
+            return
+        try:
+            os.write(self.fd, FRAME.pack(i, len(buf)) + buf)
+            self.sent += n
+        except BlockingIOError:
+            self.dropped += n  # the mirror is behind: this batch is the watcher's loss
+        except OSError as exc:  # the mirror died
+            self.failed = f"the watch mirror stopped ({exc.strerror or exc})"
+            self.dropped += n
+            self._close()
+        buf.clear()
+
+    def start(self, local: dict | None = None) -> None:
+        """The mirror process, now (the composed run starts it with the graph, so that its writers
+        are discovered by then; else the first batch starts it). ``local``: topic -> the number of
+        the loop process's own subscriptions of it."""
+        import fcntl
+
+        if self.proc is not None or self.failed is not None:
+            return
+        self.local = dict(local or {})
+
+        try:
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "piezo_scanner.ros.watch_mirror",
+                    ",".join(f"{t}={self.local.get(t, 0)}" for t in self.topics),
+                    "--ros-args",
+                    *self.ros_args,
+                ],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL,
+                start_new_session=True,
+                preexec_fn=lambda: os.nice(10),
+            )
+        except OSError as exc:
+            self.failed = f"the watch mirror could not start ({exc})"
+            return
+        self.fd = self.proc.stdin.fileno()
+        try:
+            fcntl.fcntl(self.fd, F_SETPIPE_SZ, PIPE_BYTES)
+        except OSError:
+            pass  # the default room (64 KiB): more batches dropped while the mirror starts
+        os.set_blocking(self.fd, False)
+
+    def _close(self) -> None:
+        if self.proc is not None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+        self.fd = None
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """The last batches, then the mirror's end (its pipe closed; it exits once it has
+        published what it read)."""
+        if self.proc is None:
+            return
+        if self.fd is not None:
+            self.flush()  # without blocking: what the pipe has no room for is dropped
+        self._close()
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def main(argv=None) -> int:
+    """The mirror process: publish every message of the frames read from stdin."""
+    argv = sys.argv if argv is None else argv
+    # "TOPIC=N,...": each topic with the number of the loop process's own subscriptions of it
+    # (matched to this process's writer too, through their DDS side: not watchers)
+    pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
+    topics, local = [t for t, _ in pairs], [int(n) for _, n in pairs]
+    from piezo_scanner.ros.intra_process import WATCHER_QOS
+    from piezo_scanner.ros.ros_io import LEAN_PUB, init_context
+    import piezo_scanner_msgs.msg as msgs
+    import rclpy
+
+    ctx = init_context(argv)
+    node = rclpy.create_node(NODE_NAME, context=ctx, start_parameter_services=False)
+    pubs = [
+        node.create_publisher(
+            getattr(msgs, TYPES[t.rsplit("/", 1)[-1]]), t, WATCHER_QOS, **LEAN_PUB
+        )
+        for t in topics
+    ]
+    sizes = [44 if t.rsplit("/", 1)[-1] == "drive" else 60 for t in topics]
+    import collections
+    import threading
+    import time
+
+    # keep-last WATCH_DEPTH of each topic: a reader thread drains the pipe at once (the loop's
+    # batches never wait), this thread publishes the oldest kept; what falls out is the watchers'
+    # loss, the newest always reaches them
+    from piezo_scanner.ros.intra_process import WATCH_DEPTH
+
+    kept = [collections.deque(maxlen=WATCH_DEPTH) for _ in topics]
+    more = threading.Event()
+    ended = threading.Event()
+
+    def read_pipe():
+        stdin = sys.stdin.buffer
+        try:
+            while True:
+                head = stdin.read(FRAME.size)
+                if len(head) < FRAME.size:
+                    break
+                i, n = FRAME.unpack(head)
+                body, size = stdin.read(n), sizes[i]
+                kept[i].extend(body[o : o + size] for o in range(0, len(body) - size + 1, size))
+                more.set()
+        finally:
+            ended.set()
+            more.set()
+
+    threading.Thread(target=read_pipe, daemon=True).start()
+    try:
+        # the first frame means a watcher is matched to the loop's writer; it may not have matched
+        # this process's yet: publish once it has (what comes meanwhile is kept, newest last)
+        more.wait()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 5 and not any(
+            p.get_subscription_count() > n for p, n in zip(pubs, local)
+        ):
+            time.sleep(0.01)
+        while True:
+            sent = 0
+            for pub, q in zip(pubs, kept):
+                while q:
+                    try:
+                        pub.publish(q.popleft())
+                    except Exception:  # noqa: BLE001 - a write Fast DDS refused: a watcher's loss
+                        pass
+                    sent += 1
+            if not sent:
+                if ended.is_set() and not any(kept):
+                    break
+                more.clear()
+                more.wait(0.1)
+        from rclpy.duration import Duration
+
+        for p in pubs:  # the pipe closed: what was written reaches the watchers before the end
+            p.wait_for_all_acked(Duration(seconds=1.0))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        ctx.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C: the run closes the pipe
+    os._exit(main())
