@@ -243,7 +243,7 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     from piezo_scanner.instrument.simulator import ScanSpec, simulate
     from piezo_scanner.ros import run_graph
 
-    n = 40000
+    n = 80000  # 4 s: the mirror is found by the subscriber well before the end
     proc = subprocess.Popen(
         [sys.executable, "-c", OUTSIDER.replace("LAST", str(n - 1))],
         stdin=subprocess.PIPE,

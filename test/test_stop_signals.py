@@ -1,6 +1,7 @@
-"""The stop rule of every node: a stop signal (SIGINT, SIGTERM, SIGHUP) ends it cleanly, a repeat
-within SAME_STOP_S of the first is the same stop (a terminal's Ctrl-C under `ros2 launch` arrives
-twice), a third signal or a later repeat cuts it short with one line and exit INSIST_EXIT."""
+"""The stop rule of every node: a stop signal (SIGINT, SIGTERM, SIGHUP) ends it cleanly, a Ctrl-C
+repeated within SAME_STOP_S of the first is the same stop (a terminal's Ctrl-C under `ros2 launch`
+arrives twice), a third or a later repeat cuts it short with one line and exit INSIST_EXIT;
+SIGTERM and SIGHUP never cut it short."""
 
 import os
 import signal
@@ -58,6 +59,17 @@ def test_stop_flag_follows_the_rule(times, n, insisted):
         flag.restore()
     assert flag.stopped and flag.signal == signal.SIGINT
     assert got == insisted
+
+
+def test_repeated_sigterms_never_insist():
+    """A node whose parent died, or a supervisor's SIGTERM sent again: it finishes its file."""
+    got = []
+    flag = StopFlag(None, on_insist=got.append, clock=FakeClock([]))
+    try:
+        _signals(flag, 3, signal.SIGTERM)
+    finally:
+        flag.restore()
+    assert flag.stopped and flag.signal == signal.SIGTERM and got == []
 
 
 def test_sigterm_after_sigint_is_the_same_stop():

@@ -27,10 +27,15 @@ from __future__ import annotations
 import struct
 from collections import deque
 
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 RCLError = _rclpy.RCLError  # a write Fast DDS refused
+MIRROR_NODE = "watch_mirror"  # the node of the watch mirror's process (watch_mirror.py)
+# no QoS event callbacks (as ros_io.LEAN_PUB / LEAN_SUB, which import this module)
+_LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+_LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
 
 # The DDS matches are looked at every this many messages (~0.3 us a look): a subscriber that
 # appears outside the process gets the topic within as many messages (1.6 ms at 20 kHz) after its
@@ -103,10 +108,8 @@ class IntraProcess:
 def local_twin(node, sub):
     """A local subscription's DDS side as LOCAL_DDS_QOS: the subscription ``sub`` of ``node``
     made again with that QoS (same type, topic and callback, raw), the old one destroyed."""
-    from piezo_scanner.ros.ros_io import LEAN_SUB
-
     twin = node.create_subscription(
-        sub.msg_type, sub.topic_name, sub.callback, LOCAL_DDS_QOS, raw=True, **LEAN_SUB
+        sub.msg_type, sub.topic_name, sub.callback, LOCAL_DDS_QOS, raw=True, **_LEAN_SUB
     )
     node.destroy_subscription(sub)
     return twin
@@ -115,9 +118,7 @@ def local_twin(node, sub):
 def watched_publisher(node, pub):
     """A per-sample publisher as WATCHER_QOS: ``pub`` of ``node`` made again with that QoS, the old
     one destroyed."""
-    from piezo_scanner.ros.ros_io import LEAN_PUB
-
-    twin = node.create_publisher(pub.msg_type, pub.topic_name, WATCHER_QOS, **LEAN_PUB)
+    twin = node.create_publisher(pub.msg_type, pub.topic_name, WATCHER_QOS, **_LEAN_PUB)
     node.destroy_publisher(pub)
     return twin
 

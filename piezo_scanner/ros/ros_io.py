@@ -414,7 +414,7 @@ def fill_status(
 def peer_faults(node, endpoints, previous=()) -> list[str]:
     """Faults for per-sample topics with more publishers than the loop has: ``endpoints`` are
     (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""
-    from piezo_scanner.ros.watch_mirror import NODE_NAME as MIRROR
+    from piezo_scanner.ros.intra_process import MIRROR_NODE as MIRROR
 
     out = []
     for ep, topic, role in endpoints:

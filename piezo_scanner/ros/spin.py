@@ -138,7 +138,7 @@ INSIST_EXIT = 130  # a node cut short by an insisting stop signal (as a shell's 
 
 
 def stop_is_insisting(times: list[float], same_stop_s: float = SAME_STOP_S) -> bool:
-    """The stop rule, on the arrival times (s) of the stop signals so far: the newest one insists
+    """The stop rule, on the arrival times (s) of the SIGINTs so far: the newest one insists
     (cut the node short) when it is the third, or when it came ``same_stop_s`` or more after the
     first; the first, and a repeat within ``same_stop_s``, stop it cleanly."""
     return len(times) >= 3 or (len(times) == 2 and times[1] - times[0] >= same_stop_s)
@@ -153,8 +153,10 @@ class StopFlag:
     ``run --processes`` (:func:`die_with_parent`, delivered as SIGTERM) take the same path as
     Ctrl-C: a recorder finishes its file.
 
-    A repeat within SAME_STOP_S of the first signal changes nothing (:func:`stop_is_insisting`). A
-    third signal, or a repeat later than that, insists: ``on_insist(signum)`` runs, by default a
+    A Ctrl-C (SIGINT) repeated within SAME_STOP_S of the first changes nothing
+    (:func:`stop_is_insisting`); a third, or a repeat later than that, insists (SIGTERM and SIGHUP
+    never do: a process that has lost its parent may get more than one, and a supervisor that
+    means it sends SIGKILL): ``on_insist(signum)`` runs, by default a
     KeyboardInterrupt (the command line's runs catch it); a node process leaves at once with one
     line and exit INSIST_EXIT (:func:`node_main`)."""
 
@@ -168,6 +170,10 @@ class StopFlag:
         self._old = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
 
     def _handle(self, signum, frame):
+        if signum != signal.SIGINT:  # SIGTERM, SIGHUP: a supervisor's stop, however often sent
+            if not self.stopped:
+                self.stopped, self.signal = True, signum
+            return
         self.times.append(self._clock())
         if self.stopped and stop_is_insisting(self.times):
             if self.on_insist is not None:

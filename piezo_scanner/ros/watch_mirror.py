@@ -25,7 +25,8 @@ import struct
 import subprocess
 import sys
 
-NODE_NAME = "watch_mirror"
+from piezo_scanner.ros.intra_process import MIRROR_NODE as NODE_NAME
+
 MIRROR_BATCH = 64  # messages a frame (3.2 ms of one topic at 20 kHz)
 PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of lag
 FRAME = struct.Struct("<BI")
