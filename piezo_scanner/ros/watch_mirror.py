@@ -136,6 +136,8 @@ class Mirror:
             return
         if self.fd is not None:
             self.flush()  # without blocking: what the pipe has no room for is dropped
+        if not self.sent:  # nobody watched: no need to wait for its start-up to end
+            self.proc.terminate()
         self._close()
         try:
             self.proc.wait(timeout=timeout_s)
@@ -199,8 +201,10 @@ def main(argv=None) -> int:
         # this process's yet: publish once it has (what comes meanwhile is kept, newest last)
         more.wait()
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 5 and not any(
-            p.get_subscription_count() > n for p, n in zip(pubs, local)
+        while (
+            any(kept)  # nothing came (no watcher during the run, the pipe closed): end at once
+            and time.monotonic() - t0 < 5
+            and not any(p.get_subscription_count() > n for p, n in zip(pubs, local))
         ):
             time.sleep(0.01)
         while True:
