@@ -96,6 +96,8 @@ class Mirror:
             return
         self.local = dict(local or {})
 
+        from piezo_scanner.ros.spin import child_env
+
         try:
             self.proc = subprocess.Popen(
                 [
@@ -110,6 +112,7 @@ class Mirror:
                 stdout=subprocess.DEVNULL,
                 start_new_session=True,
                 preexec_fn=lambda: os.nice(10),
+                env=child_env(),  # it ends with this process, even one killed (die_with_parent)
             )
         except OSError as exc:
             self.failed = f"the watch mirror could not start ({exc})"
@@ -149,6 +152,9 @@ class Mirror:
 def main(argv=None) -> int:
     """The mirror process: publish every message of the frames read from stdin."""
     argv = sys.argv if argv is None else argv
+    from piezo_scanner.ros.spin import die_with_parent
+
+    die_with_parent()
     # "TOPIC=N,...": each topic with the number of the loop process's own subscriptions of it
     # (matched to this process's writer too, through their DDS side: not watchers)
     pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
