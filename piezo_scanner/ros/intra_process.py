@@ -33,9 +33,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 RCLError = _rclpy.RCLError  # a write Fast DDS refused
 MIRROR_NODE = "watch_mirror"  # the node of the watch mirror's process (watch_mirror.py)
-# no QoS event callbacks (as ros_io.LEAN_PUB / LEAN_SUB, which import this module)
-_LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
-_LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+# publishers and subscriptions without QoS event callbacks (a default one adds ~12 waitables to
+# every wait); ros_io takes them from here, so that this module imports nothing of the package
+LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
 
 # The DDS matches are looked at every this many messages (~0.3 us a look): a subscriber that
 # appears outside the process gets the topic within as many messages (1.6 ms at 20 kHz) after its
@@ -86,11 +87,7 @@ class IntraProcess:
         self.senders.add(SENDER.pack(sender_id))
         out = IntraPublisher(pub, self.queues.setdefault(pub.topic_name, []))
         if self.mirror is not None:
-            if pub.topic_name not in self.mirror.topics:
-                self.mirror.topics.append(pub.topic_name)
-                self.mirror.bufs.append(bytearray())
-                self.mirror.counts.append(0)
-            out.mirror = (self.mirror, self.mirror.index(pub.topic_name))
+            out.mirror = (self.mirror, self.mirror.add_topic(pub.topic_name))
         return out
 
     def from_outside(self, handler):
@@ -109,7 +106,7 @@ def local_twin(node, sub):
     """A local subscription's DDS side as LOCAL_DDS_QOS: the subscription ``sub`` of ``node``
     made again with that QoS (same type, topic and callback, raw), the old one destroyed."""
     twin = node.create_subscription(
-        sub.msg_type, sub.topic_name, sub.callback, LOCAL_DDS_QOS, raw=True, **_LEAN_SUB
+        sub.msg_type, sub.topic_name, sub.callback, LOCAL_DDS_QOS, raw=True, **LEAN_SUB
     )
     node.destroy_subscription(sub)
     return twin
@@ -118,7 +115,7 @@ def local_twin(node, sub):
 def watched_publisher(node, pub):
     """A per-sample publisher as WATCHER_QOS: ``pub`` of ``node`` made again with that QoS, the old
     one destroyed."""
-    twin = node.create_publisher(pub.msg_type, pub.topic_name, WATCHER_QOS, **_LEAN_PUB)
+    twin = node.create_publisher(pub.msg_type, pub.topic_name, WATCHER_QOS, **LEAN_PUB)
     node.destroy_publisher(pub)
     return twin
 

@@ -28,7 +28,6 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -84,8 +83,8 @@ CLOCK_STATE_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 
-LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
-LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+# the nodes' lean publishers and subscriptions, defined once (intra_process imports nothing of ours)
+from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB  # noqa: E402, F401
 
 
 def descriptor(name: str, value) -> ParameterDescriptor:

@@ -51,7 +51,12 @@ class Mirror:
         self.failed = None  # why the mirror is not there (it could not start, or died)
         self.local: dict[str, int] = {}  # topic -> the loop process's own subscriptions of it
 
-    def index(self, topic: str) -> int:
+    def add_topic(self, topic: str) -> int:
+        """``topic``'s index among those the mirror carries (added if new; before :meth:`start`)."""
+        if topic not in self.topics:
+            self.topics.append(topic)
+            self.bufs.append(bytearray())
+            self.counts.append(0)
         return self.topics.index(topic)
 
     def append(self, i: int, data: bytes) -> None:
