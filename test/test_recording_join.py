@@ -167,7 +167,10 @@ def test_analyze_json_of_a_clean_file_has_the_join_counts():
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert m["duplicates"] == {"drive": 0, "measurement": 0, "reference": 0}
-    assert m["rejected"] == {"drive": 0, "measurement": 0} and m["skipped"] is None
+    assert m["rejected"] == {"drive": 0, "measurement": 0, "reference": 0}
+    assert m["skipped"] is None
+    assert m["foreign"] == {"drive": 0, "measurement": 0, "reference": 0}
+    assert m["zero_driven"] == []
 
 
 def _with_sender(data: bytes, sender: int) -> bytes:

@@ -802,6 +802,7 @@ def cmd_run(args) -> int:
             f"  recording: {r['samples']} of {m['samples']} samples joined by index"
             + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else "")
         )
+    print_senders(m)
     if args.json:
         print(json.dumps(m))
     if run.interrupted:
@@ -860,6 +861,23 @@ def cmd_check_controller(args) -> int:
     return 0 if all(ok for _, ok, _ in verdicts) else 1
 
 
+def print_senders(m: dict) -> None:
+    """The lines of the figures' messages that were not the loop's own, and of the samples the
+    plant drove zero (a controller fault), when there are any."""
+    foreign = {t: c for t, c in (m.get("foreign") or {}).items() if c}
+    if foreign:
+        print(f"  not the loop's senders (skipped): {foreign}")
+    zero = m.get("zero_driven") or []
+    if zero:
+        n = sum(b - a + 1 for a, b in zero)
+        shown = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in zero[:8])
+        more = f", ... ({len(zero)} runs)" if len(zero) > 8 else ""
+        print(
+            f"  driven zero by the plant (no drive within timeout_s, a controller fault): {n} "
+            f"sample(s): {shown}{more}"
+        )
+
+
 def cmd_analyze(args) -> int:
     """`piezo-scanner analyze`: the scan metrics of a recording (.mcap), printed or as JSON;
     with --allow-gaps over its longest stretch without missing samples. Returns 0.
@@ -896,6 +914,7 @@ def cmd_analyze(args) -> int:
         f"  gaps: {m['gaps']}"
         + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else "")
     )
+    print_senders(m)
     if not m["parameters_from"].startswith("config"):
         print(f"  instrument parameters: {m['parameters_from']}")
     if m.get("warning"):

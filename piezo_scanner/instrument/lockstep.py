@@ -55,6 +55,7 @@ class Counters:
     timeouts: int = 0
     retransmissions: int = 0  # messages sent again (timer and answers to duplicates)
     rejected_sender: int = 0  # messages from a sender other than the loop's peer
+    rejected_reference: int = 0  # reference blocks from a generator other than the loop's
 
 
 @dataclass(frozen=True)
@@ -167,14 +168,17 @@ class SenderLock:
     pinned = False
 
     def pin(self, peer: int) -> None:
-        """Lock onto ``peer`` for good, before any message: the peer of a side composed with it in
-        one process, whose id is known from the start and which cannot restart on its own. No other
+        """Lock onto ``peer`` for good, before any message: a peer whose id is known from the start
+        (composed in one process; or given as a ``senders.*`` parameter, which a restarted peer
+        keeps: ``run --processes``, the launch file). No other
         sender is taken then, however early it comes (a rogue driving before the loop started would
         otherwise be taken for a loop already running) or however long the peer is silent."""
         self.peer, self.pinned = peer, True
 
     def admit(self, sender: int | None, sample: int, now: float, timeout_s: float) -> bool:
-        if sender is None or self.peer is None:
+        if sender is None:
+            return not self.pinned  # a message without an id: never the pinned peer's
+        if self.peer is None:
             return True
         if sender == self.peer:
             self.heard = now
@@ -212,6 +216,25 @@ class SenderLock:
                     self.events.append(f"no more messages from that {self.role}: {line}")
 
 
+def admit_block(
+    lock: SenderLock,
+    counters: Counters,
+    sender: int | None,
+    start: int,
+    now: float | None,
+    timeout_s: float,
+) -> bool:
+    """Whether a reference block of ``sender`` is the loop generator's (``lock``: the generator
+    followed; the first one heard, or the one pinned); a rejected block counts in
+    ``counters.rejected_reference``."""
+    now = time.monotonic() if now is None else now
+    if not lock.admit(sender, start, now, timeout_s):
+        counters.rejected_reference += 1
+        return False
+    lock.take(sender, start, now)
+    return True
+
+
 class PlantSide:
     """Drive in, measurement out; sample k's outputs are those of Instrument.step(u[k]).
 
@@ -242,6 +265,8 @@ class PlantSide:
         self.last_progress = -INF  # wall time of the last new sample
         self.events: list[str] = []  # lines for the node's log (taken by the node)
         self.sender = SenderLock("controller", self.log, self.counters, self.events)
+        self.generator = SenderLock("generator", self.log, Counters(), self.events)
+        self.zero_driven: list[int] = []  # the samples driven zero (no drive within timeout_s)
 
     @property
     def faults(self) -> list[str]:
@@ -261,10 +286,21 @@ class PlantSide:
             return m or None
         return min(m, e + 1) if m else e + 1
 
-    def on_reference(self, start: int, n: int, last: bool) -> None:
-        """A reference block (start sample, length, last flag): its last sample ends the scan."""
+    def on_reference(
+        self,
+        start: int,
+        n: int,
+        last: bool,
+        sender: int | None = None,
+        now: float | None = None,
+    ) -> bool:
+        """A reference block (start sample, length, last flag, the generator's id): its last sample
+        ends the scan. False: a block of a generator that is not the loop's (rejected, counted)."""
+        if not admit_block(self.generator, self.counters, sender, start, now, self.timeout_s):
+            return False
         if last:
             self.end_sample = start + n - 1
+        return True
 
     def on_drive(
         self,
@@ -339,6 +375,7 @@ class PlantSide:
         if not self.started or self.finished:
             return None
         self.counters.timeouts += 1
+        self.zero_driven.append(self.next_sample)
         if self.log.raise_("controller not answering: driving zero", self.next_sample, now):
             self.events.append(
                 f"no drive for sample {self.next_sample} within {self.timeout_s:g} s: "
@@ -446,7 +483,24 @@ class ControllerSide:
         self.last_progress = -INF  # wall time of the last new measurement (or of the first drive)
         self.events: list[str] = []
         self.sender = SenderLock("plant", self.log, self.counters, self.events)
+        self.generator = SenderLock("generator", self.log, Counters(), self.events)
         self._measured = -1
+
+    def on_reference(
+        self,
+        start: int,
+        x,
+        y,
+        last: bool = False,
+        sender: int | None = None,
+        now: float | None = None,
+    ) -> bool:
+        """A reference block (eq. 12's r from sample ``start``) of the generator ``sender``; False:
+        one of a generator that is not the loop's (rejected, counted in rejected_reference)."""
+        if not admit_block(self.generator, self.counters, sender, start, now, self.timeout_s):
+            return False
+        self.refs.add(start, x, y, last=last)
+        return True
 
     @property
     def faults(self) -> list[str]:

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from piezo_scanner.recordings.read import load, recorded_setup
+from piezo_scanner.recordings.read import load, recorded_setup, runs_of
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.metrics import scan_metrics
 
@@ -131,6 +131,7 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     metrics["duplicates"] = rec.duplicates
     metrics["rejected"] = rec.rejected
     metrics["foreign"] = rec.foreign  # valid copies from a sender other than the loop's (bag.load)
+    metrics["zero_driven"] = runs_of(rec.zero_driven)  # [first, last] runs: controller faults
     metrics["samples"] = b - a
     metrics["skipped"] = skipped
     metrics["parameters_from"] = where

@@ -33,14 +33,23 @@ class OldLayout(ValueError):
         )
 
 
-def new_sender_id() -> int:
-    """A random nonzero 64-bit sender id (one per node process, drawn at start)."""
+def new_sender_id(bits: int = 64) -> int:
+    """A random nonzero sender id of ``bits`` bits (one per node process, drawn at start; 63: one
+    that a ROS integer parameter holds)."""
     import secrets
 
     while True:
-        s = secrets.randbits(64)
+        s = secrets.randbits(bits)
         if s:
             return s
+
+
+def loop_sender_ids() -> dict:
+    """The ``senders.*`` parameters of a graph whose nodes follow each other from the start: a
+    random id for each of plant, controller and generator."""
+    return {
+        f"senders.{role}_id": new_sender_id(63) for role in ("plant", "controller", "generator")
+    }
 
 
 def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:

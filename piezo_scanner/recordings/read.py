@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.recordings.mcap_io import iter_raw, read_metadata
 
 
@@ -40,6 +41,9 @@ class Recording:
     # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node
     # took over; None: no sample
     senders: dict = field(default_factory=dict)
+    # the samples the loop's plant drove zero for want of a drive (zero_drive: a controller fault);
+    # ``drive`` holds 0 for them, what the plant applied, whatever drive came late
+    zero_driven: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def real_time_factor(self) -> float:
@@ -147,14 +151,18 @@ def load(path: str, recover: bool | None = None) -> Recording:
     recovered = bool(recover)
     limits = _limits_of(meta, path)
     copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
-    refs, status, counts = {}, [], {}
+    by_generator, status, counts = {}, [], {}  # reference blocks: {sender: {start: arrays}}
+    zero = {}  # zero_drive: {plant sender: the samples it drove zero}
     dup = {"drive": 0, "measurement": 0, "reference": 0}
-    rej = {"drive": 0, "measurement": 0}
+    rej = {"drive": 0, "measurement": 0, "reference": 0}
     first = last = None
     for topic, schema, data, log, pub in iter_raw(path, recover=recover):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
-        if kind == "DriveCommand":
+        if kind == "DriveCommand" and topic.rsplit("/", 1)[-1] == "zero_drive":
+            k, _, _, _, _, sender = _unpack(wire.unpack_drive, data, path)
+            zero.setdefault(sender, set()).add(k)
+        elif kind == "DriveCommand":
             k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
             if (limits is None or limits.drive_ok(x, y)) and _finite(x, y):
                 copies["drive"].add(sender, k, (x, y))
@@ -171,16 +179,16 @@ def load(path: str, recover: bool | None = None) -> Recording:
             first = first or (log, pub)
             last = (log, pub)
         elif kind == "ReferenceBlock":
-            msg = _decode(data, "ReferenceBlock")
-            if msg is not None:
-                if msg.start_sample in refs:
-                    dup["reference"] += 1
-                else:
-                    refs[msg.start_sample] = (
-                        np.asarray(msg.x),
-                        np.asarray(msg.y),
-                        np.asarray(msg.desired_dx),
-                    )
+            try:
+                msg = unpack_reference_block(data)
+            except ValueError:
+                rej["reference"] += 1
+                continue
+            blocks = by_generator.setdefault(msg.sender_id, {})
+            if msg.start_sample in blocks:
+                dup["reference"] += 1
+            else:
+                blocks[msg.start_sample] = (msg.x, msg.y, msg.desired_dx)
         elif kind == "ScannerStatus":
             msg = _decode(data, "ScannerStatus")
             if msg is not None:
@@ -206,6 +214,14 @@ def load(path: str, recover: bool | None = None) -> Recording:
     for topic in ("drive", "measurement"):
         kept[topic], loop, dup[topic], foreign[topic] = copies.pop(topic).join()
         senders[topic] = (loop[0] if len(loop) == 1 else tuple(loop)) if loop else None
+    plants = senders["measurement"]
+    plants = set(plants if isinstance(plants, tuple) else [plants])
+    zero_driven = np.array(sorted(set().union(*(v for p, v in zero.items() if p in plants))))
+    kept["drive"] = applied_drive(kept["drive"], zero_driven)
+    gen = loop_generator(by_generator, meta)
+    refs = by_generator.pop(gen, {}) if gen is not None else {}
+    foreign["reference"] = sum(len(b) for b in by_generator.values())
+    senders["reference"] = gen
     return Recording(
         kept["drive"],
         kept["measurement"],
@@ -219,7 +235,52 @@ def load(path: str, recover: bool | None = None) -> Recording:
         rej,
         foreign,
         senders,
+        zero_driven.astype(np.int64),
     )
+
+
+def runs_of(samples) -> list[list[int]]:
+    """Sorted sample indices as [first, last] runs of consecutive ones ([3, 4, 5, 9] -> [[3, 5],
+    [9, 9]])."""
+    idx = np.asarray(samples, np.int64)
+    if not idx.size:
+        return []
+    cut = np.flatnonzero(np.diff(idx) != 1) + 1
+    return [[int(r[0]), int(r[-1])] for r in np.split(idx, cut)]
+
+
+def applied_drive(drive: np.ndarray, zero_driven: np.ndarray) -> np.ndarray:
+    """The drive rows (sample, x, y; sorted by sample) as the plant applied them: 0 for each
+    sample of ``zero_driven``, whether or not the controller's drive for it came (late)."""
+    if not zero_driven.size:
+        return drive
+    keep = drive[~np.isin(drive[:, 0], zero_driven)]
+    zeros = np.zeros((zero_driven.size, drive.shape[1]))
+    zeros[:, 0] = zero_driven
+    out = np.concatenate([keep, zeros])
+    return out[np.argsort(out[:, 0], kind="stable")]
+
+
+def loop_generator(by_generator: dict, meta: dict) -> int | None:
+    """The loop's generator among the senders of reference blocks (``{sender: {start: block}}``):
+    the one the run named (its ``senders.generator_id``, in the recorded run_info), else the one
+    with the most blocks; None when there are none."""
+    info = meta.get("piezo_scanner.parameters", {}).get("run_info", {})
+    if isinstance(info, str):
+        try:
+            info = json.loads(info) if info else {}
+        except ValueError:
+            info = {}
+    named = (
+        (info.get("overrides") or {}).get("senders.generator_id")
+        if isinstance(info, dict)
+        else None
+    )
+    if named in by_generator:
+        return named
+    if not by_generator:
+        return None
+    return max(by_generator, key=lambda s: len(by_generator[s]))
 
 
 # A sender whose samples other loop senders sent already, more than this share of them, is foreign.

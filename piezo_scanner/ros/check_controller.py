@@ -100,6 +100,7 @@ def check_controller(
             )
             msg.x, msg.y, msg.desired_dx = (wire.float64_array(v) for v in (rx, ry, desired))
             msg.last = start + n >= samples
+            msg.sender_id = sender
             ref.publish(msg)
         t0 = time.monotonic()
         topic = node.resolve_topic_name("drive")

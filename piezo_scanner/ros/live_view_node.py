@@ -42,9 +42,7 @@ import struct
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 
-from piezo_scanner_msgs.msg import ReferenceBlock
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR
 from piezo_scanner.core.errors import ConfigError
@@ -271,7 +269,12 @@ class LiveView(BatchedListener, Node):
     def _on_reference(self, data: bytes) -> None:
         import numpy as np
 
-        m = deserialize_message(data, ReferenceBlock)
+        from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+
+        try:
+            m = unpack_reference_block(data)
+        except ValueError:
+            return
         self.blocks[int(m.start_sample)] = np.asarray(m.desired_dx, dtype=float)
         while len(self.blocks) > MAX_BLOCKS:
             self.blocks.pop(min(self.blocks))

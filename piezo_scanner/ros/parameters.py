@@ -83,6 +83,20 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         True,
     ),
     "status_period_s": ("wall time between status messages, s", 0.01, 3600.0, False),
+    **{
+        f"senders.{role}_id": (
+            f"the {role}'s sender_id (docs/protocol.md: senders), 1 to 2^63 - 1: the {role} puts "
+            "it into every message it sends, and the other loop nodes follow that sender only, "
+            "from the start (a rogue, even one that comes first, is never followed); 0: the "
+            f"{role} draws a random one, and the others follow the first they hear. The same "
+            "for every node of the graph (a params file's /** section; run --processes and the "
+            "launch file set all three)",
+            0,
+            2**63 - 1,
+            True,
+        )
+        for role in ("plant", "controller", "generator")
+    },
     "min_subscribers": (
         "the loop starts once this many subscribers hear the node's per-sample topic "
         "(2 with a recorder)",
@@ -216,6 +230,9 @@ NODE_DEFAULTS = {
     "cpu_wake_latency_us": 0,
     "spin_wait_us": 0,
     "cpu_core": -1,
+    "senders.plant_id": 0,
+    "senders.controller_id": 0,
+    "senders.generator_id": 0,
     **scan_params.defaults(),
 }
 
@@ -230,6 +247,7 @@ PHYSICS = (
     "hysteresis.",
 )
 LOOP_NODE_CPU = (
+    "senders.",
     "min_subscribers",
     "start_settle_s",
     "cpu_wake_latency_us",
@@ -262,8 +280,8 @@ NODES = {
         "overrides": ("controller.",) + LOOP_NODE_CPU,
     },
     "raster_generator": {
-        "declares": PHYSICS + ("controller.", "scan.", "status_period_s"),
-        "overrides": ("controller.", "scan."),
+        "declares": PHYSICS + ("controller.", "scan.", "status_period_s", "senders."),
+        "overrides": ("controller.", "scan.", "senders."),
     },
 }
 NODE_PARAMS = {node: t["declares"] for node, t in NODES.items()}
@@ -275,7 +293,15 @@ RECORDER_DEFAULTS = {
     "output": "bags/recording.mcap",
     "force": False,
     "discover": False,
-    "topics": ["drive", "measurement", "reference", "status", "clock", "/diagnostics"],
+    "topics": [
+        "drive",
+        "measurement",
+        "reference",
+        "status",
+        "clock",
+        "zero_drive",
+        "/diagnostics",
+    ],
     "compression": "zstd",
     "chunk_size": 1 << 20,
     "log_time": "wall",
@@ -286,6 +312,7 @@ RECORDER_DEFAULTS = {
     "run_info_file": "",
     "learn_parameters": True,
     "end_with_scan": True,
+    "senders.generator_id": 0,
 }
 LOG_TIMES = ("wall", "simulated")  # the recorder's log_time choices
 REPLAY_DEFAULTS = {

@@ -17,11 +17,10 @@ import time
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from rclpy.serialization import deserialize_message
-
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
@@ -34,12 +33,14 @@ from piezo_scanner.ros.ros_io import (
     REFERENCE_QOS,
     SAMPLE_QOS,
     STATUS_QOS,
+    ZERO_DRIVE_QOS,
     RateMeter,
     declare_all,
     fill_status,
     LoopNodeMixin,
     StartGate,
     peer_faults,
+    pin_senders,
 )
 
 
@@ -86,6 +87,9 @@ class PlantEmulator(LoopNodeMixin, Node):
             Clock, "clock", CLOCK_STATE_QOS
         )  # /clock, or <namespace>/clock
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        # the samples driven zero for want of a drive: part of the loop's record (docs/faults.md)
+        self.pub_zero = self.create_publisher(DriveCommand, "zero_drive", ZERO_DRIVE_QOS)
+        self._zero_sent = 0
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
@@ -95,7 +99,9 @@ class PlantEmulator(LoopNodeMixin, Node):
         self._stamp = wire.stamper(self.rate)
         self.malformed = 0
         self.old_layout = 0  # drives without sender_id (an older piezo_scanner's controller)
-        self.sender_id = wire.new_sender_id()  # in every measurement; the controller keeps to it
+        # in every measurement; the controller keeps to it
+        self.sender_id = int(p["senders.plant_id"]) or wire.new_sender_id()
+        pin_senders(self.side, p["senders.controller_id"], p["senders.generator_id"])
         self.peer_faults: list[str] = []
         self._publish_clock(
             0
@@ -141,11 +147,18 @@ class PlantEmulator(LoopNodeMixin, Node):
         return [(self.sub, self.on_drive_bytes), (self.sub_ref, self.on_reference_bytes)]
 
     def on_reference_bytes(self, data: bytes) -> None:
-        msg = deserialize_message(data, ReferenceBlock)
-        if msg.last:
-            self.side.on_reference(msg.start_sample, len(msg.x), True)
-            if self.side.finished:  # the end is behind the loop already: say so now
-                self._log_events()
+        try:
+            msg = unpack_reference_block(data)
+        except ValueError:
+            self.malformed += 1
+            return
+        taken = self.side.on_reference(
+            msg.start_sample, len(msg.x), msg.last, msg.sender_id or None
+        )
+        if self.side.events:
+            self._log_events()
+        if taken and msg.last and self.side.finished:  # the end is behind the loop: say so now
+            self._log_events()
 
     def on_drive_bytes(self, data: bytes) -> None:
         try:
@@ -222,6 +235,10 @@ class PlantEmulator(LoopNodeMixin, Node):
         m = side.poll(now)
         if m is not None:
             self._publish(m, (0.0, 0.0) if side.next_sample != before else None)
+        while self._zero_sent < len(side.zero_driven):
+            k = side.zero_driven[self._zero_sent]
+            self.pub_zero.publish(wire.pack_drive(k, *self._stamp(k), 0.0, 0.0, self.sender_id))
+            self._zero_sent += 1
             if side.faults:
                 self.publish_status(now)
         if side.events:

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
 from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 from piezo_scanner.ros.spin import run_node
@@ -39,6 +39,7 @@ from piezo_scanner.ros.ros_io import (
     LoopNodeMixin,
     StartGate,
     peer_faults,
+    pin_senders,
 )
 
 
@@ -89,7 +90,9 @@ class PVPFController(LoopNodeMixin, Node):
         self._stamp = wire.stamper(self.rate)
         self.malformed = 0
         self.old_layout = 0  # measurements without sender_id (an older piezo_scanner's plant)
-        self.sender_id = wire.new_sender_id()  # in every drive; the plant keeps to it
+        # in every drive; the plant keeps to it
+        self.sender_id = int(p["senders.controller_id"]) or wire.new_sender_id()
+        pin_senders(self.side, p["senders.plant_id"], p["senders.generator_id"])
         if self.design is not None:
             d = self.design
             self.get_logger().info(
@@ -149,14 +152,23 @@ class PVPFController(LoopNodeMixin, Node):
             self._log_events()
 
     def on_reference_bytes(self, data: bytes) -> None:
-        msg = deserialize_message(data, ReferenceBlock)
+        try:
+            msg = unpack_reference_block(data)
+        except ValueError:
+            self.malformed += 1
+            return
         if msg.rate_hz != self.rate:
             self.get_logger().error(
                 f"reference block at {msg.rate_hz:g} Hz ignored: the loop runs at {self.rate:g} Hz"
             )
             return
-        self.side.refs.add(msg.start_sample, msg.x, msg.y, last=msg.last)
-        self._send(self.side.resume())
+        taken = self.side.on_reference(
+            msg.start_sample, msg.x, msg.y, last=msg.last, sender=msg.sender_id or None
+        )
+        if self.side.events:
+            self._log_events()
+        if taken:
+            self._send(self.side.resume())
 
     def _send(self, d) -> None:
         if d is None:

@@ -59,6 +59,8 @@ class RasterGenerator(Node):
         self.published = 0  # samples published (the next block's start)
         self.clock_sample = -1  # the plant's newest /clock, as a sample index (-1: not heard yet)
         self.finished = False
+        # in every block; the plant and the controller keep to it
+        self.sender_id = int(p["senders.generator_id"]) or wire.new_sender_id()
         self.pub = self.create_publisher(ReferenceBlock, "reference", REFERENCE_QOS)
         self.sub_clock = self.create_subscription(
             Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True, **LEAN_SUB
@@ -79,7 +81,8 @@ class RasterGenerator(Node):
             f"{self.spec.feedforward}"
         )
         self.get_logger().info(
-            f"{what}, {'endless' if not self.total else f'{self.total} samples'}"
+            f"{what}, {'endless' if not self.total else f'{self.total} samples'}; sender "
+            f"0x{self.sender_id:016x}"
         )
 
     def _on_set(self, params):
@@ -165,6 +168,7 @@ class RasterGenerator(Node):
                 rate_hz=self.rate,
                 feedforward=self.spec.feedforward,
                 last=bool(self.total) and self.published + n >= self.total,
+                sender_id=self.sender_id,
             )
             msg.x, msg.y, msg.desired_dx = (wire.float64_array(v) for v in (rx, ry, desired))
             self.pub.publish(msg)

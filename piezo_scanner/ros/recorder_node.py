@@ -38,6 +38,7 @@ from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.spin import BatchedListener, run_node
 from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
+from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.ros.ros_io import (
     CLOCK_QOS,
     LEAN_SUB,
@@ -45,6 +46,7 @@ from piezo_scanner.ros.ros_io import (
     SAMPLE_QOS,
     SAMPLE_TOPICS,
     STATUS_QOS,
+    ZERO_DRIVE_QOS,
     declare_all,
     take_all,
 )
@@ -58,6 +60,7 @@ KNOWN = {
     "reference": (ReferenceBlock, REFERENCE_QOS, None),
     "status": (ScannerStatus, STATUS_QOS, 4),
     "clock": (Clock, CLOCK_QOS, 4),
+    "zero_drive": (DriveCommand, ZERO_DRIVE_QOS, 12),
 }
 KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (replay looks it up so)
 # every node's /diagnostics (absolute, as diagnostic_updater names it: every graph of the domain)
@@ -81,11 +84,21 @@ LOG_TIME_TEXT = {  # the recording's 'log_time' entry for each choice of the par
     "simulated": "simulated: the message's simulated stamp, ns (a reference block: its first "
     "sample's time)",
 }
-BY_TYPE = {
-    _type_name(t): (t, q, o) for t, q, o in KNOWN.values()
-}  # each of our types: its QoS and stamp offset
+BY_TYPE = {}  # each of our types: its QoS and stamp offset (of its first topic: drive's, not
+for _t, _q, _o in KNOWN.values():  # zero_drive's)
+    BY_TYPE.setdefault(_type_name(_t), (_t, _q, _o))
 TIME = struct.Struct("<iI")
 SAMPLE = struct.Struct("<Q")
+
+
+def reference_time(data: bytes, default_ns: int) -> tuple[int, int]:
+    """(log time, start sample) of a reference block: its first sample's simulated time, ns;
+    ``default_ns`` and -1 for bytes that are not a block (recorded as they came)."""
+    try:
+        m = unpack_reference_block(data)
+    except ValueError:
+        return default_ns, -1
+    return (int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else default_ns), m.start_sample
 
 
 class SampleCheck:
@@ -164,6 +177,7 @@ class Recorder(BatchedListener, Node):
         self.subscribed: set[str] = set()
         self.reference_log: list[tuple[int, int]] = []  # (receive wall ns, start sample) a block
         self.end_sample = None  # the scan's end (the last reference block's), exclusive
+        self.generator_id = int(self.params["senders.generator_id"])  # 0: any block ends the scan
         self.finished_seen = None  # wall time (monotonic) of the first 'finished' status
         self._done = False
         for topic in p["topics"]:
@@ -224,8 +238,11 @@ class Recorder(BatchedListener, Node):
 
         def on_reference(data: bytes) -> None:
             handler(data)
-            m = deserialize_message(data, ReferenceBlock)
-            if m.last:
+            try:
+                m = unpack_reference_block(data)
+            except ValueError:
+                return  # recorded as it came; the reader counts it malformed
+            if m.last and (not self.generator_id or m.sender_id == self.generator_id):
                 self.end_sample = int(m.start_sample) + len(m.x)
 
         def on_status(data: bytes) -> None:
@@ -297,9 +314,9 @@ class Recorder(BatchedListener, Node):
                 sec, ns = TIME.unpack_from(data, off)
                 pub = sec * 1_000_000_000 + ns
             else:  # a reference block: its first sample's time
-                m = deserialize_message(data, ReferenceBlock)
-                pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else now
-                reference_log.append((now, m.start_sample))
+                pub, start = reference_time(data, now)
+                if start >= 0:
+                    reference_log.append((now, start))
             writer.write(cid, data, now, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:
@@ -314,9 +331,9 @@ class Recorder(BatchedListener, Node):
                 if pub > newest[0]:
                     newest[0] = pub
             else:  # a reference block: its first sample's time
-                m = deserialize_message(data, ReferenceBlock)
-                pub = int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else newest[0]
-                reference_log.append((time.time_ns(), m.start_sample))
+                pub, start = reference_time(data, newest[0])
+                if start >= 0:
+                    reference_log.append((time.time_ns(), start))
             writer.write(cid, data, pub, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:

@@ -61,6 +61,14 @@ REFERENCE_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
+# zero_drive: one DriveCommand (values 0, the plant's sender_id) for each sample the plant drove
+# zero without a drive (a controller fault); rare, kept for late joiners
+ZERO_DRIVE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10_000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 STATUS_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=10,
@@ -99,6 +107,15 @@ def descriptor(name: str, value) -> ParameterDescriptor:
     elif lo is not None and isinstance(value, int) and not isinstance(value, bool):
         d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
     return d
+
+
+def pin_senders(side, peer_id: int, generator_id: int) -> None:
+    """A loop side's senders from its ``senders.*`` parameters: the peer's and the generator's ids,
+    each pinned when nonzero (docs/protocol.md: senders)."""
+    if peer_id:
+        side.sender.pin(int(peer_id))
+    if generator_id:
+        side.generator.pin(int(generator_id))
 
 
 def declare_all(node: Node, defaults: dict) -> dict:

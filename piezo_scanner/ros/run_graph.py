@@ -31,6 +31,7 @@ from piezo_scanner.instrument.simulator import (
 )
 from piezo_scanner.instrument import scan_params
 from piezo_scanner.instrument.metrics import scan_metrics
+from piezo_scanner.recordings.read import runs_of
 from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes
 
 
@@ -71,6 +72,7 @@ class Collector:
         self.n = n
         self.rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y: one row a sample
         self._seen = bytearray(n)
+        self.zero: set[int] = set()  # samples the plant drove zero (zero_drive): their u is 0
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
 
@@ -108,8 +110,15 @@ class Collector:
             _ROW.pack_into(self.rows, _ROW.size * k, ux, uy, vx, vy, dx, dy)
 
     def on_drive(self, k, ux, uy):
-        if 0 <= k < self.n:
+        if 0 <= k < self.n and k not in self.zero:
             _DRIVE.pack_into(self.rows, _ROW.size * k, ux, uy)
+
+    def on_zero_drive(self, k):
+        """The plant drove sample k zero (no drive came in time): that is what it applied, whatever
+        drive for k comes late."""
+        if 0 <= k < self.n:
+            self.zero.add(k)
+            _DRIVE.pack_into(self.rows, _ROW.size * k, 0.0, 0.0)
 
     def on_measurement(self, k, vx, vy, dx, dy):
         if 0 <= k < self.n:
@@ -154,6 +163,8 @@ def _finish(
     interrupted: bool,
     statuses: dict,
     saturated: int,
+    zero_driven=(),
+    foreign: dict | None = None,
 ) -> GraphRun:
     gen = ReferenceGenerator(cfg, spec)
     n_done = int(np.argmin(~np.isnan(col.V[:, 0]))) if np.isnan(col.V[:, 0]).any() else col.n
@@ -194,8 +205,11 @@ def _finish(
             "wall_s": wall,
             "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
             "interrupted": interrupted,
+            "zero_driven": runs_of(sorted(zero_driven)),
         }
     )
+    if foreign is not None:
+        metrics["foreign"] = foreign
     return GraphRun(res, metrics, wall, rtf, interrupted, statuses)
 
 
@@ -248,9 +262,13 @@ def run_composed(
     from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.pvpf_controller_node import PVPFController
     from piezo_scanner.ros.raster_generator_node import RasterGenerator
+    from piezo_scanner.recordings import cdr as wire
     from piezo_scanner.ros.ros_io import init_context
 
     cfg, n, ov = prepare(config, spec)
+    # each node follows the others' ids from the start (a rogue, even one that comes first, is
+    # never followed); recorded in the run's info, so the reader knows the loop's senders
+    ov.update(wire.loop_sender_ids())
     ns_args = namespace_args(namespace)
     node_args = ["--ros-args", *ns_args] if ns_args else None
     ctx = init_context(
@@ -318,9 +336,6 @@ def run_composed(
             context=ctx, cli_args=node_args, parameter_overrides=params_of("raster_generator", ov)
         )
         nodes = [plant, ctrl, gen] + ([recorder] if recorder else []) + ([live] if live else [])
-        # each side's peer is the one in this process, from the start
-        plant.side.sender.pin(ctrl.sender_id)
-        ctrl.side.sender.pin(plant.sender_id)
         if intra_process:
             from piezo_scanner.ros.intra_process import IntraProcess
             from piezo_scanner.ros.watch_mirror import Mirror
@@ -374,7 +389,21 @@ def run_composed(
             node.destroy_node()
         ctx.try_shutdown()
     prog(col.count, force=True)
-    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated)
+    zero = nodes[0].side.zero_driven if nodes else ()
+    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero)
+
+
+def _missing(col: Collector) -> str:
+    """What a collector still waits for, in words (the first indices of each)."""
+    miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
+    miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
+    parts = [
+        f"{what} of {a.size} sample(s) missing ({', '.join(map(str, a[:5].tolist()))}"
+        f"{', ...' if a.size > 5 else ''})"
+        for what, a in (("the drives", miss_u), ("the measurements", miss_v))
+        if a.size
+    ]
+    return "; ".join(parts) or "nothing missing"
 
 
 def _status_dict(node) -> dict:
@@ -529,16 +558,22 @@ def run_processes(
         LEAN_SUB,
         SAMPLE_QOS,
         STATUS_QOS,
+        ZERO_DRIVE_QOS,
         RawLoop,
         init_context,
         take_all,
     )
 
     cfg, n, ov = prepare(config, spec)
+    # each node follows the others' ids from the start: a rogue is never joined, and the collector
+    # and the recorder keep to the loop's own messages
+    ov.update(wire.loop_sender_ids())
+    plant_id, ctrl_id = ov["senders.plant_id"], ov["senders.controller_id"]
     path = os.path.abspath(cfg_path(config))
     ns_args = namespace_args(namespace)
     ctx = init_context([])
     col = Collector(n)
+    foreign = {"drive": 0, "measurement": 0}  # messages of senders other than the loop's
     node = Node("scan_collector", context=ctx, namespace=ros_namespace(namespace) or "")
     subs = [
         node.create_subscription(
@@ -550,11 +585,23 @@ def run_processes(
     ]
 
     def on_drive(b):
-        k, _, _, x, y, _ = wire.unpack_drive(b)
+        try:
+            k, _, _, x, y, sender = wire.unpack_drive(b)
+        except ValueError:
+            sender = None
+        if sender != ctrl_id:
+            foreign["drive"] += 1
+            return
         col.on_drive(k, x, y)
 
     def on_meas(b):
-        k, _, _, vx, vy, dx, dy, _ = wire.unpack_measurement(b)
+        try:
+            k, _, _, vx, vy, dx, dy, sender = wire.unpack_measurement(b)
+        except ValueError:
+            sender = None
+        if sender != plant_id:
+            foreign["measurement"] += 1
+            return
         col.on_measurement(k, vx, vy, dx, dy)
 
     plant_status = {}  # the plant's last status: its count of saturated samples
@@ -567,7 +614,22 @@ def run_processes(
     status_sub = node.create_subscription(
         ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
     )
-    loop = RawLoop(ctx, [(subs[0], on_drive), (subs[1], on_meas), (status_sub, on_status)])
+
+    def on_zero(b):
+        try:
+            k, _, _, _, _, sender = wire.unpack_drive(b)
+        except ValueError:
+            return
+        if sender == plant_id:
+            col.on_zero_drive(k)
+
+    zero_sub = node.create_subscription(
+        DriveCommand, "zero_drive", lambda b: None, ZERO_DRIVE_QOS, raw=True
+    )
+    loop = RawLoop(
+        ctx,
+        [(subs[0], on_drive), (subs[1], on_meas), (status_sub, on_status), (zero_sub, on_zero)],
+    )
     from piezo_scanner.ros.spin import TAKE_BATCH_S, StopFlag
 
     stop = StopFlag(ctx)
@@ -578,6 +640,7 @@ def run_processes(
     interrupted = failed = False
     gone = set()  # listeners that exited
     quiet_exit = None  # (when, sample) the recorder exited 0 before the loop's last sample came
+    plant_gone = None  # when every measurement was in and the plant had exited
     t0 = time.monotonic()
     try:
         if record:
@@ -608,6 +671,7 @@ def run_processes(
                 "loop_rate_hz": float(cfg.rate_hz),
                 "config_file": path,
                 "run_info_file": info.name,
+                "senders.generator_id": ov["senders.generator_id"],
             }
             procs["recorder"] = spawn_node(recorder_command(rec_params, ns_args))
         if live_port is not None:
@@ -679,13 +743,19 @@ def run_processes(
                     flush=True,
                 )
                 quiet_exit = None
+            plant = procs.get("plant_emulator")
+            if col.count >= n and plant is not None and plant.poll() is not None:
+                # every measurement in and the plant gone: what is missing will not come
+                plant_gone = plant_gone or time.monotonic()
+                if time.monotonic() - plant_gone > END_GRACE_S:
+                    raise PiezoScannerError(
+                        f"the plant finished the scan, but {_missing(col)}: neither sent nor "
+                        "marked driven zero (zero_drive)"
+                    )
             if time.monotonic() - t0 > timeout_s:
-                miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
-                miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
                 raise PiezoScannerError(
-                    f"parameter 'timeout': the graph did not finish in {timeout_s:g} s "
-                    f"({col.count}/{n} measurements; missing drives {miss_u[:5].tolist()}, "
-                    f"measurements {miss_v[:5].tolist()})"
+                    f"the graph did not finish within {timeout_s:g} s: {col.count}/{n} "
+                    f"measurements came; {_missing(col)}"
                 )
     except KeyboardInterrupt:
         interrupted = True
@@ -725,11 +795,20 @@ def run_processes(
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
         take_all(status_sub, on_status)  # the plant's final status, sent before it exited
+        take_all(zero_sub, on_zero)
         node.destroy_node()
         ctx.try_shutdown()
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
     run = _finish(
-        cfg, spec, col, wall, interrupted, {"exit_codes": codes}, plant_status.get("saturated", 0)
+        cfg,
+        spec,
+        col,
+        wall,
+        interrupted,
+        {"exit_codes": codes},
+        plant_status.get("saturated", 0),
+        col.zero,
+        foreign,
     )
     return run

@@ -15,3 +15,6 @@ float64[] x
 float64[] y
 # Desired x displacement per sample (m): the triangle at the DC gain of the path driven.
 float64[] desired_dx
+# The generator's nonzero id, the same in every block it sends: the loop's nodes follow one generator
+# and reject the blocks of any other (docs/protocol.md, senders). 0: a block without a sender.
+uint64 sender_id
