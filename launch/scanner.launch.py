@@ -14,6 +14,7 @@ it with that node's line and exit 1.
 """
 
 import os
+import secrets
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
@@ -32,6 +33,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 from piezo_scanner.ros.launch_rules import END, LaunchEnd
 
 PACKAGE = "piezo_scanner"
+SENDER_ROLES = ("plant", "controller", "generator")
 
 
 class NodeExited(RuntimeError):
@@ -65,6 +67,9 @@ def generate_launch_description():
     default_config = os.path.join(get_package_share_directory(PACKAGE), "config", "voltage.yaml")
     config = LaunchConfiguration("config")
     namespace = LaunchConfiguration("namespace")
+    # each loop node follows the others' ids from the start (docs/protocol.md, senders): a rogue,
+    # even one started before the launch, is never followed; a respawned node keeps its id
+    senders = {f"senders.{role}_id": secrets.randbits(63) | 1 for role in SENDER_ROLES}
     return LaunchDescription(
         [
             DeclareLaunchArgument("config", default_value=default_config),
@@ -76,7 +81,13 @@ def generate_launch_description():
                 package=PACKAGE,
                 executable="recorder",
                 namespace=namespace,
-                parameters=[{"output": LaunchConfiguration("output"), "config_file": config}],
+                parameters=[
+                    {
+                        "output": LaunchConfiguration("output"),
+                        "config_file": config,
+                        "senders.generator_id": senders["senders.generator_id"],
+                    }
+                ],
                 output="screen",
             ),
             Node(
@@ -85,6 +96,7 @@ def generate_launch_description():
                 namespace=namespace,
                 parameters=[
                     config,
+                    senders,
                     {
                         "scan.duration_s": ParameterValue(
                             LaunchConfiguration("duration_s"), value_type=float
@@ -97,14 +109,14 @@ def generate_launch_description():
                 package=PACKAGE,
                 executable="pvpf_controller",
                 namespace=namespace,
-                parameters=[config, {"min_subscribers": 2}],  # the plant and the recorder
+                parameters=[config, senders, {"min_subscribers": 2}],  # the plant, the recorder
                 output="screen",
             ),
             Node(
                 package=PACKAGE,
                 executable="plant_emulator",
                 namespace=namespace,
-                parameters=[config, {"min_subscribers": 2}],  # the controller and the recorder
+                parameters=[config, senders, {"min_subscribers": 2}],  # the controller, recorder
                 output="screen",
             ),
         ]

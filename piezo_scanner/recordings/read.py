@@ -211,8 +211,9 @@ def load(path: str, recover: bool | None = None) -> Recording:
                     }
                 )
     kept, foreign, senders = {}, {}, {}
+    named = named_senders(meta)
     for topic in ("drive", "measurement"):
-        kept[topic], loop, dup[topic], foreign[topic] = copies.pop(topic).join()
+        kept[topic], loop, dup[topic], foreign[topic] = copies.pop(topic).join(named.get(topic))
         senders[topic] = (loop[0] if len(loop) == 1 else tuple(loop)) if loop else None
     plants = senders["measurement"]
     plants = set(plants if isinstance(plants, tuple) else [plants])
@@ -261,21 +262,29 @@ def applied_drive(drive: np.ndarray, zero_driven: np.ndarray) -> np.ndarray:
     return out[np.argsort(out[:, 0], kind="stable")]
 
 
-def loop_generator(by_generator: dict, meta: dict) -> int | None:
-    """The loop's generator among the senders of reference blocks (``{sender: {start: block}}``):
-    the one the run named (its ``senders.generator_id``, in the recorded run_info), else the one
-    with the most blocks; None when there are none."""
+def named_senders(meta: dict) -> dict:
+    """The loop's senders that the run named (its ``senders.*`` parameters, in the recorded
+    run_info: `run` sets them), by topic: {'drive': controller, 'measurement': plant, 'reference':
+    generator}; {} for a recording that names none."""
     info = meta.get("piezo_scanner.parameters", {}).get("run_info", {})
     if isinstance(info, str):
         try:
             info = json.loads(info) if info else {}
         except ValueError:
             info = {}
-    named = (
-        (info.get("overrides") or {}).get("senders.generator_id")
-        if isinstance(info, dict)
-        else None
-    )
+    ov = info.get("overrides") if isinstance(info, dict) else None
+    if not isinstance(ov, dict):
+        return {}
+    roles = {"drive": "controller", "measurement": "plant", "reference": "generator"}
+    out = {t: ov.get(f"senders.{r}_id") for t, r in roles.items()}
+    return {t: v for t, v in out.items() if isinstance(v, int) and v > 0}
+
+
+def loop_generator(by_generator: dict, meta: dict) -> int | None:
+    """The loop's generator among the senders of reference blocks (``{sender: {start: block}}``):
+    the one the run named (:func:`named_senders`), else the one with the most blocks; None when
+    there are none."""
+    named = named_senders(meta).get("reference")
     if named in by_generator:
         return named
     if not by_generator:
@@ -324,18 +333,22 @@ class Copies:
         self.rows.append(k)
         self.rows.extend(values)
 
-    def join(self) -> tuple[np.ndarray, list, int, int]:
+    def join(self, named: int | None = None) -> tuple[np.ndarray, list, int, int]:
         """(rows, loop senders, duplicates, foreign copies): rows (N, 1 + width) of sample index
         and values, sorted by index, one a sample: the first copy in the file among the loop's
-        senders (:func:`loop_senders`); duplicates: the loop senders' other copies; foreign: the
-        copies of every other sender."""
+        senders (:func:`loop_senders`; ``named``: the one sender the run named, when it sent any);
+        duplicates: the loop senders' other copies; foreign: the copies of every other sender."""
         w = self.width
         n = len(self.sample)
         if not n:
             return np.zeros((0, 1 + w)), [], 0, 0
         ks = np.frombuffer(self.sample, np.uint64)
         table = np.frombuffer(self.rows, float).reshape(n, 1 + w)
-        if len(self.runs) == 1 and bool(np.all(ks[1:] > ks[:-1])):
+        if (
+            len(self.runs) == 1
+            and named in (None, self.runs[0][1])
+            and bool(np.all(ks[1:] > ks[:-1]))
+        ):
             return table, [self.runs[0][1]], 0, 0  # one sender, each sample once, in order
         starts = [p for p, _ in self.runs] + [n]
         snd = np.repeat(np.array([s for _, s in self.runs], np.uint64), np.diff(starts))
@@ -351,7 +364,7 @@ class Copies:
         runs = dict(zip(ids.tolist(), np.split(ks[firsts], cuts)))  # sender: its samples
         dups = {s: int(t) - len(runs[s]) for s, t in zip(ids.tolist(), total)}
         stores = {s: runs[s] for s in ids[np.argsort(first_copy, kind="stable")].tolist()}
-        loop = loop_senders(stores)
+        loop = [named] if named in stores else loop_senders(stores)
         mine = np.isin(snd, np.array(loop, np.uint64))
         # of the loop senders' first copies of a sample, the first in the file
         ours = firsts[mine[firsts]]

@@ -1,0 +1,286 @@
+"""The sender rule on every topic the loop reads (docs/protocol.md: senders): reference blocks carry
+their generator's id, the loop's nodes follow the ids given by the senders.* parameters from the
+start, the samples the plant drove zero are part of the loop's record (zero_drive), and `run` keeps
+to the loop's own messages, as the reader does."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide
+from piezo_scanner.recordings.read import applied_drive, loop_generator, runs_of
+from piezo_scanner.recordings.reference_cdr import reference_block_cdr, unpack_reference_block
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+PARAMS = os.path.join(ROOT, "config", "voltage.yaml")
+
+
+def test_a_reference_block_decodes_as_rclpy_serializes_it_and_the_old_layout_as_sender_0():
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from piezo_scanner_msgs.msg import ReferenceBlock
+
+    m = ReferenceBlock(start_sample=3000, rate_hz=20000.0, feedforward="closed-loop", last=True)
+    m.x, m.y, m.desired_dx = [1.5, -2.0, 3.25], [0.0, 1.0, 2.0], [1e-6, 2e-6, 3e-6]
+    m.sender_id = 0x7FFF_0000_1234_5678
+    got = unpack_reference_block(serialize_message(m))
+    assert (got.start_sample, got.rate_hz, got.feedforward, got.last, got.sender_id) == (
+        3000,
+        20000.0,
+        "closed-loop",
+        True,
+        m.sender_id,
+    )
+    assert got.x.tolist() == [1.5, -2.0, 3.25] and got.desired_dx.tolist() == [1e-6, 2e-6, 3e-6]
+    # the package's own packer: rclpy reads its bytes to the same message
+    ours = reference_block_cdr(3000, 20000.0, "closed-loop", True, m.x, m.y, m.desired_dx, 77)
+    back = deserialize_message(ours, ReferenceBlock)
+    assert back.sender_id == 77 and list(back.x) == [1.5, -2.0, 3.25]
+    # a block of the layout before sender_id (the bytes end after the sequences): sender 0
+    old = reference_block_cdr(0, 20000.0, "none", False, [1.0], [2.0], [3.0])[:-8]
+    assert unpack_reference_block(old).sender_id == 0
+    for bad in (b"", b"\x00\x00\x00\x00" + ours[4:], ours[:30]):
+        with pytest.raises(ValueError, match="ReferenceBlock"):
+            unpack_reference_block(bad)
+
+
+def _controller_side():
+    from piezo_scanner.core.controller import LoopController, design_for
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+
+    cfg = InstrumentConfig.load(PARAMS)
+    return ControllerSide(LoopController(design_for(cfg.axis, "pvpf"), cfg.dt))
+
+
+def test_a_pinned_generator_is_the_only_one_followed_and_others_are_counted():
+    side = _controller_side()
+    side.generator.pin(5)
+    ones, rogue = np.ones(1000), np.full(1000, 90.0)
+    assert not side.on_reference(0, rogue, rogue, last=True, sender=9, now=0.0)
+    assert not side.on_reference(0, rogue, rogue, sender=None, now=0.0)  # no id: not the pinned
+    assert side.refs.get(0) is None and side.refs.last_sample is None
+    assert side.on_reference(0, ones, ones, sender=5, now=100.0)  # however late it comes
+    assert not side.on_reference(0, rogue, rogue, sender=9, now=200.0)  # or silent the pinned is
+    assert side.refs.get(0) == (1.0, 1.0) and side.counters.rejected_reference == 3
+    assert any("another generator" in f for f in side.faults)
+
+
+def test_an_unpinned_side_follows_the_first_generator_it_hears():
+    side = _controller_side()
+    ones, rogue = np.ones(1000), np.full(1000, 90.0)
+    assert side.on_reference(0, ones, ones, sender=5, now=0.0)
+    assert not side.on_reference(0, rogue, rogue, sender=9, now=0.5)
+    assert side.refs.get(10) == (1.0, 1.0)
+
+
+def test_the_plant_rejects_blocks_of_another_generator_for_its_end():
+    from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+
+    plant = PlantSide(Instrument(InstrumentConfig.load(PARAMS)))
+    plant.generator.pin(5)
+    assert not plant.on_reference(1000, 1000, True, sender=9, now=0.0)
+    assert plant.end is None  # a rogue's 'last' block does not end the scan
+    assert plant.on_reference(4000, 1000, True, sender=5, now=0.0) and plant.end == 5000
+
+
+def test_the_samples_driven_zero_are_listed_and_applied_as_zero():
+    from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+
+    plant = PlantSide(Instrument(InstrumentConfig.load(PARAMS)), timeout_s=1.0)
+    assert plant.on_drive(0, 1.0, 0.0, now=0.0, sender=3) is not None
+    assert plant.poll(now=2.0)[0] == 1 and plant.poll(now=3.5)[0] == 2  # two timeouts
+    assert plant.on_drive(3, 1.0, 0.0, now=3.6, sender=3)[0] == 3
+    assert plant.zero_driven == [1, 2]
+    # the record: the plant's zeros replace a late drive and fill a missing one
+    drive = np.array([[0, 1.0, 0.0], [1, 18.1, 2.0], [3, 1.0, 0.0]])
+    out = applied_drive(drive, np.array([1, 2]))
+    assert out.tolist() == [[0, 1.0, 0.0], [1, 0.0, 0.0], [2, 0.0, 0.0], [3, 1.0, 0.0]]
+    assert runs_of([1, 2, 3, 7, 9, 10]) == [[1, 3], [7, 7], [9, 10]] and runs_of([]) == []
+
+
+def test_the_reader_takes_the_generator_the_run_named_else_the_one_with_most_blocks():
+    blocks = {1: {0: "a", 1000: "b"}, 2: {0: "c"}}
+    assert loop_generator(blocks, {}) == 1
+    named = {"piezo_scanner.parameters": {"run_info": {"overrides": {"senders.generator_id": 2}}}}
+    assert loop_generator(blocks, named) == 2
+    assert loop_generator({}, {}) is None
+
+
+def test_the_launch_file_gives_every_node_the_same_senders():
+    from test_package_layout import _launch_description
+
+    _, entities = _launch_description()
+    nodes = {
+        e.kwargs["executable"]: e.kwargs["parameters"] for e in entities if "executable" in e.kwargs
+    }
+    ids = set()
+    for exe in ("plant_emulator", "pvpf_controller", "raster_generator"):
+        given = {k: v for p in nodes[exe] if isinstance(p, dict) for k, v in p.items()}
+        mine = {k: v for k, v in given.items() if k.startswith("senders.")}
+        assert sorted(mine) == [f"senders.{r}_id" for r in ("controller", "generator", "plant")]
+        assert all(0 < v < 2**63 for v in mine.values()), mine
+        ids.add(tuple(sorted(mine.items())))
+    assert len(ids) == 1  # one set, the same for all three
+    rec = {k: v for p in nodes["recorder"] if isinstance(p, dict) for k, v in p.items()}
+    assert rec["senders.generator_id"] == dict(next(iter(ids)))["senders.generator_id"]
+
+
+# --- the graph, with real processes ---------------------------------------------------------------
+
+
+def _rogue(*kinds):
+    p = subprocess.Popen(
+        [sys.executable, os.path.join(HERE, "rogue.py"), *kinds],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    assert p.stdout.readline().startswith("rogue: publishing"), p.stdout.read()
+    return p
+
+
+def _run(args, timeout=240):
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", "run", "--config", PARAMS, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    return r, time.monotonic() - t0
+
+
+def _offline(duration):
+    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import simulate
+
+    spec = _scan_spec(build_parser().parse_args(["run", "--duration", str(duration)]))
+    off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
+    return off
+
+
+def _analyze(path):
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", "analyze", path, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+FIGURES = ("rms_central80_pct", "peak_pct")
+
+
+def _last_json(stdout):
+    return json.loads([ln for ln in stdout.splitlines() if ln.startswith("{")][-1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["composed", "processes"])
+def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prints(tmp_path, mode):
+    """A rogue generator (blocks 3x the scan, one marked last), a rogue driving sample 12 from
+    before the loop starts, and a rogue measuring every sample: the loop's samples are the offline
+    simulator's, bit for bit; run's figures are analyze's of its recording, which counts the rogue
+    blocks as foreign."""
+    pytest.importorskip("rclpy")
+    from piezo_scanner.recordings.read import load
+
+    rogues = [_rogue("reference", "drive"), _rogue("measurement")]
+    try:
+        out = str(tmp_path / "scan.mcap")
+        extra = ["--processes"] if mode == "processes" else []
+        r, _ = _run([*extra, "--duration", "0.2", "--out", out, "--json", "--quiet"])
+    finally:
+        for p in rogues:
+            p.kill()
+            p.wait()
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    off = _offline(0.2)
+    rec = load(out)
+    n = off.u.shape[0]
+    assert rec.drive[:, 0].tolist() == list(range(n)) and rec.measurement.shape[0] == n
+    assert np.array_equal(rec.drive[:, 1:], off.u)
+    assert np.array_equal(rec.measurement[:, 1:3], off.V)
+    assert np.array_equal(rec.measurement[:, 3:5], off.d)
+    assert rec.foreign["reference"] > 0 and rec.foreign["measurement"] > 0
+    ran, read = _last_json(r.stdout), _analyze(out)
+    for key in FIGURES:
+        assert ran["tracking"][key] == read["tracking"][key], key
+    assert ran["harmonics_db"] == read["harmonics_db"]
+
+
+@pytest.mark.slow
+def test_a_stalled_controller_ends_with_its_zero_drives_named_not_a_wait(tmp_path):
+    """SIGSTOP of the controller for 3 s during `run --processes --out`: the plant drives zero
+    after its 1 s timeout, the run ends by itself within seconds of the scan's end, exit 0, names
+    the samples driven zero, and its figures are analyze's; the recording's drives of those samples
+    are 0, what the plant applied."""
+    pytest.importorskip("rclpy")
+    from common import Lines, children_of, wait_for
+
+    from piezo_scanner.recordings.read import load
+
+    out = str(tmp_path / "stall.mcap")
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.app.cli",
+            "run",
+            "--config",
+            PARAMS,
+            "--processes",
+            "--duration",
+            "1.0",
+            "--out",
+            out,
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err = Lines(run.stderr)
+    try:
+        wait_for(
+            lambda: any("samples " in ln and " samples 0/" not in ln for ln in err.lines),
+            120,
+            "the loop's first samples",
+        )
+        ctrl = [
+            pid
+            for pid in children_of(run.pid)
+            if "pvpf_controller" in open(f"/proc/{pid}/cmdline").read()
+        ]
+        assert len(ctrl) == 1, ctrl
+        os.kill(ctrl[0], signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(ctrl[0], signal.SIGCONT)
+        stdout, _ = run.communicate(timeout=180)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, stdout[-2000:] + "".join(err.lines[-30:])
+    ran = _last_json(stdout)
+    zero = ran["zero_driven"]
+    assert zero and sum(b - a + 1 for a, b in zero) >= 2, zero  # 3 s stopped, 1 s timeout
+    assert "driven zero by the plant" in stdout
+    rec = load(out)
+    assert runs_of(rec.zero_driven) == zero
+    k = rec.zero_driven
+    assert np.all(rec.drive[np.isin(rec.drive[:, 0], k), 1:] == 0.0)
+    assert rec.drive.shape[0] == rec.measurement.shape[0] == 20000
+    read = _analyze(out)
+    for key in FIGURES:
+        assert ran["tracking"][key] == read["tracking"][key], key
