@@ -284,3 +284,66 @@ def test_a_stalled_controller_ends_with_its_zero_drives_named_not_a_wait(tmp_pat
     read = _analyze(out)
     for key in FIGURES:
         assert ran["tracking"][key] == read["tracking"][key], key
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["composed", "processes"])
+def test_run_time_changes_give_run_the_figures_and_regimes_of_analyze(tmp_path, mode):
+    """The amplitude changed 30 -> 40 -> 150 V while the scan runs (ros2 param set on the
+    generator): run measures against the reference the generator sent, and reports the regimes
+    analyze finds in its recording, with the same figures."""
+    pytest.importorskip("rclpy")
+    from common import Lines
+    from test_parameters_runtime import ParamSetter
+
+    out = str(tmp_path / "changes.mcap")
+    extra = ["--processes"] if mode == "processes" else []
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.app.cli",
+            "run",
+            "--config",
+            PARAMS,
+            *extra,
+            "--duration",
+            "1.5" if mode == "processes" else "12",  # composed: 5 s or more of wall time
+            "--out",
+            out,
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines = Lines(run.stdout)
+    t = ParamSetter()
+    try:
+        first = 4000 if mode == "processes" else 20000
+        t.spin_until(lambda: t.newest() >= first, 120, f"{first} samples")
+        assert t.set("raster_generator", "scan.amplitude", 40.0).successful
+        t.spin_until(lambda: t.newest() >= 3 * first, 120, f"{3 * first} samples")
+        ok = t.set("raster_generator", "scan.amplitude", 150.0)
+        assert ok.successful, ok.reason
+        # (a reader that stops taking holds a per-process loop back: docs/protocol.md, watchers)
+        t.close()
+        run.wait(timeout=240)
+        lines.join()
+    finally:
+        if t.ctx.ok():
+            t.close()
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, lines.text[-3000:]
+    ran, read = _last_json(lines.text), _analyze(out)
+    for key in FIGURES:
+        assert ran["tracking"][key] == read["tracking"][key], key
+    assert len(read["regimes"]) == 3, read["regimes"]
+    assert [r["first_sample"] for r in ran["regimes"]] == [
+        r["first_sample"] for r in read["regimes"]
+    ]
+    for a, b in zip(ran["regimes"], read["regimes"]):
+        assert a["tracking"] == b["tracking"]
+        assert a["changed"] == b["changed"]
+    assert "mixes 3 regimes" in lines.text

@@ -759,6 +759,11 @@ def cmd_run(args) -> int:
                 0, m["samples"] - smp.n
             )
             m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
+            if "tracking" in m and not missing and smp.n == m["samples"]:
+                # run-time changes: the regimes analyze finds in the recording, with its figures
+                from piezo_scanner.recordings.analysis import regimes_of
+
+                regimes_of(m, got, smp)
             del got, smp  # (its arrays: not held while the plot is drawn)
     if plot and m.get("samples", 0) > 0:
         from piezo_scanner.app.plots import plot_scan
@@ -803,6 +808,7 @@ def cmd_run(args) -> int:
             + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else "")
         )
     print_senders(m)
+    print_regimes("run", m)
     if args.json:
         print(json.dumps(m))
     if run.interrupted:
@@ -917,17 +923,23 @@ def cmd_analyze(args) -> int:
     print_senders(m)
     if not m["parameters_from"].startswith("config"):
         print(f"  instrument parameters: {m['parameters_from']}")
-    if m.get("warning"):
-        print(f"{args.file}: warning: {m['warning']}", file=sys.stderr)
-        for r in m["regimes"]:
-            t = r.get("tracking")
-            rms = f"RMS error {t['rms_central80_pct']:.4f} %" if t else "shorter than a period"
-            on = "on" if r["controller_enabled"] else "off"
-            print(
-                f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}; "
-                f"controller {on}): {rms}"
-            )
+    print_regimes(args.file, m)
     return 0
+
+
+def print_regimes(name: str, m: dict) -> None:
+    """The warning of a run that mixes regimes (run-time changes), and a line for each."""
+    if not m.get("warning"):
+        return
+    print(f"{name}: warning: {m['warning']}", file=sys.stderr)
+    for r in m["regimes"]:
+        t = r.get("tracking")
+        rms = f"RMS error {t['rms_central80_pct']:.4f} %" if t else "shorter than a period"
+        on = "on" if r["controller_enabled"] else "off"
+        print(
+            f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}; "
+            f"controller {on}): {rms}"
+        )
 
 
 def cmd_replay(args) -> int:

@@ -74,6 +74,15 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
         )
 
 
+def regimes_of(metrics: dict, rec, smp) -> None:
+    """``metrics`` (of a run's whole scan) with the regimes of its recording ``rec`` (samples
+    ``smp``), as :func:`analyze` reports them."""
+    cfg, ov, _ = recorded_setup(rec, "the run's recording")
+    plant_status = [s for s in rec.status if s["node"].endswith("plant_emulator")]
+    saturated = max((s["saturated_samples"] for s in plant_status), default=0)
+    _per_regime(metrics, rec, cfg, ov, smp, 0, smp.n, saturated)
+
+
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 

@@ -69,6 +69,7 @@ class RasterGenerator(Node):
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
+        self.on_block = None  # hook(start, r_x, r_y, desired d_x) for in-process collectors
         self.last_status = 0.0
         self.status_period = p["status_period_s"]
         what = (
@@ -172,6 +173,8 @@ class RasterGenerator(Node):
             )
             msg.x, msg.y, msg.desired_dx = (wire.float64_array(v) for v in (rx, ry, desired))
             self.pub.publish(msg)
+            if self.on_block is not None:
+                self.on_block(self.published, rx, ry, desired)
             self.published += n
 
     def poll(self, now: float) -> None:

@@ -73,6 +73,8 @@ class Collector:
         self.rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y: one row a sample
         self._seen = bytearray(n)
         self.zero: set[int] = set()  # samples the plant drove zero (zero_drive): their u is 0
+        # the reference the loop's generator sent: r_x, r_y, desired d_x (m), NaN where none came
+        self.ref = np.full((n, 3), np.nan)
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
 
@@ -126,6 +128,13 @@ class Collector:
                 self._new(k)
             _MEASUREMENT.pack_into(self.rows, _ROW.size * k + _DRIVE.size, vx, vy, dx, dy)
 
+    def on_block(self, start: int, x, y, desired) -> None:
+        """A reference block of the loop's generator (a later block of the same samples: a
+        run-time change, which the generator sends from its next block on, replaces it)."""
+        if 0 <= start < self.n:
+            m = min(len(x), self.n - start)
+            self.ref[start : start + m] = np.column_stack([x[:m], y[:m], desired[:m]])
+
     def complete(self) -> bool:
         return self.count >= self.n and not np.isnan(self.u).any()
 
@@ -169,6 +178,11 @@ def _finish(
     gen = ReferenceGenerator(cfg, spec)
     n_done = int(np.argmin(~np.isnan(col.V[:, 0]))) if np.isnan(col.V[:, 0]).any() else col.n
     rx, ry, raw, desired = gen.block(0, n_done)
+    # the reference the loop ran on, as its generator sent it (a run-time scan change included);
+    # the scan's own where no block came
+    sent = col.ref[:n_done]
+    got = ~np.isnan(sent[:, 2])
+    rx, ry, desired = (np.where(got, sent[:, i], v) for i, v in enumerate((rx, ry, desired)))
     t = np.arange(n_done) / cfg.rate_hz
     res = RunResult(
         t,
@@ -348,6 +362,7 @@ def run_composed(
             # with the graph: a watcher finds its writers by the time it matters
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
+        gen.on_block = col.on_block
         spin_nodes(
             nodes,
             ctx,
@@ -551,11 +566,13 @@ def run_processes(
 
     from rclpy.serialization import deserialize_message
 
-    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
     from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.recordings.reference_cdr import unpack_reference_block
     from piezo_scanner.ros.ros_io import (
         LEAN_SUB,
+        REFERENCE_QOS,
         SAMPLE_QOS,
         STATUS_QOS,
         ZERO_DRIVE_QOS,
@@ -626,9 +643,30 @@ def run_processes(
     zero_sub = node.create_subscription(
         DriveCommand, "zero_drive", lambda b: None, ZERO_DRIVE_QOS, raw=True
     )
+    gen_id = ov["senders.generator_id"]
+
+    def on_reference(b):
+        try:
+            blk = unpack_reference_block(b)
+        except ValueError:
+            return
+        if blk.sender_id == gen_id:
+            col.on_block(blk.start_sample, blk.x, blk.y, blk.desired_dx)
+        else:
+            foreign["reference"] = foreign.get("reference", 0) + 1
+
+    ref_sub = node.create_subscription(
+        ReferenceBlock, "reference", lambda b: None, REFERENCE_QOS, raw=True
+    )
     loop = RawLoop(
         ctx,
-        [(subs[0], on_drive), (subs[1], on_meas), (status_sub, on_status), (zero_sub, on_zero)],
+        [
+            (subs[0], on_drive),
+            (subs[1], on_meas),
+            (status_sub, on_status),
+            (zero_sub, on_zero),
+            (ref_sub, on_reference),
+        ],
     )
     from piezo_scanner.ros.spin import TAKE_BATCH_S, StopFlag
 
@@ -796,6 +834,7 @@ def run_processes(
                 p.wait()
         take_all(status_sub, on_status)  # the plant's final status, sent before it exited
         take_all(zero_sub, on_zero)
+        take_all(ref_sub, on_reference)
         node.destroy_node()
         ctx.try_shutdown()
     prog(col.count, force=True)
