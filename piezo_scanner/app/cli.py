@@ -864,7 +864,7 @@ def cmd_analyze(args) -> int:
     """`piezo-scanner analyze`: the scan metrics of a recording (.mcap), printed or as JSON;
     with --allow-gaps over its longest stretch without missing samples. Returns 0.
     """
-    from piezo_scanner.recordings.analysis import analyze
+    from piezo_scanner.recordings.analysis import analyze, unread_text
 
     m = analyze(_existing_file(args.file), args.frequency, allow_gaps=args.allow_gaps)
     if m["skipped"]:
@@ -892,6 +892,8 @@ def cmd_analyze(args) -> int:
         f"  messages: {m['messages']}; copies after the first valid one: {m['duplicates']}; "
         f"non-finite (rejected): {m['rejected']}"
     )
+    if unread_text(m):
+        print(f"  {unread_text(m)}")
     print(
         f"  gaps: {m['gaps']}"
         + ("  (recovered file: read up to its last complete chunk)" if m["recovered"] else "")

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from piezo_scanner.recordings.mcap_io import chunk_text
 from piezo_scanner.recordings.read import load, recorded_setup
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.metrics import scan_metrics
@@ -16,7 +17,9 @@ def spec_of_overrides(ov: dict):
     return spec_from_params(ov)
 
 
-def _gap_text(gaps: dict) -> str:
+def _gap_text(gaps: dict, damaged: list = ()) -> str:
+    """The missing samples by topic, then the chunks skipped as damaged (what they held is among
+    the missing samples, or past the last sample read), in one line."""
     parts = []
     for topic, runs in gaps.items():
         if runs:
@@ -25,6 +28,23 @@ def _gap_text(gaps: dict) -> str:
                 " ..." if len(runs) > 3 else ""
             )
             parts.append(f"{topic} misses {missing} sample(s) ({shown})")
+    parts += [chunk_text(d) for d in damaged[:3]]
+    if len(damaged) > 3:
+        parts.append(f"{len(damaged) - 3} more damaged chunk(s)")
+    return "; ".join(parts)
+
+
+def unread_text(metrics: dict) -> str:
+    """One line of the messages read but not kept as another sender's (``foreign``) or unreadable
+    (``malformed``), by topic; "" when there are none."""
+    parts = []
+    for key, what in (
+        ("foreign", "foreign (another sender's copies, not kept)"),
+        ("malformed", "malformed (wrong size or byte order, or undecodable: skipped)"),
+    ):
+        some = {t: n for t, n in (metrics.get(key) or {}).items() if n}
+        if some:
+            parts.append(f"{what}: " + ", ".join(f"{t} {n}" for t, n in some.items()))
     return "; ".join(parts)
 
 
@@ -77,9 +97,11 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 
-    A recording with missing samples is refused (one line naming them) unless ``allow_gaps``: then
+    A recording with missing samples, or with chunks skipped as damaged (``damaged``: each chunk's
+    byte offset, topics and reason), is refused (one line naming them) unless ``allow_gaps``: then
     the metrics are those of the longest stretch every topic has, and ``skipped`` says what was left
-    out."""
+    out. Messages skipped as unreadable are counted in ``malformed``, those of other senders in
+    ``foreign``; neither changes the figures."""
     from piezo_scanner.instrument.simulator import linear_dx, settle_time_s
 
     rec = load(path)
@@ -93,7 +115,7 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     a, b = 0, smp.n
     skipped = None
     if not smp.complete:
-        text = _gap_text(smp.gaps)
+        text = _gap_text(smp.gaps, smp.damaged)
         if not allow_gaps:
             raise PiezoScannerError(
                 f"parameter 'FILE': {path}: {text}; metrics over a gap would be wrong "
@@ -131,6 +153,8 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     metrics["duplicates"] = rec.duplicates
     metrics["rejected"] = rec.rejected
     metrics["foreign"] = rec.foreign  # valid copies from a sender other than the loop's (bag.load)
+    metrics["malformed"] = rec.malformed  # unreadable messages, skipped
+    metrics["damaged"] = rec.damaged  # chunks skipped as damaged
     metrics["samples"] = b - a
     metrics["skipped"] = skipped
     metrics["parameters_from"] = where

@@ -18,11 +18,13 @@
 from __future__ import annotations
 
 import functools
+import io
 import json
 import os
 import re
 import struct
 import sys
+import zlib
 from typing import Iterator
 
 from piezo_scanner.core.errors import PiezoScannerError
@@ -207,9 +209,11 @@ class _DirectFile:
     def __init__(self, path: str):
         self.path = path
         self._f = open(path, "wb", buffering=0)
+        self.crc = 0  # zlib.crc32 of every byte written (the data section's CRC, at its end)
 
     def write(self, data) -> int:
         view = memoryview(data)
+        self.crc = zlib.crc32(view, self.crc)
         done = 0
         try:
             while done < len(view):
@@ -244,6 +248,10 @@ def _compress(compression: str, raw: bytes) -> bytes:
 _MESSAGE = struct.Struct("<BQHIQQ")
 _MESSAGE_FIXED = _MESSAGE.size - 9  # the record's content before the data: 22 bytes
 _CHUNK = struct.Struct("<BQQQQI")  # opcode 0x06, length, start, end, uncompressed size, crc
+_RECORD = struct.Struct("<BQ")  # a record's opcode and content length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # a Message's channel id, sequence, log and publish time
+_FOOTER = struct.Struct("<BQQQI")  # opcode 0x02, length 20, summary start, offsets start, crc
+_DATA_END = struct.Struct("<BQI")  # opcode 0x0F, length 4, data section crc
 
 
 class McapWriter:
@@ -527,7 +535,7 @@ class McapWriter:
         the file; a second call does nothing."""
         from mcap.data_stream import RecordBuilder
         from mcap.opcode import Opcode
-        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+        from mcap.records import DataEnd, Statistics, SummaryOffset
 
         if self.closed:
             return
@@ -536,7 +544,8 @@ class McapWriter:
         if self._pool is not None:
             self._pool.shutdown()
         self.metadata("rosbag2", {"serialized_metadata": self.rosbag2_yaml()})
-        DataEnd(data_section_crc=0).write(self._rb)
+        self._write_pending()
+        DataEnd(data_section_crc=self._fh.crc).write(self._rb)
         self._flush()
         summary_start = self._fh.tell()
         sb = RecordBuilder()
@@ -568,10 +577,13 @@ class McapWriter:
         offsets_start = summary_start + sb.count
         for g in groups:
             g.write(sb)
-        Footer(
-            summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=0
-        ).write(sb)
-        self._fh.write(sb.end() + MAGIC)
+        summary = sb.end()
+        # the summary's CRC: from its start up to the footer's crc field (the MCAP specification)
+        crc = zlib.crc32(
+            _FOOTER.pack(2, 20, summary_start, offsets_start, 0)[:-4], zlib.crc32(summary)
+        )
+        footer = _FOOTER.pack(2, 20, summary_start, offsets_start, crc)
+        self._fh.write(summary + footer + MAGIC)
         self._fh.close()
         self.closed = True
 
@@ -592,63 +604,217 @@ def check_mcap(path: str) -> int:
     return size
 
 
-def iter_raw(path: str, recover: bool = False) -> Iterator[tuple[str, str, bytes, int, int]]:
+# Checked on reading (:func:`iter_raw`, :func:`read_metadata`): each chunk's CRC of its
+# uncompressed records, the data section's CRC (DataEnd) and the summary's (Footer); a CRC of 0 is
+# not set and not checked.
+CHECK_CRCS = True
+_BLOCK = 1 << 22  # bytes read at a time for a CRC over a part of the file
+
+
+class DamagedRecording(PiezoScannerError):
+    """A recording whose summary, or whose data section outside its chunks, fails its check: the
+    metadata or the index of the file cannot be trusted, and the file is refused."""
+
+
+class BadChunk(ValueError):
+    """A chunk that cannot be read as written: CRC, header or records."""
+
+
+def iter_raw(
+    path: str, recover: bool = False, damaged: list | None = None
+) -> Iterator[tuple[str, str, bytes, int, int]]:
     """(topic, schema name, data, log_time, publish_time) of every message, in file order.
 
     With ``recover`` a file without summary or footer (its writer was killed) is read linearly up to
     its last complete chunk. A file that is not MCAP, cannot be read, or is cut short before its
     first complete message raises a PiezoScannerError that says which.
-    """
-    from mcap.stream_reader import StreamReader
-    from mcap.records import Channel, Message, Schema
 
+    Every chunk is checked before any of its messages is given: its header against the chunk
+    index, its records' CRC (``uncompressed_crc``), their framing. A chunk that fails is skipped
+    whole, and ``{"offset", "topics", "reason"}`` (its byte offset, the topics the index says it
+    holds, why) is appended to ``damaged``; without a ``damaged`` list the first bad chunk raises a
+    :class:`DamagedRecording` naming it. A summary that fails its CRC, or a data section that fails
+    its CRC with no bad chunk to account for it (a schema, channel, metadata or message index record
+    changed), raises a :class:`DamagedRecording`.
+    """
     size = check_mcap(path)
-    if not recover:
-        with open(path, "rb") as fh:
-            try:
-                yield from _indexed_messages(fh)
-            except PiezoScannerError:
-                raise
-            except Exception as exc:  # noqa: BLE001 - the mcap reader's errors: a damaged file
-                raise PiezoScannerError(
-                    f"parameter 'FILE': {path} is a damaged MCAP file ({_reason(exc)}; "
-                    "accepted: a complete MCAP recording)"
-                ) from None
-        return
-    schemas, channels = {}, {}
-    n = 0
+    bad: list = [] if damaged is None else damaged
     with open(path, "rb") as fh:
         try:
-            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    ch = channels[rec.channel_id]
-                    sc = schemas.get(ch.schema_id)
-                    n += 1
-                    yield ch.topic, sc.name if sc else "", rec.data, rec.log_time, rec.publish_time
-        except Exception as exc:  # noqa: BLE001 - the torn end of a killed file: stop at the last whole record
-            if n == 0:
-                raise PiezoScannerError(
-                    f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first "
-                    f"complete message ({_reason(exc)}; accepted: an MCAP recording with at least "
-                    "one complete chunk)"
-                ) from None
-            return
+            if recover:
+                yield from _linear_messages(fh, path, size, bad, damaged is not None)
+            else:
+                yield from _indexed_messages(fh, path, size, bad, damaged is not None)
+        except PiezoScannerError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the mcap reader's errors: a damaged file
+            raise PiezoScannerError(
+                f"parameter 'FILE': {path} is a damaged MCAP file ({_reason(exc)}; "
+                "accepted: a complete MCAP recording)"
+            ) from None
 
 
-def _indexed_messages(fh) -> Iterator[tuple[str, str, bytes, int, int]]:
+def _bad_chunk(path: str, entry: dict, keep: bool, bad: list) -> None:
+    """Note a chunk that failed in ``bad``, or refuse the file when the caller keeps no list."""
+    if not keep:
+        raise DamagedRecording(f"parameter 'FILE': {path}: {chunk_text(entry)}")
+    bad.append(entry)
+
+
+def chunk_text(entry: dict) -> str:
+    """One damaged chunk, for a message: 'chunk at byte N (topics) fails ...: reason'."""
+    topics = f" ({', '.join(entry['topics'])})" if entry.get("topics") else ""
+    return f"the chunk at byte {entry['offset']}{topics} is skipped: {entry['reason']}"
+
+
+def _crc_of(fh, start: int, stop: int, crc: int = 0) -> int:
+    """zlib.crc32 of bytes [start, stop) of ``fh``, continuing ``crc``."""
+    fh.seek(start)
+    while start < stop:
+        block = fh.read(min(_BLOCK, stop - start))
+        if not block:
+            break
+        crc = zlib.crc32(block, crc)
+        start += len(block)
+    return crc
+
+
+def _footer(fh, path: str, size: int) -> tuple[int, int] | None:
+    """(summary start, data section CRC) of a file that ends with a footer and the magic, its
+    summary's CRC checked (a DamagedRecording when it fails); None when it does not end so (its
+    writer did not finish: the mcap reader says what it finds)."""
+    if size < 2 * len(MAGIC) + _FOOTER.size:
+        return None
+    fh.seek(size - len(MAGIC) - _FOOTER.size)
+    tail = fh.read(_FOOTER.size + len(MAGIC))
+    op, length, start, _offsets, crc = _FOOTER.unpack_from(tail)
+    if tail[-len(MAGIC) :] != MAGIC or op != 0x02 or length != 20:
+        return None
+    end = size - len(MAGIC) - 4  # the summary's CRC runs up to the footer's crc field
+    if start == 0:  # no summary
+        return None
+    if not (len(MAGIC) <= start <= end):
+        raise DamagedRecording(
+            f"parameter 'FILE': {path} is damaged: its footer puts the summary at byte {start} "
+            f"(accepted: {len(MAGIC)} to {end})"
+        )
+    if CHECK_CRCS and crc and start and _crc_of(fh, start, end) != crc:
+        raise DamagedRecording(
+            f"parameter 'FILE': {path} is damaged: its summary (bytes {start}-{size}) fails its "
+            "CRC check (accepted: an undamaged MCAP recording)"
+        )
+    data_crc = 0
+    if start >= len(MAGIC) + _DATA_END.size:
+        fh.seek(start - _DATA_END.size)
+        op, length, data_crc = _DATA_END.unpack(fh.read(_DATA_END.size))
+        if op != 0x0F or length != 4:
+            raise DamagedRecording(
+                f"parameter 'FILE': {path} is damaged: no DataEnd record before its summary at "
+                f"byte {start} (accepted: an undamaged MCAP recording)"
+            )
+    return start, data_crc
+
+
+def _data_section_refused(path: str, end: int) -> DamagedRecording:
+    return DamagedRecording(
+        f"parameter 'FILE': {path} is damaged: its data section (bytes 0-{end}) fails its CRC "
+        "check outside its chunks, so its metadata, schemas or channels may have changed "
+        "(accepted: an undamaged MCAP recording)"
+    )
+
+
+def read_chunk(record: bytes, index=None) -> bytes:
+    """The uncompressed records of a whole Chunk record (opcode and length included), checked: its
+    lengths, against ``index`` (its ChunkIndex) where given, and the CRC of the records when set
+    (and :data:`CHECK_CRCS`). A :class:`BadChunk` says what fails."""
+    if len(record) < _CHUNK.size + 4:
+        raise BadChunk(f"{len(record)} bytes, shorter than a chunk's header")
+    op, length, t0, t1, usize, crc = _CHUNK.unpack_from(record)
+    if op != 0x06 or 9 + length != len(record):
+        raise BadChunk(f"opcode {op:#04x}, length {length} (expected 0x06, {len(record) - 9})")
+    (clen,) = struct.unpack_from("<I", record, _CHUNK.size)
+    at = _CHUNK.size + 4 + clen
+    if at + 8 > len(record):
+        raise BadChunk(f"a compression name of {clen} bytes runs past the chunk's end")
+    compression = record[_CHUNK.size + 4 : at].decode("ascii", "replace")
+    (rlen,) = struct.unpack_from("<Q", record, at)
+    if at + 8 + rlen != len(record):
+        raise BadChunk(f"records of {rlen} bytes (the record holds {len(record) - at - 8})")
+    body = record[at + 8 :]
+    if index is not None:
+        got = (t0, t1, usize, compression, rlen)
+        want = (
+            index.message_start_time,
+            index.message_end_time,
+            index.uncompressed_size,
+            index.compression,
+            index.compressed_size,
+        )
+        if got != want:
+            raise BadChunk(f"its header (times, sizes, compression) {got} differs from its index's")
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            declared = zstandard.frame_content_size(body)
+            if declared not in (-1, usize):  # (-1: the frame does not say)
+                raise BadChunk(f"its zstd frame holds {declared} bytes, its header says {usize}")
+            raw = zstandard.ZstdDecompressor().decompress(body, max_output_size=usize)
+        elif compression == "lz4":
+            import lz4.frame
+
+            raw = lz4.frame.decompress(body)
+        elif compression == "":
+            raw = body
+        else:
+            raise BadChunk(f"compression {compression!r} (accepted: zstd, lz4 or none)")
+    except BadChunk:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the decompressor's errors: damaged records
+        raise BadChunk(f"its records do not decompress ({_reason(exc)})") from None
+    if len(raw) != usize:
+        raise BadChunk(f"{len(raw)} bytes uncompressed, its header says {usize}")
+    if CHECK_CRCS and crc and zlib.crc32(raw) != crc:
+        raise BadChunk(
+            f"its records fail their CRC check (CRC32 {zlib.crc32(raw):#010x}, "
+            f"recorded {crc:#010x})"
+        )
+    return raw
+
+
+def chunk_messages(raw: bytes, channels) -> list[tuple[int, int, int, bytes]]:
+    """(channel id, log time, publish time, data) of each Message record of a chunk's uncompressed
+    records (other records skipped); a :class:`BadChunk` for a record that runs past their end, or
+    a message of a channel ``channels`` does not hold."""
+    out, pos, n = [], 0, len(raw)
+    record, head = _RECORD.unpack_from, _MESSAGE_HEAD.unpack_from
+    while pos < n:
+        if pos + 9 > n:
+            raise BadChunk(f"a record header at byte {pos} of {n} runs past the records' end")
+        op, length = record(raw, pos)
+        end = pos + 9 + length
+        if end > n:
+            raise BadChunk(f"a record of {length} bytes at byte {pos} of {n} runs past their end")
+        if op == 0x05:
+            if length < _MESSAGE_HEAD.size:
+                raise BadChunk(f"a message record of {length} bytes at byte {pos}")
+            cid, _, log, pub = head(raw, pos + 9)
+            if cid not in channels:
+                raise BadChunk(f"a message of channel {cid}, which the file does not define")
+            out.append((cid, log, pub, raw[pos + 9 + _MESSAGE_HEAD.size : end]))
+        pos = end
+    return out
+
+
+def _indexed_messages(fh, path: str, size: int, bad: list, keep: bool):
     """What :func:`iter_raw` yields, for a file with a summary: the messages of each chunk of the
-    chunk index in turn, in file order, as mcap's ``SeekingReader.iter_messages(log_time_order=
-    False)`` gives them, but one chunk in memory at a time (that one, in mcap 1.6, decodes every
-    chunk of the file before it yields the first message)."""
-    from mcap.data_stream import ReadDataStream
+    chunk index in turn, in file order, one chunk in memory at a time, each checked first
+    (:func:`read_chunk`). The data section's CRC is computed on the way (the chunks are read in
+    file order, and the bytes between them)."""
     from mcap.reader import make_reader
-    from mcap.records import Chunk, Message
-    from mcap.stream_reader import breakup_chunk
 
+    tail = _footer(fh, path, size)
+    fh.seek(0)
     reader = make_reader(fh)
     summary = reader.get_summary()
     if summary is None or not summary.chunk_indexes:  # no index: mcap reads the file linearly
@@ -661,31 +827,134 @@ def _indexed_messages(fh) -> Iterator[tuple[str, str, bytes, int, int]]:
                 msg.publish_time,
             )
         return
+    names = {}
+    for cid, ch in summary.channels.items():
+        schema = summary.schemas.get(ch.schema_id) if ch.schema_id else None
+        names[cid] = (ch.topic, schema.name if schema else "")
+    data_end = tail[0] - _DATA_END.size if tail else 0
+    data_crc = tail[1] if tail and CHECK_CRCS else 0
+    pos, crc, before, in_order = 0, 0, len(bad), True
     for index in summary.chunk_indexes:
-        fh.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the record length
-        for rec in breakup_chunk(Chunk.read(ReadDataStream(fh))):
-            if isinstance(rec, Message):
-                channel = summary.channels[rec.channel_id]
-                schema = summary.schemas[channel.schema_id] if channel.schema_id else None
-                yield (
-                    channel.topic,
-                    schema.name if schema else "",
-                    rec.data,
-                    rec.log_time,
-                    rec.publish_time,
-                )
+        start, length = index.chunk_start_offset, index.chunk_length
+        entry = {
+            "offset": start,
+            "topics": sorted(names[c][0] for c in index.message_index_offsets if c in names),
+        }
+        in_order = in_order and pos <= start and start + length <= data_end
+        if data_crc and in_order:
+            crc = _crc_of(fh, pos, start, crc)
+            pos = start + length
+        fh.seek(start)
+        record = fh.read(length)
+        if data_crc and in_order:
+            crc = zlib.crc32(record, crc)
+        try:
+            rows = chunk_messages(read_chunk(record, index), names)
+        except BadChunk as exc:
+            _bad_chunk(path, {**entry, "reason": str(exc)}, keep, bad)
+            continue
+        for cid, log, pub, data in rows:
+            topic, schema = names[cid]
+            yield topic, schema, data, log, pub
+        del rows
+    if data_crc and not in_order:  # (chunks not in file order: the data section read again)
+        pos, crc = 0, 0
+    if data_crc and _crc_of(fh, pos, data_end, crc) != data_crc and len(bad) == before:
+        raise _data_section_refused(path, data_end)
+
+
+def _linear_messages(fh, path: str, size: int, bad: list, keep: bool):
+    """What :func:`iter_raw` yields with ``recover``: the records in file order, up to the footer
+    or the first record that does not fit in the file (the torn end of a killed writer's file);
+    chunks checked as by :func:`_indexed_messages`, the data section's CRC where a DataEnd record
+    is reached."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Schema
+
+    schemas, channels, names = {}, {}, {}
+    n, pos, crc, before, why = 0, len(MAGIC), zlib.crc32(MAGIC), len(bad), "its end"
+    fh.seek(pos)
+    while pos + 9 <= size:
+        head = fh.read(9)
+        op, length = _RECORD.unpack(head)
+        if length > size - pos - 9:
+            why = f"a record of {length} bytes at byte {pos}, past the end of the file"
+            break
+        body = fh.read(length)
+        if op == 0x0F:  # DataEnd: the data section's CRC, then the summary
+            (data_crc,) = struct.unpack_from("<I", body) if length >= 4 else (0,)
+            if CHECK_CRCS and data_crc and data_crc != crc and len(bad) == before:
+                raise _data_section_refused(path, pos)
+            return
+        crc = zlib.crc32(body, zlib.crc32(head, crc))
+        try:
+            if op == 0x03:
+                rec = Schema.read(ReadDataStream(io.BytesIO(body)))
+                schemas[rec.id] = rec
+            elif op == 0x04:
+                rec = Channel.read(ReadDataStream(io.BytesIO(body)))
+                channels[rec.id] = rec
+                sc = schemas.get(rec.schema_id)
+                names[rec.id] = (rec.topic, sc.name if sc else "")
+            elif op == 0x02:  # a footer without DataEnd before it
+                return
+            elif op == 0x05:  # a message outside any chunk
+                for cid, log, pub, data in chunk_messages(head + body, names):
+                    n += 1
+                    yield (*names[cid], data, log, pub)
+        except Exception as exc:  # noqa: BLE001 - a record that does not parse: read up to it
+            why = f"a record at byte {pos} that does not parse ({_reason(exc)})"
+            break
+        if op == 0x06:
+            try:
+                rows = chunk_messages(read_chunk(head + body), names)
+            except BadChunk as exc:
+                _bad_chunk(path, {"offset": pos, "topics": [], "reason": str(exc)}, keep, bad)
+                rows = []
+            for cid, log, pub, data in rows:
+                n += 1
+                topic, schema = names[cid]
+                yield topic, schema, data, log, pub
+        pos += 9 + length
+    if n == 0:
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first "
+            f"complete message ({why}; accepted: an MCAP recording with at least one complete "
+            "chunk)"
+        )
 
 
 def _reason(exc: Exception) -> str:
     return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
-def read_metadata(path: str) -> dict[str, dict[str, str]]:
-    """name -> {key: value} of every metadata record of the MCAP file at ``path``."""
+def read_metadata(path: str, recover: bool = False) -> dict[str, dict[str, str]]:
+    """name -> {key: value} of every metadata record of the MCAP file at ``path``: through its
+    summary's index, its summary's CRC checked (a :class:`DamagedRecording` when it fails); with
+    ``recover``, the metadata records met reading the file linearly up to its torn end."""
+    from mcap.data_stream import ReadDataStream
     from mcap.reader import make_reader
+    from mcap.records import Metadata
 
     with open(path, "rb") as fh:
-        return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+        if not recover:
+            _footer(fh, path, os.fstat(fh.fileno()).st_size)
+            fh.seek(0)
+            return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+        out, size, pos = {}, os.fstat(fh.fileno()).st_size, len(MAGIC)
+        while pos + 9 <= size:
+            fh.seek(pos)
+            op, length = _RECORD.unpack(fh.read(9))
+            if length > size - pos - 9 or op in (0x0F, 0x02):
+                break
+            if op == 0x0C:
+                try:
+                    m = Metadata.read(ReadDataStream(io.BytesIO(fh.read(length))))
+                except Exception:  # noqa: BLE001 - a record that does not parse: the ones before it
+                    break
+                out[m.name] = dict(m.metadata)
+            pos += 9 + length
+        return out
 
 
 def channel_encodings(path: str) -> dict[str, tuple[str, str, str]]:

@@ -10,8 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.mcap_io import iter_raw, read_metadata
+from piezo_scanner.recordings.mcap_io import DamagedRecording, iter_raw, read_metadata
 
 
 @dataclass
@@ -40,6 +41,12 @@ class Recording:
     # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node
     # took over; None: no sample
     senders: dict = field(default_factory=dict)
+    # topic -> messages skipped as unreadable: of the wrong size or byte order, or that do not
+    # decode (never kept; :func:`load`)
+    malformed: dict = field(default_factory=dict)
+    # the chunks skipped as damaged, in file order: {"offset", "topics", "reason"} each
+    # (mcap_io.iter_raw); the samples they held are missing
+    damaged: list = field(default_factory=list)
 
     @property
     def real_time_factor(self) -> float:
@@ -87,7 +94,7 @@ class Recording:
             "measurement": _index_gaps(np.isfinite(m[:, 0])),
             "reference": _index_gaps(np.isfinite(desired)),
         }
-        return Samples(n, u, m, desired, gaps)
+        return Samples(n, u, m, desired, gaps, list(self.damaged))
 
     @property
     def run_info(self) -> dict:
@@ -135,33 +142,64 @@ def load(path: str, recover: bool | None = None) -> Recording:
     (retransmissions, a restarted node's first message from behind), the first valid one in the file
     is kept, as the loop used it; copies with a non-finite value, or outside the physical limits of
     the recorded config (``lockstep.limits_for``, as the loop checks them; when the file records a
-    config), are counted in ``rejected`` and never kept. A file of the layout without ``sender_id``
-    is refused (PiezoScannerError: regenerate it)."""
+    config), are counted in ``rejected`` and never kept.
+
+    A message that cannot be read is skipped and counted in ``malformed`` by topic: a
+    ``DriveCommand`` or ``Measurement`` of another size than its layout's or not little-endian CDR
+    (:mod:`.cdr`), a ``ReferenceBlock`` or ``ScannerStatus`` that does not deserialize, or a block
+    whose three arrays differ in length. A file whose per-sample messages are mostly of the layout
+    without ``sender_id`` is refused (PiezoScannerError: regenerate it); fewer such messages than
+    readable ones are malformed.
+
+    A chunk that fails its checks (mcap_io.iter_raw: CRC, header, framing) is skipped and listed in
+    ``damaged``; its samples are missing (:class:`Samples` is then not ``complete``). A damaged
+    summary, or data section outside the chunks, is refused (mcap_io.DamagedRecording)."""
     meta = {}
     if recover is None:
         try:
             meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
             recover = False
+        except DamagedRecording:
+            raise
         except Exception:  # noqa: BLE001 - no summary: the writer did not finish
             recover = True
+    if recover:  # the metadata records before the torn end (none when the writer was killed)
+        meta = {k: _maybe_json(v) for k, v in read_metadata(path, recover=True).items()}
     recovered = bool(recover)
     limits = _limits_of(meta, path)
     copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
     refs, status, counts = {}, [], {}
     dup = {"drive": 0, "measurement": 0, "reference": 0}
     rej = {"drive": 0, "measurement": 0}
+    bad = {"drive": 0, "measurement": 0, "reference": 0, "status": 0}
+    old = {"drive": 0, "measurement": 0}  # of the layout without sender_id
+    damaged: list = []
     first = last = None
-    for topic, schema, data, log, pub in iter_raw(path, recover=recover):
+    for topic, schema, data, log, pub in iter_raw(path, recover=recover, damaged=damaged):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand":
-            k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
+            try:
+                k, _, _, x, y, sender = wire.unpack_drive(data)
+            except wire.OldLayout:
+                old["drive"] += 1
+                continue
+            except ValueError:
+                bad["drive"] += 1
+                continue
             if (limits is None or limits.drive_ok(x, y)) and _finite(x, y):
                 copies["drive"].add(sender, k, (x, y))
             else:
                 rej["drive"] += 1
         elif kind == "Measurement":
-            k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
+            try:
+                k, _, _, vx, vy, dx, dy, sender = wire.unpack_measurement(data)
+            except wire.OldLayout:
+                old["measurement"] += 1
+                continue
+            except ValueError:
+                bad["measurement"] += 1
+                continue
             if (limits is None or limits.measurement_ok(vx, vy, dx, dy)) and _finite(
                 vx, vy, dx, dy
             ):
@@ -172,7 +210,11 @@ def load(path: str, recover: bool | None = None) -> Recording:
             last = (log, pub)
         elif kind == "ReferenceBlock":
             msg = _decode(data, "ReferenceBlock")
-            if msg is not None:
+            if msg is _MALFORMED or (
+                msg is not None and not len(msg.x) == len(msg.y) == len(msg.desired_dx)
+            ):
+                bad["reference"] += 1
+            elif msg is not None:
                 if msg.start_sample in refs:
                     dup["reference"] += 1
                 else:
@@ -183,7 +225,9 @@ def load(path: str, recover: bool | None = None) -> Recording:
                     )
         elif kind == "ScannerStatus":
             msg = _decode(data, "ScannerStatus")
-            if msg is not None:
+            if msg is _MALFORMED:
+                bad["status"] += 1
+            elif msg is not None:
                 status.append(
                     {
                         f: getattr(msg, f)
@@ -202,6 +246,11 @@ def load(path: str, recover: bool | None = None) -> Recording:
                         )
                     }
                 )
+    for topic, n in old.items():
+        if n > len(copies[topic].sample) + rej[topic] + bad[topic]:  # the file's own layout
+            kind = "DriveCommand" if topic == "drive" else "Measurement"
+            raise PiezoScannerError(f"{path}: {wire.OldLayout(kind)}")
+        bad[topic] += n
     kept, foreign, senders = {}, {}, {}
     for topic in ("drive", "measurement"):
         kept[topic], loop, dup[topic], foreign[topic] = copies.pop(topic).join()
@@ -219,6 +268,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
         rej,
         foreign,
         senders,
+        bad,
+        damaged,
     )
 
 
@@ -302,16 +353,6 @@ class Copies:
         return table[rows], loop, duplicates, int(n - np.count_nonzero(mine))
 
 
-def _unpack(unpack, data: bytes, path: str) -> tuple:
-    """A per-sample message's fields; one line for a file of the layout without sender_id."""
-    try:
-        return unpack(data)
-    except wire.OldLayout as exc:
-        from piezo_scanner.core.errors import PiezoScannerError
-
-        raise PiezoScannerError(f"{path}: {exc}") from None
-
-
 def recorded_setup(rec, path: str):
     """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run
     overrides. ``where`` says where the parameters came from; without any, the package's voltage
@@ -383,10 +424,13 @@ class Samples:
     m: np.ndarray  # (n, 4) V_x-, V_y-, d_x (m), d_y (m)
     desired_dx: np.ndarray  # (n,) m
     gaps: dict  # topic -> [(first, last), ...] missing samples
+    # chunks skipped as damaged (Recording.damaged): what they held is missing, within the gaps
+    # or past the last sample read
+    damaged: list = field(default_factory=list)
 
     @property
     def complete(self) -> bool:
-        return not any(self.gaps.values())
+        return not any(self.gaps.values()) and not self.damaged
 
     def longest_run(self) -> tuple[int, int]:
         """[start, stop) of the longest stretch of samples that every topic has."""
@@ -399,14 +443,22 @@ class Samples:
         return int(a), int(b)
 
 
+_MALFORMED = object()  # what _decode gives for data that does not deserialize
+
+
 def _decode(data: bytes, name: str):
+    """The message ``name`` of ``data``; None without the generated messages (no rclpy),
+    ``_MALFORMED`` when it does not deserialize."""
     try:
         from rclpy.serialization import deserialize_message
 
         import piezo_scanner_msgs.msg as m
     except ImportError:
         return None
-    return deserialize_message(data, getattr(m, name))
+    try:
+        return deserialize_message(data, getattr(m, name))
+    except Exception:  # noqa: BLE001 - rclpy's RMWError (Fast CDR: data too short, bad header)
+        return _MALFORMED
 
 
 def _maybe_json(d: dict) -> dict:
