@@ -26,7 +26,7 @@ from piezo_scanner.instrument.simulator import (
 )
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.mcap_io import McapWriter, iter_raw, qos_yaml
-from piezo_scanner.recordings.read import OVERLAP, load
+from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, load
 from piezo_scanner.ros import run_graph
 
 F64 = 8  # bytes of a float64 (and of a uint64)
@@ -239,7 +239,12 @@ def _join_by_dicts(copies: list) -> tuple[dict, object, int, int]:
             st[k] = (pos, v)
     chosen, covered = [], set()
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
-        if not chosen or len(set(stores[s]) & covered) <= OVERLAP * len(stores[s]):
+        first, last = min(stores[s]), max(stores[s])
+        if not chosen or (
+            len(set(stores[s]) & covered) <= OVERLAP * len(stores[s])
+            and first <= max(covered) + 1 + JOIN_SLACK
+            and last - first < 2 * len(stores[s]) + JOIN_SLACK
+        ):
             chosen.append(s)
             covered |= set(stores[s])
     loop = sorted(chosen, key=lambda s: min(stores[s]))

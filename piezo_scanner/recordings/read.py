@@ -275,6 +275,10 @@ def load(path: str, recover: bool | None = None) -> Recording:
 
 # A sender whose samples other loop senders sent already, more than this share of them, is foreign.
 OVERLAP = 0.05
+# A sender that takes over continues the loop: its first sample is at most this many past the last
+# one taken so far, and its samples span at most twice their number plus as many. (A rogue at a far
+# index, which the join would otherwise fill up to with gaps, is foreign.)
+JOIN_SLACK = 100_000
 
 
 def loop_senders(stores: dict) -> list:
@@ -282,14 +286,18 @@ def loop_senders(stores: dict) -> list:
     order of the senders' first copy in the file): the one with the most samples, then every
     other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a
     restarted node sends a few from behind before it joins). A rogue or a second node sends the
-    loop's samples again: its overlap is large, and it is left out. In the order of their first
-    sample."""
+    loop's samples again: its overlap is large, and it is left out; so is one that does not
+    continue the loop (``JOIN_SLACK``). In the order of their first sample."""
     chosen, covered = [], np.zeros(0, np.uint64)
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
         idx = np.asarray(stores[s], np.uint64)
         if not idx.size:
             continue
-        if not chosen or np.count_nonzero(np.isin(idx, covered)) <= OVERLAP * idx.size:
+        if not chosen or (
+            np.count_nonzero(np.isin(idx, covered)) <= OVERLAP * idx.size
+            and int(idx[0]) <= int(covered[-1]) + 1 + JOIN_SLACK
+            and int(idx[-1]) - int(idx[0]) < 2 * idx.size + JOIN_SLACK
+        ):
             chosen.append(s)
             covered = np.union1d(covered, idx)
     return sorted(chosen, key=lambda s: stores[s][0])
