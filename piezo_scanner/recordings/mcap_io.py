@@ -13,6 +13,10 @@
   the simulated stamp).
 * The file is opened unbuffered: every finished chunk is on disk, so a file whose writer was killed
   can be read up to its last complete chunk (:func:`iter_raw` with ``recover=True``).
+* CRCs: each chunk's (of its uncompressed records), the data section's and the summary's are
+  written, and checked on reading (:data:`CHECK_CRCS`): a chunk that fails is skipped and named
+  (:func:`iter_raw`'s ``damaged``), a summary or data section that fails is refused
+  (:class:`DamagedRecording`).
 """
 
 from __future__ import annotations
