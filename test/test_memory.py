@@ -239,11 +239,11 @@ def _join_by_dicts(copies: list) -> tuple[dict, object, int, int]:
             st[k] = (pos, v)
     chosen, covered = [], set()
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
-        first, last = min(stores[s]), max(stores[s])
+        fresh = set(stores[s]) - covered
         if not chosen or (
-            len(set(stores[s]) & covered) <= OVERLAP * len(stores[s])
-            and first <= max(covered) + 1 + JOIN_SLACK
-            and last - first < 2 * len(stores[s]) + JOIN_SLACK
+            len(stores[s]) - len(fresh) <= OVERLAP * len(stores[s])
+            and min(fresh) <= max(covered) + 1 + JOIN_SLACK
+            and max(fresh) - min(fresh) < 2 * len(fresh) + JOIN_SLACK
         ):
             chosen.append(s)
             covered |= set(stores[s])

@@ -275,9 +275,10 @@ def load(path: str, recover: bool | None = None) -> Recording:
 
 # A sender whose samples other loop senders sent already, more than this share of them, is foreign.
 OVERLAP = 0.05
-# A sender that takes over continues the loop: its first sample is at most this many past the last
-# one taken so far, and its samples span at most twice their number plus as many. (A rogue at a far
-# index, which the join would otherwise fill up to with gaps, is foreign.)
+# A sender that takes over continues the loop: the first of its samples that nobody chosen had sent
+# is at most this many past the last one taken so far, and those samples span at most twice their
+# number plus as many. (A rogue at a far index, which the join would otherwise fill up to with
+# gaps, is foreign.)
 JOIN_SLACK = 100_000
 
 
@@ -293,10 +294,11 @@ def loop_senders(stores: dict) -> list:
         idx = np.asarray(stores[s], np.uint64)
         if not idx.size:
             continue
+        fresh = idx[~np.isin(idx, covered)]  # (sorted) the samples nobody chosen had sent
         if not chosen or (
-            np.count_nonzero(np.isin(idx, covered)) <= OVERLAP * idx.size
-            and int(idx[0]) <= int(covered[-1]) + 1 + JOIN_SLACK
-            and int(idx[-1]) - int(idx[0]) < 2 * idx.size + JOIN_SLACK
+            idx.size - fresh.size <= OVERLAP * idx.size
+            and int(fresh[0]) <= int(covered[-1]) + 1 + JOIN_SLACK
+            and int(fresh[-1]) - int(fresh[0]) < 2 * fresh.size + JOIN_SLACK
         ):
             chosen.append(s)
             covered = np.union1d(covered, idx)
