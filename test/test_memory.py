@@ -26,7 +26,7 @@ from piezo_scanner.instrument.simulator import (
 )
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.mcap_io import McapWriter, iter_raw, qos_yaml
-from piezo_scanner.recordings.read import OVERLAP, load
+from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, load
 from piezo_scanner.ros import run_graph
 
 F64 = 8  # bytes of a float64 (and of a uint64)
@@ -59,7 +59,9 @@ def per_sample(make, n1: int, n2: int) -> tuple[float, float]:
 
 # --- the collector of `run` (composed: on_sample; --processes: on_drive, on_measurement) ---------
 
-COLLECTOR_FIELDS = 6 * F64 + 1  # u_x, u_y, V_x, V_y, d_x, d_y, and whether the measurement came
+# u_x, u_y, V_x, V_y, d_x, d_y, whether the measurement came, and the reference sent (r_x, r_y,
+# desired d_x)
+COLLECTOR_FIELDS = 9 * F64 + 1
 
 
 def _fill(n: int, processes: bool) -> run_graph.Collector:
@@ -75,7 +77,7 @@ def _fill(n: int, processes: bool) -> run_graph.Collector:
 
 
 @pytest.mark.parametrize("processes", [False, True])
-def test_the_collector_holds_six_float64_and_a_byte_a_sample(processes):
+def test_the_collector_holds_nine_float64_and_a_byte_a_sample(processes):
     held, peak = per_sample(lambda n: _fill(n, processes), 20_000, 60_000)
     assert held <= COLLECTOR_FIELDS + 2, f"{held:.1f} bytes a sample held"
     assert peak <= COLLECTOR_FIELDS + 2, f"{peak:.1f} bytes a sample at the peak"
@@ -239,7 +241,12 @@ def _join_by_dicts(copies: list) -> tuple[dict, object, int, int]:
             st[k] = (pos, v)
     chosen, covered = [], set()
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
-        if not chosen or len(set(stores[s]) & covered) <= OVERLAP * len(stores[s]):
+        fresh = set(stores[s]) - covered
+        if not chosen or (
+            len(stores[s]) - len(fresh) <= OVERLAP * len(stores[s])
+            and min(fresh) <= max(covered) + 1 + JOIN_SLACK
+            and max(fresh) - min(fresh) < 2 * len(fresh) + JOIN_SLACK
+        ):
             chosen.append(s)
             covered |= set(stores[s])
     loop = sorted(chosen, key=lambda s: min(stores[s]))

@@ -20,9 +20,9 @@ from piezo_scanner.core.errors import PiezoScannerError
 BAG = "bags/pvpf_feedforward.mcap"
 
 
-def rewrite(src: str, dst: str, edit) -> None:
+def rewrite(src: str, dst: str, edit, edit_meta=None) -> None:
     """Copy a recording; ``edit(topic, data, log, pub)`` returns a list of (data, log, pub) to
-    write instead."""
+    write instead; ``edit_meta(name, record)`` the metadata record to write instead."""
     with open(src, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
@@ -45,7 +45,7 @@ def rewrite(src: str, dst: str, edit) -> None:
         for topic, data, log, pub, cid, _ in edit_rows(rows, edit):
             w.add_message(cids[cid], log, data, pub)
         for name, m in meta:
-            w.add_metadata(name, m)
+            w.add_metadata(name, edit_meta(name, m) if edit_meta else m)
         w.finish()
 
 
@@ -167,7 +167,7 @@ def test_analyze_json_of_a_clean_file_has_the_join_counts():
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert m["duplicates"] == {"drive": 0, "measurement": 0, "reference": 0}
-    assert m["rejected"] == {"drive": 0, "measurement": 0, "reference": 0}
+    assert m["rejected"] == {"drive": 0, "measurement": 0}
     assert m["skipped"] is None
     assert m["foreign"] == {"drive": 0, "measurement": 0, "reference": 0}
     assert m["zero_driven"] == []
@@ -201,7 +201,18 @@ def test_a_restarted_controller_continues_the_loop_and_a_rogue_sender_is_foreign
             out.append((_with_sender(_with_drive_x(d, 12.5), 0xBAD), lg + 1, pb))
         return out
 
-    rewrite(BAG, path, edit)
+    def unnamed(name, record):
+        # a graph whose nodes follow the first sender they hear (started node by node, no
+        # senders.* parameters): a restarted node with a new id takes over
+        if "run_info" in record:
+            info = json.loads(record["run_info"])
+            info["overrides"] = {
+                k: v for k, v in info.get("overrides", {}).items() if not k.startswith("senders.")
+            }
+            record = dict(record, run_info=json.dumps(info))
+        return record
+
+    rewrite(BAG, path, edit, unnamed)
     from piezo_scanner.recordings.read import load
 
     rec = load(path)

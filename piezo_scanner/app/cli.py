@@ -870,9 +870,10 @@ def cmd_check_controller(args) -> int:
 def print_senders(m: dict) -> None:
     """The lines of the figures' messages that were not the loop's own, and of the samples the
     plant drove zero (a controller fault), when there are any."""
-    foreign = {t: c for t, c in (m.get("foreign") or {}).items() if c}
-    if foreign:
-        print(f"  not the loop's senders (skipped): {foreign}")
+    from piezo_scanner.recordings.analysis import unread_text
+
+    if unread_text(m):
+        print(f"  {unread_text(m)}")
     zero = m.get("zero_driven") or []
     if zero:
         n = sum(b - a + 1 for a, b in zero)

@@ -10,9 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
-from piezo_scanner.recordings.mcap_io import iter_raw, read_metadata
+from piezo_scanner.recordings.mcap_io import DamagedRecording, iter_raw, read_metadata
 
 
 @dataclass
@@ -41,6 +42,12 @@ class Recording:
     # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node
     # took over; None: no sample
     senders: dict = field(default_factory=dict)
+    # topic -> messages skipped as unreadable: of the wrong size or byte order, or that do not
+    # decode (never kept; :func:`load`)
+    malformed: dict = field(default_factory=dict)
+    # the chunks skipped as damaged, in file order: {"offset", "topics", "reason"} each
+    # (mcap_io.iter_raw); the samples they held are missing
+    damaged: list = field(default_factory=list)
     # the samples the loop's plant drove zero for want of a drive (zero_drive: a controller fault);
     # ``drive`` holds 0 for them, what the plant applied, whatever drive came late
     zero_driven: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -91,7 +98,7 @@ class Recording:
             "measurement": _index_gaps(np.isfinite(m[:, 0])),
             "reference": _index_gaps(np.isfinite(desired)),
         }
-        return Samples(n, u, m, desired, gaps)
+        return Samples(n, u, m, desired, gaps, list(self.damaged))
 
     @property
     def run_info(self) -> dict:
@@ -139,37 +146,72 @@ def load(path: str, recover: bool | None = None) -> Recording:
     (retransmissions, a restarted node's first message from behind), the first valid one in the file
     is kept, as the loop used it; copies with a non-finite value, or outside the physical limits of
     the recorded config (``lockstep.limits_for``, as the loop checks them; when the file records a
-    config), are counted in ``rejected`` and never kept. A file of the layout without ``sender_id``
-    is refused (PiezoScannerError: regenerate it)."""
+    config), are counted in ``rejected`` and never kept.
+
+    A message that cannot be read is skipped and counted in ``malformed`` by topic: a
+    ``DriveCommand`` or ``Measurement`` of another size than its layout's or not little-endian CDR
+    (:mod:`.cdr`), a ``ReferenceBlock`` or ``ScannerStatus`` that does not deserialize, or a block
+    whose three arrays differ in length. A file whose per-sample messages are mostly of the layout
+    without ``sender_id`` is refused (PiezoScannerError: regenerate it); fewer such messages than
+    readable ones are malformed.
+
+    A chunk that fails its checks (mcap_io.iter_raw: CRC, header, framing) is skipped and listed in
+    ``damaged``; its samples are missing (:class:`Samples` is then not ``complete``). A damaged
+    summary, or data section outside the chunks, is refused (mcap_io.DamagedRecording)."""
     meta = {}
     if recover is None:
         try:
             meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
             recover = False
+        except DamagedRecording:
+            raise
         except Exception:  # noqa: BLE001 - no summary: the writer did not finish
             recover = True
+    if recover:  # the metadata records before the torn end (none when the writer was killed)
+        meta = {k: _maybe_json(v) for k, v in read_metadata(path, recover=True).items()}
     recovered = bool(recover)
     limits = _limits_of(meta, path)
     copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
     by_generator, status, counts = {}, [], {}  # reference blocks: {sender: {start: arrays}}
     zero = {}  # zero_drive: {plant sender: the samples it drove zero}
     dup = {"drive": 0, "measurement": 0, "reference": 0}
-    rej = {"drive": 0, "measurement": 0, "reference": 0}
+    rej = {"drive": 0, "measurement": 0}
+    bad = {"drive": 0, "measurement": 0, "reference": 0, "status": 0}
+    old = {"drive": 0, "measurement": 0}  # of the layout without sender_id
+    damaged: list = []
     first = last = None
-    for topic, schema, data, log, pub in iter_raw(path, recover=recover):
+    for topic, schema, data, log, pub in iter_raw(path, recover=recover, damaged=damaged):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand" and topic.rsplit("/", 1)[-1] == "zero_drive":
-            k, _, _, _, _, sender = _unpack(wire.unpack_drive, data, path)
+            try:
+                k, _, _, _, _, sender = wire.unpack_drive(data)
+            except ValueError:
+                bad["drive"] += 1
+                continue
             zero.setdefault(sender, set()).add(k)
         elif kind == "DriveCommand":
-            k, _, _, x, y, sender = _unpack(wire.unpack_drive, data, path)
+            try:
+                k, _, _, x, y, sender = wire.unpack_drive(data)
+            except wire.OldLayout:
+                old["drive"] += 1
+                continue
+            except ValueError:
+                bad["drive"] += 1
+                continue
             if (limits is None or limits.drive_ok(x, y)) and _finite(x, y):
                 copies["drive"].add(sender, k, (x, y))
             else:
                 rej["drive"] += 1
         elif kind == "Measurement":
-            k, _, _, vx, vy, dx, dy, sender = _unpack(wire.unpack_measurement, data, path)
+            try:
+                k, _, _, vx, vy, dx, dy, sender = wire.unpack_measurement(data)
+            except wire.OldLayout:
+                old["measurement"] += 1
+                continue
+            except ValueError:
+                bad["measurement"] += 1
+                continue
             if (limits is None or limits.measurement_ok(vx, vy, dx, dy)) and _finite(
                 vx, vy, dx, dy
             ):
@@ -182,7 +224,9 @@ def load(path: str, recover: bool | None = None) -> Recording:
             try:
                 msg = unpack_reference_block(data)
             except ValueError:
-                rej["reference"] += 1
+                msg = None
+            if msg is None or not len(msg.x) == len(msg.y) == len(msg.desired_dx):
+                bad["reference"] += 1
                 continue
             blocks = by_generator.setdefault(msg.sender_id, {})
             if msg.start_sample in blocks:
@@ -191,7 +235,9 @@ def load(path: str, recover: bool | None = None) -> Recording:
                 blocks[msg.start_sample] = (msg.x, msg.y, msg.desired_dx)
         elif kind == "ScannerStatus":
             msg = _decode(data, "ScannerStatus")
-            if msg is not None:
+            if msg is _MALFORMED:
+                bad["status"] += 1
+            elif msg is not None:
                 status.append(
                     {
                         f: getattr(msg, f)
@@ -210,6 +256,11 @@ def load(path: str, recover: bool | None = None) -> Recording:
                         )
                     }
                 )
+    for topic, n in old.items():
+        if n > len(copies[topic].sample) + rej[topic] + bad[topic]:  # the file's own layout
+            kind = "DriveCommand" if topic == "drive" else "Measurement"
+            raise PiezoScannerError(f"{path}: {wire.OldLayout(kind)}")
+        bad[topic] += n
     kept, foreign, senders = {}, {}, {}
     named = named_senders(meta)
     for topic in ("drive", "measurement"):
@@ -236,6 +287,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
         rej,
         foreign,
         senders,
+        bad,
+        damaged,
         zero_driven.astype(np.int64),
     )
 
@@ -294,6 +347,11 @@ def loop_generator(by_generator: dict, meta: dict) -> int | None:
 
 # A sender whose samples other loop senders sent already, more than this share of them, is foreign.
 OVERLAP = 0.05
+# A sender that takes over continues the loop: the first of its samples that nobody chosen had sent
+# is at most this many past the last one taken so far, and those samples span at most twice their
+# number plus as many. (A rogue at a far index, which the join would otherwise fill up to with
+# gaps, is foreign.)
+JOIN_SLACK = 100_000
 
 
 def loop_senders(stores: dict) -> list:
@@ -301,14 +359,19 @@ def loop_senders(stores: dict) -> list:
     order of the senders' first copy in the file): the one with the most samples, then every
     other, by size, whose samples the chosen ones had not sent (at most ``OVERLAP`` of them: a
     restarted node sends a few from behind before it joins). A rogue or a second node sends the
-    loop's samples again: its overlap is large, and it is left out. In the order of their first
-    sample."""
+    loop's samples again: its overlap is large, and it is left out; so is one that does not
+    continue the loop (``JOIN_SLACK``). In the order of their first sample."""
     chosen, covered = [], np.zeros(0, np.uint64)
     for s in sorted(stores, key=lambda s: len(stores[s]), reverse=True):
         idx = np.asarray(stores[s], np.uint64)
         if not idx.size:
             continue
-        if not chosen or np.count_nonzero(np.isin(idx, covered)) <= OVERLAP * idx.size:
+        fresh = idx[~np.isin(idx, covered)]  # (sorted) the samples nobody chosen had sent
+        if not chosen or (
+            idx.size - fresh.size <= OVERLAP * idx.size
+            and int(fresh[0]) <= int(covered[-1]) + 1 + JOIN_SLACK
+            and int(fresh[-1]) - int(fresh[0]) < 2 * fresh.size + JOIN_SLACK
+        ):
             chosen.append(s)
             covered = np.union1d(covered, idx)
     return sorted(chosen, key=lambda s: stores[s][0])
@@ -364,6 +427,7 @@ class Copies:
         runs = dict(zip(ids.tolist(), np.split(ks[firsts], cuts)))  # sender: its samples
         dups = {s: int(t) - len(runs[s]) for s, t in zip(ids.tolist(), total)}
         stores = {s: runs[s] for s in ids[np.argsort(first_copy, kind="stable")].tolist()}
+        # the run named its sender, and the loop's nodes followed it alone (pinned): so does this
         loop = [named] if named in stores else loop_senders(stores)
         mine = np.isin(snd, np.array(loop, np.uint64))
         # of the loop senders' first copies of a sample, the first in the file
@@ -374,16 +438,6 @@ class Copies:
         rows = ours[one]
         duplicates = sum(dups[s] for s in loop) + int(ours.size - rows.size)
         return table[rows], loop, duplicates, int(n - np.count_nonzero(mine))
-
-
-def _unpack(unpack, data: bytes, path: str) -> tuple:
-    """A per-sample message's fields; one line for a file of the layout without sender_id."""
-    try:
-        return unpack(data)
-    except wire.OldLayout as exc:
-        from piezo_scanner.core.errors import PiezoScannerError
-
-        raise PiezoScannerError(f"{path}: {exc}") from None
 
 
 def recorded_setup(rec, path: str):
@@ -457,10 +511,13 @@ class Samples:
     m: np.ndarray  # (n, 4) V_x-, V_y-, d_x (m), d_y (m)
     desired_dx: np.ndarray  # (n,) m
     gaps: dict  # topic -> [(first, last), ...] missing samples
+    # chunks skipped as damaged (Recording.damaged): what they held is missing, within the gaps
+    # or past the last sample read
+    damaged: list = field(default_factory=list)
 
     @property
     def complete(self) -> bool:
-        return not any(self.gaps.values())
+        return not any(self.gaps.values()) and not self.damaged
 
     def longest_run(self) -> tuple[int, int]:
         """[start, stop) of the longest stretch of samples that every topic has."""
@@ -473,14 +530,22 @@ class Samples:
         return int(a), int(b)
 
 
+_MALFORMED = object()  # what _decode gives for data that does not deserialize
+
+
 def _decode(data: bytes, name: str):
+    """The message ``name`` of ``data``; None without the generated messages (no rclpy),
+    ``_MALFORMED`` when it does not deserialize."""
     try:
         from rclpy.serialization import deserialize_message
 
         import piezo_scanner_msgs.msg as m
     except ImportError:
         return None
-    return deserialize_message(data, getattr(m, name))
+    try:
+        return deserialize_message(data, getattr(m, name))
+    except Exception:  # noqa: BLE001 - rclpy's RMWError (Fast CDR: data too short, bad header)
+        return _MALFORMED
 
 
 def _maybe_json(d: dict) -> dict:
