@@ -24,6 +24,7 @@ import sys
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -159,7 +160,9 @@ def main(argv=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+        # after a Ctrl-C rclpy has shut its context down: nothing more can be sent or acknowledged
+        if rclpy.ok():
+            node.pub.wait_for_all_acked(Duration(seconds=5))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

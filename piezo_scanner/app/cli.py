@@ -13,9 +13,11 @@ import math
 import re
 import sys
 
-from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.core.errors import NodeDied, PiezoScannerError, is_disk_full, refuse
 
 EXIT_USAGE = 2
+EXIT_INCOMPLETE = 3  # `run`: the recording misses samples the loop ran
+EXIT_NODE_DIED = 4  # `run --processes`: a node of the graph died (a signal, an error) mid-scan
 
 
 class _Parser(argparse.ArgumentParser):
@@ -52,6 +54,33 @@ def _positive_float(name: str):
         return v
 
     return conv
+
+
+def finite_json(obj, indent: int | None = None) -> str:
+    """``obj`` as one line of JSON that every parser reads: a NaN or infinity (not JSON) becomes
+    null, and its place is named under ``non_finite`` (a top-level object: path -> 'nan', 'inf' or
+    '-inf'), so that no value is silently lost."""
+    bad: dict[str, str] = {}
+
+    def clean(v, where: str):
+        if isinstance(v, dict):
+            return {k: clean(x, f"{where}.{k}" if where else str(k)) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x, f"{where}[{i}]") for i, x in enumerate(v)]
+        if isinstance(v, float) and not math.isfinite(v):
+            bad[where] = repr(v)
+            return None
+        if hasattr(v, "item") and not isinstance(v, (str, bytes)):  # a numpy scalar
+            try:
+                return clean(v.item(), where)
+            except (TypeError, ValueError):
+                return v
+        return v
+
+    out = clean(obj, "")
+    if bad and isinstance(out, dict):
+        out["non_finite"] = {**out.get("non_finite", {}), **bad}
+    return json.dumps(out, allow_nan=False, default=str, indent=indent)
 
 
 def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None:
@@ -233,6 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="one process per node (as ros2 run starts them) instead of all composed in this one",
     )
     r.add_argument(
+        "--respawn",
+        action="store_true",
+        help="--processes: start a loop node that dies (a signal, an error) again with the same "
+        "command, as launch's respawn does; the loop resumes with it (docs/faults.md)",
+    )
+    r.add_argument(
         "--out", help="record to FILE.mcap through the recorder node (or write FILE.npz samples)"
     )
     r.add_argument(
@@ -273,9 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("file", metavar="FILE.mcap")
     a.add_argument(
         "--frequency",
-        type=float,
+        type=_positive_float("--frequency"),
         default=None,
-        help="scan frequency, Hz (default: from the recording)",
+        help="scan frequency, Hz, dividing the recording's loop rate (default: from the recording)",
     )
     a.add_argument(
         "--allow-gaps",
@@ -489,7 +524,7 @@ def cmd_design(args) -> int:
             if args.shift is not None
             else "controller.shift_rad_s",
         )
-    print(json.dumps(summary) if args.json else format_summary(summary))
+    print(finite_json(summary) if args.json else format_summary(summary))
     return 0
 
 
@@ -543,7 +578,7 @@ def cmd_simulate(args) -> int:
             metrics=metrics,
         )
     if args.json:
-        print(json.dumps(metrics))
+        print(finite_json(metrics))
     elif spec.is_excitation:
         _print_excitation(
             f"{cfg.drive} drive, controller {spec.controller}: {metrics['samples']} samples",
@@ -677,11 +712,18 @@ def _print_metrics(head: str, metrics: dict) -> None:
     tr, h = metrics["tracking"], metrics["harmonics_db"]
     fmt = lambda v: "n/a" if v is None else f"{v:+.1f} dB"  # noqa: E731
     print(head)
+    if tr["rms_central80_pct"] is None:
+        print(f"  tracking: n/a ({tr.get('reason', 'no scan line')})")
+    else:
+        print(
+            f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} "
+            f"scan lines, turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range"
+        )
     print(
-        f"  tracking: RMS {tr['rms_central80_pct']:.4f} % (central 80 % of {tr['lines']} scan "
-        f"lines, turnaround to turnaround), peak {tr['peak_pct']:.4f} % of range"
+        f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC"
+        + (f"; n/a: {h['reason']}" if h.get("reason") else "")
+        + ")"
     )
-    print(f"  harmonics: h21 {fmt(h['h21'])}, h23 {fmt(h['h23'])} (relative to DC)")
     w = metrics["window"]
     hw = metrics["hysteresis_width_pct"]
     print(
@@ -708,6 +750,11 @@ def cmd_run(args) -> int:
     from piezo_scanner.recordings.write import save_run
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
+    if args.respawn and not args.processes:
+        raise PiezoScannerError(
+            "parameter '--respawn': without --processes (accepted: with --processes: composed in "
+            "one process, the nodes cannot die alone)"
+        )
     spec = _scan_spec(args)
     plot = args.plot or (
         os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None
@@ -722,9 +769,14 @@ def cmd_run(args) -> int:
         force=args.force,
         namespace=args.namespace,
         live_port=args.live,
-        **({} if args.processes else {"intra_process": args.intra_process}),
+        **({"respawn": args.respawn} if args.processes else {"intra_process": args.intra_process}),
     )
     m = run.metrics
+    loop_gaps = run.statuses.get("loop_gaps", {})
+    if run.statuses.get("restarts"):
+        m["restarts"] = run.statuses["restarts"]
+    if any(loop_gaps.values()):
+        m["loop_gaps"] = loop_gaps
     mode = "one process per node" if args.processes else "composed in one process"
     if args.out and not record:
         meta = {
@@ -755,24 +807,43 @@ def cmd_run(args) -> int:
                 for t, g in got.metadata.get("piezo_scanner.recording", {}).get("gaps", {}).items()
             }
             smp = got.samples()
-            missing = sum(b - a + 1 for runs in smp.gaps.values() for a, b in runs) + max(
-                0, m["samples"] - smp.n
-            )
+            missing = _missing_from_recording(smp.gaps, loop_gaps) + max(0, m["samples"] - smp.n)
             m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
             del got, smp  # (its arrays: not held while the plot is drawn)
+    # the recorder's disk filled up (its line is above): composed, its status says so; as a
+    # process of its own, it exits 3 (spin.EXIT_DISK_FULL)
+    disk_full = record and (
+        run.statuses.get("recorder", {}).get("disk_full")
+        or args.processes
+        and run.statuses["exit_codes"].get("recorder") == 3
+    )
+    if disk_full:
+        m["recording"]["error"] = f"cannot write {record}: the disk is full"
+        if m["recording"]["samples"] == 0 and os.path.exists(record):
+            os.unlink(record)  # not one complete chunk: nothing to read
+            m["recording"]["removed"] = True
     if plot and m.get("samples", 0) > 0:
         from piezo_scanner.app.plots import plot_scan
 
-        plot_scan(
-            plot,
-            run.result.t,
-            run.result.d[:, 0],
-            run.result.desired_dx_m,
-            f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
-            f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
-            settle_s=m.get("window", {}).get("start_s", 0.0),
-            metrics=m,
-        )
+        try:
+            plot_scan(
+                plot,
+                run.result.t,
+                run.result.d[:, 0],
+                run.result.desired_dx_m,
+                f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
+                f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
+                settle_s=m.get("window", {}).get("start_s", 0.0),
+                metrics=m,
+            )
+        except OSError as exc:
+            if not is_disk_full(exc):
+                raise
+            if os.path.exists(plot):
+                os.unlink(plot)  # never a PNG cut short
+            if not disk_full:
+                raise
+            plot = None  # the full disk is said below, once
     head = (
         f"graph ({mode}): {m['samples']} samples, real-time factor {m['real_time_factor']:.2f} "
         f"(loop; {m['real_time_factor_with_startup']:.2f} with start-up), wall {m['wall_s']:.1f} s"
@@ -784,6 +855,17 @@ def cmd_run(args) -> int:
         _print_metrics(head, m)
     else:
         print(head + " (less than one period: no metrics)")
+    for r in run.statuses.get("restarts", []):
+        print(
+            f"  node {r['node']} ended by {r['ended_by']} at sample {r['sample']}: started again "
+            "(--respawn)"
+        )
+    if any(loop_gaps.values()):
+        print(
+            "  samples the loop ran without a message (a node gone; the plant drives zero "
+            "without a controller): "
+            + "; ".join(f"{t} {_runs_text(runs)}" for t, runs in loop_gaps.items() if runs)
+        )
     ways = [
         (name, st["intra_process"], st["through_dds"])
         for name, st in run.statuses.items()
@@ -803,11 +885,24 @@ def cmd_run(args) -> int:
             + (f", messages {m['messages']}, gaps {m['gaps']}" if "messages" in m else "")
         )
     if args.json:
-        print(json.dumps(m))
+        print(finite_json(m))
     if run.interrupted:
         return 130
-    if record and (m["recording"]["missing"] or m["recording"]["recovered"]):
+    if record and (m["recording"]["missing"] or m["recording"]["recovered"] or disk_full):
         r = m["recording"]
+        if disk_full:
+            kept = (
+                "it held no complete chunk: removed"
+                if r.get("removed")
+                else f"it holds {r['samples']} of the {m['samples']} samples the loop ran, "
+                "readable up to its last complete chunk"
+            )
+            print(
+                f"piezo-scanner run: the disk of {record} is full: {kept}; no plot written; the "
+                "metrics above are the loop's own",
+                file=sys.stderr,
+            )
+            return EXIT_INCOMPLETE
         unfinished = ", no summary: the recorder did not finish the file" if r["recovered"] else ""
         print(
             f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the "
@@ -815,17 +910,36 @@ def cmd_run(args) -> int:
             "messages; the metrics above are the loop's own",
             file=sys.stderr,
         )
-        return 3
+        return EXIT_INCOMPLETE
     return 0
 
 
+def _missing_from_recording(gaps: dict, loop_gaps: dict) -> int:
+    """The samples of the recording's ``gaps`` (topic -> [(a, b), ...]) that the loop sent: those
+    not in its own ``loop_gaps`` (the same form; samples for which no message was sent)."""
+    out = 0
+    for topic, runs in gaps.items():
+        sent = [(a, b) for a, b in loop_gaps.get(topic, [])]
+        for a, b in runs:
+            out += b - a + 1 - sum(max(0, min(b, d) - max(a, c) + 1) for c, d in sent)
+    return out
+
+
+def _runs_text(runs) -> str:
+    """'3776, 9000-9002' of [[3776, 3776], [9000, 9002]] (at most 5 runs, then how many more)."""
+    text = ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs[:5])
+    return text + (f" and {len(runs) - 5} more" if len(runs) > 5 else "")
+
+
 def _existing_file(path: str) -> str:
+    """``path``, or a PiezoScannerError when it is not a file: a directory (naming the recordings
+    it holds), or not there."""
     import os
 
+    from piezo_scanner.core.errors import not_a_file_text
+
     if not os.path.isfile(path):
-        raise PiezoScannerError(
-            f"parameter 'FILE': {path} not found (accepted: an .mcap recording)"
-        )
+        raise PiezoScannerError(not_a_file_text(path, "FILE", "an .mcap recording", ".mcap"))
     return path
 
 
@@ -841,6 +955,8 @@ def cmd_check_controller(args) -> int:
         )
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= 60):
         raise PiezoScannerError(f"parameter '--timeout': {args.timeout:g} (accepted: (0, 60] s)")
+    if not (math.isfinite(args.wait) and 0 <= args.wait <= 3600):
+        raise PiezoScannerError(f"parameter '--wait': {args.wait:g} (accepted: [0, 3600] s)")
     check = check_controller(
         args.node,
         cfg_path(args.config),
@@ -875,7 +991,7 @@ def cmd_analyze(args) -> int:
             file=sys.stderr,
         )
     if args.json:
-        print(json.dumps(m))
+        print(finite_json(m))
         return 0
     if "tracking" in m:
         _print_metrics(
@@ -902,7 +1018,13 @@ def cmd_analyze(args) -> int:
         print(f"{args.file}: warning: {m['warning']}", file=sys.stderr)
         for r in m["regimes"]:
             t = r.get("tracking")
-            rms = f"RMS error {t['rms_central80_pct']:.4f} %" if t else "shorter than a period"
+            rms = (
+                "shorter than a period"
+                if not t
+                else f"RMS error {t['rms_central80_pct']:.4f} %"
+                if t["rms_central80_pct"] is not None
+                else f"RMS error n/a ({t.get('reason')})"
+            )
             on = "on" if r["controller_enabled"] else "off"
             print(
                 f"  regime {r['first_sample']}-{r['last_sample']} ({r['started_by']}; "
@@ -988,7 +1110,7 @@ def cmd_identify(args) -> int:
     doc["file"] = args.file
     if args.save:
         with open(args.save, "w", encoding="utf-8") as fh:
-            json.dump(doc, fh, indent=1)
+            fh.write(finite_json(doc, indent=1) + "\n")
     if args.plot:
         plot_frf(ident, args.plot, f"{args.file}: H1 FRFs and fits")
     if args.frf:
@@ -1004,7 +1126,7 @@ def cmd_identify(args) -> int:
             records=ident.frf.records,
         )
     if args.json:
-        print(json.dumps(doc))
+        print(finite_json(doc))
         return 0
     print(f"{args.file}:")
     print(format_identification(ident, exp.cfg.axis if not exp.closed_loop else None))
@@ -1072,6 +1194,7 @@ def cmd_plot_hysteresis(args) -> int:
         raise PiezoScannerError(
             "parameter '--voltage-config'/'--charge-config': need a voltage and a charge config"
         )
+    _check_hysteresis_args(args, vc)
     out = hysteresis_comparison(vc, qc, args.amplitude, args.frequency, args.low_frequency)
     loops = []
     for key, unit in (("voltage", "V"), ("charge", "uC"), ("charge_below_fc", "uC")):
@@ -1092,7 +1215,7 @@ def cmd_plot_hysteresis(args) -> int:
     summary = {k: {kk: vv for kk, vv in v.items() if kk != "run"} for k, v in out.items()}
     summary["plot"] = path
     if args.json:
-        print(json.dumps(summary))
+        print(finite_json(summary))
     else:
         for k, v in summary.items():
             if k != "plot":
@@ -1102,6 +1225,30 @@ def cmd_plot_hysteresis(args) -> int:
                 )
         print(f"plot: {path}")
     return 0
+
+
+def _check_hysteresis_args(args, vc) -> None:
+    """A ConfigError naming the option of `plot-hysteresis` whose value no run can take: the
+    amplitude within the voltage amplifier's command range, each frequency a divisor of the loop
+    rate of at most a quarter of it, the low one long enough for its runs of PERIODS periods."""
+    from piezo_scanner.app.hysteresis_comparison import PERIODS
+    from piezo_scanner.instrument.simulator import MAX_DURATION_S
+
+    amp_hi = 10 * vc.rail_V
+    if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
+        refuse("--amplitude", args.amplitude, f"(0, {amp_hi:g}] V")
+    rate = vc.rate_hz
+    for option, f, low in (
+        ("--frequency", args.frequency, 0.0),
+        ("--low-frequency", args.low_frequency, PERIODS / MAX_DURATION_S),
+    ):
+        above = f > 0 if low == 0 else f >= low
+        if not (math.isfinite(f) and above and f <= rate / 4):
+            lo = "(0" if low == 0 else f"[{low:g}"
+            refuse(option, f, f"{lo}, {rate / 4:g}] Hz, dividing the loop rate {rate:g} Hz")
+        per = rate / f
+        if abs(per - round(per)) > 1e-9 * per:
+            refuse(option, f, f"a frequency that divides the loop rate {rate:g} Hz")
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
@@ -1120,7 +1267,7 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 def _remove_cut_short(paths: list[str], since: float) -> list[str]:
     """After a failed write (a full disk): remove the files of ``paths`` (and the temporary
     ``.part.npz`` of an .npz; in a directory of ``paths``, its files written after ``since``, s
-    since the epoch) that were left cut short: an .mcap without its closing magic bytes, a .png
+    since the epoch) that were left cut short: an .mcap that reads no message, a .png
     without its IEND chunk, an .npz or .json that does not parse, an empty file. The files removed.
     """
     import os
@@ -1141,8 +1288,8 @@ def _remove_cut_short(paths: list[str], since: float) -> list[str]:
                     tail = fh.read()
                 if p.endswith(".part.npz") or size == 0:
                     cut = True
-                elif ext == ".mcap":
-                    cut = not tail.endswith(b"\x89MCAP0\r\n")
+                elif ext == ".mcap":  # kept when it reads up to a complete chunk, as a killed run's
+                    cut = not tail.endswith(b"\x89MCAP0\r\n") and not _reads_a_chunk(p)
                 elif ext == ".png":
                     cut = not tail.endswith(b"IEND\xaeB`\x82")
                 elif ext == ".json":
@@ -1166,6 +1313,16 @@ def _remove_cut_short(paths: list[str], since: float) -> list[str]:
     return removed
 
 
+def _reads_a_chunk(path: str) -> bool:
+    """Whether the MCAP file ``path``, cut short, still reads a message (recover=True)."""
+    from piezo_scanner.recordings.mcap_io import iter_raw
+
+    try:
+        return next(iter(iter_raw(path, recover=True)), None) is not None
+    except Exception:  # noqa: BLE001 - nothing readable
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run `piezo-scanner` on ``argv`` (default sys.argv[1:]); the exit code: the handler's, 2 for
     bad input (a PiezoScannerError or ValueError, or an output that cannot be written: what
@@ -1178,6 +1335,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     try:
         return args.func(args)
+    except NodeDied as exc:
+        print(f"piezo-scanner {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_NODE_DIED
     except (PiezoScannerError, ValueError) as exc:
         print(f"piezo-scanner {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

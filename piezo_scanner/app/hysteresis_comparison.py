@@ -13,6 +13,9 @@ def last_period(res, frequency_hz: float, rate_hz: float):
     return res.u[-P:, 0], res.d[-P:, 0]
 
 
+PERIODS = 4  # the periods of each sine run
+
+
 def hysteresis_comparison(
     voltage_cfg: InstrumentConfig,
     charge_cfg: InstrumentConfig,
@@ -20,7 +23,7 @@ def hysteresis_comparison(
     frequency_hz: float = 40.0,
     low_frequency_hz: float = 0.5,
     controller: str = "pvpf",
-    periods: int = 4,
+    periods: int = PERIODS,
     runner=None,
     low_frequency: bool = True,
 ) -> dict:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_scanner.core.discretize import lag_response
-from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.errors import PiezoScannerError, not_a_file_text
 from piezo_scanner.ident.fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
 from piezo_scanner.ident.frf import FRF, h1_periodic, h1_welch
 from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -70,8 +70,7 @@ def load_experiment(path: str) -> Experiment:
 
     if not os.path.isfile(path):
         raise PiezoScannerError(
-            f"parameter 'FILE': {path} not found (accepted: an .mcap recording of a sweep "
-            "or multisine)"
+            not_a_file_text(path, "FILE", "an .mcap recording of a sweep or multisine", ".mcap")
         )
     rec = load(path)
     cfg, ov, where = recorded_setup(rec, path)

@@ -7,6 +7,8 @@
   even number of them: as many traces as retraces)
   (the turnarounds, 10 % of a line at each end, left out, as an AFM image crops them);
   ``peak_pct``: the largest error over the same lines, turnarounds included; ``lines``: how many.
+  Both are None, with a ``reason``, when there is no complete line or the desired path has no
+  range (an x amplitude of 0).
 * ``harmonics_db``: ``h21``, ``h23``: the 21st and 23rd harmonics of d_x against those of the
   desired output, dB, over whole periods after ``settle_s``. The desired output has the DC gain
   of the path, so this is the gain of the harmonic relative to DC (about +25 dB in open loop:
@@ -106,15 +108,21 @@ def tracking(d: np.ndarray, desired: np.ndarray, start: int = 0) -> dict:
     d = np.asarray(d, float)
     desired = np.asarray(desired, float)
     lines = scan_lines(desired, start)
-    nan = {"rms_central80_pct": float("nan"), "peak_pct": float("nan"), "lines": len(lines)}
+
+    def none(reason: str) -> dict:
+        return {"rms_central80_pct": None, "peak_pct": None, "lines": len(lines), "reason": reason}
+
     if not lines:
-        return nan
+        return none(
+            "no complete scan line: the desired x path does not turn (an x amplitude of 0, or a "
+            "record shorter than a line)"
+        )
     whole = np.zeros(len(d), bool)
     for a, b in lines:
         whole[a : b + 1] = True
     span = np.ptp(desired[whole])
-    if span <= 0:
-        return nan
+    if not span > 0:
+        return none("the desired x path has no range (x amplitude 0): no % of range")
     e = d - desired
     c = central_mask(len(d), lines)
     return {
@@ -127,17 +135,24 @@ def tracking(d: np.ndarray, desired: np.ndarray, start: int = 0) -> dict:
 def harmonic_gains_db(
     d: np.ndarray, desired: np.ndarray, window: slice, periods: int, harmonics=(21, 23)
 ) -> dict:
+    """``h21``, ``h23`` (dB, see the module's docstring); None, with a ``reason``, where the desired
+    output has no such harmonic (a zero amplitude) or the record is too short for it."""
     Y = np.fft.rfft(d[window])
     F = np.fft.rfft(desired[window])
-    out = {}
+    out, why = {}, None
     for k in harmonics:
         b = k * periods
-        out[f"h{k}"] = (
-            float(20.0 * np.log10(abs(Y[b]) / abs(F[b])))
-            if b < F.size and abs(F[b]) > 0
-            else float("nan")
-        )
-    return out
+        ok = b < F.size and abs(F[b]) > 0 and abs(Y[b]) > 0
+        out[f"h{k}"] = float(20.0 * np.log10(abs(Y[b]) / abs(F[b]))) if ok else None
+        if not ok:
+            why = (
+                "the record is too short for the harmonic"
+                if b >= F.size
+                else "the desired x path has no such harmonic (x amplitude 0)"
+                if not abs(F[b]) > 0
+                else "d_x has none of the harmonic (-inf dB)"
+            )
+    return out if why is None else {**out, "reason": why}
 
 
 def scan_metrics(

@@ -25,7 +25,7 @@ import numpy as np
 from piezo_scanner.core.closed_loop import block_diag_ss, interconnect, series
 from piezo_scanner.core.controller import MODES, LoopController, design_for
 from piezo_scanner.core.discretize import zoh
-from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.core.errors import PiezoScannerError, not_a_file_text, refuse
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig, tube_zoh
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.metrics import scan_metrics
@@ -368,8 +368,12 @@ def load_fitted_model(path: str, dt: float):
 
     if not path or not os.path.isfile(path):
         raise PiezoScannerError(
-            f"parameter 'ff_fit_file': {path!r} not found (accepted: the JSON written by "
-            "`piezo-scanner identify --json` of a closed-loop recording)"
+            not_a_file_text(
+                path or "''",
+                "ff_fit_file",
+                "the JSON written by `piezo-scanner identify --json` of a closed-loop recording",
+                ".json",
+            )
         )
     with open(path, encoding="utf-8") as fh:
         try:

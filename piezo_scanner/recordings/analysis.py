@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import math
+
 from piezo_scanner.recordings.read import load, recorded_setup
-from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.errors import PiezoScannerError, refuse
 from piezo_scanner.instrument.metrics import scan_metrics
 
 
@@ -74,6 +76,19 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
         )
 
 
+def _checked_frequency(f, rate_hz: float) -> float:
+    """``f``, the scan frequency given to `analyze --frequency`, or a ConfigError naming the option
+    and the frequencies the recording's loop rate accepts."""
+    f = float(f)
+    accepted = f"(0, {rate_hz / 4:g}] Hz, dividing the recording's loop rate {rate_hz:g} Hz"
+    if not (math.isfinite(f) and 0 < f <= rate_hz / 4):
+        refuse("--frequency", f, accepted)
+    per = rate_hz / f
+    if abs(per - round(per)) > 1e-9 * per:
+        refuse("--frequency", f, accepted)
+    return f
+
+
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 
@@ -88,8 +103,8 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
     cfg, ov, where = recorded_setup(rec, path)
     spec = spec_of_overrides(ov)
-    if frequency_hz:
-        spec.frequency_hz = float(frequency_hz)
+    if frequency_hz is not None:
+        spec.frequency_hz = _checked_frequency(frequency_hz, cfg.rate_hz)
     a, b = 0, smp.n
     skipped = None
     if not smp.complete:

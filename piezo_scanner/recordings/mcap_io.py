@@ -522,6 +522,18 @@ class McapWriter:
             os.path.basename(self.path), topics, self._t_min, self._t_max, distro
         )
 
+    def abandon(self) -> None:
+        """Close the file as it is, without the pending chunk, the summary or the footer (after a
+        write that failed: a full disk); it reads up to its last complete chunk, as a killed
+        writer's (``recover=True``). A later :meth:`finish` does nothing."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pending = None
+        self._fh.close()
+
     def finish(self) -> None:
         """Write the last chunk, the ``rosbag2`` metadata record, the summary and footer and close
         the file; a second call does nothing."""

@@ -81,6 +81,15 @@ class IntraProcess:
             self.queues.setdefault(sub.topic_name, []).append(q)
         return q
 
+    def unsubscribe(self, sub) -> None:
+        """Deliver nothing more to ``sub`` (a subscription of a node that leaves the process's
+        graph: a recorder whose disk is full)."""
+        q = getattr(sub, "intra_queue", None)
+        queues = self.queues.get(sub.topic_name, [])
+        if q is not None and any(x is q for x in queues):
+            queues[:] = [x for x in queues if x is not q]  # the publishers hold this same list
+            q.clear()
+
     def publisher(self, pub, sender_id: int) -> IntraPublisher:
         """The publisher ``pub`` (of raw CDR bytes; its messages carry ``sender_id``) with delivery
         to the local subscriptions."""

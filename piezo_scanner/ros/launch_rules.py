@@ -19,17 +19,9 @@ from __future__ import annotations
 import os
 import signal
 
+from piezo_scanner.core.errors import exit_text
+
 END, FAIL = "end", "fail"
-
-
-def exit_text(returncode: int) -> str:
-    """'code 2', or 'signal SIGKILL' for a process ended by a signal (a negative code)."""
-    if returncode < 0:
-        try:
-            return f"signal {signal.Signals(-returncode).name}"
-        except ValueError:
-            return f"signal {-returncode}"
-    return f"code {returncode}"
 
 
 # how a node ends when the launch stops it: exit 0, or its default action for the signal (it was

@@ -18,8 +18,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezo_scanner.core.config import cfg_path
-from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.config import cfg_path, check_known
+from piezo_scanner.core.errors import (
+    NodeDied,
+    PiezoScannerError,
+    exit_text,
+    is_disk_full,
+    os_error_text,
+)
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.simulator import (
     excitation_summary,
@@ -31,7 +37,12 @@ from piezo_scanner.instrument.simulator import (
 )
 from piezo_scanner.instrument import scan_params
 from piezo_scanner.instrument.metrics import scan_metrics
-from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes
+from piezo_scanner.ros.parameters import (
+    NODE_OVERRIDES,
+    OTHER_NODE_PARAMS,
+    package_defaults,
+    takes,
+)
 
 
 @dataclass
@@ -48,6 +59,8 @@ def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
     """The checked config, the number of samples, and the node parameters that make the graph run
     ``spec``."""
     cfg = InstrumentConfig.load(config, perturb=spec.perturb)
+    # the rule of `simulate` and of the nodes: unknown keys and wrong types refused, in one line
+    check_known(cfg.params, package_defaults(), config, also=OTHER_NODE_PARAMS)
     spec.check(cfg.rate_hz, cfg.rail_V)
     n = int(round(spec.duration_s * cfg.rate_hz))
     return cfg, n, overrides(spec, n, cfg.rate_hz)
@@ -71,6 +84,7 @@ class Collector:
         self.n = n
         self.rows = np.full((n, 6), np.nan)  # u_x, u_y, V_x, V_y, d_x, d_y: one row a sample
         self._seen = bytearray(n)
+        self._driven = bytearray(n)  # whether a drive of the sample came (the first is kept)
         self.count = 0
         self.t_first = self.t_last = None  # wall time of the first and the newest new sample
 
@@ -108,17 +122,38 @@ class Collector:
             _ROW.pack_into(self.rows, _ROW.size * k, ux, uy, vx, vy, dx, dy)
 
     def on_drive(self, k, ux, uy):
-        if 0 <= k < self.n:
+        # the first copy of each sample is kept, as the recording's reader keeps it: a restarted
+        # controller's drive from behind does not replace the one the loop used
+        if 0 <= k < self.n and not self._driven[k]:
+            self._driven[k] = 1
             _DRIVE.pack_into(self.rows, _ROW.size * k, ux, uy)
 
     def on_measurement(self, k, vx, vy, dx, dy):
-        if 0 <= k < self.n:
-            if not self._seen[k]:
-                self._new(k)
+        if 0 <= k < self.n and not self._seen[k]:
+            self._new(k)
             _MEASUREMENT.pack_into(self.rows, _ROW.size * k + _DRIVE.size, vx, vy, dx, dy)
 
     def complete(self) -> bool:
         return self.count >= self.n and not np.isnan(self.u).any()
+
+    def gaps(self) -> dict:
+        """{'drive': [[a, b], ...], 'measurement': [...]}: the runs of samples, up to the last
+        measured one, that no message of that topic came for (a controller gone: the plant drove
+        them with zero and no drive was sent)."""
+        seen = np.flatnonzero(~np.isnan(self.V[:, 0]))
+        end = int(seen[-1]) + 1 if seen.size else 0
+        return {
+            topic: _runs(np.flatnonzero(np.isnan(a[:end, 0])))
+            for topic, a in (("drive", self.u), ("measurement", self.V))
+        }
+
+
+def _runs(k: np.ndarray) -> list[list[int]]:
+    """Sorted indices as [[first, last], ...] of consecutive runs."""
+    if k.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(k) > 1)
+    return [[int(a), int(b)] for a, b in zip(k[np.r_[0, cut + 1]], k[np.r_[cut, k.size - 1]])]
 
 
 # a row of Collector.rows, its drive part and its measurement part (native float64, as numpy's)
@@ -261,7 +296,8 @@ def run_composed(
     col = Collector(n)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
-    recorder = live = mirror = None
+    recorder = live = mirror = intra = None
+    record_error = None  # the recorder's full disk, in one line
     interrupted = False
     t0 = time.monotonic()
     try:
@@ -333,12 +369,34 @@ def run_composed(
             # with the graph: a watcher finds its writers by the time it matters
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
-        spin_nodes(
-            nodes,
-            ctx,
-            should_stop=lambda: plant.done or stop.stopped,
-            on_tick=lambda now: prog(col.count),
-        )
+        while True:
+            try:
+                spin_nodes(
+                    nodes,
+                    ctx,
+                    should_stop=lambda: plant.done or stop.stopped,
+                    on_tick=lambda now: prog(col.count),
+                )
+                break
+            except OSError as exc:
+                if recorder is None or not is_disk_full(exc):
+                    raise
+                # the recorder's disk is full: its file stays as it is (readable up to its last
+                # complete chunk), and the loop goes on without it, as with --processes
+                record_error = os_error_text(exc, record)
+                recorder.writer.abandon()
+                for sub, _ in recorder.subs:
+                    if intra is not None:
+                        intra.unsubscribe(sub)
+                nodes.remove(recorder)
+                recorder.destroy_node()
+                recorder = None
+                print(
+                    f"[run] the recorder stopped at sample {col.count}: {record_error}; the loop "
+                    "goes on, the recording will be incomplete",
+                    file=sys.stderr,
+                    flush=True,
+                )
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -363,6 +421,8 @@ def run_composed(
         for node in nodes:
             if node is not recorder and node is not live:
                 statuses[node.get_name()] = _status_dict(node)
+        if record_error is not None:
+            statuses["recorder"] = {"error": record_error, "disk_full": True}  # (one line)
         if recorder is not None:
             params = {
                 n.get_name(): {k: v for k, v in n.params.items()}
@@ -453,13 +513,19 @@ def recorder_command(params: dict, extra_args=()) -> list[str]:
     ]
 
 
-def start_node_processes(params_file: str, ov: dict, pin: bool = True, extra_args=()) -> dict:
+LOOP_NODES = ("raster_generator", "pvpf_controller", "plant_emulator")  # in their start order
+
+
+def start_node_processes(
+    params_file: str, ov: dict, pin: bool = True, extra_args=(), commands: dict | None = None
+) -> dict:
     """The generator, the controller and the plant, each in a process of its own (as `ros2 run`
-    starts them), in that order; with ``pin``, plant and controller on different cores."""
-    return {
-        name: spawn_node(node_command(name, params_file, ov, pin, extra_args))
-        for name in ("raster_generator", "pvpf_controller", "plant_emulator")
-    }
+    starts them), in that order; with ``pin``, plant and controller on different cores.
+    ``commands``: filled with each node's command line (to start it again)."""
+    commands = {} if commands is None else commands
+    for name in LOOP_NODES:
+        commands[name] = node_command(name, params_file, ov, pin, extra_args)
+    return {name: spawn_node(commands[name]) for name in LOOP_NODES}
 
 
 def node_command(
@@ -513,10 +579,18 @@ def run_processes(
     compression: str = "zstd",
     namespace: str | None = None,
     live_port: int | None = None,
+    respawn: bool = False,
 ) -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples.
     ``namespace``: every node process's (``-r __ns:=/NS``), and the collector's and the recorder's.
     ``live_port``: the live view too, serving on that port.
+
+    A loop node that ends by a signal or with an error code while the loop runs ends the run with
+    :class:`piezo_scanner.core.errors.NodeDied` (naming it and how it ended); with ``respawn`` it
+    is started again with the same command, and the loop resumes with it (docs/faults.md). The
+    run ends once every sample has its drive and its measurement, or once plant and controller
+    have both finished (exit 0) and ``END_GRACE_S`` has passed: the samples the loop never sent
+    (the plant's zero drives while a controller was gone) are the run's ``loop_gaps``.
     """
     from rclpy.node import Node
 
@@ -574,6 +648,7 @@ def run_processes(
     # the collector must hear everything: wait until it is matched before the nodes start
     ov["min_subscribers"] = 3 if record else 2  # the other node, this collector, and the recorder
     procs = {}
+    restarts = []  # the loop nodes started again (--respawn): node, how it ended, at which sample
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     interrupted = failed = False
     gone = set()  # listeners that exited
@@ -634,7 +709,9 @@ def run_processes(
                         f"node live_view exited with code {code} (see its output above)"
                     )
                 time.sleep(0.05)
-        procs.update(start_node_processes(path, ov, pin, extra_args=ns_args))
+        commands: dict = {}
+        procs.update(start_node_processes(path, ov, pin, extra_args=ns_args, commands=commands))
+        finished_at = None  # when plant and controller had both finished (exit 0)
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
@@ -668,9 +745,21 @@ def run_processes(
                         flush=True,
                     )
                 elif name not in LISTENERS and p.poll() is not None and p.returncode != 0:
-                    raise PiezoScannerError(
-                        f"node {name} exited with code {p.returncode} (see its output above)"
+                    if not respawn or name not in commands:
+                        raise NodeDied(name, p.returncode, col.count, n)
+                    restarts.append(
+                        {"node": name, "ended_by": exit_text(p.returncode), "sample": col.count}
                     )
+                    print(
+                        f"[run] node {name} ended by {exit_text(p.returncode)} at sample "
+                        f"{col.count}: started again with the same command (--respawn)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    procs[name] = spawn_node(commands[name])
+            loop_done = all(procs[k].poll() == 0 for k in ("plant_emulator", "pvpf_controller"))
+            if loop_done:
+                quiet_exit = None  # the recorder ended with the scan: its file is checked below
             if quiet_exit is not None and time.monotonic() - quiet_exit[0] > END_GRACE_S:
                 print(
                     f"[run] the recorder exited (code 0) at sample {quiet_exit[1]}: "
@@ -679,6 +768,11 @@ def run_processes(
                     flush=True,
                 )
                 quiet_exit = None
+            if loop_done:
+                # the loop has ended: what has not come by now was never sent (or is lost)
+                finished_at = finished_at or time.monotonic()
+                if time.monotonic() - finished_at > END_GRACE_S:
+                    break
             if time.monotonic() - t0 > timeout_s:
                 miss_u = np.flatnonzero(np.isnan(col.u[:, 0]))
                 miss_v = np.flatnonzero(np.isnan(col.V[:, 0]))
@@ -729,7 +823,6 @@ def run_processes(
         ctx.try_shutdown()
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
-    run = _finish(
-        cfg, spec, col, wall, interrupted, {"exit_codes": codes}, plant_status.get("saturated", 0)
-    )
+    statuses = {"exit_codes": codes, "restarts": restarts, "loop_gaps": col.gaps()}
+    run = _finish(cfg, spec, col, wall, interrupted, statuses, plant_status.get("saturated", 0))
     return run

@@ -135,6 +135,7 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # launch forwards), and a supervisor may send SIGINT then SIGTERM at once.
 SAME_STOP_S = 1.0
 INSIST_EXIT = 130  # a node cut short by an insisting stop signal (as a shell's 128 + SIGINT)
+EXIT_DISK_FULL = 3  # a node whose output filled its disk while it wrote: the file is cut short
 
 
 def stop_is_insisting(times: list[float], same_stop_s: float = SAME_STOP_S) -> bool:
@@ -374,11 +375,15 @@ def node_main(node_cls, argv=None) -> int:
         print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
         code = 2
     except OSError as exc:  # an output that cannot be written (read-only directory, full disk)
-        from piezo_scanner.core.errors import os_error_text
+        from piezo_scanner.core.errors import is_disk_full, os_error_text
 
         out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
         print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc, out)}", file=sys.stderr)
-        code = 2
+        # a disk that filled up while the node wrote: its file is cut short, readable up to its
+        # last complete chunk (EXIT_DISK_FULL); any other: a refusal (2)
+        code = EXIT_DISK_FULL if is_disk_full(exc) and node is not None else 2
+        if code == EXIT_DISK_FULL and getattr(node, "writer", None) is not None:
+            node.writer.abandon()  # no summary to write on a full disk: the file as it is
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
