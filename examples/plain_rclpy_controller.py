@@ -85,6 +85,9 @@ class PlainController(Node):
         self.create_subscription(Measurement, "measurement", self.on_measurement, SAMPLES)
         self.create_subscription(ReferenceBlock, "reference", self.on_reference, REFERENCE)
         self.create_timer(0.05, self.on_timer)
+        self.get_logger().info(
+            f"waiting for the reference and the plant; sender {self.sender_id:#x}"
+        )
 
     def on_reference(self, msg: ReferenceBlock) -> None:
         for i, (x, y) in enumerate(zip(msg.x, msg.y)):

@@ -6,11 +6,13 @@
 Arguments: ``config`` (a ROS 2 params YAML, default the installed config/voltage.yaml),
 ``duration_s`` (the scan's simulated length, s; the generator's scan.duration_s), ``namespace``
 (every node's, topics and clock follow it; empty: the root), ``output`` (the recorder's MCAP file;
-it refuses to overwrite one). Plant and controller start the loop once the recorder hears them too
-(min_subscribers: 2; the processes start at once, in any order), and the launch ends by
-piezo_scanner.ros.launch_rules: exit 0 once the recorder has finished its file after the scan's last
-sample; a node that exits with another code (a refusal at start, such as an existing output) ends
-it with that node's line and exit 1.
+it refuses to overwrite one), ``respawn`` (true: a loop node that dies is started again with the
+same command, and the loop resumes with it; default false). Plant and controller start the loop
+once the recorder hears them too (min_subscribers: 2; the processes start at once, in any order),
+and the launch ends by piezo_scanner.ros.launch_rules: exit 0 once the recorder has finished its
+file after the scan's last sample; a node that exits with another code (a refusal at start, such
+as an existing output) ends it with that node's line and exit 1 (with ``respawn:=true``, a loop
+node's exit does not: it is started again).
 """
 
 import os
@@ -29,9 +31,12 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
-from piezo_scanner.ros.launch_rules import END, LaunchEnd
+from piezo_scanner.ros.launch_rules import END, LaunchEnd, respawn_on
 
 PACKAGE = "piezo_scanner"
+# a restart after the scan's end (launch restarts any exit) starts no loop before the recorder's
+# end, which follows the last sample within a second, ends the launch
+RESPAWN_DELAY_S = 2.0
 
 
 class NodeExited(RuntimeError):
@@ -50,7 +55,8 @@ def exit_handler():
     ending = LaunchEnd()
 
     def on_exit(event, context):
-        verdict = ending.on_exit(event.cmd[0], event.returncode, context.is_shutdown)
+        respawn = respawn_on(getattr(context, "launch_configurations", {}).get("respawn", "false"))
+        verdict = ending.on_exit(event.cmd[0], event.returncode, context.is_shutdown, respawn)
         if verdict is None:
             return None
         what, line = verdict
@@ -65,12 +71,15 @@ def generate_launch_description():
     default_config = os.path.join(get_package_share_directory(PACKAGE), "config", "voltage.yaml")
     config = LaunchConfiguration("config")
     namespace = LaunchConfiguration("namespace")
+    # respawn:=true: a loop node that dies is started again, RESPAWN_DELAY_S after its exit
+    loop_respawn = {"respawn": LaunchConfiguration("respawn"), "respawn_delay": RESPAWN_DELAY_S}
     return LaunchDescription(
         [
             DeclareLaunchArgument("config", default_value=default_config),
             DeclareLaunchArgument("duration_s", default_value="0.25"),
             DeclareLaunchArgument("namespace", default_value=""),
             DeclareLaunchArgument("output", default_value="bags/scan.mcap"),
+            DeclareLaunchArgument("respawn", default_value="false"),
             RegisterEventHandler(OnProcessExit(on_exit=exit_handler())),
             Node(
                 package=PACKAGE,
@@ -92,6 +101,7 @@ def generate_launch_description():
                     },
                 ],
                 output="screen",
+                **loop_respawn,
             ),
             Node(
                 package=PACKAGE,
@@ -99,6 +109,7 @@ def generate_launch_description():
                 namespace=namespace,
                 parameters=[config, {"min_subscribers": 2}],  # the plant and the recorder
                 output="screen",
+                **loop_respawn,
             ),
             Node(
                 package=PACKAGE,
@@ -106,6 +117,7 @@ def generate_launch_description():
                 namespace=namespace,
                 parameters=[config, {"min_subscribers": 2}],  # the controller and the recorder
                 output="screen",
+                **loop_respawn,
             ),
         ]
     )

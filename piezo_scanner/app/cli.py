@@ -2,7 +2,9 @@
 
 Every error a user can cause (bad argument, bad config value, infeasible pole
 request) ends in one line naming the parameter and the accepted range, and exit
-code 2; never in a traceback.
+code 2; never in a traceback. `run` exits 3 when its recording misses samples the
+loop ran (a full disk included), 4 when a node process of `run --processes` died
+mid-scan (without --respawn), 130 when interrupted.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def finite_json(obj, indent: int | None = None) -> str:
         if isinstance(v, (list, tuple)):
             return [clean(x, f"{where}[{i}]") for i, x in enumerate(v)]
         if isinstance(v, float) and not math.isfinite(v):
-            bad[where] = repr(v)
+            bad[where] = repr(float(v))
             return None
         if hasattr(v, "item") and not isinstance(v, (str, bytes)):  # a numpy scalar
             try:
@@ -822,6 +824,8 @@ def cmd_run(args) -> int:
         if m["recording"]["samples"] == 0 and os.path.exists(record):
             os.unlink(record)  # not one complete chunk: nothing to read
             m["recording"]["removed"] = True
+    if disk_full and plot and _same_disk(plot, record):
+        plot = None  # no PNG cut short on the full disk
     if plot and m.get("samples", 0) > 0:
         from piezo_scanner.app.plots import plot_scan
 
@@ -898,8 +902,9 @@ def cmd_run(args) -> int:
                 "readable up to its last complete chunk"
             )
             print(
-                f"piezo-scanner run: the disk of {record} is full: {kept}; no plot written; the "
-                "metrics above are the loop's own",
+                f"piezo-scanner run: the disk of {record} is full: {kept}"
+                + ("" if plot else "; no plot written")
+                + "; the metrics above are the loop's own",
                 file=sys.stderr,
             )
             return EXIT_INCOMPLETE
@@ -912,6 +917,17 @@ def cmd_run(args) -> int:
         )
         return EXIT_INCOMPLETE
     return 0
+
+
+def _same_disk(a: str, b: str) -> bool:
+    """Whether the files ``a`` and ``b`` would be on the same file system (their directories')."""
+    import os
+
+    try:
+        dirs = [os.path.dirname(os.path.abspath(p)) for p in (a, b)]
+        return os.stat(dirs[0]).st_dev == os.stat(dirs[1]).st_dev
+    except OSError:
+        return True
 
 
 def _missing_from_recording(gaps: dict, loop_gaps: dict) -> int:
@@ -1326,7 +1342,8 @@ def _reads_a_chunk(path: str) -> bool:
 def main(argv: list[str] | None = None) -> int:
     """Run `piezo-scanner` on ``argv`` (default sys.argv[1:]); the exit code: the handler's, 2 for
     bad input (a PiezoScannerError or ValueError, or an output that cannot be written: what
-    was cut short is removed), 130 when interrupted. Usage errors exit 2 from the parser.
+    was cut short is removed, a recording that reads up to a chunk kept), 4 for a node that died
+    (NodeDied), 130 when interrupted. Usage errors exit 2 from the parser.
     """
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))

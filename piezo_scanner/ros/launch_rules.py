@@ -10,6 +10,9 @@ launch packages, so that it is tested where they are not installed.
   (still starting) is no failure.
 * A loop node or the generator exits 0: its part of the scan is done; the recorder ends the launch
   once it has the scan's last samples.
+* With ``respawn:=true`` launch starts a loop node again whatever its exit (launch's respawn), so
+  no exit of a loop node ends the launch: the loop resumes with the new one (docs/faults.md), and
+  the recorder's end ends the launch.
 
 Only the first exit that ends the launch counts (:class:`LaunchEnd`).
 """
@@ -29,14 +32,25 @@ END, FAIL = "end", "fail"
 STOPPED = (0, -signal.SIGINT, -signal.SIGTERM)
 
 
+LOOP_EXECUTABLES = ("plant_emulator", "pvpf_controller", "raster_generator")
+
+
+def respawn_on(value) -> bool:
+    """The launch argument ``respawn`` ('true' / 'false', as launch writes booleans) as a bool."""
+    return str(value).strip().lower() in ("true", "1", "yes", "on")
+
+
 def on_node_exit(
-    executable: str, returncode: int, shutting_down: bool = False
+    executable: str, returncode: int, shutting_down: bool = False, respawn: bool = False
 ) -> tuple[str, str] | None:
     """(END or FAIL, the line to log) for the exit of node ``executable`` with ``returncode``, or
     None when the launch goes on. ``shutting_down``: the launch is stopping its nodes (Ctrl-C, or an
-    end already decided); a node it stopped that way is no failure."""
+    end already decided); a node it stopped that way is no failure. ``respawn``: the loop nodes are
+    started again by launch whatever their exit (``respawn:=true``), so none of theirs ends it."""
     exe = os.path.basename(executable)
     if shutting_down and returncode in STOPPED:
+        return None
+    if respawn and exe in LOOP_EXECUTABLES:
         return None
     if returncode != 0:
         return (
@@ -57,9 +71,9 @@ class LaunchEnd:
         self.verdict = None
 
     def on_exit(
-        self, executable: str, returncode: int, shutting_down: bool = False
+        self, executable: str, returncode: int, shutting_down: bool = False, respawn: bool = False
     ) -> tuple[str, str] | None:
         if self.verdict is not None:
             return None
-        self.verdict = on_node_exit(executable, returncode, shutting_down)
+        self.verdict = on_node_exit(executable, returncode, shutting_down, respawn)
         return self.verdict

@@ -513,6 +513,7 @@ def recorder_command(params: dict, extra_args=()) -> list[str]:
     ]
 
 
+MAX_RESPAWNS = 3  # --respawn: the times a loop node is started again (one that keeps dying ends it)
 LOOP_NODES = ("raster_generator", "pvpf_controller", "plant_emulator")  # in their start order
 
 
@@ -745,7 +746,8 @@ def run_processes(
                         flush=True,
                     )
                 elif name not in LISTENERS and p.poll() is not None and p.returncode != 0:
-                    if not respawn or name not in commands:
+                    again = sum(r["node"] == name for r in restarts)
+                    if not respawn or name not in commands or again >= MAX_RESPAWNS:
                         raise NodeDied(name, p.returncode, col.count, n)
                     restarts.append(
                         {"node": name, "ended_by": exit_text(p.returncode), "sample": col.count}
