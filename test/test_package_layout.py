@@ -631,3 +631,40 @@ def test_every_node_executable_answers_help_and_exits():
         )
         assert r.returncode == 0, (name, r.stderr)
         assert r.stdout.startswith(f'usage: {name} ') and '--params-file' in r.stdout, r.stdout
+
+
+def test_the_launch_respawns_loop_nodes_with_respawn_true_and_keeps_the_recorders_exit():
+    module, entities = _launch_description()
+    declared = [e.args[0] for e in entities if type(e).__name__ == 'DeclareLaunchArgument']
+    respawn_arg = next(e for e in entities if getattr(e, 'args', ('',))[:1] == ('respawn',))
+    assert 'respawn' in declared and respawn_arg.kwargs['default_value'] == 'false'
+    nodes = {e.kwargs['executable']: e for e in entities if type(e).__name__ == 'Node'}
+    for exe in ('plant_emulator', 'pvpf_controller', 'raster_generator'):
+        r = nodes[exe].kwargs['respawn']
+        assert type(r).__name__ == 'LaunchConfiguration' and r.args == ('respawn',), exe
+        assert nodes[exe].kwargs['respawn_delay'] > 0
+    assert 'respawn' not in nodes['recorder'].kwargs  # its exit ends the launch
+
+    def answer_of(respawn):
+        module, entities = _launch_description()
+        context = _Context()
+        context.launch_configurations = {'respawn': respawn}
+        on_exit = (
+            next(e for e in entities if type(e).__name__ == 'RegisterEventHandler')
+            .args[0]
+            .kwargs['on_exit']
+        )
+        return lambda exe, code: on_exit(_Exited(exe, code), context)
+
+    # respawn:=true: a killed loop node is started again by launch, the launch goes on
+    answer = answer_of('true')
+    for exe in ('plant_emulator', 'pvpf_controller', 'raster_generator'):
+        assert answer(exe, -9) is None and answer(exe, 0) is None
+    (fail,) = answer('recorder', 2)
+    assert type(fail).__name__ == 'OpaqueFunction'
+    answer = answer_of('true')
+    assert [type(a).__name__ for a in answer('recorder', 0)] == ['LogInfo', 'Shutdown']
+    # respawn:=false: the first such exit ends the launch, as before
+    (fail,) = answer_of('false')('plant_emulator', -9)
+    with pytest.raises(RuntimeError, match='plant_emulator exited with signal SIGKILL'):
+        fail.kwargs['function'](None)  # (NodeExited of that launch's module)
