@@ -24,6 +24,7 @@ import sys
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -84,6 +85,9 @@ class PlainController(Node):
         self.create_subscription(Measurement, "measurement", self.on_measurement, SAMPLES)
         self.create_subscription(ReferenceBlock, "reference", self.on_reference, REFERENCE)
         self.create_timer(0.05, self.on_timer)
+        self.get_logger().info(
+            f"waiting for the reference and the plant; sender {self.sender_id:#x}"
+        )
 
     def on_reference(self, msg: ReferenceBlock) -> None:
         for i, (x, y) in enumerate(zip(msg.x, msg.y)):
@@ -159,7 +163,9 @@ def main(argv=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+        # after a Ctrl-C rclpy has shut its context down: nothing more can be sent or acknowledged
+        if rclpy.ok():
+            node.pub.wait_for_all_acked(Duration(seconds=5))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import math
+
 from piezo_scanner.recordings.mcap_io import chunk_text
 from piezo_scanner.recordings.read import load, recorded_setup, runs_of
-from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.errors import PiezoScannerError, refuse
 from piezo_scanner.instrument.metrics import scan_metrics
 
 
@@ -103,6 +105,19 @@ def regimes_of(metrics: dict, rec, smp) -> None:
     _per_regime(metrics, rec, cfg, ov, smp, 0, smp.n, saturated)
 
 
+def _checked_frequency(f, rate_hz: float) -> float:
+    """``f``, the scan frequency given to `analyze --frequency`, or a ConfigError naming the option
+    and the frequencies the recording's loop rate accepts."""
+    f = float(f)
+    accepted = f"(0, {rate_hz / 4:g}] Hz, dividing the recording's loop rate {rate_hz:g} Hz"
+    if not (math.isfinite(f) and 0 < f <= rate_hz / 4):
+        refuse("--frequency", f, accepted)
+    per = rate_hz / f
+    if abs(per - round(per)) > 1e-9 * per:
+        refuse("--frequency", f, accepted)
+    return f
+
+
 def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """The metrics of ``simulate --json`` of a recording, over its samples joined by index.
 
@@ -119,8 +134,8 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
     cfg, ov, where = recorded_setup(rec, path)
     spec = spec_of_overrides(ov)
-    if frequency_hz:
-        spec.frequency_hz = float(frequency_hz)
+    if frequency_hz is not None:
+        spec.frequency_hz = _checked_frequency(frequency_hz, cfg.rate_hz)
     a, b = 0, smp.n
     skipped = None
     if not smp.complete:

@@ -71,6 +71,7 @@ class PVPFController(LoopNodeMixin, Node):
         )  # (next drive, when it last moved): the CPU latency request follows the loop
         self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS, **LEAN_PUB)
         self.gate = StartGate(self, self.pub, p["min_subscribers"], p["start_settle_s"])
+        self._held = None  # a measurement that came before its drive could go out (StartGate)
         self.sub = self.create_subscription(
             Measurement, "measurement", self.on_measurement_bytes, SAMPLE_QOS, raw=True, **LEAN_SUB
         )
@@ -147,6 +148,11 @@ class PVPFController(LoopNodeMixin, Node):
         except ValueError:
             self.malformed += 1
             return
+        if self.side.last_drive is None and not self.gate.ready():
+            # a controller that joins a running loop (restarted) answers once everyone hears its
+            # drives, as at the start: the newest measurement is held and answered then (poll)
+            self._held = data
+            return
         self._send(self.side.on_measurement(sample, vx, vy, dx=dx, dy=dy, sender=sender))
         if self.side.events:
             self._log_events()
@@ -183,6 +189,9 @@ class PVPFController(LoopNodeMixin, Node):
         self.hold_cpu_latency(
             side.next_drive > 1 and not side.finished and now - self._progress[1] < IDLE_RELEASE_S
         )
+        if self._held is not None and self.gate.ready(now):
+            held, self._held = self._held, None
+            self.on_measurement_bytes(held)
         if side.next_drive == 0 and self.gate.ready(now):
             self._send(side.start(now))
         else:
