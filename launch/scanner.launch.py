@@ -94,7 +94,7 @@ def generate_launch_description():
                     {
                         "output": LaunchConfiguration("output"),
                         "config_file": config,
-                        "senders.generator_id": senders["senders.generator_id"],
+                        **senders,
                     }
                 ],
                 output="screen",

@@ -6,7 +6,9 @@ stopped, what the loop's nodes must never follow:
 * ``drive``: drives for sample 12 at 1 kHz, started before the loop (a plant that joined it would
   skip the loop's own samples 0 to 11);
 * ``measurement``: plausible measurements of every sample at 2 kHz (a collector that took them
-  would report their values).
+  would report their values);
+* ``plausible``: drives of consecutive samples from 0 at 2 kHz, finite and within the rails (each
+  costs the plant a take and a check).
 
 It prints ``rogue: publishing`` once its publishers exist.
 """
@@ -55,13 +57,16 @@ def main(kinds):
                     pubs["reference"].publish(msg)
             if "drive" in kinds:
                 pubs["drive"].publish(wire.pack_drive(12, 0, 600_000, 5.0, 0.0, sender))
+            sec, ns = wire.stamp_of(k, 20000.0)
             if "measurement" in kinds:
-                sec, ns = wire.stamp_of(k, 20000.0)
                 pubs["measurement"].publish(
                     wire.pack_measurement(k, sec, ns, 0.5, 0.0, 1e-6, 0.0, sender)
                 )
-                k += 1
-            time.sleep(0.0005 if "measurement" in kinds else 0.001)
+            if "plausible" in kinds:
+                pubs["drive"].publish(wire.pack_drive(k, sec, ns, 5.0, 0.0, sender))
+            k += 1
+            fast = "measurement" in kinds or "plausible" in kinds
+            time.sleep(0.0005 if fast else 0.001)
     except KeyboardInterrupt:
         pass
     finally:

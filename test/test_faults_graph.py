@@ -434,8 +434,15 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
         and np.array_equal(smp.m[:, :2], off.V)
         and np.array_equal(smp.m[:, 2:], off.d)
     )
-    assert got.senders == {"drive": ctrl_id, "measurement": plant_id}
-    assert got.foreign == {"drive": sent["drive"], "measurement": sent["measurement"]}
+    assert {t: got.senders[t] for t in ("drive", "measurement")} == {
+        "drive": ctrl_id,
+        "measurement": plant_id,
+    }
+    assert got.foreign == {
+        "drive": sent["drive"],
+        "measurement": sent["measurement"],
+        "reference": 0,
+    }
     print(
         f"rogue: {sent['drive']} drives and {sent['measurement']} measurements; loop of {n} "
         f"samples in {wall:.1f} s with start-up"

@@ -394,7 +394,7 @@ def _launch_nodes():
         names = []
         for item in getattr(kw.get('parameters'), 'elts', []):
             if isinstance(item, ast.Dict):
-                names += [ast.literal_eval(k) for k in item.keys]
+                names += [ast.literal_eval(k) for k in item.keys if k is not None]
         out.append((ast.literal_eval(kw['executable']), names))
     return out, tree
 

@@ -190,23 +190,26 @@ def _last_json(stdout):
 @pytest.mark.parametrize("mode", ["composed", "processes"])
 def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prints(tmp_path, mode):
     """A rogue generator (blocks 3x the scan, one marked last), a rogue driving sample 12 from
-    before the loop starts, and a rogue measuring every sample: the loop's samples are the offline
-    simulator's, bit for bit; run's figures are analyze's of its recording, which counts the rogue
-    blocks as foreign."""
+    before the loop starts, a rogue measuring every sample and one sending plausible drives at
+    2 kHz: the loop's samples are the offline simulator's, bit for bit, with no sample driven zero;
+    run's figures are analyze's of its recording, which counts the rogue blocks as foreign."""
     pytest.importorskip("rclpy")
     from piezo_scanner.recordings.read import load
 
-    rogues = [_rogue("reference", "drive"), _rogue("measurement")]
+    rogues = [_rogue("reference", "drive"), _rogue("measurement", "plausible")]
     try:
         out = str(tmp_path / "scan.mcap")
         extra = ["--processes"] if mode == "processes" else []
-        r, _ = _run([*extra, "--duration", "0.2", "--out", out, "--json", "--quiet"])
+        # composed: long enough (1 s or more of wall time) for the run's nodes to discover the
+        # rogues and reject them
+        seconds = "0.2" if mode == "processes" else "3"
+        r, _ = _run([*extra, "--duration", seconds, "--out", out, "--json", "--quiet"])
     finally:
         for p in rogues:
             p.kill()
             p.wait()
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    off = _offline(0.2)
+    off = _offline(float(seconds))
     rec = load(out)
     n = off.u.shape[0]
     assert rec.drive[:, 0].tolist() == list(range(n)) and rec.measurement.shape[0] == n
@@ -214,6 +217,7 @@ def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prin
     assert np.array_equal(rec.measurement[:, 1:3], off.V)
     assert np.array_equal(rec.measurement[:, 3:5], off.d)
     assert rec.foreign["reference"] > 0 and rec.foreign["measurement"] > 0
+    assert rec.zero_driven.size == 0  # the plausible rogue caused no timeout
     ran, read = _last_json(r.stdout), _analyze(out)
     for key in FIGURES:
         assert ran["tracking"][key] == read["tracking"][key], key
@@ -347,3 +351,101 @@ def test_run_time_changes_give_run_the_figures_and_regimes_of_analyze(tmp_path, 
         assert a["tracking"] == b["tracking"]
         assert a["changed"] == b["changed"]
     assert "mixes 3 regimes" in lines.text
+
+
+@pytest.mark.slow
+def test_exit_3_counts_what_the_recording_holds(tmp_path):
+    """The recorder killed (SIGKILL) mid-scan under `run --processes --out`: run exits 3 and its
+    line says how many samples the file holds whole, as the reader counts them, and how many it
+    misses: together, the samples the loop ran."""
+    pytest.importorskip("rclpy")
+    import re
+
+    from common import Lines, children_of, wait_for
+
+    from piezo_scanner.recordings.read import load
+
+    out = str(tmp_path / "cut.mcap")
+    run = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.app.cli",
+            "run",
+            "--config",
+            PARAMS,
+            "--processes",
+            "--duration",
+            "1.0",
+            "--out",
+            out,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    err = Lines(run.stderr)
+    try:
+        wait_for(
+            # past the first chunks (1 MiB each: about 5,000 samples), so the file holds some
+            lambda: any(re.search(r"samples (1[2-9]|[2-9]\d)\d{3}/", ln) for ln in err.lines),
+            120,
+            "12000 samples",
+        )
+        rec = [
+            p for p in children_of(run.pid) if "recorder_node" in open(f"/proc/{p}/cmdline").read()
+        ]
+        assert len(rec) == 1, rec
+        os.kill(rec[0], signal.SIGKILL)
+        run.wait(timeout=180)
+        stdout = run.stdout.read()
+    finally:
+        if run.poll() is None:
+            run.kill()
+    err.join()
+    assert run.returncode == 3, stdout[-1500:] + err.text[-1500:]
+    line = next(ln for ln in err.lines if "holds" in ln and "samples the loop ran" in ln)
+    held, ran, missing = map(
+        int, re.search(r"holds (\d+) of the (\d+) .*\((\d+) missing", line).groups()
+    )
+    smp = load(out, recover=True).samples()
+    whole = int(np.count_nonzero(np.isfinite(smp.u[:, 0]) & np.isfinite(smp.m[:, 0])))
+    assert held == whole and held + missing == ran == 20000, line
+
+
+@pytest.mark.slow
+def test_two_composed_graphs_in_one_namespace_each_give_their_own_samples(tmp_path):
+    """Two composed runs at once in the root namespace, at 30 V and 10 V: each follows its own
+    senders, gives the offline simulator's samples of its own scan bit for bit, and prints the
+    figures analyze gives of its recording (the other graph's messages counted as foreign)."""
+    pytest.importorskip("rclpy")
+    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.recordings.read import load
+
+    runs = {}
+    for amp in ("30", "10"):
+        out = str(tmp_path / f"a{amp}.mcap")
+        argv = ["run", "--config", PARAMS, "--duration", "4", "--amplitude", amp]
+        runs[amp] = (
+            argv,
+            out,
+            subprocess.Popen(
+                [sys.executable, "-m", "piezo_scanner.app.cli", *argv, "--out", out, "--json"],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            ),
+        )
+    results = {amp: p.communicate(timeout=240) for amp, (_, _, p) in runs.items()}
+    for amp, (argv, out, p) in runs.items():
+        assert p.returncode == 0, results[amp][1][-2000:]
+        spec = _scan_spec(build_parser().parse_args(argv))
+        off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
+        rec = load(out)
+        assert np.array_equal(rec.drive[:, 1:], off.u), amp
+        assert np.array_equal(rec.measurement[:, 3:5], off.d), amp
+        ran, read = _last_json(results[amp][0]), _analyze(out)
+        for key in FIGURES:
+            assert ran["tracking"][key] == read["tracking"][key], (amp, key)

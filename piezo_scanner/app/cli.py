@@ -749,6 +749,8 @@ def cmd_run(args) -> int:
     """
     import os
 
+    import numpy as np
+
     from piezo_scanner.recordings.write import save_run
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
@@ -810,8 +812,15 @@ def cmd_run(args) -> int:
             }
             smp = got.samples()
             missing = _missing_from_recording(smp.gaps, loop_gaps) + max(0, m["samples"] - smp.n)
-            m["recording"] = {"samples": smp.n, "missing": missing, "recovered": got.recovered}
-            if "tracking" in m and not missing and smp.n == m["samples"]:
+            # the samples it holds whole: a drive and a measurement each
+            held = int(np.count_nonzero(np.isfinite(smp.u[:, 0]) & np.isfinite(smp.m[:, 0])))
+            m["recording"] = {
+                "samples": held,
+                "span": smp.n,
+                "missing": missing,
+                "recovered": got.recovered,
+            }
+            if "tracking" in m and not missing and held == m["samples"]:
                 # run-time changes: the regimes analyze finds in the recording, with its figures
                 from piezo_scanner.recordings.analysis import regimes_of
 

@@ -312,6 +312,8 @@ RECORDER_DEFAULTS = {
     "run_info_file": "",
     "learn_parameters": True,
     "end_with_scan": True,
+    "senders.plant_id": 0,
+    "senders.controller_id": 0,
     "senders.generator_id": 0,
 }
 LOG_TIMES = ("wall", "simulated")  # the recorder's log_time choices

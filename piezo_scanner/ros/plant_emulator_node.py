@@ -93,6 +93,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
+        self.on_clock = None  # hook(sample) of every /clock it publishes: a generator beside it
         self.t_created = time.monotonic()
         self.last_status = 0.0
         self.meter = RateMeter(self.rate)
@@ -199,6 +200,8 @@ class PlantEmulator(LoopNodeMixin, Node):
         c = Clock()
         c.clock.sec, c.clock.nanosec = wire.stamp_of(sample, self.rate)
         self.pub_clock.publish(c)
+        if self.on_clock is not None:
+            self.on_clock(sample)
 
     def _publish(self, m, u) -> None:
         sample = m[0]

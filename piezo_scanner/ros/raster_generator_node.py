@@ -70,6 +70,10 @@ class RasterGenerator(Node):
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
         self.on_block = None  # hook(start, r_x, r_y, desired d_x) for in-process collectors
+        # composed with its plant: paced by that plant alone (a second graph's /clock in the same
+        # namespace would pace it otherwise: a generator that hears another loop's clock first
+        # joins that loop)
+        self.local_clock = False
         self.last_status = 0.0
         self.status_period = p["status_period_s"]
         what = (
@@ -136,8 +140,13 @@ class RasterGenerator(Node):
         return self.finished
 
     def on_clock_bytes(self, data: bytes) -> None:
+        if self.local_clock:
+            return  # paced by its plant in this process (on_clock_sample), not by any /clock
         c = deserialize_message(data, Clock)
-        sample = int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate))
+        self.on_clock_sample(int(round((c.clock.sec + c.clock.nanosec * 1e-9) * self.rate)))
+
+    def on_clock_sample(self, sample: int) -> None:
+        """The plant's newest sample (its /clock): the blocks follow it."""
         if self.clock_sample < 0 and self.published == 0 and sample >= self.block:
             # started while a loop runs: from the block of the loop's sample on (a block depends on
             # its index only)

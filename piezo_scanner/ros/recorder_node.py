@@ -104,10 +104,18 @@ def reference_time(data: bytes, default_ns: int) -> tuple[int, int]:
 class SampleCheck:
     """Continuity of a per-sample topic: new samples, duplicates (retransmissions), gaps."""
 
-    def __init__(self):
+    def __init__(self, sender: int = 0):
         self.next = 0
         self.duplicates = 0
         self.gaps: list[tuple[int, int]] = []
+        # the loop's sender on the topic (senders.*): the only one whose samples are checked (a
+        # rogue's would make the scan look recorded); None: any sender's
+        self.sender = sender.to_bytes(8, "little") if sender else None
+
+    def see_message(self, data: bytes) -> None:
+        """``see`` the sample of a drive or measurement, when it is the loop sender's."""
+        if self.sender is None or data[-8:] == self.sender:
+            self.see(SAMPLE.unpack_from(data, 4)[0])
 
     def see(self, k: int) -> None:
         if k == self.next:
@@ -216,7 +224,8 @@ class Recorder(BatchedListener, Node):
         self.counts.setdefault(topic, 0)
         per_sample = topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS
         if per_sample:
-            self.checks.setdefault(topic, SampleCheck())
+            role = "controller" if topic.rsplit("/", 1)[-1] == "drive" else "plant"
+            self.checks.setdefault(topic, SampleCheck(int(self.params[f"senders.{role}_id"])))
         handler = self._handler(topic, cid, off)
         if topic.rsplit("/", 1)[-1] in ("reference", "status"):
             handler = self._watching_the_end(topic.rsplit("/", 1)[-1], handler)
@@ -320,7 +329,7 @@ class Recorder(BatchedListener, Node):
             writer.write(cid, data, now, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:
-                check.see(SAMPLE.unpack_from(data, 4)[0])
+                check.see_message(data)
 
         newest = self.newest_sim_ns
 
@@ -337,7 +346,7 @@ class Recorder(BatchedListener, Node):
             writer.write(cid, data, pub, pub, counts[topic] & 0xFFFFFFFF)
             counts[topic] += 1
             if check is not None:
-                check.see(SAMPLE.unpack_from(data, 4)[0])
+                check.see_message(data)
 
         simulated = self.params["log_time"] == "simulated"
         single = on_bytes_simulated if simulated else on_bytes

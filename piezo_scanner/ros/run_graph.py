@@ -348,6 +348,7 @@ def run_composed(
                     Parameter("loop_rate_hz", value=cfg.rate_hz),
                     Parameter("config_file", value=os.path.abspath(cfg_path(config))),
                     Parameter("run_info", value=json.dumps({"mode": "composed", "overrides": ov})),
+                    *(Parameter(k, value=v) for k, v in ov.items() if k.startswith("senders.")),
                 ],
             )
             rec.take_in_batches = True  # drained every TAKE_BATCH_S, not waited on
@@ -400,6 +401,8 @@ def run_composed(
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
         gen.on_block = col.on_block
+        gen.local_clock, plant.on_clock = True, gen.on_clock_sample
+        gen.on_clock_sample(plant.side.next_sample)  # the clock the plant published at its start
         while True:
             try:
                 spin_nodes(
@@ -785,7 +788,7 @@ def run_processes(
                 "loop_rate_hz": float(cfg.rate_hz),
                 "config_file": path,
                 "run_info_file": info.name,
-                "senders.generator_id": ov["senders.generator_id"],
+                **{k: v for k, v in ov.items() if k.startswith("senders.")},
             }
             procs["recorder"] = spawn_node(recorder_command(rec_params, ns_args))
         if live_port is not None:
@@ -820,12 +823,7 @@ def run_processes(
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
             prog(col.count)
             for name, p in procs.items():
-                if (
-                    name == "recorder"
-                    and p.poll() is not None
-                    and p.returncode != 0
-                    and col.count == 0
-                ):
+                if name == "recorder" and p.poll() is not None and col.count == 0:
                     # it never started (an output that cannot be written): the loop, waiting for it,
                     # would not
                     raise PiezoScannerError(
@@ -876,6 +874,13 @@ def run_processes(
                 # the loop has ended: what has not come by now was never sent (or is lost)
                 finished_at = finished_at or time.monotonic()
                 if time.monotonic() - finished_at > END_GRACE_S:
+                    if col.count < n:
+                        print(
+                            f"[run] plant and controller have ended (exit 0), but {_missing(col)}"
+                            ": the figures are those of the samples up to the first missing one",
+                            file=sys.stderr,
+                            flush=True,
+                        )
                     break
             if time.monotonic() - t0 > timeout_s:
                 raise PiezoScannerError(
