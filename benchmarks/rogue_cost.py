@@ -28,7 +28,7 @@ from piezo_scanner_msgs.msg import DriveCommand
 
 ctx = init_context([])
 node = rclpy.create_node("rogue_driver", context=ctx)
-pub = node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
+pub = node.create_publisher(DriveCommand, sys.argv[2], SAMPLE_QOS)
 sender, period, k = wire.new_sender_id(), 1.0 / float(sys.argv[1]), 0
 print("ready", flush=True)
 t = time.monotonic()
@@ -44,9 +44,9 @@ except KeyboardInterrupt:
 """
 
 
-def start_rogue(rate_hz: float) -> subprocess.Popen:
+def start_rogue(rate_hz: float, topic: str = "drive") -> subprocess.Popen:
     p = subprocess.Popen(
-        [sys.executable, "-c", ROGUE, str(rate_hz)],
+        [sys.executable, "-c", ROGUE, str(rate_hz), topic],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -59,8 +59,8 @@ def start_rogue(rate_hz: float) -> subprocess.Popen:
     return p
 
 
-def one_run(processes: bool, seconds: float, rogue_hz: float | None) -> dict:
-    rogue = start_rogue(rogue_hz) if rogue_hz else None
+def one_run(processes: bool, seconds: float, rogue_hz: float | None, topic: str = "drive") -> dict:
+    rogue = start_rogue(rogue_hz, topic) if rogue_hz else None
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "scan.mcap")
         cmd = [
@@ -106,23 +106,27 @@ def main(argv=None) -> int:
     ap.add_argument("--processes-seconds", type=float, default=1.0)
     ap.add_argument("--rate-hz", type=float, default=2000.0, help="the rogue's drives a second")
     a = ap.parse_args(argv)
+    # "+ its CPU": the same process publishing as often on a topic nobody reads (the share of the
+    # cost that is the rogue's own CPU on a machine of few cores, not the graph's work)
     rows = [
-        ("composed", False, a.composed_seconds, None),
-        ("composed + rogue", False, a.composed_seconds, a.rate_hz),
-        ("processes", True, a.processes_seconds, None),
-        ("processes + rogue", True, a.processes_seconds, a.rate_hz),
+        ("composed", False, a.composed_seconds, None, "drive"),
+        ("composed + rogue's CPU", False, a.composed_seconds, a.rate_hz, "unread"),
+        ("composed + rogue", False, a.composed_seconds, a.rate_hz, "drive"),
+        ("processes", True, a.processes_seconds, None, "drive"),
+        ("processes + rogue's CPU", True, a.processes_seconds, a.rate_hz, "unread"),
+        ("processes + rogue", True, a.processes_seconds, a.rate_hz, "drive"),
     ]
     got = {name: [] for name, *_ in rows}
     for i in range(a.repeats):
-        for name, processes, seconds, hz in rows:
-            r = one_run(processes, seconds, hz)
+        for name, processes, seconds, hz, topic in rows:
+            r = one_run(processes, seconds, hz, topic)
             got[name].append(r)
             print(f"round {i + 1} {name}: {r}", file=sys.stderr, flush=True)
-    print("| row | RTF, median | of the same without the rogue | missing samples | zero drives |")
+    print("| row | RTF, median | of the same without a rogue | missing samples | zero drives |")
     print("|---|---|---|---|---|")
     for name, *_ in rows:
         med = statistics.median(r["rtf"] for r in got[name])
-        base = statistics.median(r["rtf"] for r in got[name.replace(" + rogue", "")])
+        base = statistics.median(r["rtf"] for r in got[name.split(" + ")[0]])
         missing = sorted({r["missing"] for r in got[name]}, key=str)
         zero = sorted({r.get("zero") for r in got[name]}, key=str)
         print(f"| {name} | {med:.3f} | {100 * med / base:.0f} % | {missing} | {zero} |")
