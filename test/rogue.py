@@ -8,7 +8,9 @@ stopped, what the loop's nodes must never follow:
 * ``measurement``: plausible measurements of every sample at 2 kHz (a collector that took them
   would report their values);
 * ``plausible``: drives of consecutive samples from 0 at 2 kHz, finite and within the rails (each
-  costs the plant a take and a check).
+  costs the plant a take and a check);
+* ``malformed``: drives of 40 bytes and big-endian drives, at 1 kHz (the reader counts them as
+  malformed, the plant rejects them).
 
 It prints ``rogue: publishing`` once its publishers exist.
 """
@@ -62,6 +64,10 @@ def main(kinds):
                 pubs["measurement"].publish(
                     wire.pack_measurement(k, sec, ns, 0.5, 0.0, 1e-6, 0.0, sender)
                 )
+            if "malformed" in kinds:
+                good = wire.pack_drive(k, sec, ns, 5.0, 0.0, sender)
+                pubs["drive"].publish(good[:40])
+                pubs["drive"].publish(b"\x00\x00\x00\x00" + good[4:])  # CDR big-endian header
             if "plausible" in kinds:
                 pubs["drive"].publish(wire.pack_drive(k, sec, ns, 5.0, 0.0, sender))
             k += 1

@@ -190,13 +190,14 @@ def _last_json(stdout):
 @pytest.mark.parametrize("mode", ["composed", "processes"])
 def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prints(tmp_path, mode):
     """A rogue generator (blocks 3x the scan, one marked last), a rogue driving sample 12 from
-    before the loop starts, a rogue measuring every sample and one sending plausible drives at
-    2 kHz: the loop's samples are the offline simulator's, bit for bit, with no sample driven zero;
-    run's figures are analyze's of its recording, which counts the rogue blocks as foreign."""
+    before the loop starts, malformed drives (40 bytes, big-endian), a rogue measuring every
+    sample and one sending plausible drives at 2 kHz: the loop's samples are the offline
+    simulator's, bit for bit, with no sample driven zero; run's figures are analyze's of its
+    recording, which counts the rogue blocks as foreign and the malformed drives as malformed."""
     pytest.importorskip("rclpy")
     from piezo_scanner.recordings.read import load
 
-    rogues = [_rogue("reference", "drive"), _rogue("measurement", "plausible")]
+    rogues = [_rogue("reference", "drive", "malformed"), _rogue("measurement", "plausible")]
     try:
         out = str(tmp_path / "scan.mcap")
         extra = ["--processes"] if mode == "processes" else []
@@ -218,6 +219,7 @@ def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prin
     assert np.array_equal(rec.measurement[:, 3:5], off.d)
     assert rec.foreign["reference"] > 0 and rec.foreign["measurement"] > 0
     assert rec.zero_driven.size == 0  # the plausible rogue caused no timeout
+    assert rec.malformed["drive"] > 0  # recorded, counted, and no reason to refuse the file
     ran, read = _last_json(r.stdout), _analyze(out)
     for key in FIGURES:
         assert ran["tracking"][key] == read["tracking"][key], key
