@@ -276,6 +276,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--plot", help="write a PNG of d_x against the desired path (default: next to --out)"
     )
     r.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    r.add_argument(
+        "--max-bag-duration-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="--out FILE.mcap: split the recording into files of S s of simulated time each, as "
+        "rosbag2 splits a bag: DIR/NAME.mcap becomes the directory DIR/NAME/ of NAME_0.mcap, "
+        "NAME_1.mcap, ... and metadata.yaml, which analyze, plot and replay read as one; 0 "
+        "(default): one file",
+    )
+    r.add_argument(
+        "--max-bag-size-mb",
+        type=float,
+        default=0.0,
+        metavar="MB",
+        help="--out FILE.mcap: split the recording into files of MB megabytes (10^6 bytes) each "
+        "(over it by at most a chunk), in the layout of --max-bag-duration-s; 0 (default): one "
+        "file",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     r.add_argument("--json", action="store_true", help="end with one JSON line of the metrics")
     r.add_argument(
@@ -751,6 +770,7 @@ def cmd_run(args) -> int:
 
     import numpy as np
 
+    from piezo_scanner.recordings.bagset import LIMITS, check_limit, set_dir
     from piezo_scanner.recordings.write import save_run
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
@@ -759,18 +779,37 @@ def cmd_run(args) -> int:
             "parameter '--respawn': without --processes (accepted: with --processes: composed in "
             "one process, the nodes cannot die alone)"
         )
+    split = {
+        name: check_limit(name, getattr(args, name), "--" + name.replace("_", "-"))
+        for name in LIMITS
+    }
     spec = _scan_spec(args)
     plot = args.plot or (
         os.path.splitext(args.out)[0] + ".png" if args.out and not spec.is_excitation else None
     )
     ext = _refuse_samples_out(args, plot)
     record = args.out if ext == ".mcap" else None
+    # the recording as it is read: the file, or the directory of a split one
+    recording = set_dir(record) if record and any(split.values()) else record
+    for name, value in split.items():
+        if value and not record:
+            option = "--" + name.replace("_", "-")
+            raise PiezoScannerError(
+                f"parameter '{option}': {value:g} without a recording (accepted: with --out "
+                "FILE.mcap, or 0)"
+            )
+    if recording != record and os.path.exists(recording) and not args.force:
+        raise PiezoScannerError(
+            f"parameter '--out': {recording} exists (the directory of the split recording of "
+            f"--out {record}) (accepted: a new path, or --force)"
+        )
     run = (run_processes if args.processes else run_composed)(
         args.config,
         spec,
         progress=not args.quiet,
         record=record,
         force=args.force,
+        **split,
         namespace=args.namespace,
         live_port=args.live,
         **({"respawn": args.respawn} if args.processes else {"intra_process": args.intra_process}),
@@ -794,7 +833,7 @@ def cmd_run(args) -> int:
         from piezo_scanner.recordings.read import load
 
         try:
-            got = load(record)
+            got = load(recording)
         except (
             PiezoScannerError
         ) as exc:  # a recorder killed before its first chunk: nothing to read
@@ -834,8 +873,8 @@ def cmd_run(args) -> int:
         and run.statuses["exit_codes"].get("recorder") == 3
     )
     if disk_full:
-        m["recording"]["error"] = f"cannot write {record}: the disk is full"
-        if m["recording"]["samples"] == 0 and os.path.exists(record):
+        m["recording"]["error"] = f"cannot write {recording}: the disk is full"
+        if m["recording"]["samples"] == 0 and os.path.isfile(record):
             os.unlink(record)  # not one complete chunk: nothing to read
             m["recording"]["removed"] = True
     if disk_full and plot and _same_disk(plot, record):
@@ -868,7 +907,7 @@ def cmd_run(args) -> int:
         + (" - INTERRUPTED, partial results kept" if run.interrupted else "")
     )
     if spec.is_excitation:
-        _print_excitation(head, m, record)
+        _print_excitation(head, m, recording)
     elif "tracking" in m:
         _print_metrics(head, m)
     else:
@@ -895,7 +934,7 @@ def cmd_run(args) -> int:
             + ", ".join(f"{name} {a} / {b}" for name, a, b in ways)
         )
     if args.out:
-        print(f"  samples: {args.out}" + (f", plot: {plot}" if plot else ""))
+        print(f"  samples: {recording or args.out}" + (f", plot: {plot}" if plot else ""))
     if record:
         r = m["recording"]
         print(
@@ -918,7 +957,7 @@ def cmd_run(args) -> int:
                 "readable up to its last complete chunk"
             )
             print(
-                f"piezo-scanner run: the disk of {record} is full: {kept}"
+                f"piezo-scanner run: the disk of {recording} is full: {kept}"
                 + ("" if plot else "; no plot written")
                 + "; the metrics above are the loop's own",
                 file=sys.stderr,
@@ -926,8 +965,8 @@ def cmd_run(args) -> int:
             return EXIT_INCOMPLETE
         unfinished = ", no summary: the recorder did not finish the file" if r["recovered"] else ""
         print(
-            f"piezo-scanner run: {record} holds {r['samples']} of the {m['samples']} samples the "
-            f"loop ran ({r['missing']} missing{unfinished}): the recorder ended early or lost "
+            f"piezo-scanner run: {recording} holds {r['samples']} of the {m['samples']} samples "
+            f"the loop ran ({r['missing']} missing{unfinished}): the recorder ended early or lost "
             "messages; the metrics above are the loop's own",
             file=sys.stderr,
         )
@@ -964,13 +1003,14 @@ def _runs_text(runs) -> str:
 
 
 def _existing_file(path: str) -> str:
-    """``path``, or a PiezoScannerError when it is not a file: a directory (naming the recordings
-    it holds), or not there."""
+    """``path``, when it is a file or a split recording (its directory: bagset.is_split), or a
+    PiezoScannerError when it is not: a directory (naming the recordings it holds), or not there."""
     import os
 
     from piezo_scanner.core.errors import not_a_file_text
+    from piezo_scanner.recordings.bagset import is_split
 
-    if not os.path.isfile(path):
+    if not os.path.isfile(path) and not is_split(path):
         raise PiezoScannerError(not_a_file_text(path, "FILE", "an .mcap recording", ".mcap"))
     return path
 

@@ -68,7 +68,9 @@ def load_experiment(path: str) -> Experiment:
     made with."""
     from piezo_scanner.recordings.read import load, recorded_setup
 
-    if not os.path.isfile(path):
+    from piezo_scanner.recordings.bagset import is_split
+
+    if not os.path.isfile(path) and not is_split(path):
         raise PiezoScannerError(
             not_a_file_text(path, "FILE", "an .mcap recording of a sweep or multisine", ".mcap")
         )

@@ -165,11 +165,22 @@ def bag_metadata_yaml(
     start_ns: int | None,
     end_ns: int,
     ros_distro: str = "jazzy",
+    files: list[tuple[str, int | None, int, int]] | None = None,
 ) -> str:
     """The YAML of rosbag2's BagMetadata, version 9 (rosbag2_storage/yaml.hpp on Jazzy), for one
     MCAP file ``file_name`` holding ``topics``: (name, 'pkg/msg/Type', offered_qos_profiles text,
     type hash, message count) each. ``start_ns``, ``end_ns``: the first and last log time, ns
-    (``start_ns`` None: no message; rosbag2 then writes the largest int64 and a duration of 0)."""
+    (``start_ns`` None: no message; rosbag2 then writes the largest int64 and a duration of 0).
+
+    ``files``: the bag of several files (a split recording, whose ``topics`` count the messages of
+    them all): (relative path, first log time or None, last log time, message count) of each, in
+    order, for ``relative_file_paths`` and ``files``; ``file_name``, ``start_ns`` and ``end_ns``
+    are then not used."""
+    if files is None:
+        files = [(file_name, start_ns, end_ns, sum(t[4] for t in topics))]
+    starts = [f[1] for f in files if f[1] is not None]
+    start_ns = min(starts) if starts else None
+    end_ns = max((f[2] for f in files if f[1] is not None), default=0)
     start = 2**63 - 1 if start_ns is None else start_ns
     duration = 0 if start_ns is None else end_ns - start_ns
     n = sum(t[4] for t in topics)
@@ -191,18 +202,27 @@ def bag_metadata_yaml(
             f"      type_description_hash: {_scalar(hash_)}",
             f"    message_count: {count}",
         ]
+    lines += ['compression_format: ""', 'compression_mode: ""', "relative_file_paths:"]
+    lines += [f"  - {_scalar(f[0])}" for f in files]
+    lines.append("files:")
+    for name, f_start, f_end, f_n in files:
+        lines += [
+            f"  - path: {_scalar(name)}",
+            "    starting_time:\n      nanoseconds_since_epoch: "
+            f"{2**63 - 1 if f_start is None else f_start}",
+            f"    duration:\n      nanoseconds: {0 if f_start is None else f_end - f_start}",
+            f"    message_count: {f_n}",
+        ]
     lines += [
-        'compression_format: ""',
-        'compression_mode: ""',
-        f"relative_file_paths:\n  - {_scalar(file_name)}",
-        f"files:\n  - path: {_scalar(file_name)}",
-        f"    starting_time:\n      nanoseconds_since_epoch: {start}",
-        f"    duration:\n      nanoseconds: {duration}",
-        f"    message_count: {n}",
         "custom_data: ~",
         f"ros_distro: {_scalar(ros_distro)}",
     ]
     return "\n".join(lines) + "\n"
+
+
+def ros_distro() -> str:
+    """The ROS distribution the metadata names: $ROS_DISTRO, else jazzy."""
+    return os.environ.get("ROS_DISTRO") or "jazzy"
 
 
 class _DirectFile:
@@ -214,6 +234,7 @@ class _DirectFile:
         self.path = path
         self._f = open(path, "wb", buffering=0)
         self.crc = 0  # zlib.crc32 of every byte written (the data section's CRC, at its end)
+        self.written = 0  # bytes written: the file's size
 
     def write(self, data) -> int:
         view = memoryview(data)
@@ -223,7 +244,9 @@ class _DirectFile:
             while done < len(view):
                 done += self._f.write(view[done:])
         except OSError as exc:  # (a full disk): the error names the file
+            self.written += done
             raise OSError(exc.errno, exc.strerror, self.path) from None
+        self.written += done
         return done
 
     def tell(self) -> int:
@@ -325,11 +348,12 @@ class McapWriter:
         self._write_pending()  # records follow the chunk before them
         self._fh.write(self._rb.end())
 
-    def add_topic(self, topic: str, type_name: str, qos: str) -> int:
+    def add_topic(self, topic: str, type_name: str, qos: str, timeline: bool = False) -> int:
         """The channel id of ``topic``: registered on first call, with message encoding cdr, the
         ros2msg schema of ``type_name`` (registered once per type), ``qos`` (see :func:`qos_yaml`)
         as offered_qos_profiles and the type's hash as topic_type_hash; a topic already added keeps
-        its channel.
+        its channel. (``timeline``: for the writer of a split recording, bagset.SplitWriter; one
+        file has no use for it.)
         """
         from mcap.records import Channel, Schema
 
@@ -515,11 +539,11 @@ class McapWriter:
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
         self._n_metadata += 1
 
-    def rosbag2_yaml(self) -> str:
-        """The ``serialized_metadata`` of the ``rosbag2`` record: the topics with the messages
-        written so far (those of finished chunks), the first and last log time."""
+    def topic_rows(self) -> list[tuple[str, str, str, str, int]]:
+        """(topic, type, offered_qos_profiles, type hash, messages written so far) of each channel,
+        in the order they were added (:func:`bag_metadata_yaml`'s ``topics``)."""
         names = {sc.id: sc.name for sc in self._schemas.values()}
-        topics = [
+        return [
             (
                 ch.topic,
                 names[ch.schema_id],
@@ -529,9 +553,17 @@ class McapWriter:
             )
             for cid, ch in self._channel_records.items()
         ]
-        distro = os.environ.get("ROS_DISTRO") or "jazzy"
+
+    @property
+    def times(self) -> tuple[int | None, int, int]:
+        """(first log time or None, last log time, messages) of the finished chunks."""
+        return self._t_min, self._t_max, self._n_messages
+
+    def rosbag2_yaml(self) -> str:
+        """The ``serialized_metadata`` of the ``rosbag2`` record: the topics with the messages
+        written so far (those of finished chunks), the first and last log time."""
         return bag_metadata_yaml(
-            os.path.basename(self.path), topics, self._t_min, self._t_max, distro
+            os.path.basename(self.path), self.topic_rows(), self._t_min, self._t_max, ros_distro()
         )
 
     def abandon(self) -> None:
@@ -678,9 +710,11 @@ def _bad_chunk(path: str, entry: dict, keep: bool, bad: list) -> None:
 
 
 def chunk_text(entry: dict) -> str:
-    """One damaged chunk, for a message: 'chunk at byte N (topics) fails ...: reason'."""
+    """One damaged chunk, for a message: 'chunk at byte N [of FILE] (topics) fails ...: reason'
+    (FILE: the file of a split recording that holds it)."""
     topics = f" ({', '.join(entry['topics'])})" if entry.get("topics") else ""
-    return f"the chunk at byte {entry['offset']}{topics} is skipped: {entry['reason']}"
+    where = f" of {entry['file']}" if entry.get("file") else ""
+    return f"the chunk at byte {entry['offset']}{where}{topics} is skipped: {entry['reason']}"
 
 
 def _crc_of(fh, start: int, stop: int, crc: int = 0) -> int:

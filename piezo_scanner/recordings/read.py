@@ -6,6 +6,7 @@ from __future__ import annotations
 import array
 import json
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -13,6 +14,7 @@ import numpy as np
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_io import DamagedRecording, iter_raw, read_metadata
 
 
@@ -135,8 +137,10 @@ def _index_gaps(present: np.ndarray) -> list[tuple[int, int]]:
 
 
 def load(path: str, recover: bool | None = None) -> Recording:
-    """Read a recording. ``recover`` (default: when the file has no summary) reads a killed writer's
-    file.
+    """Read a recording: an MCAP file, or a split recording (its directory or its metadata.yaml:
+    its files in order, one chunk at a time, as one; :func:`.bagset.recording_files`). ``recover``
+    (default: for each file, when it has no summary) reads a killed writer's file. Of a split
+    recording, each metadata record is the last file's that holds it.
 
     Samples are joined on their index, not their position in the file. On each of ``drive`` and
     ``measurement``, the loop's senders (:func:`loop_senders`) are the ``sender_id`` with the most
@@ -158,18 +162,23 @@ def load(path: str, recover: bool | None = None) -> Recording:
     A chunk that fails its checks (mcap_io.iter_raw: CRC, header, framing) is skipped and listed in
     ``damaged``; its samples are missing (:class:`Samples` is then not ``complete``). A damaged
     summary, or data section outside the chunks, is refused (mcap_io.DamagedRecording)."""
-    meta = {}
-    if recover is None:
-        try:
-            meta = {k: _maybe_json(v) for k, v in read_metadata(path).items()}
-            recover = False
-        except DamagedRecording:
-            raise
-        except Exception:  # noqa: BLE001 - no summary: the writer did not finish
-            recover = True
-    if recover:  # the metadata records before the torn end (none when the writer was killed)
-        meta = {k: _maybe_json(v) for k, v in read_metadata(path, recover=True).items()}
-    recovered = bool(recover)
+    meta, parts = {}, []  # parts: (file, recover) of each file of the recording, in order
+    for part in recording_files(path):
+        recover_part = recover
+        if recover_part is None:
+            try:
+                found = read_metadata(part)
+                recover_part = False
+            except DamagedRecording:
+                raise
+            except Exception:  # noqa: BLE001 - no summary: the writer did not finish
+                recover_part = True
+        if recover_part:  # the metadata records before the torn end (none: the writer was killed)
+            found = read_metadata(part, recover=True)
+        # each record as the latest file holds it (a split recording's last file: the whole run's)
+        meta.update({k: _maybe_json(v) for k, v in found.items()})
+        parts.append((part, bool(recover_part)))
+    recovered = any(r for _, r in parts)
     limits = _limits_of(meta, path)
     copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
     by_generator, status, counts = {}, [], {}  # reference blocks: {sender: {start: arrays}}
@@ -180,7 +189,7 @@ def load(path: str, recover: bool | None = None) -> Recording:
     old = {"drive": 0, "measurement": 0}  # of the layout without sender_id
     damaged: list = []
     first = last = None
-    for topic, schema, data, log, pub in iter_raw(path, recover=recover, damaged=damaged):
+    for topic, schema, data, log, pub in _messages(parts, damaged):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
         if kind == "DriveCommand" and topic.rsplit("/", 1)[-1] == "zero_drive":
@@ -291,6 +300,17 @@ def load(path: str, recover: bool | None = None) -> Recording:
         damaged,
         zero_driven.astype(np.int64),
     )
+
+
+def _messages(parts: list, damaged: list):
+    """:func:`iter_raw` of each file of ``parts`` ((file, recover) each) in turn; the damaged
+    chunks of a recording of several files name their file ("file")."""
+    for part, recover in parts:
+        mark = len(damaged)
+        yield from iter_raw(part, recover=recover, damaged=damaged)
+        if len(parts) > 1:
+            for entry in damaged[mark:]:
+                entry["file"] = os.path.basename(part)
 
 
 def runs_of(samples) -> list[list[int]]:

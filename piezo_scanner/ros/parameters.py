@@ -66,6 +66,25 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         100_000_000,
         True,
     ),
+    "max_bag_duration_s": (
+        "recorder: split the recording into files of this much simulated time each, s, counted "
+        "in windows from the first sample's stamp: output DIR/NAME.mcap becomes the directory "
+        "DIR/NAME/ of NAME_0.mcap, NAME_1.mcap, ... and rosbag2's metadata.yaml; a new file "
+        "begins before the first drive or measurement of the next window (docs/design.md: split "
+        "recordings); 0: no split",
+        0.0,
+        1.0e6,
+        True,
+    ),
+    "max_bag_size_mb": (
+        "recorder: split the recording into files of this size, MB (10^6 bytes), as rosbag2's "
+        "--max-bag-size: a new file begins before the next message once the file on disk reaches "
+        "it (over it by at most a chunk and the summary; at least one chunk a file); the layout "
+        "of max_bag_duration_s; 0: no split",
+        0.0,
+        1.0e6,
+        True,
+    ),
     "learn_parameters": (
         "recorder: ask every node of its namespace for its parameters (parameter services) and "
         "record their changes (/parameter_events), so that a recording made without a params file "
@@ -304,6 +323,8 @@ RECORDER_DEFAULTS = {
     ],
     "compression": "zstd",
     "chunk_size": 1 << 20,
+    "max_bag_duration_s": 0.0,
+    "max_bag_size_mb": 0.0,
     "log_time": "wall",
     "queue_depth": 2_000_000,
     "loop_rate_hz": 20000.0,

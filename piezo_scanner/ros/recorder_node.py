@@ -37,7 +37,8 @@ from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
 from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.spin import BatchedListener, run_node
-from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
+from piezo_scanner.recordings.bagset import LIMITS, SplitWriter, check_limit, open_writer
+from piezo_scanner.recordings.mcap_io import qos_yaml
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.ros.ros_io import (
     CLOCK_QOS,
@@ -175,8 +176,17 @@ class Recorder(BatchedListener, Node):
             from piezo_scanner.core.errors import ConfigError
 
             raise ConfigError("topics", f"unknown {unknown}", " | ".join(KNOWN))
-        self.writer = McapWriter(
-            p["output"], p["compression"], int(p["chunk_size"]), force=bool(p["force"])
+        for name in LIMITS:
+            check_limit(name, p[name])  # (NaN passes the range of the parameter's descriptor)
+        self._run_info_text = None  # run_info_file's text, once read
+        self.writer = open_writer(
+            p["output"],
+            p["compression"],
+            int(p["chunk_size"]),
+            force=bool(p["force"]),
+            max_bag_duration_s=p["max_bag_duration_s"],
+            max_bag_size_mb=p["max_bag_size_mb"],
+            on_split=self._write_metadata,
         )
         self.rate = p["loop_rate_hz"]
         self.counts: dict[str, int] = {}  # (filled per topic by _subscribe)
@@ -205,12 +215,21 @@ class Recorder(BatchedListener, Node):
             if self.watch is not None
             else ""
         )
-        self.get_logger().info(f"recording {', '.join(p['topics'])}{learnt} to {p['output']}")
+        split = (
+            f" (split: a directory of files; max_bag_duration_s {p['max_bag_duration_s']:g}, "
+            f"max_bag_size_mb {p['max_bag_size_mb']:g})"
+            if isinstance(self.writer, SplitWriter)
+            else ""
+        )
+        self.get_logger().info(
+            f"recording {', '.join(p['topics'])}{learnt} to {self.writer.path}{split}"
+        )
 
     def _subscribe(self, topic, msg_type, qos, off) -> None:
         full = self.resolve_topic_name(topic)
         if full in self.subscribed:
             return
+        per_sample = topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS
         cid = self.writer.add_topic(
             full,
             _type_name(msg_type),
@@ -220,9 +239,9 @@ class Recorder(BatchedListener, Node):
                 qos.depth,
                 keep_all=qos.history.name == "KEEP_ALL",
             ),
+            timeline=per_sample,  # (a split recording's duration counts their stamps)
         )
         self.counts.setdefault(topic, 0)
-        per_sample = topic.rsplit("/", 1)[-1] in SAMPLE_TOPICS
         if per_sample:
             role = "controller" if topic.rsplit("/", 1)[-1] == "drive" else "plant"
             self.checks.setdefault(topic, SampleCheck(int(self.params[f"senders.{role}_id"])))
@@ -417,7 +436,7 @@ class Recorder(BatchedListener, Node):
         values = {f"messages {t}": n for t, n in self.counts.items()}
         values.update({f"gaps {t}": len(g) for t, g in gaps.items()})
         values.update({f"duplicates {t}": c.duplicates for t, c in self.checks.items()})
-        values["output"] = self.params["output"]
+        values["output"] = self.writer.path
         self.diagnostics.publish(now, level, text, values)
 
     def poll(self, now: float) -> None:
@@ -449,42 +468,60 @@ class Recorder(BatchedListener, Node):
             "publish_time": "simulated time of the sample (its stamp), ns",
         }
 
+    def _run_info(self) -> str:
+        """The run's info: run_info_file's text (read once: the file is removed at the end),
+        else the run_info parameter."""
+        if self._run_info_text is None:
+            self._run_info_text = self.params["run_info"]
+            path = self.params["run_info_file"]
+            if path and os.path.exists(path):
+                with open(path, encoding="utf-8") as fh:
+                    self._run_info_text = fh.read()
+        return self._run_info_text
+
+    def _write_metadata(self, writer, extra_metadata: dict | None = None) -> dict:
+        """The recorder's metadata records into ``writer``'s file: counts, gaps and samples so far
+        (piezo_scanner.recording), config and run info (piezo_scanner.parameters), the nodes'
+        parameters and their changes so far (piezo_scanner.graph). At the end, and into each file
+        of a split recording as it is finished (a reader takes the last file's that holds each)."""
+        s = self.summary()
+        writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
+        cfg = self.params["config_file"]
+        # the path as the user would write it: relative to the working directory when under it
+        here = os.getcwd() + os.sep
+        shown = os.path.relpath(cfg) if cfg.startswith(here) else cfg
+        info = {"config_file": shown, "run_info": self._run_info()}
+        if cfg and os.path.exists(cfg):
+            with open(cfg, encoding="utf-8") as fh:
+                info["config_text"] = fh.read()
+        for k, v in (extra_metadata or {}).items():
+            info[k] = v if isinstance(v, str) else json.dumps(v)
+        writer.metadata("piezo_scanner.parameters", info)
+        if self.watch is not None:
+            graph = self.watch.metadata()
+            for e in graph["parameter_events"]:
+                e["first_block_after"] = first_block_after(self.reference_log, e)
+            writer.metadata("piezo_scanner.graph", {k: json.dumps(v) for k, v in graph.items()})
+        return s
+
     def finish(self, extra_metadata: dict | None = None, wait_for_acks: bool = True) -> dict:
-        """Take what is still queued, then write counts, gaps and parameters and close the file."""
+        """Take what is still queued, then write counts, gaps and parameters and close the file
+        (of a split recording: its last file, and metadata.yaml)."""
         if self.writer.closed:
             return self.summary()
         for sub, handler in self.subs:
             take_all(sub, handler)
         if self.watch is not None:
             self.watch.drain()  # the parameter events still queued
-        s = self.summary()
-        self.writer.metadata("piezo_scanner.recording", {k: json.dumps(v) for k, v in s.items()})
-        cfg = self.params["config_file"]
-        # the path as the user would write it: relative to the working directory when under it
-        here = os.getcwd() + os.sep
-        shown = os.path.relpath(cfg) if cfg.startswith(here) else cfg
-        info = {"config_file": shown, "run_info": self.params["run_info"]}
-        if self.params["run_info_file"] and os.path.exists(self.params["run_info_file"]):
-            with open(self.params["run_info_file"], encoding="utf-8") as fh:
-                info["run_info"] = fh.read()
-            os.unlink(self.params["run_info_file"])
-        if cfg and os.path.exists(cfg):
-            with open(cfg, encoding="utf-8") as fh:
-                info["config_text"] = fh.read()
-        for k, v in (extra_metadata or {}).items():
-            info[k] = v if isinstance(v, str) else json.dumps(v)
-        self.writer.metadata("piezo_scanner.parameters", info)
-        if self.watch is not None:
-            graph = self.watch.metadata()
-            for e in graph["parameter_events"]:
-                e["first_block_after"] = first_block_after(self.reference_log, e)
-            self.writer.metadata(
-                "piezo_scanner.graph", {k: json.dumps(v) for k, v in graph.items()}
-            )
+        writer = self.writer.writer if isinstance(self.writer, SplitWriter) else self.writer
+        s = self._write_metadata(writer, extra_metadata)
+        path = self.params["run_info_file"]
+        if path and os.path.exists(path):
+            os.unlink(path)
         self.writer.finish()
         gaps = sum(len(g) for g in s["gaps"].values())
         line = ", ".join(f"{t}: {n}" for t, n in s["messages"].items())
-        self.get_logger().info(f"{self.params['output']}: {line}; gaps: {gaps}")
+        self.get_logger().info(f"{self.writer.path}: {line}; gaps: {gaps}")
         return s
 
 

@@ -3,7 +3,8 @@ simulated time.
 
 ``rate`` scales the timing (2.0: twice as fast; 0: as fast as possible). ``/clock`` is published
 from the recording's simulated time when the recording has none. ``loop`` starts again at the end;
-``topics`` picks some of the recorded topics (all when empty).
+``topics`` picks some of the recorded topics (all when empty). ``file``: an MCAP recording, or a
+split one (its directory or metadata.yaml: its files played in order, as one).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from rosgraph_msgs.msg import Clock
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
+from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
 from piezo_scanner.ros.diagnostics import Diagnostics
@@ -39,8 +41,11 @@ def _check_channels(path: str, wanted: set[str]) -> dict:
     """The message class of each topic to replay; a ConfigError naming the first one that is not a
     ROS 2 message this environment can publish (another encoding than CDR, e.g. an MCAP of JSON
     messages, or an unknown type)."""
-    classes = {}
-    for topic, (schema, schema_enc, msg_enc) in channel_encodings(path).items():
+    classes, encodings = {}, {}
+    for part in recording_files(path):
+        for topic, enc in channel_encodings(part).items():
+            encodings.setdefault(topic, enc)
+    for topic, (schema, schema_enc, msg_enc) in encodings.items():
         if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
             continue
         if msg_enc != "cdr" or (schema_enc and schema_enc != "ros2msg"):
@@ -63,6 +68,14 @@ def _check_channels(path: str, wanted: set[str]) -> dict:
     return classes
 
 
+def recorded_messages(path: str):
+    """(topic, schema, data, log time, publish time) of every message of the recording at
+    ``path`` in file order: a file, or each file of a split recording in turn (a file cut short
+    read up to its last complete chunk)."""
+    for part in recording_files(path):
+        yield from iter_raw(part, recover=True)
+
+
 class Replay(Node):
     NODE_NAME = "replay"
 
@@ -82,7 +95,7 @@ class Replay(Node):
         classes = _check_channels(p["file"], wanted)
         self.messages = []
         topics = {}
-        for topic, schema, data, _log, pub in iter_raw(p["file"], recover=True):
+        for topic, schema, data, _log, pub in recorded_messages(p["file"]):
             if wanted and topic not in wanted and topic.lstrip("/") not in wanted:
                 continue
             topics.setdefault(topic, schema)
