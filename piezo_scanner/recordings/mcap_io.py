@@ -664,6 +664,10 @@ class DamagedRecording(PiezoScannerError):
     metadata or the index of the file cannot be trusted, and the file is refused."""
 
 
+class CutShort(PiezoScannerError):
+    """A file whose writer stopped before it finished a chunk: no message to read."""
+
+
 class BadChunk(ValueError):
     """A chunk that cannot be read as written: CRC, header or records."""
 
@@ -967,7 +971,7 @@ def _linear_messages(fh, path: str, size: int, bad: list, keep: bool):
                 yield topic, schema, data, log, pub
         pos += 9 + length
     if n == 0:
-        raise PiezoScannerError(
+        raise CutShort(
             f"parameter 'FILE': {path} is cut short: its {size} bytes end before its first "
             f"complete message ({why}; accepted: an MCAP recording with at least one complete "
             "chunk)"

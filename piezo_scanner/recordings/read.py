@@ -15,7 +15,7 @@ from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_io import DamagedRecording, iter_raw, read_metadata
+from piezo_scanner.recordings.mcap_io import CutShort, DamagedRecording, iter_raw, read_metadata
 
 
 @dataclass
@@ -304,10 +304,19 @@ def load(path: str, recover: bool | None = None) -> Recording:
 
 def _messages(parts: list, damaged: list):
     """:func:`iter_raw` of each file of ``parts`` ((file, recover) each) in turn; the damaged
-    chunks of a recording of several files name their file ("file")."""
-    for part, recover in parts:
+    chunks of a recording of several files name their file ("file"). A split recording's last file
+    that its writer stopped before it finished a chunk holds nothing to read (mcap_io.CutShort);
+    the recording is refused only when no file holds a message."""
+    read = False
+    for i, (part, recover) in enumerate(parts):
         mark = len(damaged)
-        yield from iter_raw(part, recover=recover, damaged=damaged)
+        try:
+            for row in iter_raw(part, recover=recover, damaged=damaged):
+                read = True
+                yield row
+        except CutShort:
+            if not read or i < len(parts) - 1:
+                raise
         if len(parts) > 1:
             for entry in damaged[mark:]:
                 entry["file"] = os.path.basename(part)

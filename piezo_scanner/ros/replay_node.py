@@ -19,7 +19,7 @@ from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_io import channel_encodings, iter_raw
+from piezo_scanner.recordings.mcap_io import CutShort, channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, RCLError, declare_all
@@ -72,8 +72,13 @@ def recorded_messages(path: str):
     """(topic, schema, data, log time, publish time) of every message of the recording at
     ``path`` in file order: a file, or each file of a split recording in turn (a file cut short
     read up to its last complete chunk)."""
-    for part in recording_files(path):
-        yield from iter_raw(part, recover=True)
+    parts = recording_files(path)
+    for i, part in enumerate(parts):
+        try:
+            yield from iter_raw(part, recover=True)
+        except CutShort:  # a split recording's last file, its writer stopped before a chunk
+            if i == 0 or i < len(parts) - 1:
+                raise
 
 
 class Replay(Node):
