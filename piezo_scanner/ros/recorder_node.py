@@ -14,7 +14,9 @@ end. SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does t
 the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path,
 recover=True)``. It never overwrites a file unless ``force`` is set. Its topics are relative
 (``clock`` too): in the namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it
-records that graph.
+records that graph. With ``max_bag_duration_s`` (simulated time) or ``max_bag_size_mb`` the
+recording is split as rosbag2 splits a bag: a directory of files and metadata.yaml, each file with
+the recorder's metadata records so far (:mod:`piezo_scanner.recordings.bagset`).
 """
 
 from __future__ import annotations
