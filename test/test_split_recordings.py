@@ -414,3 +414,18 @@ def test_run_processes_split_by_size(tmp_path):
     assert np.array_equal(rec.drive[:, 0], np.arange(20000))
     m = _analyze(d)
     assert m["samples"] == 20000 and m["gaps"] == {"drive": [], "measurement": []}
+
+
+@pytest.mark.parametrize("value", ["-2.0", "nan"])
+def test_a_recorder_process_refuses_a_bad_split_limit_in_one_line(tmp_path, value):
+    pytest.importorskip("rclpy")
+    from piezo_scanner.ros.run_graph import recorder_command
+
+    path = tmp_path / "x.mcap"
+    cmd = recorder_command({"output": str(path)}) + ["-p", f"max_bag_size_mb:={value}"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(lines) == 1 and "parameter 'max_bag_size_mb'" in lines[0], r.stderr
+    assert "(accepted: [0, 1e+06]" in lines[0] and "Traceback" not in r.stderr
+    assert not os.listdir(tmp_path)

@@ -59,7 +59,7 @@ def set_dir(output: str) -> str:
     """The directory of the split recording of ``output`` (``DIR/NAME.mcap`` or ``DIR/NAME``):
     ``DIR/NAME``."""
     out = output.rstrip(os.sep) or output
-    return out[: -len(".mcap")] if out.endswith(".mcap") else out
+    return out[: -len(".mcap")] if out.lower().endswith(".mcap") else out
 
 
 def file_name(directory: str, index: int) -> str:
