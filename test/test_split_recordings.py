@@ -371,8 +371,8 @@ def _analyze(path) -> dict:
 
 def test_a_composed_run_split_by_duration_analyses_as_the_same_scan_unsplit(tmp_path):
     """`run --max-bag-duration-s 0.5` of a 2 s scan: 4 files, every sample once, the figures of
-    `analyze --json` those of the same scan recorded in one file (but the real-time factor, the
-    pace of each run)."""
+    `analyze --json` those of the same scan recorded in one file (but what the pace of each run
+    sets: the real-time factor, the count of messages sent by wall time)."""
     split, one = str(tmp_path / "split.mcap"), str(tmp_path / "one.mcap")
     scan = ["--duration", "2", "--quiet"]
     r = _run(["run", *scan, "--out", split, "--max-bag-duration-s", "0.5"])
@@ -391,9 +391,12 @@ def test_a_composed_run_split_by_duration_analyses_as_the_same_scan_unsplit(tmp_
     assert rec.duplicates["drive"] == rec.duplicates["measurement"] == 0
     a, b = _analyze(d), _analyze(one)
     assert a["samples"] == n and a["gaps"] == {"drive": [], "measurement": []}
-    for m in (a, b):
-        m.pop("real_time_factor")
-        m["messages"] = {t: c for t, c in m["messages"].items() if "diagnostics" not in t}
+    for m in (a, b):  # what the pace of each run sets: the wall-clock rate and the messages
+        m.pop("real_time_factor")  # sent every so much wall time (status, diagnostics)
+        m["messages"] = {
+            t: c for t, c in m["messages"].items() if t not in ("/status", "/diagnostics")
+        }
+    assert set(a["messages"]) >= {"/drive", "/measurement", "/reference", "/clock"}
     assert a == b
 
 
