@@ -346,8 +346,9 @@ def applied_drive(drive: np.ndarray, zero_driven: np.ndarray) -> np.ndarray:
 
 def named_senders(meta: dict) -> dict:
     """The loop's senders that the run named (its ``senders.*`` parameters, in the recorded
-    run_info: `run` sets them), by topic: {'drive': controller, 'measurement': plant, 'reference':
-    generator}; {} for a recording that names none."""
+    run_info: `run` sets them; else the recorder's own, as the launch file gives them), by topic:
+    {'drive': controller, 'measurement': plant, 'reference': generator}; {} for a recording that
+    names none."""
     info = meta.get("piezo_scanner.parameters", {}).get("run_info", {})
     if isinstance(info, str):
         try:
@@ -355,6 +356,8 @@ def named_senders(meta: dict) -> dict:
         except ValueError:
             info = {}
     ov = info.get("overrides") if isinstance(info, dict) else None
+    if not isinstance(ov, dict) or not any(k.startswith("senders.") for k in ov):
+        ov = meta.get("piezo_scanner.recording", {}).get("senders")  # the recorder's own
     if not isinstance(ov, dict):
         return {}
     roles = {"drive": "controller", "measurement": "plant", "reference": "generator"}

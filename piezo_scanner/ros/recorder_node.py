@@ -468,6 +468,12 @@ class Recorder(BatchedListener, Node):
             "package_version": __version__,
             "log_time": LOG_TIME_TEXT[self.params["log_time"]],
             "publish_time": "simulated time of the sample (its stamp), ns",
+            # the loop's senders it was given (senders.*): the reader keeps to them
+            "senders": {
+                k: int(self.params[k])
+                for k in ("senders.plant_id", "senders.controller_id", "senders.generator_id")
+                if int(self.params[k])
+            },
         }
 
     def _run_info(self) -> str:
