@@ -161,3 +161,20 @@ class InProcess:
         for ex in self.executors:
             ex.shutdown()
         self.ctx.try_shutdown()
+
+
+def mcap_contents(src: str):
+    """(summary, rows, metadata) of an MCAP file as the mcap package reads it: rows (topic, data,
+    log time, publish time, sequence) in file order, metadata [(name, record)]."""
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        rows = [
+            (ch.topic, msg.data, msg.log_time, msg.publish_time, msg.sequence)
+            for _, ch, msg in reader.iter_messages(log_time_order=False)
+        ]
+        fh.seek(0)
+        meta = [(m.name, dict(m.metadata)) for m in make_reader(fh).iter_metadata()]
+    return summary, rows, meta

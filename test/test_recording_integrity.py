@@ -27,19 +27,14 @@ BAG = "bags/pvpf.mcap"
 ROGUE = 0xBAD5EED  # a well-formed rogue's sender_id
 
 
+from common import mcap_contents  # noqa: E402
+
+
 def copy_recording(src: str, dst: str, edit=None, chunk_size: int = 1 << 20) -> None:
     """Copy ``src`` through McapWriter: the same topics, types, QoS, messages (in file order) and
     metadata; ``edit(topic, data)`` returns the list of payloads to write in place of each message
     (at its log and publish time)."""
-    with open(src, "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        rows = [
-            (ch.topic, msg.data, msg.log_time, msg.publish_time, msg.sequence)
-            for _, ch, msg in reader.iter_messages(log_time_order=False)
-        ]
-        fh.seek(0)
-        meta = [(m.name, dict(m.metadata)) for m in make_reader(fh).iter_metadata()]
+    summary, rows, meta = mcap_contents(src)
     w = McapWriter(dst, chunk_size=chunk_size, force=True)
     cids = {}
     for ch in summary.channels.values():

@@ -158,6 +158,25 @@ def _run(args, timeout=240):
     return r, time.monotonic() - t0
 
 
+def _popen_run(*args, merge_stderr=False):
+    """`piezo-scanner run --config voltage ARGS` in a process of its own, its output piped."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "piezo_scanner.app.cli", "run", "--config", PARAMS, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT if merge_stderr else subprocess.PIPE,
+        text=True,
+    )
+
+
+def _node_process(run, module: str) -> int:
+    """The pid of the node process of ``run`` whose command line names ``module``."""
+    from common import children_of
+
+    pids = [p for p in children_of(run.pid) if module in open(f"/proc/{p}/cmdline").read()]
+    assert len(pids) == 1, pids
+    return pids[0]
+
+
 def _offline(duration):
     from piezo_scanner.app.cli import _scan_spec, build_parser
     from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -233,30 +252,12 @@ def test_a_stalled_controller_ends_with_its_zero_drives_named_not_a_wait(tmp_pat
     the samples driven zero, and its figures are analyze's; the recording's drives of those samples
     are 0, what the plant applied."""
     pytest.importorskip("rclpy")
-    from common import Lines, children_of, wait_for
+    from common import Lines, wait_for
 
     from piezo_scanner.recordings.read import load
 
     out = str(tmp_path / "stall.mcap")
-    run = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.app.cli",
-            "run",
-            "--config",
-            PARAMS,
-            "--processes",
-            "--duration",
-            "1.0",
-            "--out",
-            out,
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    run = _popen_run("--processes", "--duration", "1.0", "--out", out, "--json")
     err = Lines(run.stderr)
     try:
         wait_for(
@@ -264,15 +265,10 @@ def test_a_stalled_controller_ends_with_its_zero_drives_named_not_a_wait(tmp_pat
             120,
             "the loop's first samples",
         )
-        ctrl = [
-            pid
-            for pid in children_of(run.pid)
-            if "pvpf_controller" in open(f"/proc/{pid}/cmdline").read()
-        ]
-        assert len(ctrl) == 1, ctrl
-        os.kill(ctrl[0], signal.SIGSTOP)
+        ctrl = _node_process(run, "pvpf_controller")
+        os.kill(ctrl, signal.SIGSTOP)
         time.sleep(3.0)
-        os.kill(ctrl[0], signal.SIGCONT)
+        os.kill(ctrl, signal.SIGCONT)
         stdout, _ = run.communicate(timeout=180)
     finally:
         if run.poll() is None:
@@ -304,25 +300,9 @@ def test_run_time_changes_give_run_the_figures_and_regimes_of_analyze(tmp_path, 
 
     out = str(tmp_path / "changes.mcap")
     extra = ["--processes"] if mode == "processes" else []
-    run = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.app.cli",
-            "run",
-            "--config",
-            PARAMS,
-            *extra,
-            "--duration",
-            "1.5" if mode == "processes" else "12",  # composed: 5 s or more of wall time
-            "--out",
-            out,
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    # composed: 5 s or more of wall time
+    seconds = "1.5" if mode == "processes" else "12"
+    run = _popen_run(*extra, "--duration", seconds, "--out", out, "--json", merge_stderr=True)
     lines = Lines(run.stdout)
     t = ParamSetter()
     try:
@@ -363,29 +343,12 @@ def test_exit_3_counts_what_the_recording_holds(tmp_path):
     pytest.importorskip("rclpy")
     import re
 
-    from common import Lines, children_of, wait_for
+    from common import Lines, wait_for
 
     from piezo_scanner.recordings.read import load
 
     out = str(tmp_path / "cut.mcap")
-    run = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "piezo_scanner.app.cli",
-            "run",
-            "--config",
-            PARAMS,
-            "--processes",
-            "--duration",
-            "1.0",
-            "--out",
-            out,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    run = _popen_run("--processes", "--duration", "1.0", "--out", out)
     err = Lines(run.stderr)
     try:
         wait_for(
@@ -394,11 +357,7 @@ def test_exit_3_counts_what_the_recording_holds(tmp_path):
             120,
             "12000 samples",
         )
-        rec = [
-            p for p in children_of(run.pid) if "recorder_node" in open(f"/proc/{p}/cmdline").read()
-        ]
-        assert len(rec) == 1, rec
-        os.kill(rec[0], signal.SIGKILL)
+        os.kill(_node_process(run, "recorder_node"), signal.SIGKILL)
         run.wait(timeout=180)
         stdout = run.stdout.read()
     finally:

@@ -25,19 +25,14 @@ EXAMPLE = "bags/pvpf.mcap"  # 5000 samples, 0.25 s simulated
 MEASUREMENT = "piezo_scanner_msgs/msg/Measurement"
 
 
+from common import mcap_contents  # noqa: E402
+
+
 def resplit(src: str, out: str, chunk_size: int = 1 << 20, **limits) -> SplitWriter:
     """``src`` written again through a SplitWriter: the same topics (drive and measurement on the
     timeline), messages (in file order, at their log and publish times) and metadata records (into
     every file)."""
-    with open(src, "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        rows = [
-            (ch.topic, msg.data, msg.log_time, msg.publish_time, msg.sequence)
-            for _, ch, msg in reader.iter_messages(log_time_order=False)
-        ]
-        fh.seek(0)
-        meta = [(m.name, dict(m.metadata)) for m in make_reader(fh).iter_metadata()]
+    summary, rows, meta = mcap_contents(src)
     meta = [(n, m) for n, m in meta if n != "rosbag2"]  # (each file gets its own)
 
     def records(writer):
