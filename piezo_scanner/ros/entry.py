@@ -39,6 +39,14 @@ def raster_generator():
 
 
 def recorder():
+    import sys
+
+    from piezo_scanner.ros.early_checks import recorder_refusal
+
+    line = recorder_refusal(sys.argv[1:])
+    if line is not None:  # before rclpy and numpy are in: ros2 launch ends at once
+        print(f"recorder: error: {line}", file=sys.stderr, flush=True)
+        sys.exit(2)
     run("recorder")
 
 
