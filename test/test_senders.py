@@ -410,3 +410,45 @@ def test_two_composed_graphs_in_one_namespace_each_give_their_own_samples(tmp_pa
         ran, read = _last_json(results[amp][0]), _analyze(out)
         for key in FIGURES:
             assert ran["tracking"][key] == read["tracking"][key], (amp, key)
+
+
+@pytest.mark.slow
+def test_a_recording_replayed_into_a_running_graph_changes_none_of_its_samples(tmp_path):
+    """`piezo-scanner replay --loop` of an example recording (its drives, measurements, reference
+    blocks, statuses and /clock, at their recorded pace) into the same namespace while a composed
+    run scans: the run follows its own senders and its own plant's clock, gives the offline
+    samples bit for bit, and prints analyze's figures of its recording."""
+    pytest.importorskip("rclpy")
+    from piezo_scanner.recordings.read import load
+
+    replay = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "piezo_scanner.app.cli",
+            "replay",
+            os.path.join(ROOT, "bags", "open_loop.mcap"),
+            "--loop",
+            "--wait-for",
+            "0",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(3.0)  # replaying, discovered
+        out = str(tmp_path / "scan.mcap")
+        r, _ = _run(["--duration", "3", "--out", out, "--json", "--quiet"])
+    finally:
+        replay.kill()
+        replay.wait()
+    assert r.returncode == 0, r.stderr[-3000:]
+    off = _offline(3.0)
+    rec = load(out)
+    assert np.array_equal(rec.drive[:, 1:], off.u) and np.array_equal(
+        rec.measurement[:, 3:5], off.d
+    )
+    assert rec.foreign["drive"] > 0 and rec.foreign["measurement"] > 0  # the replay was heard
+    ran, read = _last_json(r.stdout), _analyze(out)
+    for key in FIGURES:
+        assert ran["tracking"][key] == read["tracking"][key], key
