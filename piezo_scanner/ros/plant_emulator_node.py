@@ -206,9 +206,15 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _publish(self, m, u) -> None:
         sample = m[0]
         sec, ns = self._stamp(sample)
-        self.publish_sample(
+        sent = self.publish_sample(
             wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
         )
+        if not sent:
+            # refused (a subscriber that does not acknowledge, e.g. a killed recorder until its
+            # lease ends): no controller could answer a measurement that did not go out, so the
+            # timeout starts again from now; the retransmission sends this one again. Driving zero
+            # meanwhile would step past a measurement nobody got, a hole in every record
+            self.side.last_progress = time.monotonic()
         if u is None:  # a retransmission
             return
         if sample % self.clock_every == 0 or self.side.finished or sample == self.side.joined_at:
