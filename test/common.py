@@ -178,3 +178,12 @@ def mcap_contents(src: str):
         fh.seek(0)
         meta = [(m.name, dict(m.metadata)) for m in make_reader(fh).iter_metadata()]
     return summary, rows, meta
+
+
+def cmdline(pid: int) -> str:
+    """The command line of process ``pid``, its arguments joined by spaces ('' once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""

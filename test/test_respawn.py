@@ -12,24 +12,13 @@ import sys
 
 import pytest
 
-from common import Lines, alive, children_of, wait_for
+from common import Lines, alive, children_of, cmdline, wait_for
+from piezo_scanner.ros.run_graph import NODE_MODULES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DURATION_S = 0.75  # 15,000 samples
 KILL_AT = 2500  # samples collected before the kill
-MODULES = {
-    "plant_emulator": "piezo_scanner.ros.plant_emulator_node",
-    "pvpf_controller": "piezo_scanner.ros.pvpf_controller_node",
-    "raster_generator": "piezo_scanner.ros.raster_generator_node",
-}
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return fh.read().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
+MODULES = NODE_MODULES  # the loop nodes' modules, as run --processes starts them
 
 
 def _left_in(directory) -> list[int]:
@@ -76,7 +65,7 @@ def _run_and_kill(tmp_path, node: str, *extra):
         )
         assert p.poll() is None, err.text
         graph = children_of(p.pid)
-        (victim,) = [pid for pid in graph if MODULES[node] in _cmdline(pid)]
+        (victim,) = [pid for pid in graph if MODULES[node] in cmdline(pid)]
         os.kill(victim, signal.SIGKILL)
         p.wait(timeout=300)
     finally:

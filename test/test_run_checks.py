@@ -8,18 +8,10 @@ import signal
 
 import pytest
 
-from common import children_of, wait_for
+from common import children_of, cmdline, wait_for
 from test_processes import Run
 
 pytest.importorskip("rclpy")
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return fh.read().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
 
 
 @pytest.mark.slow
@@ -34,8 +26,8 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
         wait_for(lambda: run.samples >= 4000 or run.p.poll() is not None, 120, "the loop to run")
         assert run.p.poll() is None, "".join(run.err)
         kids = children_of(run.p.pid)
-        rec = [k for k in kids if "recorder_node" in _cmdline(k)]
-        assert len(rec) == 1, [_cmdline(k) for k in kids]
+        rec = [k for k in kids if "recorder_node" in cmdline(k)]
+        assert len(rec) == 1, [cmdline(k) for k in kids]
         os.kill(rec[0], sig)
         assert run.p.wait(timeout=180) == 3, "".join(run.err[-5:])
         text = "".join(run.err)

@@ -170,9 +170,9 @@ def _popen_run(*args, merge_stderr=False):
 
 def _node_process(run, module: str) -> int:
     """The pid of the node process of ``run`` whose command line names ``module``."""
-    from common import children_of
+    from common import children_of, cmdline
 
-    pids = [p for p in children_of(run.pid) if module in open(f"/proc/{p}/cmdline").read()]
+    pids = [p for p in children_of(run.pid) if module in cmdline(p)]
     assert len(pids) == 1, pids
     return pids[0]
 

@@ -106,13 +106,7 @@ class Recording:
     def run_info(self) -> dict:
         """How the run was made (mode, overrides, ...), as the recorder stored it; {} if it did
         not."""
-        info = self.metadata.get("piezo_scanner.parameters", {}).get("run_info", "")
-        if isinstance(info, str):  # (metadata values are decoded from JSON where they can be)
-            try:
-                info = json.loads(info) if info else {}
-            except ValueError:
-                info = {}
-        return info if isinstance(info, dict) else {}
+        return run_info_of(self.metadata)
 
     @property
     def rate_hz(self) -> float:
@@ -344,18 +338,24 @@ def applied_drive(drive: np.ndarray, zero_driven: np.ndarray) -> np.ndarray:
     return out[np.argsort(out[:, 0], kind="stable")]
 
 
+def run_info_of(meta: dict) -> dict:
+    """How the run was made (mode, overrides, ...), from a recording's metadata records as the
+    recorder stored it; {} if it did not."""
+    info = meta.get("piezo_scanner.parameters", {}).get("run_info", "")
+    if isinstance(info, str):  # (metadata values are decoded from JSON where they can be)
+        try:
+            info = json.loads(info) if info else {}
+        except ValueError:
+            info = {}
+    return info if isinstance(info, dict) else {}
+
+
 def named_senders(meta: dict) -> dict:
     """The loop's senders that the run named (its ``senders.*`` parameters, in the recorded
     run_info: `run` sets them; else the recorder's own, as the launch file gives them), by topic:
     {'drive': controller, 'measurement': plant, 'reference': generator}; {} for a recording that
     names none."""
-    info = meta.get("piezo_scanner.parameters", {}).get("run_info", {})
-    if isinstance(info, str):
-        try:
-            info = json.loads(info) if info else {}
-        except ValueError:
-            info = {}
-    ov = info.get("overrides") if isinstance(info, dict) else None
+    ov = run_info_of(meta).get("overrides")
     if not isinstance(ov, dict) or not any(k.startswith("senders.") for k in ov):
         ov = meta.get("piezo_scanner.recording", {}).get("senders")  # the recorder's own
     if not isinstance(ov, dict):

@@ -153,12 +153,8 @@ class PlantEmulator(LoopNodeMixin, Node):
         except ValueError:
             self.malformed += 1
             return
-        taken = self.side.on_reference(
-            msg.start_sample, len(msg.x), msg.last, msg.sender_id or None
-        )
-        if self.side.events:
-            self._log_events()
-        if taken and msg.last and self.side.finished:  # the end is behind the loop: say so now
+        self.side.on_reference(msg.start_sample, len(msg.x), msg.last, msg.sender_id or None)
+        if self.side.events:  # a rejected block's fault, or the end already behind the loop
             self._log_events()
 
     def on_drive_bytes(self, data: bytes) -> None:

@@ -157,22 +157,14 @@ class Collector:
 
     def gaps(self) -> dict:
         """{'drive': [[a, b], ...], 'measurement': [...]}: the runs of samples, up to the last
-        measured one, that no message of that topic came for (a controller gone: the plant drove
-        them with zero and no drive was sent)."""
+        measured one, that no message of that topic came for (neither a drive nor the plant's
+        zero_drive)."""
         seen = np.flatnonzero(~np.isnan(self.V[:, 0]))
         end = int(seen[-1]) + 1 if seen.size else 0
         return {
-            topic: _runs(np.flatnonzero(np.isnan(a[:end, 0])))
+            topic: runs_of(np.flatnonzero(np.isnan(a[:end, 0])))
             for topic, a in (("drive", self.u), ("measurement", self.V))
         }
-
-
-def _runs(k: np.ndarray) -> list[list[int]]:
-    """Sorted indices as [[first, last], ...] of consecutive runs."""
-    if k.size == 0:
-        return []
-    cut = np.flatnonzero(np.diff(k) > 1)
-    return [[int(a), int(b)] for a, b in zip(k[np.r_[0, cut + 1]], k[np.r_[cut, k.size - 1]])]
 
 
 # a row of Collector.rows, its drive part and its measurement part (native float64, as numpy's)
@@ -644,8 +636,9 @@ def run_processes(
     :class:`piezo_scanner.core.errors.NodeDied` (naming it and how it ended); with ``respawn`` it
     is started again with the same command, and the loop resumes with it (docs/faults.md). The
     run ends once every sample has its drive and its measurement, or once plant and controller
-    have both finished (exit 0) and ``END_GRACE_S`` has passed: the samples the loop never sent
-    (the plant's zero drives while a controller was gone) are the run's ``loop_gaps``.
+    have both finished (exit 0) and ``END_GRACE_S`` has passed. The samples the plant drove zero
+    (``zero_drive``) are its ``zero_driven``; those no message at all came for are its
+    ``loop_gaps``.
     """
     from rclpy.node import Node
 
