@@ -91,8 +91,9 @@ def bench_sim(repeats: int = 5) -> dict:
 def _own_domain() -> None:
     """This benchmark's graphs talk on a ROS domain of their own, on this host only (unless the
     caller chose)."""
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from piezo_scanner.ros.domains import own_domain
+
+    own_domain()
 
 
 def _loop_spec(seconds: float):

@@ -89,8 +89,9 @@ def _free_port() -> int:
 def live_cost(repeats: int = 5, seconds: float = 1.0, rows=ROWS) -> dict:
     """The loop's real-time factor of the main job per row of ROWS: ``runs`` and their ``rtf``
     median; ``cost_pct``: how much slower than the row without the live view, %."""
-    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from piezo_scanner.ros.domains import own_domain
+
+    own_domain()
     from piezo_scanner.instrument.simulator import ScanSpec
     from piezo_scanner.ros.run_graph import run_composed
 

@@ -4,6 +4,8 @@ import os
 
 import pytest
 
+from piezo_scanner.ros.domains import own_domain
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -12,10 +14,9 @@ def _at_checkout_top(monkeypatch):
     monkeypatch.chdir(ROOT)
 
 
-# Each test session talks on its own ROS domain, on this host only, so that parallel runs
-# (another checkout's CI, a developer's graph) never hear each other.
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# Each test session talks on a ROS domain that it alone has claimed, on this host only, so that
+# parallel runs (another checkout's CI, a developer's graph, a second suite) never hear each other.
+own_domain()
 
 
 @pytest.fixture

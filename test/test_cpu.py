@@ -67,12 +67,29 @@ def test_off_opens_nothing_and_a_refusal_is_reported_not_raised(tmp_path):
 
 
 @needs_device
+def _holders() -> set[int]:
+    """The processes that have /dev/cpu_dma_latency open (a request lasts while its file is
+    open; the value in force is the lowest of all the open requests, machine-wide)."""
+    pids = set()
+    for fd in glob.glob("/proc/[0-9]*/fd/*"):
+        try:
+            if os.readlink(fd) == "/dev/cpu_dma_latency":
+                pids.add(int(fd.split("/")[2]))
+        except OSError:  # gone, or not ours to read
+            pass
+    return pids
+
+
+@needs_device
 def test_the_kernel_grants_the_request_while_it_is_held_and_drops_it_after():
-    before = in_force()
     with CpuLatencyRequest(0) as req:
-        assert req.active
+        assert req.active and os.getpid() in _holders()
         assert in_force() == 0
-    assert in_force() == before
+    assert os.getpid() not in _holders()
+    if not _holders():  # nobody else asks (another suite or graph on this machine may)
+        value = in_force()
+        if not _holders():
+            assert value == NO_REQUEST_US
 
 
 def _halting_usage():
@@ -101,7 +118,7 @@ def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
         time.sleep(0.3)  # mostly idle: without the request the CPUs would halt hundreds of times
         n1 = _halting_usage()
     assert n1 == n0
-    if in_force() == NO_REQUEST_US:  # nobody else asks: now they halt again
+    if not _holders() and in_force() == NO_REQUEST_US:  # nobody else asks: now they halt again
         time.sleep(0.3)
         assert _halting_usage() > n1
 

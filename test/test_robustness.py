@@ -11,6 +11,8 @@ import pytest
 
 from common import Lines, wait_for
 
+from piezo_scanner.ros.domains import claim_domain
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # A node process whose construction hangs in C code that keeps the GIL (a self-deadlocked pthread
@@ -358,7 +360,7 @@ def test_replay_waits_for_a_listener_says_so_and_gives_up_in_one_line(tmp_path):
     """No subscriber at all: `replay` publishes nothing, logs what it waits for, and after
     --wait-timeout ends in one line naming --wait-for (exit 2)."""
     bag = os.path.join(ROOT, "bags", "open_loop_sweep.mcap")
-    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))  # a domain of its own
+    env = dict(os.environ, ROS_DOMAIN_ID=str(claim_domain()))  # a domain of its own
     r = subprocess.run(
         [sys.executable, "-m", "piezo_scanner.app.cli", "replay", bag, "--wait-timeout", "3"],
         capture_output=True,
