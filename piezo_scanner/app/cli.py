@@ -532,6 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.set_defaults(func=cmd_report)
 
     _add_image_cli(sub)
+    from piezo_scanner.app.sweep_cli import add_sweep_parser
+
+    add_sweep_parser(sub)
 
     h = sub.add_parser(
         "plot-hysteresis", help="voltage against charge drive, closed loop, like Figs. 18-19"

@@ -1,0 +1,114 @@
+"""The figures and the table of a tracking-error sweep (:mod:`piezo_scanner.instrument.sweep`):
+error against line rate at the nominal mass, error against resonance shift at one line rate, and
+the laws side by side (damping, line rate at 1 % error, largest tolerated shift)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from piezo_scanner.app.plots import save_figure  # noqa: E402
+from piezo_scanner.instrument.sweep import bound_text, select  # noqa: E402
+
+STYLES = {"none": "-", "open-loop": ":", "closed-loop": "--"}
+LABELS = {"e_max_pct": "e_max (% of range)", "e_rms_pct": "e_rms (% of range)"}
+
+
+def _law_name(law: str) -> str:
+    return law.rpartition(":")[2] if ":" in law else law
+
+
+def _series(rows, law, ff, x, **where):
+    pts = sorted(
+        (r[x], r["e_max_pct"], r["e_rms_pct"])
+        for r in select(rows, law=law, feedforward=ff, **where)
+        if r["e_max_pct"] is not None
+    )
+    return [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts]
+
+
+def _panels(title: str):
+    fig, ax = plt.subplots(1, 2, figsize=(9.5, 3.8), squeeze=False)
+    fig.suptitle(title, fontsize=9)
+    return fig, ax[0]
+
+
+def plot_error_vs_line_rate(
+    path: str, rows: list[dict], threshold_pct: float = 1.0, perturb: float = 1.0, dpi: int = 80
+) -> str:
+    """e_max and e_rms (% of range) against the line rate (Hz), log-log, per law (colour) and
+    feed-forward (line style), at the mass ``perturb``; the threshold dotted."""
+    laws = list(dict.fromkeys(r["law"] for r in rows))
+    ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
+    fig, ax = _panels(f"tracking error against line rate, resonance x{perturb:g} (30 V triangle)")
+    for i, law in enumerate(laws):
+        for ff in ffs:
+            f, emax, erms = _series(rows, law, ff, "line_rate_hz", perturb=perturb)
+            if not f:
+                continue
+            kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
+            ax[0].loglog(f, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
+            ax[1].loglog(f, erms, **kw)
+    for a, metric in zip(ax, ("e_max_pct", "e_rms_pct")):
+        a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
+        a.set_xlabel("line rate (Hz)")
+        a.set_ylabel(LABELS[metric])
+        a.grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=7, ncol=2)
+    return save_figure(fig, path, dpi=dpi)
+
+
+def plot_error_vs_shift(
+    path: str, rows: list[dict], line_rate_hz: float, threshold_pct: float = 1.0, dpi: int = 80
+) -> str:
+    """e_max and e_rms (% of range) against the resonance shift (% of the resonance frequency:
+    the added mass) at ``line_rate_hz``, per law and feed-forward."""
+    laws = list(dict.fromkeys(r["law"] for r in rows))
+    ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
+    fig, ax = _panels(f"tracking error against resonance shift (added mass), {line_rate_hz:g} Hz")
+    for i, law in enumerate(laws):
+        for ff in ffs:
+            s, emax, erms = _series(rows, law, ff, "shift_pct", line_rate_hz=line_rate_hz)
+            if not s:
+                continue
+            kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
+            ax[0].semilogy(s, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
+            ax[1].semilogy(s, erms, **kw)
+    for a, metric in zip(ax, ("e_max_pct", "e_rms_pct")):
+        a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
+        a.set_xlabel("resonance shift (% lower: 5 = the paper's x0.95)")
+        a.set_ylabel(LABELS[metric])
+        a.grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=7, ncol=2)
+    return save_figure(fig, path, dpi=dpi)
+
+
+def _rate(v: dict) -> str:
+    return "n/a" if v["hz"] is None else bound_text(v["hz"], v["bound"], "Hz")
+
+
+def laws_markdown(table: list[dict]) -> str:
+    """The laws side by side (:func:`piezo_scanner.instrument.sweep.laws_table`) as a markdown
+    table: one row per law and feed-forward."""
+    if not table:
+        return ""
+    t0 = table[0]
+    thr, metric, at = t0["threshold_pct"], t0["metric"].replace("_pct", ""), t0["at_line_rate_hz"]
+    lines = [
+        f"| law | feed-forward | damping (dB) | line rate at {metric} = {thr:g} % | the same at "
+        f"x0.95 | largest tolerated shift at {at:g} Hz |",
+        "|---|---|---|---|---|---|",
+    ]
+    for e in table:
+        damp = "n/a" if e["damping_db"] is None else f"{e['damping_db']:.1f}"
+        for ff in (k for k, v in e.items() if isinstance(v, dict)):
+            v = e[ff]
+            lr, lr95 = v["line_rate_at_threshold"], v["line_rate_at_threshold_x0.95"]
+            sh = v["largest_tolerated_shift"]
+            lines.append(
+                f"| {_law_name(e['law'])} | {ff} | {damp} | {_rate(lr)} | {_rate(lr95)} | "
+                f"{bound_text(sh['shift_pct'], sh['bound'], '%')} |"
+            )
+    return "\n".join(lines)
