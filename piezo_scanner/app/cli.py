@@ -529,6 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp2.add_argument(
         "--force", action="store_true", help="write into --out even if it holds a report"
     )
+    rp2.add_argument("--sweep", metavar="CSV", help="the sweep's figures from this sweep.csv")
     rp2.set_defaults(func=cmd_report)
 
     _add_image_cli(sub)
@@ -1467,7 +1468,8 @@ def cmd_report(args) -> int:
             ("--charge-config", args.charge_config),
         )
     ]
-    rep = make_report(args.out, Settings(short=args.short, offline=args.offline), *paths)
+    settings = Settings(short=args.short, offline=args.offline, sweep_results=args.sweep or "")
+    rep = make_report(args.out, settings, *paths)
     for figs, paper, ours in rep.rows:
         print(f"  Figs. {figs}: {ours}")
     print(f"report: {os.path.join(args.out, 'report.md')} ({rep.runs} runs, {rep.samples} samples)")

@@ -51,6 +51,7 @@ FIGURES = {
         "fig28_tracking_charge.png",
     ),
     "images": ("afm_images.png",),
+    "sweep": ("sweep_error_vs_line_rate.png", "sweep_error_vs_shift.png"),
 }
 
 
@@ -66,6 +67,16 @@ class Settings:
     amplitude_V: float = 30.0
     frequency_hz: float = 40.0
     charge_amplitude_uC: float = 95.0  # Fig. 28
+    # the results CSV of `piezo-scanner sweep` to take the sweep's figures from ('': run the sweep)
+    sweep_results: str = ""
+
+    @property
+    def sweep_grid(self) -> dict:
+        """The tracking-error sweep's grid (:class:`piezo_scanner.instrument.sweep.SweepGrid`):
+        3 line rates and 3 masses when short, else the full default grid."""
+        if self.short:
+            return dict(line_rates_hz=(10.0, 40.0, 160.0), perturbs=(1.0, 0.95, 0.9), periods=2)
+        return {}
 
     @property
     def period_samples(self) -> int:
@@ -103,6 +114,7 @@ class Report:
     samples: int = 0
     interrupted: bool = False
     t0: float = field(default_factory=time.monotonic)
+    sections: list = field(default_factory=list)  # markdown after the table of rows
 
     def path(self, name: str) -> str:
         """The path of the file ``name`` in the report's directory."""
@@ -613,6 +625,55 @@ def _images(rep: Report, run: Runner) -> None:
     )
 
 
+def _tracking_sweep(rep: Report, run: Runner) -> None:
+    """The tracking-error sweep (:mod:`piezo_scanner.instrument.sweep`, offline runs over this
+    machine's cores, or the rows of ``settings.sweep_results``): its two figures and the laws side
+    by side."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from piezo_scanner.app import sweep_report
+    from piezo_scanner.app.sweep_cli import Progress, cores
+    from piezo_scanner.core.config import load_params
+    from piezo_scanner.instrument import sweep
+
+    s, cfg = rep.settings, run.cfgs["voltage"]
+    if s.sweep_results:
+        rows = sweep.read_results(s.sweep_results)
+    else:
+        grid = sweep.SweepGrid(load_params(run.configs["voltage"]), **s.sweep_grid)
+        with ProcessPoolExecutor(max_workers=cores()) as pool:
+            rows = sweep.run_sweep(
+                grid, pool, rep.path("sweep.csv"), Progress() if run.progress else None
+            )
+        rep.runs += len(rows)
+        rep.samples += sum(r["samples"] for r in rows)
+    table = sweep.laws_table(rows, cfg)
+    at = table[0]["at_line_rate_hz"]
+    f = FIGURES["sweep"]
+    sweep_report.plot_error_vs_line_rate(rep.path(f[0]), rows)
+    sweep_report.plot_error_vs_shift(rep.path(f[1]), rows, at)
+    rep.numbers["sweep"] = {"cells": len(rows), "laws": table}
+    rep.sections.append(
+        f"## The laws side by side ({len(rows)} offline cells, docs/sweep.md)\n\n"
+        + sweep_report.laws_markdown(table)
+    )
+
+    def text(e):
+        v = e.get("closed-loop") or next(x for x in e.values() if isinstance(x, dict))
+        lr, sh = v["line_rate_at_threshold"], v["largest_tolerated_shift"]
+        return (
+            f"{e['law']}: {sweep.bound_text(lr['hz'], lr['bound'], 'Hz')}, shift "
+            f"{sweep.bound_text(sh['shift_pct'], sh['bound'], '%')}"
+        )
+
+    rep.claim(
+        "(beyond the paper)",
+        "tracking error against line rate and resonance shift: the line rate at 1 % e_max and the "
+        f"largest resonance shift under 1 % at {at:g} Hz, with the shaping",
+        "; ".join(text(e) for e in table),
+    )
+
+
 def _nm(v) -> str:
     return "n/a" if v is None else f"{v:.1f} nm"
 
@@ -650,6 +711,8 @@ def write_markdown(rep: Report) -> str:
         "are our assumptions (see `config/voltage.yaml`); the paper gives no fits for them.",
         "",
     ]
+    for text in rep.sections:
+        lines += [text, ""]
     for group, names in FIGURES.items():
         lines.append(f"## {group}")
         lines += [f"![{n}]({n})" for n in names]
@@ -685,7 +748,7 @@ def make_report(
     run = Runner(rep, {"voltage": voltage, "charge": charge}, progress)
     _marks[:] = [SHORT_NOTE] if settings.short else []
     try:
-        for step in (_voltage, _hysteresis, _charge, _images):
+        for step in (_voltage, _hysteresis, _charge, _images, _tracking_sweep):
             step(rep, run)
     except KeyboardInterrupt:
         # Ctrl-C: keep what is done (figures, numbers), say so, and let the caller exit 130

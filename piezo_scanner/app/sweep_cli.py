@@ -188,8 +188,11 @@ def executor_for(args):
 
 
 def _close(things) -> None:
+    """Shut a process pool down, close a dask client and the local cluster it started."""
+    from concurrent.futures import Executor
+
     for t in things or ():
-        if hasattr(t, "shutdown"):
+        if isinstance(t, Executor):
             t.shutdown(wait=True, cancel_futures=True)
         else:
             t.close()

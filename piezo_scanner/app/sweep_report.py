@@ -30,9 +30,18 @@ def _series(rows, law, ff, x, **where):
 
 
 def _panels(title: str):
-    fig, ax = plt.subplots(1, 2, figsize=(9.5, 3.8), squeeze=False)
+    """Two panels (e_max, e_rms) and a third, blank, for the legend."""
+    fig, ax = plt.subplots(
+        1, 3, figsize=(11, 3.8), squeeze=False, gridspec_kw={"width_ratios": [1, 1, 0.42]}
+    )
     fig.suptitle(title, fontsize=9)
+    ax[0, 2].axis("off")
     return fig, ax[0]
+
+
+def _legend(ax) -> None:
+    handles, labels = ax[0].get_legend_handles_labels()
+    ax[2].legend(handles, labels, loc="center left", fontsize=7, frameon=False)
 
 
 def plot_error_vs_line_rate(
@@ -42,7 +51,7 @@ def plot_error_vs_line_rate(
     feed-forward (line style), at the mass ``perturb``; the threshold dotted."""
     laws = list(dict.fromkeys(r["law"] for r in rows))
     ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
-    fig, ax = _panels(f"tracking error against line rate, resonance x{perturb:g} (30 V triangle)")
+    fig, ax = _panels(f"tracking error against line rate, resonance x{perturb:g}")
     for i, law in enumerate(laws):
         for ff in ffs:
             f, emax, erms = _series(rows, law, ff, "line_rate_hz", perturb=perturb)
@@ -51,12 +60,12 @@ def plot_error_vs_line_rate(
             kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
             ax[0].loglog(f, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
             ax[1].loglog(f, erms, **kw)
-    for a, metric in zip(ax, ("e_max_pct", "e_rms_pct")):
+    for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
         a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
         a.set_xlabel("line rate (Hz)")
         a.set_ylabel(LABELS[metric])
         a.grid(True, which="both", alpha=0.3)
-    ax[0].legend(fontsize=7, ncol=2)
+    _legend(ax)
     return save_figure(fig, path, dpi=dpi)
 
 
@@ -76,12 +85,12 @@ def plot_error_vs_shift(
             kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
             ax[0].semilogy(s, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
             ax[1].semilogy(s, erms, **kw)
-    for a, metric in zip(ax, ("e_max_pct", "e_rms_pct")):
+    for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
         a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
         a.set_xlabel("resonance shift (% lower: 5 = the paper's x0.95)")
         a.set_ylabel(LABELS[metric])
         a.grid(True, which="both", alpha=0.3)
-    ax[0].legend(fontsize=7, ncol=2)
+    _legend(ax)
     return save_figure(fig, path, dpi=dpi)
 
 
