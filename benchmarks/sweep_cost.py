@@ -3,7 +3,10 @@ the same cell stepped sample by sample (`run_cell`'s scan with simulate's method
 'stepped'), alternated run by run, medians; and with ``--full`` the whole default sweep (864
 cells) from a process pool and from a local dask cluster, one after the other.
 
-    python -m benchmarks.sweep_cost [--repeats 5] [--full] [--workers 2]
+    python -m benchmarks.sweep_cost [--repeats 5] [--full] [--workers 2] [--blas-threads]
+
+The cells run with one BLAS thread, as the sweep runs them; ``--blas-threads`` measures the
+cells of this process with OpenBLAS's default threads instead.
 """
 
 from __future__ import annotations
@@ -53,9 +56,9 @@ def cell_cost(repeats: int = 5) -> list[dict]:
 def full_sweep(workers: int) -> dict:
     """Wall time (s) of the default 864-cell sweep from a process pool and a local dask cluster of
     ``workers`` processes (the cluster's start included), and whether both tables agree."""
-    from concurrent.futures import ProcessPoolExecutor
-
     from distributed import Client, LocalCluster
+
+    from piezo_scanner.app.sweep_cli import one_blas_thread, process_pool
 
     from piezo_scanner.core.config import load_params, resolve_config
     from piezo_scanner.instrument import sweep
@@ -63,7 +66,7 @@ def full_sweep(workers: int) -> dict:
     grid = sweep.SweepGrid(load_params(resolve_config("voltage")))
     out = {}
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with one_blas_thread(), process_pool(workers) as pool:
         pooled = sweep.run_sweep(grid, pool)
     out["pool_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -88,11 +91,23 @@ def full_sweep(workers: int) -> dict:
 
 
 def main(argv=None) -> int:
+    """Print the per-cell table (and with --full the whole sweep's wall times)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--full", action="store_true", help="also the whole default sweep, twice")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--blas-threads",
+        action="store_true",
+        help="the cells of this process with OpenBLAS's own threads (default: one, as the sweep)",
+    )
     a = ap.parse_args(argv)
+    if not a.blas_threads:  # before numpy loads
+        import os
+
+        from piezo_scanner.app.sweep_cli import ONE_THREAD
+
+        os.environ.update(ONE_THREAD)
     print("| cell | samples | block (ms) | stepped (ms) | stepped / block |")
     print("|---|---|---|---|---|")
     for r in cell_cost(a.repeats):

@@ -629,10 +629,8 @@ def _tracking_sweep(rep: Report, run: Runner) -> None:
     """The tracking-error sweep (:mod:`piezo_scanner.instrument.sweep`, offline runs over this
     machine's cores, or the rows of ``settings.sweep_results``): its two figures and the laws side
     by side."""
-    from concurrent.futures import ProcessPoolExecutor
-
     from piezo_scanner.app import sweep_report
-    from piezo_scanner.app.sweep_cli import Progress, cores
+    from piezo_scanner.app.sweep_cli import Progress, cores, one_blas_thread, process_pool
     from piezo_scanner.core.config import load_params
     from piezo_scanner.instrument import sweep
 
@@ -641,7 +639,7 @@ def _tracking_sweep(rep: Report, run: Runner) -> None:
         rows = sweep.read_results(s.sweep_results)
     else:
         grid = sweep.SweepGrid(load_params(run.configs["voltage"]), **s.sweep_grid)
-        with ProcessPoolExecutor(max_workers=cores()) as pool:
+        with one_blas_thread(), process_pool(cores()) as pool:
             rows = sweep.run_sweep(
                 grid, pool, rep.path("sweep.csv"), Progress() if run.progress else None
             )
@@ -650,8 +648,9 @@ def _tracking_sweep(rep: Report, run: Runner) -> None:
     table = sweep.laws_table(rows, cfg)
     at = table[0]["at_line_rate_hz"]
     f = FIGURES["sweep"]
-    sweep_report.plot_error_vs_line_rate(rep.path(f[0]), rows)
-    sweep_report.plot_error_vs_shift(rep.path(f[1]), rows, at)
+    note = "; ".join(_marks)
+    sweep_report.plot_error_vs_line_rate(rep.path(f[0]), rows, note=note)
+    sweep_report.plot_error_vs_shift(rep.path(f[1]), rows, at, note=note)
     rep.numbers["sweep"] = {"cells": len(rows), "laws": table}
     rep.sections.append(
         f"## The laws side by side ({len(rows)} offline cells, docs/sweep.md)\n\n"

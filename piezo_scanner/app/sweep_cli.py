@@ -5,6 +5,7 @@ the two figures, the laws side by side)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -124,6 +125,38 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+# one BLAS thread per process: a cell's matrices are small, and OpenBLAS's threads cost more than
+# they give (a cell takes about 6 times as long with them on a 2-core machine; dask's nanny sets
+# the same for its workers)
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """The environment of ONE_THREAD (the values given already kept) while inside: it reaches the
+    processes started then, and this one if numpy is not loaded yet."""
+    old = {k: os.environ.get(k) for k in ONE_THREAD}
+    for k, v in ONE_THREAD.items():
+        os.environ.setdefault(k, v)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def process_pool(n: int):
+    """A pool of ``n`` worker processes started fresh (spawn), so that they read ONE_THREAD (start
+    the pool inside :func:`one_blas_thread`)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn"))
+
+
 class Progress:
     """A progress bar on ``stream``: redrawn in place on a terminal, a line every tenth of the
     cells otherwise."""
@@ -151,8 +184,6 @@ class Progress:
 def executor_for(args):
     """(executor, what to close after) for the options: a dask client's executor, a process pool,
     or (None, None) for this process."""
-    from concurrent.futures import ProcessPoolExecutor
-
     if args.dask:
         try:
             from distributed import Client, LocalCluster
@@ -183,7 +214,7 @@ def executor_for(args):
         refuse("--workers", n, "a whole number >= 1")
     if n == 1:
         return None, None
-    pool = ProcessPoolExecutor(max_workers=n)
+    pool = process_pool(n)
     return pool, (pool,)
 
 
@@ -202,6 +233,11 @@ def cmd_sweep(args) -> int:
     """`piezo-scanner sweep`: every cell of the grid, the results (sweep.csv, written as cells
     finish), the figures error_vs_line_rate.png and error_vs_shift.png and the laws side by side
     (laws.json, printed) in --out. Returns 0."""
+    with one_blas_thread():
+        return _sweep(args)
+
+
+def _sweep(args) -> int:
     from piezo_scanner.app import sweep_report
     from piezo_scanner.core.config import check_known, load_params, resolve_config
     from piezo_scanner.instrument import sweep

@@ -44,11 +44,23 @@ def _legend(ax) -> None:
     ax[2].legend(handles, labels, loc="center left", fontsize=7, frameon=False)
 
 
+def _save(fig, path: str, dpi: int, note: str) -> str:
+    if note:  # e.g. the mark of a --short report
+        fig.text(0.995, 0.005, note, ha="right", va="bottom", fontsize=8, color="red")
+    return save_figure(fig, path, dpi=dpi)
+
+
 def plot_error_vs_line_rate(
-    path: str, rows: list[dict], threshold_pct: float = 1.0, perturb: float = 1.0, dpi: int = 80
+    path: str,
+    rows: list[dict],
+    threshold_pct: float = 1.0,
+    perturb: float = 1.0,
+    dpi: int = 80,
+    note: str = "",
 ) -> str:
     """e_max and e_rms (% of range) against the line rate (Hz), log-log, per law (colour) and
-    feed-forward (line style), at the mass ``perturb``; the threshold dotted."""
+    feed-forward (line style), at the mass ``perturb``; the threshold dotted; ``note`` in red at
+    the bottom."""
     laws = list(dict.fromkeys(r["law"] for r in rows))
     ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
     fig, ax = _panels(f"tracking error against line rate, resonance x{perturb:g}")
@@ -66,11 +78,16 @@ def plot_error_vs_line_rate(
         a.set_ylabel(LABELS[metric])
         a.grid(True, which="both", alpha=0.3)
     _legend(ax)
-    return save_figure(fig, path, dpi=dpi)
+    return _save(fig, path, dpi, note)
 
 
 def plot_error_vs_shift(
-    path: str, rows: list[dict], line_rate_hz: float, threshold_pct: float = 1.0, dpi: int = 80
+    path: str,
+    rows: list[dict],
+    line_rate_hz: float,
+    threshold_pct: float = 1.0,
+    dpi: int = 80,
+    note: str = "",
 ) -> str:
     """e_max and e_rms (% of range) against the resonance shift (% of the resonance frequency:
     the added mass) at ``line_rate_hz``, per law and feed-forward."""
@@ -91,7 +108,7 @@ def plot_error_vs_shift(
         a.set_ylabel(LABELS[metric])
         a.grid(True, which="both", alpha=0.3)
     _legend(ax)
-    return save_figure(fig, path, dpi=dpi)
+    return _save(fig, path, dpi, note)
 
 
 def _rate(v: dict) -> str:

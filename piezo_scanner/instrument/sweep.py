@@ -87,6 +87,7 @@ class Cell:
 
     @property
     def key(self) -> tuple:
+        """(law, feed-forward, line rate, mass): the cell's place in a results table."""
         return (self.law, self.feedforward, float(self.line_rate_hz), float(self.perturb))
 
 
@@ -344,13 +345,16 @@ class ResultsFile:
             self.add(row)
 
     def add(self, row: dict) -> None:
+        """Append a finished cell's row, flushed to the file."""
         self.writer.writerow([_text(row.get(k)) for k in COLUMNS])
         self.fh.flush()
 
     def close(self) -> None:
+        """Close the file as it is (the rows so far, in the order the cells finished)."""
         self.fh.close()
 
     def finish(self, rows: list[dict]) -> None:
+        """Write the file again with ``rows`` (the whole grid, in its order), atomically."""
         self.close()
         tmp = self.path + ".tmp"
         with open(tmp, "w", newline="", encoding="utf-8") as fh:
