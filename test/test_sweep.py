@@ -194,7 +194,7 @@ def test_the_command_writes_the_table_and_the_figures(tmp_path, capsys):
     argv = ["sweep", "--laws", "off,pvpf", "--line-rates", "40,80,160", "--perturbs", "1,0.95"]
     assert main([*argv, "--periods", "2", "--out", str(out), "--workers", "2"]) == 0
     text = capsys.readouterr().out
-    assert "| pvpf | closed-loop |" in text and "24 cells" in text
+    assert "| pvpf | closed-loop |" in text and "| off | open-loop |" in text and "24 cells" in text
     for png in ("error_vs_line_rate.png", "error_vs_shift.png"):
         assert (out / png).stat().st_size > 5000
     summary = json.loads((out / "laws.json").read_text())

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from piezo_scanner.app.plots import save_figure  # noqa: E402
-from piezo_scanner.instrument.sweep import bound_text, select  # noqa: E402
+from piezo_scanner.instrument.sweep import bound_text, feedforward_run, select  # noqa: E402
 
 STYLES = {"none": "-", "open-loop": ":", "closed-loop": "--"}
 LABELS = {"e_max_pct": "e_max (% of range)", "e_rms_pct": "e_rms (% of range)"}
@@ -70,7 +70,7 @@ def plot_error_vs_line_rate(
             if not f:
                 continue
             kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
-            ax[0].loglog(f, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
+            ax[0].loglog(f, emax, label=f"{_law_name(law)}, ff {feedforward_run(law, ff)}", **kw)
             ax[1].loglog(f, erms, **kw)
     for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
         a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
@@ -100,7 +100,7 @@ def plot_error_vs_shift(
             if not s:
                 continue
             kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
-            ax[0].semilogy(s, emax, label=f"{_law_name(law)}, ff {ff}", **kw)
+            ax[0].semilogy(s, emax, label=f"{_law_name(law)}, ff {feedforward_run(law, ff)}", **kw)
             ax[1].semilogy(s, erms, **kw)
     for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
         a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
@@ -117,7 +117,7 @@ def _rate(v: dict) -> str:
 
 def laws_markdown(table: list[dict]) -> str:
     """The laws side by side (:func:`piezo_scanner.instrument.sweep.laws_table`) as a markdown
-    table: one row per law and feed-forward."""
+    table: one row per law and feed-forward (the one `simulate` runs: open-loop under 'off')."""
     if not table:
         return ""
     t0 = table[0]
@@ -134,7 +134,7 @@ def laws_markdown(table: list[dict]) -> str:
             lr, lr95 = v["line_rate_at_threshold"], v["line_rate_at_threshold_x0.95"]
             sh = v["largest_tolerated_shift"]
             lines.append(
-                f"| {_law_name(e['law'])} | {ff} | {damp} | {_rate(lr)} | {_rate(lr95)} | "
-                f"{bound_text(sh['shift_pct'], sh['bound'], '%')} |"
+                f"| {_law_name(e['law'])} | {feedforward_run(e['law'], ff)} | {damp} | "
+                f"{_rate(lr)} | {_rate(lr95)} | {bound_text(sh['shift_pct'], sh['bound'], '%')} |"
             )
     return "\n".join(lines)
