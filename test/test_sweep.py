@@ -203,3 +203,10 @@ def test_the_command_writes_the_table_and_the_figures(tmp_path, capsys):
     # a second sweep into the same directory needs --force or --resume
     assert main([*argv, "--out", str(out), "--workers", "1"]) == 2
     assert main([*argv, "--periods", "2", "--out", str(out), "--resume", "--no-progress"]) == 0
+
+
+def test_the_help_prints(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "--help"])
+    assert exc.value.code == 0
+    assert "--line-rates" in capsys.readouterr().out

@@ -40,7 +40,7 @@ def add_sweep_parser(sub) -> None:
 
     p = sub.add_parser(
         "sweep",
-        help="tracking error (e_max, e_rms in % of range) against line rate and resonance shift, "
+        help="tracking error (e_max, e_rms in %% of range) against line rate and resonance shift, "
         "per law and feed-forward (docs/sweep.md)",
     )
     p.add_argument("--config", default="voltage", help="params YAML (or voltage | charge | ...)")
@@ -81,7 +81,7 @@ def add_sweep_parser(sub) -> None:
         "--threshold",
         type=float,
         default=sweep.THRESHOLD_PCT,
-        help="the error (e_max, % of range) of the line rate and shift figures; default 1",
+        help="the error (e_max, %% of range) of the line rate and shift figures; default 1",
     )
     p.add_argument(
         "--at-line-rate",
