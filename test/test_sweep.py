@@ -210,3 +210,21 @@ def test_the_help_prints(capsys):
         main(["sweep", "--help"])
     assert exc.value.code == 0
     assert "--line-rates" in capsys.readouterr().out
+
+
+def test_the_report_takes_a_finished_sweep(tmp_path):
+    """`report --sweep CSV`: the two figures and the laws side by side from a results file."""
+    from piezo_scanner.app import report
+
+    grid = sweep.SweepGrid(PARAMS, **SMALL)
+    csv_path = str(tmp_path / "sweep.csv")
+    sweep.run_sweep(grid, None, csv_path)
+    rep = report.Report(str(tmp_path / "rep"), report.Settings(short=True, sweep_results=csv_path))
+    voltage = resolve_config("voltage")
+    run = report.Runner(rep, {"voltage": voltage, "charge": voltage}, progress=None)
+    report._tracking_sweep(rep, run)
+    for png in report.FIGURES["sweep"]:
+        assert (tmp_path / "rep" / png).stat().st_size > 5000
+    assert rep.runs == 0  # nothing run again
+    assert [e["law"] for e in rep.numbers["sweep"]["laws"]] == ["off", "pvpf"]
+    assert "| pvpf | closed-loop |" in rep.sections[0] and "16 offline cells" in rep.sections[0]
