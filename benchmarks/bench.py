@@ -47,7 +47,9 @@ def median_time(fn, repeats: int) -> float:
 def bench_sim(repeats: int = 5) -> dict:
     from piezo_scanner.core.controller import LoopController, design_for
     from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_block, run_stepped
+    from piezo_scanner.loop.simulator import run_block, run_stepped
+    from piezo_scanner.scan.reference import make_references
+    from piezo_scanner.scan.spec import ScanSpec
 
     cfg = InstrumentConfig.load("voltage")
     lin = replace(cfg, hysteresis=None)
@@ -98,7 +100,7 @@ def _own_domain() -> None:
 
 def _loop_spec(seconds: float):
     """The scan of the loop benchmarks: PVPF with closed-loop feed-forward and the slow y axis."""
-    from piezo_scanner.instrument.simulator import ScanSpec
+    from piezo_scanner.scan.spec import ScanSpec
 
     return ScanSpec(
         duration_s=seconds, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0
@@ -133,7 +135,7 @@ def bench_loop(repeats: int = 5, seconds: float = 1.0, rows=None) -> dict:
     _own_domain()
     from benchmarks.naive_graph import run_naive
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.ros.run_graph import run_composed, run_processes
 
     names = [r[0] for r in LOOP_ROWS if rows is None or r[0] in rows]
@@ -266,7 +268,7 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
 
     from piezo_scanner_msgs.msg import Measurement
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.recordings.read import load
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
@@ -332,7 +334,7 @@ def bench_recorder(repeats: int = 3) -> dict:
             runs = [_flood(100_000, rate, tmp) for _ in range(repeats)]
             out[label] = runs
         from piezo_scanner.ros.run_graph import run_processes
-        from piezo_scanner.instrument.simulator import ScanSpec
+        from piezo_scanner.scan.spec import ScanSpec
 
         path = os.path.join(tmp, "graph.mcap")
         run = run_processes(
@@ -360,7 +362,7 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int, spin_us: in
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.ros.ros_io import LEAN_PUB, LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
 
     ctx = init_context([])
@@ -722,9 +724,9 @@ def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
 
     from piezo_scanner_msgs.msg import ScannerStatus
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.recordings.read import load
-    from piezo_scanner.recordings.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     rec = load(path)
     s = rec.samples()
@@ -903,7 +905,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "udp-child":
         _udp_child(argv[1], int(argv[2]), int(argv[3]))
         return 0
-    p.add_argument("what", choices=["sim", "loop", "recorder", "pingpong", "soak", "lab", "long"])
+    p.add_argument(
+        "what", choices=["sim", "loop", "recorder", "pingpong", "soak", "lab", "long", "mcap"]
+    )
     p.add_argument(
         "--lengths",
         default="5,60,600",
@@ -930,6 +934,10 @@ def main(argv=None) -> int:
 
         lengths = [float(x) for x in a.lengths.split(",") if x]
         return long_main(lengths, [m for m in a.modes.split(",") if m], a.plot, a.json_out)
+    if a.what == "mcap":
+        from benchmarks.mcap_write import main as mcap_main
+
+        return mcap_main(["--repeats", str(max(1, a.repeats))])
     if a.what == "lab":
         print_lab(bench_lab(max(1, a.repeats)), max(1, a.repeats))
     if a.what == "sim":

@@ -92,7 +92,7 @@ def live_cost(repeats: int = 5, seconds: float = 1.0, rows=ROWS) -> dict:
     from piezo_scanner.ros.domains import own_domain
 
     own_domain()
-    from piezo_scanner.instrument.simulator import ScanSpec
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros.run_graph import run_composed
 
     out = {name: {"runs": []} for name in rows}

@@ -4,7 +4,7 @@ rclpy's ``SingleThreadedExecutor``, typed messages (``DriveCommand``, ``Measurem
 ``ReferenceBlock``), one callback per message, default reliable QoS of depth 10, and the same
 pure core as the package's nodes (:class:`~piezo_scanner.instrument.instrument.Instrument`,
 :class:`~piezo_scanner.core.controller.LoopController`,
-:class:`~piezo_scanner.instrument.simulator.ReferenceGenerator`). No fault handling: no timeouts,
+:class:`~piezo_scanner.instrument.reference.ReferenceGenerator`). No fault handling: no timeouts,
 no retransmission, no sender check. It is what the package's raw wait-set loop is measured
 against: the ratio of the two rates holds across machines where the rates do not.
 """
@@ -27,8 +27,8 @@ def run_naive(config: str, spec, block: int = 1000, lead: int = 4, timeout_s: fl
 
     from piezo_scanner.core.controller import LoopController, design_for
     from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-    from piezo_scanner.instrument.simulator import ReferenceGenerator
-    from piezo_scanner.recordings.cdr import stamp_of
+    from piezo_scanner.scan.reference import ReferenceGenerator
+    from piezo_scanner.loop.wire import stamp_of
 
     cfg = InstrumentConfig.load(config, perturb=spec.perturb)
     n = int(round(spec.duration_s * cfg.rate_hz))

@@ -22,7 +22,7 @@ import tempfile
 ROGUE = """
 import sys, time
 import rclpy
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner.ros.ros_io import SAMPLE_QOS, init_context
 from piezo_scanner_msgs.msg import DriveCommand
 

@@ -94,7 +94,7 @@ def stop_watcher(p: subprocess.Popen) -> int:
 def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     """One run of ``row``: the loop's RTF, the recorder's gaps, the loop nodes' timeouts, the
     samples recorded against the scan's."""
-    from piezo_scanner.instrument.simulator import ScanSpec
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.run_graph import Collector, run_composed
 

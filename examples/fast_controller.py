@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """The controller of plain_rclpy_controller.py through piezo_scanner's fast path: raw CDR bytes
-packed and unpacked with ``struct`` (piezo_scanner.recordings.cdr) and a wait set of its own
+packed and unpacked with ``struct`` (piezo_scanner.loop.wire) and a wait set of its own
 (piezo_scanner.ros.ros_io.RawLoop) instead of rclpy's executor and typed messages. The control law
 and the contract are the same, line for line; the loop rate it reaches is printed at the end, to be
 compared with the plain one's.
@@ -19,7 +19,7 @@ from rclpy.node import Node
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
 
-from piezo_scanner.recordings import cdr
+from piezo_scanner.loop import wire as cdr
 from piezo_scanner.ros.ros_io import (
     LEAN_PUB,
     LEAN_SUB,

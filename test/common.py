@@ -5,9 +5,48 @@ processes seen through /proc, and nodes in this process on a context of their ow
 The tests run with test/ on sys.path: ``from common import wait_for``.
 """
 
+import copy
+import hashlib
+import importlib
+import importlib.util
+import json
 import os
+import re
+import signal
+import struct
+import subprocess
+import sys
 import threading
 import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import piezo_scanner_msgs.msg as msgs
+import rclpy
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.serialization import deserialize_message
+
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings.analysis import analyze
+from piezo_scanner.recordings.bagset import SplitWriter
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.read import load
+from piezo_scanner.recordings.ros2_profile import SEPARATOR
+from piezo_scanner.ros.ros_io import (
+    LEAN_SUB,
+    REFERENCE_QOS,
+    SAMPLE_QOS,
+    STATUS_QOS,
+    RawLoop,
+    init_context,
+)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the checkout
 
 
 def wait_for(
@@ -193,8 +232,600 @@ def analyze_as_loaded(path: str) -> dict:
     """`analyze` of a recording, which reads it chunk by chunk (recordings/stream_read.py), checked
     against the same figures and counts of the recording read whole (analysis.analyze_loaded);
     the metrics."""
-    from piezo_scanner.recordings.analysis import analyze, analyze_loaded
+    from piezo_scanner.recordings.analysis import analyze_loaded
 
     got = analyze(path)
     assert got == analyze_loaded(path), path
     return got
+
+
+PARAMS = (
+    os.path.abspath("config/voltage.yaml")
+    if os.path.exists("config/voltage.yaml")
+    else os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "voltage.yaml"
+    )
+)
+
+
+RATE_HZ = 20000.0
+
+
+class Listener:
+    """Counts drives and measurements by sample and keeps every node's newest status; ``hook(topic,
+    fields)`` is called with every drive and measurement heard; ``by_sender[topic][sender][k]``: the
+    first valid copy."""
+
+    def __init__(self, namespace: str = ""):
+        from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
+
+        self.ctx = init_context([])
+        self.node = rclpy.create_node("fault_tester", context=self.ctx, namespace=namespace)
+        self.drives, self.meas = Counter(), Counter()
+        self.hook = None
+        self.by_sender = {"drive": {}, "measurement": {}}
+        self.status = {}
+        self.status_log = []
+        self.msgs = (DriveCommand, Measurement, ScannerStatus)
+        subs = [
+            self.node.create_subscription(
+                DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+            ),
+            self.node.create_subscription(
+                Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
+            ),
+            self.node.create_subscription(
+                ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
+            ),
+        ]
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.diagnostics = []  # (name, level, message, key values) as heard on /diagnostics
+        subs.append(
+            self.node.create_subscription(
+                DiagnosticArray, "/diagnostics", lambda b: None, 10, raw=True
+            )
+        )
+        self.loop = RawLoop(
+            self.ctx,
+            [
+                (subs[0], self.on_drive),
+                (subs[1], self.on_meas),
+                (subs[2], self.on_status),
+                (subs[3], self.on_diagnostics),
+            ],
+        )
+
+    def on_diagnostics(self, b):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        for st in deserialize_message(b, DiagnosticArray).status:
+            values = {kv.key: kv.value for kv in st.values}
+            self.diagnostics.append((st.name, ord(st.level), st.message, values))
+
+    def last_diagnostics(self, node):
+        """The newest /diagnostics status of ``node`` (its name in the graph's namespace)."""
+        return next((d for d in reversed(self.diagnostics) if d[0].endswith("/" + node)), None)
+
+    def on_drive(self, b):
+        f = wire.unpack_drive(b)
+        self.drives[f[0]] += 1
+        self._keep("drive", f, (f[3], f[4]))
+
+    def on_meas(self, b):
+        f = wire.unpack_measurement(b)
+        self.meas[f[0]] += 1
+        self._keep("measurement", f, f[3:7])
+
+    def _keep(self, topic, f, values):
+        if max(abs(v) for v in values) < 1e20:  # (a spoofed copy of 1e30: never a loop's value)
+            self.by_sender[topic].setdefault(f[-1], {}).setdefault(f[0], values)
+        if self.hook is not None:
+            self.hook(topic, f)
+
+    def loop_samples(self, topic, n):
+        """The first valid copy of samples 0..n-1 of the sender with the most samples on
+        ``topic``; its id."""
+        stores = self.by_sender[topic]
+        sender = max(stores, key=lambda s: len(stores[s]))
+        return sender, np.array(
+            [
+                stores[sender].get(k, (np.nan,) * len(next(iter(stores[sender].values()))))
+                for k in range(n)
+            ]
+        )
+
+    def on_status(self, b):
+        msg = deserialize_message(b, self.msgs[2])
+        self.status[msg.node] = msg
+        self.status_log.append(msg)
+
+    def spin_until(self, pred, timeout, what, procs=None):
+        """common.wait_for, taking the messages meanwhile; on a timeout, the state of the loop
+        and processes."""
+
+        def state():
+            states = {k: p.poll() for k, p in (procs or {}).items()}
+            return (
+                f"newest sample {max(self.meas, default=-1)}; processes {states}; status "
+                f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }"
+            )
+
+        wait_for(pred, timeout, what, poll=lambda: self.loop.spin_once(0.01), detail=state)
+
+    def newest(self):
+        return max(self.meas, default=-1)
+
+    def close(self):
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+def stop_all(procs):
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGCONT)
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    for p in procs.values():
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def ended_by_themselves(tester, procs, timeout):
+    """Wait for every node process to exit by itself (the listener goes on taking: a reader that
+    does not take its messages slows the loop's reliable writers); their exit codes."""
+    tester.spin_until(
+        lambda: all(p.poll() is not None for p in procs.values()),
+        timeout,
+        "every node to exit by itself",
+        procs,
+    )
+    return {k: p.returncode for k, p in procs.items()}
+
+
+class ParamSetter(Listener):
+    """The fault tests' listener, plus the reference blocks (start sample -> max |r_x|) and
+    parameter clients."""
+
+    def __init__(self):
+        super().__init__()
+        from piezo_scanner_msgs.msg import ReferenceBlock
+
+        self.blocks = {}
+        sub = self.node.create_subscription(
+            ReferenceBlock, "reference", lambda b: None, REFERENCE_QOS, raw=True
+        )
+        self.loop.subs.append((sub, self.on_block))
+        self.client_node = rclpy.create_node("parameter_tester", context=self.ctx)
+        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.client_node)
+        self.clients = {}
+
+    def on_block(self, b):
+        from piezo_scanner_msgs.msg import ReferenceBlock
+
+        msg = deserialize_message(b, ReferenceBlock)
+        self.blocks.setdefault(msg.start_sample, float(np.max(np.abs(msg.x))))
+
+    def set(self, node: str, name: str, value):
+        """Set one parameter of ``node``; its SetParametersResult (the loop's messages taken
+        meanwhile)."""
+        cli = self.clients.get(node)
+        if cli is None:
+            cli = self.clients[node] = AsyncParameterClient(self.client_node, node)
+            wait_for(
+                cli.services_are_ready,
+                20,
+                f"the parameter services of {node}",
+                poll=lambda: self.ex.spin_once(timeout_sec=0.01) or self.loop.spin_once(0.001),
+            )
+        fut = cli.set_parameters([Parameter(name, value=value)])
+        wait_for(
+            fut.done,
+            20,
+            f"an answer from {node}",
+            poll=lambda: self.ex.spin_once(timeout_sec=0.005) or self.loop.spin_once(0.001),
+        )
+        return fut.result().results[0]
+
+    def close(self):
+        self.ex.shutdown()
+        self.client_node.destroy_node()
+        super().close()
+
+
+class Run:
+    """`run --processes --out` in a process of its own; its progress lines read by a thread."""
+
+    def __init__(self, out: str, duration_s: float = 30.0):
+        self.p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "piezo_scanner.app.cli",
+                "run",
+                "--processes",
+                "--duration",
+                str(duration_s),
+                "--out",
+                out,
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.samples = 0
+        self.err = Lines(self.p.stderr, on_line=self._progress).lines
+
+    def kill(self, kids) -> None:
+        """Teardown: the node processes ``kids`` and the run itself, killed if still alive, and
+        reaped."""
+        for k in kids:
+            if alive(k):
+                os.kill(k, signal.SIGKILL)
+        if self.p.poll() is None:
+            self.p.kill()
+        self.p.wait()
+
+    def _progress(self, line):
+        m = re.search(r"samples (\d+)/", line)
+        if m:
+            self.samples = int(m.group(1))
+
+
+def check_recording(path, n):
+    """Profile, schemas, QoS metadata, every message decoded two ways, stamps, counts and gaps."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and reader.get_header().profile == "ros2"
+        for schema in summary.schemas.values():
+            assert schema.encoding == "ros2msg"
+        drive = summary.schemas[
+            next(c.schema_id for c in summary.channels.values() if c.topic.endswith("/drive"))
+        ]
+        assert f"{SEPARATOR}\nMSG: builtin_interfaces/Time\n" in drive.data.decode()
+        for ch in summary.channels.values():
+            assert (
+                ch.message_encoding == "cdr"
+                and "reliability" in ch.metadata["offered_qos_profiles"]
+            )
+        seen = {}
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            cls = getattr(msgs, schema.name.split("/")[-1], None)
+            if cls is not None:  # rclpy's deserializer agrees with mcap_ros2's decoder
+                ours = deserialize_message(message.data, cls)
+                if hasattr(ours, "sample"):
+                    assert ours.sample == decoded.sample
+            if channel.topic.endswith(("/drive", "/measurement")):
+                k = decoded.sample
+                assert message.publish_time == k * 1_000_000_000 // 20000  # the simulated stamp
+                seen.setdefault(channel.topic, set()).add(k)
+        for topic in ("/drive", "/measurement"):
+            assert seen[topic] == set(range(n)), topic
+    rec = load(path)
+    meta = rec.metadata["piezo_scanner.recording"]
+    assert meta["gaps"] == {"drive": [], "measurement": []}
+    assert meta["samples"] == {"drive": n, "measurement": n}
+    assert "config_text" in rec.metadata["piezo_scanner.parameters"]
+    return rec
+
+
+# what rosbag2_storage/yaml.hpp (Jazzy) encodes for a BagMetadata and for a topic
+BAG_KEYS = {
+    "version",
+    "storage_identifier",
+    "duration",
+    "starting_time",
+    "message_count",
+    "topics_with_message_count",
+    "compression_format",
+    "compression_mode",
+    "relative_file_paths",
+    "files",
+    "custom_data",
+    "ros_distro",
+}
+
+
+TOPIC_KEYS = {
+    "name",
+    "type",
+    "serialization_format",
+    "offered_qos_profiles",
+    "type_description_hash",
+}
+
+
+QOS_KEYS = {
+    "history",
+    "depth",
+    "reliability",
+    "durability",
+    "deadline",
+    "lifespan",
+    "liveliness",
+    "liveliness_lease_duration",
+    "avoid_ros_namespace_conventions",
+}
+
+
+def _description(type_name: str) -> dict:
+    """The type_description_msg of the type's rosidl JSON file (its stored hash not used)."""
+    pkg, _, name = type_name.partition("/msg/")
+    prefixes = [sys.prefix] + [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(":") if p]
+    for prefix in prefixes:
+        path = os.path.join(prefix, "share", pkg, "msg", f"{name}.json")
+        if os.path.exists(path):
+            with open(path, encoding="utf-8") as fh:
+                return json.load(fh)["type_description_msg"]
+    raise AssertionError(f"no type description of {type_name}")
+
+
+def rihs01(type_name: str) -> str:
+    """The REP 2011 hash recomputed: sha256 of the type description without default values, as
+    compact JSON with ', ' and ': ' separators, keys in the order of the TypeDescription message,
+    the referenced types sorted by name."""
+
+    def individual(td):
+        return {
+            "type_name": td["type_name"],
+            "fields": [
+                {
+                    "name": f["name"],
+                    "type": {
+                        k: f["type"][k]
+                        for k in ("type_id", "capacity", "string_capacity", "nested_type_name")
+                    },
+                }
+                for f in td["fields"]
+            ],
+        }
+
+    d = copy.deepcopy(_description(type_name))
+    canonical = {
+        "type_description": individual(d["type_description"]),
+        "referenced_type_descriptions": [
+            individual(r)
+            for r in sorted(d["referenced_type_descriptions"], key=lambda r: r["type_name"])
+        ],
+    }
+    text = json.dumps(canonical, separators=(", ", ": "), ensure_ascii=True)
+    return "RIHS01_" + hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def check_rosbag2(path: str) -> tuple[dict, dict, list]:
+    """The rosbag2 record of ``path`` against its summary and messages; (bag metadata, topic ->
+    channel, [(topic, log_time, publish_time)])."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        records = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
+        msgs = [
+            (ch.topic, m.log_time, m.publish_time)
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+        ]
+    assert len(records) == 1 and set(records[0].metadata) == {"serialized_metadata"}
+    bag = yaml.safe_load(records[0].metadata["serialized_metadata"])
+    assert set(bag) == BAG_KEYS
+    assert bag["version"] == 9 and bag["storage_identifier"] == "mcap"
+    assert bag["compression_format"] == "" and bag["compression_mode"] == ""
+    assert bag["ros_distro"] == "jazzy" and not bag["custom_data"]
+    stats = summary.statistics
+    times = [t for _, t, _ in msgs]
+    start = bag["starting_time"]["nanoseconds_since_epoch"]
+    assert start == min(times) == stats.message_start_time
+    assert bag["duration"]["nanoseconds"] == max(times) - min(times)
+    assert bag["message_count"] == stats.message_count == len(msgs)
+    name = os.path.basename(path)
+    assert bag["relative_file_paths"] == [name]
+    assert bag["files"] == [
+        {
+            "path": name,
+            "starting_time": bag["starting_time"],
+            "duration": bag["duration"],
+            "message_count": bag["message_count"],
+        }
+    ]
+    channels = {c.topic: c for c in summary.channels.values()}
+    topics = bag["topics_with_message_count"]
+    assert sorted(t["topic_metadata"]["name"] for t in topics) == sorted(channels)
+    for t in topics:
+        md = t["topic_metadata"]
+        ch = channels[md["name"]]
+        assert set(md) == TOPIC_KEYS, md["name"]
+        assert md["type"] == summary.schemas[ch.schema_id].name
+        assert md["serialization_format"] == ch.message_encoding == "cdr"
+        n = sum(1 for topic, _, _ in msgs if topic == md["name"])
+        assert t["message_count"] == stats.channel_message_counts.get(ch.id, 0) == n, md["name"]
+        profiles = md["offered_qos_profiles"]
+        assert profiles == yaml.safe_load(ch.metadata["offered_qos_profiles"])
+        for q in profiles:
+            assert set(q) == QOS_KEYS
+            assert q["history"] in ("keep_last", "keep_all")
+            assert q["reliability"] in ("reliable", "best_effort")
+            assert q["durability"] in ("volatile", "transient_local")
+        assert md["type_description_hash"] == ch.metadata["topic_type_hash"] == rihs01(md["type"])
+    return bag, channels, msgs
+
+
+ROGUE = 0xBAD5EED  # a well-formed rogue's sender_id
+
+
+def copy_recording(src: str, dst: str, edit=None, chunk_size: int = 1 << 20) -> None:
+    """Copy ``src`` through McapWriter: the same topics, types, QoS, messages (in file order) and
+    metadata; ``edit(topic, data)`` returns the list of payloads to write in place of each message
+    (at its log and publish time)."""
+    summary, rows, meta = mcap_contents(src)
+    w = McapWriter(dst, chunk_size=chunk_size, force=True)
+    cids = {}
+    for ch in summary.channels.values():
+        type_name = summary.schemas[ch.schema_id].name
+        cids[ch.topic] = w.add_topic(ch.topic, type_name, ch.metadata["offered_qos_profiles"])
+    for topic, data, log, pub, seq in rows:
+        for d in edit(topic, data) if edit else [data]:
+            w.write(cids[topic], d, log, pub, seq)
+    for name, m in meta:
+        if name != "rosbag2":  # (finish writes its own)
+            w.metadata(name, m)
+    w.finish()
+
+
+def _sample(data: bytes) -> int:
+    return struct.unpack_from("<Q", data, 4)[0]
+
+
+def _big_endian(data: bytes) -> bytes:
+    """The same message as big-endian CDR (header 00 00, every field byte-swapped), its first
+    value changed: what a reader that ignored the byte order would misread."""
+    fmt = wire.DRIVE.format if len(data) == wire.DRIVE.size else wire.MEASUREMENT.format
+    _, *fields = struct.unpack(fmt, data)
+    fields[3] += 1.0
+    return struct.pack(">" + fmt[1:], b"\x00\x00\x00\x00", *fields)
+
+
+def _foreign(data: bytes) -> bytes:
+    """A well-formed copy from another sender, its first value changed."""
+    if len(data) == wire.DRIVE.size:
+        k, s, ns, x, y, _ = wire.unpack_drive(data)
+        return wire.pack_drive(k, s, ns, x + 1.0, y, ROGUE)
+    k, s, ns, vx, vy, dx, dy, _ = wire.unpack_measurement(data)
+    return wire.pack_measurement(k, s, ns, vx + 1.0, vy, dx + 1e-6, dy, ROGUE)
+
+
+def _far(data: bytes) -> bytes:
+    """A well-formed message of another sender at a far sample index, which no loop reaches."""
+    d = bytearray(_foreign(data))
+    struct.pack_into("<Q", d, 4, _sample(data) + 10**12)
+    struct.pack_into("<Q", d, len(d) - 8, ROGUE + 1)
+    return bytes(d)
+
+
+# each kind of rogue per-sample message: its payload made from the loop's message, and what the
+# reader counts it as
+KINDS = {
+    "wrong size": (lambda d: _foreign(d)[:-4], "malformed"),  # 40 / 56 bytes, not 44 / 60
+    "big-endian": (_big_endian, "malformed"),
+    "truncated": (lambda d: d[:20], "malformed"),
+    "layout without sender_id": (lambda d: _foreign(d)[:-8], "malformed"),  # 36 / 52 bytes
+    "foreign": (_foreign, "foreign"),
+    "far index": (_far, "foreign"),
+}
+
+
+EVERY = 250  # a rogue copy ahead of each loop message of a sample k with k % EVERY == 3
+
+
+def rogue_edit(kinds, hits: dict):
+    """An edit for copy_recording that puts a rogue message of each of ``kinds`` ahead of the loop's
+    message of every EVERY-th sample on /drive and /measurement, and a truncated and a ragged
+    reference block and a truncated status ahead of the real ones when "truncated" is among them;
+    counts what it adds in ``hits``: (kind, topic) -> messages."""
+
+    def edit(topic, data):
+        name = topic.strip("/")
+        out = []
+        if name in ("drive", "measurement") and _sample(data) % EVERY == 3:
+            for kind in kinds:
+                out.append(KINDS[kind][0](data))
+                hits[kind, name] = hits.get((kind, name), 0) + 1
+        elif name in ("reference", "status") and "truncated" in kinds:
+            out.append(data[: len(data) // 2])
+            hits["truncated", name] = hits.get(("truncated", name), 0) + 1
+            if name == "reference":  # a block of the same start whose arrays differ in length
+                start = _sample(data)
+                x, y, d = np.zeros(10), np.zeros(10), np.zeros(9)
+                from piezo_scanner.loop.reference_wire import reference_block_cdr
+
+                out.append(reference_block_cdr(start, 20000.0, "none", False, x, y, d))
+                hits["ragged", name] = hits.get(("ragged", name), 0) + 1
+        return out + [data]
+
+    return edit
+
+
+def resplit(src: str, out: str, chunk_size: int = 1 << 20, **limits) -> SplitWriter:
+    """``src`` written again through a SplitWriter: the same topics (drive and measurement on the
+    timeline), messages (in file order, at their log and publish times) and metadata records (into
+    every file)."""
+    summary, rows, meta = mcap_contents(src)
+    meta = [(n, m) for n, m in meta if n != "rosbag2"]  # (each file gets its own)
+
+    def records(writer):
+        for name, m in meta:
+            writer.metadata(name, m)
+
+    w = SplitWriter(out, chunk_size=chunk_size, force=True, on_split=records, **limits)
+    cids = {}
+    for ch in summary.channels.values():
+        type_name = summary.schemas[ch.schema_id].name
+        cids[ch.topic] = w.add_topic(
+            ch.topic,
+            type_name,
+            ch.metadata["offered_qos_profiles"],
+            timeline=ch.topic.endswith(("/drive", "/measurement")),
+        )
+    for topic, data, log, pub, seq in rows:
+        w.write(cids[topic], data, log, pub, seq)
+    records(w.writer)
+    w.finish()
+    return w
+
+
+LAUNCH = Path(ROOT) / 'launch' / 'scanner.launch.py'
+
+
+class _Stub:
+    """A stand-in for a class of the launch packages: it keeps its arguments."""
+
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+
+def launch_description():
+    """The launch file's generate_launch_description(), run with stand-ins for launch, launch_ros
+    and ament_index_python (not on PyPI): the entities it returns."""
+    import types
+
+    stubs = {
+        'launch': ['LaunchDescription'],
+        'launch.actions': [
+            'DeclareLaunchArgument',
+            'LogInfo',
+            'OpaqueFunction',
+            'RegisterEventHandler',
+            'Shutdown',
+        ],
+        'launch.event_handlers': ['OnProcessExit'],
+        'launch.substitutions': ['LaunchConfiguration'],
+        'launch_ros.actions': ['Node'],
+        'launch_ros.parameter_descriptions': ['ParameterValue'],
+    }
+    saved = {m: sys.modules.get(m) for m in [*stubs, 'launch_ros', 'ament_index_python.packages']}
+    try:
+        for mod, names in stubs.items():
+            m = types.ModuleType(mod)
+            for n in names:
+                setattr(m, n, type(n, (_Stub,), {}))
+            sys.modules[mod] = m
+        sys.modules['launch_ros'] = types.ModuleType('launch_ros')
+        ament = types.ModuleType('ament_index_python.packages')
+        ament.get_package_share_directory = lambda pkg: str(ROOT)
+        sys.modules['ament_index_python.packages'] = ament
+        spec = importlib.util.spec_from_file_location('scanner_launch', LAUNCH)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module, module.generate_launch_description().args[0]
+    finally:
+        for m, v in saved.items():
+            if v is None:
+                sys.modules.pop(m, None)
+            else:
+                sys.modules[m] = v

@@ -21,7 +21,7 @@ import time
 import numpy as np
 import rclpy
 
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner.ros.ros_io import REFERENCE_QOS, SAMPLE_QOS, init_context
 
 

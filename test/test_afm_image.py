@@ -14,8 +14,9 @@ import pytest
 from piezo_scanner.app import afm_image as A
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.raster import triangle
-from piezo_scanner.instrument.simulator import ScanSpec, path_models
+from piezo_scanner.scan.raster import triangle
+from piezo_scanner.scan.paths import path_models
+from piezo_scanner.scan.spec import ScanSpec
 
 F0 = 40.0
 # 2 * 48 samples of the edge across the line: Nyquist 24 cycles per line, the ripple has ~10.5.
@@ -265,7 +266,7 @@ def test_report_images_scan_once_and_give_numbers_for_each_case(voltage, tmp_pat
     calls = []
 
     def runner(spec, label):
-        from piezo_scanner.instrument.simulator import simulate
+        from piezo_scanner.loop.simulator import simulate
 
         calls.append(label)
         return simulate(voltage, spec)

@@ -4,7 +4,6 @@ import os
 
 import pytest
 
-pytest.importorskip("rclpy")
 from piezo_scanner.recordings.analysis import analyze  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -17,7 +16,7 @@ BAGS = {
 
 @pytest.mark.parametrize("name", sorted(BAGS))
 def test_examples_are_small_complete_and_decode(name):
-    from test_recorder import check_recording
+    from common import check_recording
 
     path = BAGS[name]
     assert os.path.getsize(path) < 2 * 1024 * 1024
@@ -139,7 +138,8 @@ def test_each_example_analyses_to_the_offline_simulators_figures(name, controlle
     the metrics of the same scan offline, to 1e-6 (the desired path of a controller-off run at the
     open-loop gain)."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
 
     m = analyze(BAGS[name])
     _, off = simulate(

@@ -7,7 +7,6 @@ import sys
 
 import pytest
 
-pytest.importorskip("rclpy")
 pytestmark = pytest.mark.slow
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

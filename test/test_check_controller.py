@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from piezo_scanner.instrument.conformance import ControllerCheck
+from piezo_scanner.loop.conformance import ControllerCheck
 
 LIMIT = 100.0
 
@@ -92,7 +92,7 @@ def broken_controller(ctx, how, at=300):
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     class Broken(Node):

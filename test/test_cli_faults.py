@@ -145,10 +145,10 @@ def test_a_full_disk_under_the_composed_run_keeps_the_partial_recording_and_writ
     capsys, tmp_path, monkeypatch
 ):
     """ENOSPC injected into the recording's writes after its first complete chunk."""
-    from piezo_scanner.recordings import mcap_io
+    from piezo_scanner.recordings import mcap_writer
     from piezo_scanner.recordings.read import load
 
-    real_write = mcap_io._DirectFile.write
+    real_write = mcap_writer._DirectFile.write
     room = 1_500_000  # bytes the disk takes: one 1 MiB chunk and a part of the next
 
     def write(self, data):
@@ -156,7 +156,7 @@ def test_a_full_disk_under_the_composed_run_keeps_the_partial_recording_and_writ
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self.path)
         return real_write(self, data)
 
-    monkeypatch.setattr(mcap_io._DirectFile, "write", write)
+    monkeypatch.setattr(mcap_writer._DirectFile, "write", write)
     out = tmp_path / "scan.mcap"
     code, stdout, err = cli(capsys, "run", "--out", str(out), "--duration", "1.0", "--quiet")
     lines = [ln for ln in err.splitlines() if ln.startswith("piezo-scanner run")]

@@ -4,7 +4,6 @@ independent ROS 2 decoder, with the key values of the status beside them."""
 
 import pytest
 
-pytest.importorskip("rclpy")
 
 from piezo_scanner.ros.diagnostics import level_and_message  # noqa: E402
 
@@ -33,7 +32,7 @@ def test_a_recorded_scan_holds_every_nodes_diagnostics(tmp_path):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from piezo_scanner.instrument.scan_params import ScanSpec
+    from piezo_scanner.scan.params import ScanSpec
     from piezo_scanner.ros.run_graph import run_composed
 
     out = str(tmp_path / "d.mcap")

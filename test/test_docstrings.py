@@ -1,4 +1,4 @@
-"""Every public definition of plant, mcap_io, cli and report has a docstring (issue 12, item 9).
+"""Every public definition of plant, the MCAP writer and readers, cli and report has a docstring.
 
 Public: a function, class, method or property whose name has no leading underscore, at module level
 or in a public class (the `cmd_*` handlers of the CLI among them). Parsed with ast: nothing is
@@ -13,7 +13,9 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULES = [
     "piezo_scanner/core/plant.py",
-    "piezo_scanner/recordings/mcap_io.py",
+    "piezo_scanner/recordings/ros2_profile.py",
+    "piezo_scanner/recordings/mcap_writer.py",
+    "piezo_scanner/recordings/mcap_reader.py",
     "piezo_scanner/app/cli.py",
     "piezo_scanner/app/report.py",
 ]

@@ -45,7 +45,8 @@ def _design(tmp_path) -> str:
 @pytest.mark.parametrize("example", [EXAMPLE, FAST], ids=["plain", "fast"])
 def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, example):
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.read import load
     from piezo_scanner.ros.run_graph import node_command, prepare, recorder_command, spawn_node
 

@@ -12,11 +12,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
-from rclpy.serialization import deserialize_message  # noqa: E402
+from common import Listener, PARAMS, RATE_HZ, ended_by_themselves, stop_all
 
-from piezo_scanner.recordings import cdr as wire  # noqa: E402
-from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_QOS, STATUS_QOS, RawLoop, init_context  # noqa: E402
+
+from piezo_scanner.loop import wire  # noqa: E402
+from piezo_scanner.ros.ros_io import SAMPLE_QOS  # noqa: E402
 from piezo_scanner.ros.run_graph import (  # noqa: E402
     node_command,
     recorder_command,
@@ -27,144 +27,9 @@ from common import wait_for  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 
-PARAMS = (
-    os.path.abspath("config/voltage.yaml")
-    if os.path.exists("config/voltage.yaml")
-    else os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "config", "voltage.yaml"
-    )
-)
-RATE_HZ = 20000.0
-
-
-class Listener:
-    """Counts drives and measurements by sample and keeps every node's newest status; ``hook(topic,
-    fields)`` is called with every drive and measurement heard; ``by_sender[topic][sender][k]``: the
-    first valid copy."""
-
-    def __init__(self, namespace: str = ""):
-        from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
-
-        self.ctx = init_context([])
-        self.node = rclpy.create_node("fault_tester", context=self.ctx, namespace=namespace)
-        self.drives, self.meas = Counter(), Counter()
-        self.hook = None
-        self.by_sender = {"drive": {}, "measurement": {}}
-        self.status = {}
-        self.status_log = []
-        self.msgs = (DriveCommand, Measurement, ScannerStatus)
-        subs = [
-            self.node.create_subscription(
-                DriveCommand, "drive", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
-            ),
-            self.node.create_subscription(
-                Measurement, "measurement", lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB
-            ),
-            self.node.create_subscription(
-                ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
-            ),
-        ]
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        self.diagnostics = []  # (name, level, message, key values) as heard on /diagnostics
-        subs.append(
-            self.node.create_subscription(
-                DiagnosticArray, "/diagnostics", lambda b: None, 10, raw=True
-            )
-        )
-        self.loop = RawLoop(
-            self.ctx,
-            [
-                (subs[0], self.on_drive),
-                (subs[1], self.on_meas),
-                (subs[2], self.on_status),
-                (subs[3], self.on_diagnostics),
-            ],
-        )
-
-    def on_diagnostics(self, b):
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        for st in deserialize_message(b, DiagnosticArray).status:
-            values = {kv.key: kv.value for kv in st.values}
-            self.diagnostics.append((st.name, ord(st.level), st.message, values))
-
-    def last_diagnostics(self, node):
-        """The newest /diagnostics status of ``node`` (its name in the graph's namespace)."""
-        return next((d for d in reversed(self.diagnostics) if d[0].endswith("/" + node)), None)
-
-    def on_drive(self, b):
-        f = wire.unpack_drive(b)
-        self.drives[f[0]] += 1
-        self._keep("drive", f, (f[3], f[4]))
-
-    def on_meas(self, b):
-        f = wire.unpack_measurement(b)
-        self.meas[f[0]] += 1
-        self._keep("measurement", f, f[3:7])
-
-    def _keep(self, topic, f, values):
-        if max(abs(v) for v in values) < 1e20:  # (a spoofed copy of 1e30: never a loop's value)
-            self.by_sender[topic].setdefault(f[-1], {}).setdefault(f[0], values)
-        if self.hook is not None:
-            self.hook(topic, f)
-
-    def loop_samples(self, topic, n):
-        """The first valid copy of samples 0..n-1 of the sender with the most samples on
-        ``topic``; its id."""
-        stores = self.by_sender[topic]
-        sender = max(stores, key=lambda s: len(stores[s]))
-        return sender, np.array(
-            [
-                stores[sender].get(k, (np.nan,) * len(next(iter(stores[sender].values()))))
-                for k in range(n)
-            ]
-        )
-
-    def on_status(self, b):
-        msg = deserialize_message(b, self.msgs[2])
-        self.status[msg.node] = msg
-        self.status_log.append(msg)
-
-    def spin_until(self, pred, timeout, what, procs=None):
-        """common.wait_for, taking the messages meanwhile; on a timeout, the state of the loop
-        and processes."""
-
-        def state():
-            states = {k: p.poll() for k, p in (procs or {}).items()}
-            return (
-                f"newest sample {max(self.meas, default=-1)}; processes {states}; status "
-                f"{ {k: (s.mode, list(s.faults)) for k, s in self.status.items()} }"
-            )
-
-        wait_for(pred, timeout, what, poll=lambda: self.loop.spin_once(0.01), detail=state)
-
-    def newest(self):
-        return max(self.meas, default=-1)
-
-    def close(self):
-        self.node.destroy_node()
-        self.ctx.try_shutdown()
-
-
-def stop_all(procs):
-    for p in procs.values():
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGCONT)
-                os.killpg(p.pid, signal.SIGINT)
-            except ProcessLookupError:
-                pass
-    for p in procs.values():
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-
 
 @pytest.fixture
-def graph():
+def node_processes():
     """Start node processes with start(ov); the tester hears everything (min_subscribers 2); all
     torn down."""
     tester = Listener()
@@ -189,24 +54,12 @@ def graph():
         tester.close()
 
 
-def ended_by_themselves(tester, procs, timeout):
-    """Wait for every node process to exit by itself (the listener goes on taking: a reader that
-    does not take its messages slows the loop's reliable writers); their exit codes."""
-    tester.spin_until(
-        lambda: all(p.poll() is not None for p in procs.values()),
-        timeout,
-        "every node to exit by itself",
-        procs,
-    )
-    return {k: p.returncode for k, p in procs.items()}
-
-
-def test_a_stall_does_not_start_a_retransmission_echo(graph):
+def test_a_stall_does_not_start_a_retransmission_echo(node_processes):
     """SIGSTOP of the controller for 0.5 s: after it, one drive and one measurement per sample (it
     used to be two of each for the rest of the scan)."""
     n = 40000
-    procs = graph({"scan.duration_s": n / RATE_HZ})
-    t = graph.tester
+    procs = node_processes({"scan.duration_s": n / RATE_HZ})
+    t = node_processes.tester
     t.spin_until(lambda: t.newest() >= 4000, 60, "4000 samples", procs)
     os.killpg(procs["pvpf_controller"].pid, signal.SIGSTOP)
     t_stop = time.monotonic()
@@ -225,12 +78,12 @@ def test_a_stall_does_not_start_a_retransmission_echo(graph):
     assert set(ended_by_themselves(t, procs, 30).values()) == {0}
 
 
-def test_the_generators_scan_length_alone_ends_every_node(graph):
+def test_the_generators_scan_length_alone_ends_every_node(node_processes):
     """Only scan.duration_s (the generator's) sets the length: the plant reads the end from the
     reference's last block; plant, controller and generator each finish, log it, and exit 0."""
     n = 4000
-    procs = graph({"scan.duration_s": n / RATE_HZ})
-    t = graph.tester
+    procs = node_processes({"scan.duration_s": n / RATE_HZ})
+    t = node_processes.tester
     codes = ended_by_themselves(t, procs, 60)
     assert set(codes.values()) == {0}, codes
     t.spin_until(
@@ -246,14 +99,14 @@ def test_the_generators_scan_length_alone_ends_every_node(graph):
 
 
 @pytest.mark.parametrize("victim", ["pvpf_controller", "plant_emulator", "raster_generator"])
-def test_a_node_killed_and_started_again_rejoins_the_loop(graph, victim):
+def test_a_node_killed_and_started_again_rejoins_the_loop(node_processes, victim):
     """kill -9 of one node while the loop runs: the others report the gap as a fault; a new process
     of that node learns where the loop stands and joins there; the scan finishes with the fault
     interval in the status."""
     n = 60000
     ov = {"scan.duration_s": n / RATE_HZ}
-    procs = graph(ov)
-    t = graph.tester
+    procs = node_processes(ov)
+    t = node_processes.tester
     t.spin_until(lambda: t.newest() >= 6000, 60, "6000 samples", procs)
     procs[victim].kill()
     procs[victim].wait()
@@ -315,7 +168,7 @@ def _count_in(lines, what):
     )
 
 
-def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
+def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     """A rogue node answers each of the loop's drives with a measurement of the same index, and each
     measurement with the next drive, before the loop's own answer can arrive: plausible values (the
     loop's last ones, altered) under a sender id of its own; and every tenth time a copy of 1e30
@@ -326,7 +179,8 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     from piezo_scanner.recordings.read import load
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.run_graph import prepare
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
@@ -336,10 +190,10 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
     # long before the controller and the plant finish and stop counting them.
     ROGUE_END = n // 2
     bag = str(tmp_path / "rogue.mcap")
-    t = graph.tester
+    t = node_processes.tester
     # the config: bag.load checks the limits of the run
     rec = spawn_node(recorder_command({"output": bag, "config_file": PARAMS}))
-    graph.procs["recorder"] = rec
+    node_processes.procs["recorder"] = rec
     rogue_m = t.node.create_publisher(Measurement, "measurement", SAMPLE_QOS)
     rogue_d = t.node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
     rogue, last, sent = 0x0BAD0BAD0BAD0BAD, {}, Counter()
@@ -373,7 +227,7 @@ def test_rogue_publishers_are_rejected_and_reported(graph, tmp_path):
 
     t.hook = hook
     t0 = time.monotonic()
-    procs = graph(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
+    procs = node_processes(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
     loop_nodes = {k: p for k, p in procs.items() if k != "recorder"}
     # the end of the scan: the tester heard the last sample, or the loop's nodes ended by themselves
     # (a tester starved of CPU, publishing a rogue copy per message, can lag behind their final
@@ -481,7 +335,7 @@ def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path)
     from piezo_scanner.app.cli import _scan_spec, build_parser
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import load_run
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     argv = ["run", "--processes", "--duration", "0.2", "--quiet", "--config", PARAMS]
     runs = {

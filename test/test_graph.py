@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
@@ -17,7 +16,9 @@ from piezo_scanner.ros.plant_emulator_node import PlantEmulator  # noqa: E402
 from piezo_scanner.ros.pvpf_controller_node import PVPFController  # noqa: E402
 from piezo_scanner.ros.raster_generator_node import RasterGenerator  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
-from piezo_scanner.instrument.simulator import ClosedLoop, ScanSpec, make_references, simulate  # noqa: E402
+from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")

@@ -21,7 +21,8 @@ from piezo_scanner.instrument.hysteresis import (
     hysteresis_from_params,
 )
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.simulator import ScanSpec, simulate
+from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.spec import ScanSpec
 
 RATE = 20000.0
 # the model of config/voltage.yaml before the smooth density: 8 operators, equal weights
@@ -278,7 +279,7 @@ def test_h_is_bounded_by_the_density_mass():
     assert h.run(np.array([200.0, -200.0])).tolist() == pytest.approx(
         [h.max_abs_H_V, -h.max_abs_H_V], rel=1e-12
     )
-    # the bound the instrument's limits take (piezo_scanner.instrument.lockstep.limits_for)
+    # the bound the instrument's limits take (piezo_scanner.loop.lockstep.limits_for)
     assert h.h_bound_V(200.0) >= h.max_abs_H_V * (1 - 1e-12)
     pi = bump_model()
     H = pi.run(v)

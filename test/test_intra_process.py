@@ -7,8 +7,9 @@ time."""
 import numpy as np
 import pytest
 
-from piezo_scanner.recordings.cdr import pack_measurement, stamp_of
-from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
+from piezo_scanner.loop.wire import pack_measurement, stamp_of
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.ros.intra_process import IntraProcess
 
 
@@ -86,7 +87,7 @@ def test_a_refused_dds_write_costs_the_local_delivery_nothing(monkeypatch):
 
 
 def test_dds_copies_of_the_process_own_messages_are_dropped_others_handled():
-    from piezo_scanner.recordings.cdr import pack_drive
+    from piezo_scanner.loop.wire import pack_drive
 
     intra = IntraProcess()
     intra.publisher(_Pub("/drive"), 0xAB)
@@ -185,9 +186,6 @@ def test_a_batch_is_written_as_the_same_records_as_one_message_at_a_time(tmp_pat
         assert "rosbag2" in meta
 
 
-rclpy = pytest.importorskip("rclpy")
-
-
 @pytest.fixture
 def plants(monkeypatch):
     """The plant emulators made during the test, in order."""
@@ -206,7 +204,7 @@ def plants(monkeypatch):
 OUTSIDER = """
 import json, sys, time
 import rclpy
-from piezo_scanner.recordings.cdr import unpack_measurement
+from piezo_scanner.loop.wire import unpack_measurement
 from piezo_scanner.ros.ros_io import SAMPLE_QOS, RawLoop, init_context
 from piezo_scanner_msgs.msg import Measurement
 
@@ -240,7 +238,8 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     import time
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros import run_graph
 
     n = 80000  # 4 s: the mirror is found by the subscriber well before the end
@@ -304,7 +303,7 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
 ROGUE = """
 import sys, time
 import rclpy
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner.ros.ros_io import SAMPLE_QOS, init_context
 from piezo_scanner_msgs.msg import DriveCommand
 
@@ -336,7 +335,8 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
     import time
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros import pvpf_controller_node, run_graph
 
     poll = pvpf_controller_node.PVPFController.poll

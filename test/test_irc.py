@@ -1,4 +1,4 @@
-"""Integral resonant control (core/irc.py; issue 23, item 2): the design against the state-space
+"""Integral resonant control (core/irc.py): the design against the state-space
 interconnection of plant and controller (core/closed_loop.py, which uses none of the design
 formulas), its damping, its robustness to the resonance moving from x0.5 to x1.5, and `design
 --controller irc`."""
@@ -17,7 +17,8 @@ from piezo_scanner.core.discretize import zoh
 from piezo_scanner.core.irc import characteristic, design_irc
 from piezo_scanner.core.plant import StateSpace, load_axis_model
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.simulator import ScanSpec, simulate
+from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.spec import ScanSpec
 
 DT = 1.0 / 20000.0
 

@@ -1,4 +1,4 @@
-"""A law of the plug-in interface in the ROS 2 graph (issue 23, item 1): the example law
+"""A law of the plug-in interface in the ROS 2 graph: the example law
 (examples/velocity_feedback.py) and IRC composed in one process, the example law in a controller
 started as `ros2 run piezo_scanner pvpf_controller --ros-args -p law:=...` starts it (the venv's
 console script) beside the package's plant and generator, and under `check-controller`: every
@@ -14,10 +14,10 @@ import pytest
 
 from common import wait_for
 
-pytest.importorskip("rclpy")
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.ros.run_graph import run_composed  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -1,4 +1,4 @@
-"""The control-law plug-in (core/law.py, core/controller.py; issue 23, item 1), offline: PVPF and
+"""The control-law plug-in (core/law.py, core/controller.py), offline: PVPF and
 PPF through the plug-in give the samples of the loop as it was before it (main's controller
 arithmetic and path models, reproduced below from commit 9b5bf98), a law of the interface is
 stepped as the loop says, and bad laws and parameters end in one line naming them."""
@@ -18,15 +18,11 @@ from piezo_scanner.core.errors import ConfigError, PiezoScannerError
 from piezo_scanner.core.law import ControlLaw, LinearLaw, Parameter, law_values
 from piezo_scanner.core.plant import StateSpace
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig, tube_zoh
-from piezo_scanner.instrument.simulator import (
-    ClosedLoop,
-    ScanSpec,
-    linear_loop,
-    make_references,
-    path_models,
-    simulate,
-    stepped_path,
-)
+from piezo_scanner.instrument.linear import linear_loop
+from piezo_scanner.loop.simulator import ClosedLoop, simulate
+from piezo_scanner.scan.paths import path_models, stepped_path
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 
 EXAMPLE = "examples/velocity_feedback.py:VelocityFeedback"
 
@@ -76,7 +72,7 @@ def main_loop(cfg, controller, shift, r, switch=None):
 
 
 def main_path_models(cfg, controller, shift):
-    """main's simulator.path_models: (continuous, sampled) r_x -> d_x systems and the DC gain."""
+    """main's paths.path_models: (continuous, sampled) r_x -> d_x systems and the DC gain."""
     gain = cfg.amp_gain if cfg.drive == "voltage" else 1.0
     ss_c = cfg.axis.state_space()
     ss_c = StateSpace(ss_c.A, ss_c.B * gain, ss_c.C, ss_c.D * gain)
@@ -90,7 +86,7 @@ def main_path_models(cfg, controller, shift):
 
 
 def main_linear_loop(cfg, controller, shift):
-    """main's simulator.linear_loop (voltage drive, no amplifier lag: the configs below)."""
+    """main's linear.linear_loop (voltage drive, no amplifier lag: the configs below)."""
     from piezo_scanner.instrument.amplifiers import VoltageAmplifier
 
     tube = tube_zoh(cfg)

@@ -1,6 +1,6 @@
-"""The package's layers: every import runs downward (core < instrument < recordings < ident < ros <
-app), no module imports another's private names, there is no import cycle, and core, instrument and
-ident load neither rclpy nor matplotlib."""
+"""The package's layers: every import runs downward (core < instrument < scan < loop < recordings <
+ident < ros < app), no module imports another's private names, there is no import cycle, and the
+pure layers (core, instrument, scan, loop, ident) load neither rclpy nor matplotlib."""
 
 import ast
 import os
@@ -11,8 +11,8 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PKG = os.path.join(ROOT, "piezo_scanner")
-LAYERS = ["core", "instrument", "recordings", "ident", "ros", "app"]
-PURE = ["core", "instrument", "ident"]
+LAYERS = ["core", "instrument", "scan", "loop", "recordings", "ident", "ros", "app"]
+PURE = ["core", "instrument", "scan", "loop", "ident"]
 
 
 def modules() -> dict[str, str]:

@@ -6,11 +6,13 @@ import math
 import numpy as np
 import pytest
 
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide
-from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_stepped
+from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
+from piezo_scanner.loop.simulator import run_stepped
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 
 
 @pytest.fixture
@@ -128,8 +130,9 @@ def test_controller_switch_takes_effect_at_a_sample_boundary(cfg):
 
 
 def test_cdr_layout_matches_rclpy():
-    rclpy_ser = pytest.importorskip("rclpy.serialization")
-    msgs = pytest.importorskip("piezo_scanner_msgs.msg")
+    import piezo_scanner_msgs.msg as msgs
+    import rclpy.serialization as rclpy_ser
+
     sender = 0xF00DFACE12345678
     d = msgs.DriveCommand(sample=123456789, x_plus=1.25, y_plus=-3.5, sender_id=sender)
     d.stamp.sec, d.stamp.nanosec = 6172, 339450000
@@ -194,7 +197,7 @@ def test_reference_buffer_gives_the_newest_block_at_or_before_each_sample():
     """Lookups against the rule written out by brute force: the block that starts last at or before
     the sample, None past its end or before the first block, whatever was looked up before (the
     buffer keeps the block of its last lookup) and after a block that starts inside another."""
-    from piezo_scanner.instrument.lockstep import ReferenceBuffer
+    from piezo_scanner.loop.lockstep import ReferenceBuffer
 
     buf, blocks = ReferenceBuffer(), {}
 

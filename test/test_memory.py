@@ -1,4 +1,4 @@
-"""Memory per sample of a scan's samples (issue 25), measured with tracemalloc, no timing: the
+"""Memory per sample of a scan's samples, measured with tracemalloc, no timing: the
 graph's collector, a recording read back, the offline loop and the chunked block simulation hold
 their samples' fields in arrays and nothing per sample beyond them; and the figures of these paths
 are those of independent computations, bit for bit.
@@ -16,16 +16,14 @@ import pytest
 
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.simulator import (
-    ClosedLoop,
-    ScanSpec,
-    linear_dx,
-    linear_loop,
-    make_references,
-    simulate,
-)
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.mcap_io import McapWriter, iter_raw, qos_yaml
+from piezo_scanner.instrument.linear import linear_dx, linear_loop
+from piezo_scanner.loop.simulator import ClosedLoop, simulate
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings.mcap_reader import iter_raw
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, load
 from piezo_scanner.ros import run_graph
 
@@ -336,9 +334,9 @@ def write_scan(path, n: int, sender: int = 5, block: int = 1000) -> str:
     """A recording of an n-sample scan laid out as the recorder lays it out: each reference block
     (the scan's own, ScanSpec's defaults), then its samples' drives and measurements, each topic in
     batches of 500; no metadata (the voltage config assumed, no limits)."""
-    from piezo_scanner.instrument.scan_params import spec_from_params
-    from piezo_scanner.instrument.simulator import ReferenceGenerator
-    from piezo_scanner.recordings.reference_cdr import reference_block_cdr
+    from piezo_scanner.scan.params import spec_from_params
+    from piezo_scanner.scan.reference import ReferenceGenerator
+    from piezo_scanner.loop.reference_wire import reference_block_cdr
 
     cfg = InstrumentConfig.load("voltage")
     gen = ReferenceGenerator(cfg, spec_from_params({}))

@@ -6,14 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from piezo_scanner.instrument.metrics import (
+from piezo_scanner.scan.metrics import (
     central_mask,
     scan_lines,
     scan_metrics,
     tracking,
     turnarounds,
 )
-from piezo_scanner.instrument.raster import triangle
+from piezo_scanner.scan.raster import triangle
 
 RATE, F = 20000.0, 40.0
 P = int(RATE / F)  # 500 samples a period, 250 a line

@@ -1,6 +1,6 @@
 """The scan metrics computed as the samples come (metrics_stream) against the batch ones
 (metrics.scan_metrics) on the whole arrays: equal to 1e-12, whatever the chunks; and the linear
-instrument's d_x stepped along a run (simulator.LinearDx) against the whole run's block products."""
+instrument's d_x stepped along a run (linear.LinearDx) against the whole run's block products."""
 
 import math
 
@@ -9,17 +9,13 @@ import pytest
 
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.metrics import scan_metrics
-from piezo_scanner.instrument.metrics_stream import ScanMetricsStream
-from piezo_scanner.instrument.raster import triangle
-from piezo_scanner.instrument.simulator import (
-    LinearDx,
-    ScanSpec,
-    linear_dx,
-    linear_loop,
-    settle_time_s,
-    simulate,
-)
+from piezo_scanner.scan.metrics import scan_metrics
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+from piezo_scanner.scan.raster import triangle
+from piezo_scanner.instrument.linear import LinearDx, linear_dx, linear_loop
+from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.instrument.sensors import UM
 
 RATE = 20000.0

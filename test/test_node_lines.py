@@ -10,11 +10,9 @@ import subprocess
 import time
 
 import numpy as np
-import pytest
 
 from common import Lines
 
-pytest.importorskip("rclpy")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, ".venv", "bin")

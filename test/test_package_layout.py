@@ -27,13 +27,14 @@ from pathlib import Path
 
 import pytest
 
-from common import wait_for
+from common import LAUNCH, launch_description, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # rosidl_parser's lark-parser 0.12 (imported with every message type support)
 # warns about sre_parse on Python 3.11.
 pytestmark = pytest.mark.filterwarnings('ignore::DeprecationWarning:lark.*')
 
-ROOT = Path(__file__).resolve().parents[1]
 PKG = 'piezo_scanner'
 VENV_BIN = Path(sys.executable).parent
 
@@ -378,9 +379,6 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
 # --------------------------------------------------------------------------------------------
 
 
-LAUNCH = ROOT / 'launch' / 'scanner.launch.py'
-
-
 def _launch_nodes():
     """(executable, [parameter names set by dict literals]) of each Node(...) of the launch file."""
     import ast
@@ -415,7 +413,7 @@ def test_the_launch_file_names_our_executables_and_parameters_they_declare():
         assert exe in [_entry_name(e) for e in NODE_EXECUTABLES], exe
         declared = RECORDER_DEFAULTS if exe == 'recorder' else node_defaults(exe)
         assert names and all(n in declared for n in names), (exe, names)
-    # every LaunchConfiguration used is declared as an argument, and the four of the issue exist
+    # every LaunchConfiguration used is declared as an argument; the README's four exist
     used = {
         ast.literal_eval(c.args[0])
         for c in ast.walk(tree)
@@ -429,55 +427,6 @@ def test_the_launch_file_names_our_executables_and_parameters_they_declare():
     assert used <= declared and {'config', 'duration_s', 'namespace', 'output'} <= declared
 
 
-class _Stub:
-    """A stand-in for a class of the launch packages: it keeps its arguments."""
-
-    def __init__(self, *args, **kwargs):
-        self.args, self.kwargs = args, kwargs
-
-
-def _launch_description():
-    """The launch file's generate_launch_description(), run with stand-ins for launch, launch_ros
-    and ament_index_python (not on PyPI): the entities it returns."""
-    import types
-
-    stubs = {
-        'launch': ['LaunchDescription'],
-        'launch.actions': [
-            'DeclareLaunchArgument',
-            'LogInfo',
-            'OpaqueFunction',
-            'RegisterEventHandler',
-            'Shutdown',
-        ],
-        'launch.event_handlers': ['OnProcessExit'],
-        'launch.substitutions': ['LaunchConfiguration'],
-        'launch_ros.actions': ['Node'],
-        'launch_ros.parameter_descriptions': ['ParameterValue'],
-    }
-    saved = {m: sys.modules.get(m) for m in [*stubs, 'launch_ros', 'ament_index_python.packages']}
-    try:
-        for mod, names in stubs.items():
-            m = types.ModuleType(mod)
-            for n in names:
-                setattr(m, n, type(n, (_Stub,), {}))
-            sys.modules[mod] = m
-        sys.modules['launch_ros'] = types.ModuleType('launch_ros')
-        ament = types.ModuleType('ament_index_python.packages')
-        ament.get_package_share_directory = lambda pkg: str(ROOT)
-        sys.modules['ament_index_python.packages'] = ament
-        spec = importlib.util.spec_from_file_location('scanner_launch', LAUNCH)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module, module.generate_launch_description().args[0]
-    finally:
-        for m, v in saved.items():
-            if v is None:
-                sys.modules.pop(m, None)
-            else:
-                sys.modules[m] = v
-
-
 class _Context:
     is_shutdown = False
 
@@ -489,7 +438,7 @@ class _Exited:
 
 
 def test_the_launch_ends_when_the_recorder_finishes_and_fails_when_a_node_does():
-    module, entities = _launch_description()
+    module, entities = launch_description()
     handlers = [e for e in entities if type(e).__name__ == 'RegisterEventHandler']
     assert len(handlers) == 1
     on_exit = handlers[0].args[0]
@@ -510,7 +459,7 @@ def test_the_launch_ends_when_the_recorder_finishes_and_fails_when_a_node_does()
         ('plant_emulator', 130, 'code 130'),
         ('pvpf_controller', -9, 'signal SIGKILL'),
     ]:
-        module, entities = _launch_description()  # a launch of its own
+        module, entities = launch_description()  # a launch of its own
         answer = (
             next(e for e in entities if type(e).__name__ == 'RegisterEventHandler')
             .args[0]
@@ -524,7 +473,7 @@ def test_the_launch_ends_when_the_recorder_finishes_and_fails_when_a_node_does()
             assert answer(_Exited(other, -2), _Context()) is None
     # a Ctrl-C: launch stops its nodes; one still starting dies by the SIGINT, one running exits
     # 0: neither is a failure; a node cut short by a repeated Ctrl-C (130) is
-    module, entities = _launch_description()
+    module, entities = launch_description()
     answer = (
         next(e for e in entities if type(e).__name__ == 'RegisterEventHandler')
         .args[0]
@@ -634,7 +583,7 @@ def test_every_node_executable_answers_help_and_exits():
 
 
 def test_the_launch_respawns_loop_nodes_with_respawn_true_and_keeps_the_recorders_exit():
-    module, entities = _launch_description()
+    module, entities = launch_description()
     declared = [e.args[0] for e in entities if type(e).__name__ == 'DeclareLaunchArgument']
     respawn_arg = next(e for e in entities if getattr(e, 'args', ('',))[:1] == ('respawn',))
     assert 'respawn' in declared and respawn_arg.kwargs['default_value'] == 'false'
@@ -646,7 +595,7 @@ def test_the_launch_respawns_loop_nodes_with_respawn_true_and_keeps_the_recorder
     assert 'respawn' not in nodes['recorder'].kwargs  # its exit ends the launch
 
     def answer_of(respawn):
-        module, entities = _launch_description()
+        module, entities = launch_description()
         context = _Context()
         context.launch_configurations = {'respawn': respawn}
         on_exit = (

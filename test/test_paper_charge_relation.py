@@ -1,4 +1,4 @@
-"""Issue 23, item 5: eqs. (58)-(60) evaluated with Table I's voltage models, against Table II. The
+"""Eqs. (58)-(60) evaluated with Table I's voltage models, against Table II. The
 closed form of core/plant.py is checked against (58)-(59) evaluated point by point, and the table
 of docs/paper.md ("Eqs. (58)-(60) against Table II") is the one computed here."""
 

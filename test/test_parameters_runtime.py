@@ -3,71 +3,15 @@ process: an amplitude that would reach the rails is refused with the reason and 
 unsaturated; one within the rails is taken from the next block on; a timeout_s of 1 ms is refused.
 """
 
-import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
-from rclpy.parameter import Parameter  # noqa: E402
-from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rclpy.serialization import deserialize_message  # noqa: E402
+from common import ParamSetter
 
-from piezo_scanner.ros.ros_io import REFERENCE_QOS  # noqa: E402
+
 from piezo_scanner.ros.run_graph import start_node_processes  # noqa: E402
-from common import wait_for  # noqa: E402
-from test_faults_graph import PARAMS, RATE_HZ, Listener, ended_by_themselves, stop_all  # noqa: E402
+from common import PARAMS, RATE_HZ, ended_by_themselves, stop_all
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
-
-
-class ParamSetter(Listener):
-    """The fault tests' listener, plus the reference blocks (start sample -> max |r_x|) and
-    parameter clients."""
-
-    def __init__(self):
-        super().__init__()
-        from piezo_scanner_msgs.msg import ReferenceBlock
-
-        self.blocks = {}
-        sub = self.node.create_subscription(
-            ReferenceBlock, "reference", lambda b: None, REFERENCE_QOS, raw=True
-        )
-        self.loop.subs.append((sub, self.on_block))
-        self.client_node = rclpy.create_node("parameter_tester", context=self.ctx)
-        self.ex = rclpy.executors.SingleThreadedExecutor(context=self.ctx)
-        self.ex.add_node(self.client_node)
-        self.clients = {}
-
-    def on_block(self, b):
-        from piezo_scanner_msgs.msg import ReferenceBlock
-
-        msg = deserialize_message(b, ReferenceBlock)
-        self.blocks.setdefault(msg.start_sample, float(np.max(np.abs(msg.x))))
-
-    def set(self, node: str, name: str, value):
-        """Set one parameter of ``node``; its SetParametersResult (the loop's messages taken
-        meanwhile)."""
-        cli = self.clients.get(node)
-        if cli is None:
-            cli = self.clients[node] = AsyncParameterClient(self.client_node, node)
-            wait_for(
-                cli.services_are_ready,
-                20,
-                f"the parameter services of {node}",
-                poll=lambda: self.ex.spin_once(timeout_sec=0.01) or self.loop.spin_once(0.001),
-            )
-        fut = cli.set_parameters([Parameter(name, value=value)])
-        wait_for(
-            fut.done,
-            20,
-            f"an answer from {node}",
-            poll=lambda: self.ex.spin_once(timeout_sec=0.005) or self.loop.spin_once(0.001),
-        )
-        return fut.result().results[0]
-
-    def close(self):
-        self.ex.shutdown()
-        self.client_node.destroy_node()
-        super().close()
 
 
 def test_run_time_changes_are_bounded():

@@ -1,4 +1,4 @@
-"""Issue 11, item 9: the node processes of `run --processes` end with it, and the recording is
+"""The node processes of `run --processes` end with it, and the recording is
 finished.
 
 Real processes: `piezo-scanner run --processes --out X.mcap` is killed mid-run (SIGKILL, SIGHUP);
@@ -6,59 +6,13 @@ within a few seconds no node process it started is left, and the MCAP has its su
 reads it without ``recovered``).
 """
 
-import os
-import re
 import signal
-import subprocess
-import sys
 
 import pytest
 
-from common import Lines, alive, children_of, wait_for
+from common import Run
 
-pytest.importorskip("rclpy")
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-class Run:
-    """`run --processes --out` in a process of its own; its progress lines read by a thread."""
-
-    def __init__(self, out: str, duration_s: float = 30.0):
-        self.p = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "piezo_scanner.app.cli",
-                "run",
-                "--processes",
-                "--duration",
-                str(duration_s),
-                "--out",
-                out,
-            ],
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.samples = 0
-        self.err = Lines(self.p.stderr, on_line=self._progress).lines
-
-    def kill(self, kids) -> None:
-        """Teardown: the node processes ``kids`` and the run itself, killed if still alive, and
-        reaped."""
-        for k in kids:
-            if alive(k):
-                os.kill(k, signal.SIGKILL)
-        if self.p.poll() is None:
-            self.p.kill()
-        self.p.wait()
-
-    def _progress(self, line):
-        m = re.search(r"samples (\d+)/", line)
-        if m:
-            self.samples = int(m.group(1))
+from common import alive, children_of, wait_for
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])

@@ -10,19 +10,19 @@ import time
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip("rclpy")
+from common import check_recording
+
 from mcap.reader import make_reader  # noqa: E402
-from mcap_ros2.decoder import DecoderFactory  # noqa: E402
-from rclpy.serialization import deserialize_message  # noqa: E402
 
 import piezo_scanner_msgs.msg as msgs  # noqa: E402
-from piezo_scanner.recordings import cdr as wire  # noqa: E402
+from piezo_scanner.loop import wire  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.recordings.mcap_io import SEPARATOR, McapWriter  # noqa: E402
+from piezo_scanner.recordings.mcap_writer import McapWriter  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
-from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -41,44 +41,6 @@ def assert_same_metrics(a: dict, b: dict, what: str) -> None:
     ]
     for x, y, k in pairs:
         assert x == pytest.approx(y, rel=1e-6, abs=1e-9), f"{what}: {k}"
-
-
-def check_recording(path, n):
-    """Profile, schemas, QoS metadata, every message decoded two ways, stamps, counts and gaps."""
-    with open(path, "rb") as fh:
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        assert summary is not None and reader.get_header().profile == "ros2"
-        for schema in summary.schemas.values():
-            assert schema.encoding == "ros2msg"
-        drive = summary.schemas[
-            next(c.schema_id for c in summary.channels.values() if c.topic.endswith("/drive"))
-        ]
-        assert f"{SEPARATOR}\nMSG: builtin_interfaces/Time\n" in drive.data.decode()
-        for ch in summary.channels.values():
-            assert (
-                ch.message_encoding == "cdr"
-                and "reliability" in ch.metadata["offered_qos_profiles"]
-            )
-        seen = {}
-        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
-            cls = getattr(msgs, schema.name.split("/")[-1], None)
-            if cls is not None:  # rclpy's deserializer agrees with mcap_ros2's decoder
-                ours = deserialize_message(message.data, cls)
-                if hasattr(ours, "sample"):
-                    assert ours.sample == decoded.sample
-            if channel.topic.endswith(("/drive", "/measurement")):
-                k = decoded.sample
-                assert message.publish_time == k * 1_000_000_000 // 20000  # the simulated stamp
-                seen.setdefault(channel.topic, set()).add(k)
-        for topic in ("/drive", "/measurement"):
-            assert seen[topic] == set(range(n)), topic
-    rec = load(path)
-    meta = rec.metadata["piezo_scanner.recording"]
-    assert meta["gaps"] == {"drive": [], "measurement": []}
-    assert meta["samples"] == {"drive": n, "measurement": n}
-    assert "config_text" in rec.metadata["piezo_scanner.parameters"]
-    return rec
 
 
 def test_composed_run_records_everything(tmp_path):
@@ -156,7 +118,7 @@ CHUNK = (
 
 def _written(path: str) -> int:
     """The measurements in the completed chunks of a file being written (0 before its first)."""
-    from piezo_scanner.recordings.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     try:
         return sum(1 for _ in iter_raw(path, recover=True))
@@ -273,7 +235,7 @@ def test_sigkill_leaves_the_completed_chunks_readable(ros, tmp_path):
 
 
 def _per_topic(path):
-    from piezo_scanner.recordings.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     out = {}
     for topic, _schema, data, _log, pub in iter_raw(path):

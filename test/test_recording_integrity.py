@@ -8,116 +8,21 @@ reported as a damaged chunk, or gives the original figures exactly; with the CRC
 of the same flips change the figures without a word."""
 
 import json
-import struct
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+
+from common import EVERY, KINDS, copy_recording, rogue_edit
 from mcap.reader import make_reader
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings import mcap_io
+from piezo_scanner.recordings import mcap_reader
 from piezo_scanner.recordings.analysis import analyze
-from piezo_scanner.recordings.mcap_io import McapWriter
 from piezo_scanner.recordings.read import load
 
 BAG = "bags/pvpf.mcap"
-ROGUE = 0xBAD5EED  # a well-formed rogue's sender_id
-
-
-from common import mcap_contents  # noqa: E402
-
-
-def copy_recording(src: str, dst: str, edit=None, chunk_size: int = 1 << 20) -> None:
-    """Copy ``src`` through McapWriter: the same topics, types, QoS, messages (in file order) and
-    metadata; ``edit(topic, data)`` returns the list of payloads to write in place of each message
-    (at its log and publish time)."""
-    summary, rows, meta = mcap_contents(src)
-    w = McapWriter(dst, chunk_size=chunk_size, force=True)
-    cids = {}
-    for ch in summary.channels.values():
-        type_name = summary.schemas[ch.schema_id].name
-        cids[ch.topic] = w.add_topic(ch.topic, type_name, ch.metadata["offered_qos_profiles"])
-    for topic, data, log, pub, seq in rows:
-        for d in edit(topic, data) if edit else [data]:
-            w.write(cids[topic], d, log, pub, seq)
-    for name, m in meta:
-        if name != "rosbag2":  # (finish writes its own)
-            w.metadata(name, m)
-    w.finish()
-
-
-def _sample(data: bytes) -> int:
-    return struct.unpack_from("<Q", data, 4)[0]
-
-
-def _big_endian(data: bytes) -> bytes:
-    """The same message as big-endian CDR (header 00 00, every field byte-swapped), its first
-    value changed: what a reader that ignored the byte order would misread."""
-    fmt = wire.DRIVE.format if len(data) == wire.DRIVE.size else wire.MEASUREMENT.format
-    _, *fields = struct.unpack(fmt, data)
-    fields[3] += 1.0
-    return struct.pack(">" + fmt[1:], b"\x00\x00\x00\x00", *fields)
-
-
-def _foreign(data: bytes) -> bytes:
-    """A well-formed copy from another sender, its first value changed."""
-    if len(data) == wire.DRIVE.size:
-        k, s, ns, x, y, _ = wire.unpack_drive(data)
-        return wire.pack_drive(k, s, ns, x + 1.0, y, ROGUE)
-    k, s, ns, vx, vy, dx, dy, _ = wire.unpack_measurement(data)
-    return wire.pack_measurement(k, s, ns, vx + 1.0, vy, dx + 1e-6, dy, ROGUE)
-
-
-def _far(data: bytes) -> bytes:
-    """A well-formed message of another sender at a far sample index, which no loop reaches."""
-    d = bytearray(_foreign(data))
-    struct.pack_into("<Q", d, 4, _sample(data) + 10**12)
-    struct.pack_into("<Q", d, len(d) - 8, ROGUE + 1)
-    return bytes(d)
-
-
-# each kind of rogue per-sample message: its payload made from the loop's message, and what the
-# reader counts it as
-KINDS = {
-    "wrong size": (lambda d: _foreign(d)[:-4], "malformed"),  # 40 / 56 bytes, not 44 / 60
-    "big-endian": (_big_endian, "malformed"),
-    "truncated": (lambda d: d[:20], "malformed"),
-    "layout without sender_id": (lambda d: _foreign(d)[:-8], "malformed"),  # 36 / 52 bytes
-    "foreign": (_foreign, "foreign"),
-    "far index": (_far, "foreign"),
-}
-EVERY = 250  # a rogue copy ahead of each loop message of a sample k with k % EVERY == 3
-
-
-def _rogue_edit(kinds, hits: dict):
-    """An edit for copy_recording that puts a rogue message of each of ``kinds`` ahead of the loop's
-    message of every EVERY-th sample on /drive and /measurement, and a truncated and a ragged
-    reference block and a truncated status ahead of the real ones when "truncated" is among them;
-    counts what it adds in ``hits``: (kind, topic) -> messages."""
-
-    def edit(topic, data):
-        name = topic.strip("/")
-        out = []
-        if name in ("drive", "measurement") and _sample(data) % EVERY == 3:
-            for kind in kinds:
-                out.append(KINDS[kind][0](data))
-                hits[kind, name] = hits.get((kind, name), 0) + 1
-        elif name in ("reference", "status") and "truncated" in kinds:
-            out.append(data[: len(data) // 2])
-            hits["truncated", name] = hits.get(("truncated", name), 0) + 1
-            if name == "reference":  # a block of the same start whose arrays differ in length
-                start = _sample(data)
-                x, y, d = np.zeros(10), np.zeros(10), np.zeros(9)
-                from piezo_scanner.recordings.reference_cdr import reference_block_cdr
-
-                out.append(reference_block_cdr(start, 20000.0, "none", False, x, y, d))
-                hits["ragged", name] = hits.get(("ragged", name), 0) + 1
-        return out + [data]
-
-    return edit
 
 
 FIGURES_ONLY = ("messages", "malformed", "foreign")  # the counts that rogues change
@@ -141,7 +46,7 @@ def test_the_copy_reads_as_the_bag(clean):
 def test_rogue_messages_are_counted_and_leave_the_figures_as_they_were(tmp_path, clean, kinds):
     path = str(tmp_path / "rogue.mcap")
     hits: dict = {}
-    copy_recording(BAG, path, _rogue_edit(kinds, hits))
+    copy_recording(BAG, path, rogue_edit(kinds, hits))
     m = analyze(path)
     want = {k: v for k, v in clean[1].items() if k not in FIGURES_ONLY}
     assert {k: v for k, v in m.items() if k not in FIGURES_ONLY} == want
@@ -161,7 +66,7 @@ def test_rogue_messages_are_counted_and_leave_the_figures_as_they_were(tmp_path,
 
 def test_analyze_says_what_it_skipped_in_one_line(tmp_path, clean):
     path = str(tmp_path / "rogue.mcap")
-    copy_recording(BAG, path, _rogue_edit(list(KINDS), {}))
+    copy_recording(BAG, path, rogue_edit(list(KINDS), {}))
     r = subprocess.run(
         [sys.executable, "-m", "piezo_scanner.app.cli", "analyze", path],
         capture_output=True,
@@ -256,7 +161,7 @@ def test_50_one_byte_flips_are_refused_named_or_harmless(tmp_path, chunked, monk
     tally = {v: list(outcomes.values()).count(v) for v in set(outcomes.values())}
     assert tally.get("gap", 0) >= 10, tally  # the flips inside chunks
     # without the CRC checks some of the flips they caught change the figures silently
-    monkeypatch.setattr(mcap_io, "CHECK_CRCS", False)
+    monkeypatch.setattr(mcap_reader, "CHECK_CRCS", False)
     unchecked = [
         _outcome(_flipped(tmp_path, data, pos, mask, i), baseline, checked=False)
         for i, ((pos, mask), v) in enumerate(outcomes.items())
@@ -308,7 +213,6 @@ def test_a_damaged_record_outside_the_chunks_is_refused_in_one_line(tmp_path, ch
 def test_a_damaged_chunk_is_skipped_by_replay_with_one_warning(tmp_path, chunked):
     """replay reads the recording as it publishes: a chunk that fails its CRC is skipped, said in
     one warning naming it, and every other message is replayed, in order."""
-    pytest.importorskip("rclpy")
     from piezo_scanner.ros.replay_node import Messages
 
     path, data, chunks, baseline = chunked
@@ -330,7 +234,7 @@ def test_a_damaged_chunk_is_skipped_by_replay_with_one_warning(tmp_path, chunked
     assert len(log.lines) == 1 and "the chunk at byte" in log.lines[0], log.lines
     assert "not replayed" in log.lines[0]
     # every message but those of the damaged chunk, in the file's order
-    every = [(t, d, pub) for t, _s, d, _l, pub in mcap_io.iter_raw(str(path))]
+    every = [(t, d, pub) for t, _s, d, _l, pub in mcap_reader.iter_raw(str(path))]
     lost = len(every) - len(got)
     assert 0 < lost < len(every) // 5
     it = iter(every)

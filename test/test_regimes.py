@@ -6,8 +6,8 @@ off."""
 import numpy as np
 
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.scan_params import spec_from_params
-from piezo_scanner.instrument.simulator import ReferenceGenerator
+from piezo_scanner.scan.params import spec_from_params
+from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.recordings.read import Recording
 from piezo_scanner.recordings.regimes import find_regimes, initial_parameters, overrides_from_nodes
 

@@ -1,4 +1,4 @@
-"""Issue 11, items 6 and 10: a stuck start-up, and errors that end in one line (never a
+"""A stuck start-up, and errors that end in one line (never a
 traceback)."""
 
 import os

@@ -1,57 +1,21 @@
 """The recordings as rosbag2 (Jazzy) writes them: the ``rosbag2`` metadata record, each channel's
 ``topic_type_hash``, and the recorder's ``log_time`` (wall or simulated)."""
 
-import copy
-import hashlib
 import json
-import os
+import re
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
-import yaml
-from mcap.reader import make_reader
 
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.mcap_io import type_hash
+from common import check_rosbag2, rihs01
+
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings.ros2_profile import type_hash
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 RATE_HZ = 20000.0
-# what rosbag2_storage/yaml.hpp (Jazzy) encodes for a BagMetadata and for a topic
-BAG_KEYS = {
-    "version",
-    "storage_identifier",
-    "duration",
-    "starting_time",
-    "message_count",
-    "topics_with_message_count",
-    "compression_format",
-    "compression_mode",
-    "relative_file_paths",
-    "files",
-    "custom_data",
-    "ros_distro",
-}
-TOPIC_KEYS = {
-    "name",
-    "type",
-    "serialization_format",
-    "offered_qos_profiles",
-    "type_description_hash",
-}
-QOS_KEYS = {
-    "history",
-    "depth",
-    "reliability",
-    "durability",
-    "deadline",
-    "lifespan",
-    "liveliness",
-    "liveliness_lease_duration",
-    "avoid_ros_namespace_conventions",
-}
 TYPES = (
     "piezo_scanner_msgs/msg/DriveCommand",
     "piezo_scanner_msgs/msg/Measurement",
@@ -63,54 +27,10 @@ TYPES = (
 )
 
 
-def _description(type_name: str) -> dict:
-    """The type_description_msg of the type's rosidl JSON file (its stored hash not used)."""
-    pkg, _, name = type_name.partition("/msg/")
-    prefixes = [sys.prefix] + [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(":") if p]
-    for prefix in prefixes:
-        path = os.path.join(prefix, "share", pkg, "msg", f"{name}.json")
-        if os.path.exists(path):
-            with open(path, encoding="utf-8") as fh:
-                return json.load(fh)["type_description_msg"]
-    raise AssertionError(f"no type description of {type_name}")
-
-
-def rihs01(type_name: str) -> str:
-    """The REP 2011 hash recomputed: sha256 of the type description without default values, as
-    compact JSON with ', ' and ': ' separators, keys in the order of the TypeDescription message,
-    the referenced types sorted by name."""
-
-    def individual(td):
-        return {
-            "type_name": td["type_name"],
-            "fields": [
-                {
-                    "name": f["name"],
-                    "type": {
-                        k: f["type"][k]
-                        for k in ("type_id", "capacity", "string_capacity", "nested_type_name")
-                    },
-                }
-                for f in td["fields"]
-            ],
-        }
-
-    d = copy.deepcopy(_description(type_name))
-    canonical = {
-        "type_description": individual(d["type_description"]),
-        "referenced_type_descriptions": [
-            individual(r)
-            for r in sorted(d["referenced_type_descriptions"], key=lambda r: r["type_name"])
-        ],
-    }
-    text = json.dumps(canonical, separators=(", ", ": "), ensure_ascii=True)
-    return "RIHS01_" + hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
 @pytest.mark.parametrize("type_name", TYPES)
 def test_type_hash_is_the_rihs01_of_the_type_description(type_name):
     h = type_hash(type_name)
-    assert len(h) == 71 and h.startswith("RIHS01_") and int(h[7:], 16) >= 0
+    assert re.fullmatch("RIHS01_[0-9a-f]{64}", h), h
     assert h == rihs01(type_name)
     assert type_hash(type_name.replace("/msg/", "/")) == h  # 'pkg/Type' too
 
@@ -121,7 +41,7 @@ def test_type_hash_of_a_type_without_a_description_is_empty():
 
 def test_type_hash_is_rclpys():
     """The hash of the generated type support, as a publisher of each type offers it."""
-    rclpy = pytest.importorskip("rclpy")
+    import rclpy
     import importlib
 
     from piezo_scanner.ros.ros_io import init_context
@@ -140,65 +60,11 @@ def test_type_hash_is_rclpys():
         ctx.try_shutdown()
 
 
-def check_rosbag2(path: str) -> tuple[dict, dict, list]:
-    """The rosbag2 record of ``path`` against its summary and messages; (bag metadata, topic ->
-    channel, [(topic, log_time, publish_time)])."""
-    with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        records = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
-        msgs = [
-            (ch.topic, m.log_time, m.publish_time)
-            for _, ch, m in reader.iter_messages(log_time_order=False)
-        ]
-    assert len(records) == 1 and set(records[0].metadata) == {"serialized_metadata"}
-    bag = yaml.safe_load(records[0].metadata["serialized_metadata"])
-    assert set(bag) == BAG_KEYS
-    assert bag["version"] == 9 and bag["storage_identifier"] == "mcap"
-    assert bag["compression_format"] == "" and bag["compression_mode"] == ""
-    assert bag["ros_distro"] == "jazzy" and not bag["custom_data"]
-    stats = summary.statistics
-    times = [t for _, t, _ in msgs]
-    start = bag["starting_time"]["nanoseconds_since_epoch"]
-    assert start == min(times) == stats.message_start_time
-    assert bag["duration"]["nanoseconds"] == max(times) - min(times)
-    assert bag["message_count"] == stats.message_count == len(msgs)
-    name = os.path.basename(path)
-    assert bag["relative_file_paths"] == [name]
-    assert bag["files"] == [
-        {
-            "path": name,
-            "starting_time": bag["starting_time"],
-            "duration": bag["duration"],
-            "message_count": bag["message_count"],
-        }
-    ]
-    channels = {c.topic: c for c in summary.channels.values()}
-    topics = bag["topics_with_message_count"]
-    assert sorted(t["topic_metadata"]["name"] for t in topics) == sorted(channels)
-    for t in topics:
-        md = t["topic_metadata"]
-        ch = channels[md["name"]]
-        assert set(md) == TOPIC_KEYS, md["name"]
-        assert md["type"] == summary.schemas[ch.schema_id].name
-        assert md["serialization_format"] == ch.message_encoding == "cdr"
-        n = sum(1 for topic, _, _ in msgs if topic == md["name"])
-        assert t["message_count"] == stats.channel_message_counts.get(ch.id, 0) == n, md["name"]
-        profiles = md["offered_qos_profiles"]
-        assert profiles == yaml.safe_load(ch.metadata["offered_qos_profiles"])
-        for q in profiles:
-            assert set(q) == QOS_KEYS
-            assert q["history"] in ("keep_last", "keep_all")
-            assert q["reliability"] in ("reliable", "best_effort")
-            assert q["durability"] in ("volatile", "transient_local")
-        assert md["type_description_hash"] == ch.metadata["topic_type_hash"] == rihs01(md["type"])
-    return bag, channels, msgs
-
-
 def test_offline_recording_has_the_rosbag2_record(tmp_path):
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
-    from piezo_scanner.recordings.mcap_io import read_metadata
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
+    from piezo_scanner.recordings.mcap_reader import read_metadata
     from piezo_scanner.recordings.write import save_run
 
     result, metrics = simulate(InstrumentConfig.load("voltage"), ScanSpec(duration_s=0.025))
@@ -231,7 +97,7 @@ def _record(ros, path: str, log_time: str) -> tuple[int, int, dict]:
     from rosgraph_msgs.msg import Clock
 
     import piezo_scanner_msgs.msg as msgs
-    from piezo_scanner.recordings.reference_cdr import reference_block_cdr
+    from piezo_scanner.loop.reference_wire import reference_block_cdr
     from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.ros_io import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
     from piezo_scanner.ros.spin import spin_nodes
@@ -299,8 +165,7 @@ def _record(ros, path: str, log_time: str) -> tuple[int, int, dict]:
 
 @pytest.mark.parametrize("log_time", ["wall", "simulated"])
 def test_recorder_writes_the_rosbag2_record_and_its_log_time(ros, tmp_path, log_time):
-    pytest.importorskip("rclpy")
-    from piezo_scanner.recordings.mcap_io import read_metadata
+    from piezo_scanner.recordings.mcap_reader import read_metadata
 
     path = str(tmp_path / f"{log_time}.mcap")
     t0, t1, hashes = _record(ros, path, log_time)
@@ -330,7 +195,6 @@ def test_recorder_writes_the_rosbag2_record_and_its_log_time(ros, tmp_path, log_
 
 
 def test_a_bad_log_time_is_refused_naming_it_and_the_choices(ros, tmp_path):
-    pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
     from piezo_scanner.core.errors import ConfigError

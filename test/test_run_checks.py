@@ -9,9 +9,7 @@ import signal
 import pytest
 
 from common import children_of, cmdline, wait_for
-from test_processes import Run
-
-pytest.importorskip("rclpy")
+from common import Run
 
 
 @pytest.mark.slow
@@ -47,7 +45,8 @@ def test_run_processes_reports_the_plants_saturated_samples():
     offline, not 0."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.run_graph import run_processes
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
 
     spec = dict(amplitude=250.0, controller="off", duration_s=0.05)
     _, off = simulate(InstrumentConfig.load("voltage"), ScanSpec(**spec))

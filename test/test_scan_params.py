@@ -1,12 +1,12 @@
-"""The scan's node parameters come from one declaration (instrument/scan_params.py): the round trip
+"""The scan's node parameters come from one declaration (scan/params.py): the round trip
 spec -> overrides -> node parameters -> spec, the node defaults, the descriptors, the node table."""
 
 import dataclasses
 
 import pytest
 
-from piezo_scanner.instrument import scan_params
-from piezo_scanner.instrument.simulator import ScanSpec
+from piezo_scanner.scan import params as scan_params
+from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.recordings.analysis import spec_of_overrides
 from piezo_scanner.ros.parameters import (
     NODE_DEFAULTS,
@@ -167,7 +167,7 @@ def test_the_node_table():
 
 
 def test_refusals_name_the_generators_parameters_in_full():
-    from piezo_scanner.instrument.scan_params import with_full_names
+    from piezo_scanner.scan.params import with_full_names
 
     assert with_full_names("parameter 'amplitude': 1e9 (accepted: ...)").startswith(
         "parameter 'scan.amplitude'"

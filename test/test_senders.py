@@ -15,9 +15,9 @@ import pytest
 
 from common import analyze_as_loaded
 
-from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide
+from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 from piezo_scanner.recordings.read import applied_drive, loop_generator, runs_of
-from piezo_scanner.recordings.reference_cdr import reference_block_cdr, unpack_reference_block
+from piezo_scanner.loop.reference_wire import reference_block_cdr, unpack_reference_block
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -25,7 +25,6 @@ PARAMS = os.path.join(ROOT, "config", "voltage.yaml")
 
 
 def test_a_reference_block_decodes_as_rclpy_serializes_it_and_the_old_layout_as_sender_0():
-    pytest.importorskip("rclpy")
     from rclpy.serialization import deserialize_message, serialize_message
 
     from piezo_scanner_msgs.msg import ReferenceBlock
@@ -117,9 +116,9 @@ def test_the_reader_takes_the_generator_the_run_named_else_the_one_with_most_blo
 
 
 def test_the_launch_file_gives_every_node_the_same_senders():
-    from test_package_layout import _launch_description
+    from common import launch_description
 
-    _, entities = _launch_description()
+    _, entities = launch_description()
     nodes = {
         e.kwargs["executable"]: e.kwargs["parameters"] for e in entities if "executable" in e.kwargs
     }
@@ -182,7 +181,7 @@ def _node_process(run, module: str) -> int:
 def _offline(duration):
     from piezo_scanner.app.cli import _scan_spec, build_parser
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     spec = _scan_spec(build_parser().parse_args(["run", "--duration", str(duration)]))
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
@@ -215,7 +214,6 @@ def test_rogues_on_every_topic_change_no_sample_and_run_prints_what_analyze_prin
     sample and one sending plausible drives at 2 kHz: the loop's samples are the offline
     simulator's, bit for bit, with no sample driven zero; run's figures are analyze's of its
     recording, which counts the rogue blocks as foreign and the malformed drives as malformed."""
-    pytest.importorskip("rclpy")
     from piezo_scanner.recordings.read import load
 
     rogues = [_rogue("reference", "drive", "malformed"), _rogue("measurement", "plausible")]
@@ -254,7 +252,6 @@ def test_a_stalled_controller_ends_with_its_zero_drives_named_not_a_wait(tmp_pat
     after its 1 s timeout, the run ends by itself within seconds of the scan's end, exit 0, names
     the samples driven zero, and its figures (computed as the samples came) are analyze's; the
     recording's drives of those samples are 0, what the plant applied."""
-    pytest.importorskip("rclpy")
     from common import Lines, wait_for
 
     from piezo_scanner.recordings.read import load
@@ -301,9 +298,8 @@ def test_run_time_changes_give_run_the_figures_and_regimes_of_analyze(tmp_path, 
     """The amplitude changed 30 -> 40 -> 150 V while the scan runs (ros2 param set on the
     generator): run measures against the reference the generator sent, and reports the regimes
     analyze finds in its recording, with the same figures."""
-    pytest.importorskip("rclpy")
     from common import Lines
-    from test_parameters_runtime import ParamSetter
+    from common import ParamSetter
 
     out = str(tmp_path / "changes.mcap")
     extra = ["--processes"] if mode == "processes" else []
@@ -360,7 +356,6 @@ def test_exit_3_counts_what_the_recording_holds(tmp_path):
     """The recorder killed (SIGKILL) mid-scan under `run --processes --out`: run exits 3 and its
     line says how many samples the file holds whole, as the reader counts them, and how many it
     misses: together, the samples the loop ran."""
-    pytest.importorskip("rclpy")
     import re
 
     from common import Lines, wait_for
@@ -399,10 +394,9 @@ def test_two_composed_graphs_in_one_namespace_each_give_their_own_samples(tmp_pa
     """Two composed runs at once in the root namespace, at 30 V and 10 V: each follows its own
     senders, gives the offline simulator's samples of its own scan bit for bit, and prints the
     figures analyze gives of its recording (the other graph's messages counted as foreign)."""
-    pytest.importorskip("rclpy")
     from piezo_scanner.app.cli import _scan_spec, build_parser
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.recordings.read import load
 
     runs = {}
@@ -438,7 +432,6 @@ def test_a_recording_replayed_into_a_running_graph_changes_none_of_its_samples(t
     blocks, statuses and /clock, at their recorded pace) into the same namespace while a composed
     run scans: the run follows its own senders and its own plant's clock, gives the offline
     samples bit for bit, and prints analyze's figures of its recording."""
-    pytest.importorskip("rclpy")
     from piezo_scanner.recordings.read import load
 
     replay = subprocess.Popen(

@@ -8,13 +8,9 @@ import pytest
 
 from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.simulator import (
-    ScanSpec,
-    make_references,
-    run_block,
-    run_stepped,
-    simulate,
-)
+from piezo_scanner.loop.simulator import run_block, run_stepped, simulate
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.core.errors import PiezoScannerError
 
 F0 = 40.0
@@ -137,7 +133,7 @@ def test_feedforward_floor_is_the_truncated_fourier_series():
     of the triangle's odd harmonics: the residual tracking error is the series' truncation, computed
     here from (8) alone, for the full sum below Nyquist and for a short one (``harmonics``)."""
     from piezo_scanner.core.config import load_params, resolve_config
-    from piezo_scanner.instrument.metrics import tracking
+    from piezo_scanner.scan.metrics import tracking
 
     params = load_params(resolve_config("voltage"))
     params["coupling.enabled"] = False
@@ -218,8 +214,9 @@ def test_reference_blocks_are_the_whole_run_and_the_sum_of_sines(voltage, freque
     generator and the offline run agree), and both are the shaped triangle (7) computed directly
     at the samples' own times, to round-off: the phases reduced by whole periods change nothing
     but the rounding."""
-    from piezo_scanner.instrument.raster import shaped_triangle
-    from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
+    from piezo_scanner.scan.raster import shaped_triangle
+    from piezo_scanner.scan.reference import ReferenceGenerator
+    from piezo_scanner.scan.spec import ScanSpec
 
     spec = ScanSpec(
         duration_s=0.3, frequency_hz=frequency_hz, controller="pvpf", feedforward="closed-loop"

@@ -11,13 +11,15 @@ import time
 
 import numpy as np
 import pytest
+
+from common import resplit
 import yaml
 from mcap.reader import make_reader
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner.recordings.bagset import SplitWriter, recording_files
-from piezo_scanner.recordings.mcap_io import qos_yaml
+from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.recordings.read import load
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -25,35 +27,7 @@ EXAMPLE = "bags/pvpf.mcap"  # 5000 samples, 0.25 s simulated
 MEASUREMENT = "piezo_scanner_msgs/msg/Measurement"
 
 
-from common import analyze_as_loaded, mcap_contents  # noqa: E402
-
-
-def resplit(src: str, out: str, chunk_size: int = 1 << 20, **limits) -> SplitWriter:
-    """``src`` written again through a SplitWriter: the same topics (drive and measurement on the
-    timeline), messages (in file order, at their log and publish times) and metadata records (into
-    every file)."""
-    summary, rows, meta = mcap_contents(src)
-    meta = [(n, m) for n, m in meta if n != "rosbag2"]  # (each file gets its own)
-
-    def records(writer):
-        for name, m in meta:
-            writer.metadata(name, m)
-
-    w = SplitWriter(out, chunk_size=chunk_size, force=True, on_split=records, **limits)
-    cids = {}
-    for ch in summary.channels.values():
-        type_name = summary.schemas[ch.schema_id].name
-        cids[ch.topic] = w.add_topic(
-            ch.topic,
-            type_name,
-            ch.metadata["offered_qos_profiles"],
-            timeline=ch.topic.endswith(("/drive", "/measurement")),
-        )
-    for topic, data, log, pub, seq in rows:
-        w.write(cids[topic], data, log, pub, seq)
-    records(w.writer)
-    w.finish()
-    return w
+from common import analyze_as_loaded  # noqa: E402
 
 
 def messages(path: str) -> list:
@@ -74,7 +48,7 @@ def check_set(directory: str) -> list:
     """Each file passes the rosbag2 checks of a single file (test_rosbag2_records.check_rosbag2),
     and metadata.yaml is rosbag2's index of them all: the files in order, each as its own record
     describes it, the topics' counts summed. The files' messages, in order."""
-    from test_rosbag2_records import BAG_KEYS, check_rosbag2
+    from common import BAG_KEYS, check_rosbag2
 
     files = recording_files(directory)
     name = os.path.basename(directory)
@@ -264,7 +238,6 @@ def test_a_split_limit_without_a_recording_is_refused(tmp_path):
 @pytest.mark.parametrize("name", ["max_bag_duration_s", "max_bag_size_mb"])
 @pytest.mark.parametrize("value", [-0.5, math.nan])
 def test_the_recorder_refuses_a_bad_split_limit(ros, tmp_path, name, value):
-    pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
     from piezo_scanner.ros.recorder_node import Recorder
@@ -338,7 +311,7 @@ def test_a_split_recording_replays_in_order_and_the_recorder_splits_what_it_hear
         ], topic
     files = recording_files(b)
     assert len(files) == 5  # 0.25 s of samples in windows of 0.05 s
-    from piezo_scanner.recordings.mcap_io import read_metadata
+    from piezo_scanner.recordings.mcap_reader import read_metadata
 
     for f in files:  # the run's records in each file
         meta = read_metadata(f)
@@ -417,7 +390,6 @@ def test_run_processes_split_by_size(tmp_path):
 
 @pytest.mark.parametrize("value", ["-2.0", "nan"])
 def test_a_recorder_process_refuses_a_bad_split_limit_in_one_line(tmp_path, value):
-    pytest.importorskip("rclpy")
     from piezo_scanner.ros.run_graph import recorder_command
 
     path = tmp_path / "x.mcap"

@@ -3,7 +3,6 @@ graph shows matched, then start_settle_s), and the lines it says while it waits.
 
 import pytest
 
-pytest.importorskip("rclpy")
 from piezo_scanner.ros.ros_io import DISCOVERY_WAIT_S, StartGate  # noqa: E402
 
 

@@ -10,7 +10,6 @@ import sys
 
 import pytest
 
-pytest.importorskip("rclpy")
 from piezo_scanner.ros.spin import (  # noqa: E402
     INSIST_EXIT,
     SAME_STOP_S,

@@ -4,7 +4,7 @@ to the count: on the example bags, a split recording, recordings with gaps (with
 --allow-gaps), zero drives, foreign and malformed messages, damaged chunks, a run-time change of
 the scan and of the controller (several regimes), a killed writer's file, the offline simulator's
 layout, and copies of a bag with its messages dropped, copied, altered, reordered and resent by
-other senders at random. The vectorized reading of a chunk's records (mcap_io.chunk_runs) is
+other senders at random. The vectorized reading of a chunk's records (mcap_reader.chunk_runs) is
 checked against the record-by-record one, and the runs of sample indices (sample_runs) against
 numpy's set operations."""
 
@@ -17,16 +17,17 @@ import struct
 import numpy as np
 import pytest
 from common import mcap_contents
-from test_recording_integrity import KINDS, _rogue_edit, copy_recording
-from test_split_recordings import resplit
+from common import KINDS, rogue_edit, copy_recording
+from common import resplit
 
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings import mcap_io
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings import mcap_reader
+from piezo_scanner.recordings import ros2_profile
 from piezo_scanner.recordings.analysis import analyze, analyze_loaded
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_io import McapWriter
+from piezo_scanner.recordings.mcap_writer import McapWriter
 from piezo_scanner.recordings.read import OVERLAP, JOIN_SLACK, loop_senders
-from piezo_scanner.recordings.reference_cdr import reference_block_cdr, unpack_reference_block
+from piezo_scanner.loop.reference_wire import reference_block_cdr, unpack_reference_block
 from piezo_scanner.recordings.sample_runs import SampleRuns
 
 BAG = "bags/pvpf.mcap"  # 5000 samples, 0.25 s simulated, PVPF with closed-loop feed-forward
@@ -63,7 +64,7 @@ def write(dst, rows, meta, types: dict, chunk_size: int = 1 << 20) -> str:
     """A recording of ``rows`` (topic, data, log, publish) in this order, with the metadata records
     ``meta`` [(name, record)] and the topics' types ``types`` (topic -> type name)."""
     w = McapWriter(str(dst), chunk_size=chunk_size, force=True)
-    qos = mcap_io.qos_yaml(True, False, 10)
+    qos = ros2_profile.qos_yaml(True, False, 10)
     cids = {}
     for i, (topic, data, log, pub) in enumerate(rows):
         if topic not in cids:
@@ -177,7 +178,7 @@ def test_zero_drives(tmp_path, bag):
 
 def test_foreign_and_malformed_messages(tmp_path):
     path = str(tmp_path / "rogue.mcap")
-    copy_recording(BAG, path, _rogue_edit(list(KINDS), {}))
+    copy_recording(BAG, path, rogue_edit(list(KINDS), {}))
     m = same(path)
     assert m["foreign"]["drive"] and m["malformed"]["reference"]
 
@@ -221,7 +222,8 @@ def test_a_killed_writers_file(tmp_path):
 def test_the_offline_simulators_layout(tmp_path):
     """`simulate --out x.mcap` writes every reference block first, then the samples."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.write import save_run
 
     spec = ScanSpec(duration_s=0.3, controller="pvpf", feedforward="closed-loop")
@@ -235,13 +237,12 @@ def test_a_scan_change_and_a_controller_switch_make_three_regimes(tmp_path, bag)
     """The amplitude changed from 30 to 20 V from block 2000 on (the event's hint a block late) and
     the controller switched off at sample 3456 (its status says so): three regimes, each with its
     figures."""
-    pytest.importorskip("rclpy")
     from rclpy.serialization import serialize_message
 
     import piezo_scanner_msgs.msg as msgs
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.scan_params import spec_from_params
-    from piezo_scanner.instrument.simulator import ReferenceGenerator
+    from piezo_scanner.scan.params import spec_from_params
+    from piezo_scanner.scan.reference import ReferenceGenerator
     from piezo_scanner.recordings.read import load, run_info_of
 
     rows, meta, types = bag
@@ -429,40 +430,40 @@ def test_chunk_runs_reads_the_records_chunk_messages_reads(tmp_path):
     from mcap.reader import make_reader
 
     path = str(tmp_path / "c.mcap")
-    copy_recording(BAG, path, _rogue_edit(list(KINDS), {}), chunk_size=1 << 15)
+    copy_recording(BAG, path, rogue_edit(list(KINDS), {}), chunk_size=1 << 15)
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
         names = {c: (ch.topic, "") for c, ch in summary.channels.items()}
         raws = []
         for index in summary.chunk_indexes[:6]:
             fh.seek(index.chunk_start_offset)
-            raws.append(mcap_io.read_chunk(fh.read(index.chunk_length), index))
+            raws.append(mcap_reader.read_chunk(fh.read(index.chunk_length), index))
 
     def rows(raw, parse):
         try:
             got = parse(raw, names)
-        except mcap_io.BadChunk as exc:
+        except mcap_reader.BadChunk as exc:
             return str(exc)
         if isinstance(got, list):
             return got
         out = []
         for off, count, length in got.runs:
-            v = mcap_io.run_records(got.records, off, count, length)
+            v = mcap_reader.run_records(got.records, off, count, length)
             for i in range(count):
-                data = mcap_io.run_data(got.records, off, length, i)
+                data = mcap_reader.run_data(got.records, off, length, i)
                 out.append((int(v["channel"][i]), int(v["log"][i]), int(v["publish"][i]), data))
         assert len(got) == len(out)
         return out
 
     rng = np.random.default_rng(5)
     for raw in raws:
-        assert rows(raw, mcap_io.chunk_runs) == rows(raw, mcap_io.chunk_messages)
+        assert rows(raw, mcap_reader.chunk_runs) == rows(raw, mcap_reader.chunk_messages)
         for _ in range(150):
             bad = bytearray(raw[: int(rng.integers(len(raw) // 2, len(raw) + 1))])
             for _ in range(int(rng.integers(1, 3))):
                 bad[int(rng.integers(len(bad)))] ^= int(rng.integers(1, 256))
             bad = bytes(bad)
-            assert rows(bad, mcap_io.chunk_runs) == rows(bad, mcap_io.chunk_messages)
+            assert rows(bad, mcap_reader.chunk_runs) == rows(bad, mcap_reader.chunk_messages)
 
 
 def _loop_senders_numpy(stores: dict) -> list:

@@ -11,7 +11,6 @@ import sys
 
 import pytest
 
-pytest.importorskip("rclpy")
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -378,7 +378,7 @@ def image_spec(base_spec, rows: int, transient_s: float = 0.1):
     """(spec, (t0, t1)) of a scan that images ``rows`` trace lines on one upward sweep of the y
     ramp.
 
-    :func:`piezo_scanner.instrument.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way
+    :func:`piezo_scanner.scan.raster.ramp` goes 0 -> +A -> -A -> +A ..., one sweep each way
     per half frame; its upward sweeps run over [(m + 3/4) F, (m + 5/4) F]. The frame F = 2 (rows +
     1) / f gives each sweep rows + 1 periods, so rows whole trace lines fit in it; the first upward
     sweep that starts after ``transient_s`` is used (the open-loop resonance decays with tau = 33
@@ -427,10 +427,12 @@ def run_cases(
     DC gain of its path (PVPF's differs from the open loop's), so that all image the same area, at
     the same electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) ->
     (RunResult, metrics)`` runs a scan (e.g. through the ROS graph); default the offline
-    :func:`piezo_scanner.instrument.simulator.simulate`. Ideal x: the run's desired d_x; ideal y:
+    :func:`piezo_scanner.loop.simulator.simulate`. Ideal x: the run's desired d_x; ideal y:
     the y reference (the unshaped ramp) at the DC gain of the y path.
     """
-    from piezo_scanner.instrument.simulator import ReferenceGenerator, path_models, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.paths import path_models
+    from piezo_scanner.scan.reference import ReferenceGenerator
 
     rows = int(rows)
     if rows < 1:
@@ -576,7 +578,7 @@ def case_summary(
 
 def scan_range_m(cfg, amplitude: float, shift_rad_s: float) -> float:
     """The scan range (full width, m) of ``amplitude`` (V, uC under charge drive) in open loop."""
-    from piezo_scanner.instrument.simulator import path_models
+    from piezo_scanner.scan.paths import path_models
 
     return 2 * amplitude * abs(path_models(cfg, "off", shift_rad_s)[2]) * UM
 
@@ -595,7 +597,7 @@ def image_cases(
     driven to scan that same area; the PNG at ``path``. Returns the numbers of :func:`case_summary`
     (the edge ripple from the diagonal step imaged on the same scans), the images and the range, m.
     ``runner``: as in :func:`run_cases`."""
-    from piezo_scanner.instrument.simulator import ScanSpec
+    from piezo_scanner.scan.spec import ScanSpec
 
     base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
     range_m = scan_range_m(cfg, amplitude, base.shift_rad_s)

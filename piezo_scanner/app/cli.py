@@ -641,7 +641,7 @@ def cmd_simulate(args) -> int:
     """
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import save_run
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     from piezo_scanner.core.config import check_known
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
@@ -720,7 +720,7 @@ def _refuse_unstable_law(cfg, spec, shift_rad_s: float) -> None:
 
         from piezo_scanner.core.closed_loop import interconnect
         from piezo_scanner.core.discretize import zoh
-        from piezo_scanner.instrument.simulator import loop_law
+        from piezo_scanner.instrument.linear import loop_law
 
         law = loop_law(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
         kd = law.linear_form()
@@ -796,10 +796,10 @@ def _refuse_samples_out(args, plot: str | None = None) -> str:
 
 def _scan_spec(args, shift_rad_s: float | None = None):
     """The ScanSpec of the options added by :func:`_add_scan_args`, through the node parameters
-    they stand for (:func:`piezo_scanner.instrument.scan_params.spec_from_params`);
+    they stand for (:func:`piezo_scanner.scan.params.spec_from_params`);
     ``shift_rad_s``: the PVPF shift, rad/s (default: ScanSpec's)."""
-    from piezo_scanner.instrument.scan_params import spec_from_params
-    from piezo_scanner.instrument.simulator import EXCITATIONS
+    from piezo_scanner.scan.params import spec_from_params
+    from piezo_scanner.scan.spec import EXCITATIONS
 
     excitation = args.waveform in EXCITATIONS
     amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
@@ -938,7 +938,7 @@ def cmd_run(args) -> int:
             f"parameter '--out': {recording} exists (the directory of the split recording of "
             f"--out {record}) (accepted: a new path, or --force)"
         )
-    from piezo_scanner.instrument.run_record import KEEP_SAMPLES
+    from piezo_scanner.loop.run_record import KEEP_SAMPLES
 
     keep = KEEP_SAMPLES if args.keep_samples is None else args.keep_samples
     if not 1 <= keep <= 1 << 30:
@@ -1032,7 +1032,7 @@ def cmd_run(args) -> int:
             f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
             f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz"
         )
-        from piezo_scanner.instrument.run_record import PLOT_SAMPLES_MAX, envelope_of
+        from piezo_scanner.loop.run_record import PLOT_SAMPLES_MAX, envelope_of
 
         settle_s = m.get("window", {}).get("start_s", 0.0)
         envelope = run.envelope
@@ -1537,7 +1537,7 @@ def _check_hysteresis_args(args, vc) -> None:
     amplitude within the voltage amplifier's command range, each frequency a divisor of the loop
     rate of at most a quarter of it, the low one long enough for its runs of PERIODS periods."""
     from piezo_scanner.app.hysteresis_comparison import PERIODS
-    from piezo_scanner.instrument.simulator import MAX_DURATION_S
+    from piezo_scanner.scan.spec import MAX_DURATION_S
 
     amp_hi = 10 * vc.rail_V
     if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
@@ -1620,7 +1620,7 @@ def _remove_cut_short(paths: list[str], since: float) -> list[str]:
 
 def _reads_a_chunk(path: str) -> bool:
     """Whether the MCAP file ``path``, cut short, still reads a message (recover=True)."""
-    from piezo_scanner.recordings.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     try:
         return next(iter(iter_raw(path, recover=True)), None) is not None
@@ -1736,7 +1736,7 @@ def _check_image_args(args, cfg) -> tuple[int, int]:
     per = cfg.rate_hz / f
     if abs(per - round(per)) > 1e-9 * per:
         refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
-    from piezo_scanner.instrument.simulator import MAX_DURATION_S, ScanSpec
+    from piezo_scanner.scan.spec import MAX_DURATION_S, ScanSpec
 
     def duration(rows):
         return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.simulator import ScanSpec, simulate
+from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.spec import ScanSpec
 
 
 def last_period(res, frequency_hz: float, rate_hz: float):

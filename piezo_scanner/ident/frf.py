@@ -5,7 +5,7 @@ which is unbiased by output noise; the coherence ``|S_yu|^2 / (S_uu S_yy)`` is 1
 linear path and falls where noise or nonlinearity dominate. This is what the paper's HP 35670A
 computes from its two channels (Section II).
 
-* :func:`h1_periodic` for periodic excitation (:mod:`piezo_scanner.instrument.excitation`): the
+* :func:`h1_periodic` for periodic excitation (:mod:`piezo_scanner.scan.excitation`): the
   records are the whole periods after the settling time, with a rectangular window: no leakage.
 * :func:`h1_welch` for any other record: Hann-windowed segments with 50 % overlap (scipy's csd).
 

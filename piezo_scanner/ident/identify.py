@@ -111,7 +111,8 @@ def load_experiment(path: str) -> Experiment:
 def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics
     divided out."""
-    from piezo_scanner.instrument.simulator import ScanSpec, settle_time_s
+    from piezo_scanner.scan.paths import settle_time_s
+    from piezo_scanner.scan.spec import ScanSpec
 
     cfg, scan = exp.cfg, exp.scan
     waveform = scan.get("scan.waveform", "")
@@ -132,7 +133,7 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     if not (math.isfinite(settle_s) and settle_s >= 0):
         raise PiezoScannerError(f"parameter '--settle': {settle_s} (accepted: >= 0 s)")
     if waveform in ("sweep", "multisine"):
-        from piezo_scanner.instrument.excitation import Excitation
+        from piezo_scanner.scan.excitation import Excitation
 
         ex = Excitation(
             waveform,

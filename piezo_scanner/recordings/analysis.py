@@ -1,20 +1,20 @@
 """Metrics of a recording: the same definitions as ``simulate --json``
-(:mod:`piezo_scanner.instrument.metrics`)."""
+(:mod:`piezo_scanner.scan.metrics`)."""
 
 from __future__ import annotations
 
 import math
 
-from piezo_scanner.recordings.mcap_io import chunk_text
+from piezo_scanner.recordings.mcap_reader import chunk_text
 from piezo_scanner.recordings.read import load, recorded_setup, runs_of
 from piezo_scanner.core.errors import PiezoScannerError, refuse
-from piezo_scanner.instrument.metrics_stream import metrics_of
+from piezo_scanner.scan.metrics_stream import metrics_of
 
 
 def spec_of_overrides(ov: dict):
     """The ScanSpec of a run's node parameters (``run_graph.overrides``; those a recording lacks:
     ScanSpec's defaults)."""
-    from piezo_scanner.instrument.scan_params import spec_from_params
+    from piezo_scanner.scan.params import spec_from_params
 
     return spec_from_params(ov)
 
@@ -68,9 +68,9 @@ def regime_plan(regimes: list, cfg, a: int, b: int) -> list:
     reach: its entry of ``metrics["regimes"]`` (:func:`regime_entry`) and, when it is at least a
     period long, the metrics (ScanMetricsStream) its samples lo .. hi - 1 are to be fed to: the
     drive's x column, the transient of the switch (or of the start) settled first."""
-    from piezo_scanner.instrument.metrics_stream import ScanMetricsStream
-    from piezo_scanner.instrument.scan_params import spec_from_params
-    from piezo_scanner.instrument.simulator import settle_time_s
+    from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+    from piezo_scanner.scan.params import spec_from_params
+    from piezo_scanner.scan.paths import settle_time_s
 
     out = []
     for r in regimes:
@@ -180,7 +180,7 @@ def _counts(metrics: dict, rec, zero_driven: list, samples: int, skipped, where:
     metrics["gaps"] = meta.get("gaps", {}) if not rec.recovered else "unknown: recovered file"
     metrics["duplicates"] = rec.duplicates
     metrics["rejected"] = rec.rejected
-    metrics["foreign"] = rec.foreign  # valid copies from a sender other than the loop's (bag.load)
+    metrics["foreign"] = rec.foreign  # valid copies from a sender other than the loop's (read.load)
     metrics["zero_driven"] = zero_driven  # [first, last] runs: controller faults
     metrics["malformed"] = rec.malformed  # unreadable messages, skipped
     metrics["damaged"] = rec.damaged  # chunks skipped as damaged
@@ -209,8 +209,9 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     samples in order into the metrics), in memory that does not grow with it; the figures and
     counts are :func:`analyze_loaded`'s, which reads it whole (:func:`.read.load`), and which
     reads the recordings the streamed reading does not (sample indices past 2**53)."""
-    from piezo_scanner.instrument.metrics_stream import ScanMetricsStream
-    from piezo_scanner.instrument.simulator import LinearDx, settle_time_s
+    from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+    from piezo_scanner.instrument.linear import LinearDx
+    from piezo_scanner.scan.paths import settle_time_s
     from piezo_scanner.recordings.regimes import find_regimes
     from piezo_scanner.recordings.stream_read import Fallback, census
 
@@ -263,7 +264,8 @@ def _recorded_scan(rec, path: str, frequency_hz: float | None):
 
 def analyze_loaded(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """:func:`analyze` of the recording read whole (:func:`.read.load`, its samples as arrays)."""
-    from piezo_scanner.instrument.simulator import LinearDx, settle_time_s
+    from piezo_scanner.instrument.linear import LinearDx
+    from piezo_scanner.scan.paths import settle_time_s
 
     rec = load(path)
     smp = rec.samples()

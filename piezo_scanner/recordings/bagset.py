@@ -6,11 +6,11 @@
   ``relative_file_paths`` and ``files``, the messages of all of them in
   ``topics_with_message_count``). ``ros2 bag info DIR/NAME`` and ``ros2 bag play DIR/NAME`` read
   the set; :func:`recording_files` gives its files to this package's readers.
-* Each file is a complete recording of its own (:class:`~.mcap_io.McapWriter`): header, every topic
-  registered since the start (in the same order, so a topic has the same channel id in every file),
-  its chunks, the recorder's metadata records (run info, parameters, counts and gaps so far), its
-  own ``rosbag2`` record (describing that file alone: ``ros2 bag info DIR/NAME/NAME_2.mcap`` reads
-  it), summary and footer.
+* Each file is a complete recording of its own (:class:`~.mcap_writer.McapWriter`): header,
+  every topic registered since the start (in the same order, so a topic has the same channel id
+  in every file), its chunks, the recorder's metadata records (run info, parameters, counts and
+  gaps so far), its own ``rosbag2`` record (describing that file alone: ``ros2 bag info
+  DIR/NAME/NAME_2.mcap`` reads it), summary and footer.
 * Splits fall between messages: the file is finished before the message that is due in the next
   one is written, so a message is never cut and none is lost.
 * ``max_bag_duration_s``: the scan's simulated time in windows of this length from the first
@@ -31,7 +31,8 @@ import os
 import re
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.recordings.mcap_io import McapWriter, bag_metadata_yaml, ros_distro
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.ros2_profile import bag_metadata_yaml, ros_distro
 
 METADATA = "metadata.yaml"
 LIMITS = {  # parameter: (largest value, unit); 0 = no split
@@ -131,7 +132,7 @@ def recording_files(path: str) -> list[str]:
 
 
 class SplitWriter:
-    """The writer of a split recording: what :class:`~.mcap_io.McapWriter` offers (add_topic,
+    """The writer of a split recording: what :class:`~.mcap_writer.McapWriter` offers (add_topic,
     write, write_batch, metadata, poll, finish, abandon, channels, closed), over a set of files
     (the module's rules). ``on_split(writer)``: called with the writer of a file before it is
     finished at a split, to add the metadata records the file should hold."""

@@ -12,12 +12,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_io import CutShort, DamagedRecording, iter_chunks, read_metadata
+from piezo_scanner.recordings.mcap_reader import (
+    CutShort,
+    DamagedRecording,
+    iter_chunks,
+    read_metadata,
+)
 from piezo_scanner.recordings.sample_runs import SampleRuns
-from piezo_scanner.instrument.run_record import runs_of  # noqa: F401  (read.runs_of)
+from piezo_scanner.loop.run_record import runs_of  # noqa: F401  (read.runs_of)
 
 
 @dataclass
@@ -50,7 +55,7 @@ class Recording:
     # decode (never kept; :func:`load`)
     malformed: dict = field(default_factory=dict)
     # the chunks skipped as damaged, in file order: {"offset", "topics", "reason"} each
-    # (mcap_io.iter_raw); the samples they held are missing
+    # (mcap_reader.iter_raw); the samples they held are missing
     damaged: list = field(default_factory=list)
     # the samples the loop's plant drove zero for want of a drive (zero_drive: a controller fault);
     # ``drive`` holds 0 for them, what the plant applied, whatever drive came late
@@ -150,14 +155,15 @@ def load(path: str, recover: bool | None = None) -> Recording:
 
     A message that cannot be read is skipped and counted in ``malformed`` by topic: a
     ``DriveCommand`` or ``Measurement`` of another size than its layout's or not little-endian CDR
-    (:mod:`.cdr`), a ``ReferenceBlock`` or ``ScannerStatus`` that does not deserialize, or a block
-    whose three arrays differ in length. A file whose per-sample messages are mostly of the layout
-    without ``sender_id`` is refused (PiezoScannerError: regenerate it); fewer such messages than
-    readable ones are malformed.
+    (:mod:`piezo_scanner.loop.wire`), a ``ReferenceBlock`` or ``ScannerStatus`` that does not
+    deserialize, or a block whose three arrays differ in length. A file whose per-sample messages
+    are mostly of the layout without ``sender_id`` is refused (PiezoScannerError: regenerate it);
+    fewer such messages than readable ones are malformed.
 
-    A chunk that fails its checks (mcap_io.iter_raw: CRC, header, framing) is skipped and listed in
-    ``damaged``; its samples are missing (:class:`Samples` is then not ``complete``). A damaged
-    summary, or data section outside the chunks, is refused (mcap_io.DamagedRecording)."""
+    A chunk that fails its checks (mcap_reader.iter_raw: CRC, header, framing) is skipped and
+    listed in ``damaged``; its samples are missing (:class:`Samples` is then not ``complete``). A
+    damaged summary, or data section outside the chunks, is refused
+    (mcap_reader.DamagedRecording)."""
     meta, parts, recovered = recording_parts(path, recover)
     limits = recorded_limits(meta, path)
     copies = {"drive": Copies(2), "measurement": Copies(4)}  # the valid copies, in file order
@@ -290,11 +296,11 @@ def recording_parts(path: str, recover: bool | None = None) -> tuple[dict, list,
 
 
 def recording_chunks(parts: list, damaged: list, parse=None):
-    """:func:`.mcap_io.iter_chunks` of each file of ``parts`` ((file, recover) each) in turn:
+    """:func:`.mcap_reader.iter_chunks` of each file of ``parts`` ((file, recover) each) in turn:
     (channels, ``parse(records, channels)``) of each chunk; the damaged chunks of a recording of
     several files name their file ("file"). A split recording's last file that its writer stopped
-    before it finished a chunk holds nothing to read (mcap_io.CutShort); the recording is refused
-    only when no file holds a message."""
+    before it finished a chunk holds nothing to read (mcap_reader.CutShort); the recording is
+    refused only when no file holds a message."""
     read = False
     for i, (part, recover) in enumerate(parts):
         mark = len(damaged)
@@ -311,7 +317,7 @@ def recording_chunks(parts: list, damaged: list, parse=None):
 
 
 def _messages(parts: list, damaged: list):
-    """:func:`.mcap_io.iter_raw`'s rows of each file of ``parts`` in turn
+    """:func:`.mcap_reader.iter_raw`'s rows of each file of ``parts`` in turn
     (:func:`recording_chunks`)."""
     for names, rows in recording_chunks(parts, damaged):
         for cid, log, pub, data in rows:
@@ -540,7 +546,7 @@ def _learnt(rec) -> dict:
 def recorded_limits(meta: dict, path: str):
     """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked
     them; None when it records none (a recovered file, an old one)."""
-    from piezo_scanner.instrument.lockstep import limits_for
+    from piezo_scanner.loop.lockstep import limits_for
 
     probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
     try:

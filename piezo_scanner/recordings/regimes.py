@@ -9,7 +9,7 @@ are exact:
   boundary at which the loop took it);
 * a scan change at the first reference block that differs from what the previous scan gives: the
   generator applies a change from its next block on, and a block depends on its index and the scan
-  alone (:class:`piezo_scanner.instrument.simulator.ReferenceGenerator`), so the recorded blocks are
+  alone (:class:`piezo_scanner.instrument.reference.ReferenceGenerator`), so the recorded blocks are
   compared with the old scan's from the block the recorder received after the change
   (``first_block_after``, a few blocks earlier to be safe).
 
@@ -91,7 +91,7 @@ def scan_changes(rec, ov: dict) -> list[tuple[dict, dict, object]]:
     """(event, the scan values it changed, the scan before it: a ScanSpec) of each change of the
     scan that the generator's parameter events report, in order: from the recording's metadata
     alone (``ov``: the run's overrides)."""
-    from piezo_scanner.instrument.scan_params import spec_from_params
+    from piezo_scanner.scan.params import spec_from_params
 
     out = []
     current = dict(ov)
@@ -112,7 +112,7 @@ def scan_changes(rec, ov: dict) -> list[tuple[dict, dict, object]]:
 
 def block_differs(block, gen, start: int) -> bool:
     """Whether a recorded reference block (x, y, desired d_x) of samples from ``start`` differs
-    from what the generator ``gen`` (simulator.ReferenceGenerator) gives for them."""
+    from what the generator ``gen`` (reference.ReferenceGenerator) gives for them."""
     x, y, desired = block
     rx, ry, _, dd = gen.block(start, len(x))
     return not bool(
@@ -129,7 +129,7 @@ def find_regimes(rec, cfg, ov: dict, n: int, starts=None, differs=None) -> list[
     ``starts`` (sorted) and ``differs(i, spec_old, start)`` (whether the block at ``start`` differs
     from the scan before change ``i`` of :func:`scan_changes`) stand for the recording's reference
     blocks where ``rec`` does not hold them; by default, ``rec.reference``'s."""
-    from piezo_scanner.instrument.simulator import ReferenceGenerator
+    from piezo_scanner.scan.reference import ReferenceGenerator
 
     if starts is None:
         starts = sorted(rec.reference)

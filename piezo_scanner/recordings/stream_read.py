@@ -14,8 +14,8 @@ have all come; the window holds the samples whose messages lie apart in the file
 thousand in the recorder's files). Reference blocks recorded ahead of their samples are kept until
 their samples come (the offline simulator's files hold every block first: 8 bytes a sample).
 
-Messages are decoded a run of equal-size records at a time by numpy (:func:`.mcap_io.chunk_runs`),
-not one by one.
+Messages are decoded a run of equal-size records at a time by numpy
+(:func:`.mcap_reader.chunk_runs`), not one by one.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import heapq
 import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.mcap_io import chunk_runs, run_data, run_records
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings.mcap_reader import chunk_runs, run_data, run_records
 from piezo_scanner.recordings.read import (
     MALFORMED,
     Recording,
@@ -40,7 +40,7 @@ from piezo_scanner.recordings.read import (
     recording_parts,
     status_of,
 )
-from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.sample_runs import SampleRuns
 
 _HEADER = int.from_bytes(wire.HEADER, "little")
@@ -62,7 +62,7 @@ MEASUREMENT_FIELDS = (
     ("dy", "<f8", 44),
     ("sender", "<u8", 52),
 )
-_MESSAGE_HEAD = 22  # a Message record's content before its data (mcap_io)
+_MESSAGE_HEAD = 22  # a Message record's content before its data (mcap_records.MESSAGE_FIXED)
 # samples at or past this index (beyond a float64's integers) are read by load, as load reads them
 EXACT_SAMPLES = 1 << 53
 WINDOW = 1 << 16  # the samples the window of the second pass holds at first (it grows if need be)
@@ -162,7 +162,7 @@ class Census:
             changes = scan_changes(probe, ov)
         except Exception:  # noqa: BLE001 - analyze's recorded_setup says why
             return []
-        from piezo_scanner.instrument.simulator import ReferenceGenerator
+        from piezo_scanner.scan.reference import ReferenceGenerator
 
         out = []
         for _, _, spec_old in changes:
@@ -416,7 +416,7 @@ def census(path: str, recover: bool | None = None) -> Census:
 
 def _runs_of(c: Census, names: dict, parsed):
     """(topic, kind, :class:`_Run`) of each run of one topic's records in a chunk's
-    :class:`.mcap_io.MessageRuns`, in file order."""
+    :class:`.mcap_reader.MessageRuns`, in file order."""
     records = parsed.records
     for off, count, length in parsed.runs:
         ch = run_records(records, off, count, length)["channel"]
@@ -453,7 +453,7 @@ class _Run:
 
     def fields(self, fields):
         """The records as a numpy structured array with the data ``fields``
-        (mcap_io.run_records)."""
+        (mcap_reader.run_records)."""
         v = run_records(self.records, self.offset, self.count, self.length, fields)
         return v if self.mask is None else v[self.mask]
 

@@ -2,7 +2,7 @@
 
 * ``.mcap``: the same topics and file layout as the recorder writes from the graph (``/drive``,
   ``/measurement``, ``/reference`` blocks of 1000 samples), through
-  :class:`piezo_scanner.recordings.mcap_io.McapWriter` (with the ``rosbag2`` record and the type
+  :class:`piezo_scanner.recordings.mcap_writer.McapWriter` (with the ``rosbag2`` record and the type
   hashes); ``log_time`` is the simulated time too (there is no receive time offline), as the
   recorder writes it with ``log_time: simulated``.
 * ``.npz``: arrays ``t, r, u, V, d, desired_dx_m`` (s, drive unit, drive unit, V, m, m) and a JSON
@@ -51,9 +51,10 @@ def _save_mcap(
     path: str, result, meta: dict, force: bool, rate_hz: float, block: int = 1000
 ) -> str:
     from piezo_scanner import __version__
-    from piezo_scanner.recordings import cdr as wire
-    from piezo_scanner.recordings.mcap_io import McapWriter, qos_yaml
-    from piezo_scanner.recordings.reference_cdr import reference_block_cdr
+    from piezo_scanner.loop import wire
+    from piezo_scanner.recordings.mcap_writer import McapWriter
+    from piezo_scanner.recordings.ros2_profile import qos_yaml
+    from piezo_scanner.loop.reference_wire import reference_block_cdr
 
     w = McapWriter(path, force=force)
     drive = w.add_topic(

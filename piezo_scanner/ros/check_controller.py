@@ -1,5 +1,5 @@
 """`piezo-scanner check-controller NODE`: a short scripted scan against any controller node of the
-graph, checked rule by rule (:mod:`piezo_scanner.instrument.conformance`, docs/protocol.md).
+graph, checked rule by rule (:mod:`piezo_scanner.loop.conformance`, docs/protocol.md).
 
 The check plays the plant and the generator: it publishes the reference blocks of a short triangle
 scan (transient-local, so a controller that subscribes late still gets them), answers each drive k
@@ -13,11 +13,12 @@ import math
 import time
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.instrument.conformance import DUPLICATE_QUIET_S, ControllerCheck
+from piezo_scanner.loop.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.lockstep import limits_for
-from piezo_scanner.instrument.simulator import ReferenceGenerator, ScanSpec
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop.lockstep import limits_for
+from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.loop import wire
 
 BLOCK = 1000  # samples a reference block
 

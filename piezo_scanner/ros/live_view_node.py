@@ -10,7 +10,7 @@ server serves one graph, so their names carry no namespace, and one layout,
 
 * ``/drive``, ``/measurement``: every (``loop_rate_hz`` / ``rate_hz``)-th sample (sample index
   divisible by it), the CDR bytes as they came, message encoding ``cdr``, schema encoding
-  ``ros2msg`` with the text the recorder writes (``recordings.mcap_io.schema_text``);
+  ``ros2msg`` with the text the recorder writes (``recordings.ros2_profile.schema_text``);
 * ``/reference``, ``/status``: every message, the same way;
 * with ``measurement`` and ``reference``, the derived series, JSON: ``/live/tracking_error``
   (``d_x``, the desired ``d_x`` of the reference block holding the sample, joined by sample index,
@@ -46,8 +46,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR
 from piezo_scanner.core.errors import ConfigError
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.mcap_io import schema_text
+from piezo_scanner.loop import wire
+from piezo_scanner.recordings.ros2_profile import schema_text
 from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
 from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
 from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_TOPICS, declare_all
@@ -269,7 +269,7 @@ class LiveView(BatchedListener, Node):
     def _on_reference(self, data: bytes) -> None:
         import numpy as np
 
-        from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+        from piezo_scanner.loop.reference_wire import unpack_reference_block
 
         try:
             m = unpack_reference_block(data)

@@ -12,10 +12,10 @@ import functools
 import os
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, load_params
-from piezo_scanner.instrument import scan_params
+from piezo_scanner.scan import params as scan_params
 
 # name: (description with unit, low, high, read_only). Numbers without an entry get no range. The
-# scan's parameters (scan.*, controller.*, perturb) come from instrument/scan_params.py.
+# scan's parameters (scan.*, controller.*, perturb) come from scan/params.py.
 SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     "drive": ("voltage | charge: Table I or Table II", None, None, True),
     "loop_rate_hz": ("loop rate, Hz (paper: 20 kHz)", 1000.0, 1.0e6, True),
@@ -236,7 +236,7 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
     **{p.name: (p.description, p.low, p.high, not p.settable) for p in scan_params.PARAMS},
 }
 
-# the node settings; the scan's parameters with their defaults from instrument/scan_params.py
+# the node settings; the scan's parameters with their defaults from scan/params.py
 NODE_DEFAULTS = {
     "timeout_s": 1.0,
     "retransmit_s": 0.25,

@@ -19,11 +19,11 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.lockstep import PlantSide, limits_for
+from piezo_scanner.loop.lockstep import PlantSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (

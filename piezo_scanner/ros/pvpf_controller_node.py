@@ -1,5 +1,5 @@
 """pvpf_controller: the damping controller in the sampled loop: any control law (core:
-:mod:`piezo_scanner.core.law`, :mod:`piezo_scanner.instrument.lockstep`).
+:mod:`piezo_scanner.core.law`, :mod:`piezo_scanner.loop.lockstep`).
 
 Subscribes ``measurement`` (uses V_x-, V_y-: eq. 13) and ``reference`` (ReferenceBlock), publishes
 ``drive`` one sample ahead (controller output + reference, eq. 12, for the built-in laws), and
@@ -21,13 +21,13 @@ from rclpy.node import Node
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
-from piezo_scanner.recordings import cdr as wire
-from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.core.controller import LoopController
 from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.lockstep import ControllerSide, limits_for
+from piezo_scanner.loop.lockstep import ControllerSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (

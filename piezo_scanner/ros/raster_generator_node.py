@@ -15,13 +15,13 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
-from piezo_scanner.recordings import cdr as wire
+from piezo_scanner.loop import wire
 from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.scan_params import SETTABLE, spec_from_params, with_full_names
+from piezo_scanner.scan.params import SETTABLE, spec_from_params, with_full_names
 from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import (
@@ -34,7 +34,7 @@ from piezo_scanner.ros.ros_io import (
     fill_status,
     refuse_read_only,
 )
-from piezo_scanner.instrument.simulator import ReferenceGenerator
+from piezo_scanner.scan.reference import ReferenceGenerator
 
 
 class RasterGenerator(Node):
@@ -119,8 +119,8 @@ class RasterGenerator(Node):
         if changed:
             # the new reference from the next block on: refused if the drive it needs (the
             # controller's share included, the switch's transient too) would reach the rails
-            # (piezo_scanner.instrument.drive_limits)
-            from piezo_scanner.instrument.drive_limits import scan_change_refusal
+            # (piezo_scanner.loop.drive_limits)
+            from piezo_scanner.loop.drive_limits import scan_change_refusal
 
             why = scan_change_refusal(self.cfg, self.spec, spec, self.published, changed)
             if why:

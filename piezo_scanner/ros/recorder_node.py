@@ -6,11 +6,11 @@ the per-sample topics have a queue of ``queue_depth`` messages (2,000,000): with
 keep-all history, nothing is lost while the recorder's backlog stays below it, at any publisher rate
 (docs/benchmarks.md). Composed with the loop (`run --out`) its subscriptions are drained every 10 ms
 by the loop's thread (``take_in_batches``); in a process of its own it wakes per batch. Messages are
-packed into chunks by :class:`piezo_scanner.recordings.mcap_io.McapWriter`. It counts the
+packed into chunks by :class:`piezo_scanner.recordings.mcap_writer.McapWriter`. It counts the
 messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
 and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the
 end. SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the `run
---processes` that started it (the kernel sends it a SIGTERM: graph.die_with_parent). After a SIGKILL
+--processes` that started it (the kernel sends it a SIGTERM: spin.die_with_parent). After a SIGKILL
 the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path,
 recover=True)``. It never overwrites a file unless ``force`` is set. Its topics are relative
 (``clock`` too): in the namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it
@@ -40,8 +40,8 @@ from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.spin import BatchedListener, run_node
 from piezo_scanner.recordings.bagset import LIMITS, SplitWriter, check_limit, open_writer
-from piezo_scanner.recordings.mcap_io import qos_yaml
-from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+from piezo_scanner.recordings.ros2_profile import qos_yaml
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.ros.ros_io import (
     CLOCK_QOS,
     LEAN_SUB,

@@ -19,7 +19,7 @@ from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.spin import run_node
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_io import CutShort, channel_encodings, iter_raw
+from piezo_scanner.recordings.mcap_reader import CutShort, channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, RCLError, declare_all
@@ -77,7 +77,7 @@ def recorded_messages(path: str, damaged: list | None = None):
     """(topic, schema, data, log time, publish time) of every message of the recording at
     ``path`` in file order: a file, or each file of a split recording in turn (a file cut short
     read up to its last complete chunk). A chunk that fails its checks is skipped and appended to
-    ``damaged`` (mcap_io.iter_raw); without the list it raises."""
+    ``damaged`` (mcap_reader.iter_raw); without the list it raises."""
     parts = recording_files(path)
     for i, part in enumerate(parts):
         try:
@@ -118,7 +118,7 @@ class Messages:
         self._next = None
 
     def _say_damaged(self) -> None:
-        from piezo_scanner.recordings.mcap_io import chunk_text
+        from piezo_scanner.recordings.mcap_reader import chunk_text
 
         for entry in self.damaged:
             key = (entry.get("file"), entry.get("offset"))

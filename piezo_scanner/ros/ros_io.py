@@ -467,7 +467,7 @@ def fill_status(
     controller_enabled=False,
     switch_sample=0,
 ):
-    from piezo_scanner.recordings.cdr import stamp_of
+    from piezo_scanner.loop.wire import stamp_of
 
     msg.stamp.sec, msg.stamp.nanosec = stamp_of(sample, rate_hz)
     msg.node, msg.mode, msg.sample = node, mode, int(sample)
@@ -583,7 +583,7 @@ class LoopNodeMixin:
         """The refusal of a parameter change, or None: read-only parameters (``settable`` says which
         are not), and timeout_s / retransmit_s outside their bounds relative to each other
         (docs/parameters.md)."""
-        from piezo_scanner.instrument.drive_limits import timing_refusal
+        from piezo_scanner.loop.drive_limits import timing_refusal
         from piezo_scanner.ros.parameters import settable
 
         bad = refuse_read_only(params, set(self.params) - settable(self.params))

@@ -2,7 +2,7 @@
 
 The samples are collected from the graph itself (in-process from the plant node when composed; by
 a subscriber of ``drive`` and ``measurement`` with one process per node), then measured with
-:mod:`piezo_scanner.instrument.metrics`, as the offline simulator's are.
+:mod:`piezo_scanner.scan.metrics`, as the offline simulator's are.
 """
 
 from __future__ import annotations
@@ -26,17 +26,14 @@ from piezo_scanner.core.errors import (
     os_error_text,
 )
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.metrics_stream import ScanMetricsStream
-from piezo_scanner.instrument.run_record import Collector, runs_of
-from piezo_scanner.instrument.simulator import (
-    excitation_summary,
-    LinearDx,
-    ReferenceGenerator,
-    RunResult,
-    ScanSpec,
-    settle_time_s,
-)
-from piezo_scanner.instrument import scan_params
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+from piezo_scanner.loop.run_record import Collector, runs_of
+from piezo_scanner.instrument.linear import LinearDx
+from piezo_scanner.loop.run_record import RunResult
+from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.scan.spec import excitation_summary, ScanSpec
+from piezo_scanner.scan import params as scan_params
 from piezo_scanner.ros.parameters import (
     NODE_OVERRIDES,
     OTHER_NODE_PARAMS,
@@ -72,7 +69,7 @@ def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
 
 def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
     """Node parameters that make the graph run ``spec`` for n samples at rate_hz (the scan's through
-    :func:`piezo_scanner.instrument.scan_params.overrides`)."""
+    :func:`piezo_scanner.scan.params.overrides`)."""
     return {"max_samples": n, **scan_params.overrides(spec, duration_s=n / rate_hz)}
 
 
@@ -205,7 +202,7 @@ def run_composed(
     from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.pvpf_controller_node import PVPFController
     from piezo_scanner.ros.raster_generator_node import RasterGenerator
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.ros.ros_io import init_context
 
     cfg, n, ov = prepare(config, spec)
@@ -533,8 +530,8 @@ def run_processes(
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 
-    from piezo_scanner.recordings import cdr as wire
-    from piezo_scanner.recordings.reference_cdr import unpack_reference_block
+    from piezo_scanner.loop import wire
+    from piezo_scanner.loop.reference_wire import unpack_reference_block
     from piezo_scanner.ros.ros_io import (
         LEAN_SUB,
         REFERENCE_QOS,

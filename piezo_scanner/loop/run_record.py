@@ -2,7 +2,7 @@
 
 :class:`Collector` takes the loop's messages by sample index, in any order (a drive, a measurement,
 a zero drive of the plant, a reference block of the generator), and hands the samples, in order,
-to the scan's metrics (:class:`piezo_scanner.instrument.metrics_stream.ScanMetricsStream`) once
+to the scan's metrics (:class:`piezo_scanner.scan.metrics_stream.ScanMetricsStream`) once
 they can no longer change. A run of up to ``keep`` samples keeps every sample (the run's arrays,
 for its plot and its ``.npz``); a longer one keeps the newest ``window`` samples by index, and of
 the rest only the metrics' sums, the gaps and an envelope of the trace for the plot.
@@ -17,9 +17,11 @@ import math
 import struct
 import time
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from piezo_scanner.instrument.metrics_stream import ScanMetricsStream
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream
 
 # a run of up to this many samples keeps them all (52 s at 20 kHz: 77 MB)
 KEEP_SAMPLES = 1 << 20
@@ -33,6 +35,21 @@ PLOT_SAMPLES_MAX = 100_000
 
 # a row: u_x, u_y, V_x, V_y, d_x, d_y; its drive part and its measurement part (native float64)
 _ROW, _DRIVE, _MEASUREMENT = struct.Struct("=6d"), struct.Struct("=2d"), struct.Struct("=4d")
+
+
+@dataclass
+class RunResult:
+    t: np.ndarray
+    r: np.ndarray  # (N, 2)
+    u: np.ndarray  # (N, 2) drive command
+    V: np.ndarray  # (N, 2) V_x-, V_y-
+    d: np.ndarray  # (N, 2) d_x, d_y, m
+    desired_dx_m: np.ndarray
+    raw_x: np.ndarray
+    saturated_samples: int
+    rejected_inputs: int
+    method: str  # 'block' or 'stepped'
+    meta: dict = field(default_factory=dict)
 
 
 def runs_of(samples) -> list[list[int]]:
@@ -95,7 +112,7 @@ def envelope_of(d_x: np.ndarray, desired: np.ndarray, rate_hz: float, period: in
 
 class Collector:
     """Samples by index (see the module's docstring). ``reference``: the scan's own reference
-    (simulator.ReferenceGenerator), used where no block of the loop's generator came; ``stream``:
+    (reference.ReferenceGenerator), used where no block of the loop's generator came; ``stream``:
     the metrics fed in order (None: an excitation, no scan metrics)."""
 
     def __init__(

@@ -1,7 +1,7 @@
 """The scan's node parameters, declared once (pure, no rclpy).
 
 Each :class:`ScanParam` names a ROS 2 parameter of the nodes, the
-:class:`~piezo_scanner.instrument.simulator.ScanSpec` field it carries, its description (with unit),
+:class:`~piezo_scanner.instrument.spec.ScanSpec` field it carries, its description (with unit),
 its range or choices, and whether it may be set while the loop runs. The nodes' defaults and
 descriptors (:mod:`piezo_scanner.ros.parameters`), the overrides that make the graph run a spec
 (:func:`overrides`), and the spec of a node's parameters (:func:`spec_from_params`) are computed
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from piezo_scanner.core.controller import MODES
-from piezo_scanner.instrument.excitation import AXES
-from piezo_scanner.instrument.simulator import FEEDFORWARDS, FF_MODELS, WAVEFORMS, ScanSpec
+from piezo_scanner.scan.excitation import AXES
+from piezo_scanner.scan.spec import FEEDFORWARDS, FF_MODELS, WAVEFORMS, ScanSpec
 
 _SPEC = object()  # ScanSpec's own default (encoded as the node parameter)
 

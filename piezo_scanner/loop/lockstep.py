@@ -26,7 +26,7 @@ message.
   peer draws a new id) is accepted once the locked one has been silent for ``timeout_s``.
   ``sender=None`` (the tests of the protocol alone) skips the check.
 * The offline simulator steps these same two sides
-  (:class:`piezo_scanner.instrument.simulator.ClosedLoop`), so the graph gives the offline
+  (:class:`piezo_scanner.loop.simulator.ClosedLoop`), so the graph gives the offline
   simulator's samples bit for bit.
 """
 

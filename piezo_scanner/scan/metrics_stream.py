@@ -1,4 +1,4 @@
-"""The scan metrics of :mod:`piezo_scanner.instrument.metrics`, computed as the samples come, in
+"""The scan metrics of :mod:`piezo_scanner.scan.metrics`, computed as the samples come, in
 memory that does not grow with the scan.
 
 :class:`ScanMetricsStream` takes the samples in order, in chunks of any length, and keeps:
@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from piezo_scanner.instrument.hysteresis import loop_width_pct
-from piezo_scanner.instrument.metrics import (
+from piezo_scanner.scan.metrics import (
     CENTRAL,
     NO_BIN,
     harmonic_gains_db,
@@ -151,7 +151,7 @@ class _Lines:
 class ScanMetricsStream:
     """:func:`metrics.scan_metrics` of samples fed in order (see the module's docstring).
 
-    ``linear``: the linear instrument's d_x, stepped along (simulator.LinearDx: ``feed(u)`` and
+    ``linear``: the linear instrument's d_x, stepped along (linear.LinearDx: ``feed(u)`` and
     ``flush()`` give its outputs, possibly later than the samples); None: no
     ``hysteresis_width_pct``."""
 

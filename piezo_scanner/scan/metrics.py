@@ -11,8 +11,8 @@
   range (an x amplitude of 0).
 * ``harmonics_db``: ``h21``, ``h23``: the 21st and 23rd harmonics of d_x against those of the
   desired output, dB, over whole periods after ``settle_s``. The desired output has the DC gain
-  of the path, so this is the gain of the harmonic relative to DC (about +25 dB in open loop:
-  the corrugations of Fig. 6).
+  of the path, so this is the gain of the harmonic relative to DC (+31 dB for h21 in the
+  open-loop 40 Hz scan: the corrugations of Fig. 6, docs/paper.md).
 * ``hysteresis_width_pct``: the hysteresis itself:
   :func:`piezo_scanner.instrument.hysteresis.loop_width_pct` of d_x against ``d_x_linear``, the
   displacement the linear instrument (no hysteresis, no rails) gives for the same drive, over the
@@ -188,7 +188,7 @@ def scan_metrics(
     d_x_linear: np.ndarray | None = None,
 ) -> dict:
     """The metrics of one scan (see the module's docstring). ``d_x_linear``: the linear instrument's
-    d_x for the same drive (:func:`piezo_scanner.instrument.simulator.linear_dx`); without it
+    d_x for the same drive (:func:`piezo_scanner.instrument.linear.linear_dx`); without it
     ``hysteresis_width_pct`` is None."""
     window, periods, steady = steady_window(len(d_x), rate_hz, frequency_hz, settle_s)
     P = int(round(rate_hz / frequency_hz))

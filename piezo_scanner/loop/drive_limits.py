@@ -2,7 +2,7 @@
 the retransmission timing (pure, no rclpy; the loop nodes' parameter callbacks call it).
 
 The peak drive is that of the offline simulator's linear loop
-(:func:`piezo_scanner.instrument.simulator.linear_loop`: no rails, no hysteresis), ``u = z + r``:
+(:func:`piezo_scanner.instrument.linear.linear_loop`: no rails, no hysteresis), ``u = z + r``:
 the reference (the shaped input under feed-forward) plus the controller's share. :func:`peak_drive`
 is the max |u| of a whole scan from rest, as :func:`simulate` gives it inside the linear range.
 :func:`scan_change_refusal` bounds the drive after a change of ``scan.amplitude`` /
@@ -64,7 +64,7 @@ def _period(cfg, spec) -> int:
 def _loop_u(cfg, controller: str, shift_rad_s: float, r: np.ndarray) -> np.ndarray:
     """The drive u (N, 2) of the linear loop from rest for the references r (N, 2)."""
     from piezo_scanner.core.lti import BlockSimulator
-    from piezo_scanner.instrument.simulator import linear_loop
+    from piezo_scanner.instrument.linear import linear_loop
 
     if controller == "off":
         return np.asarray(r, float)
@@ -73,9 +73,9 @@ def _loop_u(cfg, controller: str, shift_rad_s: float, r: np.ndarray) -> np.ndarr
 
 def peak_drive(cfg, spec, samples: int | None = None) -> float:
     """max |u| over both axes of the linear loop from rest, over the scan's first ``samples``
-    (default: all): the reference of :class:`simulator.ReferenceGenerator` plus the controller's
+    (default: all): the reference of :class:`reference.ReferenceGenerator` plus the controller's
     share (spec.controller)."""
-    from piezo_scanner.instrument.simulator import ReferenceGenerator
+    from piezo_scanner.scan.reference import ReferenceGenerator
 
     n = _samples(cfg, spec) if samples is None else int(samples)
     rx, ry, _, _ = ReferenceGenerator(cfg, spec).block(0, n)
@@ -90,7 +90,9 @@ def _y_step_terms(
     s(inf)|)."""
     if controller == "off":  # u = r
         return np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
-    from piezo_scanner.instrument.simulator import linear_loop, settle_time_s, ScanSpec
+    from piezo_scanner.instrument.linear import linear_loop
+    from piezo_scanner.scan.paths import settle_time_s
+    from piezo_scanner.scan.spec import ScanSpec
 
     sys = linear_loop(cfg, controller, shift_rad_s)
     settle = settle_time_s(cfg, ScanSpec(controller=controller, shift_rad_s=shift_rad_s))
@@ -125,7 +127,8 @@ def _switch_drive(cfg, old, new, switch_sample: int, controller: str) -> np.ndar
     """The drive u (N, 2) of the periodic part (y ramp left out) from the switch on: old reference
     until a sample at the switch's phase in steady state, the new one after it, for 2 x settle + 2
     periods."""
-    from piezo_scanner.instrument.simulator import ReferenceGenerator, settle_time_s
+    from piezo_scanner.scan.paths import settle_time_s
+    from piezo_scanner.scan.reference import ReferenceGenerator
 
     o, w = (
         replace(old, y_amplitude=0.0, controller=controller),
