@@ -10,7 +10,7 @@ from piezo_scanner.loop import wire
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
-from piezo_scanner.loop.simulator import run_stepped
+from piezo_scanner.loop.simulator import run_block, run_stepped
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
 
@@ -51,6 +51,13 @@ def test_message_exchange_gives_the_offline_samples_bit_for_bit(cfg):
     assert np.array_equal(np.array(drives)[:, 1:], off.u)
     assert np.array_equal(np.array(meas)[:, 1:3], off.V)
     assert np.array_equal(np.array(meas)[:, 3:5], off.d)
+    # and an independent loop: the chain and both axes' laws as one LTI interconnection
+    # (instrument.linear.linear_loop, by block products), which shares no code with the sides
+    lti = run_block(cfg, spec, refs)
+    assert lti is not None and lti.method == "block"
+    scale_u, scale_d = np.max(np.abs(lti.u)), np.max(np.abs(lti.d))
+    assert np.max(np.abs(np.array(drives)[:, 1:] - lti.u)) <= 1e-9 * scale_u
+    assert np.max(np.abs(np.array(meas)[:, 3:5] - lti.d)) <= 1e-9 * scale_d
 
 
 def test_bad_messages_never_reach_the_physics(cfg):
