@@ -31,6 +31,33 @@ def _at_checkout_top(monkeypatch):
 own_domain()
 
 
+# What a module that runs ROS 2 nodes names: those of its tests are marked `graph`, so that
+# `-m "not graph"` runs the pure core alone (no node, no DDS), in a fraction of the suite's time.
+GRAPH_WORDS = (
+    "rclpy",
+    "InProcess",
+    "run_composed",
+    "run_processes",
+    "start_node_processes",
+    "piezo_scanner.app.cli",
+    ".venv",
+    "piezo-scanner",
+    "piezo_scanner.ros",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    starts_nodes = {}
+    for item in items:
+        path = str(item.path)
+        if path not in starts_nodes:
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read()
+            starts_nodes[path] = any(word in text for word in GRAPH_WORDS)
+        if starts_nodes[path] or "ros" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.graph)
+
+
 @pytest.fixture
 def ros():
     """Nodes in this process on a context of their own (common.InProcess), torn down after the test
