@@ -25,9 +25,9 @@ CELLS = (  # (law, feed-forward, line rate Hz, mass): a long and a short cell
 def cell_cost(repeats: int = 5) -> list[dict]:
     """Per cell of CELLS: samples, and the median wall time (s) of `simulate` on each path."""
     from piezo_scanner.core.config import load_params, resolve_config
-    from piezo_scanner.instrument import sweep
+    from piezo_scanner.loop import sweep
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     grid = sweep.SweepGrid(load_params(resolve_config("voltage")))
     out = []
@@ -61,7 +61,7 @@ def full_sweep(workers: int) -> dict:
     from piezo_scanner.app.sweep_cli import one_blas_thread, process_pool
 
     from piezo_scanner.core.config import load_params, resolve_config
-    from piezo_scanner.instrument import sweep
+    from piezo_scanner.loop import sweep
 
     grid = sweep.SweepGrid(load_params(resolve_config("voltage")))
     out = {}

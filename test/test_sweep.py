@@ -11,7 +11,7 @@ import pytest
 
 from piezo_scanner.app.cli import main
 from piezo_scanner.core.config import load_params, resolve_config
-from piezo_scanner.instrument import sweep
+from piezo_scanner.loop import sweep
 from piezo_scanner.instrument.instrument import InstrumentConfig
 
 PARAMS = load_params(resolve_config("voltage"))

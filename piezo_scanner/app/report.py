@@ -31,7 +31,8 @@ from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.app.plots import plot_frf  # noqa: E402
 from piezo_scanner.ident.identify import experiment_from_arrays, identify  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 
 PERTURB = 0.95  # the added mass: resonance frequency x 0.95 (Figs. 9, 17)
 FIGURES = {
@@ -72,7 +73,7 @@ class Settings:
 
     @property
     def sweep_grid(self) -> dict:
-        """The tracking-error sweep's grid (:class:`piezo_scanner.instrument.sweep.SweepGrid`):
+        """The tracking-error sweep's grid (:class:`piezo_scanner.loop.sweep.SweepGrid`):
         3 line rates and 3 masses when short, else the full default grid."""
         if self.short:
             return dict(line_rates_hz=(10.0, 40.0, 160.0), perturbs=(1.0, 0.95, 0.9), periods=2)
@@ -626,13 +627,13 @@ def _images(rep: Report, run: Runner) -> None:
 
 
 def _tracking_sweep(rep: Report, run: Runner) -> None:
-    """The tracking-error sweep (:mod:`piezo_scanner.instrument.sweep`, offline runs over this
+    """The tracking-error sweep (:mod:`piezo_scanner.loop.sweep`, offline runs over this
     machine's cores, or the rows of ``settings.sweep_results``): its two figures and the laws side
     by side."""
     from piezo_scanner.app import sweep_report
     from piezo_scanner.app.sweep_cli import Progress, cores, one_blas_thread, process_pool
     from piezo_scanner.core.config import load_params
-    from piezo_scanner.instrument import sweep
+    from piezo_scanner.loop import sweep
 
     s, cfg = rep.settings, run.cfgs["voltage"]
     if s.sweep_results:

@@ -1,4 +1,4 @@
-"""`piezo-scanner sweep`: the tracking-error study of :mod:`piezo_scanner.instrument.sweep` from
+"""`piezo-scanner sweep`: the tracking-error study of :mod:`piezo_scanner.loop.sweep` from
 the command line: the options, the executor (a process pool over this machine's cores, or a
 dask.distributed cluster given its address), the progress bar, and the outputs (the results CSV,
 the two figures, the laws side by side)."""
@@ -36,7 +36,7 @@ def _names(text: str) -> tuple:
 
 def add_sweep_parser(sub) -> None:
     """Add the `sweep` subcommand to the subparsers ``sub`` of `piezo-scanner`."""
-    from piezo_scanner.instrument import sweep
+    from piezo_scanner.loop import sweep
 
     p = sub.add_parser(
         "sweep",
@@ -240,7 +240,7 @@ def cmd_sweep(args) -> int:
 def _sweep(args) -> int:
     from piezo_scanner.app import sweep_report
     from piezo_scanner.core.config import check_known, load_params, resolve_config
-    from piezo_scanner.instrument import sweep
+    from piezo_scanner.loop import sweep
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 

@@ -1,4 +1,4 @@
-"""The figures and the table of a tracking-error sweep (:mod:`piezo_scanner.instrument.sweep`):
+"""The figures and the table of a tracking-error sweep (:mod:`piezo_scanner.loop.sweep`):
 error against line rate at the nominal mass, error against resonance shift at one line rate, and
 the laws side by side (damping, line rate at 1 % error, largest tolerated shift)."""
 
@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from piezo_scanner.app.plots import save_figure  # noqa: E402
-from piezo_scanner.instrument.sweep import bound_text, feedforward_run, select  # noqa: E402
+from piezo_scanner.loop.sweep import bound_text, feedforward_run, select  # noqa: E402
 
 STYLES = {"none": "-", "open-loop": ":", "closed-loop": "--"}
 LABELS = {"e_max_pct": "e_max (% of range)", "e_rms_pct": "e_rms (% of range)"}
@@ -116,7 +116,7 @@ def _rate(v: dict) -> str:
 
 
 def laws_markdown(table: list[dict]) -> str:
-    """The laws side by side (:func:`piezo_scanner.instrument.sweep.laws_table`) as a markdown
+    """The laws side by side (:func:`piezo_scanner.loop.sweep.laws_table`) as a markdown
     table: one row per law and feed-forward (the one `simulate` runs: open-loop under 'off')."""
     if not table:
         return ""

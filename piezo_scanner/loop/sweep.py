@@ -1,7 +1,7 @@
 """The tracking-error study: e_max and e_rms (% of range) against the line rate and the resonance
 shift, per control law and feed-forward.
 
-A *cell* of the grid is one offline run of :func:`piezo_scanner.instrument.simulator.simulate`
+A *cell* of the grid is one offline run of :func:`piezo_scanner.loop.simulator.simulate`
 (the block path where the loop stays linear, the stepped path where hysteresis or a law without a
 linear form needs it) with the options of `piezo-scanner simulate`:
 
@@ -9,7 +9,7 @@ linear form needs it) with the options of `piezo-scanner simulate`:
     --duration (settling + PERIODS periods)
 
 so that a cell's figures are those `simulate` prints for the same options, bit for bit. The
-figures are the project's tracking metric (:func:`piezo_scanner.instrument.metrics.tracking`):
+figures are the project's tracking metric (:func:`piezo_scanner.scan.metrics.tracking`):
 ``e_rms_pct`` the RMS error over the central 80 % of each scan line, ``e_max_pct`` the largest
 |error| over the whole lines, both in % of the desired peak-to-peak range, over the complete lines
 after the loop settled (docs/sweep.md).
@@ -144,7 +144,7 @@ class SweepGrid:
         accepts, for a grid no sweep can run."""
         from piezo_scanner.core.controller import MODES, law_class
         from piezo_scanner.instrument.instrument import InstrumentConfig
-        from piezo_scanner.instrument.simulator import FEEDFORWARDS as ALL_FF
+        from piezo_scanner.scan.spec import FEEDFORWARDS as ALL_FF
 
         cfg = InstrumentConfig.from_params(self.params)
         rate = cfg.rate_hz
@@ -192,7 +192,7 @@ class SweepGrid:
                 try:
                     spec.check(rate, cfg.rail_V)
                     if ff != "none":
-                        from piezo_scanner.instrument.simulator import ReferenceGenerator
+                        from piezo_scanner.scan.reference import ReferenceGenerator
 
                         ReferenceGenerator(cfg, spec)  # a law without the form the shaping needs
                 except PiezoScannerError as exc:
@@ -209,7 +209,7 @@ def feedforward_run(law: str, feedforward: str) -> str:
 
 def cell_spec(grid: SweepGrid, cell: Cell, duration_s: float):
     """The ScanSpec `simulate` runs for ``cell`` over ``duration_s``."""
-    from piezo_scanner.instrument.simulator import ScanSpec
+    from piezo_scanner.scan.spec import ScanSpec
 
     return ScanSpec(
         amplitude=float(grid.amplitude),
@@ -225,9 +225,9 @@ def cell_spec(grid: SweepGrid, cell: Cell, duration_s: float):
 
 def cell_duration_s(cfg, spec, periods: int) -> float:
     """The run of a cell: the settling time of its loop
-    (:func:`piezo_scanner.instrument.simulator.settle_time_s`) rounded up to whole scan periods,
+    (:func:`piezo_scanner.scan.paths.settle_time_s`) rounded up to whole scan periods,
     then ``periods`` periods, s (a whole number of samples)."""
-    from piezo_scanner.instrument.simulator import settle_time_s
+    from piezo_scanner.scan.paths import settle_time_s
 
     P = int(round(cfg.rate_hz / spec.frequency_hz))
     settle_periods = math.ceil(settle_time_s(cfg, spec) * cfg.rate_hz / P - 1e-9)
@@ -254,7 +254,7 @@ def simulate_args(grid_config: str, spec) -> str:
 def run_cell(grid: SweepGrid, cell: Cell, config_name: str = "") -> dict:
     """One cell: the scan `simulate` runs for it; its row of the results table (COLUMNS)."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     t0 = time.perf_counter()
     cfg = InstrumentConfig.from_params(grid.params, perturb=cell.perturb)
@@ -519,10 +519,10 @@ def largest_tolerated_shift(
 
 def damping_db(cfg, law: str, shift_rad_s: float = 2000.0, law_params=None) -> float | None:
     """The damping of the resonance by ``law``, dB: the peak of |G_dx| (reference to d_x, the
-    nominal sampled loop of :func:`piezo_scanner.instrument.simulator.path_models`) over its DC
+    nominal sampled loop of :func:`piezo_scanner.scan.paths.path_models`) over its DC
     gain, open loop against closed loop, 100 Hz to 5 kHz (the band of Figs. 12-13). 0 for 'off';
     None for a law without a linear form."""
-    from piezo_scanner.instrument.simulator import path_models
+    from piezo_scanner.scan.paths import path_models
 
     w = 2 * np.pi * np.logspace(2, np.log10(5000.0), 4000)
 
