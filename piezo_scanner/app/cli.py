@@ -16,6 +16,7 @@ import re
 import sys
 
 from piezo_scanner.core.errors import NodeDied, PiezoScannerError, is_disk_full, refuse
+from piezo_scanner.app.scenario_cli import add_scenario_args, check_scenarios
 
 EXIT_USAGE = 2
 EXIT_INCOMPLETE = 3  # `run`: the recording misses samples the loop ran
@@ -112,6 +113,13 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
         type=float,
         default=1.0,
         help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1",
+    )
+    p.add_argument(
+        "--inject",
+        default="",
+        metavar="KEY=VALUE,...",
+        help="a rig's imperfections on the plant, over the config's inject section, e.g. "
+        "delay_samples=2,noise_m_per_rtHz=2e-11 (docs/injection.md)",
     )
     p.add_argument(
         "--waveform",
@@ -408,8 +416,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="a short scripted scan against a running controller node: pass or fail per rule of "
         "the lock-step contract (docs/protocol.md), and the loop rate it reached",
     )
-    cc.add_argument("node", metavar="NODE", help="the controller node's name, e.g. pvpf_controller")
-    cc.add_argument("--config", default="voltage", help="the plant the check emulates")
+    cc.add_argument(
+        "node",
+        metavar="NODE",
+        nargs="?",
+        help="the controller node's name, e.g. pvpf_controller (not with --scenarios)",
+    )
+    # --config: the plant the check emulates; with --scenarios the scan and the law (--law, ...)
+    _add_scan_args(cc, config="voltage", y_amplitude=5.0, feedforward="closed-loop")
+    add_scenario_args(cc)
     cc.add_argument(
         "--samples",
         type=int,
@@ -647,10 +662,10 @@ def cmd_simulate(args) -> int:
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     _refuse_samples_out(args, args.plot)
-    cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
+    spec = _scan_spec(args, shift_rad_s=args.shift)
+    cfg = InstrumentConfig.load(args.config, perturb=args.perturb, inject=spec.inject)
     # as the nodes refuse them: unknown keys, wrong types
     check_known(cfg.params, package_defaults(), args.config, also=OTHER_NODE_PARAMS)
-    spec = _scan_spec(args, shift_rad_s=args.shift)
     if spec.controller != "off" and not args.allow_unstable:
         _refuse_unstable_law(cfg, spec, args.shift)
     res, metrics = simulate(cfg, spec, args.method)
@@ -798,6 +813,7 @@ def _scan_spec(args, shift_rad_s: float | None = None):
     """The ScanSpec of the options added by :func:`_add_scan_args`, through the node parameters
     they stand for (:func:`piezo_scanner.instrument.scan_params.spec_from_params`);
     ``shift_rad_s``: the PVPF shift, rad/s (default: ScanSpec's)."""
+    from piezo_scanner.instrument.injection import parse_assignments
     from piezo_scanner.instrument.scan_params import spec_from_params
     from piezo_scanner.instrument.simulator import EXCITATIONS
 
@@ -822,6 +838,7 @@ def _scan_spec(args, shift_rad_s: float | None = None):
         "scan.feedforward": args.feedforward
         or ("none" if excitation else args.feedforward_default),
         "perturb": args.perturb,
+        **parse_assignments(getattr(args, "inject", "")),
         "scan.band_low_hz": args.band[0],
         "scan.band_high_hz": args.band[1],
         "scan.excite": args.excite,
@@ -1229,6 +1246,13 @@ def cmd_check_controller(args) -> int:
     from piezo_scanner.core.config import cfg_path
     from piezo_scanner.ros.check_controller import check_controller
 
+    if args.scenarios is not None:
+        return check_scenarios(args, _scan_spec(args))
+    if args.node is None:
+        raise PiezoScannerError(
+            "parameter 'NODE': missing (accepted: a running controller node's name, or "
+            "--scenarios to run a law through the scenarios)"
+        )
     if not 100 <= args.samples <= 60000:
         raise PiezoScannerError(
             f"parameter '--samples': {args.samples} (accepted: 100 to 60000 samples)"

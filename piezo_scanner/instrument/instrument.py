@@ -8,7 +8,10 @@ Signal chain of one sample k (both axes):
 * charge drive: command (charge, uC) -> charge amplifier (Fig. 20) -> electrode charge q
   (with ``H[v_L]`` leaking in below f_c) -> linear tube (Table II);
 * tube outputs ``V_x-, V_y-`` (V) go out as they are; ``d_x, d_y`` (um) through the
-  capacitive sensors, which report m.
+  capacitive sensors, which report m;
+* with ``inject.*`` set (:mod:`piezo_scanner.instrument.injection`): the command through the
+  amplifier's gain error, the tube retuned while its resonance drifts, the measurement through the
+  injected noise, lag, quantization and delay, and each lost measurement flagged (``lost``).
 
 The tube is the exact ZOH discretization of :class:`piezo_scanner.instrument.tube.TwoAxisTube`. The
 per-sample arithmetic uses plain floats (numpy costs more than it saves on 4 states). A non-finite
@@ -18,6 +21,7 @@ command is never passed on: the last valid one is held and the sample counted in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -26,6 +30,7 @@ import numpy as np
 from piezo_scanner.instrument.amplifiers import ChargeAmplifier, VoltageAmplifier
 from piezo_scanner.core.config import get_choice, get_float, load_params, resolve_config
 from piezo_scanner.core.discretize import check_rate, zoh
+from piezo_scanner.instrument import injection
 from piezo_scanner.instrument.hysteresis import (
     PlayHysteresis,
     PreisachHysteresis,
@@ -59,6 +64,13 @@ class InstrumentConfig:
     sensor_noise_m_per_rtHz: float = 0.0
     sensor_seed: int = 0
     params: dict = field(default_factory=dict)
+    # the inject.* values (injection.values_of): all off by default
+    inject: dict = field(default_factory=lambda: dict(injection.DEFAULTS))
+
+    @property
+    def injecting(self) -> bool:
+        """Whether any ``inject.*`` imperfection is on."""
+        return not injection.is_off(self.inject)
 
     @property
     def drive(self) -> str:
@@ -81,7 +93,12 @@ class InstrumentConfig:
         return TwoAxisTube(axis, self.coupling)
 
     @staticmethod
-    def from_params(params: dict, perturb: float = 1.0) -> "InstrumentConfig":
+    def from_params(
+        params: dict, perturb: float = 1.0, inject: dict | None = None
+    ) -> "InstrumentConfig":
+        """The config of the parameters ``params``; ``inject``: inject.* values over theirs."""
+        if inject:
+            params = {**params, **inject}
         drive = get_choice(params, "drive", DRIVES)
         rate = check_rate(
             get_float(params, "loop_rate_hz", low=1000.0, high=1e6, unit="Hz"), "loop_rate_hz"
@@ -114,21 +131,22 @@ class InstrumentConfig:
             sensor_noise_m_per_rtHz=s.noise_m_per_rtHz,
             sensor_seed=s.seed,
             params=dict(params),
+            inject=injection.values_of(params),
         )
 
     @staticmethod
-    def load(path: str, perturb: float = 1.0) -> "InstrumentConfig":
-        return InstrumentConfig.from_params(load_params(resolve_config(path)), perturb)
+    def load(path: str, perturb: float = 1.0, inject: dict | None = None) -> "InstrumentConfig":
+        return InstrumentConfig.from_params(load_params(resolve_config(path)), perturb, inject)
 
     def is_linear(self) -> bool:
         """No hysteresis: the chain is linear as long as no rail is reached."""
         return self.hysteresis is None
 
 
-def tube_zoh(cfg: InstrumentConfig) -> StateSpace:
-    """The tube's exact ZOH model at the loop rate, with the modal blocks of A kept exactly
-    decoupled."""
-    d = zoh(cfg.tube().state_space(), cfg.dt)
+def tube_zoh(cfg: InstrumentConfig, tube: TwoAxisTube | None = None) -> StateSpace:
+    """The tube's exact ZOH model at the loop rate (``tube``: another tube than the config's, e.g.
+    a drifting resonance's), with the modal blocks of A kept exactly decoupled."""
+    d = zoh((tube or cfg.tube()).state_space(), cfg.dt)
     A = d.A.copy()
     off = max(np.abs(A[:2, 2:]).max(), np.abs(A[2:, :2]).max())
     if off > 1e-12 * np.abs(A).max():
@@ -140,17 +158,18 @@ def tube_zoh(cfg: InstrumentConfig) -> StateSpace:
 
 class Instrument:
     """One sample in, one sample out: ``step(x_plus, y_plus) -> (V_x-, V_y-, d_x, d_y)`` in V, V,
-    m, m."""
+    m, m.
 
-    def __init__(self, cfg: InstrumentConfig):
+    ``injectable``: step through an :class:`~piezo_scanner.instrument.injection.Injection` even
+    while every injection is off (the plant node: its ``inject.*`` may be set while it runs);
+    otherwise only when the config injects something. ``lost``: the last sample's measurement is
+    lost on its way (``inject.dropout_rate``)."""
+
+    def __init__(self, cfg: InstrumentConfig, injectable: bool = False):
         self.cfg = cfg
+        self.injectable = injectable or cfg.injecting
         self.tube_d: StateSpace = tube_zoh(cfg)
-        A, B, C, D = self.tube_d.A, self.tube_d.B, self.tube_d.C, self.tube_d.D
-        # flattened coefficient tuples for the unrolled step
-        self._A = tuple(map(float, A.ravel()))
-        self._B = tuple(map(float, B.ravel()))
-        self._C = tuple(map(float, C.ravel()))
-        self._D = tuple(map(float, D.ravel()))
+        self._set_tube(self.tube_d)
         dt = cfg.dt
         self.amps = [
             VoltageAmplifier(cfg.amp_gain, cfg.amp_rail_V, cfg.amp_bandwidth_hz, dt)
@@ -175,7 +194,49 @@ class Instrument:
             for i in range(2)
         ]
         self.charge = cfg.drive == "charge"
+        self.injection: injection.Injection | None = None
+        if self.injectable:
+            self.step = self._step_injected  # (the plain step stays free of any test)
         self.reset()
+
+    def _set_tube(self, d: StateSpace) -> None:
+        A, B, C, D = d.A, d.B, d.C, d.D
+        # flattened coefficient tuples for the unrolled step
+        self._A = tuple(map(float, A.ravel()))
+        self._B = tuple(map(float, B.ravel()))
+        self._C = tuple(map(float, C.ravel()))
+        self._D = tuple(map(float, D.ravel()))
+
+    def retune(self, alpha: float, coupling_scale: float) -> None:
+        """The tube with the added mass ``alpha`` (:meth:`AxisModel.with_added_mass`) and its
+        cross-coupling terms times ``coupling_scale``, from the next sample on; the state stays."""
+        cfg = self.cfg
+        axis = cfg.axis if alpha == 1.0 else cfg.axis.with_added_mass(alpha)
+        c = cfg.coupling
+        if coupling_scale != 1.0:
+            c = dataclasses.replace(
+                c,
+                mode_split=c.mode_split * coupling_scale,
+                skew_x_rad=c.skew_x_rad * coupling_scale,
+                skew_y_rad=c.skew_y_rad * coupling_scale,
+                actuation_skew=c.actuation_skew * coupling_scale,
+            )
+        self.tube_d = tube_zoh(cfg, TwoAxisTube(axis, c))
+        self._set_tube(self.tube_d)
+
+    def _step_injected(self, x_plus: float, y_plus: float) -> tuple[float, float, float, float]:
+        inj = self.injection
+        k = self.sample
+        tube = inj.tube(k)
+        if tube is not None:
+            self.retune(*tube)
+        if not inj.active:
+            self.lost = False
+            return Instrument.step(self, x_plus, y_plus)
+        x_plus, y_plus = inj.command(x_plus, y_plus)
+        vx, vy, dx, dy = Instrument.step(self, x_plus, y_plus)
+        self.lost = inj.lost(k)
+        return inj.measure(k, vx, vy, dx, dy)
 
     def reset(self) -> None:
         self.x = [0.0, 0.0, 0.0, 0.0]
@@ -184,6 +245,15 @@ class Instrument:
         self._last = (0.0, 0.0)
         self._h = [0.0, 0.0]
         self.u_eff = (0.0, 0.0)
+        self.lost = False
+        if self.injectable:
+            if self.injection is not None and self.injection._tube_now not in (
+                None,
+                (self.cfg.perturb, 1.0),
+            ):
+                self.tube_d = tube_zoh(self.cfg)
+                self._set_tube(self.tube_d)
+            self.injection = injection.Injection(self.cfg.inject, self.cfg.dt, self.cfg.perturb)
         for part in (*self.amps, *self.qamps, *self.sensors, *(self.hyst or ())):
             part.reset()
 

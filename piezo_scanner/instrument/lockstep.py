@@ -8,6 +8,10 @@ message.
   flags a fault, and goes on waiting: the loop resumes when the controller answers again. A plant
   that has not stepped yet joins at the index of the first drive it gets (a restarted plant).
   The scan ends at ``max_samples`` or at the last sample of the reference (``on_reference``).
+  A measurement the instrument flags as lost (``inject.dropout_rate``,
+  :mod:`piezo_scanner.instrument.injection`) is a lost message: the side counts it as sent
+  (``lost_last``, ``lost``), the node does not send it, and the retransmission sends it again after
+  ``retransmit_s``.
 * :class:`ControllerSide` (pvpf_controller): the measurement of sample k and the reference r[k+1]
   step the control law (:mod:`piezo_scanner.core.law`) to the drive of sample k+1 (``u = z + r``,
   eq. 12, for the built-in laws), as soon as r[k+1] is there. Switching the
@@ -268,6 +272,8 @@ class PlantSide:
         self.sender = SenderLock("controller", self.log, self.counters, self.events)
         self.generator = SenderLock("generator", self.log, Counters(), self.events)
         self.zero_driven: list[int] = []  # the samples driven zero (no drive within timeout_s)
+        self.lost: list[int] = []  # the samples whose measurement was lost (injected losses)
+        self.lost_last = False  # the newest measurement is lost: not to be sent
 
     @property
     def faults(self) -> list[str]:
@@ -398,6 +404,9 @@ class PlantSide:
         self.started = True
         vx, vy, dx, dy = self.instrument.step(x_plus, y_plus)
         m = (self.next_sample, vx, vy, dx, dy)
+        self.lost_last = self.instrument.lost
+        if self.lost_last:
+            self.lost.append(self.next_sample)
         self.last_measurement = m
         self.next_sample += 1
         self.last_sent = self.last_progress = now

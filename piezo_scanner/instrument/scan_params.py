@@ -17,7 +17,9 @@ The special cases of the mapping:
   name or a law's class, MODULE:CLASS / FILE.py:CLASS);
 * ``law.NAME`` carry ``law_params[NAME]``: the parameters of the law in force, declared by the nodes
   once they know the law (:mod:`piezo_scanner.core.law`);
-* ``scan.block_size`` and ``scan.lead_blocks`` are the generator's alone (no ScanSpec field).
+* ``scan.block_size`` and ``scan.lead_blocks`` are the generator's alone (no ScanSpec field);
+* ``inject.*`` carry ``inject[name]``: the plant's injected imperfections over the config's
+  (:mod:`piezo_scanner.instrument.injection`).
 """
 
 from __future__ import annotations
@@ -235,6 +237,7 @@ def overrides(spec: ScanSpec, duration_s: float | None = None) -> dict[str, Any]
     out["controller.enabled"] = spec.controller != "off"
     for name, value in spec.law_params.items():
         out[f"law.{name}"] = value
+    out.update(spec.inject)
     if duration_s is not None:
         out["scan.duration_s"] = float(duration_s)
     return out
@@ -262,6 +265,7 @@ def spec_from_params(params: Mapping[str, Any], endless_s: float = ENDLESS_DURAT
     if params.get("law"):
         kw["controller"] = params["law"]
     kw["law_params"] = {k[4:]: v for k, v in params.items() if k.startswith("law.")}
+    kw["inject"] = {k: v for k, v in params.items() if k.startswith("inject.")}
     if not params.get("controller.enabled", True):
         kw["controller"], kw["law_params"] = "off", {}
     return ScanSpec(**kw)

@@ -73,6 +73,8 @@ class ScanSpec:
     )
     # the law's parameters law.NAME, by NAME (those of controller.* are fields: shift_rad_s)
     law_params: dict = field(default_factory=dict)
+    # the plant's inject.* values over the config's (instrument/injection.py)
+    inject: dict = field(default_factory=dict)
 
     @property
     def is_excitation(self) -> bool:
@@ -206,6 +208,7 @@ class ClosedLoop:
         self.plant = PlantSide(self.instrument, limits=limits)
         self.ctrl = ControllerSide(self.controller, limits=limits)
         self._k = 0
+        self._t = 0.0  # simulated wall time, s (advanced where the graph would wait)
 
     def step(self, r_x: float, r_y: float) -> tuple[float, float, float, float, float, float]:
         """(u_x, u_y, V_x-, V_y-, d_x, d_y) of the next sample for the references r_x, r_y: the
@@ -213,9 +216,13 @@ class ClosedLoop:
         the law steps with at the next sample (eq. 13)."""
         k, ctrl = self._k, self.ctrl
         ctrl.refs.add(k, (r_x,), (r_y,))
-        d = ctrl.start(now=0.0) if k == 0 else ctrl.resume(now=0.0)
-        m = self.plant.on_drive(*d, now=0.0)
-        ctrl.on_measurement(m[0], m[1], m[2], now=0.0, dx=m[3], dy=m[4])  # waits for r[k + 1]: None
+        t = self._t
+        d = ctrl.start(now=t) if k == 0 else ctrl.resume(now=t)
+        m = self.plant.on_drive(*d, now=t)
+        if self.plant.lost_last:  # lost: the plant's retransmission delivers it
+            t = self._t = t + 1.01 * self.plant.retransmit_s
+            m = self.plant.poll(now=t)
+        ctrl.on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4])  # waits for r[k + 1]: None
         self._k = k + 1
         return d[1], d[2], m[1], m[2], m[3], m[4]
 
@@ -233,7 +240,8 @@ class ClosedLoop:
         offline loop does what the graph does: the plant drives zero for the sample after its
         timeout (the row's drive is then 0), and the controller joins again at the next measurement
         it accepts. Time (s) is then simulated wall time, advanced by the plant's timeout at each
-        such sample."""
+        such sample. A lost measurement (``inject.dropout_rate``) is sent again by the plant's
+        retransmission, ``retransmit_s`` later, as in the graph."""
         n = len(r)
         k0 = self._k
         refs = self.ctrl.refs
@@ -253,6 +261,9 @@ class ClosedLoop:
                 if m is None:
                     break
                 d = (m[0], 0.0, 0.0)
+            if plant.lost_last:  # lost on its way: the plant sends it again after retransmit_s
+                t += 1.01 * plant.retransmit_s
+                m = plant.poll(now=t)
             out[m[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
             if fed < n and m[0] + 1 - k0 >= fed:  # the next drive's reference: the next block
                 end = min(n, fed + self.REF_BLOCK)
@@ -591,6 +602,8 @@ def _sensor_array(
 def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
     """The loop as one LTI system; None when the run leaves the linear range (then it must be
     stepped)."""
+    if cfg.injecting:  # injected imperfections (noise, delay, drift, ...): stepped
+        return None
     sys = linear_loop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
     if sys is None:  # a law without a linear form: stepped
         return None

@@ -172,6 +172,8 @@ def load(path: str, recover: bool | None = None) -> Recording:
     for topic, schema, data, log, pub in _messages(parts, damaged):
         counts[topic] = counts.get(topic, 0) + 1
         kind = schema.rsplit("/", 1)[-1]
+        if kind == "DriveCommand" and topic.rsplit("/", 1)[-1] == "lost_measurement":
+            continue  # an injected loss (docs/injection.md): counted in counts only
         if kind == "DriveCommand" and topic.rsplit("/", 1)[-1] == "zero_drive":
             try:
                 k, _, _, _, _, sender = wire.unpack_drive(data)
@@ -527,7 +529,8 @@ def recorded_setup(rec, path: str):
             load_params(resolve_config("voltage")),
             "none recorded: config/voltage.yaml assumed",
         )
-    cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)))
+    inject = {k: v for k, v in ov.items() if k.startswith("inject.")}
+    cfg = InstrumentConfig.from_params(flatten(params), float(ov.get("perturb", 1.0)), inject)
     return cfg, ov, where
 
 

@@ -49,7 +49,7 @@ def overrides_from_nodes(nodes: dict) -> dict:
     controller, the perturbation from the plant."""
     ov = {}
     for name, keys in (
-        ("plant_emulator", ("perturb", "max_samples")),
+        ("plant_emulator", ("perturb", "max_samples", "inject.")),
         ("raster_generator", REGIME_PREFIXES),
         ("pvpf_controller", ("controller.", "law", "law.")),
     ):

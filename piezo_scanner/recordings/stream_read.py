@@ -81,7 +81,10 @@ def message_kind(topic: str, schema: str) -> str | None:
     'measurement', 'reference', 'status', or None (counted only)."""
     kind = schema.rsplit("/", 1)[-1]
     if kind == "DriveCommand":
-        return "zero" if topic.rsplit("/", 1)[-1] == "zero_drive" else "drive"
+        last = topic.rsplit("/", 1)[-1]
+        if last == "lost_measurement":  # an injected loss (docs/injection.md): counted only
+            return None
+        return "zero" if last == "zero_drive" else "drive"
     return {
         "Measurement": "measurement",
         "ReferenceBlock": "reference",

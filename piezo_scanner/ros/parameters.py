@@ -12,7 +12,7 @@ import functools
 import os
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, load_params
-from piezo_scanner.instrument import scan_params
+from piezo_scanner.instrument import injection, scan_params
 
 # name: (description with unit, low, high, read_only). Numbers without an entry get no range. The
 # scan's parameters (scan.*, controller.*, perturb) come from instrument/scan_params.py.
@@ -234,6 +234,16 @@ SPECS: dict[str, tuple[str, float | None, float | None, bool]] = {
         True,
     ),
     **{p.name: (p.description, p.low, p.high, not p.settable) for p in scan_params.PARAMS},
+    # the plant's injected imperfections (instrument/injection.py; docs/injection.md)
+    **{
+        p.name: (
+            p.text if not p.choices else f"{' | '.join(p.choices)}: {p.text}",
+            p.low,
+            p.high,
+            not p.settable,
+        )
+        for p in injection.PARAMS
+    },
 }
 
 # the node settings; the scan's parameters with their defaults from instrument/scan_params.py
@@ -253,6 +263,7 @@ NODE_DEFAULTS = {
     "senders.controller_id": 0,
     "senders.generator_id": 0,
     **scan_params.defaults(),
+    **injection.DEFAULTS,
 }
 
 PHYSICS = (
@@ -289,9 +300,10 @@ NODES = {
             "clock_every",
             "status_period_s",
             "min_clock_subscribers",
+            "inject.",
         )
         + LOOP_NODE_CPU,
-        "overrides": ("perturb", "min_clock_subscribers") + LOOP_NODE_CPU,
+        "overrides": ("perturb", "min_clock_subscribers", "inject.") + LOOP_NODE_CPU,
     },
     "pvpf_controller": {
         "declares": PHYSICS
@@ -321,6 +333,7 @@ RECORDER_DEFAULTS = {
         "status",
         "clock",
         "zero_drive",
+        "lost_measurement",
         "/diagnostics",
     ],
     "compression": "zstd",

@@ -8,6 +8,11 @@ learns where the loop stands) and ``status`` (ScannerStatus). Every measurement 
 random ``sender_id``; drives of a controller other than the one it follows are rejected
 (docs/faults.md: the sender rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the
 node in a graph of its own. Faults: docs/faults.md.
+
+The ``inject.*`` parameters (docs/injection.md) add a rig's imperfections, set at start or while the
+loop runs (from the next sample). A measurement the injection loses is not sent: it goes out on
+``lost_measurement`` (a DriveCommand of its sample, values 0) for the record, and on ``measurement``
+when the retransmission sends it again, as any lost message.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, Sc
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
 from piezo_scanner.ros.spin import run_node
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.instrument.injection import check as check_injection
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.lockstep import PlantSide, limits_for
 from piezo_scanner.ros.parameters import node_defaults
@@ -59,7 +66,7 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.rate = self.cfg.rate_hz
         self.limits = limits_for(self.cfg)
         self.side = PlantSide(
-            Instrument(self.cfg),
+            Instrument(self.cfg, injectable=True),
             max_samples=int(p["max_samples"]),
             retransmit_s=p["retransmit_s"],
             timeout_s=p["timeout_s"],
@@ -90,6 +97,8 @@ class PlantEmulator(LoopNodeMixin, Node):
         # the samples driven zero for want of a drive: part of the loop's record (docs/faults.md)
         self.pub_zero = self.create_publisher(DriveCommand, "zero_drive", ZERO_DRIVE_QOS)
         self._zero_sent = 0
+        # the samples whose measurement an injected loss kept from going out (docs/injection.md)
+        self.pub_lost = self.create_publisher(DriveCommand, "lost_measurement", ZERO_DRIVE_QOS)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.on_sample = None  # hook(sample, u_x, u_y, vx, vy, dx, dy) for in-process collectors
@@ -131,7 +140,16 @@ class PlantEmulator(LoopNodeMixin, Node):
         bad = self._refuse_set(params)
         if bad:
             return bad
+        inj = self.side.instrument.injection
         for q in params:
+            if q.name.startswith("inject."):
+                try:  # checked all first: a refused set changes nothing
+                    check_injection(q.name, q.value)
+                except PiezoScannerError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+        for q in params:
+            if q.name.startswith("inject."):
+                inj.set(q.name, q.value)  # from the next sample on
             if q.name == "timeout_s":
                 self.side.timeout_s = q.value
             elif q.name == "retransmit_s":
@@ -202,9 +220,14 @@ class PlantEmulator(LoopNodeMixin, Node):
     def _publish(self, m, u) -> None:
         sample = m[0]
         sec, ns = self._stamp(sample)
-        sent = self.publish_sample(
-            wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
-        )
+        if u is not None and self.side.lost_last:
+            # an injected loss: not sent; the retransmission sends it again (the timer's)
+            self.pub_lost.publish(wire.pack_drive(sample, sec, ns, 0.0, 0.0, self.sender_id))
+            sent = True
+        else:
+            sent = self.publish_sample(
+                wire.pack_measurement(sample, sec, ns, m[1], m[2], m[3], m[4], self.sender_id)
+            )
         if not sent:
             # refused (a subscriber that does not acknowledge, e.g. a killed recorder until its
             # lease ends): no controller could answer a measurement that did not go out, so the

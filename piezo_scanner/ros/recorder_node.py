@@ -64,6 +64,7 @@ KNOWN = {
     "status": (ScannerStatus, STATUS_QOS, 4),
     "clock": (Clock, CLOCK_QOS, 4),
     "zero_drive": (DriveCommand, ZERO_DRIVE_QOS, 12),
+    "lost_measurement": (DriveCommand, ZERO_DRIVE_QOS, 12),
 }
 KNOWN["/clock"] = KNOWN["clock"]  # the root graph's clock by its full name (replay looks it up so)
 # every node's /diagnostics (absolute, as diagnostic_updater names it: every graph of the domain)

@@ -61,7 +61,7 @@ class GraphRun:
 def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
     """The checked config, the number of samples, and the node parameters that make the graph run
     ``spec``."""
-    cfg = InstrumentConfig.load(config, perturb=spec.perturb)
+    cfg = InstrumentConfig.load(config, perturb=spec.perturb, inject=spec.inject)
     # the rule of `simulate` and of the nodes: unknown keys and wrong types refused, in one line
     check_known(cfg.params, package_defaults(), config, also=OTHER_NODE_PARAMS)
     spec.check(cfg.rate_hz, cfg.rail_V)
