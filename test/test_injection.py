@@ -125,7 +125,9 @@ def test_drift_gives_the_stated_alpha_in_the_identified_resonance_of_short_windo
     omegas, alphas = [], []
     for j in range(windows):
         seg = slice(2 * P * j + P, 2 * P * (j + 1))
-        frf = h1_periodic(refs.r[seg, :1], out[seg][:, [2, 4]] / [1.0, UM], cfg.rate_hz, P, 0, lines)
+        frf = h1_periodic(
+            refs.r[seg, :1], out[seg][:, [2, 4]] / [1.0, UM], cfg.rate_hz, P, 0, lines
+        )
         fit = fit_axis(frf.w, frf.H[:, 0, 0], frf.H[:, 1, 0], cfg.dt)
         omegas.append(math.sqrt(fit.model.omega_sq))
         alphas.append(inj.alpha(2 * P * j))
@@ -137,7 +139,11 @@ def test_drift_gives_the_stated_alpha_in_the_identified_resonance_of_short_windo
     assert inj.alpha(int(1.6 * cfg.rate_hz)) == pytest.approx(0.95)
     assert inj.alpha(int(3.0 * cfg.rate_hz)) == pytest.approx(0.95)
     s = injection.Injection(
-        {"inject.alpha_drift": 0.1, "inject.alpha_drift_shape": "sine", "inject.alpha_drift_s": 1.0},
+        {
+            "inject.alpha_drift": 0.1,
+            "inject.alpha_drift_shape": "sine",
+            "inject.alpha_drift_s": 1.0,
+        },
         cfg.dt,
         perturb=0.9,
     )

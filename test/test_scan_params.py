@@ -72,9 +72,9 @@ def _node_params(node: str, ov: dict) -> dict:
 
 
 def _fields_carried() -> set[str]:
-    """The ScanSpec fields the parameters of scan_params.PARAMS carry, and law_params (carried by
-    the law's own law.* parameters)."""
-    return {p.field for p in scan_params.PARAMS if p.field is not None} | {"law_params"}
+    """The ScanSpec fields the parameters of scan_params.PARAMS carry, law_params (carried by
+    the law's own law.* parameters) and inject (by the plant's inject.* parameters)."""
+    return {p.field for p in scan_params.PARAMS if p.field is not None} | {"law_params", "inject"}
 
 
 @pytest.mark.parametrize(

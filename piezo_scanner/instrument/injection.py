@@ -187,9 +187,10 @@ PARAMS: tuple[InjectParam, ...] = (
     InjectParam(
         "drift_m_per_s",
         0.0,
-        "injection: drift added to d_x and d_y, m/s (t the sample's simulated time)",
-        -1.0e-4,
-        1.0e-4,
+        "injection: drift added to d_x and d_y, m/s (t the sample's simulated time; at most "
+        "0.6 mm over the longest scan, well inside the limits a controller checks)",
+        -1.0e-6,
+        1.0e-6,
     ),
     InjectParam(
         "coupling_scale",
