@@ -87,3 +87,53 @@ def test_a_scenario_through_one_process_per_node_gives_the_offline_samples():
     off, _ = simulate(InstrumentConfig.load(config), spec(), "stepped")
     for what in ("u", "V", "d"):
         assert np.array_equal(getattr(run.result, what), getattr(off, what)), what
+
+
+def test_an_injection_set_while_the_loop_runs_acts_from_a_sample_boundary(ros):
+    """`ros2 param set /plant_emulator inject.offset_m 1e-9` mid-scan: the samples are the offline
+    run's up to one sample, and from there on the same with the offset, exactly; a bad value and
+    the read-only seed are refused with a reason naming them."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from common import wait_for
+    from piezo_scanner.instrument.instrument import Instrument
+    from test_graph import Graph
+
+    voltage = InstrumentConfig.load("voltage")
+    n = 20000
+    g = Graph(
+        ros,
+        n,
+        plant_params=[Parameter("timeout_s", value=30.0), Parameter("retransmit_s", value=5.0)],
+        ctrl_params=[Parameter("retransmit_s", value=5.0)],
+    ).start()
+    try:
+        wait_for(lambda: len(g.samples) > 1000, what="1000 samples")
+        cli = AsyncParameterClient(g.tester, "plant_emulator")
+        assert cli.wait_for_services(timeout_sec=10)
+        res = g.call(cli.set_parameters([Parameter("inject.offset_m", value=1e-9)]))
+        assert res.results[0].successful
+        bad = g.call(cli.set_parameters([Parameter("inject.dropout_rate", value=0.9)])).results[0]
+        assert not bad.successful and "inject.dropout_rate" in bad.reason
+        ro = g.call(cli.set_parameters([Parameter("inject.seed", value=5)])).results[0]
+        assert not ro.successful and "inject.seed" in ro.reason
+        wait_for(lambda: g.plant.done, what="the end of the scan")
+    finally:
+        g.close()
+    got = np.array([s[1:] for s in g.samples])
+    spec = ScanSpec(duration_s=n / 20000.0, controller="pvpf")
+    refs = make_references(voltage, spec)
+    plain = ClosedLoop(voltage, "pvpf").run(refs.r)
+    k = int(np.argmax(got[:, 4] != plain[:, 4]))
+    assert 1000 < k < n
+    assert np.array_equal(got[:k], plain[:k])
+    # offline: the same change at sample k
+    loop = ClosedLoop(voltage, "pvpf")
+    loop.instrument = loop.plant.instrument = Instrument(voltage, injectable=True)
+    want = []
+    for i, (rx, ry) in enumerate(refs.r.tolist()):
+        if i == k:
+            loop.instrument.injection.set("inject.offset_m", 1e-9)
+        want.append(loop.step(rx, ry))
+    assert np.array_equal(got, np.array(want))

@@ -172,3 +172,17 @@ def test_the_graph_watch_takes_every_queued_parameter_event_at_once(ros):
     assert watch.drain() == 0 and n <= len(written) <= n + 5
     assert {f"p{k}" for k in range(n - 1)} <= set(watch.declared["/raster_generator"])
     assert [e["changed"] for e in watch.events] == [{"scan.amplitude": float(n - 1)}]
+
+
+def test_an_injection_changed_while_the_scan_runs_starts_a_regime_at_its_event():
+    ov = {"scan.amplitude": 30.0}
+    cfg, rec = _recording(ov, 10**9, {"scan.amplitude": 30.0}, 0, 6000, 3000)
+    rec.status = []
+    events = rec.metadata["piezo_scanner.graph"]["parameter_events"]
+    events[1:] = [
+        {"node": "/plant_emulator", "changed": {"inject.delay_samples": 2}, "sample_seen": 4100}
+    ]
+    r = find_regimes(rec, cfg, ov, 6000)
+    assert [(x["first_sample"], x["last_sample"]) for x in r] == [(0, 4100), (4101, 5999)]
+    assert r[1]["changed"] == {"inject.delay_samples": 2}
+    assert r[1]["started_by"].startswith("inject.delay_samples=2 (from the plant's parameter event")

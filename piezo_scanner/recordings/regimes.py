@@ -1,9 +1,10 @@
 """The regimes of a recorded run: stretches of samples over which the controller and the scan stayed
 as they were set.
 
-A run changes regime when the controller is switched on or off (``controller.enabled``) or the
-scan is changed (``scan.*``, ``ros2 param set`` on the generator) while it runs. The boundaries
-are exact:
+A run changes regime when the controller is switched on or off (``controller.enabled``), the
+scan is changed (``scan.*``, ``ros2 param set`` on the generator) or the plant's injected
+imperfections are (``inject.*``, docs/injection.md) while it runs. The boundaries are exact, but
+an injection's:
 
 * a controller switch at the sample its status reports (``controller_switch_sample``, the sample
   boundary at which the loop took it);
@@ -11,7 +12,9 @@ are exact:
   generator applies a change from its next block on, and a block depends on its index and the scan
   alone (:class:`piezo_scanner.instrument.simulator.ReferenceGenerator`), so the recorded blocks are
   compared with the old scan's from the block the recorder received after the change
-  (``first_block_after``, a few blocks earlier to be safe).
+  (``first_block_after``, a few blocks earlier to be safe);
+* an injection's change at the sample after the newest the recorder had seen when its parameter
+  event came (``sample_seen``): to within the recorder's lag.
 
 The changes come from the recorder's ``piezo_scanner.graph`` metadata (parameter events,
 :mod:`piezo_scanner.ros.graph_watch`) and from the recorded status.
@@ -21,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-REGIME_PREFIXES = ("scan.", "controller.", "law", "law.")
+REGIME_PREFIXES = ("scan.", "controller.", "law", "law.", "inject.")
 SEARCH_BACK_BLOCKS = 3  # blocks before first_block_after searched for the boundary
 
 
@@ -159,6 +162,15 @@ def find_regimes(rec, cfg, ov: dict, n: int, starts=None, differs=None) -> list[
                     "the recorder's lag)"
                 )
                 changes.append((int(e.get("sample_seen", 0)) + 1, {"controller.enabled": on}, what))
+    for e in events:  # the plant's injections: the event's sample, to within the recorder's lag
+        if e.get("node", "").endswith("plant_emulator"):
+            new = {k: v for k, v in e.get("changed", {}).items() if k.startswith("inject.")}
+            if new:
+                what = (
+                    ", ".join(f"{a}={b}" for a, b in new.items())
+                    + " (from the plant's parameter event: to within the recorder's lag)"
+                )
+                changes.append((int(e.get("sample_seen", 0)) + 1, new, what))
     after = 0
     for i, (e, new, spec_old) in enumerate(scan_changes(rec, ov)):
         k = _scan_boundary(starts, e, after, lambda k: differs(i, spec_old, k))
