@@ -137,3 +137,19 @@ def test_an_injection_set_while_the_loop_runs_acts_from_a_sample_boundary(ros):
             loop.instrument.injection.set("inject.offset_m", 1e-9)
         want.append(loop.step(rx, ry))
     assert np.array_equal(got, np.array(want))
+
+
+def test_injected_noise_has_its_density_in_the_recorded_d_x(tmp_path):
+    """The tube at rest (no scan, no controller), 5e-11 m/sqrt(Hz) injected: the Welch PSD of the
+    recorded d_x is density^2 within 10 %."""
+    from scipy.signal import welch
+
+    s = ScanSpec(duration_s=0.5, amplitude=0.0, frequency_hz=40.0, controller="off")
+    s.inject = {"inject.noise_m_per_rtHz": 5e-11, "inject.seed": 2}
+    path = str(tmp_path / "noise.mcap")
+    run_composed("config/voltage.yaml", s, progress=False, record=path)
+    d_x = load(path).measurement[:, 3]
+    assert len(d_x) == 10000
+    f, p = welch(d_x, fs=20000.0, nperseg=1024)
+    band = (f > 100) & (f < 9000)
+    assert abs(np.mean(p[band]) / 5e-11**2 - 1) < 0.10

@@ -289,6 +289,10 @@ class Injection:
     def active(self) -> bool:
         return self._active
 
+    def _set_idle(self) -> None:
+        # nothing to do on a sample: every injection off and the tube as configured
+        self.idle = not self._active and self._tube_now in (None, (self.perturb, 1.0))
+
     def set(self, name: str, value) -> None:
         """One ``inject.*`` value, checked (seed: fixed once the streams are drawn)."""
         value = check(name, value)
@@ -316,6 +320,7 @@ class Injection:
             self._line = deque()
         self.alpha_drift = v["inject.alpha_drift"]
         self.coupling_scale = v["inject.coupling_scale"]
+        self._set_idle()
 
     def command(self, x: float, y: float) -> tuple[float, float]:
         """The drive the amplifier gets for the command (x, y)."""
@@ -347,6 +352,7 @@ class Injection:
                 self._tube_now = want
             return None
         self._tube_now = want
+        self._set_idle()
         return want
 
     def measure(

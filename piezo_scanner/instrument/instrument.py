@@ -226,6 +226,9 @@ class Instrument:
 
     def _step_injected(self, x_plus: float, y_plus: float) -> tuple[float, float, float, float]:
         inj = self.injection
+        if inj.idle:
+            self.lost = False
+            return Instrument.step(self, x_plus, y_plus)
         k = self.sample
         tube = inj.tube(k)
         if tube is not None:
