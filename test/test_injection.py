@@ -228,3 +228,17 @@ def test_parse_assignments_reads_keys_with_or_without_prefix():
     got = injection.parse_assignments("delay_samples=2, inject.noise_m_per_rtHz=2e-11,")
     assert got == {"inject.delay_samples": 2, "inject.noise_m_per_rtHz": 2e-11}
     assert isinstance(got["inject.delay_samples"], int)
+
+
+@pytest.mark.parametrize("drive", ["voltage", "charge"])
+def test_the_retuned_tube_is_the_exact_zoh_model(drive):
+    """The drifting tube's per-mode eigenvalue ZOH is tube_zoh's expm model to round-off."""
+    from piezo_scanner.instrument.instrument import modal_zoh, tube_zoh
+    from piezo_scanner.instrument.tube import TwoAxisTube
+
+    cfg = InstrumentConfig.load(drive)
+    for alpha in (0.8, 0.95, 1.0, 1.2):
+        tube = TwoAxisTube(cfg.axis.with_added_mass(alpha), cfg.coupling)
+        a, b = tube_zoh(cfg, tube), modal_zoh(cfg, tube)
+        for x, y in ((a.A, b.A), (a.B, b.B)):
+            assert np.max(np.abs(x - y)) < 1e-12 * np.max(np.abs(x)), alpha

@@ -156,6 +156,25 @@ def tube_zoh(cfg: InstrumentConfig, tube: TwoAxisTube | None = None) -> StateSpa
     return StateSpace(A, d.B, d.C, d.D, d.dt)
 
 
+def modal_zoh(cfg: InstrumentConfig, tube: TwoAxisTube) -> StateSpace:
+    """The exact ZOH model of :func:`tube_zoh` by each mode's eigenvalues, ``A_d = V e^(L dt)
+    V^-1``, ``B_d = V (e^(L dt) - 1) L^-1 V^-1 B`` on each 2 x 2 block: the same model to
+    round-off (tested), in ~50 us instead of a 6 x 6 expm's milliseconds, for a tube retuned while
+    it runs (a drifting resonance)."""
+    c = tube.state_space()
+    dt = cfg.dt
+    if np.any(c.A[:2, 2:]) or np.any(c.A[2:, :2]):
+        raise AssertionError("the unrolled step needs a block-diagonal modal A")
+    A, B = np.zeros_like(c.A), np.zeros_like(c.B)
+    for s in (slice(0, 2), slice(2, 4)):
+        lam, V = np.linalg.eig(c.A[s, s])
+        Vi = np.linalg.inv(V)
+        e = np.exp(lam * dt)
+        A[s, s] = ((V * e) @ Vi).real
+        B[s, :] = ((V * ((e - 1.0) / lam)) @ (Vi @ c.B[s, :])).real
+    return StateSpace(A, B, c.C.copy(), c.D.copy(), dt)
+
+
 class Instrument:
     """One sample in, one sample out: ``step(x_plus, y_plus) -> (V_x-, V_y-, d_x, d_y)`` in V, V,
     m, m.
@@ -221,7 +240,7 @@ class Instrument:
                 skew_y_rad=c.skew_y_rad * coupling_scale,
                 actuation_skew=c.actuation_skew * coupling_scale,
             )
-        self.tube_d = tube_zoh(cfg, TwoAxisTube(axis, c))
+        self.tube_d = modal_zoh(cfg, TwoAxisTube(axis, c))
         self._set_tube(self.tube_d)
 
     def _step_injected(self, x_plus: float, y_plus: float) -> tuple[float, float, float, float]:
