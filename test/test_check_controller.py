@@ -170,3 +170,37 @@ def test_a_broken_controller_fails_the_rule_it_breaks(ros, how, rule):
         assert all(v.values()), v  # the harness itself passes a correct controller
     else:
         assert v[rule] is False, v
+
+
+def test_a_controller_node_through_a_scenario_keeps_every_rule_and_gets_its_figures(ros):
+    """`check-controller NODE --config SCENARIO`: the emulated plant has the scenario's
+    imperfections; each lost measurement is held back and sent again (the rules still hold), and
+    the tracking figures are those of the same loop offline."""
+    import numpy as np
+    from rclpy.parameter import Parameter
+
+    from piezo_scanner.app.scenarios import node_figures
+    from piezo_scanner.ros.check_controller import check_controller
+    from piezo_scanner.ros.pvpf_controller_node import PVPFController
+
+    ctrl = ros.add(
+        PVPFController(
+            context=ros.ctx, parameter_overrides=[Parameter("cpu_wake_latency_us", value=-1)]
+        )
+    )
+    ros.spin_in_thread([ctrl], should_stop=lambda: ctrl.done).start()
+    config = "config/scenario_dropouts.yaml"
+    c = check_controller("pvpf_controller", config, samples=4000, wait_s=20)
+    assert all(ok for _, ok, _ in c.verdicts()), c.verdicts()
+    assert len(c.lost) > 10  # 1 % of 4000
+    fig = node_figures(c, config)
+    assert fig["lost_resent"] == len(c.lost)
+    assert 0 < fig["e_rms_pct"] < 3.0 and fig["e_max_pct"] >= fig["e_rms_pct"]
+    assert node_figures(c, "config/voltage.yaml") is None  # a nominal plant: no figures
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+
+    off, _ = simulate(
+        InstrumentConfig.load(config), ScanSpec(duration_s=0.2, y_amplitude=5.0), "stepped"
+    )
+    assert np.array_equal(np.array([c.d_x[k] for k in range(4000)]), off.d[:, 0])

@@ -1272,6 +1272,15 @@ def cmd_check_controller(args) -> int:
     verdicts = check.verdicts()
     for rule, ok, detail in verdicts:
         print(f"  {'PASS' if ok else 'FAIL'}  {rule:25s} {detail}")
+    from piezo_scanner.app.scenarios import node_figures
+
+    fig = node_figures(check, cfg_path(args.config))
+    if fig is not None:
+        print(
+            f"  scenario {args.config}: e_rms {fig['e_rms_pct']:.3g} %, e_max "
+            f"{fig['e_max_pct']:.3g} % of range; faults handled: {fig['lost_resent']} lost "
+            "measurements resent"
+        )
     rate, loop_hz = check.rate_hz(), check.loop_rate_hz
     print(
         f"{args.node}: {len(check.drives)} of {args.samples} drives, loop rate {rate:,.0f} "

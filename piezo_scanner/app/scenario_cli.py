@@ -56,8 +56,9 @@ def check_scenarios(args, spec) -> int:
         from piezo_scanner.core.errors import PiezoScannerError
 
         raise PiezoScannerError(
-            f"parameter 'NODE': {args.node!r} with --scenarios (accepted: no NODE; the "
-            "scenarios run the law of --controller or --law offline)"
+            f"parameter 'NODE': {args.node!r} with --scenarios (accepted: no NODE, the "
+            "scenarios run the law of --controller or --law offline; a node goes through one "
+            "scenario as --config SCENARIO)"
         )
     limits = Thresholds(args.max_e_rms, args.max_e_max, args.min_damping_db)
     limits.check()

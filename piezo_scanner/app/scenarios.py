@@ -198,6 +198,37 @@ def run_scenario(path: str, spec: ScanSpec, limits: Thresholds) -> ScenarioResul
     return res
 
 
+def node_figures(check, config: str) -> dict | None:
+    """e_rms and e_max (% of range) of a `check-controller NODE` run on a scenario (``config``
+    injects something), and the lost measurements it resent; None on a nominal plant or a run
+    that did not get through a scan period."""
+    cfg = InstrumentConfig.load(config)
+    if not cfg.injecting:
+        return None
+    n = len(check.desired_dx)
+    if any(k not in check.d_x or k not in check.drives for k in range(n)):
+        return None
+    spec = ScanSpec(duration_s=n / cfg.rate_hz, y_amplitude=5.0)
+    u = np.array([check.drives[k] for k in range(n)])
+    m = metrics_of(
+        np.array([check.d_x[k] for k in range(n)]),
+        np.asarray(check.desired_dx),
+        u,
+        cfg.rate_hz,
+        spec.frequency_hz,
+        settle_time_s(cfg, spec),
+        0,
+        spec.waveform,
+        LinearDx(cfg),
+    )
+    tr = m.get("tracking") or {}
+    return {
+        "e_rms_pct": tr.get("rms_central80_pct", math.nan),
+        "e_max_pct": tr.get("peak_pct", math.nan),
+        "lost_resent": len(check.lost),
+    }
+
+
 def format_result(r: ScenarioResult) -> str:
     """One line: PASS or FAIL, the scenario, its figures, and why it failed."""
     faults = (f"{r.lost} lost measurements resent" if r.lost else "no lost measurement") + (

@@ -43,6 +43,9 @@ class ControllerCheck:
     senders: set = field(default_factory=set)
     t_first: float | None = None
     t_last: float | None = None
+    lost: list = field(default_factory=list)  # measurements an injection lost (sent later)
+    d_x: dict = field(default_factory=dict)  # sample -> the d_x sent (m)
+    desired_dx: object = None  # the scan's desired d_x (m), an array
 
     def fail(self, rule: str, why: str) -> None:
         self.failures.setdefault(rule, why)

@@ -5,6 +5,11 @@ The check plays the plant and the generator: it publishes the reference blocks o
 scan (transient-local, so a controller that subscribes late still gets them), answers each drive k
 with measurement k of the emulated instrument (``--config``), and sends one measurement twice on
 purpose. It reports pass or fail per rule and the loop rate the controller reached.
+
+With a scenario as ``--config`` (an ``inject`` section, docs/injection.md) the emulated instrument
+has its imperfections, and a measurement the injection loses is held back and sent
+``retransmit_s`` (the scenario's) later, as the plant's retransmission would; the check then also
+keeps the measured ``d_x`` (``ControllerCheck.d_x``) for the tracking figures.
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ def check_controller(
 
     cfg = InstrumentConfig.load(config)
     instrument = Instrument(cfg)
+    resend_s = float(cfg.params.get("retransmit_s", 0.25))  # a lost measurement's, s
+    check_d_x: dict[int, float] = {}
     limits = limits_for(cfg)
     spec = ScanSpec(duration_s=samples / cfg.rate_hz, y_amplitude=5.0)
     gen = ReferenceGenerator(cfg, spec)
@@ -76,8 +83,13 @@ def check_controller(
                 return
             ok = math.isfinite(x) and math.isfinite(y) and limits.drive_ok(x, y)
             vx, vy, dx, dy = instrument.step(x if ok else 0.0, y if ok else 0.0)
+            check_d_x[k] = dx
             sec, ns = wire.stamp_of(k, cfg.rate_hz)
             m = wire.pack_measurement(k, sec, ns, vx, vy, dx, dy, sender)
+            if instrument.lost:  # an injected loss: sent again as the plant's retransmission
+                held.append((now + resend_s, k, m))
+                check.lost.append(k)
+                return
             if k == check.duplicate_at + 1:
                 # quiet after the repeat: a drive answering it as new comes before this one
                 held.append((now + DUPLICATE_QUIET_S, k, m))
@@ -121,7 +133,8 @@ def check_controller(
             loop.spin_once(0.01 if held else 0.05)
             now = time.monotonic()
             if held and now >= held[0][0]:
-                _, k, m = held.pop()
+                held.sort()
+                _, k, m = held.pop(0)
                 pub.publish(m)
                 check.sent(k, time.monotonic())
             if len(check.drives) != last_count:
@@ -137,4 +150,6 @@ def check_controller(
     finally:
         node.destroy_node()
         ctx.try_shutdown()
+    check.d_x = check_d_x
+    check.desired_dx = gen.block(0, samples)[3]
     return check
