@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from piezo_scanner.instrument.conformance import ControllerCheck
+from piezo_scanner.loop.conformance import ControllerCheck
 
 LIMIT = 100.0
 
@@ -92,7 +92,7 @@ def broken_controller(ctx, how, at=300):
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
     from piezo_scanner.ros.ros_io import SAMPLE_QOS
 
     class Broken(Node):
@@ -198,7 +198,8 @@ def test_a_controller_node_through_a_scenario_keeps_every_rule_and_gets_its_figu
     assert 0 < fig["e_rms_pct"] < 3.0 and fig["e_max_pct"] >= fig["e_rms_pct"]
     assert node_figures(c, "config/voltage.yaml") is None  # a nominal plant: no figures
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.instrument.simulator import ScanSpec, simulate
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.scan.spec import ScanSpec
 
     off, _ = simulate(
         InstrumentConfig.load(config), ScanSpec(duration_s=0.2, y_amplitude=5.0), "stepped"

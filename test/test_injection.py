@@ -11,7 +11,9 @@ import pytest
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.instrument import injection
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.simulator import ClosedLoop, ScanSpec, make_references, simulate
+from piezo_scanner.loop.simulator import ClosedLoop, simulate
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,9 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.instrument.simulator import (  # noqa: E402
-    ClosedLoop,
-    ScanSpec,
-    make_references,
-    simulate,
-)
+from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
+from piezo_scanner.scan.reference import make_references  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
 
@@ -31,7 +28,7 @@ def spec():
 def recorded_lost(path: str) -> list[int]:
     from mcap.reader import make_reader
 
-    from piezo_scanner.recordings import cdr as wire
+    from piezo_scanner.loop import wire
 
     out = []
     with open(path, "rb") as fh:

@@ -3,12 +3,12 @@ or fail per scenario on thresholds the caller sets (a CI gate).
 
 A scenario is a params file with an ``inject`` section (docs/injection.md). For each, the law runs
 offline through the lock-step sides the graph's nodes step
-(:class:`piezo_scanner.instrument.simulator.ClosedLoop`; the graph gives the same samples):
+(:class:`piezo_scanner.loop.simulator.ClosedLoop`; the graph gives the same samples):
 
 * a raster scan: stable or not (no saturated sample, no drive refused by the plant, and the law's
   part of the drive ``u - r`` not growing: its RMS over the last quarter at most
   ``GROWTH_LIMIT`` times that of the second quarter), e_rms and e_max of the tracking error (% of
-  the range, the central 80 % of each line: :mod:`piezo_scanner.instrument.metrics`), and the
+  the range, the central 80 % of each line: :mod:`piezo_scanner.scan.metrics`), and the
   faults the loop handled (lost measurements sent again, samples driven zero);
 * a short multisine on x, open loop and closed by the law, both under the scenario: the damping is
   the open-loop peak of |G_dx| over the closed-loop one, in dB (H1 over whole periods,
@@ -26,14 +26,12 @@ import numpy as np
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, check_known, cfg_path
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.instrument.metrics_stream import metrics_of
-from piezo_scanner.instrument.simulator import (
-    ClosedLoop,
-    LinearDx,
-    ScanSpec,
-    make_references,
-    settle_time_s,
-)
+from piezo_scanner.instrument.linear import LinearDx
+from piezo_scanner.loop.simulator import ClosedLoop
+from piezo_scanner.scan.metrics_stream import metrics_of
+from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.instrument.sensors import UM
 
 SHIPPED = ("scenario_noisy_sensor", "scenario_thermal_drift", "scenario_dropouts")

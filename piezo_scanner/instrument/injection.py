@@ -24,7 +24,7 @@ simulator and in the plant node alike, so both give the same samples bit for bit
 * ``lost(k)``: whether the measurement message of sample k is lost on its way (``dropout_rate``:
   the fraction of samples lost, in bursts of ``dropout_burst`` samples). The plant then does what it
   does when a message is lost: it sends the same measurement again after ``retransmit_s``
-  (:class:`piezo_scanner.instrument.lockstep.PlantSide`), so a lost measurement changes no sample,
+  (:class:`piezo_scanner.loop.lockstep.PlantSide`), so a lost measurement changes no sample,
   only the loop's timing and its counters.
 
 The random streams (noise of each channel, the losses) are numpy generators seeded from
