@@ -57,6 +57,8 @@ class ScanSpec:
     )
     # the law's parameters law.NAME, by NAME (those of controller.* are fields: shift_rad_s)
     law_params: dict = field(default_factory=dict)
+    # the plant's inject.* values over the config's (instrument/injection.py)
+    inject: dict = field(default_factory=dict)
 
     @property
     def is_excitation(self) -> bool:
