@@ -13,6 +13,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Measurement.msg"
   "msg/ReferenceBlock.msg"
   "msg/ScannerStatus.msg"
+  "srv/StepSimulation.srv"
   DEPENDENCIES builtin_interfaces
 )
 

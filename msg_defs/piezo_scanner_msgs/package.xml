@@ -3,7 +3,7 @@
 <package format="3">
   <name>piezo_scanner_msgs</name>
   <version>0.1.0</version>
-  <description>Message definitions of the piezo_scanner package: drive commands to and measurements from the 2-axis piezo tube scanner.</description>
+  <description>Message and service definitions of the piezo_scanner package: drive commands to and measurements from the 2-axis piezo tube scanner, and the step service of its lock-step loop.</description>
   <maintainer email="piezo-scanner@example.com">piezo_scanner maintainers</maintainer>
   <license>Apache-2.0</license>
 

@@ -25,6 +25,14 @@ message.
   node or a rogue one can neither change the loop's samples nor slow it. A new sender (a restarted
   peer draws a new id) is accepted once the locked one has been silent for ``timeout_s``.
   ``sender=None`` (the tests of the protocol alone) skips the check.
+* **Pause and step** (plant side, :meth:`PlantSide.pause`, :meth:`PlantSide.resume`,
+  :meth:`PlantSide.step`): a paused plant holds the drive of its next sample instead of stepping
+  with it (the gate closes at a sample boundary), sends nothing and does not time out; ``step(n)``
+  lets n more samples through, one per drive, and holds the loop again; ``resume`` steps with the
+  drive it holds. The instrument, the controller and the reference do not move meanwhile, so a
+  paused and resumed run gives the samples of an unpaused one bit for bit. The controller side
+  learns from the plant's status (:meth:`ControllerSide.plant_paused`): while its plant is paused
+  it neither times out nor sends again (a paused loop is not a stalled one).
 * The offline simulator steps these same two sides
   (:class:`piezo_scanner.instrument.simulator.ClosedLoop`), so the graph gives the offline
   simulator's samples bit for bit.
@@ -268,10 +276,77 @@ class PlantSide:
         self.sender = SenderLock("controller", self.log, self.counters, self.events)
         self.generator = SenderLock("generator", self.log, Counters(), self.events)
         self.zero_driven: list[int] = []  # the samples driven zero (no drive within timeout_s)
+        self.paused = False
+        self.step_budget = 0  # samples a paused plant still lets through (step)
+        self.held: tuple | None = None  # (sample, x, y, sender): the drive a paused plant holds
 
     @property
     def faults(self) -> list[str]:
         return list(self.log.active)
+
+    @property
+    def gate_open(self) -> bool:
+        """Whether the next drive steps the instrument: playing, or paused with steps left."""
+        return not self.paused or self.step_budget > 0
+
+    def pause(self, now: float | None = None) -> tuple[bool, str]:
+        """Hold the loop at its next sample (the drive of that sample is kept, not stepped with);
+        (done, message). Refused once the scan has finished; pausing a paused plant changes
+        nothing (steps granted are withdrawn)."""
+        if self.finished:
+            return False, f"the scan has finished ({self.next_sample} samples): nothing to pause"
+        was, self.paused, self.step_budget = self.paused, True, 0
+        if was:
+            return True, f"already paused at sample {self.next_sample}"
+        self.events.append(f"paused before sample {self.next_sample}")
+        return True, f"paused before sample {self.next_sample}"
+
+    def resume(self, now: float | None = None) -> tuple[bool, str, tuple | None]:
+        """Play again: (done, message, (measurement, drive) of the held drive, or None). The
+        timeout and the retransmission count from now."""
+        now = time.monotonic() if now is None else now
+        if not self.paused:
+            return True, f"not paused (at sample {self.next_sample})", None
+        self.paused, self.step_budget = False, 0
+        self.last_progress = self.last_sent = now
+        self.events.append(f"resumed at sample {self.next_sample}")
+        return True, f"resumed at sample {self.next_sample}", self._release(now)
+
+    def step(self, n: int, now: float | None = None) -> tuple[bool, str, int, tuple | None]:
+        """Let ``n`` more samples of a paused loop through, then hold it again: (done, message,
+        the first sample they run, (measurement, drive) of the held drive or None). Refused while
+        playing (pause first), for ``n`` < 1 and once the scan has finished; the steps are cut to
+        the samples left in the scan."""
+        now = time.monotonic() if now is None else now
+        k = self.next_sample + (self.step_budget if self.paused else 0)
+        if not self.paused:
+            return False, "not paused: pause the loop first, then step it", k, None
+        if n < 1:
+            return False, f"steps {n}: at least 1", k, None
+        end = self.end
+        left = None if end is None else end - k
+        if left is not None and left <= 0:
+            return False, f"the scan ends at sample {end - 1}: no sample left to step", k, None
+        grant = n if left is None else min(n, left)
+        self.step_budget += grant
+        self.last_progress = self.last_sent = now
+        what = f"{grant} samples from sample {k}" + (
+            f" (cut from {n}: the scan ends at sample {end - 1})" if grant < n else ""
+        )
+        self.events.append(f"stepping {what}")
+        return True, f"stepping {what}", k, self._release(now)
+
+    def _release(self, now: float) -> tuple | None:
+        """Step with the held drive, if there is one and the gate is open: (measurement, drive)."""
+        held = self.held
+        if held is None or not self.gate_open or held[0] != self.next_sample or self.finished:
+            return None
+        self.held = None
+        if self.paused:
+            self.step_budget -= 1
+        m = self._advance(held[1], held[2], now)
+        self.sender.take(held[3], held[0], now)
+        return m, (held[1], held[2])
 
     @property
     def finished(self) -> bool:
@@ -316,12 +391,14 @@ class PlantSide:
         now = time.monotonic() if now is None else now
         if not self.sender.admit(sender, sample, now, self.timeout_s):
             return None
-        m = self._on_drive(sample, x_plus, y_plus, now)
+        m = self._on_drive(sample, x_plus, y_plus, now, sender)
         if m is not None:
             self.sender.take(sender, sample, now)
         return m
 
-    def _on_drive(self, sample: int, x_plus: float, y_plus: float, now: float) -> tuple | None:
+    def _on_drive(
+        self, sample: int, x_plus: float, y_plus: float, now: float, sender: int | None = None
+    ) -> tuple | None:
         if not (math.isfinite(x_plus) and math.isfinite(y_plus)):
             self.counters.rejected_nonfinite += 1
             return None
@@ -355,6 +432,11 @@ class PlantSide:
             return None
         if self.finished:
             return None
+        if self.paused:
+            if self.step_budget <= 0:  # held: stepped with on resume or step
+                self.held = (sample, x_plus, y_plus, sender)
+                return None
+            self.step_budget -= 1
         return self._advance(x_plus, y_plus, now)
 
     def poll(self, now: float | None = None) -> tuple | None:
@@ -362,8 +444,8 @@ class PlantSide:
         ``retransmit_s`` without sending; None when there is nothing to send."""
         now = time.monotonic() if now is None else now
         self.sender.expire(self.next_sample, now, self.timeout_s)
-        if not self.started or self.finished:
-            return None
+        if not self.started or self.finished or not self.gate_open:
+            return None  # (paused: nothing is late, nothing is sent again)
         if now - self.last_progress > self.timeout_s:
             return self.on_timeout(now)
         if now - self.last_sent > self.retransmit_s and self.last_measurement is not None:
@@ -373,7 +455,7 @@ class PlantSide:
     def on_timeout(self, now: float | None = None) -> tuple | None:
         """No drive within the timeout: drive zero for this sample (after the loop has started)."""
         now = time.monotonic() if now is None else now
-        if not self.started or self.finished:
+        if not self.started or self.finished or not self.gate_open:
             return None
         self.counters.timeouts += 1
         self.zero_driven.append(self.next_sample)
@@ -487,6 +569,24 @@ class ControllerSide:
         self.generator = SenderLock("generator", self.log, Counters(), self.events)
         self._measured = -1
         self._v: tuple[float, float] | None = None  # the measurement the next drive steps with
+        self.peer_paused = False  # the plant's status says paused (plant_paused)
+
+    def plant_paused(self, paused: bool, now: float | None = None) -> None:
+        """The plant's status says it is paused (True) or not: while it is, this side neither
+        times out nor sends again, and a 'plant not answering' fault raised meanwhile ends (the
+        plant is there, it holds the loop); from its resume on, the timeout and the retransmission
+        count anew."""
+        now = time.monotonic() if now is None else now
+        paused = bool(paused)
+        if paused == self.peer_paused:
+            return
+        self.peer_paused = paused
+        if paused:
+            for line in self.log.clear("plant not answering", self._measured + 1, now):
+                self.events.append(f"the plant is paused: not a stall ({line})")
+        elif self.last_drive is not None:
+            self.last_progress = max(self.last_progress, now)
+            self.last_sent = max(self.last_sent, now)
 
     def on_reference(
         self,
@@ -607,7 +707,7 @@ class ControllerSide:
         ``timeout_s`` without a measurement or a reference."""
         now = time.monotonic() if now is None else now
         self.sender.expire(self._measured + 1, now, self.timeout_s)
-        if self.last_drive is None or self.finished:
+        if self.last_drive is None or self.finished or self.peer_paused:
             return None
         quiet = now - self.last_progress > self.timeout_s
         if self.waiting_for_reference:
