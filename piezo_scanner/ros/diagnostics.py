@@ -4,9 +4,9 @@
 One DiagnosticStatus a message, named ``piezo_scanner: <node's full name>`` (two graphs in one
 domain stay apart: ``/g1/plant_emulator``), hardware_id ``piezo_scanner``:
 
-* level OK while the node runs or has finished, WARN while it waits for its peers or after faults
-  that have ended ("ended: ..." in the status), ERROR in a fault (the message lists the faults, as
-  the status does);
+* level OK while the node runs, is paused (the pause service) or has finished, WARN while it
+  waits for its peers or after faults that have ended ("ended: ..." in the status), ERROR in a
+  fault (the message lists the faults, as the status does);
 * key values: mode, sample, faults, rejected (non-finite or out of range), duplicates, index
   rejects, timeouts, saturated samples, the real-time factor, and what the node adds (the
   controller: whether it is on).
@@ -26,7 +26,11 @@ DEPTH = 10
 HARDWARE_ID = "piezo_scanner"
 MIN_PERIOD_S = 0.1
 
-LEVELS = {"running": DiagnosticStatus.OK, "finished": DiagnosticStatus.OK}
+LEVELS = {
+    "running": DiagnosticStatus.OK,
+    "finished": DiagnosticStatus.OK,
+    "paused": DiagnosticStatus.OK,  # held by the pause service: not a stall
+}
 
 
 def level_and_message(mode: str, faults) -> tuple[bytes, str]:

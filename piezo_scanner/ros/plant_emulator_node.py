@@ -8,6 +8,12 @@ learns where the loop stands) and ``status`` (ScannerStatus). Every measurement 
 random ``sender_id``; drives of a controller other than the one it follows are rejected
 (docs/faults.md: the sender rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the
 node in a graph of its own. Faults: docs/faults.md.
+
+Services (private names: ``/NS/plant_emulator/...``; docs/protocol.md, pause, step and reset):
+``~/pause`` and ``~/resume`` (std_srvs/Trigger) hold the loop at its next sample and play it again,
+``~/step`` (piezo_scanner_msgs/StepSimulation) runs n samples of a paused loop. While paused the
+status says ``paused`` (published at once), and the controller and the generator, which follow
+it, say so too and do not time out.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
+from piezo_scanner_msgs.srv import StepSimulation
+from std_srvs.srv import Trigger
 
 from piezo_scanner.recordings import cdr as wire
 from piezo_scanner.recordings.reference_cdr import unpack_reference_block
@@ -104,6 +112,10 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.sender_id = int(p["senders.plant_id"]) or wire.new_sender_id()
         pin_senders(self.side, p["senders.controller_id"], p["senders.generator_id"])
         self.peer_faults: list[str] = []
+        # pause, resume, step: served by the executor's turns (spin.SERVICE_PERIOD_S)
+        self.srv_pause = self.create_service(Trigger, "~/pause", self._on_pause)
+        self.srv_resume = self.create_service(Trigger, "~/resume", self._on_resume)
+        self.srv_step = self.create_service(StepSimulation, "~/step", self._on_step)
         self._publish_clock(
             0
         )  # where the loop stands, for a generator that starts after this plant
@@ -143,6 +155,34 @@ class PlantEmulator(LoopNodeMixin, Node):
     @property
     def done(self) -> bool:
         return self.side.finished
+
+    def _on_pause(self, request, response):
+        """``~/pause``: hold the loop before its next sample."""
+        response.success, response.message = self.side.pause(time.monotonic())
+        self._controlled()
+        return response
+
+    def _on_resume(self, request, response):
+        """``~/resume``: play again (the held drive is stepped with at once)."""
+        response.success, response.message, got = self.side.resume(time.monotonic())
+        self._controlled(got)
+        return response
+
+    def _on_step(self, request, response):
+        """``~/step``: run ``steps`` samples of the paused loop, then hold it again."""
+        ok, text, first, got = self.side.step(int(request.steps), time.monotonic())
+        response.success, response.status_message, response.first_sample = ok, text, first
+        self._controlled(got)
+        return response
+
+    def _controlled(self, got=None) -> None:
+        """After a pause, resume or step: the measurement of a drive it released, the log lines,
+        and the status at once (the controller and the generator follow its mode)."""
+        if got is not None:
+            self._publish(*got)
+        if self.side.events:
+            self._log_events()
+        self.publish_status(time.monotonic())
 
     def fast_subs(self):
         return [(self.sub, self.on_drive_bytes), (self.sub_ref, self.on_reference_bytes)]
@@ -220,7 +260,9 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
-        self.hold_cpu_latency(side.started and not side.finished and not side.faults)
+        self.hold_cpu_latency(
+            side.started and not side.finished and not side.faults and side.gate_open
+        )
         if (
             not side.started
             and not self._clock_wait_logged
@@ -263,6 +305,8 @@ class PlantEmulator(LoopNodeMixin, Node):
         mode = (
             "finished"
             if side.finished
+            else "paused"  # (active faults stay in the list, and /diagnostics says them)
+            if side.paused
             else (
                 "fault"
                 if side.faults or self.peer_faults

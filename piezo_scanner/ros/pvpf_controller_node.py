@@ -10,10 +10,14 @@ the law is known. It is designed at start from the plant model of the parameters
 ``controller.enabled`` switches it in or out at run time, at a sample boundary. A controller started
 while a loop runs joins it at the plant's sample, with its state at zero; faults (no measurement or
 no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this controller's
-random ``sender_id``; measurements of a plant other than the one it follows are rejected.
+random ``sender_id``; measurements of a plant other than the one it follows are rejected. It
+follows the plant's ``status``: while that says ``paused`` (the plant's pause service), it neither
+times out nor sends again, and its own status says ``paused`` (docs/protocol.md).
 """
 
 from __future__ import annotations
+
+import time
 
 
 from rcl_interfaces.msg import SetParametersResult
@@ -40,6 +44,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
+    follow_plant_pause,
     LoopNodeMixin,
     StartGate,
     peer_faults,
@@ -89,6 +94,7 @@ class PVPFController(LoopNodeMixin, Node):
             **LEAN_SUB,
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.sub_pause = follow_plant_pause(self, self._on_plant_paused)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
@@ -132,6 +138,13 @@ class PVPFController(LoopNodeMixin, Node):
 
     def fast_subs(self):
         return [(self.sub, self.on_measurement_bytes), (self.sub_ref, self.on_reference_bytes)]
+
+    def _on_plant_paused(self, paused: bool) -> None:
+        if paused != self.side.peer_paused:
+            self.side.plant_paused(paused, time.monotonic())
+            if self.side.events:
+                self._log_events()
+            self.publish_status(time.monotonic())
 
     @property
     def done(self) -> bool:
@@ -215,6 +228,8 @@ class PVPFController(LoopNodeMixin, Node):
         mode = (
             "finished"
             if side.finished
+            else "paused"  # its plant is (active faults stay in the list)
+            if side.peer_paused
             else (
                 "fault"
                 if side.faults or self.peer_faults

@@ -6,9 +6,13 @@ Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the
 the block of the loop's sample); the block with the scan's last sample says so (``last``), and the
 plant and the controller end there. The node exits once the plant's ``/clock`` reaches that sample.
 ``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
+It has no timeout: a paused loop's ``/clock`` stands still, and so does the reference, ``lead``
+blocks ahead; its status says ``paused`` while the plant's does (docs/protocol.md).
 """
 
 from __future__ import annotations
+
+import time
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
@@ -32,6 +36,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
+    follow_plant_pause,
     refuse_read_only,
 )
 from piezo_scanner.instrument.simulator import ReferenceGenerator
@@ -69,6 +74,8 @@ class RasterGenerator(Node):
             Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True, **LEAN_SUB
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.plant_paused = False  # the plant's status says paused
+        self.sub_pause = follow_plant_pause(self, self._on_plant_paused)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
@@ -137,6 +144,11 @@ class RasterGenerator(Node):
     def fast_subs(self):
         return [(self.sub_clock, self.on_clock_bytes)]
 
+    def _on_plant_paused(self, paused: bool) -> None:
+        if paused != self.plant_paused:
+            self.plant_paused = paused
+            self.publish_status(time.monotonic())
+
     @property
     def done(self) -> bool:
         """The loop reached the scan's last sample (an endless scan: never); until then it serves
@@ -198,7 +210,15 @@ class RasterGenerator(Node):
     def publish_status(self, now: float) -> None:
         """Its status and /diagnostics."""
         self.last_status = now
-        mode = "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
+        mode = (
+            "finished"
+            if self.finished
+            else "paused"
+            if self.plant_paused
+            else "waiting"
+            if self.clock_sample < 0
+            else "running"
+        )
         msg = fill_status(
             ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
         )

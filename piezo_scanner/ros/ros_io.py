@@ -490,6 +490,22 @@ def fill_status(
     return msg
 
 
+PLANT_NODE = "plant_emulator"  # the name whose status says whether the loop is paused
+
+
+def follow_plant_pause(node, on_paused: Callable[[bool], None]):
+    """A subscription of ``node`` to ``status`` (handled by the executor's turns, not the loop's
+    wait set) that calls ``on_paused(mode == 'paused')`` with each status of the plant: how the
+    controller and the generator know a paused loop from a stalled one (docs/protocol.md)."""
+    from piezo_scanner_msgs.msg import ScannerStatus
+
+    def on_status(msg) -> None:
+        if msg.node == PLANT_NODE:
+            on_paused(msg.mode == "paused")
+
+    return node.create_subscription(ScannerStatus, "status", on_status, STATUS_QOS, **LEAN_SUB)
+
+
 def peer_faults(node, endpoints, previous=()) -> list[str]:
     """Faults for per-sample topics with more publishers than the loop has: ``endpoints`` are
     (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""

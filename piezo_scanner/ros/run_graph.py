@@ -592,6 +592,7 @@ def run_processes(
         msg = deserialize_message(b, ScannerStatus)
         if msg.node.endswith("plant_emulator"):
             plant_status["saturated"] = msg.saturated_samples
+            plant_status["paused"] = msg.mode == "paused"
 
     status_sub = node.create_subscription(
         ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
@@ -706,9 +707,14 @@ def run_processes(
         commands: dict = {}
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args, commands=commands))
         finished_at = None  # when plant and controller had both finished (exit 0)
+        paused_s, last_turn = 0.0, time.monotonic()  # wall time the plant said paused: no timeout
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
+            turn = time.monotonic()
+            if plant_status.get("paused"):
+                paused_s += turn - last_turn
+            last_turn = turn
             prog(col.count)
             for name, p in procs.items():
                 if name == "recorder" and p.poll() is not None and col.count == 0:
@@ -771,7 +777,7 @@ def run_processes(
                             flush=True,
                         )
                     break
-            if time.monotonic() - t0 > timeout_s:
+            if time.monotonic() - t0 - paused_s > timeout_s:
                 raise PiezoScannerError(
                     f"the graph did not finish within {timeout_s:g} s: {col.count}/{n} "
                     f"measurements came; {col.missing_text()}"

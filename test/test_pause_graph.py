@@ -1,0 +1,213 @@
+"""Pause, step and resume of the running graph through the plant's services, as a ROS user calls
+them (``/plant_emulator/pause``, ``/resume``: std_srvs/Trigger; ``/step``:
+piezo_scanner_msgs/StepSimulation): composed (`piezo-scanner run`) and one process per node
+(`run --processes`). A pause longer than the timeouts raises no fault, the status of every loop
+node says ``paused``, and the samples are the offline simulator's bit for bit."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.parameter import Parameter  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from piezo_scanner_msgs.msg import ScannerStatus  # noqa: E402
+from piezo_scanner_msgs.srv import StepSimulation  # noqa: E402
+
+from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.ros.ros_io import STATUS_QOS  # noqa: E402
+from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from common import InProcess, wait_for  # noqa: E402
+from test_graph import Graph  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+LOOP = ("plant_emulator", "pvpf_controller", "raster_generator")
+
+
+@pytest.fixture(scope="module")
+def voltage():
+    return InstrumentConfig.load("voltage")
+
+
+class Operator:
+    """A ROS user beside the graph, on a context of its own: the plant's services, the nodes'
+    newest status, the plant's newest /clock (as a sample index)."""
+
+    def __init__(self, ros, rate_hz: float = 20000.0):
+        self.node = ros.node("operator")
+        self.ex = ros.executor(self.node)
+        self.status: dict[str, ScannerStatus] = {}
+        self.clock = -1
+        self.node.create_subscription(
+            ScannerStatus, "status", lambda m: self.status.__setitem__(m.node, m), STATUS_QOS
+        )
+        self.node.create_subscription(
+            Clock, "clock", lambda c: setattr(self, "clock", self._sample(c, rate_hz)), 10
+        )
+        self.pause = self.node.create_client(Trigger, "/plant_emulator/pause")
+        self.resume = self.node.create_client(Trigger, "/plant_emulator/resume")
+        self.step = self.node.create_client(StepSimulation, "/plant_emulator/step")
+
+    @staticmethod
+    def _sample(c, rate_hz):
+        return int(round((c.clock.sec + c.clock.nanosec * 1e-9) * rate_hz))
+
+    def spin(self):
+        self.ex.spin_once(timeout_sec=0.01)
+
+    def wait(self, predicate, what, timeout_s=30.0):
+        return wait_for(predicate, timeout_s, what, poll=self.spin)
+
+    def call(self, client, request):
+        assert client.wait_for_service(timeout_sec=20), client.srv_name
+        fut = client.call_async(request)
+        self.ex.spin_until_future_complete(fut, timeout_sec=10)
+        assert fut.done(), f"no answer from {client.srv_name}"
+        return fut.result()
+
+    def modes(self):
+        return {k: (self.status[k].mode, list(self.status[k].faults)) for k in self.status}
+
+    def all_paused(self):
+        return all(
+            k in self.status and self.status[k].mode == "paused" and not self.status[k].faults
+            for k in LOOP
+        )
+
+    def pause_hold_resume(self, at_sample: int, hold_s: float) -> dict:
+        """Pause once the clock passes ``at_sample``, check every loop node says paused without
+        a fault, hold ``hold_s``, check again, resume; what it saw."""
+        self.wait(lambda: self.clock >= at_sample, f"/clock at sample {at_sample}")
+        got = self.call(self.pause, Trigger.Request())
+        assert got.success, got.message
+        self.wait(self.all_paused, "every loop node paused", 10)
+        clock = self.clock
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < hold_s:
+            self.spin()
+        assert self.all_paused(), self.modes()
+        assert self.clock == clock  # the simulated time stood still
+        back = self.call(self.resume, Trigger.Request())
+        assert back.success, back.message
+        return {"paused": got.message, "resumed": back.message, "held_s": time.monotonic() - t0}
+
+
+def operate_in_thread(fn):
+    """``fn(operator)`` in a thread with an rclpy context of its own (the run's is in the main
+    thread); its result or exception in the returned dict."""
+    out = {}
+
+    def body():
+        ros = InProcess()
+        try:
+            out["result"] = fn(Operator(ros))
+        except BaseException as exc:  # noqa: BLE001 - handed to the test
+            out["error"] = exc
+        finally:
+            ros.close()
+
+    t = threading.Thread(target=body, daemon=True)
+    t.start()
+    out["thread"] = t
+    return out
+
+
+def paused_sample(text: str) -> int:
+    return int(text.rsplit(" ", 1)[1])
+
+
+def check_bit_for_bit(run, off):
+    assert not run.interrupted and run.metrics["samples"] == len(off.t)
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+
+
+def test_a_5_s_pause_of_the_composed_run_leaves_its_samples_bit_for_bit(voltage):
+    spec = ScanSpec(duration_s=1.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    n = int(spec.duration_s * voltage.rate_hz)
+    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 3, 5.0))
+    run = run_composed("config/voltage.yaml", spec, progress=False)
+    op["thread"].join(30)
+    if "error" in op:
+        raise op["error"]
+    seen = op["result"]
+    k = paused_sample(seen["paused"])
+    assert 0 < k < n and seen["resumed"] == f"resumed at sample {k}"
+    assert run.wall_s > 5.0
+    off, _ = simulate(voltage, spec, "stepped")
+    check_bit_for_bit(run, off)
+    for name in ("plant_emulator", "pvpf_controller"):
+        st = run.statuses[name]
+        assert st["timeouts"] == 0 and st["rejected_index"] == 0, (name, st)
+    assert run.metrics["zero_driven"] == []
+
+
+@pytest.mark.slow
+def test_a_pause_of_run_processes_leaves_its_samples_bit_for_bit(voltage):
+    """One process per node: the pause (longer than the 1 s timeouts) goes through DDS to the
+    controller's and the generator's processes."""
+    spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    n = int(spec.duration_s * voltage.rate_hz)
+    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 3, 2.0))
+    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=60)
+    op["thread"].join(30)
+    if "error" in op:
+        raise op["error"]
+    k = paused_sample(op["result"]["paused"])
+    assert 0 < k < n
+    off, _ = simulate(voltage, spec, "stepped")
+    check_bit_for_bit(run, off)
+    assert not any(run.statuses["loop_gaps"].values()) and run.metrics["zero_driven"] == []
+    assert set(run.statuses["exit_codes"].values()) <= {0}
+
+
+def test_step_100_gives_exactly_100_new_samples(ros, voltage):
+    n = 40000  # 2 s simulated: the loop still plays when the first requests are answered
+    g = Graph(ros, n).start()
+    op = Operator(ros)
+    try:
+        op.wait(lambda: len(g.samples) > 1000, "1000 samples")
+        # the service refuses a step while the loop plays
+        refused = op.call(op.step, StepSimulation.Request(steps=100))
+        assert not refused.success and "pause" in refused.status_message
+        assert op.call(op.pause, Trigger.Request()).success
+        op.wait(op.all_paused, "every loop node paused", 10)
+        held = len(g.samples)
+        for _ in range(2):
+            got = op.call(op.step, StepSimulation.Request(steps=100))
+            assert got.success and got.first_sample == held, got.status_message
+            op.wait(lambda: len(g.samples) >= held + 100, "100 samples stepped")
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.5:  # beyond the timeouts: nothing more, no fault
+                op.spin()
+            assert len(g.samples) == held + 100
+            assert [s[0] for s in g.samples[held:]] == list(range(held, held + 100))
+            assert op.all_paused(), op.modes()
+            held += 100
+        assert op.call(op.resume, Trigger.Request()).success
+        op.wait(lambda: g.plant.done, "the end of the scan")
+    finally:
+        g.close()
+    assert [s[0] for s in g.samples] == list(range(n))
+    spec = ScanSpec(duration_s=n / voltage.rate_hz, controller="pvpf")
+    off, _ = simulate(voltage, spec, "stepped")
+    got = np.array([s[1:] for s in g.samples])
+    assert np.array_equal(got, np.column_stack([off.u, off.V, off.d]))
+    assert g.plant.side.counters.timeouts == 0 and g.ctrl.side.counters.timeouts == 0
+
+
+def test_pause_is_refused_once_the_scan_has_finished(ros):
+    g = Graph(ros, 1000, plant_params=[Parameter("status_period_s", value=0.05)])
+    op = Operator(ros)
+    g.start()
+    op.wait(lambda: g.plant.done, "the end of the scan")
+    g.thread.join(10)
+    # the loop's thread has ended; serve the plant's services from the operator's executor
+    op.ex.add_node(g.plant)
+    got = op.call(op.pause, Trigger.Request())
+    assert not got.success and "finished" in got.message
