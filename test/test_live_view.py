@@ -182,6 +182,7 @@ def test_the_parameters_have_descriptions_and_ranges():
         "/live/tracking_error",
         "/live/xy",
         "/live/rms_error",
+        "/live/loop_state",
     ]
 
 

@@ -211,3 +211,29 @@ def test_pause_is_refused_once_the_scan_has_finished(ros):
     op.ex.add_node(g.plant)
     got = op.call(op.pause, Trigger.Request())
     assert not got.success and "finished" in got.message
+
+
+def test_the_live_view_shows_the_paused_loop(ros):
+    pytest.importorskip("foxglove")
+    from piezo_scanner.ros.live_view_node import LiveView
+    from piezo_scanner.ros.ros_io import take_all
+
+    live = ros.add(LiveView(context=ros.ctx, parameter_overrides=[Parameter("port", value=0)]))
+    g = Graph(ros, 40000).start()
+    op = Operator(ros)
+
+    def state(key):
+        for sub, handler in live.subs:  # the live view's queue, taken as its own loop would
+            take_all(sub, handler)
+        return (live.loop_state or {}).get(key)
+
+    try:
+        op.wait(lambda: state("mode") == "running", "live: running")
+        assert op.call(op.pause, Trigger.Request()).success
+        op.wait(lambda: state("paused"), "live: paused", 10)
+        assert live.loop_state["mode"] == "paused"
+        assert op.call(op.resume, Trigger.Request()).success
+        op.wait(lambda: state("paused") is False, "live: playing again", 10)
+        op.wait(lambda: g.plant.done, "the end of the scan")
+    finally:
+        g.close()

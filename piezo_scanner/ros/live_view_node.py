@@ -16,7 +16,10 @@ server serves one graph, so their names carry no namespace, and one layout,
   (``d_x``, the desired ``d_x`` of the reference block holding the sample, joined by sample index,
   and ``error_m = d_x - desired``, m), ``/live/xy`` (``d_x``, ``d_y``, m: the raster path) and
   ``/live/rms_error`` (the RMS of ``error_m`` over the served samples of the last ``rms_window_s``
-  of simulated time, m).
+  of simulated time, m);
+* with ``status``, ``/live/loop_state`` (JSON): the plant's ``mode`` with each of its statuses
+  (``running``, ``paused`` while the plant's pause service holds the loop, ``fault``, ...) and
+  ``paused``, so that a paused loop reads as such, not as a stalled one (docs/protocol.md).
 
 Every JSON message carries its ``sample`` and simulated time ``t_s``; the messages' log time is the
 wall-clock time at which the live view sent them.
@@ -111,13 +114,35 @@ DERIVED = {
             },
         },
     },
+    "/live/loop_state": {
+        "title": "piezo_scanner.LoopState",
+        "type": "object",
+        "properties": {
+            **_COMMON,
+            "mode": {
+                "type": "string",
+                "description": "the plant's mode: waiting | running | paused | fault | finished",
+            },
+            "paused": {
+                "type": "boolean",
+                "description": "the loop is held by the plant's pause service (not a stall)",
+            },
+        },
+    },
+}
+# the topics each derived series is made from
+DERIVED_FROM = {
+    "/live/tracking_error": ("measurement", "reference"),
+    "/live/xy": ("measurement", "reference"),
+    "/live/rms_error": ("measurement", "reference"),
+    "/live/loop_state": ("status",),
 }
 TYPE_NAMES = {t: name for name, (t, _q, _o) in BY_TYPE.items()}
 
 
 def served_topics(topics=LIVE_VIEW_DEFAULTS["serve_topics"]) -> list[str]:
     """The channel topics a live view with ``serve_topics`` = ``topics`` serves."""
-    derived = list(DERIVED) if {"measurement", "reference"} <= set(topics) else []
+    derived = [t for t in DERIVED if set(DERIVED_FROM[t]) <= set(topics)]
     return [f"/{t}" for t in RAW_TOPICS if t in topics] + derived
 
 
@@ -238,7 +263,13 @@ class LiveView(BatchedListener, Node):
         channel = self.channels[topic]
         served = self.served
         if topic in WHOLE_TOPICS:
-            on_block = self._on_reference if topic == "reference" and self.derived else None
+            on_block = (
+                self._on_reference
+                if topic == "reference" and "/live/tracking_error" in self.derived
+                else self._on_status
+                if topic == "status" and "/live/loop_state" in self.derived
+                else None
+            )
 
             def on_bytes(data: bytes) -> None:
                 if on_block is not None:
@@ -249,7 +280,11 @@ class LiveView(BatchedListener, Node):
 
             return on_bytes
         step, unpack, last = self.step, SAMPLE.unpack_from, self.last_served
-        on_measurement = self._on_measurement if topic == "measurement" and self.derived else None
+        on_measurement = (
+            self._on_measurement
+            if topic == "measurement" and "/live/tracking_error" in self.derived
+            else None
+        )
 
         def on_sample(data: bytes) -> None:
             k = unpack(data, 4)[0]
@@ -282,6 +317,33 @@ class LiveView(BatchedListener, Node):
             waiting, self.pending = list(self.pending), collections.deque(maxlen=MAX_PENDING)
             for row in waiting:
                 self._serve(*row)
+
+    def _on_status(self, data: bytes) -> None:
+        """The plant's mode, on ``/live/loop_state`` (kept as ``loop_state``)."""
+        from rclpy.serialization import deserialize_message
+
+        from piezo_scanner_msgs.msg import ScannerStatus
+
+        from piezo_scanner.ros.ros_io import PLANT_NODE
+
+        try:
+            m = deserialize_message(data, ScannerStatus)
+        except Exception:  # noqa: BLE001 - a malformed message is not served
+            return
+        if m.node != PLANT_NODE:
+            return
+        k = int(m.sample)
+        self.loop_state = {
+            "sample": k,
+            "t_s": k / self.rate,
+            "mode": m.mode,
+            "paused": m.mode == "paused",
+        }
+        ch = self.derived["/live/loop_state"]
+        if ch.has_sinks():
+            ch.log(self.loop_state)
+
+    loop_state: dict | None = None  # the newest of /live/loop_state
 
     def _desired(self, k: int) -> float | None:
         for start, desired in self.blocks.items():
