@@ -154,3 +154,57 @@ def test_a_controller_fault_raised_before_it_heard_of_the_pause_ends(cfg, spec):
     ctrl.plant_paused(True, now=1.6)
     assert ctrl.faults == [] and any("not a stall" in e for e in ctrl.events)
     assert ctrl.poll(now=9.0) is None and ctrl.faults == []
+
+
+def test_reset_starts_again_at_sample_0_from_rest(cfg, spec):
+    """Reset in the middle of a run, paused and playing: the samples from the reset on are those
+    of a fresh offline run, bit for bit; messages of the run before are rejected by index."""
+    plant, ctrl, refs = loop(cfg, spec)
+    want = offline_rows(cfg, spec, refs)
+    rows = []
+    t = 0.0
+    d = ctrl.start(now=t)
+    for _ in range(400):
+        m = plant.on_drive(d[0], d[1], d[2], now=t)
+        d = ctrl.on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4])
+    stale_m = m
+    plant.pause(now=t)
+    assert plant.on_drive(d[0], d[1], d[2], now=t) is None  # drive 400 held
+    ok, text = plant.reset(now=t)
+    assert ok and text == (
+        "reset at sample 400: the scan starts again at sample 0 from rest (paused)"
+    )
+    assert plant.next_sample == 0 and plant.held is None and plant.paused
+    ctrl.reset(now=t)
+    # the run before, still on its way: drive 400 and measurement 399 are rejected by index
+    assert plant.on_drive(d[0], d[1], d[2], now=t) is None
+    assert ctrl.on_measurement(*stale_m[:3], now=t) is None and ctrl.next_drive == 0
+    # the generator sends the scan again from its start
+    for start in range(0, len(refs.t), BLOCK):
+        ctrl.on_reference(
+            start,
+            refs.r[start : start + BLOCK, 0],
+            refs.r[start : start + BLOCK, 1],
+            last=start + BLOCK >= len(refs.t),
+        )
+    d = exchange(plant, ctrl, ctrl.start(now=t), t, rows)
+    assert rows == [] and d[0] == 0  # paused at 0: drive 0 held
+    got = plant.step(250, now=t)[3]
+    d = answer(plant, ctrl, got, t, rows)
+    assert np.array_equal(np.array(rows), want[:250])
+    # playing: reset again, the loop goes on from 0 at once
+    plant.resume(now=t)
+    plant.reset(now=t)
+    ctrl.reset(now=t)
+    assert plant.resets == ctrl.resets == 2
+    for start in range(0, len(refs.t), BLOCK):
+        ctrl.on_reference(
+            start,
+            refs.r[start : start + BLOCK, 0],
+            refs.r[start : start + BLOCK, 1],
+            last=start + BLOCK >= len(refs.t),
+        )
+    rows = []
+    assert exchange(plant, ctrl, ctrl.start(now=t), t, rows) is None and plant.finished
+    assert np.array_equal(np.array(rows), want)
+    assert not plant.faults and not ctrl.faults and plant.counters.timeouts == 0

@@ -237,3 +237,84 @@ def test_the_live_view_shows_the_paused_loop(ros):
         op.wait(lambda: g.plant.done, "the end of the scan")
     finally:
         g.close()
+
+
+def test_reset_starts_the_composed_scan_again_from_rest(ros, voltage):
+    """Reset while playing, then while paused (and step): each time the loop starts again at
+    sample 0, and the samples from there are a fresh offline run's, bit for bit."""
+    n = 40000
+    g = Graph(ros, n).start()
+    op = Operator(ros)
+    reset = op.node.create_client(Trigger, "/plant_emulator/reset")
+    seen = []
+    op.node.create_subscription(
+        ScannerStatus,
+        "status",
+        lambda m: seen.append(m.mode) if m.node == "plant_emulator" else None,
+        STATUS_QOS,
+    )
+    try:
+        op.wait(lambda: len(g.samples) > 3000, "3000 samples")
+        got = op.call(reset, Trigger.Request())
+        assert got.success and got.message.startswith("reset at sample ")
+        op.wait(lambda: "reset" in seen, "the plant's status 'reset'")
+        op.wait(lambda: g.ctrl.side.resets == 1 and g.plant.side.next_sample > 2000, "replay")
+        assert op.call(op.pause, Trigger.Request()).success
+        op.wait(op.all_paused, "every loop node paused", 10)
+        got = op.call(reset, Trigger.Request())
+        assert got.success and got.message.endswith("(paused)")
+        op.wait(lambda: g.ctrl.side.resets == 2, "the controller's second reset")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 1.5:  # paused at 0 beyond the timeouts: no sample, no fault
+            op.spin()
+        assert g.plant.side.next_sample == 0 and op.all_paused(), op.modes()
+        step = op.call(op.step, StepSimulation.Request(steps=100))
+        assert step.success and step.first_sample == 0, step.status_message
+        op.wait(lambda: g.plant.side.next_sample == 100, "100 samples from 0")
+        assert op.call(op.resume, Trigger.Request()).success
+        op.wait(lambda: g.plant.done, "the end of the scan")
+    finally:
+        g.close()
+    ks = [s[0] for s in g.samples]
+    starts = [i for i, k in enumerate(ks) if k == 0]
+    assert len(starts) == 3 and ks[starts[1] - 1] > 3000
+    spec = ScanSpec(duration_s=n / voltage.rate_hz, controller="pvpf")
+    off, _ = simulate(voltage, spec, "stepped")
+    want = np.column_stack([off.u, off.V, off.d])
+    runs = [g.samples[a:b] for a, b in zip(starts, starts[1:] + [len(ks)])]
+    for run in runs[:2]:  # each cut short by the next reset, from rest
+        got = np.array([s[1:] for s in run])
+        assert [s[0] for s in run] == list(range(len(run)))
+        assert np.array_equal(got, want[: len(run)])
+    last = np.array([s[1:] for s in runs[2]])
+    assert np.array_equal(last, want)
+    for side in (g.plant.side, g.ctrl.side):
+        assert side.counters.timeouts == 0 and not side.faults
+
+
+def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
+    from piezo_scanner.core.errors import PiezoScannerError
+    from piezo_scanner.recordings.analysis import analyze, analyze_loaded
+
+    spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    n = int(spec.duration_s * voltage.rate_hz)
+    out = str(tmp_path / "reset.mcap")
+
+    def reset_once(o):
+        o.wait(lambda: o.clock >= n // 4, f"/clock at sample {n // 4}")
+        client = o.node.create_client(Trigger, "/plant_emulator/reset")
+        return o.call(client, Trigger.Request())
+
+    op = operate_in_thread(reset_once)
+    run = run_composed("config/voltage.yaml", spec, progress=False, record=out)
+    op["thread"].join(30)
+    if "error" in op:
+        raise op["error"]
+    assert op["result"].success
+    # the run's own figures: the run after the reset, whole, bit for bit
+    assert run.statuses["resets"] == 1
+    off, _ = simulate(voltage, spec, "stepped")
+    check_bit_for_bit(run, off)
+    for read in (analyze, analyze_loaded):
+        with pytest.raises(PiezoScannerError, match=r"reset 1 time\(s\) while it was recorded"):
+            read(out)

@@ -1005,7 +1005,12 @@ def cmd_run(args) -> int:
                 "missing": missing,
                 "recovered": got.recovered,
             }
-            if "tracking" in m and not missing and held == m["samples"]:
+            resets = run.statuses.get("resets", 0)
+            if resets:
+                # the plant's reset service: the recording holds more than one run under the same
+                # sample indices (analyze refuses it); the figures above are the last run's
+                m["recording"]["resets"] = resets
+            if "tracking" in m and not missing and held == m["samples"] and not resets:
                 # run-time changes: the regimes analyze finds in the recording, with its figures
                 from piezo_scanner.recordings.analysis import regimes_of
 

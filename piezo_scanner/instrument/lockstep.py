@@ -33,6 +33,11 @@ message.
   paused and resumed run gives the samples of an unpaused one bit for bit. The controller side
   learns from the plant's status (:meth:`ControllerSide.plant_paused`): while its plant is paused
   it neither times out nor sends again (a paused loop is not a stalled one).
+* **Reset** (:meth:`PlantSide.reset`, :meth:`ControllerSide.reset`): the loop starts again at
+  sample 0 from rest (the tube, the amplifiers, the sensors and the control law at zero state, the
+  reference from its start), paused or playing as it was; what either side held of the run before
+  is dropped (the reference blocks excepted: they depend on their start alone), and a message of
+  that run still on its way is rejected by its index.
 * The offline simulator steps these same two sides
   (:class:`piezo_scanner.instrument.simulator.ClosedLoop`), so the graph gives the offline
   simulator's samples bit for bit.
@@ -336,6 +341,32 @@ class PlantSide:
         self.events.append(f"stepping {what}")
         return True, f"stepping {what}", k, self._release(now)
 
+    def reset(self, now: float | None = None) -> tuple[bool, str]:
+        """Start the scan again at sample 0 with the instrument at rest (zero state), paused or
+        playing as before (a paused plant stays paused at sample 0; steps granted are withdrawn);
+        (done, message). The plant counts as started: a drive of the run before (its index ahead
+        of 0) is rejected, and without a drive 0 it drives zero after its timeout, as at any
+        sample. ``resets`` counts them."""
+        now = time.monotonic() if now is None else now
+        was = self.next_sample
+        self.instrument.reset()
+        self.next_sample = 0
+        self.last_measurement = self.held = None
+        self.step_budget = 0
+        self.joined_at = None
+        self.started = True
+        self.last_progress = self.last_sent = now
+        self.resets += 1
+        for line in self.log.clear("controller not answering", was, now):
+            self.events.append(f"reset: {line}")
+        text = f"reset at sample {was}: the scan starts again at sample 0 from rest" + (
+            " (paused)" if self.paused else ""
+        )
+        self.events.append(text)
+        return True, text
+
+    resets = 0  # times the loop was reset
+
     def _release(self, now: float) -> tuple | None:
         """Step with the held drive, if there is one and the gate is open: (measurement, drive)."""
         held = self.held
@@ -571,6 +602,30 @@ class ControllerSide:
         self._v: tuple[float, float] | None = None  # the measurement the next drive steps with
         self.peer_paused = False  # the plant's status says paused (plant_paused)
 
+    def reset(self, now: float | None = None) -> None:
+        """The plant was reset: start again at drive 0, the law at rest, the switch state kept.
+        The reference buffer is kept: a block depends on its start alone, and the generator sends
+        the scan again from its start, whether before or after this side hears of the reset."""
+        now = time.monotonic() if now is None else now
+        was = self.next_drive
+        self.controller.reset()
+        self.next_drive = 0
+        self.last_drive = self._v = None
+        self._measured = -1
+        self.waiting_for_reference = False
+        self.joined_at = None
+        self.last_sent = self.last_progress = -INF
+        self.after_reset = True  # until measurement 0 comes: no joining at a stale index
+        self.resets += 1
+        for line in self.log.clear("plant not answering", 0, now) + self.log.clear(
+            "no reference", 0, now
+        ):
+            self.events.append(f"reset: {line}")
+        self.events.append(f"the plant was reset: drive {was} dropped, starting again at drive 0")
+
+    resets = 0  # times the plant's reset was followed
+    after_reset = False
+
     def plant_paused(self, paused: bool, now: float | None = None) -> None:
         """The plant's status says it is paused (True) or not: while it is, this side neither
         times out nor sends again, and a 'plant not answering' fault raised meanwhile ends (the
@@ -670,6 +725,11 @@ class ControllerSide:
             ):
                 return self._again(now)
             return None
+        if self.after_reset:
+            if sample != 0:  # a measurement of the run before the reset, still on its way
+                self.counters.rejected_index += 1
+                return None
+            self.after_reset = False
         if sample != self.next_drive - 1:
             stalled = self._measured < 0 or now - self.last_progress >= self.retransmit_s
             if not stalled or sample < self.next_drive - 1:

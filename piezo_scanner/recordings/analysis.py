@@ -157,6 +157,24 @@ def saturated_of(status: list) -> int:
     return max((s["saturated_samples"] for s in plant_status), default=0)
 
 
+def resets_of(status: list) -> int:
+    """The times the plant's reset service started the scan again, from a recording's statuses
+    (the plant's status says ``reset`` once at each)."""
+    return sum(s["node"].endswith("plant_emulator") and s.get("mode") == "reset" for s in status)
+
+
+def _refuse_resets(path: str, resets: int) -> None:
+    """A recording of a loop that was reset holds samples of more than one run under the same
+    indices: refused, in one line, rather than mixed."""
+    if resets:
+        raise PiezoScannerError(
+            f"{path}: the loop was reset {resets} time(s) while it was recorded (the plant's "
+            "status 'reset'): the scan started again at sample 0, so its samples before and after "
+            "share their indices and are not joined; record each run on its own "
+            "(docs/protocol.md: reset)"
+        )
+
+
 def _stretch(path: str, smp, allow_gaps: bool) -> tuple[int, int, dict | None]:
     """(a, b, skipped): the samples a .. b - 1 the metrics cover, and what was left out (None: all
     of them); a PiezoScannerError for a recording with gaps without ``allow_gaps``."""
@@ -215,6 +233,7 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     from piezo_scanner.recordings.stream_read import Fallback, census
 
     c = census(path)
+    _refuse_resets(path, c.resets)
     if not c.exact:
         return analyze_loaded(path, frequency_hz, allow_gaps)
     rec = c.recording()
@@ -266,6 +285,7 @@ def analyze_loaded(path: str, frequency_hz: float | None = None, allow_gaps: boo
     from piezo_scanner.instrument.simulator import LinearDx, settle_time_s
 
     rec = load(path)
+    _refuse_resets(path, resets_of(rec.status))
     smp = rec.samples()
     if smp.n == 0:
         raise _no_samples(path)

@@ -143,6 +143,7 @@ class Census:
         self.blocks: dict = {}  # generator -> _Blocks
         self.switches: dict = {}  # controller switch sample -> its status (the last one)
         self.saturated = None  # the plant's largest saturated_samples in its status
+        self.resets = 0  # the plant's statuses 'reset' (its reset service: the scan from 0 again)
         self.first = self.last = None  # (log, publish) of the first and last Measurement
         self.damaged: list = []
         self._kinds: dict = {}
@@ -269,6 +270,7 @@ class Census:
                 if s["node"].endswith("plant_emulator"):
                     sat = s["saturated_samples"]
                     self.saturated = sat if self.saturated is None else max(self.saturated, sat)
+                    self.resets += s.get("mode") == "reset"
                 if s.get("node", "").endswith("pvpf_controller") and s.get(
                     "controller_switch_sample"
                 ):

@@ -30,6 +30,7 @@ LEVELS = {
     "running": DiagnosticStatus.OK,
     "finished": DiagnosticStatus.OK,
     "paused": DiagnosticStatus.OK,  # held by the pause service: not a stall
+    "reset": DiagnosticStatus.OK,  # the plant's reset service: the scan starts again
 }
 
 

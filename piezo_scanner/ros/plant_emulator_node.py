@@ -11,9 +11,11 @@ node in a graph of its own. Faults: docs/faults.md.
 
 Services (private names: ``/NS/plant_emulator/...``; docs/protocol.md, pause, step and reset):
 ``~/pause`` and ``~/resume`` (std_srvs/Trigger) hold the loop at its next sample and play it again,
-``~/step`` (piezo_scanner_msgs/StepSimulation) runs n samples of a paused loop. While paused the
-status says ``paused`` (published at once), and the controller and the generator, which follow
-it, say so too and do not time out.
+``~/step`` (piezo_scanner_msgs/StepSimulation) runs n samples of a paused loop, ``~/reset``
+(std_srvs/Trigger) starts the scan again at sample 0 from rest (``/clock`` goes back to 0). While
+paused the status says ``paused`` (published at once), and the controller and the generator, which
+follow it, say so too and do not time out; a reset is one status ``reset``, on which they start
+again from sample 0 too.
 """
 
 from __future__ import annotations
@@ -116,6 +118,9 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.srv_pause = self.create_service(Trigger, "~/pause", self._on_pause)
         self.srv_resume = self.create_service(Trigger, "~/resume", self._on_resume)
         self.srv_step = self.create_service(StepSimulation, "~/step", self._on_step)
+        self.srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
+        self._announce_reset = False  # the next status says 'reset' (once)
+        self.on_reset = None  # hook() of every reset, for in-process collectors
         self._publish_clock(
             0
         )  # where the loop stands, for a generator that starts after this plant
@@ -173,6 +178,21 @@ class PlantEmulator(LoopNodeMixin, Node):
         ok, text, first, got = self.side.step(int(request.steps), time.monotonic())
         response.success, response.status_message, response.first_sample = ok, text, first
         self._controlled(got)
+        return response
+
+    def _on_reset(self, request, response):
+        """``~/reset``: the scan again from sample 0, the instrument at rest; the status says
+        ``reset`` once (the controller and the generator start again on it) and ``/clock`` goes
+        back to 0."""
+        response.success, response.message = self.side.reset(time.monotonic())
+        self.side.zero_driven.clear()
+        self._zero_sent = 0
+        self._held = None
+        if self.on_reset is not None:
+            self.on_reset()
+        self._publish_clock(0)
+        self._announce_reset = True
+        self._controlled()
         return response
 
     def _controlled(self, got=None) -> None:
@@ -303,7 +323,9 @@ class PlantEmulator(LoopNodeMixin, Node):
         )
         faults = self.peer_faults + side.log.status_lines() + self.refused_lines()
         mode = (
-            "finished"
+            "reset"  # once, right after a reset: the loop's other nodes start again on it
+            if self._announce_reset
+            else "finished"
             if side.finished
             else "paused"  # (active faults stay in the list, and /diagnostics says them)
             if side.paused
@@ -325,6 +347,7 @@ class PlantEmulator(LoopNodeMixin, Node):
             saturated=side.instrument.saturated_samples,
         )
         msg.rejected_index += self.malformed
+        self._announce_reset = False
         self.pub_status.publish(msg)
         self.diagnostics.publish_status(now, msg)
 

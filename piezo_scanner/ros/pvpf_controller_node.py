@@ -12,7 +12,8 @@ while a loop runs joins it at the plant's sample, with its state at zero; faults
 no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this controller's
 random ``sender_id``; measurements of a plant other than the one it follows are rejected. It
 follows the plant's ``status``: while that says ``paused`` (the plant's pause service), it neither
-times out nor sends again, and its own status says ``paused`` (docs/protocol.md).
+times out nor sends again, and its own status says ``paused``; when it says ``reset``, it starts
+again at drive 0 with the law at rest (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
-    follow_plant_pause,
+    follow_plant,
     LoopNodeMixin,
     StartGate,
     peer_faults,
@@ -94,7 +95,7 @@ class PVPFController(LoopNodeMixin, Node):
             **LEAN_SUB,
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
-        self.sub_pause = follow_plant_pause(self, self._on_plant_paused)
+        self.sub_plant = follow_plant(self, self._on_plant_mode)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
@@ -139,12 +140,22 @@ class PVPFController(LoopNodeMixin, Node):
     def fast_subs(self):
         return [(self.sub, self.on_measurement_bytes), (self.sub_ref, self.on_reference_bytes)]
 
-    def _on_plant_paused(self, paused: bool) -> None:
-        if paused != self.side.peer_paused:
-            self.side.plant_paused(paused, time.monotonic())
-            if self.side.events:
-                self._log_events()
-            self.publish_status(time.monotonic())
+    def _on_plant_mode(self, mode: str) -> None:
+        """The plant's mode: ``reset`` starts this side again at drive 0 (unless it stands there
+        already); else whether it is ``paused``."""
+        side, now = self.side, time.monotonic()
+        if mode == "reset":
+            if side.next_drive == 0:
+                return
+            side.reset(now)
+            self._held = None
+        elif (mode == "paused") != side.peer_paused:
+            side.plant_paused(mode == "paused", now)
+        else:
+            return
+        if side.events:
+            self._log_events()
+        self.publish_status(now)
 
     @property
     def done(self) -> bool:

@@ -7,7 +7,8 @@ the block of the loop's sample); the block with the scan's last sample says so (
 plant and the controller end there. The node exits once the plant's ``/clock`` reaches that sample.
 ``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
 It has no timeout: a paused loop's ``/clock`` stands still, and so does the reference, ``lead``
-blocks ahead; its status says ``paused`` while the plant's does (docs/protocol.md).
+blocks ahead; its status says ``paused`` while the plant's does, and when the plant's says
+``reset`` it sends the scan again from sample 0 (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
-    follow_plant_pause,
+    follow_plant,
     refuse_read_only,
 )
 from piezo_scanner.instrument.simulator import ReferenceGenerator
@@ -75,7 +76,7 @@ class RasterGenerator(Node):
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
         self.plant_paused = False  # the plant's status says paused
-        self.sub_pause = follow_plant_pause(self, self._on_plant_paused)
+        self.sub_plant = follow_plant(self, self._on_plant_mode)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
@@ -144,10 +145,22 @@ class RasterGenerator(Node):
     def fast_subs(self):
         return [(self.sub_clock, self.on_clock_bytes)]
 
-    def _on_plant_paused(self, paused: bool) -> None:
-        if paused != self.plant_paused:
-            self.plant_paused = paused
-            self.publish_status(time.monotonic())
+    def _on_plant_mode(self, mode: str) -> None:
+        """The plant's mode: ``reset`` sends the scan again from sample 0; else whether it is
+        ``paused``."""
+        if mode == "reset":
+            if self.published == 0:
+                return
+            self.get_logger().info(
+                f"the plant was reset: the reference again from sample 0 (was at {self.published})"
+            )
+            self.published, self.clock_sample, self.finished = 0, 0, False
+            self.fill()
+        elif (mode == "paused") != self.plant_paused:
+            self.plant_paused = mode == "paused"
+        else:
+            return
+        self.publish_status(time.monotonic())
 
     @property
     def done(self) -> bool:

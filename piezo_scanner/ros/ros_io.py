@@ -493,15 +493,15 @@ def fill_status(
 PLANT_NODE = "plant_emulator"  # the name whose status says whether the loop is paused
 
 
-def follow_plant_pause(node, on_paused: Callable[[bool], None]):
+def follow_plant(node, on_mode: Callable[[str], None]):
     """A subscription of ``node`` to ``status`` (handled by the executor's turns, not the loop's
-    wait set) that calls ``on_paused(mode == 'paused')`` with each status of the plant: how the
-    controller and the generator know a paused loop from a stalled one (docs/protocol.md)."""
+    wait set) that calls ``on_mode(mode)`` with each status of the plant: how the controller and
+    the generator know a paused loop from a stalled one, and a reset (docs/protocol.md)."""
     from piezo_scanner_msgs.msg import ScannerStatus
 
     def on_status(msg) -> None:
         if msg.node == PLANT_NODE:
-            on_paused(msg.mode == "paused")
+            on_mode(msg.mode)
 
     return node.create_subscription(ScannerStatus, "status", on_status, STATUS_QOS, **LEAN_SUB)
 

@@ -296,6 +296,17 @@ def run_composed(
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
         gen.on_block = col.on_block
+
+        def on_reset() -> None:
+            # the plant's reset service: the run's record starts again with the scan (its samples
+            # before the reset share their indices with those after it)
+            nonlocal col
+            col = collector(cfg, spec, n, keep_samples)
+            plant.on_sample, gen.on_block = col.on_sample, col.on_block
+            resets.append(plant.side.resets)
+
+        resets: list[int] = []
+        plant.on_reset = on_reset
         gen.local_clock, plant.on_clock = True, gen.on_clock_sample
         gen.on_clock_sample(plant.side.next_sample)  # the clock the plant published at its start
         while True:
@@ -364,6 +375,8 @@ def run_composed(
         ctx.try_shutdown()
     prog(col.count, force=True)
     zero = nodes[0].side.zero_driven if nodes else ()
+    if nodes and nodes[0].side.resets:
+        statuses["resets"] = nodes[0].side.resets  # the figures: of the run after the last one
     return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero)
 
 
@@ -593,6 +606,14 @@ def run_processes(
         if msg.node.endswith("plant_emulator"):
             plant_status["saturated"] = msg.saturated_samples
             plant_status["paused"] = msg.mode == "paused"
+            if msg.mode == "reset":
+                # the plant's reset service: what came of the run before is taken into the old
+                # record and dropped; the run's record starts again with the scan
+                nonlocal col
+                for sub, handler in ((subs[0], on_drive), (subs[1], on_meas)):
+                    take_all(sub, handler)
+                col = collector(cfg, spec, n, keep_samples)
+                plant_status["resets"] = plant_status.get("resets", 0) + 1
 
     status_sub = node.create_subscription(
         ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
@@ -827,6 +848,8 @@ def run_processes(
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
     statuses = {"exit_codes": codes, "restarts": restarts, "loop_gaps": col.gaps()}
+    if plant_status.get("resets"):
+        statuses["resets"] = plant_status["resets"]  # the figures: of the run after the last one
     run = _finish(
         cfg,
         spec,
