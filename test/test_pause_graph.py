@@ -318,3 +318,27 @@ def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
     for read in (analyze, analyze_loaded):
         with pytest.raises(PiezoScannerError, match=r"reset 1 time\(s\) while it was recorded"):
             read(out)
+
+
+@pytest.mark.slow
+def test_a_reset_of_run_processes_gives_the_scan_again_from_rest(voltage):
+    """One process per node: the plant's status 'reset' reaches the controller's and the
+    generator's processes and the run's collector; the run's samples are those of the scan after
+    the reset, whole, bit for bit."""
+    spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    n = int(spec.duration_s * voltage.rate_hz)
+
+    def reset_once(o):
+        o.wait(lambda: o.clock >= n // 3, f"/clock at sample {n // 3}")
+        return o.call(o.node.create_client(Trigger, "/plant_emulator/reset"), Trigger.Request())
+
+    op = operate_in_thread(reset_once)
+    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=60)
+    op["thread"].join(30)
+    if "error" in op:
+        raise op["error"]
+    assert op["result"].success and run.statuses["resets"] == 1
+    off, _ = simulate(voltage, spec, "stepped")
+    check_bit_for_bit(run, off)
+    assert not any(run.statuses["loop_gaps"].values()) and run.metrics["zero_driven"] == []
+    assert set(run.statuses["exit_codes"].values()) <= {0}
