@@ -208,3 +208,12 @@ def test_reset_starts_again_at_sample_0_from_rest(cfg, spec):
     assert exchange(plant, ctrl, ctrl.start(now=t), t, rows) is None and plant.finished
     assert np.array_equal(np.array(rows), want)
     assert not plant.faults and not ctrl.faults and plant.counters.timeouts == 0
+
+
+def test_a_reset_before_the_start_changes_nothing(cfg, spec):
+    plant, ctrl, refs = loop(cfg, spec)
+    assert plant.reset(now=0.0)[0] and not plant.started
+    assert plant.poll(now=5.0) is None and plant.counters.timeouts == 0  # no timeout before start
+    rows = []
+    assert exchange(plant, ctrl, ctrl.start(now=0.0), 0.0, rows) is None
+    assert np.array_equal(np.array(rows), offline_rows(cfg, spec, refs))

@@ -344,9 +344,9 @@ class PlantSide:
     def reset(self, now: float | None = None) -> tuple[bool, str]:
         """Start the scan again at sample 0 with the instrument at rest (zero state), paused or
         playing as before (a paused plant stays paused at sample 0; steps granted are withdrawn);
-        (done, message). The plant counts as started: a drive of the run before (its index ahead
-        of 0) is rejected, and without a drive 0 it drives zero after its timeout, as at any
-        sample. ``resets`` counts them."""
+        (done, message). A plant that has stepped stays started: a drive of the run before (its
+        index ahead of 0) is rejected, and without a drive 0 it drives zero after its timeout, as
+        at any sample; one that has not changes nothing. ``resets`` counts them."""
         now = time.monotonic() if now is None else now
         was = self.next_sample
         self.instrument.reset()
@@ -354,7 +354,6 @@ class PlantSide:
         self.last_measurement = self.held = None
         self.step_budget = 0
         self.joined_at = None
-        self.started = True
         self.last_progress = self.last_sent = now
         self.resets += 1
         for line in self.log.clear("controller not answering", was, now):
