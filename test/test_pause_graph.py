@@ -138,7 +138,10 @@ def test_a_5_s_pause_of_the_composed_run_leaves_its_samples_bit_for_bit(voltage)
     seen = op["result"]
     k = paused_sample(seen["paused"])
     assert 0 < k < n and seen["resumed"] == f"resumed at sample {k}"
-    assert run.wall_s > 5.0
+    assert run.wall_s > 5.0 and 5.0 <= run.metrics["paused_s"] < run.wall_s
+    # the loop's own real-time factor leaves the pause out
+    busy = run.wall_s - run.metrics["paused_s"]
+    assert run.metrics["real_time_factor"] > spec.duration_s / busy
     off, _ = simulate(voltage, spec, "stepped")
     check_bit_for_bit(run, off)
     for name in ("plant_emulator", "pvpf_controller"):
@@ -159,7 +162,7 @@ def test_a_pause_of_run_processes_leaves_its_samples_bit_for_bit(voltage):
     if "error" in op:
         raise op["error"]
     k = paused_sample(op["result"]["paused"])
-    assert 0 < k < n
+    assert 0 < k < n and run.metrics["paused_s"] >= 1.5  # as the plant's status said it
     off, _ = simulate(voltage, spec, "stepped")
     check_bit_for_bit(run, off)
     assert not any(run.statuses["loop_gaps"].values()) and run.metrics["zero_driven"] == []

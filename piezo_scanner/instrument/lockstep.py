@@ -282,12 +282,19 @@ class PlantSide:
         self.generator = SenderLock("generator", self.log, Counters(), self.events)
         self.zero_driven: list[int] = []  # the samples driven zero (no drive within timeout_s)
         self.paused = False
+        self.pauses: list[list] = []  # [wall time paused, resumed (None: still)] of each pause
         self.step_budget = 0  # samples a paused plant still lets through (step)
         self.held: tuple | None = None  # (sample, x, y, sender): the drive a paused plant holds
 
     @property
     def faults(self) -> list[str]:
         return list(self.log.active)
+
+    def paused_wall_s(self, now: float, since: float | None = None) -> float:
+        """Wall time (s) the plant was paused, the pause still on counted up to ``now``, only
+        from ``since`` on (the loop's first sample; None: all)."""
+        lo = -INF if since is None else since
+        return sum(max(0.0, (now if b is None else b) - max(a, lo)) for a, b in self.pauses)
 
     @property
     def gate_open(self) -> bool:
@@ -303,6 +310,7 @@ class PlantSide:
         was, self.paused, self.step_budget = self.paused, True, 0
         if was:
             return True, f"already paused at sample {self.next_sample}"
+        self.pauses.append([time.monotonic() if now is None else now, None])
         self.events.append(f"paused before sample {self.next_sample}")
         return True, f"paused before sample {self.next_sample}"
 
@@ -314,6 +322,8 @@ class PlantSide:
             return True, f"not paused (at sample {self.next_sample})", None
         self.paused, self.step_budget = False, 0
         self.last_progress = self.last_sent = now
+        if self.pauses:
+            self.pauses[-1][1] = now
         self.events.append(f"resumed at sample {self.next_sample}")
         return True, f"resumed at sample {self.next_sample}", self._release(now)
 

@@ -151,12 +151,13 @@ class Collector:
             self.t_first = now
         self.t_last = now
 
-    def loop_rtf(self, rate_hz: float) -> float:
+    def loop_rtf(self, rate_hz: float, paused_s: float = 0.0) -> float:
         """Real-time factor of the loop itself: from its first sample to its last (start-up left
-        out)."""
+        out), ``paused_s`` of wall time the loop was held paused left out too."""
         if self.t_first is None or self.t_last <= self.t_first:
             return 0.0
-        return (self.count - 1) / rate_hz / (self.t_last - self.t_first)
+        busy = self.t_last - self.t_first - paused_s
+        return (self.count - 1) / rate_hz / busy if busy > 0 else 0.0
 
     def on_sample(self, k, ux, uy, vx, vy, dx, dy):
         """A whole sample at once (composed: the plant's hook), as the plant applied it."""

@@ -120,6 +120,7 @@ def _finish(
     saturated: int,
     zero_driven=None,
     foreign: dict | None = None,
+    paused_s: float = 0.0,
 ) -> GraphRun:
     """The run's result: its samples (every one of a run that keeps them all; else an envelope of
     the trace, ``GraphRun.envelope``) and its metrics, from the collector's record."""
@@ -134,11 +135,11 @@ def _finish(
         metrics = {"excitation": excitation_summary(spec, cfg.rate_hz)}
     elif n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
         metrics = col.stream.result(saturated)
-    rtf = col.loop_rtf(cfg.rate_hz)
+    rtf = col.loop_rtf(cfg.rate_hz, paused_s)
     metrics.update(
         {
             "samples": n_done,
-            "real_time_factor": rtf,
+            "real_time_factor": rtf,  # (the time the loop was paused left out)
             "wall_s": wall,
             "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
             "interrupted": interrupted,
@@ -147,6 +148,8 @@ def _finish(
     )
     if foreign is not None:
         metrics["foreign"] = foreign
+    if paused_s:
+        metrics["paused_s"] = paused_s  # wall time the plant's pause service held the loop
     if col.late:
         statuses["late_messages"] = col.late
     envelope = None if col.keeps_all else col.envelope.arrays(cfg.rate_hz)
@@ -375,9 +378,12 @@ def run_composed(
         ctx.try_shutdown()
     prog(col.count, force=True)
     zero = nodes[0].side.zero_driven if nodes else ()
-    if nodes and nodes[0].side.resets:
-        statuses["resets"] = nodes[0].side.resets  # the figures: of the run after the last one
-    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero)
+    paused_s = 0.0
+    if nodes:
+        if nodes[0].side.resets:
+            statuses["resets"] = nodes[0].side.resets  # the figures: of the run after the last one
+        paused_s = nodes[0].side.paused_wall_s(time.monotonic(), since=col.t_first)
+    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero, paused_s=paused_s)
 
 
 def _status_dict(node) -> dict:
@@ -860,5 +866,6 @@ def run_processes(
         plant_status.get("saturated", 0),
         None,
         foreign,
+        paused_s=paused_s,
     )
     return run
