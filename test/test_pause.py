@@ -8,8 +8,10 @@ import pytest
 
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.instrument.lockstep import ControllerSide, PlantSide
-from piezo_scanner.instrument.simulator import ScanSpec, make_references, run_stepped
+from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
+from piezo_scanner.loop.simulator import run_stepped
+from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.spec import ScanSpec
 
 BLOCK = 256
 

@@ -19,7 +19,8 @@ from piezo_scanner_msgs.msg import ScannerStatus  # noqa: E402
 from piezo_scanner_msgs.srv import StepSimulation  # noqa: E402
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.instrument.simulator import ScanSpec, simulate  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 from piezo_scanner.ros.ros_io import STATUS_QOS  # noqa: E402
 from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
 from common import InProcess, wait_for  # noqa: E402

@@ -16,6 +16,7 @@ import re
 import sys
 
 from piezo_scanner.core.errors import NodeDied, PiezoScannerError, is_disk_full, refuse
+from piezo_scanner.app.scenario_cli import add_scenario_args, check_scenarios
 
 EXIT_USAGE = 2
 EXIT_INCOMPLETE = 3  # `run`: the recording misses samples the loop ran
@@ -112,6 +113,13 @@ def _add_scan_args(p, config: str, y_amplitude: float, feedforward: str) -> None
         type=float,
         default=1.0,
         help="added mass: the resonance times this factor, e.g. 0.95 (Figs. 9, 17); default 1",
+    )
+    p.add_argument(
+        "--inject",
+        default="",
+        metavar="KEY=VALUE,...",
+        help="a rig's imperfections on the plant, over the config's inject section, e.g. "
+        "delay_samples=2,noise_m_per_rtHz=2e-11 (docs/injection.md)",
     )
     p.add_argument(
         "--waveform",
@@ -408,8 +416,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="a short scripted scan against a running controller node: pass or fail per rule of "
         "the lock-step contract (docs/protocol.md), and the loop rate it reached",
     )
-    cc.add_argument("node", metavar="NODE", help="the controller node's name, e.g. pvpf_controller")
-    cc.add_argument("--config", default="voltage", help="the plant the check emulates")
+    cc.add_argument(
+        "node",
+        metavar="NODE",
+        nargs="?",
+        help="the controller node's name, e.g. pvpf_controller (not with --scenarios)",
+    )
+    # --config: the plant the check emulates; with --scenarios the scan and the law (--law, ...)
+    _add_scan_args(cc, config="voltage", y_amplitude=5.0, feedforward="closed-loop")
+    add_scenario_args(cc)
     cc.add_argument(
         "--samples",
         type=int,
@@ -641,16 +656,16 @@ def cmd_simulate(args) -> int:
     """
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import save_run
-    from piezo_scanner.instrument.simulator import simulate
+    from piezo_scanner.loop.simulator import simulate
 
     from piezo_scanner.core.config import check_known
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     _refuse_samples_out(args, args.plot)
-    cfg = InstrumentConfig.load(args.config, perturb=args.perturb)
+    spec = _scan_spec(args, shift_rad_s=args.shift)
+    cfg = InstrumentConfig.load(args.config, perturb=args.perturb, inject=spec.inject)
     # as the nodes refuse them: unknown keys, wrong types
     check_known(cfg.params, package_defaults(), args.config, also=OTHER_NODE_PARAMS)
-    spec = _scan_spec(args, shift_rad_s=args.shift)
     if spec.controller != "off" and not args.allow_unstable:
         _refuse_unstable_law(cfg, spec, args.shift)
     res, metrics = simulate(cfg, spec, args.method)
@@ -720,7 +735,7 @@ def _refuse_unstable_law(cfg, spec, shift_rad_s: float) -> None:
 
         from piezo_scanner.core.closed_loop import interconnect
         from piezo_scanner.core.discretize import zoh
-        from piezo_scanner.instrument.simulator import loop_law
+        from piezo_scanner.instrument.linear import loop_law
 
         law = loop_law(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
         kd = law.linear_form()
@@ -796,10 +811,11 @@ def _refuse_samples_out(args, plot: str | None = None) -> str:
 
 def _scan_spec(args, shift_rad_s: float | None = None):
     """The ScanSpec of the options added by :func:`_add_scan_args`, through the node parameters
-    they stand for (:func:`piezo_scanner.instrument.scan_params.spec_from_params`);
+    they stand for (:func:`piezo_scanner.scan.params.spec_from_params`);
     ``shift_rad_s``: the PVPF shift, rad/s (default: ScanSpec's)."""
-    from piezo_scanner.instrument.scan_params import spec_from_params
-    from piezo_scanner.instrument.simulator import EXCITATIONS
+    from piezo_scanner.instrument.injection import parse_assignments
+    from piezo_scanner.scan.params import spec_from_params
+    from piezo_scanner.scan.spec import EXCITATIONS
 
     excitation = args.waveform in EXCITATIONS
     amplitude = args.amplitude if args.amplitude is not None else (10.0 if excitation else 30.0)
@@ -822,6 +838,7 @@ def _scan_spec(args, shift_rad_s: float | None = None):
         "scan.feedforward": args.feedforward
         or ("none" if excitation else args.feedforward_default),
         "perturb": args.perturb,
+        **parse_assignments(getattr(args, "inject", "")),
         "scan.band_low_hz": args.band[0],
         "scan.band_high_hz": args.band[1],
         "scan.excite": args.excite,
@@ -938,7 +955,7 @@ def cmd_run(args) -> int:
             f"parameter '--out': {recording} exists (the directory of the split recording of "
             f"--out {record}) (accepted: a new path, or --force)"
         )
-    from piezo_scanner.instrument.run_record import KEEP_SAMPLES
+    from piezo_scanner.loop.run_record import KEEP_SAMPLES
 
     keep = KEEP_SAMPLES if args.keep_samples is None else args.keep_samples
     if not 1 <= keep <= 1 << 30:
@@ -1037,7 +1054,7 @@ def cmd_run(args) -> int:
             f"graph ({mode}): {spec.controller}, feed-forward {spec.feedforward}, "
             f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz"
         )
-        from piezo_scanner.instrument.run_record import PLOT_SAMPLES_MAX, envelope_of
+        from piezo_scanner.loop.run_record import PLOT_SAMPLES_MAX, envelope_of
 
         settle_s = m.get("window", {}).get("start_s", 0.0)
         envelope = run.envelope
@@ -1234,6 +1251,13 @@ def cmd_check_controller(args) -> int:
     from piezo_scanner.core.config import cfg_path
     from piezo_scanner.ros.check_controller import check_controller
 
+    if args.scenarios is not None:
+        return check_scenarios(args, _scan_spec(args))
+    if args.node is None:
+        raise PiezoScannerError(
+            "parameter 'NODE': missing (accepted: a running controller node's name, or "
+            "--scenarios to run a law through the scenarios)"
+        )
     if not 100 <= args.samples <= 60000:
         raise PiezoScannerError(
             f"parameter '--samples': {args.samples} (accepted: 100 to 60000 samples)"
@@ -1253,6 +1277,15 @@ def cmd_check_controller(args) -> int:
     verdicts = check.verdicts()
     for rule, ok, detail in verdicts:
         print(f"  {'PASS' if ok else 'FAIL'}  {rule:25s} {detail}")
+    from piezo_scanner.app.scenarios import node_figures
+
+    fig = node_figures(check, cfg_path(args.config))
+    if fig is not None:
+        print(
+            f"  scenario {args.config}: e_rms {fig['e_rms_pct']:.3g} %, e_max "
+            f"{fig['e_max_pct']:.3g} % of range; faults handled: {fig['lost_resent']} lost "
+            "measurements resent"
+        )
     rate, loop_hz = check.rate_hz(), check.loop_rate_hz
     print(
         f"{args.node}: {len(check.drives)} of {args.samples} drives, loop rate {rate:,.0f} "
@@ -1542,7 +1575,7 @@ def _check_hysteresis_args(args, vc) -> None:
     amplitude within the voltage amplifier's command range, each frequency a divisor of the loop
     rate of at most a quarter of it, the low one long enough for its runs of PERIODS periods."""
     from piezo_scanner.app.hysteresis_comparison import PERIODS
-    from piezo_scanner.instrument.simulator import MAX_DURATION_S
+    from piezo_scanner.scan.spec import MAX_DURATION_S
 
     amp_hi = 10 * vc.rail_V
     if not (math.isfinite(args.amplitude) and 0 < args.amplitude <= amp_hi):
@@ -1625,7 +1658,7 @@ def _remove_cut_short(paths: list[str], since: float) -> list[str]:
 
 def _reads_a_chunk(path: str) -> bool:
     """Whether the MCAP file ``path``, cut short, still reads a message (recover=True)."""
-    from piezo_scanner.recordings.mcap_io import iter_raw
+    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     try:
         return next(iter(iter_raw(path, recover=True)), None) is not None
@@ -1741,7 +1774,7 @@ def _check_image_args(args, cfg) -> tuple[int, int]:
     per = cfg.rate_hz / f
     if abs(per - round(per)) > 1e-9 * per:
         refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
-    from piezo_scanner.instrument.simulator import MAX_DURATION_S, ScanSpec
+    from piezo_scanner.scan.spec import MAX_DURATION_S, ScanSpec
 
     def duration(rows):
         return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s

@@ -8,6 +8,10 @@ message.
   flags a fault, and goes on waiting: the loop resumes when the controller answers again. A plant
   that has not stepped yet joins at the index of the first drive it gets (a restarted plant).
   The scan ends at ``max_samples`` or at the last sample of the reference (``on_reference``).
+  A measurement the instrument flags as lost (``inject.dropout_rate``,
+  :mod:`piezo_scanner.instrument.injection`) is a lost message: the side counts it as sent
+  (``lost_last``, ``lost``), the node does not send it, and the retransmission sends it again after
+  ``retransmit_s``.
 * :class:`ControllerSide` (pvpf_controller): the measurement of sample k and the reference r[k+1]
   step the control law (:mod:`piezo_scanner.core.law`) to the drive of sample k+1 (``u = z + r``,
   eq. 12, for the built-in laws), as soon as r[k+1] is there. Switching the
@@ -39,7 +43,7 @@ message.
   is dropped (the reference blocks excepted: they depend on their start alone), and a message of
   that run still on its way is rejected by its index.
 * The offline simulator steps these same two sides
-  (:class:`piezo_scanner.instrument.simulator.ClosedLoop`), so the graph gives the offline
+  (:class:`piezo_scanner.loop.simulator.ClosedLoop`), so the graph gives the offline
   simulator's samples bit for bit.
 """
 
@@ -285,6 +289,8 @@ class PlantSide:
         self.pauses: list[list] = []  # [wall time paused, resumed (None: still)] of each pause
         self.step_budget = 0  # samples a paused plant still lets through (step)
         self.held: tuple | None = None  # (sample, x, y, sender): the drive a paused plant holds
+        self.lost: list[int] = []  # the samples whose measurement was lost (injected losses)
+        self.lost_last = False  # the newest measurement is lost: not to be sent
 
     @property
     def faults(self) -> list[str]:
@@ -362,6 +368,7 @@ class PlantSide:
         self.instrument.reset()
         self.next_sample = 0
         self.last_measurement = self.held = None
+        self.lost_last, self.lost = False, []
         self.step_budget = 0
         self.joined_at = None
         self.last_progress = self.last_sent = now
@@ -520,6 +527,9 @@ class PlantSide:
         self.started = True
         vx, vy, dx, dy = self.instrument.step(x_plus, y_plus)
         m = (self.next_sample, vx, vy, dx, dy)
+        self.lost_last = self.instrument.lost
+        if self.lost_last:
+            self.lost.append(self.next_sample)
         self.last_measurement = m
         self.next_sample += 1
         self.last_sent = self.last_progress = now
