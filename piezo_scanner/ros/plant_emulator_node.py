@@ -9,6 +9,14 @@ random ``sender_id``; drives of a controller other than the one it follows are r
 (docs/faults.md: the sender rule). Topics are relative (``clock`` too): ``-r __ns:=/NS`` puts the
 node in a graph of its own. Faults: docs/faults.md.
 
+Services (private names: ``/NS/plant_emulator/...``; docs/protocol.md, pause, step and reset):
+``~/pause`` and ``~/resume`` (std_srvs/Trigger) hold the loop at its next sample and play it again,
+``~/step`` (piezo_scanner_msgs/StepSimulation) runs n samples of a paused loop, ``~/reset``
+(std_srvs/Trigger) starts the scan again at sample 0 from rest (``/clock`` goes back to 0). While
+paused the status says ``paused`` (published at once), and the controller and the generator, which
+follow it, say so too and do not time out; a reset is one status ``reset``, on which they start
+again from sample 0 too.
+
 The ``inject.*`` parameters (docs/injection.md) add a rig's imperfections, set at start or while the
 loop runs (from the next sample). A measurement the injection loses is not sent: it goes out on
 ``lost_measurement`` (a DriveCommand of its sample, values 0) for the record, and on ``measurement``
@@ -23,6 +31,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
+from piezo_scanner_msgs.srv import StepSimulation
+from std_srvs.srv import Trigger
 
 from piezo_scanner.loop import wire
 from piezo_scanner.loop.reference_wire import unpack_reference_block
@@ -113,6 +123,13 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.sender_id = int(p["senders.plant_id"]) or wire.new_sender_id()
         pin_senders(self.side, p["senders.controller_id"], p["senders.generator_id"])
         self.peer_faults: list[str] = []
+        # pause, resume, step: served by the executor's turns (spin.SERVICE_PERIOD_S)
+        self.srv_pause = self.create_service(Trigger, "~/pause", self._on_pause)
+        self.srv_resume = self.create_service(Trigger, "~/resume", self._on_resume)
+        self.srv_step = self.create_service(StepSimulation, "~/step", self._on_step)
+        self.srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
+        self._announce_reset = False  # the next status says 'reset' (once)
+        self.on_reset = None  # hook() of every reset, for in-process collectors
         self._publish_clock(
             0
         )  # where the loop stands, for a generator that starts after this plant
@@ -161,6 +178,49 @@ class PlantEmulator(LoopNodeMixin, Node):
     @property
     def done(self) -> bool:
         return self.side.finished
+
+    def _on_pause(self, request, response):
+        """``~/pause``: hold the loop before its next sample."""
+        response.success, response.message = self.side.pause(time.monotonic())
+        self._controlled()
+        return response
+
+    def _on_resume(self, request, response):
+        """``~/resume``: play again (the held drive is stepped with at once)."""
+        response.success, response.message, got = self.side.resume(time.monotonic())
+        self._controlled(got)
+        return response
+
+    def _on_step(self, request, response):
+        """``~/step``: run ``steps`` samples of the paused loop, then hold it again."""
+        ok, text, first, got = self.side.step(int(request.steps), time.monotonic())
+        response.success, response.status_message, response.first_sample = ok, text, first
+        self._controlled(got)
+        return response
+
+    def _on_reset(self, request, response):
+        """``~/reset``: the scan again from sample 0, the instrument at rest; the status says
+        ``reset`` once (the controller and the generator start again on it) and ``/clock`` goes
+        back to 0."""
+        response.success, response.message = self.side.reset(time.monotonic())
+        self.side.zero_driven.clear()
+        self._zero_sent = 0
+        self._held = None
+        if self.on_reset is not None:
+            self.on_reset()
+        self._publish_clock(0)
+        self._announce_reset = True
+        self._controlled()
+        return response
+
+    def _controlled(self, got=None) -> None:
+        """After a pause, resume or step: the measurement of a drive it released, the log lines,
+        and the status at once (the controller and the generator follow its mode)."""
+        if got is not None:
+            self._publish(*got)
+        if self.side.events:
+            self._log_events()
+        self.publish_status(time.monotonic())
 
     def fast_subs(self):
         return [(self.sub, self.on_drive_bytes), (self.sub_ref, self.on_reference_bytes)]
@@ -243,7 +303,9 @@ class PlantEmulator(LoopNodeMixin, Node):
 
     def poll(self, now: float) -> None:
         side = self.side
-        self.hold_cpu_latency(side.started and not side.finished and not side.faults)
+        self.hold_cpu_latency(
+            side.started and not side.finished and not side.faults and side.gate_open
+        )
         if (
             not side.started
             and not self._clock_wait_logged
@@ -284,8 +346,12 @@ class PlantEmulator(LoopNodeMixin, Node):
         )
         faults = self.peer_faults + side.log.status_lines() + self.refused_lines()
         mode = (
-            "finished"
+            "reset"  # once, right after a reset: the loop's other nodes start again on it
+            if self._announce_reset
+            else "finished"
             if side.finished
+            else "paused"  # (active faults stay in the list, and /diagnostics says them)
+            if side.paused
             else (
                 "fault"
                 if side.faults or self.peer_faults
@@ -304,6 +370,7 @@ class PlantEmulator(LoopNodeMixin, Node):
             saturated=side.instrument.saturated_samples,
         )
         msg.rejected_index += self.malformed
+        self._announce_reset = False
         self.pub_status.publish(msg)
         self.diagnostics.publish_status(now, msg)
 

@@ -10,10 +10,15 @@ the law is known. It is designed at start from the plant model of the parameters
 ``controller.enabled`` switches it in or out at run time, at a sample boundary. A controller started
 while a loop runs joins it at the plant's sample, with its state at zero; faults (no measurement or
 no reference for ``timeout_s``, rogue values): docs/faults.md. Every drive carries this controller's
-random ``sender_id``; measurements of a plant other than the one it follows are rejected.
+random ``sender_id``; measurements of a plant other than the one it follows are rejected. It
+follows the plant's ``status``: while that says ``paused`` (the plant's pause service), it neither
+times out nor sends again, and its own status says ``paused``; when it says ``reset``, it starts
+again at drive 0 with the law at rest (docs/protocol.md).
 """
 
 from __future__ import annotations
+
+import time
 
 
 from rcl_interfaces.msg import SetParametersResult
@@ -40,6 +45,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
+    follow_plant,
     LoopNodeMixin,
     StartGate,
     peer_faults,
@@ -89,6 +95,7 @@ class PVPFController(LoopNodeMixin, Node):
             **LEAN_SUB,
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.sub_plant = follow_plant(self, self._on_plant_mode)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.last_status = 0.0
@@ -132,6 +139,23 @@ class PVPFController(LoopNodeMixin, Node):
 
     def fast_subs(self):
         return [(self.sub, self.on_measurement_bytes), (self.sub_ref, self.on_reference_bytes)]
+
+    def _on_plant_mode(self, mode: str) -> None:
+        """The plant's mode: ``reset`` starts this side again at drive 0 (unless it stands there
+        already); else whether it is ``paused``."""
+        side, now = self.side, time.monotonic()
+        if mode == "reset":
+            if side.next_drive == 0:
+                return
+            side.reset(now)
+            self._held = None
+        elif (mode == "paused") != side.peer_paused:
+            side.plant_paused(mode == "paused", now)
+        else:
+            return
+        if side.events:
+            self._log_events()
+        self.publish_status(now)
 
     @property
     def done(self) -> bool:
@@ -215,6 +239,8 @@ class PVPFController(LoopNodeMixin, Node):
         mode = (
             "finished"
             if side.finished
+            else "paused"  # its plant is (active faults stay in the list)
+            if side.peer_paused
             else (
                 "fault"
                 if side.faults or self.peer_faults

@@ -6,9 +6,14 @@ Publishes ``reference`` (ReferenceBlock) blocks ahead of the loop, following the
 the block of the loop's sample); the block with the scan's last sample says so (``last``), and the
 plant and the controller end there. The node exits once the plant's ``/clock`` reaches that sample.
 ``scan.feedforward`` switches the shaping at run time, from the next block on (a sample boundary).
+It has no timeout: a paused loop's ``/clock`` stands still, and so does the reference, ``lead``
+blocks ahead; its status says ``paused`` while the plant's does, and when the plant's says
+``reset`` it sends the scan again from sample 0 (docs/protocol.md).
 """
 
 from __future__ import annotations
+
+import time
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
@@ -32,6 +37,7 @@ from piezo_scanner.ros.ros_io import (
     declare_all,
     declare_law,
     fill_status,
+    follow_plant,
     refuse_read_only,
 )
 from piezo_scanner.scan.reference import ReferenceGenerator
@@ -69,6 +75,8 @@ class RasterGenerator(Node):
             Clock, "clock", self.on_clock_bytes, CLOCK_STATE_QOS, raw=True, **LEAN_SUB
         )
         self.pub_status = self.create_publisher(ScannerStatus, "status", STATUS_QOS)
+        self.plant_paused = False  # the plant's status says paused
+        self.sub_plant = follow_plant(self, self._on_plant_mode)
         self.diagnostics = Diagnostics(self)
         self.add_on_set_parameters_callback(self._on_set)
         self.switches: list[tuple[int, str]] = []
@@ -137,6 +145,23 @@ class RasterGenerator(Node):
     def fast_subs(self):
         return [(self.sub_clock, self.on_clock_bytes)]
 
+    def _on_plant_mode(self, mode: str) -> None:
+        """The plant's mode: ``reset`` sends the scan again from sample 0; else whether it is
+        ``paused``."""
+        if mode == "reset":
+            if self.published == 0:
+                return
+            self.get_logger().info(
+                f"the plant was reset: the reference again from sample 0 (was at {self.published})"
+            )
+            self.published, self.clock_sample, self.finished = 0, 0, False
+            self.fill()
+        elif (mode == "paused") != self.plant_paused:
+            self.plant_paused = mode == "paused"
+        else:
+            return
+        self.publish_status(time.monotonic())
+
     @property
     def done(self) -> bool:
         """The loop reached the scan's last sample (an endless scan: never); until then it serves
@@ -198,7 +223,15 @@ class RasterGenerator(Node):
     def publish_status(self, now: float) -> None:
         """Its status and /diagnostics."""
         self.last_status = now
-        mode = "finished" if self.finished else "waiting" if self.clock_sample < 0 else "running"
+        mode = (
+            "finished"
+            if self.finished
+            else "paused"
+            if self.plant_paused
+            else "waiting"
+            if self.clock_sample < 0
+            else "running"
+        )
         msg = fill_status(
             ScannerStatus(), self.get_name(), mode, max(self.published - 1, 0), self.rate
         )

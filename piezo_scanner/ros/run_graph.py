@@ -117,6 +117,7 @@ def _finish(
     saturated: int,
     zero_driven=None,
     foreign: dict | None = None,
+    paused_s: float = 0.0,
 ) -> GraphRun:
     """The run's result: its samples (every one of a run that keeps them all; else an envelope of
     the trace, ``GraphRun.envelope``) and its metrics, from the collector's record."""
@@ -131,11 +132,11 @@ def _finish(
         metrics = {"excitation": excitation_summary(spec, cfg.rate_hz)}
     elif n_done >= int(round(cfg.rate_hz / spec.frequency_hz)):
         metrics = col.stream.result(saturated)
-    rtf = col.loop_rtf(cfg.rate_hz)
+    rtf = col.loop_rtf(cfg.rate_hz, paused_s)
     metrics.update(
         {
             "samples": n_done,
-            "real_time_factor": rtf,
+            "real_time_factor": rtf,  # (the time the loop was paused left out)
             "wall_s": wall,
             "real_time_factor_with_startup": n_done / cfg.rate_hz / wall if wall > 0 else 0.0,
             "interrupted": interrupted,
@@ -144,6 +145,8 @@ def _finish(
     )
     if foreign is not None:
         metrics["foreign"] = foreign
+    if paused_s:
+        metrics["paused_s"] = paused_s  # wall time the plant's pause service held the loop
     if col.late:
         statuses["late_messages"] = col.late
     envelope = None if col.keeps_all else col.envelope.arrays(cfg.rate_hz)
@@ -293,6 +296,17 @@ def run_composed(
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample
         gen.on_block = col.on_block
+
+        def on_reset() -> None:
+            # the plant's reset service: the run's record starts again with the scan (its samples
+            # before the reset share their indices with those after it)
+            nonlocal col
+            col = collector(cfg, spec, n, keep_samples)
+            plant.on_sample, gen.on_block = col.on_sample, col.on_block
+            resets.append(plant.side.resets)
+
+        resets: list[int] = []
+        plant.on_reset = on_reset
         gen.local_clock, plant.on_clock = True, gen.on_clock_sample
         gen.on_clock_sample(plant.side.next_sample)  # the clock the plant published at its start
         while True:
@@ -361,7 +375,12 @@ def run_composed(
         ctx.try_shutdown()
     prog(col.count, force=True)
     zero = nodes[0].side.zero_driven if nodes else ()
-    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero)
+    paused_s = 0.0
+    if nodes:
+        if nodes[0].side.resets:
+            statuses["resets"] = nodes[0].side.resets  # the figures: of the run after the last one
+        paused_s = nodes[0].side.paused_wall_s(time.monotonic(), since=col.t_first)
+    return _finish(cfg, spec, col, wall, interrupted, statuses, saturated, zero, paused_s=paused_s)
 
 
 def _status_dict(node) -> dict:
@@ -589,6 +608,15 @@ def run_processes(
         msg = deserialize_message(b, ScannerStatus)
         if msg.node.endswith("plant_emulator"):
             plant_status["saturated"] = msg.saturated_samples
+            plant_status["paused"] = msg.mode == "paused"
+            if msg.mode == "reset":
+                # the plant's reset service: what came of the run before is taken into the old
+                # record and dropped; the run's record starts again with the scan
+                nonlocal col
+                for sub, handler in ((subs[0], on_drive), (subs[1], on_meas)):
+                    take_all(sub, handler)
+                col = collector(cfg, spec, n, keep_samples)
+                plant_status["resets"] = plant_status.get("resets", 0) + 1
 
     status_sub = node.create_subscription(
         ScannerStatus, "status", lambda b: None, STATUS_QOS, raw=True
@@ -703,9 +731,14 @@ def run_processes(
         commands: dict = {}
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args, commands=commands))
         finished_at = None  # when plant and controller had both finished (exit 0)
+        paused_s, last_turn = 0.0, time.monotonic()  # wall time the plant said paused: no timeout
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
+            turn = time.monotonic()
+            if plant_status.get("paused"):
+                paused_s += turn - last_turn
+            last_turn = turn
             prog(col.count)
             for name, p in procs.items():
                 if name == "recorder" and p.poll() is not None and col.count == 0:
@@ -768,7 +801,7 @@ def run_processes(
                             flush=True,
                         )
                     break
-            if time.monotonic() - t0 > timeout_s:
+            if time.monotonic() - t0 - paused_s > timeout_s:
                 raise PiezoScannerError(
                     f"the graph did not finish within {timeout_s:g} s: {col.count}/{n} "
                     f"measurements came; {col.missing_text()}"
@@ -818,6 +851,8 @@ def run_processes(
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
     statuses = {"exit_codes": codes, "restarts": restarts, "loop_gaps": col.gaps()}
+    if plant_status.get("resets"):
+        statuses["resets"] = plant_status["resets"]  # the figures: of the run after the last one
     run = _finish(
         cfg,
         spec,
@@ -828,5 +863,6 @@ def run_processes(
         plant_status.get("saturated", 0),
         None,
         foreign,
+        paused_s=paused_s,
     )
     return run
