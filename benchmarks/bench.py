@@ -136,7 +136,8 @@ def bench_loop(repeats: int = 5, seconds: float = 1.0, rows=None) -> dict:
     from benchmarks.naive_graph import run_naive
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
-    from piezo_scanner.ros.run_graph import run_composed, run_processes
+    from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.ros.processes import run_processes
 
     names = [r[0] for r in LOOP_ROWS if rows is None or r[0] in rows]
     out = {name: {"runs": []} for name in names}
@@ -205,9 +206,11 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     from rosgraph_msgs.msg import Clock
 
-    from piezo_scanner.ros.ros_io import CLOCK_QOS, init_context
+    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.qos import CLOCK_QOS
     from piezo_scanner.core.config import cfg_path
-    from piezo_scanner.ros.run_graph import prepare, start_node_processes
+    from piezo_scanner.ros.processes import start_node_processes
+    from piezo_scanner.ros.run_graph import prepare
 
     cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
     ov["min_subscribers"] = 1
@@ -270,10 +273,10 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
 
     from piezo_scanner.loop import wire
     from piezo_scanner.recordings.read import load
-    from piezo_scanner.ros.ros_io import SAMPLE_QOS
+    from piezo_scanner.ros.qos import SAMPLE_QOS
 
     path = os.path.join(tmp, f"flood_{n}_{int(rate_msgs or 0)}.mcap")
-    from piezo_scanner.ros.run_graph import recorder_command
+    from piezo_scanner.ros.processes import recorder_command
 
     p = subprocess.Popen(
         recorder_command({"output": path, "force": True, "topics": ["measurement"]}),
@@ -333,7 +336,7 @@ def bench_recorder(repeats: int = 3) -> dict:
         for label, rate in (("flood", None), ("paced 35k/s", 35000.0), ("paced 20k/s", 20000.0)):
             runs = [_flood(100_000, rate, tmp) for _ in range(repeats)]
             out[label] = runs
-        from piezo_scanner.ros.run_graph import run_processes
+        from piezo_scanner.ros.processes import run_processes
         from piezo_scanner.scan.spec import ScanSpec
 
         path = os.path.join(tmp, "graph.mcap")
@@ -363,7 +366,10 @@ def _pingpong_child(role: str, n: int, seconds: float, readers: int, spin_us: in
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     from piezo_scanner.loop import wire
-    from piezo_scanner.ros.ros_io import LEAN_PUB, LEAN_SUB, SAMPLE_QOS, RawLoop, init_context
+    from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.qos import SAMPLE_QOS
+    from piezo_scanner.ros.spin import RawLoop
 
     ctx = init_context([])
     node = Node(f"pingpong_{role}", context=ctx)
@@ -600,15 +606,16 @@ def bench_soak(
     import rclpy
     from rosgraph_msgs.msg import Clock
 
-    from piezo_scanner.ros.ros_io import CLOCK_STATE_QOS, init_context
+    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.qos import CLOCK_STATE_QOS
     from piezo_scanner.core.config import cfg_path
-    from piezo_scanner.ros.run_graph import (
+    from piezo_scanner.ros.processes import (
         node_command,
-        prepare,
         recorder_command,
         spawn_node,
         start_node_processes,
     )
+    from piezo_scanner.ros.run_graph import prepare
 
     _own_domain()
     say = progress or (lambda line: None)

@@ -30,7 +30,9 @@ MESSAGE_DATA = struct.Struct("<BIQ")
 ROWS = ("without live view", "live view", "live view, watched")
 
 
-async def _watch(url: str, seconds: float, keep: bool, connect_timeout_s: float) -> dict:
+async def _watch(
+    url: str, seconds: float, keep: bool, connect_timeout_s: float, counts: dict | None = None
+) -> dict:
     import websockets
 
     t0 = time.monotonic()
@@ -43,7 +45,7 @@ async def _watch(url: str, seconds: float, keep: bool, connect_timeout_s: float)
                 raise
             await asyncio.sleep(0.02)
     channels, by_sub, messages = {}, {}, {}
-    counts: dict[str, int] = {}
+    counts = {} if counts is None else counts  # (a caller may watch it fill)
     end = time.monotonic() + seconds
     async with ws:
         while (left := end - time.monotonic()) > 0:
@@ -71,13 +73,19 @@ async def _watch(url: str, seconds: float, keep: bool, connect_timeout_s: float)
     return {"channels": channels, "counts": counts, "messages": messages}
 
 
-def watch(url: str, seconds: float, keep: bool = True, connect_timeout_s: float = 30.0) -> dict:
+def watch(
+    url: str,
+    seconds: float,
+    keep: bool = True,
+    connect_timeout_s: float = 30.0,
+    counts: dict | None = None,
+) -> dict:
     """Connect to the Foxglove WebSocket server at ``url`` (retrying for ``connect_timeout_s``),
     subscribe to every channel it advertises, and take messages for ``seconds`` of wall time or
     until the server closes. ``channels``: topic -> the advertised channel (encoding, schemaName,
     schemaEncoding, schema); ``counts``: topic -> messages; with ``keep``, ``messages``: topic ->
-    [(log time ns, payload bytes)]."""
-    return asyncio.run(_watch(url, seconds, keep, connect_timeout_s))
+    [(log time ns, payload bytes)]. ``counts``, if given, is filled as the messages come."""
+    return asyncio.run(_watch(url, seconds, keep, connect_timeout_s, counts))
 
 
 def _free_port() -> int:
@@ -93,7 +101,7 @@ def live_cost(repeats: int = 5, seconds: float = 1.0, rows=ROWS) -> dict:
 
     own_domain()
     from piezo_scanner.scan.spec import ScanSpec
-    from piezo_scanner.ros.run_graph import run_composed
+    from piezo_scanner.ros.composed import run_composed
 
     out = {name: {"runs": []} for name in rows}
     with tempfile.TemporaryDirectory() as tmp:

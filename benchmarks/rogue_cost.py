@@ -23,7 +23,8 @@ ROGUE = """
 import sys, time
 import rclpy
 from piezo_scanner.loop import wire
-from piezo_scanner.ros.ros_io import SAMPLE_QOS, init_context
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import SAMPLE_QOS
 from piezo_scanner_msgs.msg import DriveCommand
 
 ctx = init_context([])

@@ -58,7 +58,7 @@ def full_sweep(workers: int) -> dict:
     ``workers`` processes (the cluster's start included), and whether both tables agree."""
     from distributed import Client, LocalCluster
 
-    from piezo_scanner.app.sweep_cli import one_blas_thread, process_pool
+    from piezo_scanner.app.cli.sweep import one_blas_thread, process_pool
 
     from piezo_scanner.core.config import load_params, resolve_config
     from piezo_scanner.loop import sweep
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     if not a.blas_threads:  # before numpy loads
         import os
 
-        from piezo_scanner.app.sweep_cli import ONE_THREAD
+        from piezo_scanner.app.cli.sweep import ONE_THREAD
 
         os.environ.update(ONE_THREAD)
     print("| cell | samples | block (ms) | stepped (ms) | stepped / block |")

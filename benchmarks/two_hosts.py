@@ -156,10 +156,11 @@ def _domain_id() -> int:
 
 def _spec(config: str, duration_s: float):
     """The ScanSpec of ``piezo-scanner run --config C --duration D`` with SCAN_ARGS."""
-    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.app.cli import build_parser
+    from piezo_scanner.app.cli.common import scan_spec
 
     args = ["run", "--config", config, "--duration", repr(duration_s), *SCAN_ARGS]
-    return _scan_spec(build_parser().parse_args(args))
+    return scan_spec(build_parser().parse_args(args))
 
 
 def _tail(path: str, lines: int = 15) -> str:
@@ -178,7 +179,7 @@ class _Procs:
         self.p: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, cmd: list[str], env: dict) -> None:
-        from piezo_scanner.ros.spin import child_env
+        from piezo_scanner.ros.lifecycle import child_env
 
         log = open(os.path.join(self.log_dir, f"{name}.log"), "w")
         self.p[name] = subprocess.Popen(
@@ -241,7 +242,8 @@ def scan_two_hosts(
     from piezo_scanner.core.config import cfg_path
     from piezo_scanner.recordings.read import load
     from piezo_scanner.ros.cpu import allowed_cores
-    from piezo_scanner.ros.run_graph import node_command, prepare, recorder_command
+    from piezo_scanner.ros.processes import node_command, recorder_command
+    from piezo_scanner.ros.run_graph import prepare
 
     log_dir = os.path.join(log_dir, os.path.splitext(os.path.basename(out))[0] + "_logs")
     os.makedirs(log_dir, exist_ok=True)
@@ -483,7 +485,7 @@ def _delayed_controller(argv: list[str]) -> None:
     """``delayed-controller DELAY_US STATS_JSON --ros-args ...``: the pvpf_controller node, sleeping
     DELAY_US before each drive it publishes; the sleeps measured go to STATS_JSON at its end."""
     from piezo_scanner.ros.pvpf_controller_node import PVPFController
-    from piezo_scanner.ros.spin import run_node
+    from piezo_scanner.ros.lifecycle import run_node
 
     delay_s, stats = float(argv[2]) * 1e-6, argv[3]
 

@@ -96,7 +96,8 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     samples recorded against the scan's."""
     from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros.plant_emulator_node import PlantEmulator
-    from piezo_scanner.ros.run_graph import Collector, run_composed
+    from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.ros.run_graph import Collector
 
     ns = f"watch{os.getpid()}"
     dur = stopped_seconds if row == ROWS[2] else seconds

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The controller of plain_rclpy_controller.py through piezo_scanner's fast path: raw CDR bytes
 packed and unpacked with ``struct`` (piezo_scanner.loop.wire) and a wait set of its own
-(piezo_scanner.ros.ros_io.RawLoop) instead of rclpy's executor and typed messages. The control law
+(piezo_scanner.ros.spin.RawLoop) instead of rclpy's executor and typed messages. The control law
 and the contract are the same, line for line; the loop rate it reaches is printed at the end, to be
 compared with the plain one's.
 
@@ -20,14 +20,10 @@ from rclpy.node import Node
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
 
 from piezo_scanner.loop import wire as cdr
-from piezo_scanner.ros.ros_io import (
-    LEAN_PUB,
-    LEAN_SUB,
-    REFERENCE_QOS,
-    SAMPLE_QOS,
-    RawLoop,
-    init_context,
-)
+from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
+from piezo_scanner.ros.spin import RawLoop
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from plain_rclpy_controller import RETRANSMIT_S, Axis  # noqa: E402 (the same law)

@@ -37,14 +37,10 @@ from piezo_scanner.recordings.bagset import SplitWriter
 from piezo_scanner.recordings.mcap_writer import McapWriter
 from piezo_scanner.recordings.read import load
 from piezo_scanner.recordings.ros2_profile import SEPARATOR
-from piezo_scanner.ros.ros_io import (
-    LEAN_SUB,
-    REFERENCE_QOS,
-    SAMPLE_QOS,
-    STATUS_QOS,
-    RawLoop,
-    init_context,
-)
+from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
+from piezo_scanner.ros.spin import RawLoop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the checkout
 
@@ -147,7 +143,7 @@ class InProcess:
     the nodes, shuts the executors and the context down."""
 
     def __init__(self, args=()):
-        from piezo_scanner.ros.ros_io import init_context
+        from piezo_scanner.ros.lifecycle import init_context
 
         self.ctx = init_context(list(args))
         self.nodes, self.executors, self.threads = [], [], []

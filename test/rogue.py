@@ -22,7 +22,8 @@ import numpy as np
 import rclpy
 
 from piezo_scanner.loop import wire
-from piezo_scanner.ros.ros_io import REFERENCE_QOS, SAMPLE_QOS, init_context
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
 
 
 def main(kinds):

@@ -93,7 +93,7 @@ def broken_controller(ctx, how, at=300):
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     from piezo_scanner.loop import wire
-    from piezo_scanner.ros.ros_io import SAMPLE_QOS
+    from piezo_scanner.ros.qos import SAMPLE_QOS
 
     class Broken(Node):
         def __init__(self):

@@ -74,7 +74,7 @@ def test_simulate_json_of_a_zero_amplitude_is_json_with_null_and_the_reason(caps
 
 
 def test_every_json_line_is_strict_json_and_names_what_was_not_finite():
-    from piezo_scanner.app.cli import finite_json
+    from piezo_scanner.app.cli.common import finite_json
 
     import numpy as np
 
@@ -174,7 +174,7 @@ def test_an_output_cut_short_that_reads_a_chunk_is_kept_and_an_empty_png_removed
     import shutil
     import time
 
-    from piezo_scanner.app.cli import _remove_cut_short
+    from piezo_scanner.recordings.cut_short import remove_cut_short
 
     start = time.time()
     rec = tmp_path / "scan.mcap"
@@ -185,18 +185,18 @@ def test_an_output_cut_short_that_reads_a_chunk_is_kept_and_an_empty_png_removed
     png = tmp_path / "scan.png"
     png.write_bytes(b"")
     shutil.copy(empty, tmp_path / "head.mcap")
-    removed = _remove_cut_short([str(rec), str(png), str(tmp_path / "head.mcap")], start)
+    removed = remove_cut_short([str(rec), str(png), str(tmp_path / "head.mcap")], start)
     assert rec.exists() and sorted(removed) == sorted([str(png), str(tmp_path / "head.mcap")])
 
 
 def test_a_node_that_died_exits_4_with_its_name_and_signal(capsys, monkeypatch):
     from piezo_scanner.core.errors import NodeDied
-    from piezo_scanner.ros import run_graph
+    from piezo_scanner.ros import processes
 
     def died(*args, **kwargs):
         raise NodeDied("plant_emulator", -signal.SIGKILL, 3116, 20000)
 
-    monkeypatch.setattr(run_graph, "run_processes", died)
+    monkeypatch.setattr(processes, "run_processes", died)
     code, _, err = cli(capsys, "run", "--processes", "--duration", "1.0", "--quiet")
     line = one_error_line(err, "run")
     assert code == 4

@@ -33,7 +33,7 @@ def test_a_recorded_scan_holds_every_nodes_diagnostics(tmp_path):
     from mcap_ros2.decoder import DecoderFactory
 
     from piezo_scanner.scan.params import ScanSpec
-    from piezo_scanner.ros.run_graph import run_composed
+    from piezo_scanner.ros.composed import run_composed
 
     out = str(tmp_path / "d.mcap")
     spec = ScanSpec(duration_s=0.3, controller="pvpf", y_amplitude=0.0)

@@ -16,7 +16,12 @@ MODULES = [
     "piezo_scanner/recordings/ros2_profile.py",
     "piezo_scanner/recordings/mcap_writer.py",
     "piezo_scanner/recordings/mcap_reader.py",
-    "piezo_scanner/app/cli.py",
+    "piezo_scanner/app/cli/__init__.py",
+    "piezo_scanner/app/cli/common.py",
+    "piezo_scanner/app/cli/design.py",
+    "piezo_scanner/app/cli/run.py",
+    "piezo_scanner/app/cli/recordings.py",
+    "piezo_scanner/app/cli/lab.py",
     "piezo_scanner/app/report.py",
 ]
 
@@ -52,5 +57,10 @@ def test_public_definitions_have_docstrings(module):
 
 
 def test_the_cli_handlers_are_checked():
-    names = {name for name, _ in public_definitions(os.path.join(ROOT, "piezo_scanner/app/cli.py"))}
+    names = {
+        name
+        for module in MODULES
+        if "/app/cli/" in module
+        for name, _ in public_definitions(os.path.join(ROOT, module))
+    }
     assert {"main", "build_parser", "cmd_design", "cmd_run", "cmd_image"} <= names

@@ -48,7 +48,8 @@ def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, e
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.read import load
-    from piezo_scanner.ros.run_graph import node_command, prepare, recorder_command, spawn_node
+    from piezo_scanner.ros.processes import node_command, recorder_command, spawn_node
+    from piezo_scanner.ros.run_graph import prepare
 
     spec = ScanSpec(duration_s=0.1, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)

@@ -16,8 +16,8 @@ from common import Listener, PARAMS, RATE_HZ, ended_by_themselves, stop_all
 
 
 from piezo_scanner.loop import wire  # noqa: E402
-from piezo_scanner.ros.ros_io import SAMPLE_QOS  # noqa: E402
-from piezo_scanner.ros.run_graph import (  # noqa: E402
+from piezo_scanner.ros.qos import SAMPLE_QOS  # noqa: E402
+from piezo_scanner.ros.processes import (
     node_command,
     recorder_command,
     spawn_node,
@@ -332,7 +332,8 @@ def test_two_graphs_in_one_domain_run_side_by_side_in_their_namespaces():
 def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path):
     """`run --processes --namespace g1` and `--namespace g2` at once in one domain: both finish with
     the offline simulator's samples, bit for bit."""
-    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.app.cli import build_parser
+    from piezo_scanner.app.cli.common import scan_spec
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import load_run
     from piezo_scanner.loop.simulator import simulate
@@ -358,7 +359,7 @@ def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path)
     }
     out = {ns: p.communicate(timeout=120)[0] for ns, p in runs.items()}
     assert {ns: p.returncode for ns, p in runs.items()} == {"g1": 0, "g2": 0}, out
-    spec = _scan_spec(build_parser().parse_args(argv))
+    spec = scan_spec(build_parser().parse_args(argv))
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
     for ns in runs:
         arrays, _ = load_run(str(tmp_path / f"{ns}.npz"))

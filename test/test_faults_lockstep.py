@@ -11,7 +11,8 @@ import pytest
 
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.loop.lockstep import ControllerSide, PlantSide, limits_for
+from piezo_scanner.loop.limits import limits_for
+from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 from piezo_scanner.loop.simulator import run_stepped
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
@@ -498,7 +499,7 @@ def test_a_first_drive_sent_late_for_its_reference_is_no_fault(cfg):
 def test_a_pinned_sender_lock_takes_no_other_sender_ever():
     """Composed in one process, each side's peer is pinned before any message: another sender is
     rejected before the peer has said anything, and after any silence of the peer."""
-    from piezo_scanner.loop.lockstep import Counters, FaultLog, SenderLock
+    from piezo_scanner.loop.faults import Counters, FaultLog, SenderLock
 
     log, counters, events = FaultLog(), Counters(), []
     lock = SenderLock("controller", log, counters, events)

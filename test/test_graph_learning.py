@@ -20,7 +20,7 @@ import pytest
 from piezo_scanner.core.config import load_params  # noqa: E402
 from piezo_scanner.recordings.analysis import analyze  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
-from piezo_scanner.ros.run_graph import recorder_command, spawn_node, start_node_processes  # noqa: E402
+from piezo_scanner.ros.processes import recorder_command, spawn_node, start_node_processes  # noqa: E402
 from common import wait_for  # noqa: E402
 from common import PARAMS, RATE_HZ, ended_by_themselves, stop_all
 from common import ParamSetter

@@ -279,7 +279,7 @@ def test_h_is_bounded_by_the_density_mass():
     assert h.run(np.array([200.0, -200.0])).tolist() == pytest.approx(
         [h.max_abs_H_V, -h.max_abs_H_V], rel=1e-12
     )
-    # the bound the instrument's limits take (piezo_scanner.loop.lockstep.limits_for)
+    # the bound the instrument's limits take (piezo_scanner.loop.limits.limits_for)
     assert h.h_bound_V(200.0) >= h.max_abs_H_V * (1 - 1e-12)
     pi = bump_model()
     H = pi.run(v)

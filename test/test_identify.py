@@ -292,7 +292,7 @@ def test_identify_cli_json(tmp_path, capsys):
 def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
     """The raster generator node takes scan.ff_model 'fitted': the graph gives the offline
     samples."""
-    from piezo_scanner.ros.run_graph import run_composed
+    from piezo_scanner.ros.composed import run_composed
 
     cfg = _cfg("voltage")
     spec = _fitted_scan(tmp_path, cfg, 2, 4096, 0.05)

@@ -13,7 +13,8 @@ from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
 from piezo_scanner.scan.reference import make_references  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
-from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.ros.composed import run_composed  # noqa: E402
+from piezo_scanner.ros.processes import run_processes
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 

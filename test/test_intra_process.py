@@ -205,7 +205,9 @@ OUTSIDER = """
 import json, sys, time
 import rclpy
 from piezo_scanner.loop.wire import unpack_measurement
-from piezo_scanner.ros.ros_io import SAMPLE_QOS, RawLoop, init_context
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import SAMPLE_QOS
+from piezo_scanner.ros.spin import RawLoop
 from piezo_scanner_msgs.msg import Measurement
 
 ctx = init_context([])
@@ -241,6 +243,7 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros import run_graph
+    from piezo_scanner.ros import composed
 
     n = 80000  # 4 s: the mirror is found by the subscriber well before the end
     proc = subprocess.Popen(
@@ -268,7 +271,7 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
             duration_s=n / 20000, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0
         )
         out = tmp_path / "ipc.mcap"
-        run = run_graph.run_composed(
+        run = composed.run_composed(
             "config/voltage.yaml", spec, progress=False, record=str(out), namespace="ipc"
         )
         got = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
@@ -304,7 +307,8 @@ ROGUE = """
 import sys, time
 import rclpy
 from piezo_scanner.loop import wire
-from piezo_scanner.ros.ros_io import SAMPLE_QOS, init_context
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import SAMPLE_QOS
 from piezo_scanner_msgs.msg import DriveCommand
 
 ctx = init_context([])
@@ -337,7 +341,8 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.scan.spec import ScanSpec
-    from piezo_scanner.ros import pvpf_controller_node, run_graph
+    from piezo_scanner.ros import pvpf_controller_node
+    from piezo_scanner.ros import composed
 
     poll = pvpf_controller_node.PVPFController.poll
     t0 = time.monotonic()
@@ -356,7 +361,7 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
     try:
         assert proc.stdout.readline().strip() == "ready"
         spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop")
-        run = run_graph.run_composed("config/voltage.yaml", spec, progress=False, namespace="ipc_r")
+        run = composed.run_composed("config/voltage.yaml", spec, progress=False, namespace="ipc_r")
     finally:
         proc.kill()
         proc.wait()

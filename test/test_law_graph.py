@@ -18,7 +18,7 @@ from common import wait_for
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.ros.run_graph import run_composed  # noqa: E402
+from piezo_scanner.ros.composed import run_composed  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -60,7 +60,8 @@ def _console(exe: str, args: list[str]) -> list[str]:
 
 def test_the_example_law_in_its_own_node_gives_the_offline_samples(tmp_path):
     from piezo_scanner.recordings.read import load
-    from piezo_scanner.ros.run_graph import node_command, prepare, recorder_command, spawn_node
+    from piezo_scanner.ros.processes import node_command, recorder_command, spawn_node
+    from piezo_scanner.ros.run_graph import prepare
 
     spec = SPECS["example"]
     cfg, n, ov = prepare(PARAMS, spec)

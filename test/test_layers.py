@@ -16,13 +16,16 @@ PURE = ["core", "instrument", "scan", "loop", "ident"]
 
 
 def modules() -> dict[str, str]:
-    """piezo_scanner.<layer>.<module> -> file, for every module of the layers."""
+    """piezo_scanner.<layer>[.<package>].<module> -> file, for every module of the layers."""
     out = {}
     for layer in LAYERS:
-        for name in sorted(os.listdir(os.path.join(PKG, layer))):
-            if name.endswith(".py"):
-                mod = f"piezo_scanner.{layer}" + ("" if name == "__init__.py" else "." + name[:-3])
-                out[mod] = os.path.join(PKG, layer, name)
+        for folder, dirs, files in os.walk(os.path.join(PKG, layer)):
+            dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+            package = "piezo_scanner." + os.path.relpath(folder, PKG).replace(os.sep, ".")
+            for name in sorted(files):
+                if name.endswith(".py") and name != "__main__.py":
+                    mod = package + ("" if name == "__init__.py" else "." + name[:-3])
+                    out[mod] = os.path.join(folder, name)
     return out
 
 

@@ -31,7 +31,7 @@ from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.recordings.ros2_profile import schema_text  # noqa: E402
 from piezo_scanner.ros.live_view_node import DERIVED, LiveView, served_topics  # noqa: E402
 from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes  # noqa: E402
-from piezo_scanner.ros.ros_io import take_all  # noqa: E402
+from piezo_scanner.ros.spin import take_all  # noqa: E402
 from piezo_scanner.ros.run_graph import prepare  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -72,8 +72,10 @@ def test_a_client_gets_every_channel_decoded_at_the_decimated_rate(ros):
         )
     )
     live.take_in_batches = True  # as composed with the loop (`run --live`)
-    got = {}
-    client = threading.Thread(target=lambda: got.update(watch(live.url, seconds=60.0)), daemon=True)
+    got, heard = {}, {}
+    client = threading.Thread(
+        target=lambda: got.update(watch(live.url, seconds=60.0, counts=heard)), daemon=True
+    )
     client.start()
     channels = list(live.channels.values()) + list(live.derived.values())
     wait_for(lambda: all(c.has_sinks() for c in channels), 20, "the client's subscriptions")
@@ -94,6 +96,14 @@ def test_a_client_gets_every_channel_decoded_at_the_decimated_rate(ros):
     spin_nodes([plant, ctrl, gen, live], ctx, should_stop=lambda: plant.done)
     for sub, handler in live.subs:  # what the loop's last turns left queued
         take_all(sub, handler)
+    # what the server sent has reached the client before the server stops (a message still on
+    # its way when the connection ends is not the server's to count)
+    wait_for(
+        lambda: all(heard.get("/" + t, 0) >= n for t, n in live.served.items()),
+        20,
+        "the client to hear every message served",
+        detail=lambda: f"served {live.served}, heard {heard}",
+    )
     served = live.finish()  # the server stops: the client's connection ends
     client.join(30)
     assert not client.is_alive()
@@ -146,7 +156,7 @@ def test_a_client_gets_every_channel_decoded_at_the_decimated_rate(ros):
 
 
 def test_run_composed_serves_and_prints_where_to_connect(capfd):
-    from piezo_scanner.ros.run_graph import run_composed
+    from piezo_scanner.ros.composed import run_composed
 
     # log_level info: the line is an INFO log, and rclpy's log level is the process's (an earlier
     # run of this process may have set it to warn)

@@ -204,7 +204,7 @@ def test_reference_buffer_gives_the_newest_block_at_or_before_each_sample():
     """Lookups against the rule written out by brute force: the block that starts last at or before
     the sample, None past its end or before the first block, whatever was looked up before (the
     buffer keeps the block of its last lookup) and after a block that starts inside another."""
-    from piezo_scanner.loop.lockstep import ReferenceBuffer
+    from piezo_scanner.loop.reference_buffer import ReferenceBuffer
 
     buf, blocks = ReferenceBuffer(), {}
 

@@ -121,7 +121,7 @@ def test_the_graphs_figures_from_the_collector_are_the_offline_simulators(voltag
             col.on_measurement(k, *rows[k][2:])
         else:
             col.on_sample(k, *rows[k])
-    got = run_graph._finish(voltage, spec, col, 1.0, False, {}, res.saturated_samples).metrics
+    got = run_graph.finish(voltage, spec, col, 1.0, False, {}, res.saturated_samples).metrics
     for key in ("tracking", "harmonics_db", "hysteresis_width_pct", "io_loop_width_pct"):
         assert got[key] == want[key], key
     assert got["saturated_samples"] == want["saturated_samples"]

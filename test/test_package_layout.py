@@ -264,7 +264,7 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
     import signal
 
     from piezo_scanner_msgs.msg import Measurement
-    from piezo_scanner.ros.ros_io import SAMPLE_QOS
+    from piezo_scanner.ros.qos import SAMPLE_QOS
 
     env = dict(os.environ)
     site = next(colcon_install.glob('lib/python3*/site-packages'))
@@ -331,7 +331,7 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
 
 
 def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path):
-    """ros_io points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat, participant
+    """qos points Fast DDS at config/fastdds_profile.xml (a 50 ms heartbeat, participant
     announcements every 0.5 s) before rclpy starts."""
     import xml.etree.ElementTree as ET
 
@@ -346,9 +346,7 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
     la = part.find('p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement', ns)
     assert part.get('is_default_profile') == 'true'
     assert int(la.find('p:sec', ns).text) + int(la.find('p:nanosec', ns).text) * 1e-9 == 0.5
-    code = (
-        'import os, piezo_scanner.ros.ros_io; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
-    )
+    code = 'import os, piezo_scanner.ros.qos; print(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])'
     env = {k: v for k, v in os.environ.items() if k != 'FASTRTPS_DEFAULT_PROFILES_FILE'}
     out = subprocess.run(
         [sys.executable, '-c', code], env=env, capture_output=True, text=True, check=True
@@ -357,7 +355,7 @@ def test_nodes_use_the_package_fastdds_profile_unless_the_user_sets_one(tmp_path
     # and Fast DDS itself takes it: no XMLPARSER error when a node is made (it rejects unknown
     # elements)
     make = (
-        'import piezo_scanner.ros.ros_io as r, rclpy; ctx = r.init_context([]); '
+        'import piezo_scanner.ros.lifecycle as r, rclpy; ctx = r.init_context([]); '
         'rclpy.create_node("profile_check", context=ctx); print("made")'
     )
     out = subprocess.run(

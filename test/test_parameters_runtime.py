@@ -8,7 +8,7 @@ import pytest
 from common import ParamSetter
 
 
-from piezo_scanner.ros.run_graph import start_node_processes  # noqa: E402
+from piezo_scanner.ros.processes import start_node_processes  # noqa: E402
 from common import PARAMS, RATE_HZ, ended_by_themselves, stop_all
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]

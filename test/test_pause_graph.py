@@ -21,8 +21,9 @@ from piezo_scanner_msgs.srv import StepSimulation  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
-from piezo_scanner.ros.ros_io import STATUS_QOS  # noqa: E402
-from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.ros.qos import STATUS_QOS  # noqa: E402
+from piezo_scanner.ros.composed import run_composed  # noqa: E402
+from piezo_scanner.ros.processes import run_processes
 from common import InProcess, wait_for  # noqa: E402
 from test_graph import Graph  # noqa: E402
 
@@ -220,7 +221,7 @@ def test_pause_is_refused_once_the_scan_has_finished(ros):
 def test_the_live_view_shows_the_paused_loop(ros):
     pytest.importorskip("foxglove")
     from piezo_scanner.ros.live_view_node import LiveView
-    from piezo_scanner.ros.ros_io import take_all
+    from piezo_scanner.ros.spin import take_all
 
     live = ros.add(LiveView(context=ros.ctx, parameter_overrides=[Parameter("port", value=0)]))
     g = Graph(ros, 40000).start()

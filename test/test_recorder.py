@@ -20,7 +20,8 @@ from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.recordings.mcap_writer import McapWriter  # noqa: E402
-from piezo_scanner.ros.run_graph import run_composed, run_processes  # noqa: E402
+from piezo_scanner.ros.composed import run_composed  # noqa: E402
+from piezo_scanner.ros.processes import run_processes
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec
 from common import Lines, wait_for  # noqa: E402
@@ -130,10 +131,10 @@ def _recorder_with_publisher(ros, tmp_path, n, sig, repeat_after_s=()):
     """A recorder process, n measurements published at it, then signal ``sig`` to its process group
     once it has written all but the last (unfinished) chunk, and again after each delay of
     ``repeat_after_s`` (s); returns the file path, its exit code and its stderr."""
-    from piezo_scanner.ros.ros_io import SAMPLE_QOS
+    from piezo_scanner.ros.qos import SAMPLE_QOS
 
     path = str(tmp_path / "rec.mcap")
-    from piezo_scanner.ros.run_graph import recorder_command
+    from piezo_scanner.ros.processes import recorder_command
 
     p = subprocess.Popen(
         recorder_command({"output": path, "chunk_size": CHUNK, "topics": ["measurement"]}),
@@ -157,7 +158,7 @@ def _recorder_with_publisher(ros, tmp_path, n, sig, repeat_after_s=()):
             "the recorder's subscription",
             interval_s=0.05,
         )
-        from piezo_scanner.ros.ros_io import RCLError
+        from piezo_scanner.ros.qos import RCLError
 
         for k in range(n):
             data = wire.pack_measurement(k, *wire.stamp_of(k, 20000.0), 1.0, 2.0, k * 1e-9, 0.0)

@@ -13,7 +13,7 @@ import sys
 import pytest
 
 from common import Lines, alive, children_of, cmdline, wait_for
-from piezo_scanner.ros.run_graph import NODE_MODULES
+from piezo_scanner.ros.processes import NODE_MODULES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DURATION_S = 0.75  # 15,000 samples

@@ -21,7 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 HANGING_NODE = """
 import ctypes, sys
 from piezo_scanner.ros import raster_generator_node as m
-from piezo_scanner.ros.spin import run_node
+from piezo_scanner.ros.lifecycle import run_node
 
 def hang(self, *args, **kwargs):
     print("building the node", flush=True)

@@ -44,7 +44,7 @@ def test_type_hash_is_rclpys():
     import rclpy
     import importlib
 
-    from piezo_scanner.ros.ros_io import init_context
+    from piezo_scanner.ros.lifecycle import init_context
 
     ctx = init_context([])
     try:
@@ -99,7 +99,7 @@ def _record(ros, path: str, log_time: str) -> tuple[int, int, dict]:
     import piezo_scanner_msgs.msg as msgs
     from piezo_scanner.loop.reference_wire import reference_block_cdr
     from piezo_scanner.ros.recorder_node import Recorder
-    from piezo_scanner.ros.ros_io import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
+    from piezo_scanner.ros.qos import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
     from piezo_scanner.ros.spin import spin_nodes
     from common import wait_for
 
@@ -200,7 +200,7 @@ def test_a_bad_log_time_is_refused_naming_it_and_the_choices(ros, tmp_path):
     from piezo_scanner.core.errors import ConfigError
     from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS, SPECS
     from piezo_scanner.ros.recorder_node import Recorder
-    from piezo_scanner.ros.run_graph import recorder_command
+    from piezo_scanner.ros.processes import recorder_command
 
     assert LOG_TIMES == ("wall", "simulated") and RECORDER_DEFAULTS["log_time"] == "wall"
     assert all(c in SPECS["log_time"][0] for c in LOG_TIMES)  # the description names them

@@ -44,7 +44,7 @@ def test_run_processes_reports_the_plants_saturated_samples():
     """The plant's own count comes through its status, as in the composed run: the same as
     offline, not 0."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.ros.run_graph import run_processes
+    from piezo_scanner.ros.processes import run_processes
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.scan.spec import ScanSpec
 

@@ -179,11 +179,12 @@ def _node_process(run, module: str) -> int:
 
 
 def _offline(duration):
-    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.app.cli import build_parser
+    from piezo_scanner.app.cli.common import scan_spec
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
 
-    spec = _scan_spec(build_parser().parse_args(["run", "--duration", str(duration)]))
+    spec = scan_spec(build_parser().parse_args(["run", "--duration", str(duration)]))
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
     return off
 
@@ -394,7 +395,8 @@ def test_two_composed_graphs_in_one_namespace_each_give_their_own_samples(tmp_pa
     """Two composed runs at once in the root namespace, at 30 V and 10 V: each follows its own
     senders, gives the offline simulator's samples of its own scan bit for bit, and prints the
     figures analyze gives of its recording (the other graph's messages counted as foreign)."""
-    from piezo_scanner.app.cli import _scan_spec, build_parser
+    from piezo_scanner.app.cli import build_parser
+    from piezo_scanner.app.cli.common import scan_spec
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.recordings.read import load
@@ -416,7 +418,7 @@ def test_two_composed_graphs_in_one_namespace_each_give_their_own_samples(tmp_pa
     results = {amp: p.communicate(timeout=240) for amp, (_, _, p) in runs.items()}
     for amp, (argv, out, p) in runs.items():
         assert p.returncode == 0, results[amp][1][-2000:]
-        spec = _scan_spec(build_parser().parse_args(argv))
+        spec = scan_spec(build_parser().parse_args(argv))
         off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
         rec = load(out)
         assert np.array_equal(rec.drive[:, 1:], off.u), amp

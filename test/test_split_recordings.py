@@ -390,7 +390,7 @@ def test_run_processes_split_by_size(tmp_path):
 
 @pytest.mark.parametrize("value", ["-2.0", "nan"])
 def test_a_recorder_process_refuses_a_bad_split_limit_in_one_line(tmp_path, value):
-    from piezo_scanner.ros.run_graph import recorder_command
+    from piezo_scanner.ros.processes import recorder_command
 
     path = tmp_path / "x.mcap"
     cmd = recorder_command({"output": str(path)}) + ["-p", f"max_bag_size_mb:={value}"]

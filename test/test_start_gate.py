@@ -3,7 +3,7 @@ graph shows matched, then start_settle_s), and the lines it says while it waits.
 
 import pytest
 
-from piezo_scanner.ros.ros_io import DISCOVERY_WAIT_S, StartGate  # noqa: E402
+from piezo_scanner.ros.loop_node import DISCOVERY_WAIT_S, StartGate  # noqa: E402
 
 
 class Logger:

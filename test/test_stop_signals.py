@@ -10,12 +10,7 @@ import sys
 
 import pytest
 
-from piezo_scanner.ros.spin import (  # noqa: E402
-    INSIST_EXIT,
-    SAME_STOP_S,
-    StopFlag,
-    stop_is_insisting,
-)
+from piezo_scanner.ros.lifecycle import INSIST_EXIT, SAME_STOP_S, StopFlag, stop_is_insisting
 
 
 def test_the_rule_on_arrival_times():
@@ -94,7 +89,7 @@ def test_without_a_handler_an_insisting_signal_is_a_keyboard_interrupt():
 
 def test_a_node_cut_short_says_so_in_one_line_and_exits_with_its_code():
     code = (
-        "from piezo_scanner.ros.spin import _insist_exit, _cut_short_text\n"
+        "from piezo_scanner.ros.lifecycle import _insist_exit, _cut_short_text\n"
         "class N: params = {'output': 'run.mcap'}\n"
         "_insist_exit('recorder', _cut_short_text(N()))(2)\n"
         "print('not reached')\n"

@@ -22,17 +22,21 @@ from dataclasses import dataclass, field
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
-from piezo_scanner.core.closed_loop import interconnect  # noqa: E402
-from piezo_scanner.core.controller import design_for  # noqa: E402
 from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.app.plots import plot_frf  # noqa: E402
 from piezo_scanner.ident.identify import experiment_from_arrays, identify  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.app.report_figures import (
+    controller_bode,
+    damping_figure,
+    MARKS,
+    open_loop_figure,
+    rms_pct,
+    tracking_figure,
+)
 
 PERTURB = 0.95  # the added mass: resonance frequency x 0.95 (Figs. 9, 17)
 FIGURES = {
@@ -136,7 +140,7 @@ class Runner:
         self.cfgs = {k: InstrumentConfig.load(v) for k, v in configs.items()}
 
     def __call__(self, drive: str, spec: ScanSpec, label: str):
-        from piezo_scanner.ros.run_graph import run_composed
+        from piezo_scanner.ros.composed import run_composed
 
         rep = self.report
         cfg = InstrumentConfig.load(self.configs[drive], perturb=spec.perturb)
@@ -165,28 +169,8 @@ def run_mode(rep: Report) -> str:
     return "offline simulator" if rep.settings.offline else "through the graph"
 
 
-def _fig(rows=1, cols=1, size=(10, 4)):
-    fig, axes = plt.subplots(rows, cols, figsize=size, squeeze=False)
-    return fig, axes
-
-
 # the mark of every figure and number of a --short report: they are coarse, and not the README's
 SHORT_NOTE = "SHORT setting: coarse, not the full report's figure"
-_marks: list[str] = []  # the mark make_report puts on every figure it saves ([] for a full report)
-
-
-def _save(fig, path: str) -> str:
-    from piezo_scanner.app.plots import save_figure
-
-    for text in _marks:
-        fig.text(0.995, 0.005, text, ha="right", va="bottom", fontsize=8, color="red")
-    return save_figure(fig, path, dpi=100)
-
-
-def _last_periods(res, rate_hz: float, f_hz: float, k: int = 2):
-    P = int(round(rate_hz / f_hz))
-    s = slice(len(res.t) - k * P, len(res.t))
-    return (res.t[s] - res.t[s][0]) * 1e3, res.d[s, 0] * 1e6, res.desired_dx_m[s] * 1e6
 
 
 def _sweep(run: Runner, drive: str, controller: str, s: Settings, label: str):
@@ -205,130 +189,6 @@ def _tri(s: Settings, **kw) -> ScanSpec:
     base = dict(amplitude=s.amplitude_V, frequency_hz=s.frequency_hz, duration_s=s.scan_s)
     base.update(kw)
     return ScanSpec(**base)
-
-
-def _rms(m: dict) -> float:
-    return float(m["tracking"]["rms_central80_pct"])
-
-
-def _controller_bode(path: str, cfg: InstrumentConfig, title: str) -> dict:
-    des = design_for(cfg.axis, "pvpf", 2000.0)
-    f = np.logspace(2, np.log10(5000), 400)
-    K = des.state_space().freqresp(2 * np.pi * f)[:, 0, 0]
-    fig, ax = _fig(2, 1, (7, 5))
-    ax[0, 0].semilogx(f, 20 * np.log10(np.abs(K)))
-    ax[0, 0].set_ylabel("|K| (dB)")
-    ax[1, 0].semilogx(f, np.degrees(np.angle(K)))
-    ax[1, 0].set_ylabel("phase (deg)")
-    ax[1, 0].set_xlabel("frequency (Hz)")
-    ax[0, 0].set_title(
-        f"{title}: K(s) = ({des.gamma1:.4g} s + {des.gamma2:.4g}) / (s^2 + "
-        f"{des.two_xi_omega_c:.4g} s + {des.omega_c_sq:.4g})",
-        fontsize=9,
-    )
-    for a in ax[:, 0]:
-        a.grid(True, which="both", alpha=0.3)
-    _save(fig, path)
-    return {
-        "gamma1": des.gamma1,
-        "gamma2": des.gamma2,
-        "two_xi_omega_c": des.two_xi_omega_c,
-        "omega_c_sq": des.omega_c_sq,
-    }
-
-
-def _damping_figure(path: str, cfg: InstrumentConfig, ol, cl, title: str) -> dict:
-    """Model (Fig. 12/25) and measured (Figs. 13, 15 / 26, 27) open- and closed-loop FRFs;
-    damping in dB."""
-    plant = cfg.axis.state_space()
-    des = design_for(cfg.axis, "pvpf", 2000.0)
-    loop = interconnect(plant, des.state_space())
-    f = np.logspace(2, np.log10(5000), 800)
-    w = 2 * np.pi * f
-    Hol, Hcl = plant.freqresp(w), loop.freqresp(w)
-    fig, ax = _fig(1, 3, (15, 4.2))
-    out = {}
-    for c, (name, row) in enumerate((("V", 0), ("d", 1))):
-        model_db = 20 * np.log10(np.abs(Hol[:, row, 0]).max() / np.abs(Hcl[:, row, 0]).max())
-        fo, ho, _ = ol.frf.term(2 * row, 0)
-        fc, hc, _ = cl.frf.term(2 * row, 0)
-        k = int(np.argmax(np.abs(ho)))
-        at_res = 20 * np.log10(np.abs(ho[k]) / np.abs(hc[np.argmin(np.abs(fc - fo[k]))]))
-        peak = 20 * np.log10(np.abs(ho).max() / np.abs(hc).max())
-        out[name] = {
-            "model_peak_db": float(model_db),
-            "measured_at_resonance_db": float(at_res),
-            "measured_peak_db": float(peak),
-        }
-        ax[0, c + 1].semilogx(fo, 20 * np.log10(np.abs(ho)), lw=1, label="open loop (measured)")
-        ax[0, c + 1].semilogx(
-            fc, 20 * np.log10(np.abs(hc)), "-.", lw=1, label="closed loop (measured)"
-        )
-        _, hxy, _ = cl.frf.term(2 * row + 1, 0)
-        ax[0, c + 1].semilogx(
-            fc, 20 * np.log10(np.abs(hxy)), ":", lw=1, label="closed loop, cross term y/x"
-        )
-        ax[0, c + 1].set_title(
-            f"measured {'G_vv' if row == 0 else 'G_dv'}: {at_res:.1f} dB at the resonance",
-            fontsize=9,
-        )
-        ax[0, c + 1].legend(fontsize=7)
-    ax[0, 0].semilogx(f, 20 * np.log10(np.abs(Hol[:, 0, 0])), lw=1, label="open-loop model")
-    ax[0, 0].semilogx(
-        f, 20 * np.log10(np.abs(Hcl[:, 0, 0])), ":", lw=1.5, label="closed-loop model (24)"
-    )
-    ax[0, 0].set_title(f"model: {out['V']['model_peak_db']:.1f} dB damping", fontsize=9)
-    ax[0, 0].legend(fontsize=7)
-    for a in ax[0]:
-        a.set_xlabel("frequency (Hz)")
-        a.set_ylabel("magnitude (dB)")
-        a.grid(True, which="both", alpha=0.3)
-    fig.suptitle(title)
-    _save(fig, path)
-    return out
-
-
-def _tracking_figure(path: str, panels: list, title: str) -> None:
-    fig, ax = _fig(len(panels), 1, (9, 2.6 * len(panels)))
-    for a, (label, res, cfg, m, f_hz) in zip(ax[:, 0], panels):
-        t, d, desired = _last_periods(res, cfg.rate_hz, f_hz)
-        a.plot(t, desired, "k--", lw=1, label="desired")
-        a.plot(t, d, lw=1, label="d_x")
-        a.set_ylabel("d_x (um)")
-        a.set_title(
-            f"{label}: RMS error {_rms(m):.3f} % of range, h21 {m['harmonics_db']['h21']:+.1f} dB",
-            fontsize=9,
-        )
-        a.legend(fontsize=7, loc="upper right")
-    ax[-1, 0].set_xlabel("time (ms, last two periods)")
-    fig.suptitle(title)
-    _save(fig, path)
-
-
-def _open_loop_figure(path: str, panel) -> float:
-    """Figs. 6-7: d_x (corrugated) and d_y (the cross-coupling) for the x triangle; returns
-    ptp(d_y)/ptp(d_x) in %."""
-    label, res, cfg, m, f_hz = panel
-    t, d, desired = _last_periods(res, cfg.rate_hz, f_hz)
-    dy = res.d[-len(t) :, 1] * 1e6
-    fig, ax = _fig(2, 1, (9, 5.2))
-    ax[0, 0].plot(t, desired, "k--", lw=1, label="desired")
-    ax[0, 0].plot(t, d, lw=1, label="d_x")
-    ax[0, 0].set_title(
-        f"Fig. 6: d_x, {label}: RMS error {_rms(m):.2f} % of range, h21 "
-        f"{m['harmonics_db']['h21']:+.1f} dB",
-        fontsize=9,
-    )
-    ax[0, 0].legend(fontsize=7, loc="upper right")
-    ax[1, 0].plot(t, dy * 1e3, lw=1, color="C2")
-    pct = float(100 * np.ptp(dy) / np.ptp(d))
-    ax[1, 0].set_title(f"Fig. 7: d_y (y+ earthed): peak-to-peak {pct:.2f} % of d_x's", fontsize=9)
-    ax[0, 0].set_ylabel("d_x (um)")
-    ax[1, 0].set_ylabel("d_y (nm)")
-    ax[1, 0].set_xlabel("time (ms, last two periods)")
-    fig.suptitle("open loop: corrugations from the resonance (Figs. 6-7)")
-    _save(fig, path)
-    return pct
 
 
 def _fit_row(rep: Report, ident, cfg, figs: str, table: str) -> dict:
@@ -379,7 +239,7 @@ def _damping_step(
     cl, _ = _sweep(
         run, drive, "pvpf", rep.settings, f"{drive}: closed-loop swept sine (Figs. {sweep_figs})"
     )
-    dmp = _damping_figure(
+    dmp = damping_figure(
         rep.path(png), cfg, ol, cl, f"{drive} drive: damping by PVPF (Figs. {figs})"
     )
     rep.numbers[f"{drive}_damping_db"] = dmp
@@ -425,12 +285,12 @@ def _voltage(rep: Report, run: Runner) -> None:
         )
         runs[key] = (label, res, c, m, s.frequency_hz)
         rep.numbers.setdefault("voltage_scans", {})[key] = {
-            "rms_pct": _rms(m),
+            "rms_pct": rms_pct(m),
             "h21_db": m["harmonics_db"]["h21"],
             "h23_db": m["harmonics_db"]["h23"],
         }
-    dy_pct = _open_loop_figure(rep.path(f[1]), runs["ol"])
-    _tracking_figure(
+    dy_pct = open_loop_figure(rep.path(f[1]), runs["ol"])
+    tracking_figure(
         rep.path(f[2]),
         [runs["ol_ff"], runs["ol_ff_p"]],
         "open-loop feed-forward (7): nominal and with the added mass (Figs. 8-9)",
@@ -454,7 +314,7 @@ def _voltage(rep: Report, run: Runner) -> None:
         f"RMS {v['ol_ff']['rms_pct']:.3f} % nominal, {v['ol_ff_p']['rms_pct']:.2f} % "
         f"with the resonance x {PERTURB}",
     )
-    rep.numbers["voltage_controller"] = _controller_bode(
+    rep.numbers["voltage_controller"] = controller_bode(
         rep.path(f[3]), cfg, "voltage drive: PVPF controller (Fig. 11)"
     )
     k = rep.numbers["voltage_controller"]
@@ -476,7 +336,7 @@ def _voltage(rep: Report, run: Runner) -> None:
         "about 30 dB damping of the resonance, model and experiment, in G_vv and G_dv",
         ("G_vv", "G_dv"),
     )
-    _tracking_figure(
+    tracking_figure(
         rep.path(f[5]),
         [runs["cl"], runs["cl_ff"], runs["cl_ff_p"]],
         "closed loop: PVPF, with the shaping (54), and with the added mass (Figs. 14, 16-17)",
@@ -549,7 +409,7 @@ def _charge(rep: Report, run: Runner) -> None:
     s = rep.settings
     f = FIGURES["charge"]
     ol, cfg = _identify_open_loop(rep, run, "charge", "22-23", "Table II", f[0])
-    rep.numbers["charge_controller"] = _controller_bode(
+    rep.numbers["charge_controller"] = controller_bode(
         rep.path(f[1]), cfg, "charge drive: PVPF controller (Fig. 24)"
     )
     _damping_step(
@@ -583,10 +443,10 @@ def _charge(rep: Report, run: Runner) -> None:
         res, m, c = run("charge", spec, f"charge: {label}")
         panels.append((label, res, c, m, s.frequency_hz))
         rep.numbers.setdefault("charge_scans", {})[key] = {
-            "rms_pct": _rms(m),
+            "rms_pct": rms_pct(m),
             "hysteresis_width_pct": m["hysteresis_width_pct"],
         }
-    _tracking_figure(rep.path(f[3]), panels, "charge drive, closed loop with the shaping (Fig. 28)")
+    tracking_figure(rep.path(f[3]), panels, "charge drive, closed loop with the shaping (Fig. 28)")
     c = rep.numbers["charge_scans"]
     rep.claim(
         "28",
@@ -631,7 +491,7 @@ def _tracking_sweep(rep: Report, run: Runner) -> None:
     machine's cores, or the rows of ``settings.sweep_results``): its two figures and the laws side
     by side."""
     from piezo_scanner.app import sweep_report
-    from piezo_scanner.app.sweep_cli import Progress, cores, one_blas_thread, process_pool
+    from piezo_scanner.app.cli.sweep import Progress, cores, one_blas_thread, process_pool
     from piezo_scanner.core.config import load_params
     from piezo_scanner.loop import sweep
 
@@ -649,7 +509,7 @@ def _tracking_sweep(rep: Report, run: Runner) -> None:
     table = sweep.laws_table(rows, cfg)
     at = table[0]["at_line_rate_hz"]
     f = FIGURES["sweep"]
-    note = "; ".join(_marks)
+    note = "; ".join(MARKS)
     sweep_report.plot_error_vs_line_rate(rep.path(f[0]), rows, note=note)
     sweep_report.plot_error_vs_shift(rep.path(f[1]), rows, at, note=note)
     rep.numbers["sweep"] = {"cells": len(rows), "laws": table}
@@ -746,7 +606,7 @@ def make_report(
     rep = Report(out_dir, settings)
     rep.numbers["settings"] = {"short": settings.short, "offline": settings.offline}
     run = Runner(rep, {"voltage": voltage, "charge": charge}, progress)
-    _marks[:] = [SHORT_NOTE] if settings.short else []
+    MARKS[:] = [SHORT_NOTE] if settings.short else []
     try:
         for step in (_voltage, _hysteresis, _charge, _images, _tracking_sweep):
             step(rep, run)
@@ -755,7 +615,7 @@ def make_report(
         rep.interrupted = True
         raise
     finally:
-        _marks.clear()
+        MARKS.clear()
         with open(rep.path("report.json"), "w", encoding="utf-8") as fh:
             json.dump(rep.numbers, fh, indent=1, default=float)
         write_markdown(rep)

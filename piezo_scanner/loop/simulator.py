@@ -47,7 +47,8 @@ class ClosedLoop:
         shift_rad_s: float = 2000.0,
         law_params: dict | None = None,
     ):
-        from piezo_scanner.loop.lockstep import ControllerSide, PlantSide, limits_for
+        from piezo_scanner.loop.limits import limits_for
+        from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 
         self.cfg = cfg
         self.instrument = Instrument(cfg)

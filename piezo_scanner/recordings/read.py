@@ -150,7 +150,7 @@ def load(path: str, recover: bool | None = None) -> Recording:
     samples) are counted in ``foreign`` and never kept. Of the loop senders' copies of a sample
     (retransmissions, a restarted node's first message from behind), the first valid one in the file
     is kept, as the loop used it; copies with a non-finite value, or outside the physical limits of
-    the recorded config (``lockstep.limits_for``, as the loop checks them; when the file records a
+    the recorded config (``limits.limits_for``, as the loop checks them; when the file records a
     config), are counted in ``rejected`` and never kept.
 
     A message that cannot be read is skipped and counted in ``malformed`` by topic: a
@@ -547,9 +547,9 @@ def _learnt(rec) -> dict:
 
 
 def recorded_limits(meta: dict, path: str):
-    """The physical limits (lockstep.limits_for) of the config the file records, as the loop checked
+    """The physical limits (limits.limits_for) of the config the file records, as the loop checked
     them; None when it records none (a recovered file, an old one)."""
-    from piezo_scanner.loop.lockstep import limits_for
+    from piezo_scanner.loop.limits import limits_for
 
     probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
     try:

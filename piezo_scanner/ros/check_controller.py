@@ -20,7 +20,7 @@ import time
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.loop.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-from piezo_scanner.loop.lockstep import limits_for
+from piezo_scanner.loop.limits import limits_for
 from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.loop import wire
@@ -43,14 +43,10 @@ def check_controller(
 
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
 
-    from piezo_scanner.ros.ros_io import (
-        LEAN_PUB,
-        LEAN_SUB,
-        REFERENCE_QOS,
-        SAMPLE_QOS,
-        RawLoop,
-        init_context,
-    )
+    from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
+    from piezo_scanner.ros.spin import RawLoop
     from piezo_scanner.ros.run_graph import namespace_args
 
     cfg = InstrumentConfig.load(config)

@@ -2,7 +2,7 @@
 stop signals to their default action before it imports its node's module, which takes a second or
 more (rclpy, numpy, scipy). A Ctrl-C or a launch's shutdown while a node is still starting then ends
 it at once, as the kernel does, instead of a KeyboardInterrupt traceback from inside an import;
-once the module is in, ``spin.node_main`` takes the signals over (StartupGuard, then StopFlag).
+once the module is in, ``lifecycle.node_main`` takes the signals over (StartupGuard, then StopFlag).
 This module imports nothing of the package at its top.
 """
 

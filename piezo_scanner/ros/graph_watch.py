@@ -66,7 +66,7 @@ class GraphWatch:
 
     def drain(self) -> int:
         """Handle every parameter event queued; how many there were."""
-        from piezo_scanner.ros.ros_io import take_all
+        from piezo_scanner.ros.spin import take_all
 
         return take_all(self.sub, self._on_bytes)
 

@@ -34,7 +34,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 RCLError = _rclpy.RCLError  # a write Fast DDS refused
 MIRROR_NODE = "watch_mirror"  # the node of the watch mirror's process (watch_mirror.py)
 # publishers and subscriptions without QoS event callbacks (a default one adds ~12 waitables to
-# every wait); ros_io takes them from here, so that this module imports nothing of the package
+# every wait); qos takes them from here, so that this module imports nothing of the package
 LEAN_PUB = dict(event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
 LEAN_SUB = dict(event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
 
@@ -71,8 +71,8 @@ class IntraProcess:
 
     def subscribe(self, sub) -> deque:
         """Deliver the topic of ``sub`` (an rclpy subscription of this process) to it directly from
-        now on: its queue, also kept as ``sub.intra_queue`` (read by ``ros_io.RawLoop`` and
-        ``ros_io.take_all``, which pass what DDS hands it through :meth:`from_outside`)."""
+        now on: its queue, also kept as ``sub.intra_queue`` (read by ``spin.RawLoop`` and
+        ``spin.take_all``, which pass what DDS hands it through :meth:`from_outside`)."""
         q = getattr(sub, "intra_queue", None)
         if q is None:
             q = deque()

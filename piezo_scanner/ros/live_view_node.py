@@ -53,11 +53,14 @@ from piezo_scanner.loop import wire
 from piezo_scanner.recordings.ros2_profile import schema_text
 from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
 from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
-from piezo_scanner.ros.ros_io import LEAN_SUB, SAMPLE_TOPICS, declare_all
-from piezo_scanner.ros.spin import BatchedListener, run_node
+from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.qos import SAMPLE_TOPICS
+from piezo_scanner.ros.lifecycle import run_node
+from piezo_scanner.ros.spin import BatchedListener
 
 LAYOUT_FILE = os.path.join(PACKAGE_CONFIG_DIR, "foxglove_layout.json")
-# SAMPLE_TOPICS (ros_io): decimated to rate_hz
+# SAMPLE_TOPICS (qos): decimated to rate_hz
 WHOLE_TOPICS = ("reference", "status")  # every message
 RAW_TOPICS = SAMPLE_TOPICS + WHOLE_TOPICS
 # per-sample subscriptions: best effort, a queue that holds many batches (0.25 s at 20 kHz)
@@ -324,7 +327,7 @@ class LiveView(BatchedListener, Node):
 
         from piezo_scanner_msgs.msg import ScannerStatus
 
-        from piezo_scanner.ros.ros_io import PLANT_NODE
+        from piezo_scanner.ros.loop_node import PLANT_NODE
 
         try:
             m = deserialize_message(data, ScannerStatus)
@@ -392,7 +395,7 @@ class LiveView(BatchedListener, Node):
         """Serve what is still queued, stop the server; the messages served per topic."""
         server, self.server = getattr(self, "server", None), None
         if server is not None:
-            from piezo_scanner.ros.ros_io import take_all
+            from piezo_scanner.ros.spin import take_all
 
             for sub, handler in self.subs:
                 take_all(sub, handler)

@@ -288,8 +288,8 @@ LOOP_NODE_CPU = (
 # The one table of the loop's nodes: the parameters each declares ("declares"; a name ending with a
 # dot is a prefix) and those of them `piezo-scanner run` passes to it ("overrides",
 # run_graph.overrides). The law.* parameters are the law's own: a node declares them once it knows
-# the law (ros_io.declare_law). The scan's length is the generator's alone (scan.duration_s): its
-# last reference block ends the scan for the plant and the controller.
+# the law (node_params.declare_law). The scan's length is the generator's alone
+# (scan.duration_s): its last reference block ends the scan for the plant and the controller.
 NODES = {
     "plant_emulator": {
         "declares": PHYSICS

@@ -10,8 +10,8 @@ packed into chunks by :class:`piezo_scanner.recordings.mcap_writer.McapWriter`. 
 messages per topic and checks the sample index of ``drive`` and ``measurement`` for gaps; the counts
 and gaps go into the file's metadata (``piezo_scanner.recordings.write``) and are printed at the
 end. SIGINT, SIGTERM or SIGHUP finish the file (summary, indexes), and so does the death of the `run
---processes` that started it (the kernel sends it a SIGTERM: spin.die_with_parent). After a SIGKILL
-the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path,
+--processes` that started it (the kernel sends it a SIGTERM: lifecycle.die_with_parent). After a
+SIGKILL the file reads up to its last complete chunk: ``piezo_scanner.recordings.read.load(path,
 recover=True)``. It never overwrites a file unless ``force`` is set. Its topics are relative
 (``clock`` too): in the namespace of a graph (``-r __ns:=/NS``, as `run --namespace` starts it) it
 records that graph. With ``max_bag_duration_s`` (simulated time) or ``max_bag_size_mb`` the
@@ -38,21 +38,22 @@ from piezo_scanner import __version__
 from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
 from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
-from piezo_scanner.ros.spin import BatchedListener, run_node
+from piezo_scanner.ros.lifecycle import run_node
+from piezo_scanner.ros.spin import BatchedListener
 from piezo_scanner.recordings.bagset import LIMITS, SplitWriter, check_limit, open_writer
 from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.loop.reference_wire import unpack_reference_block
-from piezo_scanner.ros.ros_io import (
+from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.qos import (
     CLOCK_QOS,
-    LEAN_SUB,
     REFERENCE_QOS,
     SAMPLE_QOS,
     SAMPLE_TOPICS,
     STATUS_QOS,
     ZERO_DRIVE_QOS,
-    declare_all,
-    take_all,
 )
+from piezo_scanner.ros.spin import take_all
 
 # topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all
 # relative, so they follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the

@@ -17,12 +17,13 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
-from piezo_scanner.ros.spin import run_node
+from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_reader import CutShort, channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
 from piezo_scanner.ros.diagnostics import Diagnostics
-from piezo_scanner.ros.ros_io import CLOCK_QOS, SAMPLE_QOS, RCLError, declare_all
+from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.qos import CLOCK_QOS, SAMPLE_QOS, RCLError
 
 
 def _msg_class(schema_name: str):
@@ -282,7 +283,7 @@ class Replay(Node):
                 self.done = True
 
     def finish(self, wait_for_acks: bool = True) -> None:
-        from piezo_scanner.ros.ros_io import flush
+        from piezo_scanner.ros.loop_node import flush
 
         if wait_for_acks:
             flush(*self.pubs.values())

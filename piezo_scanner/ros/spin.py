@@ -1,22 +1,18 @@
-"""Spinning nodes of the graph: the raw wait-set loop for the per-sample topics, an executor for the
-rest.
-
-Every node of piezo_scanner offers ``fast_subs()`` (subscriptions handled from raw bytes) and
-``poll(now)`` (timeouts, retransmission, status). :func:`spin_nodes` runs any set of them in one
-thread: one node per process (``ros2 run``), or all composed in one (``piezo-scanner run``).
+"""The spin loop of the nodes: the raw wait-set loop over the subscriptions and the intra-process
+queues (:class:`RawLoop`), and the spin of several nodes in one process (:func:`spin_nodes`).
 """
 
 from __future__ import annotations
 
 import os
-import signal
-import sys
 import time
 from typing import Callable
 
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 
-from piezo_scanner.ros.ros_io import SAMPLE_TOPICS, RawLoop, take_all
+from piezo_scanner.ros.qos import SAMPLE_TOPICS
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
 
 # Wall time between executor turns (parameter services, other callbacks). One turn of rclpy's
 # executor over the graph's four nodes costs ~0.2-0.4 ms (it builds a wait set of their two dozen
@@ -128,328 +124,188 @@ def spin_nodes(
         executor.shutdown(timeout_sec=0)
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-# A stop signal repeated within this many seconds of the first is the same stop: a terminal's Ctrl-C
-# under `ros2 launch` reaches a node twice (the terminal's SIGINT to the process group, and the one
-# launch forwards), and a supervisor may send SIGINT then SIGTERM at once.
-SAME_STOP_S = 1.0
-INSIST_EXIT = 130  # a node cut short by an insisting stop signal (as a shell's 128 + SIGINT)
-EXIT_DISK_FULL = 3  # a node whose output filled its disk while it wrote: the file is cut short
-
-
-def stop_is_insisting(times: list[float], same_stop_s: float = SAME_STOP_S) -> bool:
-    """The stop rule, on the arrival times (s) of the SIGINTs so far: the newest one insists
-    (cut the node short) when it is the third, or when it came ``same_stop_s`` or more after the
-    first; the first, and a repeat within ``same_stop_s``, stop it cleanly."""
-    return len(times) >= 3 or (len(times) == 2 and times[1] - times[0] >= same_stop_s)
-
-
-class StopFlag:
-    """SIGINT, SIGTERM and SIGHUP end the run: the flag is set, and the loop ends at its next turn
-    (within its wait timeout); no exception is thrown into whatever code runs at that moment, and
-    the context stays valid until the nodes are finished. Installed after rclpy.init (it replaces
-    rclpy's handler); it also undoes a SIG_IGN inherited from a shell that started the node in the
-    background. SIGHUP (the terminal closed, or a supervisor's hang-up) and the death of a parent
-    ``run --processes`` (:func:`die_with_parent`, delivered as SIGTERM) take the same path as
-    Ctrl-C: a recorder finishes its file.
-
-    A Ctrl-C (SIGINT) repeated within SAME_STOP_S of the first changes nothing
-    (:func:`stop_is_insisting`); a third, or a repeat later than that, insists (SIGTERM and SIGHUP
-    never do: a process that has lost its parent may get more than one, and a supervisor that
-    means it sends SIGKILL): ``on_insist(signum)`` runs, by default a
-    KeyboardInterrupt (the command line's runs catch it); a node process leaves at once with one
-    line and exit INSIST_EXIT (:func:`node_main`)."""
-
-    def __init__(self, context, on_insist=None, clock=time.monotonic):
-        self.context = context
-        self.stopped = False
-        self.signal = None
-        self.times: list[float] = []
-        self.on_insist = on_insist
-        self._clock = clock
-        self._old = {s: signal.signal(s, self._handle) for s in STOP_SIGNALS}
-
-    def _handle(self, signum, frame):
-        if signum != signal.SIGINT:  # SIGTERM, SIGHUP: a supervisor's stop, however often sent
-            if not self.stopped:
-                self.stopped, self.signal = True, signum
-            return
-        self.times.append(self._clock())
-        if self.stopped and stop_is_insisting(self.times):
-            if self.on_insist is not None:
-                self.on_insist(signum)
-                return
-            raise KeyboardInterrupt  # the user insists
-        if not self.stopped:
-            self.stopped = True
-            self.signal = signum
-
-    def restore(self):
-        for s, h in self._old.items():
-            signal.signal(s, h if h is not None else signal.SIG_DFL)
-
-
-def _insist_exit(name: str, what: str):
-    """A node's answer to an insisting stop signal: one line, then exit INSIST_EXIT at once (no
-    traceback, whatever the main thread was doing)."""
-
-    def on_insist(signum) -> None:
-        try:
-            os.write(
-                2,
-                (
-                    f"{name}: stopped at once by a repeated {signal.Signals(signum).name} "
-                    f"(exit {INSIST_EXIT}){what}\n"
-                ).encode(),
-            )
-        finally:
-            os._exit(INSIST_EXIT)
-
-    return on_insist
-
-
 # --- start-up: signals and a time limit before the node exists
 # ------------------------------------------------
-
-STARTUP_TIMEOUT_ENV = (
-    "PIEZO_SCANNER_STARTUP_TIMEOUT_S"  # seconds a node may take to be built (default 30)
-)
-STARTUP_TIMEOUT_S = 30.0
-STALE_SHM_HINT = (
-    "the likely cause is stale Fast DDS shared-memory files left in /dev/shm by a killed process "
-    "(fastrtps_*, sem.fastrtps_*, fast_datasharing*): with no ROS 2 process running, remove them "
-    "(`fastdds shm clean`, or rm -f /dev/shm/fastrtps_* /dev/shm/sem.fastrtps_* "
-    "/dev/shm/fast_datasharing*) and start again"
-)
-
-
-def startup_timeout_s() -> float:
-    """The start-up time limit, s: ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` if it holds a number > 0,
-    else 30."""
-    try:
-        v = float(os.environ.get(STARTUP_TIMEOUT_ENV, STARTUP_TIMEOUT_S))
-    except ValueError:
-        return STARTUP_TIMEOUT_S
-    return v if v > 0 and v == v else STARTUP_TIMEOUT_S
-
-
-class StartupGuard:
-    """From before rclpy.init until the node is built: SIGINT, SIGTERM and SIGHUP end the process at
-    once (the default action, carried out by the kernel: it works while the main thread is stuck in
-    C code, where a Python handler would never run), and a watchdog process ends it after
-    ``timeout_s`` with one line naming the likely cause. The watchdog is forked before rclpy starts
-    any thread; it waits on a pipe, so it goes as soon as the node is built (:meth:`done`) or the
-    process dies. Nothing needs cleaning up before the node exists, so ending the process there
-    loses nothing."""
-
-    def __init__(self, name: str, timeout_s: float):
-        self.name = name
-        for s in STOP_SIGNALS:
-            signal.signal(s, signal.SIG_DFL)
-        self.pid = None
-        self._w = None
-        if not hasattr(os, "fork"):
-            return
-        r, w = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # the watchdog
-            os.close(w)
-            _startup_watchdog(r, os.getppid(), name, timeout_s)
-        os.close(r)
-        self.pid, self._w = pid, w
-
-    def done(self) -> None:
-        """The node is built: the watchdog goes."""
-        if self._w is None:
-            return
-        try:
-            os.write(self._w, b"1")
-        except OSError:
-            pass
-        os.close(self._w)
-        self._w = None
-        try:
-            os.waitpid(self.pid, 0)
-        except ChildProcessError:
-            pass
-
-
-def _startup_watchdog(r: int, parent: int, name: str, timeout_s: float) -> None:
-    """The watchdog process of :class:`StartupGuard`: it never returns."""
-    import select
-
-    try:
-        for s in (
-            signal.SIGINT,
-            signal.SIGHUP,
-        ):  # a Ctrl-C to the group: the node goes, then this (pipe EOF)
-            signal.signal(s, signal.SIG_IGN)
-        ready, _, _ = select.select([r], [], [], timeout_s)
-        if not ready and os.getppid() == parent:
-            os.write(
-                2,
-                (
-                    f"{name}: error: not started after {timeout_s:g} s ({STARTUP_TIMEOUT_ENV}); "
-                    f"{STALE_SHM_HINT}\n"
-                ).encode(),
-            )
-            os.kill(parent, signal.SIGTERM)
-            t0 = time.monotonic()
-            while os.getppid() == parent and time.monotonic() - t0 < 2.0:
-                time.sleep(0.05)
-            if os.getppid() == parent:
-                os.kill(parent, signal.SIGKILL)
-    finally:
-        os._exit(0)
 
 
 # --- a node started by `run --processes` ends with it
 # ---------------------------------------------------------
 
-PARENT_PID_ENV = "PIEZO_SCANNER_PARENT_PID"  # set by run_graph for the processes it starts
-PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+TAKE_CAP = 512  # messages taken from one subscription in one turn of RawLoop
 
 
-def child_env(env: dict | None = None) -> dict:
-    """The environment of a node process started by this one: it names this process, so that the
-    node ends when this process dies (:func:`die_with_parent`)."""
-    return {**(os.environ if env is None else env), PARENT_PID_ENV: str(os.getpid())}
+# messages handled from the intra-process queues between two looks at the wait set
+LOCAL_RUN = 128
 
 
-def die_with_parent() -> None:
-    """In a process started with :func:`child_env`: ask the kernel for a SIGTERM when the parent
-    dies (Linux PR_SET_PDEATHSIG; SIGTERM stops a node as Ctrl-C does, so a recorder finishes its
-    file); if the parent is gone already, leave now. Elsewhere, or without the variable, nothing."""
-    want = os.environ.get(PARENT_PID_ENV, "")
-    if not want.isdigit() or not sys.platform.startswith("linux"):
-        return
-    import ctypes
+class RawLoop:
+    """Wait on a few subscriptions and hand their serialized messages to handlers; nothing else.
 
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != int(want):  # the parent died before the request was made
-        os._exit(0)
-
-
-def node_main(node_cls, argv=None) -> int:
-    """main() of one node in its own process: exit 0 on SIGINT, SIGTERM or SIGHUP, a clear line
-    (exit 2) on bad parameters, a params file that cannot be read or an output that cannot be
-    written.
-
-    Until the node is built, those signals end the process at once and a watchdog ends it after
-    ``PIEZO_SCANNER_STARTUP_TIMEOUT_S`` (30 s) with one line naming the likely cause
-    (:class:`StartupGuard`). The process ends with ``os._exit`` once the node is finished, and a
-    watchdog ends it ``SHUTDOWN_S`` (10 s; the recorder 120 s, to write its summary) after the
-    shutdown began, whatever happens: with a peer vanishing at the same moment, Fast DDS can block
-    in the writer's acknowledgement wait or in teardown, and a node must not hang on Ctrl-C.
+    The handles, their pointers and the bound take functions are looked up once (rclpy's
+    ``Subscription.handle`` and ``.pointer`` cost ~0.2 and ~0.7 us a call, several times a sample);
+    ``subs`` may be replaced or appended to: a change of its length or identity rebuilds them.
     """
-    import threading
 
-    from piezo_scanner.core.errors import PiezoScannerError
-    from piezo_scanner.ros.ros_io import init_context
+    def __init__(
+        self,
+        context,
+        subscriptions: list[tuple[object, Callable[[bytes], None]]],
+        chain: bool = False,
+        spin_s: float = 0.0,
+    ):
+        self.context = context
+        self.subs = subscriptions
+        # spin_s: before each wait, try the subscriptions' takes for up to this long (yielding the
+        # CPU between tries) and return as soon as one gives a message. A process of its own
+        # blocked in the wait set is woken through the kernel and, on a VM whose idle vCPUs halt,
+        # the hypervisor: ~100 us a hop between processes. A wait that spins keeps its vCPU
+        # awake while the peer answers, for as long as the loop runs; once the graph is idle for
+        # spin_s, it blocks as before (docs/benchmarks.md: spin_wait_us).
+        self.spin_s = spin_s
+        # chain: after a turn that took messages, try every subscription again before the next
+        # wait, for as long as that finds more. Nodes composed in one process publish to each
+        # other's queues synchronously (Fast DDS's intra-process delivery), so the answer to a
+        # message is there at once: a take that misses costs ~1 us, a turn of the wait set several.
+        self.chain = chain
+        self.wait_set = None
+        self._n = -1
+        self._key = None
+        self._entries: list = []
 
-    argv = sys.argv if argv is None else argv
-    if _asks_for_help(argv):
-        print(node_usage(node_cls))
-        return 0
-    die_with_parent()
-    guard = StartupGuard(node_cls.NODE_NAME, startup_timeout_s())
-    ctx = stop = node = None
-    code = 0
-    try:
-        ctx = init_context(argv)
-        node = node_cls(context=ctx, cli_args=None)
-        # SIGINT, SIGTERM and SIGHUP end the node cleanly from here on
-        stop = StopFlag(ctx, on_insist=_insist_exit(node_cls.NODE_NAME, _cut_short_text(node)))
-        guard.done()
-        spin_nodes(
-            [node],
-            ctx,
-            should_stop=lambda: stop.stopped or getattr(node, "done", False),
-            batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0),
+    def _rebuild(self) -> None:
+        self._n = len(self.subs)
+        self._key = id(self.subs)
+        self.wait_set = (
+            _rclpy.WaitSet(self._n, 0, 0, 0, 0, 0, self.context.handle) if self._n else None
         )
-    except PiezoScannerError as exc:
-        print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
-        code = 2
-    except OSError as exc:  # an output that cannot be written (read-only directory, full disk)
-        from piezo_scanner.core.errors import is_disk_full, os_error_text
+        self._entries = [
+            (
+                sub.handle,
+                sub.handle.pointer,
+                sub.handle.take_message,
+                sub.msg_type,
+                dds_side(sub, h),
+            )
+            for sub, h in self.subs
+        ]
+        # the queues of intra-process delivery (intra_process.IntraProcess), drained before a wait
+        self._queues = [
+            (sub.intra_queue, handler)
+            for sub, handler in self.subs
+            if getattr(sub, "intra_queue", None) is not None
+        ]
+        self._local_run = 0
 
-        out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
-        print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc, out)}", file=sys.stderr)
-        # a disk that filled up while the node wrote: its file is cut short, readable up to its
-        # last complete chunk (EXIT_DISK_FULL); any other: a refusal (2)
-        code = EXIT_DISK_FULL if is_disk_full(exc) and node is not None else 2
-        if code == EXIT_DISK_FULL and getattr(node, "writer", None) is not None:
-            node.writer.abandon()  # no summary to write on a full disk: the file as it is
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        guard.done()
-        stopped = stop is not None and stop.stopped
-        watchdog = threading.Timer(getattr(node_cls, "SHUTDOWN_S", 10.0), _hard_exit, args=(code,))
-        watchdog.daemon = True
-        watchdog.start()
-        if node is not None:
-            if stopped:
-                node.get_logger().info("stopping on signal: last messages, then exit")
-            try:
-                node.finish(wait_for_acks=not stopped)
-            except (Exception, KeyboardInterrupt):  # noqa: BLE001 - a second Ctrl-C while finishing
-                pass
-            try:
-                node.destroy_node()
-            except Exception:  # noqa: BLE001
-                pass
-        if ctx is not None:
-            ctx.try_shutdown()
-        # done: a signal that arrives while the process exits changes nothing
-        for s in STOP_SIGNALS:
-            signal.signal(s, signal.SIG_IGN)
-    return code
+    def _drain_queues(self) -> int:
+        """Hand what the intra-process queues hold to their handlers, for as long as that adds
+        more (an answer lands in the peer's queue at once), up to TAKE_CAP; how many."""
+        n = 0
+        while n < TAKE_CAP:
+            m = 0
+            for q, handler in self._queues:
+                while q:
+                    handler(q.popleft())
+                    m += 1
+            if not m:
+                break
+            n += m
+        return n
+
+    def spin_once(self, timeout_s: float) -> int:
+        """Wait up to timeout_s for messages; handle all that are there. Returns how many were
+        handled."""
+        if len(self.subs) != self._n or id(self.subs) != self._key:
+            self._rebuild()
+        if self._queues:
+            n = self._drain_queues()
+            if n:
+                self._local_run += n
+                if self._local_run < LOCAL_RUN:
+                    return n
+                timeout_s = 0.0  # now and then a look at DDS (reference blocks, /clock, others)
+            self._local_run = 0
+        ws = self.wait_set
+        if ws is None:
+            time.sleep(timeout_s)
+            return 0
+        if self.spin_s and timeout_s > 0:
+            n = self._spin(min(self.spin_s, timeout_s))
+            if n:
+                return n
+        ws.clear_entities()
+        for e in self._entries:
+            ws.add_subscription(e[0])
+        ws.wait(int(timeout_s * 1e9))
+        ready = ws.get_ready_entities("subscription")
+        if not ready:
+            return 0
+        n = sum(
+            _take(take, msg_type, handler, TAKE_CAP)
+            for _, ptr, take, msg_type, handler in self._entries
+            if ptr in ready
+        )
+        more = n if self.chain else 0
+        while more:
+            more = sum(_take(e[2], e[3], e[4], TAKE_CAP) for e in self._entries)
+            if self._queues:
+                more += self._drain_queues()
+            n += more
+            if n > 256:  # back to the caller now and then (stop flag, poll, services)
+                break
+        return n
+
+    def _spin(self, spin_s: float) -> int:
+        """Take from every subscription until one gives messages (how many) or ``spin_s`` has
+        passed (0), the CPU yielded between tries."""
+        entries = self._entries
+        clock, yield_cpu = time.perf_counter, os.sched_yield
+        end = clock() + spin_s
+        while True:
+            n = 0
+            for e in entries:
+                n += _take(e[2], e[3], e[4], TAKE_CAP)
+            if n or clock() > end:
+                return n
+            yield_cpu()
 
 
-def _asks_for_help(argv) -> bool:
-    """``-h`` or ``--help`` before any ``--ros-args`` (after it, the words are rcl's)."""
-    args = list(argv[1:])
-    if "--ros-args" in args:
-        args = args[: args.index("--ros-args")]
-    return "-h" in args or "--help" in args
+def _take(take, msg_type, handler: Callable[[bytes], None], limit: int | None) -> int:
+    """Take raw messages with the bound ``take`` (a subscription handle's take_message) and hand
+    them to ``handler`` until none is left, or ``limit`` of them (RawLoop's TAKE_CAP: a queue that
+    fills as fast as it is taken, a listener's of a busy graph, must not starve the other
+    subscriptions, its status among them; what is left keeps the subscription ready for the next
+    wait). How many there were."""
+    n = 0
+    while limit is None or n < limit:
+        got = take(msg_type, True)
+        if got is None:
+            break
+        handler(got[0])
+        n += 1
+    return n
 
 
-def node_usage(node_cls) -> str:
-    """What ``EXE --help`` prints: the node's module docstring and how to give it parameters."""
-    doc = (sys.modules[node_cls.__module__].__doc__ or "").strip()
-    name = node_cls.NODE_NAME
-    return (
-        f"usage: {name} [--ros-args [--params-file FILE] [-p NAME:=VALUE ...] [-r __ns:=/NS]]\n"
-        f"   or: ros2 run piezo_scanner {name} --ros-args ...\n\n{doc}\n\n"
-        f"Its parameters, with descriptions and ranges: `ros2 param describe /{name} NAME` while "
-        "it runs; docs/parameters.md. A bad value is refused in one line naming it."
-    )
+def dds_side(sub, handler: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    """The handler of what DDS hands ``sub``: ``handler`` itself, or for a subscription with
+    intra-process delivery, ``handler`` for messages from outside the process only."""
+    intra = getattr(sub, "intra_process", None)
+    return handler if intra is None else intra.from_outside(handler)
 
 
-def _cut_short_text(node) -> str:
-    """What an insisting stop leaves of a node's output (the recorder's file), for its line."""
-    out = (getattr(node, "params", None) or {}).get("output", "")
-    if not out:
-        return ""
-    return f"; {out} was not finished: it reads up to its last complete chunk (recover=True)"
-
-
-def _hard_exit(code: int) -> None:
-    import os
-
-    try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-    finally:
-        os._exit(code)
-
-
-def run_node(node_cls, argv=None) -> None:
-    """The console-script entry of a node: run it, then leave at once (no interpreter teardown to
-    hang in)."""
-    _hard_exit(node_main(node_cls, argv))
+def take_all(sub, handler: Callable[[bytes], None]) -> int:
+    """Hand every message queued on the raw subscription ``sub`` (its intra-process queue first,
+    if it has one) to ``handler``; how many there were."""
+    n = 0
+    q = getattr(sub, "intra_queue", None)
+    if q:
+        n = len(q)
+        many = getattr(handler, "many", None)
+        if many is not None:  # the handler takes the batch at once
+            batch = list(q)
+            q.clear()
+            many(batch)
+        else:
+            for _ in range(n):
+                handler(q.popleft())
+    return n + _take(sub.handle.take_message, sub.msg_type, dds_side(sub, handler), None)

@@ -101,7 +101,7 @@ class Mirror:
             return
         self.local = dict(local or {})
 
-        from piezo_scanner.ros.spin import child_env
+        from piezo_scanner.ros.lifecycle import child_env
 
         try:
             self.proc = subprocess.Popen(
@@ -157,7 +157,7 @@ class Mirror:
 def main(argv=None) -> int:
     """The mirror process: publish every message of the frames read from stdin."""
     argv = sys.argv if argv is None else argv
-    from piezo_scanner.ros.spin import die_with_parent
+    from piezo_scanner.ros.lifecycle import die_with_parent
 
     die_with_parent()
     # "TOPIC=N,...": each topic with the number of the loop process's own subscriptions of it
@@ -165,7 +165,8 @@ def main(argv=None) -> int:
     pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
     topics, local = [t for t, _ in pairs], [int(n) for _, n in pairs]
     from piezo_scanner.ros.intra_process import WATCHER_QOS
-    from piezo_scanner.ros.ros_io import LEAN_PUB, init_context
+    from piezo_scanner.ros.intra_process import LEAN_PUB
+    from piezo_scanner.ros.lifecycle import init_context
     import piezo_scanner_msgs.msg as msgs
     import rclpy
 
