@@ -61,24 +61,17 @@ def plot_error_vs_line_rate(
     """e_max and e_rms (% of range) against the line rate (Hz), log-log, per law (colour) and
     feed-forward (line style), at the mass ``perturb``; the threshold dotted; ``note`` in red at
     the bottom."""
-    laws = list(dict.fromkeys(r["law"] for r in rows))
-    ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
-    fig, ax = _panels(f"tracking error against line rate, resonance x{perturb:g}")
-    for i, law in enumerate(laws):
-        for ff in ffs:
-            f, emax, erms = _series(rows, law, ff, "line_rate_hz", perturb=perturb)
-            if not f:
-                continue
-            kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
-            ax[0].loglog(f, emax, label=f"{_law_name(law)}, ff {feedforward_run(law, ff)}", **kw)
-            ax[1].loglog(f, erms, **kw)
-    for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
-        a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
-        a.set_xlabel("line rate (Hz)")
-        a.set_ylabel(LABELS[metric])
-        a.grid(True, which="both", alpha=0.3)
-    _legend(ax)
-    return _save(fig, path, dpi, note)
+    return _error_figure(
+        path,
+        rows,
+        f"tracking error against line rate, resonance x{perturb:g}",
+        ("line_rate_hz", {"perturb": perturb}),
+        "line rate (Hz)",
+        True,
+        threshold_pct,
+        dpi,
+        note,
+    )
 
 
 def plot_error_vs_shift(
@@ -91,20 +84,40 @@ def plot_error_vs_shift(
 ) -> str:
     """e_max and e_rms (% of range) against the resonance shift (% of the resonance frequency:
     the added mass) at ``line_rate_hz``, per law and feed-forward."""
+    return _error_figure(
+        path,
+        rows,
+        f"tracking error against resonance shift (added mass), {line_rate_hz:g} Hz",
+        ("shift_pct", {"line_rate_hz": line_rate_hz}),
+        "resonance shift (% lower: 5 = the paper's x0.95)",
+        False,
+        threshold_pct,
+        dpi,
+        note,
+    )
+
+
+def _error_figure(path, rows, title, along, xlabel, log_x, threshold_pct, dpi, note) -> str:
+    """e_max and e_rms (% of range) against ``along`` = (field, the other axis's value), per law
+    (colour) and feed-forward (line style); the threshold dotted; ``note`` in red at the bottom."""
     laws = list(dict.fromkeys(r["law"] for r in rows))
     ffs = list(dict.fromkeys(r["feedforward"] for r in rows))
-    fig, ax = _panels(f"tracking error against resonance shift (added mass), {line_rate_hz:g} Hz")
+    field, at = along
+    fig, ax = _panels(title)
     for i, law in enumerate(laws):
         for ff in ffs:
-            s, emax, erms = _series(rows, law, ff, "shift_pct", line_rate_hz=line_rate_hz)
-            if not s:
+            x, emax, erms = _series(rows, law, ff, field, **at)
+            if not x:
                 continue
             kw = dict(color=f"C{i}", ls=STYLES.get(ff, "-."), marker=".", lw=1.2)
-            ax[0].semilogy(s, emax, label=f"{_law_name(law)}, ff {feedforward_run(law, ff)}", **kw)
-            ax[1].semilogy(s, erms, **kw)
+            plot0, plot1 = (
+                (ax[0].loglog, ax[1].loglog) if log_x else (ax[0].semilogy, ax[1].semilogy)
+            )
+            plot0(x, emax, label=f"{_law_name(law)}, ff {feedforward_run(law, ff)}", **kw)
+            plot1(x, erms, **kw)
     for a, metric in zip(ax[:2], ("e_max_pct", "e_rms_pct")):
         a.axhline(threshold_pct, color="k", lw=0.8, ls=":")
-        a.set_xlabel("resonance shift (% lower: 5 = the paper's x0.95)")
+        a.set_xlabel(xlabel)
         a.set_ylabel(LABELS[metric])
         a.grid(True, which="both", alpha=0.3)
     _legend(ax)

@@ -401,30 +401,27 @@ def run_sweep(
     total, n = len(cells), len(done)
     if progress:
         progress(n, total, None)
+
+    def finished(c: Cell, row: dict) -> None:
+        nonlocal n
+        done[c.key] = row
+        n += 1
+        if results:
+            results.add(row)
+        if progress:
+            progress(n, total, row)
+
     try:
         if executor is None:
             for c in todo:
-                row = run_cell(grid, c, config_name)
-                done[c.key] = row
-                n += 1
-                if results:
-                    results.add(row)
-                if progress:
-                    progress(n, total, row)
+                finished(c, run_cell(grid, c, config_name))
         else:
             pending = {executor.submit(run_cell, grid, c, config_name): c for c in todo}
             try:
                 while pending:
-                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        c = pending.pop(fut)
-                        row = fut.result()
-                        done[c.key] = row
-                        n += 1
-                        if results:
-                            results.add(row)
-                        if progress:
-                            progress(n, total, row)
+                    ready, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in ready:
+                        finished(pending.pop(fut), fut.result())
             finally:
                 for fut in pending:
                     fut.cancel()
