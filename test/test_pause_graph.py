@@ -83,7 +83,10 @@ class Operator:
 
     def pause_hold_resume(self, at_sample: int, hold_s: float) -> dict:
         """Pause once the clock passes ``at_sample``, check every loop node says paused without
-        a fault, hold ``hold_s``, check again, resume; what it saw."""
+        a fault, hold ``hold_s``, check again, resume; what it saw. The services are found before
+        the loop gets there, so that the call goes out as soon as the clock passes it."""
+        for client in (self.pause, self.resume):
+            assert client.wait_for_service(timeout_sec=30), client.srv_name
         self.wait(lambda: self.clock >= at_sample, f"/clock at sample {at_sample}")
         got = self.call(self.pause, Trigger.Request())
         assert got.success, got.message
@@ -130,9 +133,10 @@ def check_bit_for_bit(run, off):
 
 
 def test_a_5_s_pause_of_the_composed_run_leaves_its_samples_bit_for_bit(voltage):
-    spec = ScanSpec(duration_s=1.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    # 2 s simulated: about a second of wall time composed, time enough for the call to arrive
+    spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     n = int(spec.duration_s * voltage.rate_hz)
-    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 3, 5.0))
+    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 4, 5.0))
     run = run_composed("config/voltage.yaml", spec, progress=False)
     op["thread"].join(30)
     if "error" in op:
@@ -306,8 +310,9 @@ def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
     out = str(tmp_path / "reset.mcap")
 
     def reset_once(o):
-        o.wait(lambda: o.clock >= n // 4, f"/clock at sample {n // 4}")
         client = o.node.create_client(Trigger, "/plant_emulator/reset")
+        assert client.wait_for_service(timeout_sec=30)  # found before the loop gets there
+        o.wait(lambda: o.clock >= n // 4, f"/clock at sample {n // 4}")
         return o.call(client, Trigger.Request())
 
     op = operate_in_thread(reset_once)
