@@ -216,7 +216,7 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs(graph)
             for fd in os.listdir(fds)
         )
 
-    n = 40000
+    n = 400000  # 20 s simulated: the loop still runs when the request is looked at (close ends it)
     g = graph(n)
     assert (
         not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active
@@ -225,10 +225,10 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs(graph)
     try:
         wait_for(lambda: len(g.samples) > 2000, what="2000 samples")
         wait_for(
-            lambda: g.plant.cpu_latency.active and g.ctrl.cpu_latency.active,
+            lambda: g.plant.cpu_latency.active and g.ctrl.cpu_latency.active and held_here(),
             what="the request held",
         )
-        assert in_force() == 0 and held_here()
+        assert in_force() == 0 and len(g.samples) < n
         assert g.plant.cpu_latency.latency_us == 0  # the default
     finally:
         g.close()

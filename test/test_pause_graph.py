@@ -40,8 +40,9 @@ class Operator:
     """A ROS user beside the graph, on a context of its own: the plant's services, the nodes'
     newest status, the plant's newest /clock (as a sample index)."""
 
-    def __init__(self, ros, rate_hz: float = 20000.0):
-        self.node = ros.node("operator")
+    def __init__(self, ros, rate_hz: float = 20000.0, namespace: str = ""):
+        self.ns = namespace  # the graph's namespace ("" the root one), e.g. "/p1"
+        self.node = ros.node("operator", **({"namespace": namespace} if namespace else {}))
         self.ex = ros.executor(self.node)
         self.status: dict[str, ScannerStatus] = {}
         self.clock = -1
@@ -51,9 +52,9 @@ class Operator:
         self.node.create_subscription(
             Clock, "clock", lambda c: setattr(self, "clock", self._sample(c, rate_hz)), 10
         )
-        self.pause = self.node.create_client(Trigger, "/plant_emulator/pause")
-        self.resume = self.node.create_client(Trigger, "/plant_emulator/resume")
-        self.step = self.node.create_client(StepSimulation, "/plant_emulator/step")
+        self.pause = self.node.create_client(Trigger, f"{namespace}/plant_emulator/pause")
+        self.resume = self.node.create_client(Trigger, f"{namespace}/plant_emulator/resume")
+        self.step = self.node.create_client(StepSimulation, f"{namespace}/plant_emulator/step")
 
     @staticmethod
     def _sample(c, rate_hz):
@@ -102,7 +103,7 @@ class Operator:
         return {"paused": got.message, "resumed": back.message, "held_s": time.monotonic() - t0}
 
 
-def operate_in_thread(fn):
+def operate_in_thread(fn, namespace: str = ""):
     """``fn(operator)`` in a thread with an rclpy context of its own (the run's is in the main
     thread); its result or exception in the returned dict."""
     out = {}
@@ -110,7 +111,7 @@ def operate_in_thread(fn):
     def body():
         ros = InProcess()
         try:
-            out["result"] = fn(Operator(ros))
+            out["result"] = fn(Operator(ros, namespace=namespace))
         except BaseException as exc:  # noqa: BLE001 - handed to the test
             out["error"] = exc
         finally:
@@ -136,8 +137,8 @@ def test_a_5_s_pause_of_the_composed_run_leaves_its_samples_bit_for_bit(voltage)
     # 2 s simulated: about a second of wall time composed, time enough for the call to arrive
     spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     n = int(spec.duration_s * voltage.rate_hz)
-    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 4, 5.0))
-    run = run_composed("config/voltage.yaml", spec, progress=False)
+    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 4, 5.0), "/pause_c")
+    run = run_composed("config/voltage.yaml", spec, progress=False, namespace="pause_c")
     op["thread"].join(30)
     if "error" in op:
         raise op["error"]
@@ -162,8 +163,10 @@ def test_a_pause_of_run_processes_leaves_its_samples_bit_for_bit(voltage):
     controller's and the generator's processes."""
     spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     n = int(spec.duration_s * voltage.rate_hz)
-    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 3, 2.0))
-    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=60)
+    op = operate_in_thread(lambda o: o.pause_hold_resume(n // 3, 2.0), "/pause_p")
+    run = run_processes(
+        "config/voltage.yaml", spec, progress=False, timeout_s=60, namespace="pause_p"
+    )
     op["thread"].join(30)
     if "error" in op:
         raise op["error"]
@@ -310,13 +313,13 @@ def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
     out = str(tmp_path / "reset.mcap")
 
     def reset_once(o):
-        client = o.node.create_client(Trigger, "/plant_emulator/reset")
+        client = o.node.create_client(Trigger, f"{o.ns}/plant_emulator/reset")
         assert client.wait_for_service(timeout_sec=30)  # found before the loop gets there
         o.wait(lambda: o.clock >= n // 4, f"/clock at sample {n // 4}")
         return o.call(client, Trigger.Request())
 
-    op = operate_in_thread(reset_once)
-    run = run_composed("config/voltage.yaml", spec, progress=False, record=out)
+    op = operate_in_thread(reset_once, "/reset_c")
+    run = run_composed("config/voltage.yaml", spec, progress=False, record=out, namespace="reset_c")
     op["thread"].join(30)
     if "error" in op:
         raise op["error"]
@@ -340,10 +343,14 @@ def test_a_reset_of_run_processes_gives_the_scan_again_from_rest(voltage):
 
     def reset_once(o):
         o.wait(lambda: o.clock >= n // 3, f"/clock at sample {n // 3}")
-        return o.call(o.node.create_client(Trigger, "/plant_emulator/reset"), Trigger.Request())
+        return o.call(
+            o.node.create_client(Trigger, f"{o.ns}/plant_emulator/reset"), Trigger.Request()
+        )
 
-    op = operate_in_thread(reset_once)
-    run = run_processes("config/voltage.yaml", spec, progress=False, timeout_s=60)
+    op = operate_in_thread(reset_once, "/reset_p")
+    run = run_processes(
+        "config/voltage.yaml", spec, progress=False, timeout_s=60, namespace="reset_p"
+    )
     op["thread"].join(30)
     if "error" in op:
         raise op["error"]
