@@ -99,7 +99,7 @@ def test_an_injection_set_while_the_loop_runs_acts_from_a_sample_boundary(ros):
     from test_graph import Graph
 
     voltage = InstrumentConfig.load("voltage")
-    n = 20000
+    n = 100000  # 5 s simulated: the loop still runs through the three parameter calls
     g = Graph(
         ros,
         n,
