@@ -162,7 +162,7 @@ def graph(ros):
 
 
 def test_switching_the_controller_at_run_time_takes_effect_at_a_sample_boundary(graph, voltage):
-    n = 20000  # long enough for three requests to be answered while the loop runs
+    n = 100000  # 5 s simulated: long enough for three requests to be answered while the loop runs
     g = graph(
         n,
         ctrl_params=[

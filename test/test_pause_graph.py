@@ -308,7 +308,7 @@ def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
     from piezo_scanner.core.errors import PiezoScannerError
     from piezo_scanner.recordings.analysis import analyze, analyze_loaded
 
-    spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
+    spec = ScanSpec(duration_s=6.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     n = int(spec.duration_s * voltage.rate_hz)
     out = str(tmp_path / "reset.mcap")
 
