@@ -108,20 +108,19 @@ def _loop_spec(seconds: float):
 
 
 LOOP_ROWS = (
-    # name, what it runs, target samples/s on the project's 2-core machine (docs/benchmarks.md)
-    ("composed, with recorder", "the main job: `run --out`, the recorder composed", 20000),
-    ("composed", "`run`: the three nodes in one process", 26000),
+    # name, what it runs
+    ("composed, with recorder", "the main job: `run --out`, the recorder composed"),
+    ("composed", "`run`: the three nodes in one process"),
     (
         "composed, with recorder, DDS",
         "`run --out --no-intra-process`: every message through Fast DDS",
-        0,
     ),
-    ("composed, DDS", "`run --no-intra-process`", 0),
-    ("processes, with recorder", "`run --processes --out`", 12000),
-    ("processes", "`run --processes`: its collector takes every sample", 8000),
-    ("nodes alone", "one process per node, as ros2 run starts them", 16000),
-    ("nodes alone, idle cores halt", "the same, no CPU wake-up latency request", 5000),
-    ("naive baseline", "benchmarks/naive_graph.py: executor, typed messages, one process", 0),
+    ("composed, DDS", "`run --no-intra-process`"),
+    ("processes, with recorder", "`run --processes --out`"),
+    ("processes", "`run --processes`: its collector takes every sample"),
+    ("nodes alone", "one process per node, as ros2 run starts them"),
+    ("nodes alone, idle cores halt", "the same, no CPU wake-up latency request"),
+    ("naive baseline", "benchmarks/naive_graph.py: executor, typed messages, one process"),
 )
 
 
@@ -182,16 +181,13 @@ def print_loop(r: dict, repeats: int) -> None:
         "feed-forward, the rows' runs interleaved; samples/s of the loop (start-up left out)"
     )
     naive = r.get("naive baseline", {}).get("samples_per_s")
-    for name, what, target in LOOP_ROWS:
+    for name, what in LOOP_ROWS:
         if name not in r:
             continue
         v = r[name]["samples_per_s"]
         runs = ", ".join(f"{x:,.0f}" for x in r[name]["runs"])
         ratio = f"  x{v / naive:4.2f} naive" if naive else ""
-        goal = f"target >= {target:,}; " if target else ""
-        print(
-            f"  {name:29s} {v:9,.0f} samples/s  RTF {v / 20000:5.2f}{ratio}  ({goal}runs: {runs})"
-        )
+        print(f"  {name:29s} {v:9,.0f} samples/s  RTF {v / 20000:5.2f}{ratio}  (runs: {runs})")
         print(f"  {'':29s} {what}")
     if r.get("naive_bit_for_bit"):
         same = "yes" if all(r["naive_bit_for_bit"]) else "NO"
@@ -214,9 +210,8 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
     ov["min_subscribers"] = 1
-    ov["min_clock_subscribers"] = (
-        2  # the generator and this listener: a short loop could end before it hears
-    )
+    # the generator and this listener: a short loop could end before it hears
+    ov["min_clock_subscribers"] = 2
     ov["cpu_wake_latency_us"] = cpu_wake_latency_us
     path = os.path.abspath(cfg_path("config/voltage.yaml"))
     ctx = init_context([])

@@ -112,9 +112,8 @@ def test_never_overwrites_without_force(tmp_path):
     assert r.returncode == 2 and "--force" in r.stderr and path.read_bytes() == b"keep me"
 
 
-CHUNK = (
-    65536  # the recorder's chunk_size: 64 KiB of records, about 720 measurements (91 bytes each)
-)
+# the recorder's chunk_size: 64 KiB of records, about 720 measurements (91 bytes each)
+CHUNK = 65536
 
 
 def _written(path: str) -> int:

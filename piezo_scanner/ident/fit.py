@@ -173,9 +173,8 @@ class AxisFit:
     split: float | None = None
     weight: float | None = None
     extra: dict = field(default_factory=dict)
-    one_mode: AxisFit | None = (
-        None  # modes=2: the one second-order mode fitted on the way (the paper's fit)
-    )
+    # modes=2: the one second-order mode fitted on the way (the paper's fit)
+    one_mode: AxisFit | None = None
 
     def response(self, w: np.ndarray, dt: float) -> np.ndarray:
         """(len(w), 2): the fitted G_vv, G_dv (or G_qq, G_dq) of the sampled instrument."""

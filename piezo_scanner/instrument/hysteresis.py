@@ -143,9 +143,8 @@ class PlayHysteresis(_Stepped):
         """At rest: every play output 0."""
         n = len(self._r)
         self._v = 0.0  # the last input, V
-        self._dir = (
-            1  # +1: the last move was up (attached run p_j = v - r_j); -1: down (p_j = v + r_j)
-        )
+        # +1: the last move was up (attached run p_j = v - r_j); -1: down (p_j = v + r_j)
+        self._dir = 1
         self._m = 0  # operators 0 .. m-1 are attached to the input
         # frozen segments, the one next to the attached run last: (end index, e, s, H of the
         # segments below it); segment k holds p_j = e + s r_j for j from the end of segment k+1 (or

@@ -48,9 +48,8 @@ class InstrumentConfig:
     axis: AxisModel
     rate_hz: float = 20000.0
     coupling: Coupling = field(default_factory=Coupling)
-    perturb: float = (
-        1.0  # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
-    )
+    # added mass (Figs. 9, 17): resonance frequency times this; AxisModel.with_added_mass
+    perturb: float = 1.0
     amp_gain: float = 1.0
     amp_rail_V: float = 200.0
     amp_bandwidth_hz: float = 0.0

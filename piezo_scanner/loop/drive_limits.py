@@ -31,12 +31,10 @@ from dataclasses import replace
 import numpy as np
 
 # run-time bounds of the retransmission timing (docs/parameters.md says why)
-MIN_RETRANSMIT_S = (
-    0.01  # below: a scheduler slice of a busy machine already looks like a lost message
-)
-MIN_TIMEOUT_S = (
-    0.05  # below: a stall of tens of ms (page faults, a shared CPU) drives the tube with zero
-)
+# below: a scheduler slice of a busy machine already looks like a lost message
+MIN_RETRANSMIT_S = 0.01
+# below: a stall of tens of ms (page faults, a shared CPU) drives the tube with zero
+MIN_TIMEOUT_S = 0.05
 TIMEOUT_OVER_RETRANSMIT = 2.0  # a lost message is sent again at least once before the peer gives up
 MAX_TIMEOUT_S = 3600.0
 MAX_RETRANSMIT_S = 60.0

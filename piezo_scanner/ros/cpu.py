@@ -28,14 +28,12 @@ import struct
 from piezo_scanner.core.errors import ConfigError
 
 DEVICE = "/dev/cpu_dma_latency"
-IDLE_RELEASE_S = (
-    1.0  # a loop that has made no progress for this long gives its request up until it moves again
-)
+# a loop that has made no progress for this long gives its request up until it moves again
+IDLE_RELEASE_S = 1.0
 OFF = -1
 MAX_US = 1_000_000
-NO_REQUEST_US = (
-    2_000_000_000  # what the device reads when nobody asks (PM_QOS_CPU_LATENCY_DEFAULT_VALUE)
-)
+# what the device reads when nobody asks (PM_QOS_CPU_LATENCY_DEFAULT_VALUE)
+NO_REQUEST_US = 2_000_000_000
 
 
 def in_force(device: str = DEVICE) -> int | None:

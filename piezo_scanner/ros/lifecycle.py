@@ -105,9 +105,8 @@ def _insist_exit(name: str, what: str):
     return on_insist
 
 
-STARTUP_TIMEOUT_ENV = (
-    "PIEZO_SCANNER_STARTUP_TIMEOUT_S"  # seconds a node may take to be built (default 30)
-)
+# seconds a node may take to be built (default 30)
+STARTUP_TIMEOUT_ENV = "PIEZO_SCANNER_STARTUP_TIMEOUT_S"
 
 
 STARTUP_TIMEOUT_S = 30.0

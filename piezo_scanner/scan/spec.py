@@ -49,12 +49,10 @@ class ScanSpec:
     band_high_hz: float = 5000.0
     excite: str = "x"  # x | y | xy (xy: the multisine only, on alternate lines)
     period_samples: int = 8192  # the excitation's period; FRF lines every rate / period_samples Hz
-    ff_fit_file: str = (
-        ""  # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
-    )
-    harmonics: int = (
-        0  # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
-    )
+    # ff_model 'fitted': JSON of `piezo-scanner identify` (its closed_loop_G_dx)
+    ff_fit_file: str = ""
+    # feed-forward: odd harmonics in the finite sum of eq. (7); 0: all below Nyquist
+    harmonics: int = 0
     # the law's parameters law.NAME, by NAME (those of controller.* are fields: shift_rad_s)
     law_params: dict = field(default_factory=dict)
     # the plant's inject.* values over the config's (instrument/injection.py)
