@@ -191,11 +191,9 @@ class InProcess:
         for t in self.threads:
             if t.is_alive():
                 t.join(10)
-        for n in self.nodes:
-            n.destroy_node()
         for ex in self.executors:
             ex.shutdown()
-        self.ctx.try_shutdown()
+        destroy_bounded(self.nodes, self.ctx)
 
 
 def mcap_contents(src: str):
@@ -353,8 +351,36 @@ class Listener:
         return max(self.meas, default=-1)
 
     def close(self):
-        self.node.destroy_node()
-        self.ctx.try_shutdown()
+        destroy_bounded([self.node], self.ctx)
+
+
+# How long a test's teardown waits for a node's DDS entities to be destroyed.
+TEARDOWN_S = 15.0
+
+
+def destroy_bounded(nodes, ctx, timeout_s: float = TEARDOWN_S) -> bool:
+    """Destroy ``nodes`` and shut ``ctx`` down in a thread of their own, waited on for
+    ``timeout_s``; False (and one line on stderr) if it did not end. Fast DDS can block for ever
+    in a writer's deletion (``ResourceEvent::unregister_timer``) while its event thread removes a
+    remote participant, as after node processes were killed (eProsima/Fast-DDS#6502); a test's
+    teardown must not hang the suite on the middleware."""
+
+    def run():
+        for n in nodes:
+            n.destroy_node()
+        ctx.try_shutdown()
+
+    t = threading.Thread(target=run, daemon=True, name="teardown")
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        print(
+            f"teardown: the DDS entities of {[n.get_name() for n in nodes]} were not destroyed "
+            f"within {timeout_s:.0f} s (Fast DDS blocked); left to the process's exit",
+            file=sys.stderr,
+        )
+        return False
+    return True
 
 
 def stop_all(procs):
@@ -432,8 +458,7 @@ class ParamSetter(Listener):
 
     def close(self):
         self.ex.shutdown()
-        self.client_node.destroy_node()
-        super().close()
+        destroy_bounded([self.client_node, self.node], self.ctx)
 
 
 class Run:

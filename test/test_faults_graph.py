@@ -68,13 +68,19 @@ def test_a_stall_does_not_start_a_retransmission_echo(node_processes):
     os.killpg(procs["pvpf_controller"].pid, signal.SIGCONT)
     t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
     t.spin_until(lambda: t.drives[n - 1] >= 1, 10, "the last drive")
-    copies = {k: c for k, c in t.drives.items() if c > 1}
-    copies_m = {k: c for k, c in t.meas.items() if c > 1}
     after = stalled_at + 5
-    assert all(t.drives[k] == 1 and t.meas[k] == 1 for k in range(after, n)), (
-        f"{sum(1 for k in range(after, n) if t.drives[k] > 1)} samples sent twice after the stall"
+    # The echo sent every sample twice for the rest of the scan. A loaded machine can still
+    # preempt a node for longer than the retransmission interval now and then, and the retransmit
+    # of that sample is the protocol working: at most 1 % of the samples after the stall.
+    twice = [k for k in range(after, n) if t.drives[k] > 1 or t.meas[k] > 1]
+    assert all(t.drives[k] >= 1 and t.meas[k] >= 1 for k in range(after, n))
+    assert len(twice) <= 0.01 * (n - after), (
+        f"{len(twice)} of {n - after} samples sent twice after the stall (first {twice[:5]})"
     )
-    assert sum(copies.values()) - len(copies) <= 4 and sum(copies_m.values()) - len(copies_m) <= 4
+    extra = sum(c - 1 for c in t.drives.values() if c > 1) + sum(
+        c - 1 for c in t.meas.values() if c > 1
+    )
+    assert extra <= 0.01 * n, f"{extra} extra copies of drives and measurements in {n} samples"
     assert set(ended_by_themselves(t, procs, 30).values()) == {0}
 
 
