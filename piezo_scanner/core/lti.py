@@ -59,7 +59,18 @@ class BlockSimulator:
         U = np.zeros((nb * L, self.m))
         U[:N] = u
         U = U.reshape(nb, L * self.m)
-        Z = U @ self.W.T  # (nb, n): the input part of each block's state update
+        # (nb, n): the input part of each block's state update, by products of Z_ROWS blocks (the
+        # last one overlapping the one before), or one product for a shorter run, so that a row's
+        # value does not depend on the run's length (BLAS may sum a small product in another order
+        # than a large one): a run continued by chunks of whole Z_ROWS blocks gets one run's states
+        step = self.Z_ROWS
+        if nb <= step:
+            Z = U @ self.W.T
+        else:
+            Z = np.empty((nb, self.n))
+            for b0 in range(0, nb, step):
+                a = min(b0, nb - step)
+                Z[a : a + step] = U[a : a + step] @ self.W.T
         X = np.empty((nb + 1, self.n))
         X[0] = np.zeros(self.n) if x0 is None else x0
         AL = self.AL
@@ -86,6 +97,10 @@ class BlockSimulator:
         Y = X[:nb] @ rows[0] + U @ rows[1]  # (nb, L)
         return Y.reshape(nb * L)[:N], X[nb]
 
+    # blocks whose state updates :meth:`_blocks` computes at a time (64 samples a block: 65,536
+    # samples)
+    Z_ROWS = 1024
+
     # blocks whose outputs :meth:`outputs` computes at a time (64 samples a block: 16,384 samples)
     CHUNK_BLOCKS = 256
 
@@ -95,6 +110,14 @@ class BlockSimulator:
         the columns asked for are held for the whole run. Every chunk is a product of
         CHUNK_BLOCKS rows (the last one overlaps the one before), or, for a shorter run, the one
         product :meth:`run` computes."""
+        return self.outputs_and_state(u, columns, x0)[0]
+
+    def outputs_and_state(
+        self, u: np.ndarray, columns=None, x0: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`outputs`, and the state at the start of the block after the last (after the last
+        sample when N is a whole number of blocks): a run continued from it by chunks of whole
+        CHUNK_BLOCKS gives the outputs of one run, bit for bit."""
         u = np.asarray(u, float).reshape(len(u), self.m)
         N, L, p = u.shape[0], self.L, self.p
         columns = list(range(p)) if columns is None else list(columns)
@@ -107,7 +130,7 @@ class BlockSimulator:
             b1 = min(nb, a + step)
             Y = X[a:b1] @ self.O.T + U[a:b1] @ self.T.T  # (b1 - a, L p)
             out[a * L : b1 * L] = Y.reshape((b1 - a) * L, p)[:, columns]
-        return out[:N]
+        return out[:N], X[nb]
 
 
 def simulate(

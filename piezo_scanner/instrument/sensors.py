@@ -78,6 +78,31 @@ class CapacitiveSensor:
             )
         return y
 
+    NOISE_BLOCK = 4096  # the noise's samples drawn at a time
+
+    def runner(self):
+        """:meth:`run` carried over consecutive arrays: a function that gives the readings (m) of
+        each next array of displacements (um), the lag's state and the noise generator going on
+        from one array to the next (from rest). Arrays of whole NOISE_BLOCKs (but the last) give
+        the samples of one :meth:`run` over them all, bit for bit."""
+        from scipy.signal import lfilter
+
+        a, sigma, gain = self._a, self._sigma, self.gain
+        rng = np.random.default_rng(self.seed)
+        zi = [np.zeros(1)]
+
+        def run(d_um: np.ndarray) -> np.ndarray:
+            y = gain * np.asarray(d_um, float) * UM
+            if a:
+                y, zi[0] = lfilter([1.0 - a], [1.0, -a], y, zi=zi[0])
+            if sigma:
+                blocks = -(-len(y) // self.NOISE_BLOCK)
+                noise = [rng.standard_normal(self.NOISE_BLOCK) * sigma for _ in range(blocks)]
+                y = y + np.concatenate(noise)[: len(y)]
+            return y
+
+        return run
+
     @staticmethod
     def from_params(params, dt: float, axis: str) -> "CapacitiveSensor":
         seed = params.get("sensor.seed", 0)

@@ -92,35 +92,11 @@ class ClosedLoop:
         it accepts. Time (s) is then simulated wall time, advanced by the plant's timeout at each
         such sample. A lost measurement (``inject.dropout_rate``) is sent again by the plant's
         retransmission, ``retransmit_s`` later, as in the graph."""
-        n = len(r)
-        k0 = self._k
-        refs = self.ctrl.refs
-        fed = min(n, self.REF_BLOCK)  # samples of r in the buffer so far
-        refs.add(k0, r[:fed, 0], r[:fed, 1])
-        refs.last_sample = k0 + n - 1  # (where the scan ends, whatever blocks are in)
-        self.plant.on_reference(k0, n, True)
-        out = np.full((n, 6), np.nan)
-        plant, on_drive, on_measurement = self.plant, self.plant.on_drive, self.ctrl.on_measurement
-        t = 0.0
-        d = self.ctrl.start(now=t) if k0 == 0 else self.ctrl.resume(now=t)
-        while not plant.finished:
-            m = on_drive(*d, now=t) if d is not None else None
-            if m is None:  # no drive, or one the plant refused: it drives zero after its timeout
-                t += 1.01 * plant.timeout_s
-                m = plant.on_timeout(now=t)
-                if m is None:
-                    break
-                d = (m[0], 0.0, 0.0)
-            if plant.lost_last:  # lost on its way: the plant sends it again after retransmit_s
-                t += 1.01 * plant.retransmit_s
-                m = plant.poll(now=t)
-            out[m[0] - k0] = (d[1], d[2], m[1], m[2], m[3], m[4])
-            if fed < n and m[0] + 1 - k0 >= fed:  # the next drive's reference: the next block
-                end = min(n, fed + self.REF_BLOCK)
-                refs.add(k0 + fed, r[fed:end, 0], r[fed:end, 1])
-                fed = end
-            d = on_measurement(m[0], m[1], m[2], now=t, dx=m[3], dy=m[4])
-        self._k += n
+        from piezo_scanner.loop.stepping import step_rows
+
+        out = np.full((0, 6), np.nan)
+        for _, out in step_rows(self, len(r), lambda a, m: (r[a : a + m, 0], r[a : a + m, 1])):
+            pass  # (one chunk: the whole scan)
         return out
 
 

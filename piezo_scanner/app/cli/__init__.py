@@ -510,14 +510,27 @@ def _join_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
+# the offline simulations run with one BLAS thread: their block products are small, and OpenBLAS's
+# threads cost more than they give (a 100 s simulate takes about 3 times as long with two)
+ONE_BLAS_THREAD = ("simulate", "image")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run `piezo-scanner` on ``argv`` (default sys.argv[1:]); the exit code: the handler's, 2 for
     bad input (a PiezoScannerError or ValueError, or an output that cannot be written: what
     was cut short is removed, a recording that reads up to a chunk kept), 4 for a node that died
     (NodeDied), 130 when interrupted. Usage errors exit 2 from the parser.
     """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if next((a for a in argv if not a.startswith("-")), None) in ONE_BLAS_THREAD:
+        import os
+
+        from piezo_scanner.app.cli.sweep import ONE_THREAD
+
+        for k, v in ONE_THREAD.items():  # before numpy loads (the values given kept)
+            os.environ.setdefault(k, v)
     parser = build_parser()
-    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    args = parser.parse_args(_join_negative_values(argv))
     import time
 
     started = time.time()

@@ -105,7 +105,8 @@ def cmd_simulate(args) -> int:
     """
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.recordings.write import save_run
-    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.loop.chunked import EnvelopeSink, Keep, simulate_chunked
+    from piezo_scanner.loop.run_record import PLOT_SAMPLES_MAX, envelope_of
 
     from piezo_scanner.core.config import check_known
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
@@ -117,7 +118,28 @@ def cmd_simulate(args) -> int:
     check_known(cfg.params, package_defaults(), args.config, also=OTHER_NODE_PARAMS)
     if spec.controller != "off" and not args.allow_unstable:
         refuse_unstable_law(cfg, spec, args.shift)
-    res, metrics = simulate(cfg, spec, args.method)
+    # by chunks, in memory bounded whatever the scan's length: every sample is kept only for
+    # --out, and for the plot of a run short enough to plot sample by sample; a longer one is
+    # plotted as its envelope
+    n = int(round(spec.duration_s * cfg.rate_hz))
+    wide = args.plot and n > PLOT_SAMPLES_MAX
+
+    def sinks(n):
+        out = []
+        if args.out or (args.plot and not wide):
+            out.append(Keep(n))
+        if wide and not args.out:
+            out.append(EnvelopeSink(n, int(round(cfg.rate_hz / spec.frequency_hz))))
+        return out
+
+    run = simulate_chunked(cfg, spec, args.method, sinks)
+    metrics = run.metrics
+    kept = next((s for s in run.sinks if isinstance(s, Keep)), None)
+    res = (
+        kept.result(run.saturated_samples, run.rejected_inputs, run.method, run.meta)
+        if kept is not None
+        else None
+    )
     if args.out:
         save_run(
             args.out,
@@ -127,18 +149,30 @@ def cmd_simulate(args) -> int:
             rate_hz=cfg.rate_hz,
         )
     if args.plot:
-        from piezo_scanner.app.plots import plot_scan
+        from piezo_scanner.app.plots import plot_envelope, plot_scan
 
-        plot_scan(
-            args.plot,
-            res.t,
-            res.d[:, 0],
-            res.desired_dx_m,
+        title = (
             f"{cfg.drive} drive, {spec.controller}, feed-forward {spec.feedforward}, "
-            f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz",
-            settle_s=metrics.get("window", {}).get("start_s", 0.0),
-            metrics=metrics,
+            f"{spec.amplitude:g} @ {spec.frequency_hz:g} Hz"
         )
+        settle_s = metrics.get("window", {}).get("start_s", 0.0)
+        if wide:  # the band between the min and the max per bin
+            env = next((s for s in run.sinks if isinstance(s, EnvelopeSink)), None)
+            envelope = (
+                env.arrays(cfg.rate_hz)
+                if env is not None
+                else envelope_of(
+                    res.d[:, 0],
+                    res.desired_dx_m,
+                    cfg.rate_hz,
+                    int(round(cfg.rate_hz / spec.frequency_hz)),
+                )
+            )
+            plot_envelope(args.plot, envelope, title, settle_s, metrics)
+        else:
+            plot_scan(
+                args.plot, res.t, res.d[:, 0], res.desired_dx_m, title, settle_s, metrics=metrics
+            )
     if args.json:
         print(finite_json(metrics))
     elif spec.is_excitation:
