@@ -224,7 +224,8 @@ def _parser():
         (["--lines", "600"], "--lines", "[8, 512]"),
         (["--amplitude", "0"], "--amplitude", "(0, 2000]"),
         (["--frequency", "33"], "--frequency", "divides the loop rate"),
-        (["--frequency", "1", "--lines", "512"], "--lines", "at most 600 s"),
+        (["--frequency", "0.5", "--lines", "512"], "--lines", "at most 1300 s"),
+        (["--frequency", "0.5", "--lines", "512"], "--lines", "[8, 258] at --frequency 0.5 Hz"),
     ],
 )
 def test_bad_options_name_the_parameter_and_the_accepted_range(argv, name, accepted):
@@ -282,6 +283,45 @@ def test_report_images_scan_once_and_give_numbers_for_each_case(voltage, tmp_pat
         ol["scanner_error_nm"] > ff["scanner_error_nm"]
         and ol["edge_ripple_nm"] > 10 * ff["edge_ripple_nm"]
     )
+
+
+def test_a_frame_of_1_line_per_s_is_accepted():
+    """256 lines at 1 line/s: a 643 s scan (refused by the 600 s of a plain scan), run by chunks."""
+    from piezo_scanner.app.cli.lab import check_image_args
+
+    args = _parser().parse_args(["image", "--frequency", "1", "--lines", "256", "--out", "x.png"])
+    assert check_image_args(args, InstrumentConfig.load("config/voltage.yaml")) == (256, 256)
+
+
+def test_images_by_chunks_are_those_of_the_whole_array_runs(voltage, tmp_path, monkeypatch):
+    """The default runner (the offline simulation by chunks, its image's sweep alone kept) gives the
+    images and the figures of the whole-array simulate, bit for bit; chunks of 4096 samples, so
+    that this short frame has many."""
+    from piezo_scanner.core.lti import BlockSimulator
+    from piezo_scanner.loop import chunked
+    from piezo_scanner.loop.simulator import simulate
+
+    monkeypatch.setattr(BlockSimulator, "Z_ROWS", 64)
+    monkeypatch.setattr(BlockSimulator, "CHUNK_BLOCKS", 64)
+    monkeypatch.setattr(chunked, "CHUNK", 4096)
+    whole = A.image_cases(
+        voltage,
+        str(tmp_path / "a.png"),
+        "calibration",
+        16,
+        runner=lambda s, _: simulate(voltage, s),
+    )
+    got = A.image_cases(voltage, str(tmp_path / "b.png"), "calibration", 16)
+    assert json.dumps(got[0], sort_keys=True) == json.dumps(whole[0], sort_keys=True)
+    assert got[2] == whole[2]
+    for a, b in zip(whole[1], got[1]):
+        for name in ("height_m", "truth_m", "ideal_m", "x_m", "y_m", "counts"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+        assert a.line_speed_m_s == b.line_speed_m_s
+        assert json.dumps(a.meta["metrics"], sort_keys=True) == json.dumps(
+            b.meta["metrics"], sort_keys=True
+        )
+        assert a.meta["method"] == b.meta["method"]
 
 
 def test_the_module_needs_no_ros():

@@ -250,12 +250,22 @@ def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> n
     (N, 2): ``m`` points, each half interval on the straight line to the neighbouring sample."""
     if m == 1:
         return surface(xy[k, 0], xy[k, 1])
-    prev, nxt = xy[np.maximum(k - 1, 0)], xy[np.minimum(k + 1, len(xy) - 1)]
-    z = np.zeros(k.size)
-    for u in (np.arange(m) + 0.5) / m - 0.5:
-        p = xy[k] + u * (nxt - xy[k]) if u > 0 else xy[k] + u * (xy[k] - prev)
-        z += surface(p[:, 0], p[:, 1])
-    return z / m
+    z = np.empty(k.size)
+    # by slices of INTERVAL_SLICE samples (each sample's value alone: the same values, without
+    # m points of every sample of a long frame held at once)
+    for a in range(0, k.size, INTERVAL_SLICE):
+        ks = k[a : a + INTERVAL_SLICE]
+        here = xy[ks]
+        prev, nxt = xy[np.maximum(ks - 1, 0)], xy[np.minimum(ks + 1, len(xy) - 1)]
+        zs = np.zeros(ks.size)
+        for u in (np.arange(m) + 0.5) / m - 0.5:
+            p = here + u * (nxt - here) if u > 0 else here + u * (here - prev)
+            zs += surface(p[:, 0], p[:, 1])
+        z[a : a + ks.size] = zs / m
+    return z
+
+
+INTERVAL_SLICE = 1 << 16  # samples of _interval_mean at a time
 
 
 # ------------------------------------------------------------------------------------- edge metrics
@@ -427,10 +437,11 @@ def run_cases(
     DC gain of its path (PVPF's differs from the open loop's), so that all image the same area, at
     the same electrode voltage; None: ``base_spec.amplitude`` for all. ``runner(spec, label) ->
     (RunResult, metrics)`` runs a scan (e.g. through the ROS graph); default the offline
-    :func:`piezo_scanner.loop.simulator.simulate`. Ideal x: the run's desired d_x; ideal y:
-    the y reference (the unshaped ramp) at the DC gain of the y path.
+    simulation by chunks, which keeps the samples of the image's sweep alone (the samples and the
+    figures of :func:`piezo_scanner.loop.simulator.simulate`, in memory that grows with the frame,
+    not with the run). Ideal x: the run's desired d_x; ideal y: the y reference (the unshaped
+    ramp) at the DC gain of the y path.
     """
-    from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.scan.paths import path_models
     from piezo_scanner.scan.reference import ReferenceGenerator
 
@@ -442,9 +453,10 @@ def run_cases(
     if runner is None:
 
         def runner(spec, label):
-            return simulate(cfg, spec, method)
+            return _window_run(cfg, spec, method, window_of[label])
 
     out = []
+    window_of = {}  # label -> (t0, t1) of its image, s (what the default runner keeps)
     for label, controller, feedforward in cases:
         spec = replace(base_spec, controller=controller, feedforward=feedforward)
         if range_m is not None:
@@ -458,6 +470,7 @@ def run_cases(
                 else 0.0,
             )
         spec, (t0, t1) = image_spec(spec, rows, transient_s)
+        window_of[label] = (t0, t1)
         res, metrics = runner(spec, label)
         dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
         ideal = np.column_stack([res.desired_dx_m, dc_y * res.r[:, 1] * UM])
@@ -488,6 +501,46 @@ def run_cases(
             )
         )
     return out
+
+
+# the longest scan an image takes, s: 512 lines at 1 line/s (a frame of 2 x 513 periods of 1 s, its
+# upward sweep ending at 1.25 frames: 1283 s), run by chunks
+IMAGE_MAX_DURATION_S = 1300.0
+
+
+def _window_run(cfg, spec, method: str, window_s: tuple[float, float]):
+    """(RunResult, metrics) of the offline simulation of ``spec``, by chunks
+    (:func:`piezo_scanner.loop.chunked.simulate_chunked`), the RunResult holding the samples of
+    ``window_s`` (s, one sample more at either end) alone: t, r, d and the desired d_x (u, V and
+    the raw waveform None). Its figures are those of
+    :func:`piezo_scanner.loop.simulator.simulate`."""
+    from piezo_scanner.loop.chunked import Window, simulate_chunked
+    from piezo_scanner.loop.run_record import RunResult
+
+    dt = 1.0 / cfg.rate_hz
+    t0, t1 = window_s
+    run = simulate_chunked(
+        cfg,
+        spec,
+        method,
+        lambda n: [Window(cfg.rate_hz, t0 - dt, t1 + dt)],
+        max_duration_s=IMAGE_MAX_DURATION_S,
+    )
+    w = run.sinks[0].trimmed()
+    res = RunResult(
+        w.t,
+        w.r,
+        None,
+        None,
+        w.d,
+        w.desired_dx_m,
+        None,
+        run.saturated_samples,
+        run.rejected_inputs,
+        run.method,
+        run.meta,
+    )
+    return res, run.metrics
 
 
 def images_from_runs(
@@ -601,12 +654,17 @@ def image_cases(
 
     base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
     range_m = scan_range_m(cfg, amplitude, base.shift_rad_s)
-    runs = run_cases(cfg, base, rows=lines, range_m=range_m, runner=runner)
     cols = columns_for(lines, cfg.rate_hz, frequency_hz)
-    steps = images_from_runs(runs, DIAGONAL_STEP, cols)
-    images = (
-        steps if sample == "step" else images_from_runs(runs, calibration_sample(range_m), cols)
-    )
+    steps, images = [], []
+    for case in DEFAULT_CASES:  # one case's samples at a time: imaged, then let go
+        runs = run_cases(cfg, base, (case,), rows=lines, range_m=range_m, runner=runner)
+        steps += images_from_runs(runs, DIAGONAL_STEP, cols)
+        images += (
+            steps[-1:]
+            if sample == "step"
+            else images_from_runs(runs, calibration_sample(range_m), cols)
+        )
+        del runs
     plot_images(
         images,
         path,

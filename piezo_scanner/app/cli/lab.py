@@ -222,7 +222,8 @@ def check_image_args(args, cfg) -> tuple[int, int]:
     per = cfg.rate_hz / f
     if abs(per - round(per)) > 1e-9 * per:
         refuse("--frequency", f, f"a frequency that divides the loop rate {cfg.rate_hz:g} Hz")
-    from piezo_scanner.scan.spec import MAX_DURATION_S, ScanSpec
+    from piezo_scanner.app.afm_image import IMAGE_MAX_DURATION_S as MAX_DURATION_S
+    from piezo_scanner.scan.spec import ScanSpec
 
     def duration(rows):
         return image_spec(ScanSpec(amplitude=args.amplitude, frequency_hz=f), rows)[0].duration_s
