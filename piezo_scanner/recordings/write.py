@@ -19,6 +19,7 @@ import numpy as np
 from piezo_scanner.core.errors import PiezoScannerError
 
 ARRAYS = ("t", "r", "u", "V", "d", "desired_dx_m")
+LIST_STRETCH = 1 << 16  # samples of an .mcap's messages converted at a time
 
 
 def save_run(path: str, result, meta: dict, force: bool = True, rate_hz: float = 20000.0) -> str:
@@ -83,14 +84,23 @@ def _save_mcap(
         )
         t = int(start * 1_000_000_000 // int(rate_hz))
         w.write(ref, data, t, t)
-    u, V, d = result.u.tolist(), result.V.tolist(), result.d.tolist()
-    for k in range(n):
-        sec, ns = wire.stamp_of(k, rate_hz)
-        t = sec * 1_000_000_000 + ns
-        w.write(drive, wire.pack_drive(k, sec, ns, u[k][0], u[k][1]), t, t, k)
-        w.write(
-            meas, wire.pack_measurement(k, sec, ns, V[k][0], V[k][1], d[k][0], d[k][1]), t, t, k
-        )
+    # the samples as Python floats a stretch at a time (a list of the whole run's would cost about
+    # 200 bytes a sample)
+    for a in range(0, n, LIST_STRETCH):
+        b = min(n, a + LIST_STRETCH)
+        u, V, d = result.u[a:b].tolist(), result.V[a:b].tolist(), result.d[a:b].tolist()
+        for k in range(a, b):
+            sec, ns = wire.stamp_of(k, rate_hz)
+            t = sec * 1_000_000_000 + ns
+            i = k - a
+            w.write(drive, wire.pack_drive(k, sec, ns, u[i][0], u[i][1]), t, t, k)
+            w.write(
+                meas,
+                wire.pack_measurement(k, sec, ns, V[i][0], V[i][1], d[i][0], d[i][1]),
+                t,
+                t,
+                k,
+            )
     overrides = {
         f"scan.{k}": spec.get(k)
         for k in (
