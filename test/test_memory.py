@@ -18,6 +18,7 @@ from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import linear_dx, linear_loop
 from piezo_scanner.loop.simulator import ClosedLoop, simulate
+from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.loop import wire
@@ -111,7 +112,7 @@ def test_the_graphs_figures_from_the_collector_are_the_offline_simulators(voltag
     spec = ScanSpec(duration_s=0.2, controller="pvpf", feedforward="closed-loop", y_amplitude=10.0)
     res, want = simulate(voltage, spec, "stepped")
     rows = np.column_stack([res.u, res.V, res.d]).tolist()
-    col = run_graph.collector(voltage, spec, len(rows))
+    col = run_graph.collector(RunPlan.build(voltage, spec), len(rows))
     order = list(range(len(rows)))
     if processes:
         random.Random(1).shuffle(order)

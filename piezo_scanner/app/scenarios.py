@@ -30,7 +30,7 @@ from piezo_scanner.instrument.linear import LinearDx
 from piezo_scanner.loop.simulator import ClosedLoop
 from piezo_scanner.scan.metrics_stream import metrics_of
 from piezo_scanner.scan.paths import settle_time_s
-from piezo_scanner.scan.reference import make_references
+from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.instrument.sensors import UM
 
@@ -97,11 +97,11 @@ def scenario_paths(names) -> list[str]:
     return out
 
 
-def _scan(cfg: InstrumentConfig, spec: ScanSpec):
-    """The loop over ``spec`` (its ClosedLoop and the rows of ClosedLoop.run) and its
+def _scan(plan: RunPlan):
+    """The loop over the plan's scan (its ClosedLoop and the rows of ClosedLoop.run) and its
     references."""
-    refs = make_references(cfg, spec)
-    loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
+    refs = plan.references()
+    loop = ClosedLoop.of(plan)
     return loop, loop.run(refs.r), refs
 
 
@@ -120,7 +120,7 @@ def damping_db(cfg: InstrumentConfig, spec: ScanSpec) -> float:
             shift_rad_s=spec.shift_rad_s,
             law_params=spec.law_params if controller != "off" else {},
         )
-        _, out, refs = _scan(cfg, sweep)
+        _, out, refs = _scan(RunPlan.build(cfg, sweep))
         lines = sweep.excitation(cfg.rate_hz).lines()
         frf = h1_periodic(refs.r[:, :1], out[:, 4:5] / UM, cfg.rate_hz, P, P, lines)
         h = frf.H[:, 0, 0]
@@ -139,7 +139,8 @@ def run_scenario(path: str, spec: ScanSpec, limits: Thresholds) -> ScenarioResul
     check_known(cfg.params, package_defaults(), path, also=OTHER_NODE_PARAMS)
     spec.check(cfg.rate_hz, cfg.rail_V)
     name = os.path.splitext(os.path.basename(path))[0]
-    loop, out, refs = _scan(cfg, spec)
+    plan = RunPlan.build(cfg, spec)
+    loop, out, refs = _scan(plan)
     ok = np.all(np.isfinite(out), axis=1)
     sat = loop.instrument.saturated_samples
     m = metrics_of(
@@ -148,7 +149,7 @@ def run_scenario(path: str, spec: ScanSpec, limits: Thresholds) -> ScenarioResul
         out[:, 0:2],
         cfg.rate_hz,
         spec.frequency_hz,
-        settle_time_s(cfg, spec),
+        plan.settle_s,
         sat,
         spec.waveform,
         LinearDx(cfg),

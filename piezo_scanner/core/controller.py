@@ -18,6 +18,7 @@ own law; both have the same design (the tube is symmetric, Section II). The loop
 
 from __future__ import annotations
 
+import copy
 from typing import Any, Mapping
 
 from piezo_scanner.core.discretize import zoh
@@ -161,14 +162,15 @@ class LoopController:
     reset on switching on)."""
 
     def __init__(self, laws=None, dt: float | None = None, enabled: bool = True):
-        """``laws``: a pair of laws (x, y), a function that makes one, a PVPFDesign (ZOH at ``dt``),
-        or None (no controller)."""
+        """``laws``: a pair of laws (x, y), a function that makes one (called once, the y axis
+        stepping a copy of its law), a PVPFDesign (ZOH at ``dt``), or None (no controller)."""
         self.design = laws if isinstance(laws, PVPFDesign) else None
         if isinstance(laws, PVPFDesign):
             ss = zoh(laws.state_space(), dt)
             laws = (LinearLaw(ss, laws.state_space()), LinearLaw(ss, laws.state_space()))
         elif callable(laws):
-            laws = (laws(), laws())
+            law = laws()
+            laws = None if law is None else (law, copy.deepcopy(law))
         self.axes = list(laws) if laws else []
         if self.axes and self.design is None:
             self.design = getattr(self.axes[0], "design", None)

@@ -1,10 +1,11 @@
 """The control-law interface of the sampled loop (pure, no rclpy): docs/laws.md.
 
-A control law is a class. The loop makes one instance of it for each axis,
-``Law(cfg, **values)``: it designs itself there from the instrument config ``cfg`` (an
+A control law is a class. A run makes one instance, ``Law(cfg, **values)``, which designs itself
+from the instrument config ``cfg`` (an
 :class:`~piezo_scanner.instrument.instrument.InstrumentConfig`: the nominal axis model ``cfg.axis``
 of Table I or II, the loop rate ``cfg.rate_hz``, ``cfg.dt``, the drive, the raw parameters
-``cfg.params``) and the values of its own parameters (``PARAMETERS``). Then, one sample at a time:
+``cfg.params``) and the values of its own parameters (``PARAMETERS``); each axis steps a copy of
+it (``copy.deepcopy``). Then, one sample at a time:
 
 * ``reset()``: the state at rest (the loop calls it when it switches the law on);
 * ``start(r)``: the drive of the first sample after a reset, from that sample's reference (default:

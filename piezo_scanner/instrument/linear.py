@@ -24,9 +24,14 @@ def loop_law(cfg: InstrumentConfig, controller: str, shift_rad_s: float, law_par
 def linear_loop(
     cfg: InstrumentConfig, controller: str, shift_rad_s: float, law_params=None
 ) -> StateSpace | None:
+    """:func:`closed_loop_of` the law of ``controller``, designed here ('off': r is the drive)."""
+    return closed_loop_of(cfg, loop_law(cfg, controller, shift_rad_s, law_params))
+
+
+def closed_loop_of(cfg: InstrumentConfig, law) -> StateSpace | None:
     """r (2) -> [V_x, V_y, d_x(um), d_y(um), tube input u_eff (2), drive u (2)] of the linear chain
-    (no rails, no hysteresis) closed by ``controller`` ('off': r is the drive); None for a law
-    without a linear form."""
+    (no rails, no hysteresis) closed by the designed ``law`` on both axes (None: no law, r is the
+    drive); None for a law without a linear form."""
     tube = tube_zoh(cfg)
     # the tube also reports its own inputs, to check rails and thresholds afterwards
     tube = StateSpace(
@@ -45,7 +50,6 @@ def linear_loop(
         plant = series(amp, tube)
     else:
         plant = tube  # no hysteresis: the charge amplifier delivers q = q_cmd exactly
-    law = loop_law(cfg, controller, shift_rad_s, law_params)
     if law is None:
         n = plant.A.shape[0]
         return StateSpace(

@@ -26,10 +26,10 @@ from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.scan.metrics_stream import metrics_of
-from piezo_scanner.instrument.linear import LinearDx, linear_loop
+from piezo_scanner.instrument.linear import LinearDx
 from piezo_scanner.loop.run_record import RunResult
-from piezo_scanner.scan.paths import settle_time_s
-from piezo_scanner.scan.reference import References, make_references
+from piezo_scanner.scan.plan import RunPlan
+from piezo_scanner.scan.reference import References
 from piezo_scanner.scan.spec import ScanSpec, excitation_summary
 
 
@@ -46,19 +46,30 @@ class ClosedLoop:
         controller: str = "pvpf",
         shift_rad_s: float = 2000.0,
         law_params: dict | None = None,
+        laws=None,
     ):
+        """The law of ``controller``, designed here, or ``laws``: the pair of that law a run's
+        plan gives (:meth:`piezo_scanner.scan.plan.RunPlan.axis_laws`)."""
         from piezo_scanner.loop.limits import limits_for
         from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 
         self.cfg = cfg
         self.instrument = Instrument(cfg)
-        self.controller = LoopController(law_factory(cfg, controller, shift_rad_s, law_params))
+        if laws is None:
+            laws = law_factory(cfg, controller, shift_rad_s, law_params)
+        self.controller = LoopController(laws)
         self.design = self.controller.design
         limits = limits_for(cfg)
         self.plant = PlantSide(self.instrument, limits=limits)
         self.ctrl = ControllerSide(self.controller, limits=limits)
         self._k = 0
         self._t = 0.0  # simulated wall time, s (advanced where the graph would wait)
+
+    @classmethod
+    def of(cls, plan: RunPlan) -> ClosedLoop:
+        """The loop of a run's plan, its laws copies of the plan's."""
+        spec = plan.spec
+        return cls(plan.cfg, spec.controller, spec.shift_rad_s, spec.law_params, plan.axis_laws())
 
     def step(self, r_x: float, r_y: float) -> tuple[float, float, float, float, float, float]:
         """(u_x, u_y, V_x-, V_y-, d_x, d_y) of the next sample for the references r_x, r_y: the
@@ -124,10 +135,12 @@ class ClosedLoop:
         return out
 
 
-def run_stepped(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult:
+def run_stepped(
+    cfg: InstrumentConfig, spec: ScanSpec, refs: References, plan: RunPlan | None = None
+) -> RunResult:
     """The loop stepped sample by sample through the lock-step sides the nodes use
-    (:class:`ClosedLoop`)."""
-    loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
+    (:class:`ClosedLoop`), its laws those of ``plan`` (None: designed here)."""
+    loop = ClosedLoop.of(plan or RunPlan.build(cfg, spec))
     out = loop.run(refs.r)
     ins = loop.instrument
     return RunResult(
@@ -160,12 +173,14 @@ def _sensor_array(
     ).run(d_um, noise)
 
 
-def run_block(cfg: InstrumentConfig, spec: ScanSpec, refs: References) -> RunResult | None:
-    """The loop as one LTI system; None when the run leaves the linear range (then it must be
-    stepped)."""
+def run_block(
+    cfg: InstrumentConfig, spec: ScanSpec, refs: References, plan: RunPlan | None = None
+) -> RunResult | None:
+    """The loop as one LTI system, the linear loop of ``plan`` (None: designed here); None when
+    the run leaves the linear range (then it must be stepped)."""
     if cfg.injecting:  # injected imperfections (noise, delay, drift, ...): stepped
         return None
-    sys = linear_loop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
+    sys = (plan or RunPlan.build(cfg, spec)).loop
     if sys is None:  # a law without a linear form: stepped
         return None
     y = BlockSimulator(sys, 64).outputs(refs.r)  # (run's y, by chunks)
@@ -192,18 +207,19 @@ def simulate(cfg: InstrumentConfig, spec: ScanSpec, method: str = "auto") -> tup
         raise PiezoScannerError(
             f"parameter 'method': {method!r} (accepted: auto | stepped | block)"
         )
-    refs = make_references(cfg, spec)
+    plan = RunPlan.build(cfg, spec)
+    refs = plan.references()
     res = None
     if method in ("auto", "block"):
-        res = run_block(cfg, spec, refs)
+        res = run_block(cfg, spec, refs, plan)
         if res is None and method == "block":
             raise PiezoScannerError(
                 "parameter 'method': 'block' needs a law with a linear form and a run inside the "
                 "linear range (no rail reached, no hysteresis threshold crossed)"
             )
     if res is None:
-        res = run_stepped(cfg, spec, refs)
-    settle = settle_time_s(cfg, spec)
+        res = run_stepped(cfg, spec, refs, plan)
+    settle = plan.settle_s
     if spec.is_excitation:
         metrics = {
             "excitation": excitation_summary(spec, cfg.rate_hz),

@@ -28,7 +28,7 @@ from piezo_scanner.ros.run_graph import (
     live_params,
     live_wait,
     namespace_args,
-    prepare,
+    plan_run,
 )
 
 
@@ -62,7 +62,8 @@ def run_composed(
     from piezo_scanner.loop import wire
     from piezo_scanner.ros.lifecycle import init_context
 
-    cfg, n, ov = prepare(config, spec)
+    plan, n, ov = plan_run(config, spec)
+    cfg = plan.cfg
     # each node follows the others' ids from the start (a rogue, even one that comes first, is
     # never followed); recorded in the run's info, so the reader knows the loop's senders
     ov.update(wire.loop_sender_ids())
@@ -73,7 +74,7 @@ def run_composed(
         + (["--log-level", log_level] if log_level else [])
     )
     stop = StopFlag(ctx)
-    col = collector(cfg, spec, n, keep_samples)
+    col = collector(plan, n, keep_samples)
     prog = Progress(n, cfg.rate_hz, sys.stderr if progress else None)
     nodes = []
     recorder = live = mirror = intra = None
@@ -155,7 +156,7 @@ def run_composed(
             # the plant's reset service: the run's record starts again with the scan (its samples
             # before the reset share their indices with those after it)
             nonlocal col
-            col = collector(cfg, spec, n, keep_samples)
+            col = collector(plan, n, keep_samples)
             plant.on_sample, gen.on_block = col.on_sample, col.on_block
             resets.append(plant.side.resets)
 

@@ -29,7 +29,7 @@ from piezo_scanner.ros.run_graph import (
     collector,
     live_params,
     namespace_args,
-    prepare,
+    plan_run,
     ros_namespace,
 )
 
@@ -155,7 +155,8 @@ def run_processes(
     from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, ZERO_DRIVE_QOS
     from piezo_scanner.ros.spin import RawLoop, take_all
 
-    cfg, n, ov = prepare(config, spec)
+    plan, n, ov = plan_run(config, spec)
+    cfg = plan.cfg
     # each node follows the others' ids from the start: a rogue is never joined, and the collector
     # and the recorder keep to the loop's own messages
     ov.update(wire.loop_sender_ids())
@@ -163,7 +164,7 @@ def run_processes(
     path = os.path.abspath(cfg_path(config))
     ns_args = namespace_args(namespace)
     ctx = init_context([])
-    col = collector(cfg, spec, n, keep_samples)
+    col = collector(plan, n, keep_samples)
     foreign = {"drive": 0, "measurement": 0}  # messages of senders other than the loop's
     node = Node("scan_collector", context=ctx, namespace=ros_namespace(namespace) or "")
     subs = [
@@ -208,7 +209,7 @@ def run_processes(
                 nonlocal col
                 for sub, handler in ((subs[0], on_drive), (subs[1], on_meas)):
                     take_all(sub, handler)
-                col = collector(cfg, spec, n, keep_samples)
+                col = collector(plan, n, keep_samples)
                 plant_status["resets"] = plant_status.get("resets", 0) + 1
 
     status_sub = node.create_subscription(

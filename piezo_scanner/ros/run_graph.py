@@ -21,8 +21,7 @@ from piezo_scanner.scan.metrics_stream import ScanMetricsStream
 from piezo_scanner.loop.run_record import Collector, runs_of
 from piezo_scanner.instrument.linear import LinearDx
 from piezo_scanner.loop.run_record import RunResult
-from piezo_scanner.scan.paths import settle_time_s
-from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.spec import excitation_summary, ScanSpec
 from piezo_scanner.scan import params as scan_params
 from piezo_scanner.ros.parameters import (
@@ -45,16 +44,23 @@ class GraphRun:
     last_sample_at: float | None = None  # time.monotonic() when the loop's last sample came
 
 
-def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
-    """The checked config, the number of samples, and the node parameters that make the graph run
-    ``spec``."""
+def plan_run(config: str, spec: ScanSpec) -> tuple[RunPlan, int, dict]:
+    """The run's plan on the checked config, the number of samples, and the node parameters that
+    make the graph run ``spec``."""
     cfg = InstrumentConfig.load(config, perturb=spec.perturb, inject=spec.inject)
     # the rule of `simulate` and of the nodes: unknown keys and wrong types refused, in one line
     check_known(cfg.params, package_defaults(), config, also=OTHER_NODE_PARAMS)
     spec.check(cfg.rate_hz, cfg.rail_V)
-    ReferenceGenerator(cfg, spec)  # what the generator node would refuse, refused before it starts
+    plan = RunPlan.build(cfg, spec)
+    plan.reference()  # what the generator node would refuse, refused before it starts
     n = int(round(spec.duration_s * cfg.rate_hz))
-    return cfg, n, overrides(spec, n, cfg.rate_hz)
+    return plan, n, overrides(spec, n, cfg.rate_hz)
+
+
+def prepare(config: str, spec: ScanSpec) -> tuple[InstrumentConfig, int, dict]:
+    """:func:`plan_run` with the plan's config in place of the plan."""
+    plan, n, ov = plan_run(config, spec)
+    return plan.cfg, n, ov
 
 
 def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
@@ -63,17 +69,16 @@ def overrides(spec: ScanSpec, n: int, rate_hz: float) -> dict:
     return {"max_samples": n, **scan_params.overrides(spec, duration_s=n / rate_hz)}
 
 
-def collector(
-    cfg: InstrumentConfig, spec: ScanSpec, n: int, keep_samples: int | None = None
-) -> Collector:
-    """The run's record of ``n`` samples of ``spec``, its scan metrics computed as they come;
-    every sample kept up to ``keep_samples`` (default run_record.KEEP_SAMPLES)."""
+def collector(plan: RunPlan, n: int, keep_samples: int | None = None) -> Collector:
+    """The run's record of ``n`` samples of the plan's scan, its scan metrics computed as they
+    come; every sample kept up to ``keep_samples`` (default run_record.KEEP_SAMPLES)."""
+    cfg, spec = plan.cfg, plan.spec
     stream = None
     if not spec.is_excitation:
         stream = ScanMetricsStream(
-            cfg.rate_hz, spec.frequency_hz, settle_time_s(cfg, spec), spec.waveform, LinearDx(cfg)
+            cfg.rate_hz, spec.frequency_hz, plan.settle_s, spec.waveform, LinearDx(cfg)
         )
-    return Collector(n, ReferenceGenerator(cfg, spec), stream, keep=keep_samples)
+    return Collector(n, plan.reference(), stream, keep=keep_samples)
 
 
 class Progress:

@@ -11,7 +11,7 @@ from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.scan.raster import ramp, shaped_triangle, sine, triangle
 from piezo_scanner.instrument.sensors import UM
-from piezo_scanner.scan.paths import load_fitted_model, path_models
+from piezo_scanner.scan.paths import PathModel, load_fitted_model, path_models
 from piezo_scanner.scan.spec import ScanSpec
 
 
@@ -48,13 +48,17 @@ class ReferenceGenerator:
     Values depend only on the sample index, so blocks and whole-run arrays agree bit for bit.
     """
 
-    def __init__(self, cfg: InstrumentConfig, spec: ScanSpec):
+    def __init__(self, cfg: InstrumentConfig, spec: ScanSpec, path: PathModel | None = None):
+        """``path``: the path the shaping inverts, of the run's plan
+        (:attr:`piezo_scanner.scan.plan.RunPlan.path`); None: designed here from ``spec``."""
         self.cfg, self.spec = cfg, spec
         self.wave = sine if spec.waveform == "sine" else triangle
         # the path the shaping inverts: the open loop for 'open-loop', else the loop's own (with
         # 'none' the loop's, whose DC gain the desired d_x scales with)
-        ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
-        cont, samp, dc = path_models(cfg, ff_ctrl, spec.shift_rad_s, spec.law_params)
+        if path is None:
+            ff_ctrl = "off" if spec.feedforward == "open-loop" else spec.controller
+            path = path_models(cfg, ff_ctrl, spec.shift_rad_s, spec.law_params)
+        cont, samp, dc = path
         self.model = samp if spec.ff_model == "sampled" else cont
         if spec.ff_model == "fitted" and spec.feedforward != "none":
             fitted = load_fitted_model(spec.ff_fit_file, cfg.dt)
@@ -120,8 +124,11 @@ class ReferenceGenerator:
         return rx, ry, raw, self.dc * raw * UM
 
 
-def make_references(cfg: InstrumentConfig, spec: ScanSpec) -> References:
+def make_references(
+    cfg: InstrumentConfig, spec: ScanSpec, path: PathModel | None = None
+) -> References:
+    """The whole reference of ``spec`` (``path``: as :class:`ReferenceGenerator` takes it)."""
     n = int(round(spec.duration_s * cfg.rate_hz))
-    gen = ReferenceGenerator(cfg, spec)
+    gen = ReferenceGenerator(cfg, spec, path)
     rx, ry, raw, desired = gen.block(0, n)
     return References(np.arange(n) / cfg.rate_hz, np.column_stack([rx, ry]), raw, desired, gen.dc)
