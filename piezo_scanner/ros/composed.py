@@ -145,8 +145,7 @@ def run_composed(
             mirror = Mirror([], ns_args + (["--log-level", log_level] if log_level else []))
             intra = IntraProcess(mirror)
             for node in nodes:
-                if hasattr(node, "use_intra_process"):
-                    node.use_intra_process(intra)
+                node.use_intra_process(intra)
             # with the graph: a watcher finds its writers by the time it matters
             mirror.start({t: len(q) for t, q in intra.queues.items()})
         plant.on_sample = col.on_sample

@@ -265,8 +265,8 @@ def node_main(node_cls, argv=None) -> int:
         spin_nodes(
             [node],
             ctx,
-            should_stop=lambda: stop.stopped or getattr(node, "done", False),
-            batch_s=getattr(node_cls, "TAKE_BATCH_S", 0.0),
+            should_stop=lambda: stop.stopped or node.done,
+            batch_s=node_cls.TAKE_BATCH_S,
         )
     except PiezoScannerError as exc:
         print(f"{node_cls.NODE_NAME}: error: {exc}", file=sys.stderr)
@@ -286,7 +286,7 @@ def node_main(node_cls, argv=None) -> int:
     finally:
         guard.done()
         stopped = stop is not None and stop.stopped
-        watchdog = threading.Timer(getattr(node_cls, "SHUTDOWN_S", 10.0), _hard_exit, args=(code,))
+        watchdog = threading.Timer(node_cls.SHUTDOWN_S, _hard_exit, args=(code,))
         watchdog.daemon = True
         watchdog.start()
         if node is not None:

@@ -12,6 +12,7 @@ from typing import Callable
 from rcl_interfaces.msg import (
     SetParametersResult,
 )
+from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.intra_process import LEAN_SUB
 from piezo_scanner.ros.node_params import refuse_read_only
 from piezo_scanner.ros.qos import RCLError, STATUS_QOS, WAIT_LOG_EVERY_S, WAIT_LOG_FIRST_S
@@ -131,14 +132,13 @@ def flush(*publishers, timeout_s: float = 5.0) -> None:
         pub.wait_for_all_acked(Duration(seconds=timeout_s))
 
 
-class LoopNodeMixin:
+class LoopNodeMixin(SpunNodeDefaults):
     """What the plant and the controller share: ``pub`` (their per-sample topic), ``pub_status`` and
     ``publish_status(now)``; the CPU wake-up latency request (:mod:`piezo_scanner.ros.cpu`) held
     while their loop runs."""
 
     cpu_latency = None
     refused_publishes = 0  # per-sample messages Fast DDS refused (a reader not acknowledging)
-    sample_out = None  # pub with intra-process delivery (intra_process.IntraPublisher), or None
     _refused_run = 0
 
     def publish_sample(self, data: bytes) -> bool:

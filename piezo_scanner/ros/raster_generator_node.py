@@ -31,12 +31,13 @@ from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.intra_process import LEAN_SUB
 from piezo_scanner.ros.loop_node import fill_status, follow_plant
+from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import declare_all, declare_law, refuse_read_only
 from piezo_scanner.ros.qos import CLOCK_STATE_QOS, REFERENCE_QOS, STATUS_QOS
 from piezo_scanner.scan.reference import ReferenceGenerator
 
 
-class RasterGenerator(Node):
+class RasterGenerator(SpunNodeDefaults, Node):
     NODE_NAME = "raster_generator"
 
     def __init__(

@@ -22,6 +22,7 @@ from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_reader import CutShort, channel_encodings, iter_raw
 from piezo_scanner.ros.recorder_node import KNOWN
 from piezo_scanner.ros.diagnostics import Diagnostics
+from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import declare_all
 from piezo_scanner.ros.qos import CLOCK_QOS, SAMPLE_QOS, RCLError
 
@@ -148,7 +149,7 @@ def _message_count(path: str, topics: dict) -> int | None:
     return total
 
 
-class Replay(Node):
+class Replay(SpunNodeDefaults, Node):
     NODE_NAME = "replay"
 
     def __init__(

@@ -24,6 +24,7 @@ from piezo_scanner.loop.run_record import RunResult
 from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.spec import excitation_summary, ScanSpec
 from piezo_scanner.scan import params as scan_params
+from piezo_scanner.ros.node_interface import SpunNode
 from piezo_scanner.ros.parameters import (
     OTHER_NODE_PARAMS,
     package_defaults,
@@ -174,12 +175,14 @@ def namespace_args(namespace: str | None) -> list[str]:
     return ["-r", f"__ns:={ns}"] if ns else []
 
 
-def status_dict(node) -> dict:
-    side = getattr(node, "side", None)
+def status_dict(node: SpunNode) -> dict:
+    """The lock-step counters of ``node``'s side (none for a node outside the loop), and how its
+    per-sample messages went."""
+    side = node.side
     if side is None:
         return {}
     c = side.counters
-    out = getattr(node, "sample_out", None)
+    out = node.sample_out
     intra = {} if out is None else {"intra_process": out.intra, "through_dds": out.inter}
     return {
         **intra,

@@ -10,6 +10,7 @@ from typing import Callable
 
 from rclpy.executors import SingleThreadedExecutor
 
+from piezo_scanner.ros.node_interface import SpunNode, SpunNodeDefaults
 from piezo_scanner.ros.qos import SAMPLE_TOPICS
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
@@ -33,7 +34,7 @@ TAKE_BATCH_S = 0.01
 POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' poll (timeouts)
 
 
-class BatchedListener:
+class BatchedListener(SpunNodeDefaults):
     """A node that only listens to the per-sample topics (the recorder, the live view; its
     subscriptions with their handlers in ``subs``). In a process of its own it is woken by them
     (``fast_subs``, and it sleeps TAKE_BATCH_S after each turn that took some); composed with the
@@ -69,7 +70,7 @@ class BatchedListener:
 
 
 def spin_nodes(
-    nodes,
+    nodes: list[SpunNode],
     context,
     should_stop: Callable[[], bool] = lambda: False,
     on_tick: Callable[[float], None] | None = None,
@@ -78,18 +79,21 @@ def spin_nodes(
 ) -> None:
     """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn
     that took messages (a listener in a process of its own, so that it wakes per batch, not per
-    message). A node's ``batched_subs()`` (if it has them) are not waited on: they are drained
-    every TAKE_BATCH_S, and whenever the loop has nothing else to do."""
+    message). A node's ``batched_subs()`` are not waited on: they are drained every TAKE_BATCH_S,
+    and whenever the loop has nothing else to do (the interface: :class:`SpunNode`)."""
     executor = SingleThreadedExecutor(context=context)
     for n in nodes:
         executor.add_node(n)
 
-    def gather(kind):
-        return [pair for n in nodes for pair in getattr(n, kind, list)()]
+    def fast_subs():
+        return [pair for n in nodes for pair in n.fast_subs()]
 
-    spin_s = max((getattr(n, "spin_wait_s", 0.0) for n in nodes), default=0.0)
-    loop = RawLoop(context, gather("fast_subs"), chain=len(nodes) > 1, spin_s=spin_s)
-    batched = gather("batched_subs")
+    def batched_subs():
+        return [pair for n in nodes for pair in n.batched_subs()]
+
+    spin_s = max((n.spin_wait_s for n in nodes), default=0.0)
+    loop = RawLoop(context, fast_subs(), chain=len(nodes) > 1, spin_s=spin_s)
+    batched = batched_subs()
     last_service = last_drain = last_poll = 0.0
     clock = time.monotonic
     try:
@@ -108,10 +112,10 @@ def spin_nodes(
                     break
                 for n in nodes:
                     n.poll(now)
-                subs = gather("fast_subs")
+                subs = fast_subs()
                 if len(subs) != len(loop.subs):  # a node subscribed to more
                     loop.subs = subs
-                batched = gather("batched_subs")  # (a recorder that discovered topics)
+                batched = batched_subs()  # (a recorder that discovered topics)
                 if now - last_service > SERVICE_PERIOD_S:
                     for _ in range(1 if got else 4):  # idle: room for a burst of requests
                         executor.spin_once(timeout_sec=0)
