@@ -619,6 +619,7 @@ def test_node_parameters_declare_every_form():
         listed = hysteresis_from_params({**d, "hysteresis.form": "list"})
         assert (bump.thresholds_V, bump.weights) == (listed.thresholds_V, listed.weights)
         assert (bump.thresholds_V, bump.weights) == bump_operators(50, 37.0, 42.0, 2.5)
-    assert SPECS["hysteresis.operators"][1:3] == (2, 500)
-    assert SPECS["hysteresis.lens"][1:3] == LENS_RANGE
+    ops, lens = SPECS["hysteresis.operators"], SPECS["hysteresis.lens"]
+    assert (ops.low, ops.high) == (2, 500)
+    assert (lens.low, lens.high) == LENS_RANGE
     assert isinstance(node_defaults("plant_emulator")["hysteresis.lens"], int)

@@ -181,10 +181,10 @@ def test_the_parameters_have_descriptions_and_ranges():
     from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS, OTHER_NODE_PARAMS, SPECS
 
     for name, value in LIVE_VIEW_DEFAULTS.items():
-        desc, lo, hi, read_only = SPECS[name]
-        assert desc and read_only and name in OTHER_NODE_PARAMS, name
+        p = SPECS[name]
+        assert p.description and p.read_only and name in OTHER_NODE_PARAMS, name
         if isinstance(value, (int, float)):
-            assert lo <= value <= hi, name
+            assert p.low <= value <= p.high, name
     assert served_topics() == [
         "/measurement",
         "/reference",

@@ -203,7 +203,7 @@ def test_a_bad_log_time_is_refused_naming_it_and_the_choices(ros, tmp_path):
     from piezo_scanner.ros.processes import recorder_command
 
     assert LOG_TIMES == ("wall", "simulated") and RECORDER_DEFAULTS["log_time"] == "wall"
-    assert all(c in SPECS["log_time"][0] for c in LOG_TIMES)  # the description names them
+    assert all(c in SPECS["log_time"].description for c in LOG_TIMES)  # the description names them
     path = tmp_path / "x.mcap"
     with pytest.raises(ConfigError) as exc:
         Recorder(

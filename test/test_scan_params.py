@@ -134,17 +134,33 @@ def test_every_parameter_a_loop_node_declares_is_described_with_a_range():
                 # the physics: described by config/voltage.yaml (the descriptor says so), read-only
                 continue
             assert name in SPECS, (node, name)
-            desc, lo, hi, _ = SPECS[name]
-            assert desc, (node, name)
+            p = SPECS[name]
+            assert p.description, (node, name)
             if isinstance(value, (int, float)) and not isinstance(value, bool):
-                assert lo is not None and hi is not None and lo <= value <= hi, (node, name, value)
+                assert p.low is not None and p.high is not None, (node, name)
+                assert p.low <= value <= p.high, (node, name, value)
 
 
 def test_choices_are_in_the_descriptions_and_the_defaults_are_among_them():
     for p in scan_params.PARAMS:
         if p.choices:
             assert p.default in p.choices, p.name
-            assert all(c in SPECS[p.name][0] for c in p.choices), p.name
+            assert all(c in SPECS[p.name].description for c in p.choices), p.name
+
+
+def test_one_row_type_serves_every_table():
+    """The scan's, the injection's and the nodes' own rows are NodeParam, the same objects in
+    SPECS, each by its own name; SPECS is a plain table (not extended after its definition)."""
+    from piezo_scanner.core.node_param import NodeParam
+    from piezo_scanner.instrument import injection
+
+    assert all(isinstance(p, NodeParam) and SPECS[name] is p for name, p in SPECS.items())
+    for p in scan_params.PARAMS + injection.PARAMS:
+        assert SPECS[p.name] is p, p.name
+    assert all(p.default is not None for p in scan_params.PARAMS + injection.PARAMS)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        SPECS["timeout_s"].low = 0.0
+    assert SPECS["timeout_s"].read_only is False and SPECS["drive"].read_only is True
 
 
 def test_the_node_table():

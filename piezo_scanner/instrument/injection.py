@@ -35,170 +35,173 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
 from piezo_scanner.core.discretize import lag_pole
 from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.core.node_param import NodeParam
 
 PREFIX = "inject."
 SHAPES = ("ramp", "sine")
 BLOCK = 4096  # random draws per block of a stream
 
 
-@dataclass(frozen=True)
-class InjectParam:
-    """One ``inject.*`` parameter: its default (off), its description with unit, its range (or
-    choices) and whether it may be set while the loop runs."""
-
-    key: str
-    default: object
-    text: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple[str, ...] = ()
-    settable: bool = True
-
-    @property
-    def name(self) -> str:
-        return PREFIX + self.key
-
-    @property
-    def accepted(self) -> str:
-        if self.choices:
-            return " | ".join(self.choices)
-        kind = "an integer" if isinstance(self.default, int) else "a number"
-        return f"{kind} in [{self.low:g}, {self.high:g}]"
+def key_of(p: NodeParam) -> str:
+    """The parameter's name without ``inject.``."""
+    return p.name[len(PREFIX) :]
 
 
-PARAMS: tuple[InjectParam, ...] = (
-    InjectParam(
-        "seed",
-        0,
-        "injection: seed of the injected noise and losses (each channel its own stream)",
-        0,
-        2**31 - 1,
-        settable=False,
+def accepted(p: NodeParam) -> str:
+    """What the parameter accepts, as a refusal says it."""
+    if p.choices:
+        return " | ".join(p.choices)
+    kind = "an integer" if isinstance(p.default, int) else "a number"
+    return f"{kind} in [{p.low:g}, {p.high:g}]"
+
+
+PARAMS: tuple[NodeParam, ...] = (
+    NodeParam(
+        name="inject.seed",
+        text="injection: seed of the injected noise and losses (each channel its own stream)",
+        low=0,
+        high=2**31 - 1,
+        default=0,
     ),
-    InjectParam(
-        "noise_m_per_rtHz",
-        0.0,
-        "injection: white noise added to d_x and d_y, m/sqrt(Hz) (one-sided PSD density^2)",
-        0.0,
-        1.0e-8,
+    NodeParam(
+        name="inject.noise_m_per_rtHz",
+        text="injection: white noise added to d_x and d_y, m/sqrt(Hz) (one-sided PSD density^2)",
+        low=0.0,
+        high=1.0e-8,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "noise_V_per_rtHz",
-        0.0,
-        "injection: white noise added to V_x- and V_y-, V/sqrt(Hz)",
-        0.0,
-        1.0e-2,
+    NodeParam(
+        name="inject.noise_V_per_rtHz",
+        text="injection: white noise added to V_x- and V_y-, V/sqrt(Hz)",
+        low=0.0,
+        high=1.0e-2,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "quantization_bits",
-        0,
-        "injection: d_x and d_y quantized to sensor_range_m / 2^bits and clipped to the range, "
-        "bits (0: not quantized)",
-        0,
-        32,
+    NodeParam(
+        name="inject.quantization_bits",
+        text="injection: d_x and d_y quantized to sensor_range_m / 2^bits and clipped to the "
+        "range, bits (0: not quantized)",
+        low=0,
+        high=32,
+        settable=True,
+        default=0,
     ),
-    InjectParam(
-        "sensor_range_m",
-        2.0e-5,
-        "injection: the sensor's full range (from -range/2 to +range/2) that quantization_bits "
-        "spread over, m",
-        1.0e-7,
-        1.0e-3,
+    NodeParam(
+        name="inject.sensor_range_m",
+        text="injection: the sensor's full range (from -range/2 to +range/2) that "
+        "quantization_bits spread over, m",
+        low=1.0e-7,
+        high=1.0e-3,
+        settable=True,
+        default=2.0e-5,
     ),
-    InjectParam(
-        "delay_samples",
-        0,
-        "injection: the whole measurement (V and d) this many samples late, samples",
-        0,
-        100,
+    NodeParam(
+        name="inject.delay_samples",
+        text="injection: the whole measurement (V and d) this many samples late, samples",
+        low=0,
+        high=100,
+        settable=True,
+        default=0,
     ),
-    InjectParam(
-        "bandwidth_hz",
-        0.0,
-        "injection: first-order lag of the measurement chain (V and d), Hz (0: none)",
-        0.0,
-        1.0e6,
+    NodeParam(
+        name="inject.bandwidth_hz",
+        text="injection: first-order lag of the measurement chain (V and d), Hz (0: none)",
+        low=0.0,
+        high=1.0e6,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "dropout_rate",
-        0.0,
-        "injection: fraction of measurement messages lost on their way (resent after "
+    NodeParam(
+        name="inject.dropout_rate",
+        text="injection: fraction of measurement messages lost on their way (resent after "
         "retransmit_s, as any lost message)",
-        0.0,
-        0.5,
+        low=0.0,
+        high=0.5,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "dropout_burst",
-        1,
-        "injection: consecutive measurements each loss takes, samples",
-        1,
-        1000,
+    NodeParam(
+        name="inject.dropout_burst",
+        text="injection: consecutive measurements each loss takes, samples",
+        low=1,
+        high=1000,
+        settable=True,
+        default=1,
     ),
-    InjectParam(
-        "alpha_drift",
-        0.0,
-        "injection: drift of the resonance: alpha(t) = perturb (1 + alpha_drift f(t)), f of "
+    NodeParam(
+        name="inject.alpha_drift",
+        text="injection: drift of the resonance: alpha(t) = perturb (1 + alpha_drift f(t)), f of "
         "alpha_drift_shape (relative; -0.05: 5 % lower by the end of a ramp)",
-        -0.2,
-        0.2,
+        low=-0.2,
+        high=0.2,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "alpha_drift_s",
-        0.25,
-        "injection: the ramp's duration (then alpha stays) or the sine's period, s",
-        1.0e-3,
-        1.0e6,
+    NodeParam(
+        name="inject.alpha_drift_s",
+        text="injection: the ramp's duration (then alpha stays) or the sine's period, s",
+        low=1.0e-3,
+        high=1.0e6,
+        settable=True,
+        default=0.25,
     ),
-    InjectParam(
-        "alpha_drift_shape",
-        "ramp",
-        "injection: f(t) of the drift: ramp min(t / alpha_drift_s, 1) | sine "
-        "sin(2 pi t / alpha_drift_s)",
+    NodeParam(
+        name="inject.alpha_drift_shape",
+        text="injection: f(t) of the drift: ramp min(t / alpha_drift_s, 1) | sine sin(2 pi t / "
+        "alpha_drift_s)",
         choices=SHAPES,
+        settable=True,
+        default="ramp",
     ),
-    InjectParam(
-        "alpha_update_samples",
-        400,
-        "injection: the drifting tube is recomputed (its exact ZOH model) every this many "
+    NodeParam(
+        name="inject.alpha_update_samples",
+        text="injection: the drifting tube is recomputed (its exact ZOH model) every this many "
         "samples, samples",
-        1,
-        1_000_000,
+        low=1,
+        high=1_000_000,
+        settable=True,
+        default=400,
     ),
-    InjectParam(
-        "amp_gain_error",
-        0.0,
-        "injection: relative error of the amplifier's gain: the drive times (1 + this)",
-        -0.5,
-        0.5,
+    NodeParam(
+        name="inject.amp_gain_error",
+        text="injection: relative error of the amplifier's gain: the drive times (1 + this)",
+        low=-0.5,
+        high=0.5,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "offset_m",
-        0.0,
-        "injection: constant offset added to d_x and d_y, m",
-        -1.0e-5,
-        1.0e-5,
+    NodeParam(
+        name="inject.offset_m",
+        text="injection: constant offset added to d_x and d_y, m",
+        low=-1.0e-5,
+        high=1.0e-5,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "drift_m_per_s",
-        0.0,
-        "injection: drift added to d_x and d_y, m/s (t the sample's simulated time; at most "
+    NodeParam(
+        name="inject.drift_m_per_s",
+        text="injection: drift added to d_x and d_y, m/s (t the sample's simulated time; at most "
         "0.6 mm over the longest scan, well inside the limits a controller checks)",
-        -1.0e-6,
-        1.0e-6,
+        low=-1.0e-6,
+        high=1.0e-6,
+        settable=True,
+        default=0.0,
     ),
-    InjectParam(
-        "coupling_scale",
-        1.0,
-        "injection: the cross-coupling's terms (coupling.mode_split, skew_x_rad, skew_y_rad, "
+    NodeParam(
+        name="inject.coupling_scale",
+        text="injection: the cross-coupling's terms (coupling.mode_split, skew_x_rad, skew_y_rad, "
         "actuation_skew) times this (1: as configured, 0: none)",
-        0.0,
-        5.0,
+        low=0.0,
+        high=5.0,
+        settable=True,
+        default=1.0,
     ),
 )
 BY_NAME = {p.name: p for p in PARAMS}
@@ -211,23 +214,25 @@ def check(name: str, value):
     p = BY_NAME.get(name)
     if p is None:
         raise ConfigError(
-            name, "not an injection", "one of " + ", ".join(q.key for q in PARAMS) + " (inject.*)"
+            name,
+            "not an injection",
+            "one of " + ", ".join(key_of(q) for q in PARAMS) + " (inject.*)",
         )
     if p.choices:
         if value not in p.choices:
-            raise ConfigError(name, repr(value), p.accepted)
+            raise ConfigError(name, repr(value), accepted(p))
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(name, f"not a number: {value!r}", p.accepted)
+        raise ConfigError(name, f"not a number: {value!r}", accepted(p))
     if isinstance(p.default, int):
         if isinstance(value, float):
             if not value.is_integer():
-                raise ConfigError(name, f"not an integer: {value!r}", p.accepted)
+                raise ConfigError(name, f"not an integer: {value!r}", accepted(p))
             value = int(value)
     else:
         value = float(value)
     if not (math.isfinite(value) and p.low <= value <= p.high):
-        raise ConfigError(name, f"out of range: {value!r}", p.accepted)
+        raise ConfigError(name, f"out of range: {value!r}", accepted(p))
     return value
 
 
@@ -430,6 +435,6 @@ def parse_assignments(text: str) -> dict:
                 try:
                     value = float(raw)
                 except ValueError:
-                    raise ConfigError(name, f"not a number: {raw!r}", p.accepted) from None
+                    raise ConfigError(name, f"not a number: {raw!r}", accepted(p)) from None
         out[name] = check(name, value)
     return out

@@ -15,13 +15,18 @@ from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.core.node_param import NodeParam
 from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
+
+NO_ROW = NodeParam(name="", text="")  # a parameter without a row of SPECS: no text, no range
 
 
 def descriptor(name: str, value) -> ParameterDescriptor:
-    desc, lo, hi, _ = SPECS.get(name, ("", None, None, True))
+    spec = SPECS.get(name, NO_ROW)
+    lo, hi = spec.low, spec.high
     d = ParameterDescriptor(
-        description=desc or f"see config/voltage.yaml: {name}", read_only=read_only(name)
+        description=spec.description or f"see config/voltage.yaml: {name}",
+        read_only=read_only(name),
     )
     if lo is not None and isinstance(value, float) and not isinstance(value, bool):
         d.floating_point_range = [
@@ -51,14 +56,14 @@ def declare_all(node: Node, defaults: dict) -> dict:
         try:
             p = node.declare_parameter(name, value, descriptor(name, value))
         except (InvalidParameterValueException, ParameterException, TypeError) as exc:
-            lo_hi = SPECS.get(name, ("", None, None, False))
+            spec = SPECS.get(name, NO_ROW)
             accepted = (
                 (
-                    f"[{lo_hi[1]:g}, {lo_hi[2]:g}]"
-                    if isinstance(lo_hi[1], float)
-                    else f"[{lo_hi[1]}, {lo_hi[2]}]"
+                    f"[{spec.low:g}, {spec.high:g}]"
+                    if isinstance(spec.low, float)
+                    else f"[{spec.low}, {spec.high}]"
                 )
-                if lo_hi[1] is not None
+                if spec.low is not None
                 else f"a {type(value).__name__}"
             )
             got = overrides.get(name)

@@ -1,6 +1,6 @@
 """The scan's node parameters, declared once (pure, no rclpy).
 
-Each :class:`ScanParam` names a ROS 2 parameter of the nodes, the
+Each :class:`~piezo_scanner.core.node_param.NodeParam` names a ROS 2 parameter of the nodes, the
 :class:`~piezo_scanner.instrument.spec.ScanSpec` field it carries, its description (with unit),
 its range or choices, and whether it may be set while the loop runs. The nodes' defaults and
 descriptors (:mod:`piezo_scanner.ros.parameters`), the overrides that make the graph run a spec
@@ -25,189 +25,19 @@ The special cases of the mapping:
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Any, Mapping
 
 from piezo_scanner.core.controller import MODES
+from piezo_scanner.core.node_param import NodeParam
 from piezo_scanner.scan.excitation import AXES
 from piezo_scanner.scan.spec import FEEDFORWARDS, FF_MODELS, WAVEFORMS, ScanSpec
 
-_SPEC = object()  # ScanSpec's own default (encoded as the node parameter)
-
 ENDLESS_DURATION_S = 1.0e6  # the ScanSpec duration of an endless scan (scan.duration_s 0), s
-
-
-@dataclass(frozen=True)
-class ScanParam:
-    name: str  # the ROS 2 parameter
-    field: str | None  # the ScanSpec field it carries; None: a node setting only
-    text: str  # what it is, with its unit
-    low: float | int | None = None  # range of a number
-    high: float | int | None = None
-    choices: tuple[str, ...] = ()  # the values a string takes
-    settable: bool = False  # may change while the loop runs
-    node_default: Any = _SPEC  # the node's default, where it is not ScanSpec's (see ``differs``)
-    differs: str = ""  # why the node's default is not ScanSpec's
-
-    @property
-    def description(self) -> str:
-        return f"{' | '.join(self.choices)}: {self.text}" if self.choices else self.text
-
-    @property
-    def default(self) -> Any:
-        """The node's default."""
-        if self.node_default is not _SPEC:
-            return self.node_default
-        return _encode(self, _FIELD_DEFAULTS[self.field])
-
 
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ScanSpec)}
 
-PARAMS: tuple[ScanParam, ...] = (
-    ScanParam(
-        "perturb",
-        "perturb",
-        "added mass: resonance frequency times this factor (Figs. 9, 17)",
-        0.5,
-        1.5,
-    ),
-    ScanParam(
-        "controller.type",
-        "controller",
-        "the controller designed at start ('off' with "
-        "controller.enabled: false is ScanSpec's controller 'off')",
-        choices=MODES,
-    ),
-    ScanParam(
-        "law",
-        None,
-        "the control law, in place of controller.type: pvpf | ppf | irc, or a law's class "
-        "MODULE:CLASS (importable) or FILE.py:CLASS; its parameters are law.* (docs/laws.md); "
-        "'': controller.type's",
-        node_default="",
-    ),
-    ScanParam(
-        "controller.enabled",
-        None,
-        "controller in the loop (switchable at run time, at a sample boundary)",
-        settable=True,
-        node_default=True,
-    ),
-    ScanParam(
-        "controller.shift_rad_s",
-        "shift_rad_s",
-        "PVPF and PPF: open-loop poles shifted left by this much, as a double pair, rad/s (eq. 52)",
-        1.0,
-        1.0e5,
-    ),
-    ScanParam(
-        "scan.amplitude",
-        "amplitude",
-        "x triangle amplitude, V (uC under charge drive); a run-time change "
-        "is refused when the drive it needs would reach the rails (docs/parameters.md)",
-        0.0,
-        2000.0,
-        settable=True,
-    ),
-    ScanParam(
-        "scan.frequency_hz",
-        "frequency_hz",
-        "x scan frequency, Hz; must divide the loop rate",
-        0.01,
-        5000.0,
-    ),
-    ScanParam(
-        "scan.y_amplitude",
-        "y_amplitude",
-        "slow y axis: ramps between -A and +A, up then down, from 0, V "
-        "(uC); a run-time change is refused when the drive would reach the rails",
-        0.0,
-        2000.0,
-        settable=True,
-    ),
-    ScanParam(
-        "scan.frame_s",
-        "frame_s",
-        "period of the slow y axis (a frame up and a frame down), s (0: the duration)",
-        0.0,
-        1.0e6,
-    ),
-    ScanParam(
-        "scan.duration_s",
-        "duration_s",
-        "scan length, s (0: scan until stopped)",
-        0.0,
-        1.0e6,
-        node_default=0.0,
-        differs="a node scans until stopped; an offline run is 0.25 s",
-    ),
-    ScanParam(
-        "scan.waveform",
-        "waveform",
-        "the reference's shape (sweep and multisine: FRF experiments, no ramp)",
-        choices=WAVEFORMS,
-    ),
-    ScanParam(
-        "scan.band_low_hz", "band_low_hz", "sweep/multisine: lowest frequency, Hz", 0.0, 1.0e6
-    ),
-    ScanParam(
-        "scan.band_high_hz",
-        "band_high_hz",
-        "sweep/multisine: highest frequency, Hz (at most half the loop rate)",
-        0.0,
-        1.0e6,
-    ),
-    ScanParam(
-        "scan.excite",
-        "excite",
-        "sweep/multisine: the electrodes driven (xy: multisine, alternate lines)",
-        choices=AXES,
-    ),
-    ScanParam(
-        "scan.period_samples",
-        "period_samples",
-        "sweep/multisine: period in samples; FRF lines every loop rate / period Hz",
-        64,
-        4194304,
-    ),
-    ScanParam(
-        "scan.ff_fit_file",
-        "ff_fit_file",
-        "ff_model fitted: JSON of `piezo-scanner identify` with the closed-loop G_dx (eq. 54)",
-    ),
-    ScanParam(
-        "scan.feedforward",
-        "feedforward",
-        "input shaping (eqs. 7, 54); switchable at run time (refused "
-        "when the drive would reach the rails)",
-        choices=FEEDFORWARDS,
-        settable=True,
-    ),
-    ScanParam(
-        "scan.ff_model",
-        "ff_model",
-        "the model the shaping inverts (fitted: scan.ff_fit_file)",
-        choices=FF_MODELS,
-    ),
-    ScanParam(
-        "scan.harmonics",
-        "harmonics",
-        "feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)",
-        0,
-        100000,
-    ),
-    ScanParam(
-        "scan.block_size", None, "samples per reference block", 16, 100000, node_default=1000
-    ),
-    ScanParam(
-        "scan.lead_blocks", None, "blocks published ahead of the loop", 2, 1000, node_default=4
-    ),
-)
-BY_NAME = {p.name: p for p in PARAMS}
-SETTABLE = tuple(p.name for p in PARAMS if p.settable)
 
-
-def _encode(p: ScanParam, value: Any) -> Any:
+def _encode(p: NodeParam, value: Any) -> Any:
     """A ScanSpec field's value as the node parameter ``p`` (frame_s None: 0.0)."""
     if p.field == "frame_s":
         return float(value or 0.0)
@@ -216,6 +46,173 @@ def _encode(p: ScanParam, value: Any) -> Any:
     if isinstance(value, int) and isinstance(_FIELD_DEFAULTS.get(p.field), int):
         return int(value)
     return float(value)
+
+
+def _spec_default(p: NodeParam) -> NodeParam:
+    """``p`` with ScanSpec's own default of its field, encoded as the node parameter, where it has
+    no default of its own (one of its own: ``differs`` says why, when it carries a field)."""
+    if p.default is not None or p.field is None:
+        return p
+    return dataclasses.replace(p, default=_encode(p, _FIELD_DEFAULTS[p.field]))
+
+
+PARAMS: tuple[NodeParam, ...] = tuple(
+    _spec_default(p)
+    for p in (
+        NodeParam(
+            name="perturb",
+            field="perturb",
+            text="added mass: resonance frequency times this factor (Figs. 9, 17)",
+            low=0.5,
+            high=1.5,
+        ),
+        NodeParam(
+            name="controller.type",
+            field="controller",
+            text="the controller designed at start ('off' with "
+            "controller.enabled: false is ScanSpec's controller 'off')",
+            choices=MODES,
+        ),
+        NodeParam(
+            name="law",
+            text="the control law, in place of controller.type: pvpf | ppf | irc, or a law's class "
+            "MODULE:CLASS (importable) or FILE.py:CLASS; its parameters are law.* (docs/laws.md); "
+            "'': controller.type's",
+            default="",
+        ),
+        NodeParam(
+            name="controller.enabled",
+            text="controller in the loop (switchable at run time, at a sample boundary)",
+            settable=True,
+            default=True,
+        ),
+        NodeParam(
+            name="controller.shift_rad_s",
+            field="shift_rad_s",
+            text="PVPF and PPF: open-loop poles shifted left by this much, as a double pair, rad/s "
+            "(eq. 52)",
+            low=1.0,
+            high=1.0e5,
+        ),
+        NodeParam(
+            name="scan.amplitude",
+            field="amplitude",
+            text="x triangle amplitude, V (uC under charge drive); a run-time change "
+            "is refused when the drive it needs would reach the rails (docs/parameters.md)",
+            low=0.0,
+            high=2000.0,
+            settable=True,
+        ),
+        NodeParam(
+            name="scan.frequency_hz",
+            field="frequency_hz",
+            text="x scan frequency, Hz; must divide the loop rate",
+            low=0.01,
+            high=5000.0,
+        ),
+        NodeParam(
+            name="scan.y_amplitude",
+            field="y_amplitude",
+            text="slow y axis: ramps between -A and +A, up then down, from 0, V "
+            "(uC); a run-time change is refused when the drive would reach the rails",
+            low=0.0,
+            high=2000.0,
+            settable=True,
+        ),
+        NodeParam(
+            name="scan.frame_s",
+            field="frame_s",
+            text="period of the slow y axis (a frame up and a frame down), s (0: the duration)",
+            low=0.0,
+            high=1.0e6,
+        ),
+        NodeParam(
+            name="scan.duration_s",
+            field="duration_s",
+            text="scan length, s (0: scan until stopped)",
+            low=0.0,
+            high=1.0e6,
+            default=0.0,
+            differs="a node scans until stopped; an offline run is 0.25 s",
+        ),
+        NodeParam(
+            name="scan.waveform",
+            field="waveform",
+            text="the reference's shape (sweep and multisine: FRF experiments, no ramp)",
+            choices=WAVEFORMS,
+        ),
+        NodeParam(
+            name="scan.band_low_hz",
+            field="band_low_hz",
+            text="sweep/multisine: lowest frequency, Hz",
+            low=0.0,
+            high=1.0e6,
+        ),
+        NodeParam(
+            name="scan.band_high_hz",
+            field="band_high_hz",
+            text="sweep/multisine: highest frequency, Hz (at most half the loop rate)",
+            low=0.0,
+            high=1.0e6,
+        ),
+        NodeParam(
+            name="scan.excite",
+            field="excite",
+            text="sweep/multisine: the electrodes driven (xy: multisine, alternate lines)",
+            choices=AXES,
+        ),
+        NodeParam(
+            name="scan.period_samples",
+            field="period_samples",
+            text="sweep/multisine: period in samples; FRF lines every loop rate / period Hz",
+            low=64,
+            high=4194304,
+        ),
+        NodeParam(
+            name="scan.ff_fit_file",
+            field="ff_fit_file",
+            text="ff_model fitted: JSON of `piezo-scanner identify` with the closed-loop G_dx (eq. "
+            "54)",
+        ),
+        NodeParam(
+            name="scan.feedforward",
+            field="feedforward",
+            text="input shaping (eqs. 7, 54); switchable at run time (refused "
+            "when the drive would reach the rails)",
+            choices=FEEDFORWARDS,
+            settable=True,
+        ),
+        NodeParam(
+            name="scan.ff_model",
+            field="ff_model",
+            text="the model the shaping inverts (fitted: scan.ff_fit_file)",
+            choices=FF_MODELS,
+        ),
+        NodeParam(
+            name="scan.harmonics",
+            field="harmonics",
+            text="feed-forward: odd harmonics in the finite sum of eq. (7) (0: all below Nyquist)",
+            low=0,
+            high=100000,
+        ),
+        NodeParam(
+            name="scan.block_size",
+            text="samples per reference block",
+            low=16,
+            high=100000,
+            default=1000,
+        ),
+        NodeParam(
+            name="scan.lead_blocks",
+            text="blocks published ahead of the loop",
+            low=2,
+            high=1000,
+            default=4,
+        ),
+    )
+)
+BY_NAME = {p.name: p for p in PARAMS}
+SETTABLE = tuple(p.name for p in PARAMS if p.settable)
 
 
 def defaults() -> dict[str, Any]:
