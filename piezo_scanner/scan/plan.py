@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 
+from piezo_scanner.core.law import ControlLaw
 from piezo_scanner.core.plant import StateSpace
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import closed_loop_of, loop_law
@@ -23,7 +24,7 @@ class RunPlan:
     spec: ScanSpec
     # the law of spec.controller, designed (for PVPF eqs. 29-38, poles of eq. 52) and at rest;
     # never stepped: each axis of the loop steps a copy (:meth:`axis_laws`). None: 'off'
-    law: object | None
+    law: ControlLaw | None
     # r (2) -> the linear chain's outputs, closed by the law (instrument.linear.closed_loop_of);
     # None for a law without a linear form
     loop: StateSpace | None
