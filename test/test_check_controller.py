@@ -93,9 +93,10 @@ def broken_controller(ctx, how, at=300):
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     from piezo_scanner.loop import wire
+    from piezo_scanner.ros.node_interface import SpunNodeDefaults
     from piezo_scanner.ros.qos import SAMPLE_QOS
 
-    class Broken(Node):
+    class Broken(SpunNodeDefaults, Node):  # the spin loop's interface, its defaults
         def __init__(self):
             super().__init__("broken_controller", context=ctx)
             self.pub = self.create_publisher(DriveCommand, "drive", SAMPLE_QOS)

@@ -80,7 +80,8 @@ def spin_nodes(
     """Spin ``nodes`` until ``should_stop()``; with ``batch_s``, sleep that long after each turn
     that took messages (a listener in a process of its own, so that it wakes per batch, not per
     message). A node's ``batched_subs()`` are not waited on: they are drained every TAKE_BATCH_S,
-    and whenever the loop has nothing else to do (the interface: :class:`SpunNode`)."""
+    and whenever the loop has nothing else to do. Each node has the interface :class:`SpunNode`
+    (a node class takes what it does not define from :class:`SpunNodeDefaults`)."""
     executor = SingleThreadedExecutor(context=context)
     for n in nodes:
         executor.add_node(n)
