@@ -34,6 +34,15 @@ def test_simulate_designs_the_controller_once(designs, method):
     assert designs[0] == 1
 
 
+@pytest.mark.parametrize("method", ["block", "stepped"])
+def test_simulate_by_chunks_designs_the_controller_once(designs, method):
+    from piezo_scanner.loop.chunked import simulate_chunked
+
+    voltage = InstrumentConfig.load("config/voltage.yaml")
+    simulate_chunked(voltage, ScanSpec(duration_s=0.05, feedforward="closed-loop"), method)
+    assert designs[0] == 1
+
+
 def test_a_graph_runs_set_up_designs_the_controller_once(designs):
     spec = ScanSpec(duration_s=0.05, feedforward="closed-loop")
     plan, n, _ = run_graph.plan_run("config/voltage.yaml", spec)

@@ -155,13 +155,12 @@ def _sensor(cfg: InstrumentConfig, axis: int):
     )
 
 
-def _block_chunks(cfg: InstrumentConfig, spec: ScanSpec, gen, n: int, chunk: int):
+def _block_chunks(cfg: InstrumentConfig, plan, gen, n: int, chunk: int):
     """(start, u, V, d, r, raw, desired) of the block path by chunks; _NotLinear when the loop has
     no linear form or a chunk leaves the linear range."""
     from piezo_scanner.core.lti import BlockSimulator
-    from piezo_scanner.instrument.linear import linear_loop
 
-    sys = linear_loop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
+    sys = plan.loop
     if sys is None:
         raise _NotLinear
     sim = BlockSimulator(sys, 64)
@@ -242,7 +241,7 @@ def simulate_chunked(
     from piezo_scanner.instrument.linear import LinearDx
     from piezo_scanner.loop.simulator import ClosedLoop
     from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-    from piezo_scanner.scan.paths import settle_time_s
+    from piezo_scanner.scan.plan import RunPlan
     from piezo_scanner.scan.spec import excitation_summary
 
     if max_duration_s is None:
@@ -257,7 +256,8 @@ def simulate_chunked(
     if not (isinstance(chunk, int) and chunk > 0 and chunk % CHUNK == 0):
         raise PiezoScannerError(f"parameter 'chunk': {chunk!r} (accepted: a multiple of {CHUNK})")
     n = int(round(spec.duration_s * cfg.rate_hz))
-    settle = settle_time_s(cfg, spec)
+    plan = RunPlan.build(cfg, spec)  # the law designed once for the run
+    settle = plan.settle_s
     rate = cfg.rate_hz
 
     def attempt(path):
@@ -269,12 +269,12 @@ def simulate_chunked(
             stream = ScanMetricsStream(
                 rate, spec.frequency_hz, settle, spec.waveform, LinearDx(cfg)
             )
-        gen = ReferenceGenerator(cfg, spec)
+        gen = ReferenceGenerator(cfg, spec, path=plan.path)
         loop = None
         if path == "block":
-            it = _block_chunks(cfg, spec, gen, n, chunk)
+            it = _block_chunks(cfg, plan, gen, n, chunk)
         else:
-            loop = ClosedLoop(cfg, spec.controller, spec.shift_rad_s, spec.law_params)
+            loop = ClosedLoop.of(plan)
             it = _stepped_chunks(cfg, spec, gen, n, chunk, loop)
         for start, u, V, d, r, raw, desired in it:
             c = Chunk(start, np.arange(start, start + len(u)) / rate, r, u, V, d, desired, raw)
@@ -316,7 +316,7 @@ def simulate_chunked(
         "spec": asdict(spec),
         "drive": cfg.drive,
         "rate_hz": rate,
-        "path_dc_gain_um": ReferenceGenerator(cfg, spec).dc,
+        "path_dc_gain_um": ReferenceGenerator(cfg, spec, path=plan.path).dc,
         "settle_s": settle,
     }
     return ChunkedRun(metrics, made, meta, saturated, rejected, path, n)
