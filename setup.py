@@ -9,8 +9,8 @@ Two ways it is used:
     lib/piezo_scanner/<exe> for `ros2 run`).
 """
 
-from glob import glob
 import os
+from glob import glob
 
 from setuptools import find_packages, setup
 

@@ -202,10 +202,10 @@ def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) ->
 
     from rosgraph_msgs.msg import Clock
 
-    from piezo_scanner.ros.lifecycle import init_context
-    from piezo_scanner.ros.qos import CLOCK_QOS
     from piezo_scanner.core.config import cfg_path
+    from piezo_scanner.ros.lifecycle import init_context
     from piezo_scanner.ros.processes import start_node_processes
+    from piezo_scanner.ros.qos import CLOCK_QOS
     from piezo_scanner.ros.run_graph import prepare
 
     cfg, n, ov = prepare("config/voltage.yaml", _loop_spec(seconds))
@@ -262,9 +262,8 @@ def _flood(n: int, rate_msgs: float | None, tmp: str) -> dict:
     import subprocess
 
     import rclpy
-    from rclpy.duration import Duration
-
     from piezo_scanner_msgs.msg import Measurement
+    from rclpy.duration import Duration
 
     from piezo_scanner.loop import wire
     from piezo_scanner.recordings.read import load
@@ -356,9 +355,8 @@ def bench_recorder(repeats: int = 3) -> dict:
 def _pingpong_child(role: str, n: int, seconds: float, readers: int, spin_us: int = 0) -> None:
     """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to
     both; 'a' and 'b' wait spinning on take for ``spin_us`` before they block (spin_wait_us)."""
-    from rclpy.node import Node
-
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rclpy.node import Node
 
     from piezo_scanner.loop import wire
     from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
@@ -601,15 +599,15 @@ def bench_soak(
     import rclpy
     from rosgraph_msgs.msg import Clock
 
-    from piezo_scanner.ros.lifecycle import init_context
-    from piezo_scanner.ros.qos import CLOCK_STATE_QOS
     from piezo_scanner.core.config import cfg_path
+    from piezo_scanner.ros.lifecycle import init_context
     from piezo_scanner.ros.processes import (
         node_command,
         recorder_command,
         spawn_node,
         start_node_processes,
     )
+    from piezo_scanner.ros.qos import CLOCK_STATE_QOS
     from piezo_scanner.ros.run_graph import prepare
 
     _own_domain()
@@ -722,13 +720,12 @@ def soak_figures(path: str, n: int, events: list, window: int = 2000) -> dict:
     """From a recording: its samples by index (read.load's, and every copy per index), the fault
     intervals of the nodes' status (`ended:` lines), and per event the messages per sample on drive
     and measurement."""
+    from piezo_scanner_msgs.msg import ScannerStatus
     from rclpy.serialization import deserialize_message
 
-    from piezo_scanner_msgs.msg import ScannerStatus
-
     from piezo_scanner.loop import wire
-    from piezo_scanner.recordings.read import load
     from piezo_scanner.recordings.mcap_reader import iter_raw
+    from piezo_scanner.recordings.read import load
 
     rec = load(path)
     s = rec.samples()

@@ -20,8 +20,8 @@ EXAMPLE = os.path.join(ROOT, "examples", "velocity_feedback.py") + ":VelocityFee
 
 def law_pace(law: str, repeats: int = 5, seconds: float = 2.0) -> dict:
     """{'pvpf': [...], law: [...]} samples/s of each run, and their medians and ratio."""
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.scan.spec import ScanSpec
 
     config = os.path.join(ROOT, "config", "voltage.yaml")
     rows = {"pvpf": [], law: []}

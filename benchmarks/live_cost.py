@@ -100,8 +100,8 @@ def live_cost(repeats: int = 5, seconds: float = 1.0, rows=ROWS) -> dict:
     from piezo_scanner.ros.domains import own_domain
 
     own_domain()
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.scan.spec import ScanSpec
 
     out = {name: {"runs": []} for name in rows}
     with tempfile.TemporaryDirectory() as tmp:

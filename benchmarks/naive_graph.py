@@ -20,15 +20,14 @@ def run_naive(config: str, spec, block: int = 1000, lead: int = 4, timeout_s: fl
     """Run ``spec`` through the three naive nodes in one process; (samples/s of the loop from its
     first drive to its last measurement, the samples as arrays u, V, d)."""
     import rclpy
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
-
     from piezo_scanner.core.controller import LoopController, design_for
     from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
-    from piezo_scanner.scan.reference import ReferenceGenerator
     from piezo_scanner.loop.wire import stamp_of
+    from piezo_scanner.scan.reference import ReferenceGenerator
 
     cfg = InstrumentConfig.load(config, perturb=spec.perturb)
     n = int(round(spec.duration_s * cfg.rate_hz))

@@ -25,8 +25,8 @@ CELLS = (  # (law, feed-forward, line rate Hz, mass): a long and a short cell
 def cell_cost(repeats: int = 5) -> list[dict]:
     """Per cell of CELLS: samples, and the median wall time (s) of `simulate` on each path."""
     from piezo_scanner.core.config import load_params, resolve_config
-    from piezo_scanner.loop import sweep
     from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.loop import sweep
     from piezo_scanner.loop.simulator import simulate
 
     grid = sweep.SweepGrid(load_params(resolve_config("voltage")))
@@ -59,7 +59,6 @@ def full_sweep(workers: int) -> dict:
     from distributed import Client, LocalCluster
 
     from piezo_scanner.app.cli.sweep import one_blas_thread, process_pool
-
     from piezo_scanner.core.config import load_params, resolve_config
     from piezo_scanner.loop import sweep
 

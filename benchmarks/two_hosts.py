@@ -484,8 +484,8 @@ def figures(
 def _delayed_controller(argv: list[str]) -> None:
     """``delayed-controller DELAY_US STATS_JSON --ros-args ...``: the pvpf_controller node, sleeping
     DELAY_US before each drive it publishes; the sleeps measured go to STATS_JSON at its end."""
-    from piezo_scanner.ros.pvpf_controller_node import PVPFController
     from piezo_scanner.ros.lifecycle import run_node
+    from piezo_scanner.ros.pvpf_controller_node import PVPFController
 
     delay_s, stats = float(argv[2]) * 1e-6, argv[3]
 

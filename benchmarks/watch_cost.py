@@ -94,10 +94,10 @@ def stop_watcher(p: subprocess.Popen) -> int:
 def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     """One run of ``row``: the loop's RTF, the recorder's gaps, the loop nodes' timeouts, the
     samples recorded against the scan's."""
-    from piezo_scanner.scan.spec import ScanSpec
-    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.run_graph import Collector
+    from piezo_scanner.scan.spec import ScanSpec
 
     ns = f"watch{os.getpid()}"
     dur = stopped_seconds if row == ROWS[2] else seconds

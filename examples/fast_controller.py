@@ -15,9 +15,8 @@ import json
 import sys
 import time
 
-from rclpy.node import Node
-
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
+from rclpy.node import Node
 
 from piezo_scanner.loop import wire as cdr
 from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB

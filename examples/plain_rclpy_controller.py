@@ -24,12 +24,11 @@ import sys
 import time
 
 import rclpy
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
 
 SAMPLES = QoSProfile(  # drive and measurement (docs/protocol.md, "Topics")
     history=HistoryPolicy.KEEP_ALL,

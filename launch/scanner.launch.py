@@ -19,7 +19,6 @@ import os
 import secrets
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import (
     DeclareLaunchArgument,
     LogInfo,
@@ -32,6 +31,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from launch import LaunchDescription
 from piezo_scanner.ros.launch_rules import END, LaunchEnd, respawn_on
 
 PACKAGE = "piezo_scanner"

@@ -9,9 +9,8 @@ from piezo_scanner.ros.domains import own_domain
 # ROS 2 is a requirement of the suite, not an option: without rclpy or the package's messages the
 # session ends at once with a nonzero exit, instead of hundreds of tests being skipped.
 try:
-    import rclpy  # noqa: F401
-
     import piezo_scanner_msgs.msg  # noqa: F401
+    import rclpy  # noqa: F401
 except ImportError as exc:
     pytest.exit(
         f"the tests need ROS 2 Jazzy's rclpy and the package's messages ({exc}); run "

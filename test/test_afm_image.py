@@ -14,8 +14,8 @@ import pytest
 from piezo_scanner.app import afm_image as A
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.raster import triangle
 from piezo_scanner.scan.paths import path_models
+from piezo_scanner.scan.raster import triangle
 from piezo_scanner.scan.spec import ScanSpec
 
 F0 = 40.0

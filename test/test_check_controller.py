@@ -88,9 +88,8 @@ def broken_controller(ctx, how, at=300):
     breaks one rule at sample ``at`` (``how``: skip, twice, nan), or answers every measurement it
     receives with the next drive of its own count (counter: a duplicate taken for a new one);
     ``how`` None: a correct one."""
-    from rclpy.node import Node
-
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rclpy.node import Node
 
     from piezo_scanner.loop import wire
     from piezo_scanner.ros.node_interface import SpunNodeDefaults

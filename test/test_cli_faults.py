@@ -10,7 +10,6 @@ import subprocess
 import sys
 
 import pytest
-
 from common import Lines, wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -74,9 +73,9 @@ def test_simulate_json_of_a_zero_amplitude_is_json_with_null_and_the_reason(caps
 
 
 def test_every_json_line_is_strict_json_and_names_what_was_not_finite():
-    from piezo_scanner.app.cli.common import finite_json
-
     import numpy as np
+
+    from piezo_scanner.app.cli.common import finite_json
 
     text = finite_json(
         {"a": float("nan"), "b": {"c": [1.0, float("inf")]}, "d": np.float64(-np.inf), "e": 2}

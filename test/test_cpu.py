@@ -14,7 +14,9 @@ import sys
 import time
 
 import pytest
+from common import Lines, catches, wait_for
 
+from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.cpu import (
     DEVICE,
     NO_REQUEST_US,
@@ -23,8 +25,6 @@ from piezo_scanner.ros.cpu import (
     in_force,
     pin_process,
 )
-from piezo_scanner.core.errors import ConfigError
-from common import Lines, catches, wait_for
 
 WRITABLE = os.path.exists(DEVICE) and os.access(DEVICE, os.W_OK)
 needs_device = pytest.mark.skipif(not WRITABLE, reason=f"{DEVICE} is not writable here")

@@ -4,7 +4,6 @@ independent ROS 2 decoder, with the key values of the status beside them."""
 
 import pytest
 
-
 from piezo_scanner.ros.diagnostics import level_and_message  # noqa: E402
 
 OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
@@ -32,8 +31,8 @@ def test_a_recorded_scan_holds_every_nodes_diagnostics(tmp_path):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    from piezo_scanner.scan.params import ScanSpec
     from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.scan.params import ScanSpec
 
     out = str(tmp_path / "d.mcap")
     spec = ScanSpec(duration_s=0.3, controller="pvpf", y_amplitude=0.0)

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner.loop import drive_limits as dl
 from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.loop import drive_limits as dl
 from piezo_scanner.loop.simulator import simulate
 from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.scan.spec import ScanSpec

@@ -12,7 +12,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from common import wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -46,10 +45,10 @@ def _design(tmp_path) -> str:
 def test_the_example_controller_runs_a_scan_with_the_offline_samples(tmp_path, example):
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.read import load
     from piezo_scanner.ros.processes import node_command, recorder_command, spawn_node
     from piezo_scanner.ros.run_graph import prepare
+    from piezo_scanner.scan.spec import ScanSpec
 
     spec = ScanSpec(duration_s=0.1, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)

@@ -11,19 +11,23 @@ from collections import Counter
 
 import numpy as np
 import pytest
-
-from common import Listener, PARAMS, RATE_HZ, ended_by_themselves, stop_all
-
+from common import (
+    PARAMS,
+    RATE_HZ,
+    Listener,
+    ended_by_themselves,
+    stop_all,
+    wait_for,  # noqa: E402
+)
 
 from piezo_scanner.loop import wire  # noqa: E402
-from piezo_scanner.ros.qos import SAMPLE_QOS  # noqa: E402
 from piezo_scanner.ros.processes import (
     node_command,
     recorder_command,
     spawn_node,
     start_node_processes,
 )
-from common import wait_for  # noqa: E402
+from piezo_scanner.ros.qos import SAMPLE_QOS  # noqa: E402
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 
@@ -182,12 +186,13 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     ones bit for bit, it is not slowed into a timeout, the rogue's messages are counted in both
     nodes' status, and bag.load of the recording gives the loop's samples, the rogue's copies
     counted as foreign."""
-    from piezo_scanner.recordings.read import load
-    from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.ros.run_graph import prepare
-    from piezo_scanner.loop.simulator import simulate
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
+
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.recordings.read import load
+    from piezo_scanner.ros.run_graph import prepare
+    from piezo_scanner.scan.spec import ScanSpec
 
     spec = ScanSpec(duration_s=2.0, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     cfg, n, ov = prepare(PARAMS, spec)
@@ -341,8 +346,8 @@ def test_two_runs_in_their_namespaces_at_once_give_the_offline_samples(tmp_path)
     from piezo_scanner.app.cli import build_parser
     from piezo_scanner.app.cli.common import scan_spec
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.recordings.write import load_run
     from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.recordings.write import load_run
 
     argv = ["run", "--processes", "--duration", "0.2", "--quiet", "--config", PARAMS]
     runs = {

@@ -7,20 +7,19 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
+from common import Lines, wait_for  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
+from piezo_scanner.ros.composed import run_composed  # noqa: E402
 from piezo_scanner.ros.plant_emulator_node import PlantEmulator  # noqa: E402
+from piezo_scanner.ros.processes import run_processes
 from piezo_scanner.ros.pvpf_controller_node import PVPFController  # noqa: E402
 from piezo_scanner.ros.raster_generator_node import RasterGenerator  # noqa: E402
-from piezo_scanner.ros.composed import run_composed  # noqa: E402
-from piezo_scanner.ros.processes import run_processes
-from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
-from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -287,6 +286,7 @@ def test_plant_times_out_drives_zero_and_resumes(graph):
         with_controller=False,
     )
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ScannerStatus
+
     from piezo_scanner.ros.qos import SAMPLE_QOS, STATUS_QOS
 
     pub = g.tester.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
@@ -344,6 +344,7 @@ def test_plant_starts_only_once_the_generator_can_hear_clock(graph):
     /clock subscriber."""
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
     from rosgraph_msgs.msg import Clock
+
     from piezo_scanner.ros.qos import CLOCK_QOS, SAMPLE_QOS
 
     # a /clock of its own: no reader left over from another test in this domain can start the loop

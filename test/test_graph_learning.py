@@ -15,15 +15,19 @@ import signal
 
 import numpy as np
 import pytest
-
+from common import (
+    PARAMS,
+    RATE_HZ,
+    ParamSetter,
+    ended_by_themselves,
+    stop_all,
+    wait_for,  # noqa: E402
+)
 
 from piezo_scanner.core.config import load_params  # noqa: E402
 from piezo_scanner.recordings.analysis import analyze  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.ros.processes import recorder_command, spawn_node, start_node_processes  # noqa: E402
-from common import wait_for  # noqa: E402
-from common import PARAMS, RATE_HZ, ended_by_themselves, stop_all
-from common import ParamSetter
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 

@@ -11,8 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
+from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.instrument.hysteresis import (
     LENS_RANGE,
     PlayHysteresis,

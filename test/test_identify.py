@@ -16,12 +16,12 @@ from piezo_scanner.core.config import load_params
 from piezo_scanner.core.controller import design_for
 from piezo_scanner.core.discretize import zoh
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.scan.excitation import Excitation
 from piezo_scanner.ident.fit import fit_rational_z
 from piezo_scanner.ident.frf import h1_periodic
 from piezo_scanner.ident.identify import estimate, experiment_from_arrays, identify, load_experiment
 from piezo_scanner.instrument.instrument import InstrumentConfig, tube_zoh
 from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.excitation import Excitation
 from piezo_scanner.scan.spec import ScanSpec
 
 SWEEP_BAG = "bags/open_loop_sweep.mcap"

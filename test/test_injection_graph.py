@@ -10,11 +10,11 @@ rclpy = pytest.importorskip("rclpy")
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import ClosedLoop, simulate  # noqa: E402
-from piezo_scanner.scan.reference import make_references  # noqa: E402
-from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.ros.composed import run_composed  # noqa: E402
 from piezo_scanner.ros.processes import run_processes
+from piezo_scanner.scan.reference import make_references  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -91,12 +91,12 @@ def test_an_injection_set_while_the_loop_runs_acts_from_a_sample_boundary(ros):
     """`ros2 param set /plant_emulator inject.offset_m 1e-9` mid-scan: the samples are the offline
     run's up to one sample, and from there on the same with the offset, exactly; a bad value and
     the read-only seed are refused with a reason naming them."""
+    from common import wait_for
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
-
-    from common import wait_for
-    from piezo_scanner.instrument.instrument import Instrument
     from test_graph import Graph
+
+    from piezo_scanner.instrument.instrument import Instrument
 
     voltage = InstrumentConfig.load("voltage")
     n = 100000  # 5 s simulated: the loop still runs through the three parameter calls

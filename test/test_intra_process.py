@@ -241,9 +241,8 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.ros import composed, run_graph
     from piezo_scanner.scan.spec import ScanSpec
-    from piezo_scanner.ros import run_graph
-    from piezo_scanner.ros import composed
 
     n = 80000  # 4 s: the mirror is found by the subscriber well before the end
     proc = subprocess.Popen(
@@ -340,9 +339,8 @@ def test_a_rogue_driving_before_the_composed_loop_starts_is_not_taken_for_a_runn
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.ros import composed, pvpf_controller_node
     from piezo_scanner.scan.spec import ScanSpec
-    from piezo_scanner.ros import pvpf_controller_node
-    from piezo_scanner.ros import composed
 
     poll = pvpf_controller_node.PVPFController.poll
     t0 = time.monotonic()

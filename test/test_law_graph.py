@@ -11,14 +11,12 @@ import sys
 
 import numpy as np
 import pytest
-
 from common import wait_for
-
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
-from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.ros.composed import run_composed  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)

@@ -12,27 +12,26 @@ import subprocess
 import sys
 import threading
 
-import numpy as np
-import pytest
-
 import foxglove  # noqa: F401
+import numpy as np
+import piezo_scanner_msgs.msg as msgs  # noqa: E402
+import pytest
 import websockets  # noqa: F401
+from common import wait_for  # noqa: E402
 from mcap.records import Schema  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import deserialize_message  # noqa: E402
 
-import piezo_scanner_msgs.msg as msgs  # noqa: E402
 from benchmarks.live_cost import watch  # noqa: E402
-from common import wait_for  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
-from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.recordings.ros2_profile import schema_text  # noqa: E402
 from piezo_scanner.ros.live_view_node import DERIVED, LiveView, served_topics  # noqa: E402
 from piezo_scanner.ros.parameters import NODE_OVERRIDES, takes  # noqa: E402
-from piezo_scanner.ros.spin import take_all  # noqa: E402
 from piezo_scanner.ros.run_graph import prepare  # noqa: E402
+from piezo_scanner.ros.spin import take_all  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from piezo_scanner.loop import wire
 from piezo_scanner.core.controller import LoopController, design_for
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.loop import wire
 from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 from piezo_scanner.loop.simulator import run_block, run_stepped
 from piezo_scanner.scan.reference import make_references

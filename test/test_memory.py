@@ -17,16 +17,16 @@ import pytest
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import linear_dx, linear_loop
+from piezo_scanner.loop import wire
 from piezo_scanner.loop.simulator import ClosedLoop, simulate
+from piezo_scanner.recordings.mcap_reader import iter_raw
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, load
+from piezo_scanner.recordings.ros2_profile import qos_yaml
+from piezo_scanner.ros import run_graph
 from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.loop import wire
-from piezo_scanner.recordings.mcap_reader import iter_raw
-from piezo_scanner.recordings.mcap_writer import McapWriter
-from piezo_scanner.recordings.ros2_profile import qos_yaml
-from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, load
-from piezo_scanner.ros import run_graph
 
 F64 = 8  # bytes of a float64 (and of a uint64)
 
@@ -335,9 +335,9 @@ def write_scan(path, n: int, sender: int = 5, block: int = 1000) -> str:
     """A recording of an n-sample scan laid out as the recorder lays it out: each reference block
     (the scan's own, ScanSpec's defaults), then its samples' drives and measurements, each topic in
     batches of 500; no metadata (the voltage config assumed, no limits)."""
+    from piezo_scanner.loop.reference_wire import reference_block_cdr
     from piezo_scanner.scan.params import spec_from_params
     from piezo_scanner.scan.reference import ReferenceGenerator
-    from piezo_scanner.loop.reference_wire import reference_block_cdr
 
     cfg = InstrumentConfig.load("voltage")
     gen = ReferenceGenerator(cfg, spec_from_params({}))

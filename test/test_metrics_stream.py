@@ -9,14 +9,14 @@ import pytest
 
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.instrument.linear import LinearDx, linear_dx, linear_loop
+from piezo_scanner.instrument.sensors import UM
+from piezo_scanner.loop.simulator import simulate
 from piezo_scanner.scan.metrics import scan_metrics
 from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-from piezo_scanner.scan.raster import triangle
-from piezo_scanner.instrument.linear import LinearDx, linear_dx, linear_loop
-from piezo_scanner.loop.simulator import simulate
 from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.raster import triangle
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.instrument.sensors import UM
 
 RATE = 20000.0
 

@@ -10,9 +10,7 @@ import subprocess
 import time
 
 import numpy as np
-
 from common import Lines
-
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.join(ROOT, ".venv", "bin")

@@ -19,14 +19,13 @@ import configparser
 import importlib
 import importlib.util
 import os
-import time
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
-
 from common import LAUNCH, launch_description, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,8 +223,8 @@ def test_message_fields():
 
 def test_messages_round_trip_cdr():
     from builtin_interfaces.msg import Time
-    from rclpy.serialization import deserialize_message, serialize_message
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rclpy.serialization import deserialize_message, serialize_message
 
     cmd = DriveCommand(
         sample=2**64 - 1,
@@ -264,6 +263,7 @@ def test_executables_exchange_messages_and_stop_cleanly_on_sigint(colcon_install
     import signal
 
     from piezo_scanner_msgs.msg import Measurement
+
     from piezo_scanner.ros.qos import SAMPLE_QOS
 
     env = dict(os.environ)

@@ -4,12 +4,9 @@ unsaturated; one within the rails is taken from the next block on; a timeout_s o
 """
 
 import pytest
-
-from common import ParamSetter
-
+from common import PARAMS, RATE_HZ, ParamSetter, ended_by_themselves, stop_all
 
 from piezo_scanner.ros.processes import start_node_processes  # noqa: E402
-from common import PARAMS, RATE_HZ, ended_by_themselves, stop_all
 
 pytestmark = [pytest.mark.filterwarnings("ignore::DeprecationWarning"), pytest.mark.slow]
 

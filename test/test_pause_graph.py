@@ -11,21 +11,20 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
+from common import InProcess, wait_for  # noqa: E402
+from piezo_scanner_msgs.msg import ScannerStatus  # noqa: E402
+from piezo_scanner_msgs.srv import StepSimulation  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
-
-from piezo_scanner_msgs.msg import ScannerStatus  # noqa: E402
-from piezo_scanner_msgs.srv import StepSimulation  # noqa: E402
+from test_graph import Graph  # noqa: E402
 
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
 from piezo_scanner.loop.simulator import simulate  # noqa: E402
-from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
-from piezo_scanner.ros.qos import STATUS_QOS  # noqa: E402
 from piezo_scanner.ros.composed import run_composed  # noqa: E402
 from piezo_scanner.ros.processes import run_processes
-from common import InProcess, wait_for  # noqa: E402
-from test_graph import Graph  # noqa: E402
+from piezo_scanner.ros.qos import STATUS_QOS  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 LOOP = ("plant_emulator", "pvpf_controller", "raster_generator")

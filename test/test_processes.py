@@ -9,10 +9,7 @@ reads it without ``recovered``).
 import signal
 
 import pytest
-
-from common import Run
-
-from common import alive, children_of, wait_for
+from common import Run, alive, children_of, wait_for
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP])

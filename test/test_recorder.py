@@ -8,23 +8,20 @@ import sys
 import time
 
 import numpy as np
+import piezo_scanner_msgs.msg as msgs  # noqa: E402
 import pytest
-
-from common import check_recording
-
+from common import Lines, check_recording, wait_for  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
-import piezo_scanner_msgs.msg as msgs  # noqa: E402
-from piezo_scanner.loop import wire  # noqa: E402
-from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.loop import wire  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.recordings.mcap_writer import McapWriter  # noqa: E402
+from piezo_scanner.recordings.read import load  # noqa: E402
 from piezo_scanner.ros.composed import run_composed  # noqa: E402
 from piezo_scanner.ros.processes import run_processes
-from piezo_scanner.loop.simulator import simulate  # noqa: E402
 from piezo_scanner.scan.spec import ScanSpec
-from common import Lines, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 SPEC = dict(duration_s=0.05, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
@@ -247,9 +244,9 @@ def _per_topic(path):
 def test_recording_a_replay_gives_the_same_messages(ros, tmp_path, rate):
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.ros.spin import spin_nodes
     from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.replay_node import Replay
+    from piezo_scanner.ros.spin import spin_nodes
 
     a, b = "bags/pvpf_feedforward.mcap", str(tmp_path / "b.mcap")  # an example recording of bags/
     ctx = ros.ctx
@@ -300,11 +297,11 @@ def test_discovery_finds_the_graphs_topics(ros, tmp_path):
     namespaced graph)."""
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.ros.spin import spin_nodes
     from piezo_scanner.ros.plant_emulator_node import PlantEmulator
     from piezo_scanner.ros.pvpf_controller_node import PVPFController
     from piezo_scanner.ros.raster_generator_node import RasterGenerator
     from piezo_scanner.ros.recorder_node import Recorder
+    from piezo_scanner.ros.spin import spin_nodes
 
     path = str(tmp_path / "d.mcap")
     ctx = ros.ctx

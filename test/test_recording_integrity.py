@@ -13,7 +13,6 @@ import sys
 
 import numpy as np
 import pytest
-
 from common import EVERY, KINDS, copy_recording, rogue_edit
 from mcap.reader import make_reader
 

@@ -13,9 +13,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.loop import wire
 from piezo_scanner.recordings.analysis import analyze
-from piezo_scanner.core.errors import PiezoScannerError
 
 BAG = "bags/pvpf_feedforward.mcap"
 

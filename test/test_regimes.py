@@ -6,10 +6,10 @@ off."""
 import numpy as np
 
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.params import spec_from_params
-from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.recordings.read import Recording
 from piezo_scanner.recordings.regimes import find_regimes, initial_parameters, overrides_from_nodes
+from piezo_scanner.scan.params import spec_from_params
+from piezo_scanner.scan.reference import ReferenceGenerator
 
 BLOCK = 1000
 
@@ -146,10 +146,10 @@ def test_the_graph_watch_takes_every_queued_parameter_event_at_once(ros):
     the scan are not left in the queue when the recording ends (they were, on a loaded machine)."""
     import time
 
+    from common import wait_for
     from rcl_interfaces.msg import Parameter, ParameterEvent, ParameterValue
     from rclpy.qos import qos_profile_parameter_events
 
-    from common import wait_for
     from piezo_scanner.ros.graph_watch import GraphWatch
 
     watcher = ros.node("watcher")

@@ -11,8 +11,8 @@ import subprocess
 import sys
 
 import pytest
-
 from common import Lines, alive, children_of, cmdline, wait_for
+
 from piezo_scanner.ros.processes import NODE_MODULES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

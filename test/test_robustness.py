@@ -8,7 +8,6 @@ import sys
 import time
 
 import pytest
-
 from common import Lines, wait_for
 
 from piezo_scanner.ros.domains import claim_domain

@@ -8,7 +8,6 @@ import time
 
 import numpy as np
 import pytest
-
 from common import check_rosbag2, rihs01
 
 from piezo_scanner.loop import wire
@@ -41,8 +40,9 @@ def test_type_hash_of_a_type_without_a_description_is_empty():
 
 def test_type_hash_is_rclpys():
     """The hash of the generated type support, as a publisher of each type offers it."""
-    import rclpy
     import importlib
+
+    import rclpy
 
     from piezo_scanner.ros.lifecycle import init_context
 
@@ -63,9 +63,9 @@ def test_type_hash_is_rclpys():
 def test_offline_recording_has_the_rosbag2_record(tmp_path):
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.mcap_reader import read_metadata
     from piezo_scanner.recordings.write import save_run
+    from piezo_scanner.scan.spec import ScanSpec
 
     result, metrics = simulate(InstrumentConfig.load("voltage"), ScanSpec(duration_s=0.025))
     path = save_run(str(tmp_path / "offline.mcap"), result, {"spec": {}, "metrics": metrics})
@@ -92,16 +92,16 @@ def _record(ros, path: str, log_time: str) -> tuple[int, int, dict]:
     """A recorder node fed drive, measurement, reference, status and clock by a publisher in this
     process; the file finished. (wall ns before the first publish, after the last take, topic ->
     the rclpy type hash its publisher offers)."""
+    import piezo_scanner_msgs.msg as msgs
     from builtin_interfaces.msg import Time
+    from common import wait_for
     from rclpy.parameter import Parameter
     from rosgraph_msgs.msg import Clock
 
-    import piezo_scanner_msgs.msg as msgs
     from piezo_scanner.loop.reference_wire import reference_block_cdr
-    from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.qos import CLOCK_QOS, REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
+    from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.spin import spin_nodes
-    from common import wait_for
 
     rec = ros.add(
         Recorder(
@@ -199,8 +199,8 @@ def test_a_bad_log_time_is_refused_naming_it_and_the_choices(ros, tmp_path):
 
     from piezo_scanner.core.errors import ConfigError
     from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS, SPECS
-    from piezo_scanner.ros.recorder_node import Recorder
     from piezo_scanner.ros.processes import recorder_command
+    from piezo_scanner.ros.recorder_node import Recorder
 
     assert LOG_TIMES == ("wall", "simulated") and RECORDER_DEFAULTS["log_time"] == "wall"
     assert all(c in SPECS["log_time"].description for c in LOG_TIMES)  # the description names them

@@ -7,9 +7,7 @@ import re
 import signal
 
 import pytest
-
-from common import children_of, cmdline, wait_for
-from common import Run
+from common import Run, children_of, cmdline, wait_for
 
 
 @pytest.mark.slow
@@ -44,8 +42,8 @@ def test_run_processes_reports_the_plants_saturated_samples():
     """The plant's own count comes through its status, as in the composed run: the same as
     offline, not 0."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.ros.processes import run_processes
     from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.ros.processes import run_processes
     from piezo_scanner.scan.spec import ScanSpec
 
     spec = dict(amplitude=250.0, controller="off", duration_s=0.05)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.instrument.linear import LinearDx, linear_dx
+from piezo_scanner.loop.run_record import Collector, Envelope, runs_of
+from piezo_scanner.loop.simulator import simulate
 from piezo_scanner.scan.metrics import scan_metrics
 from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-from piezo_scanner.loop.run_record import Collector, Envelope, runs_of
-from piezo_scanner.instrument.linear import LinearDx, linear_dx
-from piezo_scanner.loop.simulator import simulate
 from piezo_scanner.scan.paths import settle_time_s
 from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.scan.spec import ScanSpec

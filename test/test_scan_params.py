@@ -5,8 +5,6 @@ import dataclasses
 
 import pytest
 
-from piezo_scanner.scan import params as scan_params
-from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.recordings.analysis import spec_of_overrides
 from piezo_scanner.ros.parameters import (
     NODE_DEFAULTS,
@@ -22,6 +20,8 @@ from piezo_scanner.ros.parameters import (
     takes,
 )
 from piezo_scanner.ros.run_graph import overrides
+from piezo_scanner.scan import params as scan_params
+from piezo_scanner.scan.spec import ScanSpec
 
 RATE_HZ = 20000.0
 

@@ -12,12 +12,11 @@ import time
 
 import numpy as np
 import pytest
-
 from common import analyze_as_loaded
 
 from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
-from piezo_scanner.recordings.read import applied_drive, loop_generator, runs_of
 from piezo_scanner.loop.reference_wire import reference_block_cdr, unpack_reference_block
+from piezo_scanner.recordings.read import applied_drive, loop_generator, runs_of
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -25,9 +24,8 @@ PARAMS = os.path.join(ROOT, "config", "voltage.yaml")
 
 
 def test_a_reference_block_decodes_as_rclpy_serializes_it_and_the_old_layout_as_sender_0():
-    from rclpy.serialization import deserialize_message, serialize_message
-
     from piezo_scanner_msgs.msg import ReferenceBlock
+    from rclpy.serialization import deserialize_message, serialize_message
 
     m = ReferenceBlock(start_sample=3000, rate_hz=20000.0, feedforward="closed-loop", last=True)
     m.x, m.y, m.desired_dx = [1.5, -2.0, 3.25], [0.0, 1.0, 2.0], [1e-6, 2e-6, 3e-6]
@@ -299,8 +297,7 @@ def test_run_time_changes_give_run_the_figures_and_regimes_of_analyze(tmp_path, 
     """The amplitude changed 30 -> 40 -> 150 V while the scan runs (ros2 param set on the
     generator): run measures against the reference the generator sent, and reports the regimes
     analyze finds in its recording, with the same figures."""
-    from common import Lines
-    from common import ParamSetter
+    from common import Lines, ParamSetter
 
     out = str(tmp_path / "changes.mcap")
     extra = ["--processes"] if mode == "processes" else []

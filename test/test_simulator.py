@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison
+from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.loop.simulator import run_block, run_stepped, simulate
 from piezo_scanner.scan.reference import make_references
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.core.errors import PiezoScannerError
 
 F0 = 40.0
 

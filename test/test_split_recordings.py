@@ -11,16 +11,15 @@ import time
 
 import numpy as np
 import pytest
-
-from common import resplit
 import yaml
+from common import resplit
 from mcap.reader import make_reader
 
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.loop import wire
 from piezo_scanner.recordings.bagset import SplitWriter, recording_files
-from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.recordings.read import load
+from piezo_scanner.recordings.ros2_profile import qos_yaml
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 EXAMPLE = "bags/pvpf.mcap"  # 5000 samples, 0.25 s simulated
@@ -263,8 +262,8 @@ def test_a_split_recording_replays_in_order_and_the_recorder_splits_what_it_hear
     the run's metadata records and passes the rosbag2 checks."""
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.ros.replay_node import Replay
     from piezo_scanner.ros.recorder_node import Recorder
+    from piezo_scanner.ros.replay_node import Replay
     from piezo_scanner.ros.spin import spin_nodes
 
     played = resplit("bags/pvpf_feedforward.mcap", str(tmp_path / "a.mcap"), max_bag_duration_s=0.1)

@@ -16,18 +16,15 @@ import struct
 
 import numpy as np
 import pytest
-from common import mcap_contents
-from common import KINDS, rogue_edit, copy_recording
-from common import resplit
+from common import KINDS, copy_recording, mcap_contents, resplit, rogue_edit
 
 from piezo_scanner.loop import wire
-from piezo_scanner.recordings import mcap_reader
-from piezo_scanner.recordings import ros2_profile
+from piezo_scanner.loop.reference_wire import reference_block_cdr, unpack_reference_block
+from piezo_scanner.recordings import mcap_reader, ros2_profile
 from piezo_scanner.recordings.analysis import analyze, analyze_loaded
 from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_writer import McapWriter
-from piezo_scanner.recordings.read import OVERLAP, JOIN_SLACK, loop_senders
-from piezo_scanner.loop.reference_wire import reference_block_cdr, unpack_reference_block
+from piezo_scanner.recordings.read import JOIN_SLACK, OVERLAP, loop_senders
 from piezo_scanner.recordings.sample_runs import SampleRuns
 
 BAG = "bags/pvpf.mcap"  # 5000 samples, 0.25 s simulated, PVPF with closed-loop feed-forward
@@ -223,8 +220,8 @@ def test_the_offline_simulators_layout(tmp_path):
     """`simulate --out x.mcap` writes every reference block first, then the samples."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
-    from piezo_scanner.scan.spec import ScanSpec
     from piezo_scanner.recordings.write import save_run
+    from piezo_scanner.scan.spec import ScanSpec
 
     spec = ScanSpec(duration_s=0.3, controller="pvpf", feedforward="closed-loop")
     res, m = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
@@ -237,13 +234,13 @@ def test_a_scan_change_and_a_controller_switch_make_three_regimes(tmp_path, bag)
     """The amplitude changed from 30 to 20 V from block 2000 on (the event's hint a block late) and
     the controller switched off at sample 3456 (its status says so): three regimes, each with its
     figures."""
+    import piezo_scanner_msgs.msg as msgs
     from rclpy.serialization import serialize_message
 
-    import piezo_scanner_msgs.msg as msgs
     from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.recordings.read import load, run_info_of
     from piezo_scanner.scan.params import spec_from_params
     from piezo_scanner.scan.reference import ReferenceGenerator
-    from piezo_scanner.recordings.read import load, run_info_of
 
     rows, meta, types = bag
     rec = load(BAG)

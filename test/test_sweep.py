@@ -11,8 +11,8 @@ import pytest
 
 from piezo_scanner.app.cli import main
 from piezo_scanner.core.config import load_params, resolve_config
-from piezo_scanner.loop import sweep
 from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.loop import sweep
 
 PARAMS = load_params(resolve_config("voltage"))
 

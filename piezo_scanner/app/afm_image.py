@@ -33,8 +33,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from piezo_scanner.core.errors import PiezoScannerError, refuse
-from piezo_scanner.instrument.sensors import UM
 from piezo_scanner.app.surfaces import (  # the surfaces are re-exported (the API)
     DIAGONAL_STEP,
     Flat,  # noqa: F401
@@ -45,6 +43,8 @@ from piezo_scanner.app.surfaces import (  # the surfaces are re-exported (the AP
     Surface,
     calibration_sample,
 )
+from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.instrument.sensors import UM
 
 DEFAULT_CASES = (
     ("open loop", "off", "none"),

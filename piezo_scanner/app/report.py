@@ -23,20 +23,20 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
 from piezo_scanner.app.plots import plot_frf  # noqa: E402
-from piezo_scanner.ident.identify import experiment_from_arrays, identify  # noqa: E402
-from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
-from piezo_scanner.loop.simulator import simulate  # noqa: E402
-from piezo_scanner.scan.spec import ScanSpec
 from piezo_scanner.app.report_figures import (
+    MARKS,
     controller_bode,
     damping_figure,
-    MARKS,
     open_loop_figure,
     rms_pct,
     tracking_figure,
 )
+from piezo_scanner.core.errors import PiezoScannerError  # noqa: E402
+from piezo_scanner.ident.identify import experiment_from_arrays, identify  # noqa: E402
+from piezo_scanner.instrument.instrument import InstrumentConfig  # noqa: E402
+from piezo_scanner.loop.simulator import simulate  # noqa: E402
+from piezo_scanner.scan.spec import ScanSpec
 
 PERTURB = 0.95  # the added mass: resonance frequency x 0.95 (Figs. 9, 17)
 FIGURES = {

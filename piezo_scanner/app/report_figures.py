@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import matplotlib.pyplot as plt
 import numpy as np
+
 from piezo_scanner.core.closed_loop import interconnect
 from piezo_scanner.core.controller import design_for
 from piezo_scanner.instrument.instrument import InstrumentConfig

@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, check_known, cfg_path
+from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, cfg_path, check_known
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import LinearDx
+from piezo_scanner.instrument.sensors import UM
 from piezo_scanner.loop.simulator import ClosedLoop
 from piezo_scanner.scan.metrics_stream import metrics_of
 from piezo_scanner.scan.paths import settle_time_s
 from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.instrument.sensors import UM
 
 SHIPPED = ("scenario_noisy_sensor", "scenario_thermal_drift", "scenario_dropouts")
 GROWTH_LIMIT = 2.0  # the law's drive may grow by this factor from the second to the last quarter

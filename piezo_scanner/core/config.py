@@ -7,6 +7,7 @@ rclpy does (``plant.G_vv.k1``).
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
 import re
@@ -239,7 +240,6 @@ def check_known(
     a prefix: ``law.``, the law's own, checked against the law), or whose value is not of its
     default's type, as a node refuses it when it declares it (``enabled: "false"`` is a string, not
     a bool; an integer is taken for a float)."""
-    import difflib
 
     for name in sorted(params):
         value = params[name]

@@ -11,7 +11,11 @@ from typing import Sequence
 import numpy as np
 
 from piezo_scanner.core.closed_loop import LoopAnalysis, analyse
+from piezo_scanner.core.controller import IRCLaw
 from piezo_scanner.core.discretize import check_rate, discretize, zoh
+from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.irc import design_irc
+from piezo_scanner.core.law import law_values
 from piezo_scanner.core.plant import AxisModel
 from piezo_scanner.core.pvpf import PVPFDesign, design
 
@@ -83,9 +87,6 @@ def design_summary(
 
 def _irc_summary(plant: AxisModel, rate_hz: float, method: str, law_params: dict) -> dict:
     """:func:`design_summary` of IRC (:mod:`piezo_scanner.core.irc`)."""
-    from piezo_scanner.core.controller import IRCLaw
-    from piezo_scanner.core.irc import design_irc
-    from piezo_scanner.core.law import law_values
 
     values = law_values(IRCLaw, {f"law.{k}": v for k, v in law_params.items()}, "irc")
     des = design_irc(plant, **values)
@@ -220,7 +221,6 @@ def refuse_unstable(s: dict, option: str) -> None:
     d = s["discrete"]
     if s["stable"] and d["stable"]:
         return
-    from piezo_scanner.core.errors import PiezoScannerError
 
     re_max = max(p[0] for p in s["closed_loop_poles"])
     re_z = max(p[0] for p in d["closed_loop_poles_s_equivalent"])

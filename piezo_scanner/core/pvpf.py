@@ -29,7 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from piezo_scanner.core.errors import InfeasibleDesign, PiezoScannerError
-from piezo_scanner.core.plant import AxisModel
+from piezo_scanner.core.plant import AxisModel, StateSpace
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,6 @@ class PVPFDesign:
 
     def state_space(self):
         """Controller in controllable form: states [z, zdot]-like; input v = y; output z."""
-        from piezo_scanner.core.plant import StateSpace
 
         A = np.array([[0.0, 1.0], [-self.omega_c_sq, -self.two_xi_omega_c]])
         B = np.array([[0.0], [1.0]])

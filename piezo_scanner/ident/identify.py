@@ -24,11 +24,15 @@ import numpy as np
 
 from piezo_scanner.core.discretize import lag_response
 from piezo_scanner.core.errors import PiezoScannerError, not_a_file_text
+from piezo_scanner.core.plant import CHANNEL_NAMES
 from piezo_scanner.ident.fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
 from piezo_scanner.ident.frf import FRF, h1_periodic, h1_welch
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.core.plant import CHANNEL_NAMES
 from piezo_scanner.instrument.sensors import UM
+from piezo_scanner.recordings.bagset import is_split
+from piezo_scanner.recordings.read import load, recorded_setup
+from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.spec import ScanSpec
 
 AXES = ("x", "y")
 
@@ -67,9 +71,6 @@ def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str =
 def load_experiment(path: str) -> Experiment:
     """An experiment from a recording (graph or offline), with the instrument parameters it was
     made with."""
-    from piezo_scanner.recordings.read import load, recorded_setup
-
-    from piezo_scanner.recordings.bagset import is_split
 
     if not os.path.isfile(path) and not is_split(path):
         raise PiezoScannerError(
@@ -111,8 +112,6 @@ def load_experiment(path: str) -> Experiment:
 def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
     """The FRF matrix H[f, (V_x-, V_y-, d_x um, d_y um), (x, y)], with the known electronics
     divided out."""
-    from piezo_scanner.scan.paths import settle_time_s
-    from piezo_scanner.scan.spec import ScanSpec
 
     cfg, scan = exp.cfg, exp.scan
     waveform = scan.get("scan.waveform", "")

@@ -9,8 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from piezo_scanner.core.discretize import lag_pole, lag_state_space
 from piezo_scanner.core.config import get_float
+from piezo_scanner.core.discretize import lag_pole, lag_state_space
 
 
 @dataclass

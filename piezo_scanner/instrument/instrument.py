@@ -27,16 +27,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from piezo_scanner.instrument.amplifiers import ChargeAmplifier, VoltageAmplifier
 from piezo_scanner.core.config import get_choice, get_float, load_params, resolve_config
 from piezo_scanner.core.discretize import check_rate, zoh
+from piezo_scanner.core.plant import DRIVES, AxisModel, StateSpace, axis_model_from_params
 from piezo_scanner.instrument import injection
+from piezo_scanner.instrument.amplifiers import ChargeAmplifier, VoltageAmplifier
 from piezo_scanner.instrument.hysteresis import (
     PlayHysteresis,
     PreisachHysteresis,
     hysteresis_from_params,
 )
-from piezo_scanner.core.plant import DRIVES, AxisModel, StateSpace, axis_model_from_params
 from piezo_scanner.instrument.sensors import CapacitiveSensor
 from piezo_scanner.instrument.tube import Coupling, TwoAxisTube
 

@@ -5,13 +5,14 @@ any drive (:class:`LinearDx`, the reference of the hysteresis width).
 
 from __future__ import annotations
 
-from __future__ import annotations
 import numpy as np
+
 from piezo_scanner.core.closed_loop import block_diag_ss, interconnect, series
 from piezo_scanner.core.controller import law_factory
-from piezo_scanner.instrument.instrument import InstrumentConfig, tube_zoh
+from piezo_scanner.core.discretize import lag_pole
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.core.plant import StateSpace
+from piezo_scanner.instrument.instrument import InstrumentConfig, tube_zoh
 from piezo_scanner.instrument.sensors import UM
 
 
@@ -85,7 +86,6 @@ class LinearDx:
     GROUP = BlockSimulator.CHUNK_BLOCKS * 64
 
     def __init__(self, cfg: InstrumentConfig):
-        from piezo_scanner.core.discretize import lag_pole
 
         self.sim = BlockSimulator(linear_loop(cfg, "off", 0.0), 64)
         self.x = np.zeros(self.sim.n)

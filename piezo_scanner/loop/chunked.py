@@ -30,10 +30,17 @@ from dataclasses import asdict
 import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.instrument.linear import LinearDx
+from piezo_scanner.instrument.sensors import CapacitiveSensor
+from piezo_scanner.loop.run_record import Envelope, RunResult
+from piezo_scanner.loop.simulator import ClosedLoop
 from piezo_scanner.loop.stepping import step_rows
-from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+from piezo_scanner.scan.plan import RunPlan
+from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.scan.spec import ScanSpec, excitation_summary
 
 # samples a chunk (3.3 s at 20 kHz): a whole number of the sensor noise's blocks (4096) and of
 # BlockSimulator's products (Z_ROWS blocks of 64: 65,536 samples; CHUNK_BLOCKS: 16,384)
@@ -78,7 +85,6 @@ class Keep:
             getattr(self, name)[s] = getattr(c, name)
 
     def result(self, saturated: int, rejected: int, method: str, meta: dict):
-        from piezo_scanner.loop.run_record import RunResult
 
         return RunResult(
             self.t,
@@ -100,7 +106,6 @@ class EnvelopeSink:
     (:class:`~piezo_scanner.loop.run_record.Envelope`): a long run's trace, for its plot."""
 
     def __init__(self, n: int, period: int = 1):
-        from piezo_scanner.loop.run_record import Envelope
 
         self.envelope = Envelope(n, period=period)
 
@@ -144,7 +149,6 @@ class Window:
 
 def _sensor(cfg: InstrumentConfig, axis: int):
     """The capacitive sensor of axis ``axis`` (0: x, 1: y), as the block path reads it."""
-    from piezo_scanner.instrument.sensors import CapacitiveSensor
 
     return CapacitiveSensor(
         cfg.sensor_gain,
@@ -158,7 +162,6 @@ def _sensor(cfg: InstrumentConfig, axis: int):
 def _block_chunks(cfg: InstrumentConfig, plan, gen, n: int, chunk: int):
     """(start, u, V, d, r, raw, desired) of the block path by chunks; _NotLinear when the loop has
     no linear form or a chunk leaves the linear range."""
-    from piezo_scanner.core.lti import BlockSimulator
 
     sys = plan.loop
     if sys is None:
@@ -238,11 +241,6 @@ def simulate_chunked(
     with ``feed(Chunk)``; made anew when the block path meets the end of the linear range and the
     run starts again stepped). ``max_duration_s``: the longest scan accepted (None: ScanSpec's
     default)."""
-    from piezo_scanner.instrument.linear import LinearDx
-    from piezo_scanner.loop.simulator import ClosedLoop
-    from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-    from piezo_scanner.scan.plan import RunPlan
-    from piezo_scanner.scan.spec import excitation_summary
 
     if max_duration_s is None:
         spec.check(cfg.rate_hz, cfg.rail_V)

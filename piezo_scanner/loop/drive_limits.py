@@ -30,6 +30,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from piezo_scanner.core.lti import BlockSimulator
+from piezo_scanner.instrument.linear import linear_loop
+from piezo_scanner.scan.paths import settle_time_s
+from piezo_scanner.scan.reference import ReferenceGenerator
+from piezo_scanner.scan.spec import ScanSpec
+
 # run-time bounds of the retransmission timing (docs/parameters.md says why)
 # below: a scheduler slice of a busy machine already looks like a lost message
 MIN_RETRANSMIT_S = 0.01
@@ -61,8 +67,6 @@ def _period(cfg, spec) -> int:
 
 def _loop_u(cfg, controller: str, shift_rad_s: float, r: np.ndarray) -> np.ndarray:
     """The drive u (N, 2) of the linear loop from rest for the references r (N, 2)."""
-    from piezo_scanner.core.lti import BlockSimulator
-    from piezo_scanner.instrument.linear import linear_loop
 
     if controller == "off":
         return np.asarray(r, float)
@@ -73,7 +77,6 @@ def peak_drive(cfg, spec, samples: int | None = None) -> float:
     """max |u| over both axes of the linear loop from rest, over the scan's first ``samples``
     (default: all): the reference of :class:`reference.ReferenceGenerator` plus the controller's
     share (spec.controller)."""
-    from piezo_scanner.scan.reference import ReferenceGenerator
 
     n = _samples(cfg, spec) if samples is None else int(samples)
     rx, ry, _, _ = ReferenceGenerator(cfg, spec).block(0, n)
@@ -88,9 +91,6 @@ def _y_step_terms(
     s(inf)|)."""
     if controller == "off":  # u = r
         return np.array([0.0, 1.0]), np.zeros(2), np.zeros(2)
-    from piezo_scanner.instrument.linear import linear_loop
-    from piezo_scanner.scan.paths import settle_time_s
-    from piezo_scanner.scan.spec import ScanSpec
 
     sys = linear_loop(cfg, controller, shift_rad_s)
     settle = settle_time_s(cfg, ScanSpec(controller=controller, shift_rad_s=shift_rad_s))
@@ -125,8 +125,6 @@ def _switch_drive(cfg, old, new, switch_sample: int, controller: str) -> np.ndar
     """The drive u (N, 2) of the periodic part (y ramp left out) from the switch on: old reference
     until a sample at the switch's phase in steady state, the new one after it, for 2 x settle + 2
     periods."""
-    from piezo_scanner.scan.paths import settle_time_s
-    from piezo_scanner.scan.reference import ReferenceGenerator
 
     o, w = (
         replace(old, y_amplitude=0.0, controller=controller),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+
 from piezo_scanner.loop.limits import INF
 
 

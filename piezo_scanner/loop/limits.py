@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-import numpy as np
-from piezo_scanner.instrument.instrument import InstrumentConfig
 
+import numpy as np
+
+from piezo_scanner.instrument.instrument import InstrumentConfig, tube_zoh
 
 INF = float("inf")
 
@@ -45,7 +46,6 @@ def limits_for(cfg: InstrumentConfig) -> Limits:
     model's impulse response times that input bound (rigorous for any input), times OUTPUT_MARGIN.
     The drive command may exceed the command that reaches the rails by DRIVE_MARGIN.
     """
-    from piezo_scanner.instrument.instrument import tube_zoh
 
     rail = cfg.rail_V
     h = cfg.hysteresis

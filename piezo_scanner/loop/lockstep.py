@@ -52,7 +52,6 @@ from __future__ import annotations
 import math
 import time
 
-
 from piezo_scanner.core.controller import LoopController
 from piezo_scanner.instrument.instrument import Instrument
 from piezo_scanner.loop.faults import Counters, FaultLog, SenderLock, admit_block

@@ -5,6 +5,7 @@ block at or before each sample, the scan's last sample once known.
 from __future__ import annotations
 
 import bisect
+
 import numpy as np
 
 

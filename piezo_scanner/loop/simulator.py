@@ -23,11 +23,15 @@ import numpy as np
 
 from piezo_scanner.core.controller import LoopController, law_factory
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.core.lti import BlockSimulator
-from piezo_scanner.scan.metrics_stream import metrics_of
+from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
 from piezo_scanner.instrument.linear import LinearDx
+from piezo_scanner.instrument.sensors import CapacitiveSensor
+from piezo_scanner.loop.limits import limits_for
+from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 from piezo_scanner.loop.run_record import RunResult
+from piezo_scanner.loop.stepping import step_rows
+from piezo_scanner.scan.metrics_stream import metrics_of
 from piezo_scanner.scan.plan import RunPlan
 from piezo_scanner.scan.reference import References
 from piezo_scanner.scan.spec import ScanSpec, excitation_summary
@@ -50,8 +54,6 @@ class ClosedLoop:
     ):
         """The law of ``controller``, designed here, or ``laws``: the pair of that law a run's
         plan gives (:meth:`piezo_scanner.scan.plan.RunPlan.axis_laws`)."""
-        from piezo_scanner.loop.limits import limits_for
-        from piezo_scanner.loop.lockstep import ControllerSide, PlantSide
 
         self.cfg = cfg
         self.instrument = Instrument(cfg)
@@ -103,7 +105,6 @@ class ClosedLoop:
         it accepts. Time (s) is then simulated wall time, advanced by the plant's timeout at each
         such sample. A lost measurement (``inject.dropout_rate``) is sent again by the plant's
         retransmission, ``retransmit_s`` later, as in the graph."""
-        from piezo_scanner.loop.stepping import step_rows
 
         out = np.full((0, 6), np.nan)
         for _, out in step_rows(self, len(r), lambda a, m: (r[a : a + m, 0], r[a : a + m, 1])):
@@ -138,7 +139,6 @@ def _sensor_array(
 ) -> np.ndarray:
     """The capacitive sensor of axis ``axis`` (0: x, 1: y) over a whole array (the samples of
     stepping; without its noise when not ``noise``)."""
-    from piezo_scanner.instrument.sensors import CapacitiveSensor
 
     return CapacitiveSensor(
         cfg.sensor_gain,

@@ -38,7 +38,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_scanner.core.controller import MODES, law_class
 from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.loop.simulator import simulate
+from piezo_scanner.scan.paths import path_models, settle_time_s
+from piezo_scanner.scan.spec import FEEDFORWARDS as ALL_FF
+from piezo_scanner.scan.spec import ScanSpec
 
 LAWS = ("off", "pvpf", "ppf", "irc")
 FEEDFORWARDS = ("none", "closed-loop")
@@ -142,9 +148,6 @@ class SweepGrid:
     def check(self) -> None:
         """A one-line ConfigError naming the option (as `piezo-scanner sweep` spells it) and what it
         accepts, for a grid no sweep can run."""
-        from piezo_scanner.core.controller import MODES, law_class
-        from piezo_scanner.instrument.instrument import InstrumentConfig
-        from piezo_scanner.scan.spec import FEEDFORWARDS as ALL_FF
 
         cfg = InstrumentConfig.from_params(self.params)
         rate = cfg.rate_hz
@@ -209,7 +212,6 @@ def feedforward_run(law: str, feedforward: str) -> str:
 
 def cell_spec(grid: SweepGrid, cell: Cell, duration_s: float):
     """The ScanSpec `simulate` runs for ``cell`` over ``duration_s``."""
-    from piezo_scanner.scan.spec import ScanSpec
 
     return ScanSpec(
         amplitude=float(grid.amplitude),
@@ -227,7 +229,6 @@ def cell_duration_s(cfg, spec, periods: int) -> float:
     """The run of a cell: the settling time of its loop
     (:func:`piezo_scanner.scan.paths.settle_time_s`) rounded up to whole scan periods,
     then ``periods`` periods, s (a whole number of samples)."""
-    from piezo_scanner.scan.paths import settle_time_s
 
     P = int(round(cfg.rate_hz / spec.frequency_hz))
     settle_periods = math.ceil(settle_time_s(cfg, spec) * cfg.rate_hz / P - 1e-9)
@@ -253,8 +254,6 @@ def simulate_args(grid_config: str, spec) -> str:
 
 def run_cell(grid: SweepGrid, cell: Cell, config_name: str = "") -> dict:
     """One cell: the scan `simulate` runs for it; its row of the results table (COLUMNS)."""
-    from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.loop.simulator import simulate
 
     t0 = time.perf_counter()
     cfg = InstrumentConfig.from_params(grid.params, perturb=cell.perturb)
@@ -519,7 +518,6 @@ def damping_db(cfg, law: str, shift_rad_s: float = 2000.0, law_params=None) -> f
     nominal sampled loop of :func:`piezo_scanner.scan.paths.path_models`) over its DC
     gain, open loop against closed loop, 100 Hz to 5 kHz (the band of Figs. 12-13). 0 for 'off';
     None for a law without a linear form."""
-    from piezo_scanner.scan.paths import path_models
 
     w = 2 * np.pi * np.logspace(2, np.log10(5000.0), 4000)
 

@@ -15,7 +15,11 @@ without it (36 and 52 bytes) was made by an older piezo_scanner: :class:`OldLayo
 
 from __future__ import annotations
 
+import array
+import secrets
 import struct
+
+import numpy as np
 
 HEADER = b"\x00\x01\x00\x00"
 DRIVE = struct.Struct("<4sQiIddQ")
@@ -36,7 +40,6 @@ class OldLayout(ValueError):
 def new_sender_id(bits: int = 64) -> int:
     """A random nonzero sender id of ``bits`` bits (one per node process, drawn at start; 63: one
     that a ROS integer parameter holds)."""
-    import secrets
 
     while True:
         s = secrets.randbits(bits)
@@ -65,9 +68,6 @@ def stamp_of(sample: int, rate_hz: float) -> tuple[int, int]:
 def float64_array(values):
     """``values`` as an ``array.array('d')``: what a generated message's float64[] field takes as
     it is (a list is checked element by element: ~3 ms for a reference block's three fields)."""
-    import array
-
-    import numpy as np
 
     return array.array("d", np.ascontiguousarray(values, dtype=float).tobytes())
 

@@ -5,16 +5,20 @@ from __future__ import annotations
 
 import math
 
+from piezo_scanner.core.errors import PiezoScannerError, refuse
+from piezo_scanner.instrument.linear import LinearDx
 from piezo_scanner.recordings.mcap_reader import chunk_text
 from piezo_scanner.recordings.read import load, recorded_setup, runs_of
-from piezo_scanner.core.errors import PiezoScannerError, refuse
-from piezo_scanner.scan.metrics_stream import metrics_of
+from piezo_scanner.recordings.regimes import find_regimes
+from piezo_scanner.recordings.stream_read import Fallback, census
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream, metrics_of
+from piezo_scanner.scan.params import spec_from_params
+from piezo_scanner.scan.paths import settle_time_s
 
 
 def spec_of_overrides(ov: dict):
     """The ScanSpec of a run's node parameters (``run_graph.overrides``; those a recording lacks:
     ScanSpec's defaults)."""
-    from piezo_scanner.scan.params import spec_from_params
 
     return spec_from_params(ov)
 
@@ -54,7 +58,6 @@ def _per_regime(metrics: dict, rec, cfg, ov: dict, smp, a: int, b: int, saturate
     """The metrics of each regime (controller and scan as set, :mod:`.regimes`) into
     ``metrics["regimes"]``, and a ``warning`` when the run mixes more than one: the figures over
     the whole run then mix them."""
-    from piezo_scanner.recordings.regimes import find_regimes
 
     plan = regime_plan(find_regimes(rec, cfg, ov, smp.n), cfg, a, b)
     for _, stream, lo, hi in plan:
@@ -68,9 +71,6 @@ def regime_plan(regimes: list, cfg, a: int, b: int) -> list:
     reach: its entry of ``metrics["regimes"]`` (:func:`regime_entry`) and, when it is at least a
     period long, the metrics (ScanMetricsStream) its samples lo .. hi - 1 are to be fed to: the
     drive's x column, the transient of the switch (or of the start) settled first."""
-    from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-    from piezo_scanner.scan.params import spec_from_params
-    from piezo_scanner.scan.paths import settle_time_s
 
     out = []
     for r in regimes:
@@ -227,11 +227,6 @@ def analyze(path: str, frequency_hz: float | None = None, allow_gaps: bool = Fal
     samples in order into the metrics), in memory that does not grow with it; the figures and
     counts are :func:`analyze_loaded`'s, which reads it whole (:func:`.read.load`), and which
     reads the recordings the streamed reading does not (sample indices past 2**53)."""
-    from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-    from piezo_scanner.instrument.linear import LinearDx
-    from piezo_scanner.scan.paths import settle_time_s
-    from piezo_scanner.recordings.regimes import find_regimes
-    from piezo_scanner.recordings.stream_read import Fallback, census
 
     c = census(path)
     _refuse_resets(path, c.resets)
@@ -283,8 +278,6 @@ def _recorded_scan(rec, path: str, frequency_hz: float | None):
 
 def analyze_loaded(path: str, frequency_hz: float | None = None, allow_gaps: bool = False) -> dict:
     """:func:`analyze` of the recording read whole (:func:`.read.load`, its samples as arrays)."""
-    from piezo_scanner.instrument.linear import LinearDx
-    from piezo_scanner.scan.paths import settle_time_s
 
     rec = load(path)
     _refuse_resets(path, resets_of(rec.status))

@@ -30,6 +30,8 @@ import math
 import os
 import re
 
+import numpy as np
+
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings.mcap_writer import McapWriter
 from piezo_scanner.recordings.ros2_profile import bag_metadata_yaml, ros_distro
@@ -249,7 +251,6 @@ class SplitWriter:
     ) -> None:
         """:meth:`McapWriter.write_batch`, split where the batch's stamps enter a later window
         (each part into its file), into a new file first when the file is full."""
-        import numpy as np
 
         if self._full():
             self.split()

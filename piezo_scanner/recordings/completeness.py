@@ -4,6 +4,10 @@ samples a recording misses beyond the loop's own gaps.
 
 from __future__ import annotations
 
+from piezo_scanner.recordings.analysis import regime_entry
+from piezo_scanner.recordings.read import recorded_summary
+from piezo_scanner.recordings.regimes import REGIME_PREFIXES
+
 
 def checked_by_the_recorder(m: dict, recording: str, loop_gaps: dict, spec) -> bool:
     """A complete run whose recording holds every sample by the recorder's own check as it wrote
@@ -11,9 +15,6 @@ def checked_by_the_recorder(m: dict, recording: str, loop_gaps: dict, spec) -> b
     changed nothing while it ran (no ``scan.*`` or ``controller.*`` parameter event): ``m`` gets
     what reading the file back would give it (its messages, gaps, samples and one regime), and
     True. Else False, ``m`` untouched: the recording is read back."""
-    from piezo_scanner.recordings.analysis import regime_entry
-    from piezo_scanner.recordings.read import recorded_summary
-    from piezo_scanner.recordings.regimes import REGIME_PREFIXES
 
     if "tracking" not in m or m.get("interrupted") or any(loop_gaps.values()):
         return False

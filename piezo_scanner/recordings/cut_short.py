@@ -5,6 +5,9 @@ is removed rather than left as a file that no reader opens.
 from __future__ import annotations
 
 import json
+import os
+
+from piezo_scanner.recordings.mcap_reader import iter_raw
 
 
 def remove_cut_short(paths: list[str], since: float) -> list[str]:
@@ -13,7 +16,6 @@ def remove_cut_short(paths: list[str], since: float) -> list[str]:
     since the epoch) that were left cut short: an .mcap that reads no message, a .png
     without its IEND chunk, an .npz or .json that does not parse, an empty file. The files removed.
     """
-    import os
 
     removed = []
     for path in paths:
@@ -58,7 +60,6 @@ def remove_cut_short(paths: list[str], since: float) -> list[str]:
 
 def reads_a_chunk(path: str) -> bool:
     """Whether the MCAP file ``path``, cut short, still reads a message (recover=True)."""
-    from piezo_scanner.recordings.mcap_reader import iter_raw
 
     try:
         return next(iter(iter_raw(path, recover=True)), None) is not None

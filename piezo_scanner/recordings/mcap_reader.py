@@ -6,14 +6,14 @@ the channels, with every CRC checked (:data:`CHECK_CRCS`): a chunk that fails is
 
 from __future__ import annotations
 
-from __future__ import annotations
-
 import functools
 import io
 import os
 import struct
 import zlib
 from typing import Iterator
+
+import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings.mcap_records import (
@@ -307,7 +307,6 @@ def chunk_runs(raw: bytes, channels) -> MessageRuns:
     at a time (the recorder writes each topic's messages in batches): each record of a run is
     checked where the one before it ends (a message's opcode, its length, a channel of
     ``channels``), the first that is not goes through the checks of one record."""
-    import numpy as np
 
     n = len(raw)
     known = np.zeros(1 << 16, bool)  # by channel id: whether ``channels`` holds it
@@ -345,7 +344,6 @@ def chunk_runs(raw: bytes, channels) -> MessageRuns:
 
 @functools.lru_cache(maxsize=64)
 def _run_head(step: int):
-    import numpy as np
 
     return np.dtype(
         {
@@ -359,7 +357,6 @@ def _run_head(step: int):
 
 @functools.lru_cache(maxsize=256)
 def _run_dtype(step: int, fields: tuple):
-    import numpy as np
 
     names = ["channel", "log", "publish"] + [f[0] for f in fields]
     formats = ["<u2", "<u8", "<u8"] + [f[1] for f in fields]
@@ -372,7 +369,6 @@ def run_records(records: bytes, offset: int, count: int, length: int, fields: tu
     ``records`` (a run of :class:`MessageRuns`) as a numpy structured array over the bytes (no
     copy): ``channel``, ``log``, ``publish``, and each of ``fields`` ((name, numpy format, byte
     offset in the message's data), ...) of their data."""
-    import numpy as np
 
     return np.ndarray((count,), _run_dtype(9 + length, tuple(fields)), records, offset)
 

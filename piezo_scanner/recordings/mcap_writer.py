@@ -17,11 +17,11 @@ the loop's message rate.
 
 from __future__ import annotations
 
-from __future__ import annotations
-
 import os
 import struct
 import zlib
+
+import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.recordings.mcap_records import CHUNK, FOOTER, MAGIC, MESSAGE, MESSAGE_FIXED
@@ -213,7 +213,6 @@ class McapWriter:
         ``channel``, packed by numpy in one go: what :meth:`write` does for each, at a fraction of
         its cost a message. ``publish_time_ns``: an array, one a message; ``log_time_ns``: an
         array, or one time for all; ``sequence``: the first message's, counting up (mod 2**32)."""
-        import numpy as np
 
         n = len(data) // size
         dtype = self._batch_types.get(size)
@@ -286,9 +285,7 @@ class McapWriter:
     def _write_chunk(self, raw: bytes, body: bytes, index: dict) -> None:
         """The Chunk record of ``raw`` (compressed: ``body``) and its Message Index records; its
         Chunk Index kept for the summary."""
-        import zlib
 
-        import numpy as np
         from mcap.records import ChunkIndex
 
         t_min = min(min(t) for t, _ in index.values())

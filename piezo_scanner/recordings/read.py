@@ -11,9 +11,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from piezo_scanner.core.config import flatten, params_from_text
 from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.loop import wire
+from piezo_scanner.loop.limits import limits_for
 from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.loop.run_record import runs_of  # noqa: F401  (read.runs_of)
 from piezo_scanner.recordings.bagset import recording_files
 from piezo_scanner.recordings.mcap_reader import (
     CutShort,
@@ -21,8 +25,8 @@ from piezo_scanner.recordings.mcap_reader import (
     iter_chunks,
     read_metadata,
 )
+from piezo_scanner.recordings.regimes import initial_parameters
 from piezo_scanner.recordings.sample_runs import SampleRuns
-from piezo_scanner.loop.run_record import runs_of  # noqa: F401  (read.runs_of)
 
 
 @dataclass
@@ -503,8 +507,6 @@ def recorded_setup(rec, path: str):
     """(InstrumentConfig, overrides, where) of the run a recording holds: its config text and run
     overrides. ``where`` says where the parameters came from; without any, the package's voltage
     config."""
-    from piezo_scanner.core.config import flatten, params_from_text
-    from piezo_scanner.instrument.instrument import InstrumentConfig
 
     params_meta = rec.metadata.get("piezo_scanner.parameters", {})
     ov = dict(rec.run_info.get("overrides", {}))
@@ -541,7 +543,6 @@ def recorded_setup(rec, path: str):
 
 
 def _learnt(rec) -> dict:
-    from piezo_scanner.recordings.regimes import initial_parameters
 
     return initial_parameters(rec)
 
@@ -549,7 +550,6 @@ def _learnt(rec) -> dict:
 def recorded_limits(meta: dict, path: str):
     """The physical limits (limits.limits_for) of the config the file records, as the loop checked
     them; None when it records none (a recovered file, an old one)."""
-    from piezo_scanner.loop.limits import limits_for
 
     probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, meta)
     try:
@@ -613,9 +613,8 @@ def status_of(data: bytes):
     """A ScannerStatus message's fields (:data:`STATUS_FIELDS`) as a dict; None without the
     generated messages (no rclpy), :data:`MALFORMED` when it does not deserialize."""
     try:
-        from rclpy.serialization import deserialize_message
-
         import piezo_scanner_msgs.msg as m
+        from rclpy.serialization import deserialize_message
     except ImportError:
         return None
     try:

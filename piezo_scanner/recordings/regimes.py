@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from piezo_scanner.scan.params import spec_from_params
+from piezo_scanner.scan.reference import ReferenceGenerator
+
 REGIME_PREFIXES = ("scan.", "controller.", "law", "law.", "inject.")
 SEARCH_BACK_BLOCKS = 3  # blocks before first_block_after searched for the boundary
 
@@ -94,7 +97,6 @@ def scan_changes(rec, ov: dict) -> list[tuple[dict, dict, object]]:
     """(event, the scan values it changed, the scan before it: a ScanSpec) of each change of the
     scan that the generator's parameter events report, in order: from the recording's metadata
     alone (``ov``: the run's overrides)."""
-    from piezo_scanner.scan.params import spec_from_params
 
     out = []
     current = dict(ov)
@@ -132,7 +134,6 @@ def find_regimes(rec, cfg, ov: dict, n: int, starts=None, differs=None) -> list[
     ``starts`` (sorted) and ``differs(i, spec_old, start)`` (whether the block at ``start`` differs
     from the scan before change ``i`` of :func:`scan_changes`) stand for the recording's reference
     blocks where ``rec`` does not hold them; by default, ``rec.reference``'s."""
-    from piezo_scanner.scan.reference import ReferenceGenerator
 
     if starts is None:
         starts = sorted(rec.reference)

@@ -11,14 +11,13 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-
 import functools
 import json
 import os
 import re
 import sys
 
+from piezo_scanner.core.config import PACKAGE_DIR
 from piezo_scanner.core.errors import PiezoScannerError
 
 SEPARATOR = "=" * 80
@@ -49,7 +48,6 @@ def _msg_dirs() -> list[str]:
         for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
         if p
     ]
-    from piezo_scanner.core.config import PACKAGE_DIR
 
     here = os.path.dirname(PACKAGE_DIR)
     dirs.append(os.path.join(here, "msg_defs"))

@@ -27,6 +27,7 @@ import numpy as np
 
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.mcap_reader import chunk_runs, run_data, run_records
 from piezo_scanner.recordings.read import (
     MALFORMED,
@@ -40,8 +41,9 @@ from piezo_scanner.recordings.read import (
     recording_parts,
     status_of,
 )
-from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.recordings.regimes import scan_changes
 from piezo_scanner.recordings.sample_runs import SampleRuns
+from piezo_scanner.scan.reference import ReferenceGenerator
 
 _HEADER = int.from_bytes(wire.HEADER, "little")
 # the fields of a DriveCommand's and a Measurement's CDR (cdr.DRIVE, cdr.MEASUREMENT): (name,
@@ -158,7 +160,6 @@ class Census:
         """[(spec_old, generator or None)] of each scan change (regimes.scan_changes), whose
         blocks the first pass compares with the scan before it; a generator that cannot be built
         leaves its comparisons to raise when the regimes are found (as load's path raises)."""
-        from piezo_scanner.recordings.regimes import scan_changes
 
         probe = Recording(np.empty((0, 3)), np.empty((0, 5)), {}, [], {}, self.meta)
         try:
@@ -166,7 +167,6 @@ class Census:
             changes = scan_changes(probe, ov)
         except Exception:  # noqa: BLE001 - analyze's recorded_setup says why
             return []
-        from piezo_scanner.scan.reference import ReferenceGenerator
 
         out = []
         for _, _, spec_old in changes:

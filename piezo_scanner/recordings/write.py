@@ -16,7 +16,12 @@ import os
 
 import numpy as np
 
+from piezo_scanner import __version__
 from piezo_scanner.core.errors import PiezoScannerError
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import reference_block_cdr
+from piezo_scanner.recordings.mcap_writer import McapWriter
+from piezo_scanner.recordings.ros2_profile import qos_yaml
 
 ARRAYS = ("t", "r", "u", "V", "d", "desired_dx_m")
 LIST_STRETCH = 1 << 16  # samples of an .mcap's messages converted at a time
@@ -51,11 +56,6 @@ def load_run(path: str) -> tuple[dict, dict]:
 def _save_mcap(
     path: str, result, meta: dict, force: bool, rate_hz: float, block: int = 1000
 ) -> str:
-    from piezo_scanner import __version__
-    from piezo_scanner.loop import wire
-    from piezo_scanner.recordings.mcap_writer import McapWriter
-    from piezo_scanner.recordings.ros2_profile import qos_yaml
-    from piezo_scanner.loop.reference_wire import reference_block_cdr
 
     w = McapWriter(path, force=force)
     drive = w.add_topic(

@@ -18,12 +18,17 @@ import math
 import time
 
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.loop.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.loop.limits import limits_for
+from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
+from piezo_scanner.ros.run_graph import namespace_args
+from piezo_scanner.ros.spin import RawLoop
 from piezo_scanner.scan.reference import ReferenceGenerator
 from piezo_scanner.scan.spec import ScanSpec
-from piezo_scanner.loop import wire
 
 BLOCK = 1000  # samples a reference block
 
@@ -39,15 +44,8 @@ def check_controller(
 ) -> ControllerCheck:
     """Run the check against the controller node ``node_name`` (its name without namespace);
     a PiezoScannerError if no such node publishes ``drive`` within ``wait_s``."""
-    from rclpy.node import Node
-
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock
-
-    from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
-    from piezo_scanner.ros.lifecycle import init_context
-    from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
-    from piezo_scanner.ros.spin import RawLoop
-    from piezo_scanner.ros.run_graph import namespace_args
+    from rclpy.node import Node
 
     cfg = InstrumentConfig.load(config)
     instrument = Instrument(cfg)

@@ -9,27 +9,34 @@ import json
 import os
 import sys
 import time
+
 from piezo_scanner.core.config import cfg_path
 from piezo_scanner.core.errors import (
     is_disk_full,
     os_error_text,
 )
-from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.loop import wire
+from piezo_scanner.ros.lifecycle import StopFlag, init_context
 from piezo_scanner.ros.parameters import (
     NODE_OVERRIDES,
     takes,
 )
+from piezo_scanner.ros.plant_emulator_node import PlantEmulator
+from piezo_scanner.ros.pvpf_controller_node import PVPFController
+from piezo_scanner.ros.raster_generator_node import RasterGenerator
 from piezo_scanner.ros.run_graph import (
     GraphRun,
     Progress,
-    finish,
-    status_dict,
     collector,
+    finish,
     live_params,
     live_wait,
     namespace_args,
     plan_run,
+    status_dict,
 )
+from piezo_scanner.ros.spin import spin_nodes
+from piezo_scanner.scan.spec import ScanSpec
 
 
 def run_composed(
@@ -53,14 +60,6 @@ def run_composed(
     per-sample topics delivered intra-process while no subscriber outside the process is matched
     (:mod:`piezo_scanner.ros.intra_process`)."""
     from rclpy.parameter import Parameter
-
-    from piezo_scanner.ros.lifecycle import StopFlag
-    from piezo_scanner.ros.spin import spin_nodes
-    from piezo_scanner.ros.plant_emulator_node import PlantEmulator
-    from piezo_scanner.ros.pvpf_controller_node import PVPFController
-    from piezo_scanner.ros.raster_generator_node import RasterGenerator
-    from piezo_scanner.loop import wire
-    from piezo_scanner.ros.lifecycle import init_context
 
     plan, n, ov = plan_run(config, spec)
     cfg = plan.cfg

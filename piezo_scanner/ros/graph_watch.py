@@ -21,6 +21,8 @@ from rclpy.parameter import parameter_value_to_python
 from rclpy.qos import qos_profile_parameter_events
 from rclpy.serialization import deserialize_message
 
+from piezo_scanner.ros.spin import take_all
+
 LIST_PERIOD_S = 1.0  # wall time between looks at the node list
 REQUEST_TIMEOUT_S = 5.0  # a parameter request unanswered this long is asked again
 
@@ -66,7 +68,6 @@ class GraphWatch:
 
     def drain(self) -> int:
         """Handle every parameter event queued; how many there were."""
-        from piezo_scanner.ros.spin import take_all
 
         return take_all(self.sub, self._on_bytes)
 

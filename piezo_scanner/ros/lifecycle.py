@@ -11,13 +11,14 @@ import os
 import signal
 import sys
 import time
+
+import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros import qos  # noqa: F401  (Fast DDS's profile, set before any rclpy.init)
 from piezo_scanner.ros.spin import spin_nodes
-import rclpy
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from piezo_scanner.core.errors import ConfigError
-
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 

@@ -43,20 +43,22 @@ import math
 import os
 import struct
 
+import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
 
 from piezo_scanner.core.config import PACKAGE_CONFIG_DIR
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.ros2_profile import schema_text
-from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
-from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
 from piezo_scanner.ros.intra_process import LEAN_SUB
-from piezo_scanner.ros.node_params import declare_all
-from piezo_scanner.ros.qos import SAMPLE_TOPICS
 from piezo_scanner.ros.lifecycle import run_node
+from piezo_scanner.ros.loop_node import PLANT_NODE
+from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.parameters import LIVE_VIEW_DEFAULTS
+from piezo_scanner.ros.qos import SAMPLE_TOPICS
+from piezo_scanner.ros.recorder_node import BY_TYPE, KNOWN
 from piezo_scanner.ros.spin import BatchedListener
 
 LAYOUT_FILE = os.path.join(PACKAGE_CONFIG_DIR, "foxglove_layout.json")
@@ -305,9 +307,6 @@ class LiveView(BatchedListener, Node):
         return on_sample
 
     def _on_reference(self, data: bytes) -> None:
-        import numpy as np
-
-        from piezo_scanner.loop.reference_wire import unpack_reference_block
 
         try:
             m = unpack_reference_block(data)
@@ -323,11 +322,8 @@ class LiveView(BatchedListener, Node):
 
     def _on_status(self, data: bytes) -> None:
         """The plant's mode, on ``/live/loop_state`` (kept as ``loop_state``)."""
-        from rclpy.serialization import deserialize_message
-
         from piezo_scanner_msgs.msg import ScannerStatus
-
-        from piezo_scanner.ros.loop_node import PLANT_NODE
+        from rclpy.serialization import deserialize_message
 
         try:
             m = deserialize_message(data, ScannerStatus)

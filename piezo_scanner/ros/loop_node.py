@@ -9,13 +9,20 @@ from __future__ import annotations
 import math
 import time
 from typing import Callable
+
 from rcl_interfaces.msg import (
     SetParametersResult,
 )
+
+from piezo_scanner.loop.drive_limits import timing_refusal
+from piezo_scanner.loop.wire import stamp_of
+from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
+from piezo_scanner.ros.intra_process import LEAN_SUB, local_twin, watched_publisher
+from piezo_scanner.ros.intra_process import MIRROR_NODE as MIRROR
 from piezo_scanner.ros.node_interface import SpunNodeDefaults
-from piezo_scanner.ros.intra_process import LEAN_SUB
 from piezo_scanner.ros.node_params import refuse_read_only
-from piezo_scanner.ros.qos import RCLError, STATUS_QOS, WAIT_LOG_EVERY_S, WAIT_LOG_FIRST_S
+from piezo_scanner.ros.parameters import settable
+from piezo_scanner.ros.qos import STATUS_QOS, WAIT_LOG_EVERY_S, WAIT_LOG_FIRST_S, RCLError
 
 
 def pin_senders(side, peer_id: int, generator_id: int) -> None:
@@ -63,7 +70,6 @@ def fill_status(
     controller_enabled=False,
     switch_sample=0,
 ):
-    from piezo_scanner.loop.wire import stamp_of
 
     msg.stamp.sec, msg.stamp.nanosec = stamp_of(sample, rate_hz)
     msg.node, msg.mode, msg.sample = node, mode, int(sample)
@@ -105,7 +111,6 @@ def follow_plant(node, on_mode: Callable[[str], None]):
 def peer_faults(node, endpoints, previous=()) -> list[str]:
     """Faults for per-sample topics with more publishers than the loop has: ``endpoints`` are
     (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""
-    from piezo_scanner.ros.intra_process import MIRROR_NODE as MIRROR
 
     out = []
     for ep, topic, role in endpoints:
@@ -175,7 +180,6 @@ class LoopNodeMixin(SpunNodeDefaults):
         topic published and subscribed with intra-process delivery, the publisher and the
         subscription made again with the QoS of their DDS side (intra_process.WATCHER_QOS,
         LOCAL_DDS_QOS)."""
-        from piezo_scanner.ros.intra_process import local_twin, watched_publisher
 
         self.pub = watched_publisher(self, self.pub)
         self.gate.pub = self.pub
@@ -194,8 +198,6 @@ class LoopNodeMixin(SpunNodeDefaults):
         """The refusal of a parameter change, or None: read-only parameters (``settable`` says which
         are not), and timeout_s / retransmit_s outside their bounds relative to each other
         (docs/parameters.md)."""
-        from piezo_scanner.loop.drive_limits import timing_refusal
-        from piezo_scanner.ros.parameters import settable
 
         bad = refuse_read_only(params, set(self.params) - settable(self.params))
         if bad:
@@ -219,7 +221,6 @@ class LoopNodeMixin(SpunNodeDefaults):
     def init_cpu(self, params: dict) -> None:
         """``cpu_core`` (pin the process now), ``cpu_wake_latency_us`` (held while the loop
         runs) and ``spin_wait_us`` (the wait of the node's spin loop, RawLoop.spin_s)."""
-        from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
 
         self.spin_wait_s = int(params["spin_wait_us"]) * 1e-6
 

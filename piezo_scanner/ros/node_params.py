@@ -14,9 +14,12 @@ from rcl_interfaces.msg import (
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+
+from piezo_scanner.core.controller import law_class, law_factory
 from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.core.law import accepted_text, ros_name
 from piezo_scanner.core.node_param import NodeParam
-from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, read_only
+from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, SPECS, package_defaults, read_only
 
 NO_ROW = NodeParam(name="", text="")  # a parameter without a row of SPECS: no text, no range
 
@@ -87,7 +90,6 @@ def declare_all(node: Node, defaults: dict) -> dict:
         ]
 
     node.add_pre_set_parameters_callback(ints_to_doubles)
-    from piezo_scanner.ros.parameters import package_defaults
 
     # a params file with '/**' gives every node every key: warn only of names no node of the package
     # has
@@ -109,8 +111,6 @@ def declare_law(node: Node, params: dict, cfg):
     or a class that is not a law: a ConfigError naming it, in one line.
 
     Returns (the law's name, the function that makes one axis's law for ``cfg``; None for 'off')."""
-    from piezo_scanner.core.controller import law_class, law_factory
-    from piezo_scanner.core.law import accepted_text, ros_name
 
     kind = params.get("law") or params["controller.type"]
     if kind == "off":

@@ -27,33 +27,32 @@ from __future__ import annotations
 
 import time
 
-from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
-
 from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 from piezo_scanner_msgs.srv import StepSimulation
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
-from piezo_scanner.loop import wire
-from piezo_scanner.loop.reference_wire import unpack_reference_block
-from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.injection import check as check_injection
 from piezo_scanner.instrument.instrument import Instrument, InstrumentConfig
+from piezo_scanner.loop import wire
 from piezo_scanner.loop.limits import limits_for
 from piezo_scanner.loop.lockstep import PlantSide
-from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.ros.loop_node import (
-    RateMeter,
-    fill_status,
     LoopNodeMixin,
+    RateMeter,
     StartGate,
+    fill_status,
     peer_faults,
     pin_senders,
 )
 from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.qos import (
     CLOCK_STATE_QOS,
     REFERENCE_QOS,

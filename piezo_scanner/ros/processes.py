@@ -11,28 +11,35 @@ import signal
 import subprocess
 import sys
 import time
+
 from piezo_scanner.core.config import cfg_path
 from piezo_scanner.core.errors import (
     NodeDied,
     PiezoScannerError,
     exit_text,
 )
-from piezo_scanner.scan.spec import ScanSpec
+from piezo_scanner.loop import wire
+from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.ros.cpu import allowed_cores
+from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.lifecycle import StopFlag, child_env, init_context
 from piezo_scanner.ros.parameters import (
     NODE_OVERRIDES,
 )
+from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, ZERO_DRIVE_QOS
 from piezo_scanner.ros.run_graph import (
     GraphRun,
     Progress,
-    finish,
-    param_args,
     collector,
+    finish,
     live_params,
     namespace_args,
+    param_args,
     plan_run,
     ros_namespace,
 )
-
+from piezo_scanner.ros.spin import TAKE_BATCH_S, RawLoop, take_all
+from piezo_scanner.scan.spec import ScanSpec
 
 NODE_MODULES = {
     "plant_emulator": "piezo_scanner.ros.plant_emulator_node",
@@ -77,7 +84,6 @@ def node_command(
 ) -> list[str]:
     """The command line of one node process (also to start it again while the loop runs); with
     ``pin``, plant and controller on different cores."""
-    from piezo_scanner.ros.cpu import allowed_cores
 
     cores = allowed_cores()
     node_ov = dict(ov)
@@ -99,7 +105,6 @@ def spawn_node(cmd: list[str]) -> subprocess.Popen:
     """A node process of this one, in a session of its own (a Ctrl-C reaches it through this process
     only), that ends when this process dies, even by SIGKILL (graph.die_with_parent: a SIGTERM from
     the kernel, which a recorder handles as a stop, finishing its file)."""
-    from piezo_scanner.ros.lifecycle import child_env
 
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, start_new_session=True, env=child_env())
 
@@ -142,18 +147,9 @@ def run_processes(
     (``zero_drive``) are its ``zero_driven``; those no message at all came for are its
     ``loop_gaps``.
     """
-    from rclpy.node import Node
-
-    from rclpy.serialization import deserialize_message
-
     from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
-
-    from piezo_scanner.loop import wire
-    from piezo_scanner.loop.reference_wire import unpack_reference_block
-    from piezo_scanner.ros.intra_process import LEAN_SUB
-    from piezo_scanner.ros.lifecycle import init_context
-    from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS, ZERO_DRIVE_QOS
-    from piezo_scanner.ros.spin import RawLoop, take_all
+    from rclpy.node import Node
+    from rclpy.serialization import deserialize_message
 
     plan, n, ov = plan_run(config, spec)
     cfg = plan.cfg
@@ -252,8 +248,6 @@ def run_processes(
             (ref_sub, on_reference),
         ],
     )
-    from piezo_scanner.ros.lifecycle import StopFlag
-    from piezo_scanner.ros.spin import TAKE_BATCH_S
 
     stop = StopFlag(ctx)
     # the collector must hear everything: wait until it is matched before the nodes start

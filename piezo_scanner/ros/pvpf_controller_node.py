@@ -20,33 +20,31 @@ from __future__ import annotations
 
 import time
 
-
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 
-from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
-
-from piezo_scanner.loop import wire
-from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.core.controller import LoopController
-from piezo_scanner.ros.cpu import IDLE_RELEASE_S
-from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
+from piezo_scanner.loop import wire
 from piezo_scanner.loop.limits import limits_for
 from piezo_scanner.loop.lockstep import ControllerSide
-from piezo_scanner.ros.parameters import node_defaults
+from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.ros.cpu import IDLE_RELEASE_S
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.ros.loop_node import (
+    LoopNodeMixin,
     RateMeter,
+    StartGate,
     fill_status,
     follow_plant,
-    LoopNodeMixin,
-    StartGate,
     peer_faults,
     pin_senders,
 )
 from piezo_scanner.ros.node_params import declare_all, declare_law
+from piezo_scanner.ros.parameters import node_defaults
 from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
 
 

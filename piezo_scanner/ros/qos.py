@@ -15,7 +15,6 @@ if os.path.exists(FASTDDS_PROFILE):
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-
 RCLError = _rclpy.RCLError  # what rcl raises, e.g. for a publish Fast DDS refused
 
 # Per-sample topics: reliable keep-all. A writer keeps every sample until each reader has

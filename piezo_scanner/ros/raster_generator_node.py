@@ -15,25 +15,24 @@ from __future__ import annotations
 
 import time
 
+from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
-from piezo_scanner.loop import wire
-from piezo_scanner_msgs.msg import ReferenceBlock, ScannerStatus
-
 from piezo_scanner.core.errors import PiezoScannerError
-from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.params import SETTABLE, spec_from_params, with_full_names
-from piezo_scanner.ros.parameters import node_defaults, settable
+from piezo_scanner.loop import wire
 from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.ros.loop_node import fill_status, follow_plant
 from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import declare_all, declare_law, refuse_read_only
+from piezo_scanner.ros.parameters import node_defaults, settable
 from piezo_scanner.ros.qos import CLOCK_STATE_QOS, REFERENCE_QOS, STATUS_QOS
+from piezo_scanner.scan.params import SETTABLE, spec_from_params, with_full_names
 from piezo_scanner.scan.reference import ReferenceGenerator
 
 

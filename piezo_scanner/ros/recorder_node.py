@@ -26,25 +26,25 @@ import os
 import struct
 import time
 
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 
-from piezo_scanner_msgs.msg import DriveCommand, Measurement, ReferenceBlock, ScannerStatus
-
 from piezo_scanner import __version__
-from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
-from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
-from piezo_scanner.ros.diagnostics import Diagnostics
-from piezo_scanner.ros.lifecycle import run_node
-from piezo_scanner.ros.spin import BatchedListener
+from piezo_scanner.core.config import get_choice
+from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.bagset import LIMITS, SplitWriter, check_limit, open_writer
 from piezo_scanner.recordings.ros2_profile import qos_yaml
-from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
+from piezo_scanner.ros.diagnostics import Diagnostics
 from piezo_scanner.ros.intra_process import LEAN_SUB
+from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.parameters import LOG_TIMES, RECORDER_DEFAULTS
 from piezo_scanner.ros.qos import (
     CLOCK_QOS,
     REFERENCE_QOS,
@@ -53,7 +53,7 @@ from piezo_scanner.ros.qos import (
     STATUS_QOS,
     ZERO_DRIVE_QOS,
 )
-from piezo_scanner.ros.spin import take_all
+from piezo_scanner.ros.spin import BatchedListener, take_all
 
 # topic -> (type, QoS, offset of its builtin_interfaces/Time in the CDR bytes, or None); all
 # relative, so they follow the recorder's namespace (`-r __ns:=/g1`: /g1/drive, ..., /g1/clock, the
@@ -171,7 +171,6 @@ class Recorder(BatchedListener, Node):
         )
         p = declare_all(self, dict(RECORDER_DEFAULTS))
         self.params = p
-        from piezo_scanner.core.config import get_choice
 
         get_choice(p, "log_time", LOG_TIMES)
         self.newest_sim_ns = [0]  # the newest simulated stamp seen (log_time simulated), ns
@@ -382,7 +381,6 @@ class Recorder(BatchedListener, Node):
         at once): one numpy pass for a batch of messages of one size, the stamps, indices and
         checks as :meth:`_handler`'s; a batch of mixed sizes (a rogue message) one at a time. The
         log time of the batch (log_time wall) is the time it was taken."""
-        import numpy as np
 
         counts, writer, check, newest = (
             self.counts,

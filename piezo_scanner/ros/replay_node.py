@@ -16,15 +16,16 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_scanner.core.errors import ConfigError
-from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
-from piezo_scanner.ros.lifecycle import run_node
 from piezo_scanner.recordings.bagset import recording_files
-from piezo_scanner.recordings.mcap_reader import CutShort, channel_encodings, iter_raw
-from piezo_scanner.ros.recorder_node import KNOWN
+from piezo_scanner.recordings.mcap_reader import CutShort, channel_encodings, chunk_text, iter_raw
 from piezo_scanner.ros.diagnostics import Diagnostics
+from piezo_scanner.ros.lifecycle import run_node
+from piezo_scanner.ros.loop_node import flush
 from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import declare_all
+from piezo_scanner.ros.parameters import REPLAY_DEFAULTS
 from piezo_scanner.ros.qos import CLOCK_QOS, SAMPLE_QOS, RCLError
+from piezo_scanner.ros.recorder_node import KNOWN
 
 
 def _msg_class(schema_name: str):
@@ -120,7 +121,6 @@ class Messages:
         self._next = None
 
     def _say_damaged(self) -> None:
-        from piezo_scanner.recordings.mcap_reader import chunk_text
 
         for entry in self.damaged:
             key = (entry.get("file"), entry.get("offset"))
@@ -284,7 +284,6 @@ class Replay(SpunNodeDefaults, Node):
                 self.done = True
 
     def finish(self, wait_for_acks: bool = True) -> None:
-        from piezo_scanner.ros.loop_node import flush
 
         if wait_for_acks:
             flush(*self.pubs.values())

@@ -17,19 +17,18 @@ from piezo_scanner.core.errors import (
     PiezoScannerError,
 )
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.metrics_stream import ScanMetricsStream
-from piezo_scanner.loop.run_record import Collector, runs_of
 from piezo_scanner.instrument.linear import LinearDx
-from piezo_scanner.loop.run_record import RunResult
-from piezo_scanner.scan.plan import RunPlan
-from piezo_scanner.scan.spec import excitation_summary, ScanSpec
-from piezo_scanner.scan import params as scan_params
+from piezo_scanner.loop.run_record import Collector, RunResult, runs_of
 from piezo_scanner.ros.node_interface import SpunNode
 from piezo_scanner.ros.parameters import (
     OTHER_NODE_PARAMS,
     package_defaults,
     takes,
 )
+from piezo_scanner.scan import params as scan_params
+from piezo_scanner.scan.metrics_stream import ScanMetricsStream
+from piezo_scanner.scan.plan import RunPlan
+from piezo_scanner.scan.spec import ScanSpec, excitation_summary
 
 
 @dataclass
@@ -154,8 +153,8 @@ def ros_namespace(namespace: str | None) -> str | None:
     None); a PiezoScannerError naming ``--namespace`` when ROS would refuse it."""
     if not namespace or namespace.strip("/") == "":
         return None
-    from rclpy.validate_namespace import validate_namespace
     from rclpy.exceptions import InvalidNamespaceException
+    from rclpy.validate_namespace import validate_namespace
 
     ns = "/" + namespace.strip("/")
     try:

@@ -9,11 +9,10 @@ import time
 from typing import Callable
 
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 from piezo_scanner.ros.node_interface import SpunNode, SpunNodeDefaults
 from piezo_scanner.ros.qos import SAMPLE_TOPICS
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-
 
 # Wall time between executor turns (parameter services, other callbacks). One turn of rclpy's
 # executor over the graph's four nodes costs ~0.2-0.4 ms (it builds a wait set of their two dozen

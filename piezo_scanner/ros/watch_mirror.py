@@ -20,12 +20,18 @@ that many bytes: messages of the topic's fixed size (DriveCommand 44, Measuremen
 
 from __future__ import annotations
 
+import collections
+import fcntl
 import os
 import struct
 import subprocess
 import sys
+import threading
+import time
 
+from piezo_scanner.ros.intra_process import LEAN_PUB, WATCH_DEPTH, WATCHER_QOS
 from piezo_scanner.ros.intra_process import MIRROR_NODE as NODE_NAME
+from piezo_scanner.ros.lifecycle import child_env, die_with_parent, init_context
 
 MIRROR_BATCH = 64  # messages a frame (3.2 ms of one topic at 20 kHz)
 PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of lag
@@ -95,13 +101,10 @@ class Mirror:
         """The mirror process, now (the composed run starts it with the graph, so that its writers
         are discovered by then; else the first batch starts it). ``local``: topic -> the number of
         the loop process's own subscriptions of it."""
-        import fcntl
 
         if self.proc is not None or self.failed is not None:
             return
         self.local = dict(local or {})
-
-        from piezo_scanner.ros.lifecycle import child_env
 
         try:
             self.proc = subprocess.Popen(
@@ -157,16 +160,12 @@ class Mirror:
 def main(argv=None) -> int:
     """The mirror process: publish every message of the frames read from stdin."""
     argv = sys.argv if argv is None else argv
-    from piezo_scanner.ros.lifecycle import die_with_parent
 
     die_with_parent()
     # "TOPIC=N,...": each topic with the number of the loop process's own subscriptions of it
     # (matched to this process's writer too, through their DDS side: not watchers)
     pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
     topics, local = [t for t, _ in pairs], [int(n) for _, n in pairs]
-    from piezo_scanner.ros.intra_process import WATCHER_QOS
-    from piezo_scanner.ros.intra_process import LEAN_PUB
-    from piezo_scanner.ros.lifecycle import init_context
     import piezo_scanner_msgs.msg as msgs
     import rclpy
 
@@ -179,14 +178,10 @@ def main(argv=None) -> int:
         for t in topics
     ]
     sizes = [44 if t.rsplit("/", 1)[-1] == "drive" else 60 for t in topics]
-    import collections
-    import threading
-    import time
 
     # keep-last WATCH_DEPTH of each topic: a reader thread drains the pipe at once (the loop's
     # batches never wait), this thread publishes the oldest kept; what falls out is the watchers'
     # loss, the newest always reaches them
-    from piezo_scanner.ros.intra_process import WATCH_DEPTH
 
     kept = [collections.deque(maxlen=WATCH_DEPTH) for _ in topics]
     more = threading.Event()

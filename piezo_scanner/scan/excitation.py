@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezo_scanner.core.errors import refuse
+
 KINDS = ("sweep", "multisine")
 AXES = ("x", "y", "xy")
 
@@ -41,7 +43,6 @@ class Excitation:
     rate_hz: float = 20000.0
 
     def check(self) -> None:
-        from piezo_scanner.core.errors import refuse
 
         if self.kind not in KINDS:
             refuse("waveform", self.kind, " | ".join(KINDS))

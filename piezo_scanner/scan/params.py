@@ -25,6 +25,7 @@ The special cases of the mapping:
 from __future__ import annotations
 
 import dataclasses
+import re
 from typing import Any, Mapping
 
 from piezo_scanner.core.controller import MODES
@@ -272,7 +273,6 @@ def with_full_names(text: str) -> str:
     """An error text of :meth:`ScanSpec.check` with each parameter named as the generator's node
     declares it ('amplitude' -> 'scan.amplitude', 'frequency' -> 'scan.frequency_hz'), for the
     refusal of `ros2 param set`."""
-    import re
 
     names = {p.name for p in PARAMS}
 

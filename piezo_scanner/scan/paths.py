@@ -4,16 +4,20 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
 import copy
+import json
 import math
+import os
 from typing import Callable, NamedTuple
+
 import numpy as np
+
 from piezo_scanner.core.closed_loop import interconnect
 from piezo_scanner.core.discretize import zoh
 from piezo_scanner.core.errors import PiezoScannerError, not_a_file_text
-from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.core.plant import StateSpace
+from piezo_scanner.core.rational import RationalZ
+from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import closed_loop_of, loop_law
 from piezo_scanner.scan.spec import ScanSpec
 
@@ -129,10 +133,6 @@ def stepped_path_of(cfg: InstrumentConfig, law, name: str) -> tuple[float, float
 def load_fitted_model(path: str, dt: float):
     """The closed-loop G_dx fitted by `piezo-scanner identify` (a JSON file), for the shaping of
     eq. (54)."""
-    import json
-    import os
-
-    from piezo_scanner.core.rational import RationalZ
 
     if not path or not os.path.isfile(path):
         raise PiezoScannerError(

@@ -4,14 +4,15 @@ or sine, shaped by the inverse of the path model (eqs. 7, 54, 68), and the slow 
 
 from __future__ import annotations
 
-from __future__ import annotations
 from dataclasses import dataclass
+
 import numpy as np
+
 from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.instrument.instrument import InstrumentConfig
-from piezo_scanner.scan.raster import ramp, shaped_triangle, sine, triangle
 from piezo_scanner.instrument.sensors import UM
 from piezo_scanner.scan.paths import PathModel, load_fitted_model, path_models
+from piezo_scanner.scan.raster import ramp, shaped_triangle, sine, triangle
 from piezo_scanner.scan.spec import ScanSpec
 
 

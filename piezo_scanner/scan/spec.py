@@ -4,12 +4,12 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
 import math
 from dataclasses import dataclass, field
+
 from piezo_scanner.core.controller import MODES
 from piezo_scanner.core.errors import ConfigError, refuse
-
+from piezo_scanner.scan.excitation import Excitation
 
 FEEDFORWARDS = ("none", "open-loop", "closed-loop")
 
@@ -63,7 +63,6 @@ class ScanSpec:
         return self.waveform in EXCITATIONS
 
     def excitation(self, rate_hz: float):
-        from piezo_scanner.scan.excitation import Excitation
 
         return Excitation(
             self.waveform,

@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from piezo_scanner.core.errors import NodeDied, PiezoScannerError
-from piezo_scanner.app.cli.scenarios import add_scenario_args
 from piezo_scanner.app.cli.common import EXIT_NODE_DIED, EXIT_USAGE, positive_float
 from piezo_scanner.app.cli.design import cmd_design, cmd_simulate
 from piezo_scanner.app.cli.lab import (
@@ -24,6 +22,8 @@ from piezo_scanner.app.cli.lab import (
 )
 from piezo_scanner.app.cli.recordings import cmd_analyze, cmd_identify, cmd_plot, cmd_replay
 from piezo_scanner.app.cli.run import cmd_run
+from piezo_scanner.app.cli.scenarios import add_scenario_args
+from piezo_scanner.core.errors import NodeDied, PiezoScannerError
 from piezo_scanner.recordings.cut_short import remove_cut_short
 
 

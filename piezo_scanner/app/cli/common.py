@@ -8,8 +8,8 @@ import argparse
 import json
 import math
 import re
-from piezo_scanner.core.errors import PiezoScannerError
 
+from piezo_scanner.core.errors import PiezoScannerError
 
 EXIT_USAGE = 2
 

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.app.cli.common import (
+    finite_json,
+    law_params_of,
+    parse_poles,
     print_excitation,
     print_metrics,
     refuse_samples_out,
     refuse_unstable_law,
     scan_spec,
-    finite_json,
-    law_params_of,
-    parse_poles,
 )
+from piezo_scanner.core.errors import PiezoScannerError
 
 
 def cmd_design(args) -> int:
@@ -103,12 +103,11 @@ def cmd_simulate(args) -> int:
     generator; prints the metrics (or JSON), writes --out (.mcap or .npz) and --plot (PNG).
     An unstable closed loop is refused (exit 2) unless --allow-unstable. Returns 0.
     """
+    from piezo_scanner.core.config import check_known
     from piezo_scanner.instrument.instrument import InstrumentConfig
-    from piezo_scanner.recordings.write import save_run
     from piezo_scanner.loop.chunked import EnvelopeSink, Keep, simulate_chunked
     from piezo_scanner.loop.run_record import PLOT_SAMPLES_MAX, envelope_of
-
-    from piezo_scanner.core.config import check_known
+    from piezo_scanner.recordings.write import save_run
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     refuse_samples_out(args, args.plot)

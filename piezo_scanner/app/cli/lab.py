@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
-from piezo_scanner.core.errors import PiezoScannerError, refuse
+
+from piezo_scanner.app.cli.common import finite_json, refuse_overwrite, scan_spec
 from piezo_scanner.app.cli.scenarios import check_scenarios
-from piezo_scanner.app.cli.common import refuse_overwrite, scan_spec, finite_json
+from piezo_scanner.core.errors import PiezoScannerError, refuse
 
 
 def cmd_check_controller(args) -> int:
@@ -94,8 +95,8 @@ def cmd_plot_hysteresis(args) -> int:
     import os
 
     from piezo_scanner.app.hysteresis_comparison import hysteresis_comparison, last_period
-    from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.app.plots import plot_loops
+    from piezo_scanner.instrument.instrument import InstrumentConfig
 
     vc, qc = InstrumentConfig.load(args.voltage_config), InstrumentConfig.load(args.charge_config)
     if vc.drive != "voltage" or qc.drive != "charge":

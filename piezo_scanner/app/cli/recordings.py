@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 import sys
-from piezo_scanner.core.errors import PiezoScannerError
+
 from piezo_scanner.app.cli.common import (
     existing_file,
+    finite_json,
     print_metrics,
     refuse_unwritable,
-    finite_json,
 )
+from piezo_scanner.core.errors import PiezoScannerError
 
 
 def print_senders(m: dict) -> None:
@@ -101,10 +102,9 @@ def cmd_replay(args) -> int:
     """
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.ros.lifecycle import StopFlag
-    from piezo_scanner.ros.spin import spin_nodes
+    from piezo_scanner.ros.lifecycle import StopFlag, init_context
     from piezo_scanner.ros.replay_node import Replay
-    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.spin import spin_nodes
 
     existing_file(args.file)
     if not (args.rate >= 0 and math.isfinite(args.rate)):
@@ -154,10 +154,10 @@ def cmd_identify(args) -> int:
     G_dx of --order) of a sweep or multisine recording; printed or as JSON, optionally
     saved (--save JSON, --plot PNG, --frf NPZ). Returns 0.
     """
+    import os
+
     from piezo_scanner.app.plots import plot_frf
     from piezo_scanner.ident.identify import format_identification, identify, load_experiment
-
-    import os
 
     if not 1 <= args.order <= 12:
         raise PiezoScannerError(f"parameter '--order': {args.order} (accepted: [1, 12])")

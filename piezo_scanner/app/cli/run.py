@@ -5,16 +5,17 @@ and checked against its recording.
 from __future__ import annotations
 
 import sys
-from piezo_scanner.core.errors import PiezoScannerError, is_disk_full
+
 from piezo_scanner.app.cli.common import (
     EXIT_INCOMPLETE,
+    finite_json,
     print_excitation,
     print_metrics,
     refuse_samples_out,
     scan_spec,
-    finite_json,
 )
 from piezo_scanner.app.cli.recordings import print_regimes, print_senders
+from piezo_scanner.core.errors import PiezoScannerError, is_disk_full
 from piezo_scanner.recordings.completeness import checked_by_the_recorder, missing_from_recording
 
 

@@ -240,8 +240,8 @@ def cmd_sweep(args) -> int:
 def _sweep(args) -> int:
     from piezo_scanner.app import sweep_report
     from piezo_scanner.core.config import check_known, load_params, resolve_config
-    from piezo_scanner.loop import sweep
     from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.loop import sweep
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     csv_path = os.path.join(args.out, "sweep.csv")
