@@ -396,3 +396,39 @@ def _check_params_files(args) -> None:
                 read_yaml(ros[i + 1])
             except ConfigError as exc:
                 raise ConfigError("--params-file", exc.problem, exc.accepted) from None
+
+
+# --- the end of a process's own nodes, bounded in time
+# ------------------------------------------------------------------------
+
+TEARDOWN_S = 15.0  # how long a process waits for its nodes' DDS entities to be destroyed, s
+_STUCK: list[str] = []  # the nodes whose teardown did not end (teardown_stuck)
+
+
+def destroy_within(nodes, ctx, timeout_s: float = TEARDOWN_S) -> bool:
+    """Destroy ``nodes`` and shut ``ctx`` down in a thread of their own, waited on for
+    ``timeout_s``; False if that did not end. Fast DDS can block for ever in a writer's deletion
+    (``ResourceEvent::unregister_timer``) while its event thread removes a remote participant, as
+    after a node process was killed (eProsima/Fast-DDS#6502): a run ends anyway, and
+    :func:`teardown_stuck` tells its command to exit without waiting for that thread."""
+    import threading
+
+    names = [n.get_name() for n in nodes]
+
+    def run():
+        for n in nodes:
+            n.destroy_node()
+        ctx.try_shutdown()
+
+    t = threading.Thread(target=run, daemon=True, name="teardown")
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        _STUCK.extend(names)
+        return False
+    return True
+
+
+def teardown_stuck() -> list[str]:
+    """The nodes of this process whose teardown by :func:`destroy_within` did not end."""
+    return list(_STUCK)

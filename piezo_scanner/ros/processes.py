@@ -22,7 +22,13 @@ from piezo_scanner.loop import wire
 from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.ros.cpu import allowed_cores
 from piezo_scanner.ros.intra_process import LEAN_SUB
-from piezo_scanner.ros.lifecycle import StopFlag, child_env, init_context
+from piezo_scanner.ros.lifecycle import (
+    TEARDOWN_S,
+    StopFlag,
+    child_env,
+    destroy_within,
+    init_context,
+)
 from piezo_scanner.ros.parameters import (
     NODE_OVERRIDES,
 )
@@ -435,8 +441,12 @@ def run_processes(
         take_all(status_sub, on_status)  # the plant's final status, sent before it exited
         take_all(zero_sub, on_zero)
         take_all(ref_sub, on_reference)
-        node.destroy_node()
-        ctx.try_shutdown()
+        if not destroy_within([node], ctx):
+            print(
+                f"run: its own node {node.get_name()} was not destroyed within {TEARDOWN_S:.0f} s "
+                "(Fast DDS blocked in its teardown); the run's figures are complete",
+                file=sys.stderr,
+            )
     prog(col.count, force=True)
     codes = {name: p.returncode for name, p in procs.items()}
     statuses = {"exit_codes": codes, "restarts": restarts, "loop_gaps": col.gaps()}

@@ -10,6 +10,7 @@ mid-scan (without --respawn), 130 when interrupted.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from piezo_scanner.app.cli.common import EXIT_NODE_DIED, EXIT_USAGE, positive_float
@@ -516,6 +517,18 @@ ONE_BLAS_THREAD = ("simulate", "image")
 
 
 def main(argv: list[str] | None = None) -> int:
+    """:func:`run_command`; a process whose own ROS node could not be torn down (Fast DDS blocked:
+    ros.lifecycle.destroy_within) exits at once with the code, its output flushed."""
+    code = run_command(argv)
+    life = sys.modules.get("piezo_scanner.ros.lifecycle")
+    if life is not None and life.teardown_stuck():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code if isinstance(code, int) else 1)
+    return code
+
+
+def run_command(argv: list[str] | None = None) -> int:
     """Run `piezo-scanner` on ``argv`` (default sys.argv[1:]); the exit code: the handler's, 2 for
     bad input (a PiezoScannerError or ValueError, or an output that cannot be written: what
     was cut short is removed, a recording that reads up to a chunk kept), 4 for a node that died
