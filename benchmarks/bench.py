@@ -352,9 +352,57 @@ def bench_recorder(repeats: int = 3) -> dict:
     return out
 
 
+def _ctypes_pingpong_child(role: str, n: int, seconds: float) -> None:
+    """The ping-pong's 'a' or 'b' with rcl's wait, take and publish called through ctypes
+    (benchmarks/rcl_ctypes.py) instead of rclpy's binding; the same messages, QoS and topics."""
+    from piezo_scanner_msgs.msg import DriveCommand, Measurement
+    from rclpy.node import Node
+
+    from benchmarks.rcl_ctypes import Publisher, Waiter
+    from piezo_scanner.loop import wire
+    from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
+    from piezo_scanner.ros.lifecycle import init_context
+    from piezo_scanner.ros.qos import SAMPLE_QOS
+
+    ctx = init_context([])
+    node = Node(f"pingpong_ctypes_{role}", context=ctx)
+    out_t, in_t = (DriveCommand, Measurement) if role == "a" else (Measurement, DriveCommand)
+    out_name, in_name = ("ping", "pong") if role == "a" else ("pong", "ping")
+    pub = node.create_publisher(out_t, out_name, SAMPLE_QOS, **LEAN_PUB)
+    sub = node.create_subscription(in_t, in_name, lambda b: None, SAMPLE_QOS, raw=True, **LEAN_SUB)
+    waiter, fast_pub = Waiter(ctx, [sub]), Publisher(pub)
+    t0 = time.monotonic()
+    if role == "a":
+        while (
+            pub.get_subscription_count() < 1 or sub.get_publisher_count() < 1
+        ) and time.monotonic() - t0 < 30:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        got = 0
+        t = time.perf_counter()
+        fast_pub.publish(wire.pack_drive(0, 0, 0, 1.0, 2.0))
+        while got < n and time.perf_counter() - t < seconds:
+            for i in waiter.wait(1_000_000_000):
+                while waiter.take(i) is not None:
+                    got += 1
+                    if got < n:
+                        fast_pub.publish(wire.pack_drive(got, 0, 0, 1.0, 2.0))
+        print(json.dumps({"round_trips_per_s": got / (time.perf_counter() - t)}), flush=True)
+    else:
+        while time.monotonic() - t0 < seconds:
+            for i in waiter.wait(100_000_000):
+                while (b := waiter.take(i)) is not None:
+                    k = wire.unpack_drive(b)[0]
+                    fast_pub.publish(wire.pack_measurement(k, 0, 0, 1.0, 2.0, 3.0, 4.0))
+    os._exit(0)
+
+
 def _pingpong_child(role: str, n: int, seconds: float, readers: int, spin_us: int = 0) -> None:
     """One side of the bare transport ping-pong: 'a' sends and times, 'b' echoes, 'c' listens to
-    both; 'a' and 'b' wait spinning on take for ``spin_us`` before they block (spin_wait_us)."""
+    both; 'a' and 'b' wait spinning on take for ``spin_us`` before they block (spin_wait_us);
+    ``readers`` -2: the ctypes flavour (:func:`_ctypes_pingpong_child`)."""
+    if readers == -2:
+        return _ctypes_pingpong_child(role, n, seconds)
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
     from rclpy.node import Node
 
@@ -531,6 +579,7 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
             ("two processes", 1, 0),
             (f"two processes, waits spin {PINGPONG_SPIN_US} us", 1, PINGPONG_SPIN_US),
             ("plus a listener", 2, 0),
+            ("Python, ctypes against rcl, two processes", -2, 0),
             ("C against rcl, two processes", -1, 0),
             ("plain UDP sockets", 0, 0),
         )
@@ -550,6 +599,9 @@ def bench_pingpong(repeats: int = 3, n: int = 10000) -> dict:
             elif readers == -1:  # the C ping-pong against rcl
                 procs = [rcl("b", cores[1] if two else None)]
                 a = rcl("a", cores[0] if two else None)
+            elif readers == -2:  # the ctypes flavour
+                procs = [child("b", cores[1] if two else None, readers=-2)]
+                a = child("a", cores[0] if two else None, -2)
             else:
                 procs = [child("b", cores[1] if two else None, spin_us=spin)]
                 if readers == 2:
