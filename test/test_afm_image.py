@@ -71,9 +71,8 @@ def test_open_loop_corrugation_shows_as_an_edge_ripple_that_pvpf_with_feedforwar
     ol, pv, ff = (
         A.ripple(imgs[k], STEP, f_c) for k in ("open loop", "PVPF", "PVPF + feed-forward")
     )
-    assert ol.expected_cycles_per_m == pytest.approx(
-        f_c / (2 * F0 * range_m)
-    )  # 10.5 cycles per line
+    # 10.5 cycles per line
+    assert ol.expected_cycles_per_m == pytest.approx(f_c / (2 * F0 * range_m))
     assert ol.expected_cycles_per_m < ol.nyquist_cycles_per_m  # the rows resolve it
     # the spectral peak of the open-loop edge shift is the corrugation, within one resolution bin
     assert abs(ol.peak_cycles_per_m - ol.expected_cycles_per_m) <= ol.resolution_cycles_per_m
@@ -119,9 +118,8 @@ def _perfect_scan(rows=32, amplitude_m=2e-6, f=F0, rate=20000.0):
     """x: a triangle of +-amplitude_m; y: a ramp rising one line pitch per period; rows whole
     trace lines."""
     T = 1 / f
-    t = (
-        np.arange(int(round((rows + 0.5) * T * rate)) + 1) / rate
-    )  # trace lines k T +- T/4, k = 1 .. rows
+    # trace lines k T +- T/4, k = 1 .. rows
+    t = np.arange(int(round((rows + 0.5) * T * rate)) + 1) / rate
     pitch = 2 * amplitude_m / rows
     xy = np.column_stack([triangle(t, amplitude_m, f), -amplitude_m + pitch * (t / T - 0.5)])
     return t, xy, rate

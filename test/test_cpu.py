@@ -111,16 +111,25 @@ def _halting_usage():
 )
 def test_while_held_no_cpu_enters_an_idle_state_that_takes_time_to_leave():
     with CpuLatencyRequest(0):
-        time.sleep(
-            0.05
-        )  # a CPU that was halted when the request came leaves that state on its next wake
+        # a CPU that was halted when the request came leaves that state on its next wake
+        time.sleep(0.05)
         n0 = _halting_usage()
         time.sleep(0.3)  # mostly idle: without the request the CPUs would halt hundreds of times
         n1 = _halting_usage()
     assert n1 == n0
-    if not _holders() and in_force() == NO_REQUEST_US:  # nobody else asks: now they halt again
+    # Nobody else asks: now they halt again, if they idle at all (on a machine whose cores other
+    # jobs keep busy, they have no idle time to halt in).
+    if not _holders() and in_force() == NO_REQUEST_US:
+        idle0 = _idle_jiffies()
         time.sleep(0.3)
-        assert _halting_usage() > n1
+        if _idle_jiffies() - idle0 >= 0.1 * os.sysconf("SC_CLK_TCK"):  # >= 0.1 s of idle CPU
+            assert _halting_usage() > n1
+
+
+def _idle_jiffies() -> int:
+    """The machine's idle CPU time so far (/proc/stat), in clock ticks."""
+    with open("/proc/stat") as f:
+        return int(f.readline().split()[4])
 
 
 @pytest.mark.parametrize("bad", [-2, 1.5, True])

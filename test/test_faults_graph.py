@@ -268,9 +268,8 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline
     # ones
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
-    heard = (
-        t.newest() + 1
-    )  # all n, unless the tester lagged (the recording below must hold every sample)
+    # all n, unless the tester lagged (the recording below must hold every sample)
+    heard = t.newest() + 1
     ctrl_id, u = t.loop_samples("drive", heard)
     plant_id, vd = t.loop_samples("measurement", heard)
     assert (

@@ -217,9 +217,8 @@ def test_loop_nodes_hold_the_cpu_latency_request_only_while_the_loop_runs(graph)
 
     n = 400000  # 20 s simulated: the loop still runs when the request is looked at (close ends it)
     g = graph(n)
-    assert (
-        not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active
-    )  # not before the loop starts
+    # not before the loop starts
+    assert not g.plant.cpu_latency.active and not g.ctrl.cpu_latency.active
     g.start()
     try:
         wait_for(lambda: len(g.samples) > 2000, what="2000 samples")
@@ -322,9 +321,8 @@ def test_plant_times_out_drives_zero_and_resumes(graph):
         )
         # the controller answers again: the loop resumes and the fault clears
         g.plant.timeout_s = 5.0
-        g.polled_twice(
-            "the plant to poll with the new timeout"
-        )  # (no zero drive of the old one in flight)
+        # (no zero drive of the old one in flight)
+        g.polled_twice("the plant to poll with the new timeout")
         k = g.plant.side.next_sample
         pub.publish(DriveCommand(sample=k, x_plus=2.0, y_plus=0.0))
         spin_until(lambda: any(m.sample == k for m in got) and not g.plant.side.faults, "resume")

@@ -100,9 +100,8 @@ def test_bump_density_thresholds_weights_and_incremental_gain():
     gain = 1.0 + np.diff(h.run(v)) / np.diff(v)
     mid = 0.5 * (v[1:] + v[:-1])
     W = np.where((mid > r0) & (mid < r1), g * np.sin(np.pi * (mid - r0) / (r1 - r0)), 0.0)
-    assert np.max(np.abs(gain - 1.0 - W)) < 1.05 * max(
-        abs(x) for x in w
-    )  # a staircase of the operators' steps
+    # a staircase of the operators' steps
+    assert np.max(np.abs(gain - 1.0 - W)) < 1.05 * max(abs(x) for x in w)
     assert np.max(gain) == pytest.approx(1.0 + g, abs=0.01)
     assert np.all(np.abs(gain[mid > r1 + 0.01] - 1.0) < 1e-9)
 
@@ -250,9 +249,8 @@ def test_no_branch_crossing_up_to_the_rails(amplitude_V):
     assert gap.min() >= -1e-9 * amplitude_V
     assert gap.max() > 0.1  # a loop, V
     H = y - v
-    assert np.all(
-        np.diff(H) * np.sign(np.diff(v)) >= -1e-12
-    )  # H moves with the input, never against it
+    # H moves with the input, never against it
+    assert np.all(np.diff(H) * np.sign(np.diff(v)) >= -1e-12)
 
 
 def test_the_pi_bump_inverts_its_loop_at_large_amplitude():

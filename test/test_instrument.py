@@ -112,9 +112,8 @@ def test_cross_coupling_negligible_off_resonance_significant_near_it_and_asymmet
     Hx = sine_gain(cfg, round(f_res), inp=0, settle_s=0.35)
     Hy = sine_gain(cfg, round(f_res), inp=1, settle_s=0.35)
     yx, xy = abs(Hx[3]) / abs(Hx[2]), abs(Hy[2]) / abs(Hy[3])
-    assert (
-        20 * math.log10(yx) > -20.0 and 20 * math.log10(xy) > -20.0
-    )  # significant near the resonance
+    # significant near the resonance
+    assert 20 * math.log10(yx) > -20.0 and 20 * math.log10(xy) > -20.0
     assert abs(20 * math.log10(abs(Hx[3]) / abs(Hy[2]))) > 0.5  # G_yx != G_xy
 
 

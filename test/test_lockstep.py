@@ -77,9 +77,8 @@ def test_bad_messages_never_reach_the_physics(cfg):
 
 def test_timeout_drives_zero_and_the_loop_resumes(cfg):
     plant, ctrl = sides(cfg)
-    assert (
-        plant.on_timeout(now=0.0) is None
-    )  # not started: wait for the first drive without a fault
+    # not started: wait for the first drive without a fault
+    assert plant.on_timeout(now=0.0) is None
     ctrl.refs.add(0, np.ones(100), np.zeros(100))
     m = plant.on_drive(*ctrl.start(now=0.0), now=0.0)
     d = ctrl.on_measurement(*m[:3], now=0.0)

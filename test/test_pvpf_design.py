@@ -158,9 +158,8 @@ def test_infeasible_request_names_constraint_40(voltage):
     poles = [-50 + 50j, -50 - 50j, -50 + 50j, -50 - 50j]
     a_coef, b_coef = linear_constraint_coefficients(voltage)
     K1, K2, K3, K4 = poly_from_poles(poles)
-    assert (
-        b_coef[0] * K1 + b_coef[1] * K2 + b_coef[2] * K4 <= b_coef[3]
-    )  # the request really violates (42)
+    # the request really violates (42)
+    assert b_coef[0] * K1 + b_coef[1] * K2 + b_coef[2] * K4 <= b_coef[3]
     assert a_coef[0] * K1 + a_coef[1] * K2 + a_coef[2] * K3 > a_coef[3]  # and not (41)
     with pytest.raises(InfeasibleDesign, match=r"\(40\)"):
         design_pvpf(voltage, poles)

@@ -282,9 +282,8 @@ def test_recording_a_replay_gives_the_same_messages(ros, tmp_path, rate):
     ros.close()
     A, B = _per_topic(a), _per_topic(b)
     for topic in ("/drive", "/measurement"):
-        assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], (
-            topic
-        )  # same payloads, same order
+        # same payloads, same order
+        assert [d for d, _ in B[topic]] == [d for d, _ in A[topic]], topic
         assert [p for _, p in B[topic]] == [
             p for _, p in A[topic]
         ]  # the simulated stamps travel with them

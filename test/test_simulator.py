@@ -150,9 +150,8 @@ def test_feedforward_floor_is_the_truncated_fourier_series():
         a = 8 * np.where(((k - 1) // 2) % 2 == 0, 1.0, -1.0) / (np.pi**2 * k**2)
         partial = np.sin(2 * np.pi * F0 * np.outer(res.t, k)) @ a  # the finite sum, unit amplitude
         tri = (2 / np.pi) * np.arcsin(np.sin(2 * np.pi * F0 * res.t))
-        start = int(
-            np.ceil(m["window"]["start_s"] * cfg.rate_hz)
-        )  # whole periods after the settling time
+        # whole periods after the settling time
+        start = int(np.ceil(m["window"]["start_s"] * cfg.rate_hz))
         want = tracking(partial, tri, start)["rms_central80_pct"]
         got = tracking(res.d[:, 0], res.desired_dx_m, start)["rms_central80_pct"]
         assert got == pytest.approx(want, rel=1e-6), harmonics

@@ -210,9 +210,8 @@ def emulate(
         dy = max(hi - lo, float(np.ptp(yi)), dx)
     y0 = lo - dy / 2
     col = np.floor((xi - x0) / dx).astype(int)
-    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = (
-        cols - 1
-    )  # the last edge is inside
+    # the last edge is inside
+    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1
     row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)[pair]
     row = row_of_line[line_of]
     keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)

@@ -29,9 +29,8 @@ _Loader.add_implicit_resolver(
     list("-+0123456789"),
 )
 
-PACKAGE_DIR = os.path.dirname(
-    os.path.dirname(os.path.abspath(__file__))
-)  # the piezo_scanner package
+# the piezo_scanner package
+PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _package_config_dir() -> str:

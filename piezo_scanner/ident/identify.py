@@ -175,9 +175,8 @@ class Identification:
     drive: str
     dt: float  # s, the loop's sample time (the fits are ZOH models at this rate)
     fits: dict = field(default_factory=dict)  # axis -> AxisFit (open loop)
-    paper_fits: dict = field(
-        default_factory=dict
-    )  # axis -> AxisFit, one second-order mode (the paper's)
+    # axis -> AxisFit, one second-order mode (the paper's)
+    paper_fits: dict = field(default_factory=dict)
     closed: dict = field(default_factory=dict)  # closed-loop models and peaks
     cross: dict = field(default_factory=dict)
 

@@ -43,15 +43,12 @@ class Recording:
     # (log, publish) times, ns, of the first and the last Measurement in the file: receive wall
     # time, stamp
     measurement_times: tuple | None = None
-    duplicates: dict = field(
-        default_factory=dict
-    )  # topic -> copies of a sample after the first valid one
-    rejected: dict = field(
-        default_factory=dict
-    )  # topic -> copies non-finite or out of range (never kept)
-    foreign: dict = field(
-        default_factory=dict
-    )  # topic -> valid copies from a sender other than the loop's
+    # topic -> copies of a sample after the first valid one
+    duplicates: dict = field(default_factory=dict)
+    # topic -> copies non-finite or out of range (never kept)
+    rejected: dict = field(default_factory=dict)
+    # topic -> valid copies from a sender other than the loop's
+    foreign: dict = field(default_factory=dict)
     # topic -> the loop's sender_id on that topic; a tuple of them, in order, when a restarted node
     # took over; None: no sample
     senders: dict = field(default_factory=dict)

@@ -131,9 +131,8 @@ class PlantEmulator(LoopNodeMixin, Node):
         self.srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
         self._announce_reset = False  # the next status says 'reset' (once)
         self.on_reset = None  # hook() of every reset, for in-process collectors
-        self._publish_clock(
-            0
-        )  # where the loop stands, for a generator that starts after this plant
+        # where the loop stands, for a generator that starts after this plant
+        self._publish_clock(0)
         self.get_logger().info(
             f"{self.cfg.drive} drive at {self.rate:g} Hz; waiting for 'drive' (timeout "
             f"{self.timeout_s:g} s; drives beyond |{self.limits.drive:.4g}| refused); sender "

@@ -140,8 +140,7 @@ def swept_sine(ex: Excitation, lines: np.ndarray) -> np.ndarray:
     t = np.arange(P) / ex.rate_hz
     L = T / math.log(f2 / f1)
     phase_end = 2 * math.pi * f1 * L * (math.exp(T / L) - 1.0)
-    scale = (
-        round(phase_end / (2 * math.pi)) * 2 * math.pi / phase_end
-    )  # whole turns: no jump at the period
+    # whole turns: no jump at the period
+    scale = round(phase_end / (2 * math.pi)) * 2 * math.pi / phase_end
     phase = 2 * math.pi * f1 * L * (np.exp(t / L) - 1.0) * scale
     return ex.amplitude * np.sin(phase)
