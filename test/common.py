@@ -38,7 +38,7 @@ from piezo_scanner.recordings.mcap_writer import McapWriter
 from piezo_scanner.recordings.read import load
 from piezo_scanner.recordings.ros2_profile import SEPARATOR
 from piezo_scanner.ros.intra_process import LEAN_SUB
-from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.lifecycle import destroy_within, init_context
 from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS, STATUS_QOS
 from piezo_scanner.ros.spin import RawLoop
 
@@ -359,28 +359,16 @@ TEARDOWN_S = 15.0
 
 
 def destroy_bounded(nodes, ctx, timeout_s: float = TEARDOWN_S) -> bool:
-    """Destroy ``nodes`` and shut ``ctx`` down in a thread of their own, waited on for
-    ``timeout_s``; False (and one line on stderr) if it did not end. Fast DDS can block for ever
-    in a writer's deletion (``ResourceEvent::unregister_timer``) while its event thread removes a
-    remote participant, as after node processes were killed (eProsima/Fast-DDS#6502); a test's
-    teardown must not hang the suite on the middleware."""
-
-    def run():
-        for n in nodes:
-            n.destroy_node()
-        ctx.try_shutdown()
-
-    t = threading.Thread(target=run, daemon=True, name="teardown")
-    t.start()
-    t.join(timeout_s)
-    if t.is_alive():
-        print(
-            f"teardown: the DDS entities of {[n.get_name() for n in nodes]} were not destroyed "
-            f"within {timeout_s:.0f} s (Fast DDS blocked); left to the process's exit",
-            file=sys.stderr,
-        )
-        return False
-    return True
+    """ros.lifecycle.destroy_within for a test's own nodes, not recorded for the process's exit
+    (the suite's process goes on); False, and one line on stderr, if it did not end."""
+    if destroy_within(nodes, ctx, timeout_s, record=False):
+        return True
+    print(
+        f"teardown: the DDS entities of {[n.get_name() for n in nodes]} were not destroyed "
+        f"within {timeout_s:.0f} s (Fast DDS blocked); left to the process's exit",
+        file=sys.stderr,
+    )
+    return False
 
 
 def stop_all(procs):

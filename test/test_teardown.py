@@ -81,3 +81,13 @@ def test_a_command_whose_teardown_was_stuck_exits_with_its_code_at_once():
         timeout=120,
     )
     assert plain.returncode == 0 and "atexit ran" in plain.stdout
+
+
+def test_a_blocked_teardown_not_recorded_leaves_the_process_to_go_on(stuck):
+    release = threading.Event()
+    try:
+        nodes = [FakeNode("tester", release)]
+        assert not lifecycle.destroy_within(nodes, FakeContext(), timeout_s=0.2, record=False)
+        assert lifecycle.teardown_stuck() == []
+    finally:
+        release.set()

@@ -33,9 +33,8 @@ from piezo_scanner.core.errors import PiezoScannerError
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.linear import LinearDx
-from piezo_scanner.instrument.sensors import CapacitiveSensor
 from piezo_scanner.loop.run_record import Envelope, RunResult
-from piezo_scanner.loop.simulator import ClosedLoop
+from piezo_scanner.loop.simulator import ClosedLoop, sensor_of
 from piezo_scanner.loop.stepping import step_rows
 from piezo_scanner.scan.metrics_stream import ScanMetricsStream
 from piezo_scanner.scan.plan import RunPlan
@@ -147,18 +146,6 @@ class Window:
 # --- the block path -------------------------------------------------------------------------------
 
 
-def _sensor(cfg: InstrumentConfig, axis: int):
-    """The capacitive sensor of axis ``axis`` (0: x, 1: y), as the block path reads it."""
-
-    return CapacitiveSensor(
-        cfg.sensor_gain,
-        cfg.sensor_bandwidth_hz,
-        cfg.sensor_noise_m_per_rtHz,
-        cfg.sensor_seed + axis,
-        cfg.dt,
-    )
-
-
 def _block_chunks(cfg: InstrumentConfig, plan, gen, n: int, chunk: int):
     """(start, u, V, d, r, raw, desired) of the block path by chunks; _NotLinear when the loop has
     no linear form or a chunk leaves the linear range."""
@@ -169,7 +156,7 @@ def _block_chunks(cfg: InstrumentConfig, plan, gen, n: int, chunk: int):
     sim = BlockSimulator(sys, 64)
     tail = max(sim.CHUNK_BLOCKS, sim.Z_ROWS) * sim.L  # (the last products' rows)
     x = np.zeros(sim.n)
-    sensors = (_sensor(cfg, 0).runner(), _sensor(cfg, 1).runner())
+    sensors = (sensor_of(cfg, 0).runner(), sensor_of(cfg, 1).runner())
     hyst = cfg.hysteresis.linear_below_V if cfg.hysteresis is not None else None
     start = 0
     while start < n:

@@ -139,14 +139,18 @@ def _sensor_array(
 ) -> np.ndarray:
     """The capacitive sensor of axis ``axis`` (0: x, 1: y) over a whole array (the samples of
     stepping; without its noise when not ``noise``)."""
+    return sensor_of(cfg, axis).run(d_um, noise)
 
+
+def sensor_of(cfg: InstrumentConfig, axis: int) -> CapacitiveSensor:
+    """The capacitive sensor of axis ``axis`` (0: x, 1: y) of ``cfg``, its noise seeded per axis."""
     return CapacitiveSensor(
         cfg.sensor_gain,
         cfg.sensor_bandwidth_hz,
         cfg.sensor_noise_m_per_rtHz,
         cfg.sensor_seed + axis,
         cfg.dt,
-    ).run(d_um, noise)
+    )
 
 
 def run_block(

@@ -405,9 +405,10 @@ TEARDOWN_S = 15.0  # how long a process waits for its nodes' DDS entities to be 
 _STUCK: list[str] = []  # the nodes whose teardown did not end (teardown_stuck)
 
 
-def destroy_within(nodes, ctx, timeout_s: float = TEARDOWN_S) -> bool:
+def destroy_within(nodes, ctx, timeout_s: float = TEARDOWN_S, record: bool = True) -> bool:
     """Destroy ``nodes`` and shut ``ctx`` down in a thread of their own, waited on for
-    ``timeout_s``; False if that did not end. Fast DDS can block for ever in a writer's deletion
+    ``timeout_s``; False if that did not end (and, with ``record``, the nodes named for
+    :func:`teardown_stuck`). Fast DDS can block for ever in a writer's deletion
     (``ResourceEvent::unregister_timer``) while its event thread removes a remote participant, as
     after a node process was killed (eProsima/Fast-DDS#6502): a run ends anyway, and
     :func:`teardown_stuck` tells its command to exit without waiting for that thread."""
@@ -424,7 +425,8 @@ def destroy_within(nodes, ctx, timeout_s: float = TEARDOWN_S) -> bool:
     t.start()
     t.join(timeout_s)
     if t.is_alive():
-        _STUCK.extend(names)
+        if record:
+            _STUCK.extend(names)
         return False
     return True
 
