@@ -120,3 +120,19 @@ def test_pure_layers_load_neither_rclpy_nor_matplotlib(layer):
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
     )
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+MAX_LINES = 700  # a module longer than this holds more than one idea
+
+
+def test_no_module_of_the_package_is_over_700_lines():
+    long = {}
+    for dirpath, _, files in os.walk(PKG):
+        for f in files:
+            if f.endswith(".py"):
+                path = os.path.join(dirpath, f)
+                with open(path) as fh:
+                    n = sum(1 for _ in fh)
+                if n > MAX_LINES:
+                    long[os.path.relpath(path, ROOT)] = n
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
