@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-from piezo_scanner.ros.domains import claim_domain, own_domain
+from piezo_scanner.ros.domains import own_domain
 
 CLAIM = "from piezo_scanner.ros.domains import claim_domain as c; print(c({a}, {b}), flush=True)"
 
@@ -16,9 +16,24 @@ def _claim_in_child(first, last, hold=False):
     )
 
 
+def _free_range(width):
+    """``width`` consecutive domains outside the suites' range (1-140) that nobody claims now: a
+    suite run beside this one may hold some, and this test must not take its neighbours'."""
+    for first in range(200, 232 - width + 1):
+        probe = [_claim_in_child(d, d, hold=True) for d in range(first, first + width)]
+        got = [p.stdout.readline().strip() for p in probe]
+        for p in probe:
+            p.stdin.close()
+            p.wait(timeout=30)
+        if all(g.isdigit() for g in got):
+            return first, first + width - 1
+    raise AssertionError("no free range of domains in 200-231")
+
+
 def test_two_processes_never_share_a_domain_and_a_claim_ends_with_its_process():
-    first, last = 200, 202  # outside the suites' range, so that this test takes nobody's
-    mine = claim_domain(first, last)
+    first, last = _free_range(3)
+    holder = _claim_in_child(first, last, hold=True)
+    mine = int(holder.stdout.readline())
     child = _claim_in_child(first, last, hold=True)
     theirs = int(child.stdout.readline())
     assert theirs != mine and first <= theirs <= last
@@ -30,17 +45,21 @@ def test_two_processes_never_share_a_domain_and_a_claim_ends_with_its_process():
     again = _claim_in_child(first, last)  # the ended child's domain is free again
     assert int(again.stdout.readline()) == theirs
     again.wait(timeout=30)
+    holder.stdin.close()
+    holder.wait(timeout=30)
 
 
 def test_every_domain_taken_is_one_line_naming_the_range():
-    mine = claim_domain(203, 203)
-    child = _claim_in_child(203, 203)
-    child.wait(timeout=30)
-    assert child.returncode != 0 and mine == 203
+    d, _ = _free_range(1)
+    holder = _claim_in_child(d, d, hold=True)
+    assert int(holder.stdout.readline()) == d
     out = subprocess.run(
-        [sys.executable, "-c", CLAIM.format(a=203, b=203)], capture_output=True, text=True
+        [sys.executable, "-c", CLAIM.format(a=d, b=d)], capture_output=True, text=True
     )
-    assert "every ROS domain in 203-203 is claimed" in out.stderr
+    holder.stdin.close()
+    holder.wait(timeout=30)
+    assert out.returncode != 0
+    assert f"every ROS domain in {d}-{d} is claimed" in out.stderr
 
 
 def test_a_domain_the_caller_chose_is_kept(monkeypatch):
