@@ -19,6 +19,7 @@ from common import (
     stop_all,
     wait_for,  # noqa: E402
 )
+from rclpy._rclpy_pybind11 import RCLError
 
 from piezo_scanner.loop import wire  # noqa: E402
 from piezo_scanner.ros.processes import (
@@ -209,32 +210,40 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     rogue_d = t.node.create_publisher(DriveCommand, "drive", SAMPLE_QOS)
     rogue, last, sent = 0x0BAD0BAD0BAD0BAD, {}, Counter()
 
+    def send(pub, data) -> int:
+        """Publish a rogue copy; 0 when its reliable writer refuses it (a history still full of
+        copies the loop's readers have not acknowledged: a loaded machine throttles the rogue)."""
+        try:
+            pub.publish(data)
+            return 1
+        except RCLError:
+            return 0
+
     def hook(topic, f):
         k, sender = f[0], f[-1]
         if sender == rogue or not (2000 <= k < ROGUE_END) or abs(f[3]) > 1e20:
             return
         last[topic] = f
-        if (
-            topic == "drive" and "measurement" in last
-        ):  # the loop's plant is about to answer drive k
+        # the loop's plant is about to answer drive k
+        if topic == "drive" and "measurement" in last:
             m = last["measurement"]
-            rogue_m.publish(
+            sent["measurement"] += send(
+                rogue_m,
                 wire.pack_measurement(
                     k, f[1], f[2], m[3] * 0.97 + 1e-3, m[4], m[5] * 1.03, m[6], rogue
-                )
+                ),
             )
-            sent["measurement"] += 1
             if k % 10 == 0:
-                rogue_m.publish(wire.pack_measurement(k, f[1], f[2], 1e30, 0.0, 0.0, 0.0, m[-1]))
-        elif (
-            topic == "measurement" and "drive" in last
-        ):  # the loop's controller is about to send drive k + 1
+                send(rogue_m, wire.pack_measurement(k, f[1], f[2], 1e30, 0.0, 0.0, 0.0, m[-1]))
+        # the loop's controller is about to send drive k + 1
+        elif topic == "measurement" and "drive" in last:
             d = last["drive"]
             sec, ns = wire.stamp_of(k + 1, RATE_HZ)
-            rogue_d.publish(wire.pack_drive(k + 1, sec, ns, d[3] * 1.05 - 0.2, d[4], rogue))
-            sent["drive"] += 1
+            sent["drive"] += send(
+                rogue_d, wire.pack_drive(k + 1, sec, ns, d[3] * 1.05 - 0.2, d[4], rogue)
+            )
             if k % 10 == 0:
-                rogue_d.publish(wire.pack_drive(k + 1, sec, ns, 1e30, 0.0, d[-1]))
+                send(rogue_d, wire.pack_drive(k + 1, sec, ns, 1e30, 0.0, d[-1]))
 
     t.hook = hook
     t0 = time.monotonic()
