@@ -118,8 +118,13 @@ LOOP_ROWS = (
     ("composed, DDS", "`run --no-intra-process`"),
     ("processes, with recorder", "`run --processes --out`"),
     ("processes", "`run --processes`: its collector takes every sample"),
+    (
+        "processes, with recorder, data sharing",
+        "`run --processes --out --transport data_sharing` (a process of its own)",
+    ),
     ("nodes alone", "one process per node, as ros2 run starts them"),
     ("nodes alone, idle cores halt", "the same, no CPU wake-up latency request"),
+    ("nodes alone, data sharing", "the same with PIEZO_SCANNER_TRANSPORT=data_sharing"),
     ("naive baseline", "benchmarks/naive_graph.py: executor, typed messages, one process"),
 )
 
@@ -147,6 +152,8 @@ def bench_loop(repeats: int = 5, seconds: float = 1.0, rows=None) -> dict:
 
         def one(name: str) -> float:
             spec = _loop_spec(seconds)
+            if name.endswith("data sharing"):
+                return _data_sharing_rate(name, seconds, bag)
             if name.startswith("composed") or name.startswith("processes"):
                 record = bag if "with recorder" in name else None
                 kw = dict(progress=False, record=record, force=True)
@@ -192,6 +199,37 @@ def print_loop(r: dict, repeats: int) -> None:
     if r.get("naive_bit_for_bit"):
         same = "yes" if all(r["naive_bit_for_bit"]) else "NO"
         print(f"  naive baseline's samples equal to the offline simulator's, bit for bit: {same}")
+
+
+def _data_sharing_rate(name: str, seconds: float, bag: str) -> float:
+    """A row with Fast DDS's data sharing (ros/transport.py): `run --processes --out` in a process
+    of its own (its collector's participant then shares too), or the nodes alone started with the
+    variable that selects it."""
+    import subprocess
+
+    from piezo_scanner.ros.transport import TRANSPORT_ENV
+
+    if name.startswith("processes"):
+        spec = _loop_spec(seconds)
+        cmd = [sys.executable, "-m", "piezo_scanner.app.cli", "run", "--config"]
+        cmd += ["config/voltage.yaml", "--processes", "--transport", "data_sharing", "--force"]
+        cmd += ["--controller", spec.controller, "--feedforward", spec.feedforward]
+        cmd += ["--y-amplitude", str(spec.y_amplitude), "--duration", str(seconds)]
+        cmd += ["--out", bag, "--json", "--quiet"]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if r.returncode != 0:
+            raise RuntimeError(f"{name}: exit {r.returncode}: {r.stderr[-500:]}")
+        line = [ln for ln in r.stdout.splitlines() if ln.startswith("{")][-1]
+        return json.loads(line)["real_time_factor"] * 20000.0
+    before = os.environ.get(TRANSPORT_ENV)
+    os.environ[TRANSPORT_ENV] = "data_sharing"  # the node processes select it as they start
+    try:
+        return _processes_clock_rate(seconds, 0)
+    finally:
+        if before is None:
+            os.environ.pop(TRANSPORT_ENV)
+        else:
+            os.environ[TRANSPORT_ENV] = before
 
 
 def _processes_clock_rate(seconds: float = 1.0, cpu_wake_latency_us: int = 0) -> float:
@@ -969,6 +1007,9 @@ def main(argv=None) -> int:
     p.add_argument("--json-out", default=None, help="long: every figure and sample to this JSON")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument(
+        "--rows", default=None, help="loop: only these rows, separated by ';' (default: all)"
+    )
+    p.add_argument(
         "--seconds", type=float, default=30.0, help="soak: the scan's simulated length, s"
     )
     p.add_argument(
@@ -1065,7 +1106,11 @@ def main(argv=None) -> int:
         )
         print_soak(bench_soak(a.seconds, events, progress=lambda line: print(line, flush=True)))
     if a.what == "loop":
-        r = bench_loop(max(1, a.repeats))
+        rows = [x.strip() for x in a.rows.split(";") if x.strip()] if a.rows else None
+        unknown = set(rows or ()) - {name for name, _ in LOOP_ROWS}
+        if unknown:
+            p.error(f"--rows: no row {sorted(unknown)} (rows: {[n for n, _ in LOOP_ROWS]})")
+        r = bench_loop(max(1, a.repeats), rows=rows)
         print_loop(r, max(1, a.repeats))
         from piezo_scanner.ros.cpu import NO_REQUEST_US, in_force
 

@@ -20,10 +20,13 @@ import time
 
 import numpy as np
 import rclpy
+from rclpy.duration import Duration
 
 from piezo_scanner.loop import wire
 from piezo_scanner.ros.lifecycle import init_context
 from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
+
+ACK_EVERY = 20  # messages between two waits for every reader's acknowledgement
 
 
 def main(kinds):
@@ -37,6 +40,8 @@ def main(kinds):
         "drive": node.create_publisher(DriveCommand, "drive", SAMPLE_QOS),
         "measurement": node.create_publisher(Measurement, "measurement", SAMPLE_QOS),
     }
+    topics = {"malformed": "drive", "plausible": "drive"}
+    used = [pubs[t] for t in dict.fromkeys(topics.get(k, k) for k in kinds)]
     print("rogue: publishing", flush=True)
     k = 0
     t_ref = 0.0
@@ -72,6 +77,12 @@ def main(kinds):
             if "plausible" in kinds:
                 pubs["drive"].publish(wire.pack_drive(k, sec, ns, 5.0, 0.0, sender))
             k += 1
+            if k % ACK_EVERY == 0:
+                # as fast as the graph takes them, up to the rates above: a machine short of CPU
+                # (other jobs beside the suite) throttles the rogue instead of queueing its
+                # copies ahead of the loop's own messages without bound
+                for pub in used:
+                    pub.wait_for_all_acked(Duration(seconds=1.0))
             fast = "measurement" in kinds or "plausible" in kinds
             time.sleep(0.0005 if fast else 0.001)
     except KeyboardInterrupt:

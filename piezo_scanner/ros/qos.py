@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-import os
-
-from piezo_scanner.core.config import PACKAGE_CONFIG_DIR
+from piezo_scanner.core.errors import ConfigError
+from piezo_scanner.ros.transport import select_transport
 
 # Fast DDS reads its default profile when the first participant is made: set it before rclpy.init
-# (children inherit it). A user's own profile file wins.
-FASTDDS_PROFILE = os.path.join(PACKAGE_CONFIG_DIR, "fastdds_profile.xml")
-if os.path.exists(FASTDDS_PROFILE):
-    os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", FASTDDS_PROFILE)
+# (children inherit it), for the transport PIEZO_SCANNER_TRANSPORT names (ros/transport.py). A
+# user's own profile file wins.
+try:
+    select_transport()
+except ConfigError:
+    pass  # init_context refuses to start, naming the variable
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -18,12 +19,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 RCLError = _rclpy.RCLError  # what rcl raises, e.g. for a publish Fast DDS refused
 
 # Per-sample topics: reliable keep-all. A writer keeps every sample until each reader has
-# acknowledged it (rmw_fastrtps sets no sample limit for keep-all), so a reader starved of CPU for a
-# while (a recorder, a collector) loses nothing and no publisher waits: the backlog is held in
-# memory (about 0.3 kB a message) until the reader catches up, or until its participant's lease
-# (2 s, config/fastdds_profile.xml) ends after it died. Keep-last 20,000 overwrote the oldest
-# unacknowledged samples of a flood: a recorder lost 1,655 and 1,894 of 100,000 in two of five
-# runs, none with keep-all (docs/benchmarks.md).
+# acknowledged it, so a reader starved of CPU for a while (a recorder, a collector) loses nothing:
+# the backlog is held in memory (about 0.3 kB a message) until the reader catches up, or until its
+# participant's lease (2 s, config/fastdds_profile.xml) ends after it died. rmw_fastrtps sets no
+# resource limits, so the backlog is bounded by Fast DDS's default of 5,000 samples (20,000 with
+# config/fastdds_data_sharing.xml): beyond it a publish waits up to 100 ms, then is refused.
+# Keep-last 20,000 overwrote the oldest unacknowledged samples of a flood: a recorder lost 1,655
+# and 1,894 of 100,000 in two of five runs, none with keep-all (docs/benchmarks.md).
 SAMPLE_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_ALL,
     reliability=ReliabilityPolicy.RELIABLE,

@@ -321,6 +321,14 @@ def build_parser() -> argparse.ArgumentParser:
         "process (default: intra-process delivery while no subscriber outside the process is "
         "matched, as rclcpp's use_intra_process_comms)",
     )
+    r.add_argument(
+        "--transport",
+        choices=("default", "data_sharing"),
+        default=None,
+        help="Fast DDS between processes, for this run and its node processes: default (the "
+        "shared-memory transport) or data_sharing (Fast DDS's data-sharing delivery; "
+        "docs/protocol.md, Transports); default: what PIEZO_SCANNER_TRANSPORT names, else default",
+    )
     r.set_defaults(func=cmd_run)
 
     a = sub.add_parser("analyze", help="the scan metrics of a recording (.mcap)")

@@ -34,6 +34,10 @@ def cmd_run(args) -> int:
     from piezo_scanner.ros.composed import run_composed
     from piezo_scanner.ros.processes import run_processes
 
+    if args.transport is not None:  # before the run's first participant reads the profile
+        from piezo_scanner.ros.transport import select_transport
+
+        select_transport(args.transport)
     if args.respawn and not args.processes:
         raise PiezoScannerError(
             "parameter '--respawn': without --processes (accepted: with --processes: composed in "
