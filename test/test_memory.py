@@ -13,6 +13,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from common import write_scan
 
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -329,60 +330,6 @@ def test_load_joins_the_copies_as_dicts_and_sets_do(tmp_path, seed):
 
 
 # --- analyze of a recording, streamed ------------------------------------------------------------
-
-
-def write_scan(path, n: int, sender: int = 5, block: int = 1000) -> str:
-    """A recording of an n-sample scan laid out as the recorder lays it out: each reference block
-    (the scan's own, ScanSpec's defaults), then its samples' drives and measurements, each topic in
-    batches of 500; no metadata (the voltage config assumed, no limits)."""
-    from piezo_scanner.loop.reference_wire import reference_block_cdr
-    from piezo_scanner.scan.params import spec_from_params
-    from piezo_scanner.scan.reference import ReferenceGenerator
-
-    cfg = InstrumentConfig.load("voltage")
-    gen = ReferenceGenerator(cfg, spec_from_params({}))
-    w = McapWriter(str(path), "zstd", 1 << 20, force=True)
-    qos = qos_yaml(True, False, 10)
-    cr = w.add_topic("/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos)
-    cd = w.add_topic("/drive", "piezo_scanner_msgs/msg/DriveCommand", qos)
-    cm = w.add_topic("/measurement", "piezo_scanner_msgs/msg/Measurement", qos)
-    head = np.frombuffer(wire.HEADER, "<u4")[0]
-    drive = np.dtype(
-        [("h", "<u4"), ("k", "<u8"), ("sec", "<i4"), ("ns", "<u4"), ("u", "<f8", 2), ("s", "<u8")]
-    )
-    meas = np.dtype(
-        [("h", "<u4"), ("k", "<u8"), ("sec", "<i4"), ("ns", "<u4"), ("v", "<f8", 4), ("s", "<u8")]
-    )
-    for start in range(0, n, block):
-        m = min(block, n - start)
-        rx, ry, _, desired = gen.block(start, m)
-        t0 = start * 50_000
-        w.write(cr, reference_block_cdr(start, 20000.0, "none", False, rx, ry, desired), t0, t0)
-        for a in range(0, m, 500):
-            k = np.arange(start + a, start + min(m, a + 500))
-            t = k * 50_000
-            for cid, dt, vals in (
-                (cd, drive, np.column_stack([rx[k - start], ry[k - start]])),
-                (
-                    cm,
-                    meas,
-                    np.column_stack(
-                        [
-                            rx[k - start],
-                            ry[k - start],
-                            desired[k - start] * (1 + 1e-3 * np.sin(k)),
-                            0 * k,
-                        ]
-                    ),
-                ),
-            ):
-                rows = np.zeros(len(k), dt)
-                rows["h"], rows["k"], rows["sec"], rows["ns"] = head, k, t // 10**9, t % 10**9
-                rows["u" if dt is drive else "v"] = vals
-                rows["s"] = sender
-                w.write_batch(cid, rows.tobytes(), dt.itemsize, t, t, int(k[0]))
-    w.finish()
-    return str(path)
 
 
 SCAN1, SCAN2 = 100_000, 500_000  # the two lengths of the scans analyzed

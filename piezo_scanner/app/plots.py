@@ -173,40 +173,69 @@ def plot_frf(ident, path: str, title: str = "") -> str:
 
 def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[str]:
     """PNGs of a recording: d_x against the desired path with the error (scaled to the steady
-    state), and the x-y path. The samples are joined by index, as :func:`analyze` joins them."""
+    state), and the x-y path. The samples are joined by index, as :func:`analyze` joins them. A
+    recording longer than traces.PLOT_KEEP samples is read chunk by chunk: the whole scan as the
+    band between the min and the max per bin, a few periods of the steady state in full, and the
+    x-y path sampled (recordings/traces.py)."""
     from piezo_scanner.recordings.analysis import analyze
-    from piezo_scanner.recordings.read import load
+    from piezo_scanner.recordings.traces import recording_traces
 
-    rec = load(path)
-    smp = rec.samples()
-    if smp.n == 0:
-        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
     try:
         m = analyze(path, allow_gaps=allow_gaps)
-    except PiezoScannerError:
+    except PiezoScannerError as exc:
+        if "holds no drive and measurement samples" in str(exc):
+            raise
         m = {}  # a gap: plot the samples as they are (NaN where missing), with no metrics
-    t = np.arange(smp.n) / rec.rate_hz
+    # the metrics' window starts this long after the first sample they cover
+    first = (m.get("skipped") or {}).get("kept", [0])[0]
+    tr = recording_traces(path, m.get("window", {}).get("start_s", 0.0), first)
+    settle = tr.steady_from / tr.rate_hz
+    if tr.n == 0:
+        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
     os.makedirs(out_dir, exist_ok=True)
     base = os.path.splitext(os.path.basename(path))[0]
-    settle = m.get("window", {}).get("start_s", 0.0) + (
-        m["skipped"]["kept"][0] / rec.rate_hz if m.get("skipped") else 0.0
-    )
-    files = [
-        plot_scan(
-            os.path.join(out_dir, f"{base}_dx.png"),
-            t,
-            smp.m[:, 2],
-            smp.desired_dx,
-            f"{base}: d_x against the desired path, and the error",
-            settle_s=settle,
-            metrics=m,
+    files = []
+    if tr.envelope is not None:
+        a, b = tr.stretch
+        what = f"samples {a}-{b - 1} of {tr.n}" if (a, b) != (0, tr.n) else f"{tr.n} samples"
+        files.append(
+            plot_envelope(
+                os.path.join(out_dir, f"{base}_dx.png"),
+                tr.envelope,
+                f"{base}: d_x against the desired path, and the error ({what})",
+                settle_s=settle,
+                metrics=m,
+            )
         )
-    ]
+        title = f"{base}: the steady state from {tr.t_s[0] if tr.t_s.size else 0:.3f} s, in full"
+        files.append(
+            plot_scan(
+                os.path.join(out_dir, f"{base}_dx_steady.png"),
+                tr.t_s,
+                tr.d_x,
+                tr.desired,
+                title,
+                metrics=m,
+            )
+        )
+    else:
+        files.append(
+            plot_scan(
+                os.path.join(out_dir, f"{base}_dx.png"),
+                tr.t_s,
+                tr.d_x,
+                tr.desired,
+                f"{base}: d_x against the desired path, and the error",
+                settle_s=settle,
+                metrics=m,
+            )
+        )
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    ax.plot(smp.m[:, 2] * 1e6, smp.m[:, 3] * 1e6, lw=0.6)
+    ax.plot(tr.xy[0] * 1e6, tr.xy[1] * 1e6, lw=0.6)
     ax.set_xlabel("d_x (\u00b5m)")
     ax.set_ylabel("d_y (\u00b5m)")
-    ax.set_title(f"{base}: x-y raster path")
+    every = f" (every {tr.xy_every}th sample)" if tr.xy_every > 1 else ""
+    ax.set_title(f"{base}: x-y raster path{every}")
     ax.grid(alpha=0.3)
     files.append(save_figure(fig, os.path.join(out_dir, f"{base}_xy.png")))
     return files

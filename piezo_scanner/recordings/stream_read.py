@@ -518,6 +518,7 @@ class _Window:
     def _alloc(self, size: int) -> None:
         self.ux, self.uy = np.zeros(size), np.zeros(size)
         self.dx, self.desired = np.zeros(size), np.zeros(size)
+        self.dy = np.zeros(size)
         self.flags = np.zeros(size, np.uint8)
 
     def _grow(self, upto: int) -> None:
@@ -527,10 +528,11 @@ class _Window:
             size *= 2
         k = np.arange(self.done, self.done + self.size)
         old, new = k % self.size, k % size
-        arrays = (self.ux, self.uy, self.dx, self.desired, self.flags)
+        arrays = (self.ux, self.uy, self.dx, self.desired, self.dy, self.flags)
         self.size = size
         self._alloc(size)
-        for src, dst in zip(arrays, (self.ux, self.uy, self.dx, self.desired, self.flags)):
+        grown = (self.ux, self.uy, self.dx, self.desired, self.dy, self.flags)
+        for src, dst in zip(arrays, grown):
             dst[new] = src[old]
 
     def _room(self, top: int) -> None:
@@ -598,6 +600,7 @@ class _Window:
         v, slots = self._take("measurement", v[ok] if not ok.all() else v)
         if v is not None:
             self.dx[slots] = v["dx"]
+            self.dy[slots] = v["dy"]
 
     @staticmethod
     def _valid(run: _Run, size: int, fields):
@@ -689,4 +692,7 @@ class _Window:
             i, j = max(lo, start) - start, min(hi, stop) - start
             if i < j:
                 u = np.column_stack([ux[i:j], uy[i:j]]) if both else ux[i:j]
-                stream.feed(dx[i:j], desired[i:j], u)
+                if getattr(stream, "takes_dy", False):  # (a plot's trace: traces.py)
+                    stream.feed(dx[i:j], desired[i:j], u, self.dy[slots[i:j]])
+                else:
+                    stream.feed(dx[i:j], desired[i:j], u)
