@@ -23,7 +23,7 @@ from piezo_scanner.loop import wire
 from piezo_scanner.loop.conformance import DUPLICATE_QUIET_S, ControllerCheck
 from piezo_scanner.loop.limits import limits_for
 from piezo_scanner.ros.intra_process import LEAN_PUB, LEAN_SUB
-from piezo_scanner.ros.lifecycle import init_context
+from piezo_scanner.ros.lifecycle import destroy_within, init_context
 from piezo_scanner.ros.qos import REFERENCE_QOS, SAMPLE_QOS
 from piezo_scanner.ros.run_graph import namespace_args
 from piezo_scanner.ros.spin import RawLoop
@@ -143,8 +143,7 @@ def check_controller(
         while time.monotonic() < t_end:
             loop.spin_once(0.05)
     finally:
-        node.destroy_node()
-        ctx.try_shutdown()
+        destroy_within([node], ctx)  # (bounded: a Fast DDS teardown can block for ever)
     check.d_x = check_d_x
     check.desired_dx = gen.block(0, samples)[3]
     return check

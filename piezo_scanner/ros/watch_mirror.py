@@ -31,7 +31,7 @@ import time
 
 from piezo_scanner.ros.intra_process import LEAN_PUB, WATCH_DEPTH, WATCHER_QOS
 from piezo_scanner.ros.intra_process import MIRROR_NODE as NODE_NAME
-from piezo_scanner.ros.lifecycle import child_env, die_with_parent, init_context
+from piezo_scanner.ros.lifecycle import child_env, destroy_within, die_with_parent, init_context
 
 MIRROR_BATCH = 64  # messages a frame (3.2 ms of one topic at 20 kHz)
 PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of lag
@@ -235,8 +235,8 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        node.destroy_node()
-        ctx.try_shutdown()
+        if not destroy_within([node], ctx):  # a Fast DDS teardown that blocks for ever
+            os._exit(0)
     return 0
 
 

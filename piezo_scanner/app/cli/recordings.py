@@ -102,7 +102,7 @@ def cmd_replay(args) -> int:
     """
     from rclpy.parameter import Parameter
 
-    from piezo_scanner.ros.lifecycle import StopFlag, init_context
+    from piezo_scanner.ros.lifecycle import StopFlag, destroy_within, init_context
     from piezo_scanner.ros.replay_node import Replay
     from piezo_scanner.ros.spin import spin_nodes
 
@@ -135,8 +135,7 @@ def cmd_replay(args) -> int:
         node.finish()
     finally:
         stop.restore()
-        node.destroy_node()
-        ctx.try_shutdown()
+        destroy_within([node], ctx)  # (bounded: a Fast DDS teardown can block for ever)
     if node.gave_up:
         print(
             f"piezo-scanner replay: error: parameter '--wait-for': no {args.wait_for} "
