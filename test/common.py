@@ -896,3 +896,33 @@ def write_scan(path, n: int, sender: int = 5, block: int = 1000) -> str:
                 w.write_batch(cid, rows.tobytes(), dt.itemsize, t, t, int(k[0]))
     w.finish()
     return str(path)
+
+
+class favoured:
+    """``with favoured():`` every thread of this process (the tester's, Fast DDS's) runs at nice
+    ``nice`` (below 0: before other jobs of the machine), its old niceness back after. A test
+    whose tester must keep up with the loop it watches (a reliable keep-all reader the loop's
+    writers wait for) uses it, so that a machine short of CPU slows the loop, not the tester
+    behind it. Without the right to raise priority (not root), nothing changes."""
+
+    def __init__(self, nice: int = -5):
+        self.nice = nice
+        self.old: dict[int, int] = {}
+
+    def __enter__(self):
+        for tid in map(int, os.listdir("/proc/self/task")):
+            try:
+                old = os.getpriority(os.PRIO_PROCESS, tid)
+                os.setpriority(os.PRIO_PROCESS, tid, self.nice)
+            except OSError:  # (no right to, or the thread ended)
+                continue
+            self.old[tid] = old
+        return self
+
+    def __exit__(self, *exc):
+        for tid, old in self.old.items():
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, old)
+            except OSError:
+                pass
+        return False

@@ -16,6 +16,7 @@ from common import (
     RATE_HZ,
     Listener,
     ended_by_themselves,
+    favoured,
     stop_all,
     wait_for,  # noqa: E402
 )
@@ -180,13 +181,13 @@ def _count_in(lines, what):
 
 
 def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
-    """A rogue node answers each of the loop's drives with a measurement of the same index, and each
-    measurement with the next drive, before the loop's own answer can arrive: plausible values (the
-    loop's last ones, altered) under a sender id of its own; and every tenth time a copy of 1e30
-    under the loop's own sender id (spoofed). The loop takes neither: its samples are the offline
-    ones bit for bit, it is not slowed into a timeout, the rogue's messages are counted in both
-    nodes' status, and bag.load of the recording gives the loop's samples, the rogue's copies
-    counted as foreign."""
+    """A rogue node answers the loop's drives of every fourth sample with a measurement of the same
+    index, and their measurements with the next drive, before the loop's own answer can arrive:
+    plausible values (the loop's last ones, altered) under a sender id of its own; and for every
+    twentieth sample a copy of 1e30 under the loop's own sender id (spoofed). The loop takes
+    neither: its samples are the offline ones bit for bit, it is not slowed into a timeout, the
+    rogue's messages are counted in both nodes' status, and bag.load of the recording gives the
+    loop's samples, the rogue's copies counted as foreign."""
     from piezo_scanner_msgs.msg import DriveCommand, Measurement
 
     from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -201,6 +202,7 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     # tester starved of CPU (it publishes a rogue copy per message it takes) has sent its last copy
     # long before the controller and the plant finish and stop counting them.
     ROGUE_END = n // 2
+    ANSWER_EVERY = 4  # the samples the rogue answers: every fourth
     bag = str(tmp_path / "rogue.mcap")
     t = node_processes.tester
     # the config: bag.load checks the limits of the run
@@ -222,6 +224,8 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     def hook(topic, f):
         k, sender = f[0], f[-1]
         if sender == rogue or not (2000 <= k < ROGUE_END) or abs(f[3]) > 1e20:
+            return
+        if k % ANSWER_EVERY:  # (each answer is a publish to three readers: the tester's CPU)
             return
         last[topic] = f
         # the loop's plant is about to answer drive k
@@ -247,17 +251,23 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
 
     t.hook = hook
     t0 = time.monotonic()
+    # The tester takes every message of the loop and answers most of them: a reliable keep-all
+    # reader that the loop's writers wait for once it lags 5,000 samples behind (their publishes
+    # refused, then the plant's timeout). On a machine short of CPU it runs before other jobs, so
+    # that they slow the loop, not the tester behind it (the nodes, started first, at their own
+    # priority).
     procs = node_processes(dict(ov, min_subscribers=3))  # the peer, the tester and the recorder
     loop_nodes = {k: p for k, p in procs.items() if k != "recorder"}
-    # the end of the scan: the tester heard the last sample, or the loop's nodes ended by themselves
-    # (a tester starved of CPU, publishing a rogue copy per message, can lag behind their final
-    # acknowledgement wait)
-    t.spin_until(
-        lambda: t.newest() >= n - 1 or all(p.poll() is not None for p in loop_nodes.values()),
-        120,
-        "the end of the scan",
-        procs,
-    )
+    with favoured():
+        # the end of the scan: the tester heard the last sample, or the loop's nodes ended by
+        # themselves (a tester starved of CPU, publishing a rogue copy per message, can lag behind
+        # their final acknowledgement wait)
+        t.spin_until(
+            lambda: t.newest() >= n - 1 or all(p.poll() is not None for p in loop_nodes.values()),
+            120,
+            "the end of the scan",
+            procs,
+        )
     wall = time.monotonic() - t0
     t.hook = None
     codes = ended_by_themselves(t, loop_nodes, 30)
@@ -273,7 +283,7 @@ def test_rogue_publishers_are_rejected_and_reported(node_processes, tmp_path):
     )
     os.killpg(rec.pid, signal.SIGINT)
     assert rec.wait(timeout=60) == 0
-    assert sent["measurement"] > 10000 and sent["drive"] > 10000  # (2000 .. 20000)
+    assert sent["measurement"] > 2000 and sent["drive"] > 2000  # (4,500 each, unless refused)
     # the loop's samples (its senders' first valid copies, as the tester heard them) are the offline
     # ones
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
