@@ -926,3 +926,17 @@ class favoured:
             except OSError:
                 pass
         return False
+
+
+def traced(fn):
+    """(bytes still held after ``fn()``, peak bytes during it, its result), by tracemalloc."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        out = fn()
+        now, peak = tracemalloc.get_traced_memory()
+        return now - base, peak - base, out
+    finally:
+        tracemalloc.stop()

@@ -9,11 +9,10 @@ not grow with the scan (imports, caches, a chunk) drops out.
 
 import math
 import random
-import tracemalloc
 
 import numpy as np
 import pytest
-from common import write_scan
+from common import traced, write_scan
 
 from piezo_scanner.core.lti import BlockSimulator
 from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -35,18 +34,6 @@ F64 = 8  # bytes of a float64 (and of a uint64)
 @pytest.fixture(scope="module")
 def voltage():
     return InstrumentConfig.load("voltage")
-
-
-def traced(fn):
-    """(bytes still held after ``fn()``, peak bytes during it, its result), by tracemalloc."""
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        out = fn()
-        now, peak = tracemalloc.get_traced_memory()
-        return now - base, peak - base, out
-    finally:
-        tracemalloc.stop()
 
 
 def per_sample(make, n1: int, n2: int) -> tuple[float, float]:

@@ -4,11 +4,10 @@ it holds nothing per sample."""
 
 import subprocess
 import sys
-import tracemalloc
 
 import numpy as np
 import pytest
-from common import write_scan
+from common import traced, write_scan
 
 from piezo_scanner.loop.run_record import envelope_of
 from piezo_scanner.recordings import traces
@@ -63,16 +62,6 @@ def test_a_long_recordings_traces_are_those_of_it_read_whole(scans, monkeypatch)
     assert short.steady_from == start
 
 
-def _traced_peak(fn):
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        fn()
-        return tracemalloc.get_traced_memory()[1] - base
-    finally:
-        tracemalloc.stop()
-
-
 def test_a_long_recordings_traces_hold_nothing_per_sample(tmp_path, monkeypatch):
     """The peak between a 100,000 and a 300,000-sample recording (laid out as the recorder lays
     it out) grows by well under a byte a sample: the envelope's bins, the full window and the
@@ -82,8 +71,8 @@ def test_a_long_recordings_traces_hold_nothing_per_sample(tmp_path, monkeypatch)
     n1, n2 = 100_000, 300_000
     paths = {n: write_scan(tmp_path / f"w{n}.mcap", n) for n in (20_000, n1, n2)}
     recording_traces(paths[20_000], keep=10_000)  # (imports and caches)
-    p1 = _traced_peak(lambda: recording_traces(paths[n1], keep=10_000))
-    p2 = _traced_peak(lambda: recording_traces(paths[n2], keep=10_000))
+    _, p1, _ = traced(lambda: recording_traces(paths[n1], keep=10_000))
+    _, p2, _ = traced(lambda: recording_traces(paths[n2], keep=10_000))
     per_sample = (p2 - p1) / (n2 - n1)
     assert per_sample < 1.0, f"{per_sample:.2f} bytes a sample"
 

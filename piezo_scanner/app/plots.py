@@ -182,9 +182,7 @@ def plot_recording(path: str, out_dir: str, allow_gaps: bool = False) -> list[st
 
     try:
         m = analyze(path, allow_gaps=allow_gaps)
-    except PiezoScannerError as exc:
-        if "holds no drive and measurement samples" in str(exc):
-            raise
+    except PiezoScannerError:
         m = {}  # a gap: plot the samples as they are (NaN where missing), with no metrics
     # the metrics' window starts this long after the first sample they cover
     first = (m.get("skipped") or {}).get("kept", [0])[0]

@@ -38,10 +38,8 @@ class Traces:
     xy: tuple[np.ndarray, np.ndarray]  # d_x, d_y of the x-y path
     xy_every: int = 1  # the path holds every this-many-th sample
     envelope: dict | None = None  # Envelope.arrays, bins without samples dropped; None: short
-    stretch: tuple[int, int] = (
-        0,
-        0,
-    )  # [first, stop) of the samples a longer recording's traces cover
+    # [first, stop) of the samples the traces cover
+    stretch: tuple[int, int] = (0, 0)
     steady_from: int = 0  # the first sample of the steady-state window
 
 
