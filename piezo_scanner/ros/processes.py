@@ -67,6 +67,7 @@ def recorder_command(params: dict, extra_args=()) -> list[str]:
     ]
 
 
+START_S = 60.0  # the bound on the wall time before the first sample (imports, discovery), at least
 MAX_RESPAWNS = 3  # --respawn: the times a loop node is started again (one that keeps dying ends it)
 
 
@@ -130,7 +131,7 @@ def run_processes(
     spec: ScanSpec,
     progress=True,
     pin: bool = True,
-    timeout_s: float = 600.0,
+    timeout_s: float = 120.0,
     record: str | None = None,
     force: bool = False,
     compression: str = "zstd",
@@ -143,7 +144,9 @@ def run_processes(
 ) -> GraphRun:
     """One process per node (as `ros2 run` starts them); this process only collects the samples.
     ``namespace``: every node process's (``-r __ns:=/NS``), and the collector's and the recorder's.
-    ``live_port``: the live view too, serving on that port.
+    ``live_port``: the live view too, serving on that port. ``timeout_s``: the longest wall time
+    without a new sample (the plant's pauses left out; before the first sample, at least
+    START_S) before the run gives up.
 
     A loop node that ends by a signal or with an error code while the loop runs ends the run with
     :class:`piezo_scanner.core.errors.NodeDied` (naming it and how it ended); with ``respawn`` it
@@ -327,6 +330,7 @@ def run_processes(
         procs.update(start_node_processes(path, ov, pin, extra_args=ns_args, commands=commands))
         finished_at = None  # when plant and controller had both finished (exit 0)
         paused_s, last_turn = 0.0, time.monotonic()  # wall time the plant said paused: no timeout
+        progress = (None, time.monotonic())  # (samples taken, when that changed): the stall bound
         while not col.complete() and not stop.stopped:
             if loop.spin_once(0.05):
                 time.sleep(TAKE_BATCH_S)  # a listener of its own: take in batches
@@ -396,9 +400,14 @@ def run_processes(
                             flush=True,
                         )
                     break
-            if time.monotonic() - t0 - paused_s > timeout_s:
+            # a loop with no new drive or measurement for timeout_s of wall time (the plant's pauses
+            # left out) ends the run; a long scan that runs takes as long as it takes
+            taken = col.count + col.driven
+            if taken != progress[0] or plant_status.get("paused"):
+                progress = (taken, turn)
+            elif turn - progress[1] > (timeout_s if taken else max(timeout_s, START_S)):
                 raise PiezoScannerError(
-                    f"the graph did not finish within {timeout_s:g} s: {col.count}/{n} "
+                    f"the loop made no progress for {timeout_s:g} s of wall time: {col.count}/{n} "
                     f"measurements came; {col.missing_text()}"
                 )
     except KeyboardInterrupt:

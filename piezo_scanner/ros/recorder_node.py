@@ -38,6 +38,7 @@ from piezo_scanner import __version__
 from piezo_scanner.core.config import get_choice
 from piezo_scanner.loop.reference_wire import unpack_reference_block
 from piezo_scanner.recordings.bagset import LIMITS, SplitWriter, check_limit, open_writer
+from piezo_scanner.recordings.continuity import SampleCheck
 from piezo_scanner.recordings.ros2_profile import qos_yaml
 from piezo_scanner.ros.diagnostics import DEPTH as DIAGNOSTICS_DEPTH
 from piezo_scanner.ros.diagnostics import Diagnostics
@@ -93,7 +94,6 @@ BY_TYPE = {}  # each of our types: its QoS and stamp offset (of its first topic:
 for _t, _q, _o in KNOWN.values():  # zero_drive's)
     BY_TYPE.setdefault(_type_name(_t), (_t, _q, _o))
 TIME = struct.Struct("<iI")
-SAMPLE = struct.Struct("<Q")
 
 
 def reference_time(data: bytes, default_ns: int) -> tuple[int, int]:
@@ -104,32 +104,6 @@ def reference_time(data: bytes, default_ns: int) -> tuple[int, int]:
     except ValueError:
         return default_ns, -1
     return (int(m.start_sample * 1e9 / m.rate_hz) if m.rate_hz > 0 else default_ns), m.start_sample
-
-
-class SampleCheck:
-    """Continuity of a per-sample topic: new samples, duplicates (retransmissions), gaps."""
-
-    def __init__(self, sender: int = 0):
-        self.next = 0
-        self.duplicates = 0
-        self.gaps: list[tuple[int, int]] = []
-        # the loop's sender on the topic (senders.*): the only one whose samples are checked (a
-        # rogue's would make the scan look recorded); None: any sender's
-        self.sender = sender.to_bytes(8, "little") if sender else None
-
-    def see_message(self, data: bytes) -> None:
-        """``see`` the sample of a drive or measurement, when it is the loop sender's."""
-        if self.sender is None or data[-8:] == self.sender:
-            self.see(SAMPLE.unpack_from(data, 4)[0])
-
-    def see(self, k: int) -> None:
-        if k == self.next:
-            self.next += 1
-        elif k < self.next:
-            self.duplicates += 1
-        else:
-            self.gaps.append((self.next, k - 1))
-            self.next = k + 1
 
 
 # after a loop node's 'finished' status, the recorder waits at most this long for the samples up to
@@ -201,6 +175,7 @@ class Recorder(BatchedListener, Node):
         self.generator_id = int(self.params["senders.generator_id"])  # 0: any block ends the scan
         self.finished_seen = None  # wall time (monotonic) of the first 'finished' status
         self._done = False
+        self._gaps_told: dict[str, int] = {}  # by topic: the newest gap warned of (tell_gaps)
         for topic in p["topics"]:
             self._subscribe(topic, *known(topic))
         self.watch = None
@@ -293,9 +268,15 @@ class Recorder(BatchedListener, Node):
             return
         if scan_end_reached(self.end_sample, self.checks):
             self._done = True
+            n_gaps = sum(len(c.gaps) for c in self.checks.values())
+            got = (
+                f"every sample up to it is in, but for {n_gaps} gap(s) named in the file"
+                if n_gaps
+                else "every sample up to it is in"
+            )
             self.get_logger().info(
-                f"the scan ended at sample {self.end_sample - 1}: every sample up to it is in; "
-                "finishing the file (end_with_scan: false records until stopped)"
+                f"the scan ended at sample {self.end_sample - 1}: {got}; finishing the file "
+                "(end_with_scan: false records until stopped)"
             )
         elif self.finished_seen is not None and now - self.finished_seen > END_WAIT_S:
             self._done = True
@@ -441,8 +422,24 @@ class Recorder(BatchedListener, Node):
         values["output"] = self.writer.path
         self.diagnostics.publish(now, level, text, values)
 
+    def tell_gaps(self) -> None:
+        """A warning for each gap found since the last call: a run of samples of a per-sample
+        topic that did not come, named in the file's metadata."""
+        for topic, c in self.checks.items():
+            told = self._gaps_told.get(topic, -1)  # the last sample of the newest gap told
+            for a, b in (g for g in c.gaps if g[0] > told):
+                self.get_logger().warning(
+                    f"{topic}: samples {a}-{b} missing so far; named as a gap in the file unless "
+                    "they still come (a recorder stopped or starved of CPU for longer than its "
+                    "writers wait for it, about 2 s, loses what the loop sent meanwhile: "
+                    "docs/faults.md)"
+                )
+            if c.gaps:
+                self._gaps_told[topic] = max(told, c.gaps[-1][1])
+
     def poll(self, now: float) -> None:
         self.writer.poll()  # a chunk compressed in the meantime reaches the disk now
+        self.tell_gaps()
         self._check_end(now)
         if now - self.last_diagnostics >= 1.0:
             self.publish_diagnostics(now)
@@ -527,9 +524,18 @@ class Recorder(BatchedListener, Node):
         if path and os.path.exists(path):
             os.unlink(path)
         self.writer.finish()
+        self.tell_gaps()
         gaps = sum(len(g) for g in s["gaps"].values())
         line = ", ".join(f"{t}: {n}" for t, n in s["messages"].items())
-        self.get_logger().info(f"{self.writer.path}: {line}; gaps: {gaps}")
+        if gaps:
+            runs = "; ".join(
+                f"{t} " + ", ".join(f"{a}-{b}" for a, b in g[:3]) + (" ..." if len(g) > 3 else "")
+                for t, g in s["gaps"].items()
+                if g
+            )
+            self.get_logger().warning(f"{self.writer.path}: {line}; gaps: {gaps} ({runs})")
+        else:
+            self.get_logger().info(f"{self.writer.path}: {line}; gaps: {gaps}")
         return s
 
 
