@@ -90,6 +90,39 @@ def test_a_stall_does_not_start_a_retransmission_echo(node_processes):
     assert set(ended_by_themselves(t, procs, 30).values()) == {0}
 
 
+def test_a_plant_stopped_past_its_timeout_and_lease_drives_no_sample_zero(node_processes):
+    """SIGSTOP of the plant for 3 s, longer than its timeout (1 s) and its participant's lease
+    (2 s): the controller reports it, and once the plant runs again it takes the drive that waited
+    for it (after the peers have found each other again) before its own timer looks: no sample is
+    driven zero, and the samples are the offline run's bit for bit."""
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.ros.run_graph import prepare
+    from piezo_scanner.scan.spec import ScanSpec
+
+    spec = ScanSpec(duration_s=1.5, controller="pvpf")
+    cfg, n, ov = prepare(PARAMS, spec)
+    procs = node_processes(ov)
+    t = node_processes.tester
+    t.spin_until(lambda: t.newest() >= 4000, 60, "4000 samples", procs)
+    os.killpg(procs["plant_emulator"].pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    t.spin_until(lambda: time.monotonic() - t_stop >= 3.0, 10, "3 s")
+    os.killpg(procs["plant_emulator"].pid, signal.SIGCONT)
+    t.spin_until(lambda: t.newest() >= n - 1, 120, "the end of the scan", procs)
+    assert set(ended_by_themselves(t, procs, 30).values()) == {0}
+    t.spin_until(
+        lambda: "plant_emulator" in t.status and t.status["plant_emulator"].mode == "finished",
+        10,
+        "the plant's last status",
+    )
+    assert t.status["plant_emulator"].timeouts == 0
+    off, _ = simulate(InstrumentConfig.load(PARAMS), spec, "stepped")
+    _, u = t.loop_samples("drive", n)
+    _, vd = t.loop_samples("measurement", n)
+    assert np.array_equal(u, off.u) and np.array_equal(vd[:, 2:], off.d)
+
+
 def test_the_generators_scan_length_alone_ends_every_node(node_processes):
     """Only scan.duration_s (the generator's) sets the length: the plant reads the end from the
     reference's last block; plant, controller and generator each finish, log it, and exit 0."""

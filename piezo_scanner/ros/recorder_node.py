@@ -430,9 +430,8 @@ class Recorder(BatchedListener, Node):
             for a, b in (g for g in c.gaps if g[0] > told):
                 self.get_logger().warning(
                     f"{topic}: samples {a}-{b} missing so far; named as a gap in the file unless "
-                    "they still come (a recorder stopped or starved of CPU for longer than its "
-                    "writers wait for it, about 2 s, loses what the loop sent meanwhile: "
-                    "docs/faults.md)"
+                    "they still come (a controller fault, a node restarted, or this recorder "
+                    "stopped or starved of CPU past its lease of about 2 s: docs/faults.md)"
                 )
             if c.gaps:
                 self._gaps_told[topic] = max(told, c.gaps[-1][1])

@@ -31,6 +31,15 @@ SERVICE_PERIOD_S = 0.05
 # TAKE_BATCH_S.
 TAKE_BATCH_S = 0.01
 POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' poll (timeouts)
+# A turn of the spin loop that comes this long after the one before: the process itself did not run
+# (SIGSTOP, a Ctrl-Z, CPU starvation). The messages that came meanwhile are still on their way from
+# Fast DDS's receiving threads, which were stopped too, and after a stop longer than the peers'
+# lease (2 s) they find each other again first (about 0.2 s) and a retransmission (every 0.25 s)
+# brings the message that waited. For RESUME_GRACE_S the nodes' timers are not looked at, so that a
+# drive waiting for the plant is taken before its timeout drives the sample zero (a plant stopped
+# for 3 s: one sample driven zero in 3 of 3 runs without the grace, none in 2 of 2 with it).
+OWN_STALL_S = 0.25
+RESUME_GRACE_S = 0.5
 
 
 class BatchedListener(SpunNodeDefaults):
@@ -96,12 +105,20 @@ def spin_nodes(
     batched = batched_subs()
     last_service = last_drain = last_poll = 0.0
     clock = time.monotonic
+    last_turn, resumed = clock(), -1.0
     try:
         while not should_stop():
             got = loop.spin_once(wait_s) if loop.subs else (time.sleep(0.0005) or 0)
             if got and batch_s:
                 time.sleep(batch_s)
             now = clock()
+            if now - last_turn > OWN_STALL_S + wait_s + batch_s:
+                resumed = now  # this process did not run: take what came before any timer looks
+            last_turn = now
+            if now - resumed < RESUME_GRACE_S:
+                if not context.ok():
+                    break
+                continue
             if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
                 for sub, handler in batched:
                     take_all(sub, handler)
