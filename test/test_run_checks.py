@@ -11,6 +11,16 @@ import pytest
 from common import Run, children_of, cmdline, wait_for
 
 
+def _running_with_its_recorder(run: "Run") -> tuple[list, int]:
+    """Once `run`'s loop has 4,000 samples: its node processes, and its recorder's pid."""
+    wait_for(lambda: run.samples >= 4000 or run.p.poll() is not None, 120, "the loop to run")
+    assert run.p.poll() is None, "".join(run.err)
+    kids = children_of(run.p.pid)
+    rec = [k for k in kids if "recorder_node" in cmdline(k)]
+    assert len(rec) == 1, [cmdline(k) for k in kids]
+    return kids, rec[0]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
@@ -20,12 +30,8 @@ def test_run_reports_a_recorder_that_ended_early(tmp_path, sig):
     run = Run(out, duration_s=3.0)
     kids = []
     try:
-        wait_for(lambda: run.samples >= 4000 or run.p.poll() is not None, 120, "the loop to run")
-        assert run.p.poll() is None, "".join(run.err)
-        kids = children_of(run.p.pid)
-        rec = [k for k in kids if "recorder_node" in cmdline(k)]
-        assert len(rec) == 1, [cmdline(k) for k in kids]
-        os.kill(rec[0], sig)
+        kids, rec = _running_with_its_recorder(run)
+        os.kill(rec, sig)
         assert run.p.wait(timeout=180) == 3, "".join(run.err[-5:])
         text = "".join(run.err)
         assert "the recorder exited" in text and "the loop goes on" in text
@@ -66,14 +72,10 @@ def test_a_recorder_stopped_past_its_lease_warns_of_its_gap_and_run_names_it(tmp
     run = Run(out, duration_s=3.0)
     kids = []
     try:
-        wait_for(lambda: run.samples >= 4000 or run.p.poll() is not None, 120, "the loop to run")
-        assert run.p.poll() is None, "".join(run.err)
-        kids = children_of(run.p.pid)
-        rec = [k for k in kids if "recorder_node" in cmdline(k)]
-        assert len(rec) == 1, [cmdline(k) for k in kids]
-        os.kill(rec[0], signal.SIGSTOP)
+        kids, rec = _running_with_its_recorder(run)
+        os.kill(rec, signal.SIGSTOP)
         time.sleep(4.0)
-        os.kill(rec[0], signal.SIGCONT)
+        os.kill(rec, signal.SIGCONT)
         assert run.p.wait(timeout=180) == 3, "".join(run.err[-5:])
         text = "".join(run.err)
         warned = [
