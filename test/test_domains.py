@@ -65,3 +65,32 @@ def test_every_domain_taken_is_one_line_naming_the_range():
 def test_a_domain_the_caller_chose_is_kept(monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", "177")
     assert own_domain() == 177 and os.environ["ROS_DOMAIN_ID"] == "177"
+
+
+def test_a_domain_id_fast_dds_cannot_use_is_one_line_naming_the_variable():
+    """ROS_DOMAIN_ID beyond Fast DDS's ports (233 and above), negative or not a number: the check
+    refuses it naming the variable and the range; 0 to 232 and unset are taken as they are. A node
+    started with such a domain says so in one line and exits 2, where Fast DDS printed a port
+    error and the node exited 1."""
+    import pytest
+
+    from piezo_scanner.core.errors import ConfigError
+    from piezo_scanner.ros.domains import MAX_DOMAIN, check_domain_id
+
+    assert [check_domain_id(v) for v in (None, "", "0", "7", " 232 ")] == [0, 0, 0, 7, 232]
+    for bad in ("233", "-1", "abc", "1.5"):
+        with pytest.raises(ConfigError, match=r"ROS_DOMAIN_ID.*\[0, 232\]"):
+            check_domain_id(bad)
+    # the bound is Fast DDS's: its highest port for the domain, 7400 + 250 d + 11, fits 16 bits
+    assert 7400 + 250 * MAX_DOMAIN + 11 < 65536 <= 7400 + 250 * (MAX_DOMAIN + 1) + 11
+    env = dict(os.environ, ROS_DOMAIN_ID="240")
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "parameter 'ROS_DOMAIN_ID': '240'" in lines[0]

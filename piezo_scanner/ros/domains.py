@@ -44,3 +44,27 @@ def own_domain() -> int:
         os.environ["ROS_DOMAIN_ID"] = str(claim_domain())
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return int(os.environ["ROS_DOMAIN_ID"])
+
+
+# Fast DDS's highest domain with the default port base: its ports 7400 + 250 d + 11 stay below 65536
+MAX_DOMAIN = 232
+
+
+def check_domain_id(value: str | None) -> int:
+    """The ROS domain that ``ROS_DOMAIN_ID`` (``value``; unset or empty: 0) names, or a
+    ConfigError naming the variable and the accepted range (where Fast DDS would refuse with a
+    port error of its own)."""
+    from piezo_scanner.core.errors import ConfigError
+
+    text = (value or "").strip()
+    if not text:
+        return 0
+    try:
+        domain = int(text)
+    except ValueError:
+        domain = None
+    if domain is None or not 0 <= domain <= MAX_DOMAIN:
+        raise ConfigError(
+            "ROS_DOMAIN_ID", repr(value), f"an integer in [0, {MAX_DOMAIN}] (Fast DDS's ports)"
+        )
+    return domain

@@ -18,6 +18,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros import qos  # noqa: F401  (Fast DDS's profile, set before any rclpy.init)
+from piezo_scanner.ros.domains import check_domain_id
 from piezo_scanner.ros.spin import spin_nodes
 from piezo_scanner.ros.transport import TRANSPORT_ENV, check_transport
 
@@ -368,6 +369,7 @@ def init_context(args=None):
 
     _check_params_files(args or [])
     check_transport(os.environ.get(TRANSPORT_ENV) or "default")
+    check_domain_id(os.environ.get("ROS_DOMAIN_ID"))
     ctx = rclpy.Context()
     try:
         rclpy.init(args=args, context=ctx, signal_handler_options=SignalHandlerOptions.NO)
