@@ -35,9 +35,9 @@ POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' 
 # (SIGSTOP, a Ctrl-Z, CPU starvation). The messages that came meanwhile are still on their way from
 # Fast DDS's receiving threads, which were stopped too, and after a stop longer than the peers'
 # lease (2 s) they find each other again first (about 0.2 s) and a retransmission (every 0.25 s)
-# brings the message that waited. For RESUME_GRACE_S the nodes' timers are not looked at, so that a
-# drive waiting for the plant is taken before its timeout drives the sample zero (a plant stopped
-# for 3 s: one sample driven zero in 3 of 3 runs without the grace, none in 2 of 2 with it).
+# brings the message that waited. For RESUME_GRACE_S the nodes' poll (their timers) is not called,
+# so that a drive waiting for the plant is taken before its timeout drives the sample zero (a plant
+# stopped for 3 s: one sample driven zero in 3 of 3 runs without the grace, none in 4 of 4 with it).
 OWN_STALL_S = 0.25
 RESUME_GRACE_S = 0.5
 
@@ -115,10 +115,6 @@ def spin_nodes(
             if now - last_turn > OWN_STALL_S + wait_s + batch_s:
                 resumed = now  # this process did not run: take what came before any timer looks
             last_turn = now
-            if now - resumed < RESUME_GRACE_S:
-                if not context.ok():
-                    break
-                continue
             if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
                 for sub, handler in batched:
                     take_all(sub, handler)
@@ -127,8 +123,9 @@ def spin_nodes(
                 last_poll = now
                 if not context.ok():
                     break
-                for n in nodes:
-                    n.poll(now)
+                if now - resumed >= RESUME_GRACE_S:  # (the nodes' timers: see OWN_STALL_S)
+                    for n in nodes:
+                        n.poll(now)
                 subs = fast_subs()
                 if len(subs) != len(loop.subs):  # a node subscribed to more
                     loop.subs = subs
