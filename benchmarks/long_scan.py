@@ -128,12 +128,16 @@ def one(seconds: float, processes: bool, tmp: str) -> dict:
     sampler = Sampler(p.pid)
     sampler.start()
     progress: list[tuple[float, float]] = []
+    said: list[str] = []  # the run's other lines (its nodes' warnings and errors, its last words)
 
     def read_err():
         for line in p.stderr:
             m = PROGRESS.search(line)
             if m:
                 progress.append((float(m.group(1)), float(m.group(2))))
+            elif "[INFO]" not in line and line.strip():
+                said.append(line.rstrip()[:300])
+                del said[:-20]
 
     reader = threading.Thread(target=read_err, daemon=True)
     reader.start()
@@ -144,8 +148,10 @@ def one(seconds: float, processes: bool, tmp: str) -> dict:
     sampler.join(5)
     wall = time.monotonic() - t0
     lines = [ln for ln in stdout.splitlines() if ln.startswith("{")]
-    if p.returncode != 0 or not lines:
-        return {"seconds": seconds, "processes": processes, "code": p.returncode}
+    # exit 3 (the recording misses samples) still has the run's figures and the RSS of every
+    # process: they are kept, with what the run said
+    if p.returncode not in (0, 3) or not lines:
+        return {"seconds": seconds, "processes": processes, "code": p.returncode, "said": said}
     m = json.loads(lines[-1])
     first, last = _minute_rtfs(progress, seconds)
     size = (
@@ -193,6 +199,7 @@ def one(seconds: float, processes: bool, tmp: str) -> dict:
         "analyze_s": analyze_s,
         "analyze_peak_mb": analyze_mb,
         "rms_pct": m["tracking"]["rms_central80_pct"],
+        "said": said,
     }
 
 
@@ -204,9 +211,11 @@ def print_rows(rows: list[dict]) -> None:
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mode = "processes" if r["processes"] else "composed"
-        if r.get("code") != 0 or "rtf" not in r:
+        if "rtf" not in r:
             print(f"| {mode} | {r['seconds']:g} s | failed (exit {r.get('code')}) | | | | | |")
             continue
+        if r.get("code"):  # (exit 3: the recording misses samples; its figures are the loop's)
+            mode += f" (exit {r['code']}: {r.get('missing')} samples missing from the recording)"
         peaks = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["peak_rss_mb"].items()))
         share = 100 * r["after_loop_s"] / r["loop_wall_s"] if r["loop_wall_s"] else float("nan")
         print(
@@ -250,13 +259,18 @@ def plot_rss(rows: list[dict], path: str) -> None:
 
 
 def main(lengths, modes, plot: str | None, json_out: str | None) -> int:
+    from piezo_scanner.ros.domains import own_domain
+
+    own_domain()  # (a domain of its own: a graph run beside it for an hour is not its business)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for mode in modes:
             for seconds in lengths:
                 r = one(seconds, mode == "processes", tmp)
                 rows.append(r)
-                slim = {k: v for k, v in r.items() if k not in ("rss", "progress")}
+                slim = {k: v for k, v in r.items() if k not in ("rss", "progress", "said")}
+                for line in r.get("said", []):
+                    print(f"#   {line}", file=sys.stderr)
                 print(f"# {mode} {seconds:g} s: {slim}", file=sys.stderr, flush=True)
     print_rows(rows)
     if plot:
