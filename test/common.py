@@ -940,3 +940,15 @@ def traced(fn):
         return now - base, peak - base, out
     finally:
         tracemalloc.stop()
+
+
+def start_plant_with(**env) -> subprocess.CompletedProcess:
+    """The plant node started alone with the environment variables ``env`` added, to its end
+    (a node that refuses to start); its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node"],
+        env=dict(os.environ, **env),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )

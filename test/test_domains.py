@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+from common import start_plant_with
+
 from piezo_scanner.ros.domains import own_domain
 
 CLAIM = "from piezo_scanner.ros.domains import claim_domain as c; print(c({a}, {b}), flush=True)"
@@ -83,14 +85,7 @@ def test_a_domain_id_fast_dds_cannot_use_is_one_line_naming_the_variable():
             check_domain_id(bad)
     # the bound is Fast DDS's: its highest port for the domain, 7400 + 250 d + 11, fits 16 bits
     assert 7400 + 250 * MAX_DOMAIN + 11 < 65536 <= 7400 + 250 * (MAX_DOMAIN + 1) + 11
-    env = dict(os.environ, ROS_DOMAIN_ID="240")
-    r = subprocess.run(
-        [sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = start_plant_with(ROS_DOMAIN_ID="240")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "parameter 'ROS_DOMAIN_ID': '240'" in lines[0]

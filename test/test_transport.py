@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from common import start_plant_with
 
 from piezo_scanner.core.errors import ConfigError
 from piezo_scanner.ros.transport import (
@@ -63,14 +64,7 @@ def test_a_name_that_is_no_transport_is_refused_naming_the_variable(bad):
 
 
 def test_a_node_refuses_to_start_with_a_bad_transport_in_one_line():
-    env = dict(os.environ, **{TRANSPORT_ENV: "udp"})
-    r = subprocess.run(
-        [sys.executable, "-m", "piezo_scanner.ros.plant_emulator_node"],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = start_plant_with(**{TRANSPORT_ENV: "udp"})
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and TRANSPORT_ENV in r.stderr, r.stderr
 
