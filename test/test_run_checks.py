@@ -115,31 +115,35 @@ def test_run_processes_ends_a_loop_that_stalls_for_longer_than_its_timeout_alone
     from piezo_scanner.ros.processes import run_processes
     from piezo_scanner.scan.spec import ScanSpec
 
-    def cpu_s(pid: int) -> float:
-        with open(f"/proc/{pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    def switches(pid: int) -> int:
+        """The voluntary context switches of a process's main thread: a few while it starts and
+        waits, about one a message once the loop runs."""
+        with open(f"/proc/{pid}/status") as fh:
+            return next(int(ln.split()[1]) for ln in fh if ln.startswith("voluntary_ctxt"))
 
     def stop_loop_nodes(for_s: float) -> None:
         t0 = time.monotonic()
         loop = []
-        while time.monotonic() - t0 < 120:  # the loop runs: both nodes have used 1 s of CPU
+        while time.monotonic() - t0 < 120:  # the loop runs: each node has taken ~5,000 messages
             loop = [
                 k
                 for k in children_of(os.getpid())
                 if "plant_emulator_node" in cmdline(k) or "pvpf_controller_node" in cmdline(k)
             ]
             try:
-                if len(loop) == 2 and min(cpu_s(k) for k in loop) > 1.0:
+                if len(loop) == 2 and min(switches(k) for k in loop) > 5000:
                     break
             except OSError:
                 pass
             time.sleep(0.2)
-        for k in loop:
-            os.kill(k, signal.SIGSTOP)
-        time.sleep(for_s)
-        for k in loop:
-            os.kill(k, signal.SIGCONT)
+        for sig in (signal.SIGSTOP, signal.SIGCONT):
+            for k in loop:
+                try:
+                    os.kill(k, sig)
+                except ProcessLookupError:  # (a node the run already ended)
+                    pass
+            if sig == signal.SIGSTOP:
+                time.sleep(for_s)
 
     spec = ScanSpec(duration_s=2.0, controller="pvpf")
     t = threading.Thread(target=stop_loop_nodes, args=(6.0,), daemon=True)
