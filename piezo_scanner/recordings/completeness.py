@@ -7,6 +7,7 @@ from __future__ import annotations
 from piezo_scanner.recordings.analysis import regime_entry
 from piezo_scanner.recordings.read import recorded_summary
 from piezo_scanner.recordings.regimes import REGIME_PREFIXES
+from piezo_scanner.recordings.sample_runs import SampleRuns
 
 
 def checked_by_the_recorder(m: dict, recording: str, loop_gaps: dict, spec) -> bool:
@@ -51,35 +52,8 @@ def missing_from_recording(gaps: dict, loop_gaps: dict) -> int:
     ``drive`` or ``measurement`` (``gaps``: topic -> [(first, last), ...]) that are not in the
     loop's own gap of the same topic (``loop_gaps``, the same form: samples for which no message
     was sent). A sample that misses both its drive and its measurement is one sample missing."""
-    runs = []
+    missing = SampleRuns()
     for topic in ("drive", "measurement"):
-        for a, b in gaps.get(topic, []):
-            runs += _minus(int(a), int(b), loop_gaps.get(topic, []))
-    return _union_size(runs)
-
-
-def _minus(a: int, b: int, holes) -> list[tuple[int, int]]:
-    """The run a..b without the runs ``holes`` ([(first, last), ...])."""
-    out = [(a, b)]
-    for c, d in holes:
-        out = [
-            part
-            for x, y in out
-            for part in ((x, min(y, c - 1)), (max(x, d + 1), y))
-            if part[0] <= part[1]
-        ]
-    return out
-
-
-def _union_size(runs) -> int:
-    """The number of samples in the union of the runs [(first, last), ...]."""
-    total, end = 0, None
-    for a, b in sorted(runs):
-        if end is not None and a <= end:
-            if b > end:
-                total += b - end
-                end = b
-            continue
-        total += b - a + 1
-        end = b
-    return total
+        lost = SampleRuns(gaps.get(topic, [])).minus(SampleRuns(loop_gaps.get(topic, [])))
+        missing = missing.union(lost)
+    return missing.size

@@ -427,7 +427,12 @@ class Recorder(BatchedListener, Node):
         topic that did not come, named in the file's metadata."""
         for topic, c in self.checks.items():
             told = self._gaps_told.get(topic, -1)  # the last sample of the newest gap told
-            for a, b in (g for g in c.gaps if g[0] > told):
+            new = []  # (the gaps are in order: the new ones are at the end)
+            for g in reversed(c.gaps):
+                if g[0] <= told:
+                    break
+                new.append(g)
+            for a, b in reversed(new):
                 self.get_logger().warning(
                     f"{topic}: samples {a}-{b} missing so far; named as a gap in the file unless "
                     "they still come (a controller fault, a node restarted, or this recorder "
