@@ -81,6 +81,55 @@ def test_a_stuck_start_up_times_out_naming_stale_shared_memory_files(hanging_nod
     assert "fast_datasharing" in line[0] and "Traceback" not in err.text
 
 
+# A node whose shutdown hangs in C code that keeps the GIL (as rclpy's wait_for_all_acked does for
+# its whole wait, or a Fast DDS teardown stuck on a lock): the Python watchdog cannot run then.
+STUCK_SHUTDOWN = """
+import ctypes, sys
+from piezo_scanner.ros import raster_generator_node as m
+from piezo_scanner.ros.lifecycle import run_node
+
+def hang(self, *args, **kwargs):
+    print("finishing", flush=True)
+    libc = ctypes.PyDLL(None)
+    mutex = ctypes.create_string_buffer(64)
+    libc.pthread_mutex_lock(mutex)
+    libc.pthread_mutex_lock(mutex)
+
+m.RasterGenerator.finish = hang
+m.RasterGenerator.SHUTDOWN_S = 1.0
+run_node(m.RasterGenerator, [sys.argv[0]])
+"""
+
+
+def test_a_shutdown_stuck_holding_the_gil_ends_after_the_watchdog_with_the_stacks():
+    from piezo_scanner.ros.lifecycle import BACKSTOP_S
+
+    p = subprocess.Popen(
+        [sys.executable, "-c", STUCK_SHUTDOWN],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        out, err = Lines(p.stdout), Lines(p.stderr)
+        wait_for(lambda: err.has("triangle") or p.poll() is not None, 60, "the node's start")
+        assert p.poll() is None, err.text
+        p.send_signal(signal.SIGINT)
+        wait_for(lambda: out.has("finishing"), 10, "its shutdown")
+        t0 = time.monotonic()
+        wait_for(lambda: p.poll() is not None, 1.0 + BACKSTOP_S + 10, "the stuck shutdown's end")
+        took = time.monotonic() - t0
+        wait_for(lambda: err.has("in hang"), 5, "the stacks")
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    assert p.returncode == 1  # faulthandler's exit: the Python watchdog (SHUTDOWN_S) did not run
+    assert 1.0 + BACKSTOP_S - 1 < took < 1.0 + BACKSTOP_S + 10
+    assert "Timeout (0:00:06)!" in err.text and "run_node" in err.text
+
+
 def _node(args, **kw):
     return subprocess.run(
         [sys.executable, "-m", "piezo_scanner.ros.raster_generator_node", "--ros-args", *args],

@@ -359,11 +359,12 @@ def test_a_composed_run_split_by_duration_analyses_as_the_same_scan_unsplit(tmp_
     a, b = _analyze(d), _analyze(one)
     assert a["samples"] == n and a["gaps"] == {"drive": [], "measurement": []}
     assert analyze_as_loaded(d)["tracking"] == a["tracking"]
-    for m in (a, b):  # what the pace of each run sets: the wall-clock rate and the messages
-        m.pop("real_time_factor")  # sent every so much wall time (status, diagnostics)
-        m["messages"] = {
-            t: c for t, c in m["messages"].items() if t not in ("/status", "/diagnostics")
-        }
+    paced = ("/status", "/diagnostics", "/parameter_events")
+    for m in (a, b):  # what the pace of each run sets: the wall-clock rate, the messages sent
+        m.pop("real_time_factor")  # every so much wall time (status, diagnostics), and how many
+        # of the nodes' declarations of their parameters at start-up came after the recorder's
+        # subscription matched (206 in one run, 208 in the next: discovery's race)
+        m["messages"] = {t: c for t, c in m["messages"].items() if t not in paced}
     assert set(a["messages"]) >= {"/drive", "/measurement", "/reference", "/clock"}
     assert a == b
 

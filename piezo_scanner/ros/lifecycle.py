@@ -248,8 +248,6 @@ def node_main(node_cls, argv=None) -> int:
 
     from piezo_scanner.core.errors import PiezoScannerError
 
-    pass
-
     argv = sys.argv if argv is None else argv
     if _asks_for_help(argv):
         print(node_usage(node_cls))
@@ -291,6 +289,12 @@ def node_main(node_cls, argv=None) -> int:
         watchdog = threading.Timer(node_cls.SHUTDOWN_S, _hard_exit, args=(code,))
         watchdog.daemon = True
         watchdog.start()
+        # the watchdog is a Python thread: a call into rcl or Fast DDS that blocks holding the GIL
+        # stops it too (rclpy's wait_for_all_acked holds it for its whole wait: another thread
+        # ran once in a 1.5 s wait, ~430 times in a 0.5 s sleep). faulthandler's timer is a C
+        # thread that needs no GIL: BACKSTOP_S later it prints where every thread stood and ends
+        # the process (exit 1).
+        _backstop(node_cls.SHUTDOWN_S + BACKSTOP_S)
         if node is not None:
             if stopped:
                 node.get_logger().info("stopping on signal: last messages, then exit")
@@ -336,6 +340,21 @@ def _cut_short_text(node) -> str:
     if not out:
         return ""
     return f"; {out} was not finished: it reads up to its last complete chunk (recover=True)"
+
+
+BACKSTOP_S = 5.0  # after the watchdog's SHUTDOWN_S: the GIL-free end of a shutdown that hangs
+
+
+def _backstop(after_s: float) -> None:
+    """End the process ``after_s`` from now, whatever holds the GIL (faulthandler's watchdog
+    thread): its line ``Timeout (H:MM:SS)!`` and the stacks of the process's threads on stderr,
+    then exit 1."""
+    import faulthandler
+
+    try:
+        faulthandler.dump_traceback_later(after_s, exit=True, file=sys.stderr)
+    except (ValueError, OSError, RuntimeError, AttributeError):  # no usable stderr: the watchdog
+        pass
 
 
 def _hard_exit(code: int) -> None:
