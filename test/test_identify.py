@@ -152,7 +152,7 @@ def test_the_sweep_bag_holds_what_the_offline_simulator_gives():
     (AVX-512 against AVX2), by ~1e-12 of the signal, so the two agree to 1e-9 of each signal's
     peak, not bit for bit (bit for bit is checked where the graph and the simulator run on one
     machine: test_graph.py, test_processes.py)."""
-    exp = load_experiment(SWEEP_BAG)
+    exp = load_experiment(SWEEP_BAG, whole=True)
     spec = ScanSpec(
         waveform="sweep",
         amplitude=float(exp.scan["scan.amplitude"]),
@@ -299,3 +299,75 @@ def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
     run = run_composed("config/voltage.yaml", spec, progress=False, log_level="warn")
     off, _ = simulate(cfg, spec, "stepped")
     assert np.array_equal(run.result.u, off.u) and np.array_equal(run.result.d, off.d)
+
+
+def _simulated_recording(path, duration_s: float) -> str:
+    """An open-loop zippered multisine on both axes recorded by `simulate --out` (the voltage
+    config, periods of 4096 samples)."""
+    import subprocess
+    import sys
+
+    args = ["simulate", "--config", "config/voltage.yaml", "--controller", "off"]
+    args += ["--waveform", "multisine", "--excite", "xy", "--amplitude", "2"]
+    args += ["--period-samples", "4096", "--duration", str(duration_s), "--out", str(path)]
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def multisine_recordings(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ms")
+    return {s: _simulated_recording(d / f"ms{s}.mcap", s) for s in (4, 12)}
+
+
+def test_identify_reads_a_recording_chunk_by_chunk_with_the_figures_of_the_whole_read(
+    multisine_recordings,
+):
+    """load_experiment hands the samples on as the chunked reader joins them (several chunks of a
+    recording longer than the reader's window), and the H1 is summed period by period: the FRF of
+    the recording read whole into arrays, to rounding (the sums' order), and the same fits."""
+    path = multisine_recordings[12]
+    streamed, whole = load_experiment(path), load_experiment(path, whole=True)
+    assert streamed.r is None and streamed.n == whole.n == 240_000
+    got = []
+    streamed.feed(lambda u, y: got.append((u.copy(), y.copy())))
+    assert len(got) > 3  # handed on a chunk at a time
+    u = np.concatenate([g[0] for g in got])
+    y = np.concatenate([g[1] for g in got])
+    assert np.array_equal(u, whole.r)
+    assert np.array_equal(y, np.column_stack([whole.V, whole.d_m / 1e-6]))
+    a, b = estimate(streamed), estimate(whole)
+    assert a.records == b.records and a.records >= 240_000 // 4096 - 3  # (after the settling)
+    ok = np.isfinite(b.H)
+    assert np.array_equal(ok, np.isfinite(a.H))
+    assert np.max(np.abs(a.H[ok] - b.H[ok]) / np.abs(b.H[ok])) < 1e-12
+    assert np.nanmax(np.abs(a.coherence - b.coherence)) < 1e-12
+    fa, fb = identify(streamed).as_dict(), identify(whole).as_dict()
+    for key in ("G_vv", "G_dv"):
+        for k, v in fb[key].items():
+            assert fa[key][k] == pytest.approx(v, rel=1e-9), (key, k)
+
+
+def test_identify_of_a_recording_holds_nothing_per_sample(multisine_recordings):
+    """The peak memory of the H1 of a recording read chunk by chunk does not grow with it: under a
+    byte a sample between a 4 s and a 12 s recording (160,000 more samples), where the read into
+    arrays takes more than 100."""
+    from common import traced
+
+    def h1(path, whole=False):
+        return estimate(load_experiment(path, whole=whole))
+
+    h1(multisine_recordings[4])  # (imports and caches)
+    _, p1, _ = traced(lambda: h1(multisine_recordings[4]))
+    _, p2, _ = traced(lambda: h1(multisine_recordings[12]))
+    _, w1, _ = traced(lambda: h1(multisine_recordings[4], True))
+    _, w2, _ = traced(lambda: h1(multisine_recordings[12], True))
+    extra = 160_000
+    assert (p2 - p1) / extra < 1.0, (p1, p2)
+    assert (w2 - w1) / extra > 100.0, (w1, w2)  # (the measure sees what the whole read holds)

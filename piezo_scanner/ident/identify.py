@@ -26,7 +26,7 @@ from piezo_scanner.core.discretize import lag_response
 from piezo_scanner.core.errors import PiezoScannerError, not_a_file_text
 from piezo_scanner.core.plant import CHANNEL_NAMES
 from piezo_scanner.ident.fit import DV_KEYS, VV_KEYS, fit_axis, fit_rational_z
-from piezo_scanner.ident.frf import FRF, h1_periodic, h1_welch
+from piezo_scanner.ident.frf import FRF, PeriodicH1, WelchH1
 from piezo_scanner.instrument.instrument import InstrumentConfig
 from piezo_scanner.instrument.sensors import UM
 from piezo_scanner.recordings.bagset import is_split
@@ -39,13 +39,34 @@ AXES = ("x", "y")
 
 @dataclass
 class Experiment:
-    r: np.ndarray  # (N, 2) reference (= drive command in open loop), the drive's unit
-    V: np.ndarray  # (N, 2) V_x-, V_y-
-    d_m: np.ndarray  # (N, 2) d_x, d_y, m
+    """The record of an experiment: in arrays, or (``chunks``, a recording read chunk by chunk)
+    handed on in order by :meth:`feed` without being held."""
+
+    r: np.ndarray | None  # (N, 2) reference (= drive command in open loop), the drive's unit
+    V: np.ndarray | None  # (N, 2) V_x-, V_y-
+    d_m: np.ndarray | None  # (N, 2) d_x, d_y, m
     cfg: InstrumentConfig
     scan: dict  # scan.* parameters of the run
     closed_loop: bool
     source: str = ""
+    samples: int | None = None  # N (None: the arrays' length)
+    chunks: object = None  # chunks(take): take(r, V, d_m) of consecutive samples, in order
+
+    @property
+    def n(self) -> int:
+        return len(self.r) if self.samples is None else self.samples
+
+    def feed(self, take) -> None:
+        """``take(u, y)`` of the record in order: u the input r (m, 2); y V_x-, V_y-, d_x, d_y
+        (m, 4; d in um)."""
+
+        def pass_on(r, V, d_m):
+            take(r, np.column_stack([V, d_m / UM]))
+
+        if self.chunks is not None:
+            self.chunks(pass_on)
+        else:
+            pass_on(self.r, self.V, self.d_m)
 
 
 def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str = "") -> Experiment:
@@ -68,21 +89,27 @@ def experiment_from_arrays(r, V, d_m, cfg: InstrumentConfig, spec, source: str =
     )
 
 
-def load_experiment(path: str) -> Experiment:
+def load_experiment(path: str, whole: bool = False) -> Experiment:
     """An experiment from a recording (graph or offline), with the instrument parameters it was
-    made with."""
+    made with: read chunk by chunk as :func:`estimate` takes it (:func:`stream_experiment`), in
+    memory that does not grow with the recording; ``whole`` (or a file the chunked reader does not
+    take): read whole into arrays (:func:`.read.load`). Both give the same samples."""
 
     if not os.path.isfile(path) and not is_split(path):
         raise PiezoScannerError(
             not_a_file_text(path, "FILE", "an .mcap recording of a sweep or multisine", ".mcap")
         )
+    if not whole:
+        from piezo_scanner.recordings.stream_read import Fallback
+
+        try:
+            exp = stream_experiment(path)
+        except Fallback:
+            exp = None
+        if exp is not None:
+            return exp
     rec = load(path)
-    cfg, ov, where = recorded_setup(rec, path)
-    if where.startswith("none recorded"):
-        raise PiezoScannerError(
-            f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
-            "made by `piezo-scanner run --out` or `simulate --out`)"
-        )
+    cfg, ov = _setup(rec, path)
     n = min(len(rec.drive), len(rec.measurement))
     if n == 0:
         raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
@@ -98,15 +125,78 @@ def load_experiment(path: str) -> Experiment:
             raise PiezoScannerError(
                 f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample"
             )
+    closed, scan = _loop_of(ov)
+    return Experiment(
+        r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path
+    )
+
+
+def _setup(rec, path: str):
+    """(cfg, overrides) the recording was made with; refused when it holds none."""
+    cfg, ov, where = recorded_setup(rec, path)
+    if where.startswith("none recorded"):
+        raise PiezoScannerError(
+            f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
+            "made by `piezo-scanner run --out` or `simulate --out`)"
+        )
+    return cfg, ov
+
+
+def _loop_of(ov: dict) -> tuple[bool, dict]:
+    """(closed loop, the scan's and the controller's parameters) of a recording's overrides."""
     closed = bool(ov.get("controller.enabled", ov.get("controller.type", "off") != "off"))
     scan = {k: v for k, v in ov.items() if k.startswith(("scan.", "controller.", "law"))}
     if scan.get("law"):  # a law in place of controller.type
         scan["controller.type"] = scan["law"]
     if not closed:
         scan["controller.type"] = "off"
-    return Experiment(
-        r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path
-    )
+    return closed, scan
+
+
+class _Take:
+    """The chunked reader's tap (stream_read.Census.feed) of an experiment: every field of each
+    sample, handed to ``take(r, V, d_m)``."""
+
+    takes_samples = True
+
+    def __init__(self, take):
+        self.take = take
+
+    def feed_samples(self, r, V, d_m, u) -> None:
+        self.take(r, V, d_m)
+
+
+def stream_experiment(path: str):
+    """:func:`load_experiment`'s experiment from the chunked reader
+    (:mod:`piezo_scanner.recordings.stream_read`): a first pass that counts, then the samples
+    handed on in order each time :meth:`Experiment.feed` is called. The same samples and the same
+    refusals as the whole read; a :class:`~.stream_read.Fallback` for a recording without
+    reference blocks (its input is then the drive) or one the reader does not take."""
+    from piezo_scanner.recordings.stream_read import Fallback, census
+
+    c = census(path)
+    cfg, ov = _setup(c.recording(), path)
+    if not len(c.reference):
+        raise Fallback("no reference blocks")
+    n = c.n
+    ref = c.gaps["reference"]
+    if ref and ref[-1][1] == n - 1:  # the reference ends before the samples do
+        n = ref[-1][0]
+        ref = ref[:-1]
+    if n <= 0:
+        raise PiezoScannerError(f"parameter 'FILE': {path} holds no drive and measurement samples")
+    for name in ("drive", "measurement", "reference"):
+        gaps = ref if name == "reference" else [g for g in c.gaps[name] if g[0] < n]
+        if gaps:
+            raise PiezoScannerError(
+                f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample"
+            )
+    closed, scan = _loop_of(ov)
+
+    def chunks(take):
+        c.feed(0, n, [(0, n, _Take(take), True)])
+
+    return Experiment(None, None, None, cfg, scan, closed, path, n, chunks)
 
 
 def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
@@ -115,7 +205,7 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
 
     cfg, scan = exp.cfg, exp.scan
     waveform = scan.get("scan.waveform", "")
-    y = np.column_stack([exp.V, exp.d_m / UM])
+    n = exp.n
     if settle_s is None:
         ctrl = scan.get("controller.type", "off") if exp.closed_loop else "off"
         known = ctrl in ("pvpf", "ppf", "irc") or ":" in str(ctrl)
@@ -146,19 +236,22 @@ def estimate(exp: Experiment, settle_s: float | None = None) -> FRF:
         P = ex.period_samples
         settle = max(P, int(math.ceil(settle_s * cfg.rate_hz / P)) * P)
         warnings = []
-        if len(y) < settle + P:
+        if n < settle + P:
             want = settle + P
-            settle = P if len(y) >= 2 * P else 0
+            settle = P if n >= 2 * P else 0
             warnings.append(
-                f"the record ({len(y)} samples) is shorter than the settling time plus one period "
+                f"the record ({n} samples) is shorter than the settling time plus one period "
                 f"({want} samples): the start transient is not over where the FRF is taken, so the "
                 "fits are biased; record longer"
             )
-        frf = h1_periodic(exp.r, y, cfg.rate_hz, P, settle, ex.lines())
+        h1 = PeriodicH1(cfg.rate_hz, P, settle, ex.lines())
+        exp.feed(h1.feed)
+        frf = h1.result()
         frf.warnings = warnings
     else:
-        start = int(settle_s * cfg.rate_hz)
-        frf = h1_welch(exp.r[start:], y[start:], cfg.rate_hz)
+        h1 = WelchH1(cfg.rate_hz, skip=int(settle_s * cfg.rate_hz))
+        exp.feed(h1.feed)
+        frf = h1.result()
     w = frf.w
     sensor = cfg.sensor_gain * lag_response(cfg.sensor_bandwidth_hz, w, cfg.dt)
     frf.H[:, 2:4, :] /= sensor[:, None, None]

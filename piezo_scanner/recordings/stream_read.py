@@ -12,7 +12,9 @@ loop generator's first copy of each block). The first pass knows which samples e
 so the second one hands a sample to the metrics as soon as its drive, measurement and reference
 have all come; the window holds the samples whose messages lie apart in the file (a few
 thousand in the recorder's files). Reference blocks recorded ahead of their samples are kept until
-their samples come (the offline simulator's files hold every block first: 8 bytes a sample).
+their samples come (a file that held every block before the samples would cost 8 bytes a
+sample, 24 read by identify; the recorder's and the offline simulator's put each block just before
+its samples).
 
 Messages are decoded a run of equal-size records at a time by numpy
 (:func:`.mcap_reader.chunk_runs`), not one by one.
@@ -398,7 +400,9 @@ class Census:
         """Samples a .. b - 1 (each with its drive, measurement and reference: a stretch without
         gaps) in order to each tap (lo, hi, ScanMetricsStream, both drive columns) for the samples
         of lo .. hi - 1 it takes: d_x, the desired d_x, the drive as the plant applied it (both
-        columns, or x alone). A :class:`Fallback` when the file does not hold what the first pass
+        columns, or x alone); a tap with ``takes_samples`` gets every field instead
+        (``feed_samples(r, V, d, u)``: the reference x and y, V_x- and V_y-, d_x and d_y in m, the
+        drive, each (m, 2)). A :class:`Fallback` when the file does not hold what the first pass
         found."""
         if not self.exact:
             raise Fallback("sample indices beyond 2**53")
@@ -503,6 +507,8 @@ class _Window:
 
     def __init__(self, c: Census, a: int, b: int, taps: list):
         self.c, self.a, self.b, self.taps = c, a, b, taps
+        # a tap that takes every field (identify's: the reference x and y, the electrode voltages)
+        self.full = any(getattr(t[2], "takes_samples", False) for t in taps)
         self.done = a
         self.size = 1 << (int(min(WINDOW, max(1, b - a)) - 1).bit_length())
         self._alloc(self.size)
@@ -520,6 +526,12 @@ class _Window:
         self.dx, self.desired = np.zeros(size), np.zeros(size)
         self.dy = np.zeros(size)
         self.flags = np.zeros(size, np.uint8)
+        if self.full:
+            self.vx, self.vy, self.rx, self.ry = (np.zeros(size) for _ in range(4))
+
+    def _arrays(self) -> tuple:
+        extra = (self.vx, self.vy, self.rx, self.ry) if self.full else ()
+        return (self.ux, self.uy, self.dx, self.desired, self.dy, self.flags, *extra)
 
     def _grow(self, upto: int) -> None:
         """Room for samples below ``upto``."""
@@ -528,10 +540,10 @@ class _Window:
             size *= 2
         k = np.arange(self.done, self.done + self.size)
         old, new = k % self.size, k % size
-        arrays = (self.ux, self.uy, self.dx, self.desired, self.dy, self.flags)
+        arrays = self._arrays()
         self.size = size
         self._alloc(size)
-        grown = (self.ux, self.uy, self.dx, self.desired, self.dy, self.flags)
+        grown = self._arrays()
         for src, dst in zip(arrays, grown):
             dst[new] = src[old]
 
@@ -601,6 +613,9 @@ class _Window:
         if v is not None:
             self.dx[slots] = v["dx"]
             self.dy[slots] = v["dy"]
+            if self.full:
+                self.vx[slots] = v["vx"]
+                self.vy[slots] = v["vy"]
 
     @staticmethod
     def _valid(run: _Run, size: int, fields):
@@ -628,7 +643,10 @@ class _Window:
             lo = max(self.blocks.effective[row], self.a, self.done)
             hi = min(start + len(msg.desired_dx), self.b)
             if lo < hi:
-                part = msg.desired_dx[lo - start : hi - start].copy()
+                if self.full:  # (desired, x, y) by sample
+                    part = np.column_stack([msg.desired_dx, msg.x, msg.y])[lo - start : hi - start]
+                else:
+                    part = msg.desired_dx[lo - start : hi - start].copy()
                 heapq.heappush(self.pending, (lo, id(part), part))
         self._place()
 
@@ -639,7 +657,11 @@ class _Window:
             lo, _, desired = heapq.heappop(self.pending)
             m = min(len(desired), top - lo)
             slots = np.arange(lo, lo + m) % self.size
-            self.desired[slots] = desired[:m]
+            if desired.ndim == 2:
+                self.desired[slots] = desired[:m, 0]
+                self.rx[slots], self.ry[slots] = desired[:m, 1], desired[:m, 2]
+            else:
+                self.desired[slots] = desired[:m]
             self.flags[slots] |= _REFERENCE
             if m < len(desired):
                 rest = desired[m:]
@@ -692,7 +714,15 @@ class _Window:
             i, j = max(lo, start) - start, min(hi, stop) - start
             if i < j:
                 u = np.column_stack([ux[i:j], uy[i:j]]) if both else ux[i:j]
-                if getattr(stream, "takes_dy", False):  # (a plot's trace: traces.py)
+                if getattr(stream, "takes_samples", False):  # (identify's: every field)
+                    sl = slots[i:j]
+                    stream.feed_samples(
+                        np.column_stack([self.rx[sl], self.ry[sl]]),
+                        np.column_stack([self.vx[sl], self.vy[sl]]),
+                        np.column_stack([dx[i:j], self.dy[sl]]),
+                        u,
+                    )
+                elif getattr(stream, "takes_dy", False):  # (a plot's trace: traces.py)
                     stream.feed(dx[i:j], desired[i:j], u, self.dy[slots[i:j]])
                 else:
                     stream.feed(dx[i:j], desired[i:j], u)

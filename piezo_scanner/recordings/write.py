@@ -71,7 +71,8 @@ def _save_mcap(
     )
     n = len(result.t)
     spec = meta.get("spec", {})
-    for start in range(0, n, block):
+
+    def write_block(start: int) -> None:
         m = min(block, n - start)
         data = reference_block_cdr(
             start,
@@ -84,23 +85,28 @@ def _save_mcap(
         )
         t = int(start * 1_000_000_000 // int(rate_hz))
         w.write(ref, data, t, t)
-    # the samples as Python floats a stretch at a time (a list of the whole run's would cost about
-    # 200 bytes a sample)
-    for a in range(0, n, LIST_STRETCH):
-        b = min(n, a + LIST_STRETCH)
+
+    # each reference block, then its samples' drives, then their measurements, as the recorder
+    # lays a graph's file out: a reader that goes through the file in order holds a block's
+    # samples alone, not every block of the run, and takes each topic's messages a run of them at
+    # a time; the samples as Python floats a stretch at a time (a list of the whole run's would
+    # cost about 200 bytes a sample)
+    stretch = max(block, LIST_STRETCH // block * block)  # (whole blocks)
+    for a in range(0, n, stretch):
+        b = min(n, a + stretch)
         u, V, d = result.u[a:b].tolist(), result.V[a:b].tolist(), result.d[a:b].tolist()
-        for k in range(a, b):
-            sec, ns = wire.stamp_of(k, rate_hz)
-            t = sec * 1_000_000_000 + ns
-            i = k - a
-            w.write(drive, wire.pack_drive(k, sec, ns, u[i][0], u[i][1]), t, t, k)
-            w.write(
-                meas,
-                wire.pack_measurement(k, sec, ns, V[i][0], V[i][1], d[i][0], d[i][1]),
-                t,
-                t,
-                k,
-            )
+        for lo in range(a, b, block):
+            hi = min(b, lo + block)
+            write_block(lo)
+            stamps = [wire.stamp_of(k, rate_hz) for k in range(lo, hi)]
+            for k, (sec, ns) in zip(range(lo, hi), stamps):
+                i, t = k - a, sec * 1_000_000_000 + ns
+                w.write(drive, wire.pack_drive(k, sec, ns, u[i][0], u[i][1]), t, t, k)
+            for k, (sec, ns) in zip(range(lo, hi), stamps):
+                i, t = k - a, sec * 1_000_000_000 + ns
+                v = V[i]
+                data = wire.pack_measurement(k, sec, ns, v[0], v[1], d[i][0], d[i][1])
+                w.write(meas, data, t, t, k)
     overrides = {
         f"scan.{k}": spec.get(k)
         for k in (
