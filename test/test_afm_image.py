@@ -322,6 +322,102 @@ def test_images_by_chunks_are_those_of_the_whole_array_runs(voltage, tmp_path, m
         assert a.meta["method"] == b.meta["method"]
 
 
+def test_trace_lines_fed_by_chunks_are_scan_lines_of_the_whole_record():
+    """The rising runs found chunk by chunk (chunks of 1 to 700 samples, a run cut by every kind
+    of boundary) are scan_lines's of the whole record, with their x ends and the mean of the
+    ideal y over each, exactly; a record that ends rising ends its last run."""
+    from piezo_scanner.app.image_stream import TraceLines
+
+    rng = np.random.default_rng(3)
+    t = np.arange(20_000) / 20_000.0
+    x = triangle(t, 1.0, 37.0) + 0.02 * np.sin(2 * np.pi * 2100 * t)  # wiggles: short runs
+    x[5000:5100] = x[5000]  # a flat stretch: no run
+    y = np.cumsum(rng.standard_normal(t.size))
+    for x_rec in (x, x[:15_250]):
+        y_rec = y[: len(x_rec)]
+        want = [(a, b) for a, b in A.scan_lines(x_rec, 1, complete=0.0)]
+        f = TraceLines()
+        k = 0
+        while k < len(x_rec):
+            m = int(rng.integers(1, 700))
+            f.feed(k, x_rec[k : k + m], y_rec[k : k + m])
+            k += m
+        got = f.close()
+        assert [(a, b) for a, b, *_ in got] == want
+        assert len(want) > 100
+        for a, b, x0, x1, mean_y, lo, hi in got:
+            assert (x0, x1) == (x_rec[a], x_rec[b - 1])
+            assert mean_y == y_rec[a:b].mean() and (lo, hi) == (y_rec[a:b].min(), y_rec[a:b].max())
+
+
+def test_an_image_binned_as_the_samples_come_is_emulates_bit_for_bit(voltage, monkeypatch):
+    """A 16-line frame at 20 Hz (the PVPF and feed-forward case, and the open loop): the image
+    binned sample by sample as the simulation hands them on (first pass chunks of 1000 samples,
+    the simulation's of 4096) against emulate on run_cases's samples of the same scan, for both
+    surfaces: every pixel, count, centre and the line speed bit for bit."""
+    from piezo_scanner.app import image_stream
+    from piezo_scanner.core.lti import BlockSimulator
+    from piezo_scanner.loop import chunked
+
+    monkeypatch.setattr(BlockSimulator, "Z_ROWS", 64)
+    monkeypatch.setattr(BlockSimulator, "CHUNK_BLOCKS", 64)
+    monkeypatch.setattr(chunked, "CHUNK", 4096)
+    monkeypatch.setattr(image_stream, "LINES_CHUNK", 1000)
+    base = ScanSpec(amplitude=30.0, frequency_hz=20.0)
+    range_m = A.scan_range_m(voltage, 30.0, base.shift_rad_s)
+    surfaces = [A.DIAGONAL_STEP, A.calibration_sample(range_m)]
+    rows, cols = 16, A.columns_for(16, voltage.rate_hz, 20.0)
+    for case in (A.DEFAULT_CASES[2], A.DEFAULT_CASES[0]):
+        got = image_stream.streamed_images(voltage, base, case, rows, cols, range_m, surfaces)
+        runs = A.run_cases(voltage, base, (case,), rows=rows, range_m=range_m)
+        for surface, g in zip(surfaces, got):
+            w = A.images_from_runs(runs, surface, cols)[0]
+            for name in ("height_m", "truth_m", "ideal_m", "x_m", "y_m", "counts"):
+                assert np.array_equal(getattr(g, name), getattr(w, name), equal_nan=True), name
+            assert g.line_speed_m_s == w.line_speed_m_s and g.meta["lines"] == rows
+            assert g.meta["window_s"] == w.meta["window_s"]
+            assert g.counts.sum() > 0.45 * len(runs[0].t)  # (the trace lines: half the samples)
+            assert json.dumps(g.meta["metrics"], sort_keys=True) == json.dumps(
+                w.meta["metrics"], sort_keys=True
+            )
+
+
+def test_an_image_binned_as_the_samples_come_holds_a_chunk_and_a_line(voltage, monkeypatch):
+    """What the two passes hold between their chunks does not grow with the frame: a 32-line
+    frame at 5 Hz (170,000 samples, lines of 2000), by chunks of 4096 samples: after each chunk
+    the image's sink holds at most one sample of it beyond the chunk (the one whose next has not
+    come), and the first pass at most the ideal y of one line; run_cases's runs hold 48 bytes a
+    sample of the image's lines."""
+    from piezo_scanner.app import image_stream
+    from piezo_scanner.core.lti import BlockSimulator
+    from piezo_scanner.loop import chunked
+
+    monkeypatch.setattr(BlockSimulator, "Z_ROWS", 64)
+    monkeypatch.setattr(BlockSimulator, "CHUNK_BLOCKS", 64)
+    monkeypatch.setattr(chunked, "CHUNK", 4096)
+    monkeypatch.setattr(image_stream, "LINES_CHUNK", 4096)
+    held, line_held = [], []
+    feed, lines_feed = image_stream.ImageSink.feed, image_stream.TraceLines.feed
+
+    def sink_feed(self, c):
+        feed(self, c)
+        held.append(len(self.g))
+
+    def finder_feed(self, start, x, y):
+        lines_feed(self, start, x, y)
+        line_held.append(sum(len(p) for p in self._ys))
+
+    monkeypatch.setattr(image_stream.ImageSink, "feed", sink_feed)
+    monkeypatch.setattr(image_stream.TraceLines, "feed", finder_feed)
+    base = ScanSpec(amplitude=30.0, frequency_hz=5.0)
+    img = image_stream.streamed_images(
+        voltage, base, A.DEFAULT_CASES[1], 32, 16, None, [A.DIAGONAL_STEP]
+    )
+    assert img[0].counts.sum() > 32 * 1900 and len(held) > 10 and len(line_held) > 10
+    assert max(held) <= 4096 + 1, max(held)
+    assert max(line_held) <= 20_000 / 5.0 / 2 + 1, max(line_held)  # (a trace line's samples)
+
+
 def test_the_module_needs_no_ros():
     code = "import sys, piezo_scanner.app.afm_image; sys.exit('rclpy' in sys.modules)"
     assert (

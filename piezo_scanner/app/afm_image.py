@@ -203,51 +203,86 @@ def emulate(
         for k in range(len(lines))
     ]
 
-    x0, x1 = float(xi.min()), float(xi.max())
-    if not x1 > x0:
-        refuse("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
-    dx = (x1 - x0) / cols
-    lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
-    if rows > 1:
-        dy = (hi - lo) / (rows - 1)
-        if not dy > 0:
-            refuse("pixels", pixels, "1 row for lines that all lie at one y")
-    else:
-        dy = max(hi - lo, float(np.ptp(yi)), dx)
-    y0 = lo - dy / 2
-    col = np.floor((xi - x0) / dx).astype(int)
-    # the last edge is inside
-    col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1
-    row_of_line = np.floor((mean_y - y0) / dy + 1e-9).astype(int)[pair]
-    row = row_of_line[line_of]
-    keep = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
-
-    flat = (row * cols + col)[keep]
+    grid = _Grid(
+        float(xi.min()), float(xi.max()), mean_y, n_trace, rows, cols, lambda: float(np.ptp(yi))
+    )
+    row_of_line = grid.rows_of(mean_y)[pair]
+    flat, keep = grid.pixels_of(xi, row_of_line[line_of])
     k = idx[keep]
     z_act = _interval_mean(surface, act, k, oversample)
     z_ide = _interval_mean(surface, ide, k, oversample)
     cnt = np.bincount(flat, minlength=rows * cols)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        height = (np.bincount(flat, z_act, rows * cols) / cnt).reshape(rows, cols)
-        ideal = (np.bincount(flat, z_ide, rows * cols) / cnt).reshape(rows, cols)
-    xc = x0 + (np.arange(cols) + 0.5) * dx
-    yc = y0 + (np.arange(rows) + 0.5) * dy
-    truth = surface(xc[None, :], yc[:, None])
-
     speeds = [
         abs(ide[b - 1, 0] - ide[a, 0]) / (t[b - 1] - t[a]) for a, b in lines if t[b - 1] > t[a]
     ]
-    return AfmImage(
-        height,
-        truth,
-        ideal,
-        xc,
-        yc,
-        cnt.reshape(rows, cols),
-        float(np.median(speeds)) if speeds else float("nan"),
+    return grid.image(
+        surface,
+        np.bincount(flat, z_act, rows * cols),
+        np.bincount(flat, z_ide, rows * cols),
+        cnt,
+        speeds,
         label,
         {"lines": len(lines), "trace_only": bool(trace_only)},
     )
+
+
+class _Grid:
+    """The pixel grid of an image (:func:`emulate`): ``cols`` columns over the lines' ideal x
+    [x_min, x_max], ``rows`` rows one line pitch apart, centred on the first and last trace
+    line's mean ideal y (``mean_y``, the first ``n_trace`` of them trace lines); ``y_ptp()``: the
+    ideal y's range over the lines' samples (one row's height, with the x pixel's, for a single
+    row)."""
+
+    def __init__(self, x_min, x_max, mean_y, n_trace: int, rows: int, cols: int, y_ptp):
+        if not x_max > x_min:
+            refuse("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
+        self.rows, self.cols = rows, cols
+        self.x0 = x_min
+        self.dx = (x_max - x_min) / cols
+        lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
+        if rows > 1:
+            self.dy = (hi - lo) / (rows - 1)
+            if not self.dy > 0:
+                refuse("pixels", (rows, cols), "1 row for lines that all lie at one y")
+        else:
+            self.dy = max(hi - lo, y_ptp(), self.dx)
+        self.y0 = lo - self.dy / 2
+
+    def rows_of(self, mean_y: np.ndarray) -> np.ndarray:
+        """The row of each line."""
+        return np.floor((mean_y - self.y0) / self.dy + 1e-9).astype(int)
+
+    def pixels_of(self, xi: np.ndarray, row: np.ndarray):
+        """(flat pixel index of each sample kept, which samples are kept) of samples at ideal x
+        ``xi`` on rows ``row``."""
+        cols, x0, dx = self.cols, self.x0, self.dx
+        col = np.floor((xi - x0) / dx).astype(int)
+        # the last edge is inside
+        col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1
+        keep = (col >= 0) & (col < cols) & (row >= 0) & (row < self.rows)
+        return (row * cols + col)[keep], keep
+
+    def image(self, surface, z_act_sum, z_ide_sum, cnt, speeds, label, meta) -> "AfmImage":
+        """The image of the sums of the samples' heights per pixel (along the path, and at the
+        ideal positions) and their counts."""
+        rows, cols = self.rows, self.cols
+        with np.errstate(invalid="ignore", divide="ignore"):
+            height = (z_act_sum / cnt).reshape(rows, cols)
+            ideal = (z_ide_sum / cnt).reshape(rows, cols)
+        xc = self.x0 + (np.arange(cols) + 0.5) * self.dx
+        yc = self.y0 + (np.arange(rows) + 0.5) * self.dy
+        truth = surface(xc[None, :], yc[:, None])
+        return AfmImage(
+            height,
+            truth,
+            ideal,
+            xc,
+            yc,
+            cnt.reshape(rows, cols),
+            float(np.median(speeds)) if speeds else float("nan"),
+            label,
+            meta,
+        )
 
 
 def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> np.ndarray:
@@ -262,12 +297,21 @@ def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> n
         ks = k[a : a + INTERVAL_SLICE]
         here = xy[ks]
         prev, nxt = xy[np.maximum(ks - 1, 0)], xy[np.minimum(ks + 1, len(xy) - 1)]
-        zs = np.zeros(ks.size)
-        for u in (np.arange(m) + 0.5) / m - 0.5:
-            p = here + u * (nxt - here) if u > 0 else here + u * (here - prev)
-            zs += surface(p[:, 0], p[:, 1])
-        z[a : a + ks.size] = zs / m
+        z[a : a + ks.size] = _interval_z(surface, here, prev, nxt, m)
     return z
+
+
+def _interval_z(surface: Surface, here, prev, nxt, m: int) -> np.ndarray:
+    """The mean height over the sample intervals of the path points ``here`` (k, 2) between their
+    neighbours ``prev`` and ``nxt``: ``m`` points, each half interval on the straight line to the
+    neighbour."""
+    if m == 1:
+        return surface(here[:, 0], here[:, 1])
+    zs = np.zeros(len(here))
+    for u in (np.arange(m) + 0.5) / m - 0.5:
+        p = here + u * (nxt - here) if u > 0 else here + u * (here - prev)
+        zs += surface(p[:, 0], p[:, 1])
+    return zs / m
 
 
 INTERVAL_SLICE = 1 << 16  # samples of _interval_mean at a time
@@ -335,7 +379,6 @@ def run_cases(
     ramp) at the DC gain of the y path.
     """
     from piezo_scanner.scan.paths import path_models
-    from piezo_scanner.scan.reference import ReferenceGenerator
 
     rows = int(rows)
     if rows < 1:
@@ -350,18 +393,9 @@ def run_cases(
     out = []
     window_of = {}  # label -> (t0, t1) of its image, s (what the default runner keeps)
     for label, controller, feedforward in cases:
-        spec = replace(base_spec, controller=controller, feedforward=feedforward)
-        if range_m is not None:
-            dc = abs(ReferenceGenerator(cfg, spec).dc)  # um per drive unit
-            amp = range_m / 2 / (dc * UM)
-            spec = replace(
-                spec,
-                amplitude=amp,
-                y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
-                if base_spec.y_amplitude and base_spec.amplitude
-                else 0.0,
-            )
-        spec, (t0, t1) = image_spec(spec, rows, transient_s)
+        spec, (t0, t1) = case_spec(
+            cfg, base_spec, controller, feedforward, rows, transient_s, range_m
+        )
         window_of[label] = (t0, t1)
         res, metrics = runner(spec, label)
         dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
@@ -393,6 +427,27 @@ def run_cases(
             )
         )
     return out
+
+
+def case_spec(cfg, base_spec, controller, feedforward, rows, transient_s, range_m):
+    """(spec, (t0, t1)) of a case of :func:`run_cases`: ``base_spec`` with the case's controller
+    and feed-forward, its drive amplitude set for the x range ``range_m`` (m, peak to peak; None:
+    the base amplitude) from the DC gain of its path, framed for ``rows`` lines
+    (:func:`image_spec`)."""
+    from piezo_scanner.scan.reference import ReferenceGenerator
+
+    spec = replace(base_spec, controller=controller, feedforward=feedforward)
+    if range_m is not None:
+        dc = abs(ReferenceGenerator(cfg, spec).dc)  # um per drive unit
+        amp = range_m / 2 / (dc * UM)
+        spec = replace(
+            spec,
+            amplitude=amp,
+            y_amplitude=spec.y_amplitude * amp / base_spec.amplitude
+            if base_spec.y_amplitude and base_spec.amplitude
+            else 0.0,
+        )
+    return image_spec(spec, rows, transient_s)
 
 
 # the longest scan an image takes, s: 512 lines at 1 line/s (a frame of 2 x 513 periods of 1 s, its
@@ -548,15 +603,18 @@ def image_cases(
     range_m = scan_range_m(cfg, amplitude, base.shift_rad_s)
     cols = columns_for(lines, cfg.rate_hz, frequency_hz)
     steps, images = [], []
-    for case in DEFAULT_CASES:  # one case's samples at a time: imaged, then let go
-        runs = run_cases(cfg, base, (case,), rows=lines, range_m=range_m, runner=runner)
-        steps += images_from_runs(runs, DIAGONAL_STEP, cols)
-        images += (
-            steps[-1:]
-            if sample == "step"
-            else images_from_runs(runs, calibration_sample(range_m), cols)
-        )
-        del runs
+    surfaces = [DIAGONAL_STEP] if sample == "step" else [DIAGONAL_STEP, calibration_sample(range_m)]
+    for case in DEFAULT_CASES:  # one case at a time
+        if runner is None:  # simulated by chunks, each sample binned as it comes
+            from piezo_scanner.app.image_stream import streamed_images
+
+            got = streamed_images(cfg, base, case, lines, cols, range_m, surfaces)
+        else:  # the runner's samples of the image's lines, imaged, then let go
+            runs = run_cases(cfg, base, (case,), rows=lines, range_m=range_m, runner=runner)
+            got = [images_from_runs(runs, s, cols)[0] for s in surfaces]
+            del runs
+        steps.append(got[0])
+        images.append(got[-1])
     plot_images(
         images,
         path,
