@@ -19,6 +19,8 @@ cycles per m along x. PVPF damping with the closed-loop feed-forward (Figs. 14-1
   ripple (:mod:`piezo_scanner.app.image_edges`, re-exported here).
 * :func:`plot_images`: PNG (the `piezo-scanner image` subcommand is in
   :mod:`piezo_scanner.app.cli`).
+* :mod:`piezo_scanner.app.image_stream`: the images of :func:`image_cases` binned as a simulation
+  by chunks hands on its samples, :func:`emulate`'s bit for bit.
 
 Every case scans the same area (its drive set from the DC gain of its path), so at the same
 electrode voltage: above 37 V the hysteresis of ``config/voltage.yaml`` distorts all of them alike.
@@ -596,7 +598,9 @@ def image_cases(
     over the range of ``amplitude`` in open loop, in each case of :data:`DEFAULT_CASES`, every case
     driven to scan that same area; the PNG at ``path``. Returns the numbers of :func:`case_summary`
     (the edge ripple from the diagonal step imaged on the same scans), the images and the range, m.
-    ``runner``: as in :func:`run_cases`."""
+    ``runner``: as in :func:`run_cases`; None: each case simulated by chunks and its samples
+    binned as they come (:func:`piezo_scanner.app.image_stream.streamed_images`: the same images,
+    in memory that grows with neither the scan nor the frame)."""
     from piezo_scanner.scan.spec import ScanSpec
 
     base = ScanSpec(amplitude=amplitude, frequency_hz=frequency_hz)
