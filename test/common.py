@@ -952,3 +952,16 @@ def start_plant_with(**env) -> subprocess.CompletedProcess:
         text=True,
         timeout=60,
     )
+
+
+def simulate_out(path, *args) -> str:
+    """``piezo-scanner simulate ARGS --out PATH`` run as a user runs it (a process of its own);
+    the path. Asserts that it succeeded."""
+    r = subprocess.run(
+        [sys.executable, "-m", "piezo_scanner.app.cli", "simulate", *args, "--out", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    return str(path)

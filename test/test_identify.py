@@ -304,20 +304,11 @@ def test_graph_shapes_with_the_fitted_model_as_offline(tmp_path):
 def _simulated_recording(path, duration_s: float) -> str:
     """An open-loop zippered multisine on both axes recorded by `simulate --out` (the voltage
     config, periods of 4096 samples)."""
-    import subprocess
-    import sys
+    from common import simulate_out
 
-    args = ["simulate", "--config", "config/voltage.yaml", "--controller", "off"]
-    args += ["--waveform", "multisine", "--excite", "xy", "--amplitude", "2"]
-    args += ["--period-samples", "4096", "--duration", str(duration_s), "--out", str(path)]
-    r = subprocess.run(
-        [sys.executable, "-m", "piezo_scanner.app.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert r.returncode == 0, r.stderr
-    return str(path)
+    args = ["--config", "config/voltage.yaml", "--controller", "off", "--waveform", "multisine"]
+    args += ["--excite", "xy", "--amplitude", "2", "--period-samples", "4096"]
+    return simulate_out(path, *args, "--duration", str(duration_s))
 
 
 @pytest.fixture(scope="module")

@@ -2,12 +2,9 @@
 envelope, full window and sampled x-y path are those computed from the recording read whole, and
 it holds nothing per sample."""
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
-from common import traced, write_scan
+from common import simulate_out, traced, write_scan
 
 from piezo_scanner.loop.run_record import envelope_of
 from piezo_scanner.recordings import traces
@@ -18,15 +15,9 @@ RATE, PERIOD = 20000.0, 500  # the scan of config/voltage.yaml: 40 Hz
 
 
 def _simulated(path, seconds):
-    r = subprocess.run(
-        [sys.executable, "-m", "piezo_scanner.app.cli", "simulate", "--config", "voltage"]
-        + ["--y-amplitude", "10", "--duration", str(seconds), "--out", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    return simulate_out(
+        path, "--config", "voltage", "--y-amplitude", "10", "--duration", str(seconds)
     )
-    assert r.returncode == 0, r.stderr
-    return str(path)
 
 
 @pytest.fixture(scope="module")

@@ -14,24 +14,30 @@ from piezo_scanner.ros.domains import claim_domain
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# A node process whose construction hangs in C code that keeps the GIL (a self-deadlocked pthread
-# mutex, locked through ctypes.PyDLL), as a participant stuck on a stale Fast DDS shared-memory port
-# file does: no Python signal handler and no Python thread runs while it waits.
-HANGING_NODE = """
+# A node process that hangs in C code that keeps the GIL (a self-deadlocked pthread mutex, locked
+# through ctypes.PyDLL) when it calls METHOD: in its construction, as a participant stuck on a stale
+# Fast DDS shared-memory port file does; in its shutdown, as rclpy's wait_for_all_acked (which holds
+# the GIL for its whole wait) or a Fast DDS teardown stuck on a lock would. No Python signal handler
+# and no Python thread runs while it waits.
+HANG_IN = """
 import ctypes, sys
 from piezo_scanner.ros import raster_generator_node as m
 from piezo_scanner.ros.lifecycle import run_node
 
 def hang(self, *args, **kwargs):
-    print("building the node", flush=True)
+    print("{say}", flush=True)
     libc = ctypes.PyDLL(None)
     mutex = ctypes.create_string_buffer(64)
     libc.pthread_mutex_lock(mutex)
     libc.pthread_mutex_lock(mutex)
 
-m.RasterGenerator.__init__ = hang
-run_node(m.RasterGenerator, [sys.argv[0]])
+m.RasterGenerator.{method} = hang
+{extra}run_node(m.RasterGenerator, [sys.argv[0]])
 """
+HANGING_NODE = HANG_IN.format(say="building the node", method="__init__", extra="")
+STUCK_SHUTDOWN = HANG_IN.format(
+    say="finishing", method="finish", extra="m.RasterGenerator.SHUTDOWN_S = 1.0\n"
+)
 
 
 @pytest.fixture
@@ -79,26 +85,6 @@ def test_a_stuck_start_up_times_out_naming_stale_shared_memory_files(hanging_nod
     assert len(line) == 1, err.text
     assert "not started after 2 s" in line[0] and "/dev/shm" in line[0] and "fastrtps_" in line[0]
     assert "fast_datasharing" in line[0] and "Traceback" not in err.text
-
-
-# A node whose shutdown hangs in C code that keeps the GIL (as rclpy's wait_for_all_acked does for
-# its whole wait, or a Fast DDS teardown stuck on a lock): the Python watchdog cannot run then.
-STUCK_SHUTDOWN = """
-import ctypes, sys
-from piezo_scanner.ros import raster_generator_node as m
-from piezo_scanner.ros.lifecycle import run_node
-
-def hang(self, *args, **kwargs):
-    print("finishing", flush=True)
-    libc = ctypes.PyDLL(None)
-    mutex = ctypes.create_string_buffer(64)
-    libc.pthread_mutex_lock(mutex)
-    libc.pthread_mutex_lock(mutex)
-
-m.RasterGenerator.finish = hang
-m.RasterGenerator.SHUTDOWN_S = 1.0
-run_node(m.RasterGenerator, [sys.argv[0]])
-"""
 
 
 def test_a_shutdown_stuck_holding_the_gil_ends_after_the_watchdog_with_the_stacks():

@@ -121,7 +121,17 @@ class _Fed:
             self.base += cut
 
 
-class PeriodicH1:
+class _RecordsH1:
+    """What PeriodicH1 and WelchH1 share: the FRF of the records summed (:meth:`result`), refused
+    in one line when none came whole."""
+
+    def result(self) -> FRF:
+        if self.sums.records < 1:
+            raise PiezoScannerError(self._too_short())
+        return self.sums.frf(self._lines_hz())
+
+
+class PeriodicH1(_RecordsH1):
     """H1 over the whole periods after ``settle_samples`` (rounded up to a period), fed in order
     a chunk at a time (:meth:`feed`): each period is taken as soon as it is whole, so that no more
     than a period and a chunk are held. ``lines``: the rfft bins kept (default every bin but DC).
@@ -150,18 +160,19 @@ class PeriodicH1:
         got.drop_before(self._next)
         return self
 
-    def result(self) -> FRF:
-        if self.sums.records < 1:
-            raise PiezoScannerError(
-                f"parameter 'settle': no whole period of {self.P} samples after {self.start} "
-                f"samples (record of {self._in.fed}; accepted: a record longer than the settling "
-                "time plus one period)"
-            )
+    def _too_short(self) -> str:
+        return (
+            f"parameter 'settle': no whole period of {self.P} samples after {self.start} "
+            f"samples (record of {self._in.fed}; accepted: a record longer than the settling "
+            "time plus one period)"
+        )
+
+    def _lines_hz(self) -> np.ndarray:
         f = np.fft.rfftfreq(self.P, 1.0 / self.rate_hz)
-        return self.sums.frf(f[self.lines] if self.lines is not None else f[1:])
+        return f[self.lines] if self.lines is not None else f[1:]
 
 
-class WelchH1:
+class WelchH1(_RecordsH1):
     """H1 from Hann-windowed, 50 %-overlapping segments of ``nperseg`` samples (for records that
     are not periodic; each segment's mean removed), from sample ``skip`` on, fed in order a chunk
     at a time (:meth:`feed`)."""
@@ -191,14 +202,14 @@ class WelchH1:
         got.drop_before(self._next)
         return self
 
-    def result(self) -> FRF:
-        if self.sums.records < 1:
-            raise PiezoScannerError(
-                f"parameter 'nperseg': {self.nperseg} (accepted: at most the record length "
-                f"{self._in.fed - self._skip})"
-            )
-        f = np.fft.rfftfreq(self.nperseg, 1.0 / self.rate_hz)
-        return self.sums.frf(f[1:])
+    def _too_short(self) -> str:
+        return (
+            f"parameter 'nperseg': {self.nperseg} (accepted: at most the record length "
+            f"{self._in.fed - self._skip})"
+        )
+
+    def _lines_hz(self) -> np.ndarray:
+        return np.fft.rfftfreq(self.nperseg, 1.0 / self.rate_hz)[1:]
 
 
 def h1_periodic(
