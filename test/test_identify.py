@@ -362,3 +362,17 @@ def test_identify_of_a_recording_holds_nothing_per_sample(multisine_recordings):
     extra = 160_000
     assert (p2 - p1) / extra < 1.0, (p1, p2)
     assert (w2 - w1) / extra > 100.0, (w1, w2)  # (the measure sees what the whole read holds)
+
+
+def test_identify_of_a_cut_recording_says_it_is_cut(multisine_recordings, tmp_path):
+    """`simulate --out` writes the instrument parameters at the end: a copy cut in half is refused
+    in one line that says why they are missing, by both reads."""
+    path = multisine_recordings[4]
+    cut = tmp_path / "cut.mcap"
+    with open(path, "rb") as fh:
+        cut.write_bytes(fh.read(os.path.getsize(path) // 2))
+    for whole in (False, True):
+        with pytest.raises(PiezoScannerError) as e:
+            load_experiment(str(cut), whole=whole)
+        text = str(e.value)
+        assert "holds no instrument parameters: it is cut short" in text and "\n" not in text

@@ -135,9 +135,15 @@ def _setup(rec, path: str):
     """(cfg, overrides) the recording was made with; refused when it holds none."""
     cfg, ov, where = recorded_setup(rec, path)
     if where.startswith("none recorded"):
+        cut = (
+            ": it is cut short (read up to its last complete chunk), and they were in the part "
+            "that is missing"
+            if getattr(rec, "recovered", False)
+            else ""
+        )
         raise PiezoScannerError(
-            f"parameter 'FILE': {path} holds no instrument parameters (accepted: a recording "
-            "made by `piezo-scanner run --out` or `simulate --out`)"
+            f"parameter 'FILE': {path} holds no instrument parameters{cut} (accepted: a "
+            "recording made by `piezo-scanner run --out` or `simulate --out`, whole)"
         )
     return cfg, ov
 
