@@ -61,3 +61,52 @@ def test_the_samples_of_out_are_the_whole_array_ones(tmp_path):
     for name in ("t", "r", "u", "V", "d", "desired_dx_m"):
         assert np.array_equal(arrays[name], getattr(res, name)), name
     assert meta["metrics"] == json.loads(text)
+
+
+@pytest.mark.parametrize(
+    "config, amplitude",
+    [("realistic", 30.0), ("config/voltage.yaml", 45.0)],
+    ids=["block", "stepped"],
+)
+def test_an_mcap_out_is_written_as_the_samples_come_the_file_of_the_whole_arrays(
+    tmp_path, monkeypatch, config, amplitude
+):
+    """`simulate --out FILE.mcap` writes each chunk's samples as they come (chunks of 4096
+    samples, so that the blocks of 1000 straddle them): the same file, byte for byte, as the
+    whole-array simulate's samples written at once; also when the block path meets the hysteresis
+    threshold (45 V) and the run starts again stepped (the file written so far abandoned, then
+    written anew)."""
+    from piezo_scanner.app.cli import main
+    from piezo_scanner.core.lti import BlockSimulator
+    from piezo_scanner.loop import chunked
+    from piezo_scanner.recordings.write import save_run
+
+    monkeypatch.setattr(BlockSimulator, "Z_ROWS", 64)
+    monkeypatch.setattr(BlockSimulator, "CHUNK_BLOCKS", 64)
+    monkeypatch.setattr(chunked, "CHUNK", 4096)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    streamed, whole = str(tmp_path / "a" / "s.mcap"), str(tmp_path / "b" / "s.mcap")
+    args = ["simulate", "--duration", "0.5123", "--config", config, "--json"]
+    assert main([*args, "--amplitude", str(amplitude), "--out", streamed]) == 0
+    cfg = InstrumentConfig.load(config)
+    res, metrics = simulate(cfg, ScanSpec(duration_s=0.5123, amplitude=amplitude))
+    assert res.method == ("block" if amplitude < 37 else "stepped")
+    save_run(whole, res, {**res.meta, "metrics": metrics, "params": cfg.params}, rate_hz=20000.0)
+    with open(streamed, "rb") as a, open(whole, "rb") as b:
+        assert a.read() == b.read()
+
+
+@pytest.mark.slow
+def test_a_long_simulate_out_mcap_runs_in_bounded_memory(tmp_path):
+    """60 s simulated with --out FILE.mcap (1.2 M samples, each written as it comes): under 220 MB
+    peak RSS, where keeping them for the file took about 170 bytes a sample (30 s: 240 MB); the
+    file holds every sample."""
+    from piezo_scanner.recordings.analysis import analyze
+
+    out = str(tmp_path / "long.mcap")
+    peak, _ = cli("simulate", "--duration", "60", "--config", "realistic", "--out", out)
+    print(f"simulate 60 s --out FILE.mcap: peak RSS {peak:.0f} MB")
+    assert peak < 220, peak
+    m = analyze(out)
+    assert m["samples"] == 1_200_000 and m["gaps"] == {"drive": [], "measurement": []}

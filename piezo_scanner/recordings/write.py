@@ -24,7 +24,6 @@ from piezo_scanner.recordings.mcap_writer import McapWriter
 from piezo_scanner.recordings.ros2_profile import qos_yaml
 
 ARRAYS = ("t", "r", "u", "V", "d", "desired_dx_m")
-LIST_STRETCH = 1 << 16  # samples of an .mcap's messages converted at a time
 
 
 def save_run(path: str, result, meta: dict, force: bool = True, rate_hz: float = 20000.0) -> str:
@@ -56,91 +55,133 @@ def load_run(path: str) -> tuple[dict, dict]:
 def _save_mcap(
     path: str, result, meta: dict, force: bool, rate_hz: float, block: int = 1000
 ) -> str:
-
-    w = McapWriter(path, force=force)
-    drive = w.add_topic(
-        "/drive", "piezo_scanner_msgs/msg/DriveCommand", qos_yaml(True, False, 0, keep_all=True)
-    )
-    meas = w.add_topic(
-        "/measurement",
-        "piezo_scanner_msgs/msg/Measurement",
-        qos_yaml(True, False, 0, keep_all=True),
-    )
-    ref = w.add_topic(
-        "/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos_yaml(True, True, 64)
-    )
-    n = len(result.t)
+    """A run's arrays to MCAP (:class:`RunRecording` fed them at once)."""
     spec = meta.get("spec", {})
+    rec = RunRecording(path, len(result.t), rate_hz, spec.get("feedforward", "none"), force, block)
+    rec.feed(result)
+    return rec.finish(meta)
 
-    def write_block(start: int) -> None:
-        m = min(block, n - start)
+
+class RunRecording:
+    """An offline run's samples written to MCAP as they come: a sink of
+    :func:`piezo_scanner.loop.chunked.simulate_chunked` (``feed(chunk)``, any object with ``r``,
+    ``u``, ``V``, ``d`` and ``desired_dx_m`` of consecutive samples from 0 on), so that a long
+    run's recording needs no sample kept; :meth:`finish` writes the metadata of the run's ``n``
+    samples. The layout is the recorder's: each reference block of ``block`` samples, then its
+    samples' drives, then their measurements (a reader going through the file in order holds a
+    block's samples alone and takes each topic's messages a run at a time); ``log_time`` is the
+    simulated time."""
+
+    FIELDS = ("r", "u", "V", "d", "desired_dx_m")
+
+    def __init__(
+        self,
+        path: str,
+        n: int,
+        rate_hz: float,
+        feedforward: str = "none",
+        force: bool = True,
+        block: int = 1000,
+    ):
+        self.path, self.n, self.rate_hz = path, int(n), float(rate_hz)
+        self.feedforward, self.block = feedforward, int(block)
+        self.w = w = McapWriter(path, force=force)
+        self.drive = w.add_topic(
+            "/drive",
+            "piezo_scanner_msgs/msg/DriveCommand",
+            qos_yaml(True, False, 0, keep_all=True),
+        )
+        self.meas = w.add_topic(
+            "/measurement",
+            "piezo_scanner_msgs/msg/Measurement",
+            qos_yaml(True, False, 0, keep_all=True),
+        )
+        self.ref = w.add_topic(
+            "/reference", "piezo_scanner_msgs/msg/ReferenceBlock", qos_yaml(True, True, 64)
+        )
+        self.written = 0  # samples written
+        self._held = None  # the samples after those, short of a whole block
+
+    def feed(self, c) -> None:
+        arrays = tuple(np.asarray(getattr(c, f)) for f in self.FIELDS)
+        if self._held is not None:
+            arrays = tuple(np.concatenate([h, a]) for h, a in zip(self._held, arrays))
+        m = len(arrays[0])
+        whole = m if self.written + m >= self.n else m // self.block * self.block
+        for lo in range(0, whole, self.block):
+            self._write_block([a[lo : min(whole, lo + self.block)] for a in arrays])
+        self._held = tuple(a[whole:] for a in arrays) if whole < m else None
+
+    def _write_block(self, arrays) -> None:
+        """Samples written .. written + len - 1: their reference block, drives, measurements."""
+        r, u, V, d, desired = arrays
+        start, m, rate_hz, w = self.written, len(r), self.rate_hz, self.w
         data = reference_block_cdr(
-            start,
-            rate_hz,
-            spec.get("feedforward", "none"),
-            start + m >= n,
-            result.r[start : start + m, 0],
-            result.r[start : start + m, 1],
-            result.desired_dx_m[start : start + m],
+            start, rate_hz, self.feedforward, start + m >= self.n, r[:, 0], r[:, 1], desired
         )
         t = int(start * 1_000_000_000 // int(rate_hz))
-        w.write(ref, data, t, t)
+        w.write(self.ref, data, t, t)
+        # as Python floats a block at a time (a list of the whole run's would cost about 200 bytes
+        # a sample)
+        u, V, d = u.tolist(), V.tolist(), d.tolist()
+        stamps = [wire.stamp_of(k, rate_hz) for k in range(start, start + m)]
+        for i, (sec, ns) in enumerate(stamps):
+            k, t = start + i, sec * 1_000_000_000 + ns
+            w.write(self.drive, wire.pack_drive(k, sec, ns, u[i][0], u[i][1]), t, t, k)
+        for i, (sec, ns) in enumerate(stamps):
+            k, t, v = start + i, sec * 1_000_000_000 + ns, V[i]
+            data = wire.pack_measurement(k, sec, ns, v[0], v[1], d[i][0], d[i][1])
+            w.write(self.meas, data, t, t, k)
+        self.written += m
 
-    # each reference block, then its samples' drives, then their measurements, as the recorder
-    # lays a graph's file out: a reader that goes through the file in order holds a block's
-    # samples alone, not every block of the run, and takes each topic's messages a run of them at
-    # a time; the samples as Python floats a stretch at a time (a list of the whole run's would
-    # cost about 200 bytes a sample)
-    stretch = max(block, LIST_STRETCH // block * block)  # (whole blocks)
-    for a in range(0, n, stretch):
-        b = min(n, a + stretch)
-        u, V, d = result.u[a:b].tolist(), result.V[a:b].tolist(), result.d[a:b].tolist()
-        for lo in range(a, b, block):
-            hi = min(b, lo + block)
-            write_block(lo)
-            stamps = [wire.stamp_of(k, rate_hz) for k in range(lo, hi)]
-            for k, (sec, ns) in zip(range(lo, hi), stamps):
-                i, t = k - a, sec * 1_000_000_000 + ns
-                w.write(drive, wire.pack_drive(k, sec, ns, u[i][0], u[i][1]), t, t, k)
-            for k, (sec, ns) in zip(range(lo, hi), stamps):
-                i, t = k - a, sec * 1_000_000_000 + ns
-                v = V[i]
-                data = wire.pack_measurement(k, sec, ns, v[0], v[1], d[i][0], d[i][1])
-                w.write(meas, data, t, t, k)
-    overrides = {
-        f"scan.{k}": spec.get(k)
-        for k in (
-            "amplitude",
-            "frequency_hz",
-            "waveform",
-            "feedforward",
-            "band_low_hz",
-            "band_high_hz",
-            "excite",
-            "period_samples",
+    def abandon(self) -> None:
+        """Close the file as it is (it reads up to its last complete chunk)."""
+        self.w.abandon()
+
+    def finish(self, meta: dict) -> str:
+        """The samples still held, the run's metadata (``meta``: its scan, parameters and
+        metrics), the summary; the path."""
+        if self._held is not None and len(self._held[0]):
+            self._write_block(self._held)
+            self._held = None
+        w, n, rate_hz = self.w, self.written, self.rate_hz
+        spec = meta.get("spec", {})
+        overrides = {
+            f"scan.{k}": spec.get(k)
+            for k in (
+                "amplitude",
+                "frequency_hz",
+                "waveform",
+                "feedforward",
+                "band_low_hz",
+                "band_high_hz",
+                "excite",
+                "period_samples",
+            )
+            if spec.get(k) is not None
+        }
+        overrides["controller.enabled"] = spec.get("controller", "pvpf") != "off"
+        w.metadata(
+            "piezo_scanner.recording",
+            {
+                "messages": json.dumps({"drive": n, "measurement": n}),
+                "gaps": json.dumps({"drive": [], "measurement": []}),
+                "samples": json.dumps({"drive": n, "measurement": n}),
+                "rate_hz": json.dumps(rate_hz),
+                "package_version": json.dumps(__version__),
+                "source": json.dumps("offline simulator"),
+                "log_time": json.dumps(
+                    "simulated: the simulated stamp, ns (offline: no receive time)"
+                ),
+                "publish_time": json.dumps("simulated time, ns"),
+            },
         )
-        if spec.get(k) is not None
-    }
-    overrides["controller.enabled"] = spec.get("controller", "pvpf") != "off"
-    w.metadata(
-        "piezo_scanner.recording",
-        {
-            "messages": json.dumps({"drive": n, "measurement": n}),
-            "gaps": json.dumps({"drive": [], "measurement": []}),
-            "samples": json.dumps({"drive": n, "measurement": n}),
-            "rate_hz": json.dumps(rate_hz),
-            "package_version": json.dumps(__version__),
-            "source": json.dumps("offline simulator"),
-            "log_time": json.dumps("simulated: the simulated stamp, ns (offline: no receive time)"),
-            "publish_time": json.dumps("simulated time, ns"),
-        },
-    )
-    w.metadata(
-        "piezo_scanner.parameters",
-        {
-            "run_info": json.dumps({"mode": "offline", "overrides": overrides}),
-            "meta": json.dumps(meta, default=str),
-        },
-    )
-    w.finish()
-    return path
+        w.metadata(
+            "piezo_scanner.parameters",
+            {
+                "run_info": json.dumps({"mode": "offline", "overrides": overrides}),
+                "meta": json.dumps(meta, default=str),
+            },
+        )
+        w.finish()
+        return self.path

@@ -107,7 +107,7 @@ def cmd_simulate(args) -> int:
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.chunked import EnvelopeSink, Keep, simulate_chunked
     from piezo_scanner.loop.run_record import PLOT_SAMPLES_MAX, envelope_of
-    from piezo_scanner.recordings.write import save_run
+    from piezo_scanner.recordings.write import RunRecording, save_run
     from piezo_scanner.ros.parameters import OTHER_NODE_PARAMS, package_defaults
 
     refuse_samples_out(args, args.plot)
@@ -117,21 +117,34 @@ def cmd_simulate(args) -> int:
     check_known(cfg.params, package_defaults(), args.config, also=OTHER_NODE_PARAMS)
     if spec.controller != "off" and not args.allow_unstable:
         refuse_unstable_law(cfg, spec, args.shift)
-    # by chunks, in memory bounded whatever the scan's length: every sample is kept only for
-    # --out, and for the plot of a run short enough to plot sample by sample; a longer one is
-    # plotted as its envelope
+    # by chunks, in memory bounded whatever the scan's length: an .mcap --out is written as the
+    # samples come; every sample is kept only for an .npz --out, and for the plot of a run short
+    # enough to plot sample by sample; a longer one is plotted as its envelope
     n = int(round(spec.duration_s * cfg.rate_hz))
     wide = args.plot and n > PLOT_SAMPLES_MAX
+    streamed = bool(args.out) and args.out.lower().endswith(".mcap")
+    writers: list = []  # the .mcap being written
 
     def sinks(n):
+        for w in writers:  # the block path left the linear range: the run again, stepped
+            w.abandon()
+        writers.clear()
         out = []
-        if args.out or (args.plot and not wide):
+        if (args.out and not streamed) or (args.plot and not wide):
             out.append(Keep(n))
-        if wide and not args.out:
+        if streamed:
+            writers.append(RunRecording(args.out, n, cfg.rate_hz, spec.feedforward))
+            out.append(writers[-1])
+        if wide and (streamed or not args.out):
             out.append(EnvelopeSink(n, int(round(cfg.rate_hz / spec.frequency_hz))))
         return out
 
-    run = simulate_chunked(cfg, spec, args.method, sinks)
+    try:
+        run = simulate_chunked(cfg, spec, args.method, sinks)
+    except BaseException:
+        for w in writers:  # (what was written reads up to its last complete chunk)
+            w.abandon()
+        raise
     metrics = run.metrics
     kept = next((s for s in run.sinks if isinstance(s, Keep)), None)
     res = (
@@ -139,7 +152,9 @@ def cmd_simulate(args) -> int:
         if kept is not None
         else None
     )
-    if args.out:
+    if streamed:
+        writers[0].finish({**run.meta, "metrics": metrics, "params": cfg.params})
+    elif args.out:
         save_run(
             args.out,
             res,
