@@ -368,7 +368,7 @@ def test_an_image_binned_as_the_samples_come_is_emulates_bit_for_bit(voltage, mo
     surfaces = [A.DIAGONAL_STEP, A.calibration_sample(range_m)]
     rows, cols = 16, A.columns_for(16, voltage.rate_hz, 20.0)
     for case in (A.DEFAULT_CASES[2], A.DEFAULT_CASES[0]):
-        got = image_stream.streamed_images(voltage, base, case, rows, cols, range_m, surfaces)
+        got = A.streamed_case_images(voltage, base, case, rows, cols, range_m, surfaces)
         runs = A.run_cases(voltage, base, (case,), rows=rows, range_m=range_m)
         for surface, g in zip(surfaces, got):
             w = A.images_from_runs(runs, surface, cols)[0]
@@ -410,9 +410,7 @@ def test_an_image_binned_as_the_samples_come_holds_a_chunk_and_a_line(voltage, m
     monkeypatch.setattr(image_stream.ImageSink, "feed", sink_feed)
     monkeypatch.setattr(image_stream.TraceLines, "feed", finder_feed)
     base = ScanSpec(amplitude=30.0, frequency_hz=5.0)
-    img = image_stream.streamed_images(
-        voltage, base, A.DEFAULT_CASES[1], 32, 16, None, [A.DIAGONAL_STEP]
-    )
+    img = A.streamed_case_images(voltage, base, A.DEFAULT_CASES[1], 32, 16, None, [A.DIAGONAL_STEP])
     assert img[0].counts.sum() > 32 * 1900 and len(held) > 10 and len(line_held) > 10
     assert max(held) <= 4096 + 1, max(held)
     assert max(line_held) <= 20_000 / 5.0 / 2 + 1, max(line_held)  # (a trace line's samples)

@@ -99,14 +99,17 @@ def test_an_mcap_out_is_written_as_the_samples_come_the_file_of_the_whole_arrays
 
 @pytest.mark.slow
 def test_a_long_simulate_out_mcap_runs_in_bounded_memory(tmp_path):
-    """60 s simulated with --out FILE.mcap (1.2 M samples, each written as it comes): under 220 MB
-    peak RSS, where keeping them for the file took about 170 bytes a sample (30 s: 240 MB); the
-    file holds every sample."""
+    """60 s simulated with --out FILE.mcap (1.2 M samples, each written as it comes): its peak RSS
+    within 40 MB of the same scan's without --out (each a process of its own, on the same
+    machine), where keeping the samples for the file took about 110 bytes a sample more (60 s:
+    282 against 153 MB); the file holds every sample."""
     from piezo_scanner.recordings.analysis import analyze
 
     out = str(tmp_path / "long.mcap")
-    peak, _ = cli("simulate", "--duration", "60", "--config", "realistic", "--out", out)
-    print(f"simulate 60 s --out FILE.mcap: peak RSS {peak:.0f} MB")
-    assert peak < 220, peak
+    args = ("simulate", "--duration", "60", "--config", "realistic")
+    bare, _ = cli(*args)
+    peak, _ = cli(*args, "--out", out)
+    print(f"simulate 60 s: peak RSS {bare:.0f} MB; with --out FILE.mcap {peak:.0f} MB")
+    assert peak - bare < 40, (bare, peak)
     m = analyze(out)
     assert m["samples"] == 1_200_000 and m["gaps"] == {"drive": [], "measurement": []}

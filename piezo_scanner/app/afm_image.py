@@ -41,6 +41,7 @@ from piezo_scanner.app.image_edges import (  # the edge metrics are re-exported 
     edge_shift_m,  # noqa: F401
     ripple,
 )
+from piezo_scanner.app.image_grid import AfmImage, Grid, interval_z  # (AfmImage: the API)
 from piezo_scanner.app.surfaces import (  # the surfaces are re-exported (the API)
     DIAGONAL_STEP,
     Flat,  # noqa: F401
@@ -63,60 +64,6 @@ LINES_RANGE = (8, 512)
 
 
 # ---------------------------------------------------------------------------------------- the image
-
-
-@dataclass
-class AfmImage:
-    """An emulated image. Pixel (i, j) is at (``x_m[j]``, ``y_m[i]``); NaN where no sample fell.
-
-    ``height_m``: what the instrument records; ``truth_m``: the surface at the pixel centres;
-    ``error_m`` = height - truth; ``ideal_m``: what a perfect scanner would record (the same samples
-    taken at the ideal positions), so that ``height_m - ideal_m`` is the scanner's part of the error
-    alone.
-    """
-
-    height_m: np.ndarray
-    truth_m: np.ndarray
-    ideal_m: np.ndarray
-    x_m: np.ndarray
-    y_m: np.ndarray
-    counts: np.ndarray
-    line_speed_m_s: float  # ideal x speed along a trace line
-    label: str = ""
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def pixel_m(self) -> tuple[float, float]:
-        """(pixel height in y, pixel width in x), m."""
-        dy = float(self.y_m[1] - self.y_m[0]) if self.y_m.size > 1 else float("nan")
-        dx = float(self.x_m[1] - self.x_m[0]) if self.x_m.size > 1 else float("nan")
-        return dy, dx
-
-    @property
-    def error_m(self) -> np.ndarray:
-        return self.height_m - self.truth_m
-
-    @property
-    def x_edges_m(self) -> tuple[float, float]:
-        """The outer edges of the grid in x (left of the first column, right of the last), m."""
-        dx = self.pixel_m[1]
-        return float(self.x_m[0] - dx / 2), float(self.x_m[-1] + dx / 2)
-
-    @property
-    def rms_error_m(self) -> float:
-        """RMS of ``error_m``: the scanner's error and the pixels' own (an edge pixel is neither
-        level)."""
-        return _rms(self.error_m)
-
-    @property
-    def rms_scanner_error_m(self) -> float:
-        """RMS of ``height_m - ideal_m``: the scanner's part of the error alone."""
-        return _rms(self.height_m - self.ideal_m)
-
-
-def _rms(a: np.ndarray) -> float:
-    a = a[np.isfinite(a)]
-    return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
 
 
 def scan_lines(ideal_x_m: np.ndarray, direction: int = 1, complete: float = 0.9) -> list[tuple]:
@@ -205,7 +152,7 @@ def emulate(
         for k in range(len(lines))
     ]
 
-    grid = _Grid(
+    grid = Grid(
         float(xi.min()), float(xi.max()), mean_y, n_trace, rows, cols, lambda: float(np.ptp(yi))
     )
     row_of_line = grid.rows_of(mean_y)[pair]
@@ -228,65 +175,6 @@ def emulate(
     )
 
 
-class _Grid:
-    """The pixel grid of an image (:func:`emulate`): ``cols`` columns over the lines' ideal x
-    [x_min, x_max], ``rows`` rows one line pitch apart, centred on the first and last trace
-    line's mean ideal y (``mean_y``, the first ``n_trace`` of them trace lines); ``y_ptp()``: the
-    ideal y's range over the lines' samples (one row's height, with the x pixel's, for a single
-    row)."""
-
-    def __init__(self, x_min, x_max, mean_y, n_trace: int, rows: int, cols: int, y_ptp):
-        if not x_max > x_min:
-            refuse("ideal_xy_m", "an ideal x that does not move", "a scan with a range > 0 in x")
-        self.rows, self.cols = rows, cols
-        self.x0 = x_min
-        self.dx = (x_max - x_min) / cols
-        lo, hi = float(mean_y[:n_trace].min()), float(mean_y[:n_trace].max())
-        if rows > 1:
-            self.dy = (hi - lo) / (rows - 1)
-            if not self.dy > 0:
-                refuse("pixels", (rows, cols), "1 row for lines that all lie at one y")
-        else:
-            self.dy = max(hi - lo, y_ptp(), self.dx)
-        self.y0 = lo - self.dy / 2
-
-    def rows_of(self, mean_y: np.ndarray) -> np.ndarray:
-        """The row of each line."""
-        return np.floor((mean_y - self.y0) / self.dy + 1e-9).astype(int)
-
-    def pixels_of(self, xi: np.ndarray, row: np.ndarray):
-        """(flat pixel index of each sample kept, which samples are kept) of samples at ideal x
-        ``xi`` on rows ``row``."""
-        cols, x0, dx = self.cols, self.x0, self.dx
-        col = np.floor((xi - x0) / dx).astype(int)
-        # the last edge is inside
-        col[(xi >= x0 + cols * dx) & (xi <= x0 + cols * dx * (1 + 1e-9))] = cols - 1
-        keep = (col >= 0) & (col < cols) & (row >= 0) & (row < self.rows)
-        return (row * cols + col)[keep], keep
-
-    def image(self, surface, z_act_sum, z_ide_sum, cnt, speeds, label, meta) -> "AfmImage":
-        """The image of the sums of the samples' heights per pixel (along the path, and at the
-        ideal positions) and their counts."""
-        rows, cols = self.rows, self.cols
-        with np.errstate(invalid="ignore", divide="ignore"):
-            height = (z_act_sum / cnt).reshape(rows, cols)
-            ideal = (z_ide_sum / cnt).reshape(rows, cols)
-        xc = self.x0 + (np.arange(cols) + 0.5) * self.dx
-        yc = self.y0 + (np.arange(rows) + 0.5) * self.dy
-        truth = surface(xc[None, :], yc[:, None])
-        return AfmImage(
-            height,
-            truth,
-            ideal,
-            xc,
-            yc,
-            cnt.reshape(rows, cols),
-            float(np.median(speeds)) if speeds else float("nan"),
-            label,
-            meta,
-        )
-
-
 def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> np.ndarray:
     """The mean height of ``surface`` over the sample intervals of samples ``k`` of the path ``xy``
     (N, 2): ``m`` points, each half interval on the straight line to the neighbouring sample."""
@@ -299,21 +187,8 @@ def _interval_mean(surface: Surface, xy: np.ndarray, k: np.ndarray, m: int) -> n
         ks = k[a : a + INTERVAL_SLICE]
         here = xy[ks]
         prev, nxt = xy[np.maximum(ks - 1, 0)], xy[np.minimum(ks + 1, len(xy) - 1)]
-        z[a : a + ks.size] = _interval_z(surface, here, prev, nxt, m)
+        z[a : a + ks.size] = interval_z(surface, here, prev, nxt, m)
     return z
-
-
-def _interval_z(surface: Surface, here, prev, nxt, m: int) -> np.ndarray:
-    """The mean height over the sample intervals of the path points ``here`` (k, 2) between their
-    neighbours ``prev`` and ``nxt``: ``m`` points, each half interval on the straight line to the
-    neighbour."""
-    if m == 1:
-        return surface(here[:, 0], here[:, 1])
-    zs = np.zeros(len(here))
-    for u in (np.arange(m) + 0.5) / m - 0.5:
-        p = here + u * (nxt - here) if u > 0 else here + u * (here - prev)
-        zs += surface(p[:, 0], p[:, 1])
-    return zs / m
 
 
 INTERVAL_SLICE = 1 << 16  # samples of _interval_mean at a time
@@ -492,6 +367,32 @@ def _window_run(cfg, spec, method: str, window_s: tuple[float, float]):
     return res, run.metrics
 
 
+def streamed_case_images(
+    cfg,
+    base_spec,
+    case: tuple,
+    rows: int,
+    cols: int,
+    range_m,
+    surfaces: list,
+    oversample: int = 8,
+    transient_s: float = 0.1,
+    method: str = "auto",
+) -> list:
+    """The images of ``surfaces`` on the scan of ``case`` (label, controller, feedforward) framed
+    as :func:`run_cases` frames it (:func:`case_spec`), simulated by chunks and each sample binned
+    as it comes (:func:`piezo_scanner.app.image_stream.images`): what :func:`images_from_runs`
+    gives on :func:`run_cases`'s runs, bit for bit, in memory that grows with neither the scan nor
+    the frame."""
+    from piezo_scanner.app.image_stream import images
+
+    _, controller, feedforward = case
+    spec, window = case_spec(cfg, base_spec, controller, feedforward, rows, transient_s, range_m)
+    return images(
+        cfg, spec, window, case, rows, cols, surfaces, oversample, method, IMAGE_MAX_DURATION_S
+    )
+
+
 def images_from_runs(
     runs: list[CaseRun], surface: Surface, cols: int | None = None, oversample: int = 8
 ) -> list[AfmImage]:
@@ -610,9 +511,7 @@ def image_cases(
     surfaces = [DIAGONAL_STEP] if sample == "step" else [DIAGONAL_STEP, calibration_sample(range_m)]
     for case in DEFAULT_CASES:  # one case at a time
         if runner is None:  # simulated by chunks, each sample binned as it comes
-            from piezo_scanner.app.image_stream import streamed_images
-
-            got = streamed_images(cfg, base, case, lines, cols, range_m, surfaces)
+            got = streamed_case_images(cfg, base, case, lines, cols, range_m, surfaces)
         else:  # the runner's samples of the image's lines, imaged, then let go
             runs = run_cases(cfg, base, (case,), rows=lines, range_m=range_m, runner=runner)
             got = [images_from_runs(runs, s, cols)[0] for s in surfaces]

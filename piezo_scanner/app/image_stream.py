@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from piezo_scanner.app.image_grid import Grid, interval_z
 from piezo_scanner.core.errors import refuse
 from piezo_scanner.instrument.sensors import UM
 
@@ -122,8 +123,8 @@ def imaged_lines(cfg, spec, gen, window_s, rows: int, label: str) -> list:
 
 class ImageSink:
     """A sink of :func:`~piezo_scanner.loop.chunked.simulate_chunked`: the samples of ``lines``
-    (from :func:`imaged_lines`), binned into ``grid`` (afm_image._Grid) for each surface, their
-    interval means taken over ``oversample`` points (afm_image._interval_z), the neighbours
+    (from :func:`imaged_lines`), binned into ``grid`` (image_grid.Grid) for each surface, their
+    interval means taken over ``oversample`` points (image_grid.interval_z), the neighbours
     clamped at the first and the last sample of the lines as emulate clamps them at the ends of
     its record."""
 
@@ -168,11 +169,9 @@ class ImageSink:
         p, prev, nxt, li = p[on], prev[on], nxt[on], li[on]
         flat, keep = self.grid.pixels_of(self.ide[p, 0], self.row_of_line[li])
         p, prev, nxt = p[keep], prev[keep], nxt[keep]
-        from piezo_scanner.app.afm_image import _interval_z
-
         for surface, (s_act, s_ide) in zip(self.surfaces, self.sums):
-            z_act = _interval_z(surface, self.act[p], self.act[prev], self.act[nxt], self.m)
-            z_ide = _interval_z(surface, self.ide[p], self.ide[prev], self.ide[nxt], self.m)
+            z_act = interval_z(surface, self.act[p], self.act[prev], self.act[nxt], self.m)
+            z_ide = interval_z(surface, self.ide[p], self.ide[prev], self.ide[nxt], self.m)
             np.add.at(s_act, flat, z_act)
             np.add.at(s_ide, flat, z_ide)
         np.add.at(self.cnt, flat, 1)
@@ -186,35 +185,35 @@ class ImageSink:
         return self.next == self.E
 
 
-def streamed_images(
+def images(
     cfg,
-    base_spec,
+    spec,
+    window_s,
     case: tuple,
     rows: int,
     cols: int,
-    range_m,
     surfaces: list,
     oversample: int = 8,
-    transient_s: float = 0.1,
     method: str = "auto",
+    max_duration_s: float | None = None,
 ) -> list:
-    """The images of ``surfaces`` on the scan of ``case`` (label, controller, feedforward) framed
-    as :func:`~piezo_scanner.app.afm_image.run_cases` frames it, simulated by chunks and binned as
+    """The images of ``surfaces`` on the scan ``spec`` of ``case`` (label, controller,
+    feedforward), its image's lines in ``window_s`` (as
+    :func:`~piezo_scanner.app.afm_image.case_spec` frames it), simulated by chunks and binned as
     the samples come: the AfmImages :func:`~piezo_scanner.app.afm_image.images_from_runs` makes of
-    run_cases's runs (trace lines, ``rows`` x ``cols``), with their meta."""
-    from piezo_scanner.app.afm_image import IMAGE_MAX_DURATION_S, _Grid, case_spec
+    :func:`~piezo_scanner.app.afm_image.run_cases`'s runs (trace lines, ``rows`` x ``cols``), with
+    their meta."""
     from piezo_scanner.loop.chunked import simulate_chunked
     from piezo_scanner.scan.paths import path_models
     from piezo_scanner.scan.plan import RunPlan
     from piezo_scanner.scan.reference import ReferenceGenerator
 
     label, controller, feedforward = case
-    spec, window = case_spec(cfg, base_spec, controller, feedforward, rows, transient_s, range_m)
-    spec.check(cfg.rate_hz, cfg.rail_V, IMAGE_MAX_DURATION_S)
+    spec.check(cfg.rate_hz, cfg.rail_V, max_duration_s)
     gen = ReferenceGenerator(cfg, spec, path=RunPlan.build(cfg, spec).path)
-    lines = imaged_lines(cfg, spec, gen, window, rows, label)
+    lines = imaged_lines(cfg, spec, gen, window_s, rows, label)
     mean_y = np.array([r[4] for r in lines])
-    grid = _Grid(
+    grid = Grid(
         min(r[2] for r in lines),
         max(r[3] for r in lines),
         mean_y,
@@ -229,7 +228,7 @@ def streamed_images(
     def sinks(n):
         return [ImageSink(lines, grid, row_of_line, surfaces, oversample, dc_y)]
 
-    run = simulate_chunked(cfg, spec, method, sinks, max_duration_s=IMAGE_MAX_DURATION_S)
+    run = simulate_chunked(cfg, spec, method, sinks, max_duration_s=max_duration_s)
     sink = run.sinks[0]
     if not sink.complete:
         refuse("rows", rows, f"at most the lines the {label} run reached")

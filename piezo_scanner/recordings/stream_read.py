@@ -43,6 +43,7 @@ from piezo_scanner.recordings.read import (
     recording_parts,
     status_of,
 )
+from piezo_scanner.recordings.reference_blocks import ReferenceBlocks
 from piezo_scanner.recordings.regimes import scan_changes
 from piezo_scanner.recordings.sample_runs import SampleRuns
 from piezo_scanner.scan.reference import ReferenceGenerator
@@ -96,39 +97,6 @@ def message_kind(topic: str, schema: str) -> str | None:
     }.get(kind)
 
 
-class _Blocks:
-    """A generator's reference blocks (the first copy of each): by start, a row of their lengths;
-    the non-finite desired samples of those that have any; whether each differs from the scan
-    before each scan change (regimes.scan_changes), when there are changes. For the loop's
-    generator, also the first sample each block counts for (the lowest start wins where blocks
-    overlap) and whether the second pass took it."""
-
-    __slots__ = ("rows", "lengths", "nonfinite", "differs", "effective", "taken")
-
-    def __init__(self):
-        self.rows: dict = {}  # start -> row
-        self.lengths = array.array("Q")
-        self.nonfinite: dict = {}  # row -> SampleRuns
-        self.differs: list = []  # row -> (whether it differs, for each scan change)
-        self.effective = array.array("Q")
-        self.taken = bytearray()
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def __contains__(self, start) -> bool:
-        return start in self.rows
-
-    def add(self, start: int, desired: np.ndarray, differs) -> None:
-        row = self.rows[start] = len(self.lengths)
-        self.lengths.append(len(desired))
-        bad = np.flatnonzero(~np.isfinite(desired))
-        if bad.size:
-            self.nonfinite[row] = SampleRuns.of(bad.astype(np.uint64) + np.uint64(start))
-        if differs is not None:
-            self.differs.append(differs)
-
-
 class Census:
     """What a first pass through a recording finds (:func:`census`): :func:`.read.load`'s counts,
     senders and gaps, and which samples each topic holds, without the samples."""
@@ -147,7 +115,7 @@ class Census:
         # senders' first valid copy in the file
         self.stores: dict = {"drive": {}, "measurement": {}}
         self.zero: dict = {}  # plant sender -> SampleRuns it drove zero
-        self.blocks: dict = {}  # generator -> _Blocks
+        self.blocks: dict = {}  # generator -> ReferenceBlocks
         self.switches: dict = {}  # controller switch sample -> its status (the last one)
         self.saturated = None  # the plant's largest saturated_samples in its status
         self.resets = 0  # the plant's statuses 'reset' (its reset service: the scan from 0 again)
@@ -251,7 +219,7 @@ class Census:
                 continue
             blocks = self.blocks.get(msg.sender_id)
             if blocks is None:
-                blocks = self.blocks[msg.sender_id] = _Blocks()
+                blocks = self.blocks[msg.sender_id] = ReferenceBlocks()
             if msg.start_sample in blocks:
                 self.dup["reference"] += 1
                 continue
@@ -311,7 +279,7 @@ class Census:
             r for p, runs in self.zero.items() if p in plants for r in runs.runs()
         )
         gen = loop_generator(self.blocks, self.meta)
-        self.reference = self.blocks.pop(gen) if gen is not None else _Blocks()
+        self.reference = self.blocks.pop(gen) if gen is not None else ReferenceBlocks()
         self.foreign["reference"] = sum(len(b) for b in self.blocks.values())
         self.senders["reference"] = gen
         self.blocks = {}  # (the other generators': counted)

@@ -37,7 +37,8 @@ POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' 
 # lease (2 s) they find each other again first (about 0.2 s) and a retransmission (every 0.25 s)
 # brings the message that waited. For RESUME_GRACE_S the nodes' poll (their timers) is not called,
 # so that a drive waiting for the plant is taken before its timeout drives the sample zero (a plant
-# stopped for 3 s: one sample driven zero in 3 of 3 runs without the grace, none in 4 of 4 with it).
+# stopped for 3 s: one sample driven zero in 3 of 3 runs without the grace; with it, none in most
+# runs, a few named samples when finding each other again takes longer than the grace).
 OWN_STALL_S = 0.25
 RESUME_GRACE_S = 0.5
 
