@@ -376,3 +376,18 @@ def test_identify_of_a_cut_recording_says_it_is_cut(multisine_recordings, tmp_pa
             load_experiment(str(cut), whole=whole)
         text = str(e.value)
         assert "holds no instrument parameters: it is cut short" in text and "\n" not in text
+
+
+def test_identify_of_a_tampered_recording_names_the_damaged_chunk(multisine_recordings, tmp_path):
+    """One byte flipped in the middle of a recording: refused in one line that says which samples
+    it misses and which chunk was skipped, by both reads."""
+    data = bytearray(open(multisine_recordings[4], "rb").read())
+    data[len(data) // 3] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    for whole in (False, True):
+        with pytest.raises(PiezoScannerError) as e:
+            load_experiment(str(bad), whole=whole)
+        text = str(e.value)
+        assert "samples (gaps): an FRF needs every sample; the chunk at byte " in text, text
+        assert "is skipped" in text and "\n" not in text

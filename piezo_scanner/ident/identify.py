@@ -122,9 +122,7 @@ def load_experiment(path: str, whole: bool = False) -> Experiment:
     n = min(n, len(r))
     for name, arr in (("drive", rec.drive), ("measurement", rec.measurement)):
         if not np.array_equal(arr[:n, 0], np.arange(n)):
-            raise PiezoScannerError(
-                f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample"
-            )
+            raise _missing(path, name, rec.damaged)
     closed, scan = _loop_of(ov)
     return Experiment(
         r[:n], rec.measurement[:n, 1:3], rec.measurement[:n, 3:5], cfg, scan, closed, path
@@ -146,6 +144,17 @@ def _setup(rec, path: str):
             "recording made by `piezo-scanner run --out` or `simulate --out`, whole)"
         )
     return cfg, ov
+
+
+def _missing(path: str, name: str, damaged) -> PiezoScannerError:
+    """The refusal of a recording that misses samples of ``name``, naming the damaged chunks
+    skipped (what they held is among the missing samples)."""
+    from piezo_scanner.recordings.mcap_reader import chunk_text
+
+    why = "".join(f"; {chunk_text(d)}" for d in list(damaged or [])[:3])
+    return PiezoScannerError(
+        f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample{why}"
+    )
 
 
 def _loop_of(ov: dict) -> tuple[bool, dict]:
@@ -194,9 +203,7 @@ def stream_experiment(path: str):
     for name in ("drive", "measurement", "reference"):
         gaps = ref if name == "reference" else [g for g in c.gaps[name] if g[0] < n]
         if gaps:
-            raise PiezoScannerError(
-                f"parameter 'FILE': {path} misses {name} samples (gaps): an FRF needs every sample"
-            )
+            raise _missing(path, name, c.damaged)
     closed, scan = _loop_of(ov)
 
     def chunks(take):
