@@ -90,15 +90,13 @@ def complete_lines(runs: list, complete: float = 0.9) -> list:
     return [r for r, s in zip(runs, spans) if s >= complete * top and s > 0]
 
 
-def imaged_lines(cfg, spec, gen, window_s, rows: int, label: str) -> list:
-    """The ``rows`` trace lines imaged of the scan ``spec`` (reference generator ``gen``): the
+def imaged_lines(cfg, gen, dc_y: float, window_s, rows: int, label: str) -> list:
+    """The ``rows`` trace lines imaged of the scan of reference generator ``gen`` (``dc_y``: the
+    DC gain of its y path, um per drive unit): the
     middle ``rows`` of the complete trace lines of the samples in ``window_s`` (s), as
     :func:`~piezo_scanner.app.afm_image.run_cases` picks them; then the complete lines among
     those (emulate's own look at them)."""
-    from piezo_scanner.scan.paths import path_models
-
     rate = cfg.rate_hz
-    dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
     t0, t1 = window_s
     a = max(0, int(np.ceil(t0 * rate - 1e-9)) - 1)
     b = int(np.floor(t1 * rate + 1e-9)) + 2
@@ -109,9 +107,8 @@ def imaged_lines(cfg, spec, gen, window_s, rows: int, label: str) -> list:
         inside = np.flatnonzero((t >= t0) & (t <= t1))
         if not inside.size:
             continue
-        rx, ry, _, desired = gen.block(lo, m)
-        k = inside
-        finder.feed(lo + int(k[0]), desired[k], dc_y * ry[k] * UM)
+        _, ry, _, desired = gen.block(lo, m)
+        finder.feed(lo + int(inside[0]), desired[inside], dc_y * ry[inside] * UM)
     lines = complete_lines(finder.close())
     if len(lines) < rows:
         refuse("rows", rows, f"at most {len(lines)} for the samples of the {label} run")
@@ -141,7 +138,6 @@ class ImageSink:
         self.act = np.empty((0, 2))
         self.ide = np.empty((0, 2))
         self.next = self.S  # the first sample not binned yet
-        self.binned = 0
 
     def feed(self, c) -> None:
         lo, hi = max(self.S, c.start), min(self.E, c.start + len(c))
@@ -175,10 +171,9 @@ class ImageSink:
             np.add.at(s_act, flat, z_act)
             np.add.at(s_ide, flat, z_ide)
         np.add.at(self.cnt, flat, 1)
-        self.binned += len(flat)
         self.next = int(g[last]) + 1
-        keep_from = last  # (the last one binned: the previous sample of the next)
-        self.g, self.act, self.ide = g[keep_from:], self.act[keep_from:], self.ide[keep_from:]
+        # held on: the last one binned (the previous sample of the next) and those after it
+        self.g, self.act, self.ide = g[last:], self.act[last:], self.ide[last:]
 
     @property
     def complete(self) -> bool:
@@ -211,7 +206,8 @@ def images(
     label, controller, feedforward = case
     spec.check(cfg.rate_hz, cfg.rail_V, max_duration_s)
     gen = ReferenceGenerator(cfg, spec, path=RunPlan.build(cfg, spec).path)
-    lines = imaged_lines(cfg, spec, gen, window_s, rows, label)
+    dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]  # um per drive unit
+    lines = imaged_lines(cfg, gen, dc_y, window_s, rows, label)
     mean_y = np.array([r[4] for r in lines])
     grid = Grid(
         min(r[2] for r in lines),
@@ -223,7 +219,6 @@ def images(
         lambda: max(r[6] for r in lines) - min(r[5] for r in lines),
     )
     row_of_line = grid.rows_of(mean_y)
-    dc_y = path_models(cfg, spec.controller, spec.shift_rad_s)[2]
 
     def sinks(n):
         return [ImageSink(lines, grid, row_of_line, surfaces, oversample, dc_y)]
