@@ -7,6 +7,10 @@ interleaved, round by round; each figure is the median of the loop's real-time f
 left out), with the recorder's gaps and the loop's timeouts of each run.
 
     python -m benchmarks.watch_cost [--repeats 3] [--seconds 2] [--stopped-seconds 16]
+                                    [--watch-rates 1000]
+
+``--watch-rates``: the watch mirror's ``watch_rate_hz`` of the watcher rows, one pair of rows per
+value (0: every message the mirror can write), interleaved with the others.
 """
 
 from __future__ import annotations
@@ -22,6 +26,19 @@ import threading
 import time
 
 ROWS = ("no watcher", "watcher (topic echo)", "watcher stopped 5 s")
+
+
+def rate_config(tmp: str, watch_rate_hz: float) -> str:
+    """config/voltage.yaml with ``watch_rate_hz`` set, written in ``tmp``."""
+    import yaml
+
+    with open("config/voltage.yaml") as f:
+        doc = yaml.safe_load(f)
+    doc["/**"]["ros__parameters"]["watch_rate_hz"] = float(watch_rate_hz)
+    path = os.path.join(tmp, f"watch_rate_{watch_rate_hz:g}.yaml")
+    with open(path, "w") as f:
+        yaml.safe_dump(doc, f)
+    return path
 
 
 def echo_source(topic: str) -> str:
@@ -91,7 +108,9 @@ def stop_watcher(p: subprocess.Popen) -> int:
     return int(found[-1].split()[1]) if found else 0
 
 
-def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
+def one_run(
+    row: str, seconds: float, stopped_seconds: float, tmp: str, config: str = "config/voltage.yaml"
+) -> dict:
     """One run of ``row``: the loop's RTF, the recorder's gaps, the loop nodes' timeouts, the
     samples recorded against the scan's."""
     from piezo_scanner.ros.composed import run_composed
@@ -140,7 +159,7 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     Collector.on_sample = first_sample_waits_for_the_watcher
     try:
         run = run_composed(
-            "config/voltage.yaml",
+            config,
             spec,
             progress=False,
             record=os.path.join(tmp, "watch.mcap"),
@@ -169,30 +188,37 @@ def one_run(row: str, seconds: float, stopped_seconds: float, tmp: str) -> dict:
     }
 
 
-def bench_watch(repeats: int = 3, seconds: float = 2.0, stopped_seconds: float = 16.0) -> dict:
+def bench_watch(
+    repeats: int = 3, seconds: float = 2.0, stopped_seconds: float = 16.0, rates=(1000.0,)
+) -> dict:
+    """The rows' runs, keyed by the row's name and, for the watcher rows, ``watch_rate_hz``."""
     from benchmarks.bench import _own_domain
 
     _own_domain()
-    out = {row: [] for row in ROWS}
     with tempfile.TemporaryDirectory() as tmp:
+        rows = [(ROWS[0], "config/voltage.yaml")] + [
+            (f"{row}, watch_rate_hz {r:g}", rate_config(tmp, r)) for r in rates for row in ROWS[1:]
+        ]
+        out = {name: [] for name, _ in rows}
         for _ in range(repeats):
-            for row in ROWS:
-                out[row].append(one_run(row, seconds, stopped_seconds, tmp))
+            for name, config in rows:
+                row = next(r for r in ROWS if name.startswith(r))
+                out[name].append(one_run(row, seconds, stopped_seconds, tmp, config))
     return out
 
 
 def print_watch(r: dict, repeats: int) -> None:
     base = statistics.median(x["rtf"] for x in r[ROWS[0]])
+    width = max(len(row) for row in r)
     print(
         f"the main job composed with its recorder; median of {repeats} interleaved runs; a "
         "watcher: ros2 topic echo of measurement (reliable keep-last 10, text per message)"
     )
-    for row in ROWS:
-        runs = r[row]
+    for row, runs in r.items():
         rtf = statistics.median(x["rtf"] for x in runs)
         each = ", ".join(f"{x['rtf']:.2f}" for x in runs)
         print(
-            f"  {row:24s} RTF {rtf:5.2f}  {rtf / base:6.1%} of no watcher  "
+            f"  {row:{width}s} RTF {rtf:5.2f}  {rtf / base:6.1%} of no watcher  "
             f"(runs {each}; gaps "
             f"{[x['gaps'] for x in runs]}, timeouts {[x['timeouts'] for x in runs]}, "
             f"recorded {[min(x['recorded'].values()) for x in runs]} of "
@@ -213,11 +239,17 @@ def main(argv=None) -> int:
         default=16.0,
         help="simulated length of the run whose watcher is stopped for 5 s, s",
     )
+    p.add_argument(
+        "--watch-rates",
+        default="1000",
+        help="comma-separated watch_rate_hz values of the watcher rows (0: unlimited)",
+    )
     a = p.parse_args(argv)
     from benchmarks.bench import machine
 
+    rates = [float(x) for x in a.watch_rates.split(",")]
     print(f"machine: {machine()}")
-    print_watch(bench_watch(a.repeats, a.seconds, a.stopped_seconds), a.repeats)
+    print_watch(bench_watch(a.repeats, a.seconds, a.stopped_seconds, rates), a.repeats)
     return 0
 
 

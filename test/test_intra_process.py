@@ -4,6 +4,8 @@ outside the process gets the topic through DDS as well while it runs, and the DD
 process's own messages are dropped; a batch is written as the same records as one message at a
 time."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -218,11 +220,17 @@ got = []
 sub = node.create_subscription(
     Measurement, "/ipc/measurement", lambda d: None, SAMPLE_QOS, raw=True
 )
-loop = RawLoop(ctx, [(sub, lambda d: got.append(unpack_measurement(d)[0]))])
+times = []
+
+def on_data(d):
+    got.append(unpack_measurement(d)[0])
+    times.append(time.monotonic())
+
+loop = RawLoop(ctx, [(sub, on_data)])
 t0 = time.monotonic()
 while (not got or got[-1] < LAST) and time.monotonic() - t0 < 120:
     loop.spin_once(0.05)
-print(json.dumps(got), flush=True)
+print(json.dumps({"got": got, "times": times}), flush=True)
 """
 
 
@@ -231,9 +239,10 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
 ):
     """The composed main job with its recorder; at sample 4,000 a subscriber in a process of its
     own subscribes to the measurements. From then on the plant publishes them through DDS as well:
-    that subscriber gets them in order up to the last, the recording holds every sample once
-    (copies only of what the lock-step sent again), and the samples are the offline simulator's
-    bit for bit."""
+    that subscriber gets them in order up to the last, at most watch_rate_hz a second (the
+    default, 1,000) spread evenly over the samples; the recording holds every sample once (copies
+    only of what the lock-step sent again), and the samples are the offline simulator's bit for
+    bit."""
     import json
     import subprocess
     import sys
@@ -273,18 +282,30 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
         run = composed.run_composed(
             "config/voltage.yaml", spec, progress=False, record=str(out), namespace="ipc"
         )
-        got = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
+        heard = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
     finally:
         proc.kill()
+    got, times = heard["got"], heard["times"]
     plant = run.statuses["plant_emulator"]
     # every measurement went to the local subscriptions; through DDS as well from the match on
     assert plant["intra_process"] == n + plant["retransmissions"], plant
     assert 0 < plant["through_dds"] <= n - 4000 + plant["retransmissions"] + 64, plant
-    assert got, "the outside subscriber got nothing"
-    # in order, to the last: what falls WATCH_DEPTH behind (the watch mirror writes one message
-    # at a time, slower than the loop runs) is lost first, as keep-last does
+    assert len(got) > 100, f"the outside subscriber got {len(got)}"
+    # in order, to the last (the newest always goes out)
     assert got == sorted(set(got)) and got[-1] == n - 1, "an outside subscriber's run"
-    assert len(got) >= 2000, f"{len(got)} of {n - got[0]} after the match"
+    # at most the rate, over the time it heard them: its burst (BURST_S of it) and the newest at
+    # the end more; the loop runs well above the rate, so the mirror writes at it, not below
+    from piezo_scanner.ros.parameters import MIRROR_DEFAULTS
+    from piezo_scanner.ros.watch_mirror import BURST_S
+
+    rate = MIRROR_DEFAULTS["watch_rate_hz"]
+    span_s = times[-1] - times[0]
+    assert 0.5 * rate * span_s <= len(got) <= rate * (span_s + BURST_S) + 2, (len(got), span_s)
+    # spread over the samples: no run of consecutive samples, and no gap far over the typical one
+    steps = np.diff(got)
+    typical = float(np.median(steps))
+    assert typical >= 2, f"consecutive samples sent ({typical})"
+    assert np.mean(steps <= 4 * typical) >= 0.95, (typical, np.percentile(steps, [5, 50, 95]))
     rec = run.statuses["recorder"]
     assert rec["gaps"] == {"drive": [], "measurement": []}, rec["gaps"]
     # copies only of what the lock-step sent again; in about 1 run of 5, up to 3 more copies of
@@ -300,6 +321,120 @@ def test_a_subscriber_outside_the_process_joining_mid_run_gets_the_topic_through
     off, _ = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
     for name in ("u", "V", "d"):
         assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+
+
+def test_a_watcher_stopped_past_its_lease_costs_the_composed_loop_no_fault_and_no_sample(
+    tmp_path, monkeypatch, plants
+):
+    """The composed main job with its recorder and a subscriber in a process of its own, matched
+    before the first sample; at sample 4,000 the subscriber is stopped (SIGSTOP) for 2.5 s, longer
+    than its participant's lease (2 s). The loop neither faults nor waits: no timeout, every sample
+    recorded once, the samples the offline simulator's bit for bit; once it runs again the
+    subscriber is sent the newest samples, the scan's last among them."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from piezo_scanner.instrument.instrument import InstrumentConfig
+    from piezo_scanner.loop.simulator import simulate
+    from piezo_scanner.ros import composed, run_graph
+    from piezo_scanner.scan.spec import ScanSpec
+
+    n = 400000  # 20 s simulated: the loop runs on for seconds after the subscriber's resume
+    proc = subprocess.Popen(
+        [sys.executable, "-c", OUTSIDER.replace("LAST", str(n - 1))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    stopped, last = [], []
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        on_sample = run_graph.Collector.on_sample
+
+        def hook(self, k, *rest):
+            if k == 0:  # matched before the loop starts (discovery takes up to 0.5 s)
+                t = time.monotonic()
+                while not plants[0].sample_out.outside() and time.monotonic() - t < 10:
+                    time.sleep(0.005)
+            if k == 4000:
+
+                def stop_for_a_while():
+                    os.kill(proc.pid, signal.SIGSTOP)
+                    stopped.append(time.monotonic())
+                    time.sleep(2.5)
+                    os.kill(proc.pid, signal.SIGCONT)
+                    stopped.append(time.monotonic())
+
+                threading.Thread(target=stop_for_a_while, daemon=True).start()
+            if k == n - 1:
+                last.append(time.monotonic())
+            on_sample(self, k, *rest)
+
+        monkeypatch.setattr(run_graph.Collector, "on_sample", hook)
+        spec = ScanSpec(
+            duration_s=n / 20000, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0
+        )
+        run = composed.run_composed(
+            "config/voltage.yaml",
+            spec,
+            progress=False,
+            record=str(tmp_path / "stopped.mcap"),
+            namespace="ipc",
+        )
+        heard = json.loads(proc.communicate(timeout=150)[0].strip().splitlines()[-1])
+    finally:
+        os.kill(proc.pid, signal.SIGCONT) if proc.poll() is None else None
+        proc.kill()
+    # (a machine that runs the scan faster than this tests nothing: the scan must be longer)
+    assert len(stopped) == 2 and stopped[1] + 1.0 < last[0], "the scan ended too soon"
+    for node in ("plant_emulator", "pvpf_controller"):
+        assert run.statuses[node].get("timeouts", 0) == 0, (node, run.statuses[node])
+    rec = run.statuses["recorder"]
+    assert rec["gaps"] == {"drive": [], "measurement": []}, rec["gaps"]
+    assert rec["samples"] == {"drive": n, "measurement": n}
+    got = heard["got"]
+    assert got and got == sorted(set(got)) and got[-1] == n - 1, got[-5:]
+    off, _ = simulate(InstrumentConfig.load("voltage"), spec, "stepped")
+    for name in ("u", "V", "d"):
+        assert np.array_equal(getattr(run.result, name), getattr(off, name)), name
+
+
+def test_evenly_spreads_the_writes_over_the_messages_the_newest_included():
+    from piezo_scanner.ros.watch_mirror import evenly
+
+    items = list(range(100))
+    assert evenly(items, 200) == items and evenly(items, 100) == items
+    assert evenly(items, 0) == [] and evenly([], 3) == []
+    assert evenly(items, 1) == [99]
+    assert evenly(items, 4) == [24, 49, 74, 99]
+    for m in range(1, 100):
+        got = evenly(items, m)
+        assert len(got) == m and got[-1] == 99 and got == sorted(set(got)), m
+        steps = np.diff([-1] + got)  # from before the first: each step n/m, rounded down or up
+        assert steps.min() >= 100 // m and steps.max() <= -(-100 // m), (m, steps)
+
+
+def test_a_watch_rate_out_of_range_is_refused_before_the_graph_starts(tmp_path):
+    import yaml
+
+    from piezo_scanner.core.errors import PiezoScannerError
+    from piezo_scanner.ros.composed import run_composed
+    from piezo_scanner.scan.spec import ScanSpec
+
+    doc = yaml.safe_load(open("config/voltage.yaml"))
+    for bad in (-1.0, "fast"):
+        doc["/**"]["ros__parameters"]["watch_rate_hz"] = bad
+        path = tmp_path / "bad.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        with pytest.raises(PiezoScannerError) as exc:
+            run_composed(str(path), ScanSpec(duration_s=0.05), progress=False)
+        assert "watch_rate_hz" in str(exc.value) and "accepted" in str(exc.value), exc.value
 
 
 ROGUE = """

@@ -20,6 +20,7 @@ from piezo_scanner.ros.lifecycle import StopFlag, init_context
 from piezo_scanner.ros.parameters import (
     NODE_OVERRIDES,
     takes,
+    watch_rate,
 )
 from piezo_scanner.ros.plant_emulator_node import PlantEmulator
 from piezo_scanner.ros.pvpf_controller_node import PVPFController
@@ -63,6 +64,7 @@ def run_composed(
 
     plan, n, ov = plan_run(config, spec)
     cfg = plan.cfg
+    watch_rate_hz = watch_rate(cfg.params)  # refused here, before any node starts
     # each node follows the others' ids from the start (a rogue, even one that comes first, is
     # never followed); recorded in the run's info, so the reader knows the loop's senders
     ov.update(wire.loop_sender_ids())
@@ -141,7 +143,11 @@ def run_composed(
             from piezo_scanner.ros.intra_process import IntraProcess
             from piezo_scanner.ros.watch_mirror import Mirror
 
-            mirror = Mirror([], ns_args + (["--log-level", log_level] if log_level else []))
+            mirror = Mirror(
+                [],
+                ns_args + (["--log-level", log_level] if log_level else []),
+                watch_rate_hz=watch_rate_hz,
+            )
             intra = IntraProcess(mirror)
             for node in nodes:
                 node.use_intra_process(intra)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import os
 
-from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, load_params
+from piezo_scanner.core.config import PACKAGE_CONFIG_DIR, get_float, load_params
 from piezo_scanner.core.node_param import NodeParam
 from piezo_scanner.instrument import injection
 from piezo_scanner.scan import params as scan_params
@@ -246,6 +246,16 @@ SPECS: dict[str, NodeParam] = {
         *scan_params.PARAMS,
         # the plant's injected imperfections (instrument/injection.py; docs/injection.md)
         *injection.PARAMS,
+        NodeParam(
+            name="watch_rate_hz",
+            text="composed graph (`piezo-scanner run`): the most messages a second of wall time "
+            "of each per-sample topic that subscribers outside its process (ros2 topic echo, "
+            "Foxglove) are sent, spread evenly over the samples, the newest included, 1/s; 0: "
+            "every message the watch mirror can write (a watcher then takes a core of a 2-core "
+            "machine from the loop)",
+            low=0.0,
+            high=1.0e7,
+        ),
         # the live view's (ros/live_view_node.py); loop_rate_hz has its row above
         NodeParam(
             name="rate_hz",
@@ -400,9 +410,11 @@ REPLAY_DEFAULTS = {
     "wait_for_subscribers": 0,
     "wait_timeout_s": 30.0,
 }
+# the watch mirror's (ros/watch_mirror.py, started by the composed graph)
+MIRROR_DEFAULTS = {"watch_rate_hz": 1000.0}
 # (law.: a prefix, the parameters of the law in force, which the nodes that take the law check)
 OTHER_NODE_PARAMS = tuple(
-    dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS, "law."))
+    dict.fromkeys(("use_sim_time", *RECORDER_DEFAULTS, *REPLAY_DEFAULTS, *MIRROR_DEFAULTS, "law."))
 )
 
 # the live view's parameters (ros/live_view_node.py): defaults and specs; loop_rate_hz has its entry
@@ -416,6 +428,15 @@ LIVE_VIEW_DEFAULTS = {
     "loop_rate_hz": 20000.0,
 }
 OTHER_NODE_PARAMS += tuple(k for k in LIVE_VIEW_DEFAULTS if k not in OTHER_NODE_PARAMS)
+
+
+def watch_rate(params) -> float:
+    """The watch mirror's ``watch_rate_hz`` from a config's parameters (its default if they have
+    none), or a ConfigError naming it and the accepted range."""
+    spec = SPECS["watch_rate_hz"]
+    return get_float(
+        {**MIRROR_DEFAULTS, **params}, "watch_rate_hz", low=spec.low, high=spec.high, unit="1/s"
+    )
 
 
 def takes(name: str, names) -> bool:

@@ -14,6 +14,12 @@ keep-last writer (intra_process.WATCHER_QOS). A watcher that falls behind, or a 
 write as fast as the loop runs, loses the oldest samples, as ROS users expect of keep-last; the
 newest always reach it, and the loop never waits for it.
 
+The mirror writes at most ``watch_rate_hz`` messages a second of each topic (:func:`evenly`: every
+k-th of the messages that came, the newest included, k as small as that rate allows; 0: every
+message it can). A watcher takes as many messages as it is sent, and one that formats each as text
+(``ros2 topic echo``) costs a core at a few thousand a second: on a 2-core machine that core is the
+loop's (docs/benchmarks.md, *A watcher on the composed main job*).
+
 Frames on the pipe: ``<BI`` (the topic's index in the mirror's argument list, the byte count), then
 that many bytes: messages of the topic's fixed size (DriveCommand 44, Measurement 60).
 """
@@ -38,6 +44,19 @@ PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of 
 FRAME = struct.Struct("<BI")
 F_SETPIPE_SZ = 1031  # <linux/fcntl.h>
 TYPES = {"drive": "DriveCommand", "measurement": "Measurement"}
+BURST_S = 0.02  # the writes a topic may save up while nothing came, s of watch_rate_hz
+
+
+def evenly(items: list, m: int) -> list:
+    """``m`` of ``items`` (oldest first) spread evenly over them, the newest included, oldest
+    first; all of them if there are no more than ``m``."""
+    n = len(items)
+    if m >= n:
+        return list(items)
+    if m <= 0:
+        return []
+    step = n / m
+    return [items[n - 1 - int((m - 1 - j) * step)] for j in range(m)]
 
 
 class Mirror:
@@ -45,9 +64,10 @@ class Mirror:
     :meth:`start`, or by the first batch). ``topics``: the fully qualified per-sample topic names
     it may carry; ``ros_args``: the mirror node's ROS arguments (the graph's namespace)."""
 
-    def __init__(self, topics: list[str], ros_args=()):
+    def __init__(self, topics: list[str], ros_args=(), watch_rate_hz: float = 0.0):
         self.topics = list(topics)
         self.ros_args = list(ros_args)
+        self.watch_rate_hz = float(watch_rate_hz)  # the mirror's writes a second of each topic
         self.bufs = [bytearray() for _ in self.topics]
         self.counts = [0] * len(self.topics)
         self.sent = 0  # messages written to the pipe
@@ -113,6 +133,7 @@ class Mirror:
                     "-m",
                     "piezo_scanner.ros.watch_mirror",
                     ",".join(f"{t}={self.local.get(t, 0)}" for t in self.topics),
+                    repr(self.watch_rate_hz),
                     "--ros-args",
                     *self.ros_args,
                 ],
@@ -158,7 +179,8 @@ class Mirror:
 
 
 def main(argv=None) -> int:
-    """The mirror process: publish every message of the frames read from stdin."""
+    """The mirror process: publish the messages of the frames read from stdin, at most
+    ``argv[2]`` (watch_rate_hz) a second of each topic."""
     argv = sys.argv if argv is None else argv
 
     die_with_parent()
@@ -166,11 +188,14 @@ def main(argv=None) -> int:
     # (matched to this process's writer too, through their DDS side: not watchers)
     pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
     topics, local = [t for t, _ in pairs], [int(n) for _, n in pairs]
+    rate = float(argv[2])  # checked by the run (parameters.MIRROR_DEFAULTS)
+    burst = max(1.0, rate * BURST_S)
     import piezo_scanner_msgs.msg as msgs
     import rclpy
 
     ctx = init_context(argv)
     node = rclpy.create_node(NODE_NAME, context=ctx, start_parameter_services=False)
+    node.declare_parameter("watch_rate_hz", rate)  # what it writes at (ros2 param get shows it)
     pubs = [
         node.create_publisher(
             getattr(msgs, TYPES[t.rsplit("/", 1)[-1]]), t, WATCHER_QOS, **LEAN_PUB
@@ -214,20 +239,36 @@ def main(argv=None) -> int:
             and not any(p.get_subscription_count() > n for p, n in zip(pubs, local))
         ):
             time.sleep(0.01)
+        tokens = [burst] * len(topics)
+        last = time.monotonic()
         while True:
             sent = 0
-            for pub, q in zip(pubs, kept):
-                while q:
+            now = time.monotonic()
+            for i, (pub, q) in enumerate(zip(pubs, kept)):
+                if rate:
+                    tokens[i] = min(burst, tokens[i] + rate * (now - last))
+                n = len(q)
+                if not n:
+                    continue
+                m = n
+                if rate:  # what the rate allows now; at the end, the newest always goes out
+                    m = min(n, int(tokens[i]) or int(ended.is_set()))
+                    if not m:
+                        continue  # kept: the newest of them go out with the next writes
+                    tokens[i] -= m
+                items = evenly([q.popleft() for _ in range(n)], m)
+                for data in items:
                     try:
-                        pub.publish(q.popleft())
+                        pub.publish(data)
                     except Exception:  # noqa: BLE001 - a write Fast DDS refused: a watcher's loss
                         pass
                     sent += 1
+            last = now
             if not sent:
                 if ended.is_set() and not any(kept):
                     break
                 more.clear()
-                more.wait(0.1)
+                more.wait(0.1 if not rate else min(0.1, 1.0 / rate))
         from rclpy.duration import Duration
 
         for p in pubs:  # the pipe closed: what was written reaches the watchers before the end
