@@ -252,7 +252,10 @@ def test_a_restarted_controller_joins_the_running_loop(cfg):
     assert d[0] == k and new.joined_at == k
     m = plant.on_drive(*d, now=t)
     assert m[0] == k and not plant.faults
-    assert any(e.startswith("controller not answering") and f"-{k}" in e for e in plant.log.ended)
+    # the interval: the samples driven zero, the last of them k - 1 (k's drive came)
+    zeros = [e for e in plant.log.ended if e.startswith("controller not answering")]
+    assert len(zeros) == 1 and f"samples {plant.zero_driven[0]}-{k - 1}," in zeros[0], zeros
+    assert plant.zero_driven[-1] == k - 1, plant.zero_driven
     # and the loop runs to the end, one message per sample
     d = new.on_measurement(*m[:3], now=t)
     while d is not None:

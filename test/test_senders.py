@@ -464,3 +464,46 @@ def test_a_recording_replayed_into_a_running_graph_changes_none_of_its_samples(t
     ran, read = _last_json(r.stdout), _analyze(out)
     for key in FIGURES:
         assert ran["tracking"][key] == read["tracking"][key], key
+
+
+def test_a_second_publisher_is_a_fault_at_once_and_one_of_a_node_not_yet_named_at_the_next_look():
+    """peer_faults on a fake graph: the loop's own writer and the watch mirror's are not faults; a
+    writer of a named node is, at once; a writer whose node's name has not arrived (rmw's
+    _NODE_NAME_UNKNOWN_, as a new process's writer is for a moment) is one from the next look on,
+    if it is still unnamed, and never once its name has come."""
+    from types import SimpleNamespace as NS
+
+    from piezo_scanner.ros import loop_node
+
+    def info(name, gid):
+        return NS(node_name=name, endpoint_gid=[gid])
+
+    class Graph:
+        def __init__(self):
+            self.writers = []
+            self.logged = []
+
+        def count_publishers(self, topic):
+            return len(self.writers)
+
+        def get_publishers_info_by_topic(self, topic):
+            return list(self.writers)
+
+        def get_logger(self):
+            return NS(error=self.logged.append)
+
+    g = Graph()
+    ep = [(NS(topic_name="/g/drive"), "drive", "controller")]
+    g.writers = [info("pvpf_controller", 1), info(loop_node.MIRROR, 2)]
+    assert loop_node.peer_faults(g, ep) == []
+    g.writers.append(info(loop_node.UNNAMED, 3))  # a new writer, its node not yet known
+    assert loop_node.peer_faults(g, ep) == []
+    g.writers[2] = info(loop_node.MIRROR, 3)  # named at the next look: the mirror
+    assert loop_node.peer_faults(g, ep) == []
+    g.writers.append(info(loop_node.UNNAMED, 4))  # unnamed at two looks: a second writer
+    assert loop_node.peer_faults(g, ep) == []
+    faults = loop_node.peer_faults(g, ep)
+    assert len(faults) == 1 and faults[0].startswith("2 publishers on '/g/drive'"), faults
+    g.writers[3] = info("rogue", 4)  # a named one: at once, logged once
+    again = loop_node.peer_faults(g, ep, faults)
+    assert again == faults and g.logged == faults

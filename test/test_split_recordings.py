@@ -400,3 +400,18 @@ def test_a_recorder_process_refuses_a_bad_split_limit_in_one_line(tmp_path, valu
     assert len(lines) == 1 and "parameter 'max_bag_size_mb'" in lines[0], r.stderr
     assert "(accepted: [0, 1e+06]" in lines[0] and "Traceback" not in r.stderr
     assert not os.listdir(tmp_path)
+
+
+@pytest.mark.parametrize("output", ["/proc/x.mcap", "/proc/self/no/x.mcap"])
+def test_a_recorder_process_refuses_an_output_it_cannot_write_naming_the_parameter(output):
+    from piezo_scanner.ros.processes import recorder_command
+
+    r = subprocess.run(
+        recorder_command({"output": output}), capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(lines) == 1 and lines[0].startswith("recorder: error: parameter 'output': "), (
+        r.stderr
+    )
+    assert "(accepted: " in lines[0] and "Traceback" not in r.stderr

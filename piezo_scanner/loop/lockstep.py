@@ -179,7 +179,8 @@ class PlantSide:
         self.joined_at = None
         self.last_progress = self.last_sent = now
         self.resets += 1
-        for line in self.log.clear("controller not answering", was, now):
+        # (the interval: the samples driven zero, the last of them was - 1)
+        for line in self.log.clear("controller not answering", was - 1, now):
             self.events.append(f"reset: {line}")
         text = f"reset at sample {was}: the scan starts again at sample 0 from rest" + (
             " (paused)" if self.paused else ""
@@ -326,7 +327,8 @@ class PlantSide:
 
     def _advance(self, x_plus: float, y_plus: float, now: float, fault: bool = False) -> tuple:
         if not fault and self.log.active:
-            for line in self.log.clear("controller not answering", self.next_sample, now):
+            # the interval names the samples driven zero: up to the one before this drive's
+            for line in self.log.clear("controller not answering", self.next_sample - 1, now):
                 self.events.append(
                     f"drive is back at sample {self.next_sample}: loop resumed ({line})"
                 )

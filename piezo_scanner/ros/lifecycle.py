@@ -275,7 +275,11 @@ def node_main(node_cls, argv=None) -> int:
         from piezo_scanner.core.errors import is_disk_full, os_error_text
 
         out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
-        print(f"{node_cls.NODE_NAME}: error: {os_error_text(exc, out)}", file=sys.stderr)
+        text = os_error_text(exc, out)
+        param = getattr(node_cls, "OUTPUT_PARAM", None)  # the parameter that names its file
+        if param and not is_disk_full(exc):
+            text = f"parameter '{param}': {text}"
+        print(f"{node_cls.NODE_NAME}: error: {text}", file=sys.stderr)
         # a disk that filled up while the node wrote: its file is cut short, readable up to its
         # last complete chunk (EXIT_DISK_FULL); any other: a refusal (2)
         code = EXIT_DISK_FULL if is_disk_full(exc) and node is not None else 2

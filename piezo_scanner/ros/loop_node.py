@@ -19,6 +19,8 @@ from piezo_scanner.loop.wire import stamp_of
 from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
 from piezo_scanner.ros.intra_process import LEAN_SUB, local_twin, watched_publisher
 from piezo_scanner.ros.intra_process import MIRROR_NODE as MIRROR
+
+UNNAMED = "_NODE_NAME_UNKNOWN_"  # rmw_dds_common's node name of a writer whose node is not known
 from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import refuse_read_only
 from piezo_scanner.ros.parameters import settable
@@ -113,10 +115,22 @@ def peer_faults(node, endpoints, previous=()) -> list[str]:
     (publisher or subscription, topic, role of its one publisher); a new fault is logged once."""
 
     out = []
+    unnamed_before = getattr(node, "_unnamed_publishers", set())
+    node._unnamed_publishers = set()
     for ep, topic, role in endpoints:
         n = node.count_publishers(ep.topic_name)
         if n > 1:  # the composed graph's watch mirror writes these topics too: not a peer
-            n = sum(i.node_name != MIRROR for i in node.get_publishers_info_by_topic(ep.topic_name))
+            infos = [
+                i for i in node.get_publishers_info_by_topic(ep.topic_name) if i.node_name != MIRROR
+            ]
+            # a writer is discovered before its node's name (ROS sends that on a topic of its
+            # own): a writer still unnamed is counted from the next look on, so that the mirror
+            # just started is not taken for a rogue; a DDS writer of no ROS node stays unnamed
+            unnamed = {bytes(i.endpoint_gid) for i in infos if i.node_name == UNNAMED}
+            node._unnamed_publishers |= unnamed
+            n = sum(
+                i.node_name != UNNAMED or bytes(i.endpoint_gid) in unnamed_before for i in infos
+            )
         if n > 1:
             out.append(
                 f"{n} publishers on '{ep.topic_name}' (one {role} expected): a second {role} or a "
