@@ -95,11 +95,11 @@ def test_a_plant_stopped_past_its_lease_resumes_the_offline_loop_or_names_its_ze
 ):
     """SIGSTOP of the plant for 3 s, longer than its timeout (1 s) and its participant's lease
     (2 s): once the plant runs again it waits RESUME_GRACE_S (0.5 s) for the drive that waited for
-    it (the peers find each other again first) before its own timer looks. Mostly no sample is
-    driven zero and the samples are the offline run's bit for bit; when finding each other takes
-    longer than the grace, the plant drives the samples it has no drive for zero and names them
-    (a fault that ends): then a few, right after the stop, and the samples before them are the
-    offline run's."""
+    it (the peers find each other again first) before its own timer looks, and its timeout counts
+    from the resume. No sample is driven zero and the samples are the offline run's bit for bit
+    (11 of 11 runs); should finding each other take longer than the timeout, the plant drives the
+    samples it has no drive for zero and names them (a fault that ends): then a few, right after
+    the stop, and the samples before them are the offline run's."""
     from piezo_scanner.instrument.instrument import InstrumentConfig
     from piezo_scanner.loop.simulator import simulate
     from piezo_scanner.ros.run_graph import prepare

@@ -514,3 +514,38 @@ def test_a_pinned_sender_lock_takes_no_other_sender_ever():
     free = SenderLock("controller", FaultLog(), Counters(), [])
     free.take(0xA, 0, now=0.0)
     assert free.admit(0xB, 101, now=50.0, timeout_s=1.0)  # unpinned: a restarted peer takes over
+
+
+def test_a_side_whose_own_process_stalled_times_its_peer_out_from_the_resume(cfg):
+    """A side's own stall (its process stopped for 3 s, longer than the timeout) counts against no
+    peer: after own_stall_ended the plant waits the whole timeout again for the drive before it
+    drives zero, and the controller the whole timeout for the measurement before its fault."""
+    plant, ctrl = make_plant(cfg), make_ctrl(cfg)
+    ctrl.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
+    plant.on_reference(0, 10000, True)
+    d, t = ctrl.start(now=0.0), 0.0
+    while d[0] < 100:
+        m = plant.on_drive(*d, now=t)
+        d = ctrl.on_measurement(*m[:3], now=t)
+        t += 1e-4
+    timeout = plant.timeout_s
+    resumed = t + 3.0  # both stalled from t to t + 3 s: no poll ran meanwhile
+    for side in (plant, ctrl):
+        side.own_stall_ended(resumed)
+    for dt in np.arange(0.0, timeout - 0.01, 0.01):  # within the timeout: resends, no fault
+        plant.poll(now=resumed + dt)
+        ctrl.poll(now=resumed + dt)
+    assert plant.counters.timeouts == 0 and not plant.faults and not ctrl.faults
+    assert plant.next_sample == d[0]  # the drive it waits for is still the one sent
+    plant.poll(now=resumed + timeout + 0.02)
+    ctrl.poll(now=resumed + timeout + 0.02)
+    assert plant.counters.timeouts == 1 and plant.zero_driven == [d[0]]
+    assert ctrl.faults, "the controller names the plant after the timeout"
+    # without the call, the stall itself is taken for the peer's silence at the first look
+    p2, c2 = make_plant(cfg), make_ctrl(cfg)
+    c2.refs.add(0, np.ones(10000), np.zeros(10000), last=True)
+    p2.on_reference(0, 10000, True)
+    d2 = c2.start(now=0.0)
+    p2.on_drive(*d2, now=0.0)
+    p2.poll(now=3.0)
+    assert p2.counters.timeouts == 1

@@ -59,7 +59,20 @@ from piezo_scanner.loop.limits import INF, Limits
 from piezo_scanner.loop.reference_buffer import ReferenceBuffer
 
 
-class PlantSide:
+class OwnStall:
+    """What a side's own stall means for its timers."""
+
+    last_progress: float
+
+    def own_stall_ended(self, now: float) -> None:
+        """This side's process did not run until ``now`` (SIGSTOP, a Ctrl-Z, starvation): that
+        time counts against no peer, so the timeout counts from now (a peer whose lease ended
+        meanwhile is found again, and sends again, within it)."""
+        if self.last_progress != -INF:
+            self.last_progress = max(self.last_progress, now)
+
+
+class PlantSide(OwnStall):
     """Drive in, measurement out; sample k's outputs are those of Instrument.step(u[k]).
 
     ``now`` (monotonic wall time, s) may be given to every call (tests do); it defaults to the
@@ -346,7 +359,7 @@ class PlantSide:
         return m
 
 
-class ControllerSide:
+class ControllerSide(OwnStall):
     """Measurement of sample k in, drive of sample k+1 out (``now`` as for :class:`PlantSide`)."""
 
     def __init__(

@@ -36,9 +36,10 @@ POLL_PERIOD_S = 0.001  # wall time between checks of the context and the nodes' 
 # Fast DDS's receiving threads, which were stopped too, and after a stop longer than the peers'
 # lease (2 s) they find each other again first (about 0.2 s) and a retransmission (every 0.25 s)
 # brings the message that waited. For RESUME_GRACE_S the nodes' poll (their timers) is not called,
-# so that a drive waiting for the plant is taken before its timeout drives the sample zero (a plant
-# stopped for 3 s: one sample driven zero in 3 of 3 runs without the grace; with it, none in most
-# runs, a few named samples when finding each other again takes longer than the grace).
+# so that a drive waiting for the plant is taken before its timer looks (a plant stopped for 3 s:
+# one sample driven zero in 3 of 3 runs without the grace), and the loop nodes' timeouts count from
+# the resume (``own_stall_ended``): the stall was the process's own, not its peer's, so a peer
+# found again later than the grace still has timeout_s to answer.
 OWN_STALL_S = 0.25
 RESUME_GRACE_S = 0.5
 
@@ -115,6 +116,9 @@ def spin_nodes(
             now = clock()
             if now - last_turn > OWN_STALL_S + wait_s + batch_s:
                 resumed = now  # this process did not run: take what came before any timer looks
+                for n in nodes:  # and its timeouts count from now: the stall was its own
+                    if n.side is not None:
+                        n.side.own_stall_ended(now)
             last_turn = now
             if batched and (got == 0 or now - last_drain > TAKE_BATCH_S):
                 for sub, handler in batched:
