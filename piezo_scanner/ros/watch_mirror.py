@@ -195,7 +195,6 @@ def main(argv=None) -> int:
 
     ctx = init_context(argv)
     node = rclpy.create_node(NODE_NAME, context=ctx, start_parameter_services=False)
-    node.declare_parameter("watch_rate_hz", rate)  # what it writes at (ros2 param get shows it)
     pubs = [
         node.create_publisher(
             getattr(msgs, TYPES[t.rsplit("/", 1)[-1]]), t, WATCHER_QOS, **LEAN_PUB
