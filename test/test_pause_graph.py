@@ -332,11 +332,48 @@ def test_a_recording_with_a_reset_is_refused_by_analyze(tmp_path, voltage):
             read(out)
 
 
+def hold_the_reset_status(monkeypatch, drives: int = 20) -> None:
+    """The run's collector (run --processes) handles the plant's 'reset' status only after
+    ``drives`` more drives: as when that status is taken after the first messages of the scan
+    that follows it (another topic, taken in the same turn: seen once in a loaded CI run)."""
+    from rclpy.serialization import deserialize_message
+
+    from piezo_scanner.ros import processes
+
+    real = processes.RawLoop
+
+    def loop(ctx, pairs, *a, **kw):
+        (dsub, on_drive), (msub, on_meas), (ssub, on_status) = pairs[:3]
+        held, since = [], [0]
+
+        def status(b):
+            if deserialize_message(b, ScannerStatus).mode == "reset":
+                held.append(b)
+                since[0] = 0
+            else:
+                on_status(b)
+
+        def drive(b):
+            on_drive(b)
+            if held:
+                since[0] += 1
+                if since[0] >= drives:
+                    on_status(held.pop(0))
+
+        return real(ctx, [(dsub, drive), (msub, on_meas), (ssub, status), *pairs[3:]], *a, **kw)
+
+    monkeypatch.setattr(processes, "RawLoop", loop)
+
+
 @pytest.mark.slow
-def test_a_reset_of_run_processes_gives_the_scan_again_from_rest(voltage):
+@pytest.mark.parametrize("status_late", [False, True], ids=["as_it_comes", "status_taken_late"])
+def test_a_reset_of_run_processes_gives_the_scan_again_from_rest(voltage, monkeypatch, status_late):
     """One process per node: the plant's status 'reset' reaches the controller's and the
     generator's processes and the run's collector; the run's samples are those of the scan after
-    the reset, whole, bit for bit."""
+    the reset, whole, bit for bit; also when the collector takes that status only after 20 drives
+    of the new scan (they are the new scan's record, not the old one's)."""
+    if status_late:
+        hold_the_reset_status(monkeypatch)
     spec = ScanSpec(duration_s=0.5, controller="pvpf", feedforward="closed-loop", y_amplitude=5.0)
     n = int(spec.duration_s * voltage.rate_hz)
 
@@ -358,3 +395,19 @@ def test_a_reset_of_run_processes_gives_the_scan_again_from_rest(voltage):
     check_bit_for_bit(run, off)
     assert not any(run.statuses["loop_gaps"].values()) and run.metrics["zero_driven"] == []
     assert set(run.statuses["exit_codes"].values()) <= {0}
+
+
+def test_the_restart_of_a_reset_scan_is_found_among_the_latest_messages():
+    """restart_index: the messages of the scan after a reset, among a topic's latest ones as they
+    came, begin at the last sample 0 that follows a higher index; a copy sent again stays with
+    its scan; with no message of the new scan yet (the first scan's own start among them, or
+    not), nothing is the new scan's."""
+    from piezo_scanner.loop.run_record import restart_index
+
+    old = list(range(3400, 3471))
+    assert restart_index(old + [0, 1, 2, 3, 4]) == len(old)  # the new scan's 0..4
+    assert restart_index(old + [3470, 0, 0, 1]) == len(old) + 1  # a copy of 3470, then of 0
+    assert restart_index(old) == len(old)  # the status came first: nothing to move
+    assert restart_index(list(range(0, 120))) == 120  # a short first scan from its own 0
+    assert restart_index(list(range(0, 120)) + [0, 1]) == 120
+    assert restart_index([]) == 0 and restart_index([0]) == 1

@@ -61,6 +61,17 @@ def runs_of(samples) -> list[list[int]]:
     return [[int(r[0]), int(r[-1])] for r in np.split(idx, cut)]
 
 
+def restart_index(ks) -> int:
+    """Where the messages of a scan started again from sample 0 (the plant's reset) begin in
+    ``ks``, the sample indices of a topic's latest messages in the order they came: at the last 0
+    that follows a higher index; ``len(ks)`` when none does (no message of the new scan yet, or
+    only the first scan's own start)."""
+    for i in range(len(ks) - 1, 0, -1):
+        if ks[i] == 0 and ks[i - 1] > 0:
+            return i
+    return len(ks)
+
+
 def _add_runs(runs: list[list[int]], new: list[list[int]]) -> None:
     """Append the runs ``new`` (after those of ``runs``), merging a run that continues the last."""
     for a, b in new:

@@ -19,12 +19,12 @@ from piezo_scanner.loop.wire import stamp_of
 from piezo_scanner.ros.cpu import CpuLatencyRequest, pin_process
 from piezo_scanner.ros.intra_process import LEAN_SUB, local_twin, watched_publisher
 from piezo_scanner.ros.intra_process import MIRROR_NODE as MIRROR
-
-UNNAMED = "_NODE_NAME_UNKNOWN_"  # rmw_dds_common's node name of a writer whose node is not known
 from piezo_scanner.ros.node_interface import SpunNodeDefaults
 from piezo_scanner.ros.node_params import refuse_read_only
 from piezo_scanner.ros.parameters import settable
 from piezo_scanner.ros.qos import STATUS_QOS, WAIT_LOG_EVERY_S, WAIT_LOG_FIRST_S, RCLError
+
+UNNAMED = "_NODE_NAME_UNKNOWN_"  # rmw_dds_common's node name of a writer whose node is not known
 
 
 def pin_senders(side, peer_id: int, generator_id: int) -> None:

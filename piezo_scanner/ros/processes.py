@@ -5,6 +5,7 @@ senders), and ends, restarts (``--respawn``) or names the nodes that die.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import signal
@@ -20,6 +21,7 @@ from piezo_scanner.core.errors import (
 )
 from piezo_scanner.loop import wire
 from piezo_scanner.loop.reference_wire import unpack_reference_block
+from piezo_scanner.loop.run_record import restart_index
 from piezo_scanner.ros.cpu import allowed_cores
 from piezo_scanner.ros.intra_process import LEAN_SUB
 from piezo_scanner.ros.lifecycle import (
@@ -117,6 +119,7 @@ def spawn_node(cmd: list[str]) -> subprocess.Popen:
 
 
 # the processes of `run --processes` that only listen: the loop goes on when one exits
+RESET_LOOKBACK = 1024  # the collector's latest messages of each topic looked at on a reset
 END_GRACE_S = 2.0  # a recorder that exits 0 this long before the loop's last sample ended early
 
 
@@ -181,6 +184,10 @@ def run_processes(
         ),
     ]
 
+    # the loop's latest messages of each topic, as they came: a reset's status may be taken after
+    # the first messages of the scan that follows it (another topic, taken in the same turn)
+    latest = {t: collections.deque(maxlen=RESET_LOOKBACK) for t in ("drive", "measurement")}
+
     def on_drive(b):
         try:
             k, _, _, x, y, sender = wire.unpack_drive(b)
@@ -189,6 +196,7 @@ def run_processes(
         if sender != ctrl_id:
             foreign["drive"] += 1
             return
+        latest["drive"].append((k, x, y))
         col.on_drive(k, x, y)
 
     def on_meas(b):
@@ -199,6 +207,7 @@ def run_processes(
         if sender != plant_id:
             foreign["measurement"] += 1
             return
+        latest["measurement"].append((k, vx, vy, dx, dy))
         col.on_measurement(k, vx, vy, dx, dy)
 
     plant_status = {}  # the plant's last status: its count of saturated samples
@@ -215,6 +224,12 @@ def run_processes(
                 for sub, handler in ((subs[0], on_drive), (subs[1], on_meas)):
                     take_all(sub, handler)
                 col = collector(plan, n, keep_samples)
+                # what of the new scan came before this status is the new record's
+                for topic, add in (("drive", col.on_drive), ("measurement", col.on_measurement)):
+                    got = list(latest[topic])
+                    for m in got[restart_index([m[0] for m in got]) :]:
+                        add(*m)
+                    latest[topic].clear()
                 plant_status["resets"] = plant_status.get("resets", 0) + 1
 
     status_sub = node.create_subscription(

@@ -135,7 +135,7 @@ def first_block_after(reference_log, event: dict):
 
 class Recorder(BatchedListener, Node):
     NODE_NAME = "recorder"
-    OUTPUT_PARAM = "output"  # the file it writes: named by a refusal of it (lifecycle.run_node)
+    OUTPUT_PARAM = "output"  # the file it writes: named by a refusal of it (lifecycle.node_main)
     SHUTDOWN_S = 120.0  # time to take what is queued and write the summary
 
     def __init__(

@@ -38,6 +38,7 @@ import time
 from piezo_scanner.ros.intra_process import LEAN_PUB, WATCH_DEPTH, WATCHER_QOS
 from piezo_scanner.ros.intra_process import MIRROR_NODE as NODE_NAME
 from piezo_scanner.ros.lifecycle import child_env, destroy_within, die_with_parent, init_context
+from piezo_scanner.ros.parameters import MIRROR_DEFAULTS
 
 MIRROR_BATCH = 64  # messages a frame (3.2 ms of one topic at 20 kHz)
 PIPE_BYTES = 1 << 20  # the pipe's room (F_SETPIPE_SZ): ~17,000 measurements of lag
@@ -64,7 +65,12 @@ class Mirror:
     :meth:`start`, or by the first batch). ``topics``: the fully qualified per-sample topic names
     it may carry; ``ros_args``: the mirror node's ROS arguments (the graph's namespace)."""
 
-    def __init__(self, topics: list[str], ros_args=(), watch_rate_hz: float = 0.0):
+    def __init__(
+        self,
+        topics: list[str],
+        ros_args=(),
+        watch_rate_hz: float = MIRROR_DEFAULTS["watch_rate_hz"],
+    ):
         self.topics = list(topics)
         self.ros_args = list(ros_args)
         self.watch_rate_hz = float(watch_rate_hz)  # the mirror's writes a second of each topic
@@ -267,7 +273,8 @@ def main(argv=None) -> int:
                 if ended.is_set() and not any(kept):
                     break
                 more.clear()
-                more.wait(0.1 if not rate else min(0.1, 1.0 / rate))
+                # messages kept for want of writes: look again once the rate allows one
+                more.wait(min(0.1, 1.0 / rate) if rate and any(kept) else 0.1)
         from rclpy.duration import Duration
 
         for p in pubs:  # the pipe closed: what was written reaches the watchers before the end
