@@ -94,6 +94,8 @@ def test_a_run_by_processes_with_data_sharing_gives_the_offline_samples(tmp_path
     their pools (Fast DDS's fast_datasharing_* segments in /dev/shm exist while it runs, and no
     process of the suite makes them otherwise), and the recording holds the offline samples bit
     for bit."""
+    import threading
+
     from piezo_scanner.app.cli import build_parser
     from piezo_scanner.app.cli.common import scan_spec
     from piezo_scanner.instrument.instrument import InstrumentConfig
@@ -101,24 +103,34 @@ def test_a_run_by_processes_with_data_sharing_gives_the_offline_samples(tmp_path
     from piezo_scanner.recordings.read import load
 
     out = str(tmp_path / "ds.mcap")
+    # a namespace of its own (a stale graph of the suite in the root namespace is not its peer);
+    # no progress lines, so that a failure's output ends with the nodes' own lines
     args = ["--processes", "--transport", "data_sharing", "--duration", "0.2", "--out", out]
+    args += ["--namespace", f"ds{os.getpid()}", "--quiet"]
     run = subprocess.Popen(
         [sys.executable, "-m", "piezo_scanner.app.cli", "run", "--config", PARAMS, *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    shared = 0
-    try:
+    shared = [0]
+
+    def look_at_the_pools():
         while run.poll() is None:
             names = os.listdir("/dev/shm") if os.path.isdir("/dev/shm") else []
-            shared = max(shared, sum(n.startswith("fast_datasharing") for n in names))
+            shared[0] = max(shared[0], sum(n.startswith("fast_datasharing") for n in names))
             time.sleep(0.05)
+
+    looker = threading.Thread(target=look_at_the_pools, daemon=True)
+    looker.start()
+    try:  # (its output read as it comes: a full pipe would stop the run)
         stdout, stderr = run.communicate(timeout=240)
     finally:
         if run.poll() is None:
             run.kill()
-    assert run.returncode == 0, stdout[-2000:] + stderr[-3000:]
+        looker.join(5)
+    shared = shared[0]
+    assert run.returncode == 0, stdout[-2000:] + stderr[-6000:]
     assert shared >= 2, "no data-sharing pool seen: the profile did not take effect"
     spec = scan_spec(build_parser().parse_args(["run", "--duration", "0.2"]))
     off, _ = simulate(InstrumentConfig.load(PARAMS, perturb=spec.perturb), spec, "stepped")
