@@ -274,9 +274,9 @@ def node_main(node_cls, argv=None) -> int:
     except OSError as exc:  # an output that cannot be written (read-only directory, full disk)
         from piezo_scanner.core.errors import is_disk_full, os_error_text
 
-        out = (getattr(node, "params", None) or {}).get("output", "")  # the recorder's file
-        text = os_error_text(exc, out)
         param = getattr(node_cls, "OUTPUT_PARAM", None)  # the parameter that names its file
+        out = (getattr(node, "params", None) or {}).get(param, "") if param else ""
+        text = os_error_text(exc, out)
         if param and not is_disk_full(exc):
             text = f"parameter '{param}': {text}"
         print(f"{node_cls.NODE_NAME}: error: {text}", file=sys.stderr)

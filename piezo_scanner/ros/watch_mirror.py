@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     # (matched to this process's writer too, through their DDS side: not watchers)
     pairs = [t.rsplit("=", 1) for t in argv[1].split(",")]
     topics, local = [t for t, _ in pairs], [int(n) for _, n in pairs]
-    rate = float(argv[2])  # checked by the run (parameters.MIRROR_DEFAULTS)
+    rate = float(argv[2])  # checked by the run (parameters.watch_rate)
     burst = max(1.0, rate * BURST_S)
     import piezo_scanner_msgs.msg as msgs
     import rclpy
